@@ -1,0 +1,30 @@
+# Two set-up commands: `make demo` and `make test`. Each bootstraps .venv from pyproject.toml
+# on first use (and again whenever pyproject.toml changes), using only python3 -m venv and pip.
+PYTHON ?= python3
+VENV := .venv
+STAMP := $(VENV)/.installed
+PY := $(VENV)/bin/python
+PYTEST_ARGS ?=
+
+.PHONY: demo test venv bench clean
+
+$(STAMP): pyproject.toml
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --disable-pip-version-check -q --upgrade pip
+	$(PY) -m pip install --disable-pip-version-check -q -e '.[test]'
+	@touch $(STAMP)
+
+venv: $(STAMP)
+
+demo: $(STAMP)
+	$(VENV)/bin/rover-gcs demo
+
+test: $(STAMP)
+	$(PY) -m pytest -q -n 2 --timeout=600 $(PYTEST_ARGS)
+
+bench: $(STAMP)
+	$(VENV)/bin/rover-gcs bench observers
+	$(VENV)/bin/rover-gcs bench speed
+
+clean:
+	rm -rf $(VENV) runs .pytest_cache

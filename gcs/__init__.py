@@ -1,0 +1,1 @@
+"""Ground control station: live path tracking and the offline tools (`rover-gcs`)."""

@@ -1,0 +1,1 @@
+"""Software-in-the-loop ArduPilot Rover and the RC vehicle model it moves by."""

@@ -1,0 +1,96 @@
+"""Unmodelled effects, the sim-to-real catalogue of contracts section 3.
+
+Each effect is a structural addition to the RC dynamic model that re-fitting the nominal
+parameters cannot absorb. All are off when their parameter is 0 (the default). The same
+`Effects` value is used by the SITL (`--effects FILE`), `rover-gcs simulate`, the datasets and the
+diagnosis, so a live run can play "the real rover".
+"""
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+
+from rover_common.config import ConfigError, field_range, from_mapping, load_yaml
+
+EFFECT_PARAMS: dict[str, tuple[str, ...]] = {
+    "latency": ("delay_s",),
+    "steering_rate_limit": ("rate_rad_s",),
+    "steering_nonlinearity": ("delta_max_rad",),
+    "steering_offset": ("offset_rad",),
+    "throttle_deadband": ("deadband_us",),
+    "battery_sag": ("rate_per_s",),
+    "tire_saturation": ("force_max_n",),
+    "marker_offset": ("forward_m", "left_m"),
+}
+"""Effect name -> its parameter names (contracts section 3)."""
+
+
+@dataclass(frozen=True)
+class Effects:
+    """Parameters of every effect; 0 switches an effect off.
+
+    delay_s: commands act this late (s). rate_rad_s: steering slew limit (rad/s).
+    delta_max_rad: steering target saturates as delta_max*tanh(d/delta_max) (rad).
+    offset_rad: added to the steering target (rad). deadband_us: throttle dead band around trim
+    (us, or normalized units). rate_per_s: K_omega decays as max(1 - rate*t, 0) (1/s).
+    force_max_n: lateral tyre forces saturate as F_max*tanh(F/F_max) (N).
+    forward_m, left_m: the reported pose is that of this body-fixed point (m from the CoG).
+    """
+
+    delay_s: float = field_range(0.0, 2.0, default=0.0)
+    rate_rad_s: float = field_range(0.0, None, default=0.0)
+    delta_max_rad: float = field_range(0.0, 1.5, default=0.0)
+    offset_rad: float = field_range(-0.5, 0.5, default=0.0)
+    deadband_us: float = field_range(0.0, None, default=0.0)
+    rate_per_s: float = field_range(0.0, 1.0, default=0.0)
+    force_max_n: float = field_range(0.0, None, default=0.0)
+    forward_m: float = field_range(-1.0, 1.0, default=0.0)
+    left_m: float = field_range(-1.0, 1.0, default=0.0)
+
+    def active(self) -> tuple[str, ...]:
+        """Names of the effects switched on."""
+        return tuple(n for n, ps in EFFECT_PARAMS.items() if any(getattr(self, p) != 0 for p in ps))
+
+    def replace(self, **kw) -> "Effects":
+        return dataclasses.replace(self, **kw)
+
+    def of(self, effect: str) -> dict[str, float]:
+        return {p: getattr(self, p) for p in EFFECT_PARAMS[effect]}
+
+
+NO_EFFECTS = Effects()
+
+
+def effects_from_mapping(data) -> Effects:
+    """Accept either the nested form ``{latency: {delay_s: 0.1}, ...}`` (optionally under a
+    top-level ``effects:`` key) or the flat form ``{delay_s: 0.1}``."""
+    if data is None:
+        return NO_EFFECTS
+    if not isinstance(data, dict):
+        raise ConfigError("effects: expected a mapping")
+    if set(data) == {"effects"}:
+        data = data["effects"] or {}
+    flat: dict = {}
+    for k, v in data.items():
+        if k in EFFECT_PARAMS:
+            if not isinstance(v, dict):
+                raise ConfigError(f"key '{k}': expected a mapping of {', '.join(EFFECT_PARAMS[k])}")
+            for pk, pv in v.items():
+                if pk not in EFFECT_PARAMS[k]:
+                    raise ConfigError(f"unknown key '{k}.{pk}' (allowed: {', '.join(EFFECT_PARAMS[k])})")
+                flat[pk] = pv
+        else:
+            flat[k] = v
+    return from_mapping(Effects, flat)
+
+
+def load_effects(path: str | Path | None) -> Effects:
+    """Load an effects YAML file (see `config/effects/`); None means no effects."""
+    if path is None:
+        return NO_EFFECTS
+    try:
+        return effects_from_mapping(load_yaml(path))
+    except ConfigError as e:
+        msg = str(e)
+        raise ConfigError(msg if msg.startswith(str(path)) else f"{path}: {msg}") from None
