@@ -1,0 +1,1 @@
+"""Motion-capture bridge: poses in, the lab's lossy mocap stream out on Zenoh."""
