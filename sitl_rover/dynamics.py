@@ -168,6 +168,31 @@ def _n_substeps(dt_s: float, vx, rw, params: VehicleParams, xp) -> int:
     return max(1, int(math.ceil(dt_s / h - 1e-9)))
 
 
+_TRANSIENT_RAD = 1e-6
+"""A steering error above this (rad) at a step start gets the short transient substeps."""
+_TRANSIENT_TAUS = 6.0
+_TRANSIENT_SUBSTEPS = 3
+
+
+def _substep_schedule(dt_s: float, n: int, transient: bool, params: VehicleParams):
+    """(start, length) of the RK4 substeps over one step.
+
+    After a steering command change the servo settles within a few `tau_delta` (1.3 ms): that
+    transient gets its own short substeps so the stages see it, then `n` uniform substeps.
+    """
+    sched = []
+    t0 = 0.0
+    if transient:
+        t1 = min(dt_s, _TRANSIENT_TAUS * params.tau_delta)
+        if t1 < dt_s * 0.5:
+            h1 = t1 / _TRANSIENT_SUBSTEPS
+            sched = [(k * h1, h1) for k in range(_TRANSIENT_SUBSTEPS)]
+            t0 = t1
+    h = (dt_s - t0) / n
+    sched += [(t0 + k * h, h) for k in range(n)]
+    return sched
+
+
 def rc_dynamic_step(state, u, dt_s: float, params: VehicleParams,
                     effects: Effects = NO_EFFECTS, t_s: float = 0.0) -> np.ndarray:
     """Advance the RC dynamic model (thesis eq. 3.8) by `dt_s` under a held input.
@@ -185,9 +210,8 @@ def rc_dynamic_step(state, u, dt_s: float, params: VehicleParams,
     vx, vy, r = state[..., IVX], state[..., IVY], state[..., IR]
     w0, steer0 = state[..., IW], state[..., ID]
     n = _n_substeps(dt_s, vx, params.r_wheel * np.maximum(np.abs(w0), np.abs(w_tgt)), params, np)
-    h = dt_s / n
-    for k in range(n):
-        t0 = k * h
+    transient = bool(np.any(np.abs(steer0 - d_tgt) > _TRANSIENT_RAD))
+    for t0, h in _substep_schedule(dt_s, n, transient, params):
         st1, w1 = _actuators_at(steer0, w0, d_tgt, w_tgt, t0, params, effects, np)
         st2, w2 = _actuators_at(steer0, w0, d_tgt, w_tgt, t0 + 0.5 * h, params, effects, np)
         st4, w4 = _actuators_at(steer0, w0, d_tgt, w_tgt, t0 + h, params, effects, np)
@@ -221,10 +245,8 @@ def rc_dynamic_step_scalar(state: tuple, steer_u: float, throttle_u: float, dt_s
     x, y, psi, vx, vy, r, w0, steer0 = (float(v) for v in state)
     d_tgt, w_tgt = actuator_targets(float(steer_u), float(throttle_u), params, effects, t_s, _S)
     n = _n_substeps(dt_s, vx, params.r_wheel * max(abs(w0), abs(w_tgt)), params, _S)
-    h = dt_s / n
     f = _derivatives
-    for k in range(n):
-        t0 = k * h
+    for t0, h in _substep_schedule(dt_s, n, abs(steer0 - d_tgt) > _TRANSIENT_RAD, params):
         st1, w1 = _actuators_at(steer0, w0, d_tgt, w_tgt, t0, params, effects, _S)
         st2, w2 = _actuators_at(steer0, w0, d_tgt, w_tgt, t0 + 0.5 * h, params, effects, _S)
         st4, w4 = _actuators_at(steer0, w0, d_tgt, w_tgt, t0 + h, params, effects, _S)

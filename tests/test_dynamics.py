@@ -1,0 +1,280 @@
+"""Unit and property tests of the RC vehicle models (contracts section 2)."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from sitl_rover import dynamics as D
+from sitl_rover.effects import Effects
+from sitl_rover.rc_maps import fit_rc_maps, steady_speed, throttle_for_speed
+from sitl_rover.vehicle import IPSI, IR, IVX, IVY, IW, ID, load_vehicle
+
+NEUTRAL = np.array([1500.0, 1500.0])
+
+
+def run(params, u, seconds, dt=0.1, effects=Effects(), x0=None):
+    x = np.zeros(8) if x0 is None else np.asarray(x0, float)
+    traj = [x]
+    for k in range(int(round(seconds / dt))):
+        uk = u(k * dt) if callable(u) else u
+        x = D.rc_dynamic_step(x, uk, dt, params, effects, k * dt)
+        traj.append(x)
+    return np.array(traj)
+
+
+def test_rest_stays_at_rest(vehicle):
+    tr = run(vehicle, NEUTRAL, 30.0)
+    assert np.all(np.isfinite(tr))
+    assert np.abs(tr).max() == 0.0
+
+
+def test_full_lock_and_standstill_finite(vehicle):
+    # full lock from rest, then full throttle, then full reverse: finite everywhere
+    def u(t):
+        if t < 2:
+            return np.array([1900.0, 1500.0])
+        if t < 12:
+            return np.array([1100.0, 1900.0])
+        return np.array([1900.0, 1100.0])
+    tr = run(vehicle, u, 25.0, dt=0.1)
+    assert np.all(np.isfinite(tr))
+    assert np.abs(tr[:, IVX]).max() < 0.6  # top speed ~0.49 m/s
+    assert tr[-1, IVX] < 0  # reversing at the end
+
+
+def test_steady_speed_matches_analytic_balance(vehicle):
+    tr = run(vehicle, np.array([1500.0, 1600.0]), 40.0)
+    v = tr[-1, IVX]
+    rw = vehicle.r_wheel * tr[-1, IW]
+    sigma = (rw - v) / rw
+    # C_sigma * sigma = mu * v^2 within 1 %
+    assert vehicle.C_sigma * sigma == pytest.approx(vehicle.mu * v * v, rel=0.01)
+    assert v == pytest.approx(float(steady_speed(1600.0, vehicle)), rel=0.01)
+    assert 0.36 < v < 0.40  # contracts: about 0.38 m/s at 1600 us
+
+
+def test_throttle_for_speed_inverts_steady_speed(vehicle):
+    for v in (0.1, 0.3, 0.4, 0.45):
+        assert float(steady_speed(throttle_for_speed(v, vehicle), vehicle)) == pytest.approx(v, rel=1e-6)
+
+
+def test_kinematic_circle_radius():
+    L, delta, v, dt = 0.33, 0.2, 0.4, 0.01
+    pose = np.zeros(3)
+    pts = []
+    for _ in range(int(2 * math.pi * (L / math.tan(delta)) / v / dt)):
+        pose = D.kinematic_bicycle_step(pose, v, delta, dt, L)
+        pts.append(pose[:2])
+    pts = np.array(pts)
+    centre = np.array([0.0, L / math.tan(delta)])
+    radius = np.hypot(*(pts - centre).T)
+    assert radius.mean() == pytest.approx(D.kinematic_circle_radius(delta, L), rel=0.01)
+
+
+def test_low_speed_yaw_rate_approaches_kinematic(vehicle):
+    # slow and gentle: the dynamic model's yaw rate tends to v*tan(delta)/L
+    thr = float(throttle_for_speed(0.12, vehicle))
+    tr = run(vehicle, np.array([1540.0, thr]), 30.0)
+    v, r, steer = tr[-1, IVX], tr[-1, IR], tr[-1, ID]
+    r_kin = v * math.tan(steer) / vehicle.wheelbase
+    assert r == pytest.approx(r_kin, rel=0.05)
+    # and the relative gap grows with speed (oversteer of the identified parameters)
+    thr2 = float(throttle_for_speed(0.45, vehicle))
+    tr2 = run(vehicle, np.array([1540.0, thr2]), 30.0)
+    gap2 = abs(tr2[-1, IR] / (tr2[-1, IVX] * math.tan(tr2[-1, ID]) / vehicle.wheelbase) - 1)
+    assert gap2 > abs(r / r_kin - 1)
+
+
+def test_halving_step_changes_20s_by_less_than_1mm(vehicle):
+    rng = np.random.default_rng(3)
+    ts = np.arange(0, 20, 0.5)
+    cmds = np.stack([rng.uniform(1200, 1800, ts.size), rng.uniform(1520, 1700, ts.size)], 1)
+
+    def u(t):
+        return cmds[min(int(t / 0.5), len(cmds) - 1)]
+    a = run(vehicle, u, 20.0, dt=0.1)
+    b = run(vehicle, u, 20.0, dt=0.05)
+    assert np.hypot(*(a[-1, :2] - b[-1, :2])) < 1e-3
+    old = D.H_MAX_S
+    try:
+        D.H_MAX_S = old / 2
+        c = run(vehicle, u, 20.0, dt=0.1)
+    finally:
+        D.H_MAX_S = old
+    assert np.max(np.hypot(*(a[:, :2] - c[:, :2]).T)) < 1e-3
+
+
+def test_steering_above_trim_turns_right(vehicle):
+    tr = run(vehicle, np.array([1700.0, 1600.0]), 5.0)
+    assert tr[-1, ID] < 0  # wheels to the right
+    assert tr[-1, IR] < 0  # clockwise in ENU
+    assert tr[-1, IPSI] < 0
+
+
+def test_tau_delta_stable_at_large_step(vehicle):
+    x = D.rc_dynamic_step(np.zeros(8), np.array([1800.0, 1500.0]), 0.1, vehicle)
+    target = vehicle.steer_sign * vehicle.K_delta * 300
+    assert x[ID] == pytest.approx(target, rel=1e-9)
+
+
+def test_batched_equals_scalar(vehicle):
+    rng = np.random.default_rng(0)
+    xb = np.zeros((5, 8))
+    xs = [tuple(np.zeros(8)) for _ in range(5)]
+    u = np.stack([rng.uniform(1100, 1900, 5), rng.uniform(1500, 1900, 5)], 1)
+    eff = Effects(rate_rad_s=0.8, deadband_us=20.0, force_max_n=0.5)
+    for k in range(50):
+        xb = D.rc_dynamic_step(xb, u, 0.05, vehicle, eff, k * 0.05)
+        xs = [D.rc_dynamic_step_scalar(xs[i], u[i, 0], u[i, 1], 0.05, vehicle, eff, k * 0.05)
+              for i in range(5)]
+    # the batch shares one substep schedule (the stiffest member's), so agreement is to the
+    # integration accuracy; a batch of one runs exactly the scalar's arithmetic
+    np.testing.assert_allclose(xb, np.array(xs), atol=1e-6)
+    x1 = np.zeros((1, 8))
+    s1 = tuple(np.zeros(8))
+    for k in range(50):
+        x1 = D.rc_dynamic_step(x1, u[:1], 0.05, vehicle, eff, k * 0.05)
+        s1 = D.rc_dynamic_step_scalar(s1, u[0, 0], u[0, 1], 0.05, vehicle, eff, k * 0.05)
+    np.testing.assert_allclose(x1[0], s1, rtol=1e-12, atol=1e-14)
+
+
+def test_reference_vectors(vehicle, shared_dir):
+    """Independent implementation (RK4 at 1 ms): a few mm over 20 s, 0.001 m/s in speed."""
+    for name in ("vector21", "vector22"):
+        d = np.genfromtxt(shared_dir / "reference/model_vectors" / f"{name}.csv", delimiter=",",
+                          names=True)
+        t = d["t"]
+        u = np.stack([d["steer_pwm"], d["throttle_pwm"]], 1)
+        s = D.simulate_log(t, u, vehicle)
+        m = t <= 20.0
+        pos = np.hypot(s[m, 0] - d["x"][m], s[m, 1] - d["y"][m])
+        assert pos.max() < 3e-3, name
+        assert np.abs(s[m, IVX] - d["vx"][m]).max() < 1e-3, name
+        assert np.abs(s[m, IVY] - d["vy"][m]).max() < 1e-3, name
+
+
+def test_rc_maps_fit_steady_state(vehicle):
+    maps = fit_rc_maps(vehicle)
+    assert maps.k_v > 0
+    assert maps.k_delta < 0  # steer_sign = -1
+    assert float(maps.speed(1600)) == pytest.approx(float(steady_speed(1600, vehicle)), abs=0.02)
+    assert float(maps.steer_for(maps.steer_angle(1650))) == pytest.approx(1650)
+
+
+# --- effects (contracts section 3) --------------------------------------------------------------
+
+def _step_response(vehicle, eff, seconds=3.0, dt=0.01, t_step=0.5):
+    def u(t):
+        return np.array([1700.0 if t >= t_step - 1e-9 else 1500.0, 1600.0])
+    t = np.arange(0, seconds, dt)
+    cmds = np.array([u(tt) for tt in t])
+    return t, D.simulate_log(t, cmds, vehicle, eff)
+
+
+def test_latency_shifts_step_response(vehicle):
+    t, base = _step_response(vehicle, Effects())
+    _, late = _step_response(vehicle, Effects(delay_s=0.2))
+    # the delayed steering trajectory equals the nominal one shifted by 0.2 s
+    shift = int(round(0.2 / 0.01))
+    np.testing.assert_allclose(late[shift + 60:, ID], base[60:-shift, ID], atol=1e-9)
+    assert abs(late[int(0.6 / 0.01), ID]) < 1e-12  # nothing yet at 0.6 s
+
+
+def test_latency_on_grid_matches_log(vehicle):
+    rng = np.random.default_rng(1)
+    u = np.stack([rng.uniform(1300, 1700, 40), np.full(40, 1620.0)], 1)
+    eff = Effects(delay_s=0.13)
+    g = D.simulate_grid(np.zeros(8), u, 0.1, vehicle, eff)
+    t = np.arange(41) * 0.1
+    lg = D.simulate_log(t, np.vstack([u, u[-1:]]), vehicle, eff)
+    np.testing.assert_allclose(g, lg, atol=1e-5)
+
+
+def test_steering_rate_limit(vehicle):
+    t, s = _step_response(vehicle, Effects(rate_rad_s=0.5))
+    rate = np.abs(np.diff(s[:, ID]) / np.diff(t))
+    assert rate.max() <= 0.5 + 1e-9
+    assert rate.max() > 0.45
+    target = vehicle.steer_sign * vehicle.K_delta * 200
+    assert s[-1, ID] == pytest.approx(target, rel=1e-6)
+
+
+def test_steering_nonlinearity_and_offset(vehicle):
+    d = vehicle.steer_sign * vehicle.K_delta * 200
+    _, s = _step_response(vehicle, Effects(delta_max_rad=0.1))
+    assert s[-1, ID] == pytest.approx(0.1 * math.tanh(d / 0.1), rel=1e-6)
+    _, s = _step_response(vehicle, Effects(offset_rad=0.02))
+    assert s[-1, ID] == pytest.approx(d + 0.02, rel=1e-6)
+
+
+def test_throttle_deadband(vehicle):
+    tr = run(vehicle, np.array([1500.0, 1530.0]), 5.0, effects=Effects(deadband_us=40.0))
+    assert np.abs(tr).max() == 0.0
+    a = run(vehicle, np.array([1500.0, 1640.0]), 20.0, effects=Effects(deadband_us=40.0))
+    b = run(vehicle, np.array([1500.0, 1600.0]), 20.0)
+    np.testing.assert_allclose(a[:, IVX], b[:, IVX], atol=1e-12)
+
+
+def test_battery_sag(vehicle):
+    a = run(vehicle, np.array([1500.0, 1650.0]), 30.0, effects=Effects(rate_per_s=0.01))
+    b = run(vehicle, np.array([1500.0, 1650.0]), 30.0)
+    assert a[-1, IW] == pytest.approx(b[-1, IW] * 0.72, rel=0.05)  # K_omega*(1-0.01*~28 s)
+    assert a[-1, IVX] < b[-1, IVX]
+
+
+def test_tire_saturation_limits_lateral_force(vehicle):
+    fmax = 0.2
+    sat, nom = Effects(force_max_n=fmax), Effects()
+    # large slip at normal speed: (F_yf cos(delta) + F_yr)/m = dvy + r*vx is bounded by 2 F_max/m
+    psi, vx, vy, r, w, steer = 0.0, 0.4, 0.2, 1.0, 7.0, 0.3
+    d_sat = D._derivatives(psi, vx, vy, r, w, steer, vehicle, sat, np)
+    d_nom = D._derivatives(psi, vx, vy, r, w, steer, vehicle, nom, np)
+    assert abs(d_sat[4] + r * vx) <= 2 * fmax / vehicle.m + 1e-12
+    assert abs(d_nom[4] + r * vx) > 2 * fmax / vehicle.m
+    # with saturated tyres the oversteering rover (l_f > l_r) spins out in a hard turn
+    a = run(vehicle, np.array([1300.0, 1700.0]), 30.0, effects=Effects(force_max_n=0.3))
+    b = run(vehicle, np.array([1300.0, 1700.0]), 30.0)
+    assert abs(a[-1, IR]) > 3 * abs(b[-1, IR])
+
+
+def test_marker_offset(vehicle):
+    x = np.zeros(8)
+    x[IPSI] = math.pi / 2
+    p = D.observe_pose(x, Effects(forward_m=0.1, left_m=0.05))
+    np.testing.assert_allclose(p, [-0.05, 0.1, math.pi / 2], atol=1e-12)
+
+
+def test_effects_yaml_forms(tmp_path):
+    from rover_common.config import ConfigError
+    from sitl_rover.effects import load_effects
+
+    f = tmp_path / "e.yaml"
+    f.write_text("effects:\n  latency: {delay_s: 0.1}\n  marker_offset: {forward_m: 0.05}\n")
+    e = load_effects(f)
+    assert e.delay_s == 0.1 and e.forward_m == 0.05
+    assert e.active() == ("latency", "marker_offset")
+    f.write_text("effects:\n  latency: {delay: 0.1}\n")
+    with pytest.raises(ConfigError, match="latency.delay"):
+        load_effects(f)
+    f.write_text("delay_s: -1\n")
+    with pytest.raises(ConfigError, match="delay_s"):
+        load_effects(f)
+
+
+def test_vehicle_profile_errors_name_key(tmp_path):
+    from rover_common.config import ConfigError
+
+    f = tmp_path / "v.yaml"
+    f.write_text("vehicle:\n  tau_delta: -1\n")
+    with pytest.raises(ConfigError, match="tau_delta"):
+        load_vehicle(f)
+    f.write_text("vehicle:\n  taudelta: 1\n")
+    with pytest.raises(ConfigError, match="unknown key 'taudelta'"):
+        load_vehicle(f)
+    f.write_text("vehicle: [1, 2\n")
+    with pytest.raises(ConfigError, match="line"):
+        load_vehicle(f)
+    with pytest.raises(ConfigError, match="available"):
+        load_vehicle("no_such_rover")
