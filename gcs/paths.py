@@ -166,43 +166,50 @@ class Projection(NamedTuple):
 def project(path: Path, xy, s_hint=None, back_m: float = 0.5, ahead_m: float = 1.5) -> Projection:
     """Project points `xy` (B, 2) on the path's segments (not only its waypoints).
 
-    With `s_hint` (B,) (the previous progress) only segments whose arc length lies in
+    With `s_hint` (B,) (the previous progress) only segments overlapping
     ``[s_hint - back_m, s_hint + ahead_m]`` are candidates, so a path that passes near itself
-    does not make the progress jump; `None` searches the whole path. O(B * N), vectorised.
+    does not make the progress jump (and only those few segments are computed); `None`
+    searches the whole path. Vectorised over B.
     """
     seg = path.segments()
     p = np.atleast_2d(np.asarray(xy, dtype=float))
-    d = p[:, None, :] - seg["start"][None, :, :]                      # (B, M, 2)
-    t = np.einsum("bmk,mk->bm", d, seg["unit"])
-    t = np.clip(t, 0.0, seg["len"][None, :])
-    foot = seg["start"][None] + t[..., None] * seg["unit"][None]
-    r = p[:, None, :] - foot
-    dist2 = np.einsum("bmk,bmk->bm", r, r)
-    if s_hint is not None:
-        hint = np.broadcast_to(np.asarray(s_hint, dtype=float), (p.shape[0],))
-        s_mid = seg["s0"][None, :] + t
-        ds = s_mid - hint[:, None]
+    bsz = p.shape[0]
+    m_all = len(seg["s0"])
+    if s_hint is None:
+        idx = np.broadcast_to(np.arange(m_all), (bsz, m_all))
+    else:
+        hint = np.broadcast_to(np.asarray(s_hint, dtype=float), (bsz,))
         if path.closed:
-            L = path.length
-            ds = (ds + 0.5 * L) % L - 0.5 * L
-        ok = (ds >= -back_m) & (ds <= ahead_m)
-        none = ~ok.any(axis=1)
-        if none.any():  # hint off the path's range: fall back to the global search
-            ok[none] = True
-        dist2 = np.where(ok, dist2, np.inf)
-    m = np.argmin(dist2, axis=1)
-    b = np.arange(p.shape[0])
-    tf = t[b, m]
-    fp = foot[b, m]
+            hint = np.mod(hint, path.length)
+        i0 = np.searchsorted(seg["s0"], hint - back_m, side="right") - 1
+        if path.closed:
+            i0 = np.where(hint - back_m < 0,
+                          np.searchsorted(seg["s0"], hint - back_m + path.length, side="right") - 1, i0)
+        ds_min = float(np.min(seg["len"]))
+        w = min(m_all, int(math.ceil((back_m + ahead_m) / ds_min)) + 2)
+        idx = i0[:, None] + np.arange(w)[None, :]
+        idx = np.mod(idx, m_all) if path.closed else np.clip(idx, 0, m_all - 1)
+    st = seg["start"][idx]                                            # (B, W, 2)
+    un = seg["unit"][idx]
+    ln = seg["len"][idx]
+    dx = p[:, None, 0] - st[..., 0]
+    dy = p[:, None, 1] - st[..., 1]
+    t = np.clip(dx * un[..., 0] + dy * un[..., 1], 0.0, ln)
+    rx = dx - t * un[..., 0]
+    ry = dy - t * un[..., 1]
+    dist2 = rx * rx + ry * ry
+    j = np.argmin(dist2, axis=1)
+    b = np.arange(bsz)
+    m = idx[b, j]
+    tf = t[b, j]
     u = seg["unit"][m]
-    rr = p - fp
-    lat = u[:, 0] * rr[:, 1] - u[:, 1] * rr[:, 0]
+    fp = seg["start"][m] + tf[:, None] * u
+    lat = u[:, 0] * ry[b, j] - u[:, 1] * rx[b, j]
     s_m = seg["s0"][m] + tf
-    frac = tf / seg["len"][m]
-    hd = wrap_angle(seg["h0"][m] + frac * seg["dh"][m])
+    hd = wrap_angle(seg["h0"][m] + (tf / seg["len"][m]) * seg["dh"][m])
     if path.closed:
         s_m = np.mod(s_m, path.length)
-    return Projection(s_m, fp, hd, lat, m, np.sqrt(dist2[b, m]))
+    return Projection(s_m, fp, hd, lat, m, np.sqrt(dist2[b, j]))
 
 
 # --- generators ---------------------------------------------------------------------------------
