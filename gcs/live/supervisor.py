@@ -1,0 +1,170 @@
+"""Safety supervisor of the live loop: pure functions of (state, observation, limits).
+
+Decides each loop pass whether the GCS may drive, must hold (neutral throttle, HOLD mode) or must
+stop (end the run). No I/O and no clock reads: the caller passes wall time (`time.monotonic()`
+seconds) and the mocap stamps (the bridge's clock: SITL sim seconds, or the mocap's monotonic
+clock), so the rules are unit-testable with any timeline.
+
+Rules (issue 7, DEVELOPERS.md "Safety"):
+- mocap silent: no valid frame for more than `mocap_timeout_s`, measured both on the stamps'
+  clock (frames keep arriving but are invalid/NaN) and on wall time scaled by the expected
+  speedup (nothing arrives at all) -> HOLD; resumes after `resume_after_s` of good frames when
+  `auto_resume`.
+- estimate covariance too large: position standard deviation above `max_pos_std_m` -> HOLD
+  (resumable like the mocap loss, once it is below half the limit).
+- geofence: estimate outside [x_min, x_max] x [y_min, y_max] (m) -> HOLD, latched, run ends.
+- heartbeat lost for `heartbeat_timeout_s` (vehicle clock, i.e. wall x speedup) -> STOP.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+from typing import Literal
+
+from rover_common.config import field_range
+
+Action = Literal["drive", "hold", "stop"]
+
+
+@dataclass(frozen=True)
+class SafetyLimits:
+    """Thresholds; times in the vehicle's clock (s), distances in m."""
+
+    mocap_timeout_s: float = field_range(0.01, 60.0, default=1.0)
+    max_pos_std_m: float = field_range(0.0, 100.0, lo_open=True, default=0.5)
+    geofence: tuple[float, float, float, float] | None = None   # x_min, x_max, y_min, y_max (m)
+    heartbeat_timeout_s: float = field_range(0.1, 60.0, default=3.0)
+    expected_speedup: float = field_range(0.01, 1000.0, default=1.0)
+    min_wall_timeout_s: float = field_range(0.0, 10.0, default=0.05)
+    auto_resume: bool = True
+    resume_after_s: float = field_range(0.0, 60.0, default=0.3)
+
+    def __post_init__(self) -> None:
+        if self.geofence is not None:
+            x0, x1, y0, y1 = self.geofence
+            if not (x0 < x1 and y0 < y1):
+                raise ValueError(f"geofence must be [x_min, x_max, y_min, y_max] with min < max, "
+                                 f"got {list(self.geofence)}")
+
+    def wall_limit(self, vehicle_s: float) -> float:
+        """A vehicle-clock duration as wall seconds at the expected speedup."""
+        return max(vehicle_s / self.expected_speedup, self.min_wall_timeout_s)
+
+
+@dataclass(frozen=True)
+class SupervisorState:
+    action: Action = "drive"
+    reason: str = ""
+    latched: bool = False
+    last_valid_stamp: float = math.nan     # stamp of the last valid mocap frame
+    last_valid_wall: float = math.nan
+    last_stamp: float = math.nan           # stamp of the last frame of any kind
+    good_since_stamp: float = math.nan     # start of the current run of good frames
+    last_heartbeat_wall: float = math.nan
+    events: tuple[tuple[float, str, str], ...] = ()   # (wall, action, reason) transitions
+
+
+@dataclass(frozen=True)
+class Verdict:
+    action: Action
+    reason: str
+    changed: bool
+
+
+def start(now_wall: float) -> SupervisorState:
+    """Fresh state; the clocks start now (a first frame must arrive within the limit)."""
+    return SupervisorState(last_valid_wall=now_wall, last_heartbeat_wall=now_wall)
+
+
+def on_frame(s: SupervisorState, stamp: float, now_wall: float, valid: bool) -> SupervisorState:
+    """A mocap frame arrived (stamp on the mocap clock); `valid` = finite pose and valid flag."""
+    if valid:
+        good = s.good_since_stamp if math.isfinite(s.good_since_stamp) else stamp
+        return replace(s, last_valid_stamp=stamp, last_valid_wall=now_wall, last_stamp=stamp,
+                       good_since_stamp=good)
+    return replace(s, last_stamp=stamp if not math.isfinite(s.last_stamp) else max(stamp, s.last_stamp),
+                   good_since_stamp=math.nan)
+
+
+def on_heartbeat(s: SupervisorState, now_wall: float) -> SupervisorState:
+    return replace(s, last_heartbeat_wall=now_wall)
+
+
+def mocap_silence(s: SupervisorState, now_wall: float, lim: SafetyLimits) -> tuple[bool, str]:
+    """Is the mocap silent beyond the limit, on the stamps' clock or on scaled wall time?"""
+    wall_gap = now_wall - s.last_valid_wall
+    if wall_gap > lim.wall_limit(lim.mocap_timeout_s):
+        return True, (f"mocap silent: no valid frame for {wall_gap:.3f} s wall "
+                      f"(~{wall_gap * lim.expected_speedup:.2f} s vehicle time > {lim.mocap_timeout_s:g} s)")
+    if math.isfinite(s.last_stamp):
+        ref = s.last_valid_stamp if math.isfinite(s.last_valid_stamp) else -math.inf
+        gap = s.last_stamp - ref
+        if gap > lim.mocap_timeout_s:
+            return True, f"mocap invalid: no valid pose for {gap:.2f} s on the mocap clock"
+    return False, ""
+
+
+def check(s: SupervisorState, now_wall: float, pos_xy: tuple[float, float] | None,
+          pos_var_xy: tuple[float, float] | None, lim: SafetyLimits) -> tuple[SupervisorState, Verdict]:
+    """Evaluate every rule; returns the new state and what the loop must do now."""
+    prev = s.action
+    action: Action = "drive"
+    reason = ""
+    silent_now = False
+    hb_gap = now_wall - s.last_heartbeat_wall
+    if hb_gap > lim.wall_limit(lim.heartbeat_timeout_s):
+        action, reason = "stop", (f"vehicle heartbeat lost: none for {hb_gap:.2f} s wall "
+                                  f"(limit {lim.heartbeat_timeout_s:g} s vehicle time)")
+    elif s.latched:
+        action, reason = s.action, s.reason
+    else:
+        fence = _outside_fence(pos_xy, lim)
+        silent, why = mocap_silence(s, now_wall, lim)
+        cov_bad, cov_why = _covariance(pos_var_xy, lim, holding=prev == "hold" and "covariance" in s.reason)
+        if fence:
+            action, reason = "hold", fence
+        elif silent:
+            action, reason, silent_now = "hold", why, True
+        elif cov_bad:
+            action, reason = "hold", cov_why
+        elif prev == "hold":
+            # resume only after a run of good frames, if allowed
+            good_for = (s.last_valid_stamp - s.good_since_stamp) if math.isfinite(s.good_since_stamp) else -1.0
+            if lim.auto_resume and good_for >= lim.resume_after_s:
+                action, reason = "drive", f"resumed after: {s.reason}"
+            else:
+                action, reason = "hold", s.reason
+    latched = s.latched or (action == "hold" and reason.startswith("geofence")) or action == "stop"
+    changed = action != prev or (action != "drive" and reason != s.reason and not s.latched)
+    events = s.events + ((now_wall, action, reason),) if action != prev else s.events
+    good = s.good_since_stamp
+    if silent_now:
+        good = math.nan   # a resume needs a fresh run of good frames after the silence
+    return (replace(s, action=action, reason=reason, latched=latched, events=events,
+                    good_since_stamp=good),
+            Verdict(action, reason, changed))
+
+
+def _outside_fence(pos_xy, lim: SafetyLimits) -> str:
+    if lim.geofence is None or pos_xy is None:
+        return ""
+    x, y = pos_xy
+    x0, x1, y0, y1 = lim.geofence
+    if not (math.isfinite(x) and math.isfinite(y)):
+        return ""
+    if x < x0 or x > x1 or y < y0 or y > y1:
+        return f"geofence: estimate ({x:.2f}, {y:.2f}) m outside x [{x0:g}, {x1:g}], y [{y0:g}, {y1:g}]"
+    return ""
+
+
+def _covariance(var_xy, lim: SafetyLimits, holding: bool) -> tuple[bool, str]:
+    if var_xy is None:
+        return False, ""
+    vx, vy = var_xy
+    if not (math.isfinite(vx) and math.isfinite(vy)):
+        return True, "estimate covariance not finite"
+    std = math.sqrt(max(vx, vy, 0.0))
+    limit = lim.max_pos_std_m * (0.5 if holding else 1.0)   # hysteresis before resuming
+    if std > limit:
+        return True, f"estimate covariance too large: position std {std:.3f} m > {lim.max_pos_std_m:g} m"
+    return False, ""

@@ -1,0 +1,111 @@
+"""Safety supervisor rules (pure): mocap silence on both clocks, covariance, geofence, heartbeat."""
+import math
+
+import pytest
+
+from gcs.live import supervisor as sup
+
+
+def lim(**kw):
+    base = dict(mocap_timeout_s=1.0, max_pos_std_m=0.5, heartbeat_timeout_s=3.0, expected_speedup=1.0,
+                min_wall_timeout_s=0.0, resume_after_s=0.3)
+    base.update(kw)
+    return sup.SafetyLimits(**base)
+
+
+def feed(s, t0, t1, dt, wall0, speedup=1.0, valid=True):
+    t = t0
+    while t <= t1 + 1e-9:
+        s = sup.on_frame(s, t, wall0 + (t - t0) / speedup, valid)
+        s = sup.on_heartbeat(s, wall0 + (t - t0) / speedup)
+        t += dt
+    return s
+
+
+def test_drives_while_frames_flow():
+    L = lim()
+    s = feed(sup.start(0.0), 0.0, 5.0, 0.1, 0.0)
+    s, v = sup.check(s, 5.0, (0.0, 0.0), (1e-3, 1e-3), L)
+    assert v.action == "drive" and not v.changed
+
+
+def test_wall_silence_scaled_by_speedup():
+    L = lim(expected_speedup=10.0)
+    s = feed(sup.start(0.0), 0.0, 2.0, 0.1, 0.0, speedup=10.0)   # ends at wall 0.2
+    s, v = sup.check(s, 0.2 + 0.09, None, None, L)                # 0.9 s vehicle time
+    assert v.action == "drive"
+    s, v = sup.check(s, 0.2 + 0.11, None, None, L)                # 1.1 s vehicle time
+    assert v.action == "hold" and v.changed and "mocap silent" in v.reason
+
+
+def test_invalid_frames_count_on_stamp_clock():
+    L = lim()
+    s = feed(sup.start(0.0), 0.0, 1.0, 0.1, 0.0)
+    s = feed(s, 1.1, 2.05, 0.1, 1.1, valid=False)   # frames keep coming, all invalid
+    s, v = sup.check(s, 2.05, None, None, lim(mocap_timeout_s=5.0))
+    assert v.action == "drive"          # 1.0 s of invalid frames < 5 s
+    s, v = sup.check(s, 2.05, None, None, lim(mocap_timeout_s=0.9))
+    assert v.action == "hold" and "mocap" in v.reason
+
+
+def test_resume_after_good_frames():
+    L = lim()
+    s = feed(sup.start(0.0), 0.0, 1.0, 0.1, 0.0)
+    s, v = sup.check(s, 2.5, None, None, L)
+    assert v.action == "hold"
+    s = feed(s, 2.5, 2.6, 0.1, 2.5)          # 0.1 s of good frames: not yet
+    s, v = sup.check(s, 2.6, None, None, L)
+    assert v.action == "hold"
+    s = feed(s, 2.7, 3.0, 0.1, 2.7)
+    s, v = sup.check(s, 3.0, None, None, L)
+    assert v.action == "drive" and v.changed and v.reason.startswith("resumed")
+
+
+def test_no_resume_when_disabled():
+    L = lim(auto_resume=False)
+    s = feed(sup.start(0.0), 0.0, 1.0, 0.1, 0.0)
+    s, v = sup.check(s, 2.5, None, None, L)
+    s = feed(s, 2.5, 5.0, 0.1, 2.5)
+    s, v = sup.check(s, 5.0, None, None, L)
+    assert v.action == "hold"
+
+
+def test_covariance_hold_with_hysteresis():
+    L = lim()
+    s = feed(sup.start(0.0), 0.0, 1.0, 0.1, 0.0)
+    s, v = sup.check(s, 1.0, (0, 0), (0.36, 0.01), L)      # std 0.6 m > 0.5
+    assert v.action == "hold" and "covariance" in v.reason
+    s = feed(s, 1.1, 2.0, 0.1, 1.1)
+    s, v = sup.check(s, 2.0, (0, 0), (0.16, 0.01), L)      # 0.4 m: under limit, above half
+    assert v.action == "hold"
+    s, v = sup.check(s, 2.0, (0, 0), (0.04, 0.01), L)      # 0.2 m
+    assert v.action == "drive"
+    s, v = sup.check(s, 2.0, (0, 0), (math.nan, 0.01), L)
+    assert v.action == "hold"
+
+
+def test_geofence_latches():
+    L = lim(geofence=(-1.0, 10.0, -2.0, 2.0))
+    s = feed(sup.start(0.0), 0.0, 1.0, 0.1, 0.0)
+    s, v = sup.check(s, 1.0, (5.0, 2.5), (1e-3, 1e-3), L)
+    assert v.action == "hold" and v.reason.startswith("geofence") and s.latched
+    s = feed(s, 1.1, 3.0, 0.1, 1.1)
+    s, v = sup.check(s, 3.0, (5.0, 0.0), (1e-3, 1e-3), L)
+    assert v.action == "hold"
+
+
+def test_heartbeat_loss_stops():
+    L = lim(expected_speedup=2.0)
+    s = sup.start(0.0)
+    s = sup.on_heartbeat(s, 0.0)
+    s = sup.on_frame(s, 0.0, 1.4, True)
+    s, v = sup.check(s, 1.4, None, None, L)
+    assert v.action == "drive"
+    s = sup.on_frame(s, 0.1, 1.6, True)
+    s, v = sup.check(s, 1.6, None, None, L)   # 1.6 s wall * 2 = 3.2 s vehicle > 3
+    assert v.action == "stop" and "heartbeat" in v.reason
+
+
+def test_bad_geofence_rejected():
+    with pytest.raises(ValueError):
+        sup.SafetyLimits(geofence=(1.0, 0.0, 0.0, 1.0))
