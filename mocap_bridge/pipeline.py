@@ -63,7 +63,7 @@ class RoverPipeline:
     """
 
     __slots__ = ("name", "cfg", "rng", "metadata", "debug_fields", "state", "pending", "seq_out",
-                 "stats", "last_t", "_stored_meta", "_schema")
+                 "stats", "last_t", "_stored_meta", "_schema", "_passthrough")
 
     def __init__(self, name: str, cfg: DisturbanceConfig, rng: np.random.Generator,
                  metadata: Metadata = "receive_only", debug_fields: bool = False):
@@ -81,6 +81,10 @@ class RoverPipeline:
         self.last_t: Optional[float] = None
         self._stored_meta = None
         self._schema = POSE_SCHEMA
+        # No noise configured: publish the source pose bit for bit (the disturbance step's
+        # angle wrap would otherwise perturb the last bits of yaw).
+        self._passthrough = (not any(cfg.noise_var)
+                             and (cfg.outlier_prob == 0 or not any(cfg.outlier_var)))
 
     def reset(self) -> None:
         """Forget the stream state (source clock restarted); counters are kept."""
@@ -99,7 +103,7 @@ class RoverPipeline:
         before = self.state
         new, out = stream_step(before, t_s, (x, y, yaw), self.cfg, self.rng)
         self.state = new
-        meta = (frame, t_capture, z)
+        meta = (frame, t_capture, z, (x, y, yaw))
         if not out:
             if new is before:
                 st.decimated += 1
@@ -128,15 +132,16 @@ class RoverPipeline:
         out = []
         pend = self.pending
         while pend and pend[0][0].due_t <= now_t + 1e-9:
-            d, (frame, t_capture, z), recv_wall = pend.popleft()
-            out.append((self._message(d, frame, t_capture, z), recv_wall))
+            d, meta, recv_wall = pend.popleft()
+            out.append((self._message(d, meta), recv_wall))
         return out
 
     def flush(self) -> list[tuple[dict, float]]:
         """Every held message regardless of due time (end of a replay)."""
         return self.release(math.inf)
 
-    def _message(self, d, frame, t_capture, z) -> dict:
+    def _message(self, d, meta) -> dict:
+        frame, t_capture, z, src_pose = meta
         st = self.stats
         st.published += 1
         if d.outlier:
@@ -147,7 +152,7 @@ class RoverPipeline:
         else:
             seq, tc = self.seq_out, None
         self.seq_out += 1
-        x, y, yaw = d.pose
+        x, y, yaw = src_pose if self._passthrough else d.pose
         msg = {"schema": self._schema, "seq": seq, "t": d.stamp, "t_capture": tc,
                "x": x, "y": y, "z": z, "yaw": yaw, "valid": True}
         if self.debug_fields:
