@@ -140,14 +140,17 @@ def run_closed_loop(path: Path, groups: Sequence[TrialGroup], vehicle: VehiclePa
                     max_duration_s: float = 100.0, effects: Effects = NO_EFFECTS,
                     speed_loop: Optional[SpeedLoopParams] = None, v_ref_mps: float = 0.4,
                     initial_offset=None, end_margin_m: float = 0.05,
+                    process_noise_var=None,
                     progress: Optional[Callable[[int, int], None]] = None) -> ClosedLoopResult:
     """Run the loop for every trial of every group at once (see module doc).
 
     observer None: ground-truth feedback (the controller sees the observation itself, i.e. the
     true pose when the group's disturbance is None). initial_offset (B, 3) or (3,) is added to
     the start pose (default 0). The controllers command their own `v_ref_mps`; the argument
-    `v_ref_mps` is only the speed loop's reference where a controller commands 0. Returns a
-    `ClosedLoopResult`.
+    `v_ref_mps` is only the speed loop's reference where a controller commands 0.
+    process_noise_var (3,): variance (m^2, m^2, rad^2) of Gaussian noise added to the true pose
+    after each step (thesis Table 6.2 "process noise covariance" 1e-5 I); None = none.
+    Returns a `ClosedLoopResult`.
     """
     rng = rng if rng is not None else np.random.default_rng(0)
     cmap = cmap if cmap is not None else make_command_map(vehicle)
@@ -218,11 +221,11 @@ def run_closed_loop(path: Path, groups: Sequence[TrialGroup], vehicle: VehiclePa
             else:
                 belief, info = observer.spec.step(belief, y, u_prev, dt_s, observer.params)
                 est = np.asarray(belief.x, dtype=float)[:, :3]
-                if isinstance(info, dict):
-                    if "inlier_prob" in info:
-                        inl[:, k] = np.asarray(info["inlier_prob"], float)
-                    if "q_norm" in info:
-                        qn[:, k] = np.asarray(info["q_norm"], float)
+                get = info.get if isinstance(info, dict) else (lambda n: getattr(info, n, None))
+                if get("inlier_prob") is not None:
+                    inl[:, k] = np.asarray(get("inlier_prob"), float)
+                if get("q_norm") is not None:
+                    qn[:, k] = np.asarray(get("q_norm"), float)
         est_hist[active, k] = est[active]
         delta = np.zeros(b)
         v = np.zeros(b)
@@ -246,6 +249,8 @@ def run_closed_loop(path: Path, groups: Sequence[TrialGroup], vehicle: VehiclePa
         if k == n_t - 1 or not active.any():
             break
         x = rc_dynamic_step(x, u, dt_s, vehicle, effects, k * dt_s)
+        if process_noise_var is not None:
+            x[:, :3] += rng.standard_normal((b, 3)) * np.sqrt(np.asarray(process_noise_var, float))
         s_truth = project(path, x[:, :2], s_hint=s_truth, back_m=0.3, ahead_m=1.0).s_m
         n_steps[active] += 1
         if not path.closed:

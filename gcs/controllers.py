@@ -1,4 +1,4 @@
-"""Geometric path-tracking controllers (thesis 2.4): pure pursuit, Stanley, and our `stanley_ff`.
+"""Geometric path-tracking controllers (thesis 2.4): pure pursuit, Stanley, our `stanley_robust`.
 
 Pure functions, batched over B vehicles/trials:
 
@@ -87,21 +87,22 @@ class StanleyParams:
 
 
 @dataclass(frozen=True)
-class StanleyFFParams:
-    """`stanley_ff` (ours): Stanley with curvature feed-forward ``atan(L kappa)`` previewed
-    `preview_s` ahead (the actuator/step delay), yaw-rate damping ``-k_r (r - v kappa)`` with r
-    from successive estimates, low-passed, and a steering low-pass `smooth` (0 = off)."""
+class StanleyRobustParams:
+    """`stanley_robust` (ours, beyond the thesis): Stanley on a jump-limited estimate.
+
+    max_jump_m / max_yaw_jump_rad: per-step limits on how far the estimate used may move away
+    from the pose dead-reckoned (kinematic bicycle, previous command) from the previous one;
+    smooth: steering low-pass ``delta <- smooth*delta_prev + (1-smooth)*delta`` (0 = off);
+    preview_s: path heading taken this far ahead (compensates the 0.1 s command hold);
+    yaw_rate_gain: damping of the yaw rate seen in successive estimates (rad per rad/s)."""
 
     gain: float = field_range(0.0, None, default=1.0)
     softening_mps: float = field_range(0.0, None, lo_open=True, default=0.1)
-    heading_gain: float = field_range(0.0, None, default=0.7)
-    yaw_rate_gain: float = field_range(0.0, None, default=0.0)
-    yaw_rate_alpha: float = field_range(0.0, 1.0, default=0.5)
-    preview_s: float = field_range(0.0, None, default=0.15)
+    max_jump_m: float = field_range(0.0, None, lo_open=True, default=0.03)
+    max_yaw_jump_rad: float = field_range(0.0, None, lo_open=True, default=0.05)
     smooth: float = field_range(0.0, 1.0, hi_open=True, default=0.3)
-    max_jump_m: float = field_range(0.0, None, lo_open=True, default=0.25)
-    """An estimate farther than this from the dead-reckoned one is treated as an outlier for
-    the yaw-rate estimate and the progress (the steering then uses the dead-reckoned pose)."""
+    preview_s: float = field_range(0.0, None, default=0.1)
+    yaw_rate_gain: float = field_range(0.0, None, default=0.0)
     v_ref_mps: float = field_range(0.0, None, default=0.4)
     l_f_m: float = field_range(0.0, None, default=0.2214)
     wheelbase_m: float = field_range(0.0, None, lo_open=True, default=0.3314)
@@ -250,49 +251,54 @@ def stanley_step(state: Optional[CtrlState], estimate, path: Path, params: Stanl
     return (delta, v), new
 
 
-def stanley_ff_step(state: Optional[CtrlState], estimate, path: Path, params: StanleyFFParams):
-    """`stanley_ff` (beyond the thesis): Stanley + curvature feed-forward + estimate gating.
+def stanley_robust_step(state: Optional[CtrlState], estimate, path: Path,
+                       params: StanleyRobustParams):
+    """`stanley_robust`: eq. 2.60-2.61 (front axle) on a jump-limited estimate.
 
-    ``delta = atan(L kappa(s + v preview)) + k_h psi_e + atan(-k_c e / (k_s + v))
-    - k_r (r_hat - v kappa)``, then ``delta <- smooth*delta_prev + (1-smooth)*delta``.
-    The feed-forward carries the nominal steering, so the feedback gains can stay low and the
-    estimate noise is amplified less. An estimate that jumps more than `max_jump_m` from the
-    pose dead-reckoned with the previous command is replaced by that dead-reckoned pose (a
-    one-step outlier gate; the filter's own robustness is the first line).
+    The estimate used is ``pred + clip(estimate - pred)`` with ``pred`` the previous used pose
+    moved one step by the kinematic bicycle under the previous command: a filter's estimate
+    knocked by an outlier or a stale reconnection frame moves the controller's pose by at most
+    `max_jump_m` / `max_yaw_jump_rad` per step, while a persistent shift is still followed
+    (at that rate), so it can never lock out. Then Stanley with the path heading previewed
+    `preview_s` ahead, optional yaw-rate damping, and a steering low-pass.
     """
     est = _clean(estimate, state)
     L = params.wheelbase_m
     v_ref = params.v_ref_mps
     dt = params.dt_s
-    r_hat = None
+    r_hat = np.zeros(est.shape[0])
     if state is not None and state.prev_pose is not None and state.delta_prev_rad is not None:
         prev = state.prev_pose
         yaw_p = prev[:, 2]
-        pred = np.stack([prev[:, 0] + v_ref * dt * np.cos(yaw_p),
-                         prev[:, 1] + v_ref * dt * np.sin(yaw_p),
-                         yaw_p + v_ref * dt * np.tan(state.delta_prev_rad) / L], axis=1)
-        jump = np.hypot(est[:, 0] - pred[:, 0], est[:, 1] - pred[:, 1])
-        bad = jump > params.max_jump_m
-        est = np.where(bad[:, None], pred, est)
-        r_meas = wrap_angle(est[:, 2] - yaw_p) / dt
-        r_old = state.yaw_rate_rad_s if state.yaw_rate_rad_s is not None else r_meas
-        a = params.yaw_rate_alpha
-        r_hat = a * r_old + (1 - a) * r_meas
+        # CoG kinematics of the bicycle: speed direction yaw + beta, yaw rate v cos(beta) tan(d)/L
+        beta = np.arctan((L - params.l_f_m) / L * np.tan(state.delta_prev_rad))  # l_r / L
+        pred = np.stack([prev[:, 0] + v_ref * dt * np.cos(yaw_p + beta),
+                         prev[:, 1] + v_ref * dt * np.sin(yaw_p + beta),
+                         yaw_p + v_ref * dt * np.cos(beta) * np.tan(state.delta_prev_rad) / L], 1)
+        dxy = est[:, :2] - pred[:, :2]
+        n = np.hypot(dxy[:, 0], dxy[:, 1])
+        scale = np.minimum(1.0, params.max_jump_m / np.maximum(n, 1e-12))
+        dyaw = np.clip(wrap_angle(est[:, 2] - pred[:, 2]), -params.max_yaw_jump_rad,
+                       params.max_yaw_jump_rad)
+        est = np.stack([pred[:, 0] + scale * dxy[:, 0], pred[:, 1] + scale * dxy[:, 1],
+                        wrap_angle(pred[:, 2] + dyaw)], axis=1)
+        r_hat = wrap_angle(est[:, 2] - yaw_p) / dt
     front = _offset_point(est, params.l_f_m)
     pr = _progress(state, front, path, v_ref, dt)
-    psi_e = wrap_angle(pr.heading - est[:, 2])
-    kappa = path.curvature_at(pr.s_m + v_ref * params.preview_s)
-    delta = (np.arctan(L * kappa) + params.heading_gain * psi_e
-             + np.arctan(-params.gain * pr.lateral_m / (params.softening_mps + v_ref)))
-    if r_hat is not None and params.yaw_rate_gain > 0:
+    if params.preview_s > 0:
+        _, h_prev = path.point_at(pr.s_m + v_ref * params.preview_s)
+    else:
+        h_prev = pr.heading
+    psi_e = wrap_angle(h_prev - est[:, 2])
+    delta = psi_e + np.arctan(-params.gain * pr.lateral_m / (params.softening_mps + v_ref))
+    if params.yaw_rate_gain > 0:
         delta = delta - params.yaw_rate_gain * (r_hat - v_ref * path.curvature_at(pr.s_m))
     if state is not None and state.delta_prev_rad is not None and params.smooth > 0:
         delta = params.smooth * state.delta_prev_rad + (1 - params.smooth) * delta
     delta = np.clip(delta, -params.delta_max_rad, params.delta_max_rad)
     v = np.full(est.shape[0], v_ref)
     new = CtrlState(s_m=pr.s_m, prev_pose=est, goal=pr.foot, lateral_m=pr.lateral_m,
-                    heading_err_rad=psi_e, delta_prev_rad=delta,
-                    yaw_rate_rad_s=r_hat if r_hat is not None else np.zeros(est.shape[0]))
+                    heading_err_rad=psi_e, delta_prev_rad=delta, yaw_rate_rad_s=r_hat)
     return (delta, v), new
 
 
@@ -310,11 +316,11 @@ CONTROLLERS: dict[str, ControllerSpec] = {
                                    "pure pursuit, rear axle, look-ahead l_d (thesis 2.4.1)"),
     "stanley": ControllerSpec("stanley", stanley_step, StanleyParams,
                               "Stanley, front axle, lateral gain k_c (thesis 2.4.2)"),
-    "stanley_ff": ControllerSpec("stanley_ff", stanley_ff_step, StanleyFFParams,
-                                 "Stanley + curvature feed-forward, smoothing, estimate gate (ours)"),
+    "stanley_robust": ControllerSpec("stanley_robust", stanley_robust_step, StanleyRobustParams,
+                                     "Stanley on a jump-limited estimate, smoothed (ours)"),
 }
 
-SWEEP_PARAM = {"pure_pursuit": "lookahead_m", "stanley": "gain", "stanley_ff": "gain"}
+SWEEP_PARAM = {"pure_pursuit": "lookahead_m", "stanley": "gain", "stanley_robust": "gain"}
 """The hyper-parameter each controller's Table 6.1 sweep varies."""
 
 

@@ -1,4 +1,4 @@
-"""Pure pursuit (eq. 2.56-2.59), Stanley (eq. 2.60-2.61), stanley_ff, registry, command map."""
+"""Pure pursuit (eq. 2.56-2.59), Stanley (eq. 2.60-2.61), stanley_robust, registry, command map."""
 import math
 
 import numpy as np
@@ -62,7 +62,7 @@ def _drive(name, path, est0, steps, **kw):
 
 
 @pytest.mark.parametrize("name,kw", [("pure_pursuit", {"lookahead_m": 0.5}), ("stanley", {}),
-                                     ("stanley_ff", {})])
+                                     ("stanley_robust", {})])
 def test_converges_to_line_from_offset(name, kw):
     lat, st, pose = _drive(name, LINE, [0.0, 0.3, 0.0], 300, **kw)
     assert abs(lat[0]) > 0.2
