@@ -1,0 +1,223 @@
+"""The thesis's filters and WoLF, on components (H = I: the mocap observes [X, Y, psi]).
+
+All residuals wrap their yaw component to (-pi, pi]. The prediction (mean f(mu_{t-1}) and
+F Sigma F^T) runs once per step; Q enters as ``P^- = F Sigma F^T + Q``.
+
+Resolutions of the thesis pseudo-code (each pinned by a test in tests/test_filters_thesis.py):
+
+(a) z = 1 is the nominal observation (eq. 2.48/3.17). Alg. 2 lines 18-20 and Alg. 3 lines 19-21
+    swap the labels (Alg. 3 even takes q(z=1) as E[z] after putting the Gaussian term on z = 0).
+    As in Wang et al. 2018 we put the Gaussian likelihood term on the z = 1 branch:
+    ln q(z=1) = -0.5 tr(B R^-1) + E[ln pi], ln q(z=0) = E[ln(1-pi)],
+    E[z] = q(z=1) / (q(z=0) + q(z=1)) = sigmoid(-0.5 tr(B R^-1) + psi(alpha) - psi(beta)),
+    alpha = alpha0 + E[z], beta = beta0 + 1 - E[z] (eq. 2.52/2.53); the first iteration uses
+    the prior Beta(alpha0, beta0) (Alg. 2 lines 7-8). alpha0, beta0 are floored at 1e-3
+    (`params.PARAM_FLOOR`; the tables' beta0 = 0.0 is not a Beta prior).
+(b) Eq. 3.15 writes Lambda_t = B_t + nu0 Lambda_0, Alg. 3 line 41 (and eq. 2.45 for R)
+    (B_t + nu0 Lambda_0) / (nu0 + 1). We use the normalised posterior mean (line 41) for the Q
+    used in the prediction; the unnormalised scale matrix would grow Q by a factor nu0 + 1.
+(c) E[B_t] = E[(y - h(x))(y - h(x))^T] under q(x) = N(mu_t, Sigma_t) is
+    eps eps^T + H Sigma_t H^T (H = I): the covariance term is included everywhere B appears.
+(d) Alg. 3 (and 4) put the prediction inside the VB loop; it depends on the loop only through
+    Lambda_t, so f(mu_{t-1}) and F Sigma F^T are computed once per step and only
+    P^- = F Sigma F^T + Lambda_t is refreshed in each iteration.
+(e) The outlier threshold on E[z] is not given: `params.threshold`, default 0.5; E[z] <=
+    threshold is an outlier (Alg. 2/3 line 25/26: keep the prediction).
+(f) Alg. 4 line 13 takes the residual at mu_{t|t-1}; we take it at the current iterate mu_t (equal
+    to mu_{t|t-1} in the first iteration), as Alg. 1 line 12, so the R update iterates as in
+    Agamennoni et al.; the Q part is Alg. 3 lines 37-41.
+The IW and Beta statistics restart from their priors every step (eq. 3.14: Q_t is drawn from
+the same W^-1 each step); the last estimates are kept in the belief for reporting only.
+"""
+from __future__ import annotations
+
+from . import _math as M
+from .core import Algorithm
+
+
+def _scaled(c, g):
+    if g == 1.0:
+        return c
+    return tuple(v * g for v in c)
+
+
+def _resid(y, mu):
+    return (y[0] - mu[0], y[1] - mu[1], M.wrap(y[2] - mu[2]))
+
+
+def _no_stats(b, params):
+    return {}
+
+
+# --- EKF (thesis 2.3.3) ------------------------------------------------------------------------
+
+def _ekf_update(xm, pf, y, st, params, g, dt, xp):
+    q = _scaled(params._q6, g)
+    pm = M.sym_add(pf, q)
+    x, p, _ = M.kf_update_identity(xm, pm, _resid(y, xm), params._r6)
+    return x, p, st, 1.0, params._qnorm * g
+
+
+def _fixed_q_coast(xm, pf, st, params, g, dt, xp):
+    return M.sym_add(pf, _scaled(params._q6, g)), st, params._qnorm * g
+
+
+EKF = Algorithm(_ekf_update, _fixed_q_coast, _no_stats)
+
+
+# --- WoLF (Duran-Martin et al. 2024), IMQ weight on the S-whitened residual --------------------
+
+def _wolf_update(xm, pf, y, st, params, g, dt, xp):
+    """w^2 = c^2 / (c^2 + e^T S^-1 e), S = P^- + R; then the KF update with R / w^2."""
+    pm = M.sym_add(pf, _scaled(params._q6, g))
+    e = _resid(y, xm)
+    si, _ = M.sym_inv(M.sym_add(pm, params._r6))
+    c2 = params.imq_c * params.imq_c
+    w2 = c2 / (c2 + M.quad(si, *e))
+    inv = 1.0 / w2
+    r = tuple(v * inv for v in params._r6)
+    x, p, _ = M.kf_update_identity(xm, pm, e, r)
+    return x, p, st, w2, params._qnorm * g
+
+
+WOLF = Algorithm(_wolf_update, _fixed_q_coast, _no_stats)
+
+
+# --- EKF-IW (Alg. 1, Agamennoni et al. 2012) ---------------------------------------------------
+
+def _iw_weight(params, lam, xp):
+    r = params._r6
+    w = (r[0] + r[3] + r[5]) / (lam[0] + lam[3] + lam[5])
+    return xp.minimum(w, 1.0)
+
+
+def _ekf_iw_update(xm, pf, y, st, params, g, dt, xp):
+    """Iterate: B = eps eps^T + Sigma_t; Lambda = (B + nu0 R)/(nu0 + 1); KF with R := Lambda."""
+    pm = M.sym_add(pf, _scaled(params._q6, g))
+    e0 = _resid(y, xm)
+    nu = params.nu0
+    a, b_ = nu / (nu + 1.0), 1.0 / (nu + 1.0)
+    r = params._r6
+    mu, sig = xm, pm
+    lam = r
+    for _ in range(params.n_iter):
+        bm = M.outer_plus(*_resid(y, mu), sig)
+        lam = tuple(b_ * bi + a * ri for bi, ri in zip(bm, r))
+        mu, sig, _ = M.kf_update_identity(xm, pm, e0, lam)
+    st = {"R": lam}
+    return mu, sig, st, _iw_weight(params, lam, xp), params._qnorm * g
+
+
+def _ekf_iw_coast(xm, pf, st, params, g, dt, xp):
+    return M.sym_add(pf, _scaled(params._q6, g)), {"R": params._r6}, params._qnorm * g
+
+
+EKF_IW = Algorithm(_ekf_iw_update, _ekf_iw_coast, _no_stats, ("R",))
+
+
+# --- EKF-B (Alg. 2, Wang et al. 2018) and EKF-B-adp (Alg. 3) -----------------------------------
+
+def _inlier_expectation(y, mu, sig, a, b, params, xp):
+    """E[z] of eq. 3.39 with resolution (a); returns (E[z], alpha, beta)."""
+    eps = _resid(y, mu)
+    ri = params._rinv6
+    tr = M.quad(ri, *eps) + M.trace_prod(sig, ri)
+    logit = -0.5 * tr + xp.digamma(a) - xp.digamma(b)
+    ez = 0.5 * (1.0 + xp.tanh(0.5 * logit))
+    return ez, params._alpha0 + ez, params._beta0 + 1.0 - ez
+
+
+def _ekf_b_update(xm, pf, y, st, params, g, dt, xp):
+    """Alg. 2: iterate E[z] / Beta; outlier (E[z] <= threshold) keeps the prediction, an inlier
+    takes the plain KF update with R (the inlier update does not change across iterations)."""
+    pm = M.sym_add(pf, _scaled(params._q6, g))
+    xu, pu, _ = M.kf_update_identity(xm, pm, _resid(y, xm), params._r6)
+    a, b = params._alpha0, params._beta0
+    mu, sig = xm, pm
+    ez = 1.0
+    for _ in range(params.n_iter):
+        ez, a, b = _inlier_expectation(y, mu, sig, a, b, params, xp)
+        out = ez <= params.threshold
+        mu = M.sym_where(out, xm, xu, xp)
+        sig = M.sym_where(out, pm, pu, xp)
+    return mu, sig, {"alpha": a, "beta": b}, ez, params._qnorm * g
+
+
+def _ekf_b_coast(xm, pf, st, params, g, dt, xp):
+    p, _, qn = _fixed_q_coast(xm, pf, st, params, g, dt, xp)
+    return p, {"alpha": params._alpha0, "beta": params._beta0}, qn
+
+
+def _beta_stats(b, params):
+    import numpy as np
+
+    return {"alpha": np.full(b, params._alpha0), "beta": np.full(b, params._beta0)}
+
+
+EKF_B = Algorithm(_ekf_b_update, _ekf_b_coast, _beta_stats, ("alpha", "beta"))
+
+
+def _ekf_b_adp_update(xm, pf, y, st, params, g, dt, xp):
+    """Alg. 3 with resolutions (a)-(e): per iteration P^- = F Sigma F^T + Lambda_t, E[z] and the
+    Beta update, the thresholded update, then Lambda_t = (B_t + nu0 Lambda_0)/(nu0 + 1)."""
+    q0 = _scaled(params._q6, g)
+    e0 = _resid(y, xm)
+    nu = params.nu0
+    wa, wb = nu / (nu + 1.0), 1.0 / (nu + 1.0)
+    lam = q0
+    a, b = params._alpha0, params._beta0
+    pm = M.sym_add(pf, lam)
+    mu, sig = xm, pm
+    ez = 1.0
+    for _ in range(params.n_iter):
+        pm = M.sym_add(pf, lam)
+        ez, a, b = _inlier_expectation(y, mu, sig, a, b, params, xp)
+        out = ez <= params.threshold
+        xu, pu, _ = M.kf_update_identity(xm, pm, e0, params._r6)
+        mu = M.sym_where(out, xm, xu, xp)
+        sig = M.sym_where(out, pm, pu, xp)
+        bm = M.outer_plus(*_resid(y, mu), sig)
+        lam = tuple(wb * bi + wa * qi for bi, qi in zip(bm, q0))
+    return mu, sig, {"Q": lam, "alpha": a, "beta": b}, ez, M.sym_eigmax(lam, xp)
+
+
+def _ekf_b_adp_coast(xm, pf, st, params, g, dt, xp):
+    q0 = _scaled(params._q6, g)
+    return (M.sym_add(pf, q0), {"Q": q0, "alpha": params._alpha0, "beta": params._beta0},
+            params._qnorm * g)
+
+
+EKF_B_ADP = Algorithm(_ekf_b_adp_update, _ekf_b_adp_coast, _beta_stats, ("Q", "alpha", "beta"))
+
+
+# --- EKF-IW-adp (Alg. 4, appendix A) -----------------------------------------------------------
+
+def _ekf_iw_adp_update(xm, pf, y, st, params, g, dt, xp):
+    """Alg. 4 with (b)-(d), (f): per iteration P^- = F Sigma F^T + Lambda_Q,
+    Lambda_R = (B + nuR0 R)/(nuR0 + 1) at the current iterate, the KF update with Lambda_R, then
+    Lambda_Q = (B + nuQ0 Q)/(nuQ0 + 1) at the updated iterate."""
+    q0 = _scaled(params._q6, g)
+    r0 = params._r6
+    e0 = _resid(y, xm)
+    nq, nr = params.nuQ0, params.nuR0
+    qa, qb = nq / (nq + 1.0), 1.0 / (nq + 1.0)
+    ra, rb = nr / (nr + 1.0), 1.0 / (nr + 1.0)
+    lam_q, lam_r = q0, r0
+    mu, sig = xm, M.sym_add(pf, q0)
+    for _ in range(params.n_iter):
+        pm = M.sym_add(pf, lam_q)
+        bm = M.outer_plus(*_resid(y, mu), sig)
+        lam_r = tuple(rb * bi + ra * ri for bi, ri in zip(bm, r0))
+        mu, sig, _ = M.kf_update_identity(xm, pm, e0, lam_r)
+        bm = M.outer_plus(*_resid(y, mu), sig)
+        lam_q = tuple(qb * bi + qa * qi for bi, qi in zip(bm, q0))
+    return (mu, sig, {"Q": lam_q, "R": lam_r}, _iw_weight(params, lam_r, xp),
+            M.sym_eigmax(lam_q, xp))
+
+
+def _ekf_iw_adp_coast(xm, pf, st, params, g, dt, xp):
+    q0 = _scaled(params._q6, g)
+    return M.sym_add(pf, q0), {"Q": q0, "R": params._r6}, params._qnorm * g
+
+
+EKF_IW_ADP = Algorithm(_ekf_iw_adp_update, _ekf_iw_adp_coast, _no_stats, ("Q", "R"))

@@ -1,0 +1,112 @@
+"""`ekf_aqr`: our filter. EKF with a memory-based adaptive Q, isolated-outlier rejection and
+recognition of the stale frame that ends a packet loss.
+
+Per step (H = I, residuals wrapped):
+
+1. Predict once: x^- = f(x, u), P^- = F P F^T + Q_t, with Q_t = Q0 + diag(q_pos, q_pos, q_psi)
+   (the adaptive excess, >= 0, carried across steps).
+2. No frame: predict only; the time since the last delivered frame grows by dt.
+3. Stale frame: when the time since the last delivered frame reaches `stale_gap_s`, the frame is
+   the one stored at the start of the loss (thesis Table 5.1) and is dropped; the next
+   suspicious frames are accepted (the state has coasted through the gap).
+4. Gate: NIS = e^T S^-1 e with S = P^- + R. A frame with NIS > `gate` is suspicious. Outliers are
+   isolated events, model drift is persistent: a suspicious frame is rejected unless it is the
+   (max_run+1)-th suspicious frame in a row (or follows a gap); then it is accepted with P^-
+   inflated by NIS / gate, so the filter re-locks on the observations.
+5. Adaptive Q (accepted frames only): exponentially weighted (forgetting `lam`) means of the
+   squared innovation D and of its predicted variance T = diag(F P F^T + Q0 + R), for the position
+   pair and for yaw; the excess is q = max(0, D - (1 + margin) T) per axis. The margin keeps Q at
+   Q0 when the model is right (the means' sampling noise stays inside it), so on a model
+   without discrepancy the filter is the EKF; under discrepancy the innovation outgrows its
+   prediction and Q follows.
+
+stats columns (belief.stats): [time since last frame (s), suspicious run, D_pos, T_pos, D_psi,
+T_psi] (D, T per axis, per `q_dt_ref_s`).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from . import _math as M
+from .core import Algorithm
+
+MARGIN = 0.5
+"""Dead zone of the Q adaptation: the innovation variance must exceed its prediction by this
+fraction before Q grows (about 2.5 standard deviations of the lam = 0.95 mean of 2 axes)."""
+
+
+def _q_used(params, st, g):
+    q0 = params._q6
+    gap, run, dp, tp, dy, ty = st["stats"]
+    return (q0[0] + _excess(dp, tp) * 1.0, q0[1], q0[2], q0[3] + _excess(dp, tp), q0[4],
+            q0[5] + _excess(dy, ty))
+
+
+def _excess(d, t):
+    v = d - (1.0 + MARGIN) * t
+    return v * (v > 0)
+
+
+def _scale(c, g):
+    return c if g == 1.0 else tuple(v * g for v in c)
+
+
+def _update(xm, pf, y, st, params, g, dt, xp):
+    gap, run, dp, tp, dy, ty = st["stats"]
+    q = _scale(_q_used(params, st, g), g)
+    pm = M.sym_add(pf, q)
+    e = (y[0] - xm[0], y[1] - xm[1], M.wrap(y[2] - xm[2]))
+    r = params._r6
+    si, _ = M.sym_inv(M.sym_add(pm, r))
+    nis = M.quad(si, *e)
+    stale = (gap + dt) >= params.stale_gap_s
+    susp = nis > params.gate
+    run_n = xp.where(susp, run + 1.0, 0.0)
+    relock = susp & (run_n > params.max_run)
+    accept = (~susp | relock) if xp is M.NUMPY else ((not susp) or relock)
+    accept = accept & ~stale if xp is M.NUMPY else (accept and not stale)
+    infl = xp.where(relock, nis / params.gate, 1.0)
+    pmi = tuple(v * infl for v in pm)
+    xu, pu, _ = M.kf_update_identity(xm, pmi, e, r)
+    x = M.sym_where(accept, xu, xm, xp)
+    p = M.sym_where(accept, pu, pm, xp)
+    run_n = xp.where(stale, float(params.max_run), run_n)
+    # Innovation moments per reference step (divide by g so that they are per q_dt_ref_s).
+    lam = params.lam
+    ig = 1.0 / g
+    q0 = params._q6
+    d_pos = 0.5 * (e[0] * e[0] + e[1] * e[1]) * ig
+    t_pos = 0.5 * (pf[0] + pf[3] + r[0] + r[3]) * ig + 0.5 * (q0[0] + q0[3])
+    d_psi = e[2] * e[2] * ig
+    t_psi = (pf[5] + r[5]) * ig + q0[5]
+    dp_n = xp.where(accept, lam * dp + (1.0 - lam) * d_pos, dp)
+    tp_n = xp.where(accept, lam * tp + (1.0 - lam) * t_pos, tp)
+    dy_n = xp.where(accept, lam * dy + (1.0 - lam) * d_psi, dy)
+    ty_n = xp.where(accept, lam * ty + (1.0 - lam) * t_psi, ty)
+    st_n = {"stats": (gap * 0.0, run_n, dp_n, tp_n, dy_n, ty_n), "Q": _q_used(params, st, g)}
+    inl = xp.where(accept, 1.0, 0.0)
+    return x, p, st_n, inl, M.sym_eigmax(q, xp)
+
+
+def _coast(xm, pf, st, params, g, dt, xp):
+    gap, run, dp, tp, dy, ty = st["stats"]
+    q = _scale(_q_used(params, st, g), g)
+    return (M.sym_add(pf, q), {"stats": (gap + dt, run, dp, tp, dy, ty), "Q": _q_used(params, st, g)},
+            M.sym_eigmax(q, xp))
+
+
+def _init_stats(b, params):
+    q0 = params._q6
+    r = params._r6
+    t_pos = 0.5 * (r[0] + r[3] + q0[0] + q0[3])
+    t_psi = r[5] + q0[5]
+    st = np.zeros((b, 6))
+    st[:, 2] = t_pos
+    st[:, 3] = t_pos
+    st[:, 4] = t_psi
+    st[:, 5] = t_psi
+    return {"stats": st}
+
+
+OURS = Algorithm(_update, _coast, _init_stats, ("stats",))
+"""Q in the belief is the Q0 + excess of the step (per `q_dt_ref_s`)."""

@@ -1,0 +1,100 @@
+"""Filter registry: names -> `FilterSpec`, and default parameter sets.
+
+`get(name)` returns the spec (``init``, ``step``); `default_params(name, scenario, disturbance)`
+the thesis's tuned parameters for the thesis filters in a chapter-5 cell (Tables 5.3/5.6/5.8),
+Table 6.2's for the closed loop when no cell is given, and our single fixed set for `ekf`,
+`wolf` and `ekf_aqr`. The scenario fixes the process model, the assumed Q and R.
+"""
+from __future__ import annotations
+
+import functools
+from typing import Any, Mapping
+
+from . import thesis_params as T
+from .algorithms import EKF, EKF_B, EKF_B_ADP, EKF_IW, EKF_IW_ADP, WOLF
+from .core import FilterSpec, spec
+from .ours import OURS
+from .params import FilterParams, params_from_dict
+
+_SPECS = {
+    "ekf": spec("ekf", "EKF", EKF, "extended Kalman filter (thesis 2.3.3)"),
+    "ekf_iw": spec("ekf_iw", "EKF-IW", EKF_IW, "Alg. 1, Agamennoni et al. 2012 (IW on R)"),
+    "ekf_b": spec("ekf_b", "EKF-B", EKF_B, "Alg. 2, Wang et al. 2018 (Beta-Bernoulli outliers)"),
+    "ekf_b_adp": spec("ekf_b_adp", "EKF-B-adp", EKF_B_ADP, "Alg. 3, the thesis proposal"),
+    "ekf_iw_adp": spec("ekf_iw_adp", "EKF-IW-adp", EKF_IW_ADP, "Alg. 4 (IW on Q and R)"),
+    "wolf": spec("wolf", "WoLF", WOLF, "Duran-Martin et al. 2024, IMQ on the S-whitened residual"),
+    "ekf_aqr": spec("ekf_aqr", "EKF-AQR (ours)", OURS,
+                    "ours: adaptive Q, isolated-outlier rejection, stale-frame recognition"),
+}
+
+THESIS_FILTERS = ("ekf", "ekf_iw", "ekf_b", "ekf_b_adp", "ekf_iw_adp")
+NAMES = tuple(_SPECS)
+OURS_NAME = "ekf_aqr"
+
+OUR_PARAMS: dict[str, dict[str, Any]] = {
+    "ekf": {},
+    "wolf": {"imq_c": 3.0},
+    "ekf_aqr": {"gate": 16.27, "max_run": 2, "lam": 0.95, "stale_gap_s": 0.5},
+}
+"""One fixed parameter set per non-thesis filter, used in every cell."""
+
+
+def names() -> tuple[str, ...]:
+    return NAMES
+
+
+def get(name: str) -> FilterSpec:
+    try:
+        return _SPECS[name]
+    except KeyError:
+        raise KeyError(f"unknown filter '{name}' (available: {', '.join(NAMES)})") from None
+
+
+@functools.lru_cache(maxsize=4)
+def rc_map_params(vehicle: str = "dcsc_rover") -> dict[str, float]:
+    """k_v, v0, k_delta, delta0, wheelbase_m of eq. 3.6/3.7 fitted to the vehicle's dynamics."""
+    from sitl_rover.rc_maps import fit_rc_maps
+    from sitl_rover.vehicle import load_vehicle
+
+    m = fit_rc_maps(load_vehicle(vehicle))
+    return {"k_v": m.k_v, "v0": m.v0, "k_delta": m.k_delta, "delta0": m.delta0,
+            "wheelbase_m": m.wheelbase_m}
+
+
+def scenario_params(scenario: str | None, vehicle: str = "dcsc_rover") -> dict[str, Any]:
+    """Model, Q, R of a chapter-5 scenario; None: the closed loop's (Table 6.2, RC inputs)."""
+    if scenario is None:
+        out: dict[str, Any] = {"model": "rc_kinematic", "Q": 1e-3, "R": T.SCENARIO_R}
+    else:
+        if scenario not in T.SCENARIOS:
+            raise KeyError(f"unknown scenario '{scenario}' (available: {', '.join(T.SCENARIOS)})")
+        out = {"model": T.SCENARIO_MODEL[scenario], "Q": T.SCENARIO_Q[scenario],
+               "R": T.SCENARIO_R}
+    if out["model"] == "rc_kinematic":
+        out.update(rc_map_params(vehicle))
+    else:
+        out["wheelbase_m"] = 0.33
+    return out
+
+
+def default_params(name: str, scenario: str | None = None, disturbance: str | None = None,
+                   vehicle: str = "dcsc_rover") -> FilterParams:
+    """Parameters of `name` for a chapter-5 cell (thesis tables), or the closed-loop defaults."""
+    get(name)
+    d = scenario_params(scenario, vehicle)
+    if name in OUR_PARAMS:
+        d.update(OUR_PARAMS[name])
+    elif scenario is not None and disturbance is not None:
+        if disturbance not in T.DISTURBANCES:
+            raise KeyError(f"unknown disturbance '{disturbance}' "
+                           f"(available: {', '.join(T.DISTURBANCES)})")
+        d.update(T.TABLES[scenario][disturbance][name])
+    else:
+        d.update(T.FRAMEWORK[name])
+    return params_from_dict(d)
+
+
+def params_for(name: str, overrides: Mapping[str, Any] | None = None,
+               scenario: str | None = None, disturbance: str | None = None) -> FilterParams:
+    """`default_params` with a small mapping of overrides (the GCS's YAML `filter:` section)."""
+    return params_from_dict(overrides or {}, base=default_params(name, scenario, disturbance))
