@@ -1,0 +1,279 @@
+"""MAVLink transport: a TCP server with several clients and a UDP link to a GCS address.
+
+One pymavlink codec (`MAVLink` object, robust parsing) per channel, non-blocking sockets, one
+`selectors` loop; nothing here ever blocks or raises on bad input. Outgoing MAVLink2; MAVLink1
+input accepted. A slow TCP client gets a bounded send queue (whole packets beyond it are
+dropped and counted) so it can never stall the simulation.
+"""
+from __future__ import annotations
+
+import errno
+import selectors
+import socket
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+MAX_TCP_BACKLOG = 1 << 20
+"""Bytes queued for one TCP client before new packets are dropped."""
+
+
+class Channel:
+    """One MAVLink peer: its codec, send path and per-channel state (set by the shell)."""
+
+    def __init__(self, kind: str, label: str, src_system: int, src_component: int = 1):
+        self.kind = kind
+        self.label = label
+        self.mav = mavlink.MAVLink(None, srcSystem=src_system, srcComponent=src_component)
+        self.mav.robust_parsing = True
+        self.rx_mav = mavlink.MAVLink(None, srcSystem=src_system, srcComponent=src_component)
+        self.rx_mav.robust_parsing = True
+        self.sched = None
+        self.param_queue: list[int] = []
+        self.closed = False
+        self.tx_packets = 0
+        self.tx_dropped = 0
+        self.rx_packets = 0
+        self.rx_bad = 0
+
+    def send(self, msg) -> None:
+        try:
+            data = msg.pack(self.mav)
+        except Exception:  # a value that does not fit its field: count, never crash
+            self.tx_dropped += 1
+            return
+        self.write(data)
+
+    def write(self, data: bytes) -> None:  # pragma: no cover - overridden
+        raise NotImplementedError
+
+    def parse(self, data: bytes) -> list:
+        try:
+            msgs = self.rx_mav.parse_buffer(data) or []
+        except Exception:
+            self.rx_bad += 1
+            self.rx_mav = mavlink.MAVLink(None, srcSystem=self.mav.srcSystem,
+                                          srcComponent=self.mav.srcComponent)
+            self.rx_mav.robust_parsing = True
+            return []
+        good = []
+        for m in msgs:
+            if m.get_type() == "BAD_DATA":
+                self.rx_bad += 1
+            else:
+                good.append(m)
+        self.rx_packets += len(good)
+        return good
+
+
+class TcpChannel(Channel):
+    def __init__(self, sock: socket.socket, hub: "LinkHub", src_system: int):
+        peer = sock.getpeername()
+        super().__init__("tcp", f"tcp:{peer[0]}:{peer[1]}", src_system)
+        self.sock = sock
+        self.hub = hub
+        self.out = bytearray()
+
+    def write(self, data: bytes) -> None:
+        if self.closed:
+            return
+        if self.out:
+            if len(self.out) + len(data) > MAX_TCP_BACKLOG:
+                self.tx_dropped += 1
+                return
+            self.out += data
+            return
+        try:
+            n = self.sock.send(data)
+        except (BlockingIOError, InterruptedError):
+            n = 0
+        except OSError:
+            self.hub.close_channel(self)
+            return
+        self.tx_packets += 1
+        if n < len(data):
+            self.out += data[n:]
+            self.hub.want_write(self, True)
+
+    def flush(self) -> None:
+        if not self.out or self.closed:
+            return
+        try:
+            n = self.sock.send(self.out)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:
+            self.hub.close_channel(self)
+            return
+        del self.out[:n]
+        if not self.out:
+            self.hub.want_write(self, False)
+
+
+class UdpChannel(Channel):
+    def __init__(self, sock: socket.socket, peer: tuple[str, int], src_system: int):
+        super().__init__("udp", f"udp:{peer[0]}:{peer[1]}", src_system)
+        self.sock = sock
+        self.peer = peer
+        self.rejected_sources = 0
+
+    def write(self, data: bytes) -> None:
+        try:
+            self.sock.sendto(data, self.peer)
+            self.tx_packets += 1
+        except OSError:  # nobody listening yet (ICMP refused), buffer full, ...
+            self.tx_dropped += 1
+
+
+class LinkHub:
+    """Owns the sockets; `poll(timeout)` returns [(channel, [messages])]."""
+
+    def __init__(self, tcp_port: int | None, udp_out: tuple[str, int] | None, src_system: int,
+                 tcp_host: str = "127.0.0.1", udp_bind: tuple[str, int] = ("127.0.0.1", 0)):
+        self.sel = selectors.DefaultSelector()
+        self.src_system = src_system
+        self.channels: list[Channel] = []
+        self.new_channels: list[Channel] = []
+        self.closed_rx_bad = 0
+        self.listener = None
+        self.udp = None
+        self.tcp_port = None
+        if tcp_port is not None:
+            ls = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            ls.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            ls.bind((tcp_host, tcp_port))
+            ls.listen(8)
+            ls.setblocking(False)
+            self.listener = ls
+            self.tcp_port = ls.getsockname()[1]
+            self.sel.register(ls, selectors.EVENT_READ, ("listen", None))
+        if udp_out is not None:
+            us = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            us.bind(udp_bind)
+            us.setblocking(False)
+            try:
+                us.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+            except OSError:
+                pass
+            self.udp = us
+            ch = UdpChannel(us, udp_out, src_system)
+            self.udp_channel = ch
+            self.channels.append(ch)
+            self.new_channels.append(ch)
+            self.sel.register(us, selectors.EVENT_READ, ("udp", ch))
+
+    def want_write(self, ch: TcpChannel, on: bool) -> None:
+        if ch.closed:
+            return
+        ev = selectors.EVENT_READ | (selectors.EVENT_WRITE if on else 0)
+        try:
+            self.sel.modify(ch.sock, ev, ("tcp", ch))
+        except (KeyError, ValueError, OSError):
+            pass
+
+    def close_channel(self, ch: Channel) -> None:
+        if ch.closed:
+            return
+        ch.closed = True
+        self.closed_rx_bad += ch.rx_bad
+        if isinstance(ch, TcpChannel):
+            try:
+                self.sel.unregister(ch.sock)
+            except (KeyError, ValueError, OSError):
+                pass
+            try:
+                ch.sock.close()
+            except OSError:
+                pass
+        if ch in self.channels:
+            self.channels.remove(ch)
+
+    def poll(self, timeout: float) -> list:
+        out = []
+        try:
+            events = self.sel.select(max(timeout, 0.0))
+        except InterruptedError:
+            return out
+        for key, mask in events:
+            kind, ch = key.data
+            if kind == "listen":
+                self._accept()
+            elif kind == "udp":
+                self._read_udp(ch, out)
+            else:
+                if mask & selectors.EVENT_WRITE:
+                    ch.flush()
+                if mask & selectors.EVENT_READ and not ch.closed:
+                    self._read_tcp(ch, out)
+        return out
+
+    def _accept(self) -> None:
+        for _ in range(8):
+            try:
+                s, _addr = self.listener.accept()
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                return
+            s.setblocking(False)
+            s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            try:
+                ch = TcpChannel(s, self, self.src_system)
+            except OSError:
+                s.close()
+                continue
+            self.channels.append(ch)
+            self.new_channels.append(ch)
+            self.sel.register(s, selectors.EVENT_READ, ("tcp", ch))
+
+    def _read_tcp(self, ch: TcpChannel, out: list) -> None:
+        try:
+            data = ch.sock.recv(65536)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:
+            self.close_channel(ch)
+            return
+        if not data:
+            self.close_channel(ch)
+            return
+        msgs = ch.parse(data)
+        if msgs:
+            out.append((ch, msgs))
+
+    def _read_udp(self, ch: UdpChannel, out: list) -> None:
+        for _ in range(64):
+            try:
+                data, addr = self.udp.recvfrom(65536)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as e:  # ECONNREFUSED from an earlier send: ignore
+                if e.errno in (errno.ECONNREFUSED, errno.ECONNRESET):
+                    continue
+                return
+            if (addr[0], addr[1]) != ch.peer:
+                ch.rejected_sources += 1
+                continue
+            msgs = ch.parse(data)
+            if msgs:
+                out.append((ch, msgs))
+
+    def take_new_channels(self) -> list:
+        new, self.new_channels = self.new_channels, []
+        return new
+
+    def set_src_system(self, sysid: int) -> None:
+        self.src_system = sysid
+        for ch in self.channels:
+            ch.mav.srcSystem = sysid
+
+    def close(self) -> None:
+        for ch in list(self.channels):
+            self.close_channel(ch)
+        for s in (self.listener, self.udp):
+            if s is not None:
+                try:
+                    self.sel.unregister(s)
+                except (KeyError, ValueError, OSError):
+                    pass
+                s.close()
+        self.sel.close()

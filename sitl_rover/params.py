@@ -1,0 +1,251 @@
+"""ArduPilot Rover parameter table (names, types, defaults) and its persistence file.
+
+Names follow Rover 4.x (`SYSID_THISMAV`, `SYSID_MYGCS`, `SRn_*`), the firmware generation of the
+real vehicles this project drives (reference section 0); the 4.7-dev names (`MAV_SYSID`,
+`MAV_GCS_SYSID`, `MAVm_*`) are accepted as aliases by name. The vehicle model's parameters appear
+as `SIM_*` (defaults from the `--vehicle` profile).
+
+Persistence file: one ``NAME VALUE`` per line (the format of MAVProxy's `param save` and of
+ArduPilot `.parm` files; ``NAME,VALUE`` is accepted too), ``#`` comments. Only values that differ
+from the default are written. A malformed file raises `ParamFileError` naming file and line.
+"""
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Iterable
+
+from .vehicle import VehicleParams
+
+# MAV_PARAM_TYPE values
+INT8, INT16, INT32, REAL32 = 2, 4, 6, 9
+_INT_RANGE = {INT8: (-128, 127), INT16: (-32768, 32767), INT32: (-2 ** 31, 2 ** 31 - 1)}
+
+
+class ParamFileError(ValueError):
+    """The parameter file cannot be read; the message names the file and line."""
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    name: str
+    ptype: int
+    default: float
+    readonly: bool = False
+
+
+STREAM_GROUPS = ("RAW_SENS", "EXT_STAT", "RC_CHAN", "RAW_CTRL", "POSITION", "EXTRA1", "EXTRA2",
+                 "EXTRA3", "PARAMS", "ADSB")
+_STREAM_DEFAULTS = {"RAW_SENS": 1, "EXT_STAT": 1, "RC_CHAN": 1, "RAW_CTRL": 1, "POSITION": 1,
+                    "EXTRA1": 1, "EXTRA2": 1, "EXTRA3": 1, "PARAMS": 10, "ADSB": 0}
+
+SIM_FIELDS = {  # SIM_ name -> VehicleParams field (0 for SIM_I_Z means m*l_f*l_r)
+    "SIM_M": "m", "SIM_I_Z": "I_z", "SIM_C_ALPHA": "C_alpha", "SIM_C_SIGMA": "C_sigma",
+    "SIM_MU": "mu", "SIM_K_DELTA": "K_delta", "SIM_K_OMEGA": "K_omega",
+    "SIM_TAU_DELTA": "tau_delta", "SIM_TAU_OMEGA": "tau_omega", "SIM_L_F": "l_f",
+    "SIM_L_R": "l_r", "SIM_R_WHEEL": "r_wheel", "SIM_STEER_TRIM": "steer_trim",
+    "SIM_THR_TRIM": "throttle_trim", "SIM_STEER_SIGN": "steer_sign",
+}
+
+ALIASES = {"MAV_SYSID": "SYSID_THISMAV", "MAV_GCS_SYSID": "SYSID_MYGCS"}
+for _n in range(7):
+    for _g in STREAM_GROUPS:
+        ALIASES[f"MAV{_n + 1}_{_g}"] = f"SR{_n}_{_g}"
+
+
+def build_specs(vehicle: VehicleParams, rate_hz: float = 240.0,
+                home: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> list[ParamSpec]:
+    """The full table, sorted by name (indices 0..N-1 are stable for a given vehicle)."""
+    s: list[ParamSpec] = []
+    add = lambda n, t, d, ro=False: s.append(ParamSpec(n, t, float(d), ro))  # noqa: E731
+    add("FORMAT_VERSION", INT16, 16, True)
+    add("SYSID_THISMAV", INT16, 1)
+    add("SYSID_MYGCS", INT16, 255)
+    add("SYSID_ENFORCE", INT8, 0)
+    add("FRAME_CLASS", INT8, 1)
+    add("INITIAL_MODE", INT8, 0)
+    add("MODE_CH", INT8, 8)
+    for i in range(1, 7):
+        add(f"MODE{i}", INT8, 0)
+    add("ARMING_CHECK", INT32, 1)
+    add("ARMING_REQUIRE", INT8, 1)
+    add("ARMING_RUDDER", INT8, 0)
+    add("FS_ACTION", INT8, 2)
+    add("FS_TIMEOUT", REAL32, 1.5)
+    add("FS_THR_ENABLE", INT8, 1)
+    add("FS_THR_VALUE", INT16, 910)
+    add("FS_GCS_ENABLE", INT8, 0)
+    add("FS_GCS_TIMEOUT", REAL32, 5.0)
+    add("FS_OPTIONS", INT32, 0)
+    add("FS_CRASH_CHECK", INT8, 0)
+    add("RC_OVERRIDE_TIME", REAL32, 3.0)
+    add("RC_OPTIONS", INT32, 32)
+    add("RC_PROTOCOLS", INT32, 1)
+    add("RCMAP_ROLL", INT8, 1)
+    add("RCMAP_PITCH", INT8, 2)
+    add("RCMAP_THROTTLE", INT8, 3)
+    add("RCMAP_YAW", INT8, 4)
+    for ch in range(1, 17):
+        add(f"RC{ch}_MIN", INT16, 1100)
+        add(f"RC{ch}_TRIM", INT16, 1500)
+        add(f"RC{ch}_MAX", INT16, 1900)
+        add(f"RC{ch}_REVERSED", INT8, 0)
+        add(f"RC{ch}_DZ", INT16, 30 if ch in (1, 3, 4) else 0)
+        add(f"RC{ch}_OPTION", INT16, 0)
+    for ch in range(1, 17):
+        add(f"SERVO{ch}_MIN", INT16, 1100)
+        add(f"SERVO{ch}_TRIM", INT16, 1500)
+        add(f"SERVO{ch}_MAX", INT16, 1900)
+        add(f"SERVO{ch}_REVERSED", INT8, 0)
+        add(f"SERVO{ch}_FUNCTION", INT16, {1: 26, 3: 70}.get(ch, 0))
+    for n in range(7):
+        for g in STREAM_GROUPS:
+            add(f"SR{n}_{g}", INT16, _STREAM_DEFAULTS[g])
+    add("SCHED_LOOP_RATE", INT16, 50)
+    add("CRUISE_SPEED", REAL32, 2.0)
+    add("CRUISE_THROTTLE", INT8, 50)
+    add("WP_SPEED", REAL32, 2.0)
+    add("WP_RADIUS", REAL32, 2.0)
+    add("PILOT_STEER_TYPE", INT8, 0)
+    add("MANUAL_STR_EXPO", REAL32, 0.0)
+    add("MOT_SAFE_DISARM", INT8, 0)
+    add("STICK_MIXING", INT8, 0)
+    add("BATT_MONITOR", INT8, 0)
+    add("LOG_BITMASK", INT32, 0)
+    add("SIM_RATE_HZ", INT16, int(round(rate_hz)), True)
+    add("SIM_OPOS_LAT", REAL32, home[0], True)
+    add("SIM_OPOS_LNG", REAL32, home[1], True)
+    add("SIM_OPOS_ALT", REAL32, home[2], True)
+    for pname, field in SIM_FIELDS.items():
+        v = getattr(vehicle, field)
+        add(pname, REAL32, 0.0 if v is None else v)
+    s.sort(key=lambda p: p.name)
+    return s
+
+
+def cast_value(ptype: int, value: float) -> float:
+    """The value as the parameter type stores it (integers rounded and saturated)."""
+    if ptype in _INT_RANGE:
+        lo, hi = _INT_RANGE[ptype]
+        return float(min(max(int(round(value)), lo), hi))
+    # REAL32: keep float32 precision so that echoes compare equal on the GCS side
+    import struct
+    return struct.unpack("<f", struct.pack("<f", value))[0]
+
+
+class ParamStore:
+    """Values of every parameter, lookup by name and index, and the persistence file."""
+
+    def __init__(self, specs: Iterable[ParamSpec], path: str | Path | None = None):
+        self.specs = list(specs)
+        self.index = {p.name: i for i, p in enumerate(self.specs)}
+        self.values = {p.name: cast_value(p.ptype, p.default) for p in self.specs}
+        self.path = Path(path) if path is not None else None
+        self.unknown_in_file: list[str] = []
+
+    def __len__(self) -> int:
+        return len(self.specs)
+
+    def resolve(self, name: str) -> str | None:
+        """Canonical name for `name` (aliases included) or None if unknown."""
+        if name in self.index:
+            return name
+        alias = ALIASES.get(name)
+        return alias if alias in self.index else None
+
+    def get(self, name: str) -> float:
+        return self.values[name]
+
+    def __getitem__(self, name: str) -> float:
+        return self.values[name]
+
+    def spec(self, name: str) -> ParamSpec:
+        return self.specs[self.index[name]]
+
+    def set(self, name: str, value: float) -> float:
+        """Set (cast to the type) and return the stored value; no persistence."""
+        v = cast_value(self.spec(name).ptype, float(value))
+        self.values[name] = v
+        return v
+
+    # -- persistence -----------------------------------------------------------------------
+    def load(self) -> int:
+        """Apply the file's values; returns how many were applied. Missing file = nothing."""
+        if self.path is None or not self.path.exists():
+            return 0
+        try:
+            text = self.path.read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError) as e:
+            raise ParamFileError(f"{self.path}: cannot read parameter file: {e}") from None
+        n = 0
+        for lineno, raw in enumerate(text.splitlines(), 1):
+            line = raw.split("#", 1)[0].strip()
+            if not line:
+                continue
+            parts = line.replace(",", " ").split()
+            if len(parts) != 2:
+                raise ParamFileError(f"{self.path}:{lineno}: expected 'NAME VALUE', got {raw!r}")
+            name, sval = parts
+            try:
+                val = float(sval)
+            except ValueError:
+                raise ParamFileError(f"{self.path}:{lineno}: value of {name} is not a number: "
+                                     f"{sval!r}") from None
+            if not math.isfinite(val):
+                raise ParamFileError(f"{self.path}:{lineno}: value of {name} is not finite")
+            canon = self.resolve(name)
+            if canon is None:
+                self.unknown_in_file.append(name)
+                continue
+            if self.spec(canon).readonly:
+                continue
+            self.set(canon, val)
+            n += 1
+        return n
+
+    def save(self) -> None:
+        """Write the non-default values atomically (temp file + rename)."""
+        if self.path is None:
+            return
+        lines = ["# rover-sitl parameters that differ from the defaults (NAME VALUE)"]
+        for p in self.specs:
+            v = self.values[p.name]
+            if p.readonly or v == cast_value(p.ptype, p.default):
+                continue
+            lines.append(f"{p.name} {int(v) if p.ptype != REAL32 else repr(v)}")
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=".params.", dir=str(self.path.parent))
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            f.write("\n".join(lines) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, self.path)
+
+
+def default_params_path(name: str, instance: int) -> Path:
+    """Per-vehicle file under $XDG_STATE_HOME (default ~/.local/state)/rover-sitl/."""
+    base = os.environ.get("XDG_STATE_HOME") or os.path.join(os.path.expanduser("~"), ".local",
+                                                            "state")
+    return Path(base) / "rover-sitl" / f"{name}-I{instance}.parm"
+
+
+def vehicle_from_params(base: VehicleParams, store: ParamStore) -> VehicleParams:
+    """`base` with the SIM_* parameter values applied (raises ConfigError if invalid)."""
+    kw = {}
+    for pname, field in SIM_FIELDS.items():
+        v = store.get(pname)
+        if v == cast_value(REAL32, store.spec(pname).default):
+            continue  # unchanged: keep the profile's exact (float64) value
+        if field == "I_z":
+            kw[field] = None if v <= 0 else v
+        else:
+            kw[field] = v
+    import dataclasses
+
+    from rover_common.config import from_mapping
+    merged = dataclasses.asdict(base)
+    merged.update(kw)
+    return from_mapping(VehicleParams, merged)

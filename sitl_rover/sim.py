@@ -1,0 +1,571 @@
+"""The SITL process core loop: physics, autopilot, MAVLink protocol handling, truth publishing.
+
+Imperative shell around the pure parts (`autopilot.Autopilot`, `physics.RoverBody`,
+`params.ParamStore`). One thread: the loop runs every due fixed physics step, then waits on the
+sockets until the next step is due at the requested speedup. Incoming messages are handled
+between steps at the current boot-clock time, so the same command stream at the same boot times
+gives the same trajectory.
+"""
+from __future__ import annotations
+
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from rover_common.config import ConfigError
+
+from . import autopilot as apm
+from .clock import BootClock, Pacer
+from .effects import NO_EFFECTS, Effects
+from .params import ParamStore, build_specs, vehicle_from_params
+from .physics import RoverBody
+from .telemetry import (GROUPS, MSG_GROUP, MSG_IDS, MSG_NAMES, STREAM_ID_TO_GROUP, STREAMABLE,
+                        StreamSchedule, TelemetryBuilder)
+from .vehicle import STATE_NAMES, VehicleParams
+
+PARAMS_PER_STEP = 10
+"""PARAM_VALUEs sent per physics step during a list download (per channel)."""
+FTP_OPCODE_NAK = 129
+FTP_ERR_FILE_NOT_FOUND = 10
+
+
+@dataclass
+class SitlConfig:
+    name: str = "rover1"
+    instance: int = 0
+    vehicle: VehicleParams = field(default_factory=VehicleParams)
+    effects: Effects = NO_EFFECTS
+    home: tuple[float, float, float] = (-35.363261, 149.165230, 584.0)
+    start_pose: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    rate_hz: float = 240.0
+    truth_hz: float = 120.0
+    speedup: float = 1.0
+    seed: int = 0
+    params_path: str | None = None
+
+
+def _finite_int(v, lo=-2 ** 31, hi=2 ** 32):
+    """int(v) if v is a finite number in [lo, hi], else None."""
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        return None
+    if not math.isfinite(f) or f < lo or f > hi:
+        return None
+    return int(f)
+
+
+class Sitl:
+    def __init__(self, cfg: SitlConfig, hub=None, truth_pub=None, log=None):
+        self.cfg = cfg
+        self.name = cfg.name
+        self.instance = cfg.instance
+        self.home = cfg.home
+        self.log = log or (lambda s: print(s, file=sys.stderr, flush=True))
+        specs = build_specs(cfg.vehicle, cfg.rate_hz, cfg.home)
+        self.params = ParamStore(specs, cfg.params_path)
+        self.params.load()  # ParamFileError propagates: a corrupt file is fatal
+        for n in self.params.unknown_in_file:
+            self.log(f"rover-sitl: warning: {cfg.params_path}: unknown parameter {n} ignored")
+        self.base_vehicle = cfg.vehicle
+        try:
+            vp = vehicle_from_params(cfg.vehicle, self.params)
+        except ConfigError as e:
+            raise ConfigError(f"{cfg.params_path}: SIM_* parameters: {e}") from None
+        self.clock = BootClock(cfg.rate_hz)
+        self.pacer = Pacer(cfg.speedup)
+        x0 = [0.0] * 8
+        x0[0], x0[1], x0[2] = cfg.start_pose
+        self.body = RoverBody(vp, cfg.effects, tuple(x0))
+        self.ap = apm.Autopilot(self.params, 0.0)
+        self.tm = TelemetryBuilder(self)
+        self.hub = hub
+        self.truth_pub = truth_pub
+        self.truth_seq = 0
+        self.truth_period = 1.0 / cfg.truth_hz if cfg.truth_hz > 0 else 0.0
+        self.next_truth = 0.0
+        self.unix_base_us = int(time.time() * 1e6)
+        self.counts: dict[str, int] = {}
+        self.errors_seen: set = set()
+        self.stop_requested = False
+
+    # -- small helpers ---------------------------------------------------------------------
+    @property
+    def sysid(self) -> int:
+        return int(self.params["SYSID_THISMAV"])
+
+    @property
+    def mav_type(self) -> int:
+        return mavlink.MAV_TYPE_SURFACE_BOAT if int(self.params["FRAME_CLASS"]) == 2 \
+            else mavlink.MAV_TYPE_GROUND_ROVER
+
+    def unix_usec(self) -> int:
+        return self.unix_base_us + self.clock.boot_us
+
+    def count(self, key: str, n: int = 1) -> None:
+        self.counts[key] = self.counts.get(key, 0) + n
+
+    def channels(self):
+        return self.hub.channels if self.hub is not None else []
+
+    def group_rates(self, ch) -> dict[str, float]:
+        sr = 0 if ch.kind == "tcp" else 1  # SERIAL0 is the TCP port, the telemetry link SR1
+        return {g: float(self.params[f"SR{sr}_{g}"]) for g in GROUPS}
+
+    def send_text(self, severity: int, text: str) -> None:
+        msg = mavlink.MAVLink_statustext_message(severity, text[:50].encode(), 0, 0)
+        for ch in self.channels():
+            ch.send(msg)
+
+    def flush_texts(self) -> None:
+        if self.ap.texts:
+            texts, self.ap.texts = self.ap.texts, []
+            for sev, t in texts:
+                self.send_text(sev, t)
+
+    # -- one physics step ------------------------------------------------------------------
+    def step(self) -> None:
+        t = self.clock.t_s
+        ap = self.ap
+        ap.update(t)
+        p = self.body.params
+        steer = ap.output_pwm(apm.FN_STEERING, p.steer_trim)
+        thr = ap.output_pwm(apm.FN_THROTTLE, p.throttle_trim)
+        self.body.step(steer, thr, t, self.clock.dt_s)
+        t = self.clock.advance()
+        if ap.texts:
+            self.flush_texts()
+        if self.hub is not None:
+            self._telemetry(t)
+        if self.truth_pub is not None and self.truth_period > 0 and t + 1e-9 >= self.next_truth:
+            self.next_truth += self.truth_period
+            if self.next_truth < t:
+                self.next_truth = t + self.truth_period
+            self.publish_truth(t)
+
+    def truth_payload(self, t: float) -> dict:
+        st = self.body.state
+        d = {"schema": "rover.truth/1", "seq": self.truth_seq, "t": t}
+        for i, n in enumerate(STATE_NAMES):
+            d[n] = st[i]
+        d["steer_pwm"], d["throttle_pwm"] = self.body.u
+        e = self.body.effects
+        if e.forward_m or e.left_m:
+            d["marker_x"], d["marker_y"] = self.body.marker_xy()
+        return d
+
+    def publish_truth(self, t: float) -> None:
+        self.truth_seq += 1
+        try:
+            self.truth_pub(self.truth_payload(t))
+        except Exception as e:  # zenoh trouble must not stop the vehicle
+            self.count("truth_errors")
+            self._report_error("truth", e)
+
+    def _telemetry(self, t: float) -> None:
+        hub = self.hub
+        if hub.new_channels:
+            for ch in hub.take_new_channels():
+                ch.sched = StreamSchedule(self.group_rates(ch), t)
+        cache: dict = {}
+        for ch in hub.channels:
+            if ch.param_queue:
+                self._drip_params(ch)
+            sched = ch.sched
+            if sched is None or t + 1e-9 < sched.next_any:
+                continue
+            for name in sched.due(t):
+                msg = cache.get(name)
+                if msg is None:
+                    msg = cache[name] = self.tm.build(name)
+                ch.send(msg)
+
+    # -- parameters ------------------------------------------------------------------------
+    def param_value_msg(self, name: str, index: int, reply_name: str | None = None):
+        spec = self.params.spec(name)
+        return mavlink.MAVLink_param_value_message(
+            (reply_name or name).encode(), self.params[name], spec.ptype, len(self.params),
+            index & 0xFFFF)
+
+    def _drip_params(self, ch) -> None:
+        q = ch.param_queue
+        n = min(PARAMS_PER_STEP, len(q))
+        for idx in q[:n]:
+            ch.send(self.param_value_msg(self.params.specs[idx].name, idx))
+        del q[:n]
+
+    def _apply_param_side_effects(self, name: str, old: float) -> str | None:
+        """React to a changed parameter; returns an error text if the value is refused."""
+        if name.startswith("SIM_"):
+            try:
+                self.body.params = vehicle_from_params(self.base_vehicle, self.params)
+            except ConfigError as e:
+                self.params.set(name, old)
+                return str(e)
+        elif name == "SYSID_THISMAV":
+            if not 1 <= self.params[name] <= 255:
+                self.params.set(name, old)
+                return "SYSID_THISMAV must be 1..255"
+            if self.hub is not None:
+                self.hub.set_src_system(self.sysid)
+        self.ap.reload()
+        return None
+
+    # -- incoming MAVLink ------------------------------------------------------------------
+    def _for_me(self, target_system: int, target_component: int | None = None) -> bool:
+        if target_system not in (0, self.sysid):
+            return False
+        return target_component is None or target_component in (0, 1)
+
+    def handle(self, ch, msg) -> None:
+        kind = msg.get_type()
+        fn = getattr(self, "h_" + kind, None)
+        self.count("rx")
+        if fn is None:
+            self.count("rx_ignored")
+            return
+        try:
+            fn(ch, msg)
+        except Exception as e:  # never crash on a message; count and report once per kind
+            self.count("handler_errors")
+            self._report_error(kind, e)
+        if self.ap.texts:
+            self.flush_texts()
+
+    def _report_error(self, kind: str, e: Exception) -> None:
+        key = (kind, type(e).__name__)
+        if key not in self.errors_seen:
+            self.errors_seen.add(key)
+            self.log(f"rover-sitl: error handling {kind}: {type(e).__name__}: {e}")
+
+    def h_HEARTBEAT(self, ch, m):
+        self.ap.handle_gcs_heartbeat(m.get_srcSystem(), self.clock.t_s)
+
+    def h_RC_CHANNELS_OVERRIDE(self, ch, m):
+        if not self._for_me(m.target_system):
+            return
+        chans = [m.chan1_raw, m.chan2_raw, m.chan3_raw, m.chan4_raw, m.chan5_raw, m.chan6_raw,
+                 m.chan7_raw, m.chan8_raw, m.chan9_raw, m.chan10_raw, m.chan11_raw,
+                 m.chan12_raw, m.chan13_raw, m.chan14_raw, m.chan15_raw, m.chan16_raw,
+                 m.chan17_raw, m.chan18_raw]
+        if not self.ap.handle_rc_override(m.get_srcSystem(), chans, self.clock.t_s):
+            self.count("overrides_rejected_sysid")
+
+    def h_SET_MODE(self, ch, m):
+        if m.target_system != self.sysid:
+            return
+        if m.base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            self.ap.set_mode(m.custom_mode, "gcs")
+
+    def h_PARAM_REQUEST_LIST(self, ch, m):
+        if not self._for_me(m.target_system):
+            return
+        ma, mi, pa = (4, 6, 0)
+        self.send_text_to(ch, apm.SEV_INFO, f"ArduRover V{ma}.{mi}.{pa} (rover-sitl)")
+        self.send_text_to(ch, apm.SEV_INFO, f"rover-sitl {self.name} I{self.instance} "
+                                            f"{self.body.params.name}")
+        ch.param_queue = list(range(len(self.params)))
+
+    def send_text_to(self, ch, severity: int, text: str) -> None:
+        ch.send(mavlink.MAVLink_statustext_message(severity, text[:50].encode(), 0, 0))
+
+    def h_PARAM_REQUEST_READ(self, ch, m):
+        if not self._for_me(m.target_system):
+            return
+        idx = m.param_index
+        if idx != -1:
+            if 0 <= idx < len(self.params):
+                ch.send(self.param_value_msg(self.params.specs[idx].name, idx))
+            return
+        req = _param_name(m.param_id)
+        name = self.params.resolve(req)
+        if name is None:
+            return  # ArduPilot: no reply at all for an unknown name
+        ch.send(self.param_value_msg(name, -1, req))
+
+    def h_PARAM_SET(self, ch, m):
+        if not self._for_me(m.target_system):
+            return
+        req = _param_name(m.param_id)
+        name = self.params.resolve(req)
+        value = m.param_value
+        if name is None or not math.isfinite(value):
+            return
+        spec = self.params.spec(name)
+        if spec.readonly:
+            self.send_text_to(ch, apm.SEV_WARNING, f"Param write denied ({req})")
+            ch.send(self.param_value_msg(name, -1, req))
+            return
+        old = self.params[name]
+        self.params.set(name, value)
+        err = self._apply_param_side_effects(name, old)
+        if err is not None:
+            self.send_text_to(ch, apm.SEV_WARNING, f"Param write denied ({req})")
+            self.log(f"rover-sitl: PARAM_SET {req}={value} refused: {err}")
+            ch.send(self.param_value_msg(name, -1, req))
+            return
+        try:
+            self.params.save()
+        except OSError as e:
+            self.count("param_save_errors")
+            self._report_error("PARAM_SET save", e)
+        msg = self.param_value_msg(name, -1, req)
+        for c in self.channels():
+            c.send(msg)
+
+    def h_REQUEST_DATA_STREAM(self, ch, m):
+        if not self._for_me(m.target_system) or ch.sched is None:
+            return
+        if m.start_stop == 0:
+            rate = 0.0
+        elif m.start_stop == 1:
+            rate = float(min(m.req_message_rate, 50))
+        else:
+            return
+        t = self.clock.t_s
+        if m.req_stream_id == 0:
+            for g in GROUPS:
+                ch.sched.set_group_rate(g, rate, t)
+        elif m.req_stream_id in STREAM_ID_TO_GROUP:
+            ch.sched.set_group_rate(STREAM_ID_TO_GROUP[m.req_stream_id], rate, t)
+
+    def h_TIMESYNC(self, ch, m):
+        if m.tc1 != 0:
+            return  # a response to someone's request: nothing to do
+        tc1 = self.clock.boot_us * 1000
+        ch.send(mavlink.MAVLink_timesync_message(tc1, m.ts1, m.get_srcSystem(),
+                                                 m.get_srcComponent()))
+
+    def h_SYSTEM_TIME(self, ch, m):
+        if m.time_unix_usec > 0:
+            self.unix_base_us = m.time_unix_usec - self.clock.boot_us
+
+    def h_MISSION_REQUEST_LIST(self, ch, m):
+        if not self._for_me(m.target_system):
+            return
+        ch.send(mavlink.MAVLink_mission_count_message(m.get_srcSystem(), m.get_srcComponent(),
+                                                      0, m.mission_type))
+
+    def h_MISSION_COUNT(self, ch, m):
+        if not self._for_me(m.target_system):
+            return
+        res = mavlink.MAV_MISSION_ACCEPTED if m.count == 0 else mavlink.MAV_MISSION_NO_SPACE
+        ch.send(mavlink.MAVLink_mission_ack_message(m.get_srcSystem(), m.get_srcComponent(),
+                                                    res, m.mission_type))
+
+    def h_MISSION_CLEAR_ALL(self, ch, m):
+        if not self._for_me(m.target_system):
+            return
+        ch.send(mavlink.MAVLink_mission_ack_message(m.get_srcSystem(), m.get_srcComponent(),
+                                                    mavlink.MAV_MISSION_ACCEPTED,
+                                                    m.mission_type))
+
+    def h_MISSION_REQUEST_INT(self, ch, m):
+        if not self._for_me(m.target_system):
+            return
+        ch.send(mavlink.MAVLink_mission_ack_message(m.get_srcSystem(), m.get_srcComponent(),
+                                                    mavlink.MAV_MISSION_INVALID_SEQUENCE,
+                                                    m.mission_type))
+
+    h_MISSION_REQUEST = h_MISSION_REQUEST_INT
+
+    def h_FILE_TRANSFER_PROTOCOL(self, ch, m):
+        if m.target_system not in (0, self.sysid):
+            return
+        req = bytes(m.payload)
+        seq = int.from_bytes(req[0:2], "little")
+        session, opcode = req[2], req[3]
+        payload = bytearray(251)
+        payload[0:2] = ((seq + 1) & 0xFFFF).to_bytes(2, "little")
+        payload[2] = session
+        payload[3] = FTP_OPCODE_NAK
+        payload[4] = 1
+        payload[5] = opcode
+        payload[12] = FTP_ERR_FILE_NOT_FOUND
+        ch.send(mavlink.MAVLink_file_transfer_protocol_message(
+            0, m.get_srcSystem(), m.get_srcComponent(), list(payload)))
+
+    # -- commands --------------------------------------------------------------------------
+    def h_COMMAND_LONG(self, ch, m):
+        if not self._for_me(m.target_system, m.target_component):
+            return
+        self._command(ch, m, m.command, (m.param1, m.param2, m.param3, m.param4, m.param5,
+                                         m.param6, m.param7))
+
+    def h_COMMAND_INT(self, ch, m):
+        if not self._for_me(m.target_system, m.target_component):
+            return
+        self._command(ch, m, m.command, (m.param1, m.param2, m.param3, m.param4, m.x, m.y,
+                                         m.z))
+
+    def _command(self, ch, m, command: int, prm: tuple) -> None:
+        after = []
+        try:
+            result = self._run_command(ch, command, prm, after)
+        except Exception as e:
+            self.count("handler_errors")
+            self._report_error(f"command {command}", e)
+            result = apm.FAILED
+        ch.send(mavlink.MAVLink_command_ack_message(command, result, 0, 0, m.get_srcSystem(),
+                                                    m.get_srcComponent()))
+        for msg in after:
+            ch.send(msg)
+
+    def _run_command(self, ch, cmd: int, prm: tuple, after: list) -> int:
+        t = self.clock.t_s
+        ap = self.ap
+        C = mavlink
+        if cmd == C.MAV_CMD_COMPONENT_ARM_DISARM:
+            p1 = prm[0]
+            p2 = _finite_int(prm[1]) or 0
+            if p1 not in (0.0, 1.0):
+                return apm.UNSUPPORTED
+            return ap.arm_disarm(p1, p2, t)
+        if cmd == C.MAV_CMD_DO_SET_MODE:
+            base = _finite_int(prm[0])
+            custom = _finite_int(prm[1])
+            if base is None or custom is None or not base & C.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+                return apm.DENIED
+            return apm.ACCEPTED if ap.set_mode(custom, "gcs") else apm.FAILED
+        if cmd == C.MAV_CMD_MISSION_START:
+            return apm.ACCEPTED if ap.set_mode(10, "gcs") else apm.FAILED
+        if cmd == C.MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            return apm.ACCEPTED if ap.set_mode(apm.RTL, "gcs") else apm.FAILED
+        if cmd == C.MAV_CMD_SET_MESSAGE_INTERVAL:
+            return self._set_message_interval(ch, prm)
+        if cmd == C.MAV_CMD_GET_MESSAGE_INTERVAL:
+            mid = _finite_int(prm[0])
+            if mid is None or mid not in MSG_NAMES:
+                return apm.DENIED
+            after.append(self._message_interval_msg(ch, mid))
+            return apm.ACCEPTED
+        if cmd == C.MAV_CMD_REQUEST_MESSAGE:
+            mid = _finite_int(prm[0])
+            if mid == C.MAVLINK_MSG_ID_MESSAGE_INTERVAL:
+                inner = _finite_int(prm[1])
+                if inner is None or inner not in MSG_NAMES:
+                    return apm.DENIED
+                after.append(self._message_interval_msg(ch, inner))
+                return apm.ACCEPTED
+            if mid is None or mid not in MSG_NAMES:
+                return apm.FAILED
+            after.append(self.tm.build(MSG_NAMES[mid]))
+            return apm.ACCEPTED
+        if cmd == C.MAV_CMD_GET_HOME_POSITION:
+            after.append(self.tm.m_HOME_POSITION())
+            return apm.ACCEPTED
+        if cmd == C.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            if prm[0] == 1:
+                after.append(self.tm.m_AUTOPILOT_VERSION())
+            return apm.ACCEPTED
+        if cmd == C.MAV_CMD_RUN_PREARM_CHECKS:
+            if ap.armed:
+                return apm.TEMPORARILY_REJECTED
+            for f in ap.prearm_failures(t):
+                if f.startswith("PreArm"):
+                    ap.text(apm.SEV_CRITICAL, f)
+            return apm.ACCEPTED
+        return apm.UNSUPPORTED
+
+    def _message_interval_msg(self, ch, mid: int):
+        name = MSG_NAMES[mid]
+        iv = ch.sched.interval.get(name, 0.0) if ch.sched is not None else 0.0
+        us = int(iv * 1e6) if iv > 0 else -1
+        return mavlink.MAVLink_message_interval_message(mid, us)
+
+    def _set_message_interval(self, ch, prm: tuple) -> int:
+        """MAV_CMD_SET_MESSAGE_INTERVAL with ArduPilot's rules (reference 1.3)."""
+        mid = _finite_int(prm[0])
+        us = _finite_int(prm[1], lo=-2 ** 31, hi=2 ** 31)
+        if not math.isfinite(prm[2]) or prm[2] != 0:
+            return apm.DENIED
+        if mid is None or us is None:
+            return apm.DENIED
+        name = MSG_NAMES.get(mid)
+        if name is None or name not in STREAMABLE or ch.sched is None:
+            self.send_text_to(ch, apm.SEV_INFO, f"No ap_message for mavlink id ({mid})")
+            return apm.DENIED
+        t = self.clock.t_s
+        if us == -1:
+            ch.sched.set_interval(name, 0.0, t)
+            return apm.ACCEPTED
+        if us < -1:
+            return apm.DENIED
+        if us == 0:
+            if name == "HEARTBEAT":
+                ch.sched.set_interval(name, 1.0, t)
+            else:
+                rate = self.group_rates(ch).get(MSG_GROUP.get(name, ""), 0.0)
+                ch.sched.set_interval(name, 1.0 / rate if rate > 0 else 0.0, t)
+            return apm.ACCEPTED
+        interval_s = min(max(us, 1000), 60_000_000) / 1e6
+        loop_hz = max(float(self.params["SCHED_LOOP_RATE"]), 1.0)
+        if interval_s < 1.0 / loop_hz - 1e-9:
+            self.send_text_to(ch, apm.SEV_WARNING,
+                              f"Requested rate {1 / interval_s:.0f} too fast. "
+                              "Increase SCHED_LOOP_RATE")
+            return apm.DENIED
+        ch.sched.set_interval(name, interval_s, t)
+        return apm.ACCEPTED
+
+    # -- the loop --------------------------------------------------------------------------
+    def poll_links(self, timeout: float) -> None:
+        if self.hub is None:
+            if timeout > 0:
+                time.sleep(timeout)
+            return
+        for ch, msgs in self.hub.poll(timeout):
+            for m in msgs:
+                self.handle(ch, m)
+
+    def run(self, duration_s: float | None = None, on_ready=None) -> None:
+        """Run until `stop_requested` or `duration_s` of simulated time."""
+        end = math.inf if duration_s is None else self.clock.t_s + duration_s
+        pacer = self.pacer
+        pacer.start(self.clock.t_s)
+        if on_ready is not None:
+            on_ready()
+        dt = self.clock.dt_s
+        poll_every = 8 if pacer.unpaced else 1
+        k = 0
+        while not self.stop_requested and self.clock.t_s < end - 1e-9:
+            if pacer.unpaced:
+                self.step()
+                k += 1
+                if k % poll_every == 0:
+                    self.poll_links(0.0)
+                continue
+            target = pacer.target_sim()
+            n = 0
+            while self.clock.t_s + dt <= target + 1e-9 and self.clock.t_s < end - 1e-9:
+                self.step()
+                n += 1
+                if n % 4 == 0:
+                    self.poll_links(0.0)
+                if self.stop_requested:
+                    break
+            pacer.check_lag(self.clock.t_s)
+            wait = pacer.wall_until(self.clock.t_s + dt)
+            self.poll_links(min(max(wait, 0.0), 0.05))
+
+    def summary(self) -> str:
+        sim = self.clock.t_s
+        rtf = self.pacer.real_time_factor(sim)
+        chans = self.channels()
+        return (f"rover-sitl exit name={self.name} sim_s={sim:.3f} steps={self.clock.steps} "
+                f"rtf={rtf:.2f} overruns={self.pacer.overruns} rx={self.counts.get('rx', 0)} "
+                f"rx_bad={sum(c.rx_bad for c in chans) + (self.hub.closed_rx_bad if self.hub else 0)} "
+                f"overrides={self.ap.overrides_accepted} "
+                f"overrides_rejected={self.ap.overrides_rejected} "
+                f"truth={self.truth_seq} truth_errors={self.counts.get('truth_errors', 0)} "
+                f"handler_errors={self.counts.get('handler_errors', 0)} "
+                f"mode={self.ap.mode_name} armed={int(self.ap.armed)}")
+
+
+def _param_name(pid) -> str:
+    if isinstance(pid, (bytes, bytearray)):
+        pid = pid.decode("ascii", errors="replace")
+    return str(pid).split("\x00", 1)[0].strip()
