@@ -54,7 +54,7 @@ class LiveConfig:
     init_frames: int = field_range(1, 50, default=5)
     """Valid frames (vehicle at rest) whose median initialises the filter."""
     first_frame_timeout_wall_s: float = field_range(0.1, 120.0, default=15.0)
-    p0_diag: tuple[float, float, float] = (1e-3, 1e-3, 1e-3)
+    p0_diag: tuple[float, float, float] = (1e-4, 1e-4, 1e-4)
     filter_params: dict = field(default_factory=dict)
     controller_params: dict = field(default_factory=dict)
     safety: sup.SafetyLimits = sup.SafetyLimits()

@@ -1,0 +1,165 @@
+"""`rover-gcs demo`: SITL + mocap bridge + GCS on loopback, one path-tracking trial.
+
+    rover-gcs demo [--duration 60] [--speedup 10] [--filter ekf_b_adp] [--controller stanley]
+                   [--disturbance outliers] [--transport udp|tcp] [--json OUT.json]
+
+Starts `rover-sitl` (zenoh listener on a free port; MAVLink to the GCS's `udpin:` port, or TCP),
+`mocap-bridge --source sitl` (connects to it) and `rover-gcs run` as a subprocess (the same
+command users run), shows their progress, prints the summary and writes `runs/<id>/` plus the
+contracts-section-8 JSON. Children run in their own process groups and are always stopped
+(SIGTERM, then SIGKILL), also on Ctrl-C and on failure. Exit 0 on a completed trial.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import signal
+import sys
+import time
+from pathlib import Path
+
+DEFAULT_PATH = "sine:amplitude=1,wavelength=8,length=32"
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--duration", type=float, default=60.0, metavar="S",
+                   help="trial length in simulated seconds (default 60; 0 = the whole path)")
+    p.add_argument("--speedup", type=float, default=10.0, metavar="K", help="SITL speedup (default 10)")
+    p.add_argument("--filter", default="ekf_b_adp", help="filter (default ekf_b_adp)")
+    p.add_argument("--controller", default="stanley", help="controller (default stanley)")
+    p.add_argument("--disturbance", default="outliers",
+                   help="mocap disturbance preset: clean, gaussian, outliers, packet_loss (default outliers)")
+    p.add_argument("--path", default=DEFAULT_PATH, help=f"path spec (default {DEFAULT_PATH})")
+    p.add_argument("--seed", type=int, default=1, help="seed of the SITL and the bridge")
+    p.add_argument("--transport", choices=("udp", "tcp"), default="udp",
+                   help="MAVLink link: udp (SITL --udp-out to the GCS's udpin port) or tcp")
+    p.add_argument("--mocap-rate", type=float, default=None, metavar="HZ",
+                   help="bridge output rate (default: the bridge's own)")
+    p.add_argument("--effects", metavar="FILE", help="SITL hidden effects YAML (play the real rover)")
+    p.add_argument("--runs", default="runs", metavar="DIR", help="parent of the run directory")
+    p.add_argument("--config", metavar="FILE", help="GCS config YAML passed to rover-gcs run")
+    p.add_argument("--quiet", action="store_true", help="no child output")
+    p.add_argument("--timeout", type=float, default=None, metavar="S",
+                   help="wall-clock limit for the trial (default: from duration and speedup)")
+
+
+def run(args) -> int:
+    from gcs.cli import write_json
+    from gcs.live.procs import Child, Children, command
+    from gcs.live.runlog import new_run_dir
+    from rover_common.zenoh_session import free_tcp_port, free_udp_port
+
+    run_dir = new_run_dir(args.runs, "demo")
+    name = "rover0"
+    zport = free_tcp_port()
+    zep = f"tcp/127.0.0.1:{zport}"
+    if args.transport == "udp":
+        mport = free_udp_port()
+        sitl_link = ["--udp-out", f"127.0.0.1:{mport}", "--tcp", str(free_tcp_port())]
+        gcs_conn = f"udpin:127.0.0.1:{mport}"
+    else:
+        mport = free_tcp_port()
+        sitl_link = ["--tcp", str(mport)]
+        gcs_conn = f"tcp:127.0.0.1:{mport}"
+    echo = not args.quiet
+    print(f"rover-gcs demo: {args.filter} + {args.controller}, {args.disturbance} mocap, speedup "
+          f"{args.speedup:g}, {'%g s' % args.duration if args.duration else 'whole path'}, MAVLink over "
+          f"{args.transport.upper()} ({gcs_conn}), zenoh {zep}; run dir {run_dir}", flush=True)
+    sitl_argv = command("rover-sitl", "--name", name, *sitl_link, "--speedup", f"{args.speedup:g}",
+                        "--seed", str(args.seed), "--zenoh-listen", zep)
+    if args.effects:
+        sitl_argv += ["--effects", args.effects]
+    bridge_argv = command("mocap-bridge", "--source", "sitl", "--name", name, "--preset", args.disturbance,
+                          "--seed", str(args.seed), "--zenoh-connect", zep)
+    if args.mocap_rate:
+        bridge_argv += ["--rate", f"{args.mocap_rate:g}"]
+    gcs_json = run_dir / "gcs_result.json"
+    gcs_argv = command("rover-gcs", "run", "--vehicle", gcs_conn, "--zenoh-connect", zep, "--name", name,
+                       "--path", args.path, "--filter", args.filter, "--controller", args.controller,
+                       "--duration", f"{args.duration:g}", "--speedup", f"{args.speedup:g}",
+                       "--run-dir", str(run_dir), "--json", str(gcs_json), "--profile", "sitl")
+    if args.config:
+        gcs_argv += ["--config", args.config]
+    result: dict = {}
+    code = 1
+    stop = {"sig": None}
+
+    def on_signal(signum, frame):
+        stop["sig"] = signum
+        raise KeyboardInterrupt
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM,)}
+    t0 = time.monotonic()
+    try:
+        with Children() as kids:
+            sitl = kids.add(Child("sitl", sitl_argv, run_dir / "sitl.log", echo=echo))
+            if not sitl.wait_ready("ready", 30.0):
+                return _fail(args, "rover-sitl did not become ready", sitl, run_dir)
+            bridge = kids.add(Child("bridge", bridge_argv, run_dir / "bridge.log", echo=echo))
+            if not bridge.wait_ready("ready", 30.0):
+                return _fail(args, "mocap-bridge did not become ready", bridge, run_dir)
+            gcs = kids.add(Child("gcs", gcs_argv, run_dir / "gcs.log", echo=echo))
+            sim_s = args.duration if args.duration > 0 else 200.0
+            limit = args.timeout or (sim_s / args.speedup + 60.0)
+            deadline = time.monotonic() + limit
+            while gcs.alive():
+                if time.monotonic() > deadline:
+                    print(f"rover-gcs demo: trial exceeded {limit:.0f} s wall; stopping the GCS", flush=True)
+                    gcs.signal(signal.SIGINT)
+                    try:
+                        gcs.p.wait(15.0)
+                    except Exception:
+                        pass
+                    break
+                for c, what in ((sitl, "rover-sitl"), (bridge, "mocap-bridge")):
+                    if not c.alive():
+                        print(f"rover-gcs demo: {what} exited early (code {c.p.returncode}):\n{c.tail()}",
+                              flush=True)
+                        gcs.signal(signal.SIGINT)
+                        gcs.p.wait(15.0)
+                        break
+                time.sleep(0.1)
+            gcs_code = gcs.stop(10.0)
+            if not gcs_json.exists():
+                return _fail(args, f"rover-gcs run failed (exit {gcs_code})", gcs, run_dir)
+            s = json.loads(gcs_json.read_text())
+            result = {
+                "rmse_lateral": s.get("rmse_lateral"), "rmse_orientation": s.get("rmse_orientation"),
+                "rmse_estimate_xy": s.get("rmse_estimate_xy"), "duration_s": s.get("duration_s"),
+                "speedup": args.speedup, "rc_overrides_sent": s.get("rc_overrides_sent"),
+                "mocap_frames": s.get("mocap_frames"), "tlog": s.get("tlog"), "run_dir": str(run_dir),
+                "filter": args.filter, "controller": args.controller, "disturbance": args.disturbance,
+                "transport": args.transport, "exit_reason": s.get("exit_reason"), "gcs_exit_code": gcs_code,
+                "hold_events": s.get("hold_events"), "wall_s": time.monotonic() - t0,
+            }
+            ok = gcs_code == 0 and result["rmse_lateral"] is not None
+            code = 0 if ok else 1
+    except KeyboardInterrupt:
+        print("rover-gcs demo: interrupted; children stopped", file=sys.stderr, flush=True)
+        code = 130
+    finally:
+        for s_, h in old.items():
+            signal.signal(s_, h)
+    if result:
+        (run_dir / "demo.json").write_text(json.dumps(result, indent=2) + "\n")
+        print(_summary_text(result), flush=True)
+        write_json(args, result)
+    return code
+
+
+def _fail(args, msg: str, child, run_dir: Path) -> int:
+    print(f"rover-gcs demo: error: {msg}\n--- last output of {child.name} ---\n{child.tail(30)}",
+          file=sys.stderr, flush=True)
+    return 1
+
+
+def _summary_text(r: dict) -> str:
+    def f(v, u):
+        return "n/a" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.4f} {u}"
+    return (f"demo result ({r['filter']} + {r['controller']}, {r['disturbance']}, speedup {r['speedup']:g}):\n"
+            f"  lateral RMSE     {f(r['rmse_lateral'], 'm')}\n"
+            f"  orientation RMSE {f(r['rmse_orientation'], 'rad')}\n"
+            f"  estimate RMSE    {f(r['rmse_estimate_xy'], 'm')}\n"
+            f"  duration {r['duration_s'] or 0:.1f} s sim in {r['wall_s']:.1f} s wall, {r['mocap_frames']} mocap "
+            f"frames, {r['rc_overrides_sent']} RC overrides, {r['exit_reason']}\n"
+            f"  tlog {r['tlog']}\n  run dir {r['run_dir']}")

@@ -1,0 +1,198 @@
+"""`rover-gcs run`: drive a vehicle (SITL or real) along a path over MAVLink + Zenoh.
+
+    rover-gcs run --vehicle udpin:127.0.0.1:14550 --zenoh-connect tcp/127.0.0.1:7447 \\
+        --name rover0 --path sine --filter ekf_b_adp --controller stanley [--speedup 10]
+
+Sequence: connect, wait for the HEARTBEAT, read and check the parameters the loop relies on,
+wait for mocap poses (filter initialised at rest), MANUAL, arm, then the loop until the path's
+end, `--duration`, a latched safety stop, Ctrl-C or SIGTERM; always: neutral, overrides
+released, disarm, logs flushed, summary written. Exit codes: 0 done, 1 set-up failed, 3 vehicle
+link lost, 4 safety stop (geofence), 130 interrupted.
+"""
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import queue
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+from rover_common.config import ConfigError
+from rover_common.zenoh_session import ZenohEndpoints, add_zenoh_args, endpoints_from_args, open_session
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--vehicle", required=True, metavar="CONN",
+                   help="pymavlink connection string: tcp:127.0.0.1:5760, udpin:0.0.0.0:14550, "
+                        "udpout:HOST:PORT, /dev/ttyUSB0[,BAUD]; 'none' for a dry run without a vehicle")
+    add_zenoh_args(p)
+    p.add_argument("--name", default="rover0", help="rover name in the zenoh keys (default rover0)")
+    p.add_argument("--config", metavar="FILE", help="GCS config YAML (config/gcs/*.yaml, section 'gcs')")
+    p.add_argument("--profile", metavar="NAME|FILE",
+                   help="vehicle connection profile (config/profiles/*.yaml): sitl, erlebrain")
+    p.add_argument("--path", help="path spec: sine, sine:amplitude=1,wavelength=8,length=32, circle, "
+                                  "figure8, FILE.csv, FILE.yaml")
+    p.add_argument("--filter", help="filter name (ekf, ekf_iw, ekf_b, ekf_b_adp, ekf_iw_adp, ...)")
+    p.add_argument("--controller", help="pure_pursuit | stanley | stanley_ff")
+    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds of mocap time")
+    p.add_argument("--speedup", type=float, metavar="K",
+                   help="expected vehicle clock speedup (SITL --speedup), scales wall-time limits")
+    p.add_argument("--mocap-timeout", type=float, metavar="S", help="mocap silence limit (s, default 1.0)")
+    p.add_argument("--geofence", type=float, nargs=4, metavar=("XMIN", "XMAX", "YMIN", "YMAX"))
+    p.add_argument("--dry-run", action="store_true", help="compute and log commands, send none, do not arm")
+    p.add_argument("--run-dir", metavar="DIR", help="write logs here (default runs/<time>-<name>/)")
+    p.add_argument("--runs", default="runs", metavar="DIR", help="parent of new run directories")
+    p.add_argument("--baud", type=int, default=57600, help="serial baud rate")
+    p.add_argument("--source-system", type=int, help="MAVLink sysid of this GCS (default 255 = SYSID_MYGCS)")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+
+
+def build_config(args):
+    """LiveConfig from --config, then the profile, then the flags (flags win)."""
+    from . import supervisor as sup
+    from .loop import LiveConfig, load_live_config
+    from .profiles import load_profile
+
+    cfg = load_live_config(args.config) if args.config else LiveConfig()
+    prof = load_profile(args.profile) if args.profile else None
+    over: dict = {}
+    if prof is not None:
+        over.update(prof.gcs_overrides())
+    for k, a in (("path", "path"), ("filter", "filter"), ("controller", "controller"),
+                 ("duration_s", "duration"), ("source_system", "source_system")):
+        v = getattr(args, a, None)
+        if v is not None:
+            over[k] = v
+    cfg = dataclasses.replace(cfg, **over)
+    s_over: dict = {}
+    if getattr(args, "speedup", None):
+        s_over["expected_speedup"] = float(args.speedup)
+    if getattr(args, "mocap_timeout", None):
+        s_over["mocap_timeout_s"] = float(args.mocap_timeout)
+    if getattr(args, "geofence", None):
+        s_over["geofence"] = tuple(args.geofence)
+    if s_over:
+        cfg = dataclasses.replace(cfg, safety=dataclasses.replace(cfg.safety, **s_over))
+    if getattr(args, "quiet", False):
+        cfg = dataclasses.replace(cfg, progress_every_s=0.0)
+    return cfg, prof
+
+
+class _Signals:
+    """SIGINT/SIGTERM set a stop event instead of killing the loop mid-message."""
+
+    def __init__(self):
+        self.stop = threading.Event()
+        self.name = ""
+        self._old = {}
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            for s in (signal.SIGINT, signal.SIGTERM):
+                self._old[s] = signal.signal(s, self._handle)
+        return self
+
+    def _handle(self, signum, frame):
+        self.name = signal.Signals(signum).name
+        self.stop.set()
+
+    def __exit__(self, *exc):
+        for s, h in self._old.items():
+            signal.signal(s, h)
+
+
+def run(args) -> int:
+    from gcs.cli import write_json
+
+    from .loop import VehicleLoop, run_loops, wait_for_init
+    from .mavlink_client import MavlinkClient, MavlinkError
+    from .runlog import TLOG_NAME, new_run_dir
+
+    try:
+        cfg, prof = build_config(args)
+    except (ConfigError, ValueError) as e:
+        print(f"rover-gcs run: error: {e}", file=sys.stderr)
+        return 2
+    run_dir = Path(args.run_dir) if args.run_dir else new_run_dir(args.runs, args.name)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    ep = endpoints_from_args(args)
+    if prof is not None and not ep.connect and not ep.listen and prof.zenoh_connect:
+        ep = ZenohEndpoints((), tuple(prof.zenoh_connect), ep.mode)
+    print(f"rover-gcs run: {args.name} on {args.vehicle}, zenoh {list(ep.connect) or list(ep.listen)}, "
+          f"path {cfg.path}, filter {cfg.filter}, controller {cfg.controller}, speedup "
+          f"{cfg.safety.expected_speedup:g}{', DRY RUN' if args.dry_run else ''}; logs in {run_dir}", flush=True)
+    zs = None
+    client = None
+    lp = None
+    code = 1
+    with _Signals() as sig:
+        try:
+            zs = open_session(ep)
+            if args.vehicle.lower() != "none":
+                client = MavlinkClient(args.vehicle, tlog=run_dir / TLOG_NAME,
+                                       source_system=cfg.source_system, baud=args.baud)
+            elif not args.dry_run:
+                raise MavlinkError("--vehicle none needs --dry-run")
+            lp = VehicleLoop(args.name, cfg, client, run_dir, zs, dry_run=args.dry_run,
+                             plots=not args.no_plots)
+            lp.setup_vehicle()
+            q: queue.SimpleQueue = queue.SimpleQueue()
+            lp.attach_zenoh(q, 0)
+            wait_for_init([lp], q, sig.stop, cfg.first_frame_timeout_wall_s)
+            if not sig.stop.is_set():
+                lp.start_driving()
+                run_loops([lp], q, sig.stop)
+            if sig.stop.is_set():
+                lp.finish_request(f"interrupted ({sig.name or 'stop'})", code=130)
+            code = lp.exit_code
+        except MavlinkError as e:
+            print(f"rover-gcs run: error: {e}", file=sys.stderr, flush=True)
+            if lp is not None:
+                lp.finish_request(f"error: {e}", code=1 if lp.phase == "setup" else 3)
+                code = lp.exit_code
+            else:
+                code = 1
+        except KeyboardInterrupt:
+            if lp is not None:
+                lp.finish_request("interrupted (KeyboardInterrupt)", code=130)
+            code = 130
+        finally:
+            stats = {}
+            if lp is not None:
+                # a second Ctrl-C during shutdown must not skip the release/disarm
+                signal.signal(signal.SIGINT, signal.SIG_IGN) if threading.current_thread() is threading.main_thread() else None
+                stats = lp.finish()
+            if client is not None:
+                client.close()
+                if client.tlog is not None:
+                    client.tlog.close()
+            if zs is not None:
+                try:
+                    zs.close()
+                except Exception:
+                    pass
+    if stats:
+        print(format_summary(stats), flush=True)
+        write_json(args, stats)
+    return code
+
+
+def format_summary(s: dict) -> str:
+    def f(v, unit=""):
+        return "n/a" if v is None else f"{v:.4f}{unit}"
+    lines = [f"run {s.get('name')}: {s.get('exit_reason')} (exit {s.get('exit_code')})",
+             f"  duration {s.get('duration_s', 0):.1f} s, mocap frames {s.get('mocap_frames')} "
+             f"({s.get('mocap_valid')} valid, {s.get('mocap_rejected')} rejected), overrides sent "
+             f"{s.get('rc_overrides_sent')}, hold events {s.get('hold_events')}",
+             f"  lateral RMSE {f(s.get('rmse_lateral'), ' m')}, orientation RMSE "
+             f"{f(s.get('rmse_orientation'), ' rad')}, estimate RMSE {f(s.get('rmse_estimate_xy'), ' m')}"
+             f" (truth: {s.get('truth_source', 'n/a')})"]
+    if "frame_to_override_ms" in s:
+        lat = s["frame_to_override_ms"]
+        lines.append(f"  frame-to-override latency p50 {lat['p50']:.2f} ms, p99 {lat['p99']:.2f} ms")
+    lines.append(f"  logs: {s.get('run_dir')}")
+    return "\n".join(lines)
