@@ -47,7 +47,10 @@ class AxisMap:
         if abs(abs(np.linalg.det(m)) - 1.0) > 1e-9:
             raise ValueError(f"axes x={self.x!r}, y={self.y!r}, z={self.z!r} are not a permutation "
                              "of the Motive axes")
-        signed_axis(self.body_forward)
+        col, _ = signed_axis(self.body_forward)
+        if abs(m[2, col]) > 0.5:
+            raise ValueError(f"body_forward {self.body_forward!r} maps to the ENU up axis "
+                             f"(z={self.z!r}); it must be a horizontal body axis")
 
     def matrix(self) -> np.ndarray:
         """3x3 signed permutation A with ``v_enu = A @ v_motive``."""
@@ -97,7 +100,9 @@ def enu_to_motive(x: float, y: float, z: float, yaw: float, axes: AxisMap = Axis
     """
     a = axes.matrix()
     pos_m = a.T @ np.array([x, y, z], dtype=float)
-    yaw_b = yaw - axes.yaw_offset_rad
+    col, sign = signed_axis(axes.body_forward)
+    f0 = a[:, col] * sign  # the forward axis in ENU for the identity orientation
+    yaw_b = yaw - axes.yaw_offset_rad - math.atan2(f0[1], f0[0])
     c, s = math.cos(yaw_b), math.sin(yaw_b)
     rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
     # Body forward f_b; we need R_m with A R_m f_b = rz @ (A f_b) for the level rover, i.e.
