@@ -336,8 +336,8 @@ class Sitl:
         if m.tc1 != 0:
             return  # a response to someone's request: nothing to do
         tc1 = self.clock.boot_us * 1000
-        ch.send(mavlink.MAVLink_timesync_message(tc1, m.ts1, m.get_srcSystem(),
-                                                 m.get_srcComponent()))
+        # ArduPilot sends only tc1 and ts1 (this dialect has no target fields either)
+        ch.send(mavlink.MAVLink_timesync_message(tc1, m.ts1))
 
     def h_SYSTEM_TIME(self, ch, m):
         if m.time_unix_usec > 0:
