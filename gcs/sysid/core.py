@@ -61,3 +61,903 @@ API (stable; other packages call these)
 
 All functions are pure: no I/O, no clocks except the elapsed time in `FitResult`.
 """
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Optional
+
+import numpy as np
+import scipy.optimize
+import scipy.sparse
+import scipy.sparse.linalg
+from scipy.signal import lfilter
+
+from sitl_rover.dynamics import actuator_targets, observe_pose, simulate_grid
+from sitl_rover.effects import NO_EFFECTS, Effects
+from sitl_rover.vehicle import SYSID_PARAMS, VehicleParams
+
+from .preprocess import Prepared, prepare_log
+
+THESIS_INITIAL_GUESS = {"C_alpha": 27.7163, "C_sigma": 4.29394, "mu": 10.0,
+                        "K_delta": 0.000835728, "K_omega": 0.1416, "tau_delta": 0.00249688,
+                        "tau_omega": 1.81983}
+"""Thesis Table 4.1 initial guesses (PWM units)."""
+THESIS_RANGE = {"mu": (0.0, 10.0)}
+"""Table 4.1 ranges narrower than [0, inf]; reported as a flag, not imposed (a rover with more
+drag than 10 kg/m exists, and a bound the truth lies outside of biases every other value)."""
+
+VEHICLE_FIELDS = tuple(f.name for f in dataclasses.fields(VehicleParams))
+EFFECT_FIELDS = tuple(f.name for f in dataclasses.fields(Effects))
+BATCHABLE_FIELDS = ("C_alpha", "C_sigma", "mu", "K_delta", "K_omega", "tau_omega", "m", "I_z",
+                    "l_f", "l_r", "r_wheel")
+"""Vehicle fields the model evaluates elementwise, so their Jacobian perturbations share one
+batched simulation; the others (e.g. `tau_delta`, which sets the substep schedule) and all
+effect parameters get one extra batched call each."""
+N_STATE_FREE = 6
+"""Segment start unknowns: x, y, yaw, vx, vy, yaw_rate (wheel speed/steer from the actuators)."""
+PRIOR_STD = np.array([0.05, 0.05, 0.05, 0.15, 0.1, 0.3])
+"""Std of the weak prior tying each segment's start unknowns to the values the data suggest
+(m, m, rad, m/s, m/s, rad/s); it only matters where the data cannot pin a start (standstill)."""
+_STATE_STEP = np.array([1e-4, 1e-4, 1e-4, 1e-4, 1e-4, 1e-4])
+_W_STEP = 1e-2
+_LOG_STEP = 1e-4
+
+FreeSpec = dict  # name -> (init, lo, hi)
+
+
+def prepare(log, params: Optional[VehicleParams] = None, dt_s: Optional[float] = None,
+            **kw) -> Prepared:
+    """Pre-process a `PoseLog` (see `gcs.sysid.preprocess`). `params` is accepted for API
+    symmetry (the cleaning does not depend on the model)."""
+    return prepare_log(log, dt_s=dt_s, **kw)
+
+
+# --- parameter specifications ------------------------------------------------------------------
+
+def _effect_default(name: str, params: VehicleParams) -> tuple[float, float, float]:
+    norm = params.input_units == "normalized"
+    return {
+        "delay_s": (0.02, 0.0, 0.5),
+        "rate_rad_s": (5.0, 0.05, 200.0),
+        "delta_max_rad": (0.5, 0.02, 1.5),
+        "offset_rad": (0.0, -0.3, 0.3),
+        "deadband_us": ((0.05, 0.0, 0.5) if norm else (10.0, 0.0, 200.0)),
+        "rate_per_s": (1e-3, 0.0, 0.05),
+        "force_max_n": (2.0, 0.01, 200.0),
+        "forward_m": (0.0, -0.5, 0.5),
+        "left_m": (0.0, -0.5, 0.5),
+    }[name]
+
+
+def free_spec(names, params: VehicleParams, effects: Effects = NO_EFFECTS,
+              thesis_guess: bool = True) -> FreeSpec:
+    """Initial values and bounds for the named `VehicleParams`/`Effects` fields.
+
+    Vehicle parameters: the thesis Table 4.1 initial guesses for PWM profiles (when
+    `thesis_guess`), else the profile's values; bounds [init/1000, init*1000] (log space).
+    Effects: their current value if non-zero, else a small typical value; physical bounds.
+    """
+    out: FreeSpec = {}
+    for n in names:
+        if n in VEHICLE_FIELDS:
+            v = float(getattr(params, n))
+            if thesis_guess and params.input_units == "pwm" and n in THESIS_INITIAL_GUESS:
+                v = THESIS_INITIAL_GUESS[n]
+            if v <= 0:
+                raise ValueError(f"free parameter '{n}': needs a positive initial value")
+            out[n] = (v, v / 1000.0, v * 1000.0)
+        elif n in EFFECT_FIELDS:
+            init, lo, hi = _effect_default(n, params)
+            cur = float(getattr(effects, n))
+            if cur != 0:
+                init = min(max(cur, lo), hi)
+            out[n] = (init, lo, hi)
+        else:
+            raise ValueError(f"unknown parameter '{n}' (not a VehicleParams or Effects field)")
+    return out
+
+
+@dataclass(frozen=True)
+class _Tr:
+    """Internal coordinate of one free parameter (log for positive ones)."""
+
+    name: str
+    kind: str  # "vehicle" | "effect"
+    log: bool
+    lo: float
+    hi: float
+
+    def to_int(self, v: float) -> float:
+        return math.log(v) if self.log else v
+
+    def to_ext(self, z):
+        return np.exp(z) if self.log else z
+
+    def bounds(self) -> tuple[float, float]:
+        if self.log:
+            return (math.log(self.lo) if self.lo > 0 else -np.inf,
+                    math.log(self.hi) if np.isfinite(self.hi) else np.inf)
+        return (self.lo, self.hi)
+
+    def step(self) -> float:
+        return _LOG_STEP if self.log else 1e-4 * max(1.0, min(self.hi - self.lo, 10.0)) \
+            if np.isfinite(self.hi - self.lo) else 1e-4
+
+
+def _transforms(free: FreeSpec) -> list[_Tr]:
+    trs = []
+    for n, (init, lo, hi) in free.items():
+        kind = "vehicle" if n in VEHICLE_FIELDS else "effect" if n in EFFECT_FIELDS else None
+        if kind is None:
+            raise ValueError(f"unknown parameter '{n}'")
+        if not lo <= init <= hi:
+            raise ValueError(f"free parameter '{n}': initial value {init} outside [{lo}, {hi}]")
+        trs.append(_Tr(n, kind, bool(init > 0 and lo >= 0), float(lo), float(hi)))
+    # batchable vehicle fields first (the Jacobian stacks them), then the others
+    bat = [t for t in trs if t.kind == "vehicle" and t.name in BATCHABLE_FIELDS]
+    return bat + [t for t in trs if t not in bat]
+
+
+# --- segments and the batched model ------------------------------------------------------------
+
+@dataclass
+class _Problem:
+    prep: Prepared
+    starts: np.ndarray          # (S,) grid index of each segment start
+    n_steps: int                # common simulated length (steps)
+    lens: np.ndarray            # (S,) own length (steps)
+    w_free: np.ndarray          # (S,) bool: start wheel speed is an unknown
+    m_seg: np.ndarray           # (M,) segment of each scored measurement
+    m_k: np.ndarray             # (M,) grid step within the segment
+    m_lam: np.ndarray           # (M,) interpolation weight
+    m_idx: np.ndarray           # (M,) index into prep.t_meas
+    sigma: np.ndarray           # (3,) residual scale per channel
+    vx_start: float = 0.0       # forward speed at the log start (sets the initial wheel speed)
+
+
+def _segments(prep: Prepared, segment_s: float, min_s: float = 0.5):
+    """Cut the grid into segments of about segment_s, also at gaps (no data, unknown commands)."""
+    n = len(prep.t_grid)
+    dt = prep.dt_s
+    ok = ~prep.gap_after
+    starts, lens, after_gap = [], [], []
+    k = 0
+    seg_steps = max(2, int(round(segment_s / dt)))
+    min_steps = max(2, int(round(min_s / dt)))
+    first = True
+    while k < n:
+        if not ok[k]:
+            k += 1
+            first = False if k > 0 else first
+            continue
+        j = k
+        while j + 1 < n and ok[j + 1]:
+            j += 1
+        run = j - k  # steps
+        gap_before = k > 0 and not ok[k - 1]
+        if run >= min_steps:
+            m = max(1, int(round(run / seg_steps)))
+            b = np.linspace(k, j, m + 1).round().astype(int)
+            for i in range(m):
+                starts.append(int(b[i]))
+                lens.append(int(b[i + 1] - b[i]))
+                after_gap.append(bool(i == 0 and (gap_before or (first and k == 0))))
+        first = False
+        k = j + 1
+    return np.array(starts, int), np.array(lens, int), np.array(after_gap, bool)
+
+
+def _build(prep: Prepared, segment_s: float, sigma=None) -> _Problem:
+    starts, lens, after_gap = _segments(prep, segment_s)
+    if starts.size == 0:
+        raise ValueError(f"{prep.source}: no stretch of at least 0.5 s without gaps to fit")
+    dt = prep.dt_s
+    t_s = prep.t_grid[starts]
+    t_e = prep.t_grid[starts + lens]
+    tm = prep.t_meas
+    # each measurement to the segment that contains it (later segment on a shared boundary)
+    seg = np.searchsorted(t_s, tm + 1e-9, side="right") - 1
+    inside = (seg >= 0)
+    seg_c = np.clip(seg, 0, len(starts) - 1)
+    inside &= tm <= t_e[seg_c] + 1e-9
+    idx = np.flatnonzero(inside)
+    seg_c = seg_c[idx]
+    tau = (tm[idx] - t_s[seg_c]) / dt
+    k = np.clip(np.floor(tau).astype(int), 0, None)
+    k = np.minimum(k, lens[seg_c] - 1)
+    lam = tau - k
+    # first segment: wheel speed free only if the vehicle moves at the start
+    w_free = after_gap.copy()
+    if starts.size and starts[0] == 0:
+        sp = np.hypot(*np.gradient(prep.smooth[:min(len(prep.smooth), 10), :2], dt, axis=0).T)
+        w_free[0] = bool(np.median(sp) > 0.05)
+    sig = np.maximum(prep.noise_std, [1e-4, 1e-4, 1e-4]) if sigma is None else np.asarray(sigma)
+    vx_start = float(data_states(prep, [0])[0, 3])
+    return _Problem(prep, starts, int(lens.max()), lens, w_free, seg_c, k, lam, idx, sig, vx_start)
+
+
+def _effective_commands(prep: Prepared, params: VehicleParams, effects: Effects):
+    """Commands with the latency whole-step shift, dead band and battery sag folded in.
+
+    Returns (u_eff (N, 2), effects for `simulate_grid` with only the fractional delay left).
+    Battery sag is applied per grid step (its factor changes by rate*dt within a step).
+    """
+    u = prep.u_grid
+    dt = prep.dt_s
+    n = u.shape[0]
+    d = float(effects.delay_s)
+    m = int(math.floor(d / dt + 1e-9))
+    rest = d - m * dt
+    if rest < 1e-9:
+        rest = 0.0
+    src = np.clip(np.arange(n) - m, 0, None)
+    ue = u[src].copy()
+    e = ue[:, 1] - params.throttle_trim
+    if effects.deadband_us > 0:
+        e = np.sign(e) * np.maximum(np.abs(e) - effects.deadband_us, 0.0)
+    if effects.rate_per_s > 0:
+        e = e * np.maximum(1.0 - effects.rate_per_s * prep.t_grid, 0.0)
+    ue[:, 1] = params.throttle_trim + e
+    eff = effects.replace(delay_s=rest, deadband_us=0.0, rate_per_s=0.0)
+    return ue, eff
+
+
+def _slew(y0, target, tau, rate, elapsed):
+    """Exact solution of y' = clip((target - y)/tau, -rate, rate) (as the model's actuator)."""
+    e0 = y0 - target
+    a = abs(e0)
+    s = np.sign(e0)
+    band = rate * tau
+    t1 = (a - band) / rate
+    if elapsed < t1:
+        return y0 - s * rate * elapsed
+    return target + s * min(a, band) * math.exp(-(elapsed - max(t1, 0.0)) / tau)
+
+
+def _actuator_history(ue, eff: Effects, params: VehicleParams, dt: float, w0: float):
+    """Wheel speed and steering angle (N,) at the grid times from the command history."""
+    d_t, w_t = actuator_targets(ue[:, 0], ue[:, 1], params, eff.replace(rate_rad_s=0.0), 0.0)
+    d_t = np.broadcast_to(d_t, ue.shape[:1]).astype(float)
+    w_t = np.broadcast_to(w_t, ue.shape[:1]).astype(float)
+    fa = eff.delay_s
+    fb = dt - fa
+
+    def first_order(tgt, tau, y0):
+        a = math.exp(-dt / tau)
+        prev = np.concatenate([tgt[:1], tgt[:-1]])
+        if fa > 0:
+            aa, ab = math.exp(-fa / tau), math.exp(-fb / tau)
+            b = (1 - aa) * ab * prev + (1 - ab) * tgt
+        else:
+            b = (1 - a) * tgt
+        # y[k+1] = a*y[k] + b[k]
+        y = np.empty(tgt.size)
+        y[0] = y0
+        if tgt.size > 1:
+            zi = np.array([a * y0])
+            y[1:], _ = lfilter([1.0], [1.0, -a], b[:-1], zi=zi)
+        return y
+
+    w = first_order(w_t, float(params.tau_omega), w0)
+    if eff.rate_rad_s > 0:
+        st = np.empty(d_t.size)
+        st[0] = d_t[0]
+        tau, rate = float(params.tau_delta), float(eff.rate_rad_s)
+        for k in range(d_t.size - 1):
+            y = st[k]
+            if fa > 0:
+                y = _slew(y, d_t[k - 1] if k > 0 else d_t[0], tau, rate, fa)
+            st[k + 1] = _slew(y, d_t[k], tau, rate, fb)
+    else:
+        st = first_order(d_t, float(params.tau_delta), d_t[0])
+    return w, st
+
+
+def _w_steady(vx, params: VehicleParams):
+    """Wheel speed (rad/s) whose slip force balances the drag at forward speed vx (eq. 2.3)."""
+    vx = np.asarray(vx, float)
+    sig = np.clip(params.mu * vx * np.abs(vx) / params.C_sigma, -0.9, 0.9)
+    return np.where(vx >= 0, vx / (1 - np.maximum(sig, 0)), vx * (1 + np.minimum(sig, 0))) \
+        / params.r_wheel
+
+
+def data_states(prep: Prepared, k_idx, window_s: float = 0.4,
+                effects: Effects = NO_EFFECTS) -> np.ndarray:
+    """Start states [x, y, yaw, vx, vy, yaw_rate] (K, 6) at grid indices from the data.
+
+    Local quadratic regression of the kept measurements within +-window_s (the smoothed grid
+    pose where too few); body velocities from the world-frame derivatives. With a marker
+    offset the CoG is placed behind the marker.
+    """
+    k_idx = np.asarray(k_idx, int)
+    out = np.empty((k_idx.size, 6))
+    tm, pm = prep.t_meas, prep.pose_meas
+    for i, k in enumerate(k_idx):
+        t0 = prep.t_grid[k]
+        # forward window: a segment start may follow a gap (nothing trustworthy before it)
+        a, b = np.searchsorted(tm, [t0 - 0.1 * window_s, t0 + window_s])
+        if b - a >= 6:
+            tt = tm[a:b] - t0
+            A = np.stack([np.ones_like(tt), tt, tt * tt], axis=1)
+            coef, *_ = np.linalg.lstsq(A, pm[a:b], rcond=None)
+            p, dp = coef[0], coef[1]
+        else:
+            lo, hi = max(0, k - 5), min(len(prep.t_grid) - 1, k + 5)
+            p = prep.smooth[k]
+            dp = (prep.smooth[hi] - prep.smooth[lo]) / max(prep.t_grid[hi] - prep.t_grid[lo], 1e-6)
+        c, s = math.cos(p[2]), math.sin(p[2])
+        vx = c * dp[0] + s * dp[1]
+        vy = -s * dp[0] + c * dp[1]
+        x, y = p[0], p[1]
+        if effects.forward_m or effects.left_m:
+            x -= effects.forward_m * c - effects.left_m * s
+            y -= effects.forward_m * s + effects.left_m * c
+            vx -= 0.0
+            vy -= effects.forward_m * dp[2]
+        out[i] = (x, y, p[2], vx, vy, dp[2])
+    return out
+
+
+def _apply(params: VehicleParams, effects: Effects, trs: list[_Tr], z) -> tuple:
+    vk = {t.name: float(t.to_ext(zi)) for t, zi in zip(trs, z) if t.kind == "vehicle"}
+    ek = {t.name: float(t.to_ext(zi)) for t, zi in zip(trs, z) if t.kind == "effect"}
+    return (params.replace(**vk) if vk else params), (effects.replace(**ek) if ek else effects)
+
+
+def _simulate_batch(pb: _Problem, plist: list[VehicleParams], effects: Effects,
+                    xs: np.ndarray, wfree_vals: np.ndarray) -> np.ndarray:
+    """Predicted poses (P, M, 3) at the scored stamps.
+
+    plist: P vehicle parameter sets (same effects); xs (P, S, 6) free start states;
+    wfree_vals (P, S) start wheel speeds used where `pb.w_free`.
+    """
+    prep = pb.prep
+    dt = prep.dt_s
+    P, S = xs.shape[0], xs.shape[1]
+    n = pb.n_steps
+    nk = len(prep.t_grid)
+    x0 = np.empty((P, S, 8))
+    x0[..., :6] = xs
+    ue, eff = _effective_commands(prep, plist[0], effects)
+    for p_i, par in enumerate(plist):
+        w_h, st_h = _actuator_history(ue, eff, par, dt, float(_w_steady(pb.vx_start, par)))
+        x0[p_i, :, 6] = np.where(pb.w_free, wfree_vals[p_i], w_h[pb.starts])
+        x0[p_i, :, 7] = st_h[pb.starts]
+    # per-segment command windows (padded with the last command)
+    cols = pb.starts[:, None] + np.arange(n)[None, :]
+    useg = ue[np.minimum(cols, nk - 1)]
+    ub = ue[np.maximum(pb.starts - 1, 0)]
+    if P == 1:
+        par = plist[0]
+    else:
+        # stack parameters along the batch axis: fields that differ become (P, 1) arrays
+        names = [f for f in VEHICLE_FIELDS if isinstance(getattr(plist[0], f), float)]
+        kw = {}
+        for f in names:
+            vals = np.array([getattr(p, f) for p in plist], float)
+            if np.any(vals != vals[0]):
+                kw[f] = vals[:, None]
+        par = plist[0].replace(**kw) if kw else plist[0]
+    states = simulate_grid(x0, np.broadcast_to(useg, (P,) + useg.shape), dt, par, eff,
+                           0.0, np.broadcast_to(ub, (P,) + ub.shape))
+    pose = observe_pose(states, effects)  # (P, S, n+1, 3)
+    a = pose[:, pb.m_seg, pb.m_k]
+    b = pose[:, pb.m_seg, pb.m_k + 1]
+    lam = pb.m_lam[None, :, None]
+    return (1 - lam) * a + lam * b
+
+
+def _resid(pb: _Problem, pred: np.ndarray) -> np.ndarray:
+    """(..., M, 3) measured - predicted, yaw wrapped."""
+    meas = pb.prep.pose_meas[pb.m_idx]
+    r = meas - pred
+    r[..., 2] = np.arctan2(np.sin(r[..., 2]), np.cos(r[..., 2]))
+    return r
+
+
+# --- results -----------------------------------------------------------------------------------
+
+@dataclass
+class SegmentResiduals:
+    t: np.ndarray
+    seg: np.ndarray
+    meas: np.ndarray
+    pred: np.ndarray
+    resid: np.ndarray
+
+
+@dataclass
+class FitResult:
+    params: VehicleParams
+    effects: Effects
+    values: dict
+    stderr: dict
+    corr: tuple
+    flags: dict
+    cost: float
+    residuals: SegmentResiduals
+    metrics: dict
+    x0: np.ndarray
+    seg_t0: np.ndarray
+    nfev: int
+    success: bool
+    message: str
+    elapsed_s: float
+    info: dict = field(default_factory=dict)
+
+
+def metrics(resid: np.ndarray, meas: np.ndarray) -> dict:
+    """rmse_xy (Euclidean, m), rmse_yaw (rad), nrmse_pct (mean over x, y, yaw of rmse/std)."""
+    resid = np.asarray(resid, float)
+    ok = np.all(np.isfinite(resid), axis=1)
+    r, mz = resid[ok], np.asarray(meas)[ok]
+    if r.shape[0] == 0:
+        return {"rmse_xy": math.nan, "rmse_yaw": math.nan, "nrmse_pct": math.nan, "n": 0}
+    rm = np.sqrt(np.mean(r ** 2, axis=0))
+    sd = np.maximum(np.std(mz, axis=0), 1e-9)
+    return {"rmse_xy": float(np.sqrt(np.mean(r[:, 0] ** 2 + r[:, 1] ** 2))),
+            "rmse_yaw": float(rm[2]), "nrmse_pct": float(100 * np.mean(rm / sd)),
+            "n": int(r.shape[0])}
+
+
+def _acf_factor(z: np.ndarray, seg: np.ndarray, max_lag: int = 50) -> float:
+    """Long-run variance factor 1 + 2 sum (1 - k/(L+1)) rho_k of the residual series
+    (pooled over segments and channels, Bartlett weights); 1 for white residuals."""
+    num = np.zeros(max_lag + 1)
+    den = 0.0
+    for s in np.unique(seg):
+        zs = z[seg == s]
+        if zs.shape[0] < 4:
+            continue
+        zs = zs - zs.mean(axis=0)
+        den += float(np.sum(zs * zs))
+        for k in range(0, min(max_lag, zs.shape[0] - 1) + 1):
+            num[k] += float(np.sum(zs[k:] * zs[:zs.shape[0] - k]))
+    if den <= 0:
+        return 1.0
+    rho = num / den
+    L = max_lag
+    f = 1.0 + 2.0 * sum((1 - k / (L + 1)) * rho[k] for k in range(1, L + 1))
+    return float(max(f, 1.0))
+
+
+# --- the fit -----------------------------------------------------------------------------------
+
+def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
+        free: Optional[FreeSpec] = None, segment_s: float = 2.0, loss: str = "soft_l1",
+        f_scale: Optional[float] = None, progress: Optional[Callable[[str], None]] = None,
+        max_nfev: int = 200, x0_states: Optional[np.ndarray] = None,
+        reweight: bool = True, debug: bool = False) -> FitResult:
+    """Multiple-shooting gray-box fit; see the module docstring.
+
+    Residuals are divided by the channel noise std (x, y, yaw); `f_scale` (in those units,
+    default 3) sets where the robust loss leaves the quadratic regime. When the first pass
+    leaves residuals well above the noise (model error), the channels are re-weighted by
+    the robust residual std and the fit is repeated from there (`reweight`).
+    """
+    t_start = time.perf_counter()
+    if free is None:
+        free = free_spec(SYSID_PARAMS, params, effects)
+    trs = _transforms(free)
+    base_p, base_e = params, effects
+    z0 = np.array([t.to_int(free[t.name][0]) for t in trs], float)
+    p_init, e_init = _apply(base_p, base_e, trs, z0)
+    pb = _build(prep, segment_s)
+    S = pb.starts.size
+    xs0 = data_states(prep, pb.starts, effects=e_init) if x0_states is None else x0_states
+    ue_i, eff_i = _effective_commands(prep, p_init, e_init)
+    w0 = _actuator_history(ue_i, eff_i, p_init, prep.dt_s,
+                           float(_w_steady(pb.vx_start, p_init)))[0][pb.starts]
+    nw = int(pb.w_free.sum())
+    wi = np.flatnonzero(pb.w_free)
+    G = len(trs)
+    nv = sum(t.kind == "vehicle" and t.name in BATCHABLE_FIELDS for t in trs)
+
+    def unpack(th):
+        z = th[:G]
+        xs = th[G:G + N_STATE_FREE * S].reshape(S, N_STATE_FREE)
+        wv = w0.copy()
+        wv[wi] = th[G + N_STATE_FREE * S:]
+        return z, xs, wv
+
+    th0 = np.concatenate([z0, xs0.reshape(-1), w0[wi]])
+    lb = np.concatenate([[t.bounds()[0] for t in trs], np.full(N_STATE_FREE * S + nw, -np.inf)])
+    ub = np.concatenate([[t.bounds()[1] for t in trs], np.full(N_STATE_FREE * S + nw, np.inf)])
+    eps = 1e-9 * (1 + np.abs(th0))
+    th0 = np.where(np.isfinite(lb), np.maximum(th0, lb + eps), th0)
+    th0 = np.where(np.isfinite(ub), np.minimum(th0, ub - eps), th0)
+    M = pb.m_idx.size
+    counter = {"nfev": 0, "njev": 0, "t_last": t_start}
+
+    def say(msg):
+        if progress is not None:
+            progress(msg)
+
+    def fun(th):
+        z, xs, wv = unpack(th)
+        p, e = _apply(base_p, base_e, trs, z)
+        pred = _simulate_batch(pb, [p], e, xs[None], wv[None])[0]
+        r = _resid(pb, pred) / pb.sigma
+        counter["nfev"] += 1
+        now = time.perf_counter()
+        if now - counter["t_last"] > 2.0:
+            counter["t_last"] = now
+            say(f"  eval {counter['nfev']}, jac {counter['njev']}, "
+                f"cost {0.5 * float(np.sum(r * r)):.4g}, {now - t_start:.1f} s")
+        return r.reshape(-1)
+
+    # sparse pattern: every row on its segment's state columns and on all globals
+    seg_rows = np.repeat(pb.m_seg, 3)
+    rows_all = np.arange(3 * M)
+
+    def jac(th, with_globals=True):
+        counter["njev"] += 1
+        z, xs, wv = unpack(th)
+        p0, e0 = _apply(base_p, base_e, trs, z)
+        plist = [p0]
+        steps = []
+        for i in range(nv if with_globals else 0):
+            zz = z.copy()
+            h = trs[i].step()
+            zz[i] += h
+            plist.append(_apply(base_p, base_e, trs, zz)[0])
+            steps.append(h)
+        P = len(plist) + N_STATE_FREE + (1 if nw else 0)
+        xsb = np.broadcast_to(xs, (P,) + xs.shape).copy()
+        wvb = np.broadcast_to(wv, (P,) + wv.shape).copy()
+        base = len(plist)
+        for j in range(N_STATE_FREE):
+            xsb[base + j, :, j] += _STATE_STEP[j]
+            plist.append(p0)
+        if nw:
+            wvb[-1, wi] += _W_STEP
+            plist.append(p0)
+        pred = _simulate_batch(pb, plist, e0, xsb, wvb)
+        r = _resid(pb, pred) / pb.sigma            # (P, M, 3)
+        r0 = r[0].reshape(-1)
+        dr = -(r[1:].reshape(P - 1, -1) - r0)      # d(pred)/d, as residual = meas - pred
+        Jg = np.zeros((3 * M, G))
+        nvb = nv if with_globals else 0
+        for i in range(nvb):
+            Jg[:, i] = -dr[i] / steps[i]
+        for i in range(nv, G if with_globals else nv):
+            zz = z.copy()
+            h = trs[i].step()
+            zz[i] += h
+            p1, e1 = _apply(base_p, base_e, trs, zz)
+            ri = (_resid(pb, _simulate_batch(pb, [p1], e1, xs[None], wv[None])[0])
+                  / pb.sigma).reshape(-1)
+            Jg[:, i] = (ri - r0) / h
+        cols, vals, rws = [], [], []
+        for j in range(N_STATE_FREE):
+            d = -dr[nvb + j] / _STATE_STEP[j]
+            cols.append(G + seg_rows * N_STATE_FREE + j)
+            vals.append(d)
+            rws.append(rows_all)
+        if nw:
+            d = -dr[nvb + N_STATE_FREE] / _W_STEP
+            wcol = np.full(S, -1)
+            wcol[wi] = G + N_STATE_FREE * S + np.arange(nw)
+            c = wcol[seg_rows]
+            keep = c >= 0
+            cols.append(c[keep])
+            vals.append(d[keep])
+            rws.append(rows_all[keep])
+        Jg_rows = np.repeat(rows_all, G)
+        Jg_cols = np.tile(np.arange(G), 3 * M)
+        J = scipy.sparse.csr_matrix(
+            (np.concatenate([Jg.reshape(-1)] + vals),
+             (np.concatenate([Jg_rows] + rws), np.concatenate([Jg_cols] + cols))),
+            shape=(3 * M, th.size))
+        return J
+
+    fs = 3.0 if f_scale is None else float(f_scale)
+    say(f"  fitting {G} parameters + {N_STATE_FREE * S + nw} segment start unknowns "
+        f"({S} segments) on {M} samples")
+
+    def rho(zr):
+        q = (zr / fs) ** 2
+        if loss == "soft_l1":
+            return 2.0 * (np.sqrt(1.0 + q) - 1.0)
+        if loss == "huber":
+            return np.where(q <= 1, q, 2.0 * np.sqrt(q) - 1.0)
+        return q
+
+    def weights(zr):
+        q = (zr / fs) ** 2
+        if loss == "soft_l1":
+            return 1.0 / np.sqrt(1.0 + q)
+        if loss == "huber":
+            return np.where(q <= 1, 1.0, 1.0 / np.sqrt(np.maximum(q, 1e-300)))
+        return np.ones_like(zr)
+
+    n_st = N_STATE_FREE * S + nw
+    # state column -> segment
+    col_seg = np.concatenate([np.repeat(np.arange(S), N_STATE_FREE), wi]).astype(int)
+    row_seg = np.repeat(pb.m_seg, 3)
+
+    prior = th0[G:].copy()
+    w_sd = 0.3 * np.abs(w0[wi]) + 2.0
+    prior_prec = np.concatenate([np.tile(1.0 / PRIOR_STD ** 2, S), 1.0 / w_sd ** 2])
+
+    def seg_cost(zr, st):
+        pc = (st - prior) ** 2 * prior_prec / fs ** 2
+        return np.bincount(row_seg, weights=rho(zr), minlength=S) + \
+            np.bincount(col_seg, weights=pc, minlength=S)
+
+    def inner(z, st, iters=8, tol=1e-7):
+        """Segment start unknowns for fixed globals z: damped Gauss-Newton (IRLS weights),
+        accepted segment by segment (the segments are independent)."""
+        th = np.concatenate([z, st])
+        r = fun(th)
+        c = seg_cost(r, th[G:])
+        lam = np.full(S, 1e-4)
+        for _ in range(iters):
+            J = jac(th, with_globals=False)
+            Js = J[:, G:].tocsc()
+            wv_ = weights(r)
+            A = (Js.T @ scipy.sparse.diags(wv_) @ Js).tocsc() + scipy.sparse.diags(prior_prec)
+            g = Js.T @ (wv_ * r) + prior_prec * (th[G:] - prior)
+            dg = A.diagonal()
+            A2 = A + scipy.sparse.diags(lam[col_seg] * (dg + 1e-9) + 1e-12)
+            step = -scipy.sparse.linalg.spsolve(A2.tocsc(), g)
+            th_new = th.copy()
+            th_new[G:] += step
+            r_new = fun(th_new)
+            c_new = seg_cost(r_new, th_new[G:])
+            acc = c_new < c
+            th[G:] = np.where(acc[col_seg], th_new[G:], th[G:])
+            r = np.where(acc[row_seg], r_new, r)
+            gain = np.sum(np.where(acc, c - c_new, 0.0))
+            c = np.where(acc, c_new, c)
+            lam = np.where(acc, np.maximum(lam / 5, 1e-7), lam * 10)
+            if progress is not None and debug:
+                say(f"    inner: cost {np.sum(c):.6g} accepted {acc.mean():.2f} gain {gain:.3g}")
+            if gain < tol * max(np.sum(c), 1e-12):
+                break
+        return th[G:], r
+
+    state = {"st": th0[G:].copy(), "z": None, "r": None}
+
+    def ofun(z):
+        st, r = inner(z, state["st"].copy(), iters=8 if state["z"] is None else 5)
+        state.update(st_try=st, z_try=z.copy(), r_try=r)
+        if state["z"] is None:
+            state.update(st=st, z=z.copy(), r=r)
+        return r
+
+    def ojac(z):
+        if state.get("z_try") is not None and np.array_equal(z, state["z_try"]):
+            st, r = state["st_try"], state["r_try"]
+        else:
+            st, r = inner(z, state["st"].copy())
+        state.update(st=st, z=z.copy(), r=r)
+        th = np.concatenate([z, st])
+        J = jac(th, with_globals=True)
+        Jg = J[:, :G].toarray()
+        Js = J[:, G:].tocsc()
+        wv_ = weights(r)
+        W = scipy.sparse.diags(wv_)
+        A = (Js.T @ W @ Js).tocsc() + scipy.sparse.diags(prior_prec).tocsc()
+        B = Js.T @ (wv_[:, None] * Jg)
+        X = scipy.sparse.linalg.spsolve(A, B)
+        X = np.asarray(X).reshape(n_st, G)
+        return Jg - Js @ X   # variable projection (Kaufman): J of the reduced residual
+
+    def solve(z_init):
+        if G == 0:
+            st, r = inner(z_init, state["st"].copy(), iters=20)
+            state.update(st=st, r=r)
+            return scipy.optimize.OptimizeResult(
+                x=np.concatenate([z_init, st]), fun=r, cost=0.5 * float(np.sum(rho(r))),
+                success=True, message="segment starts only")
+        res_o = scipy.optimize.least_squares(
+            ofun, z_init, jac=ojac, bounds=(lb[:G], ub[:G]), method="trf", loss=loss,
+            f_scale=fs, x_scale="jac", max_nfev=max_nfev, tr_solver="exact", xtol=1e-8,
+            ftol=1e-9, gtol=1e-8)
+        st, r = inner(res_o.x, state["st"].copy(), iters=10)
+        return scipy.optimize.OptimizeResult(
+            x=np.concatenate([res_o.x, st]), fun=r, cost=0.5 * float(np.sum(rho(r))),
+            success=bool(res_o.success), message=str(res_o.message), nfev_outer=res_o.nfev)
+
+    res = solve(th0[:G])
+    reweighted = False
+    if reweight and G:
+        r = res.fun.reshape(M, 3) * pb.sigma
+        rob = 1.4826 * np.median(np.abs(r - np.median(r, axis=0)), axis=0)
+        if np.any(rob > 1.5 * pb.sigma):
+            say("  residuals well above the noise level: re-weighting the channels and refining")
+            pb.sigma = np.maximum(rob, pb.sigma)
+            state.update(st=res.x[G:].copy(), z=None, z_try=None)
+            res = solve(res.x[:G])
+            reweighted = True
+    z, xs, wv = unpack(res.x)
+    p_fit, e_fit = _apply(base_p, base_e, trs, z)
+    # covariance: Gauss-Newton Hessian of the robust cost, scaled by the robust residual
+    # variance and by the residual autocorrelation factor
+    J = jac(res.x)
+    zr = res.fun
+    s2 = (zr / fs) ** 2
+    wts = 1.0 / np.sqrt(1.0 + s2) if loss == "soft_l1" else \
+        np.where(np.abs(zr) <= fs, 1.0, fs / np.maximum(np.abs(zr), 1e-12)) if loss == "huber" \
+        else np.ones_like(zr)
+    Jw = scipy.sparse.diags(np.sqrt(wts)) @ J
+    H = (Jw.T @ Jw).toarray()
+    H[G:, G:] += np.diag(prior_prec)
+    dof = max(zr.size - res.x.size, 1)
+    sigma2 = float(np.sum(wts * zr * zr) / dof)
+    acf = _acf_factor(zr.reshape(M, 3), pb.m_seg)
+    names = [t.name for t in trs]
+    values = {t.name: float(t.to_ext(zi)) for t, zi in zip(trs, z)}
+    stderr, flags = {}, {}
+    corr = np.zeros((G, G))
+    if G:
+        # marginal covariance of the globals: Schur complement of the (block-diagonal) starts
+        ev, V = np.linalg.eigh(H)
+        tol = ev.max() * 1e-13 if ev.size else 0
+        inv = (V[:, ev > tol] / ev[ev > tol]) @ V[:, ev > tol].T
+        cov_z = inv[:G, :G] * sigma2 * acf
+        null = np.abs(V[:G, ev <= tol]).sum(axis=1) > 1e-3 if np.any(ev <= tol) else np.zeros(G, bool)
+        sd_z = np.sqrt(np.maximum(np.diag(cov_z), 0))
+        sd_z[null] = np.inf
+        with np.errstate(invalid="ignore", divide="ignore"):
+            corr = cov_z / np.outer(sd_z, sd_z)
+        corr[~np.isfinite(corr)] = np.nan
+        for i, t in enumerate(trs):
+            v = values[t.name]
+            stderr[t.name] = float(abs(v) * sd_z[i]) if t.log else float(sd_z[i])
+            fl = []
+            b_lo, b_hi = t.bounds()
+            if np.isfinite(b_lo) and z[i] - b_lo < 1e-3 * max(1, abs(b_lo)):
+                fl.append("at_lower_bound")
+            if np.isfinite(b_hi) and b_hi - z[i] < 1e-3 * max(1, abs(b_hi)):
+                fl.append("at_upper_bound")
+            rel = sd_z[i] if t.log else (sd_z[i] / abs(v) if v != 0 else np.inf)
+            if not np.isfinite(sd_z[i]) or rel > 1.0:
+                fl.append("not_identifiable")
+            elif rel > 0.1:
+                fl.append("large_stderr")
+            if t.name in THESIS_RANGE and not THESIS_RANGE[t.name][0] <= v <= THESIS_RANGE[t.name][1]:
+                fl.append("outside_thesis_range")
+            if fl:
+                flags[t.name] = fl
+    # residuals in physical units
+    pred = _simulate_batch(pb, [p_fit], e_fit, xs[None], wv[None])[0]
+    meas = prep.pose_meas[pb.m_idx]
+    rr = _resid(pb, pred)
+    sres = SegmentResiduals(prep.t_meas[pb.m_idx], pb.m_seg, meas, pred, rr)
+    x0_full = np.zeros((S, 8))
+    x0_full[:, :6] = xs
+    ue, eff = _effective_commands(prep, p_fit, e_fit)
+    w_h, st_h = _actuator_history(ue, eff, p_fit, prep.dt_s, float(_w_steady(pb.vx_start, p_fit)))
+    x0_full[:, 6] = np.where(pb.w_free, wv, w_h[pb.starts])
+    x0_full[:, 7] = st_h[pb.starts]
+    out = FitResult(p_fit, e_fit, values, stderr, (names, corr), flags, float(res.cost), sres,
+                    metrics(rr, meas), x0_full, prep.t_grid[pb.starts], int(counter["nfev"]),
+                    bool(res.success), str(res.message), time.perf_counter() - t_start,
+                    {"segments": int(S), "segment_s": float(segment_s), "w_free": int(nw),
+                     "sigma_residual_scale": pb.sigma.tolist(), "acf_factor": acf,
+                     "residual_variance_factor": sigma2, "reweighted": reweighted,
+                     "njev": int(counter["njev"]), "loss": loss, "f_scale": fs,
+                     "initial": {n: float(free[n][0]) for n in names},
+                     "bounds": {n: [float(free[n][1]), float(free[n][2])] for n in names}})
+    return out
+
+
+def predict_segments(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
+                     segment_s: float = 2.0, **kw) -> FitResult:
+    """Score fixed parameters by multiple shooting: only the segment starts are fitted."""
+    return fit(prep, params, effects, free={}, segment_s=segment_s, reweight=False, **kw)
+
+
+# --- k-step-ahead and free run -----------------------------------------------------------------
+
+@dataclass
+class KStep:
+    horizon_s: float
+    t0: np.ndarray
+    lag_s: np.ndarray
+    t: np.ndarray
+    resid: np.ndarray
+    rmse_xy: float
+    rmse_yaw: float
+    rmse_xy_by_lag: list
+
+
+def _open_loop(prep: Prepared, params, effects, starts, n_steps, xs, w_start=None):
+    """Simulate from grid indices `starts` with free states xs (S, 6); returns grid poses
+    (S, n+1, 3)."""
+    nk = len(prep.t_grid)
+    ue, eff = _effective_commands(prep, params, effects)
+    w_h, st_h = _actuator_history(ue, eff, params, prep.dt_s,
+                                  float(_w_steady(xs[0, 3], params)) if w_start is None else w_start)
+    x0 = np.empty((len(starts), 8))
+    x0[:, :6] = xs
+    x0[:, 6] = w_h[starts]
+    x0[:, 7] = st_h[starts]
+    cols = np.asarray(starts)[:, None] + np.arange(n_steps)[None, :]
+    useg = ue[np.minimum(cols, nk - 1)]
+    ub = ue[np.maximum(np.asarray(starts) - 1, 0)]
+    states = simulate_grid(x0, useg, prep.dt_s, params, eff, 0.0, ub)
+    return observe_pose(states, effects)
+
+
+def _at_stamps(prep, starts, n_steps, pose_grid, t_lo=None):
+    """Interpolate (S, n+1, 3) grid poses to the measurement stamps inside each window."""
+    dt = prep.dt_s
+    out_t, out_r, out_lag, out_s = [], [], [], []
+    for s, k0 in enumerate(starts):
+        t0 = prep.t_grid[k0]
+        a, b = np.searchsorted(prep.t_meas, [t0, t0 + n_steps * dt + 1e-9])
+        if b <= a:
+            continue
+        tt = prep.t_meas[a:b]
+        tau = (tt - t0) / dt
+        k = np.minimum(np.floor(tau).astype(int), n_steps - 1)
+        lam = (tau - k)[:, None]
+        pred = (1 - lam) * pose_grid[s, k] + lam * pose_grid[s, k + 1]
+        r = prep.pose_meas[a:b] - pred
+        r[:, 2] = np.arctan2(np.sin(r[:, 2]), np.cos(r[:, 2]))
+        out_t.append(tt)
+        out_r.append(r)
+        out_lag.append(tt - t0)
+        out_s.append(np.full(tt.size, s))
+    if not out_t:
+        z = np.zeros((0, 3))
+        return np.zeros(0), z, np.zeros(0), np.zeros(0, int)
+    return np.concatenate(out_t), np.concatenate(out_r), np.concatenate(out_lag), \
+        np.concatenate(out_s)
+
+
+def predict_kstep(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
+                  horizon_s: float = 1.0, stride_s: Optional[float] = None) -> KStep:
+    """k-step-ahead prediction error over `horizon_s` from start states taken from the data."""
+    dt = prep.dt_s
+    n = max(1, int(round(horizon_s / dt)))
+    stride = max(1, int(round((stride_s or horizon_s / 2) / dt)))
+    nk = len(prep.t_grid)
+    cand = np.arange(0, max(nk - n, 1), stride)
+    # a window must not contain a gap (unknown commands)
+    gap_cum = np.concatenate([[0], np.cumsum(prep.gap_after)])
+    ok = (gap_cum[np.minimum(cand + n + 1, nk)] - gap_cum[cand]) == 0
+    starts = cand[ok]
+    if starts.size == 0:
+        return KStep(horizon_s, np.zeros(0), np.zeros(0), np.zeros(0), np.zeros((0, 3)),
+                     math.nan, math.nan, [])
+    xs = data_states(prep, starts, effects=effects)
+    pose = _open_loop(prep, params, effects, starts, n, xs)
+    t, r, lag, _ = _at_stamps(prep, starts, n, pose)
+    m = metrics(r, np.zeros_like(r) + 1)
+    bins = np.linspace(0, horizon_s, 6)
+    by = []
+    for lo, hi in zip(bins[:-1], bins[1:]):
+        sel = (lag > lo) & (lag <= hi + 1e-9)
+        if sel.any():
+            by.append((float(hi), float(np.sqrt(np.mean(r[sel, 0] ** 2 + r[sel, 1] ** 2)))))
+    return KStep(horizon_s, prep.t_grid[starts], lag, t, r, m["rmse_xy"], m["rmse_yaw"], by)
+
+
+@dataclass
+class FreeRun:
+    t_grid: np.ndarray
+    pose_grid: np.ndarray
+    t: np.ndarray
+    resid: np.ndarray
+    rmse_xy: float
+    rmse_yaw: float
+    nrmse_pct: float
+
+
+def free_run(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
+             x0: Optional[np.ndarray] = None) -> FreeRun:
+    """Open-loop run over the whole log from x0 (6 free states; default from the data)."""
+    nk = len(prep.t_grid)
+    xs = data_states(prep, [0], effects=effects) if x0 is None else np.asarray(x0, float)[None, :6]
+    pose = _open_loop(prep, params, effects, np.array([0]), nk - 1, xs)
+    t, r, _, _ = _at_stamps(prep, np.array([0]), nk - 1, pose)
+    meas = prep.pose_meas[np.searchsorted(prep.t_meas, t)]
+    m = metrics(r, meas)
+    return FreeRun(prep.t_grid, pose[0], t, r, m["rmse_xy"], m["rmse_yaw"], m["nrmse_pct"])
