@@ -34,8 +34,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=1, help="seed of the SITL and the bridge")
     p.add_argument("--transport", choices=("udp", "tcp"), default="udp",
                    help="MAVLink link: udp (SITL --udp-out to the GCS's udpin port) or tcp")
-    p.add_argument("--mocap-rate", type=float, default=None, metavar="HZ",
-                   help="bridge output rate (default: the bridge's own)")
+    p.add_argument("--mocap-rate", type=float, default=10.0, metavar="HZ",
+                   help="bridge output rate in sim time (default 10 Hz, the thesis's 0.1 s sampling "
+                        "the filters are tuned for; 0 = every SITL truth sample)")
     p.add_argument("--effects", metavar="FILE", help="SITL hidden effects YAML (play the real rover)")
     p.add_argument("--runs", default="runs", metavar="DIR", help="parent of the run directory")
     p.add_argument("--config", metavar="FILE", help="GCS config YAML passed to rover-gcs run")
@@ -66,8 +67,13 @@ def run(args) -> int:
     print(f"rover-gcs demo: {args.filter} + {args.controller}, {args.disturbance} mocap, speedup "
           f"{args.speedup:g}, {'%g s' % args.duration if args.duration else 'whole path'}, MAVLink over "
           f"{args.transport.upper()} ({gcs_conn}), zenoh {zep}; run dir {run_dir}", flush=True)
+    from gcs.paths import make_path
+
+    x0, y0, yaw0 = make_path(args.path).start_pose()   # start on the first waypoint, as offline
     sitl_argv = command("rover-sitl", "--name", name, *sitl_link, "--speedup", f"{args.speedup:g}",
-                        "--seed", str(args.seed), "--zenoh-listen", zep)
+                        "--seed", str(args.seed), "--zenoh-listen", zep, "--wipe",
+                        "--params", str(run_dir / "sitl_params.parm"),
+                        "--start", f"{x0:.6f},{y0:.6f},{yaw0:.6f}")
     if args.effects:
         sitl_argv += ["--effects", args.effects]
     bridge_argv = command("mocap-bridge", "--source", "sitl", "--name", name, "--preset", args.disturbance,
@@ -75,7 +81,9 @@ def run(args) -> int:
     if args.mocap_rate:
         bridge_argv += ["--rate", f"{args.mocap_rate:g}"]
     gcs_json = run_dir / "gcs_result.json"
-    gcs_argv = command("rover-gcs", "run", "--vehicle", gcs_conn, "--zenoh-connect", zep, "--name", name,
+    gport = free_tcp_port()
+    gcs_argv = command("rover-gcs", "run", "--vehicle", gcs_conn, "--zenoh-connect", zep,
+                       "--zenoh-listen", f"tcp/127.0.0.1:{gport}", "--name", name,
                        "--path", args.path, "--filter", args.filter, "--controller", args.controller,
                        "--duration", f"{args.duration:g}", "--speedup", f"{args.speedup:g}",
                        "--run-dir", str(run_dir), "--json", str(gcs_json), "--profile", "sitl")

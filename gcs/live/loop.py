@@ -117,7 +117,7 @@ class VehicleLoop:
                                                 {**_ctl_defaults(self.ctl_spec.params_cls, cfg),
                                                  **cfg.controller_params})
         self._is_done = ctl.is_done
-        self.filter = _FilterRunner(cfg.filter, cfg.filter_params, self.vehicle, 1.0 / cfg.control_rate_hz)
+        self.filter = _FilterRunner(cfg.filter, cfg.filter_params, cfg.vehicle_profile, 1.0 / cfg.control_rate_hz)
         self.cal = RcCalibration()
         self.q: queue.SimpleQueue | None = None
         self.zs = zsession
@@ -555,23 +555,16 @@ class _FilterRunner:
                                       np.asarray(u_servo, float)[None, :], dt, self.params)
         x = np.asarray(belief.x)[0]
         P = np.asarray(belief.P)[0]
-        return belief, x.copy(), np.diag(P).copy(), info
+        d = info._asdict() if hasattr(info, "_asdict") else dict(info or {})
+        return belief, x.copy(), np.diag(P).copy(), {k: _f(d.get(k)) for k in ("inlier_prob", "q_norm")}
 
 
-def _default_filter_params(registry, name, vehicle, dt, overrides):
-    import inspect
-
-    fn = registry.default_params
-    kw: dict[str, Any] = {}
-    sig = inspect.signature(fn).parameters
-    for k, v in (("vehicle", vehicle), ("dt", dt), ("dt_s", dt)):
-        if k in sig:
-            kw[k] = v
-    p = fn(name, **kw)
+def _default_filter_params(registry, name, vehicle_name, dt, overrides):
+    """Closed-loop defaults (thesis Table 6.2, eq. 3.9 on the PWM commands, Q = R = 1e-3 I, per
+    0.1 s step as tuned), the same set `gcs.bench.tracking` uses, plus the config's overrides."""
+    p = registry.default_params(name, vehicle=vehicle_name)
     if overrides:
-        import dataclasses
-
-        p = dataclasses.replace(p, **overrides)
+        p = p.replace(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in overrides.items()})
     return p
 
 

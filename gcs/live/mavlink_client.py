@@ -111,7 +111,8 @@ class VehicleState:
     param_types: dict[str, int] = field(default_factory=dict)
     param_count: int = -1
     statustexts: list[tuple[float, int, str]] = field(default_factory=list)
-    acks: list[tuple[int, int]] = field(default_factory=list)   # (command, result)
+    acks: list[tuple[int, int, int]] = field(default_factory=list)   # (n, command, result)
+    n_acks: int = 0
     autopilot_version: object | None = None
     msg_counts: dict[str, int] = field(default_factory=dict)
     msg_first_wall: dict[str, float] = field(default_factory=dict)
@@ -268,7 +269,8 @@ class MavlinkClient:
             st.statustexts.append((now, m.severity, text.rstrip("\x00")))
             del st.statustexts[:-200]
         elif t == "COMMAND_ACK":
-            st.acks.append((m.command, m.result))
+            st.n_acks += 1
+            st.acks.append((st.n_acks, m.command, m.result))
             del st.acks[:-50]
         elif t == "AUTOPILOT_VERSION":
             st.autopilot_version = m
@@ -332,14 +334,14 @@ class MavlinkClient:
         """Send COMMAND_LONG and wait for its COMMAND_ACK; the result, or None without an ACK."""
         params = list(p) + [0.0] * (7 - len(list(p)))
         for attempt in range(retries):
-            n_before = len(self.state.acks)
+            n_before = self.state.n_acks
             self.conn.mav.command_long_send(self.state.target_system, self.state.target_component,
                                             command, attempt, *params[:7])
             got: list[int] = []
 
             def acked() -> bool:
-                for c, r in self.state.acks[n_before:]:
-                    if c == command:
+                for n, c, r in self.state.acks:
+                    if n > n_before and c == command:
                         got.append(r)
                         return True
                 return False

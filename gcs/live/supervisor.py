@@ -135,7 +135,7 @@ def check(s: SupervisorState, now_wall: float, pos_xy: tuple[float, float] | Non
             else:
                 action, reason = "hold", s.reason
     latched = s.latched or (action == "hold" and reason.startswith("geofence")) or action == "stop"
-    changed = action != prev or (action != "drive" and reason != s.reason and not s.latched)
+    changed = action != prev
     events = s.events + ((now_wall, action, reason),) if action != prev else s.events
     good = s.good_since_stamp
     if silent_now:
