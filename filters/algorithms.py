@@ -7,9 +7,16 @@ Resolutions of the thesis pseudo-code (each pinned by a test in tests/test_filte
 
 (a) z = 1 is the nominal observation (eq. 2.48/3.17). Alg. 2 lines 18-20 and Alg. 3 lines 19-21
     swap the labels (Alg. 3 even takes q(z=1) as E[z] after putting the Gaussian term on z = 0).
-    As in Wang et al. 2018 we put the Gaussian likelihood term on the z = 1 branch:
-    ln q(z=1) = -0.5 tr(B R^-1) + E[ln pi], ln q(z=0) = E[ln(1-pi)],
-    E[z] = q(z=1) / (q(z=0) + q(z=1)) = sigmoid(-0.5 tr(B R^-1) + psi(alpha) - psi(beta)),
+    As in Wang et al. 2018 we put the Gaussian likelihood term on the z = 1 branch. From eq. 3.20,
+    ln p(y | x, z) = z ln N(y; h(x), R), so that term is E[ln N] = -0.5 ln|2 pi R| - 0.5 tr(B R^-1):
+    ln q(z=1) = -0.5 ln|2 pi R| - 0.5 tr(B R^-1) + E[ln pi], ln q(z=0) = E[ln(1-pi)],
+    E[z] = q(z=1) / (q(z=0) + q(z=1)) = sigmoid(-0.5 ln|2 pi R| - 0.5 tr(B R^-1) + psi(alpha)
+    - psi(beta)). The normaliser depends on z and cannot be dropped as eq. 3.36 does: without
+    it a nominal frame (tr(B R^-1) ~ 3) gets E[z] < 0.5 unless psi(alpha0) - psi(beta0) > 1.5,
+    so with Table 5.3's Gaussian-cell prior (9.17, 5.89) EKF-B would reject every frame, while
+    Table 5.4 reports EKF-B = EKF there. With R = 1e-3 I it is +7.6 (R in m^2, m^2, rad^2):
+    frames are flagged when tr(B R^-1) exceeds about 15 + 2 (psi(alpha) - psi(beta)), a
+    chi-square-like gate. `params.gauss_norm = False` gives eq. 3.36 literally.
     alpha = alpha0 + E[z], beta = beta0 + 1 - E[z] (eq. 2.52/2.53); the first iteration uses
     the prior Beta(alpha0, beta0) (Alg. 2 lines 7-8). alpha0, beta0 are floored at 1e-3
     (`params.PARAM_FLOOR`; the tables' beta0 = 0.0 is not a Beta prior).
@@ -23,6 +30,13 @@ Resolutions of the thesis pseudo-code (each pinned by a test in tests/test_filte
     P^- = F Sigma F^T + Lambda_t is refreshed in each iteration.
 (e) The outlier threshold on E[z] is not given: `params.threshold`, default 0.5; E[z] <=
     threshold is an outlier (Alg. 2/3 line 25/26: keep the prediction).
+(g) Alg. 2 line 9 / Alg. 3 line 7 initialise E[z] = 1 (pi_t <- 1) but the next lines set q(x) to
+    the prediction, which is the posterior for E[z] = 0 (the observation ignored); the two
+    starting points contradict each other. We start q(x) from the posterior for E[z] = 1 (the
+    inlier KF update, as Wang et al.'s iteration does) and then run the loop as written (z and
+    pi at the current q(x), then the thresholded state update). Starting from the prediction
+    charges P^- twice (eps at the prior mean plus tr(P^- R^-1)), so with a large Q every frame
+    looks like an outlier and the filter runs open loop.
 (f) Alg. 4 line 13 takes the residual at mu_{t|t-1}; we take it at the current iterate mu_t (equal
     to mu_{t|t-1} in the first iteration), as Alg. 1 line 12, so the R update iterates as in
     Agamennoni et al.; the Q part is Alg. 3 lines 37-41.
@@ -122,7 +136,7 @@ def _inlier_expectation(y, mu, sig, a, b, params, xp):
     eps = _resid(y, mu)
     ri = params._rinv6
     tr = M.quad(ri, *eps) + M.trace_prod(sig, ri)
-    logit = -0.5 * tr + xp.digamma(a) - xp.digamma(b)
+    logit = params._log_norm_r - 0.5 * tr + xp.digamma(a) - xp.digamma(b)
     ez = 0.5 * (1.0 + xp.tanh(0.5 * logit))
     return ez, params._alpha0 + ez, params._beta0 + 1.0 - ez
 
@@ -133,7 +147,7 @@ def _ekf_b_update(xm, pf, y, st, params, g, dt, xp):
     pm = M.sym_add(pf, _scaled(params._q6, g))
     xu, pu, _ = M.kf_update_identity(xm, pm, _resid(y, xm), params._r6)
     a, b = params._alpha0, params._beta0
-    mu, sig = xm, pm
+    mu, sig = xu, pu  # (g): q(x) starts from E[z] = 1
     ez = 1.0
     for _ in range(params.n_iter):
         ez, a, b = _inlier_expectation(y, mu, sig, a, b, params, xp)
@@ -167,7 +181,7 @@ def _ekf_b_adp_update(xm, pf, y, st, params, g, dt, xp):
     lam = q0
     a, b = params._alpha0, params._beta0
     pm = M.sym_add(pf, lam)
-    mu, sig = xm, pm
+    mu, sig, _ = M.kf_update_identity(xm, pm, e0, params._r6)  # (g): q(x) starts from E[z] = 1
     ez = 1.0
     for _ in range(params.n_iter):
         pm = M.sym_add(pf, lam)

@@ -20,8 +20,11 @@ Per step (H = I, residuals wrapped):
    without discrepancy the filter is the EKF; under discrepancy the innovation outgrows its
    prediction and Q follows.
 
-stats columns (belief.stats): [time since last frame (s), suspicious run, D_pos, T_pos, D_psi,
-T_psi] (D, T per axis, per `q_dt_ref_s`).
+stats columns (belief.stats): [time since last frame (s), run of mutually consistent suspicious
+frames, D_pos, T_pos, D_psi, T_psi (per axis, per `q_dt_ref_s`), innovation of the last
+suspicious frame (3), trust-next flag (set by a stale frame)]. A run continues only while each
+suspicious innovation agrees with the previous one within the gate (covariance 2R): drift
+repeats itself, independent outliers do not.
 """
 from __future__ import annotations
 
@@ -37,7 +40,7 @@ fraction before Q grows (about 2.5 standard deviations of the lam = 0.95 mean of
 
 def _q_used(params, st, g):
     q0 = params._q6
-    gap, run, dp, tp, dy, ty = st["stats"]
+    dp, tp, dy, ty = st["stats"][2:6]
     return (q0[0] + _excess(dp, tp) * 1.0, q0[1], q0[2], q0[3] + _excess(dp, tp), q0[4],
             q0[5] + _excess(dy, ty))
 
@@ -52,7 +55,7 @@ def _scale(c, g):
 
 
 def _update(xm, pf, y, st, params, g, dt, xp):
-    gap, run, dp, tp, dy, ty = st["stats"]
+    gap, run, dp, tp, dy, ty, p0, p1, p2, trust = st["stats"]
     q = _scale(_q_used(params, st, g), g)
     pm = M.sym_add(pf, q)
     e = (y[0] - xm[0], y[1] - xm[1], M.wrap(y[2] - xm[2]))
@@ -61,17 +64,24 @@ def _update(xm, pf, y, st, params, g, dt, xp):
     nis = M.quad(si, *e)
     stale = (gap + dt) >= params.stale_gap_s
     susp = nis > params.gate
-    run_n = xp.where(susp, run + 1.0, 0.0)
-    relock = susp & (run_n > params.max_run)
-    accept = (~susp | relock) if xp is M.NUMPY else ((not susp) or relock)
-    accept = accept & ~stale if xp is M.NUMPY else (accept and not stale)
+    # Consistency with the previous suspicious frame: drift repeats, outliers do not.
+    d0, d1, d2 = e[0] - p0, e[1] - p1, M.wrap(e[2] - p2)
+    ri = params._rinv6
+    cons = (run > 0.0) & (0.5 * M.quad(ri, d0, d1, d2) < params.gate)
+    run_n = xp.where(susp, xp.where(cons, run + 1.0, 1.0), 0.0)
+    relock = susp & ((run_n > params.max_run) | (trust > 0.0))
+    if xp is M.NUMPY:
+        accept = (~susp | relock) & ~stale
+    else:
+        accept = ((not susp) or relock) and not stale
     infl = xp.where(relock, nis / params.gate, 1.0)
     pmi = tuple(v * infl for v in pm)
     xu, pu, _ = M.kf_update_identity(xm, pmi, e, r)
     x = M.sym_where(accept, xu, xm, xp)
     p = M.sym_where(accept, pu, pm, xp)
-    run_n = xp.where(stale, float(params.max_run), run_n)
-    # Innovation moments per reference step (divide by g so that they are per q_dt_ref_s).
+    trust_n = xp.where(stale, 1.0, xp.where(accept, 0.0, trust))
+    pn = (xp.where(susp, e[0], p0), xp.where(susp, e[1], p1), xp.where(susp, e[2], p2))
+    # Innovation moments per reference step (divided by g: per q_dt_ref_s).
     lam = params.lam
     ig = 1.0 / g
     q0 = params._q6
@@ -83,15 +93,16 @@ def _update(xm, pf, y, st, params, g, dt, xp):
     tp_n = xp.where(accept, lam * tp + (1.0 - lam) * t_pos, tp)
     dy_n = xp.where(accept, lam * dy + (1.0 - lam) * d_psi, dy)
     ty_n = xp.where(accept, lam * ty + (1.0 - lam) * t_psi, ty)
-    st_n = {"stats": (gap * 0.0, run_n, dp_n, tp_n, dy_n, ty_n), "Q": _q_used(params, st, g)}
+    st_n = {"stats": (gap * 0.0, run_n, dp_n, tp_n, dy_n, ty_n) + pn + (trust_n,),
+            "Q": _q_used(params, st, g)}
     inl = xp.where(accept, 1.0, 0.0)
     return x, p, st_n, inl, M.sym_eigmax(q, xp)
 
 
 def _coast(xm, pf, st, params, g, dt, xp):
-    gap, run, dp, tp, dy, ty = st["stats"]
+    s = st["stats"]
     q = _scale(_q_used(params, st, g), g)
-    return (M.sym_add(pf, q), {"stats": (gap + dt, run, dp, tp, dy, ty), "Q": _q_used(params, st, g)},
+    return (M.sym_add(pf, q), {"stats": (s[0] + dt,) + tuple(s[1:]), "Q": _q_used(params, st, g)},
             M.sym_eigmax(q, xp))
 
 
@@ -100,7 +111,7 @@ def _init_stats(b, params):
     r = params._r6
     t_pos = 0.5 * (r[0] + r[3] + q0[0] + q0[3])
     t_psi = r[5] + q0[5]
-    st = np.zeros((b, 6))
+    st = np.zeros((b, 10))
     st[:, 2] = t_pos
     st[:, 3] = t_pos
     st[:, 4] = t_psi

@@ -60,6 +60,8 @@ class FilterParams:
     alpha0: float = field_range(0.0, None, default=9.0)
     beta0: float = field_range(0.0, None, default=1.0)
     threshold: float = field_range(-1.0, 1.0, default=0.5)
+    gauss_norm: bool = True
+    """EKF-B family: keep -0.5 ln|2 pi R| in ln q(z=1) (see `filters.algorithms`, (a))."""
     imq_c: float = field_range(0.0, None, lo_open=True, default=3.0)
     gate: float = field_range(0.0, None, lo_open=True, default=16.27)
     max_run: int = field_range(0, 1000, default=2)
@@ -89,6 +91,8 @@ class FilterParams:
         object.__setattr__(self, "_q6", q6)
         object.__setattr__(self, "_r6", r6)
         object.__setattr__(self, "_rinv6", tuple(float(v) for v in M.sym_inv(r6)[0]))
+        object.__setattr__(self, "_log_norm_r", (-0.5 * float(np.log(np.linalg.det(2 * np.pi * r)))
+                                                  if self.gauss_norm else 0.0))
         object.__setattr__(self, "_qnorm", float(np.linalg.eigvalsh(q).max()))
         object.__setattr__(self, "_n_iter", max(1, int(math.floor(self.i))))
         object.__setattr__(self, "_alpha0", max(self.alpha0, PARAM_FLOOR))
