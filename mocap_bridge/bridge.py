@@ -18,7 +18,7 @@ import numpy as np
 from mocap_bridge.clocks import MonotonicClock, ReplayClock, SimClock
 from mocap_bridge.disturbances import DisturbanceConfig
 from mocap_bridge.pipeline import RoverPipeline, rover_rng
-from rover_common.zenoh_session import TRUTH_SCHEMA, encode, pose_key
+from rover_common.zenoh_session import TRUTH_SCHEMA
 
 TRUTH = 0      # (TRUTH, name, payload bytes, recv wall)
 POSE = 1       # (POSE, name, (t, x, y, yaw, z, frame, t_capture), recv wall)
@@ -154,8 +154,8 @@ class Bridge:
             self._publish(n, pipe.flush())
 
     def _publish(self, name: str, msgs) -> None:
-        for msg, recv_wall in msgs:
-            self.publish(name, encode(msg))
+        for data, recv_wall in msgs:
+            self.publish(name, data)
             if self.n_latency < self.latency.shape[0]:
                 self.latency[self.n_latency] = time.monotonic() - recv_wall
                 self.n_latency += 1

@@ -127,8 +127,8 @@ class RoverPipeline:
     def next_due(self) -> Optional[float]:
         return self.pending[0][0].due_t if self.pending else None
 
-    def release(self, now_t: float) -> list[tuple[dict, float]]:
-        """Messages due at or before `now_t` (source clock), with their receipt wall times."""
+    def release(self, now_t: float) -> list[tuple[bytes, float]]:
+        """Payloads due at or before `now_t` (source clock), with their receipt wall times."""
         out = []
         pend = self.pending
         while pend and pend[0][0].due_t <= now_t + 1e-9:
@@ -136,11 +136,11 @@ class RoverPipeline:
             out.append((self._message(d, meta), recv_wall))
         return out
 
-    def flush(self) -> list[tuple[dict, float]]:
+    def flush(self) -> list[tuple[bytes, float]]:
         """Every held message regardless of due time (end of a replay)."""
         return self.release(math.inf)
 
-    def _message(self, d, meta) -> dict:
+    def _message(self, d, meta) -> bytes:
         frame, t_capture, z, src_pose = meta
         st = self.stats
         st.published += 1
@@ -153,10 +153,28 @@ class RoverPipeline:
             seq, tc = self.seq_out, None
         self.seq_out += 1
         x, y, yaw = src_pose if self._passthrough else d.pose
-        msg = {"schema": self._schema, "seq": seq, "t": d.stamp, "t_capture": tc,
-               "x": x, "y": y, "z": z, "yaw": yaw, "valid": True}
-        if self.debug_fields:
-            msg["outlier"] = d.outlier
-            msg["stale"] = d.stale
-            msg["t_source"] = d.src_t
-        return msg
+        return encode_pose(seq, d.stamp, tc, x, y, z, yaw, self.debug_fields and d)
+
+
+def encode_pose(seq, t, t_capture, x, y, z, yaw, debug=None) -> bytes:
+    """The `rover.pose/1` JSON payload, formatted directly (the bridge's hot path).
+
+    Finite floats are written with `repr` (shortest round-trip form, valid JSON); anything
+    non-finite falls back to `rover_common.zenoh_session.encode` (which writes null).
+    """
+    fin = math.isfinite
+    if not (fin(t) and fin(x) and fin(y) and fin(z) and fin(yaw)
+            and (t_capture is None or fin(t_capture))):
+        from rover_common.zenoh_session import encode
+        obj = {"schema": POSE_SCHEMA, "seq": seq, "t": t, "t_capture": t_capture, "x": x, "y": y,
+               "z": z, "yaw": yaw, "valid": True}
+        if debug:
+            obj.update(outlier=debug.outlier, stale=debug.stale, t_source=debug.src_t)
+        return encode(obj)
+    tc = "null" if t_capture is None else repr(float(t_capture))
+    s = (f'{{"schema":"{POSE_SCHEMA}","seq":{int(seq)},"t":{float(t)!r},"t_capture":{tc},'
+         f'"x":{float(x)!r},"y":{float(y)!r},"z":{float(z)!r},"yaw":{float(yaw)!r},"valid":true')
+    if debug:
+        s += (f',"outlier":{"true" if debug.outlier else "false"},'
+              f'"stale":{"true" if debug.stale else "false"},"t_source":{float(debug.src_t)!r}')
+    return (s + "}").encode()

@@ -159,7 +159,8 @@ def test_bridge_natnet_z_up_axes_from_config(tmp_path):
         srv.join(2)
     m = [x for _, x in col.msgs["r4"]]
     assert all(x["t_capture"] is None for x in m)   # receive_only
-    assert [x["seq"] for x in m] == list(range(len(m)))
+    seq = np.array([x["seq"] for x in m])           # counts published messages (the first
+    assert np.all(np.diff(seq) == 1)                 # ones may precede our subscription)
     # gaussian noise around the circle of body 4 (its radius 3 m)
     r = np.hypot([x["x"] for x in m], [x["y"] for x in m])
     assert abs(np.mean(r) - 3.0) < 0.02 and 0.02 < np.std(r) < 0.045
