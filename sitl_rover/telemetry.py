@@ -140,7 +140,8 @@ class TelemetryBuilder:
                    | mavlink.MAV_SYS_STATUS_SENSOR_RC_RECEIVER
                    | mavlink.MAV_SYS_STATUS_AHRS | mavlink.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
                    | mavlink.MAV_SYS_STATUS_PREARM_CHECK)
-        health = present
+        # ArduPilot sets the GEOFENCE health bit whenever the fence has not failed
+        health = present | mavlink.MAV_SYS_STATUS_GEOFENCE
         if ap.fs_bits & 1 or ap.last_rc_s is None:
             health &= ~mavlink.MAV_SYS_STATUS_SENSOR_RC_RECEIVER
         if ap.prearm_failures(self.s.clock.t_s):
