@@ -1,0 +1,174 @@
+"""`rover-gcs bench diagnose`: the diagnosis's withheld-effect self-check.
+
+Generates logs from our model (`synth.generate`: random manoeuvre, mocap noise, outliers and
+short packet losses) with each catalogue effect at a random magnitude, with random pairs, and
+with none; runs the diagnosis blind on each (held-out blocks of the same log); prints the
+confusion matrix (true class x top-1 selected), the shrink, the effect-parameter error, the
+false-positive rate on "none" and the pair recovery; `--json` writes everything.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+
+import numpy as np
+
+from sitl_rover.effects import EFFECT_PARAMS
+from sitl_rover.vehicle import load_vehicle
+
+from . import core, synth
+from .data import prepare
+
+TARGETS = {"top1_single": 0.90, "fp_none": 0.05, "shrink_when_correct_pct": 60.0, "pair_both": 0.70}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--per-class", type=int, default=1, help="logs per single-effect class (default 1)")
+    p.add_argument("--none", type=int, default=None, help="logs without effect (default 2*per-class)")
+    p.add_argument("--pairs", type=int, default=2, help="logs with two random effects (default 2)")
+    p.add_argument("--duration", type=float, default=90.0, help="log length in s (default 90)")
+    p.add_argument("--vehicle", default="dcsc_rover", help="vehicle profile (default dcsc_rover)")
+    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--effects", default=None, help="comma list: only these single-effect classes")
+
+
+def _param_error(true: dict, found: dict) -> float:
+    """Largest relative error over the effect's parameters (absolute/scale for signed ones)."""
+    errs = []
+    for k, tv in true.items():
+        fv = found.get(k, 0.0)
+        if k == "left_m":
+            continue  # small by construction; reported in the JSON
+        errs.append(abs(fv - tv) / max(abs(tv), 1e-9))
+    return max(errs) if errs else float("nan")
+
+
+def run_case(classes: tuple[str, ...], rng: np.random.Generator, params, duration: float) -> dict:
+    eff = synth.random_effects(classes, rng)
+    log = synth.generate(params, eff, duration, rng)
+    g = prepare(log.t, log.pose, log.u, "pwm", source="synthetic")
+    t0 = time.perf_counter()
+    res = core.diagnose(g, params, opts=core.Options(seed=int(rng.integers(1 << 30))))
+    el = time.perf_counter() - t0
+    sel = [s["effect"] for s in res["selected"]]
+    true_p = {c: eff.of(c) for c in classes}
+    perr = {}
+    for c in classes:
+        found = next((s["params"] for s in res["selected"] if s["effect"] == c), None)
+        if found is None:
+            found = next(cc["params"] for cc in res["candidates"] if cc["effect"] == c)
+        perr[c] = _param_error(true_p[c], found)
+    return {"true": list(classes), "true_params": true_p, "selected": sel,
+            "selected_params": {s["effect"]: s["params"] for s in res["selected"]},
+            "top1": sel[0] if sel else "none", "shrink_pct": res["final"]["shrink_pct"],
+            "shrink_raw_pct": res["final"].get("shrink_raw_pct"),
+            "baseline_rmse_xy": res["baseline"]["rmse_xy"], "final_rmse_xy": res["final"]["rmse_xy"],
+            "param_rel_error": perr, "elapsed_s": el,
+            "candidates": [{k: c[k] for k in ("effect", "shrink_pct", "p_value", "significant")}
+                           for c in res["candidates"]]}
+
+
+def summarise(cases: list[dict]) -> dict:
+    singles = [c for c in cases if len(c["true"]) == 1]
+    nones = [c for c in cases if not c["true"]]
+    pairs = [c for c in cases if len(c["true"]) == 2]
+    correct = [c for c in singles if c["top1"] == c["true"][0]]
+    shr = [c["shrink_pct"] for c in correct]
+    pe = [c["param_rel_error"][c["true"][0]] for c in correct]
+    return {
+        "n_logs": len(cases),
+        "top1_single": len(correct) / len(singles) if singles else None,
+        "fp_none": (sum(1 for c in nones if c["selected"]) / len(nones)) if nones else None,
+        "shrink_when_correct_pct": {"median": float(np.median(shr)), "min": float(np.min(shr)),
+                                    "mean": float(np.mean(shr))} if shr else None,
+        "param_rel_error_when_correct": {"median": float(np.median(pe)), "max": float(np.max(pe)),
+                                         "within_third": float(np.mean(np.asarray(pe) <= 1 / 3))} if pe else None,
+        "pair_both": (sum(1 for c in pairs if set(c["true"]) <= set(c["selected"])) / len(pairs)) if pairs else None,
+        "pair_any": (sum(1 for c in pairs if set(c["true"]) & set(c["selected"])) / len(pairs)) if pairs else None,
+        "elapsed_per_log_s": float(np.mean([c["elapsed_s"] for c in cases])) if cases else None,
+    }
+
+
+def confusion(cases: list[dict]) -> tuple[list[str], list[str], list[list[int]]]:
+    rows = [e for e in EFFECT_PARAMS] + ["none"]
+    cols = rows
+    mat = [[0] * len(cols) for _ in rows]
+    for c in cases:
+        if len(c["true"]) > 1:
+            continue
+        r = rows.index(c["true"][0] if c["true"] else "none")
+        mat[r][cols.index(c["top1"])] += 1
+    return rows, cols, mat
+
+
+def print_confusion(rows, cols, mat, out=sys.stdout) -> None:
+    ab = {e: "".join(w[0] for w in e.split("_"))[:3] for e in cols}
+    ab["none"] = "0"
+    print("confusion (rows: true effect, columns: top-1 selected)", file=out)
+    print(f"{'':<24}" + "".join(f"{ab[c]:>5}" for c in cols), file=out)
+    for r, row in zip(rows, mat):
+        if sum(row) == 0:
+            continue
+        print(f"{r:<24}" + "".join(f"{v:>5}" for v in row), file=out)
+    print("  " + ", ".join(f"{ab[c]}={c}" for c in cols), file=out)
+
+
+def run(args: argparse.Namespace) -> int:
+    from gcs.cli import write_json
+
+    t_all = time.perf_counter()
+    params = load_vehicle(args.vehicle)
+    rng = np.random.default_rng(args.seed)
+    names = list(EFFECT_PARAMS) if not args.effects else [s.strip() for s in args.effects.split(",")]
+    bad = [n for n in names if n not in EFFECT_PARAMS]
+    if bad:
+        print(f"bench diagnose: unknown effect '{bad[0]}' (known: {', '.join(EFFECT_PARAMS)})", file=sys.stderr)
+        return 2
+    classes: list[tuple[str, ...]] = []
+    for _ in range(args.per_class):
+        classes += [(n,) for n in names]
+    classes += [()] * (2 * args.per_class if args.none is None else args.none)
+    all_names = list(EFFECT_PARAMS)
+    for _ in range(args.pairs):
+        a, b = rng.choice(len(all_names), size=2, replace=False)
+        classes.append((all_names[a], all_names[b]))
+    print(f"bench diagnose: {len(classes)} logs of {args.duration:g} s "
+          f"({args.per_class}/effect, {classes.count(())} none, {args.pairs} pairs)", flush=True)
+    cases = []
+    for i, cl in enumerate(classes):
+        c = run_case(cl, np.random.default_rng(rng.integers(1 << 62)), params, args.duration)
+        cases.append(c)
+        tp = ", ".join(f"{k}={v:.3g}" for e in c["true_params"].values() for k, v in e.items())
+        sp = ", ".join(f"{k}={v:.3g}" for e in c["selected_params"].values() for k, v in e.items())
+        ok = set(c["true"]) == set(c["selected"])
+        print(f"[{i + 1}/{len(classes)}] true={'+'.join(cl) or 'none':<42} selected="
+              f"{'+'.join(c['selected']) or 'none':<42} {'OK ' if ok else 'MISS'} shrink {c['shrink_pct']:5.1f} % "
+              f"({c['elapsed_s']:.0f} s)  [{tp}] -> [{sp}]", flush=True)
+    rows, cols, mat = confusion(cases)
+    print()
+    print_confusion(rows, cols, mat)
+    s = summarise(cases)
+    print()
+    def f(v, pct=True):
+        return "n/a" if v is None else (f"{100 * v:.0f} %" if pct else f"{v:.1f}")
+    print(f"top-1 correct (single effects): {f(s['top1_single'])}   target >= 90 %")
+    print(f"false positives on none:        {f(s['fp_none'])}   target <= 5 %")
+    if s["shrink_when_correct_pct"]:
+        print(f"shrink when correct:            median {s['shrink_when_correct_pct']['median']:.0f} %, "
+              f"min {s['shrink_when_correct_pct']['min']:.0f} %   target >= 60 %")
+    if s["param_rel_error_when_correct"]:
+        pe = s["param_rel_error_when_correct"]
+        print(f"effect parameter error:         median {100 * pe['median']:.0f} %, max {100 * pe['max']:.0f} %, "
+              f"{100 * pe['within_third']:.0f} % within a third")
+    print(f"pairs, both effects found:      {f(s['pair_both'])}   target >= 70 % (at least one: {f(s['pair_any'])})")
+    print(f"time per log: {s['elapsed_per_log_s']:.1f} s; total {time.perf_counter() - t_all:.0f} s")
+    write_json(args, {"summary": s, "targets": TARGETS, "confusion": {"rows": rows, "cols": cols, "matrix": mat},
+                      "cases": cases, "setup": {"duration_s": args.duration, "vehicle": args.vehicle,
+                                                "seed": args.seed, "effect_ranges": synth.EFFECT_RANGES,
+                                                "disturbance": "noise var U(1e-6,1e-5) m^2/rad^2, 0.5 % outliers "
+                                                               "var 1e-2, loss 1 %/10 Hz sample for 0.3 s, 50 Hz",
+                                                "nominal_spread": 0.1},
+                      "elapsed_s": time.perf_counter() - t_all})
+    return 0

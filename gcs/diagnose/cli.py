@@ -1,0 +1,94 @@
+"""`rover-gcs diagnose LOG.csv [--vehicle PROFILE] [--validate LOG2.csv] [--report DIR]`.
+
+Fits the nominal model, measures the held-out gap, localises it, fits every catalogue effect,
+selects the significant ones and prints a ranked table and one sentence per finding; `--json`
+writes the contracts section 8 object, `--report DIR` an HTML report with the residual atlas
+and before/after overlays.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from rover_common.config import ConfigError
+from rover_common.pose_log import LogFormatError, read_pose_log
+from sitl_rover.effects import EFFECT_PARAMS
+from sitl_rover.vehicle import load_vehicle
+
+from . import core
+from .data import prepare_log
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("log", help="pose log (contracts section 5) to identify on")
+    p.add_argument("--vehicle", default=None,
+                   help="vehicle profile name or YAML (default: dcsc_rover; dart_jetracer for normalized logs)")
+    p.add_argument("--validate", default=None, help="held-out log (default: every third 20 s block of LOG)")
+    p.add_argument("--report", default=None, help="directory for the HTML/PNG report")
+    p.add_argument("--horizon", type=float, default=2.0, help="k-step prediction horizon in s (default 2)")
+    p.add_argument("--dt", type=float, default=None, help="model grid step in s (default 0.05 or the log's)")
+    p.add_argument("--effects", default=None, help="comma list of effects to test (default: all)")
+    p.add_argument("--seed", type=int, default=0, help="bootstrap seed")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+
+
+def _vehicle(name, units: str):
+    if name:
+        return load_vehicle(name)
+    if units == "normalized":
+        try:
+            return load_vehicle("dart_jetracer")
+        except ConfigError:
+            raise ConfigError("normalized-command log: pass --vehicle (no dart_jetracer profile found)")
+    return load_vehicle("dcsc_rover")
+
+
+def run(args: argparse.Namespace) -> int:
+    from gcs.cli import write_json
+
+    try:
+        log = read_pose_log(args.log)
+        val = read_pose_log(args.validate) if args.validate else None
+        if val is not None and val.units != log.units:
+            print(f"diagnose: {args.validate} has {val.units} commands, {args.log} has {log.units}",
+                  file=sys.stderr)
+            return 2
+        base = _vehicle(args.vehicle, log.units)
+        if base.input_units != log.units:
+            print(f"diagnose: profile '{base.name}' expects {base.input_units} commands but "
+                  f"{args.log} has {log.units}", file=sys.stderr)
+            return 2
+        effects = tuple(core.Options().effects)
+        if args.effects:
+            effects = tuple(s.strip() for s in args.effects.split(",") if s.strip())
+            bad = [e for e in effects if e not in EFFECT_PARAMS]
+            if bad:
+                print(f"diagnose: unknown effect '{bad[0]}' (known: {', '.join(EFFECT_PARAMS)})", file=sys.stderr)
+                return 2
+        g = prepare_log(log, args.dt)
+        gv = prepare_log(val, args.dt) if val is not None else None
+    except (LogFormatError, ConfigError, ValueError) as e:
+        print(f"diagnose: {e}", file=sys.stderr)
+        return 2
+    progress = None if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
+    try:
+        res = core.diagnose(g, base, gv, core.Options(horizon_s=args.horizon, seed=args.seed, effects=effects),
+                            progress)
+    except ValueError as e:
+        print(f"diagnose: {e}", file=sys.stderr)
+        return 2
+    from .report import ranked_table
+
+    print(ranked_table(res))
+    print()
+    for s in res["sentences"]:
+        print("- " + s)
+    if args.report:
+        from .report import write_report
+
+        path = write_report(res, base, args.report)
+        res["report"] = str(path)
+        print(f"report: {path}")
+    print(f"elapsed {res['elapsed_s']:.1f} s")
+    write_json(args, core.public(res))
+    return 0

@@ -1,0 +1,523 @@
+"""The sim-to-real gap diagnosis: where it lies, which effect causes it, how far it shrinks.
+
+Pure (no I/O, no clocks except `elapsed_s`; an optional `progress(str)` callback).
+
+Method (research note section 7, condensed to what runs in seconds):
+
+1. Split: identification data and held-out data (the `--validate` log, else every third block
+   of `BLOCK_S` seconds of the log is held out, so a time trend such as battery sag is seen
+   on both sides).
+2. Nominal fit of the seven `SYSID_PARAMS` on k-step windows of the identification data
+   (`fit.fit`). Baseline gap on the held-out windows: k-step-ahead prediction (default 2 s,
+   windows every 0.5 s, each from the data-derived state), RMS of the position error over all
+   predicted samples (`rmse_xy`, m) and of the yaw error (`rmse_yaw`, rad); also "free run"
+   = 10 s open-loop segments.
+3. Where: body-frame channels (longitudinal, lateral, heading), regimes (windows split by
+   |steering|, steering changes, throttle level and changes, speed, lateral acceleration,
+   time in run: share of the squared error against share of the time), time bins, and the
+   0.5 s-ahead residual's whiteness and its cross-correlation with the inputs (peak lag).
+4. Which: every catalogue effect (`model.EFFECT_INTERNAL`) is fitted together with the nominal
+   parameters, warm-started from the nominal fit and from the best value of a coarse profile
+   of the effect parameter; scored on the held-out windows; significant when the block
+   bootstrap of the held-out improvement (blocks of `BOOT_BLOCK_S`) gives p < alpha / (number
+   of candidates) and the shrink is at least `MIN_SHRINK_PCT`. Greedy forward selection adds
+   effects while the gain over the current model is significant by the same rule.
+5. How far: held-out rmse before/after per candidate and for the selected set.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Callable, Optional
+
+import numpy as np
+
+from sitl_rover.vehicle import SYSID_PARAMS, VehicleParams
+
+from . import fit as F
+from .data import GridLog
+from .model import EFFECT_INTERNAL, predict_windows, to_contract
+
+BLOCK_S = 20.0
+BOOT_BLOCK_S = 6.0
+N_BOOT = 2000
+ALPHA = 0.05
+MIN_SHRINK_PCT = 5.0
+"""Minimum raw held-out rmse shrink (%) for an effect to count (besides the bootstrap p)."""
+MAX_EFFECTS = 3
+
+PROFILE_GRID: dict[str, list[dict[str, float]]] = {
+    "latency": [{"delay_s": v} for v in (0.03, 0.07, 0.12, 0.2, 0.3)],
+    "steering_rate_limit": [{"inv_rate": v} for v in (0.25, 0.5, 1.0, 2.0, 3.0)],
+    "steering_nonlinearity": [{"inv_dmax": v} for v in (2.5, 4.0, 6.0, 8.0)],
+    "steering_offset": [{"offset_rad": v} for v in (-0.04, 0.0, 0.04)],
+    "throttle_deadband": [],   # filled per profile (units)
+    "battery_sag": [{"sag_per_s": v} for v in (0.0005, 0.0015, 0.003)],
+    "tire_saturation": [],     # filled per profile (mass)
+    "marker_offset": [{"forward_m": f, "left_m": 0.0} for f in (-0.08, 0.0, 0.08)],
+}
+
+
+@dataclass
+class Options:
+    horizon_s: float = 2.0
+    eval_stride_s: float = 0.5
+    fit_horizon_s: float = 2.0
+    fit_stride_s: float = 1.0
+    max_fit_windows: int = 160
+    nominal_nfev: int = 25
+    effect_nfev: int = 10
+    seed: int = 0
+    effects: tuple = tuple(EFFECT_INTERNAL)
+
+
+def _profile_grid(effect: str, base: VehicleParams) -> list[dict[str, float]]:
+    if effect == "throttle_deadband":
+        span = base.throttle_max - base.throttle_trim
+        return [{"deadband": f * span} for f in (0.05, 0.1, 0.2)]
+    if effect == "tire_saturation":
+        ref = base.m * 9.81
+        return [{"inv_fmax": 1.0 / (f * ref)} for f in (0.02, 0.04, 0.08, 0.16)]
+    return PROFILE_GRID[effect]
+
+
+def _split_blocks(g: GridLog) -> tuple[list, list]:
+    t0, t1 = float(g.t[0]), float(g.t[-1])
+    nb = max(3, int(round((t1 - t0) / BLOCK_S)))
+    edges = np.linspace(t0, t1 + 1e-9, nb + 1)
+    ident, held = [], []
+    for i in range(nb):
+        (held if i % 3 == 1 else ident).append((float(edges[i]), float(edges[i + 1])))
+    return ident, held
+
+
+def _thin(w: F.Windows, n_max: int) -> F.Windows:
+    if w.starts.size <= n_max:
+        return w
+    idx = np.round(np.linspace(0, w.starts.size - 1, n_max)).astype(int)
+    return F.Windows(w.g, w.starts[idx], w.k_steps)
+
+
+# --- scoring -------------------------------------------------------------------------------
+
+@dataclass
+class Score:
+    """Held-out k-step errors of one model. Per window: sse_xy, sse_yaw, count (S,);
+    err (S, K+1, 3) world-frame errors (NaN unmeasured)."""
+
+    sse_xy: np.ndarray
+    sse_yaw: np.ndarray
+    count: np.ndarray
+    err: np.ndarray
+
+    @property
+    def rmse_xy(self) -> float:
+        return float(math.sqrt(self.sse_xy.sum() / max(self.count.sum(), 1)))
+
+    def gap_xy(self, floor: float) -> float:
+        """Model-attributable part: sqrt(MSE - floor^2), floor = measurement noise RMS (m)."""
+        mse = self.sse_xy.sum() / max(self.count.sum(), 1)
+        return float(math.sqrt(max(mse - (floor ** 2 if np.isfinite(floor) else 0.0), 0.0)))
+
+    @property
+    def rmse_yaw(self) -> float:
+        return float(math.sqrt(self.sse_yaw.sum() / max(self.count.sum(), 1)))
+
+
+def score(base: VehicleParams, values: dict[str, float], wins: list[F.Windows]) -> Score:
+    vals = {k: np.array([v]) for k, v in values.items()}
+    parts = []
+    for w in wins:
+        pred = predict_windows(base, vals, w.g, w.starts, w.k_steps)[0]
+        e = F.window_errors(pred, w.measured())
+        e[:, 0] = np.nan  # the start sample is the data itself
+        parts.append(e)
+    err = np.concatenate(parts, axis=0) if len(parts) > 1 else parts[0]
+    ok = np.isfinite(err).all(axis=-1)
+    e0 = np.where(ok[..., None], err, 0.0)
+    return Score(np.sum(e0[..., 0] ** 2 + e0[..., 1] ** 2, axis=1), np.sum(e0[..., 2] ** 2, axis=1),
+                 ok.sum(axis=1).astype(float), err)
+
+
+def bootstrap_shrink(ref: Score, new: Score, block: int, rng: np.random.Generator,
+                     n_boot: int = N_BOOT) -> tuple[float, float, float]:
+    """Block bootstrap over consecutive held-out windows of the xy-rmse shrink (%).
+    Returns (p-value of shrink <= 0, 5th and 95th percentile)."""
+    n = ref.sse_xy.size
+    nb = max(1, int(math.ceil(n / block)))
+    edges = np.minimum(np.arange(nb + 1) * block, n)
+    a = np.add.reduceat(ref.sse_xy, edges[:-1])
+    b = np.add.reduceat(new.sse_xy, edges[:-1])
+    pick = rng.integers(0, nb, size=(n_boot, nb))
+    sa, sb = a[pick].sum(axis=1), b[pick].sum(axis=1)
+    shrink = 100.0 * (1.0 - np.sqrt(sb / np.maximum(sa, 1e-30)))
+    return float(np.mean(shrink <= 0.0)), float(np.percentile(shrink, 5)), float(np.percentile(shrink, 95))
+
+
+def _shrink(ref: float, new: float) -> float:
+    return 100.0 * (1.0 - new / ref) if ref > 0 else 0.0
+
+
+# --- where ---------------------------------------------------------------------------------
+
+def _window_features(g_list: list[GridLog], wins: list[F.Windows], base: VehicleParams) -> dict:
+    s_span = max(base.steer_max - base.steer_trim, base.steer_trim - base.steer_min)
+    t_span = base.throttle_max - base.throttle_trim
+    feats: dict[str, list] = {k: [] for k in ("abs_steer", "steer_rate", "throttle", "throttle_change",
+                                              "speed", "lat_acc", "t_start")}
+    for w in wins:
+        g = w.g
+        idx = w.starts[:, None] + np.arange(w.k_steps + 1)[None, :]
+        us = (g.u[np.minimum(idx, len(g) - 1), 0] - base.steer_trim) / s_span
+        ut = (g.u[np.minimum(idx, len(g) - 1), 1] - base.throttle_trim) / t_span
+        est = g.est[np.minimum(idx, len(g) - 1)]
+        feats["abs_steer"].append(np.nanmean(np.abs(us), axis=1))
+        feats["steer_rate"].append(np.nanmax(np.abs(np.diff(us, axis=1)), axis=1) / g.dt)
+        feats["throttle"].append(np.nanmean(ut, axis=1))
+        feats["throttle_change"].append(np.nanmax(np.abs(np.diff(ut, axis=1)), axis=1) / g.dt)
+        feats["speed"].append(np.nanmean(np.abs(est[..., 3]), axis=1))
+        feats["lat_acc"].append(np.nanmean(np.abs(est[..., 3] * est[..., 5]), axis=1))
+        feats["t_start"].append(g.t[w.starts])
+    return {k: np.concatenate(v) for k, v in feats.items()}
+
+
+REGIME_LABELS = {
+    "abs_steer": ("large |steering|", "small |steering|"),
+    "steer_rate": ("steering transients", "steady steering"),
+    "throttle": ("high throttle", "low throttle"),
+    "throttle_change": ("throttle changes", "steady throttle"),
+    "speed": ("high speed", "low speed"),
+    "lat_acc": ("high lateral acceleration", "low lateral acceleration"),
+    "t_start": ("late in the run", "early in the run"),
+}
+
+
+def where(sc: Score, wins: list[F.Windows], base: VehicleParams, n_time_bins: int = 10) -> dict:
+    """Localise the held-out gap: body-frame channels, regimes, time bins."""
+    err = sc.err
+    meas = np.concatenate([w.measured() for w in wins], axis=0)
+    psi = meas[..., 2]
+    c, s = np.cos(psi), np.sin(psi)
+    e_lon = c * err[..., 0] + s * err[..., 1]
+    e_lat = -s * err[..., 0] + c * err[..., 1]
+    ok = np.isfinite(e_lon) & np.isfinite(err[..., 2])
+    sl, st = np.nansum(np.where(ok, e_lon ** 2, 0)), np.nansum(np.where(ok, e_lat ** 2, 0))
+    n = max(ok.sum(), 1)
+    by_channel = {
+        "longitudinal_m": math.sqrt(sl / n), "lateral_m": math.sqrt(st / n),
+        "heading_rad": math.sqrt(np.nansum(np.where(ok, err[..., 2] ** 2, 0)) / n),
+        "longitudinal_share": float(sl / max(sl + st, 1e-30)),
+        "lateral_share": float(st / max(sl + st, 1e-30)),
+    }
+    # error growth with the horizon
+    k = err.shape[1]
+    lag = np.arange(k) * wins[0].g.dt
+    per_k = np.sqrt(np.nanmean(err[..., 0] ** 2 + err[..., 1] ** 2, axis=0))
+    by_horizon = [{"lag_s": float(lag[i]), "rmse_xy": float(per_k[i])}
+                  for i in range(1, k, max(1, (k - 1) // 8))]
+    feats = _window_features([w.g for w in wins], wins, base)
+    total = max(sc.sse_xy.sum(), 1e-30)
+    regimes = []
+    for name, vals in feats.items():
+        fin = np.isfinite(vals)
+        if fin.sum() < 6 or np.nanstd(vals) < 1e-9:
+            continue
+        thr = np.nanpercentile(vals, 66.7)
+        hi = fin & (vals > thr)
+        if hi.sum() < 2 or (~hi).sum() < 2:
+            continue
+        for label, m in ((REGIME_LABELS[name][0], hi),):
+            cnt = max(sc.count[m].sum(), 1)
+            regimes.append({"regime": label, "variable": name, "threshold": float(thr),
+                            "share": float(sc.sse_xy[m].sum() / total),
+                            "time_share": float(sc.count[m].sum() / max(sc.count.sum(), 1)),
+                            "rmse_xy": float(math.sqrt(sc.sse_xy[m].sum() / cnt)),
+                            "rmse_xy_rest": float(math.sqrt(sc.sse_xy[~m].sum() / max(sc.count[~m].sum(), 1)))})
+    regimes.sort(key=lambda r: -(r["share"] / max(r["time_share"], 1e-9)))
+    ts = feats["t_start"]
+    edges = np.linspace(ts.min(), ts.max() + 1e-9, n_time_bins + 1)
+    by_time = []
+    for a, b in zip(edges[:-1], edges[1:]):
+        m = (ts >= a) & (ts < b)
+        if m.any():
+            by_time.append({"t0": float(a), "t1": float(b),
+                            "rmse_xy": float(math.sqrt(sc.sse_xy[m].sum() / max(sc.count[m].sum(), 1)))})
+    return {"by_channel": by_channel, "by_regime": regimes, "by_time": by_time, "by_horizon": by_horizon}
+
+
+def residual_correlation(base: VehicleParams, values: dict, g: GridLog, blocks, horizon_s: float = 0.5,
+                         max_lag_s: float = 2.0) -> dict:
+    """Whiteness of the `horizon_s`-ahead residual and its cross-correlation with the inputs.
+
+    Residual series at every grid step of the held-out data (lateral, longitudinal in the body
+    frame, heading); bands 1.96/sqrt(N) (optimistic for coloured signals; indicative only).
+    Positive lag = the input leads the residual.
+    """
+    w = F.make_windows(g, horizon_s, g.dt, blocks=blocks, min_valid=0.9)
+    if w.starts.size < 30:
+        return {}
+    pred = predict_windows(base, {k: np.array([v]) for k, v in values.items()}, g, w.starts, w.k_steps)[0]
+    e = F.window_errors(pred[:, -1], w.measured()[:, -1])
+    psi = w.measured()[:, -1, 2]
+    c, s = np.cos(psi), np.sin(psi)
+    chans = {"lateral": -s * e[:, 0] + c * e[:, 1], "longitudinal": c * e[:, 0] + s * e[:, 1],
+             "heading": e[:, 2]}
+    t_end = w.starts + w.k_steps
+    inputs = {"steer": g.u[w.starts, 0], "steer_change": np.gradient(g.u[:, 0])[w.starts],
+              "throttle": g.u[w.starts, 1], "throttle_change": np.gradient(g.u[:, 1])[w.starts]}
+    contiguous = np.diff(w.starts) == 1
+    n = w.starts.size
+    max_lag = int(round(max_lag_s / g.dt))
+    band = 1.96 / math.sqrt(n)
+    out = {"horizon_s": horizon_s, "band": band, "whiteness": {}, "cross_correlation": []}
+
+    def z(x):
+        x = np.where(np.isfinite(x), x, np.nan)
+        x = x - np.nanmean(x)
+        sd = np.nanstd(x)
+        return np.nan_to_num(x / sd if sd > 0 else x)
+
+    for cname, ce in chans.items():
+        ez = z(ce)
+        acf = [float(np.mean(ez[:-L] * ez[L:])) for L in range(1, max_lag + 1)]
+        out["whiteness"][cname] = {"acf_lag1": acf[0], "frac_outside_band": float(np.mean(np.abs(acf) > band)),
+                                   "acf": acf[:: max(1, max_lag // 20)]}
+        for iname, iu in inputs.items():
+            uz = z(iu)
+            lags = np.arange(-max_lag, max_lag + 1)
+            cc = np.array([np.mean(uz[max(0, -L): n - max(0, L)] * ez[max(0, L): n - max(0, -L)])
+                           for L in lags])
+            j = int(np.argmax(np.abs(cc)))
+            out["cross_correlation"].append({"residual": cname, "input": iname,
+                                             "peak_lag_s": float(lags[j] * g.dt), "peak": float(cc[j]),
+                                             "significant": bool(abs(cc[j]) > band)})
+    del t_end, contiguous
+    return out
+
+
+# --- which / how far -------------------------------------------------------------------------
+
+@dataclass
+class Candidate:
+    effect: tuple[str, ...]
+    values: dict
+    stderr: dict
+    score: Score
+    fit_cost: float
+
+
+def _fit_with(base, ident_wins, start_values, effect_names: tuple[str, ...], nfev: int) -> F.FitResult:
+    internal = [p for e in effect_names for p in EFFECT_INTERNAL[e]]
+    specs = F.nominal_specs(base, SYSID_PARAMS) + F.effect_specs(base, internal)
+    return F.fit(base, specs, ident_wins, start_values, max_nfev=nfev)
+
+
+def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None,
+             opts: Optional[Options] = None, progress: Optional[Callable[[str], None]] = None) -> dict:
+    """Run the whole diagnosis; returns the contract section 8 object (plus extra keys)."""
+    opts = opts or Options()
+    t_start = time.perf_counter()
+    say = progress or (lambda s: None)
+    rng = np.random.default_rng(opts.seed)
+    if g_val is None:
+        ident_blocks, held_blocks = _split_blocks(g_id)
+        g_ho = g_id
+    else:
+        ident_blocks, held_blocks, g_ho = None, None, g_val
+    fw = _thin(F.make_windows(g_id, opts.fit_horizon_s, opts.fit_stride_s, ident_blocks), opts.max_fit_windows)
+    ew = F.make_windows(g_ho, opts.horizon_s, opts.eval_stride_s, held_blocks)
+    if fw.starts.size < 5 or ew.starts.size < 5:
+        raise ValueError(f"too little usable data: {fw.starts.size} identification and "
+                         f"{ew.starts.size} held-out windows of {opts.horizon_s} s")
+    fwins, ewins = [fw], [ew]
+    boot_block = max(1, int(round(BOOT_BLOCK_S / opts.eval_stride_s)))
+    say(f"nominal fit on {fw.starts.size} windows of {opts.fit_horizon_s:g} s; "
+        f"{ew.starts.size} held-out windows")
+    nom = _fit_with(base, fwins, {}, (), opts.nominal_nfev)
+    nom_vals = {k: nom.values[k] for k in SYSID_PARAMS}
+    base_sc = score(base, nom_vals, ewins)
+    floor = float(math.sqrt(2) * g_ho.noise_std[0]) if np.isfinite(g_ho.noise_std[0]) else float("nan")
+    say(f"baseline held-out k-step gap {base_sc.rmse_xy * 100:.2f} cm (noise floor ~{floor * 100:.2f} cm)")
+    # free run: 10 s open-loop segments on the held-out data
+    free_w = F.make_windows(g_ho, 10.0, 10.0, held_blocks, min_valid=0.5)
+
+    def free_rmse(vals):
+        if free_w.starts.size == 0:
+            return None
+        sc_ = score(base, vals, [free_w])
+        return {"rmse_xy": sc_.rmse_xy, "rmse_yaw": sc_.rmse_yaw}
+
+    where_base = where(base_sc, ewins, base)
+    where_base["residual_correlation"] = residual_correlation(base, nom_vals, g_ho, held_blocks)
+    # candidates
+    cands: dict[str, Candidate] = {}
+    n_c = len(opts.effects)
+    out_cands = []
+    for i, eff in enumerate(opts.effects):
+        grid = _profile_grid(eff, base)
+        start = dict(nom_vals)
+        if grid:
+            costs = F.cost_of(base, [{**nom_vals, **gv} for gv in grid], fwins)
+            start.update(grid[int(np.argmin(costs))])
+        fr = _fit_with(base, fwins, start, (eff,), opts.effect_nfev)
+        sc = score(base, fr.values, ewins)
+        p, lo, hi = bootstrap_shrink(base_sc, sc, boot_block, rng)
+        sh_raw = _shrink(base_sc.rmse_xy, sc.rmse_xy)
+        sh = _shrink(base_sc.gap_xy(floor), sc.gap_xy(floor))
+        sig = bool(p < ALPHA / n_c and sh_raw >= MIN_SHRINK_PCT)
+        ev = {k: fr.values[k] for k in EFFECT_INTERNAL[eff]}
+        params = to_contract(eff, ev)
+        se = _contract_stderr(eff, ev, fr.stderr)
+        cands[eff] = Candidate((eff,), fr.values, fr.stderr, sc, fr.cost)
+        out_cands.append({"effect": eff, "params": params, "stderr": se, "rmse_xy": sc.rmse_xy,
+                          "rmse_yaw": sc.rmse_yaw, "gap_xy": sc.gap_xy(floor), "shrink_pct": sh,
+                          "shrink_raw_pct": sh_raw, "shrink_raw_ci90_pct": [lo, hi],
+                          "p_value": p, "significant": sig,
+                          "nominal": {k: fr.values[k] for k in SYSID_PARAMS}})
+        say(f"[{i + 1}/{n_c}] {eff:<22} held-out {sc.rmse_xy * 100:6.2f} cm  shrink {sh:6.1f} % (raw {sh_raw:5.1f} %)  "
+            f"p={p:.4f}{'  *' if sig else ''}")
+    out_cands.sort(key=lambda c: -c["shrink_pct"])
+    # greedy forward selection
+    selected: list[dict] = []
+    cur_vals, cur_sc, cur_effects = nom_vals, base_sc, ()
+    sig_first = [c for c in out_cands if c["significant"]]
+    if sig_first:
+        best = sig_first[0]
+        cur_effects = (best["effect"],)
+        cur_vals = cands[best["effect"]].values
+        cur_sc = cands[best["effect"]].score
+        selected.append({"effect": best["effect"], "params": best["params"], "stderr": best["stderr"],
+                         "shrink_pct": best["shrink_pct"], "shrink_raw_pct": best["shrink_raw_pct"],
+                         "p_value": best["p_value"]})
+        pool = [c["effect"] for c in out_cands if c["effect"] != best["effect"]
+                and c["shrink_pct"] > 2.0]
+        while pool and len(cur_effects) < MAX_EFFECTS:
+            say(f"forward selection: trying {len(pool)} additions to {'+'.join(cur_effects)}")
+            trials = []
+            for eff in pool[:4]:
+                start = dict(cur_vals)
+                start.update({k: cands[eff].values[k] for k in EFFECT_INTERNAL[eff]})
+                fr = _fit_with(base, fwins, start, cur_effects + (eff,), opts.effect_nfev)
+                sc = score(base, fr.values, ewins)
+                p, _, _ = bootstrap_shrink(cur_sc, sc, boot_block, rng)
+                trials.append((eff, fr, sc, p, _shrink(cur_sc.rmse_xy, sc.rmse_xy)))
+            ok = [t for t in trials if t[3] < ALPHA / len(pool) and t[4] >= MIN_SHRINK_PCT]
+            say("  " + ", ".join(f"{t[0]}: {t[4]:.1f} % p={t[3]:.4f}" for t in trials))
+            if not ok:
+                break
+            eff, fr, sc, p, sh_rel = max(ok, key=lambda t: t[4])
+            cur_effects = cur_effects + (eff,)
+            cur_vals, cur_sc = fr.values, sc
+            # refresh the parameters of the effects already selected (refit jointly)
+            for s_ in selected:
+                ev = {k: fr.values[k] for k in EFFECT_INTERNAL[s_["effect"]]}
+                s_["params"] = to_contract(s_["effect"], ev)
+                s_["stderr"] = _contract_stderr(s_["effect"], ev, fr.stderr)
+            ev = {k: fr.values[k] for k in EFFECT_INTERNAL[eff]}
+            selected.append({"effect": eff, "params": to_contract(eff, ev),
+                             "stderr": _contract_stderr(eff, ev, fr.stderr),
+                             "shrink_pct": _shrink(base_sc.gap_xy(floor), sc.gap_xy(floor)),
+                             "added_shrink_pct": sh_rel, "p_value": p})
+            pool = [e for e in pool if e != eff]
+    final_sc = cur_sc
+    where_final = where(final_sc, ewins, base) if selected else None
+    result = {
+        "baseline": {"rmse_xy": base_sc.rmse_xy, "rmse_yaw": base_sc.rmse_yaw, "horizon_s": opts.horizon_s,
+                     "free_run_10s": free_rmse(nom_vals), "noise_floor_xy": floor,
+                     "gap_xy": base_sc.gap_xy(floor)},
+        "nominal": {"params": nom_vals, "stderr": {k: nom.stderr.get(k) for k in SYSID_PARAMS}},
+        "where": where_base,
+        "candidates": out_cands,
+        "selected": selected,
+        "final": {"rmse_xy": final_sc.rmse_xy, "rmse_yaw": final_sc.rmse_yaw,
+                  "gap_xy": final_sc.gap_xy(floor),
+                  "shrink_pct": _shrink(base_sc.gap_xy(floor), final_sc.gap_xy(floor)),
+                  "shrink_raw_pct": _shrink(base_sc.rmse_xy, final_sc.rmse_xy),
+                  "effects": list(cur_effects), "free_run_10s": free_rmse(cur_vals),
+                  "params": {k: float(v) for k, v in cur_vals.items()}},
+        "where_final": where_final,
+        "data": {"identification": {"source": g_id.source, "duration_s": g_id.duration_s,
+                                    "dt_s": g_id.dt, "counts": g_id.counts,
+                                    "noise_std": g_id.noise_std.tolist(), "blocks": ident_blocks,
+                                    "windows": int(fw.starts.size)},
+                 "held_out": {"source": g_ho.source, "blocks": held_blocks, "windows": int(ew.starts.size),
+                              "counts": g_ho.counts}},
+        "method": {"gap": "gap_xy = sqrt(MSE_xy - noise_floor_xy^2): the prediction error above the "
+                          "measurement noise (noise_floor_xy = sqrt(2)*robust pose noise std); shrink_pct is "
+                          "the shrink of gap_xy, shrink_raw_pct that of rmse_xy",
+                   "significance": f"block bootstrap ({BOOT_BLOCK_S:g} s blocks, {N_BOOT} resamples) "
+                                   f"p < {ALPHA}/{n_c} and shrink >= {MIN_SHRINK_PCT:g} %",
+                   "metric": f"k-step-ahead ({opts.horizon_s:g} s) position RMS over all predicted "
+                             f"samples of windows every {opts.eval_stride_s:g} s, data-derived start states"},
+    }
+    result["sentences"] = sentences(result)
+    result["elapsed_s"] = time.perf_counter() - t_start
+    result["_internal"] = {"base_score": base_sc, "final_score": final_sc, "eval_windows": ewins,
+                           "nominal_values": nom_vals, "final_values": cur_vals,
+                           "candidate_values": {k: c.values for k, c in cands.items()}}
+    return result
+
+
+def _contract_stderr(eff: str, ev: dict, se: dict) -> dict:
+    """Stderr in the contract's units (delta method for the inverse parameters)."""
+    out = {}
+    for p_int, p_con in zip(EFFECT_INTERNAL[eff], _CONTRACT[eff]):
+        v, s = ev[p_int], se.get(p_int, float("nan"))
+        if p_int.startswith("inv_"):
+            out[p_con] = float(s / v ** 2) if v > 1e-9 else float("inf")
+        else:
+            out[p_con] = float(s)
+    return out
+
+
+_CONTRACT = {"latency": ("delay_s",), "steering_rate_limit": ("rate_rad_s",),
+             "steering_nonlinearity": ("delta_max_rad",), "steering_offset": ("offset_rad",),
+             "throttle_deadband": ("deadband_us",), "battery_sag": ("rate_per_s",),
+             "tire_saturation": ("force_max_n",), "marker_offset": ("forward_m", "left_m")}
+
+
+def _fmt_params(p: dict) -> str:
+    units = {"delay_s": "s", "rate_rad_s": "rad/s", "delta_max_rad": "rad", "offset_rad": "rad",
+             "deadband_us": "", "rate_per_s": "1/s", "force_max_n": "N", "forward_m": "m", "left_m": "m"}
+    return ", ".join(f"{k}={v:.4g}{(' ' + units.get(k, '')) if units.get(k) else ''}" for k, v in p.items())
+
+
+def sentences(res: dict) -> list[str]:
+    """One plain sentence per finding."""
+    b = res["baseline"]
+    w = res["where"]
+    out = []
+    ch = w["by_channel"]
+    main = "lateral" if ch["lateral_share"] >= 0.5 else "longitudinal"
+    top = w["by_regime"][0] if w["by_regime"] else None
+    s = (f"k-step ({b['horizon_s']:g} s) gap {b['rmse_xy'] * 100:.2f} cm on held-out data "
+         f"(noise floor ~{b['noise_floor_xy'] * 100:.2f} cm), {max(ch['lateral_share'], ch['longitudinal_share']) * 100:.0f} % "
+         f"of it {main}")
+    if top:
+        s += (f"; {top['share'] * 100:.0f} % of it in {top['regime']} "
+              f"({top['time_share'] * 100:.0f} % of the time)")
+    out.append(s + ".")
+    rc = w.get("residual_correlation") or {}
+    sig_cc = [c for c in rc.get("cross_correlation", []) if c["significant"]]
+    if sig_cc:
+        c = max(sig_cc, key=lambda c: abs(c["peak"]))
+        out.append(f"The {rc['horizon_s']:g} s-ahead {c['residual']} residual correlates most with "
+                   f"{c['input'].replace('_', ' ')} (r={c['peak']:.2f} at lag {c['peak_lag_s']:+.2f} s).")
+    if not res["selected"]:
+        best = res["candidates"][0] if res["candidates"] else None
+        out.append("No catalogue effect shrinks the held-out gap significantly"
+                   + (f" (best: {best['effect']}, {best['shrink_pct']:.1f} %, p={best['p_value']:.3f})." if best else "."))
+    for s_ in res["selected"]:
+        out.append(f"{s_['effect']} at {_fmt_params(s_['params'])} removes {s_['shrink_pct']:.0f} % "
+                   f"of the gap on held-out data (p={s_['p_value']:.4f}).")
+    if res["selected"]:
+        f = res["final"]
+        out.append(f"With {' + '.join(f['effects'])} the gap is {f['rmse_xy'] * 100:.2f} cm "
+                   f"(-{f['shrink_pct']:.0f} %).")
+    return out
+
+
+def public(res: dict) -> dict:
+    """The result without the internal arrays (JSON-ready)."""
+    return {k: v for k, v in res.items() if not k.startswith("_")}

@@ -1,0 +1,225 @@
+"""Gray-box fitting of nominal + effect parameters on k-step prediction windows.
+
+scipy `least_squares` (TRF, bounds) over normalised parameters z; the Jacobian is a forward
+difference computed as ONE batched simulation of all perturbed parameter sets (nominal
+parameters are batched inside `VehicleParams`; the structural effect parameters each add one
+group, see `model.predict_windows`). Residuals are the position errors and the yaw error
+weighted by `YAW_WEIGHT_M` (metres per radian), divided by `RESID_SCALE_M`, plus a weak prior
+pulling the nominal parameters toward the warm start (keeps non-identifiable directions put).
+
+This is the diagnosis's own fitter (the sysid package fits the nominal model; this one fits
+nominal + effect parameters warm-started from a nominal fit, on the short windows the
+diagnosis scores, and is cheap enough to run for the whole catalogue).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from sitl_rover.vehicle import VehicleParams
+
+from .data import GridLog
+from .model import predict_windows
+
+YAW_WEIGHT_M = 0.3
+RESID_SCALE_M = 0.005
+PRIOR_WEIGHT = 1.0
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """How one fitted parameter maps to z: value = ref*exp(z) (log) or ref*z (lin)."""
+
+    name: str
+    kind: str  # "log" | "lin"
+    ref: float
+    lo: float
+    hi: float
+    step: float = 0.02
+
+    def value(self, z):
+        return self.ref * np.exp(z) if self.kind == "log" else self.ref * z
+
+    def z_of(self, v: float) -> float:
+        if self.kind == "log":
+            return float(np.clip(math.log(max(v, 1e-300) / self.ref), self.lo, self.hi))
+        return float(np.clip(v / self.ref, self.lo, self.hi))
+
+
+def nominal_specs(params: VehicleParams, names) -> list[ParamSpec]:
+    """Log-parameterised nominal parameters around the profile values."""
+    wide = {"tau_delta": (math.log(0.2), math.log(150.0)), "tau_omega": (math.log(0.1), math.log(5.0))}
+    out = []
+    for n in names:
+        ref = float(getattr(params, n))
+        lo, hi = wide.get(n, (math.log(0.2), math.log(5.0)))
+        out.append(ParamSpec(n, "log", ref, lo, hi, 0.01))
+    return out
+
+
+def effect_specs(params: VehicleParams, names) -> list[ParamSpec]:
+    """Internal effect parameters (see `model.EFFECT_INTERNAL`), scaled to O(1)."""
+    thr_span = float(params.throttle_max - params.throttle_trim)
+    table = {
+        "delay_s": ParamSpec("delay_s", "lin", 0.1, 0.0, 4.0, 0.03),
+        "inv_rate": ParamSpec("inv_rate", "lin", 1.0, 0.0, 4.0, 0.03),
+        "inv_dmax": ParamSpec("inv_dmax", "lin", 10.0, 0.0, 1.0, 0.01),
+        "offset_rad": ParamSpec("offset_rad", "lin", 0.05, -4.0, 4.0, 0.01),
+        "deadband": ParamSpec("deadband", "lin", 0.1 * thr_span, 0.0, 4.0, 0.02),
+        "sag_per_s": ParamSpec("sag_per_s", "lin", 0.001, 0.0, 10.0, 0.05),
+        "inv_fmax": ParamSpec("inv_fmax", "lin", 1.0 / (0.1 * params.m * 9.81), 0.0, 6.0, 0.03),
+        "forward_m": ParamSpec("forward_m", "lin", 0.05, -6.0, 6.0, 0.01),
+        "left_m": ParamSpec("left_m", "lin", 0.05, -6.0, 6.0, 0.01),
+    }
+    return [table[n] for n in names]
+
+
+@dataclass
+class Windows:
+    """Prediction windows of a log: start indices (S,) and horizon K steps."""
+
+    g: GridLog
+    starts: np.ndarray
+    k_steps: int
+
+    def measured(self) -> np.ndarray:
+        idx = self.starts[:, None] + np.arange(self.k_steps + 1)[None, :]
+        return self.g.pose[idx]  # (S, K+1, 3)
+
+
+def make_windows(g: GridLog, horizon_s: float, stride_s: float, blocks=None,
+                 min_valid: float = 0.6) -> Windows:
+    """Windows of `horizon_s` every `stride_s` whose start state is known; with `blocks`
+    (list of (t0, t1)) a window must lie inside one block."""
+    k = max(1, int(round(horizon_s / g.dt)))
+    stride = max(1, int(round(stride_s / g.dt)))
+    n = len(g)
+    cand = np.arange(0, n - k - 1, stride)
+    ok = np.isfinite(g.est[cand]).all(axis=1)
+    fin = np.isfinite(g.pose).all(axis=1)
+    frac = np.array([fin[s:s + k + 1].mean() for s in cand]) if cand.size else np.zeros(0)
+    ok &= frac >= min_valid
+    if blocks is not None:
+        t0, t1 = g.t[cand], g.t[np.minimum(cand + k, n - 1)]
+        inb = np.zeros(cand.size, bool)
+        for a, b in blocks:
+            inb |= (t0 >= a) & (t1 <= b)
+        ok &= inb
+    return Windows(g, cand[ok], k)
+
+
+def window_errors(pred: np.ndarray, meas: np.ndarray) -> np.ndarray:
+    """(..., S, K+1, 3) errors pred - meas with yaw wrapped; NaN where not measured."""
+    e = pred - meas
+    e[..., 2] = (e[..., 2] + np.pi) % (2 * np.pi) - np.pi
+    return e
+
+
+@dataclass
+class FitResult:
+    values: dict[str, float]
+    stderr: dict[str, float]
+    cost: float
+    nfev: int
+    specs: list[ParamSpec] = field(default_factory=list)
+
+
+class _Problem:
+    def __init__(self, base: VehicleParams, fixed: dict[str, float], specs: list[ParamSpec],
+                 wins: list[Windows], z_prior: np.ndarray):
+        self.base, self.fixed, self.specs, self.wins = base, dict(fixed), specs, wins
+        self.meas = [w.measured() for w in wins]
+        self.masks = [np.isfinite(m).all(axis=-1) for m in self.meas]
+        self.z_prior = z_prior
+        self.prior_idx = np.array([i for i, s in enumerate(specs) if s.kind == "log"], dtype=int)
+        self._cache: dict[bytes, np.ndarray] = {}
+        self.nsim = 0
+
+    def values_batch(self, zs: np.ndarray) -> dict[str, np.ndarray]:
+        vals = {k: np.full(zs.shape[0], v) for k, v in self.fixed.items()}
+        for i, s in enumerate(self.specs):
+            vals[s.name] = s.value(zs[:, i])
+        return vals
+
+    def residuals_batch(self, zs: np.ndarray) -> np.ndarray:
+        vals = self.values_batch(zs)
+        outs = []
+        for w, meas, mask in zip(self.wins, self.meas, self.masks):
+            pred = predict_windows(self.base, vals, w.g, w.starts, w.k_steps)
+            self.nsim += 1
+            e = window_errors(pred, meas[None])
+            e[..., 2] *= YAW_WEIGHT_M
+            e = np.where(mask[None, ..., None], e, 0.0)
+            outs.append(e.reshape(zs.shape[0], -1) / RESID_SCALE_M)
+        prior = PRIOR_WEIGHT * (zs[:, self.prior_idx] - self.z_prior[self.prior_idx])
+        outs.append(prior)
+        return np.concatenate(outs, axis=1)
+
+    def fun(self, z):
+        key = z.tobytes()
+        if key not in self._cache:
+            self._cache = {key: self.residuals_batch(z[None])[0]}
+        return self._cache[key]
+
+    def jac(self, z):
+        steps = np.array([s.step for s in self.specs])
+        hi = np.array([s.hi for s in self.specs])
+        sign = np.where(z + steps > hi, -1.0, 1.0)
+        zs = np.repeat(z[None], len(z) + 1, axis=0)
+        zs[1:] += np.diag(sign * steps)
+        r = self.residuals_batch(zs)
+        self._cache = {z.tobytes(): r[0]}
+        return ((r[1:] - r[0][None]) / (sign * steps)[:, None]).T
+
+
+def fit(base: VehicleParams, specs: list[ParamSpec], wins: list[Windows], start: dict[str, float],
+        fixed: dict[str, float] | None = None, max_nfev: int = 12) -> FitResult:
+    """Fit `specs` from `start` (values by name; missing: nominal = profile, effect = 0)."""
+    z0 = np.array([s.z_of(start.get(s.name, s.ref if s.kind == "log" else 0.0)) for s in specs])
+    prob = _Problem(base, fixed or {}, specs, wins, z0.copy())
+    lo = np.array([s.lo for s in specs])
+    hi = np.array([s.hi for s in specs])
+    z0 = np.clip(z0, lo, hi)
+    res = least_squares(prob.fun, z0, jac=prob.jac, bounds=(lo, hi), method="trf",
+                        max_nfev=max_nfev, x_scale=1.0)
+    z = res.x
+    values = {s.name: float(s.value(z[i])) for i, s in enumerate(specs)}
+    values.update(fixed or {})
+    # stderr from J^T J (residual correlation makes it optimistic; reported as such)
+    stderr = {}
+    try:
+        j = res.jac
+        m_res = res.fun.size
+        s2 = 2 * res.cost / max(m_res - len(z), 1)
+        cov = s2 * np.linalg.pinv(j.T @ j)
+        for i, s in enumerate(specs):
+            sz = math.sqrt(max(cov[i, i], 0.0))
+            dv = abs(float(s.value(z[i] + sz) - s.value(z[i])))
+            stderr[s.name] = dv
+    except (np.linalg.LinAlgError, ValueError):
+        stderr = {s.name: float("nan") for s in specs}
+    return FitResult(values, stderr, float(res.cost), int(res.nfev), specs)
+
+
+def cost_of(base: VehicleParams, values_list: list[dict[str, float]], wins: list[Windows]) -> np.ndarray:
+    """Fit cost (0.5 * sum of squared scaled residuals, no prior) of several parameter sets."""
+    names = sorted({k for v in values_list for k in v})
+    vals = {k: np.array([v.get(k, 0.0) if k in _EFFECT_NAMES else v.get(k, getattr(base, k))
+                         for v in values_list]) for k in names}
+    tot = np.zeros(len(values_list))
+    for w in wins:
+        meas = w.measured()
+        mask = np.isfinite(meas).all(axis=-1)
+        pred = predict_windows(base, vals, w.g, w.starts, w.k_steps)
+        e = window_errors(pred, meas[None])
+        e[..., 2] *= YAW_WEIGHT_M
+        e = np.where(mask[None, ..., None], e, 0.0) / RESID_SCALE_M
+        tot += 0.5 * np.sum(e.reshape(len(values_list), -1) ** 2, axis=1)
+    return tot
+
+
+_EFFECT_NAMES = {"delay_s", "inv_rate", "inv_dmax", "offset_rad", "deadband", "sag_per_s",
+                 "inv_fmax", "forward_m", "left_m"}

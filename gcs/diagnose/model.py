@@ -1,0 +1,271 @@
+"""Batched k-step prediction of the RC dynamic model with any catalogue effect (contracts 3).
+
+`predict_windows` runs many parameter sets (B) over many windows (S) of a prepared log in one
+vectorised simulation: the nominal parameters are (B, 1) arrays inside `VehicleParams` (the
+dynamics broadcast them), the input-side effects (steering nonlinearity and offset, throttle
+dead band, battery sag) are applied to the commands exactly (the dynamics only sees commands
+whose linear target equals the transformed one), the `latency` effect shifts the command index
+and splits each step at the switch instant, `marker_offset` is the output map. Only
+`steering_rate_limit`, `tire_saturation` and `latency` are structural for the integrator and
+must be scalars per call, so parameter sets are grouped by them.
+
+Each window starts from the data-derived body state (`data.GridLog.est`, moved from the measured
+point to the CoG for a marker-offset candidate) and the actuator states implied by the command
+history: the wheel speed by the exact first-order recursion over the whole log, the steering by
+a warm-up of `STEER_WARMUP_S`.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Mapping
+
+import numpy as np
+from scipy.signal import lfilter
+
+from sitl_rover import dynamics as _dyn
+from sitl_rover.effects import EFFECT_PARAMS, Effects
+from sitl_rover.vehicle import ID, IW, SYSID_PARAMS, VehicleParams
+
+from .data import GridLog
+
+STEER_WARMUP_S = 2.5
+
+EFFECT_INTERNAL: dict[str, tuple[str, ...]] = {
+    "latency": ("delay_s",),
+    "steering_rate_limit": ("inv_rate",),
+    "steering_nonlinearity": ("inv_dmax",),
+    "steering_offset": ("offset_rad",),
+    "throttle_deadband": ("deadband",),
+    "battery_sag": ("sag_per_s",),
+    "tire_saturation": ("inv_fmax",),
+    "marker_offset": ("forward_m", "left_m"),
+}
+"""Effect -> its internal parameters (inverses where the contract's 'off' value is 0 = infinity)."""
+STRUCTURAL = ("delay_s", "inv_rate", "inv_fmax")
+
+
+def to_contract(effect: str, vals: Mapping[str, float]) -> dict[str, float]:
+    """Internal effect parameters -> the contract's (`EFFECT_PARAMS`) names and units."""
+    def inv(x):
+        return 1.0 / x if x > 1e-9 else 0.0
+    if effect == "latency":
+        return {"delay_s": float(vals["delay_s"])}
+    if effect == "steering_rate_limit":
+        return {"rate_rad_s": inv(vals["inv_rate"])}
+    if effect == "steering_nonlinearity":
+        return {"delta_max_rad": inv(vals["inv_dmax"])}
+    if effect == "steering_offset":
+        return {"offset_rad": float(vals["offset_rad"])}
+    if effect == "throttle_deadband":
+        return {"deadband_us": float(vals["deadband"])}
+    if effect == "battery_sag":
+        return {"rate_per_s": float(vals["sag_per_s"])}
+    if effect == "tire_saturation":
+        return {"force_max_n": inv(vals["inv_fmax"])}
+    if effect == "marker_offset":
+        return {"forward_m": float(vals["forward_m"]), "left_m": float(vals["left_m"])}
+    raise KeyError(effect)
+
+
+assert set(EFFECT_INTERNAL) == set(EFFECT_PARAMS)
+
+
+def _step(state, d_tgt, w_tgt, dt_s: float, params: VehicleParams, effects: Effects):
+    """`sitl_rover.dynamics.rc_dynamic_step` given the actuator targets, with batched nominal
+    parameters: the same stage formulas (`_actuators_at`, `_derivatives`) and substep rule; the
+    short substeps after a steering change use the batch's largest `tau_delta`."""
+    if dt_s <= 0:
+        return state
+    x, y, psi = state[..., 0], state[..., 1], state[..., 2]
+    vx, vy, r = state[..., 3], state[..., 4], state[..., 5]
+    w0, steer0 = state[..., IW], state[..., ID]
+    n = _dyn._n_substeps(dt_s, vx, params.r_wheel * np.maximum(np.abs(w0), np.abs(w_tgt)), params, np)
+    sched = []
+    t0 = 0.0
+    if bool(np.any(np.abs(steer0 - d_tgt) > _dyn._TRANSIENT_RAD)):
+        t1 = min(dt_s, _dyn._TRANSIENT_TAUS * float(np.max(params.tau_delta)))
+        if t1 < dt_s * 0.5:
+            h1 = t1 / _dyn._TRANSIENT_SUBSTEPS
+            sched = [(k * h1, h1) for k in range(_dyn._TRANSIENT_SUBSTEPS)]
+            t0 = t1
+    h = (dt_s - t0) / n
+    sched += [(t0 + k * h, h) for k in range(n)]
+    act, der = _dyn._actuators_at, _dyn._derivatives
+    with np.errstate(over="ignore", invalid="ignore"):
+        return _rk4_steps(x, y, psi, vx, vy, r, w0, steer0, d_tgt, w_tgt, dt_s, sched, params, effects, act, der)
+
+
+def _rk4_steps(x, y, psi, vx, vy, r, w0, steer0, d_tgt, w_tgt, dt_s, sched, params, effects, act, der):
+    for ta, h in sched:
+        st1, w1 = act(steer0, w0, d_tgt, w_tgt, ta, params, effects, np)
+        st2, w2 = act(steer0, w0, d_tgt, w_tgt, ta + 0.5 * h, params, effects, np)
+        st4, w4 = act(steer0, w0, d_tgt, w_tgt, ta + h, params, effects, np)
+        k1 = der(psi, vx, vy, r, w1, st1, params, effects, np)
+        k2 = der(psi + 0.5 * h * k1[2], vx + 0.5 * h * k1[3], vy + 0.5 * h * k1[4],
+                 r + 0.5 * h * k1[5], w2, st2, params, effects, np)
+        k3 = der(psi + 0.5 * h * k2[2], vx + 0.5 * h * k2[3], vy + 0.5 * h * k2[4],
+                 r + 0.5 * h * k2[5], w2, st2, params, effects, np)
+        k4 = der(psi + h * k3[2], vx + h * k3[3], vy + h * k3[4], r + h * k3[5],
+                 w4, st4, params, effects, np)
+        g = h / 6.0
+        x = x + g * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
+        y = y + g * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
+        psi = psi + g * (k1[2] + 2 * k2[2] + 2 * k3[2] + k4[2])
+        vx = vx + g * (k1[3] + 2 * k2[3] + 2 * k3[3] + k4[3])
+        vy = vy + g * (k1[4] + 2 * k2[4] + 2 * k3[4] + k4[4])
+        r = r + g * (k1[5] + 2 * k2[5] + 2 * k3[5] + k4[5])
+    steer, w = act(steer0, w0, d_tgt, w_tgt, dt_s, params, effects, np)
+    return np.stack([x, y, psi, vx, vy, r, w, steer], axis=-1)
+
+
+def _steer_step(s0, target, tau, inv_rate, h):
+    """Exact steering actuator over h seconds with a constant target (slew limit if inv_rate>0)."""
+    e0 = s0 - target
+    expo = target + e0 * np.exp(-h / tau)
+    if not np.any(inv_rate > 0):
+        return expo
+    rate = 1.0 / np.maximum(inv_rate, 1e-12)
+    a = np.abs(e0)
+    tau = np.maximum(tau, 1e-9)
+    band = rate * tau
+    t1 = (a - band) / rate
+    ramp = s0 - np.sign(e0) * rate * h
+    lim = target + np.sign(e0) * np.minimum(a, band) * np.exp(-np.maximum(h - np.maximum(t1, 0.0), 0.0) / tau)
+    out = np.where(h < t1, ramp, lim)
+    return np.where(inv_rate > 0, out, expo)
+
+
+def _targets(params: VehicleParams, v: Mapping[str, np.ndarray], g: GridLog):
+    """Steering target (B, N) rad and effective throttle (B, N) (after dead band and sag)."""
+    us, ut = g.u[:, 0][None, :], g.u[:, 1][None, :]
+    d = params.steer_sign * params.K_delta * (us - params.steer_trim)
+    inv_dmax = v.get("inv_dmax")
+    if inv_dmax is not None:
+        on = inv_dmax > 1e-9
+        safe = np.where(on, inv_dmax, 1.0)
+        d = np.where(on, np.tanh(d * safe) / safe, d)
+    if "offset_rad" in v:
+        d = d + v["offset_rad"]
+    e = ut - params.throttle_trim
+    if "deadband" in v:
+        e = np.sign(e) * np.maximum(np.abs(e) - v["deadband"], 0.0)
+    if "sag_per_s" in v:
+        e = e * np.maximum(1.0 - v["sag_per_s"] * g.t[None, :], 0.0)
+    return d, e
+
+
+def _group_predict(base: VehicleParams, v: dict, g: GridLog, starts: np.ndarray, k_steps: int,
+                   delay: float, inv_rate: float, inv_fmax: float) -> np.ndarray:
+    """One structural group: v maps names -> (B, 1) arrays. Returns (B, S, K+1, 3)."""
+    nom = {k: v[k] for k in SYSID_PARAMS if k in v}
+    params = dataclasses.replace(base, **nom) if nom else base
+    b = next(iter(v.values())).shape[0] if v else 1
+    dt = g.dt
+    n = len(g)
+    d_tgt, e_eff = _targets(params, v, g)
+    d_tgt = np.broadcast_to(d_tgt, (b, n))
+    e_eff = np.broadcast_to(e_eff, (b, n))
+    m = int(math.floor(delay / dt + 1e-9))
+    frac = delay / dt - m
+    if frac < 1e-6:
+        frac = 0.0
+
+    rows = np.arange(b)[:, None]
+
+    def shifted(arr, j):  # arr (B, N) at index j ((N',) or (1, S)), clipped to the log
+        j = np.clip(j, 0, n - 1)
+        return arr[:, j] if j.ndim == 1 else arr[rows, j]
+
+    # wheel speed over the whole log: exact first-order recursion w_{k+1} = a w_k + b_k
+    tau_w = np.broadcast_to(np.asarray(params.tau_omega, float), (b, 1))[:, 0]
+    k_w = np.broadcast_to(np.asarray(params.K_omega, float), (b, 1))[:, 0]
+    idx = np.arange(n)
+    e2 = shifted(e_eff, idx - m)
+    e1 = shifted(e_eff, idx - m - 1) if frac > 0 else e2
+    w_hist = np.empty((b, n + 1))
+    fin = np.flatnonzero(np.isfinite(g.est[:, 3]))
+    moving = bool(fin.size and abs(g.est[fin[0], 3]) > 0.05)  # at rest: wheels start stopped
+    for i in range(b):
+        a1 = math.exp(-frac * dt / tau_w[i])
+        a2 = math.exp(-(1 - frac) * dt / tau_w[i])
+        bk = k_w[i] * (a2 * (1 - a1) * e1[i] + (1 - a2) * e2[i])
+        w0 = k_w[i] * e_eff[i, 0] if moving else 0.0
+        y, _ = lfilter([1.0], [1.0, -a1 * a2], bk, zi=[a1 * a2 * w0])
+        w_hist[i, 0] = w0
+        w_hist[i, 1:] = y
+    # steering warm-up before each window start
+    tau_d = np.broadcast_to(np.asarray(params.tau_delta, float), (b, 1))
+    ir = np.full((b, 1), inv_rate)
+    nw = int(math.ceil(STEER_WARMUP_S / dt)) if inv_rate > 0 else int(math.ceil(
+        min(STEER_WARMUP_S, 8 * float(np.max(tau_d))) / dt))
+    st = shifted(d_tgt, starts[None, :] - nw - m)  # (B, S) steady state before the warm-up
+    for j in range(-nw, 0):
+        gi = starts[None, :] + j
+        if frac > 0:
+            st = _steer_step(st, shifted(d_tgt, gi - m - 1), tau_d, ir, frac * dt)
+        st = _steer_step(st, shifted(d_tgt, gi - m), tau_d, ir, (1 - frac) * dt)
+    # initial body state from the data, moved to the CoG for a marker-offset candidate
+    est = g.est[starts]  # (S, 6)
+    x = np.empty((b, starts.size, 8))
+    x[..., :6] = est[None]
+    fwd = v.get("forward_m")
+    lft = v.get("left_m")
+    if fwd is not None or lft is not None:
+        f = fwd if fwd is not None else np.zeros((b, 1))
+        l_ = lft if lft is not None else np.zeros((b, 1))
+        c, s = np.cos(est[None, :, 2]), np.sin(est[None, :, 2])
+        x[..., 0] = est[None, :, 0] - f * c + l_ * s
+        x[..., 1] = est[None, :, 1] - f * s - l_ * c
+        x[..., 3] = est[None, :, 3] + est[None, :, 5] * l_
+        x[..., 4] = est[None, :, 4] - est[None, :, 5] * f
+    x[..., IW] = np.take(w_hist, starts, axis=1)
+    x[..., ID] = st
+    eff = Effects(rate_rad_s=(1.0 / inv_rate if inv_rate > 1e-9 else 0.0),
+                  force_max_n=(1.0 / inv_fmax if inv_fmax > 1e-9 else 0.0))
+    w_all = np.broadcast_to(np.asarray(params.K_omega, float), (b, 1)) * e_eff  # (B, N)
+    out = np.empty((b, starts.size, k_steps + 1, 8))
+    out[:, :, 0] = x
+    for k in range(k_steps):
+        gi = starts[None, :] + k
+        if frac > 0:
+            x = _step(x, shifted(d_tgt, gi - m - 1), shifted(w_all, gi - m - 1), frac * dt, params, eff)
+        x = _step(x, shifted(d_tgt, gi - m), shifted(w_all, gi - m), (1 - frac) * dt, params, eff)
+        out[:, :, k + 1] = x
+    # output map
+    px, py, psi = out[..., 0], out[..., 1], out[..., 2]
+    if fwd is not None or lft is not None:
+        f = (fwd if fwd is not None else np.zeros((b, 1)))[..., None]
+        l_ = (lft if lft is not None else np.zeros((b, 1)))[..., None]
+        c, s = np.cos(psi), np.sin(psi)
+        px = px + f * c - l_ * s
+        py = py + f * s + l_ * c
+    return np.stack([px, py, psi], axis=-1)
+
+
+def predict_windows(base: VehicleParams, values: Mapping[str, np.ndarray], g: GridLog,
+                    starts, k_steps: int) -> np.ndarray:
+    """Predicted observed poses (B, S, K+1, 3) for B parameter sets.
+
+    values: name -> (B,) array (nominal names of `SYSID_PARAMS` and the internal effect names of
+    `EFFECT_INTERNAL`); names not given keep `base` (nominal) or are off (effects).
+    """
+    starts = np.asarray(starts, dtype=int)
+    vals = {k: np.atleast_1d(np.asarray(a, float)) for k, a in values.items()}
+    b = max([a.shape[0] for a in vals.values()], default=1)
+    vals = {k: np.broadcast_to(a, (b,)).copy() for k, a in vals.items()}
+    key = np.stack([vals.get(s, np.zeros(b)) for s in STRUCTURAL], axis=1)
+    out = np.empty((b, starts.size, k_steps + 1, 3))
+    uniq, inv = np.unique(key, axis=0, return_inverse=True)
+    inv = np.asarray(inv).reshape(-1)
+    for gi, row in enumerate(uniq):
+        sel = np.flatnonzero(inv == gi)
+        sub = {k: a[sel][:, None] for k, a in vals.items() if k not in STRUCTURAL}
+        if not sub:
+            sub = {}
+        res = _group_predict(base, sub, g, starts, k_steps, float(row[0]), float(row[1]),
+                             float(row[2])) if sub else _group_predict(
+            base, {"_": np.zeros((sel.size, 1))}, g, starts, k_steps, float(row[0]),
+            float(row[1]), float(row[2]))
+        out[sel] = res
+    return out
