@@ -68,6 +68,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="log statistics to stderr every S seconds (default 5; 0 = only at exit)")
     p.add_argument("--stats-json", metavar="PATH", help="write the final statistics as JSON")
     add_zenoh_args(p)
+    p.add_argument("--no-auto-listen", action="store_true",
+                   help="without --zenoh-listen the bridge still listens on an ephemeral "
+                        "tcp/127.0.0.1 port, so peers that learn of it by gossip (e.g. a "
+                        "subscriber connected only to the SITL) can reach it; this turns that off")
     return p
 
 
@@ -173,7 +177,12 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGTERM, on_signal)
 
     names = [r.name for r in cfg.rovers]
-    session = open_session(endpoints_from_args(args))
+    eps = endpoints_from_args(args)
+    if not eps.listen and not args.no_auto_listen and eps.mode == "peer":
+        # zenoh peers do not forward for each other: a subscriber that only connects to the SITL
+        # reaches us through gossip + autoconnect, which needs a listener here
+        eps = replace(eps, listen=("tcp/127.0.0.1:0",))
+    session = open_session(eps)
     import zenoh
     pubs = {n: session.declare_publisher(pose_key(n), congestion_control=zenoh.CongestionControl.BLOCK,
                                          express=True) for n in names}
