@@ -225,3 +225,31 @@ def test_same_seed_same_stream_and_no_debug_fields(tmp_path):
     b, _, _, _ = run_bridge(tmp_path, ["--preset", "outliers", "--seed", "7"], 300, debug=False)
     assert a["r1"] == b["r1"]
     assert set(a["r1"][0]) == {"schema", "seq", "t", "t_capture", "x", "y", "z", "yaw", "valid"}
+
+
+def test_subscriber_connected_only_to_the_sitl_sees_the_poses(tmp_path):
+    """SITL listens, the bridge and an observer both connect to it (the demo topology)."""
+    import zenoh
+
+    from rover_common.zenoh_session import ZenohEndpoints, free_tcp_port, open_session
+
+    ep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    sitl = open_session(ZenohEndpoints(listen=(ep,)))
+    try:
+        pub = sitl.declare_publisher(truth_key("r1"), congestion_control=zenoh.CongestionControl.BLOCK)
+        with BridgeProcess(["--source", "sitl", "--name", "r1", "--preset", "gaussian",
+                            "--stats-interval", "0"], listen=False, endpoint=ep) as b:
+            obs = client_session(ep)
+            col = Collector(obs, ["r1"])
+            assert wait_matched(pub)
+            k = 0
+            deadline = time.monotonic() + 15
+            while col.count() < 50 and time.monotonic() < deadline:  # gossip takes a moment
+                pub.put(truth_payload(k, k / RATE_HZ, 1.0, 2.0, 0.0))
+                k += 1
+                time.sleep(0.005)
+            assert col.count() >= 50
+            obs.close()
+    finally:
+        sitl.close()
+    assert b.returncode == 0
