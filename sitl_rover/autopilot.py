@@ -136,6 +136,8 @@ class Autopilot:
         self._srv = [(int(p[f"SERVO{c}_MIN"]), int(p[f"SERVO{c}_TRIM"]), int(p[f"SERVO{c}_MAX"]),
                       bool(p[f"SERVO{c}_REVERSED"]), int(p[f"SERVO{c}_FUNCTION"]))
                      for c in range(1, 17)]
+        self._steer_srv = [i for i, sv in enumerate(self._srv) if sv[4] == FN_STEERING]
+        self._thr_srv = [i for i, sv in enumerate(self._srv) if sv[4] == FN_THROTTLE]
         self._steer_ch = min(max(int(p["RCMAP_ROLL"]), 1), 16) - 1
         self._thr_ch = min(max(int(p["RCMAP_THROTTLE"]), 1), 16) - 1
         self._mode_ch = int(p["MODE_CH"]) - 1
@@ -310,12 +312,17 @@ class Autopilot:
         """One autopilot loop at boot time `now_s`: RC read, failsafes, mode switch, outputs."""
         new_input = self.new_overrides
         self.new_overrides = False
-        ignore_ovr = int(self.p("RC_OPTIONS")) & 2
-        for i in range(NUM_RC):
-            if not ignore_ovr and self.has_override(i, now_s):
-                self.radio_in[i] = self.override[i]
+        p = self.params
+        ignore_ovr = int(p["RC_OPTIONS"]) & 2
+        timeout = p["RC_OVERRIDE_TIME"]
+        ovr, ovr_t, neutral, radio = self.override, self.override_t, self._neutral, self.radio_in
+        for i in range(NUM_RC):  # inlined has_override (this runs every physics step)
+            v = ovr[i]
+            if v and not ignore_ovr and timeout != 0 and (timeout < 0
+                                                          or now_s - ovr_t[i] < timeout):
+                radio[i] = v
             else:
-                self.radio_in[i] = self._neutral[i]
+                radio[i] = neutral[i]
         if new_input:
             self.last_rc_s = now_s
         if int(self.p("FS_THR_ENABLE")):
@@ -357,21 +364,22 @@ class Autopilot:
             self.throttle = 0.0
         thr = self.throttle if self.armed else 0.0
         safe_disarm = int(self.p("MOT_SAFE_DISARM")) and not self.armed
-        for i, (smin, trim, smax, rev, fn) in enumerate(self._srv):
-            if fn == FN_STEERING:
-                self.servo[i] = pwm_from_angle(self.steering, smin, trim, smax, rev, 4500)
-            elif fn == FN_THROTTLE:
-                self.servo[i] = 0 if safe_disarm else pwm_from_angle(thr, smin, trim, smax,
-                                                                     rev, 100)
-            else:
-                self.servo[i] = 0
+        servo = self.servo
+        for i in range(NUM_RC):
+            servo[i] = 0  # SERVOn_FUNCTION 0 (disabled) outputs no pulse
+        for i in self._steer_srv:
+            smin, trim, smax, rev, _ = self._srv[i]
+            servo[i] = pwm_from_angle(self.steering, smin, trim, smax, rev, 4500)
+        for i in self._thr_srv:
+            smin, trim, smax, rev, _ = self._srv[i]
+            servo[i] = 0 if safe_disarm else pwm_from_angle(thr, smin, trim, smax, rev, 100)
 
     def output_pwm(self, function: int, default: float) -> float:
         """PWM of the first SERVOn with `function` (default when none is assigned)."""
-        for i, s in enumerate(self._srv):
-            if s[4] == function:
-                return float(self.servo[i])
-        return default
+        idx = self._steer_srv if function == FN_STEERING else \
+            self._thr_srv if function == FN_THROTTLE else \
+            [i for i, s in enumerate(self._srv) if s[4] == function]
+        return float(self.servo[idx[0]]) if idx else default
 
     @property
     def vfr_throttle(self) -> int:

@@ -89,10 +89,15 @@ def build_parser(prog: str = "rover-sitl") -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    if args.bench:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if "--bench" in argv:
         from . import bench
-        return bench.run(args)
+        bp = argparse.ArgumentParser(prog="rover-sitl --bench",
+                                     description="SITL speed benchmark (see sitl_rover.bench)")
+        bp.add_argument("--bench", action="store_true")
+        bench.add_arguments(bp)
+        return bench.run(bp.parse_args(argv))
+    args = build_parser().parse_args(argv)
     try:
         return _run(args)
     except KeyboardInterrupt:
@@ -157,7 +162,7 @@ def _run(args) -> int:
         except Exception as e:
             hub.close()
             return fail(f"cannot open zenoh session {ep}: {e}")
-        sitl.truth_pub = lambda d: pub.put(zs.encode(d))
+        sitl.truth_pub = pub.put
         zenoh_desc = ",".join(["listen=" + zs.normalize_endpoint(e) for e in ep.listen]
                               + ["connect=" + zs.normalize_endpoint(e) for e in ep.connect])
 

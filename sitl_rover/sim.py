@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from rover_common.config import ConfigError
+from rover_common.zenoh_session import encode
 
 from . import autopilot as apm
 from .clock import BootClock, Pacer
@@ -157,10 +158,24 @@ class Sitl:
             d["marker_x"], d["marker_y"] = self.body.marker_xy()
         return d
 
+    def truth_bytes(self, t: float) -> bytes:
+        """The truth payload as JSON bytes (fast path; `zenoh_session.encode` if not finite)."""
+        st = self.body.state
+        u = self.body.u
+        vals = (t,) + tuple(st) + tuple(u)
+        if not all(map(math.isfinite, vals)):
+            return encode(self.truth_payload(t))
+        s = (_TRUTH_FMT % ((self.truth_seq,) + vals))
+        e = self.body.effects
+        if e.forward_m or e.left_m:
+            mx, my = self.body.marker_xy()
+            s = s[:-1] + ',"marker_x":%r,"marker_y":%r}' % (mx, my)
+        return s.encode()
+
     def publish_truth(self, t: float) -> None:
         self.truth_seq += 1
         try:
-            self.truth_pub(self.truth_payload(t))
+            self.truth_pub(self.truth_bytes(t))
         except Exception as e:  # zenoh trouble must not stop the vehicle
             self.count("truth_errors")
             self._report_error("truth", e)
@@ -563,6 +578,11 @@ class Sitl:
                 f"truth={self.truth_seq} truth_errors={self.counts.get('truth_errors', 0)} "
                 f"handler_errors={self.counts.get('handler_errors', 0)} "
                 f"mode={self.ap.mode_name} armed={int(self.ap.armed)}")
+
+
+_TRUTH_FMT = ('{"schema":"rover.truth/1","seq":%d,"t":%r,'
+              + ",".join(f'"{n}":%r' for n in STATE_NAMES)
+              + ',"steer_pwm":%r,"throttle_pwm":%r}')
 
 
 def _param_name(pid) -> str:
