@@ -140,7 +140,14 @@ def run(args) -> int:
                 "transport": args.transport, "exit_reason": s.get("exit_reason"), "gcs_exit_code": gcs_code,
                 "hold_events": s.get("hold_events"), "wall_s": time.monotonic() - t0,
             }
-            ok = gcs_code == 0 and result["rmse_lateral"] is not None
+            expect = min(s.get("path_length_m") or 0.0, (s.get("v_ref_mps") or 0.4) * (s.get("duration_s") or 0.0))
+            result["progress_m"] = s.get("progress_m")
+            result["hold_share"] = s.get("hold_share")
+            ok = gcs_code == 0 and result["rmse_lateral"] is not None and (s.get("progress_m") or 0.0) >= 0.5 * expect
+            if not ok:
+                print(f"rover-gcs demo: FAILED: GCS exit {gcs_code}, progress {s.get('progress_m') or 0:.1f} m of "
+                      f"~{expect:.1f} m expected, {100 * (s.get('hold_share') or 0):.0f} % of the run in safety hold",
+                      file=sys.stderr, flush=True)
             code = 0 if ok else 1
     except KeyboardInterrupt:
         print("rover-gcs demo: interrupted; children stopped", file=sys.stderr, flush=True)
@@ -170,4 +177,5 @@ def _summary_text(r: dict) -> str:
             f"  estimate RMSE    {f(r['rmse_estimate_xy'], 'm')}\n"
             f"  duration {r['duration_s'] or 0:.1f} s sim in {r['wall_s']:.1f} s wall, {r['mocap_frames']} mocap "
             f"frames, {r['rc_overrides_sent']} RC overrides, {r['exit_reason']}\n"
+            f"  progress {r.get('progress_m') or 0:.1f} m along the path, {100 * (r.get('hold_share') or 0):.0f} % in safety hold\n"
             f"  tlog {r['tlog']}\n  run dir {r['run_dir']}")

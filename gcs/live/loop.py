@@ -60,6 +60,8 @@ class LiveConfig:
     safety: sup.SafetyLimits = sup.SafetyLimits()
     arm_force: bool = False
     end_neutral_s: float = field_range(0.0, 10.0, default=0.3)
+    max_hold_s: float = field_range(0.0, None, default=10.0)
+    """A safety hold lasting longer than this (vehicle time) ends the run (exit 4); 0 = never."""
     source_system: int = field_range(1, 255, default=255)
     progress_every_s: float = field_range(0.0, None, default=5.0)
 
@@ -153,6 +155,7 @@ class VehicleLoop:
         self.latency_s: list[float] = []
         self.sent_at_seq: dict[int, float] = {}
         self.hold_events = 0
+        self.hold_since_wall: float | None = None
         self.est_last: np.ndarray | None = None
         self.var_last: np.ndarray | None = None
         self.runlog = RunLog(self.run_dir / RUN_LOG_NAME)
@@ -353,6 +356,10 @@ class VehicleLoop:
         self.sv, v = sup.check(self.sv, now, pos, var, self.limits)
         if v.changed:
             self._on_verdict(v)
+            self.hold_since_wall = now if v.action == "hold" else None
+        if (self.sv.action == "hold" and self.cfg.max_hold_s > 0 and self.hold_since_wall is not None
+                and now - self.hold_since_wall > self.limits.wall_limit(self.cfg.max_hold_s)):
+            self.finish_request(f"safety hold for more than {self.cfg.max_hold_s:g} s: {self.sv.reason}", code=4)
         if self.phase != "drive":
             return
         if not self.dry_run and c is not None:
@@ -482,6 +489,8 @@ class VehicleLoop:
                                "mocap_rejected": self.n_rejected, "control_steps": self.n_ctrl,
                                "rc_overrides_sent": self.n_overrides, "hold_events": self.hold_events,
                                "duration_s": float(t[-1] - t[0]) if t.size > 1 else 0.0,
+                               "hold_share": float(np.mean(act[drive] == "hold")) if drive.any() else 0.0,
+                               "v_ref_mps": self.cfg.v_ref_mps, "progress_m": 0.0,
                                "run_dir": str(self.run_dir), "tlog": str(self.run_dir / TLOG_NAME),
                                "run_log": str(self.run_dir / RUN_LOG_NAME),
                                "pose_log": str(self.run_dir / POSE_LOG_NAME),
@@ -507,10 +516,14 @@ class VehicleLoop:
                 res["rmse_orientation"] = float(rmse(te.heading_rad))
                 res["rmse_estimate_xy"] = float(np.sqrt(np.nanmean(d["est_err_xy"][drive] ** 2)))
                 res["truth_source"] = "sitl"
+                fin = te.s_m[np.isfinite(te.s_m)]
+                res["progress_m"] = float(fin[-1]) if fin.size else 0.0
             else:   # a real vehicle: no truth, the estimate's errors are all we have
                 res["rmse_lateral"] = res["rmse_lateral_estimate"]
                 res["rmse_orientation"] = float(rmse(e.heading_rad))
                 res["truth_source"] = "none (errors of the estimate)"
+                fin = e.s_m[np.isfinite(e.s_m)]
+                res["progress_m"] = float(fin[-1]) if fin.size else 0.0
         return res
 
 

@@ -1,0 +1,89 @@
+"""End to end: rover-sitl + mocap-bridge + rover-gcs run on loopback (real processes).
+
+Tracking with outliers over UDP against the offline framework (gcs/closed_loop.py) with the same
+settings; the tlog read back with pymavlink; speedup 1 and 10 agree on a short run."""
+import os
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+
+from gcs.live.harness import Stack  # noqa: E402
+from gcs.live.mavlink_client import RC_IGNORE, read_tlog  # noqa: E402
+
+pytestmark = [pytest.mark.e2e, pytest.mark.integration]
+
+PATH = "sine:amplitude=1,wavelength=8,length=32"
+FILTER = "ekf_aqr"
+SPEEDUP = float(os.environ.get("E2E_SPEEDUP", "10"))
+
+
+def offline_lateral_rmse(duration_s: float, filt: str, n: int = 8) -> np.ndarray:
+    from gcs.bench.tracking import make_observer
+    from gcs.closed_loop import TrialGroup, run_closed_loop
+    from gcs.paths import make_path
+    from mocap_bridge.disturbances import load_disturbance
+    from sitl_rover.vehicle import load_vehicle
+
+    res = run_closed_loop(make_path(PATH), [TrialGroup("stanley", n, disturbance=load_disturbance("outliers"))],
+                          load_vehicle("dcsc_rover"), observer=make_observer(filt, 1e-3, "dcsc_rover"),
+                          rng=np.random.default_rng(3), max_duration_s=duration_s)
+    return np.sqrt(np.nanmean(res.lateral_m ** 2, axis=1))
+
+
+def test_tracking_outliers_udp_matches_offline_and_tlog(tmp_path):
+    dur = 60.0
+    with Stack(tmp_path, speedup=SPEEDUP, transport="udp", path=PATH) as st:
+        st.start_sitl()
+        st.start_gcs(filter=FILTER, duration_s=dur)
+        st.start_bridge("outliers")
+        code = st.wait_gcs(60)
+        s = st.gcs_summary()
+    assert code == 0, s.get("exit_reason")
+    assert s["exit_reason"] == "duration reached"
+    # a loaded machine can starve the bridge at speedup 10 (a real sim-time mocap gap: the GCS
+    # holds, then resumes); allow a little of that, not more
+    assert s["hold_share"] < 0.05
+    assert s["duration_s"] == pytest.approx(dur, abs=0.3)
+    off = offline_lateral_rmse(dur, FILTER)
+    print(f"live lateral RMSE {s['rmse_lateral']:.4f} m, offline {off.mean():.4f} m (trials {off.round(4)}); "
+          f"estimate RMSE {s['rmse_estimate_xy']:.4f} m")
+    assert s["rmse_lateral"] <= 1.5 * off.mean()
+    assert s["rmse_estimate_xy"] < 0.10
+    assert s["progress_m"] > 0.7 * 0.4 * dur
+    # tlog: pymavlink reads it back; it holds our overrides (sysid 255, ch1/ch3 driven, rest ignored),
+    # the release (0) and the vehicle's own messages
+    msgs = read_tlog(s["tlog"])
+    ov = [m for m in msgs if m.get_type() == "RC_CHANNELS_OVERRIDE"]
+    assert len(ov) == s["rc_overrides_sent"]
+    assert all(m.get_srcSystem() == 255 for m in ov)
+    driven = [m for m in ov if m.chan1_raw not in (0, RC_IGNORE)]
+    assert len(driven) > 0.8 * len(ov)
+    assert all(m.chan2_raw == RC_IGNORE and m.chan8_raw == RC_IGNORE for m in ov)
+    assert len({m.chan1_raw for m in driven}) > 10     # the steering actually varies
+    assert ov[-1].chan1_raw == 0 and ov[-1].chan3_raw == 0
+    from_vehicle = {m.get_type() for m in msgs if m.get_srcSystem() == 1}
+    assert {"HEARTBEAT", "PARAM_VALUE", "COMMAND_ACK", "SERVO_OUTPUT_RAW"} <= from_vehicle
+    # the contract pose log is readable by the core reader and carries SERVO outputs
+    from rover_common.pose_log import read_pose_log
+
+    pl = read_pose_log(s["pose_log"])
+    assert len(pl) == s["mocap_frames"] and np.nanmax(pl.throttle) > 1550
+
+
+def test_speedup_1_and_10_agree(tmp_path):
+    dur = 8.0
+    out = {}
+    for k in (10, 1):
+        with Stack(tmp_path / f"k{k}", speedup=k, transport="udp", path=PATH) as st:
+            st.start_sitl()
+            st.start_gcs(filter=FILTER, duration_s=dur)
+            st.start_bridge("clean")
+            assert st.wait_gcs(60) == 0
+            out[k] = st.gcs_summary()
+    a, b = out[1]["rmse_lateral"], out[10]["rmse_lateral"]
+    pa, pb = out[1]["progress_m"], out[10]["progress_m"]
+    print(f"speedup 1: lateral {a:.4f} m, progress {pa:.2f} m; speedup 10: lateral {b:.4f} m, progress {pb:.2f} m")
+    assert abs(a - b) <= 0.2 * max(a, b)
+    assert abs(pa - pb) <= 0.2 * max(pa, pb)
