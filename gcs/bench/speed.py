@@ -1,0 +1,195 @@
+"""`rover-gcs bench speed`: microseconds per filter step, ours against filterpy, in one run.
+
+The problem: the 3-state kinematic bicycle with [X, Y, psi] observations (thesis 5.3), Q and R
+of the kinematic scenario, the thesis's kinematic/Gaussian parameters for the thesis filters
+(EKF-B-adp at i = 2, the value of Tables 5.6/5.8). Single: B = 1 (the live GCS's call), one
+step per call. Batched: B = 100 trials per call, time per trial-step. Reference: filterpy's
+`ExtendedKalmanFilter` on the same problem (bicycle predict, Jacobian F, wrapped yaw residual,
+Q scaled by dt as ours), timed in the same process. Best of `--repeats` runs.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+import time
+
+import numpy as np
+
+from filters import registry
+from filters.params import FilterParams
+
+
+class FilterpyBicycleEKF:
+    """filterpy's ExtendedKalmanFilter on our bicycle problem (reference and test oracle)."""
+
+    def __init__(self, params: FilterParams, x0, p0):
+        from filterpy.kalman import ExtendedKalmanFilter
+
+        self.params = params
+        f = ExtendedKalmanFilter(dim_x=3, dim_z=3)
+        f.x = np.asarray(x0, float).reshape(3, 1).copy()
+        f.P = np.asarray(p0, float).copy()
+        f.R = params.r_matrix().copy()
+        self._q = params.q_matrix()
+        self._h = np.eye(3)
+        self.kf = f
+        p = params
+
+        def predict_x(u=0):
+            x = f.x
+            delta, v = u
+            if p.model == "rc_kinematic":
+                delta, v = p.k_delta * delta + p.delta0, p.k_v * v + p.v0
+            a = v * self._dt
+            psi = x[2, 0]
+            f.x = x + np.array([[a * math.cos(psi)], [a * math.sin(psi)],
+                                [a * math.tan(delta) / p.wheelbase_m]])
+
+        f.predict_x = predict_x
+
+    def _hj(self, x):
+        return self._h
+
+    def _hx(self, x):
+        return x
+
+    @staticmethod
+    def _residual(a, b):
+        d = a - b
+        d[2] = math.pi - (math.pi - d[2]) % (2 * math.pi)
+        return d
+
+    def step(self, y, u, dt):
+        f, p = self.kf, self.params
+        self._dt = dt
+        delta, v = u
+        if p.model == "rc_kinematic":
+            delta, v = p.k_delta * delta + p.delta0, p.k_v * v + p.v0
+        a = v * dt
+        psi = f.x[2, 0]
+        f.F = np.array([[1.0, 0.0, -a * math.sin(psi)], [0.0, 1.0, a * math.cos(psi)],
+                        [0.0, 0.0, 1.0]])
+        f.Q = self._q * (dt / p.q_dt_ref_s if p.q_dt_ref_s else 1.0)
+        f.predict(u=(u[0], u[1]))
+        if y is not None and np.all(np.isfinite(y)):
+            f.update(np.asarray(y, float).reshape(3, 1), self._hj, self._hx,
+                     residual=self._residual)
+
+    @property
+    def x(self):
+        return self.kf.x.ravel()
+
+    @property
+    def P(self):
+        return self.kf.P
+
+
+def _problem(n: int, b: int, seed: int):
+    rng = np.random.default_rng(seed)
+    from sitl_rover.dynamics import kinematic_bicycle_step
+
+    steer = rng.uniform(-0.3, 0.3, b)
+    x = np.zeros((b, 3))
+    ys = np.empty((n, b, 3))
+    for k in range(n):
+        x = kinematic_bicycle_step(x, 0.4, steer, 0.1, 0.33)
+        ys[k] = x + rng.normal(0, math.sqrt(1e-3), (b, 3))
+    ys[:, :, 2] = math.pi - (math.pi - ys[:, :, 2]) % (2 * math.pi)
+    u = np.stack([steer, np.full(b, 0.4)], axis=1)
+    return ys, u
+
+
+def bench_params(name: str) -> FilterParams:
+    p = registry.default_params(name, "kinematic", "gaussian")
+    if name == "ekf_b_adp":
+        p = p.replace(i=2.0)
+    return p
+
+
+def time_single(name: str, ys, u, repeats: int) -> float:
+    sp, p = registry.get(name), bench_params(name)
+    y1 = [ys[k, :1] for k in range(ys.shape[0])]
+    u1 = u[0]
+    best = math.inf
+    for _ in range(repeats):
+        bel = sp.init(np.zeros(3), 1e-3, p)
+        step = sp.step
+        t0 = time.perf_counter()
+        for y in y1:
+            bel, _ = step(bel, y, u1, 0.1, p)
+        best = min(best, time.perf_counter() - t0)
+    return best / len(y1) * 1e6
+
+
+def time_batched(name: str, ys, u, repeats: int) -> float:
+    sp, p = registry.get(name), bench_params(name)
+    n, b = ys.shape[0], ys.shape[1]
+    best = math.inf
+    for _ in range(repeats):
+        bel = sp.init(np.zeros((b, 3)), 1e-3, p)
+        step = sp.step
+        t0 = time.perf_counter()
+        for k in range(n):
+            bel, _ = step(bel, ys[k], u, 0.1, p)
+        best = min(best, time.perf_counter() - t0)
+    return best / (n * b) * 1e6
+
+
+def time_filterpy(ys, u, repeats: int) -> float:
+    p = bench_params("ekf")
+    y1 = [ys[k, 0] for k in range(ys.shape[0])]
+    u1 = (float(u[0, 0]), float(u[0, 1]))
+    best = math.inf
+    for _ in range(repeats):
+        f = FilterpyBicycleEKF(p, np.zeros(3), 1e-3 * np.eye(3))
+        t0 = time.perf_counter()
+        for y in y1:
+            f.step(y, u1, 0.1)
+        best = min(best, time.perf_counter() - t0)
+    return best / len(y1) * 1e6
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--steps", type=int, default=2000, help="single-filter steps per run")
+    parser.add_argument("--batched-steps", type=int, default=300, help="batched steps per run")
+    parser.add_argument("--trials", type=int, default=100, help="batch size B")
+    parser.add_argument("--repeats", type=int, default=3, help="best of this many runs")
+    parser.add_argument("--seed", type=int, default=0)
+
+
+def run(args) -> int:
+    from gcs.cli import write_json
+
+    t_start = time.perf_counter()
+    ys1, u1 = _problem(args.steps, 1, args.seed)
+    ysb, ub = _problem(args.batched_steps, args.trials, args.seed + 1)
+    res: dict = {"filters": {}, "reference": {}}
+    fp = time_filterpy(ys1, u1, args.repeats)
+    res["reference"]["filterpy_ekf_us_per_step"] = fp
+    print(f"{'filter':<12} {'i':>3} {'us/step (B=1)':>14} {'us/trial-step (B=%d)' % args.trials:>22}"
+          f" {'filterpy/this':>14}")
+    for name in registry.names():
+        s = time_single(name, ys1, u1, args.repeats)
+        bt = time_batched(name, ysb, ub, args.repeats)
+        n_iter = bench_params(name).n_iter if name not in ("ekf", "wolf", "ekf_aqr") else 1
+        res["filters"][name] = {"us_per_step": s, "us_per_trial_step_batched": bt, "i": n_iter}
+        print(f"{name:<12} {n_iter:>3} {s:>14.2f} {bt:>22.3f} {fp / s:>14.2f}", flush=True)
+    print(f"{'filterpy EKF':<12} {1:>3} {fp:>14.2f}")
+    f = res["filters"]
+    ratios = {"filterpy_over_ekf": fp / f["ekf"]["us_per_step"],
+              "ekf_b_adp_i2_over_filterpy": f["ekf_b_adp"]["us_per_step"] / fp,
+              "ekf_batched_us_per_trial_step": f["ekf"]["us_per_trial_step_batched"]}
+    targets = {"ekf_3x_faster_than_filterpy": ratios["filterpy_over_ekf"] >= 3.0,
+               "ekf_b_adp_i2_not_slower_than_filterpy": ratios["ekf_b_adp_i2_over_filterpy"] <= 1.0,
+               "ekf_batched_le_1us": ratios["ekf_batched_us_per_trial_step"] <= 1.0}
+    res["ratios"] = ratios
+    res["targets"] = targets
+    res["elapsed_s"] = time.perf_counter() - t_start
+    print(f"\nfilterpy EKF / our EKF (B=1): {ratios['filterpy_over_ekf']:.2f}x "
+          f"(target >= 3: {'met' if targets['ekf_3x_faster_than_filterpy'] else 'NOT met'})")
+    print(f"our EKF-B-adp (i=2) / filterpy EKF: {ratios['ekf_b_adp_i2_over_filterpy']:.2f} "
+          f"(target <= 1: {'met' if targets['ekf_b_adp_i2_not_slower_than_filterpy'] else 'NOT met'})")
+    print(f"our EKF batched: {ratios['ekf_batched_us_per_trial_step']:.3f} us per trial-step "
+          f"(target <= 1: {'met' if targets['ekf_batched_le_1us'] else 'NOT met'})")
+    write_json(args, res)
+    return 0
