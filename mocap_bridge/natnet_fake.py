@@ -61,8 +61,12 @@ class FakeNatNetServer(threading.Thread):
         nxt = time.monotonic()
         frame = 0
         info = encode_server_info(natnet_version=self.version + (0,) * (4 - len(self.version)))
+        import select
         while not self.stop.is_set():
+            wait = min(0.05, max(0.0, nxt - time.monotonic())) if self.clients else 0.05
             try:
+                if not select.select([self.sock], [], [], wait)[0]:
+                    raise BlockingIOError
                 data, addr = self.sock.recvfrom(2048)
                 try:
                     msg_id, _ = split_packet(data)
