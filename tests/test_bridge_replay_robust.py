@@ -15,7 +15,7 @@ from mocap_bridge.harness import (BridgeProcess, Collector, bridge_command, clie
 from rover_common.pose_log import read_pose_log, write_pose_log
 from rover_common.zenoh_session import TRUTH_SCHEMA, truth_key
 
-pytestmark = pytest.mark.integration
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
 
 
 def _log(tmp_path, n=400, nan_rows=(), dup_rows=()):

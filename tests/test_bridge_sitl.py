@@ -16,7 +16,7 @@ from scipy import stats as sps
 from mocap_bridge.harness import BridgeProcess, Collector, client_session, truth_payload, wait_matched
 from rover_common.zenoh_session import truth_key
 
-pytestmark = pytest.mark.integration
+pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
 
 RATE_HZ = 120.0
 

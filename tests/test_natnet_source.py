@@ -94,6 +94,7 @@ def test_independent_natnet_package_parses_our_frames():
 
 
 @pytest.mark.integration
+@pytest.mark.timeout(90)
 @pytest.mark.parametrize("ver", [(3, 1), (4, 1)])
 def test_bridge_against_fake_motive(tmp_path, ver):
     """Two rovers by rigid body id, an unmapped body, untracked frames and garbage packets."""
@@ -134,6 +135,7 @@ def test_bridge_against_fake_motive(tmp_path, ver):
 
 
 @pytest.mark.integration
+@pytest.mark.timeout(90)
 def test_bridge_natnet_z_up_axes_from_config(tmp_path):
     axes = AxisMap(x="x", y="y", z="z", yaw_offset_rad=0.5)
     srv = FakeNatNetServer(bodies=(4,), rate_hz=100.0, version=(4, 1), axes=axes)
