@@ -135,7 +135,14 @@ class Sitl:
         p = self.body.params
         steer = ap.output_pwm(apm.FN_STEERING, p.steer_trim)
         thr = ap.output_pwm(apm.FN_THROTTLE, p.throttle_trim)
-        self.body.step(steer, thr, t, self.clock.dt_s)
+        prev = self.body.state
+        st = self.body.step(steer, thr, t, self.clock.dt_s)
+        if not (math.isfinite(st[0]) and math.isfinite(st[1]) and math.isfinite(st[2])
+                and math.isfinite(st[3])):
+            # cannot happen with a valid profile; never let NaN reach the GCS or the bridge
+            self.count("physics_nonfinite")
+            self._report_error("physics", FloatingPointError("non-finite state; vehicle stopped"))
+            self.body.state = prev[:3] + (0.0,) * 5
         t = self.clock.advance()
         if ap.texts:
             self.flush_texts()
@@ -183,8 +190,7 @@ class Sitl:
     def _telemetry(self, t: float) -> None:
         hub = self.hub
         if hub.new_channels:
-            for ch in hub.take_new_channels():
-                ch.sched = StreamSchedule(self.group_rates(ch), t)
+            self._init_new_channels(t)
         cache: dict = {}
         for ch in hub.channels:
             if ch.param_queue:
@@ -195,7 +201,12 @@ class Sitl:
             for name in sched.due(t):
                 msg = cache.get(name)
                 if msg is None:
-                    msg = cache[name] = self.tm.build(name)
+                    try:
+                        msg = cache[name] = self.tm.build(name)
+                    except Exception as e:  # e.g. a non-finite state: count, keep going
+                        self.count("telemetry_errors")
+                        self._report_error(f"telemetry {name}", e)
+                        continue
                 ch.send(msg)
 
     # -- parameters ------------------------------------------------------------------------
@@ -532,9 +543,16 @@ class Sitl:
             if timeout > 0:
                 time.sleep(timeout)
             return
-        for ch, msgs in self.hub.poll(timeout):
+        events = self.hub.poll(timeout)
+        if self.hub.new_channels:
+            self._init_new_channels(self.clock.t_s)
+        for ch, msgs in events:
             for m in msgs:
                 self.handle(ch, m)
+
+    def _init_new_channels(self, t: float) -> None:
+        for ch in self.hub.take_new_channels():
+            ch.sched = StreamSchedule(self.group_rates(ch), t)
 
     def run(self, duration_s: float | None = None, on_ready=None) -> None:
         """Run until `stop_requested` or `duration_s` of simulated time."""

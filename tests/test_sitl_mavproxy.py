@@ -99,3 +99,28 @@ def test_mavproxy_params_mode_arm_and_rc(tmp_path):
         mp.close()
         code, out, err = s.stop()
     assert code == 0 and "handler_errors=0" in out, out + err
+
+
+def test_mavproxy_non_interactive_cmd(tmp_path):
+    s = SitlProc(["--no-zenoh", "--speedup", "2"], tmp_path)
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    mp = subprocess.Popen([sys.executable, MAVPROXY, f"--master=tcp:127.0.0.1:{s.tcp}",
+                           "--no-state", "--non-interactive", "--cmd", "mode MANUAL; arm throttle"],
+                          stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
+                          stderr=subprocess.STDOUT, text=True, cwd=str(tmp_path), env=env)
+    try:
+        watcher = s.connect(sysid=250)
+        hb = recv(watcher, "HEARTBEAT", 30, lambda h: h.get_srcSystem() == 1
+                  and h.base_mode == 193 and h.custom_mode == 0)
+        watcher.close()
+    finally:
+        mp.terminate()
+        try:
+            out, _ = mp.communicate(timeout=10)
+        except subprocess.TimeoutExpired:
+            mp.kill()
+            out, _ = mp.communicate()
+        code, sout, err = s.stop()
+    assert hb is not None, out  # MANUAL and armed, driven by MAVProxy's --cmd
+    assert "Throttle armed" in out or "ARMED" in out, out
+    assert code == 0 and "handler_errors=0" in sout, sout + err
