@@ -59,6 +59,8 @@ def build_parser(prog: str = "rover-sitl") -> argparse.ArgumentParser:
     ap.add_argument("--udp-out", type=_hostport, default=None, metavar="HOST:PORT",
                     help="send telemetry to a GCS listening there (e.g. 127.0.0.1:14550) and "
                          "accept its replies")
+    ap.add_argument("--sysid", type=int, default=None, metavar="N",
+                    help="set SYSID_THISMAV (1..255) for this run, like ArduPilot's --sysid")
     ap.add_argument("--speedup", type=float, default=1.0, help="sim seconds per wall second")
     ap.add_argument("--seed", type=int, default=0, help="random seed (the model itself is "
                     "deterministic; reserved for stochastic extensions)")
@@ -141,6 +143,10 @@ def _run(args) -> int:
     except (ParamFileError, ConfigError) as e:
         return fail(f"{e}")
 
+    if args.sysid is not None:
+        if not 1 <= args.sysid <= 255:
+            return fail("--sysid must be 1..255")
+        sitl.params.set("SYSID_THISMAV", args.sysid)
     tcp_port = None if args.no_tcp else (5760 + 10 * args.instance if args.tcp is None
                                          else args.tcp)
     try:

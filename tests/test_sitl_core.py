@@ -277,3 +277,22 @@ def test_truth_payload_and_marker_offset():
         assert k in d
     assert d["schema"] == "rover.truth/1"
     assert d["marker_x"] == pytest.approx(0.1) and d["x"] == 0.0
+
+
+def test_ned_conversion_of_telemetry():
+    s = Sitl(SitlConfig(vehicle=load_vehicle()))
+    psi = 0.3
+    s.body.state = (1.0, 2.0, psi, 0.5, 0.0, 0.2, 0.0, 0.0)  # 1 m east, 2 m north
+    lp = s.tm.build("LOCAL_POSITION_NED")
+    assert (lp.x, lp.y, lp.z) == pytest.approx((2.0, 1.0, 0.0))
+    assert lp.vx == pytest.approx(0.5 * math.sin(psi)) and lp.vy == pytest.approx(0.5 * math.cos(psi))
+    att = s.tm.build("ATTITUDE")
+    assert att.yaw == pytest.approx(math.pi / 2 - psi) and att.yawspeed == pytest.approx(-0.2)
+    g = s.tm.build("GLOBAL_POSITION_INT")
+    lat0, lon0, _ = s.home
+    assert g.lat > lat0 * 1e7 and g.lon > lon0 * 1e7
+    assert (g.lat - lat0 * 1e7) * 1e-7 * 6378137 * math.pi / 180 == pytest.approx(2.0, abs=0.02)
+    assert g.hdg == round(math.degrees(math.pi / 2 - psi) * 100)
+    s.body.state = (0.0, 0.0, math.pi, 0.0, 0.0, 0.0, 0.0, 0.0)  # facing west
+    assert s.tm.build("GLOBAL_POSITION_INT").hdg == 27000
+    assert s.tm.build("VFR_HUD").heading == 270
