@@ -153,6 +153,7 @@ class VehicleLoop:
         self.n_ctrl = 0
         self.n_estimates = 0
         self.latency_s: list[float] = []
+        self.latency_from_wall = -math.inf   # frames received earlier are not timed
         self.sent_at_seq: dict[int, float] = {}
         self.hold_events = 0
         self.hold_since_wall: float | None = None
@@ -272,7 +273,8 @@ class VehicleLoop:
                 self._control(t)
                 if self.sv.action == "drive" and not self.dry_run and self.client is not None:
                     self._send_rc(*self.cmd_rc)
-                    self.latency_s.append(time.monotonic() - wall_rx)
+                    if wall_rx >= self.latency_from_wall:
+                        self.latency_s.append(time.monotonic() - wall_rx)
                     if len(self.latency_s) > 100000:
                         del self.latency_s[:50000]
                     if m.get("seq") is not None:
