@@ -7,8 +7,9 @@ map generator (`gcs.paths`) -> controller (`gcs.controllers`) -> command map (`g
 
 Pure: seeded by explicit `numpy.random.Generator`s, no I/O. One call runs many trials at once:
 the batch is the concatenation of `TrialGroup`s, each with its own controller (and parameters)
-and disturbance; the observer (one filter with one parameter set) is shared by the whole batch,
-so e.g. 3 controllers x 3 disturbances x 20 trials run as one B = 180 batch per filter.
+disturbance and optionally its own observer. The simulator runs the whole batch at once; each
+filter steps over the trials that use it and each controller (name + parameters) over its
+trials, so e.g. 3 controllers x 7 filters x 3 disturbances x 20 trials are one B = 1260 loop.
 
 Timing at step k (t_k = k dt): the truth x_k is observed (y_k, possibly nothing / stale); the
 observer predicts over [t_{k-1}, t_k] with the command u_{k-1} and updates with y_k; the
@@ -44,6 +45,8 @@ class TrialGroup:
     """`n_trials` trials with one controller and one disturbance (None: perfect observations).
 
     ctrl_params None means `controllers.controller_params(controller, vehicle)` (Table 6.2).
+    observer None means the `run_closed_loop` argument (ground truth / raw observations if that
+    is None too).
     """
 
     controller: str
@@ -51,6 +54,10 @@ class TrialGroup:
     ctrl_params: Any = None
     disturbance: Any = None
     label: str = ""
+    observer: Any = None
+    seed: Any = None
+    """Seed (int or sequence) of this group's own disturbance and process-noise draws, so
+    groups that differ only in filter or controller see the same noise; None: the run's rng."""
 
 
 @dataclass(frozen=True)
@@ -111,27 +118,32 @@ class ClosedLoopResult:
         return np.flatnonzero(self.group == i)
 
 
-def _draw_disturbances(groups, n_t, dt_s, rng):
-    """Per-trial disturbance draws on the grid: noise (B, n_t, 3), src index (B, n_t),
-    outlier, stale (B, n_t). Perfect observation where a group's disturbance is None."""
+def _draw_disturbances(groups, n_t, dt_s, rng, process_noise_var):
+    """Per-trial draws on the grid: noise (B, n_t, 3), src index (B, n_t), outlier, stale
+    (B, n_t), process noise (B, n_t, 3). Perfect observation where a group's disturbance is
+    None; a group with a `seed` draws from its own generator."""
     from mocap_bridge.disturbances import disturb_batch
 
     t = np.arange(n_t) * dt_s
-    noise, src, outl, stale = [], [], [], []
+    noise, src, outl, stale, proc = [], [], [], [], []
+    pstd = None if process_noise_var is None else np.sqrt(np.asarray(process_noise_var, float))
     for g in groups:
+        r = rng if g.seed is None else np.random.default_rng(g.seed)
         if g.disturbance is None:
             noise.append(np.zeros((g.n_trials, n_t, 3)))
             src.append(np.broadcast_to(np.arange(n_t), (g.n_trials, n_t)).copy())
             outl.append(np.zeros((g.n_trials, n_t), bool))
             stale.append(np.zeros((g.n_trials, n_t), bool))
-            continue
-        obs = disturb_batch(np.zeros((g.n_trials, n_t, 3)), t, g.disturbance, rng)
-        noise.append(np.nan_to_num(obs.y))
-        src.append(obs.src_index)
-        outl.append(obs.outlier)
-        stale.append(obs.stale)
+        else:
+            obs = disturb_batch(np.zeros((g.n_trials, n_t, 3)), t, g.disturbance, r)
+            noise.append(np.nan_to_num(obs.y))
+            src.append(obs.src_index)
+            outl.append(obs.outlier)
+            stale.append(obs.stale)
+        proc.append(np.zeros((g.n_trials, n_t, 3)) if pstd is None else
+                    r.standard_normal((g.n_trials, n_t, 3)) * pstd)
     return (np.concatenate(noise), np.concatenate(src), np.concatenate(outl),
-            np.concatenate(stale))
+            np.concatenate(stale), np.concatenate(proc))
 
 
 def run_closed_loop(path: Path, groups: Sequence[TrialGroup], vehicle: VehicleParams,
@@ -160,16 +172,23 @@ def run_closed_loop(path: Path, groups: Sequence[TrialGroup], vehicle: VehiclePa
     if b == 0:
         raise ValueError("no trials")
     gidx = np.repeat(np.arange(len(groups)), sizes)
-    specs = [ctl.get(g.controller) for g in groups]
-    params = [g.ctrl_params if g.ctrl_params is not None else
-              ctl.controller_params(g.controller, vehicle) for g in groups]
-    slices = []
-    start = 0
-    for n in sizes:
-        slices.append(slice(start, start + n))
-        start += n
+    offsets = np.concatenate([[0], np.cumsum(sizes)])
+    # controller blocks: one step call per (controller, params) over all its trials
+    cblocks: dict = {}
+    for gi, g in enumerate(groups):
+        prm = g.ctrl_params if g.ctrl_params is not None else \
+            ctl.controller_params(g.controller, vehicle)
+        key = (g.controller, prm)
+        cblocks.setdefault(key, []).append(np.arange(offsets[gi], offsets[gi + 1]))
+    cblocks = {k: np.concatenate(v) for k, v in cblocks.items()}
+    # observer blocks: one filter step per observer over its trials; None = feedback of y
+    oblocks: dict = {}
+    for gi, g in enumerate(groups):
+        ob = g.observer if g.observer is not None else observer
+        oblocks.setdefault(id(ob), [ob, []])[1].append(np.arange(offsets[gi], offsets[gi + 1]))
+    oblocks = {k: (v[0], np.concatenate(v[1])) for k, v in oblocks.items()}
     n_t = int(math.floor(max_duration_s / dt_s + 1e-9)) + 1
-    noise, src, outl, stale = _draw_disturbances(groups, n_t, dt_s, rng)
+    noise, src, outl, stale, proc = _draw_disturbances(groups, n_t, dt_s, rng, process_noise_var)
 
     x = np.zeros((b, 8))
     p0 = path.start_pose()
@@ -189,11 +208,11 @@ def run_closed_loop(path: Path, groups: Sequence[TrialGroup], vehicle: VehiclePa
     n_steps = np.zeros(b, dtype=int)
     s_truth = project(path, x[:, :2]).s_m
 
-    belief = None
+    beliefs: dict = {}
     last_y = None
-    states: list = [None] * len(groups)
+    cstates: dict = {k: None for k in cblocks}
     spd_state = SpeedLoopState()
-    u_prev = None
+    u_prev = np.zeros((b, 2))
     for k in range(n_t):
         pose = observe_pose(x, effects)
         truth[active, k] = x[active]
@@ -208,30 +227,34 @@ def run_closed_loop(path: Path, groups: Sequence[TrialGroup], vehicle: VehiclePa
             y[ii] = base + noise[ii, k]
             y[ii, 2] = wrap_angle(y[ii, 2])
         obs_hist[active, k] = y[active]
-        if observer is None:
-            # ground-truth / raw-observation feedback: hold the last delivered observation
-            last_y = y.copy() if last_y is None else np.where(have[:, None], y, last_y)
-            est = last_y
-        else:
-            if belief is None:
-                belief = observer.spec.init(np.broadcast_to(pose, (b, 3)).copy(),
-                                            np.broadcast_to(observer.P0, (b, 3, 3)).copy(),
-                                            observer.params)
-                est = np.asarray(belief.x, dtype=float)[:, :3]
+        # before any delivery the known initial pose stands in (thesis 3.1.1: w_0 is the
+        # initial state)
+        last_y = np.where(have[:, None], y, pose if last_y is None else last_y)
+        est = np.empty((b, 3))
+        for key, (ob, idx) in oblocks.items():
+            if ob is None:
+                # ground-truth / raw-observation feedback: the last delivered observation
+                est[idx] = last_y[idx]
+            elif key not in beliefs:
+                beliefs[key] = ob.spec.init(pose[idx].copy(),
+                                            np.broadcast_to(ob.P0, (len(idx), 3, 3)).copy(),
+                                            ob.params)
+                est[idx] = np.asarray(beliefs[key].x, dtype=float)[:, :3]
             else:
-                belief, info = observer.spec.step(belief, y, u_prev, dt_s, observer.params)
-                est = np.asarray(belief.x, dtype=float)[:, :3]
+                beliefs[key], info = ob.spec.step(beliefs[key], y[idx], u_prev[idx], dt_s,
+                                                  ob.params)
+                est[idx] = np.asarray(beliefs[key].x, dtype=float)[:, :3]
                 get = info.get if isinstance(info, dict) else (lambda n: getattr(info, n, None))
                 if get("inlier_prob") is not None:
-                    inl[:, k] = np.asarray(get("inlier_prob"), float)
+                    inl[idx, k] = np.asarray(get("inlier_prob"), float)
                 if get("q_norm") is not None:
-                    qn[:, k] = np.asarray(get("q_norm"), float)
+                    qn[idx, k] = np.asarray(get("q_norm"), float)
         est_hist[active, k] = est[active]
         delta = np.zeros(b)
         v = np.zeros(b)
-        for gi, (spec, prm, sl) in enumerate(zip(specs, params, slices)):
-            (d_g, v_g), states[gi] = spec.step(states[gi], est[sl], path, prm)
-            delta[sl], v[sl] = d_g, v_g
+        for key, idx in cblocks.items():
+            (d_g, v_g), cstates[key] = ctl.get(key[0]).step(cstates[key], est[idx], path, key[1])
+            delta[idx], v[idx] = d_g, v_g
         steer_u, thr_u = to_pwm(cmap, delta, v)
         if speed_loop is not None:
             thr_u, spd_state = speed_loop_step(spd_state, est, np.where(v > 0, v, v_ref_mps),
@@ -241,16 +264,17 @@ def run_closed_loop(path: Path, groups: Sequence[TrialGroup], vehicle: VehiclePa
         thr_u = np.where(active, thr_u, vehicle.throttle_trim)
         cmd[active, k] = np.stack([delta, v, steer_u, thr_u], axis=1)[active]
         u = np.stack([steer_u, thr_u], axis=1)
-        if observer is not None:
-            u_prev = (observer.input_fn(steer_u, thr_u, delta, v) if observer.input_fn
-                      else u)
+        for key, (ob, idx) in oblocks.items():
+            if ob is not None:
+                u_prev[idx] = (ob.input_fn(steer_u[idx], thr_u[idx], delta[idx], v[idx])
+                               if ob.input_fn else u[idx])
         if progress is not None:
             progress(k + 1, n_t)
         if k == n_t - 1 or not active.any():
             break
         x = rc_dynamic_step(x, u, dt_s, vehicle, effects, k * dt_s)
         if process_noise_var is not None:
-            x[:, :3] += rng.standard_normal((b, 3)) * np.sqrt(np.asarray(process_noise_var, float))
+            x[:, :3] += proc[:, k]
         s_truth = project(path, x[:, :2], s_hint=s_truth, back_m=0.3, ahead_m=1.0).s_m
         n_steps[active] += 1
         if not path.closed:

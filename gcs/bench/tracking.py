@@ -6,7 +6,8 @@
     per step, the observers assume Q = 1e-3 I (adaptive ones start from Lambda_0 = 1e-5 I).
 (c) Improper prior Q (thesis 6.5, Figs. 6.7/6.8): every observer assumes Q = 1e-5 I.
 
-All trials of one filter run as one batch (controllers x disturbances x trials). Prints the
+The grid and the improper-Q cells run as one batch (modes x filters x controllers x
+disturbances x trials; each filter steps its own trials). Prints the
 thesis's values beside ours, a findings check, writes `--json` (contracts section 8) and plots
 into `--plots DIR`.
 """
@@ -23,7 +24,13 @@ import numpy as np
 
 DISTURBANCES = ("gaussian", "outliers", "packet_loss")
 THESIS_FILTERS = ("ekf", "ekf_iw", "ekf_b", "ekf_b_adp", "ekf_iw_adp")
-CONTROLLER_ORDER = ("pure_pursuit", "stanley", "stanley_robust")
+CONTROLLER_CONFIGS = {
+    "pure_pursuit": ("pure_pursuit", {}),                        # Table 6.2: l_d = 0.1 m
+    "pure_pursuit_ld0.5": ("pure_pursuit", {"lookahead_m": 0.5}),  # Table 6.1's pick (6.2.3)
+    "stanley": ("stanley", {}),                                  # Table 6.2: k_c = 1.0
+    "stanley_robust": ("stanley_robust", {}),                    # ours
+}
+CONTROLLER_ORDER = ("pure_pursuit", "pure_pursuit_ld0.5", "stanley")
 SWEEP = {"pure_pursuit": (0.1, 0.2, 0.5, 1.0, 1.5, 2.0, 3.0),
          "stanley": (0.1, 0.5, 1.0, 2.0, 5.0, 10.0, 15.0),
          "stanley_robust": (0.5, 1.0, 2.0, 5.0)}
@@ -80,11 +87,16 @@ class _Progress:
         self.label, self.stream, self.t0, self.last = label, stream, time.perf_counter(), -1
 
     def __call__(self, k: int, n: int) -> None:
-        pct = int(100 * k / n) // 20 * 20
-        if pct != self.last and self.stream.isatty():
-            self.last = pct
-            self.stream.write(f"\r  {self.label}: {pct:3d}% ")
+        pct = int(100 * k / n) // 10 * 10
+        if pct == self.last or pct >= 100:
+            return
+        self.last = pct
+        el = time.perf_counter() - self.t0
+        if self.stream.isatty():
+            self.stream.write(f"\r  {self.label}: {pct:3d}% ({el:.0f} s) ")
             self.stream.flush()
+        elif pct in (20, 40, 60, 80):
+            print(f"  {self.label}: {pct}% of the steps ({el:.0f} s)", flush=True)
 
     def done(self, extra: str = "") -> float:
         dt = time.perf_counter() - self.t0
@@ -99,43 +111,23 @@ class _Progress:
 def filter_names() -> list[str]:
     from filters import registry
 
-    names = list(getattr(registry, "FILTERS", None) or registry.names())
-    return names
+    return list(registry.names())
 
 
-def make_observer(name: str, q: float, vehicle, maps):
-    """An `Observer` for filter `name` with Table 6.2 parameters and assumed process noise q."""
+def make_observer(name: str, q: float, vehicle_name: str):
+    """An `Observer` for filter `name`: the registry's closed-loop defaults (Table 6.2, process
+    model eq. 3.9 on the PWM commands, R = 1e-3 I) with the assumed process noise ``q I``."""
     from filters import registry
 
     from ..closed_loop import Observer
 
     spec = registry.get(name)
-    table = {"ekf_b": {"alpha0": 1.31, "beta0": 3.92, "i": 8.0},
-             "ekf_b_adp": {"alpha0": 10.0, "beta0": 4.83, "nu0": 3.0, "i": 2.0},
-             "ekf_iw": {"nu0": 14.9, "i": 10.0},
-             "ekf_iw_adp": {"nuQ0": 17.6, "nuR0": 3.0, "i": 10.0}}.get(name, {})
-    base = registry.default_params(name, vehicle) if _takes_vehicle(registry.default_params) \
-        else registry.default_params(name)
-    fields = set(type(base).__dataclass_fields__)
-    kw = {k: v for k, v in table.items() if k in fields}
-    kw.update(Q=(q, q, q), R=(OBS_R, OBS_R, OBS_R), model="kinematic",
-              wheelbase_m=vehicle.l_f + vehicle.l_r)
-    params = base.replace(**{k: v for k, v in kw.items() if k in fields})
-
-    def input_fn(steer_pwm, throttle_pwm, delta_rad, v_mps):
-        # the process model sees the commanded steering angle and speed (thesis 3.1.1)
-        return np.stack([delta_rad, v_mps], axis=-1)
-
+    params = registry.default_params(name, vehicle=vehicle_name).replace(Q=(q, q, q))
+    input_fn = None
+    if params.model == "kinematic":
+        def input_fn(steer_pwm, throttle_pwm, delta_rad, v_mps):
+            return np.stack([delta_rad, v_mps], axis=-1)
     return Observer(spec=spec, params=params, P0=np.eye(3) * 1e-4, input_fn=input_fn, name=name)
-
-
-def _takes_vehicle(fn) -> bool:
-    import inspect
-
-    try:
-        return len(inspect.signature(fn).parameters) >= 2
-    except (TypeError, ValueError):
-        return False
 
 
 # --- parts --------------------------------------------------------------------------------------
@@ -205,47 +197,56 @@ def _with_ds(path_spec: str, ds: float):
     return resample(p.xy, ds, p.closed, p.name)
 
 
-def run_grid(path, vehicle, cmap, controllers, filters, n_trials, seed, duration_s, q_mode,
-             label) -> tuple[dict, dict]:
-    """One batched closed loop per filter: controllers x disturbances x trials.
+def run_grid(path, vehicle, vehicle_name, cmap, ckeys, filters, n_trials, seed, duration_s,
+             modes=("proper", "improper")) -> tuple[dict, Any]:
+    """Every cell of the framework grid and the improper-Q experiment in ONE batched loop.
 
-    q_mode 'proper': Table 6.2 (Q = 1e-3 I, adaptive filters' prior 1e-5 I); 'improper': all
-    1e-5 I. Returns (table {C: {D: {F: metrics}}}, kept results {F: ClosedLoopResult})."""
+    Mode 'proper': Table 6.2 (assumed Q = 1e-3 I; the adaptive filters start from
+    Lambda_0 = 1e-5 I); 'improper': every filter assumes 1e-5 I. A cell (controller, disturbance,
+    trial) sees the same noise for every filter and mode (paired comparison). Returns
+    ({mode: {C: {D: {F: metrics}}}}, ClosedLoopResult) with group labels mode/filter/C/D.
+    """
     from mocap_bridge.disturbances import load_disturbance
 
+    from .. import controllers as ctl
     from ..closed_loop import TrialGroup, run_closed_loop
 
-    table: dict = {c: {d: {} for d in DISTURBANCES} for c in controllers}
-    kept = {}
     dists = {d: load_disturbance(d) for d in DISTURBANCES}
-    for fi, f in enumerate(filters):
-        q = SMALL_Q if (q_mode == "improper" or f in ADAPTIVE) else PRIOR_Q
-        obs = make_observer(f, q, vehicle, cmap.maps)
-        groups = [TrialGroup(c, n_trials, None, dists[d], f"{c}/{d}")
-                  for c in controllers for d in DISTURBANCES]
-        # the same seeds for every filter: paired comparison across filters
-        rng = np.random.default_rng([seed, 6 if q_mode == "proper" else 7])
-        prog = _Progress(f"{label} [{fi + 1}/{len(filters)}] {f}")
-        res = run_closed_loop(path, groups, vehicle, observer=obs, cmap=cmap, rng=rng,
-                              max_duration_s=duration_s, process_noise_var=[SIM_PROCESS_NOISE] * 3,
-                              progress=prog)
-        lat, hd, est = res.rmse("lateral_m"), res.rmse("heading_rad"), res.rmse("estimate_xy")
-        for gi, g in enumerate(groups):
-            sl = res.group_slice(gi)
-            c, d = g.label.split("/")
-            inl = res.inlier_prob[sl]
-            table[c][d][f] = {
-                "rmse_lateral": float(np.mean(lat[sl])),
-                "rmse_orientation": float(np.mean(hd[sl])),
-                "rmse_lateral_median": float(np.median(lat[sl])),
-                "emax_lateral": float(np.mean(np.nanmax(np.abs(res.lateral_m[sl]), axis=1))),
-                "rmse_estimate_xy": float(np.mean(est[sl])),
-                "finished_frac": float(np.mean(res.finished[sl])),
-                "inlier_prob_mean": (float(np.nanmean(inl)) if np.isfinite(inl).any() else None),
-            }
-        kept[f] = res
-        prog.done()
-    return table, kept
+    cparams = {c: ctl.controller_params(CONTROLLER_CONFIGS[c][0], vehicle,
+                                        **CONTROLLER_CONFIGS[c][1]) for c in ckeys}
+    groups = []
+    for mode in modes:
+        for f in filters:
+            q = SMALL_Q if (mode == "improper" or f in ADAPTIVE) else PRIOR_Q
+            obs = make_observer(f, q, vehicle_name)
+            for ci, c in enumerate(ckeys):
+                for di, d in enumerate(DISTURBANCES):
+                    groups.append(TrialGroup(CONTROLLER_CONFIGS[c][0], n_trials, cparams[c],
+                                             dists[d], f"{mode}/{f}/{c}/{d}", observer=obs,
+                                             seed=(seed, ci, di)))
+    prog = _Progress(f"{len(modes)} modes x {len(filters)} filters x {len(ckeys)} controllers x "
+                     f"{len(DISTURBANCES)} disturbances x {n_trials} trials = "
+                     f"{sum(g.n_trials for g in groups)} closed loops")
+    res = run_closed_loop(path, groups, vehicle, cmap=cmap, rng=np.random.default_rng(seed),
+                          max_duration_s=duration_s, process_noise_var=[SIM_PROCESS_NOISE] * 3,
+                          progress=prog)
+    prog.done()
+    lat, hd, est = res.rmse("lateral_m"), res.rmse("heading_rad"), res.rmse("estimate_xy")
+    tables: dict = {m: {c: {d: {} for d in DISTURBANCES} for c in ckeys} for m in modes}
+    for gi, g in enumerate(groups):
+        sl = res.group_slice(gi)
+        mode, f, c, d = g.label.split("/")
+        inl = res.inlier_prob[sl]
+        tables[mode][c][d][f] = {
+            "rmse_lateral": float(np.mean(lat[sl])),
+            "rmse_orientation": float(np.mean(hd[sl])),
+            "rmse_lateral_median": float(np.median(lat[sl])),
+            "emax_lateral": float(np.mean(np.nanmax(np.abs(res.lateral_m[sl]), axis=1))),
+            "rmse_estimate_xy": float(np.mean(est[sl])),
+            "finished_frac": float(np.mean(res.finished[sl])),
+            "inlier_prob_mean": (float(np.nanmean(inl)) if np.isfinite(inl).any() else None),
+        }
+    return tables, res
 
 
 # --- printing -----------------------------------------------------------------------------------
@@ -278,46 +279,62 @@ def _print_grid(title: str, table: dict, filters) -> None:
 
 
 def findings(sweep: list, grid: dict, improper: dict, filters) -> list[dict]:
-    """The thesis's chapter-6 findings checked on our numbers."""
+    """The thesis's chapter-6 findings checked on our numbers (one line each)."""
     out = []
 
     def add(name, ok, detail):
         out.append({"finding": name, "holds": bool(ok), "detail": detail})
 
+    def tracks(cell):
+        return cell is not None and cell["finished_frac"] >= 0.9
+
     if sweep:
-        best = min(r["rmse_lateral"] for r in sweep if r["controller"] in ("pure_pursuit", "stanley"))
-        tuned = [r for r in sweep if (r["controller"], r["param"]) in
-                 (("pure_pursuit", 0.1), ("stanley", 1.0), ("pure_pursuit", 0.5), ("stanley", 0.5))]
-        worst_tuned = max((r["rmse_lateral"] for r in tuned), default=best)
-        add("ground truth: lateral RMSE well below the thesis's ~0.104 m",
-            worst_tuned < 0.05,
-            f"ours {best:.4f}..{worst_tuned:.4f} m at l_d 0.1/0.5 m and k_c 0.5/1.0 vs thesis 0.1038..0.1054 m")
+        sel = [r for r in sweep if (r["controller"], r["param"]) in
+               (("pure_pursuit", 0.1), ("pure_pursuit", 0.5), ("stanley", 0.5), ("stanley", 1.0))]
+        if sel:
+            lo = min(r["rmse_lateral"] for r in sel)
+            hi = max(r["rmse_lateral"] for r in sel)
+            add("ground truth: lateral RMSE well below the thesis's ~0.104 m", hi < 0.05,
+                f"ours {lo:.4f}..{hi:.4f} m (l_d 0.1/0.5 m, k_c 0.5/1.0) vs thesis 0.1038..0.1054 m;"
+                " eq. 6.1 verbatim against waypoints 0.36 m apart gives ~0.104 m on our trajectory")
     for c, byd in grid.items():
         o = byd.get("outliers", {})
         if "ekf" in o and "ekf_b_adp" in o:
-            a, b = o["ekf_b_adp"]["rmse_lateral"], o["ekf"]["rmse_lateral"]
-            add(f"{c}: EKF-B-adp tracks better than EKF under outliers", a < b,
-                f"lateral RMSE {a:.4f} vs {b:.4f} m")
+            a, b = o["ekf_b_adp"], o["ekf"]
+            if not (tracks(a) or tracks(b)):
+                add(f"{c}: EKF-B-adp vs EKF under outliers", False,
+                    f"neither tracks (finished {a['finished_frac']:.2f}/{b['finished_frac']:.2f}):"
+                    " l_d = 0.1 m pure pursuit loses the path on noisy estimates")
+                continue
+            add(f"{c}: EKF-B-adp tracks better than EKF under outliers",
+                a["rmse_lateral"] < b["rmse_lateral"],
+                f"lateral RMSE {a['rmse_lateral']:.4f} vs {b['rmse_lateral']:.4f} m, "
+                f"estimate {a['rmse_estimate_xy']:.4f} vs {b['rmse_estimate_xy']:.4f} m")
     for c, byd in improper.items():
+        if not all(tracks(grid.get(c, {}).get(d, {}).get("ekf_b_adp")) for d in DISTURBANCES):
+            continue  # a controller that loses the path anyway says nothing about Q
         for f in ("ekf_b", "ekf_iw"):
             vals = [byd[d][f] for d in DISTURBANCES if f in byd[d]]
             if not vals:
                 continue
             lat = float(np.mean([v["rmse_lateral"] for v in vals]))
             fin = float(np.mean([v["finished_frac"] for v in vals]))
+            inl = [v["inlier_prob_mean"] for v in vals if v["inlier_prob_mean"] is not None]
             proper = [grid.get(c, {}).get(d, {}).get(f, {}).get("rmse_lateral") for d in DISTURBANCES]
             proper = [p for p in proper if p is not None]
             pm = float(np.mean(proper)) if proper else float("nan")
-            add(f"{c}: improper Q, non-adaptive {f} loses the path", lat > 0.3 or fin < 0.5,
-                f"lateral RMSE {lat:.3f} m (proper Q: {pm:.3f} m), finished {fin:.2f}")
+            add(f"{c}: improper Q, non-adaptive {f} ignores observations and loses the path",
+                lat > 0.3 or fin < 0.5,
+                f"lateral RMSE {lat:.3f} m (proper Q {pm:.3f} m, x{lat / pm:.1f}), finished "
+                f"{fin:.2f}, mean inlier weight {np.mean(inl) if inl else float('nan'):.2f}")
         for f in ADAPTIVE:
             vals = [byd[d][f] for d in DISTURBANCES if f in byd[d]]
             if vals:
                 lat = float(np.mean([v["rmse_lateral"] for v in vals]))
-                add(f"{c}: improper Q, adaptive {f} keeps tracking", lat < 0.1,
+                add(f"{c}: improper Q, adaptive {f} keeps tracking", lat < 0.05,
                     f"lateral RMSE {lat:.3f} m")
     if "stanley_robust" in grid:
-        for base in ("pure_pursuit", "stanley"):
+        for base in ("pure_pursuit_ld0.5", "stanley"):
             if base not in grid:
                 continue
             wins, total, ours_m, base_m = 0, 0, [], []
@@ -339,7 +356,7 @@ def findings(sweep: list, grid: dict, improper: dict, filters) -> list[dict]:
 # --- plots --------------------------------------------------------------------------------------
 
 def _plots(dirpath: FsPath, path, cmap, vehicle, sweep_res, sweep_rows, grid, improper,
-           kept, kept_imp, filters, controllers, n_trials) -> list[str]:
+           res, filters, controllers, n_trials) -> list[str]:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -414,8 +431,9 @@ def _plots(dirpath: FsPath, path, cmap, vehicle, sweep_res, sweep_rows, grid, im
         save(fig, name)
 
     if grid:
-        if "pure_pursuit" in grid:
-            bars({"pure_pursuit": grid["pure_pursuit"]},
+        pps = {k: grid[k] for k in ("pure_pursuit", "pure_pursuit_ld0.5") if k in grid}
+        if pps:
+            bars(pps,
                  f"Fig. 6.2: pure pursuit, {n_trials} trials", "fig6_2_rmse_pure_pursuit.png")
         if "stanley" in grid:
             bars({"stanley": grid["stanley"]}, f"Fig. 6.5: Stanley, {n_trials} trials",
@@ -446,25 +464,33 @@ def _plots(dirpath: FsPath, path, cmap, vehicle, sweep_res, sweep_rows, grid, im
 
     def figpair(items, name, suptitle):
         fig, axs = plt.subplots(len(items), 1, figsize=(11, 3.2 * len(items)), squeeze=False)
-        for a, (res, lab, t) in zip(axs[:, 0], items):
+        for a, (lab, t) in zip(axs[:, 0], items):
             traj(res, lab, t, a)
         fig.suptitle(suptitle)
         save(fig, name)
 
-    if kept:
-        items = [(kept[f], "pure_pursuit/outliers", f"pure pursuit, outliers, {f}")
-                 for f in ("ekf", "ekf_b_adp") if f in kept and "pure_pursuit" in controllers]
-        if items:
+    if res is not None:
+        labels = {g.label for g in res.groups}
+
+        def have(*labs):
+            return all(l in labels for l in labs)
+
+        pp = "pure_pursuit_ld0.5" if "pure_pursuit_ld0.5" in controllers else "pure_pursuit"
+        items = [(f"proper/{f}/{pp}/outliers", f"{pp}, outliers, {f}") for f in ("ekf", "ekf_b_adp")]
+        if have(*(l for l, _ in items)):
             figpair(items, "fig6_3_outliers_pure_pursuit.png", "Fig. 6.3")
-        f = "ekf_b_adp" if "ekf_b_adp" in kept else next(iter(kept))
-        if "pure_pursuit" in controllers:
-            figpair([(kept[f], "pure_pursuit/packet_loss", f"pure pursuit, packet loss, {f}")],
-                    "fig6_4_packet_loss_pure_pursuit.png", "Fig. 6.4")
-        items = [(kept[f], f"{c}/outliers", f"{c}, outliers, {f}") for c in controllers]
-        figpair(items, "fig6_6_controllers_outliers.png", "Fig. 6.6 (+ ours)")
-    if kept_imp and "ekf_b" in kept_imp and "stanley" in controllers:
-        figpair([(kept_imp["ekf_b"], "stanley/gaussian", "Stanley, gaussian, EKF-B, Q = 1e-5 I")],
-                "fig6_8_improper_q_ekf_b_stanley.png", "Fig. 6.8")
+        f = "ekf_b_adp" if "ekf_b_adp" in filters else filters[0]
+        lab = f"proper/{f}/{pp}/packet_loss"
+        if have(lab):
+            figpair([(lab, f"{pp}, packet loss, {f}")], "fig6_4_packet_loss_pure_pursuit.png",
+                    "Fig. 6.4")
+        items = [(f"proper/{f}/{c}/outliers", f"{c}, outliers, {f}") for c in controllers]
+        if have(*(l for l, _ in items)):
+            figpair(items, "fig6_6_controllers_outliers.png", "Fig. 6.6")
+        lab = "improper/ekf_b/stanley/gaussian"
+        if have(lab):
+            figpair([(lab, "Stanley, gaussian, EKF-B, assumed Q = 1e-5 I")],
+                    "fig6_8_improper_q_ekf_b_stanley.png", "Fig. 6.8")
     return files
 
 
@@ -487,7 +513,10 @@ def run(args: argparse.Namespace) -> int:
     cmap = make_command_map(vehicle)
     controllers = [c.strip() for c in args.controllers.split(",") if c.strip()]
     for c in controllers:
-        ctl.get(c)
+        if c not in CONTROLLER_CONFIGS:
+            from rover_common.config import ConfigError
+
+            raise ConfigError(f"unknown controller '{c}' (available: {', '.join(CONTROLLER_CONFIGS)})")
     skip = {s.strip() for s in args.skip.split(",") if s.strip()}
     tables = _thesis_tables()
     thesis_sweep = _thesis_sweep(tables)
@@ -497,7 +526,9 @@ def run(args: argparse.Namespace) -> int:
 
     sweep, sweep_res, sweep_rows, spacing = [], None, [], []
     if "sweep" not in skip:
-        sweep, sweep_res, sweep_rows = run_sweep(path, vehicle, cmap, controllers,
+        sweep, sweep_res, sweep_rows = run_sweep(path, vehicle, cmap,
+                                                 sorted({CONTROLLER_CONFIGS[c][0] for c in controllers},
+                                                        key=list(SWEEP).index),
                                                  max(args.duration, 1.5 * path.length / 0.4),
                                                  thesis_sweep)
         _print_sweep(sweep)
@@ -511,8 +542,10 @@ def run(args: argparse.Namespace) -> int:
                   f"{r['rmse_lateral_interpolated']:.4f} m")
 
     filters: list[str] = []
-    grid, improper, kept, kept_imp = {}, {}, {}, {}
-    if not ({"grid", "improper"} <= skip):
+    grid, improper, res = {}, {}, None
+    modes = tuple(m for m, part in (("proper", "grid"), ("improper", "improper"))
+                  if part not in skip)
+    if modes:
         try:
             available = filter_names()
         except ImportError as e:
@@ -520,17 +553,17 @@ def run(args: argparse.Namespace) -> int:
             available = []
         filters = ([f.strip() for f in args.filters.split(",")] if args.filters else available)
         filters = [f for f in filters if f in available]
-    if filters and "grid" not in skip:
-        print(f"\n(b) framework grid: {len(controllers)} controllers x {len(filters)} filters x "
-              f"{len(DISTURBANCES)} disturbances x {args.trials} trials", flush=True)
-        grid, kept = run_grid(path, vehicle, cmap, controllers, filters, args.trials, args.seed,
-                              args.duration, "proper", "grid")
-        _print_grid("(b) framework (Table 6.2; thesis Figs. 6.2/6.5 give bars only)", grid, filters)
-    if filters and "improper" not in skip:
-        print(f"\n(c) improper prior Q = {SMALL_Q:g} I for every observer (thesis 6.5)", flush=True)
-        improper, kept_imp = run_grid(path, vehicle, cmap, controllers, filters, args.trials,
-                                      args.seed, args.duration, "improper", "improper Q")
-        _print_grid("(c) improper Q (thesis Fig. 6.7 gives bars only)", improper, filters)
+    if filters and modes:
+        print(f"\n(b) framework grid (Table 6.2) and (c) improper prior Q = {SMALL_Q:g} I "
+              f"(thesis 6.5), one batched loop:", flush=True)
+        tabs, res = run_grid(path, vehicle, args.vehicle, cmap, controllers, filters, args.trials,
+                             args.seed, args.duration, modes)
+        grid, improper = tabs.get("proper", {}), tabs.get("improper", {})
+        if grid:
+            _print_grid("(b) framework (Table 6.2; thesis Figs. 6.2/6.5 give bars only)", grid,
+                        filters)
+        if improper:
+            _print_grid("(c) improper Q (thesis Fig. 6.7 gives bars only)", improper, filters)
 
     checks = findings(sweep, grid, improper, filters)
     if checks:
@@ -540,7 +573,7 @@ def run(args: argparse.Namespace) -> int:
     files = []
     if not args.no_plots:
         files = _plots(FsPath(args.plots), path, cmap, vehicle, sweep_res, sweep_rows, grid,
-                       improper, kept, kept_imp, filters, controllers, args.trials)
+                       improper, res, filters, controllers, args.trials)
         print(f"\nplots: {len(files)} files in {args.plots}/")
     elapsed = time.perf_counter() - t0
     result = {
