@@ -45,6 +45,19 @@ def _hostport(text: str) -> tuple[str, int]:
     return ip, int(port)
 
 
+def _say(line: str) -> None:
+    """Print and flush one line; a closed stdout (reader gone) must not kill the vehicle."""
+    try:
+        print(line, flush=True)
+    except (BrokenPipeError, OSError):
+        try:
+            import os
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, sys.stdout.fileno())
+        except OSError:
+            pass
+
+
 def build_parser(prog: str = "rover-sitl") -> argparse.ArgumentParser:
     from rover_common.zenoh_session import add_zenoh_args
 
@@ -183,15 +196,15 @@ def _run(args) -> int:
         udp_desc += f" udp_local={hub.udp.getsockname()[1]}"
 
     def ready():
-        print(f"rover-sitl ready name={args.name} tcp={hub.tcp_port if hub.tcp_port else 'off'} "
-              f"udp_out={udp_desc} zenoh={zenoh_desc} truth_key={zs.truth_key(args.name)} "
-              f"speedup={args.speedup:g} rate={args.rate:g} sysid={sitl.sysid} "
-              f"params={params_path}", flush=True)
+        _say(f"rover-sitl ready name={args.name} tcp={hub.tcp_port if hub.tcp_port else 'off'} "
+             f"udp_out={udp_desc} zenoh={zenoh_desc} truth_key={zs.truth_key(args.name)} "
+             f"speedup={args.speedup:g} rate={args.rate:g} sysid={sitl.sysid} "
+             f"params={params_path}")
 
     try:
         sitl.run(args.duration, on_ready=ready)
     finally:
-        print(sitl.summary(), flush=True)
+        _say(sitl.summary())
         hub.close()
         if session is not None:
             try:

@@ -65,7 +65,7 @@ class Sitl:
         self.name = cfg.name
         self.instance = cfg.instance
         self.home = cfg.home
-        self.log = log or (lambda s: print(s, file=sys.stderr, flush=True))
+        self.log = log or _log_stderr
         specs = build_specs(cfg.vehicle, cfg.rate_hz, cfg.home)
         self.params = ParamStore(specs, cfg.params_path)
         self.params.load()  # ParamFileError propagates: a corrupt file is fatal
@@ -601,6 +601,13 @@ class Sitl:
 _TRUTH_FMT = ('{"schema":"rover.truth/1","seq":%d,"t":%r,'
               + ",".join(f'"{n}":%r' for n in STATE_NAMES)
               + ',"steer_pwm":%r,"throttle_pwm":%r}')
+
+
+def _log_stderr(line: str) -> None:
+    try:
+        print(line, file=sys.stderr, flush=True)
+    except (BrokenPipeError, OSError):
+        pass
 
 
 def _param_name(pid) -> str:
