@@ -296,3 +296,43 @@ def test_ned_conversion_of_telemetry():
     s.body.state = (0.0, 0.0, math.pi, 0.0, 0.0, 0.0, 0.0, 0.0)  # facing west
     assert s.tm.build("GLOBAL_POSITION_INT").hdg == 27000
     assert s.tm.build("VFR_HUD").heading == 270
+
+
+def _armed_driving(p):
+    ap = Autopilot(p)
+    ovr(ap, 0.0, ch1=1500, ch3=1500)
+    ap.update(0.0)
+    assert ap.arm_disarm(1, 0, 0.0) == apm.ACCEPTED
+    return ap
+
+
+def test_fs_thr_value_and_fs_actions():
+    p = store()
+    ap = _armed_driving(p)
+    t = run(ap, 0.0, 0.3, lambda t: ovr(ap, t, ch3=800))  # below FS_THR_VALUE 910
+    assert ap.fs_bits & apm.FS_THROTTLE and ap.servo[2] == 1500
+    run(ap, t, 2.0, lambda t: ovr(ap, t, ch3=800))
+    assert ap.mode == apm.HOLD
+    p.set("FS_ACTION", 5)  # terminate: disarm
+    ap = _armed_driving(p)
+    run(ap, 0.0, 2.2)
+    assert not ap.armed and ap.mode == apm.MANUAL
+    p.set("FS_ACTION", 0)  # nothing (pilot input still zeroed)
+    ap = _armed_driving(p)
+    run(ap, 0.0, 2.2)
+    assert ap.armed and ap.mode == apm.MANUAL and ap.fs_triggered
+
+
+def test_gcs_failsafe():
+    p = store()
+    p.set("FS_GCS_ENABLE", 1)
+    p.set("FS_THR_ENABLE", 0)
+    ap = Autopilot(p)
+    run(ap, 0.0, 10.0)
+    assert ap.mode == apm.MANUAL  # GCS never seen: no failsafe
+    ap.handle_gcs_heartbeat(255, 10.0)
+    ap.handle_gcs_heartbeat(7, 14.0)  # not SYSID_MYGCS: does not count
+    run(ap, 10.0, 10.0 + 5.0 + 1.5 - 0.05)
+    assert ap.mode == apm.MANUAL
+    run(ap, 16.45, 16.6)
+    assert ap.mode == apm.HOLD and (apm.SEV_WARNING, "GCS Failsafe") in ap.texts
