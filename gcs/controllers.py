@@ -148,15 +148,18 @@ def _clean(estimate, state: Optional[CtrlState]) -> np.ndarray:
     return est
 
 
-def lookahead_point(path: Path, pt: np.ndarray, s0: np.ndarray, l_d: float):
+def lookahead_point(path: Path, pt: np.ndarray, s0: np.ndarray, l_d: float, yaw_rad=None):
     """Goal point of pure pursuit (thesis 2.4.1 rules) for control points pt (B, 2).
 
     Walking the path ahead of the progress `s0` (B,) (never behind it), the goal is where the
     path first leaves the circle of radius ``l_d`` about the control point (exact
     segment-circle intersection): a point within ``l_d``, ahead, and as close to ``l_d`` as the
     path allows. When no path point ahead is within ``l_d`` (vehicle far off the path) the point
-    ahead closest to the vehicle is the goal; at an open path's end, its last point. The search
-    covers ``3 l_d + 0.5 m`` of arc. Returns goal (B, 2) and its arc length (B,).
+    ahead closest to the vehicle is the goal; with `yaw_rad` (B,) only points in front of the
+    control point count for that fallback (rule 2: aligned with the moving direction), so a
+    vehicle knocked off by more than ``l_d`` heads for the path ahead instead of circling a goal
+    beside it. At an open path's end, its last point. The search covers ``3 l_d + 0.5 m`` of
+    arc. Returns goal (B, 2) and its arc length (B,).
     """
     seg = path.segments()
     bsz = pt.shape[0]
@@ -201,7 +204,13 @@ def lookahead_point(path: Path, pt: np.ndarray, s0: np.ndarray, l_d: float):
     # never inside -> the point ahead closest to the vehicle
     last = np.max(np.where(valid, np.arange(w + 1)[None, :], 0), axis=1)
     any_in = inside.any(axis=1)
-    jc = np.argmin(np.where(valid, d, np.inf), axis=1)
+    dv = np.where(valid, d, np.inf)
+    if yaw_rad is not None:
+        c, sn = np.cos(yaw_rad)[:, None], np.sin(yaw_rad)[:, None]
+        front = ((q[..., 0] - pt[:, None, 0]) * c + (q[..., 1] - pt[:, None, 1]) * sn) > 0
+        dv_f = np.where(front, dv, np.inf)
+        dv = np.where(np.isfinite(dv_f).any(axis=1)[:, None], dv_f, dv)
+    jc = np.argmin(dv, axis=1)
     jn = np.where(any_in, last, jc)
     goal = np.where(has_exit[:, None], goal, q[b, jn])
     s_goal = np.where(has_exit, s_goal, sq[b, jn])
@@ -221,7 +230,7 @@ def pure_pursuit_step(state: Optional[CtrlState], estimate, path: Path,
     est = _clean(estimate, state)
     rear = _offset_point(est, -params.l_r_m)
     pr = _progress(state, rear, path, params.v_ref_mps, params.dt_s)
-    goal, _ = lookahead_point(path, rear, pr.s_m, params.lookahead_m)
+    goal, _ = lookahead_point(path, rear, pr.s_m, params.lookahead_m, est[:, 2])
     dx, dy = goal[:, 0] - rear[:, 0], goal[:, 1] - rear[:, 1]
     c, s = np.cos(est[:, 2]), np.sin(est[:, 2])
     y_e = -s * dx + c * dy

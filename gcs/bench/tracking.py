@@ -463,7 +463,7 @@ def _plots(dirpath: FsPath, path, cmap, vehicle, sweep_res, sweep_rows, grid, im
         ax.legend(fontsize=6, ncol=5, loc="lower left")
 
     def figpair(items, name, suptitle):
-        fig, axs = plt.subplots(len(items), 1, figsize=(11, 3.2 * len(items)), squeeze=False)
+        fig, axs = plt.subplots(len(items), 1, figsize=(11, 2.3 * len(items) + 0.6), squeeze=False)
         for a, (lab, t) in zip(axs[:, 0], items):
             traj(res, lab, t, a)
         fig.suptitle(suptitle)
