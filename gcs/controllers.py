@@ -365,3 +365,36 @@ def _full_lock(veh) -> float:
     """Effective steering angle (rad) at the profile's PWM limit (the steady-state map)."""
     span = min(veh.steer_max - veh.steer_trim, veh.steer_trim - veh.steer_min)
     return float(min(1.2, abs(veh.K_delta) * span))
+
+
+def load_controller(name_or_path: str, vehicle=None, overrides: Optional[dict] = None):
+    """(spec, params) from a registry name (Table 6.2 defaults), a name in
+    `config/controllers/`, or a YAML file ``controller: {name: ..., params: {...}}``; unknown
+    keys are errors naming the file. For the GCS's ``--controller``/``--config``."""
+    from pathlib import Path as _P
+
+    from rover_common.config import CONFIG_DIR, ConfigError, load_yaml
+
+    p = _P(name_or_path)
+    if p.suffix not in (".yaml", ".yml") and "/" not in str(name_or_path):
+        if name_or_path in CONTROLLERS and not (CONFIG_DIR / "controllers" / f"{p}.yaml").exists():
+            return get(name_or_path), controller_params(name_or_path, vehicle, overrides)
+        p = CONFIG_DIR / "controllers" / f"{name_or_path}.yaml"
+        if not p.exists():
+            raise ConfigError(f"unknown controller '{name_or_path}' "
+                              f"(available: {', '.join(CONTROLLERS)}; or a YAML file)")
+    data = load_yaml(p)
+    if not isinstance(data, dict) or not isinstance(data.get("controller"), dict):
+        raise ConfigError(f"{p}: missing top-level key 'controller'")
+    sec = data["controller"]
+    unknown = set(sec) - {"name", "params"}
+    if unknown:
+        raise ConfigError(f"{p}: unknown key 'controller.{sorted(unknown)[0]}' (allowed: name, params)")
+    name = sec.get("name")
+    if name not in CONTROLLERS:
+        raise ConfigError(f"{p}: key 'controller.name': must be one of {list(CONTROLLERS)}, got {name!r}")
+    try:
+        params = controller_params(name, vehicle, {**(sec.get("params") or {}), **(overrides or {})})
+    except ConfigError as e:
+        raise ConfigError(f"{p}: controller.params: {e}") from None
+    return get(name), params

@@ -170,3 +170,17 @@ def test_speed_loop_pushes_towards_reference():
     assert u1[0] > u0[0]
     u2, _ = speed_loop_step(st, est + [[5.0, 0, 0]], 0.4, 0.1, CMAP)  # outlier jump ignored
     assert 1100 <= u2[0] <= 1900
+
+
+def test_load_controller_from_config(tmp_path):
+    spec, p = ctl.load_controller("pure_pursuit", VEH)  # config/controllers/pure_pursuit.yaml
+    assert spec.name == "pure_pursuit" and p.lookahead_m == 0.5 and p.l_r_m == VEH.l_r
+    spec, p = ctl.load_controller("stanley", VEH, {"gain": 2.0})
+    assert p.gain == 2.0
+    f = tmp_path / "c.yaml"
+    f.write_text("controller:\n  name: stanley\n  params:\n    gain: -1\n")
+    with pytest.raises(Exception, match="gain"):
+        ctl.load_controller(str(f), VEH)
+    f.write_text("controller:\n  name: stanley\n  colour: red\n")
+    with pytest.raises(Exception, match="colour"):
+        ctl.load_controller(str(f), VEH)
