@@ -24,8 +24,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--vehicle", required=True, metavar="CONN", help="pymavlink connection string")
     add_zenoh_args(p)
     p.add_argument("--name", default="rover0", help="rover name for the mocap key")
-    p.add_argument("--listen", type=float, default=3.0, metavar="S",
-                   help="seconds (wall) to measure stream and mocap rates (default 3)")
+    p.add_argument("--listen", type=float, default=5.0, metavar="S",
+                   help="seconds (wall) to measure stream and mocap rates (default 5)")
     p.add_argument("--speedup", type=float, default=1.0, metavar="K",
                    help="vehicle clock speedup (SITL), to report rates in vehicle time too")
     p.add_argument("--source-system", type=int, default=255)

@@ -434,7 +434,9 @@ class VehicleLoop:
             self.finish_request(self.exit_reason or "stopped")
         c = self.client
         link_ok = c is not None and c.heartbeat_age_s() < max(self.limits.wall_limit(self.limits.heartbeat_timeout_s), 0.5)
-        if c is not None and not self.dry_run:
+        if c is not None and not self.dry_run and self.n_overrides == 0:
+            self.log("never drove: nothing to release")
+        elif c is not None and not self.dry_run:
             try:
                 n_neutral = max(2, int(self.cfg.end_neutral_s * self.cfg.override_hz))
                 for _ in range(n_neutral):
