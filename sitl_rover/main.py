@@ -96,6 +96,12 @@ def build_parser(prog: str = "rover-sitl") -> argparse.ArgumentParser:
                     help="truth publication rate in sim time (default 120)")
     ap.add_argument("--duration", type=float, default=None, metavar="S",
                     help="exit after S simulated seconds")
+    ap.add_argument("--script", default=None, metavar="CSV",
+                    help="scripted GCS: CSV t,steer_pwm,throttle_pwm applied as RC overrides at "
+                         "those boot times (MANUAL, armed at start; re-sent at 10 Hz)")
+    ap.add_argument("--truth-log", default=None, metavar="CSV",
+                    help="write the truth at --truth-hz as a contract pose log (t,x,y,yaw,"
+                         "steer_pwm,throttle_pwm + vx,vy,yaw_rate,wheel_speed,steer_rad)")
     ap.add_argument("--bench", action="store_true",
                     help="run the speed benchmark (sim s per wall s) and exit")
     add_zenoh_args(ap)
@@ -127,7 +133,7 @@ def _run(args) -> int:
     from .effects import load_effects
     from .link import LinkHub
     from .params import ParamFileError, default_params_path
-    from .sim import Sitl, SitlConfig
+    from .sim import ScriptError, Sitl, SitlConfig, load_script
     from .vehicle import load_vehicle
 
     def fail(msg: str) -> int:
@@ -147,7 +153,13 @@ def _run(args) -> int:
                                                                               args.instance)
     if args.wipe and params_path.exists():
         params_path.unlink()
-    cfg = SitlConfig(name=args.name, instance=args.instance, vehicle=vehicle, effects=effects,
+    script = None
+    if args.script:
+        try:
+            script = load_script(args.script)
+        except ScriptError as e:
+            return fail(str(e))
+    cfg = SitlConfig(script=script, name=args.name, instance=args.instance, vehicle=vehicle, effects=effects,
                      home=tuple(args.home), start_pose=tuple(args.start), rate_hz=args.rate,
                      truth_hz=args.truth_hz, speedup=args.speedup, seed=args.seed,
                      params_path=str(params_path))
@@ -185,6 +197,15 @@ def _run(args) -> int:
         zenoh_desc = ",".join(["listen=" + zs.normalize_endpoint(e) for e in ep.listen]
                               + ["connect=" + zs.normalize_endpoint(e) for e in ep.connect])
 
+    if args.truth_log:
+        from rover_common.pose_log import PoseLogWriter
+        try:
+            sitl.truth_log = PoseLogWriter(args.truth_log, "pwm", ("vx", "vy", "yaw_rate",
+                                                                   "wheel_speed", "steer_rad"))
+        except OSError as e:
+            hub.close()
+            return fail(f"cannot write --truth-log {args.truth_log}: {e}")
+
     def on_signal(signum, frame):
         sitl.stop_requested = True
 
@@ -206,6 +227,8 @@ def _run(args) -> int:
     finally:
         _say(sitl.summary())
         hub.close()
+        if sitl.truth_log is not None:
+            sitl.truth_log.close()
         if session is not None:
             try:
                 session.close()

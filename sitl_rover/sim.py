@@ -46,6 +46,54 @@ class SitlConfig:
     speedup: float = 1.0
     seed: int = 0
     params_path: str | None = None
+    script: tuple | None = None
+    """(t_s, steer_pwm, throttle_pwm) sequences: a scripted GCS (see `load_script`)."""
+
+
+SCRIPT_RESEND_S = 0.1
+"""A scripted command is re-sent as an RC override every 0.1 s of sim time (a 10 Hz GCS)."""
+
+
+class ScriptError(ValueError):
+    """A command script file is malformed; the message names the file and line."""
+
+
+def load_script(path: str) -> tuple:
+    """Read a CSV with columns t,steer_pwm,throttle_pwm (extra columns ignored; t increasing)."""
+    import csv
+    try:
+        fh = open(path, newline="", encoding="utf-8")
+    except OSError as e:
+        raise ScriptError(f"{path}: cannot read command script: {e}") from None
+    with fh:
+        rows = list(csv.reader(fh))
+    if not rows:
+        raise ScriptError(f"{path}:1: empty command script")
+    head = [h.strip() for h in rows[0]]
+    try:
+        ci = [head.index(c) for c in ("t", "steer_pwm", "throttle_pwm")]
+    except ValueError:
+        raise ScriptError(f"{path}:1: header must contain t,steer_pwm,throttle_pwm, got "
+                          f"{','.join(head)}") from None
+    ts, st, th = [], [], []
+    for ln, row in enumerate(rows[1:], 2):
+        if not row or all(not c.strip() for c in row):
+            continue
+        try:
+            vals = [float(row[i]) for i in ci]
+        except (ValueError, IndexError):
+            raise ScriptError(f"{path}:{ln}: expected numbers in t,steer_pwm,throttle_pwm") \
+                from None
+        if not all(math.isfinite(v) for v in vals):
+            raise ScriptError(f"{path}:{ln}: non-finite value")
+        if ts and vals[0] < ts[-1]:
+            raise ScriptError(f"{path}:{ln}: t goes backwards")
+        if not (0 <= vals[1] <= 65533 and 0 <= vals[2] <= 65533):
+            raise ScriptError(f"{path}:{ln}: PWM out of 0..65533")
+        ts.append(vals[0])
+        st.append(int(round(vals[1])))
+        th.append(int(round(vals[2])))
+    return tuple(ts), tuple(st), tuple(th)
 
 
 def _finite_int(v, lo=-2 ** 31, hi=2 ** 32):
@@ -92,6 +140,13 @@ class Sitl:
         self.counts: dict[str, int] = {}
         self.errors_seen: set = set()
         self.stop_requested = False
+        self.truth_log = None  # a PoseLogWriter (set by the shell)
+        self.script = cfg.script
+        self._script_i = 0
+        self._script_next = 0.0
+        if self.script is not None and self.script[0]:
+            self.ap.set_mode(apm.MANUAL, "script")
+            self.ap.arm_disarm(1, 0, 0.0)
 
     # -- small helpers ---------------------------------------------------------------------
     @property
@@ -128,9 +183,24 @@ class Sitl:
                 self.send_text(sev, t)
 
     # -- one physics step ------------------------------------------------------------------
+    def _script_step(self, t: float) -> None:
+        ts, st, th = self.script
+        i = self._script_i
+        while i < len(ts) and ts[i] <= t + 1e-9:
+            i += 1
+        if i != self._script_i:
+            self._script_i = i
+            self._script_next = t  # a new row: send it now
+        if i > 0 and t + 1e-9 >= self._script_next:
+            self._script_next = t + SCRIPT_RESEND_S
+            self.ap.handle_rc_override(int(self.params["SYSID_MYGCS"]),
+                                       [st[i - 1], 65535, th[i - 1]] + [65535] * 5 + [0] * 10, t)
+
     def step(self) -> None:
         t = self.clock.t_s
         ap = self.ap
+        if self.script is not None:
+            self._script_step(t)
         ap.update(t)
         p = self.body.params
         steer = ap.output_pwm(apm.FN_STEERING, p.steer_trim)
@@ -148,11 +218,24 @@ class Sitl:
             self.flush_texts()
         if self.hub is not None:
             self._telemetry(t)
-        if self.truth_pub is not None and self.truth_period > 0 and t + 1e-9 >= self.next_truth:
+        if self.truth_period > 0 and t + 1e-9 >= self.next_truth:
             self.next_truth += self.truth_period
             if self.next_truth < t:
                 self.next_truth = t + self.truth_period
-            self.publish_truth(t)
+            if self.truth_pub is not None:
+                self.publish_truth(t)
+            if self.truth_log is not None:
+                self.log_truth(t)
+
+    def log_truth(self, t: float) -> None:
+        st = self.body.state
+        try:
+            self.truth_log.write(t, st[0], st[1], st[2], self.body.u[0], self.body.u[1],
+                                 vx=st[3], vy=st[4], yaw_rate=st[5], wheel_speed=st[6],
+                                 steer_rad=st[7])
+        except Exception as e:  # a full disk must not stop the vehicle
+            self.count("truth_log_errors")
+            self._report_error("truth log", e)
 
     def truth_payload(self, t: float) -> dict:
         st = self.body.state

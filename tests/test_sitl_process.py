@@ -91,3 +91,32 @@ def test_bench_entry_points_run(capsys):
     r = subprocess.run([SITL, "--bench", "--duration", "1", "--no-zenoh", "--paced-speedup", "0"],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 0 and "x real time" in r.stdout, r.stderr
+
+
+def test_scripted_runs_are_deterministic_at_any_speedup(tmp_path):
+    from rover_common.pose_log import read_pose_log
+    script = tmp_path / "cmds.csv"
+    script.write_text("t,steer_pwm,throttle_pwm\n0.5,1500,1650\n2.0,1750,1650\n4.0,1300,1600\n")
+    logs = []
+    for k in ("20", "80"):
+        log = tmp_path / f"truth_{k}.csv"
+        r = subprocess.run([SITL, "--no-tcp", "--no-zenoh", "--params", str(tmp_path / "p.parm"),
+                            "--script", str(script), "--truth-log", str(log), "--duration", "6",
+                            "--speedup", k, "--seed", "7"], capture_output=True, text=True,
+                           timeout=60)
+        assert r.returncode == 0, r.stderr
+        logs.append(log.read_text())
+    assert logs[0] == logs[1]  # lockstep: wall timing does not enter the trajectory
+    pl = read_pose_log(tmp_path / "truth_20.csv")
+    assert len(pl) == 721 and pl.t[-1] == pytest.approx(6.0)
+    assert pl.x[-1] > 1.0  # drove east
+    i2, i4 = int(2.0 * 120), int(4.0 * 120)
+    assert pl.yaw[i4] < pl.yaw[i2] - 0.1  # steering above trim turned right (ENU yaw down)
+
+
+def test_bad_script_is_a_clear_error(tmp_path):
+    script = tmp_path / "cmds.csv"
+    script.write_text("t,steer_pwm,throttle_pwm\n0.5,1500,1650\n0.2,abc,1650\n")
+    r = subprocess.run([SITL, "--no-tcp", "--no-zenoh", "--script", str(script), "--params",
+                        str(tmp_path / "p.parm")], capture_output=True, text=True, timeout=30)
+    assert r.returncode == 2 and f"{script}:3: expected numbers" in r.stderr, r.stderr
