@@ -86,14 +86,14 @@ def bench_live_burst(n: int) -> dict:
             "poses_per_s": len(arr) / el if el > 0 else math.nan}
 
 
-def bench_fleet(rovers: int, rate_hz: float, duration_s: float) -> dict:
+def bench_fleet(rovers: int, rate_hz: float, duration_s: float, dispatch: str = "inline") -> dict:
     from mocap_bridge.harness import BridgeProcess, truth_payload
 
     names = [f"rover{i + 1}" for i in range(rovers)]
     n_ticks = int(duration_s * rate_hz)
     with tempfile.TemporaryDirectory() as td:
         sj = str(Path(td) / "stats.json")
-        args = ["--source", "sitl", "--stats-interval", "0"]
+        args = ["--source", "sitl", "--stats-interval", "0", "--dispatch", dispatch]
         for nm in names:
             args += ["--name", nm]
         with BridgeProcess(args, stats_json=sj) as b:
@@ -125,7 +125,7 @@ def bench_fleet(rovers: int, rate_hz: float, duration_s: float) -> dict:
         st = b.stats()
     e2e = np.array(e2e)
     inproc = st.get("added_latency", {})
-    return {"rovers": rovers, "rate_hz": rate_hz, "duration_s": duration_s,
+    return {"dispatch": dispatch, "rovers": rovers, "rate_hz": rate_hz, "duration_s": duration_s,
             "offered_poses_per_s": rovers * n_ticks / wall, "ticks_late": late,
             "sent": rovers * n_ticks, "received": int(e2e.size),
             "published_by_bridge": st.get("totals", {}).get("published"),
@@ -156,15 +156,18 @@ def run(args) -> int:
     res["live_one_rover"] = r
     print(f"  {r['received']}/{r['poses']} poses in {r['elapsed_s']:.2f} s: "
           f"{r['poses_per_s']:.0f} poses/s end to end", flush=True)
-    print(f"fleet: {args.rovers} rovers at {args.rate:g} Hz for {dur:g} s, clean:", flush=True)
-    r = bench_fleet(args.rovers, args.rate, dur)
-    res["fleet"] = r
-    print(f"  offered {r['offered_poses_per_s']:.0f} poses/s, received {r['received']}/{r['sent']}",
-          flush=True)
-    print(f"  added latency in process (receive->publish): p50 {r['in_process_p50_ms']:.3f} ms, "
-          f"p99 {r['in_process_p99_ms']:.3f} ms, max {r['in_process_max_ms']:.3f} ms")
-    print(f"  end to end (truth put -> pose received):   p50 {r['end_to_end_p50_ms']:.3f} ms, "
-          f"p99 {r['end_to_end_p99_ms']:.3f} ms, max {r['end_to_end_max_ms']:.3f} ms")
+    for dispatch in ("inline", "queue"):
+        print(f"fleet: {args.rovers} rovers at {args.rate:g} Hz for {dur:g} s, clean, "
+              f"--dispatch {dispatch}:", flush=True)
+        r = bench_fleet(args.rovers, args.rate, dur, dispatch)
+        res["fleet" if dispatch == "inline" else "fleet_queue_dispatch"] = r
+        print(f"  offered {r['offered_poses_per_s']:.0f} poses/s, received {r['received']}/{r['sent']}",
+              flush=True)
+        print(f"  added latency in process (receive->publish): p50 {r['in_process_p50_ms']:.3f} ms, "
+              f"p99 {r['in_process_p99_ms']:.3f} ms, max {r['in_process_max_ms']:.3f} ms")
+        print(f"  end to end (truth put -> pose received):   p50 {r['end_to_end_p50_ms']:.3f} ms, "
+              f"p99 {r['end_to_end_p99_ms']:.3f} ms, max {r['end_to_end_max_ms']:.3f} ms", flush=True)
+    r = res["fleet"]
     ok_rate = res["pipeline"]["clean"]["poses_per_s"] >= TARGET_POSES_S and \
         r["received"] == r["sent"]
     ok_lat = (r["in_process_p99_ms"] or math.inf) < TARGET_P99_MS

@@ -1,8 +1,11 @@
-"""The bridge's event loop: sources put raw input in one queue, one thread runs the pipelines.
+"""The bridge's event loop: sources hand raw input to `inbox.put`, the pipelines run under one lock.
 
-Sources (zenoh callbacks, the replay thread, the NatNet receiver) only enqueue; all parsing,
-validation, disturbance and publishing happens on the loop thread, so the pipelines need no
-locks and a bad input can only ever become a counted rejection.
+Sources (zenoh callbacks, the replay thread, the NatNet receiver) call `inbox.put(item)`. Inline
+mode (default): the item is processed at once on the caller's thread under the bridge's lock,
+so a pose is published without a thread hand-off (the GIL's 5 ms switch interval would
+otherwise dominate the added latency); the loop thread only releases held (delayed) frames and
+logs statistics. Queue mode (`inline=False`): items are queued and the loop thread does all the
+work. Either way a bad input can only ever become a counted rejection.
 """
 from __future__ import annotations
 
@@ -10,6 +13,7 @@ import json
 import math
 import queue
 import sys
+import threading
 import time
 from typing import Callable, Optional
 
@@ -70,7 +74,7 @@ class Bridge:
                  metadata: str = "receive_only", seed: int = 0, debug_fields: bool = False,
                  publish: Optional[Callable[[str, bytes], None]] = None,
                  replay_speed: float = 1.0, stats_interval_s: float = 5.0, log=sys.stderr,
-                 latency_window: int = 200_000):
+                 latency_window: int = 200_000, inline: bool = True):
         self.names = list(names)
         self.dist = dist
         self.source = source
@@ -83,7 +87,11 @@ class Bridge:
         else:
             self.clocks = {n: MonotonicClock() for n in names}
         self.resets = {n: 0 for n in names}
-        self.inbox: queue.SimpleQueue = queue.SimpleQueue()
+        self.inline = inline
+        self.lock = threading.Lock()
+        self._wake = threading.Event()
+        self.inbox = _InlineInbox(self) if inline else queue.SimpleQueue()
+        self.internal_errors = 0
         self.publish = publish or (lambda name, data: None)
         self.unattributed: dict[str, int] = {}
         self.stats_interval_s = stats_interval_s
@@ -168,10 +176,30 @@ class Bridge:
                 w = min(w, self.clocks[n].wall_wait(d, wall))
         return w
 
+    def submit(self, item) -> None:
+        """Inline mode: process one item now (any thread)."""
+        with self.lock:
+            self._safe_handle(item)
+            held = any(p.pending for p in self.pipes.values())
+        if held or self.done:
+            self._wake.set()
+
+    def _safe_handle(self, item) -> None:
+        try:
+            self.handle(item)
+        except Exception as e:  # a bug must not take the stream down: count it, say it once
+            self.internal_errors += 1
+            self.unattributed["internal_error"] = self.unattributed.get("internal_error", 0) + 1
+            if self.internal_errors == 1:
+                print(f"mocap-bridge: internal error on input (counted, continuing): {e!r}",
+                      file=self.log, flush=True)
+
     # --- loop ------------------------------------------------------------------------------
     def run(self, should_stop: Callable[[], bool], deadline: Optional[float] = None,
             stop_on_done: bool = True) -> None:
-        """Process the inbox until `should_stop()`, the wall `deadline` or the source is done."""
+        """Run until `should_stop()`, the wall `deadline` or the source is done."""
+        if self.inline:
+            return self._run_inline(should_stop, deadline, stop_on_done)
         next_stats = time.monotonic() + self.stats_interval_s if self.stats_interval_s > 0 else math.inf
         get = self.inbox.get
         while not should_stop():
@@ -186,16 +214,39 @@ class Bridge:
             except queue.Empty:
                 item = None
             if item is not None:
-                self.handle(item)
+                self._safe_handle(item)
                 for _ in range(1000):  # drain what is already there before releasing
                     try:
-                        self.handle(self.inbox.get_nowait())
+                        self._safe_handle(self.inbox.get_nowait())
                     except queue.Empty:
                         break
             self.release_due(time.monotonic())
             if self.done and stop_on_done:
                 self.flush_all()
                 break
+            now = time.monotonic()
+            if now >= next_stats:
+                self.log_stats("stats")
+                next_stats = now + self.stats_interval_s
+
+    def _run_inline(self, should_stop, deadline, stop_on_done) -> None:
+        next_stats = time.monotonic() + self.stats_interval_s if self.stats_interval_s > 0 else math.inf
+        while not should_stop():
+            now = time.monotonic()
+            if deadline is not None and now >= deadline:
+                break
+            with self.lock:
+                hint = self.wait_hint(now)
+            timeout = min(0.1, max(hint, 0.0005), next_stats - now)
+            if deadline is not None:
+                timeout = min(timeout, deadline - now)
+            self._wake.wait(max(timeout, 0.0))
+            self._wake.clear()
+            with self.lock:
+                self.release_due(time.monotonic())
+                if self.done and stop_on_done:
+                    self.flush_all()
+                    break
             now = time.monotonic()
             if now >= next_stats:
                 self.log_stats("stats")
@@ -210,6 +261,10 @@ class Bridge:
                 "p99_ms": float(np.percentile(lat, 99) * 1e3), "max_ms": float(lat.max() * 1e3)}
 
     def stats(self) -> dict:
+        with self.lock:
+            return self._stats()
+
+    def _stats(self) -> dict:
         rovers = {}
         for n, p in self.pipes.items():
             d = p.stats.as_dict()
@@ -246,3 +301,12 @@ class Bridge:
               f"loss_periods={t.get('loss_periods', 0)} stale={t.get('stale', 0)} "
               f"latency_p50/p99={lat_s}", file=self.log, flush=True)
         return s
+
+
+class _InlineInbox:
+    """`put` processes the item at once (inline mode)."""
+
+    __slots__ = ("put",)
+
+    def __init__(self, bridge: Bridge):
+        self.put = bridge.submit

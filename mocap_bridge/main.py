@@ -63,6 +63,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--natnet-local", metavar="IP", help="local interface address (natnet)")
     p.add_argument("--natnet-multicast", action="store_true",
                    help="receive NatNet frames by multicast instead of unicast")
+    p.add_argument("--dispatch", choices=("inline", "queue"), default="inline",
+                   help="inline: process each pose on the receiving thread (default, lowest "
+                        "latency); queue: hand it to the loop thread")
     p.add_argument("--duration", type=float, metavar="S", help="exit 0 after S wall seconds")
     p.add_argument("--stats-interval", type=float, metavar="S", default=None,
                    help="log statistics to stderr every S seconds (default 5; 0 = only at exit)")
@@ -168,6 +171,9 @@ def main(argv: list[str] | None = None) -> int:
     from mocap_bridge.bridge import Bridge
     from mocap_bridge import sources
 
+    # zenoh's threads release the GIL inside put/receive; the default 5 ms switch interval would
+    # then dominate the added latency of a frame
+    sys.setswitchinterval(0.0005)
     stop = {"flag": False}
 
     def on_signal(signum, frame):
@@ -192,7 +198,8 @@ def main(argv: list[str] | None = None) -> int:
 
     bridge = Bridge(names, dist, source=cfg.source, metadata=cfg.metadata, seed=cfg.seed,
                     debug_fields=cfg.debug_fields, publish=publish,
-                    replay_speed=cfg.replay_speed, stats_interval_s=cfg.stats_interval_s)
+                    replay_speed=cfg.replay_speed, stats_interval_s=cfg.stats_interval_s,
+                    inline=args.dispatch == "inline")
     workers = []
     subs = []
     try:
