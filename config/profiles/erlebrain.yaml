@@ -20,12 +20,14 @@ profile:
     override_hz: 20.0          # WiFi loses packets: resend faster than the 2 s failsafe needs
     servo_rate_hz: 10.0
     heartbeat_hz: 1.0
+    max_hold_s: 5.0            # a hold longer than this ends the run
     safety:
       mocap_timeout_s: 0.5     # lab rule: stop quickly when the markers are lost
       max_pos_std_m: 0.3
       geofence: [-2.0, 2.0, -2.0, 2.0]   # measure your tracked volume; metres, ENU, mocap origin
       heartbeat_timeout_s: 3.0
       expected_speedup: 1.0
+      auto_resume: false       # a real rover stays in HOLD after a safety stop until the run ends
   notes:
     - "check: rover-gcs check --vehicle udpin:0.0.0.0:14550 --zenoh-connect tcp/127.0.0.1:7447 --name rover0"
     - "SYSID_MYGCS must be 255 (or start the GCS with --source-system equal to it)"

@@ -163,6 +163,7 @@ class VehicleLoop:
         self.poselog = open_pose_log(self.run_dir)
         self.stats: dict[str, Any] = {}
         self.param_report = None
+        self.rover3 = False
 
     # --- set-up ----------------------------------------------------------------------------
     def setup_vehicle(self, hb_timeout_s: float = 15.0) -> None:
@@ -183,6 +184,7 @@ class VehicleLoop:
         if not rep.ok:
             raise MavlinkError("parameter check failed: " + "; ".join(rep.errors))
         self.cal = calibration_from_params(vals)
+        self.rover3 = rep.firmware_major == 3
         self.cmd_rc = neutral_rc(self.cal)
         if self.cfg.servo_rate_hz > 0:
             res = c.set_message_interval(mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, self.cfg.servo_rate_hz)
@@ -411,6 +413,8 @@ class VehicleLoop:
         c.conn.mav.command_long_send(c.state.target_system, c.state.target_component,
                                      mavlink.MAV_CMD_DO_SET_MODE, 0,
                                      mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, num, 0, 0, 0, 0, 0)
+        if self.rover3:   # APMrover2 3.x: SET_MODE (no ACK; the heartbeat confirms)
+            c.conn.mav.set_mode_send(c.state.target_system, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, num)
 
     def _send_rc(self, ch1: int, ch3: int) -> None:
         self.client.send_rc_override(ch1, ch3)

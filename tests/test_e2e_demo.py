@@ -1,0 +1,35 @@
+"""`rover-gcs demo` end to end: the three processes, the contracts-section-8 JSON, the run dir,
+and no children left behind."""
+import json
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from gcs.live.procs import command
+
+pytestmark = [pytest.mark.e2e, pytest.mark.integration]
+
+KEYS = {"rmse_lateral", "rmse_orientation", "rmse_estimate_xy", "duration_s", "speedup",
+        "rc_overrides_sent", "mocap_frames", "tlog", "run_dir"}
+
+
+def test_demo_short_run(tmp_path):
+    out = tmp_path / "demo.json"
+    r = subprocess.run(command("rover-gcs", "demo", "--duration", "15", "--speedup", "10", "--quiet",
+                               "--runs", str(tmp_path / "runs"), "--json", str(out)),
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    d = json.loads(out.read_text())
+    assert KEYS <= set(d)
+    assert d["speedup"] == 10 and d["duration_s"] == pytest.approx(15, abs=0.3)
+    assert d["rmse_lateral"] < 0.15 and d["rmse_estimate_xy"] < 0.10
+    assert d["mocap_frames"] >= 140 and d["rc_overrides_sent"] >= 140
+    run = Path(d["run_dir"])
+    for f in ("mavlink.tlog", "run.csv", "pose_log.csv", "summary.json", "events.log", "trajectory.png",
+              "errors.png", "filter.png", "sitl.log", "bridge.log", "gcs.log", "demo.json"):
+        assert (run / f).exists(), f
+    assert "lateral RMSE" in r.stdout
+    # every child was stopped: the SITL and the bridge printed their exit lines
+    assert "rover-sitl exit" in (run / "sitl.log").read_text()
+    assert "mocap-bridge final" in (run / "bridge.log").read_text()
