@@ -143,17 +143,26 @@ def _inlier_expectation(y, mu, sig, a, b, params, xp):
 
 def _ekf_b_update(xm, pf, y, st, params, g, dt, xp):
     """Alg. 2: iterate E[z] / Beta; outlier (E[z] <= threshold) keeps the prediction, an inlier
-    takes the plain KF update with R (the inlier update does not change across iterations)."""
+    takes the plain KF update with R. q(x) takes only these two values, so tr(B R^-1) is
+    computed once for each and the iterations only move E[z], alpha, beta."""
     pm = M.sym_add(pf, _scaled(params._q6, g))
-    xu, pu, _ = M.kf_update_identity(xm, pm, _resid(y, xm), params._r6)
+    e0 = _resid(y, xm)
+    xu, pu, _ = M.kf_update_identity(xm, pm, e0, params._r6)
+    ri = params._rinv6
+    tr_out = M.quad(ri, *e0) + M.trace_prod(pm, ri)
+    tr_in = M.quad(ri, *_resid(y, xu)) + M.trace_prod(pu, ri)
     a, b = params._alpha0, params._beta0
-    mu, sig = xu, pu  # (g): q(x) starts from E[z] = 1
+    tr = tr_in  # (g): q(x) starts from E[z] = 1
+    out = False
     ez = 1.0
     for _ in range(params.n_iter):
-        ez, a, b = _inlier_expectation(y, mu, sig, a, b, params, xp)
+        logit = params._log_norm_r - 0.5 * tr + xp.digamma(a) - xp.digamma(b)
+        ez = 0.5 * (1.0 + xp.tanh(0.5 * logit))
+        a, b = params._alpha0 + ez, params._beta0 + 1.0 - ez
         out = ez <= params.threshold
-        mu = M.sym_where(out, xm, xu, xp)
-        sig = M.sym_where(out, pm, pu, xp)
+        tr = xp.where(out, tr_out, tr_in)
+    mu = M.sym_where(out, xm, xu, xp)
+    sig = M.sym_where(out, pm, pu, xp)
     return mu, sig, {"alpha": a, "beta": b}, ez, params._qnorm * g
 
 

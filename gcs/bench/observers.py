@@ -147,6 +147,26 @@ def _plots(sc: dict, errs: dict, outdir: Path) -> list[str]:
     return files
 
 
+_DATA: dict = {}
+_NAMES: list = []
+
+
+def _run_cell(cell):
+    """All filters on one (scenario, disturbance) cell (runs in a worker after fork)."""
+    s, d = cell
+    ds = _DATA[(SCENARIO_DATA[s], d)]
+    stats, e = {}, {}
+    for n in _NAMES:
+        p = registry.default_params(n, s, d)
+        est, el = run_filter(n, p, ds)
+        rm, em = xy_errors(est, ds.truth)
+        stats[n] = {"rmse_xy_mean": float(np.mean(rm)), "rmse_xy_median": float(np.median(rm)),
+                    "emax_xy_mean": float(np.mean(em)),
+                    "us_per_step": el / (ds.steps * ds.trials) * 1e6}
+        e[n] = {"rmse": rm, "emax": em}
+    return s, d, stats, e
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--trials", type=int, default=100)
     parser.add_argument("--steps", type=int, default=1000)
@@ -156,6 +176,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--filters", default=",".join(registry.names()),
                         help="comma-separated subset of filters")
     parser.add_argument("--scenarios", default=",".join(T.SCENARIOS))
+    parser.add_argument("--workers", type=int, default=2,
+                        help="processes over the nine cells (the machine has 2 cores)")
 
 
 def _fmt(v):
@@ -180,27 +202,30 @@ def run(args) -> int:
     gen_s = time.perf_counter() - t0
     print(f"datasets: {len(data)} x ({args.trials} trials x {args.steps} steps) generated in "
           f"{gen_s:.2f} s", flush=True)
-    sc: dict = {}
-    errs: dict = {}
-    total = len(scen) * len(D.DISTURBANCES) * len(names)
-    done = 0
-    for s in scen:
-        sc[s], errs[s] = {}, {}
-        for d in D.DISTURBANCES:
-            ds = data[(SCENARIO_DATA[s], d)]
-            sc[s][d], errs[s][d] = {}, {}
-            for n in names:
-                p = registry.default_params(n, s, d)
-                est, el = run_filter(n, p, ds)
-                rm, em = xy_errors(est, ds.truth)
-                sc[s][d][n] = {"rmse_xy_mean": float(np.mean(rm)),
-                               "rmse_xy_median": float(np.median(rm)),
-                               "emax_xy_mean": float(np.mean(em)),
-                               "us_per_step": el / (ds.steps * ds.trials) * 1e6}
-                errs[s][d][n] = {"rmse": rm, "emax": em}
-                done += 1
-            print(f"[{done:3d}/{total}] {s} / {d} done ({time.perf_counter() - t_start:5.1f} s)",
-                  flush=True)
+    sc: dict = {s: {d: {} for d in D.DISTURBANCES} for s in scen}
+    errs: dict = {s: {d: {} for d in D.DISTURBANCES} for s in scen}
+    cells = [(s, d) for s in scen for d in D.DISTURBANCES]
+    global _DATA, _NAMES
+    _DATA, _NAMES = data, names
+    workers = max(1, min(args.workers, len(cells)))
+    if workers > 1:
+        import multiprocessing as mp
+
+        pool = mp.get_context("fork").Pool(workers)
+        results = pool.imap_unordered(_run_cell, cells)
+    else:
+        pool = None
+        results = map(_run_cell, cells)
+    try:
+        for i, (s, d, stats, e) in enumerate(results, 1):
+            sc[s][d], errs[s][d] = stats, e
+            print(f"[{i * len(names):3d}/{len(cells) * len(names)}] {s} / {d} done "
+                  f"({time.perf_counter() - t_start:5.1f} s)", flush=True)
+    finally:
+        if pool is not None:
+            pool.close()
+            pool.join()
+    sc = {s: {d: {n: sc[s][d][n] for n in names} for d in D.DISTURBANCES} for s in scen}
     th = thesis_block()
     for s in scen:
         print(f"\n== {s} ==  RMSE mean / median, EMax mean [m], us per trial-step | thesis RMSE, EMax")
