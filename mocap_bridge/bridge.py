@@ -164,9 +164,9 @@ class Bridge:
     def _publish(self, name: str, msgs) -> None:
         for data, recv_wall in msgs:
             self.publish(name, data)
-            if self.n_latency < self.latency.shape[0]:
-                self.latency[self.n_latency] = time.monotonic() - recv_wall
-                self.n_latency += 1
+            # ring buffer: the statistics describe the most recent `latency_window` frames
+            self.latency[self.n_latency % self.latency.shape[0]] = time.monotonic() - recv_wall
+            self.n_latency += 1
 
     def wait_hint(self, wall: float) -> float:
         w = math.inf
@@ -254,10 +254,10 @@ class Bridge:
 
     # --- statistics ------------------------------------------------------------------------
     def latency_summary(self) -> dict:
-        lat = self.latency[:self.n_latency]
+        lat = self.latency[:min(self.n_latency, self.latency.shape[0])]
         if lat.size == 0:
             return {"n": 0, "p50_ms": None, "p99_ms": None, "max_ms": None}
-        return {"n": int(lat.size), "p50_ms": float(np.percentile(lat, 50) * 1e3),
+        return {"n": int(lat.size), "frames": self.n_latency, "p50_ms": float(np.percentile(lat, 50) * 1e3),
                 "p99_ms": float(np.percentile(lat, 99) * 1e3), "max_ms": float(lat.max() * 1e3)}
 
     def stats(self) -> dict:
