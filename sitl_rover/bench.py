@@ -61,7 +61,8 @@ def _measure(cfg, duration_s: float, with_zenoh: bool, speedup: float | None = N
     sitl = Sitl(cfg, hub=hub)
     session = None
     if with_zenoh:
-        session = zs.open_session(zs.ZenohEndpoints(listen=(f"tcp/127.0.0.1:{zs.free_tcp_port()}",)))
+        ep = zs.ZenohEndpoints(listen=(f"tcp/127.0.0.1:{zs.free_tcp_port()}",))
+        session = zs.open_session(ep)
         pub = session.declare_publisher(zs.truth_key(cfg.name))
         sitl.truth_pub = pub.put
     # the sink is also the GCS: it arms, sets MANUAL and streams RC overrides at 10 Hz (sim),
@@ -113,7 +114,6 @@ def _physics_only(cfg, duration_s: float) -> dict:
 
 def run(args) -> int:
     from .effects import load_effects
-    from .params import default_params_path  # noqa: F401  (bench never touches the file)
     from .sim import SitlConfig
     from .vehicle import load_vehicle
 

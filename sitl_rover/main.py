@@ -159,7 +159,8 @@ def _run(args) -> int:
             script = load_script(args.script)
         except ScriptError as e:
             return fail(str(e))
-    cfg = SitlConfig(script=script, name=args.name, instance=args.instance, vehicle=vehicle, effects=effects,
+    cfg = SitlConfig(script=script, name=args.name, instance=args.instance, vehicle=vehicle,
+                     effects=effects,
                      home=tuple(args.home), start_pose=tuple(args.start), rate_hz=args.rate,
                      truth_hz=args.truth_hz, speedup=args.speedup, seed=args.seed,
                      params_path=str(params_path))

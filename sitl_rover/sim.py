@@ -23,7 +23,7 @@ from .clock import BootClock, Pacer
 from .effects import NO_EFFECTS, Effects
 from .params import ParamStore, build_specs, vehicle_from_params
 from .physics import RoverBody
-from .telemetry import (GROUPS, MSG_GROUP, MSG_IDS, MSG_NAMES, STREAM_ID_TO_GROUP, STREAMABLE,
+from .telemetry import (GROUPS, MSG_GROUP, MSG_NAMES, STREAM_ID_TO_GROUP, STREAMABLE,
                         StreamSchedule, TelemetryBuilder)
 from .vehicle import STATE_NAMES, VehicleParams
 
@@ -671,9 +671,10 @@ class Sitl:
         sim = self.clock.t_s
         rtf = self.pacer.real_time_factor(sim)
         chans = self.channels()
+        closed_bad = self.hub.closed_rx_bad if self.hub is not None else 0
         return (f"rover-sitl exit name={self.name} sim_s={sim:.3f} steps={self.clock.steps} "
                 f"rtf={rtf:.2f} overruns={self.pacer.overruns} rx={self.counts.get('rx', 0)} "
-                f"rx_bad={sum(c.rx_bad for c in chans) + (self.hub.closed_rx_bad if self.hub else 0)} "
+                f"rx_bad={sum(c.rx_bad for c in chans) + closed_bad} "
                 f"overrides={self.ap.overrides_accepted} "
                 f"overrides_rejected={self.ap.overrides_rejected} "
                 f"truth={self.truth_seq} truth_errors={self.counts.get('truth_errors', 0)} "

@@ -285,7 +285,8 @@ def test_ned_conversion_of_telemetry():
     s.body.state = (1.0, 2.0, psi, 0.5, 0.0, 0.2, 0.0, 0.0)  # 1 m east, 2 m north
     lp = s.tm.build("LOCAL_POSITION_NED")
     assert (lp.x, lp.y, lp.z) == pytest.approx((2.0, 1.0, 0.0))
-    assert lp.vx == pytest.approx(0.5 * math.sin(psi)) and lp.vy == pytest.approx(0.5 * math.cos(psi))
+    assert lp.vx == pytest.approx(0.5 * math.sin(psi))
+    assert lp.vy == pytest.approx(0.5 * math.cos(psi))
     att = s.tm.build("ATTITUDE")
     assert att.yaw == pytest.approx(math.pi / 2 - psi) and att.yawspeed == pytest.approx(-0.2)
     g = s.tm.build("GLOBAL_POSITION_INT")

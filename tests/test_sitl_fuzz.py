@@ -23,7 +23,8 @@ HANDLED = ["COMMAND_LONG", "COMMAND_INT", "PARAM_REQUEST_LIST", "PARAM_REQUEST_R
            "MISSION_CLEAR_ALL", "FILE_TRANSFER_PROTOCOL", "HEARTBEAT"]
 CLASSES = {c.msgname: c for c in mavlink.mavlink_map.values()}
 _INT = {"uint8_t": (0, 255), "int8_t": (-128, 127), "uint16_t": (0, 65535),
-        "int16_t": (-32768, 32767), "uint32_t": (0, 2 ** 32 - 1), "int32_t": (-2 ** 31, 2 ** 31 - 1),
+        "int16_t": (-32768, 32767), "uint32_t": (0, 2 ** 32 - 1),
+        "int32_t": (-2 ** 31, 2 ** 31 - 1),
         "uint64_t": (0, 2 ** 64 - 1), "int64_t": (-2 ** 63, 2 ** 63 - 1)}
 
 
