@@ -7,9 +7,19 @@
 (c) Improper prior Q (thesis 6.5, Figs. 6.7/6.8): every observer assumes Q = 1e-5 I.
 
 The grid and the improper-Q cells run as one batch (modes x filters x controllers x
-disturbances x trials; each filter steps its own trials). Prints the
-thesis's values beside ours, a findings check, writes `--json` (contracts section 8) and plots
-into `--plots DIR`.
+disturbances x trials; each filter steps its own trials, every filter sees the same noise).
+Prints the thesis's values beside ours and a findings check, writes `--json` (contracts
+section 8) and plots into `--plots DIR`.
+
+Differences from the thesis, on purpose: v_ref = 0.4 m/s (contracts; the model's top speed is
+0.49 m/s, so Table 6.1's 0.5 m/s is unreachable); trials run to the path end (capped at
+`--duration`, Table 6.2's 100 s) instead of 200 s; the tracking error is eq. 6.1 against the
+interpolated path (`gcs.metrics`), and the sweep also reports eq. 6.1 verbatim (nearest
+waypoint) to show where the thesis's ~0.104 m floor comes from. Pure pursuit runs at Table
+6.2's l_d = 0.1 m and at Table 6.1's pick 0.5 m (`pure_pursuit_ld0.5`): 0.1 m is shorter than
+the CoG-rear-axle distance (0.11 m) and its gain 2L/l_d^2 = 66 rad/m saturates the steering on
+any estimate noise. The thesis gives the grid as bar charts only, so no numbers are printed
+beside ours there.
 """
 from __future__ import annotations
 
@@ -333,6 +343,22 @@ def findings(sweep: list, grid: dict, improper: dict, filters) -> list[dict]:
                 lat = float(np.mean([v["rmse_lateral"] for v in vals]))
                 add(f"{c}: improper Q, adaptive {f} keeps tracking", lat < 0.05,
                     f"lateral RMSE {lat:.3f} m")
+
+        def ratio(f):
+            a = [byd[d][f]["rmse_lateral"] for d in DISTURBANCES if f in byd[d]]
+            b = [grid.get(c, {}).get(d, {}).get(f, {}).get("rmse_lateral") for d in DISTURBANCES]
+            b = [x for x in b if x]
+            return float(np.mean(a) / np.mean(b)) if a and b else float("nan")
+
+        nonad = [ratio(f) for f in ("ekf_b", "ekf_iw") if f in filters]
+        ad = [ratio(f) for f in ADAPTIVE if f in filters]
+        if nonad and ad:
+            add(f"{c}: improper Q hurts the non-adaptive robust filters more than the adaptive",
+                min(nonad) > max(ad),
+                "lateral RMSE improper/proper: " + ", ".join(
+                    f"{f} x{ratio(f):.2f}" for f in ("ekf_b", "ekf_iw", *ADAPTIVE) if f in filters)
+                + " (the collapse of thesis Fig. 6.8 needs a larger model discrepancy than"
+                  " ours: the observers' eq. 3.9 maps are fitted to this simulator)")
     if "stanley_robust" in grid:
         for base in ("pure_pursuit_ld0.5", "stanley"):
             if base not in grid:
