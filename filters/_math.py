@@ -153,6 +153,26 @@ def kf_update_identity(xm, pm, e, r):
     return x, p, si
 
 
+def kf_update_diag(xm, pm, e, r):
+    """`kf_update_identity` for a diagonal R (components 1, 2, 4 of `r` are ignored).
+
+    With H = I, K = P^- S^-1 = I - R S^-1, so x = x^- + e - R S^-1 e and
+    P = P^- - K P^- = R - R S^-1 R: about half the operations of the general form.
+    """
+    r0, r3, r5 = r[0], r[3], r[5]
+    p00, p01, p02, p11, p12, p22 = pm
+    si, _ = sym_inv((p00 + r0, p01, p02, p11 + r3, p12, p22 + r5))
+    i00, i01, i02, i11, i12, i22 = si
+    e0, e1, e2 = e
+    z0 = i00 * e0 + i01 * e1 + i02 * e2
+    z1 = i01 * e0 + i11 * e1 + i12 * e2
+    z2 = i02 * e0 + i12 * e1 + i22 * e2
+    x = (xm[0] + (e0 - r0 * z0), xm[1] + (e1 - r3 * z1), xm[2] + (e2 - r5 * z2))
+    p = (r0 - r0 * r0 * i00, -(r0 * r3) * i01, -(r0 * r5) * i02, r3 - r3 * r3 * i11,
+         -(r3 * r5) * i12, r5 - r5 * r5 * i22)
+    return x, p, si
+
+
 def sym_eigmax(a, xp):
     """Largest eigenvalue (= spectral norm for PSD) of a symmetric 3x3 (trigonometric method)."""
     a00, a01, a02, a11, a12, a22 = a

@@ -76,23 +76,27 @@ def _update(xm, pf, y, st, params, g, dt, xp):
         accept = ((not susp) or relock) and not stale
     infl = xp.where(relock, nis / params.gate, 1.0)
     pmi = tuple(v * infl for v in pm)
-    xu, pu, _ = M.kf_update_identity(xm, pmi, e, r)
+    kf = M.kf_update_diag if params._r_diag else M.kf_update_identity
+    xu, pu, _ = kf(xm, pmi, e, r)
     x = M.sym_where(accept, xu, xm, xp)
     p = M.sym_where(accept, pu, pm, xp)
     trust_n = xp.where(stale, 1.0, xp.where(accept, 0.0, trust))
     pn = (xp.where(susp, e[0], p0), xp.where(susp, e[1], p1), xp.where(susp, e[2], p2))
     # Innovation moments per reference step (divided by g: per q_dt_ref_s).
-    lam = params.lam
-    ig = 1.0 / g
-    q0 = params._q6
-    d_pos = 0.5 * (e[0] * e[0] + e[1] * e[1]) * ig
-    t_pos = 0.5 * (pf[0] + pf[3] + r[0] + r[3]) * ig + 0.5 * (q0[0] + q0[3])
-    d_psi = e[2] * e[2] * ig
-    t_psi = (pf[5] + r[5]) * ig + q0[5]
-    dp_n = xp.where(accept, lam * dp + (1.0 - lam) * d_pos, dp)
-    tp_n = xp.where(accept, lam * tp + (1.0 - lam) * t_pos, tp)
-    dy_n = xp.where(accept, lam * dy + (1.0 - lam) * d_psi, dy)
-    ty_n = xp.where(accept, lam * ty + (1.0 - lam) * t_psi, ty)
+    if g > 0:
+        lam = params.lam
+        ig = 1.0 / g
+        q0 = params._q6
+        d_pos = 0.5 * (e[0] * e[0] + e[1] * e[1]) * ig
+        t_pos = 0.5 * (pf[0] + pf[3] + r[0] + r[3]) * ig + 0.5 * (q0[0] + q0[3])
+        d_psi = e[2] * e[2] * ig
+        t_psi = (pf[5] + r[5]) * ig + q0[5]
+        dp_n = xp.where(accept, lam * dp + (1.0 - lam) * d_pos, dp)
+        tp_n = xp.where(accept, lam * tp + (1.0 - lam) * t_pos, tp)
+        dy_n = xp.where(accept, lam * dy + (1.0 - lam) * d_psi, dy)
+        ty_n = xp.where(accept, lam * ty + (1.0 - lam) * t_psi, ty)
+    else:  # dt = 0: no time passed, the per-time moments are not updated
+        dp_n, tp_n, dy_n, ty_n = dp, tp, dy, ty
     st_n = {"stats": (gap * 0.0, run_n, dp_n, tp_n, dy_n, ty_n) + pn + (trust_n,),
             "Q": _q_used(params, st, g)}
     inl = xp.where(accept, 1.0, 0.0)

@@ -90,6 +90,7 @@ class FilterParams:
         r6 = tuple(float(v) for v in M.sym_from_matrix(r))
         object.__setattr__(self, "_q6", q6)
         object.__setattr__(self, "_r6", r6)
+        object.__setattr__(self, "_r_diag", bool(r6[1] == 0.0 and r6[2] == 0.0 and r6[4] == 0.0))
         object.__setattr__(self, "_rinv6", tuple(float(v) for v in M.sym_inv(r6)[0]))
         object.__setattr__(self, "_log_norm_r", (-0.5 * float(np.log(np.linalg.det(2 * np.pi * r)))
                                                   if self.gauss_norm else 0.0))
