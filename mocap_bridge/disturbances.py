@@ -57,8 +57,10 @@ class DisturbanceConfig:
         """Per-sample loss-start probability at sample spacing `sample_dt_s`."""
         if self.loss_prob <= 0 or self.loss_duration_s <= 0:
             return 0.0
-        if self.loss_prob_rate_hz is None or sample_dt_s <= 0:
+        if self.loss_prob_rate_hz is None:
             return self.loss_prob
+        if sample_dt_s <= 0:
+            return 0.0  # a repeated stamp is no new chance to lose the link
         return 1.0 - (1.0 - self.loss_prob) ** (sample_dt_s * self.loss_prob_rate_hz)
 
 
@@ -83,6 +85,25 @@ def _noise(rng: np.random.Generator, shape, cfg: DisturbanceConfig):
         c = rng.standard_normal(tuple(shape) + (3,)) * np.sqrt(np.asarray(cfg.outlier_var, float))
         v = np.where(outlier[..., None], c, v)
     return v, outlier
+
+
+def _noise_one(rng: np.random.Generator, pose, cfg: DisturbanceConfig):
+    """One noisy pose (plain floats, yaw wrapped only when it leaves (-pi, pi]) and its flag."""
+    x, y, yaw = float(pose[0]), float(pose[1]), float(pose[2])
+    outlier = bool(cfg.outlier_prob > 0 and rng.random() < cfg.outlier_prob)
+    var = cfg.outlier_var if outlier else cfg.noise_var
+    if var[0] or var[1] or var[2]:
+        n = rng.standard_normal(3)
+        x += float(n[0]) * math.sqrt(var[0])
+        y += float(n[1]) * math.sqrt(var[1])
+        yaw += float(n[2]) * math.sqrt(var[2])
+    if not -math.pi < yaw <= math.pi:
+        yaw = math.pi - math.fmod(math.pi - yaw, 2 * math.pi)
+        if yaw > math.pi:
+            yaw -= 2 * math.pi
+        elif yaw <= -math.pi:
+            yaw += 2 * math.pi
+    return (x, y, yaw), outlier
 
 
 class Observations(NamedTuple):
@@ -197,11 +218,11 @@ def stream_step(state: StreamState, t_s: float, pose, cfg: DisturbanceConfig,
         period = 1.0 / cfg.rate_hz
         base = state.next_out_t if state.next_out_t is not None else t_s
         nxt = base + period * max(1, math.floor((t_s - base) / period + 1e-9) + 1)
-    dt = (t_s - state.last_t) if state.last_t is not None else (1.0 / cfg.rate_hz if cfg.rate_hz else 0.0)
-    v, outlier = _noise(rng, (), cfg)
-    y = np.asarray(pose, dtype=float) + v
-    y[2] = float(wrap_angle(y[2]))
-    yt = (float(y[0]), float(y[1]), float(y[2]))
+    if state.last_t is not None:
+        dt = t_s - state.last_t
+    else:  # first sample: one reference period
+        dt = 1.0 / cfg.loss_prob_rate_hz if cfg.loss_prob_rate_hz else 0.0
+    yt, outlier = _noise_one(rng, pose, cfg)
     p_loss = cfg.loss_prob_at(dt)
     lat = cfg.latency_s
     new = dataclasses.replace(state, last_t=t_s, next_out_t=nxt)
