@@ -116,3 +116,18 @@ def test_gcs_killed_sitl_failsafe_hold_udp(tmp_path):
     assert neutral and neutral[0] - t_kill <= 0.5 + 0.3      # radio failsafe zeroes pilot input
     assert fs and fs[0] - t_kill <= 0.5 + 1.5 + 0.3          # FS_TIMEOUT -> FS_ACTION Hold
     assert holds and holds[0] - t_kill <= 0.5 + 1.5 + 1.1    # confirmed by a 1 Hz heartbeat
+
+
+def test_vehicle_lost_gcs_stops_and_says_so(tmp_path):
+    with Stack(tmp_path, speedup=SPEEDUP, transport="udp") as st:
+        st.start_sitl()
+        st.start_gcs(duration_s=60)
+        st.start_bridge("clean")
+        assert st.wait_gcs_line("armed: driving", 30)
+        time.sleep(1.0)
+        st.sitl.kill()
+        code = st.wait_gcs(30)
+        s = st.gcs_summary()
+    assert code == 3
+    assert "heartbeat lost" in s["exit_reason"]
+    assert any("link lost" in ln or "heartbeat lost" in ln for ln in st.gcs.lines)

@@ -63,6 +63,16 @@ def test_tracking_outliers_udp_matches_offline_and_tlog(tmp_path):
     assert all(m.chan2_raw == RC_IGNORE and m.chan8_raw == RC_IGNORE for m in ov)
     assert len({m.chan1_raw for m in driven}) > 10     # the steering actually varies
     assert ov[-1].chan1_raw == 0 and ov[-1].chan3_raw == 0
+    # pymavlink's own command-line tool reads it too
+    import shutil
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    dump = shutil.which("mavlogdump.py") or str(Path(sys.executable).parent / "mavlogdump.py")
+    r = subprocess.run([sys.executable, dump, "--types", "RC_CHANNELS_OVERRIDE", s["tlog"]],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and r.stdout.count("RC_CHANNELS_OVERRIDE") == len(ov)
     from_vehicle = {m.get_type() for m in msgs if m.get_srcSystem() == 1}
     assert {"HEARTBEAT", "PARAM_VALUE", "COMMAND_ACK", "SERVO_OUTPUT_RAW"} <= from_vehicle
     # the contract pose log is readable by the core reader and carries SERVO outputs

@@ -8,7 +8,7 @@ from gcs.live import supervisor as sup
 
 def lim(**kw):
     base = dict(mocap_timeout_s=1.0, max_pos_std_m=0.5, heartbeat_timeout_s=3.0, expected_speedup=1.0,
-                min_wall_timeout_s=0.0, resume_after_s=0.3)
+                min_wall_timeout_s=0.0, resume_after_s=0.3, min_heartbeat_wall_s=0.0)
     base.update(kw)
     return sup.SafetyLimits(**base)
 
@@ -109,3 +109,14 @@ def test_heartbeat_loss_stops():
 def test_bad_geofence_rejected():
     with pytest.raises(ValueError):
         sup.SafetyLimits(geofence=(1.0, 0.0, 0.0, 1.0))
+
+
+def test_heartbeat_wall_floor():
+    L = lim(expected_speedup=10.0, min_heartbeat_wall_s=1.0)
+    s = sup.on_heartbeat(sup.start(0.0), 0.0)
+    s = sup.on_frame(s, 0.0, 0.9, True)
+    s, v = sup.check(s, 0.9, None, None, L)      # 9 s vehicle time, but under the 1 s wall floor
+    assert v.action == "drive"
+    s = sup.on_frame(s, 0.1, 1.1, True)
+    s, v = sup.check(s, 1.1, None, None, L)
+    assert v.action == "stop"

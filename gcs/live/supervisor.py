@@ -36,6 +36,9 @@ class SafetyLimits:
     heartbeat_timeout_s: float = field_range(0.1, 60.0, default=3.0)
     expected_speedup: float = field_range(0.01, 1000.0, default=1.0)
     min_wall_timeout_s: float = field_range(0.0, 10.0, default=0.05)
+    min_heartbeat_wall_s: float = field_range(0.0, 60.0, default=1.0)
+    """Wall-time floor of the heartbeat limit: a loaded machine stalling a fast SITL for a few
+    hundred ms must not end the run (the vehicle's own failsafe covers a real loss)."""
     auto_resume: bool = True
     resume_after_s: float = field_range(0.0, 60.0, default=0.3)
 
@@ -112,7 +115,7 @@ def check(s: SupervisorState, now_wall: float, pos_xy: tuple[float, float] | Non
     reason = ""
     silent_now = False
     hb_gap = now_wall - s.last_heartbeat_wall
-    if hb_gap > lim.wall_limit(lim.heartbeat_timeout_s):
+    if hb_gap > max(lim.wall_limit(lim.heartbeat_timeout_s), lim.min_heartbeat_wall_s):
         action, reason = "stop", (f"vehicle heartbeat lost: none for {hb_gap:.2f} s wall "
                                   f"(limit {lim.heartbeat_timeout_s:g} s vehicle time)")
     elif s.latched:

@@ -1,0 +1,82 @@
+"""Diagnosis end to end on withheld-effect logs (few candidates, short logs) and the CLI."""
+import json
+
+import numpy as np
+import pytest
+
+from gcs.cli import main as gcs_main
+from gcs.diagnose import core, synth
+from gcs.diagnose.core import Score, bootstrap_shrink
+from gcs.diagnose.data import prepare
+from rover_common.pose_log import write_pose_log
+from sitl_rover.effects import NO_EFFECTS
+from sitl_rover.vehicle import load_vehicle
+
+P = load_vehicle()
+KEYS = {"baseline", "where", "candidates", "selected", "final", "elapsed_s"}
+
+
+def _log(effects, seed, duration=75.0):
+    rng = np.random.default_rng(seed)
+    return synth.generate(P, effects, duration, rng)
+
+
+def test_bootstrap_p_value_separates_real_from_null_improvement():
+    rng = np.random.default_rng(0)
+    base = rng.gamma(2.0, 1.0, size=200)
+    z = np.zeros(200)
+    ref = Score(base, z, np.ones(200), np.zeros((200, 1, 3)))
+    better = Score(base * 0.5, z, np.ones(200), np.zeros((200, 1, 3)))
+    noise = Score(base * rng.uniform(0.8, 1.2, size=200), z, np.ones(200), np.zeros((200, 1, 3)))
+    p_good, lo, hi = bootstrap_shrink(ref, better, 5, rng)
+    assert p_good == 0.0 and lo > 20
+    p_null, _, _ = bootstrap_shrink(ref, noise, 5, rng)
+    assert p_null > 0.01
+
+
+def test_selects_the_withheld_steering_offset_and_recovers_it():
+    eff = NO_EFFECTS.replace(offset_rad=0.05)
+    s = _log(eff, 11)
+    g = prepare(s.t, s.pose, s.u, "pwm")
+    res = core.diagnose(g, P, opts=core.Options(effects=("latency", "steering_offset", "battery_sag")))
+    assert KEYS <= set(res)
+    assert [x["effect"] for x in res["selected"]] == ["steering_offset"]
+    assert res["selected"][0]["params"]["offset_rad"] == pytest.approx(0.05, rel=0.33)
+    assert res["final"]["shrink_pct"] >= 50
+    assert res["final"]["rmse_xy"] < res["baseline"]["rmse_xy"]
+    for c in res["candidates"]:
+        assert {"effect", "params", "rmse_xy", "rmse_yaw", "shrink_pct", "significant"} <= set(c)
+    assert res["where"]["by_regime"] and res["where"]["by_time"]
+    assert set(res["where"]["by_channel"]) >= {"longitudinal_m", "lateral_m", "heading_rad"}
+
+
+def test_nothing_selected_without_an_effect():
+    s = _log(NO_EFFECTS, 12)
+    g = prepare(s.t, s.pose, s.u, "pwm")
+    res = core.diagnose(g, P, opts=core.Options(effects=("latency", "steering_offset", "marker_offset")))
+    assert res["selected"] == []
+    assert res["final"]["shrink_pct"] == 0.0
+
+
+def test_cli_json_and_report(tmp_path):
+    s = _log(NO_EFFECTS.replace(delay_s=0.15), 13, duration=60.0)
+    s2 = _log(NO_EFFECTS.replace(delay_s=0.15), 14, duration=40.0)
+    a = write_pose_log(tmp_path / "a.csv", s.t, s.pose, s.u)
+    b = write_pose_log(tmp_path / "b.csv", s2.t, s2.pose, s2.u)
+    out = tmp_path / "d.json"
+    rc = gcs_main(["diagnose", str(a), "--validate", str(b), "--effects", "latency,steering_offset",
+                   "--report", str(tmp_path / "rep"), "--json", str(out), "--quiet"])
+    assert rc == 0
+    res = json.loads(out.read_text())
+    assert KEYS <= set(res)
+    assert set(res["baseline"]) >= {"rmse_xy", "rmse_yaw", "horizon_s"}
+    assert [x["effect"] for x in res["selected"]][:1] == ["latency"]
+    assert (tmp_path / "rep" / "index.html").stat().st_size > 10000
+
+
+def test_cli_rejects_a_malformed_log(tmp_path, capsys):
+    p = tmp_path / "bad.csv"
+    p.write_text("t,x,y,yaw,steer_pwm,throttle_pwm\n0,0,0,0,1500,1500\n0.1,zz,0,0,1500,1500\n")
+    assert gcs_main(["diagnose", str(p)]) == 2
+    err = capsys.readouterr().err
+    assert "bad.csv:3" in err and "column 2" in err
