@@ -207,18 +207,8 @@ def sym_to_list9(c) -> list:
 
 def pack_sym(c, b: int) -> np.ndarray:
     """Components (arrays (B,)) -> (B, 3, 3)."""
-    out = np.empty((b, 3, 3))
     a00, a01, a02, a11, a12, a22 = c
-    out[:, 0, 0] = a00
-    out[:, 0, 1] = a01
-    out[:, 1, 0] = a01
-    out[:, 0, 2] = a02
-    out[:, 2, 0] = a02
-    out[:, 1, 1] = a11
-    out[:, 1, 2] = a12
-    out[:, 2, 1] = a12
-    out[:, 2, 2] = a22
-    return out
+    return np.array((a00, a01, a02, a01, a11, a12, a02, a12, a22)).T.reshape(b, 3, 3)
 
 
 def unpack_sym(m: np.ndarray) -> tuple:

@@ -122,6 +122,12 @@ def _pack_np(st: dict, b: int) -> dict:
     return out
 
 
+def _vec(v, b: int) -> np.ndarray:
+    if isinstance(v, np.ndarray) and v.shape == (b,):
+        return v
+    return np.full(b, float(v)) if np.ndim(v) == 0 else np.broadcast_to(v, (b,)).astype(float)
+
+
 def _where_tree(c, a, b):
     if isinstance(a, tuple):
         return tuple(np.where(c, ai, bi) for ai, bi in zip(a, b))
@@ -191,7 +197,8 @@ def make_step(alg: Algorithm):
                          params, xp)
         st = _unpack_np(belief, fields)
         y = np.asarray(y, dtype=float)
-        valid = ~np.isnan(y).any(axis=1)
+        ysum = y[:, 0] + y[:, 1] + y[:, 2]
+        valid = ysum == ysum  # False where any component is NaN
         nvalid = int(valid.sum())
         if nvalid == 0:
             p, st_n, qn = alg.coast(xm, pf, st, params, g, dt, xp)
@@ -210,13 +217,9 @@ def make_step(alg: Algorithm):
                 inl = np.where(valid, inl, np.nan)
                 qn = np.where(valid, qn, qn_c)
         newf = _pack_np(st_n, b)
-        xo = np.empty((b, 3))
-        xo[:, 0] = xn[0]
-        xo[:, 1] = xn[1]
-        xo[:, 2] = xn[2]
+        xo = np.array(xn).T.reshape(b, 3)
         bel = belief._replace(x=xo, P=M.pack_sym(p, b), **newf)
-        return bel, Info(np.broadcast_to(np.asarray(inl, dtype=float), (b,)),
-                         np.broadcast_to(np.asarray(qn, dtype=float), (b,)))
+        return bel, Info(_vec(inl, b), _vec(qn, b))
 
     return step
 

@@ -5,12 +5,15 @@ of the kinematic scenario, the thesis's kinematic/Gaussian parameters for the th
 (EKF-B-adp at i = 2, the value of Tables 5.6/5.8). Single: B = 1 (the live GCS's call), one
 step per call. Batched: B = 100 trials per call, time per trial-step. Reference: filterpy's
 `ExtendedKalmanFilter` on the same problem (bicycle predict, Jacobian F, wrapped yaw residual,
-Q scaled by dt as ours), timed in the same process. Best of `--repeats` runs.
+Q scaled by dt as ours), timed in the same process. Best of `--repeats` runs. Wall time
+(`perf_counter`) and CPU time of the process (`process_time`) are both reported: on a shared
+machine the wall time includes the time other processes hold the cores.
 """
 from __future__ import annotations
 
 import argparse
 import math
+import os
 import time
 
 import numpy as np
@@ -106,47 +109,58 @@ def bench_params(name: str) -> FilterParams:
     return p
 
 
-def time_single(name: str, ys, u, repeats: int) -> float:
+def _best(fn, repeats: int) -> tuple[float, float]:
+    """Best wall and best CPU (process) time of `fn()` over `repeats` runs (s)."""
+    wall, cpu = math.inf, math.inf
+    for _ in range(repeats):
+        t0, c0 = time.perf_counter(), time.process_time()
+        fn()
+        wall = min(wall, time.perf_counter() - t0)
+        cpu = min(cpu, time.process_time() - c0)
+    return wall, cpu
+
+
+def time_single(name: str, ys, u, repeats: int) -> tuple[float, float]:
     sp, p = registry.get(name), bench_params(name)
     y1 = [ys[k, :1] for k in range(ys.shape[0])]
     u1 = u[0]
-    best = math.inf
-    for _ in range(repeats):
+
+    def go():
         bel = sp.init(np.zeros(3), 1e-3, p)
         step = sp.step
-        t0 = time.perf_counter()
         for y in y1:
             bel, _ = step(bel, y, u1, 0.1, p)
-        best = min(best, time.perf_counter() - t0)
-    return best / len(y1) * 1e6
+
+    w, c = _best(go, repeats)
+    return w / len(y1) * 1e6, c / len(y1) * 1e6
 
 
-def time_batched(name: str, ys, u, repeats: int) -> float:
+def time_batched(name: str, ys, u, repeats: int) -> tuple[float, float]:
     sp, p = registry.get(name), bench_params(name)
     n, b = ys.shape[0], ys.shape[1]
-    best = math.inf
-    for _ in range(repeats):
+
+    def go():
         bel = sp.init(np.zeros((b, 3)), 1e-3, p)
         step = sp.step
-        t0 = time.perf_counter()
         for k in range(n):
             bel, _ = step(bel, ys[k], u, 0.1, p)
-        best = min(best, time.perf_counter() - t0)
-    return best / (n * b) * 1e6
+
+    w, c = _best(go, repeats)
+    return w / (n * b) * 1e6, c / (n * b) * 1e6
 
 
-def time_filterpy(ys, u, repeats: int) -> float:
+def time_filterpy(ys, u, repeats: int) -> tuple[float, float]:
     p = bench_params("ekf")
     y1 = [ys[k, 0] for k in range(ys.shape[0])]
     u1 = (float(u[0, 0]), float(u[0, 1]))
-    best = math.inf
-    for _ in range(repeats):
+
+    def go():
         f = FilterpyBicycleEKF(p, np.zeros(3), 1e-3 * np.eye(3))
-        t0 = time.perf_counter()
         for y in y1:
             f.step(y, u1, 0.1)
-        best = min(best, time.perf_counter() - t0)
-    return best / len(y1) * 1e6
+
+    w, c = _best(go, repeats)
+    return w / len(y1) * 1e6, c / len(y1) * 1e6
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -164,32 +178,45 @@ def run(args) -> int:
     ys1, u1 = _problem(args.steps, 1, args.seed)
     ysb, ub = _problem(args.batched_steps, args.trials, args.seed + 1)
     res: dict = {"filters": {}, "reference": {}}
-    fp = time_filterpy(ys1, u1, args.repeats)
+    fp, fp_cpu = time_filterpy(ys1, u1, args.repeats)
     res["reference"]["filterpy_ekf_us_per_step"] = fp
-    print(f"{'filter':<12} {'i':>3} {'us/step (B=1)':>14} {'us/trial-step (B=%d)' % args.trials:>22}"
+    res["reference"]["filterpy_ekf_cpu_us_per_step"] = fp_cpu
+    print(f"load average at start: {os.getloadavg()[0]:.1f} (2 cores); wall / CPU microseconds")
+    print(f"{'filter':<12} {'i':>3} {'us/step (B=1)':>16} {'us/trial-step (B=%d)' % args.trials:>22}"
           f" {'filterpy/this':>14}")
     for name in registry.names():
-        s = time_single(name, ys1, u1, args.repeats)
-        bt = time_batched(name, ysb, ub, args.repeats)
+        s, s_cpu = time_single(name, ys1, u1, args.repeats)
+        bt, bt_cpu = time_batched(name, ysb, ub, args.repeats)
         n_iter = bench_params(name).n_iter if name not in ("ekf", "wolf", "ekf_aqr") else 1
-        res["filters"][name] = {"us_per_step": s, "us_per_trial_step_batched": bt, "i": n_iter}
-        print(f"{name:<12} {n_iter:>3} {s:>14.2f} {bt:>22.3f} {fp / s:>14.2f}", flush=True)
-    print(f"{'filterpy EKF':<12} {1:>3} {fp:>14.2f}")
+        res["filters"][name] = {"us_per_step": s, "us_per_trial_step_batched": bt, "i": n_iter,
+                                "cpu_us_per_step": s_cpu,
+                                "cpu_us_per_trial_step_batched": bt_cpu}
+        print(f"{name:<12} {n_iter:>3} {s:>7.2f} / {s_cpu:6.2f} {bt:>11.3f} / {bt_cpu:6.3f}"
+              f" {fp / s:>14.2f}", flush=True)
+    print(f"{'filterpy EKF':<12} {1:>3} {fp:>7.2f} / {fp_cpu:6.2f}")
     f = res["filters"]
     ratios = {"filterpy_over_ekf": fp / f["ekf"]["us_per_step"],
               "ekf_b_adp_i2_over_filterpy": f["ekf_b_adp"]["us_per_step"] / fp,
-              "ekf_batched_us_per_trial_step": f["ekf"]["us_per_trial_step_batched"]}
+              "ekf_batched_us_per_trial_step": f["ekf"]["us_per_trial_step_batched"],
+              "ekf_batched_cpu_us_per_trial_step": f["ekf"]["cpu_us_per_trial_step_batched"]}
     targets = {"ekf_3x_faster_than_filterpy": ratios["filterpy_over_ekf"] >= 3.0,
                "ekf_b_adp_i2_not_slower_than_filterpy": ratios["ekf_b_adp_i2_over_filterpy"] <= 1.0,
-               "ekf_batched_le_1us": ratios["ekf_batched_us_per_trial_step"] <= 1.0}
+               "ekf_batched_le_1us": ratios["ekf_batched_us_per_trial_step"] <= 1.0,
+               "ekf_batched_cpu_le_1us": ratios["ekf_batched_cpu_us_per_trial_step"] <= 1.0}
     res["ratios"] = ratios
     res["targets"] = targets
+    res["load_average"] = os.getloadavg()[0]
     res["elapsed_s"] = time.perf_counter() - t_start
-    print(f"\nfilterpy EKF / our EKF (B=1): {ratios['filterpy_over_ekf']:.2f}x "
-          f"(target >= 3: {'met' if targets['ekf_3x_faster_than_filterpy'] else 'NOT met'})")
+
+    def met(k):
+        return "met" if targets[k] else "NOT met"
+
+    print(f"\nfilterpy EKF / our EKF (B=1): {ratios['filterpy_over_ekf']:.2f}x (target >= 3: "
+          f"{met('ekf_3x_faster_than_filterpy')})")
     print(f"our EKF-B-adp (i=2) / filterpy EKF: {ratios['ekf_b_adp_i2_over_filterpy']:.2f} "
-          f"(target <= 1: {'met' if targets['ekf_b_adp_i2_not_slower_than_filterpy'] else 'NOT met'})")
-    print(f"our EKF batched: {ratios['ekf_batched_us_per_trial_step']:.3f} us per trial-step "
-          f"(target <= 1: {'met' if targets['ekf_batched_le_1us'] else 'NOT met'})")
+          f"(target <= 1: {met('ekf_b_adp_i2_not_slower_than_filterpy')})")
+    print(f"our EKF batched: {ratios['ekf_batched_us_per_trial_step']:.3f} us wall, "
+          f"{ratios['ekf_batched_cpu_us_per_trial_step']:.3f} us CPU per trial-step (target <= 1: "
+          f"wall {met('ekf_batched_le_1us')}, CPU {met('ekf_batched_cpu_le_1us')})")
     write_json(args, res)
     return 0
