@@ -8,11 +8,12 @@ Per step (H = I, residuals wrapped):
 2. No frame: predict only; the time since the last delivered frame grows by dt.
 3. Stale frame: when the time since the last delivered frame reaches `stale_gap_s`, the frame is
    the one stored at the start of the loss (thesis Table 5.1) and is dropped; the next
-   suspicious frames are accepted (the state has coasted through the gap).
+   suspicious frame is then trusted (the state has coasted through the gap).
 4. Gate: NIS = e^T S^-1 e with S = P^- + R. A frame with NIS > `gate` is suspicious. Outliers are
-   isolated events, model drift is persistent: a suspicious frame is rejected unless it is the
-   (max_run+1)-th suspicious frame in a row (or follows a gap); then it is accepted with P^-
-   inflated by NIS / gate, so the filter re-locks on the observations.
+   isolated and independent, model drift is persistent and repeats itself: a suspicious frame
+   is rejected unless it is the (max_run+1)-th of a run of suspicious frames whose innovations
+   agree with each other (within the gate, covariance 2R), or the first after a stale frame;
+   then it is accepted with P^- inflated by NIS / gate, so the filter re-locks.
 5. Adaptive Q (accepted frames only): exponentially weighted (forgetting `lam`) means of the
    squared innovation D and of its predicted variance T = diag(F P F^T + Q0 + R), for the position
    pair and for yaw; the excess is q = max(0, D - (1 + margin) T) per axis. The margin keeps Q at

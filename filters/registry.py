@@ -98,3 +98,34 @@ def params_for(name: str, overrides: Mapping[str, Any] | None = None,
                scenario: str | None = None, disturbance: str | None = None) -> FilterParams:
     """`default_params` with a small mapping of overrides (the GCS's YAML `filter:` section)."""
     return params_from_dict(overrides or {}, base=default_params(name, scenario, disturbance))
+
+
+def load_filter_config(name_or_path: str, vehicle: str = "dcsc_rover"):
+    """(name, FilterParams) from `config/filters/<name>.yaml` or a YAML path.
+
+    The file holds ``filter: {name: NAME, params: {...}}``; params not given keep
+    `default_params(NAME)`; ``model: rc_kinematic`` without maps takes the vehicle's.
+    """
+    from rover_common.config import ConfigError, load_yaml, resolve_named
+
+    path = resolve_named("filters", name_or_path)
+    data = load_yaml(path)
+    if not isinstance(data, Mapping) or not isinstance(data.get("filter"), Mapping):
+        raise ConfigError(f"{path}: missing top-level key 'filter'")
+    sec = data["filter"]
+    unknown = set(sec) - {"name", "params"}
+    if unknown:
+        raise ConfigError(f"{path}: unknown key 'filter.{sorted(unknown)[0]}'")
+    name = sec.get("name")
+    if name not in _SPECS:
+        raise ConfigError(f"{path}: key 'filter.name': unknown filter {name!r} "
+                          f"(available: {', '.join(NAMES)})")
+    over = dict(sec.get("params") or {})
+    base = default_params(name, vehicle=vehicle)
+    if over.get("model", base.model) == "rc_kinematic":
+        for k, v in rc_map_params(vehicle).items():
+            over.setdefault(k, v)
+    try:
+        return name, params_from_dict(over, base=base)
+    except ConfigError as e:
+        raise ConfigError(f"{path}: filter.params: {e}") from None

@@ -222,3 +222,19 @@ def test_registry_defaults_and_thesis_cells():
     assert live.n_iter == 4 and live.nu0 == 14.9  # Table 6.2 otherwise
     with pytest.raises(KeyError):
         registry.get("kf")
+
+
+def test_filter_yaml_configs(tmp_path):
+    from rover_common.config import ConfigError
+
+    name, p = registry.load_filter_config("ekf_aqr")
+    assert name == "ekf_aqr" and p.model == "rc_kinematic" and p.k_v > 0 and p.lam == 0.95
+    name, p = registry.load_filter_config("ekf_b_adp")
+    assert (p.alpha0, p.beta0, p.nu0, p.n_iter) == (10.0, 4.83, 3.0, 2)
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("filter:\n  name: ekf\n  params:\n    Q: 1.0e-3\n    gamma: 2\n")
+    with pytest.raises(ConfigError, match="gamma"):
+        registry.load_filter_config(str(bad))
+    bad.write_text("filter:\n  name: kf\n")
+    with pytest.raises(ConfigError, match="unknown filter"):
+        registry.load_filter_config(str(bad))
