@@ -96,7 +96,7 @@ def run(args) -> int:
     def on_signal(signum, frame):
         stop["sig"] = signum
         raise KeyboardInterrupt
-    old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM,)}
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
     t0 = time.monotonic()
     try:
         with Children() as kids:
