@@ -130,6 +130,10 @@ class Sitl:
         x0[0], x0[1], x0[2] = cfg.start_pose
         self.body = RoverBody(vp, cfg.effects, tuple(x0))
         self.ap = apm.Autopilot(self.params, 0.0)
+        # ArduPilot runs its main loop (RC read, failsafes, mode update, servo output) at
+        # SCHED_LOOP_RATE (Rover 50 Hz): every `ap_every` physics steps here (48 Hz at 240 Hz)
+        loop_hz = max(float(self.params["SCHED_LOOP_RATE"]), 1.0)
+        self.ap_every = max(1, int(round(cfg.rate_hz / loop_hz)))
         self.tm = TelemetryBuilder(self)
         self.hub = hub
         self.truth_pub = truth_pub
@@ -201,7 +205,8 @@ class Sitl:
         ap = self.ap
         if self.script is not None:
             self._script_step(t)
-        ap.update(t)
+        if self.clock.steps % self.ap_every == 0:
+            ap.update(t)
         p = self.body.params
         steer = ap.output_pwm(apm.FN_STEERING, p.steer_trim)
         thr = ap.output_pwm(apm.FN_THROTTLE, p.throttle_trim)

@@ -7,7 +7,7 @@ import time
 import pytest
 from pymavlink import mavutil
 
-from test_sitl_support import SitlProc, command, recv, set_interval, wait_boot_time
+from test_sitl_support import SitlProc, command, recv, set_interval
 
 pytestmark = pytest.mark.integration
 M = mavutil.mavlink
@@ -31,6 +31,18 @@ def ready(m):
     assert command(m, M.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == 0
 
 
+def override_and_time(m, ch1, ch3):
+    """Send an override and a TIMESYNC request in one TCP segment: both are handled at the
+    same boot time, so the TIMESYNC reply's tc1 is the override's receipt time."""
+    ts1 = time.monotonic_ns()
+    data = (m.mav.rc_channels_override_encode(1, 1, ch1, IGN, ch3, IGN, IGN, IGN, IGN, IGN)
+            .pack(m.mav) + m.mav.timesync_encode(0, ts1).pack(m.mav))
+    m.write(data)
+    r = recv(m, "TIMESYNC", 5, lambda x: x.ts1 == ts1 and x.tc1 != 0)
+    assert r is not None
+    return r.tc1 * 1e-9
+
+
 def drive(m, seconds, ch1=1700, ch3=1650):
     end = time.time() + seconds
     while time.time() < end:
@@ -44,8 +56,7 @@ def test_radio_failsafe_zeroes_then_hold(sitl):
     drive(m, 0.5)
     srv = recv(m, "SERVO_OUTPUT_RAW", 5, lambda s: s.servo3_raw > 1500)
     assert srv is not None and srv.servo1_raw > 1500
-    m.mav.rc_channels_override_send(1, 1, 1700, IGN, 1650, IGN, IGN, IGN, IGN, IGN)
-    t_last = wait_boot_time(m)  # sim time of the last override (same batch, +- a step)
+    t_last = override_and_time(m, 1700, 1650)  # sim time of the last override
     t_zero = t_hold = None
     saw_text = False
     hold_seen = False
@@ -71,7 +82,7 @@ def test_radio_failsafe_zeroes_then_hold(sitl):
     assert t_zero - t_last == pytest.approx(0.5, rel=0.10)
     assert t_hold - t_last == pytest.approx(0.5 + 1.5, rel=0.10)
     assert saw_text or recv(m, "STATUSTEXT", 2, lambda s: s.text == "Radio Failsafe")
-    rc = recv(m, "RC_CHANNELS", 5)
+    rc = recv(m, "RC_CHANNELS", 5, lambda r: r.time_boot_ms / 1000 >= t_hold)
     assert rc.chan1_raw == 1500 and rc.chan3_raw == 1500  # overrides cleared
     # new frames clear the failsafe; the mode is not restored
     drive(m, 0.2, ch1=1500, ch3=1500)
@@ -82,8 +93,7 @@ def test_radio_failsafe_zeroes_then_hold(sitl):
 def test_override_timeout_per_channel(sitl):
     m = sitl.connect()
     ready(m)
-    m.mav.rc_channels_override_send(1, 1, 1700, IGN, 1500, IGN, IGN, IGN, IGN, IGN)
-    t_set = wait_boot_time(m)
+    t_set = override_and_time(m, 1700, 1500)
     t_exp = None
     end = time.time() + 5.0 / SPEEDUP * 2 + 2
     while time.time() < end and t_exp is None:
