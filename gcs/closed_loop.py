@@ -6,7 +6,7 @@ map generator (`gcs.paths`) -> controller (`gcs.controllers`) -> command map (`g
 -> observer (`filters.registry`, or ground-truth feedback) -> controller.
 
 Pure: seeded by explicit `numpy.random.Generator`s, no I/O. One call runs many trials at once:
-the batch is the concatenation of `TrialGroup`s, each with its own controller (and parameters)
+the batch is the concatenation of `TrialGroup`s, each with its own controller (and parameters),
 disturbance and optionally its own observer. The simulator runs the whole batch at once; each
 filter steps over the trials that use it and each controller (name + parameters) over its
 trials, so e.g. 3 controllers x 7 filters x 3 disturbances x 20 trials are one B = 1260 loop.
