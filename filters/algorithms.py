@@ -141,9 +141,13 @@ EKF_IW = Algorithm(_ekf_iw_update, _ekf_iw_coast, _no_stats, ("R",))
 
 def _inlier_expectation(y, mu, sig, a, b, params, xp):
     """E[z] of eq. 3.39 with resolution (a); returns (E[z], alpha, beta)."""
-    eps = _resid(y, mu)
+    e0, e1, e2 = _resid(y, mu)
     ri = params._rinv6
-    tr = M.quad(ri, *eps) + M.trace_prod(sig, ri)
+    if params._r_diag:
+        tr = (ri[0] * (e0 * e0 + sig[0]) + ri[3] * (e1 * e1 + sig[3])
+              + ri[5] * (e2 * e2 + sig[5]))
+    else:
+        tr = M.quad(ri, e0, e1, e2) + M.trace_prod(sig, ri)
     logit = params._log_norm_r - 0.5 * tr + xp.digamma(a) - xp.digamma(b)
     ez = 0.5 * (1.0 + xp.tanh(0.5 * logit))
     return ez, params._alpha0 + ez, params._beta0 + 1.0 - ez

@@ -65,10 +65,16 @@ def test_a_inlier_expectation_is_the_nominal_branch_with_the_gaussian_term():
     assert lit_n.inlier_prob[0] > 0.99
 
 
+FULL_R = [1e-3, 2e-4, 0.0, 2e-4, 2e-3, 1e-4, 0.0, 1e-4, 1.5e-3]
+
+
 @pytest.mark.parametrize("i", [1, 2, 5])
-def test_b_c_d_ekf_b_adp_q_estimate_is_the_normalised_mean_with_covariance_term(i):
+@pytest.mark.parametrize("full_r", [False, True])
+def test_b_c_d_ekf_b_adp_q_estimate_is_the_normalised_mean_with_covariance_term(i, full_r):
     nu0 = 4.0
-    sp, p, bel, x0, p0 = _setup("ekf_b_adp", alpha0=9.0, beta0=0.5, nu0=nu0, i=i)
+    extra = {"R": FULL_R} if full_r else {}
+    sp, p, bel, x0, p0 = _setup("ekf_b_adp", alpha0=9.0, beta0=0.5, nu0=nu0, i=i, **extra)
+    assert p._r_diag is not full_r
     y = x0 + np.array([0.05, 0.02, -0.04])
     new, info = sp.step(bel, y[None], np.zeros(2), 0.1, p)
     q0, r = p.q_matrix(), p.r_matrix()

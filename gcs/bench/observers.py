@@ -113,38 +113,37 @@ def findings(sc: dict) -> list[dict]:
     return out
 
 
-def _plots(sc: dict, errs: dict, outdir: Path) -> list[str]:
+def _plot_one(job) -> str:
+    """Box plots of one scenario (thesis Fig. 5.3 / 5.9 / 5.13 layout)."""
+    s, dd, outdir = job
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     outdir.mkdir(parents=True, exist_ok=True)
-    files = []
-    for s, dd in errs.items():
-        fig, axes = plt.subplots(3, 2, figsize=(11, 11))
-        for row, d in enumerate(dd):
-            names = list(dd[d])
-            for col, (key, lab) in enumerate((("rmse", "RMSE [X,Y] [m]"), ("emax", "EMax [X,Y] [m]"))):
-                ax = axes[row, col]
-                data = [np.clip(dd[d][n][key], 0, 1e3) for n in names]
-                labels = [TITLES.get(n, n) for n in names]
-                try:
-                    ax.boxplot(data, tick_labels=labels, showfliers=True)
-                except TypeError:  # matplotlib < 3.9
-                    ax.boxplot(data, labels=labels, showfliers=True)
-                ax.set_yscale("log")
-                ax.set_title(f"{lab}, {d.replace('_', ' ')}")
-                ax.tick_params(axis="x", labelrotation=30)
-                ax.grid(True, axis="y", alpha=0.3)
-        fig.suptitle(f"RMSE and EMax of the observers, {s} (cf. thesis Fig. "
-                     f"{ {'kinematic': '5.3', 'identified_small_q': '5.9', 'identified_large_q': '5.13'}[s] })")
-        fig.tight_layout()
-        p = outdir / f"observers_{s}.png"
-        fig.savefig(p, dpi=90)
-        plt.close(fig)
-        files.append(str(p))
-    return files
+    fig, axes = plt.subplots(3, 2, figsize=(11, 11))
+    for row, d in enumerate(dd):
+        names = list(dd[d])
+        for col, (key, lab) in enumerate((("rmse", "RMSE [X,Y] [m]"), ("emax", "EMax [X,Y] [m]"))):
+            ax = axes[row, col]
+            data = [np.clip(dd[d][n][key], 0, 1e3) for n in names]
+            labels = [TITLES.get(n, n) for n in names]
+            try:
+                ax.boxplot(data, tick_labels=labels, showfliers=True)
+            except TypeError:  # matplotlib < 3.9
+                ax.boxplot(data, labels=labels, showfliers=True)
+            ax.set_yscale("log")
+            ax.set_title(f"{lab}, {d.replace('_', ' ')}")
+            ax.tick_params(axis="x", labelrotation=30)
+            ax.grid(True, axis="y", alpha=0.3)
+    fig.suptitle(f"RMSE and EMax of the observers, {s} (cf. thesis Fig. "
+                 f"{ {'kinematic': '5.3', 'identified_small_q': '5.9', 'identified_large_q': '5.13'}[s] })")
+    fig.tight_layout()
+    p = outdir / f"observers_{s}.png"
+    fig.savefig(p, dpi=80)
+    plt.close(fig)
+    return str(p)
 
 
 _DATA: dict = {}
@@ -216,11 +215,15 @@ def run(args) -> int:
     else:
         pool = None
         results = map(_run_cell, cells)
+    plots: list = []
     try:
         for i, (s, d, stats, e) in enumerate(results, 1):
             sc[s][d], errs[s][d] = stats, e
             print(f"[{i * len(names):3d}/{len(cells) * len(names)}] {s} / {d} done "
                   f"({time.perf_counter() - t_start:5.1f} s)", flush=True)
+        if args.plots:
+            jobs = [(s, errs[s], Path(args.plots)) for s in scen]
+            plots = list(pool.map(_plot_one, jobs) if pool is not None else map(_plot_one, jobs))
     finally:
         if pool is not None:
             pool.close()
@@ -260,9 +263,7 @@ def run(args) -> int:
                       f"{'' if ratio <= 1.1 else '  <-- not within 10 %'}")
         n_ok = sum(v["within_10pct"] for v in ours.values())
         print(f"  within 10 % of the best in {n_ok}/{len(ours)} cells")
-    plots = []
-    if args.plots:
-        plots = _plots(sc, errs, Path(args.plots))
+    if plots:
         print("plots: " + ", ".join(plots))
     elapsed = time.perf_counter() - t_start
     print(f"elapsed {elapsed:.1f} s")
