@@ -148,7 +148,12 @@ def free_spec(names, params: VehicleParams, effects: Effects = NO_EFFECTS,
                 v = THESIS_INITIAL_GUESS[n]
             if v <= 0:
                 raise ValueError(f"free parameter '{n}': needs a positive initial value")
-            out[n] = (v, v / 1000.0, v * 1000.0)
+            lo, hi = v / 1000.0, v * 1000.0
+            if n == "C_alpha":
+                hi = min(hi, 40.0 * params.m)   # stiffer tyres only cost substeps
+            if n == "tau_delta":
+                hi = min(hi, 0.2)
+            out[n] = (v, lo, hi)
         elif n in EFFECT_FIELDS:
             init, lo, hi = _effect_default(n, params)
             cur = float(getattr(effects, n))
@@ -216,6 +221,7 @@ class _Problem:
     m_idx: np.ndarray           # (M,) index into prep.t_meas
     sigma: np.ndarray           # (3,) residual scale per channel
     vx_start: float = 0.0       # forward speed at the log start (sets the initial wheel speed)
+    groups: tuple = ()          # segment index groups simulated separately (slow / moving)
 
 
 def _segments(prep: Prepared, segment_s: float, min_s: float = 0.5):
@@ -276,7 +282,14 @@ def _build(prep: Prepared, segment_s: float, sigma=None) -> _Problem:
         w_free[0] = bool(np.median(sp) > 0.05)
     sig = np.maximum(prep.noise_std, [1e-4, 1e-4, 1e-4]) if sigma is None else np.asarray(sigma)
     vx_start = float(data_states(prep, [0])[0, 3])
-    return _Problem(prep, starts, int(lens.max()), lens, w_free, seg_c, k, lam, idx, sig, vx_start)
+    # the integrator's substeps follow the stiffest batch member (slow vehicles): simulate the
+    # segments that come near standstill apart from the moving ones
+    sp = np.hypot(*np.gradient(prep.smooth[:, :2], dt, axis=0).T)
+    vmin = np.array([sp[a:a + n + 1].min() for a, n in zip(starts, lens)])
+    slow = vmin < 0.12
+    groups = tuple(g for g in (np.flatnonzero(~slow), np.flatnonzero(slow)) if g.size)
+    return _Problem(prep, starts, int(lens.max()), lens, w_free, seg_c, k, lam, idx, sig,
+                    vx_start, groups)
 
 
 def _effective_commands(prep: Prepared, params: VehicleParams, effects: Effects):
@@ -441,8 +454,11 @@ def _simulate_batch(pb: _Problem, plist: list[VehicleParams], effects: Effects,
             if np.any(vals != vals[0]):
                 kw[f] = vals[:, None]
         par = plist[0].replace(**kw) if kw else plist[0]
-    states = simulate_grid(x0, np.broadcast_to(useg, (P,) + useg.shape), dt, par, eff,
-                           0.0, np.broadcast_to(ub, (P,) + ub.shape))
+    states = np.empty((P, S, n + 1, 8))
+    for g in (pb.groups or (np.arange(S),)):
+        states[:, g] = simulate_grid(x0[:, g], np.broadcast_to(useg[g], (P,) + useg[g].shape),
+                                     dt, par, eff, 0.0,
+                                     np.broadcast_to(ub[g], (P,) + ub[g].shape))
     pose = observe_pose(states, effects)  # (P, S, n+1, 3)
     a = pose[:, pb.m_seg, pb.m_k]
     b = pose[:, pb.m_seg, pb.m_k + 1]
@@ -530,7 +546,7 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
         free: Optional[FreeSpec] = None, segment_s: float = 2.0, loss: str = "soft_l1",
         f_scale: Optional[float] = None, progress: Optional[Callable[[str], None]] = None,
         max_nfev: int = 200, x0_states: Optional[np.ndarray] = None,
-        reweight: bool = True, debug: bool = False) -> FitResult:
+        reweight: bool = True, debug: bool = False, method: str = "joint") -> FitResult:
     """Multiple-shooting gray-box fit; see the module docstring.
 
     Residuals are divided by the channel noise std (x, y, yaw); `f_scale` (in those units,
@@ -763,7 +779,33 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
             x=np.concatenate([res_o.x, st]), fun=r, cost=0.5 * float(np.sum(rho(r))),
             success=bool(res_o.success), message=str(res_o.message), nfev_outer=res_o.nfev)
 
-    res = solve(th0[:G])
+    sq_prec = np.sqrt(prior_prec)
+    n_data = 3 * M
+
+    def jfun(th):
+        return np.concatenate([fun(th), (th[G:] - prior) * sq_prec])
+
+    def jjac(th):
+        J = jac(th, with_globals=True)
+        P = scipy.sparse.hstack([scipy.sparse.csr_matrix((n_st, G)),
+                                 scipy.sparse.diags(sq_prec)])
+        return scipy.sparse.vstack([J, P]).tocsr()
+
+    def solve_joint(th_init):
+        r0 = scipy.optimize.least_squares(
+            jfun, th_init, jac=jjac, bounds=(lb, ub), method="trf", loss=loss, f_scale=fs,
+            x_scale="jac", max_nfev=max_nfev, tr_solver="lsmr", xtol=1e-8, ftol=1e-8,
+            gtol=1e-8)
+        r = r0.fun[:n_data]
+        return scipy.optimize.OptimizeResult(x=r0.x, fun=r, cost=0.5 * float(np.sum(rho(r))),
+                                             success=bool(r0.success), message=str(r0.message))
+
+    if G == 0 or method == "varpro":
+        res = solve(th0[:G])
+    else:
+        # start from the best segment starts for the initial parameters, then jointly
+        st, _ = inner(th0[:G], th0[G:].copy(), iters=4)
+        res = solve_joint(np.concatenate([th0[:G], st]))
     reweighted = False
     if reweight and G:
         r = res.fun.reshape(M, 3) * pb.sigma
@@ -772,7 +814,7 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
             say("  residuals well above the noise level: re-weighting the channels and refining")
             pb.sigma = np.maximum(rob, pb.sigma)
             state.update(st=res.x[G:].copy(), z=None, z_try=None)
-            res = solve(res.x[:G])
+            res = solve(res.x[:G]) if method == "varpro" else solve_joint(res.x)
             reweighted = True
     z, xs, wv = unpack(res.x)
     p_fit, e_fit = _apply(base_p, base_e, trs, z)

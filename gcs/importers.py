@@ -1,0 +1,101 @@
+"""`rover-gcs import dart FILE -o LOG.csv`: third-party logs to the contract pose log.
+
+DART (github.com/Lorenzo-Lyons/DART, MIT licence, "Copyright (c) 2024 Lorenzo Lyons"; see
+`shared/data/real/dart/README.md`): Vicon pose at 100 Hz (`vicon time` Unix s, `vicon x/y` m,
+`vicon yaw` rad) and the normalized commands `steering` (-1..1) and `throttle` (0..1) at the
+Vicon rate. The throttle actually applied is `throttle * safety_value` (the dead-man switch
+forces it to 0), so that product is written as `throttle_cmd`; `steer_cmd` is `steering`.
+Stamps are made relative to the first row (`t_unix0` in the header comment keeps the
+origin). The pose is the Vicon reference point (0.115 m ahead of the rear axle, 0.01 m to the
+side): a `marker_offset`, left to the tools. The IMU/encoder columns are kept as extra columns.
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+from pathlib import Path
+
+import numpy as np
+
+from rover_common.pose_log import LogFormatError, PoseLogWriter
+
+DART_COLUMNS = ("vicon time", "vicon x", "vicon y", "vicon yaw", "steering", "throttle",
+                "safety_value")
+DART_EXTRA = {"W (IMU)": "imu_yaw_rate", "vel encoder": "encoder_speed"}
+LICENSE_NOTE = ("# converted from DART (https://github.com/Lorenzo-Lyons/DART), MIT License, "
+                "Copyright (c) 2024 Lorenzo Lyons")
+
+
+def read_dart(path: str | Path) -> dict[str, np.ndarray]:
+    """Columns of a DART recording; errors name file, line and column."""
+    path = Path(path)
+    p = str(path)
+    try:
+        fh = path.open(newline="", encoding="utf-8")
+    except OSError as e:
+        raise LogFormatError(f"{p}: cannot open: {e.strerror}") from None
+    with fh:
+        rows = list(csv.reader(fh))
+    if not rows:
+        raise LogFormatError(f"{p}:1: empty file")
+    header = [h.strip() for h in rows[0]]
+    for c in DART_COLUMNS:
+        if c not in header:
+            raise LogFormatError(f"{p}:1: header lacks DART column '{c}'")
+    idx = {c: header.index(c) for c in header}
+    want = list(DART_COLUMNS) + [c for c in DART_EXTRA if c in idx]
+    data = {c: [] for c in want}
+    for ln, row in enumerate(rows[1:], start=2):
+        if not row or (len(row) == 1 and not row[0].strip()):
+            continue
+        if len(row) != len(header):
+            raise LogFormatError(f"{p}:{ln}: expected {len(header)} columns, got {len(row)}")
+        for c in want:
+            cell = row[idx[c]].strip()
+            try:
+                v = float(cell) if cell not in ("", "nan", "NaN") else math.nan
+            except ValueError:
+                raise LogFormatError(f"{p}:{ln}: column {idx[c] + 1} ({c}): not a number: "
+                                     f"{cell!r}") from None
+            data[c].append(v)
+    out = {c: np.asarray(v, float) for c, v in data.items()}
+    if out["vicon time"].size == 0:
+        raise LogFormatError(f"{p}:2: no data rows")
+    return out
+
+
+def dart_to_pose_log(src: str | Path, dst: str | Path) -> dict:
+    """Convert one DART CSV; returns a summary dict."""
+    d = read_dart(src)
+    t_abs = d["vicon time"]
+    order = np.argsort(t_abs, kind="stable")  # the Vicon clock is monotonic; sort defensively
+    t0 = float(t_abs[order[0]])
+    dst = Path(dst)
+    extra_cols = tuple(DART_EXTRA[c] for c in DART_EXTRA if c in d)
+    with PoseLogWriter(dst, "normalized", extra_cols, flush_every=1000) as w:
+        w._fh.write(LICENSE_NOTE + f"; source {Path(src).name}; t_unix0 {t0:.6f}\n")
+        for i in order:
+            thr = d["throttle"][i] * d["safety_value"][i]
+            ex = {DART_EXTRA[c]: float(d[c][i]) for c in DART_EXTRA if c in d}
+            w.write(float(t_abs[i] - t0), float(d["vicon x"][i]), float(d["vicon y"][i]),
+                    float(d["vicon yaw"][i]), float(d["steering"][i]), float(thr), **ex)
+    return {"rows": int(t_abs.size), "duration_s": float(t_abs.max() - t0), "out": str(dst)}
+
+
+IMPORTERS = {"dart": dart_to_pose_log}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("format", choices=sorted(IMPORTERS), help="source format")
+    p.add_argument("file", help="source file")
+    p.add_argument("-o", "--output", required=True, help="contract pose log to write")
+
+
+def run(args) -> int:
+    summary = IMPORTERS[args.format](args.file, args.output)
+    print(f"imported {summary['rows']} rows ({summary['duration_s']:.1f} s) from {args.file} "
+          f"-> {summary['out']} (normalized commands steer_cmd, throttle_cmd)")
+    from gcs.cli import write_json
+    write_json(args, summary)
+    return 0

@@ -1,0 +1,107 @@
+"""`rover-gcs sysid LOG.csv [--vehicle PROFILE] [--validate LOG2.csv] [--report DIR]`.
+
+Gray-box identification of the RC dynamic model (thesis chapter 4) from a pose log; JSON as
+contracts section 8 plus k-step, free-run, correlations, flags, pre-processing counts and a
+verdict.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from rover_common.pose_log import read_pose_log
+from sitl_rover.effects import load_effects
+from sitl_rover.vehicle import SYSID_PARAMS, load_vehicle
+
+from . import core, report
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("log", help="pose log CSV (contracts section 5)")
+    p.add_argument("--vehicle", default="dcsc_rover", help="profile name or YAML path")
+    p.add_argument("--effects", default=None, help="effects YAML held fixed during the fit")
+    p.add_argument("--validate", metavar="LOG2", action="append", default=[],
+                   help="held-out log(s) scored with the identified parameters")
+    p.add_argument("--report", metavar="DIR", help="write plots and result.json here")
+    p.add_argument("--free", default=",".join(SYSID_PARAMS),
+                   help="comma-separated VehicleParams/Effects fields to fit "
+                        "(default: the thesis Table 4.1 list)")
+    p.add_argument("--fit-effects", default="", help="extra Effects fields to fit, e.g. delay_s")
+    p.add_argument("--profile-guess", action="store_true",
+                   help="start from the profile's values instead of the thesis initial guesses")
+    p.add_argument("--segment-s", type=float, default=2.0, help="multiple-shooting segment length")
+    p.add_argument("--dt", type=float, default=None, help="model step (s); default from the log")
+    p.add_argument("--loss", default="soft_l1", choices=("soft_l1", "huber", "linear", "cauchy"))
+    p.add_argument("--max-nfev", type=int, default=60)
+    p.add_argument("--horizon-s", type=float, default=1.0, help="k-step-ahead horizon")
+
+
+def _progress(msg: str) -> None:
+    print(msg, flush=True)
+
+
+def run(args) -> int:
+    t0 = time.perf_counter()
+    params = load_vehicle(args.vehicle)
+    effects = load_effects(args.effects)
+    log = read_pose_log(args.log)
+    if log.units != params.input_units:
+        print(f"rover-gcs sysid: warning: log commands are {log.units} but profile "
+              f"'{params.name}' expects {params.input_units}", file=sys.stderr)
+    prep = core.prepare(log, params, dt_s=args.dt)
+    c = prep.counts
+    print(f"{args.log}: {c['rows']} rows, kept {c['kept']} (nan {c['nan']}, duplicate "
+          f"{c['duplicate']}, stale {c['stale']}, outlier {c['outlier']}, gaps {c['gaps']}); "
+          f"{prep.duration_s:.1f} s, model step {prep.dt_s * 1000:.1f} ms, noise std "
+          f"{prep.noise_std[0] * 1000:.2f} mm / {prep.noise_std[2] * 1000:.2f} mrad")
+    names = [n for n in args.free.split(",") if n] + [n for n in args.fit_effects.split(",") if n]
+    free = core.free_spec(names, params, effects, thesis_guess=not args.profile_guess)
+    res = core.fit(prep, params, effects, free=free, segment_s=args.segment_s, loss=args.loss,
+                   progress=_progress, max_nfev=args.max_nfev)
+    print(f"  optimizer: {res.message} ({res.nfev} evaluations, {res.elapsed_s:.1f} s)")
+    fit_scores, seg, ks, fr = report.evaluate(prep, res.params, res.effects, args.segment_s,
+                                              args.horizon_s)
+    val_scores, val_runs = None, []
+    for vpath in args.validate:
+        vlog = read_pose_log(vpath)
+        vprep = core.prepare(vlog, params, dt_s=args.dt)
+        print(f"validating on {vpath} ({vprep.duration_s:.1f} s)", flush=True)
+        sc, vseg, vks, vfr = report.evaluate(vprep, res.params, res.effects, args.segment_s,
+                                             args.horizon_s)
+        sc["log"] = vpath
+        val_runs.append((vpath, vprep, vseg, vfr, sc))
+    if val_runs:
+        val_scores = val_runs[0][4]
+    elapsed = time.perf_counter() - t0
+    extra = {"log": args.log, "validation_all": [v[4] for v in val_runs]} if val_runs else {"log": args.log}
+    obj = report.result_object(res, prep, fit_scores, val_scores, elapsed, extra)
+    print(f"{'param':<14}{'value':>14}{'stderr':>12}{'rel %':>8}  flags")
+    for n, v in res.values.items():
+        se = res.stderr[n]
+        rel = obj["rel_stderr_pct"][n]
+        print(f"{n:<14}{v:>14.6g}{se:>12.3g}{(rel if rel is not None else float('nan')):>8.1f}  "
+              f"{','.join(res.flags.get(n, []))}")
+    print(f"fit:        rmse_xy {fit_scores['rmse_xy'] * 100:.2f} cm, rmse_yaw "
+          f"{fit_scores['rmse_yaw']:.4f} rad, nrmse {fit_scores['nrmse_pct']:.2f} %; "
+          f"{args.horizon_s:g}-s-ahead {fit_scores['kstep']['rmse_xy'] * 100:.2f} cm; "
+          f"free run {fit_scores['free_run']['rmse_xy'] * 100:.1f} cm")
+    for vpath, _, _, _, sc in val_runs:
+        print(f"validation: rmse_xy {sc['rmse_xy'] * 100:.2f} cm, rmse_yaw {sc['rmse_yaw']:.4f} rad, "
+              f"nrmse {sc['nrmse_pct']:.2f} %; {args.horizon_s:g}-s-ahead "
+              f"{sc['kstep']['rmse_xy'] * 100:.2f} cm; free run {sc['free_run']['rmse_xy'] * 100:.1f} cm"
+              f"  [{vpath}]")
+    print("verdict:", obj["verdict"])
+    print(f"elapsed {elapsed:.1f} s")
+    if args.report:
+        d = Path(args.report)
+        files = report.plots(d, prep, seg, fr, Path(args.log).name, "fit")
+        for i, (vpath, vprep, vseg, vfr, _) in enumerate(val_runs):
+            files += report.plots(d, vprep, vseg, vfr, Path(vpath).name, f"validation{i}")
+        from gcs.cli import to_json_text
+        (d / "result.json").write_text(to_json_text(obj) + "\n", encoding="utf-8")
+        print(f"report: {d} ({', '.join(f.name for f in files)}, result.json)")
+    from gcs.cli import write_json
+    write_json(args, obj)
+    return 0

@@ -1,0 +1,126 @@
+"""Scores, verdict, JSON object and plots (thesis Fig. 4.4/4.5) of an identification."""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from . import core
+
+
+def _fit_block(m: dict) -> dict:
+    return {"rmse_xy": m["rmse_xy"], "rmse_yaw": m["rmse_yaw"], "nrmse_pct": m["nrmse_pct"]}
+
+
+def evaluate(prep, params, effects, segment_s: float, horizon_s: float = 1.0) -> dict:
+    """Multiple-shooting (segment starts fitted), k-step-ahead and free-run scores."""
+    seg = core.predict_segments(prep, params, effects, segment_s=segment_s)
+    ks = core.predict_kstep(prep, params, effects, horizon_s=horizon_s)
+    fr = core.free_run(prep, params, effects)
+    out = _fit_block(seg.metrics)
+    out.update({"segment_s": segment_s,
+                "kstep": {"horizon_s": horizon_s, "rmse_xy": ks.rmse_xy, "rmse_yaw": ks.rmse_yaw,
+                          "rmse_xy_by_lag": ks.rmse_xy_by_lag},
+                "free_run": {"rmse_xy": fr.rmse_xy, "rmse_yaw": fr.rmse_yaw,
+                             "nrmse_pct": fr.nrmse_pct, "duration_s": prep.duration_s},
+                "noise_floor_xy": float(math.hypot(prep.noise_std[0], prep.noise_std[1]))})
+    return out, seg, ks, fr
+
+
+def verdict(res: core.FitResult, fit_scores: dict, val_scores: dict | None) -> str:
+    pinned = [n for n in res.values if n not in res.flags]
+    weak = [f"{n} ({', '.join(v)})" for n, v in res.flags.items()]
+    floor = fit_scores.get("noise_floor_xy", float("nan"))
+    parts = [f"Identified {len(res.values)} parameters on {res.info['segments']} segments of "
+             f"~{res.info['segment_s']:g} s; the fit error is {fit_scores['rmse_xy'] * 100:.1f} cm "
+             f"(measurement-noise floor ~{floor * 100:.1f} cm), "
+             f"{fit_scores['kstep']['horizon_s']:g}-s-ahead {fit_scores['kstep']['rmse_xy'] * 100:.1f} cm."]
+    if val_scores is not None:
+        ok = val_scores["rmse_xy"] < max(0.05, 1.5 * val_scores.get("noise_floor_xy", 0))
+        parts.append(f"On the validation log the model predicts to {val_scores['rmse_xy'] * 100:.1f} cm "
+                     f"({'good' if ok else 'worse than the 5 cm target'}).")
+    parts.append(f"Well determined: {', '.join(pinned) if pinned else 'none'}.")
+    if weak:
+        parts.append("Not pinned by this data: " + "; ".join(weak) +
+                     " (treat these values as assumptions, or excite the vehicle more).")
+    if res.info.get("reweighted"):
+        parts.append("Residuals exceed the noise level (model error), so the channels were "
+                     "re-weighted and the standard errors include the residual-autocorrelation factor "
+                     f"{res.info['acf_factor']:.2g}.")
+    return " ".join(parts)
+
+
+def result_object(res: core.FitResult, prep, fit_scores, val_scores, elapsed_s: float,
+                  extra: dict | None = None) -> dict:
+    names, corr = res.corr
+    obj = {"params": res.values, "stderr": res.stderr,
+           "rel_stderr_pct": {n: (100 * res.stderr[n] / abs(v) if v else None)
+                              for n, v in res.values.items()},
+           "fit": {k: fit_scores[k] for k in ("rmse_xy", "rmse_yaw", "nrmse_pct")},
+           "validation": (None if val_scores is None else
+                          {k: val_scores[k] for k in ("rmse_xy", "rmse_yaw", "nrmse_pct")}),
+           "elapsed_s": elapsed_s,
+           "kstep": fit_scores["kstep"], "free_run": fit_scores["free_run"],
+           "validation_detail": val_scores,
+           "correlations": {"names": names, "matrix": np.asarray(corr).tolist()},
+           "flags": res.flags, "preprocessing": prep.counts,
+           "noise_std": prep.noise_std.tolist(), "dt_s": prep.dt_s,
+           "optimizer": {"success": res.success, "message": res.message, "nfev": res.nfev,
+                         "cost": res.cost, **{k: v for k, v in res.info.items()}},
+           "vehicle": {"name": res.params.name, "input_units": res.params.input_units},
+           "effects": {k: v for k, v in vars(res.effects).items() if v}}
+    obj["verdict"] = verdict(res, fit_scores, val_scores)
+    if extra:
+        obj.update(extra)
+    return obj
+
+
+def plots(report_dir: Path, prep, seg: core.FitResult, fr, title: str, tag: str = "fit") -> list[Path]:
+    """Thesis Fig. 4.4 (x, y, yaw over time) and 4.5 (trajectory) for one log."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    report_dir.mkdir(parents=True, exist_ok=True)
+    out = []
+    rs = seg.residuals
+    fig, ax = plt.subplots(3, 1, figsize=(10, 8), sharex=True)
+    labels = ("x [m]", "y [m]", "yaw [rad]")
+    for c in range(3):
+        ax[c].plot(prep.t_meas, prep.pose_meas[:, c], ".", ms=1.5, color="0.5", label="measured")
+        for s in np.unique(rs.seg):
+            m = rs.seg == s
+            ax[c].plot(rs.t[m], rs.pred[m, c], "-", color="C0", lw=1,
+                       label="simulated (segments)" if s == rs.seg[0] else None)
+        ax[c].plot(fr.t_grid, fr.pose_grid[:-1, c] if len(fr.pose_grid) > len(fr.t_grid) else fr.pose_grid[:, c],
+                   "--", color="C3", lw=0.8, label="free run")
+        ax[c].set_ylabel(labels[c])
+        lo, hi = np.nanpercentile(prep.pose_meas[:, c], [0, 100])
+        pad = 0.2 * (hi - lo + 1e-3)
+        ax[c].set_ylim(lo - pad, hi + pad)
+    ax[0].legend(loc="best", fontsize=8)
+    ax[-1].set_xlabel("t [s]")
+    fig.suptitle(f"{title}: measured vs simulated (cf. thesis Fig. 4.4)")
+    p = report_dir / f"{tag}_states.png"
+    fig.tight_layout()
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    out.append(p)
+    fig, ax = plt.subplots(figsize=(7, 7))
+    ax.plot(prep.pose_meas[:, 0], prep.pose_meas[:, 1], ".", ms=1.5, color="0.5", label="measured")
+    for s in np.unique(rs.seg):
+        m = rs.seg == s
+        ax.plot(rs.pred[m, 0], rs.pred[m, 1], "-", color="C0", lw=1,
+                label="simulated (segments)" if s == rs.seg[0] else None)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.legend(fontsize=8)
+    ax.set_title(f"{title}: trajectory (cf. thesis Fig. 4.5)")
+    p = report_dir / f"{tag}_trajectory.png"
+    fig.tight_layout()
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    out.append(p)
+    return out
