@@ -255,8 +255,30 @@ def run_grid(path, vehicle, vehicle_name, cmap, ckeys, filters, n_trials, seed, 
             "rmse_estimate_xy": float(np.mean(est[sl])),
             "finished_frac": float(np.mean(res.finished[sl])),
             "inlier_prob_mean": (float(np.nanmean(inl)) if np.isfinite(inl).any() else None),
+            # share of delivered frames the observer (almost) ignored, and the longest such run
+            "ignored_frac": _ignored_frac(inl),
+            "ignored_longest_s": _ignored_longest_s(inl, 0.1),
         }
     return tables, res
+
+
+def _ignored_frac(inl: np.ndarray):
+    ok = np.isfinite(inl)
+    return float(np.mean(inl[ok] < 0.1)) if ok.any() else None
+
+
+def _ignored_longest_s(inl: np.ndarray, dt_s: float):
+    """Mean over trials of the longest stretch (s) of delivered frames weighted < 0.1."""
+    if not np.isfinite(inl).any():
+        return None
+    out = []
+    for row in inl:
+        w = row[np.isfinite(row)]  # nothing delivered: neither breaks nor extends a stretch
+        b = np.concatenate([[0], (w < 0.1).astype(np.int8), [0]])
+        d = np.diff(b)
+        starts, ends = np.flatnonzero(d == 1), np.flatnonzero(d == -1)
+        out.append(float(np.max(ends - starts, initial=0)) * dt_s)
+    return float(np.mean(out))
 
 
 # --- printing -----------------------------------------------------------------------------------
@@ -333,10 +355,12 @@ def findings(sweep: list, grid: dict, improper: dict, filters) -> list[dict]:
             proper = [grid.get(c, {}).get(d, {}).get(f, {}).get("rmse_lateral") for d in DISTURBANCES]
             proper = [p for p in proper if p is not None]
             pm = float(np.mean(proper)) if proper else float("nan")
+            ign = [v.get("ignored_longest_s") for v in vals if v.get("ignored_longest_s") is not None]
             add(f"{c}: improper Q, non-adaptive {f} ignores observations and loses the path",
                 lat > 0.3 or fin < 0.5,
                 f"lateral RMSE {lat:.3f} m (proper Q {pm:.3f} m, x{lat / pm:.1f}), finished "
-                f"{fin:.2f}, mean inlier weight {np.mean(inl) if inl else float('nan'):.2f}")
+                f"{fin:.2f}, mean inlier weight {np.mean(inl) if inl else float('nan'):.2f}, "
+                f"longest stretch of ignored frames {np.mean(ign) if ign else float('nan'):.1f} s")
         for f in ADAPTIVE:
             vals = [byd[d][f] for d in DISTURBANCES if f in byd[d]]
             if vals:
