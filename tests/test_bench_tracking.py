@@ -41,3 +41,14 @@ def test_bench_tracking_rejects_bad_args(tmp_path, capsys):
     assert main(["bench", "tracking", "--controllers", "mpc", "--no-plots",
                  "--skip", "sweep,grid,improper"]) == 2
     assert "unknown controller" in capsys.readouterr().err
+
+
+def test_ignored_frame_statistics():
+    import numpy as np
+
+    from gcs.bench.tracking import _ignored_frac, _ignored_longest_s
+
+    w = np.array([[1, 0, 0, np.nan, 0, 1, 0, 0, 1], [1] * 9], float)
+    assert _ignored_longest_s(w, 0.1) == pytest.approx(0.15)  # 3 frames across the gap, 0
+    assert _ignored_frac(w) == pytest.approx(5 / 17)
+    assert _ignored_frac(np.full((2, 3), np.nan)) is None

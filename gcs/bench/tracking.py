@@ -56,12 +56,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--plots", default="runs/bench_tracking", metavar="DIR",
                    help="directory for the figures (default runs/bench_tracking/)")
     p.add_argument("--no-plots", action="store_true", help="skip the figures")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="base seed of the noise draws")
     p.add_argument("--path", default="winding", help="path spec (gcs.paths.make_path)")
     p.add_argument("--filters", default=None,
                    help="comma list (default: every registered filter)")
-    p.add_argument("--controllers", default=",".join(CONTROLLER_ORDER))
-    p.add_argument("--vehicle", default="dcsc_rover")
+    p.add_argument("--controllers", default=",".join(CONTROLLER_ORDER),
+                   help="comma list of " + ", ".join(CONTROLLER_CONFIGS)
+                   + f" (default {','.join(CONTROLLER_ORDER)})")
+    p.add_argument("--vehicle", default="dcsc_rover", help="vehicle profile name or YAML")
     p.add_argument("--duration", type=float, default=100.0,
                    help="longest trial (s); Table 6.2: 100 s")
     p.add_argument("--skip", default="", help="comma list of parts to skip: sweep,grid,improper")
