@@ -120,3 +120,21 @@ def test_heartbeat_wall_floor():
     s = sup.on_frame(s, 0.1, 1.1, True)
     s, v = sup.check(s, 1.1, None, None, L)
     assert v.action == "stop"
+
+
+def test_vehicle_clock_ignores_wall_stalls_but_catches_real_silence():
+    L = lim(expected_speedup=10.0, mocap_clock="vehicle", wall_backstop_s=0.5)
+    s = feed(sup.start(0.0), 0.0, 2.0, 0.1, 0.0, speedup=10.0)      # last frame t=2.0 at wall 0.2
+    # the GCS was starved for 0.15 s wall (1.5 s "vehicle" by the wall), but telemetry says the
+    # vehicle clock only reached 2.3 s: not silent
+    s, v = sup.check(s, 0.35, None, None, L, vehicle_time_s=2.3)
+    assert v.action == "drive"
+    s, v = sup.check(s, 0.36, None, None, L, vehicle_time_s=3.05)   # 1.05 s of vehicle time
+    assert v.action == "hold" and "vehicle time" in v.reason
+    # no telemetry at all: the wall backstop still catches it
+    s2 = feed(sup.start(0.0), 0.0, 2.0, 0.1, 0.0, speedup=10.0)
+    s2 = sup.on_heartbeat(s2, 0.6)
+    s2, v = sup.check(s2, 0.2 + 0.49, None, None, L, vehicle_time_s=2.0)
+    assert v.action == "drive"
+    s2, v = sup.check(s2, 0.2 + 0.51, None, None, L, vehicle_time_s=2.0)
+    assert v.action == "hold"

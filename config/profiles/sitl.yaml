@@ -16,3 +16,5 @@ profile:
       max_pos_std_m: 0.5
       geofence: [-3.0, 40.0, -4.0, 4.0]
       heartbeat_timeout_s: 3.0
+      mocap_clock: vehicle     # mocap stamps are SITL sim time = the vehicle's boot clock
+      wall_backstop_s: 0.5

@@ -357,7 +357,8 @@ class VehicleLoop:
             return
         pos = (float(self.est_last[0]), float(self.est_last[1])) if self.est_last is not None else None
         var = (float(self.var_last[0]), float(self.var_last[1])) if self.var_last is not None else None
-        self.sv, v = sup.check(self.sv, now, pos, var, self.limits)
+        vt = c.state.vehicle_time_s if c is not None else None
+        self.sv, v = sup.check(self.sv, now, pos, var, self.limits, vt)
         if v.changed:
             self._on_verdict(v)
             self.hold_since_wall = now if v.action == "hold" else None

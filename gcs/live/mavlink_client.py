@@ -118,6 +118,7 @@ class VehicleState:
     msg_first_wall: dict[str, float] = field(default_factory=dict)
     msg_last_wall: dict[str, float] = field(default_factory=dict)
     time_boot_ms: int = -1
+    vehicle_time_s: float = -math.inf    # latest vehicle boot-clock time seen in telemetry (s)
     bad_data: int = 0
 
     @property
@@ -274,8 +275,12 @@ class MavlinkClient:
             del st.acks[:-50]
         elif t == "AUTOPILOT_VERSION":
             st.autopilot_version = m
-        elif t in ("SYSTEM_TIME", "ATTITUDE"):
-            st.time_boot_ms = m.time_boot_ms
+        tb = getattr(m, "time_boot_ms", None)
+        if isinstance(tb, int) and tb > 0:
+            st.time_boot_ms = tb
+            st.vehicle_time_s = max(st.vehicle_time_s, tb / 1e3)
+        if t == "SERVO_OUTPUT_RAW" and m.time_usec > 0:
+            st.vehicle_time_s = max(st.vehicle_time_s, m.time_usec / 1e6)
         if self.on_message is not None:
             self.on_message(m)
 

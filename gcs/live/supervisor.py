@@ -39,6 +39,12 @@ class SafetyLimits:
     min_heartbeat_wall_s: float = field_range(0.0, 60.0, default=1.0)
     """Wall-time floor of the heartbeat limit: a loaded machine stalling a fast SITL for a few
     hundred ms must not end the run (the vehicle's own failsafe covers a real loss)."""
+    mocap_clock: Literal["independent", "vehicle"] = "independent"
+    """`vehicle`: the mocap stamps are on the vehicle's boot clock (SITL: both are sim time), so
+    silence is measured exactly as vehicle time (telemetry `time_boot_ms`) minus the last valid
+    stamp, and wall time is only a backstop (`wall_backstop_s`); `independent` (a real mocap):
+    wall time scaled by the expected speedup."""
+    wall_backstop_s: float = field_range(0.0, 60.0, default=0.5)
     auto_resume: bool = True
     resume_after_s: float = field_range(0.0, 60.0, default=0.3)
 
@@ -93,10 +99,18 @@ def on_heartbeat(s: SupervisorState, now_wall: float) -> SupervisorState:
     return replace(s, last_heartbeat_wall=now_wall)
 
 
-def mocap_silence(s: SupervisorState, now_wall: float, lim: SafetyLimits) -> tuple[bool, str]:
+def mocap_silence(s: SupervisorState, now_wall: float, lim: SafetyLimits,
+                  vehicle_time_s: float | None = None) -> tuple[bool, str]:
     """Is the mocap silent beyond the limit, on the stamps' clock or on scaled wall time?"""
     wall_gap = now_wall - s.last_valid_wall
-    if wall_gap > lim.wall_limit(lim.mocap_timeout_s):
+    wall_lim = lim.wall_limit(lim.mocap_timeout_s)
+    if lim.mocap_clock == "vehicle" and vehicle_time_s is not None and math.isfinite(vehicle_time_s):
+        ref = s.last_valid_stamp
+        if math.isfinite(ref) and vehicle_time_s - ref > lim.mocap_timeout_s:
+            return True, (f"mocap silent: no valid frame for {vehicle_time_s - ref:.2f} s of vehicle time "
+                          f"(> {lim.mocap_timeout_s:g} s)")
+        wall_lim = max(wall_lim, lim.wall_backstop_s)
+    if wall_gap > wall_lim:
         return True, (f"mocap silent: no valid frame for {wall_gap:.3f} s wall "
                       f"(~{wall_gap * lim.expected_speedup:.2f} s vehicle time > {lim.mocap_timeout_s:g} s)")
     if math.isfinite(s.last_stamp):
@@ -108,7 +122,8 @@ def mocap_silence(s: SupervisorState, now_wall: float, lim: SafetyLimits) -> tup
 
 
 def check(s: SupervisorState, now_wall: float, pos_xy: tuple[float, float] | None,
-          pos_var_xy: tuple[float, float] | None, lim: SafetyLimits) -> tuple[SupervisorState, Verdict]:
+          pos_var_xy: tuple[float, float] | None, lim: SafetyLimits,
+          vehicle_time_s: float | None = None) -> tuple[SupervisorState, Verdict]:
     """Evaluate every rule; returns the new state and what the loop must do now."""
     prev = s.action
     action: Action = "drive"
@@ -122,7 +137,7 @@ def check(s: SupervisorState, now_wall: float, pos_xy: tuple[float, float] | Non
         action, reason = s.action, s.reason
     else:
         fence = _outside_fence(pos_xy, lim)
-        silent, why = mocap_silence(s, now_wall, lim)
+        silent, why = mocap_silence(s, now_wall, lim, vehicle_time_s)
         cov_bad, cov_why = _covariance(pos_var_xy, lim, holding=prev == "hold" and "covariance" in s.reason)
         if fence:
             action, reason = "hold", fence
