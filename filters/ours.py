@@ -14,12 +14,15 @@ Per step (H = I, residuals wrapped):
    is rejected unless it is the (max_run+1)-th of a run of suspicious frames whose innovations
    agree with each other (within the gate, covariance 2R), or the first after a stale frame;
    then it is accepted with P^- inflated by NIS / gate, so the filter re-locks.
-5. Adaptive Q (accepted frames only): exponentially weighted (forgetting `lam`) means of the
+5. Adaptive Q (accepted frames only): exponentially weighted (forgetting `lam`, 0.98: about 5 s
+   at 10 Hz) means of the
    squared innovation D and of its predicted variance T = diag(F P F^T + Q0 + R), for the position
-   pair and for yaw; the excess is q = max(0, D - (1 + margin) T) per axis. The margin keeps Q at
-   Q0 when the model is right (the means' sampling noise stays inside it), so on a model
-   without discrepancy the filter is the EKF; under discrepancy the innovation outgrows its
-   prediction and Q follows.
+   pair and for yaw; the excess is q = max(0, D - (1 + margin) T) per axis. The margin (0.25,
+   about 2.5 standard deviations of the position mean) keeps Q at Q0 when the model is right,
+   so without discrepancy the filter is the EKF; under discrepancy the innovation outgrows its
+   prediction and Q follows. A persistent bias (e.g. a speed map 15 % off) is tracked as
+   noise, which is only an approximation: there the per-step VB estimates of EKF-B-adp and
+   EKF-IW-adp do better (see the bench's --discrepancy-probe).
 
 stats columns (belief.stats): [time since last frame (s), run of mutually consistent suspicious
 frames, D_pos, T_pos, D_psi, T_psi (per axis, per `q_dt_ref_s`), innovation of the last
@@ -34,20 +37,16 @@ import numpy as np
 from . import _math as M
 from .core import Algorithm
 
-MARGIN = 0.5
-"""Dead zone of the Q adaptation: the innovation variance must exceed its prediction by this
-fraction before Q grows (about 2.5 standard deviations of the lam = 0.95 mean of 2 axes)."""
-
-
 def _q_used(params, st, g):
     q0 = params._q6
     dp, tp, dy, ty = st["stats"][2:6]
-    return (q0[0] + _excess(dp, tp) * 1.0, q0[1], q0[2], q0[3] + _excess(dp, tp), q0[4],
-            q0[5] + _excess(dy, ty))
+    m = 1.0 + params.margin
+    ep = _excess(dp, tp, m)
+    return (q0[0] + ep, q0[1], q0[2], q0[3] + ep, q0[4], q0[5] + _excess(dy, ty, m))
 
 
-def _excess(d, t):
-    v = d - (1.0 + MARGIN) * t
+def _excess(d, t, m):
+    v = d - m * t
     return v * (v > 0)
 
 

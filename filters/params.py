@@ -40,7 +40,7 @@ class FilterParams:
     - alpha0, beta0: Beta prior of the inlier probability (z = 1 nominal); threshold: E[z] at or
       below it marks an outlier (not given in the thesis).
     - imq_c: WoLF's IMQ soft threshold, in sigmas of the whitened residual.
-    - gate, max_run, lam, stale_gap_s: our filter (`filters.ours`).
+    - gate, max_run, lam, stale_gap_s, margin: our filter (`filters.ours`).
     """
 
     model: Literal["kinematic", "rc_kinematic", "linear"] = "kinematic"
@@ -67,6 +67,9 @@ class FilterParams:
     max_run: int = field_range(0, 1000, default=2)
     lam: float = field_range(0.0, 1.0, hi_open=True, default=0.95)
     stale_gap_s: float = field_range(0.0, None, lo_open=True, default=0.5)
+    margin: float = field_range(0.0, None, default=0.5)
+    """Our filter: dead zone of the Q adaptation (fraction of the predicted innovation variance
+    the measured one must exceed before Q grows)."""
 
     def __post_init__(self) -> None:
         if self.model not in MODELS:

@@ -34,7 +34,7 @@ OURS_NAME = "ekf_aqr"
 OUR_PARAMS: dict[str, dict[str, Any]] = {
     "ekf": {},
     "wolf": {"imq_c": 3.0},
-    "ekf_aqr": {"gate": 16.27, "max_run": 2, "lam": 0.95, "stale_gap_s": 0.5},
+    "ekf_aqr": {"gate": 16.27, "max_run": 2, "lam": 0.98, "stale_gap_s": 0.5, "margin": 0.25},
 }
 """One fixed parameter set per non-thesis filter, used in every cell."""
 

@@ -228,7 +228,7 @@ def test_filter_yaml_configs(tmp_path):
     from rover_common.config import ConfigError
 
     name, p = registry.load_filter_config("ekf_aqr")
-    assert name == "ekf_aqr" and p.model == "rc_kinematic" and p.k_v > 0 and p.lam == 0.95
+    assert name == "ekf_aqr" and p.model == "rc_kinematic" and p.k_v > 0 and p.lam == 0.98
     name, p = registry.load_filter_config("ekf_b_adp")
     assert (p.alpha0, p.beta0, p.nu0, p.n_iter) == (10.0, 4.83, 3.0, 2)
     bad = tmp_path / "bad.yaml"

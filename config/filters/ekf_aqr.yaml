@@ -10,5 +10,6 @@ filter:
     q_dt_ref_s: 0.1
     gate: 16.27             # chi-square(3) 99.9 % on the NIS
     max_run: 2              # consistent suspicious frames tolerated before re-locking
-    lam: 0.95               # forgetting of the innovation moments (about 2 s at 10 Hz)
+    lam: 0.98               # forgetting of the innovation moments (about 5 s at 10 Hz)
+    margin: 0.25            # dead zone of the Q adaptation
     stale_gap_s: 0.5        # a frame after a gap this long is the stale one of a packet loss

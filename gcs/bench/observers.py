@@ -51,6 +51,23 @@ def xy_errors(est: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray, np.ndarra
     return np.sqrt(e2.mean(axis=1)), np.sqrt(e2.max(axis=1))
 
 
+def open_loop_gap(ds, params) -> dict:
+    """Position gap of the filters' process model run open loop on the dataset's inputs
+    against the truth (thesis Fig. 5.8), median over trials at 5, 20 and 100 s (m)."""
+    from filters.models import predict
+
+    x = tuple(ds.x0[:, k].copy() for k in range(3))
+    p0 = tuple(np.zeros(ds.trials) for _ in range(6))
+    out = {}
+    marks = {int(round(t / ds.dt_s)) - 1: t for t in (5.0, 20.0, 100.0)}
+    for k in range(ds.steps):
+        x, _ = predict(x, p0, ds.u[:, k, 0], ds.u[:, k, 1], ds.dt_s, params, np)
+        if k in marks:
+            gap = np.hypot(x[0] - ds.truth[:, k, 0], x[1] - ds.truth[:, k, 1])
+            out[f"{marks[k]:g}s"] = float(np.median(gap))
+    return out
+
+
 def thesis_block() -> dict:
     out: dict = {}
     for s, cells in T.RESULTS.items():
@@ -61,7 +78,7 @@ def thesis_block() -> dict:
     return out
 
 
-def findings(sc: dict) -> list[dict]:
+def findings(sc: dict, gap: dict | None = None, probe: dict | None = None) -> list[dict]:
     """The thesis's findings (5.3.3, 5.5.2) checked on our numbers."""
     r = {s: {d: {f: v["rmse_xy_mean"] for f, v in c.items()} for d, c in dd.items()}
          for s, dd in sc.items()}
@@ -86,8 +103,17 @@ def findings(sc: dict) -> list[dict]:
                  "of eq. 3.6/3.7 (sitl_rover.rc_maps) are fitted to the identified model's own "
                  "steady state, so the RC kinematic model only misses the start-up transient and "
                  "the CoG side-slip; the thesis's maps came from field data (Fig. 3.4) and its "
-                 "Fig. 5.8 shows a large open-loop gap. With Q = 1e-5 I not really too small, "
-                 "the failure modes the thesis reports do not appear.")
+                 "Fig. 5.8 shows a large open-loop gap. Open-loop gap of our process model: {}. "
+                 "With Q = 1e-5 I not really too small, the failure modes the thesis reports do "
+                 "not appear{}.")
+    gap_s = ", ".join(f"{v:.2f} m after {k}" for k, v in (gap or {}).items()) or "not measured"
+    if probe:
+        pr = "; with the speed map scaled by {:g} (--discrepancy-probe) they do: ".format(
+            probe["scale"]) + ", ".join(
+            f"{d} EKF {c['ekf']:.3f} / EKF-B {c['ekf_b']:.3f} / EKF-B-adp {c['ekf_b_adp']:.3f}"
+            for d, c in probe["rmse"].items())
+    else:
+        pr = " (rerun with --discrepancy-probe 1.15 to enlarge the discrepancy)"
     ekf_s = ", ".join(f"{d} {v:.3f}" for d, v in ekf_small.items() if v is not None)
     for d, c in sq.items():
         if "ekf_b" in c and "ekf_b_adp" in c:
@@ -95,13 +121,13 @@ def findings(sc: dict) -> list[dict]:
                 f"identified + small Q, {d}: EKF-B diverges (> 10x EKF-B-adp)",
                 c["ekf_b"] > 10 * c["ekf_b_adp"],
                 {"ekf_b": c["ekf_b"], "ekf_b_adp": c["ekf_b_adp"],
-                 "ratio": c["ekf_b"] / c["ekf_b_adp"]}, why_small.format(ekf_s))
+                 "ratio": c["ekf_b"] / c["ekf_b_adp"]}, why_small.format(ekf_s, gap_s, pr))
     if sq and all("ekf" in c and "ekf_b_adp" in c for c in sq.values()):
         ok = all(c["ekf_b_adp"] < c["ekf"] for c in sq.values())
         add("small_q_ekf_b_adp_beats_ekf",
             "identified + small Q: EKF-B-adp beats EKF under all three disturbances",
             ok, {d: {"ekf": c["ekf"], "ekf_b_adp": c["ekf_b_adp"]} for d, c in sq.items()},
-            why_small.format(ekf_s))
+            why_small.format(ekf_s, gap_s, pr))
     lq = r.get("identified_large_q", {}).get("gaussian")
     if lq:
         th = {f: v for f, v in lq.items() if f in registry.THESIS_FILTERS}
@@ -175,6 +201,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--filters", default=",".join(registry.names()),
                         help="comma-separated subset of filters")
     parser.add_argument("--scenarios", default=",".join(T.SCENARIOS))
+    parser.add_argument("--discrepancy-probe", type=float, default=None, metavar="SCALE",
+                        help="also run EKF / EKF-B / EKF-B-adp on identified_small_q with the "
+                             "process model's speed map scaled by SCALE (a larger discrepancy; "
+                             "diagnostic for the findings, not part of the table)")
     parser.add_argument("--workers", type=int, default=2,
                         help="processes over the nine cells (the machine has 2 cores)")
 
@@ -242,13 +272,34 @@ def run(args) -> int:
                 print(f"    {TITLES.get(n, n):<11} {_fmt(v['rmse_xy_mean'])} {_fmt(v['rmse_xy_median'])}"
                       f" {_fmt(v['emax_xy_mean'])} {v['us_per_step']:7.2f} | "
                       f"{_fmt(t and t['rmse_xy_mean'])} {_fmt(t and t['emax_xy_mean'])}{mark}")
-    fl = findings(sc)
+    gap = None
+    if ("identified", "gaussian") in data:
+        gap = open_loop_gap(data[("identified", "gaussian")],
+                            registry.default_params("ekf", "identified_small_q"))
+    probe = None
+    if args.discrepancy_probe and "identified_small_q" in scen:
+        probe = {"scale": args.discrepancy_probe, "rmse": {}}
+        for d in D.DISTURBANCES:
+            probe["rmse"][d] = {}
+            for n in ("ekf", "ekf_b", "ekf_b_adp", "ekf_iw", "ekf_iw_adp", "wolf",
+                      registry.OURS_NAME):
+                p = registry.default_params(n, "identified_small_q", d)
+                p = p.replace(k_v=p.k_v * args.discrepancy_probe, v0=p.v0 * args.discrepancy_probe)
+                est, _ = run_filter(n, p, data[("identified", d)])
+                probe["rmse"][d][n] = float(np.mean(xy_errors(est, data[("identified", d)].truth)[0]))
+            print(f"probe (speed map x{args.discrepancy_probe:g}) identified_small_q / {d}: " +
+                  " ".join(f"{TITLES[n]} {v:.4f}" for n, v in probe["rmse"][d].items()), flush=True)
+    fl = findings(sc, gap, probe)
     print("\nfindings check (thesis 5.3.3, 5.5.2):")
+    last_reason = None
     for f in fl:
-        nums = {k: (round(v, 4) if isinstance(v, float) else v) for k, v in f["numbers"].items()}
+        nums = {k: (round(v, 4) if isinstance(v, float) else
+                    {kk: round(vv, 4) for kk, vv in v.items()} if isinstance(v, dict) else v)
+                for k, v in f["numbers"].items()}
         print(f"  [{'yes' if f['reproduced'] else 'NO '}] {f['text']}: {nums}")
         if not f["reproduced"]:
-            print(f"        reason: {f['reason']}")
+            print(f"        reason: {'as above' if f['reason'] == last_reason else f['reason']}")
+            last_reason = f["reason"]
     ours = {}
     if registry.OURS_NAME in names:
         print(f"\nours ({registry.OURS_NAME}, one parameter set) against the best filter of each cell:")
@@ -269,6 +320,7 @@ def run(args) -> int:
     print(f"elapsed {elapsed:.1f} s")
     res = {"scenarios": sc, "thesis": {s: th[s] for s in scen}, "elapsed_s": elapsed,
            "dataset_generation_s": gen_s, "findings": fl, "ours_vs_best": ours,
+           "open_loop_gap_m": gap, "discrepancy_probe": probe,
            "trials": args.trials, "steps": args.steps, "seed": args.seed, "plots": plots}
     write_json(args, res)
     return 0
