@@ -90,6 +90,11 @@ class StanleyParams:
 class StanleyRobustParams:
     """`stanley_robust` (ours, beyond the thesis): Stanley on a jump-limited estimate.
 
+    Measured (`rover-gcs bench tracking --controllers stanley,stanley_robust`): slightly lower
+    orientation RMSE but 5-15 % higher lateral RMSE than plain Stanley in all 21 filter x
+    disturbance cells, so it is not in the default grid (the filters already remove the
+    outliers it was meant to absorb); an LQR + gated path-error Kalman variant fared worse.
+
     max_jump_m / max_yaw_jump_rad: per-step limits on how far the estimate used may move away
     from the pose dead-reckoned (kinematic bicycle, previous command) from the previous one;
     smooth: steering low-pass ``delta <- smooth*delta_prev + (1-smooth)*delta`` (0 = off);
