@@ -14,6 +14,7 @@ printed beside ours; its computation time column is given as reported (s).
 from __future__ import annotations
 
 import argparse
+import os
 import time
 from pathlib import Path
 
@@ -108,8 +109,12 @@ def findings(sc: dict, gap: dict | None = None, probe: dict | None = None) -> li
                  "not appear{}.")
     gap_s = ", ".join(f"{v:.2f} m after {k}" for k, v in (gap or {}).items()) or "not measured"
     if probe:
-        pr = "; with the speed map scaled by {:g} (--discrepancy-probe) they do: ".format(
-            probe["scale"]) + ", ".join(
+        pm = probe["rmse"]
+        beats = sum(c["ekf_b_adp"] < c["ekf"] for c in pm.values())
+        worst = max(c["ekf_b"] / c["ekf_b_adp"] for c in pm.values())
+        pr = ("; with the process model's speed map scaled by {:g} (--discrepancy-probe) the "
+              "thesis's pattern appears: EKF-B-adp beats EKF in {}/3 disturbances and EKF-B is "
+              "up to {:.1f}x EKF-B-adp: ").format(probe["scale"], beats, worst) + ", ".join(
             f"{d} EKF {c['ekf']:.3f} / EKF-B {c['ekf_b']:.3f} / EKF-B-adp {c['ekf_b_adp']:.3f}"
             for d, c in probe["rmse"].items())
     else:
@@ -317,10 +322,14 @@ def run(args) -> int:
     if plots:
         print("plots: " + ", ".join(plots))
     elapsed = time.perf_counter() - t_start
-    print(f"elapsed {elapsed:.1f} s")
+    tm = os.times()
+    cpu = tm.user + tm.system + tm.children_user + tm.children_system
+    print(f"elapsed {elapsed:.1f} s wall, {cpu:.1f} s CPU over {workers} worker(s) "
+          f"(load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores)")
     res = {"scenarios": sc, "thesis": {s: th[s] for s in scen}, "elapsed_s": elapsed,
            "dataset_generation_s": gen_s, "findings": fl, "ours_vs_best": ours,
-           "open_loop_gap_m": gap, "discrepancy_probe": probe,
+           "open_loop_gap_m": gap, "discrepancy_probe": probe, "cpu_s": cpu,
+           "load_average": os.getloadavg()[0],
            "trials": args.trials, "steps": args.steps, "seed": args.seed, "plots": plots}
     write_json(args, res)
     return 0
