@@ -31,7 +31,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fit-effects", default="", help="extra Effects fields to fit, e.g. delay_s")
     p.add_argument("--profile-guess", action="store_true",
                    help="start from the profile's values instead of the thesis initial guesses")
-    p.add_argument("--segment-s", type=float, default=2.0, help="multiple-shooting segment length")
+    p.add_argument("--segment-s", type=float, default=core.DEFAULT_SEGMENT_S, help="multiple-shooting segment length (s)")
     p.add_argument("--dt", type=float, default=None, help="model step (s); default from the log")
     p.add_argument("--loss", default="soft_l1", choices=("soft_l1", "huber", "linear", "cauchy"))
     p.add_argument("--max-nfev", type=int, default=60)

@@ -98,9 +98,14 @@ batched simulation; the others (e.g. `tau_delta`, which sets the substep schedul
 effect parameters get one extra batched call each."""
 N_STATE_FREE = 6
 """Segment start unknowns: x, y, yaw, vx, vy, yaw_rate (wheel speed/steer from the actuators)."""
-PRIOR_STD = np.array([0.05, 0.05, 0.05, 0.15, 0.1, 0.3])
+PRIOR_STD = np.array([0.2, 0.2, 0.2, 0.5, 0.3, 1.0])
 """Std of the weak prior tying each segment's start unknowns to the values the data suggest
 (m, m, rad, m/s, m/s, rad/s); it only matters where the data cannot pin a start (standstill)."""
+DEFAULT_SEGMENT_S = 4.0
+"""Multiple-shooting segment length (s): long enough to carry the slow (speed) dynamics
+with few start unknowns, short enough that a slightly wrong model does not diverge."""
+DENSE_MAX = 12_000_000
+"""Largest dense Jacobian (entries) solved with exact trust-region steps; LSMR beyond."""
 _STATE_STEP = np.array([1e-4, 1e-4, 1e-4, 1e-4, 1e-4, 1e-4])
 _W_STEP = 1e-2
 _LOG_STEP = 1e-4
@@ -543,7 +548,7 @@ def _acf_factor(z: np.ndarray, seg: np.ndarray, max_lag: int = 50) -> float:
 # --- the fit -----------------------------------------------------------------------------------
 
 def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
-        free: Optional[FreeSpec] = None, segment_s: float = 2.0, loss: str = "soft_l1",
+        free: Optional[FreeSpec] = None, segment_s: float = DEFAULT_SEGMENT_S, loss: str = "soft_l1",
         f_scale: Optional[float] = None, progress: Optional[Callable[[str], None]] = None,
         max_nfev: int = 200, x0_states: Optional[np.ndarray] = None,
         reweight: bool = True, debug: bool = False, method: str = "joint") -> FitResult:
@@ -791,10 +796,15 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
                                  scipy.sparse.diags(sq_prec)])
         return scipy.sparse.vstack([J, P]).tocsr()
 
+    dense = (n_data + n_st) * (G + n_st) <= DENSE_MAX
+
     def solve_joint(th_init):
+        # exact trust-region subproblems (SVD) while the dense Jacobian is small: far fewer
+        # iterations than the inexact LSMR steps
         r0 = scipy.optimize.least_squares(
-            jfun, th_init, jac=jjac, bounds=(lb, ub), method="trf", loss=loss, f_scale=fs,
-            x_scale="jac", max_nfev=max_nfev, tr_solver="lsmr", xtol=1e-8, ftol=1e-8,
+            jfun, th_init, jac=(lambda th: jjac(th).toarray()) if dense else jjac,
+            bounds=(lb, ub), method="trf", loss=loss, f_scale=fs, x_scale="jac",
+            max_nfev=max_nfev, tr_solver="exact" if dense else "lsmr", xtol=1e-8, ftol=1e-8,
             gtol=1e-8)
         r = r0.fun[:n_data]
         return scipy.optimize.OptimizeResult(x=r0.x, fun=r, cost=0.5 * float(np.sum(rho(r))),
@@ -890,7 +900,7 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
 
 
 def predict_segments(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
-                     segment_s: float = 2.0, **kw) -> FitResult:
+                     segment_s: float = DEFAULT_SEGMENT_S, **kw) -> FitResult:
     """Score fixed parameters by multiple shooting: only the segment starts are fitted."""
     return fit(prep, params, effects, free={}, segment_s=segment_s, reweight=False, **kw)
 
