@@ -33,25 +33,25 @@ def offline_lateral_rmse(duration_s: float, filt: str, n: int = 8) -> np.ndarray
 
 
 def test_tracking_outliers_udp_matches_offline_and_tlog(tmp_path):
-    dur = 60.0
+    dur = 0.0      # the whole path (about 92 s at 0.4 m/s): less variance than a part of it
     with Stack(tmp_path, speedup=SPEEDUP, transport="udp", path=PATH) as st:
         st.start_sitl()
         st.start_gcs(filter=FILTER, duration_s=dur)
         st.start_bridge("outliers")
-        code = st.wait_gcs(60)
+        code = st.wait_gcs(90)
         s = st.gcs_summary()
     assert code == 0, s.get("exit_reason")
-    assert s["exit_reason"] == "duration reached"
+    assert s["exit_reason"] == "end of path"
     # a loaded machine can starve the bridge at speedup 10 (a real sim-time mocap gap: the GCS
     # holds, then resumes); allow a little of that, not more
     assert s["hold_share"] < 0.05
-    assert s["duration_s"] == pytest.approx(dur, abs=0.3)
-    off = offline_lateral_rmse(dur, FILTER)
+    assert 85 < s["duration_s"] < 110
+    off = offline_lateral_rmse(120.0, FILTER)
     print(f"live lateral RMSE {s['rmse_lateral']:.4f} m, offline {off.mean():.4f} m (trials {off.round(4)}); "
           f"estimate RMSE {s['rmse_estimate_xy']:.4f} m")
     assert s["rmse_lateral"] <= 1.5 * off.mean()
     assert s["rmse_estimate_xy"] < 0.10
-    assert s["progress_m"] > 0.7 * 0.4 * dur
+    assert s["progress_m"] > s["path_length_m"] - 0.5    # Stanley ends when its front-axle point does
     # tlog: pymavlink reads it back; it holds our overrides (sysid 255, ch1/ch3 driven, rest ignored),
     # the release (0) and the vehicle's own messages
     msgs = read_tlog(s["tlog"])

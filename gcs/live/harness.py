@@ -43,14 +43,14 @@ class Stack:
         return (f"udpin:127.0.0.1:{self.udp_port}" if self.transport == "udp"
                 else f"tcp:127.0.0.1:{self.tcp_port}")
 
-    def start_sitl(self, extra: tuple[str, ...] = ()) -> Child:
+    def start_sitl(self, extra: tuple[str, ...] = (), truth_hz: float = 50.0) -> Child:
         from gcs.paths import make_path
 
         x0, y0, yaw0 = make_path(self.path).start_pose()
         argv = command("rover-sitl", "--name", self.name, "--tcp", str(self.tcp_port), "--speedup",
                        f"{self.speedup:g}", "--seed", str(self.seed), "--zenoh-listen", self.zep, "--wipe",
                        "--params", str(self.dir / "sitl.parm"), "--start", f"{x0:.6f},{y0:.6f},{yaw0:.6f}",
-                       *extra)
+                       "--truth-hz", f"{truth_hz:g}", *extra)
         if self.transport == "udp":
             argv += ["--udp-out", f"127.0.0.1:{self.udp_port}"]
         self.sitl = self.kids.add(Child("sitl", argv, self.dir / "sitl.log", echo=self.echo))
