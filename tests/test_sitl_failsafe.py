@@ -82,7 +82,8 @@ def test_radio_failsafe_zeroes_then_hold(sitl):
     assert t_zero - t_last == pytest.approx(0.5, rel=0.10)
     assert t_hold - t_last == pytest.approx(0.5 + 1.5, rel=0.10)
     assert saw_text or recv(m, "STATUSTEXT", 2, lambda s: s.text == "Radio Failsafe")
-    rc = recv(m, "RC_CHANNELS", 5, lambda r: r.time_boot_ms / 1000 >= t_hold)
+    # the RC input is re-read on the next autopilot loop (20 ms) after the overrides are cleared
+    rc = recv(m, "RC_CHANNELS", 5, lambda r: r.time_boot_ms / 1000 > t_hold + 0.05)
     assert rc.chan1_raw == 1500 and rc.chan3_raw == 1500  # overrides cleared
     # new frames clear the failsafe; the mode is not restored
     drive(m, 0.2, ch1=1500, ch3=1500)
