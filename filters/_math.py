@@ -121,6 +121,13 @@ def outer_plus(e0, e1, e2, c):
             e2 * e2 + c[5])
 
 
+def kf_update(xm, pm, e, r, xp):
+    """`kf_update_identity` on the path's best form (stacked arrays when batched)."""
+    if xp is NUMPY:
+        return kf_update_identity_np(xm, pm, e, r)
+    return kf_update_identity(xm, pm, e, r)
+
+
 def kf_update_identity(xm, pm, e, r):
     """Kalman update with H = I (thesis eq. 2.27): returns (x, P, S^-1).
 
@@ -229,3 +236,45 @@ def matrix3(value, name: str = "matrix") -> np.ndarray:
     if a.size == 9:
         return a.reshape(3, 3)
     raise ValueError(f"{name}: expected a scalar, 3 or 9 numbers, got {a.size}")
+
+
+# --- stacked (numpy) forms: a few wide operations instead of ~130 narrow ones ----------------
+
+# symmetric component index of the full 3x3 entry (i, j)
+_S = ((0, 1, 2), (1, 3, 4), (2, 4, 5))
+# cofactors c_k = s[a] s[b] - s[c] s[d] for the 6 components
+_CA = np.array([3, 2, 1, 0, 1, 0])
+_CB = np.array([5, 4, 4, 5, 2, 3])
+_CC = np.array([4, 1, 2, 2, 0, 1])
+_CD = np.array([4, 5, 3, 2, 4, 1])
+# K (row-major 9) = P Si: K_ij = sum_k P_ik Si_kj
+_KP = np.array([_S[i][k] for i in range(3) for j in range(3) for k in range(3)])
+_KS = np.array([_S[k][j] for i in range(3) for j in range(3) for k in range(3)])
+# (K P^-)_ij for the 6 upper-triangle (i, j): sum_k K_ik P_kj
+_UT = ((0, 0), (0, 1), (0, 2), (1, 1), (1, 2), (2, 2))
+_PK = np.array([3 * i + k for i, j in _UT for k in range(3)])
+_PP = np.array([_S[k][j] for i, j in _UT for k in range(3)])
+
+
+def _stack(c) -> np.ndarray:
+    """Components (arrays (B,) and/or floats) -> (k, B) or (k, 1) array."""
+    try:
+        a = np.array(c, dtype=float)
+    except ValueError:  # floats mixed with arrays
+        return np.array(np.broadcast_arrays(*c), dtype=float)
+    return a[:, None] if a.ndim == 1 else a
+
+
+def kf_update_identity_np(xm, pm, e, r):
+    """`kf_update_identity` for arrays (B,), with the algebra on stacked (6, B) / (9, B) arrays."""
+    p = _stack(pm)
+    s = p + _stack(r)
+    c = s[_CA] * s[_CB] - s[_CC] * s[_CD]
+    det = s[0] * c[0] + s[1] * c[1] + s[2] * c[2]
+    si = c * (1.0 / det)
+    k = (p[_KP] * si[_KS]).reshape(9, 3, -1).sum(axis=1)
+    ev = _stack(e)
+    k3 = k.reshape(3, 3, -1)
+    x = _stack(xm) + (k3 * ev[None]).sum(axis=1)
+    pn = p - (k[_PK] * p[_PP]).reshape(6, 3, -1).sum(axis=1)
+    return tuple(x), tuple(pn), tuple(si)

@@ -59,12 +59,12 @@ def _resid(y, mu):
     return (y[0] - mu[0], y[1] - mu[1], M.wrap(y[2] - mu[2]))
 
 
-def _kf_r(xm, pm, e, params, r=None):
+def _kf_r(xm, pm, e, params, r=None, xp=M.FLOAT):
     """KF update with the nominal R (or a multiple of it): the diagonal fast path if R is."""
     r = params._r6 if r is None else r
     if params._r_diag:
         return M.kf_update_diag(xm, pm, e, r)
-    return M.kf_update_identity(xm, pm, e, r)
+    return M.kf_update(xm, pm, e, r, xp)
 
 
 def _no_stats(b, params):
@@ -76,7 +76,7 @@ def _no_stats(b, params):
 def _ekf_update(xm, pf, y, st, params, g, dt, xp):
     q = _scaled(params._q6, g)
     pm = M.sym_add(pf, q)
-    x, p, _ = _kf_r(xm, pm, _resid(y, xm), params)
+    x, p, _ = _kf_r(xm, pm, _resid(y, xm), params, xp=xp)
     return x, p, st, 1.0, params._qnorm * g
 
 
@@ -98,7 +98,7 @@ def _wolf_update(xm, pf, y, st, params, g, dt, xp):
     w2 = c2 / (c2 + M.quad(si, *e))
     inv = 1.0 / w2
     r = tuple(v * inv for v in params._r6)
-    x, p, _ = _kf_r(xm, pm, e, params, r)
+    x, p, _ = _kf_r(xm, pm, e, params, r, xp)
     return x, p, st, w2, params._qnorm * g
 
 
@@ -125,7 +125,7 @@ def _ekf_iw_update(xm, pf, y, st, params, g, dt, xp):
     for _ in range(params.n_iter):
         bm = M.outer_plus(*_resid(y, mu), sig)
         lam = tuple(b_ * bi + a * ri for bi, ri in zip(bm, r))
-        mu, sig, _ = M.kf_update_identity(xm, pm, e0, lam)
+        mu, sig, _ = M.kf_update(xm, pm, e0, lam, xp)
     st = {"R": lam}
     return mu, sig, st, _iw_weight(params, lam, xp), params._qnorm * g
 
@@ -159,7 +159,7 @@ def _ekf_b_update(xm, pf, y, st, params, g, dt, xp):
     computed once for each and the iterations only move E[z], alpha, beta."""
     pm = M.sym_add(pf, _scaled(params._q6, g))
     e0 = _resid(y, xm)
-    xu, pu, _ = _kf_r(xm, pm, e0, params)
+    xu, pu, _ = _kf_r(xm, pm, e0, params, xp=xp)
     ri = params._rinv6
     tr_out = M.quad(ri, *e0) + M.trace_prod(pm, ri)
     tr_in = M.quad(ri, *_resid(y, xu)) + M.trace_prod(pu, ri)
@@ -202,13 +202,13 @@ def _ekf_b_adp_update(xm, pf, y, st, params, g, dt, xp):
     lam = q0
     a, b = params._alpha0, params._beta0
     pm = M.sym_add(pf, lam)
-    mu, sig, _ = _kf_r(xm, pm, e0, params)  # (g): q(x) starts from E[z] = 1
+    mu, sig, _ = _kf_r(xm, pm, e0, params, xp=xp)  # (g): q(x) starts from E[z] = 1
     ez = 1.0
     for _ in range(params.n_iter):
         pm = M.sym_add(pf, lam)
         ez, a, b = _inlier_expectation(y, mu, sig, a, b, params, xp)
         out = ez <= params.threshold
-        xu, pu, _ = _kf_r(xm, pm, e0, params)
+        xu, pu, _ = _kf_r(xm, pm, e0, params, xp=xp)
         mu = M.sym_where(out, xm, xu, xp)
         sig = M.sym_where(out, pm, pu, xp)
         bm = M.outer_plus(*_resid(y, mu), sig)
@@ -243,7 +243,7 @@ def _ekf_iw_adp_update(xm, pf, y, st, params, g, dt, xp):
         pm = M.sym_add(pf, lam_q)
         bm = M.outer_plus(*_resid(y, mu), sig)
         lam_r = tuple(rb * bi + ra * ri for bi, ri in zip(bm, r0))
-        mu, sig, _ = M.kf_update_identity(xm, pm, e0, lam_r)
+        mu, sig, _ = M.kf_update(xm, pm, e0, lam_r, xp)
         bm = M.outer_plus(*_resid(y, mu), sig)
         lam_q = tuple(qb * bi + qa * qi for bi, qi in zip(bm, q0))
     return (mu, sig, {"Q": lam_q, "R": lam_r}, _iw_weight(params, lam_r, xp),

@@ -76,8 +76,10 @@ def _update(xm, pf, y, st, params, g, dt, xp):
         accept = ((not susp) or relock) and not stale
     infl = xp.where(relock, nis / params.gate, 1.0)
     pmi = tuple(v * infl for v in pm)
-    kf = M.kf_update_diag if params._r_diag else M.kf_update_identity
-    xu, pu, _ = kf(xm, pmi, e, r)
+    if params._r_diag:
+        xu, pu, _ = M.kf_update_diag(xm, pmi, e, r)
+    else:
+        xu, pu, _ = M.kf_update(xm, pmi, e, r, xp)
     x = M.sym_where(accept, xu, xm, xp)
     p = M.sym_where(accept, pu, pm, xp)
     trust_n = xp.where(stale, 1.0, xp.where(accept, 0.0, trust))
