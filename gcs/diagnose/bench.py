@@ -32,6 +32,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--vehicle", default="dcsc_rover", help="vehicle profile (default dcsc_rover)")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--effects", default=None, help="comma list: only these single-effect classes")
+    p.add_argument("--timing", action="store_true",
+                   help="only the speed benchmark: one 200 s log (latency + steering offset) through the whole catalogue")
 
 
 def _param_error(true: dict, found: dict) -> float:
@@ -115,11 +117,33 @@ def print_confusion(rows, cols, mat, out=sys.stdout) -> None:
     print("  " + ", ".join(f"{ab[c]}={c}" for c in cols), file=out)
 
 
+def _timing(args, params) -> int:
+    from gcs.cli import write_json
+
+    rng = np.random.default_rng(args.seed)
+    eff = synth.random_effects(("latency", "steering_offset"), rng)
+    log = synth.generate(params, eff, 200.0, rng)
+    t0 = time.perf_counter()
+    g = prepare(log.t, log.pose, log.u, "pwm", source="synthetic-200s")
+    res = core.diagnose(g, params, progress=lambda s_: print("  " + s_, flush=True))
+    el = time.perf_counter() - t0
+    sel = [s_["effect"] for s_ in res["selected"]]
+    print(f"200 s log at 50 Hz ({len(log.t)} rows), {len(res['candidates'])} candidates + forward selection: "
+          f"{el:.1f} s wall (target <= 120 s); selected {'+'.join(sel) or 'none'} "
+          f"(true: latency {eff.delay_s:.3f} s, steering_offset {eff.offset_rad:.3f} rad)")
+    write_json(args, {"elapsed_s": el, "rows": int(len(log.t)), "selected": sel,
+                      "true": {"delay_s": eff.delay_s, "offset_rad": eff.offset_rad},
+                      "final": res["final"], "baseline": res["baseline"]})
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
     from gcs.cli import write_json
 
     t_all = time.perf_counter()
     params = load_vehicle(args.vehicle)
+    if args.timing:
+        return _timing(args, params)
     rng = np.random.default_rng(args.seed)
     names = list(EFFECT_PARAMS) if not args.effects else [s.strip() for s in args.effects.split(",")]
     bad = [n for n in names if n not in EFFECT_PARAMS]

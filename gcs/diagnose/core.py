@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from dataclasses import dataclass
 from typing import Callable, Optional
 
@@ -70,6 +71,7 @@ class Options:
     effect_nfev: int = 10
     seed: int = 0
     effects: tuple = tuple(EFFECT_INTERNAL)
+    burn_s: float = 1.0
 
 
 def _profile_grid(effect: str, base: VehicleParams) -> list[dict[str, float]]:
@@ -125,11 +127,80 @@ class Score:
         return float(math.sqrt(self.sse_yaw.sum() / max(self.count.sum(), 1)))
 
 
-def score(base: VehicleParams, values: dict[str, float], wins: list[F.Windows]) -> Score:
+BURN_S = 1.0
+"""Each held-out window's start state is estimated by the model itself from the preceding
+`BURN_S` of data (Gauss-Newton on the six body states, from the data-derived state), so the
+k-step prediction after it starts from a model-consistent, low-noise state."""
+
+
+def _guess_index(g: GridLog, sb: np.ndarray, reach: int = 8) -> np.ndarray:
+    """Nearest index to each sb (within `reach`) with a data-derived state; -1 if none."""
+    fin = np.isfinite(g.est).all(axis=1)
+    out = np.full(sb.shape, -1)
+    for d in sorted(range(-reach, reach + 1), key=abs):
+        j = sb + d
+        ok = (out < 0) & (j >= 0) & (j < len(g))
+        ok[ok] = fin[j[ok]]
+        out[ok] = j[ok]
+    return out
+
+
+def _burnin_states(base, vals, g: GridLog, sb: np.ndarray, nb: int, iters: int = 3) -> np.ndarray:
+    gi = _guess_index(g, sb)
+    est = g.est[gi].copy()
+    # move the guess from its own time to sb along the data-derived velocity
+    dtg = (sb - gi) * g.dt
+    c0, s0 = np.cos(est[:, 2]), np.sin(est[:, 2])
+    est[:, 0] += (c0 * est[:, 3] - s0 * est[:, 4]) * dtg
+    est[:, 1] += (s0 * est[:, 3] + c0 * est[:, 4]) * dtg
+    est[:, 2] += est[:, 5] * dtg
+    f = float(vals.get("forward_m", np.zeros(1))[0])
+    l_ = float(vals.get("left_m", np.zeros(1))[0])
+    x = est.copy()
+    if f or l_:
+        c, s_ = np.cos(est[:, 2]), np.sin(est[:, 2])
+        x[:, 0] = est[:, 0] - f * c + l_ * s_
+        x[:, 1] = est[:, 1] - f * s_ - l_ * c
+        x[:, 3] = est[:, 3] + est[:, 5] * l_
+        x[:, 4] = est[:, 4] - est[:, 5] * f
+    idx = sb[:, None] + np.arange(nb + 1)[None, :]
+    meas = g.pose[idx]
+    mask = np.isfinite(meas).all(axis=-1)
+    h = np.array([1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3])
+    best_x, best_c = x.copy(), np.full(sb.size, np.inf)
+    for it in range(iters + 1):
+        xs = np.repeat(x[None], 7 if it < iters else 1, axis=0)
+        for j in range(6 if it < iters else 0):
+            xs[j + 1, :, j] += h[j]
+        pred = predict_windows(base, vals, g, sb, nb, x0=xs)
+        e = F.window_errors(pred, meas[None])
+        e[..., 2] *= F.YAW_WEIGHT_M
+        e = np.where(mask[None, ..., None], e, 0.0).reshape(xs.shape[0], sb.size, -1)
+        c = np.sum(e[0] ** 2, axis=1)
+        better = c < best_c
+        best_x[better], best_c[better] = x[better], c[better]
+        if it == iters:
+            break
+        jac = (e[1:] - e[0][None]) / h[:, None, None]          # (6, S, M)
+        jtj = np.einsum("isk,jsk->sij", jac, jac) + 1e-6 * np.eye(6)
+        jtr = np.einsum("isk,sk->si", jac, e[0])
+        step = np.linalg.solve(jtj, jtr[..., None])[..., 0]
+        step = np.where(np.isfinite(step), step, 0.0)
+        x = x - np.clip(step, -0.5, 0.5)
+    return best_x
+
+
+def score(base: VehicleParams, values: dict[str, float], wins: list[F.Windows], burn_s: float = BURN_S) -> Score:
     vals = {k: np.array([v]) for k, v in values.items()}
     parts = []
     for w in wins:
-        pred = predict_windows(base, vals, w.g, w.starts, w.k_steps)[0]
+        nb = int(round(burn_s / w.g.dt)) if burn_s > 0 else 0
+        if nb > 0:
+            sb = w.starts - nb
+            x0 = _burnin_states(base, vals, w.g, sb, nb)
+            pred = predict_windows(base, vals, w.g, sb, nb + w.k_steps, x0=x0[None])[0][:, nb:]
+        else:
+            pred = predict_windows(base, vals, w.g, w.starts, w.k_steps)[0]
         e = F.window_errors(pred, w.measured())
         e[:, 0] = np.nan  # the start sample is the data itself
         parts.append(e)
@@ -138,6 +209,15 @@ def score(base: VehicleParams, values: dict[str, float], wins: list[F.Windows]) 
     e0 = np.where(ok[..., None], err, 0.0)
     return Score(np.sum(e0[..., 0] ** 2 + e0[..., 1] ** 2, axis=1), np.sum(e0[..., 2] ** 2, axis=1),
                  ok.sum(axis=1).astype(float), err)
+
+
+def _with_burnin(w: F.Windows, burn_s: float) -> F.Windows:
+    """Keep the windows whose burn-in start has a data-derived state."""
+    nb = int(round(burn_s / w.g.dt))
+    sb = w.starts - nb
+    ok = sb >= 0
+    ok[ok] = _guess_index(w.g, sb[ok]) >= 0
+    return F.Windows(w.g, w.starts[ok], w.k_steps)
 
 
 def bootstrap_shrink(ref: Score, new: Score, block: int, rng: np.random.Generator,
@@ -213,7 +293,9 @@ def where(sc: Score, wins: list[F.Windows], base: VehicleParams, n_time_bins: in
     # error growth with the horizon
     k = err.shape[1]
     lag = np.arange(k) * wins[0].g.dt
-    per_k = np.sqrt(np.nanmean(err[..., 0] ** 2 + err[..., 1] ** 2, axis=0))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # lag 0 is never scored (NaN column)
+        per_k = np.sqrt(np.nanmean(err[..., 0] ** 2 + err[..., 1] ** 2, axis=0))
     by_horizon = [{"lag_s": float(lag[i]), "rmse_xy": float(per_k[i])}
                   for i in range(1, k, max(1, (k - 1) // 8))]
     feats = _window_features([w.g for w in wins], wins, base)
@@ -326,7 +408,7 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
     else:
         ident_blocks, held_blocks, g_ho = None, None, g_val
     fw = _thin(F.make_windows(g_id, opts.fit_horizon_s, opts.fit_stride_s, ident_blocks), opts.max_fit_windows)
-    ew = F.make_windows(g_ho, opts.horizon_s, opts.eval_stride_s, held_blocks)
+    ew = _with_burnin(F.make_windows(g_ho, opts.horizon_s, opts.eval_stride_s, held_blocks), opts.burn_s)
     if fw.starts.size < 5 or ew.starts.size < 5:
         raise ValueError(f"too little usable data: {fw.starts.size} identification and "
                          f"{ew.starts.size} held-out windows of {opts.horizon_s} s")
@@ -336,16 +418,16 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
         f"{ew.starts.size} held-out windows")
     nom = _fit_with(base, fwins, {}, (), opts.nominal_nfev)
     nom_vals = {k: nom.values[k] for k in SYSID_PARAMS}
-    base_sc = score(base, nom_vals, ewins)
+    base_sc = score(base, nom_vals, ewins, opts.burn_s)
     floor = float(math.sqrt(2) * g_ho.noise_std[0]) if np.isfinite(g_ho.noise_std[0]) else float("nan")
     say(f"baseline held-out k-step gap {base_sc.rmse_xy * 100:.2f} cm (noise floor ~{floor * 100:.2f} cm)")
     # free run: 10 s open-loop segments on the held-out data
-    free_w = F.make_windows(g_ho, 10.0, 10.0, held_blocks, min_valid=0.5)
+    free_w = _with_burnin(F.make_windows(g_ho, 10.0, 10.0, held_blocks, min_valid=0.5), opts.burn_s)
 
     def free_rmse(vals):
         if free_w.starts.size == 0:
             return None
-        sc_ = score(base, vals, [free_w])
+        sc_ = score(base, vals, [free_w], opts.burn_s)
         return {"rmse_xy": sc_.rmse_xy, "rmse_yaw": sc_.rmse_yaw}
 
     where_base = where(base_sc, ewins, base)
@@ -361,7 +443,7 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
             costs = F.cost_of(base, [{**nom_vals, **gv} for gv in grid], fwins)
             start.update(grid[int(np.argmin(costs))])
         fr = _fit_with(base, fwins, start, (eff,), opts.effect_nfev)
-        sc = score(base, fr.values, ewins)
+        sc = score(base, fr.values, ewins, opts.burn_s)
         p, lo, hi = bootstrap_shrink(base_sc, sc, boot_block, rng)
         sh_raw = _shrink(base_sc.rmse_xy, sc.rmse_xy)
         sh = _shrink(base_sc.gap_xy(floor), sc.gap_xy(floor))
@@ -399,7 +481,7 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
                 start = dict(cur_vals)
                 start.update({k: cands[eff].values[k] for k in EFFECT_INTERNAL[eff]})
                 fr = _fit_with(base, fwins, start, cur_effects + (eff,), opts.effect_nfev)
-                sc = score(base, fr.values, ewins)
+                sc = score(base, fr.values, ewins, opts.burn_s)
                 p, _, _ = bootstrap_shrink(cur_sc, sc, boot_block, rng)
                 trials.append((eff, fr, sc, p, _shrink(cur_sc.rmse_xy, sc.rmse_xy)))
             ok = [t for t in trials if t[3] < ALPHA / len(pool) and t[4] >= MIN_SHRINK_PCT]

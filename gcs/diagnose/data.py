@@ -177,7 +177,8 @@ def prepare(t, pose, u, units: str = "pwm", dt_s: float | None = None, max_gap_s
         sx = _mad_std(np.concatenate([res[:, 0], res[:, 1]]))
         sy = _mad_std(res[:, 2])
         rx = np.hypot(res[:, 0], res[:, 1])
-        out = (rx > OUTLIER_SIGMA * max(sx, 2e-4) * 1.2) | (np.abs(res[:, 2]) > OUTLIER_SIGMA * max(sy, 2e-4))
+        # absolute floors: a local quadratic cannot follow fast manoeuvres of a precise mocap
+        out = (rx > max(OUTLIER_SIGMA * sx * 1.2, 0.005)) | (np.abs(res[:, 2]) > max(OUTLIER_SIGMA * sy, 0.02))
         out &= np.isfinite(res).all(axis=1)
         n_out += int(out.sum())
         gp[out] = np.nan

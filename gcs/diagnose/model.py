@@ -71,16 +71,48 @@ def to_contract(effect: str, vals: Mapping[str, float]) -> dict[str, float]:
 assert set(EFFECT_INTERNAL) == set(EFFECT_PARAMS)
 
 
+def _local_rate(vx, rw, params: VehicleParams):
+    """Largest local rate per element (1/s): the formula of `dynamics._n_substeps`, with the
+    tyre terms scaled by the kinematic/dynamic blend weight (at standstill the tyres are
+    blended out, so their 1/v stiffness does not bind there)."""
+    avx = np.abs(vx)
+    v = np.maximum(avx, params.v_kin_lo)
+    z = np.clip((avx - params.v_kin_lo) / (params.v_kin_hi - params.v_kin_lo), 0.0, 1.0)
+    wb = z * z * (3.0 - 2.0 * z)
+    slip = params.C_sigma / (params.m * np.maximum(np.maximum(np.abs(rw), avx), params.v_slip_min))
+    lat = wb * params.C_alpha * 2.0 / (params.m * v)
+    yaw = wb * params.C_alpha * (params.l_f ** 2 + params.l_r ** 2) / (params.inertia * v)
+    return np.maximum(np.maximum(slip, lat), np.maximum(yaw, 1.0 / _dyn.TAU_KIN_S))
+
+
 def _step(state, d_tgt, w_tgt, dt_s: float, params: VehicleParams, effects: Effects):
     """`sitl_rover.dynamics.rc_dynamic_step` given the actuator targets, with batched nominal
-    parameters: the same stage formulas (`_actuators_at`, `_derivatives`) and substep rule; the
+    parameters: the same stage formulas (`_actuators_at`, `_derivatives`) and substep rule
+    (h <= H_MAX_S and h * local rate <= 1), applied per bucket of windows with similar
+    stiffness (a window at standstill does not force tiny substeps on all the others); the
     short substeps after a steering change use the batch's largest `tau_delta`."""
     if dt_s <= 0:
         return state
+    vx = state[..., 3]
+    w0 = state[..., IW]
+    rate = _local_rate(vx, params.r_wheel * np.maximum(np.abs(w0), np.abs(w_tgt)), params)
+    rate_w = np.max(rate.reshape(-1, rate.shape[-1]), axis=0)  # per window (last axis)
+    h_w = np.minimum(_dyn.H_MAX_S, _dyn._STIFF_GAIN / rate_w)
+    n_w = np.maximum(1, np.ceil(dt_s / h_w - 1e-9)).astype(int)
+    bucket = np.ceil(np.log2(n_w)).astype(int)
+    out = np.empty_like(state)
+    for bk in np.unique(bucket):
+        sel = np.flatnonzero(bucket == bk)
+        n = int(n_w[sel].max())
+        sub = state[..., sel, :]
+        out[..., sel, :] = _step_n(sub, d_tgt[..., sel], w_tgt[..., sel], dt_s, n, params, effects)
+    return out
+
+
+def _step_n(state, d_tgt, w_tgt, dt_s, n, params, effects):
     x, y, psi = state[..., 0], state[..., 1], state[..., 2]
     vx, vy, r = state[..., 3], state[..., 4], state[..., 5]
     w0, steer0 = state[..., IW], state[..., ID]
-    n = _dyn._n_substeps(dt_s, vx, params.r_wheel * np.maximum(np.abs(w0), np.abs(w_tgt)), params, np)
     sched = []
     t0 = 0.0
     if bool(np.any(np.abs(steer0 - d_tgt) > _dyn._TRANSIENT_RAD)):
@@ -156,7 +188,7 @@ def _targets(params: VehicleParams, v: Mapping[str, np.ndarray], g: GridLog):
 
 
 def _group_predict(base: VehicleParams, v: dict, g: GridLog, starts: np.ndarray, k_steps: int,
-                   delay: float, inv_rate: float, inv_fmax: float) -> np.ndarray:
+                   delay: float, inv_rate: float, inv_fmax: float, x0=None, states_out=False) -> np.ndarray:
     """One structural group: v maps names -> (B, 1) arrays. Returns (B, S, K+1, 3)."""
     nom = {k: v[k] for k in SYSID_PARAMS if k in v}
     params = dataclasses.replace(base, **nom) if nom else base
@@ -219,6 +251,8 @@ def _group_predict(base: VehicleParams, v: dict, g: GridLog, starts: np.ndarray,
         x[..., 1] = est[None, :, 1] - f * s - l_ * c
         x[..., 3] = est[None, :, 3] + est[None, :, 5] * l_
         x[..., 4] = est[None, :, 4] - est[None, :, 5] * f
+    if x0 is not None:
+        x[..., :6] = x0
     x[..., IW] = np.take(w_hist, starts, axis=1)
     x[..., ID] = st
     eff = Effects(rate_rad_s=(1.0 / inv_rate if inv_rate > 1e-9 else 0.0),
@@ -232,6 +266,8 @@ def _group_predict(base: VehicleParams, v: dict, g: GridLog, starts: np.ndarray,
             x = _step(x, shifted(d_tgt, gi - m - 1), shifted(w_all, gi - m - 1), frac * dt, params, eff)
         x = _step(x, shifted(d_tgt, gi - m), shifted(w_all, gi - m), (1 - frac) * dt, params, eff)
         out[:, :, k + 1] = x
+    if states_out:
+        return out
     # output map
     px, py, psi = out[..., 0], out[..., 1], out[..., 2]
     if fwd is not None or lft is not None:
@@ -244,15 +280,16 @@ def _group_predict(base: VehicleParams, v: dict, g: GridLog, starts: np.ndarray,
 
 
 def predict_windows(base: VehicleParams, values: Mapping[str, np.ndarray], g: GridLog,
-                    starts, k_steps: int) -> np.ndarray:
+                    starts, k_steps: int, x0=None) -> np.ndarray:
     """Predicted observed poses (B, S, K+1, 3) for B parameter sets.
 
     values: name -> (B,) array (nominal names of `SYSID_PARAMS` and the internal effect names of
     `EFFECT_INTERNAL`); names not given keep `base` (nominal) or are off (effects).
+    x0: optional (B, S, 6) model (CoG) body states at the window starts instead of the data's.
     """
     starts = np.asarray(starts, dtype=int)
     vals = {k: np.atleast_1d(np.asarray(a, float)) for k, a in values.items()}
-    b = max([a.shape[0] for a in vals.values()], default=1)
+    b = max([a.shape[0] for a in vals.values()] + ([x0.shape[0]] if x0 is not None else []), default=1)
     vals = {k: np.broadcast_to(a, (b,)).copy() for k, a in vals.items()}
     key = np.stack([vals.get(s, np.zeros(b)) for s in STRUCTURAL], axis=1)
     out = np.empty((b, starts.size, k_steps + 1, 3))
@@ -263,9 +300,9 @@ def predict_windows(base: VehicleParams, values: Mapping[str, np.ndarray], g: Gr
         sub = {k: a[sel][:, None] for k, a in vals.items() if k not in STRUCTURAL}
         if not sub:
             sub = {}
+        if not sub:
+            sub = {"_": np.zeros((sel.size, 1))}
         res = _group_predict(base, sub, g, starts, k_steps, float(row[0]), float(row[1]),
-                             float(row[2])) if sub else _group_predict(
-            base, {"_": np.zeros((sel.size, 1))}, g, starts, k_steps, float(row[0]),
-            float(row[1]), float(row[2]))
+                             float(row[2]), None if x0 is None else x0[sel])
         out[sel] = res
     return out

@@ -25,7 +25,7 @@ from sitl_rover.vehicle import SYSID_PARAMS, VehicleParams
 
 EFFECT_RANGES: dict[str, dict[str, tuple[float, float]]] = {
     "latency": {"delay_s": (0.05, 0.2)},
-    "steering_rate_limit": {"rate_rad_s": (0.6, 2.0)},
+    "steering_rate_limit": {"rate_rad_s": (0.5, 1.5)},
     "steering_nonlinearity": {"delta_max_rad": (0.14, 0.28)},
     "steering_offset": {"offset_rad": (0.02, 0.06)},           # random sign
     "throttle_deadband": {"deadband_us": (25.0, 70.0)},
