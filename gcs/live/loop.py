@@ -157,6 +157,7 @@ class VehicleLoop:
         self.sent_at_seq: dict[int, float] = {}
         self.hold_events = 0
         self.hold_since_wall: float | None = None
+        self.drive_wall = math.inf
         self.est_last: np.ndarray | None = None
         self.var_last: np.ndarray | None = None
         self.runlog = RunLog(self.run_dir / RUN_LOG_NAME)
@@ -212,6 +213,7 @@ class VehicleLoop:
     def start_driving(self) -> None:
         """MANUAL, neutral overrides, arm (skipped in a dry run)."""
         self.phase = "drive"
+        self.drive_wall = time.monotonic()
         if self.dry_run or self.client is None:
             self.log("dry run: not arming, no overrides will be sent")
             return
@@ -221,6 +223,7 @@ class VehicleLoop:
         self.want_mode = ROVER_MODES["MANUAL"]
         self._send_rc(*neutral_rc(self.cal))
         c.arm(force=self.cfg.arm_force)
+        self.drive_wall = time.monotonic()
         self.log("MANUAL, armed: driving")
 
     # --- per frame ------------------------------------------------------------------------
@@ -258,8 +261,8 @@ class VehicleLoop:
             return
         dt = max(t - self.t_prev, 0.0)
         self.t_prev = t
-        if self.t_start is None and self.phase == "drive":
-            self.t_start = t
+        if self.t_start is None and self.phase == "drive" and wall_rx >= self.drive_wall:
+            self.t_start = t   # the run's clock starts with the first frame after arming
         info: dict = {}
         if dt > 0 or valid:
             self.belief, est, var, info = self.filter.step(self.belief, y, self.cmd_servo, max(dt, 1e-4))
@@ -324,7 +327,7 @@ class VehicleLoop:
         if tr is not None and est is not None:
             err = math.hypot(est[0] - tr[1], est[1] - tr[2])
         row = dict(wall_s=time.monotonic(), t=t, seq=m.get("seq"), mocap_x=y[0], mocap_y=y[1],
-                   mocap_yaw=y[2], mocap_valid=valid, action=self.sv.action if self.phase == "drive" else self.phase,
+                   mocap_yaw=y[2], mocap_valid=valid, action=(self.sv.action if self.t_start is not None else "arming") if self.phase == "drive" else self.phase,
                    steer_pwm=self.cmd_servo[0], throttle_pwm=self.cmd_servo[1], rc1=self.cmd_rc[0],
                    rc3=self.cmd_rc[1], servo1=s1, servo3=s3, delta_rad=self.cmd_delta_v[0],
                    v_mps=self.cmd_delta_v[1], est_err_xy=err, truth_lateral_m=tlat, **extra)
