@@ -1,8 +1,9 @@
 """ArduPilot Rover parameter table (names, types, defaults) and its persistence file.
 
 Names follow Rover 4.x (`SYSID_THISMAV`, `SYSID_MYGCS`, `SRn_*`), the firmware generation of the
-real vehicles this project drives (reference section 0); the 4.7-dev names (`MAV_SYSID`,
-`MAV_GCS_SYSID`, `MAVm_*`) are accepted as aliases by name. The vehicle model's parameters appear
+real vehicles this project drives (reference section 0). The 4.7-dev names `MAV_SYSID` and
+`MAV_GCS_SYSID` are listed too, linked to the same values (setting one sets both, and both are
+echoed); the 4.7 stream-rate names `MAVm_*` are accepted by name for READ/SET. The vehicle model's parameters appear
 as `SIM_*` (defaults from the `--vehicle` profile).
 
 Persistence file: one ``NAME VALUE`` per line (the format of MAVProxy's `param save` and of
@@ -50,7 +51,11 @@ SIM_FIELDS = {  # SIM_ name -> VehicleParams field (0 for SIM_I_Z means m*l_f*l_
     "SIM_THR_TRIM": "throttle_trim", "SIM_STEER_SIGN": "steer_sign",
 }
 
-ALIASES = {"MAV_SYSID": "SYSID_THISMAV", "MAV_GCS_SYSID": "SYSID_MYGCS"}
+LINKED = {"MAV_SYSID": "SYSID_THISMAV", "MAV_GCS_SYSID": "SYSID_MYGCS"}
+"""4.7-dev names listed too (one value, two names), for scripts written against either."""
+LINK_OF = {**LINKED, **{v: k for k, v in LINKED.items()}}
+ALIASES: dict[str, str] = {}
+"""Accepted by name (READ/SET) but not listed: the 4.7-dev MAVm_* stream-rate names."""
 for _n in range(7):
     for _g in STREAM_GROUPS:
         ALIASES[f"MAV{_n + 1}_{_g}"] = f"SR{_n}_{_g}"
@@ -65,6 +70,8 @@ def build_specs(vehicle: VehicleParams, rate_hz: float = 240.0,
     add("SYSID_THISMAV", INT16, 1)
     add("SYSID_MYGCS", INT16, 255)
     add("SYSID_ENFORCE", INT8, 0)
+    add("MAV_SYSID", INT16, 1)
+    add("MAV_GCS_SYSID", INT16, 255)
     add("FRAME_CLASS", INT8, 1)
     add("INITIAL_MODE", INT8, 0)
     add("MODE_CH", INT8, 8)
@@ -169,6 +176,9 @@ class ParamStore:
         """Set (cast to the type) and return the stored value; no persistence."""
         v = cast_value(self.spec(name).ptype, float(value))
         self.values[name] = v
+        twin = LINK_OF.get(name)
+        if twin is not None and twin in self.values:
+            self.values[twin] = v
         return v
 
     # -- persistence -----------------------------------------------------------------------
@@ -213,7 +223,7 @@ class ParamStore:
         lines = ["# rover-sitl parameters that differ from the defaults (NAME VALUE)"]
         for p in self.specs:
             v = self.values[p.name]
-            if p.readonly or v == cast_value(p.ptype, p.default):
+            if p.readonly or p.name in LINKED or v == cast_value(p.ptype, p.default):
                 continue
             lines.append(f"{p.name} {int(v) if p.ptype != REAL32 else repr(v)}")
         self.path.parent.mkdir(parents=True, exist_ok=True)

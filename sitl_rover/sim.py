@@ -21,7 +21,7 @@ from rover_common.zenoh_session import encode
 from . import autopilot as apm
 from .clock import BootClock, Pacer
 from .effects import NO_EFFECTS, Effects
-from .params import ParamStore, build_specs, vehicle_from_params
+from .params import LINK_OF, LINKED, ParamStore, build_specs, vehicle_from_params
 from .physics import RoverBody
 from .telemetry import (GROUPS, MSG_GROUP, MSG_NAMES, STREAM_ID_TO_GROUP, STREAMABLE,
                         StreamSchedule, TelemetryBuilder)
@@ -415,7 +415,7 @@ class Sitl:
             return
         old = self.params[name]
         self.params.set(name, value)
-        err = self._apply_param_side_effects(name, old)
+        err = self._apply_param_side_effects(LINKED.get(name, name), old)
         if err is not None:
             self.send_text_to(ch, apm.SEV_WARNING, f"Param write denied ({req})")
             self.log(f"rover-sitl: PARAM_SET {req}={value} refused: {err}")
@@ -426,9 +426,13 @@ class Sitl:
         except OSError as e:
             self.count("param_save_errors")
             self._report_error("PARAM_SET save", e)
-        msg = self.param_value_msg(name, -1, req)
+        msgs = [self.param_value_msg(name, -1, req)]
+        twin = LINK_OF.get(name)
+        if twin is not None:  # the other name of the same value changed too
+            msgs.append(self.param_value_msg(twin, -1))
         for c in self.channels():
-            c.send(msg)
+            for msg in msgs:
+                c.send(msg)
 
     def h_REQUEST_DATA_STREAM(self, ch, m):
         if not self._for_me(m.target_system) or ch.sched is None:

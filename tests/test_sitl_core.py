@@ -211,7 +211,10 @@ def test_param_file_roundtrip_and_corrupt(tmp_path):
 
 def test_param_types_and_aliases():
     s = store()
-    assert s.resolve("MAV_GCS_SYSID") == "SYSID_MYGCS"
+    s.set("MAV_GCS_SYSID", 200)  # the 4.7 name is the same value
+    assert s["SYSID_MYGCS"] == 200 and s["MAV_GCS_SYSID"] == 200
+    s.set("SYSID_MYGCS", 255)
+    assert s["MAV_GCS_SYSID"] == 255
     assert s.resolve("MAV1_EXTRA1") == "SR0_EXTRA1"
     assert s.set("RC1_MIN", 1000.6) == 1001.0
     assert s.set("MODE1", 1000) == 127.0  # INT8 saturates
