@@ -18,7 +18,7 @@ from .vehicle import IPSI, IR, IVX, IVY, IX, IY
 # group -> (MAV_DATA_STREAM id, messages of the Rover build that this SITL can produce)
 GROUPS: dict[str, tuple[int, tuple[str, ...]]] = {
     "RAW_SENS": (1, ("RAW_IMU", "SCALED_PRESSURE")),
-    "EXT_STAT": (2, ("SYS_STATUS", "GPS_RAW_INT")),
+    "EXT_STAT": (2, ("SYS_STATUS", "POWER_STATUS", "MEMINFO", "MISSION_CURRENT", "GPS_RAW_INT")),
     "RC_CHAN": (3, ("SERVO_OUTPUT_RAW", "RC_CHANNELS")),
     "RAW_CTRL": (4, ("RC_CHANNELS_SCALED",)),
     "POSITION": (6, ("GLOBAL_POSITION_INT", "LOCAL_POSITION_NED")),
@@ -30,7 +30,8 @@ STREAM_ID_TO_GROUP = {sid: g for g, (sid, _) in GROUPS.items()}
 
 MSG_IDS = {
     "HEARTBEAT": 0, "SYS_STATUS": 1, "SYSTEM_TIME": 2, "GPS_RAW_INT": 24, "RAW_IMU": 27,
-    "SCALED_PRESSURE": 29, "ATTITUDE": 30, "LOCAL_POSITION_NED": 32, "GLOBAL_POSITION_INT": 33,
+    "SCALED_PRESSURE": 29, "ATTITUDE": 30, "MISSION_CURRENT": 42, "POWER_STATUS": 125,
+    "MEMINFO": 152, "LOCAL_POSITION_NED": 32, "GLOBAL_POSITION_INT": 33,
     "RC_CHANNELS_SCALED": 34, "SERVO_OUTPUT_RAW": 36, "RC_CHANNELS": 65, "VFR_HUD": 74,
     "AUTOPILOT_VERSION": 148, "EKF_STATUS_REPORT": 193, "HOME_POSITION": 242,
 }
@@ -150,6 +151,16 @@ class TelemetryBuilder:
         enabled = present
         return mavlink.MAVLink_sys_status_message(present, enabled, health, 100, 12600, -1, -1,
                                                   0, 0, 0, 0, 0, 0)
+
+    def m_POWER_STATUS(self):
+        return mavlink.MAVLink_power_status_message(5000, 0, 0)
+
+    def m_MEMINFO(self):
+        return mavlink.MAVLink_meminfo_message(0, 65535, 131072)
+
+    def m_MISSION_CURRENT(self):
+        # no mission (MISSION_COUNT is 0): seq 0, total 0, MISSION_STATE_NO_MISSION
+        return mavlink.MAVLink_mission_current_message(0, 0, 1, 0)
 
     def m_SYSTEM_TIME(self):
         return mavlink.MAVLink_system_time_message(self.s.unix_usec(), self.s.clock.boot_ms)

@@ -340,3 +340,16 @@ def test_gcs_failsafe():
     assert ap.mode == apm.MANUAL
     run(ap, 16.45, 16.6)
     assert ap.mode == apm.HOLD and (apm.SEV_WARNING, "GCS Failsafe") in ap.texts
+
+
+def test_every_requestable_message_builds_with_its_id():
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    from sitl_rover.telemetry import GROUPS, MSG_IDS
+    s = Sitl(SitlConfig(vehicle=load_vehicle()))
+    mav = mavlink.MAVLink(None, 1, 1)
+    for name, mid in MSG_IDS.items():
+        msg = s.tm.build(name)
+        assert msg.get_msgId() == mid, name
+        assert mav.decode(bytearray(msg.pack(mav))).get_type() == name
+    assert all(m in MSG_IDS for _, ms in GROUPS.values() for m in ms)
