@@ -21,6 +21,7 @@ Deliberate differences (documented, because this vehicle has no RC receiver):
   value, so a release or an expired override returns the stick to neutral.
 - The radio failsafe's "no new frame" condition is armed by the first RC frame received (a
   receiver-less ArduPilot would enter failsafe 2 s after boot).
+- Disarmed, both servo outputs sit at trim (ArduPilot keeps steering live when disarmed).
 - The steering servo follows the stick when reversing (ArduPilot's two reversals for
   PILOT_STEER_TYPE 0, in Mode::get_pilot_input and AP_MotorsUGV::output_regular, cancel).
 - Only MANUAL and HOLD are simulated; every other Rover mode is refused ("Flight mode change
@@ -362,14 +363,17 @@ class Autopilot:
         else:  # HOLD (and MANUAL in radio failsafe): steering and throttle zero
             self.steering = 0.0
             self.throttle = 0.0
+        # disarmed: trim on both outputs (the brief's rule; ArduPilot itself keeps throttle at
+        # trim, or no pulse with MOT_SAFE_DISARM, and would still move the steering servo)
         thr = self.throttle if self.armed else 0.0
+        steer = self.steering if self.armed else 0.0
         safe_disarm = int(self.p("MOT_SAFE_DISARM")) and not self.armed
         servo = self.servo
         for i in range(NUM_RC):
             servo[i] = 0  # SERVOn_FUNCTION 0 (disabled) outputs no pulse
         for i in self._steer_srv:
             smin, trim, smax, rev, _ = self._srv[i]
-            servo[i] = pwm_from_angle(self.steering, smin, trim, smax, rev, 4500)
+            servo[i] = pwm_from_angle(steer, smin, trim, smax, rev, 4500)
         for i in self._thr_srv:
             smin, trim, smax, rev, _ = self._srv[i]
             servo[i] = 0 if safe_disarm else pwm_from_angle(thr, smin, trim, smax, rev, 100)

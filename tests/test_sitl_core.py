@@ -58,7 +58,7 @@ def test_manual_mapping_trim_when_disarmed_and_clamped():
     ap = Autopilot(store())
     ovr(ap, 0.0, ch1=1700, ch3=1700)
     ap.update(0.0)
-    assert ap.servo[2] == 1500  # disarmed: throttle trim
+    assert ap.servo[2] == 1500 and ap.servo[0] == 1500  # disarmed: trim outputs
     assert ap.arm_disarm(1, 0, 0.0) == apm.FAILED  # throttle not neutral
     assert any("not neutral" in t for _, t in ap.texts)
     ovr(ap, 0.01, ch1=1500, ch3=1500)
