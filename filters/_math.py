@@ -197,7 +197,15 @@ def sym_eigmax(a, xp):
 
 
 def sym_where(c, a, b, xp):
-    return tuple(xp.where(c, ai, bi) for ai, bi in zip(a, b))
+    """Row-wise choice between component tuples `a` (where c) and `b`; skips np.where when the
+    condition is uniform (the common case: no outlier in the batch)."""
+    if xp is NUMPY:
+        if c.all():
+            return a
+        if not c.any():
+            return b
+        return tuple(np.where(c, ai, bi) for ai, bi in zip(a, b))
+    return a if c else b
 
 
 def sym_from_matrix(m) -> tuple:

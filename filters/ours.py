@@ -83,7 +83,7 @@ def _update(xm, pf, y, st, params, g, dt, xp):
     x = M.sym_where(accept, xu, xm, xp)
     p = M.sym_where(accept, pu, pm, xp)
     trust_n = xp.where(stale, 1.0, xp.where(accept, 0.0, trust))
-    pn = (xp.where(susp, e[0], p0), xp.where(susp, e[1], p1), xp.where(susp, e[2], p2))
+    pn = M.sym_where(susp, e, (p0, p1, p2), xp)
     # Innovation moments per reference step (divided by g: per q_dt_ref_s).
     if g > 0:
         lam = params.lam
@@ -93,10 +93,10 @@ def _update(xm, pf, y, st, params, g, dt, xp):
         t_pos = 0.5 * (pf[0] + pf[3] + r[0] + r[3]) * ig + 0.5 * (q0[0] + q0[3])
         d_psi = e[2] * e[2] * ig
         t_psi = (pf[5] + r[5]) * ig + q0[5]
-        dp_n = xp.where(accept, lam * dp + (1.0 - lam) * d_pos, dp)
-        tp_n = xp.where(accept, lam * tp + (1.0 - lam) * t_pos, tp)
-        dy_n = xp.where(accept, lam * dy + (1.0 - lam) * d_psi, dy)
-        ty_n = xp.where(accept, lam * ty + (1.0 - lam) * t_psi, ty)
+        dp_n, tp_n, dy_n, ty_n = M.sym_where(
+            accept, (lam * dp + (1.0 - lam) * d_pos, lam * tp + (1.0 - lam) * t_pos,
+                     lam * dy + (1.0 - lam) * d_psi, lam * ty + (1.0 - lam) * t_psi),
+            (dp, tp, dy, ty), xp)
     else:  # dt = 0: no time passed, the per-time moments are not updated
         dp_n, tp_n, dy_n, ty_n = dp, tp, dy, ty
     st_n = {"stats": (gap * 0.0, run_n, dp_n, tp_n, dy_n, ty_n) + pn + (trust_n,),
