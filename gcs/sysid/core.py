@@ -289,7 +289,10 @@ def _build(prep: Prepared, segment_s: float, sigma=None) -> _Problem:
     vx_start = float(data_states(prep, [0])[0, 3])
     # the integrator's substeps follow the stiffest batch member (slow vehicles): simulate the
     # segments that come near standstill apart from the moving ones
-    sp = np.hypot(*np.gradient(prep.smooth[:, :2], dt, axis=0).T)
+    h = max(1, int(round(0.2 / dt)))
+    sm = prep.smooth[:, :2]
+    ext = np.concatenate([np.repeat(sm[:1], h, 0), sm, np.repeat(sm[-1:], h, 0)])
+    sp = np.hypot(*((ext[2 * h:] - ext[:-2 * h]) / (2 * h * dt)).T)
     vmin = np.array([sp[a:a + n + 1].min() for a, n in zip(starts, lens)])
     slow = vmin < 0.12
     groups = tuple(g for g in (np.flatnonzero(~slow), np.flatnonzero(slow)) if g.size)
