@@ -22,6 +22,8 @@ def predict(x, p, u0, u1, dt, params, xp):
     if params.model == "rc_kinematic":
         delta = params.k_delta * u0 + params.delta0
         v = params.k_v * u1 + params.v0
+        if params.throttle_trim is not None and params.throttle_lin_lo is not None:
+            v = _ramp_to_trim(u1, v, params, xp)
     else:
         delta, v = u0, u1
     x0, x1, x2 = x
@@ -40,6 +42,15 @@ def predict(x, p, u0, u1, dt, params, xp):
           p12 + t12,
           p22)
     return xm, pf
+
+
+def _ramp_to_trim(u1, v_lin, params, xp):
+    """Eq. 3.6 inside its fitted range; a straight ramp to 0 at trim below it (mirrored)."""
+    trim, lo = params.throttle_trim, params.throttle_lin_lo
+    v_lo = params.k_v * lo + params.v0
+    ramp = v_lo * (u1 - trim) / (lo - trim)
+    mirror = -(params.k_v * (2.0 * trim - u1) + params.v0)
+    return xp.where(u1 >= lo, v_lin, xp.where(u1 <= 2.0 * trim - lo, mirror, ramp))
 
 
 def _predict_linear(x, p, f):

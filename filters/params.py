@@ -52,6 +52,12 @@ class FilterParams:
     v0: float = 0.0
     k_delta: float = 0.0
     delta0: float = 0.0
+    throttle_trim: Optional[float] = None
+    throttle_lin_lo: Optional[float] = None
+    """rc_kinematic: below `throttle_lin_lo` (the low end of the eq. 3.6 fit) the speed map
+    ramps linearly to 0 at `throttle_trim` (mirrored in reverse), so a rover at neutral is
+    predicted to stand still; None keeps eq. 3.6 everywhere (its extrapolation gives 0.28 m/s
+    at neutral on the DCSC rover)."""
     F: tuple[float, ...] = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
     i: float = field_range(1.0, 100.0, default=1.0)
     nu0: float = field_range(0.0, None, lo_open=True, default=10.0)

@@ -57,8 +57,10 @@ def rc_map_params(vehicle: str = "dcsc_rover") -> dict[str, float]:
     from sitl_rover.vehicle import load_vehicle
 
     m = fit_rc_maps(load_vehicle(vehicle))
+    veh = load_vehicle(vehicle)
     return {"k_v": m.k_v, "v0": m.v0, "k_delta": m.k_delta, "delta0": m.delta0,
-            "wheelbase_m": m.wheelbase_m}
+            "wheelbase_m": m.wheelbase_m, "throttle_trim": veh.throttle_trim,
+            "throttle_lin_lo": m.throttle_fit_range[0]}
 
 
 def scenario_params(scenario: str | None, vehicle: str = "dcsc_rover") -> dict[str, Any]:

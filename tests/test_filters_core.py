@@ -238,3 +238,23 @@ def test_filter_yaml_configs(tmp_path):
     bad.write_text("filter:\n  name: kf\n")
     with pytest.raises(ConfigError, match="unknown filter"):
         registry.load_filter_config(str(bad))
+
+
+def test_rc_speed_map_stands_still_at_neutral():
+    """Eq. 3.6 extrapolated to neutral predicts motion; the ramp below the fit range does not."""
+    from filters import _math as M
+    from filters import registry
+    from filters.models import predict
+
+    p = registry.default_params("ekf")
+    assert p.model == "rc_kinematic" and p.throttle_trim is not None
+    pose, cov = (0.0, 0.0, 0.0), (1e-3, 0.0, 0.0, 1e-3, 0.0, 1e-3)
+
+    def speed(u, params):
+        return predict(pose, cov, 1500.0, u, 1.0, params, M._Float)[0][0]
+    assert speed(1500.0, p) == 0.0
+    assert speed(1450.0, p) < 0.0 < speed(1520.0, p) < speed(p.throttle_lin_lo, p)
+    # inside the fitted range it is exactly eq. 3.6
+    u = 1650.0
+    assert speed(u, p) == pytest.approx(p.k_v * u + p.v0, rel=1e-12)
+    assert speed(1500.0, p.replace(throttle_trim=None)) == pytest.approx(p.k_v * 1500 + p.v0)
