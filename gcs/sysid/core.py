@@ -15,8 +15,8 @@ API (stable; other packages call these)
     Default initial values and bounds for any `VehicleParams` or `Effects` field names
     (thesis Table 4.1 initial guesses for PWM profiles, the profile's values otherwise).
 
-``fit(prep, params, effects=NO_EFFECTS, free=None, segment_s=2.0, loss="soft_l1",
-      f_scale=None, progress=None, max_nfev=200) -> FitResult``
+``fit(prep, params, effects=NO_EFFECTS, free=None, segment_s=DEFAULT_SEGMENT_S (4 s),
+      loss="soft_l1", f_scale=None, progress=None, max_nfev=200) -> FitResult``
     Multiple-shooting least squares (`scipy.optimize.least_squares(method="trf")`, bounds,
     robust loss scaled by the noise level). `free` maps names of `VehicleParams` AND/OR
     `Effects` fields to ``(init, lo, hi)``; positive-bounded parameters are fitted in log
@@ -25,9 +25,16 @@ API (stable; other packages call these)
     segments of about `segment_s` (and at gaps); each segment's x, y, yaw, vx, vy, yaw_rate
     start values are extra unknowns; wheel speed and steering start values follow from the
     actuator model driven by the command history (a free unknown after a gap, where the
-    commands are unknown). All segments are simulated in one batched
-    `sitl_rover.dynamics.simulate_grid` call (exact latency), and the Jacobian is one more
-    batched call (parameter perturbations stacked along the batch axis).
+    commands are unknown). A weak Gaussian prior (`PRIOR_STD`) ties the start unknowns to
+    the values the data suggest, which only matters where the data cannot (standstill).
+    All segments are simulated in one batched `sitl_rover.dynamics.simulate_grid` call
+    (exact latency; whole-step delays are applied by shifting the command grid, dead band
+    and battery sag are folded into the commands), and the Jacobian is one more batched call
+    (parameter perturbations stacked along the batch axis; fields outside
+    `BATCHABLE_FIELDS` and effect parameters cost one extra call each). The solver is
+    `least_squares(method="trf")` over parameters and start unknowns jointly (exact
+    trust-region steps while the dense Jacobian is small, LSMR beyond), after a few
+    Gauss-Newton passes over the start unknowns alone.
 
 ``FitResult``
     ``params`` (VehicleParams), ``effects`` (Effects), ``values``/``stderr`` (dict name ->
@@ -42,7 +49,7 @@ API (stable; other packages call these)
     ``t`` (M,) stamps of the scored samples, ``seg`` (M,) segment index, ``meas`` (M, 3),
     ``pred`` (M, 3), ``resid`` (M, 3) measured - predicted (yaw wrapped), in m, m, rad.
 
-``predict_segments(prep, params, effects=NO_EFFECTS, segment_s=2.0) -> FitResult``
+``predict_segments(prep, params, effects=NO_EFFECTS, segment_s=DEFAULT_SEGMENT_S) -> FitResult``
     Same as ``fit(..., free={})``: best segment start states with the parameters fixed.
 
 ``predict_kstep(prep, params, effects=NO_EFFECTS, horizon_s=1.0, stride_s=None) -> KStep``
@@ -58,6 +65,18 @@ API (stable; other packages call these)
 ``metrics(resid, meas) -> dict(rmse_xy, rmse_yaw, nrmse_pct)``
     rmse_xy = sqrt(mean(ex^2 + ey^2)) (m, Euclidean), rmse_yaw (rad), nrmse_pct = mean over
     x, y, yaw of 100 * rmse / std(measured channel).
+
+``data_states(prep, k_idx) -> (K, 6)``: start states [x, y, yaw, vx, vy, yaw_rate] from a
+local quadratic regression of the measurements after grid index k.
+
+Typical diagnose use::
+
+    prep = prepare(read_pose_log(path), params)
+    free = free_spec(list(SYSID_PARAMS) + ["delay_s"], params)      # or hand-made bounds
+    res = fit(prep, params, NO_EFFECTS, free=free)
+    held = prepare(read_pose_log(path2), params)
+    ks = predict_kstep(held, res.params, res.effects, horizon_s=1.0)  # ks.rmse_xy, ks.resid
+    seg = predict_segments(held, res.params, res.effects)             # seg.metrics
 
 All functions are pure: no I/O, no clocks except the elapsed time in `FitResult`.
 """
