@@ -102,6 +102,7 @@ class Autopilot:
         self.override = [0] * NUM_RC
         self.override_t = [0.0] * NUM_RC
         self.new_overrides = False
+        self.last_frame_s = 0.0
         self.radio_in = [0] * NUM_RC
         self.last_rc_s: float | None = None
         self.gcs_seen_s: float | None = None
@@ -178,6 +179,7 @@ class Autopilot:
         self.override[i] = v
         self.override_t[i] = now_s
         self.new_overrides = True
+        self.last_frame_s = now_s
 
     def has_override(self, i: int, now_s: float) -> bool:
         if self.override[i] == 0:
@@ -325,7 +327,9 @@ class Autopilot:
             else:
                 radio[i] = neutral[i]
         if new_input:
-            self.last_rc_s = now_s
+            # the frame's receipt time (ArduPilot stamps it at the next 50 Hz RC read; the
+            # receipt time keeps the 0.5 s radio timeout exact at any loop rate)
+            self.last_rc_s = self.last_frame_s
         if int(self.p("FS_THR_ENABLE")):
             failed = self.radio_in[self._thr_ch] < self.p("FS_THR_VALUE")
             if self.last_rc_s is not None and now_s - self.last_rc_s > RADIO_TIMEOUT_S:
