@@ -681,9 +681,11 @@ class Sitl:
         rtf = self.pacer.real_time_factor(sim)
         chans = self.channels()
         closed_bad = self.hub.closed_rx_bad if self.hub is not None else 0
+        udp_rej = getattr(getattr(self.hub, "udp_channel", None), "rejected_sources", 0)
         return (f"rover-sitl exit name={self.name} sim_s={sim:.3f} steps={self.clock.steps} "
                 f"rtf={rtf:.2f} overruns={self.pacer.overruns} rx={self.counts.get('rx', 0)} "
                 f"rx_bad={sum(c.rx_bad for c in chans) + closed_bad} "
+                f"udp_rejected={udp_rej} "
                 f"overrides={self.ap.overrides_accepted} "
                 f"overrides_rejected={self.ap.overrides_rejected} "
                 f"truth={self.truth_seq} truth_errors={self.counts.get('truth_errors', 0)} "
