@@ -15,6 +15,9 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 MAX_TCP_BACKLOG = 1 << 20
 """Bytes queued for one TCP client before new packets are dropped."""
+MAX_TCP_CLIENTS = 32
+"""Further connections are closed at once (and counted), so a runaway client cannot exhaust
+file descriptors."""
 
 
 class Channel:
@@ -134,6 +137,7 @@ class LinkHub:
         self.channels: list[Channel] = []
         self.new_channels: list[Channel] = []
         self.closed_rx_bad = 0
+        self.refused_clients = 0
         self.listener = None
         self.udp = None
         self.tcp_port = None
@@ -214,6 +218,10 @@ class LinkHub:
                 return
             except OSError:
                 return
+            if sum(1 for c in self.channels if c.kind == "tcp") >= MAX_TCP_CLIENTS:
+                self.refused_clients += 1
+                s.close()
+                continue
             s.setblocking(False)
             s.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
             try:
