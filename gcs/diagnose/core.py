@@ -47,6 +47,9 @@ ALPHA = 0.05
 MIN_SHRINK_PCT = 5.0
 """Minimum raw held-out rmse shrink (%) for an effect to count (besides the bootstrap p)."""
 MAX_EFFECTS = 3
+SCREEN_TOP = 2
+SCREEN_NFEV = 3
+"""Forward selection fits only the best `SCREEN_TOP` additions of a profile screen."""
 
 PROFILE_GRID: dict[str, list[dict[str, float]]] = {
     "latency": [{"delay_s": v} for v in (0.03, 0.07, 0.12, 0.2, 0.3)],
@@ -66,7 +69,7 @@ class Options:
     eval_stride_s: float = 0.5
     fit_horizon_s: float = 2.0
     fit_stride_s: float = 1.0
-    max_fit_windows: int = 160
+    max_fit_windows: int = 120
     nominal_nfev: int = 25
     effect_nfev: int = 10
     seed: int = 0
@@ -472,15 +475,33 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
         selected.append({"effect": best["effect"], "params": best["params"], "stderr": best["stderr"],
                          "shrink_pct": best["shrink_pct"], "shrink_raw_pct": best["shrink_raw_pct"],
                          "p_value": best["p_value"]})
-        pool = [c["effect"] for c in out_cands if c["effect"] != best["effect"]
-                and c["shrink_pct"] > 2.0]
+        pool = [c["effect"] for c in out_cands if c["effect"] != best["effect"]]
         while pool and len(cur_effects) < MAX_EFFECTS:
-            say(f"forward selection: trying {len(pool)} additions to {'+'.join(cur_effects)}")
-            trials = []
-            for eff in pool[:4]:
+            # screen every remaining effect on top of the current model (profile grid on the
+            # identification windows, one batched evaluation), then fit the most promising
+            cur_cost = float(F.cost_of(base, [cur_vals], fwins)[0])
+            gains = []
+            for eff in pool:
+                cur_eff_vals = {k: cur_vals[k] for e in cur_effects for k in EFFECT_INTERNAL[e]}
+                grid = _profile_grid(eff, base) + [
+                    {k: cands[eff].values[k] for k in EFFECT_INTERNAL[eff]},
+                    # its own joint fit (nominal parameters too) plus the current effects: the
+                    # nominal may have absorbed part of this effect (e.g. tau_delta for latency)
+                    {**cands[eff].values, **cur_eff_vals}]
+                costs = F.cost_of(base, [{**cur_vals, **gv} for gv in grid], fwins)
+                j = int(np.argmin(costs))
                 start = dict(cur_vals)
-                start.update({k: cands[eff].values[k] for k in EFFECT_INTERNAL[eff]})
-                fr = _fit_with(base, fwins, start, cur_effects + (eff,), opts.effect_nfev)
+                start.update(grid[j])
+                # a short joint fit ranks the additions (fixed-nominal grids are myopic when the
+                # nominal parameters absorbed part of the effect)
+                short = _fit_with(base, fwins, start, cur_effects + (eff,), SCREEN_NFEV)
+                gains.append((cur_cost - short.cost, eff, short.values))
+            gains.sort(key=lambda t: -t[0])
+            say(f"forward selection: screened {len(pool)} additions to {'+'.join(cur_effects)}; fitting "
+                + ", ".join(e for _, e, _ in gains[:SCREEN_TOP]))
+            trials = []
+            for gain, eff, vals0 in gains[:SCREEN_TOP]:
+                fr = _fit_with(base, fwins, vals0, cur_effects + (eff,), opts.effect_nfev)
                 sc = score(base, fr.values, ewins, opts.burn_s)
                 p, _, _ = bootstrap_shrink(cur_sc, sc, boot_block, rng)
                 trials.append((eff, fr, sc, p, _shrink(cur_sc.rmse_xy, sc.rmse_xy)))

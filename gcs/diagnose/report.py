@@ -20,14 +20,14 @@ from .model import predict_windows
 
 def ranked_table(res: dict) -> str:
     """Plain-text table of the candidates, best first."""
-    lines = [f"{'rank':<5}{'effect':<23}{'held-out rmse':>14}{'gap':>9}{'shrink':>9}{'raw':>8}{'p':>9}  sig  parameters"]
+    lines = [f"{'rank':<5}{'effect':<23}{'held-out rmse':>14}{'gap':>11}{'shrink':>9}{'raw':>8}{'p':>9}  sig  parameters"]
     b = res["baseline"]
-    lines.append(f"{'-':<5}{'(nominal)':<23}{b['rmse_xy'] * 100:>11.2f} cm{b['gap_xy'] * 100:>6.2f} cm"
+    lines.append(f"{'-':<5}{'(nominal)':<23}{b['rmse_xy'] * 100:>11.2f} cm{b['gap_xy'] * 100:>8.2f} cm"
                  f"{'':>9}{'':>8}{'':>9}")
     for i, c in enumerate(res["candidates"], 1):
         ps = ", ".join(f"{k}={v:.4g}" + (f"+-{c['stderr'].get(k, float('nan')):.2g}" if c.get("stderr") else "")
                        for k, v in c["params"].items())
-        lines.append(f"{i:<5}{c['effect']:<23}{c['rmse_xy'] * 100:>11.2f} cm{c['gap_xy'] * 100:>6.2f} cm"
+        lines.append(f"{i:<5}{c['effect']:<23}{c['rmse_xy'] * 100:>11.2f} cm{c['gap_xy'] * 100:>8.2f} cm"
                      f"{c['shrink_pct']:>8.1f}%{c['shrink_raw_pct']:>7.1f}%{c['p_value']:>9.4f}  "
                      f"{'yes' if c['significant'] else ' no'}  {ps}")
     sel = " + ".join(s["effect"] for s in res["selected"]) or "nothing"
