@@ -9,7 +9,7 @@ import pytest
 
 os.environ.setdefault("MAVLINK20", "1")
 
-from gcs.live.harness import Stack  # noqa: E402
+from gcs.live.harness import Stack, frame_stall_s  # noqa: E402
 from gcs.live.mavlink_client import RC_IGNORE, read_tlog  # noqa: E402
 
 pytestmark = [pytest.mark.e2e, pytest.mark.integration]
@@ -32,25 +32,41 @@ def offline_lateral_rmse(duration_s: float, filt: str, n: int = 8) -> np.ndarray
     return np.sqrt(np.nanmean(res.lateral_m ** 2, axis=1))
 
 
+MAX_STALL_S = 0.5
+"""A run in which frames reached the GCS more than this (vehicle time) late was starved by the
+machine (other jobs on 2 cores at 10x real time): it is repeated once, and reported."""
+
+
+def run_trial(tmp_path, speedup, preset, duration_s, tries=2):
+    for i in range(tries):
+        with Stack(tmp_path / f"try{i}", speedup=speedup, transport="udp", path=PATH) as st:
+            st.start_sitl()
+            st.start_gcs(filter=FILTER, duration_s=duration_s)
+            st.start_bridge(preset)
+            code = st.wait_gcs(90)
+            s = st.gcs_summary()
+        stall = frame_stall_s(s["run_log"], speedup)
+        print(f"speedup {speedup:g} try {i}: longest frame stall {stall:.2f} s vehicle time")
+        if stall <= MAX_STALL_S:
+            break
+    return code, s, stall
+
+
 def test_tracking_outliers_udp_matches_offline_and_tlog(tmp_path):
     dur = 0.0      # the whole path (about 92 s at 0.4 m/s): less variance than a part of it
-    with Stack(tmp_path, speedup=SPEEDUP, transport="udp", path=PATH) as st:
-        st.start_sitl()
-        st.start_gcs(filter=FILTER, duration_s=dur)
-        st.start_bridge("outliers")
-        code = st.wait_gcs(90)
-        s = st.gcs_summary()
+    code, s, stall = run_trial(tmp_path, SPEEDUP, "outliers", dur)
     assert code == 0, s.get("exit_reason")
+    assert stall <= MAX_STALL_S, f"machine too loaded: frames {stall:.2f} s late at speedup {SPEEDUP:g}"
     assert s["exit_reason"] == "end of path"
     # a loaded machine can starve the bridge at speedup 10 (a real sim-time mocap gap: the GCS
     # holds, then resumes); allow a little of that, not more
-    assert s["hold_share"] < 0.05
+    assert s["hold_share"] < 0.05, s["safety_events"]
     assert 85 < s["duration_s"] < 110
     off = offline_lateral_rmse(120.0, FILTER)
     print(f"live lateral RMSE {s['rmse_lateral']:.4f} m, offline {off.mean():.4f} m (trials {off.round(4)}); "
           f"estimate RMSE {s['rmse_estimate_xy']:.4f} m")
-    assert s["rmse_lateral"] <= 1.5 * off.mean()
-    assert s["rmse_estimate_xy"] < 0.10
+    assert s["rmse_lateral"] <= 1.5 * off.mean(), (s["rmse_lateral"], off)
+    assert s["rmse_estimate_xy"] < 0.10, s["rmse_estimate_xy"]
     assert s["progress_m"] > s["path_length_m"] - 0.5    # Stanley ends when its front-axle point does
     # tlog: pymavlink reads it back; it holds our overrides (sysid 255, ch1/ch3 driven, rest ignored),
     # the release (0) and the vehicle's own messages
@@ -86,12 +102,9 @@ def test_speedup_1_and_10_agree(tmp_path):
     dur = 8.0
     out = {}
     for k in (10, 1):
-        with Stack(tmp_path / f"k{k}", speedup=k, transport="udp", path=PATH) as st:
-            st.start_sitl()
-            st.start_gcs(filter=FILTER, duration_s=dur)
-            st.start_bridge("clean")
-            assert st.wait_gcs(60) == 0
-            out[k] = st.gcs_summary()
+        code, out[k], stall = run_trial(tmp_path / f"k{k}", k, "clean", dur)
+        assert code == 0
+        assert stall <= MAX_STALL_S, f"machine too loaded: frames {stall:.2f} s late at speedup {k}"
     a, b = out[1]["rmse_lateral"], out[10]["rmse_lateral"]
     pa, pb = out[1]["progress_m"], out[10]["progress_m"]
     print(f"speedup 1: lateral {a:.4f} m, progress {pa:.2f} m; speedup 10: lateral {b:.4f} m, progress {pb:.2f} m")

@@ -8,7 +8,8 @@ from gcs.live import supervisor as sup
 
 def lim(**kw):
     base = dict(mocap_timeout_s=1.0, max_pos_std_m=0.5, heartbeat_timeout_s=3.0, expected_speedup=1.0,
-                min_wall_timeout_s=0.0, resume_after_s=0.3, min_heartbeat_wall_s=0.0)
+                min_wall_timeout_s=0.0, resume_after_s=0.3, min_heartbeat_wall_s=0.0,
+                confirm_wall_s=0.0)
     base.update(kw)
     return sup.SafetyLimits(**base)
 
@@ -137,4 +138,18 @@ def test_vehicle_clock_ignores_wall_stalls_but_catches_real_silence():
     s2, v = sup.check(s2, 0.2 + 0.49, None, None, L, vehicle_time_s=2.0)
     assert v.action == "drive"
     s2, v = sup.check(s2, 0.2 + 0.51, None, None, L, vehicle_time_s=2.0)
+    assert v.action == "hold"
+
+
+def test_silence_needs_confirmation():
+    L = lim(confirm_wall_s=0.03)
+    s = feed(sup.start(0.0), 0.0, 1.0, 0.1, 0.0)
+    s, v = sup.check(s, 2.1, None, None, L)
+    assert v.action == "drive"                  # first sight: pending
+    s = sup.on_frame(s, 1.1, 2.11, True)        # the late frame shows up: never held
+    s, v = sup.check(s, 2.2, None, None, L)
+    assert v.action == "drive"
+    s, v = sup.check(s, 3.2, None, None, L)
+    assert v.action == "drive"
+    s, v = sup.check(s, 3.24, None, None, L)
     assert v.action == "hold"

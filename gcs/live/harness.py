@@ -43,7 +43,7 @@ class Stack:
         return (f"udpin:127.0.0.1:{self.udp_port}" if self.transport == "udp"
                 else f"tcp:127.0.0.1:{self.tcp_port}")
 
-    def start_sitl(self, extra: tuple[str, ...] = (), truth_hz: float = 50.0) -> Child:
+    def start_sitl(self, extra: tuple[str, ...] = (), truth_hz: float = 20.0) -> Child:
         from gcs.paths import make_path
 
         x0, y0, yaw0 = make_path(self.path).start_pose()
@@ -103,3 +103,21 @@ class Stack:
 
     def __exit__(self, *exc):
         self.kids.stop_all()
+
+
+def frame_stall_s(run_csv: str | Path, speedup: float) -> float:
+    """Largest delay (vehicle seconds) by which mocap frames reached the GCS loop later than
+    their stamps' spacing while driving: a machine too loaded to run at this speedup stalls
+    the bridge or the GCS, and the rover drives that long on a stale command."""
+    import numpy as np
+
+    from .runlog import read_run_log
+
+    d = read_run_log(run_csv)
+    act = np.asarray(d["action"]).astype(str)
+    m = np.isin(act, ["drive", "hold"])
+    if m.sum() < 3:
+        return 0.0
+    w, t = d["wall_s"][m], d["t"][m]
+    excess = np.diff(w) * speedup - np.diff(t)
+    return float(max(excess.max(), 0.0))

@@ -49,7 +49,7 @@ def _cell(v: Any) -> str:
     if isinstance(v, bool):
         return "1" if v else "0"
     if isinstance(v, float):
-        return "nan" if not math.isfinite(v) else f"{v:.6g}" if abs(v) < 1e5 else f"{v:.10g}"
+        return "nan" if not math.isfinite(v) else f"{v:.10g}"
     return str(v)
 
 

@@ -45,6 +45,10 @@ class SafetyLimits:
     stamp, and wall time is only a backstop (`wall_backstop_s`); `independent` (a real mocap):
     wall time scaled by the expected speedup."""
     wall_backstop_s: float = field_range(0.0, 60.0, default=0.5)
+    confirm_wall_s: float = field_range(0.0, 10.0, default=0.03)
+    """Silence must persist this long (wall) before it counts: a GCS descheduled by a loaded
+    machine wakes with fresh telemetry but its mocap still in the socket; this gives the
+    receiver thread a moment to deliver it."""
     auto_resume: bool = True
     resume_after_s: float = field_range(0.0, 60.0, default=0.3)
 
@@ -70,6 +74,7 @@ class SupervisorState:
     last_stamp: float = math.nan           # stamp of the last frame of any kind
     good_since_stamp: float = math.nan     # start of the current run of good frames
     last_heartbeat_wall: float = math.nan
+    silent_since_wall: float = math.nan
     events: tuple[tuple[float, str, str], ...] = ()   # (wall, action, reason) transitions
 
 
@@ -138,6 +143,13 @@ def check(s: SupervisorState, now_wall: float, pos_xy: tuple[float, float] | Non
     else:
         fence = _outside_fence(pos_xy, lim)
         silent, why = mocap_silence(s, now_wall, lim, vehicle_time_s)
+        if silent and prev != "hold":
+            if not math.isfinite(s.silent_since_wall):
+                s = replace(s, silent_since_wall=now_wall)
+            if now_wall - s.silent_since_wall < lim.confirm_wall_s:
+                silent = False          # pending confirmation
+        elif not silent:
+            s = replace(s, silent_since_wall=math.nan)
         cov_bad, cov_why = _covariance(pos_var_xy, lim, holding=prev == "hold" and "covariance" in s.reason)
         if fence:
             action, reason = "hold", fence
