@@ -16,9 +16,9 @@ P = load_vehicle()
 KEYS = {"baseline", "where", "candidates", "selected", "final", "elapsed_s"}
 
 
-def _log(effects, seed, duration=75.0):
+def _log(effects, seed, duration=75.0, spread=0.1):
     rng = np.random.default_rng(seed)
-    return synth.generate(P, effects, duration, rng)
+    return synth.generate(P, effects, duration, rng, nominal_spread=spread)
 
 
 def test_bootstrap_p_value_separates_real_from_null_improvement():
@@ -34,6 +34,7 @@ def test_bootstrap_p_value_separates_real_from_null_improvement():
     assert p_null > 0.01
 
 
+@pytest.mark.integration
 def test_selects_the_withheld_steering_offset_and_recovers_it():
     eff = NO_EFFECTS.replace(offset_rad=0.05)
     s = _log(eff, 11)
@@ -50,6 +51,7 @@ def test_selects_the_withheld_steering_offset_and_recovers_it():
     assert set(res["where"]["by_channel"]) >= {"longitudinal_m", "lateral_m", "heading_rad"}
 
 
+@pytest.mark.integration
 def test_nothing_selected_without_an_effect():
     s = _log(NO_EFFECTS, 12)
     g = prepare(s.t, s.pose, s.u, "pwm")
@@ -58,9 +60,11 @@ def test_nothing_selected_without_an_effect():
     assert res["final"]["shrink_pct"] == 0.0
 
 
+@pytest.mark.integration
 def test_cli_json_and_report(tmp_path):
-    s = _log(NO_EFFECTS.replace(delay_s=0.15), 13, duration=60.0)
-    s2 = _log(NO_EFFECTS.replace(delay_s=0.15), 14, duration=40.0)
+    # the same vehicle in both logs (no nominal spread), as two runs of one rover
+    s = _log(NO_EFFECTS.replace(delay_s=0.15), 13, duration=50.0, spread=0.0)
+    s2 = _log(NO_EFFECTS.replace(delay_s=0.15), 14, duration=30.0, spread=0.0)
     a = write_pose_log(tmp_path / "a.csv", s.t, s.pose, s.u)
     b = write_pose_log(tmp_path / "b.csv", s2.t, s2.pose, s2.u)
     out = tmp_path / "d.json"
