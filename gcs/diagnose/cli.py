@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 from rover_common.config import ConfigError
 from rover_common.pose_log import LogFormatError, read_pose_log
@@ -16,13 +17,15 @@ from sitl_rover.effects import EFFECT_PARAMS
 from sitl_rover.vehicle import load_vehicle
 
 from . import core
+from .dart_io import read_dart
 from .data import prepare_log
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("log", help="pose log (contracts section 5) to identify on")
+    p.add_argument("log", help="pose log (contracts section 5, or a raw DART CSV) to identify on")
     p.add_argument("--vehicle", default=None,
-                   help="vehicle profile name or YAML (default: dcsc_rover; dart_jetracer for normalized logs)")
+                   help="vehicle profile name or YAML (default: dcsc_rover; for normalized logs dart_jetracer, "
+                        "else gcs/diagnose/dart_guess.yaml)")
     p.add_argument("--validate", default=None, help="held-out log (default: every third 20 s block of LOG)")
     p.add_argument("--report", default=None, help="directory for the HTML/PNG report")
     p.add_argument("--horizon", type=float, default=2.0, help="k-step prediction horizon in s (default 2)")
@@ -32,6 +35,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--quiet", action="store_true", help="no progress lines")
 
 
+DART_GUESS = Path(__file__).with_name("dart_guess.yaml")
+
+
 def _vehicle(name, units: str):
     if name:
         return load_vehicle(name)
@@ -39,16 +45,31 @@ def _vehicle(name, units: str):
         try:
             return load_vehicle("dart_jetracer")
         except ConfigError:
-            raise ConfigError("normalized-command log: pass --vehicle (no dart_jetracer profile found)")
+            return load_vehicle(DART_GUESS)  # the diagnosis's own starting guesses
     return load_vehicle("dcsc_rover")
+
+
+def _read(path: str):
+    """A contract pose log, or a raw DART CSV (recognised by its Vicon columns)."""
+    try:
+        return read_pose_log(path)
+    except LogFormatError:
+        try:
+            with open(path, encoding="utf-8") as fh:
+                head = fh.readline()
+        except OSError:
+            raise
+        if "vicon x" in head:
+            return read_dart(path)
+        raise
 
 
 def run(args: argparse.Namespace) -> int:
     from gcs.cli import write_json
 
     try:
-        log = read_pose_log(args.log)
-        val = read_pose_log(args.validate) if args.validate else None
+        log = _read(args.log)
+        val = _read(args.validate) if args.validate else None
         if val is not None and val.units != log.units:
             print(f"diagnose: {args.validate} has {val.units} commands, {args.log} has {log.units}",
                   file=sys.stderr)
@@ -67,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
                 return 2
         g = prepare_log(log, args.dt)
         gv = prepare_log(val, args.dt) if val is not None else None
-    except (LogFormatError, ConfigError, ValueError) as e:
+    except (LogFormatError, ConfigError, ValueError, OSError) as e:
         print(f"diagnose: {e}", file=sys.stderr)
         return 2
     progress = None if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True))

@@ -19,7 +19,7 @@ Method (research note section 7, condensed to what runs in seconds):
 4. Which: every catalogue effect (`model.EFFECT_INTERNAL`) is fitted together with the nominal
    parameters, warm-started from the nominal fit and from the best value of a coarse profile
    of the effect parameter; scored on the held-out windows; significant when the block
-   bootstrap of the held-out improvement (blocks of `BOOT_BLOCK_S`) gives p < alpha / (number
+   bootstrap of the held-out improvement (blocks of overlapping windows, at least 12 blocks) gives p < alpha / (number
    of candidates) and the shrink is at least `MIN_SHRINK_PCT`. Greedy forward selection adds
    effects while the gain over the current model is significant by the same rule.
 5. How far: held-out rmse before/after per candidate and for the selected set.
@@ -41,7 +41,6 @@ from .data import GridLog
 from .model import EFFECT_INTERNAL, predict_windows, to_contract
 
 BLOCK_S = 20.0
-BOOT_BLOCK_S = 6.0
 N_BOOT = 2000
 ALPHA = 0.05
 MIN_SHRINK_PCT = 5.0
@@ -265,6 +264,12 @@ def _window_features(g_list: list[GridLog], wins: list[F.Windows], base: Vehicle
     return {k: np.concatenate(v) for k, v in feats.items()}
 
 
+REGIME_PHRASES = {
+    "abs_steer": "at large |steering|", "steer_rate": "during steering transients",
+    "throttle": "at high throttle", "throttle_change": "during throttle changes",
+    "speed": "at high speed", "lat_acc": "at high lateral acceleration",
+    "t_start": "in the last third of the run",
+}
 REGIME_LABELS = {
     "abs_steer": ("large |steering|", "small |steering|"),
     "steer_rate": ("steering transients", "steady steering"),
@@ -314,7 +319,8 @@ def where(sc: Score, wins: list[F.Windows], base: VehicleParams, n_time_bins: in
             continue
         for label, m in ((REGIME_LABELS[name][0], hi),):
             cnt = max(sc.count[m].sum(), 1)
-            regimes.append({"regime": label, "variable": name, "threshold": float(thr),
+            regimes.append({"regime": label, "variable": name, "phrase": REGIME_PHRASES[name],
+                            "threshold": float(thr),
                             "share": float(sc.sse_xy[m].sum() / total),
                             "time_share": float(sc.count[m].sum() / max(sc.count.sum(), 1)),
                             "rmse_xy": float(math.sqrt(sc.sse_xy[m].sum() / cnt)),
@@ -416,7 +422,8 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
         raise ValueError(f"too little usable data: {fw.starts.size} identification and "
                          f"{ew.starts.size} held-out windows of {opts.horizon_s} s")
     fwins, ewins = [fw], [ew]
-    boot_block = max(1, int(round(BOOT_BLOCK_S / opts.eval_stride_s)))
+    # bootstrap blocks: at least the windows that overlap one another, and at least 12 blocks
+    boot_block = max(1, int(round(opts.horizon_s / opts.eval_stride_s)), int(ew.starts.size // 12))
     say(f"nominal fit on {fw.starts.size} windows of {opts.fit_horizon_s:g} s; "
         f"{ew.starts.size} held-out windows")
     nom = _fit_with(base, fwins, {}, (), opts.nominal_nfev)
@@ -549,7 +556,8 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
         "method": {"gap": "gap_xy = sqrt(MSE_xy - noise_floor_xy^2): the prediction error above the "
                           "measurement noise (noise_floor_xy = sqrt(2)*robust pose noise std); shrink_pct is "
                           "the shrink of gap_xy, shrink_raw_pct that of rmse_xy",
-                   "significance": f"block bootstrap ({BOOT_BLOCK_S:g} s blocks, {N_BOOT} resamples) "
+                   "significance": f"block bootstrap over consecutive held-out windows ({boot_block} windows a block, "
+                                   f"{N_BOOT} resamples) "
                                    f"p < {ALPHA}/{n_c} and shrink >= {MIN_SHRINK_PCT:g} %",
                    "metric": f"k-step-ahead ({opts.horizon_s:g} s) position RMS over all predicted "
                              f"samples of windows every {opts.eval_stride_s:g} s, data-derived start states"},
@@ -598,7 +606,7 @@ def sentences(res: dict) -> list[str]:
          f"(noise floor ~{b['noise_floor_xy'] * 100:.2f} cm), {max(ch['lateral_share'], ch['longitudinal_share']) * 100:.0f} % "
          f"of it {main}")
     if top:
-        s += (f"; {top['share'] * 100:.0f} % of it in {top['regime']} "
+        s += (f"; {top['share'] * 100:.0f} % of it {top['phrase']} "
               f"({top['time_share'] * 100:.0f} % of the time)")
     out.append(s + ".")
     rc = w.get("residual_correlation") or {}
