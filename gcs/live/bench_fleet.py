@@ -30,6 +30,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="frame-to-override deadline (ms; default one 10 Hz control period)")
     p.add_argument("--sitl-rate", type=float, default=100.0, help="SITL physics rate (Hz, default 100)")
     p.add_argument("--run-dir", metavar="DIR", help="keep the logs here (default: a temp dir)")
+    p.add_argument("--nice", type=int, default=0, metavar="N",
+                   help="change this GCS process's niceness by N (negative = higher priority, needs "
+                        "privileges), as a real-time GCS host would; default 0")
 
 
 def run(args) -> int:
@@ -81,6 +84,13 @@ def run(args) -> int:
         if not bridge.wait_ready("mocap-bridge ready", 60):
             print(f"bench fleet: mocap-bridge did not start:\n{bridge.tail()}")
             return 1
+        if args.nice:   # only this GCS process: the children are already running
+            import os
+
+            try:
+                os.nice(args.nice)
+            except PermissionError:
+                print(f"bench fleet: --nice {args.nice}: not permitted; running at normal priority")
         q: queue.SimpleQueue = queue.SimpleQueue()
         stop = threading.Event()
         try:
@@ -139,6 +149,7 @@ def run(args) -> int:
             k = int(np.argmax(np.diff(st)))
             gap_at.append(round(float(st[k] - t_drive), 2))
     gaps_ms = np.array(gaps) * 1e3
+    split = np.array([x for lp in loops for x in lp.latency_split]) * 1e3 if loops else np.zeros((0, 2))
     missed_latency = int((lat > args.deadline_ms).sum())
     over_20 = int((lat > 20.0).sum())
     missed_gap = int((gaps_ms > 150.0).sum())
@@ -152,7 +163,11 @@ def run(args) -> int:
            "exit_reasons": [s["exit_reason"] for s in stats],
            "rmse_lateral": [s.get("rmse_lateral") for s in stats],
            "hold_events": [s.get("hold_events") for s in stats],
-           "wall_s": time.monotonic() - t0, "arming_backlog_frames": q_backlog, "run_dir": str(base)}
+           "wall_s": time.monotonic() - t0, "nice": args.nice,
+           "queue_wait_ms": {"p50": float(np.percentile(split[:, 0], 50)), "p99": float(np.percentile(split[:, 0], 99)),
+                             "max": float(split[:, 0].max())} if len(split) else None,
+           "processing_ms": {"p50": float(np.percentile(split[:, 1], 50)), "p99": float(np.percentile(split[:, 1], 99)),
+                             "max": float(split[:, 1].max())} if len(split) else None, "arming_backlog_frames": q_backlog, "run_dir": str(base)}
     fl = res["frame_to_override_ms"] or {}
     print(f"{n} rovers, {lat.size} control frames: frame-to-override p50 {fl.get('p50', float('nan')):.2f} ms, "
           f"p99 {fl.get('p99', float('nan')):.2f} ms, max {fl.get('max', float('nan')):.2f} ms; "

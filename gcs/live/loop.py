@@ -154,6 +154,8 @@ class VehicleLoop:
         self.n_estimates = 0
         self.latency_s: list[float] = []
         self.latency_from_wall = -math.inf   # frames received earlier are not timed
+        self.latency_split: list[tuple[float, float]] = []   # (queue wait, processing) s
+        self._t_deq = 0.0
         self.sent_at_seq: dict[int, float] = {}
         self.hold_events = 0
         self.hold_since_wall: float | None = None
@@ -227,7 +229,11 @@ class VehicleLoop:
         self.log("MANUAL, armed: driving")
 
     # --- per frame ------------------------------------------------------------------------
-    def handle_pose(self, payload: bytes, wall_rx: float) -> None:
+    def handle_pose(self, payload: bytes, wall_rx: float, control: bool = True) -> None:
+        """One mocap frame: filter step (dt from the stamps), and, if `control` and the stamp
+        crossed a control tick, the controller and an override. A burst of queued frames is
+        filtered frame by frame but controlled once, on its newest frame."""
+        self._t_deq = time.monotonic()
         try:
             m = decode(payload, POSE_SCHEMA, ("t",))
         except PayloadError as e:
@@ -270,7 +276,7 @@ class VehicleLoop:
             self.n_estimates += 1
             self._publish(t, est, var, info, m.get("seq"))
         ctrl = False
-        if self.phase == "drive":
+        if self.phase == "drive" and control:
             k = math.floor(t * self.cfg.control_rate_hz + 0.25)
             if k > self.ctrl_k:
                 self.ctrl_k = k
@@ -279,7 +285,9 @@ class VehicleLoop:
                 if self.sv.action == "drive" and not self.dry_run and self.client is not None:
                     self._send_rc(*self.cmd_rc)
                     if wall_rx >= self.latency_from_wall:
-                        self.latency_s.append(time.monotonic() - wall_rx)
+                        now_s = time.monotonic()
+                        self.latency_s.append(now_s - wall_rx)
+                        self.latency_split.append((self._t_deq - wall_rx, now_s - self._t_deq))
                     if len(self.latency_s) > 100000:
                         del self.latency_s[:50000]
                     if m.get("seq") is not None:
@@ -601,18 +609,29 @@ def run_loops(loops: list[VehicleLoop], q: queue.SimpleQueue, stop: threading.Ev
         if not active:
             break
         try:
-            item = q.get(timeout=poll_s)
+            items = [q.get(timeout=poll_s)]
         except queue.Empty:
-            item = None
-        while item is not None:
-            i, kind, payload, wall = item
-            lp = loops[i]
-            if kind == "pose" and lp.phase == "drive":
-                lp.handle_pose(payload, wall)
+            items = []
+        while items:
             try:
-                item = q.get_nowait()
+                while True:
+                    items.append(q.get_nowait())
             except queue.Empty:
-                item = None
+                pass
+            # newest pose per vehicle: the only one that may trigger control
+            last: dict[int, int] = {}
+            for j, (i, kind, _, _) in enumerate(items):
+                if kind == "pose":
+                    last[i] = j
+            for j, (i, kind, payload, wall) in enumerate(items):
+                lp = loops[i]
+                if kind == "pose" and lp.phase == "drive":
+                    lp.handle_pose(payload, wall, control=last[i] == j)
+            items = []
+            try:
+                items = [q.get_nowait()]   # frames that arrived meanwhile
+            except queue.Empty:
+                pass
         now = time.monotonic()
         for lp in loops:
             if lp.client is not None:
