@@ -25,9 +25,10 @@ from rover_common.zenoh_session import ZenohEndpoints, add_zenoh_args, endpoints
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--vehicle", required=True, metavar="CONN",
+    p.add_argument("--vehicle", metavar="CONN",
                    help="pymavlink connection string: tcp:127.0.0.1:5760, udpin:0.0.0.0:14550, "
-                        "udpout:HOST:PORT, /dev/ttyUSB0[,BAUD]; 'none' for a dry run without a vehicle")
+                        "udpout:HOST:PORT, /dev/ttyUSB0[,BAUD]; 'none' for a dry run without a vehicle "
+                        "(default: the --profile's connection)")
     add_zenoh_args(p)
     p.add_argument("--name", default="rover0", help="rover name in the zenoh keys (default rover0)")
     p.add_argument("--config", metavar="FILE", help="GCS config YAML (config/gcs/*.yaml, section 'gcs')")
@@ -117,6 +118,12 @@ def run(args) -> int:
     except (ConfigError, ValueError) as e:
         print(f"rover-gcs run: error: {e}", file=sys.stderr)
         return 2
+    if not args.vehicle:
+        if prof is None or not prof.connection:
+            print("rover-gcs run: error: --vehicle CONN is required (or a --profile with a connection)",
+                  file=sys.stderr)
+            return 2
+        args.vehicle = prof.connection
     run_dir = Path(args.run_dir) if args.run_dir else new_run_dir(args.runs, args.name)
     run_dir.mkdir(parents=True, exist_ok=True)
     ep = endpoints_from_args(args)
