@@ -63,7 +63,7 @@ class LiveConfig:
     max_hold_s: float = field_range(0.0, None, default=10.0)
     """A safety hold lasting longer than this (vehicle time) ends the run (exit 4); 0 = never."""
     source_system: int = field_range(1, 255, default=255)
-    progress_every_s: float = field_range(0.0, None, default=5.0)
+    progress_every_s: float = field_range(0.0, None, default=2.0)
 
 
 def load_live_config(path: str | Path | None) -> LiveConfig:
