@@ -37,9 +37,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--mocap-rate", type=float, default=10.0, metavar="HZ",
                    help="bridge output rate in sim time (default 10 Hz, the thesis's 0.1 s sampling "
                         "the filters are tuned for; 0 = every SITL truth sample)")
-    p.add_argument("--truth-hz", type=float, default=50.0, metavar="HZ",
-                   help="SITL truth rate the bridge samples (default 50 Hz: 5 per 10 Hz mocap frame; "
-                        "less work for the bridge at high speedup)")
+    p.add_argument("--truth-hz", type=float, default=20.0, metavar="HZ",
+                   help="SITL truth rate the bridge samples (default 20 Hz: 2 per 10 Hz mocap frame; "
+                        "less work for the bridge at high speedup on a loaded machine)")
     p.add_argument("--effects", metavar="FILE", help="SITL hidden effects YAML (play the real rover)")
     p.add_argument("--runs", default="runs", metavar="DIR", help="parent of the run directory")
     p.add_argument("--config", metavar="FILE", help="GCS config YAML passed to rover-gcs run")
