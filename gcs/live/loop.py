@@ -114,10 +114,12 @@ class VehicleLoop:
         self.vehicle = load_vehicle(cfg.vehicle_profile)
         self.cmap = make_command_map(self.vehicle)
         self._to_pwm = to_pwm
-        self.ctl_spec = ctl.get(cfg.controller)
-        self.ctl_params = ctl.controller_params(cfg.controller, self.vehicle,
-                                                {**_ctl_defaults(self.ctl_spec.params_cls, cfg),
-                                                 **cfg.controller_params})
+        # config/controllers/<name>.yaml holds the tuned defaults (pure pursuit: l_d 0.5 m, since
+        # Table 6.2's 0.1 m is shorter than l_r and loses the path on noisy estimates)
+        spec0 = ctl.get(cfg.controller) if cfg.controller in ctl.CONTROLLERS else None
+        self.ctl_spec, self.ctl_params = ctl.load_controller(
+            cfg.controller, self.vehicle,
+            {**(_ctl_defaults(spec0.params_cls, cfg) if spec0 else {}), **cfg.controller_params})
         self._is_done = ctl.is_done
         self.filter = _FilterRunner(cfg.filter, cfg.filter_params, cfg.vehicle_profile, 1.0 / cfg.control_rate_hz)
         self.cal = RcCalibration()
