@@ -120,10 +120,12 @@ N_STATE_FREE = 6
 PRIOR_STD = np.array([0.2, 0.2, 0.2, 0.5, 0.3, 1.0])
 """Std of the weak prior tying each segment's start unknowns to the values the data suggest
 (m, m, rad, m/s, m/s, rad/s); it only matters where the data cannot pin a start (standstill)."""
+WEAK_FIRST: tuple = ()
+"""Fitted in a second stage only (see `fit`)."""
 DEFAULT_SEGMENT_S = 4.0
 """Multiple-shooting segment length (s): long enough to carry the slow (speed) dynamics
 with few start unknowns, short enough that a slightly wrong model does not diverge."""
-DENSE_MAX = 12_000_000
+DENSE_MAX = 1_500_000
 """Largest dense Jacobian (entries) solved with exact trust-region steps; LSMR beyond."""
 _STATE_STEP = np.array([1e-4, 1e-4, 1e-4, 1e-4, 1e-4, 1e-4])
 _W_STEP = 1e-2
@@ -573,7 +575,8 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
         free: Optional[FreeSpec] = None, segment_s: float = DEFAULT_SEGMENT_S, loss: str = "soft_l1",
         f_scale: Optional[float] = None, progress: Optional[Callable[[str], None]] = None,
         max_nfev: int = 200, x0_states: Optional[np.ndarray] = None,
-        reweight: bool = True, debug: bool = False, method: str = "joint") -> FitResult:
+        reweight: bool = True, debug: bool = False, method: str = "lm",
+        polish: int = 3) -> FitResult:
     """Multiple-shooting gray-box fit; see the module docstring.
 
     Residuals are divided by the channel noise std (x, y, yaw); `f_scale` (in those units,
@@ -766,7 +769,7 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
     state = {"st": th0[G:].copy(), "z": None, "r": None}
 
     def ofun(z):
-        st, r = inner(z, state["st"].copy(), iters=8 if state["z"] is None else 5)
+        st, r = inner(z, state["st"].copy(), iters=6 if state["z"] is None else 2)
         state.update(st_try=st, z_try=z.copy(), r_try=r)
         if state["z"] is None:
             state.update(st=st, z=z.copy(), r=r)
@@ -832,8 +835,88 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
         return scipy.optimize.OptimizeResult(x=r0.x, fun=r, cost=0.5 * float(np.sum(rho(r))),
                                              success=bool(r0.success), message=str(r0.message))
 
+    prec_full = np.concatenate([np.zeros(G), prior_prec])
+    pri_full = np.concatenate([np.zeros(G), prior])
+
+    def total_cost(th, r):
+        return float(np.sum(rho(r)) + np.sum(prec_full * (th - pri_full) ** 2) / fs ** 2)
+
+    def solve_lm(th, iters=max_nfev, tol=1e-6):
+        """Levenberg-Marquardt on parameters and start unknowns jointly with IRLS weights
+        for the robust loss; the normal equations are sparse (arrow-shaped: dense in the
+        parameters, block-diagonal in the segment starts), so each step is an exact solve."""
+        r = fun(th)
+        c = total_cost(th, r)
+        lam = 1e-3
+        for it in range(iters):
+            J = jac(th, with_globals=True).tocsc()
+            w_ = weights(r)
+            A = (J.T @ scipy.sparse.diags(w_) @ J).tocsc() + scipy.sparse.diags(prec_full)
+            b = J.T @ (w_ * r) + prec_full * (th - pri_full)
+            dg = A.diagonal()
+            improved = False
+            for _ in range(6):
+                A2 = (A + scipy.sparse.diags(lam * (dg + 1e-9) + 1e-12)).tocsc()
+                step = -scipy.sparse.linalg.spsolve(A2, b)
+                th_new = np.clip(th + step, lb, ub)
+                r_new = fun(th_new)
+                c_new = total_cost(th_new, r_new)
+                if np.isfinite(c_new) and c_new < c:
+                    improved = True
+                    break
+                lam *= 10
+            if not improved:
+                return th, r, f"no further decrease after {it} iterations", True
+            rel = (c - c_new) / max(c, 1e-12)
+            th, r, c = th_new, r_new, c_new
+            lam = max(lam / 5, 1e-8)
+            say(f"  iteration {it + 1}: cost {c:.6g} (-{100 * rel:.3g} %), "
+                f"{time.perf_counter() - t_start:.1f} s")
+            if rel < tol:
+                return th, r, f"relative cost decrease {rel:.2g} < {tol:g}", True
+        return th, r, "iteration limit", False
+
+    def solve_lm_trf(th_init):
+        th, r, msg, ok = solve_lm(th_init)
+        out = scipy.optimize.OptimizeResult(x=th, fun=r, cost=0.5 * float(np.sum(rho(r))),
+                                            success=ok, message="LM: " + msg)
+        if polish > 0:
+            # the bounded trust-region-reflective solver confirms (and polishes) the optimum
+            pol = solve_joint_n(th, polish)
+            if pol.cost <= out.cost * (1 + 1e-9):
+                pol.message = out.message + "; TRF polish: " + pol.message
+                out = pol
+        return out
+
+    def solve_joint_n(th_init, n):
+        r0 = scipy.optimize.least_squares(
+            jfun, th_init, jac=(lambda th: jjac(th).toarray()) if dense else jjac,
+            bounds=(lb, ub), method="trf", loss=loss, f_scale=fs, x_scale="jac",
+            max_nfev=n, tr_solver="exact" if dense else "lsmr", xtol=1e-8, ftol=1e-8,
+            gtol=1e-8)
+        r = r0.fun[:n_data]
+        return scipy.optimize.OptimizeResult(x=r0.x, fun=r, cost=0.5 * float(np.sum(rho(r))),
+                                             success=bool(r0.success), message=str(r0.message))
+
     if G == 0 or method == "varpro":
         res = solve(th0[:G])
+    elif method == "lm":
+        st, _ = inner(th0[:G], th0[G:].copy(), iters=4)
+        th_s = np.concatenate([th0[:G], st])
+        weak = [i for i, t in enumerate(trs) if t.name in WEAK_FIRST]
+        if weak and G > len(weak):
+            # stage 1: hold the parameters 50 Hz data barely see (the 1-ms steering time
+            # constant) at their initial values; they open a flat, curved valley that slows
+            # every step. Stage 2 frees them from the stage-1 optimum.
+            lb_s, ub_s = lb.copy(), ub.copy()
+            lb[weak] = th_s[weak] - 1e-12
+            ub[weak] = th_s[weak] + 1e-12
+            say("  stage 1: " + ", ".join(trs[i].name for i in weak) + " held")
+            th1, _, _, _ = solve_lm(th_s, iters=max(5, max_nfev // 2), tol=2e-5)
+            lb[:], ub[:] = lb_s, ub_s
+            th_s = th1
+            say("  stage 2: all free")
+        res = solve_lm_trf(th_s)
     else:
         # start from the best segment starts for the initial parameters, then jointly
         st, _ = inner(th0[:G], th0[G:].copy(), iters=4)
@@ -846,7 +929,8 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
             say("  residuals well above the noise level: re-weighting the channels and refining")
             pb.sigma = np.maximum(rob, pb.sigma)
             state.update(st=res.x[G:].copy(), z=None, z_try=None)
-            res = solve(res.x[:G]) if method == "varpro" else solve_joint(res.x)
+            res = solve(res.x[:G]) if method == "varpro" else \
+                solve_lm_trf(res.x) if method == "lm" else solve_joint(res.x)
             reweighted = True
     z, xs, wv = unpack(res.x)
     p_fit, e_fit = _apply(base_p, base_e, trs, z)
@@ -868,15 +952,29 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
     values = {t.name: float(t.to_ext(zi)) for t, zi in zip(trs, z)}
     stderr, flags = {}, {}
     corr = np.zeros((G, G))
+    gn = np.zeros(G)
     if G:
         # marginal covariance of the globals: Schur complement of the (block-diagonal) starts
-        ev, V = np.linalg.eigh(H)
-        tol = ev.max() * 1e-13 if ev.size else 0
-        inv = (V[:, ev > tol] / ev[ev > tol]) @ V[:, ev > tol].T
+        # a direction the data do not constrain gives a huge (not a dropped) variance
+        dH = np.maximum(np.diag(H), 1e-300)
+        Dn = 1.0 / np.sqrt(dH)
+        Hn = H * np.outer(Dn, Dn)
+        ev, V = np.linalg.eigh(Hn)
+        ev = np.maximum(ev, 1e-14 * max(ev.max(), 1e-300))
+        inv = ((V / ev) @ V.T) * np.outer(Dn, Dn)
         cov_z = inv[:G, :G] * sigma2 * acf
-        null = np.abs(V[:G, ev <= tol]).sum(axis=1) > 1e-3 if np.any(ev <= tol) else np.zeros(G, bool)
         sd_z = np.sqrt(np.maximum(np.diag(cov_z), 0))
-        sd_z[null] = np.inf
+        sd_z[np.diag(H)[:G] <= 0] = np.inf
+        # distance to the optimum that remains: the undamped Gauss-Newton step. Where the
+        # optimizer stopped short (a long, curved valley), it is added to the error bar
+        # instead of reporting a precision the fit has not reached.
+        wts_c = wts
+        b_c = J.T @ (wts_c * zr)
+        b_c = np.asarray(b_c).ravel()
+        b_c[G:] += prior_prec * (res.x[G:] - prior)
+        gn = -(inv @ b_c)[:G]
+        short = np.abs(gn) > sd_z
+        sd_z = np.sqrt(sd_z ** 2 + gn ** 2)
         with np.errstate(invalid="ignore", divide="ignore"):
             corr = cov_z / np.outer(sd_z, sd_z)
         corr[~np.isfinite(corr)] = np.nan
@@ -890,6 +988,8 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
             if np.isfinite(b_hi) and b_hi - z[i] < 1e-3 * max(1, abs(b_hi)):
                 fl.append("at_upper_bound")
             rel = sd_z[i] if t.log else (sd_z[i] / abs(v) if v != 0 else np.inf)
+            if short[i]:
+                fl.append("not_converged")
             if not np.isfinite(sd_z[i]) or rel > 1.0:
                 fl.append("not_identifiable")
             elif rel > 0.1:
@@ -915,6 +1015,7 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
                     {"segments": int(S), "segment_s": float(segment_s), "w_free": int(nw),
                      "sigma_residual_scale": pb.sigma.tolist(), "acf_factor": acf,
                      "residual_variance_factor": sigma2, "reweighted": reweighted,
+                     "remaining_gn_step": {t.name: float(g) for t, g in zip(trs, gn)},
                      "njev": int(counter["njev"]), "loss": loss, "f_scale": fs,
                      "initial": {n: float(free[n][0]) for n in names},
                      "bounds": {n: [float(free[n][1]), float(free[n][2])] for n in names}})

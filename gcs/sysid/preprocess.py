@@ -24,6 +24,8 @@ import numpy as np
 
 OUTLIER_SIGMA = 5.0
 """Rejection threshold in robust standard deviations."""
+OUTLIER_FLOOR = np.array([0.01, 0.01, 0.02])
+"""Smallest deviation from the local median called an outlier (m, m, rad)."""
 MEDIAN_WINDOW_S = 0.15
 """Moving-median window (s); at least 5 samples."""
 
@@ -135,7 +137,7 @@ def prepare_arrays(t, pose, u, dt_s: float | None = None, source: str = "", unit
     # gap-then-inconsistent frames: stale
     gap_stale = np.zeros(idx.size, bool)
     gaps = np.flatnonzero(np.diff(tk) > 2.5 * dt_med) + 1   # first frame after each gap
-    thr = np.maximum(outlier_sigma * sig, 1e-4)
+    thr = np.maximum(outlier_sigma * sig, OUTLIER_FLOOR)
     for g in gaps:
         nxt = np.arange(g + 1, min(g + 6, idx.size))
         nxt = nxt[~rep[nxt]]
@@ -162,7 +164,10 @@ def prepare_arrays(t, pose, u, dt_s: float | None = None, source: str = "", unit
         medi = np.stack([np.interp(tk, tk[sel], med[:, c]) for c in range(3)], axis=1)
         r = pk - medi
         s = np.maximum(_mad_std(r[sel]), 1e-5)
-        out = ok & np.any(np.abs(r) > outlier_sigma * s, axis=1)
+        # floor: a moving median lags a curving trajectory by millimetres, which a sub-mm
+        # mocap's MAD would otherwise call outliers
+        thr_o = np.maximum(outlier_sigma * s, OUTLIER_FLOOR)
+        out = ok & np.any(np.abs(r) > thr_o, axis=1)
     counts["outlier"] = int(out.sum())
     good = ok & ~out
     tm, pm = tk[good], pk[good]
