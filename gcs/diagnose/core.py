@@ -18,9 +18,10 @@ Method (research note section 7, condensed to what runs in seconds):
    0.5 s-ahead residual's whiteness and its cross-correlation with the inputs (peak lag).
 4. Which: every catalogue effect (`model.EFFECT_INTERNAL`) is fitted together with the nominal
    parameters, warm-started from the nominal fit and from the best value of a coarse profile
-   of the effect parameter; scored on the held-out windows; significant when the block
-   bootstrap of the held-out improvement (blocks of overlapping windows, at least 12 blocks) gives p < alpha / (number
-   of candidates) and the shrink is at least `MIN_SHRINK_PCT`. Greedy forward selection adds
+   of the effect parameter; scored on the held-out windows; significant when the raw held-out
+   shrink is at least `MIN_SHRINK_PCT` (relevance) and the block bootstrap of the held-out
+   improvement (blocks of overlapping windows, at least 12 blocks) gives p < alpha / (number of
+   candidates reaching that shrink). Greedy forward selection adds
    effects while the gain over the current model is significant by the same rule.
 5. How far: held-out rmse before/after per candidate and for the selected set.
 """
@@ -457,7 +458,7 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
         p, lo, hi = bootstrap_shrink(base_sc, sc, boot_block, rng)
         sh_raw = _shrink(base_sc.rmse_xy, sc.rmse_xy)
         sh = _shrink(base_sc.gap_xy(floor), sc.gap_xy(floor))
-        sig = bool(p < ALPHA / n_c and sh_raw >= MIN_SHRINK_PCT)
+        sig = False  # decided below, once every candidate is scored
         ev = {k: fr.values[k] for k in EFFECT_INTERNAL[eff]}
         params = to_contract(eff, ev)
         se = _contract_stderr(eff, ev, fr.stderr)
@@ -468,8 +469,14 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
                           "p_value": p, "significant": sig,
                           "nominal": {k: fr.values[k] for k in SYSID_PARAMS}})
         say(f"[{i + 1}/{n_c}] {eff:<22} held-out {sc.rmse_xy * 100:6.2f} cm  shrink {sh:6.1f} % (raw {sh_raw:5.1f} %)  "
-            f"p={p:.4f}{'  *' if sig else ''}")
+            f"p={p:.4f}")
+    # relevance, then significance: Bonferroni over the candidates whose raw held-out shrink
+    # reaches MIN_SHRINK_PCT (the others cannot be selected anyway)
+    contenders = [c for c in out_cands if c["shrink_raw_pct"] >= MIN_SHRINK_PCT]
+    for c in contenders:
+        c["significant"] = bool(c["p_value"] < ALPHA / len(contenders))
     out_cands.sort(key=lambda c: -c["shrink_pct"])
+    say("significant: " + (", ".join(c["effect"] for c in out_cands if c["significant"]) or "none"))
     # greedy forward selection
     selected: list[dict] = []
     cur_vals, cur_sc, cur_effects = nom_vals, base_sc, ()
@@ -512,7 +519,8 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
                 sc = score(base, fr.values, ewins, opts.burn_s)
                 p, _, _ = bootstrap_shrink(cur_sc, sc, boot_block, rng)
                 trials.append((eff, fr, sc, p, _shrink(cur_sc.rmse_xy, sc.rmse_xy)))
-            ok = [t for t in trials if t[3] < ALPHA / len(pool) and t[4] >= MIN_SHRINK_PCT]
+            relevant = [t for t in trials if t[4] >= MIN_SHRINK_PCT]
+            ok = [t for t in relevant if t[3] < ALPHA / len(relevant)]
             say("  " + ", ".join(f"{t[0]}: {t[4]:.1f} % p={t[3]:.4f}" for t in trials))
             if not ok:
                 break
@@ -557,8 +565,8 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
                           "measurement noise (noise_floor_xy = sqrt(2)*robust pose noise std); shrink_pct is "
                           "the shrink of gap_xy, shrink_raw_pct that of rmse_xy",
                    "significance": f"block bootstrap over consecutive held-out windows ({boot_block} windows a block, "
-                                   f"{N_BOOT} resamples) "
-                                   f"p < {ALPHA}/{n_c} and shrink >= {MIN_SHRINK_PCT:g} %",
+                                   f"{N_BOOT} resamples): raw shrink >= {MIN_SHRINK_PCT:g} % and p < {ALPHA}/(number of "
+                                   f"candidates reaching that shrink)",
                    "metric": f"k-step-ahead ({opts.horizon_s:g} s) position RMS over all predicted "
                              f"samples of windows every {opts.eval_stride_s:g} s, data-derived start states"},
     }
