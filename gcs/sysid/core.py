@@ -121,6 +121,8 @@ PRIOR_STD = np.array([0.2, 0.2, 0.2, 0.5, 0.3, 1.0])
 """Std of the weak prior tying each segment's start unknowns to the values the data suggest
 (m, m, rad, m/s, m/s, rad/s); it only matters where the data cannot pin a start (standstill)."""
 WEAK_FIRST: tuple = ()
+DIVERGED_M = 100.0
+"""Residuals beyond this (m, rad) or non-finite mean the simulation diverged; clipped here."""
 """Fitted in a second stage only (see `fit`)."""
 DEFAULT_SEGMENT_S = 4.0
 """Multiple-shooting segment length (s): long enough to carry the slow (speed) dynamics
@@ -500,6 +502,8 @@ def _resid(pb: _Problem, pred: np.ndarray) -> np.ndarray:
     meas = pb.prep.pose_meas[pb.m_idx]
     r = meas - pred
     r[..., 2] = np.arctan2(np.sin(r[..., 2]), np.cos(r[..., 2]))
+    # a diverged simulation (far outside the data's regime) counts as a large, finite miss
+    r = np.where(np.isfinite(r) & (np.abs(r) < DIVERGED_M), r, DIVERGED_M)
     return r
 
 
@@ -1076,6 +1080,7 @@ def _at_stamps(prep, starts, n_steps, pose_grid, t_lo=None):
         pred = (1 - lam) * pose_grid[s, k] + lam * pose_grid[s, k + 1]
         r = prep.pose_meas[a:b] - pred
         r[:, 2] = np.arctan2(np.sin(r[:, 2]), np.cos(r[:, 2]))
+        r = np.where(np.isfinite(r) & (np.abs(r) < DIVERGED_M), r, DIVERGED_M)
         out_t.append(tt)
         out_r.append(r)
         out_lag.append(tt - t0)
