@@ -48,6 +48,7 @@ MIN_SHRINK_PCT = 5.0
 """Minimum raw held-out rmse shrink (%) for an effect to count (besides the bootstrap p)."""
 MAX_EFFECTS = 3
 SCREEN_TOP = 2
+REFINE_TOP = 2
 SCREEN_NFEV = 3
 """Forward selection fits only the best `SCREEN_TOP` additions of a profile screen."""
 
@@ -82,8 +83,7 @@ def _profile_grid(effect: str, base: VehicleParams) -> list[dict[str, float]]:
         span = base.throttle_max - base.throttle_trim
         return [{"deadband": f * span} for f in (0.05, 0.1, 0.2)]
     if effect == "tire_saturation":
-        ref = base.m * 9.81
-        return [{"inv_fmax": 1.0 / (f * ref)} for f in (0.02, 0.04, 0.08, 0.16)]
+        return [{"inv_fmax": 1.0 / (f * base.C_alpha)} for f in (0.02, 0.04, 0.08, 0.16)]
     return PROFILE_GRID[effect]
 
 
@@ -475,6 +475,23 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
     contenders = [c for c in out_cands if c["shrink_raw_pct"] >= MIN_SHRINK_PCT]
     for c in contenders:
         c["significant"] = bool(c["p_value"] < ALPHA / len(contenders))
+    # refine the leading significant candidates (a capped fit may not have converged, and an
+    # unconverged effect invites a compensating second one), then rank again
+    for c in sorted([c for c in out_cands if c["significant"]], key=lambda c: -c["shrink_pct"])[:REFINE_TOP]:
+        eff = c["effect"]
+        fr = _fit_with(base, fwins, cands[eff].values, (eff,), opts.nominal_nfev)
+        sc = score(base, fr.values, ewins, opts.burn_s)
+        if sc.rmse_xy < cands[eff].score.rmse_xy:
+            p, lo, hi = bootstrap_shrink(base_sc, sc, boot_block, rng)
+            ev = {k: fr.values[k] for k in EFFECT_INTERNAL[eff]}
+            cands[eff] = Candidate((eff,), fr.values, fr.stderr, sc, fr.cost)
+            c.update({"params": to_contract(eff, ev), "stderr": _contract_stderr(eff, ev, fr.stderr),
+                      "rmse_xy": sc.rmse_xy, "rmse_yaw": sc.rmse_yaw, "gap_xy": sc.gap_xy(floor),
+                      "shrink_pct": _shrink(base_sc.gap_xy(floor), sc.gap_xy(floor)),
+                      "shrink_raw_pct": _shrink(base_sc.rmse_xy, sc.rmse_xy), "shrink_raw_ci90_pct": [lo, hi],
+                      "p_value": p, "nominal": {k: fr.values[k] for k in SYSID_PARAMS}, "refined": True})
+            c["significant"] = bool(c["significant"] and p < ALPHA)
+            say(f"refined {eff}: held-out {sc.rmse_xy * 100:.2f} cm, shrink {c['shrink_pct']:.1f} %")
     out_cands.sort(key=lambda c: -c["shrink_pct"])
     say("significant: " + (", ".join(c["effect"] for c in out_cands if c["significant"]) or "none"))
     # greedy forward selection

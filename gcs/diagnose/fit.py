@@ -70,7 +70,8 @@ def effect_specs(params: VehicleParams, names) -> list[ParamSpec]:
         "offset_rad": ParamSpec("offset_rad", "lin", 0.05, -4.0, 4.0, 0.01),
         "deadband": ParamSpec("deadband", "lin", 0.1 * thr_span, 0.0, 4.0, 0.02),
         "sag_per_s": ParamSpec("sag_per_s", "lin", 0.001, 0.0, 10.0, 0.05),
-        "inv_fmax": ParamSpec("inv_fmax", "lin", 1.0 / (0.1 * params.m * 9.81), 0.0, 6.0, 0.03),
+        # lateral forces scale with C_alpha (N/rad): F_max >= 0.0025 C_alpha (0.013 N here)
+        "inv_fmax": ParamSpec("inv_fmax", "lin", 1.0 / (0.02 * params.C_alpha), 0.0, 8.0, 0.03),
         "forward_m": ParamSpec("forward_m", "lin", 0.05, -6.0, 6.0, 0.01),
         "left_m": ParamSpec("left_m", "lin", 0.05, -6.0, 6.0, 0.01),
     }
