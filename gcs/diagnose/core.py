@@ -474,7 +474,8 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
     # reaches MIN_SHRINK_PCT (the others cannot be selected anyway)
     contenders = [c for c in out_cands if c["shrink_raw_pct"] >= MIN_SHRINK_PCT]
     for c in contenders:
-        c["significant"] = bool(c["p_value"] < ALPHA / len(contenders))
+        c["material"] = _material(c["effect"], c["params"], base)
+        c["significant"] = bool(c["p_value"] < ALPHA / len(contenders) and c["material"])
     # refine the leading significant candidates (a capped fit may not have converged, and an
     # unconverged effect invites a compensating second one), then rank again
     for c in sorted([c for c in out_cands if c["significant"]], key=lambda c: -c["shrink_pct"])[:REFINE_TOP]:
@@ -535,7 +536,9 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
                 fr = _fit_with(base, fwins, vals0, cur_effects + (eff,), opts.effect_nfev)
                 sc = score(base, fr.values, ewins, opts.burn_s)
                 p, _, _ = bootstrap_shrink(cur_sc, sc, boot_block, rng)
-                trials.append((eff, fr, sc, p, _shrink(cur_sc.rmse_xy, sc.rmse_xy)))
+                trials.append((eff, fr, sc, p, _shrink(cur_sc.rmse_xy, sc.rmse_xy)
+                               if _material(eff, to_contract(eff, {k: fr.values[k] for k in EFFECT_INTERNAL[eff]}), base)
+                               else 0.0))
             relevant = [t for t in trials if t[4] >= MIN_SHRINK_PCT]
             ok = [t for t in relevant if t[3] < ALPHA / len(relevant)]
             say("  " + ", ".join(f"{t[0]}: {t[4]:.1f} % p={t[3]:.4f}" for t in trials))
@@ -593,6 +596,28 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
                            "nominal_values": nom_vals, "final_values": cur_vals,
                            "candidate_values": {k: c.values for k, c in cands.items()}}
     return result
+
+
+def _material(effect: str, p: dict, base: VehicleParams) -> bool:
+    """The fitted effect is physically 'on' (not a vanishing value that only fits noise)."""
+    span = base.throttle_max - base.throttle_trim
+    if effect == "latency":
+        return p["delay_s"] >= 0.02
+    if effect == "steering_rate_limit":
+        return 0 < p["rate_rad_s"] <= 5.0
+    if effect == "steering_nonlinearity":
+        return 0 < p["delta_max_rad"] <= 1.0
+    if effect == "steering_offset":
+        return abs(p["offset_rad"]) >= 0.005
+    if effect == "throttle_deadband":
+        return p["deadband_us"] >= 0.02 * span
+    if effect == "battery_sag":
+        return p["rate_per_s"] >= 2e-4
+    if effect == "tire_saturation":
+        return 0 < p["force_max_n"] <= 0.5 * base.C_alpha
+    if effect == "marker_offset":
+        return math.hypot(p["forward_m"], p["left_m"]) >= 0.01
+    return True
 
 
 def _contract_stderr(eff: str, ev: dict, se: dict) -> dict:
