@@ -121,6 +121,12 @@ PRIOR_STD = np.array([0.2, 0.2, 0.2, 0.5, 0.3, 1.0])
 """Std of the weak prior tying each segment's start unknowns to the values the data suggest
 (m, m, rad, m/s, m/s, rad/s); it only matters where the data cannot pin a start (standstill)."""
 WEAK_FIRST: tuple = ()
+PROFILE_CHECK = ("tau_delta", "delay_s", "rate_rad_s", "deadband_us")
+"""Parameters whose error bar is also checked by a one-sided profile (see `fit`)."""
+TAU_DELTA_MAX_S = 0.02
+TAU_DELTA_STEP_FRACTION = 1.0
+"""`fit` bounds a free tau_delta to this fraction of the model step."""
+"""Upper bound of the steering time constant in the default specification (s)."""
 DIVERGED_M = 100.0
 """Residuals beyond this (m, rad) or non-finite mean the simulation diverged; clipped here."""
 """Fitted in a second stage only (see `fit`)."""
@@ -180,7 +186,10 @@ def free_spec(names, params: VehicleParams, effects: Effects = NO_EFFECTS,
             if n == "C_alpha":
                 hi = min(hi, 40.0 * params.m)   # stiffer tyres only cost substeps
             if n == "tau_delta":
-                hi = min(hi, 0.2)
+                # beyond ~one 50 Hz step a steering lag is a delay (the latency effect), and
+                # the 1-ms thesis value is invisible: bounded so the report says "at bound"
+                hi = min(hi, TAU_DELTA_MAX_S)
+                v = min(v, 0.5 * hi)
             out[n] = (v, lo, hi)
         elif n in EFFECT_FIELDS:
             init, lo, hi = _effect_default(n, params)
@@ -591,6 +600,15 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
     t_start = time.perf_counter()
     if free is None:
         free = free_spec(SYSID_PARAMS, params, effects)
+    if "tau_delta" in free and free["tau_delta"][2] > TAU_DELTA_STEP_FRACTION * prep.dt_s:
+        # a steering lag longer than a fraction of the model step trades off against the tyre
+        # and speed parameters (a false optimum near 15 ms was seen at 50 Hz); lags that long
+        # are the latency effect's business, and shorter ones are invisible, so the fit ends
+        # at the bound and the report says so
+        init, lo, hi = free["tau_delta"]
+        hi = TAU_DELTA_STEP_FRACTION * prep.dt_s
+        lo = min(lo, 0.1 * hi)
+        free = {**free, "tau_delta": (min(max(init, lo), 0.5 * hi), lo, hi)}
     trs = _transforms(free)
     base_p, base_e = params, effects
     z0 = np.array([t.to_int(free[t.name][0]) for t in trs], float)
@@ -991,7 +1009,12 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
                 fl.append("at_lower_bound")
             if np.isfinite(b_hi) and b_hi - z[i] < 1e-3 * max(1, abs(b_hi)):
                 fl.append("at_upper_bound")
+            if any(f.startswith("at_") for f in fl):
+                # the linearised error bar means nothing on a bound: the data do not pin it
+                stderr[t.name] = math.inf
             rel = sd_z[i] if t.log else (sd_z[i] / abs(v) if v != 0 else np.inf)
+            if not np.isfinite(stderr[t.name]):
+                rel = np.inf
             if short[i]:
                 fl.append("not_converged")
             if not np.isfinite(sd_z[i]) or rel > 1.0:
@@ -1002,6 +1025,32 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
                 fl.append("outside_thesis_range")
             if fl:
                 flags[t.name] = fl
+    # one-sided profile check of the weakly visible parameters: move one back to its initial
+    # value, re-fit only the segment starts; if the cost barely rises, the data do not pin
+    # it, whatever the local curvature says (a linearised error bar can be confidently wrong
+    # in a curved valley)
+    profile = {}
+    for i, t in enumerate(trs):
+        if t.name not in PROFILE_CHECK or not np.isfinite(stderr.get(t.name, np.inf)):
+            continue
+        z_alt = z.copy()
+        z_alt[i] = t.to_int(free[t.name][0])
+        if abs(z_alt[i] - z[i]) < 1e-9:
+            continue
+        st_alt, r_alt = inner(z_alt, res.x[G:].copy(), iters=6)
+        c_fit = total_cost(res.x, res.fun)
+        c_alt = total_cost(np.concatenate([z_alt, st_alt]), r_alt)
+        d_chi2 = (c_alt - c_fit) * fs ** 2 / max(sigma2 * acf, 1e-12)
+        profile[t.name] = {"at": float(free[t.name][0]), "delta_chi2": float(d_chi2)}
+        if d_chi2 < 9.0:
+            stderr[t.name] = math.inf
+            flags.setdefault(t.name, [])
+            for f in ("large_stderr",):
+                if f in flags[t.name]:
+                    flags[t.name].remove(f)
+            if "not_identifiable" not in flags[t.name]:
+                flags[t.name].append("not_identifiable")
+            flags[t.name].append("profile_flat")
     # residuals in physical units
     pred = _simulate_batch(pb, [p_fit], e_fit, xs[None], wv[None])[0]
     meas = prep.pose_meas[pb.m_idx]
@@ -1020,6 +1069,7 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
                      "sigma_residual_scale": pb.sigma.tolist(), "acf_factor": acf,
                      "residual_variance_factor": sigma2, "reweighted": reweighted,
                      "remaining_gn_step": {t.name: float(g) for t, g in zip(trs, gn)},
+                     "profile_check": profile,
                      "njev": int(counter["njev"]), "loss": loss, "f_scale": fs,
                      "initial": {n: float(free[n][0]) for n in names},
                      "bounds": {n: [float(free[n][1]), float(free[n][2])] for n in names}})
