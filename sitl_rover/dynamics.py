@@ -87,7 +87,7 @@ def actuator_targets(u_steer: Any, u_throttle: Any, params: VehicleParams,
         e = xp.sign(e) * xp.maximum(xp.abs(e) - effects.deadband_us, 0.0)
     k_omega = params.K_omega
     if effects.rate_per_s > 0:
-        k_omega = k_omega * max(1.0 - effects.rate_per_s * t_s, 0.0)
+        k_omega = k_omega * xp.maximum(1.0 - effects.rate_per_s * t_s, 0.0)
     return d, k_omega * e
 
 
@@ -171,7 +171,9 @@ def _n_substeps(dt_s: float, vx, rw, params: VehicleParams, xp) -> int:
 _TRANSIENT_RAD = 1e-6
 """A steering error above this (rad) at a step start gets the short transient substeps."""
 _TRANSIENT_TAUS = 6.0
-_TRANSIENT_SUBSTEPS = 3
+_TRANSIENT_SUBSTEPS = 1
+"""One RK4 substep over the first 6 tau_delta: 0.35 mm from the reference runs (3 give 0.01 mm
+at 1.85x the cost of a 50 Hz step)."""
 
 
 def _substep_schedule(dt_s: float, n: int, transient: bool, params: VehicleParams):
@@ -183,7 +185,7 @@ def _substep_schedule(dt_s: float, n: int, transient: bool, params: VehicleParam
     sched = []
     t0 = 0.0
     if transient:
-        t1 = min(dt_s, _TRANSIENT_TAUS * params.tau_delta)
+        t1 = min(dt_s, _TRANSIENT_TAUS * float(np.max(params.tau_delta)))
         if t1 < dt_s * 0.5:
             h1 = t1 / _TRANSIENT_SUBSTEPS
             sched = [(k * h1, h1) for k in range(_TRANSIENT_SUBSTEPS)]
