@@ -208,10 +208,22 @@ def rc_dynamic_step(state, u, dt_s: float, params: VehicleParams,
     if dt_s <= 0:
         return state.copy()
     d_tgt, w_tgt = actuator_targets(u[..., 0], u[..., 1], params, effects, t_s, np)
+    return step_from_targets(state, d_tgt, w_tgt, dt_s, params, effects)
+
+
+def step_from_targets(state, d_tgt, w_tgt, dt_s: float, params: VehicleParams,
+                      effects: Effects = NO_EFFECTS, n_substeps: int | None = None) -> np.ndarray:
+    """`rc_dynamic_step` given the actuator targets (rad, rad/s) instead of the commands.
+
+    For callers that transform the commands themselves (the diagnosis fits effect parameters
+    per window). `n_substeps` (uniform RK4 substeps after any steering transient) defaults to
+    the stiffness rule of `_n_substeps`.
+    """
     x, y, psi = state[..., IX], state[..., IY], state[..., IPSI]
     vx, vy, r = state[..., IVX], state[..., IVY], state[..., IR]
     w0, steer0 = state[..., IW], state[..., ID]
-    n = _n_substeps(dt_s, vx, params.r_wheel * np.maximum(np.abs(w0), np.abs(w_tgt)), params, np)
+    n = n_substeps if n_substeps is not None else _n_substeps(
+        dt_s, vx, params.r_wheel * np.maximum(np.abs(w0), np.abs(w_tgt)), params, np)
     transient = bool(np.any(np.abs(steer0 - d_tgt) > _TRANSIENT_RAD))
     for t0, h in _substep_schedule(dt_s, n, transient, params):
         st1, w1 = _actuators_at(steer0, w0, d_tgt, w_tgt, t0, params, effects, np)

@@ -110,45 +110,8 @@ def _step(state, d_tgt, w_tgt, dt_s: float, params: VehicleParams, effects: Effe
 
 
 def _step_n(state, d_tgt, w_tgt, dt_s, n, params, effects):
-    x, y, psi = state[..., 0], state[..., 1], state[..., 2]
-    vx, vy, r = state[..., 3], state[..., 4], state[..., 5]
-    w0, steer0 = state[..., IW], state[..., ID]
-    sched = []
-    t0 = 0.0
-    if bool(np.any(np.abs(steer0 - d_tgt) > _dyn._TRANSIENT_RAD)):
-        t1 = min(dt_s, _dyn._TRANSIENT_TAUS * float(np.max(params.tau_delta)))
-        if t1 < dt_s * 0.5:
-            h1 = t1 / _dyn._TRANSIENT_SUBSTEPS
-            sched = [(k * h1, h1) for k in range(_dyn._TRANSIENT_SUBSTEPS)]
-            t0 = t1
-    h = (dt_s - t0) / n
-    sched += [(t0 + k * h, h) for k in range(n)]
-    act, der = _dyn._actuators_at, _dyn._derivatives
     with np.errstate(over="ignore", invalid="ignore"):
-        return _rk4_steps(x, y, psi, vx, vy, r, w0, steer0, d_tgt, w_tgt, dt_s, sched, params, effects, act, der)
-
-
-def _rk4_steps(x, y, psi, vx, vy, r, w0, steer0, d_tgt, w_tgt, dt_s, sched, params, effects, act, der):
-    for ta, h in sched:
-        st1, w1 = act(steer0, w0, d_tgt, w_tgt, ta, params, effects, np)
-        st2, w2 = act(steer0, w0, d_tgt, w_tgt, ta + 0.5 * h, params, effects, np)
-        st4, w4 = act(steer0, w0, d_tgt, w_tgt, ta + h, params, effects, np)
-        k1 = der(psi, vx, vy, r, w1, st1, params, effects, np)
-        k2 = der(psi + 0.5 * h * k1[2], vx + 0.5 * h * k1[3], vy + 0.5 * h * k1[4],
-                 r + 0.5 * h * k1[5], w2, st2, params, effects, np)
-        k3 = der(psi + 0.5 * h * k2[2], vx + 0.5 * h * k2[3], vy + 0.5 * h * k2[4],
-                 r + 0.5 * h * k2[5], w2, st2, params, effects, np)
-        k4 = der(psi + h * k3[2], vx + h * k3[3], vy + h * k3[4], r + h * k3[5],
-                 w4, st4, params, effects, np)
-        g = h / 6.0
-        x = x + g * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
-        y = y + g * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
-        psi = psi + g * (k1[2] + 2 * k2[2] + 2 * k3[2] + k4[2])
-        vx = vx + g * (k1[3] + 2 * k2[3] + 2 * k3[3] + k4[3])
-        vy = vy + g * (k1[4] + 2 * k2[4] + 2 * k3[4] + k4[4])
-        r = r + g * (k1[5] + 2 * k2[5] + 2 * k3[5] + k4[5])
-    steer, w = act(steer0, w0, d_tgt, w_tgt, dt_s, params, effects, np)
-    return np.stack([x, y, psi, vx, vy, r, w, steer], axis=-1)
+        return _dyn.step_from_targets(state, d_tgt, w_tgt, dt_s, params, effects, n_substeps=n)
 
 
 def _steer_step(s0, target, tau, inv_rate, h):
