@@ -7,7 +7,7 @@ profile:
   zenoh_connect: ["tcp/127.0.0.1:7447"]    # rover-sitl --zenoh-listen tcp/127.0.0.1:7447
   firmware: sitl
   sysid_mygcs: 255
-  rover_name: rover0
+  rover_name: rover1
   gcs:
     override_hz: 10.0
     servo_rate_hz: 20.0

@@ -1,6 +1,6 @@
 """`rover-gcs check`: what the vehicle and the mocap look like, without moving anything.
 
-    rover-gcs check --vehicle udpin:0.0.0.0:14550 [--zenoh-connect tcp/127.0.0.1:7447 --name rover0]
+    rover-gcs check --vehicle udpin:0.0.0.0:14550 [--zenoh-connect tcp/127.0.0.1:7447 --name rover1]
 
 Reports the firmware (AUTOPILOT_VERSION, else the banner STATUSTEXT, else inferred from the
 parameters), the heartbeat (type, mode, armed), the parameters the live loop relies on with
@@ -23,7 +23,7 @@ from rover_common.zenoh_session import (POSE_SCHEMA, PayloadError, add_zenoh_arg
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--vehicle", required=True, metavar="CONN", help="pymavlink connection string")
     add_zenoh_args(p)
-    p.add_argument("--name", default="rover0", help="rover name for the mocap key")
+    p.add_argument("--name", default="rover1", help="rover name for the mocap key")
     p.add_argument("--listen", type=float, default=5.0, metavar="S",
                    help="seconds (wall) to measure stream and mocap rates (default 5)")
     p.add_argument("--speedup", type=float, default=1.0, metavar="K",

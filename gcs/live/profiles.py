@@ -27,7 +27,7 @@ class Profile:
     zenoh_connect: tuple[str, ...] = ()
     firmware: Literal["sitl", "rover3", "rover4"] = "rover4"
     sysid_mygcs: int = field_range(1, 255, default=255)
-    rover_name: str = "rover0"
+    rover_name: str = "rover1"
     mocap_axes: MocapAxes = MocapAxes()
     gcs: dict = field(default_factory=dict)
     notes: tuple[str, ...] = ()

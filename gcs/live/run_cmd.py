@@ -1,7 +1,7 @@
 """`rover-gcs run`: drive a vehicle (SITL or real) along a path over MAVLink + Zenoh.
 
     rover-gcs run --vehicle udpin:127.0.0.1:14550 --zenoh-connect tcp/127.0.0.1:7447 \\
-        --name rover0 --path sine --filter ekf_b_adp --controller stanley [--speedup 10]
+        --name rover1 --path sine --filter ekf_b_adp --controller stanley [--speedup 10]
 
 Sequence: connect, wait for the HEARTBEAT, read and check the parameters the loop relies on,
 wait for mocap poses (filter initialised at rest), MANUAL, arm, then the loop until the path's
@@ -30,7 +30,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "udpout:HOST:PORT, /dev/ttyUSB0[,BAUD]; 'none' for a dry run without a vehicle "
                         "(default: the --profile's connection)")
     add_zenoh_args(p)
-    p.add_argument("--name", default="rover0", help="rover name in the zenoh keys (default rover0)")
+    p.add_argument("--name", default="rover1", help="rover name in the zenoh keys (default rover1)")
     p.add_argument("--config", metavar="FILE", help="GCS config YAML (config/gcs/*.yaml, section 'gcs')")
     p.add_argument("--profile", metavar="NAME|FILE",
                    help="vehicle connection profile (config/profiles/*.yaml): sitl, erlebrain")
