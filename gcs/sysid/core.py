@@ -110,11 +110,12 @@ drag than 10 kg/m exists, and a bound the truth lies outside of biases every oth
 
 VEHICLE_FIELDS = tuple(f.name for f in dataclasses.fields(VehicleParams))
 EFFECT_FIELDS = tuple(f.name for f in dataclasses.fields(Effects))
-BATCHABLE_FIELDS = ("C_alpha", "C_sigma", "mu", "K_delta", "K_omega", "tau_omega", "m", "I_z",
-                    "l_f", "l_r", "r_wheel")
+BATCHABLE_FIELDS = ("C_alpha", "C_sigma", "mu", "K_delta", "K_omega", "tau_omega", "tau_delta",
+                    "m", "I_z", "l_f", "l_r", "r_wheel")
 """Vehicle fields the model evaluates elementwise, so their Jacobian perturbations share one
-batched simulation; the others (e.g. `tau_delta`, which sets the substep schedule) and all
-effect parameters get one extra batched call each."""
+batched simulation (`tau_delta` too: the substep schedule follows the batch's largest value,
+the same for the base and the perturbed columns); the others and all effect parameters get
+one extra batched call each."""
 N_STATE_FREE = 6
 """Segment start unknowns: x, y, yaw, vx, vy, yaw_rate (wheel speed/steer from the actuators)."""
 PRIOR_STD = np.array([0.2, 0.2, 0.2, 0.5, 0.3, 1.0])
@@ -661,8 +662,19 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
     seg_rows = np.repeat(pb.m_seg, 3)
     rows_all = np.arange(3 * M)
 
+    cache = {"th": None, "wg": None, "r": None, "J": None}
+
     def jac(th, with_globals=True):
+        if cache["th"] is not None and cache["wg"] == with_globals and \
+                np.array_equal(th, cache["th"]) and np.array_equal(pb.sigma, cache["sig"]):
+            return cache["J"]
+        return jac_r(th, with_globals)[1]
+
+    def jac_r(th, with_globals=True):
+        """(residual, Jacobian) at th from one batched simulation: the base run is the
+        batch's first member, so a trial point's evaluation also yields its Jacobian."""
         counter["njev"] += 1
+        counter["nfev"] += 1
         z, xs, wv = unpack(th)
         p0, e0 = _apply(base_p, base_e, trs, z)
         plist = [p0]
@@ -720,7 +732,8 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
             (np.concatenate([Jg.reshape(-1)] + vals),
              (np.concatenate([Jg_rows] + rws), np.concatenate([Jg_cols] + cols))),
             shape=(3 * M, th.size))
-        return J
+        cache.update(th=th.copy(), wg=with_globals, r=r0, J=J, sig=pb.sigma.copy())
+        return r0, J
 
     fs = 3.0 if f_scale is None else float(f_scale)
     say(f"  fitting {G} parameters + {N_STATE_FREE * S + nw} segment start unknowns "
@@ -760,12 +773,11 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
         """Segment start unknowns for fixed globals z: damped Gauss-Newton (IRLS weights),
         accepted segment by segment (the segments are independent)."""
         th = np.concatenate([z, st])
-        r = fun(th)
+        r, J = jac_r(th, with_globals=False)
+        Js = J[:, G:].tocsr()
         c = seg_cost(r, th[G:])
         lam = np.full(S, 1e-4)
         for _ in range(iters):
-            J = jac(th, with_globals=False)
-            Js = J[:, G:].tocsc()
             wv_ = weights(r)
             A = (Js.T @ scipy.sparse.diags(wv_) @ Js).tocsc() + scipy.sparse.diags(prior_prec)
             g = Js.T @ (wv_ * r) + prior_prec * (th[G:] - prior)
@@ -774,11 +786,16 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
             step = -scipy.sparse.linalg.spsolve(A2.tocsc(), g)
             th_new = th.copy()
             th_new[G:] += step
-            r_new = fun(th_new)
+            # the trial's residuals and state Jacobian from one batched run; the segments are
+            # independent, so the rows of accepted segments come from the trial
+            r_new, J_new = jac_r(th_new, with_globals=False)
             c_new = seg_cost(r_new, th_new[G:])
             acc = c_new < c
             th[G:] = np.where(acc[col_seg], th_new[G:], th[G:])
             r = np.where(acc[row_seg], r_new, r)
+            ra = acc[row_seg].astype(float)
+            Js = (scipy.sparse.diags(ra) @ J_new[:, G:].tocsr()
+                  + scipy.sparse.diags(1.0 - ra) @ Js).tocsr()
             gain = np.sum(np.where(acc, c - c_new, 0.0))
             c = np.where(acc, c_new, c)
             lam = np.where(acc, np.maximum(lam / 5, 1e-7), lam * 10)
@@ -835,7 +852,9 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
     n_data = 3 * M
 
     def jfun(th):
-        return np.concatenate([fun(th), (th[G:] - prior) * sq_prec])
+        # least_squares asks for the Jacobian at accepted points only after their residuals:
+        # one batched run gives both (`jac` returns the cached one)
+        return np.concatenate([jac_r(th, with_globals=True)[0], (th[G:] - prior) * sq_prec])
 
     def jjac(th):
         J = jac(th, with_globals=True)
@@ -867,11 +886,11 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
         """Levenberg-Marquardt on parameters and start unknowns jointly with IRLS weights
         for the robust loss; the normal equations are sparse (arrow-shaped: dense in the
         parameters, block-diagonal in the segment starts), so each step is an exact solve."""
-        r = fun(th)
+        r, J = jac_r(th, with_globals=True)
         c = total_cost(th, r)
         lam = 1e-3
         for it in range(iters):
-            J = jac(th, with_globals=True).tocsc()
+            J = J.tocsc()
             w_ = weights(r)
             A = (J.T @ scipy.sparse.diags(w_) @ J).tocsc() + scipy.sparse.diags(prec_full)
             b = J.T @ (w_ * r) + prec_full * (th - pri_full)
@@ -881,7 +900,8 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
                 A2 = (A + scipy.sparse.diags(lam * (dg + 1e-9) + 1e-12)).tocsc()
                 step = -scipy.sparse.linalg.spsolve(A2, b)
                 th_new = np.clip(th + step, lb, ub)
-                r_new = fun(th_new)
+                # residuals and (used if the step is accepted) Jacobian in one batched run
+                r_new, J_new = jac_r(th_new, with_globals=True)
                 c_new = total_cost(th_new, r_new)
                 if np.isfinite(c_new) and c_new < c:
                     improved = True
@@ -890,7 +910,7 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
             if not improved:
                 return th, r, f"no further decrease after {it} iterations", True
             rel = (c - c_new) / max(c, 1e-12)
-            th, r, c = th_new, r_new, c_new
+            th, r, c, J = th_new, r_new, c_new, J_new
             lam = max(lam / 5, 1e-8)
             say(f"  iteration {it + 1}: cost {c:.6g} (-{100 * rel:.3g} %), "
                 f"{time.perf_counter() - t_start:.1f} s")
