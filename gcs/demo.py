@@ -2,6 +2,7 @@
 
     rover-gcs demo [--duration 60] [--speedup 10] [--filter ekf_b_adp] [--controller stanley]
                    [--disturbance outliers] [--transport udp|tcp] [--json OUT.json]
+                   [--effects FILE.yaml] [--vehicle-sitl PROFILE]
 
 Starts `rover-sitl` (zenoh listener on a free port; MAVLink to the GCS's `udpin:` port, or TCP),
 `mocap-bridge --source sitl` (connects to it) and `rover-gcs run` as a subprocess (the same
@@ -40,7 +41,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--truth-hz", type=float, default=20.0, metavar="HZ",
                    help="SITL truth rate the bridge samples (default 20 Hz: 2 per 10 Hz mocap frame; "
                         "less work for the bridge at high speedup on a loaded machine)")
-    p.add_argument("--effects", metavar="FILE", help="SITL hidden effects YAML (play the real rover)")
+    p.add_argument("--effects", metavar="FILE",
+                   help="hidden unmodelled effects YAML for the SITL only (it plays the real rover; the GCS "
+                        "does not know them; see config/effects/)")
+    p.add_argument("--vehicle-sitl", metavar="PROFILE",
+                   help="vehicle profile name or YAML for the SITL only (default: the SITL's own default)")
+    p.add_argument("--sitl-truth-log", action="store_true",
+                   help="also write the SITL's truth (servo in effect at exact sim time) to "
+                        "<run dir>/sitl_truth_log.csv (rover-sitl --truth-log, at --truth-hz)")
     p.add_argument("--runs", default="runs", metavar="DIR", help="parent of the run directory")
     p.add_argument("--config", metavar="FILE", help="GCS config YAML passed to rover-gcs run")
     p.add_argument("--quiet", action="store_true", help="no child output")
@@ -79,6 +87,10 @@ def run(args) -> int:
                         "--start", f"{x0:.6f},{y0:.6f},{yaw0:.6f}", "--truth-hz", f"{args.truth_hz:g}")
     if args.effects:
         sitl_argv += ["--effects", args.effects]
+    if args.vehicle_sitl:
+        sitl_argv += ["--vehicle", args.vehicle_sitl]
+    if args.sitl_truth_log:
+        sitl_argv += ["--truth-log", str(run_dir / "sitl_truth_log.csv")]
     bridge_argv = command("mocap-bridge", "--source", "sitl", "--name", name, "--preset", args.disturbance,
                           "--seed", str(args.seed), "--zenoh-connect", zep)
     if args.mocap_rate:
@@ -142,6 +154,7 @@ def run(args) -> int:
                 "filter": args.filter, "controller": args.controller, "disturbance": args.disturbance,
                 "transport": args.transport, "exit_reason": s.get("exit_reason"), "gcs_exit_code": gcs_code,
                 "hold_events": s.get("hold_events"), "wall_s": time.monotonic() - t0,
+                "sitl_effects": args.effects, "sitl_vehicle": args.vehicle_sitl,
             }
             expect = min(s.get("path_length_m") or 0.0, (s.get("v_ref_mps") or 0.4) * (s.get("duration_s") or 0.0))
             result["progress_m"] = s.get("progress_m")
