@@ -138,6 +138,10 @@ DENSE_MAX = 1_500_000
 """Largest dense Jacobian (entries) solved with exact trust-region steps; LSMR beyond."""
 _STATE_STEP = np.array([1e-4, 1e-4, 1e-4, 1e-4, 1e-4, 1e-4])
 _W_STEP = 1e-2
+_FD_STATES = (0, 1, 2, 3, 4, 5)
+"""Start unknowns differentiated by simulation. The model is translation and rotation invariant,
+so x, y, yaw (0, 1, 2) have exact columns when left out here; kept by simulation because the
+exact columns move the 200 s bench fit along its flat tau_delta valley (same cost level)."""
 _LOG_STEP = 1e-4
 
 FreeSpec = dict  # name -> (init, lo, hi)
@@ -685,18 +689,20 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
             zz[i] += h
             plist.append(_apply(base_p, base_e, trs, zz)[0])
             steps.append(h)
-        P = len(plist) + N_STATE_FREE + (1 if nw else 0)
+        P = len(plist) + len(_FD_STATES) + (1 if nw else 0)
         xsb = np.broadcast_to(xs, (P,) + xs.shape).copy()
         wvb = np.broadcast_to(wv, (P,) + wv.shape).copy()
         base = len(plist)
-        for j in range(N_STATE_FREE):
-            xsb[base + j, :, j] += _STATE_STEP[j]
+        for k, j in enumerate(_FD_STATES):
+            xsb[base + k, :, j] += _STATE_STEP[j]
             plist.append(p0)
         if nw:
             wvb[-1, wi] += _W_STEP
             plist.append(p0)
         pred = _simulate_batch(pb, plist, e0, xsb, wvb)
-        r = _resid(pb, pred) / pb.sigma            # (P, M, 3)
+        r = _resid(pb, pred)
+        clipped = r[0] == DIVERGED_M               # (M, 3): no derivative there
+        r = r / pb.sigma                           # (P, M, 3)
         r0 = r[0].reshape(-1)
         dr = -(r[1:].reshape(P - 1, -1) - r0)      # d(pred)/d, as residual = meas - pred
         Jg = np.zeros((3 * M, G))
@@ -712,13 +718,24 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
                   / pb.sigma).reshape(-1)
             Jg[:, i] = (ri - r0) / h
         cols, vals, rws = [], [], []
+        # start position and yaw: the model is invariant to translation and rotation (nothing
+        # depends on x, y, yaw but the kinematics), so a start shift moves the whole predicted
+        # segment rigidly (the marker too): exact columns, no simulation
+        p_b = pred[0]                                             # (M, 3)
+        d_rot = np.stack([-(p_b[:, 1] - xs[pb.m_seg, 1]), p_b[:, 0] - xs[pb.m_seg, 0],
+                          np.ones(M)], axis=1)
+        exact = {0: np.tile([1.0, 0.0, 0.0], (M, 1)), 1: np.tile([0.0, 1.0, 0.0], (M, 1)),
+                 2: d_rot}
         for j in range(N_STATE_FREE):
-            d = -dr[nvb + j] / _STATE_STEP[j]
+            if j in exact and j not in _FD_STATES:
+                d = np.where(clipped, 0.0, -exact[j] / pb.sigma).reshape(-1)
+            else:
+                d = -dr[nvb + _FD_STATES.index(j)] / _STATE_STEP[j]
             cols.append(G + seg_rows * N_STATE_FREE + j)
             vals.append(d)
             rws.append(rows_all)
         if nw:
-            d = -dr[nvb + N_STATE_FREE] / _W_STEP
+            d = -dr[nvb + len(_FD_STATES)] / _W_STEP
             wcol = np.full(S, -1)
             wcol[wi] = G + N_STATE_FREE * S + np.arange(nw)
             c = wcol[seg_rows]
