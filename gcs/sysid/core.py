@@ -666,13 +666,18 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
     seg_rows = np.repeat(pb.m_seg, 3)
     rows_all = np.arange(3 * M)
 
-    cache = {"th": None, "wg": None, "r": None, "J": None}
+    cache: list = []  # the last few (th, with_globals, sigma, r, J, pred) evaluations
+
+    def cached(th, with_globals=True):
+        for c in cache:
+            if c[1] == with_globals and np.array_equal(th, c[0]) and \
+                    np.array_equal(pb.sigma, c[2]):
+                return c
+        return None
 
     def jac(th, with_globals=True):
-        if cache["th"] is not None and cache["wg"] == with_globals and \
-                np.array_equal(th, cache["th"]) and np.array_equal(pb.sigma, cache["sig"]):
-            return cache["J"]
-        return jac_r(th, with_globals)[1]
+        c = cached(th, with_globals)
+        return c[4] if c is not None else jac_r(th, with_globals)[1]
 
     def jac_r(th, with_globals=True):
         """(residual, Jacobian) at th from one batched simulation: the base run is the
@@ -749,7 +754,8 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
             (np.concatenate([Jg.reshape(-1)] + vals),
              (np.concatenate([Jg_rows] + rws), np.concatenate([Jg_cols] + cols))),
             shape=(3 * M, th.size))
-        cache.update(th=th.copy(), wg=with_globals, r=r0, J=J, sig=pb.sigma.copy())
+        cache.insert(0, (th.copy(), with_globals, pb.sigma.copy(), r0, J, pred[0]))
+        del cache[4:]
         return r0, J
 
     fs = 3.0 if f_scale is None else float(f_scale)
@@ -871,7 +877,9 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
     def jfun(th):
         # least_squares asks for the Jacobian at accepted points only after their residuals:
         # one batched run gives both (`jac` returns the cached one)
-        return np.concatenate([jac_r(th, with_globals=True)[0], (th[G:] - prior) * sq_prec])
+        c = cached(th)
+        r = c[3] if c is not None else jac_r(th, with_globals=True)[0]
+        return np.concatenate([r, (th[G:] - prior) * sq_prec])
 
     def jjac(th):
         J = jac(th, with_globals=True)
@@ -996,6 +1004,7 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
     # covariance: Gauss-Newton Hessian of the robust cost, scaled by the robust residual
     # variance and by the residual autocorrelation factor
     J = jac(res.x)
+    at_fit = cached(res.x)  # its base prediction gives the residuals below
     zr = res.fun
     s2 = (zr / fs) ** 2
     wts = 1.0 / np.sqrt(1.0 + s2) if loss == "soft_l1" else \
@@ -1089,7 +1098,8 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
                 flags[t.name].append("not_identifiable")
             flags[t.name].append("profile_flat")
     # residuals in physical units
-    pred = _simulate_batch(pb, [p_fit], e_fit, xs[None], wv[None])[0]
+    pred = at_fit[5] if at_fit is not None else \
+        _simulate_batch(pb, [p_fit], e_fit, xs[None], wv[None])[0]
     meas = prep.pose_meas[pb.m_idx]
     rr = _resid(pb, pred)
     sres = SegmentResiduals(prep.t_meas[pb.m_idx], pb.m_seg, meas, pred, rr)
