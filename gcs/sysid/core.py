@@ -138,6 +138,8 @@ DENSE_MAX = 1_500_000
 """Largest dense Jacobian (entries) solved with exact trust-region steps; LSMR beyond."""
 _STATE_STEP = np.array([1e-4, 1e-4, 1e-4, 1e-4, 1e-4, 1e-4])
 _W_STEP = 1e-2
+LM_BATCH_TRIALS = 2
+"""Levenberg-Marquardt damping trials (lambda, 10 lambda, ...) evaluated in one batched run."""
 _FD_STATES = (0, 1, 2, 3, 4, 5)
 """Start unknowns differentiated by simulation. The model is translation and rotation invariant,
 so x, y, yaw (0, 1, 2) have exact columns when left out here; kept by simulation because the
@@ -682,6 +684,22 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
     def jac_r(th, with_globals=True):
         """(residual, Jacobian) at th from one batched simulation: the base run is the
         batch's first member, so a trial point's evaluation also yields its Jacobian."""
+        return jac_rs([th], with_globals)[0]
+
+    def jac_rs(ths, with_globals=True):
+        """`jac_r` at several points in one batched simulation (same effects at all)."""
+        ins = [_jac_inputs(th, with_globals) for th in ths]
+        plist = [p for b in ins for p in b[0]]
+        pred = _simulate_batch(pb, plist, ins[0][7], np.concatenate([b[1] for b in ins]),
+                               np.concatenate([b[2] for b in ins]))
+        out, a = [], 0
+        for th, b in zip(ths, ins):
+            n_b = len(b[0])
+            out.append(_jac_assemble(th, with_globals, pred[a:a + n_b], *b[3:]))
+            a += n_b
+        return out
+
+    def _jac_inputs(th, with_globals):
         counter["njev"] += 1
         counter["nfev"] += 1
         z, xs, wv = unpack(th)
@@ -704,7 +722,10 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
         if nw:
             wvb[-1, wi] += _W_STEP
             plist.append(p0)
-        pred = _simulate_batch(pb, plist, e0, xsb, wvb)
+        return plist, xsb, wvb, steps, z, xs, wv, e0
+
+    def _jac_assemble(th, with_globals, pred, steps, z, xs, wv, e0):
+        P = pred.shape[0]
         r = _resid(pb, pred)
         clipped = r[0] == DIVERGED_M               # (M, 3): no derivative there
         r = r / pb.sigma                           # (P, M, 3)
@@ -921,17 +942,27 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
             b = J.T @ (w_ * r) + prec_full * (th - pri_full)
             dg = A.diagonal()
             improved = False
-            for _ in range(6):
-                A2 = (A + scipy.sparse.diags(lam * (dg + 1e-9) + 1e-12)).tocsc()
-                step = -scipy.sparse.linalg.spsolve(A2, b)
-                th_new = np.clip(th + step, lb, ub)
-                # residuals and (used if the step is accepted) Jacobian in one batched run
-                r_new, J_new = jac_r(th_new, with_globals=True)
-                c_new = total_cost(th_new, r_new)
-                if np.isfinite(c_new) and c_new < c:
-                    improved = True
-                    break
-                lam *= 10
+            tried = 0
+            while tried < 6 and not improved:
+                # the next damping values in one batched run (each trial's residuals and, used
+                # if it is accepted, its Jacobian); the first that decreases the cost wins,
+                # as when they are tried one after the other
+                k_try = min(LM_BATCH_TRIALS if G == nv else 1, 6 - tried)
+                cand = []
+                for q in range(k_try):
+                    lam_q = lam * 10.0 ** q
+                    A2 = (A + scipy.sparse.diags(lam_q * (dg + 1e-9) + 1e-12)).tocsc()
+                    step = -scipy.sparse.linalg.spsolve(A2, b)
+                    cand.append(np.clip(th + step, lb, ub))
+                evs = jac_rs(cand, with_globals=True)
+                for th_q, (r_q, J_q) in zip(cand, evs):
+                    tried += 1
+                    c_q = total_cost(th_q, r_q)
+                    if np.isfinite(c_q) and c_q < c:
+                        th_new, r_new, J_new, c_new = th_q, r_q, J_q, c_q
+                        improved = True
+                        break
+                    lam *= 10
             if not improved:
                 return th, r, f"no further decrease after {it} iterations", True
             rel = (c - c_new) / max(c, 1e-12)
