@@ -29,12 +29,15 @@ API (stable; other packages call these)
     the values the data suggest, which only matters where the data cannot (standstill).
     All segments are simulated in one batched `sitl_rover.dynamics.simulate_grid` call
     (exact latency; whole-step delays are applied by shifting the command grid, dead band
-    and battery sag are folded into the commands), and the Jacobian is one more batched call
-    (parameter perturbations stacked along the batch axis; fields outside
-    `BATCHABLE_FIELDS` and effect parameters cost one extra call each). The solver is
-    `least_squares(method="trf")` over parameters and start unknowns jointly (exact
-    trust-region steps while the dense Jacobian is small, LSMR beyond), after a few
-    Gauss-Newton passes over the start unknowns alone.
+    and battery sag are folded into the commands). Residuals and finite-difference Jacobian
+    come from the same batched call (the base run plus the parameter and start-state
+    perturbations stacked along the batch axis; fields outside `BATCHABLE_FIELDS` and effect
+    parameters cost one extra call each), so every trial point's evaluation also yields its
+    Jacobian; the Levenberg-Marquardt damping trials (`LM_BATCH_TRIALS`) share one call and
+    the last few evaluations are kept for reuse. The default solver (``method="lm"``) is a
+    sparse exact Levenberg-Marquardt over parameters and start unknowns jointly (IRLS weights
+    for the robust loss) followed by a short `least_squares(method="trf")` polish
+    (``polish`` evaluations), after a few Gauss-Newton passes over the start unknowns alone.
 
 ``FitResult``
     ``params`` (VehicleParams), ``effects`` (Effects), ``values``/``stderr`` (dict name ->
