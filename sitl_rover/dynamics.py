@@ -124,7 +124,7 @@ def _derivatives(psi, vx, vy, r, w, steer, params: VehicleParams, effects: Effec
 
     avx = xp.abs(vx)
     lo, hi = params.v_kin_lo, params.v_kin_hi
-    z = xp.clip((avx - lo) / (hi - lo), 0.0, 1.0)
+    z = xp.minimum(xp.maximum((avx - lo) / (hi - lo), 0.0), 1.0)  # not clip: numpy's wrapper is slow
     wb = z * z * (3.0 - 2.0 * z)  # smoothstep: 0 kinematic, 1 dynamic
 
     # Tyres (eq. 2.2-2.4). atan(./vx) equals the contract's atan2 for vx > 0 and is the usual
@@ -140,14 +140,14 @@ def _derivatives(psi, vx, vy, r, w, steer, params: VehicleParams, effects: Effec
         f_yr = fm * xp.tanh(f_yr / fm)
     rw = params.r_wheel * w
     denom = xp.maximum(xp.maximum(xp.abs(rw), avx), params.v_slip_min)
-    sigma = xp.clip((rw - vx) / denom, -1.0, 1.0)
+    sigma = xp.minimum(xp.maximum((rw - vx) / denom, -1.0), 1.0)
     f_xr = params.C_sigma * sigma
 
     cd, sd = xp.cos(steer), xp.sin(steer)
     dvx = (f_xr - wb * f_yf * sd - params.mu * vx * avx) / m + r * vy
     dvy_dyn = (f_yf * cd + f_yr) / m - r * vx
     dr_dyn = (lf * f_yf * cd - lr * f_yr) / iz
-    tan_d = xp.tan(xp.clip(steer, -1.4, 1.4))
+    tan_d = xp.tan(xp.minimum(xp.maximum(steer, -1.4), 1.4))
     r_kin = vx * tan_d / (lf + lr)
     vy_kin = lr * r_kin
     dvy = wb * dvy_dyn + (1.0 - wb) * (vy_kin - vy) / TAU_KIN_S
