@@ -59,10 +59,6 @@ class _Scalar:
         return a if c else b
 
     @staticmethod
-    def clip(x, lo, hi):
-        return lo if x < lo else hi if x > hi else x
-
-    @staticmethod
     def sign(x):
         return (x > 0) - (x < 0)
 
