@@ -14,6 +14,8 @@ import math
 import numpy as np
 from scipy.special import digamma as _np_digamma
 
+from rover_common.mathns import FloatNS, NumpyNS
+
 TAU = 2.0 * math.pi
 PI = math.pi
 
@@ -31,49 +33,16 @@ def _digamma_float(x: float) -> float:
         1.0 / 240 - f / 132))))
 
 
-class _Float:
-    """`math`-based namespace for one filter (scalars)."""
+class _Float(FloatNS):
+    """`rover_common.mathns.FloatNS` plus digamma (scalars: one filter)."""
 
-    name = "float"
-    sqrt = staticmethod(math.sqrt)
-    exp = staticmethod(math.exp)
-    log = staticmethod(math.log)
-    cos = staticmethod(math.cos)
-    sin = staticmethod(math.sin)
-    tan = staticmethod(math.tan)
-    tanh = staticmethod(math.tanh)
     digamma = staticmethod(_digamma_float)
-    maximum = staticmethod(max)
-    minimum = staticmethod(min)
-
-    @staticmethod
-    def where(c, a, b):
-        return a if c else b
-
-    @staticmethod
-    def arccos_clip(r):
-        return math.acos(-1.0 if r < -1.0 else 1.0 if r > 1.0 else r)
 
 
-class _Numpy:
-    """numpy namespace for batched filters (arrays (B,))."""
+class _Numpy(NumpyNS):
+    """`rover_common.mathns.NumpyNS` plus digamma (arrays (B,): batched filters)."""
 
-    name = "numpy"
-    sqrt = staticmethod(np.sqrt)
-    exp = staticmethod(np.exp)
-    log = staticmethod(np.log)
-    cos = staticmethod(np.cos)
-    sin = staticmethod(np.sin)
-    tan = staticmethod(np.tan)
-    tanh = staticmethod(np.tanh)
     digamma = staticmethod(_np_digamma)
-    maximum = staticmethod(np.maximum)
-    minimum = staticmethod(np.minimum)
-    where = staticmethod(np.where)
-
-    @staticmethod
-    def arccos_clip(r):
-        return np.arccos(np.clip(r, -1.0, 1.0))
 
 
 FLOAT = _Float()

@@ -30,6 +30,8 @@ from typing import Any
 
 import numpy as np
 
+from rover_common.mathns import FLOAT
+
 from .effects import NO_EFFECTS, Effects
 from .vehicle import IPSI, IR, IVX, IVY, IW, IX, IY, ID, VehicleParams
 
@@ -41,29 +43,7 @@ _STIFF_GAIN = 1.0
 """Substep h <= _STIFF_GAIN / (largest local rate); RK4 is stable to 2.78."""
 
 
-class _Scalar:
-    """`math`-based stand-in for the numpy functions `_derivatives` uses (scalar fast path)."""
-
-    sin = staticmethod(math.sin)
-    cos = staticmethod(math.cos)
-    tan = staticmethod(math.tan)
-    arctan = staticmethod(math.atan)
-    tanh = staticmethod(math.tanh)
-    exp = staticmethod(math.exp)
-    abs = staticmethod(abs)
-    maximum = staticmethod(max)
-    minimum = staticmethod(min)
-
-    @staticmethod
-    def where(c, a, b):
-        return a if c else b
-
-    @staticmethod
-    def sign(x):
-        return (x > 0) - (x < 0)
-
-
-_S = _Scalar()
+_S = FLOAT  # the scalar fast path's math namespace
 
 
 def actuator_targets(u_steer: Any, u_throttle: Any, params: VehicleParams,
