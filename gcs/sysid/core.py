@@ -913,17 +913,20 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
 
     dense = (n_data + n_st) * (G + n_st) <= DENSE_MAX
 
-    def solve_joint(th_init):
+    def solve_joint_n(th_init, n):
         # exact trust-region subproblems (SVD) while the dense Jacobian is small: far fewer
         # iterations than the inexact LSMR steps
         r0 = scipy.optimize.least_squares(
             jfun, th_init, jac=(lambda th: jjac(th).toarray()) if dense else jjac,
             bounds=(lb, ub), method="trf", loss=loss, f_scale=fs, x_scale="jac",
-            max_nfev=max_nfev, tr_solver="exact" if dense else "lsmr", xtol=1e-8, ftol=1e-8,
+            max_nfev=n, tr_solver="exact" if dense else "lsmr", xtol=1e-8, ftol=1e-8,
             gtol=1e-8)
         r = r0.fun[:n_data]
         return scipy.optimize.OptimizeResult(x=r0.x, fun=r, cost=0.5 * float(np.sum(rho(r))),
                                              success=bool(r0.success), message=str(r0.message))
+
+    def solve_joint(th_init):
+        return solve_joint_n(th_init, max_nfev)
 
     prec_full = np.concatenate([np.zeros(G), prior_prec])
     pri_full = np.concatenate([np.zeros(G), prior])
@@ -988,16 +991,6 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
                 pol.message = out.message + "; TRF polish: " + pol.message
                 out = pol
         return out
-
-    def solve_joint_n(th_init, n):
-        r0 = scipy.optimize.least_squares(
-            jfun, th_init, jac=(lambda th: jjac(th).toarray()) if dense else jjac,
-            bounds=(lb, ub), method="trf", loss=loss, f_scale=fs, x_scale="jac",
-            max_nfev=n, tr_solver="exact" if dense else "lsmr", xtol=1e-8, ftol=1e-8,
-            gtol=1e-8)
-        r = r0.fun[:n_data]
-        return scipy.optimize.OptimizeResult(x=r0.x, fun=r, cost=0.5 * float(np.sum(rho(r))),
-                                             success=bool(r0.success), message=str(r0.message))
 
     if G == 0 or method == "varpro":
         res = solve(th0[:G])
