@@ -131,14 +131,43 @@ def _derivatives(psi, vx, vy, r, w, steer, params: VehicleParams, effects: Effec
     return dx, dy, r, dvx, dvy, dr
 
 
-def _n_substeps(dt_s: float, vx, rw, params: VehicleParams, xp) -> int:
-    """Substeps so that h <= H_MAX_S and h * (largest local rate) <= _STIFF_GAIN."""
-    v = xp.maximum(xp.abs(vx), params.v_kin_lo)
-    slip_rate = params.C_sigma / (params.m * xp.maximum(xp.maximum(xp.abs(rw), xp.abs(vx)),
+_V_PEAK: dict = {}
+
+
+def _blend_peak_speed(lo: float, hi: float) -> float:
+    """Speed (m/s) where the blended tyre stiffness wb(v)/v peaks (lo < v_peak <= hi)."""
+    key = (lo, hi)
+    if key not in _V_PEAK:
+        z = np.linspace(0.0, 1.0, 2001)[1:]
+        v = lo + z * (hi - lo)
+        _V_PEAK[key] = float(v[np.argmax(z * z * (3.0 - 2.0 * z) / v)])
+    return _V_PEAK[key]
+
+
+def local_rate(vx, rw, params: VehicleParams, xp: Any = np):
+    """Largest local rate of the body dynamics (1/s) at forward speed vx and wheel rim speed rw.
+
+    Slip stiffness C_sigma / (m max(|rw|, |vx|, v_slip_min)); tyre (lateral and yaw)
+    stiffness 2 C_alpha / (m v) and C_alpha (l_f^2 + l_r^2) / (I_z v), scaled by the
+    kinematic/dynamic blend weight wb(v) that switches the tyres off at standstill. The tyre
+    term is the envelope over all speeds >= |vx| (the speed can rise within a step), which is
+    finite: wb(v)/v peaks at `_blend_peak_speed`.
+    """
+    lo, hi = params.v_kin_lo, params.v_kin_hi
+    avx = xp.abs(vx)
+    ve = xp.maximum(avx, _blend_peak_speed(lo, hi))
+    z = xp.minimum(xp.maximum((ve - lo) / (hi - lo), 0.0), 1.0)
+    tyre = z * z * (3.0 - 2.0 * z) * params.C_alpha / ve
+    slip_rate = params.C_sigma / (params.m * xp.maximum(xp.maximum(xp.abs(rw), avx),
                                                         params.v_slip_min))
-    lat_rate = params.C_alpha * 2.0 / (params.m * v)
-    yaw_rate = params.C_alpha * (params.l_f ** 2 + params.l_r ** 2) / (params.inertia * v)
-    rate = xp.maximum(xp.maximum(slip_rate, lat_rate), xp.maximum(yaw_rate, 1.0 / TAU_KIN_S))
+    lat_rate = tyre * 2.0 / params.m
+    yaw_rate = tyre * (params.l_f ** 2 + params.l_r ** 2) / params.inertia
+    return xp.maximum(xp.maximum(slip_rate, lat_rate), xp.maximum(yaw_rate, 1.0 / TAU_KIN_S))
+
+
+def _n_substeps(dt_s: float, vx, rw, params: VehicleParams, xp) -> int:
+    """Substeps so that h <= H_MAX_S and h * (largest `local_rate`) <= _STIFF_GAIN."""
+    rate = local_rate(vx, rw, params, xp)
     rate_max = float(np.max(rate)) if xp is np else float(rate)
     h = min(H_MAX_S, _STIFF_GAIN / rate_max)
     return max(1, int(math.ceil(dt_s / h - 1e-9)))
