@@ -19,7 +19,7 @@ Method (research note section 7, condensed to what runs in seconds):
 4. Which: every catalogue effect (`model.EFFECT_INTERNAL`) is fitted together with the nominal
    parameters, warm-started from the nominal fit and from the best value of a coarse profile
    of the effect parameter; scored on the held-out windows; significant when the raw held-out
-   shrink is at least `MIN_SHRINK_PCT` (relevance) and the block bootstrap of the held-out
+   shrink is at least `MIN_SHRINK_PCT` and the removed error at least `min_removed` (relevance) and the block bootstrap of the held-out
    improvement (blocks of overlapping windows, at least 12 blocks) gives p < alpha / (number of
    candidates reaching that shrink). Greedy forward selection adds
    effects while the gain over the current model is significant by the same rule.
@@ -46,10 +46,29 @@ N_BOOT = 2000
 ALPHA = 0.05
 MIN_SHRINK_PCT = 5.0
 """Minimum raw held-out rmse shrink (%) for an effect to count (besides the bootstrap p)."""
+MIN_REMOVED_M = 0.001
+MIN_REMOVED_FLOOR_FRAC = 0.3
+"""Materiality in absolute terms: the held-out error an effect removes, sqrt(MSE_before -
+MSE_after) (m, xy), must reach max(MIN_REMOVED_M, MIN_REMOVED_FLOOR_FRAC * k-step noise floor).
+A statistically significant but sub-millimetre improvement (a timing artefact of the log, an
+integrator detail of the simulator that wrote it) is not an effect worth reporting."""
+
+
+def removed_xy(ref: "Score", new: "Score") -> float:
+    """Held-out xy error removed by `new` over `ref` (m): sqrt(max(MSE_ref - MSE_new, 0))."""
+    a = ref.sse_xy.sum() / max(ref.count.sum(), 1)
+    b = new.sse_xy.sum() / max(new.count.sum(), 1)
+    return float(math.sqrt(max(a - b, 0.0)))
+
+
+def min_removed(floor: float) -> float:
+    return max(MIN_REMOVED_M, MIN_REMOVED_FLOOR_FRAC * (floor if np.isfinite(floor) else 0.0))
 MAX_EFFECTS = 3
 SCREEN_TOP = 2
 REFINE_TOP = 2
 SCREEN_NFEV = 3
+NOMINAL_BURN_PASSES = 2
+"""Nominal fit: from the data-derived start states, then this many passes on burn-in states."""
 """Forward selection fits only the best `SCREEN_TOP` additions of a profile screen."""
 
 PROFILE_GRID: dict[str, list[dict[str, float]]] = {
@@ -212,6 +231,67 @@ def score(base: VehicleParams, values: dict[str, float], wins: list[F.Windows], 
     e0 = np.where(ok[..., None], err, 0.0)
     return Score(np.sum(e0[..., 0] ** 2 + e0[..., 1] ** 2, axis=1), np.sum(e0[..., 2] ** 2, axis=1),
                  ok.sum(axis=1).astype(float), err)
+
+
+N_TWINS = 2
+"""Noise twins averaged for the k-step floor (`kstep_floor`)."""
+
+
+def kstep_floor(base: VehicleParams, values: dict, wins: list[F.Windows], rng: np.random.Generator,
+                burn_s: float = BURN_S, n_twins: int = N_TWINS) -> float:
+    """The held-out k-step error (m, RMS xy) of a PERFECT model under this log's noise.
+
+    A noise twin: the model `values` is simulated open loop on the log's own (gridded) commands,
+    sampled at the log's own pose stamps with Gaussian noise of the raw rows' robust noise std
+    (`GridLog.row_noise_std`; `noise_std` if absent), the twin
+    goes through the same preparation (outlier rejection, data-derived states) and the same
+    scoring (burn-in state estimate, k-step windows at the same indices) with the generating
+    model. Its error is what no model can remove: the pose noise (sqrt(2) sigma) plus the
+    start-state error the noise causes, which grows along the horizon. 0 for noise-free logs.
+    """
+    from sitl_rover.dynamics import simulate_grid
+
+    from .data import prepare
+
+    g = wins[0].g
+    raw = g.row_t is not None and g.row_noise_std is not None and np.all(np.isfinite(g.row_noise_std))
+    sd = np.asarray(g.row_noise_std if raw else np.nan_to_num(np.asarray(g.noise_std, float), nan=0.0), float)
+    if not np.any(sd > 0):
+        return 0.0
+    nom = {k: v for k, v in values.items() if k in SYSID_PARAMS}
+    # the twin at the log's own pose stamps (the grid interpolation is part of the processing);
+    # simulated on a 5x finer grid so that interpolating it to the stamps adds no error
+    sub = 5
+    u_f = np.repeat(g.u, sub, axis=0)
+    with np.errstate(over="ignore", invalid="ignore"):
+        states = simulate_grid(np.zeros(8), u_f, g.dt / sub, base.replace(**nom))
+    t_f = g.t[0] + np.arange(states.shape[0]) * (g.dt / sub)
+    if raw:
+        t_rows = g.row_t[(g.row_t >= t_f[0]) & (g.row_t <= t_f[-1])]
+    else:
+        t_rows = np.concatenate([g.t, g.t[-1:] + g.dt])
+    pose = np.stack([np.interp(t_rows, t_f, states[:, j]) for j in range(3)], axis=1)
+    u_rows = g.u[np.clip(np.searchsorted(g.t, t_rows + 1e-9, side="right") - 1, 0, len(g) - 1)]
+    if not np.isfinite(pose).all():
+        return float("nan")
+    mse = []
+    for _ in range(n_twins):
+        noisy = pose + rng.normal(size=pose.shape) * sd[None, :]
+        try:
+            tw = prepare(t_rows - t_rows[0], noisy, u_rows, g.units, dt_s=g.dt)
+        except ValueError:
+            return float("nan")
+        off = int(round((t_rows[0] - g.t[0]) / g.dt))
+        if off < 0 or abs(t_rows[0] - g.t[0] - off * g.dt) > 1e-6 or off + len(tw) < len(g) - 1:
+            return float("nan")
+        tws = []
+        for w in wins:
+            st = w.starts - off
+            keep = (st - int(round(burn_s / g.dt)) >= 0) & (st + w.k_steps < len(tw))
+            tws.append(F.Windows(tw, st[keep], w.k_steps))
+        sc = score(base, nom, tws, burn_s)
+        mse.append(sc.sse_xy.sum() / max(sc.count.sum(), 1))
+    return float(math.sqrt(np.mean(mse)))
 
 
 def _with_burnin(w: F.Windows, burn_s: float) -> F.Windows:
@@ -405,6 +485,29 @@ def _fit_with(base, ident_wins, start_values, effect_names: tuple[str, ...], nfe
     return F.fit(base, specs, ident_wins, start_values, max_nfev=nfev)
 
 
+def _burn_windows(base, values: dict, fw: F.Windows, nb: int) -> list[F.Windows]:
+    """The fit windows with their start states estimated by the model `values` from their first
+    `nb` steps (`_burnin_states`). Fitting from the noisy data-derived states instead biases the
+    parameters (errors in variables: the fit trades model error for start-state noise)."""
+    if nb <= 0:
+        return [fw]
+    vals = {k: np.array([v]) for k, v in values.items()}
+    x0 = _burnin_states(base, vals, fw.g, fw.starts, nb)
+    return [F.Windows(fw.g, fw.starts, fw.k_steps, x0, nb)]
+
+
+def _fit_burn(base, fw: F.Windows, nb: int, start_values: dict, effect_names: tuple[str, ...],
+              nfev: int, passes: int = 1) -> tuple[F.FitResult, list[F.Windows]]:
+    """`_fit_with` on burn-in start states, re-estimated from the current values each pass."""
+    vals = dict(start_values)
+    fr = None
+    for _ in range(passes):
+        wins = _burn_windows(base, {**{k: getattr(base, k) for k in SYSID_PARAMS}, **vals}, fw, nb)
+        fr = _fit_with(base, wins, vals, effect_names, nfev)
+        vals = dict(fr.values)
+    return fr, wins
+
+
 def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None,
              opts: Optional[Options] = None, progress: Optional[Callable[[str], None]] = None) -> dict:
     """Run the whole diagnosis; returns the contract section 8 object (plus extra keys)."""
@@ -417,7 +520,11 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
         g_ho = g_id
     else:
         ident_blocks, held_blocks, g_ho = None, None, g_val
-    fw = _thin(F.make_windows(g_id, opts.fit_horizon_s, opts.fit_stride_s, ident_blocks), opts.max_fit_windows)
+    nb = int(round(opts.burn_s / g_id.dt)) if opts.burn_s > 0 else 0
+    # fit windows: a burn-in segment (start-state estimate) then the fit horizon, all inside
+    # the identification blocks
+    fw = _thin(F.make_windows(g_id, opts.fit_horizon_s + nb * g_id.dt, opts.fit_stride_s, ident_blocks),
+               opts.max_fit_windows)
     ew = _with_burnin(F.make_windows(g_ho, opts.horizon_s, opts.eval_stride_s, held_blocks), opts.burn_s)
     if fw.starts.size < 5 or ew.starts.size < 5:
         raise ValueError(f"too little usable data: {fw.starts.size} identification and "
@@ -427,11 +534,16 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
     boot_block = max(1, int(round(opts.horizon_s / opts.eval_stride_s)), int(ew.starts.size // 12))
     say(f"nominal fit on {fw.starts.size} windows of {opts.fit_horizon_s:g} s; "
         f"{ew.starts.size} held-out windows")
-    nom = _fit_with(base, fwins, {}, (), opts.nominal_nfev)
+    nom = _fit_with(base, fwins, {}, (), opts.nominal_nfev)   # from the data-derived states
+    nom, _ = _fit_burn(base, fw, nb, nom.values, (), opts.effect_nfev, passes=NOMINAL_BURN_PASSES)
     nom_vals = {k: nom.values[k] for k in SYSID_PARAMS}
+    nom_w = _burn_windows(base, nom_vals, fw, nb)
     base_sc = score(base, nom_vals, ewins, opts.burn_s)
-    floor = float(math.sqrt(2) * g_ho.noise_std[0]) if np.isfinite(g_ho.noise_std[0]) else float("nan")
-    say(f"baseline held-out k-step gap {base_sc.rmse_xy * 100:.2f} cm (noise floor ~{floor * 100:.2f} cm)")
+    pose_floor = float(math.sqrt(2) * g_ho.noise_std[0]) if np.isfinite(g_ho.noise_std[0]) else float("nan")
+    kfloor = kstep_floor(base, nom_vals, ewins, np.random.default_rng(opts.seed + 1), opts.burn_s)
+    floor = kfloor if np.isfinite(kfloor) else pose_floor
+    say(f"baseline held-out k-step gap {base_sc.rmse_xy * 100:.2f} cm (k-step noise floor {floor * 100:.2f} cm, "
+        f"pose noise {pose_floor * 100:.2f} cm)")
     # free run: 10 s open-loop segments on the held-out data
     free_w = _with_burnin(F.make_windows(g_ho, 10.0, 10.0, held_blocks, min_valid=0.5), opts.burn_s)
 
@@ -451,9 +563,9 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
         grid = _profile_grid(eff, base)
         start = dict(nom_vals)
         if grid:
-            costs = F.cost_of(base, [{**nom_vals, **gv} for gv in grid], fwins)
+            costs = F.cost_of(base, [{**nom_vals, **gv} for gv in grid], nom_w)
             start.update(grid[int(np.argmin(costs))])
-        fr = _fit_with(base, fwins, start, (eff,), opts.effect_nfev)
+        fr, _ = _fit_burn(base, fw, nb, start, (eff,), opts.effect_nfev)
         sc = score(base, fr.values, ewins, opts.burn_s)
         p, lo, hi = bootstrap_shrink(base_sc, sc, boot_block, rng)
         sh_raw = _shrink(base_sc.rmse_xy, sc.rmse_xy)
@@ -466,13 +578,15 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
         out_cands.append({"effect": eff, "params": params, "stderr": se, "rmse_xy": sc.rmse_xy,
                           "rmse_yaw": sc.rmse_yaw, "gap_xy": sc.gap_xy(floor), "shrink_pct": sh,
                           "shrink_raw_pct": sh_raw, "shrink_raw_ci90_pct": [lo, hi],
+                          "removed_xy": removed_xy(base_sc, sc),
                           "p_value": p, "significant": sig,
                           "nominal": {k: fr.values[k] for k in SYSID_PARAMS}})
         say(f"[{i + 1}/{n_c}] {eff:<22} held-out {sc.rmse_xy * 100:6.2f} cm  shrink {sh:6.1f} % (raw {sh_raw:5.1f} %)  "
             f"p={p:.4f}")
     # relevance, then significance: Bonferroni over the candidates whose raw held-out shrink
     # reaches MIN_SHRINK_PCT (the others cannot be selected anyway)
-    contenders = [c for c in out_cands if c["shrink_raw_pct"] >= MIN_SHRINK_PCT]
+    need = min_removed(floor)
+    contenders = [c for c in out_cands if c["shrink_raw_pct"] >= MIN_SHRINK_PCT and c["removed_xy"] >= need]
     for c in contenders:
         c["material"] = _material(c["effect"], c["params"], base)
         c["significant"] = bool(c["p_value"] < ALPHA / len(contenders) and c["material"])
@@ -480,7 +594,7 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
     # unconverged effect invites a compensating second one), then rank again
     for c in sorted([c for c in out_cands if c["significant"]], key=lambda c: -c["shrink_pct"])[:REFINE_TOP]:
         eff = c["effect"]
-        fr = _fit_with(base, fwins, cands[eff].values, (eff,), opts.nominal_nfev)
+        fr, _ = _fit_burn(base, fw, nb, cands[eff].values, (eff,), opts.nominal_nfev)
         sc = score(base, fr.values, ewins, opts.burn_s)
         if sc.rmse_xy < cands[eff].score.rmse_xy:
             p, lo, hi = bootstrap_shrink(base_sc, sc, boot_block, rng)
@@ -490,6 +604,7 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
                       "rmse_xy": sc.rmse_xy, "rmse_yaw": sc.rmse_yaw, "gap_xy": sc.gap_xy(floor),
                       "shrink_pct": _shrink(base_sc.gap_xy(floor), sc.gap_xy(floor)),
                       "shrink_raw_pct": _shrink(base_sc.rmse_xy, sc.rmse_xy), "shrink_raw_ci90_pct": [lo, hi],
+                      "removed_xy": removed_xy(base_sc, sc),
                       "p_value": p, "nominal": {k: fr.values[k] for k in SYSID_PARAMS}, "refined": True})
             c["significant"] = bool(c["significant"] and p < ALPHA)
             say(f"refined {eff}: held-out {sc.rmse_xy * 100:.2f} cm, shrink {c['shrink_pct']:.1f} %")
@@ -511,7 +626,8 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
         while pool and len(cur_effects) < MAX_EFFECTS:
             # screen every remaining effect on top of the current model (profile grid on the
             # identification windows, one batched evaluation), then fit the most promising
-            cur_cost = float(F.cost_of(base, [cur_vals], fwins)[0])
+            cur_w = _burn_windows(base, cur_vals, fw, nb)
+            cur_cost = float(F.cost_of(base, [cur_vals], cur_w)[0])
             gains = []
             for eff in pool:
                 cur_eff_vals = {k: cur_vals[k] for e in cur_effects for k in EFFECT_INTERNAL[e]}
@@ -520,26 +636,26 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
                     # its own joint fit (nominal parameters too) plus the current effects: the
                     # nominal may have absorbed part of this effect (e.g. tau_delta for latency)
                     {**cands[eff].values, **cur_eff_vals}]
-                costs = F.cost_of(base, [{**cur_vals, **gv} for gv in grid], fwins)
+                costs = F.cost_of(base, [{**cur_vals, **gv} for gv in grid], cur_w)
                 j = int(np.argmin(costs))
                 start = dict(cur_vals)
                 start.update(grid[j])
                 # a short joint fit ranks the additions (fixed-nominal grids are myopic when the
                 # nominal parameters absorbed part of the effect)
-                short = _fit_with(base, fwins, start, cur_effects + (eff,), SCREEN_NFEV)
+                short = _fit_with(base, cur_w, start, cur_effects + (eff,), SCREEN_NFEV)
                 gains.append((cur_cost - short.cost, eff, short.values))
             gains.sort(key=lambda t: -t[0])
             say(f"forward selection: screened {len(pool)} additions to {'+'.join(cur_effects)}; fitting "
                 + ", ".join(e for _, e, _ in gains[:SCREEN_TOP]))
             trials = []
             for gain, eff, vals0 in gains[:SCREEN_TOP]:
-                fr = _fit_with(base, fwins, vals0, cur_effects + (eff,), opts.effect_nfev)
+                fr, _ = _fit_burn(base, fw, nb, vals0, cur_effects + (eff,), opts.effect_nfev)
                 sc = score(base, fr.values, ewins, opts.burn_s)
                 p, _, _ = bootstrap_shrink(cur_sc, sc, boot_block, rng)
                 trials.append((eff, fr, sc, p, _shrink(cur_sc.rmse_xy, sc.rmse_xy)
                                if _material(eff, to_contract(eff, {k: fr.values[k] for k in EFFECT_INTERNAL[eff]}), base)
                                else 0.0))
-            relevant = [t for t in trials if t[4] >= MIN_SHRINK_PCT]
+            relevant = [t for t in trials if t[4] >= MIN_SHRINK_PCT and removed_xy(cur_sc, t[2]) >= need]
             ok = [t for t in relevant if t[3] < ALPHA / len(relevant)]
             say("  " + ", ".join(f"{t[0]}: {t[4]:.1f} % p={t[3]:.4f}" for t in trials))
             if not ok:
@@ -562,7 +678,8 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
     where_final = where(final_sc, ewins, base) if selected else None
     result = {
         "baseline": {"rmse_xy": base_sc.rmse_xy, "rmse_yaw": base_sc.rmse_yaw, "horizon_s": opts.horizon_s,
-                     "free_run_10s": free_rmse(nom_vals), "noise_floor_xy": floor,
+                     "free_run_10s": free_rmse(nom_vals), "noise_floor_xy": pose_floor,
+                     "kstep_floor_xy": floor,
                      "gap_xy": base_sc.gap_xy(floor)},
         "nominal": {"params": nom_vals, "stderr": {k: nom.stderr.get(k) for k in SYSID_PARAMS}},
         "where": where_base,
@@ -581,11 +698,16 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
                                     "windows": int(fw.starts.size)},
                  "held_out": {"source": g_ho.source, "blocks": held_blocks, "windows": int(ew.starts.size),
                               "counts": g_ho.counts}},
-        "method": {"gap": "gap_xy = sqrt(MSE_xy - noise_floor_xy^2): the prediction error above the "
-                          "measurement noise (noise_floor_xy = sqrt(2)*robust pose noise std); shrink_pct is "
-                          "the shrink of gap_xy, shrink_raw_pct that of rmse_xy",
+        "method": {"gap": "gap_xy = sqrt(MSE_xy - kstep_floor_xy^2): the model-attributable prediction error, "
+                          "above what a perfect model would show under this log's noise (kstep_floor_xy: a noise "
+                          "twin of the held-out data simulated by the nominal model, noised with the log's raw "
+                          "pose noise, prepared and scored the same way; noise_floor_xy = sqrt(2)*pose noise "
+                          "std is its pose-noise part only); shrink_pct is the shrink of gap_xy (headline), "
+                          "shrink_raw_pct that of rmse_xy (noise included)",
                    "significance": f"block bootstrap over consecutive held-out windows ({boot_block} windows a block, "
-                                   f"{N_BOOT} resamples): raw shrink >= {MIN_SHRINK_PCT:g} % and p < {ALPHA}/(number of "
+                                   f"{N_BOOT} resamples): raw shrink >= {MIN_SHRINK_PCT:g} %, removed error sqrt(MSE_before - "
+                                   f"MSE_after) >= {need * 1000:.2f} mm (max({MIN_REMOVED_M * 1000:g} mm, "
+                                   f"{MIN_REMOVED_FLOOR_FRAC:g} x k-step floor)) and p < {ALPHA}/(number of "
                                    f"candidates reaching that shrink)",
                    "metric": f"k-step-ahead ({opts.horizon_s:g} s) position RMS over all predicted "
                              f"samples of windows every {opts.eval_stride_s:g} s, data-derived start states"},

@@ -45,6 +45,10 @@ class GridLog:
     noise_std: np.ndarray
     source: str = ""
     counts: dict = field(default_factory=dict)
+    row_t: np.ndarray | None = None
+    """Stamps of the log's valid pose rows (same origin as `t`), for noise twins."""
+    row_noise_std: np.ndarray | None = None
+    """(3,) robust noise std of the raw pose rows (third differences), m, m, rad."""
 
     def __len__(self) -> int:
         return int(self.t.shape[0])
@@ -117,6 +121,24 @@ def _mad_std(r: np.ndarray) -> float:
     return float(1.4826 * np.median(np.abs(r - np.median(r))))
 
 
+def _row_noise(tp: np.ndarray, pp: np.ndarray) -> np.ndarray:
+    """Robust pose noise std of the raw rows from third differences of consecutive rows of
+    (nearly) equal spacing: var(d3) = 20 sigma^2 for white noise, the motion's jerk term is
+    negligible at mocap rates."""
+    if tp.size < 10:
+        return np.full(3, np.nan)
+    d = np.diff(tp)
+    med = float(np.median(d))
+    ok = np.all(np.abs(np.stack([d[:-2], d[1:-1], d[2:]]) - med) < 0.25 * med, axis=0)
+    d3 = pp[3:] - 3 * pp[2:-1] + 3 * pp[1:-2] - pp[:-3]
+    d3 = d3[ok]
+    if d3.shape[0] < 10:
+        return np.full(3, np.nan)
+    mad = 1.4826 * np.median(np.abs(d3 - np.median(d3, axis=0)), axis=0) / np.sqrt(20.0)
+    sxy = float(np.sqrt(0.5 * (mad[0] ** 2 + mad[1] ** 2)))
+    return np.array([sxy, sxy, float(mad[2])])
+
+
 def prepare(t, pose, u, units: str = "pwm", dt_s: float | None = None, max_gap_s: float | None = None,
             source: str = "") -> GridLog:
     """Prepare raw log arrays (t (M,), pose (M, 3), u (M, 2)) for the diagnosis."""
@@ -154,6 +176,7 @@ def prepare(t, pose, u, units: str = "pwm", dt_s: float | None = None, max_gap_s
     counts["stale"] = int(drop.sum())
     tp, pp = tp[~drop], pp[~drop]
     pp[:, 2] = robust_unwrap(pp[:, 2])
+    row_noise = _row_noise(tp, pp)
     dt = float(dt_s) if dt_s else max(0.05, round(native, 4))
     gap = max(gap, 1.5 * dt)
     grid = np.arange(tp[0], tp[-1] - 1e-9, dt)
@@ -205,7 +228,7 @@ def prepare(t, pose, u, units: str = "pwm", dt_s: float | None = None, max_gap_s
     est[:, 3] = c * xd + s * yd
     est[:, 4] = -s * xd + c * yd
     est[:, 5] = psid
-    return GridLog(grid - t_start, gp, ug, est, dt, units, noise, source, counts)
+    return GridLog(grid - t_start, gp, ug, est, dt, units, noise, source, counts, tp - t_start, row_noise)
 
 
 def prepare_log(log, dt_s: float | None = None) -> GridLog:

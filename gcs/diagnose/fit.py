@@ -85,6 +85,15 @@ class Windows:
     g: GridLog
     starts: np.ndarray
     k_steps: int
+    x0: np.ndarray | None = None
+    """Optional (S, 6) model (CoG) body states at the starts (default: the data-derived ones)."""
+    nb: int = 0
+    """With x0: the first `nb` steps are the burn-in the start state was estimated from; the fit
+    re-estimates the start state for every parameter set (linearised, see `_Problem`)."""
+
+    def predict(self, base: VehicleParams, vals: dict, b: int) -> np.ndarray:
+        x0 = None if self.x0 is None else np.broadcast_to(self.x0[None], (b,) + self.x0.shape)
+        return predict_windows(base, vals, self.g, self.starts, self.k_steps, x0=x0)
 
     def measured(self) -> np.ndarray:
         idx = self.starts[:, None] + np.arange(self.k_steps + 1)[None, :]
@@ -135,9 +144,45 @@ class _Problem:
         self.meas = [w.measured() for w in wins]
         self.masks = [np.isfinite(m).all(axis=-1) for m in self.meas]
         self.z_prior = z_prior
+        self.proj = [None] * len(wins)
         self.prior_idx = np.array([i for i, s in enumerate(specs) if s.kind == "log"], dtype=int)
         self._cache: dict[bytes, np.ndarray] = {}
         self.nsim = 0
+
+    def set_projection(self, z: np.ndarray) -> None:
+        """Start-state re-estimation for windows with a burn-in (variable projection).
+
+        At the parameters z: J (S, M, 6), the sensitivity of each window's scaled residuals to
+        its six start states. Every later residual r(p) is corrected by the Gauss-Newton step
+        of the start state on the burn-in rows, r + J dx, dx = -(Jb'Jb)^-1 Jb' rb: the start
+        state follows the parameters (to first order) instead of holding the parameters at the
+        values it was estimated with."""
+        vals = self.values_batch(z[None])
+        h = 1e-3
+        for i, w in enumerate(self.wins):
+            if w.x0 is None or w.nb <= 0:
+                continue
+            xs = np.repeat(w.x0[None], 7, axis=0)
+            for j in range(6):
+                xs[j + 1, :, j] += h
+            v7 = {k: np.repeat(a, 7) for k, a in vals.items()}
+            pred = predict_windows(self.base, v7, w.g, w.starts, w.k_steps, x0=xs)
+            e = self._scaled(pred, i)                       # (7, S, M)
+            jac = np.moveaxis((e[1:] - e[0][None]) / h, 0, -1)  # (S, M, 6)
+            mb = (w.nb + 1) * 3
+            jb = jac[:, :mb]
+            jtj = np.einsum("smi,smj->sij", jb, jb) + 1e-9 * np.eye(6)
+            try:
+                gain = np.linalg.solve(jtj, np.swapaxes(jb, 1, 2))   # (S, 6, mb)
+            except np.linalg.LinAlgError:
+                continue
+            self.proj[i] = (jac, gain, mb)
+
+    def _scaled(self, pred, i):
+        e = window_errors(pred, self.meas[i][None])
+        e[..., 2] *= YAW_WEIGHT_M
+        e = np.where(self.masks[i][None, ..., None], e, 0.0)
+        return e.reshape(pred.shape[0], pred.shape[1], -1) / RESID_SCALE_M
 
     def values_batch(self, zs: np.ndarray) -> dict[str, np.ndarray]:
         vals = {k: np.full(zs.shape[0], v) for k, v in self.fixed.items()}
@@ -149,12 +194,15 @@ class _Problem:
         vals = self.values_batch(zs)
         outs = []
         for w, meas, mask in zip(self.wins, self.meas, self.masks):
-            pred = predict_windows(self.base, vals, w.g, w.starts, w.k_steps)
+            pred = w.predict(self.base, vals, zs.shape[0])
             self.nsim += 1
-            e = window_errors(pred, meas[None])
-            e[..., 2] *= YAW_WEIGHT_M
-            e = np.where(mask[None, ..., None], e, 0.0)
-            outs.append(e.reshape(zs.shape[0], -1) / RESID_SCALE_M)
+            i = len(outs)
+            r = self._scaled(pred, i)                        # (B, S, M)
+            if self.proj[i] is not None:
+                jac, gain, mb = self.proj[i]
+                dx = -np.einsum("sim,bsm->bsi", gain, r[..., :mb])
+                r = r + np.einsum("smi,bsi->bsm", jac, dx)
+            outs.append(r.reshape(zs.shape[0], -1))
         prior = PRIOR_WEIGHT * (zs[:, self.prior_idx] - self.z_prior[self.prior_idx])
         outs.append(prior)
         return np.concatenate(outs, axis=1)
@@ -184,6 +232,7 @@ def fit(base: VehicleParams, specs: list[ParamSpec], wins: list[Windows], start:
     lo = np.array([s.lo for s in specs])
     hi = np.array([s.hi for s in specs])
     z0 = np.clip(z0, lo, hi)
+    prob.set_projection(z0)
     res = least_squares(prob.fun, z0, jac=prob.jac, bounds=(lo, hi), method="trf",
                         max_nfev=max_nfev, x_scale=1.0)
     z = res.x
@@ -214,7 +263,7 @@ def cost_of(base: VehicleParams, values_list: list[dict[str, float]], wins: list
     for w in wins:
         meas = w.measured()
         mask = np.isfinite(meas).all(axis=-1)
-        pred = predict_windows(base, vals, w.g, w.starts, w.k_steps)
+        pred = w.predict(base, vals, len(values_list))
         e = window_errors(pred, meas[None])
         e[..., 2] *= YAW_WEIGHT_M
         e = np.where(mask[None, ..., None], e, 0.0) / RESID_SCALE_M

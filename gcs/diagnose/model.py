@@ -23,13 +23,17 @@ from typing import Mapping
 import numpy as np
 from scipy.signal import lfilter
 
-from sitl_rover import dynamics as _dyn
+from sitl_rover.dynamics import H_MAX_S, local_rate, step_from_targets
 from sitl_rover.effects import EFFECT_PARAMS, Effects
 from sitl_rover.vehicle import ID, IW, SYSID_PARAMS, VehicleParams
 
 from .data import GridLog
 
 STEER_WARMUP_S = 2.5
+STIFF_GAIN = 1.0
+"""Substep h <= STIFF_GAIN / `dynamics.local_rate` (and <= `dynamics.H_MAX_S`): the diagnosis's
+own accuracy rule (RK4 is stable to 2.78; 1.0 keeps the integration error far below the mocap
+noise, so the predictions do not depend on any simulator's exact substep count)."""
 
 EFFECT_INTERNAL: dict[str, tuple[str, ...]] = {
     "latency": ("delay_s",),
@@ -71,33 +75,20 @@ def to_contract(effect: str, vals: Mapping[str, float]) -> dict[str, float]:
 assert set(EFFECT_INTERNAL) == set(EFFECT_PARAMS)
 
 
-def _local_rate(vx, rw, params: VehicleParams):
-    """Largest local rate per element (1/s): the formula of `dynamics._n_substeps`, with the
-    tyre terms scaled by the kinematic/dynamic blend weight (at standstill the tyres are
-    blended out, so their 1/v stiffness does not bind there)."""
-    avx = np.abs(vx)
-    v = np.maximum(avx, params.v_kin_lo)
-    z = np.clip((avx - params.v_kin_lo) / (params.v_kin_hi - params.v_kin_lo), 0.0, 1.0)
-    wb = z * z * (3.0 - 2.0 * z)
-    slip = params.C_sigma / (params.m * np.maximum(np.maximum(np.abs(rw), avx), params.v_slip_min))
-    lat = wb * params.C_alpha * 2.0 / (params.m * v)
-    yaw = wb * params.C_alpha * (params.l_f ** 2 + params.l_r ** 2) / (params.inertia * v)
-    return np.maximum(np.maximum(slip, lat), np.maximum(yaw, 1.0 / _dyn.TAU_KIN_S))
-
-
 def _step(state, d_tgt, w_tgt, dt_s: float, params: VehicleParams, effects: Effects):
     """`sitl_rover.dynamics.rc_dynamic_step` given the actuator targets, with batched nominal
-    parameters: the same stage formulas (`_actuators_at`, `_derivatives`) and substep rule
-    (h <= H_MAX_S and h * local rate <= 1), applied per bucket of windows with similar
+    parameters (`dynamics.step_from_targets`) and the substep rule h <= H_MAX_S and
+    h * `dynamics.local_rate` <= STIFF_GAIN, applied per bucket of windows with similar
     stiffness (a window at standstill does not force tiny substeps on all the others); the
     short substeps after a steering change use the batch's largest `tau_delta`."""
     if dt_s <= 0:
         return state
     vx = state[..., 3]
     w0 = state[..., IW]
-    rate = _local_rate(vx, params.r_wheel * np.maximum(np.abs(w0), np.abs(w_tgt)), params)
+    rate = local_rate(vx, params.r_wheel * np.maximum(np.abs(w0), np.abs(w_tgt)), params, np)
+    rate = np.broadcast_to(rate, vx.shape)
     rate_w = np.max(rate.reshape(-1, rate.shape[-1]), axis=0)  # per window (last axis)
-    h_w = np.minimum(_dyn.H_MAX_S, _dyn._STIFF_GAIN / rate_w)
+    h_w = np.minimum(H_MAX_S, STIFF_GAIN / rate_w)
     n_w = np.maximum(1, np.ceil(dt_s / h_w - 1e-9)).astype(int)
     bucket = np.ceil(np.log2(n_w)).astype(int)
     out = np.empty_like(state)
@@ -111,7 +102,7 @@ def _step(state, d_tgt, w_tgt, dt_s: float, params: VehicleParams, effects: Effe
 
 def _step_n(state, d_tgt, w_tgt, dt_s, n, params, effects):
     with np.errstate(over="ignore", invalid="ignore"):
-        return _dyn.step_from_targets(state, d_tgt, w_tgt, dt_s, params, effects, n_substeps=n)
+        return step_from_targets(state, d_tgt, w_tgt, dt_s, params, effects, n_substeps=n)
 
 
 def _steer_step(s0, target, tau, inv_rate, h):
