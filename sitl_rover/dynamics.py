@@ -91,8 +91,13 @@ def _actuators_at(steer0, w0, d_tgt, w_tgt, elapsed, params, effects, xp):
     return steer, _first_order(w0, w_tgt, params.tau_omega, elapsed, xp)
 
 
-def _derivatives(psi, vx, vy, r, w, steer, params: VehicleParams, effects: Effects, xp):
-    """Body derivatives (dX, dY, dpsi, dvx, dvy, dr): thesis eq. 3.8 with eq. 2.12 kinematics."""
+def _derivatives(psi, vx, vy, r, w, steer, params: VehicleParams, effects: Effects, xp,
+                 steer_trig=None):
+    """Body derivatives (dX, dY, dpsi, dvx, dvy, dr): thesis eq. 3.8 with eq. 2.12 kinematics.
+
+    `steer_trig` = (cos, sin) of `steer` when the caller has them (RK4 stages 2 and 3 share
+    the steering angle).
+    """
     m, iz, lf, lr = params.m, params.inertia, params.l_f, params.l_r
     c, s = xp.cos(psi), xp.sin(psi)
     dx = vx * c - vy * s
@@ -100,12 +105,18 @@ def _derivatives(psi, vx, vy, r, w, steer, params: VehicleParams, effects: Effec
 
     avx = xp.abs(vx)
     lo, hi = params.v_kin_lo, params.v_kin_hi
-    z = xp.minimum(xp.maximum((avx - lo) / (hi - lo), 0.0), 1.0)  # not clip: numpy's wrapper is slow
-    wb = z * z * (3.0 - 2.0 * z)  # smoothstep: 0 kinematic, 1 dynamic
+    # all members above the blend band: the dynamic model alone (skips the kinematic terms)
+    dynamic = bool(xp.min(avx) >= hi) if xp is np else avx >= hi
+    if dynamic:
+        vx_safe = vx
+    else:
+        z = xp.minimum(xp.maximum((avx - lo) / (hi - lo), 0.0), 1.0)  # not clip: numpy's is slow
+        wb = z * z * (3.0 - 2.0 * z)  # smoothstep: 0 kinematic, 1 dynamic
+        # vx is floored where the blend has switched the tyres off
+        vx_safe = xp.where(avx < lo, xp.where(vx < 0, -lo, lo), vx)
 
     # Tyres (eq. 2.2-2.4). atan(./vx) equals the contract's atan2 for vx > 0 and is the usual
-    # symmetric form in reverse; vx is floored where the blend has switched the tyres off.
-    vx_safe = xp.where(avx < lo, xp.where(vx < 0, -lo, lo), vx)
+    # symmetric form in reverse.
     alpha_f = steer - xp.arctan((vy + lf * r) / vx_safe)
     alpha_r = -xp.arctan((vy - lr * r) / vx_safe)
     f_yf = params.C_alpha * alpha_f
@@ -119,10 +130,14 @@ def _derivatives(psi, vx, vy, r, w, steer, params: VehicleParams, effects: Effec
     sigma = xp.minimum(xp.maximum((rw - vx) / denom, -1.0), 1.0)
     f_xr = params.C_sigma * sigma
 
-    cd, sd = xp.cos(steer), xp.sin(steer)
+    cd, sd = (xp.cos(steer), xp.sin(steer)) if steer_trig is None else steer_trig
+    f_yf_cd = f_yf * cd
+    dvy_dyn = (f_yf_cd + f_yr) / m - r * vx
+    dr_dyn = (lf * f_yf_cd - lr * f_yr) / iz
+    if dynamic:
+        dvx = (f_xr - f_yf * sd - params.mu * vx * avx) / m + r * vy
+        return dx, dy, r, dvx, dvy_dyn, dr_dyn
     dvx = (f_xr - wb * f_yf * sd - params.mu * vx * avx) / m + r * vy
-    dvy_dyn = (f_yf * cd + f_yr) / m - r * vx
-    dr_dyn = (lf * f_yf * cd - lr * f_yr) / iz
     tan_d = xp.tan(xp.minimum(xp.maximum(steer, -1.4), 1.4))
     r_kin = vx * tan_d / (lf + lr)
     vy_kin = lr * r_kin
@@ -173,6 +188,13 @@ def _n_substeps(dt_s: float, vx, rw, params: VehicleParams, xp) -> int:
     return max(1, int(math.ceil(dt_s / h - 1e-9)))
 
 
+def substeps_for(dt_s: float, vx, rw, params: VehicleParams) -> int:
+    """RK4 substeps per `dt_s` step that the stiffness rule asks for at forward speed(s) vx
+    (m/s) and wheel rim speed(s) rw (m/s); the largest over any batched values/parameters.
+    A caller that needs a fixed schedule (a fit) passes it to `simulate_grid`."""
+    return _n_substeps(dt_s, np.asarray(vx, float), np.asarray(rw, float), params, np)
+
+
 _TRANSIENT_RAD = 1e-6
 """A steering error above this (rad) at a step start gets the short transient substeps."""
 _TRANSIENT_TAUS = 6.0
@@ -185,60 +207,69 @@ def _substep_schedule(dt_s: float, n: int, transient: bool, params: VehicleParam
     """(start, length) of the RK4 substeps over one step.
 
     After a steering command change the servo settles within a few `tau_delta` (1.3 ms): that
-    transient gets its own short substeps so the stages see it, then `n` uniform substeps.
+    transient gets its own substep over the first min(6 tau_delta, dt/2) so the stages see
+    it, then `n` uniform substeps. The split point is continuous in tau_delta, so a fitted
+    tau_delta sees a continuous cost.
     """
     sched = []
     t0 = 0.0
     if transient:
-        t1 = min(dt_s, _TRANSIENT_TAUS * float(np.max(params.tau_delta)))
-        if t1 < dt_s * 0.5:
-            h1 = t1 / _TRANSIENT_SUBSTEPS
-            sched = [(k * h1, h1) for k in range(_TRANSIENT_SUBSTEPS)]
-            t0 = t1
+        t1 = min(0.5 * dt_s, _TRANSIENT_TAUS * float(np.max(params.tau_delta)))
+        h1 = t1 / _TRANSIENT_SUBSTEPS
+        sched = [(k * h1, h1) for k in range(_TRANSIENT_SUBSTEPS)]
+        t0 = t1
     h = (dt_s - t0) / n
     sched += [(t0 + k * h, h) for k in range(n)]
     return sched
 
 
 def rc_dynamic_step(state, u, dt_s: float, params: VehicleParams,
-                    effects: Effects = NO_EFFECTS, t_s: float = 0.0) -> np.ndarray:
+                    effects: Effects = NO_EFFECTS, t_s: float = 0.0,
+                    n_substeps: int | None = None, transient: bool | None = None) -> np.ndarray:
     """Advance the RC dynamic model (thesis eq. 3.8) by `dt_s` under a held input.
 
     state: (..., 8); u: (..., 2) ``[steer_pwm, throttle_pwm]``; returns the new state (..., 8).
     `t_s` is the time since the log/run start (used by `battery_sag` only). The `latency`
     effect is the caller's: pass the command in effect (`delayed_command`, `simulate_grid`).
+    `n_substeps` and `transient` fix the substep schedule (see `step_from_targets`).
     """
     state = np.asarray(state, dtype=float)
     u = np.asarray(u, dtype=float)
     if dt_s <= 0:
         return state.copy()
     d_tgt, w_tgt = actuator_targets(u[..., 0], u[..., 1], params, effects, t_s, np)
-    return step_from_targets(state, d_tgt, w_tgt, dt_s, params, effects)
+    return step_from_targets(state, d_tgt, w_tgt, dt_s, params, effects, n_substeps, transient)
 
 
 def step_from_targets(state, d_tgt, w_tgt, dt_s: float, params: VehicleParams,
-                      effects: Effects = NO_EFFECTS, n_substeps: int | None = None) -> np.ndarray:
+                      effects: Effects = NO_EFFECTS, n_substeps: int | None = None,
+                      transient: bool | None = None) -> np.ndarray:
     """`rc_dynamic_step` given the actuator targets (rad, rad/s) instead of the commands.
 
     For callers that transform the commands themselves (the diagnosis fits effect parameters
     per window). `n_substeps` (uniform RK4 substeps after any steering transient) defaults to
-    the stiffness rule of `_n_substeps`.
+    the stiffness rule of `_n_substeps` on the current state; `transient` (whether the first
+    substep covers a steering transient) defaults to "some member's steering is away from its
+    target". A fit passes both, so its cost does not jump where the state-dependent rule
+    switches.
     """
     x, y, psi = state[..., IX], state[..., IY], state[..., IPSI]
     vx, vy, r = state[..., IVX], state[..., IVY], state[..., IR]
     w0, steer0 = state[..., IW], state[..., ID]
     n = n_substeps if n_substeps is not None else _n_substeps(
         dt_s, vx, params.r_wheel * np.maximum(np.abs(w0), np.abs(w_tgt)), params, np)
-    transient = bool(np.any(np.abs(steer0 - d_tgt) > _TRANSIENT_RAD))
+    if transient is None:
+        transient = bool(np.any(np.abs(steer0 - d_tgt) > _TRANSIENT_RAD))
     for t0, h in _substep_schedule(dt_s, n, transient, params):
         st1, w1 = _actuators_at(steer0, w0, d_tgt, w_tgt, t0, params, effects, np)
         st2, w2 = _actuators_at(steer0, w0, d_tgt, w_tgt, t0 + 0.5 * h, params, effects, np)
         st4, w4 = _actuators_at(steer0, w0, d_tgt, w_tgt, t0 + h, params, effects, np)
         k1 = _derivatives(psi, vx, vy, r, w1, st1, params, effects, np)
+        trig2 = (np.cos(st2), np.sin(st2))
         k2 = _derivatives(psi + 0.5 * h * k1[2], vx + 0.5 * h * k1[3], vy + 0.5 * h * k1[4],
-                          r + 0.5 * h * k1[5], w2, st2, params, effects, np)
+                          r + 0.5 * h * k1[5], w2, st2, params, effects, np, trig2)
         k3 = _derivatives(psi + 0.5 * h * k2[2], vx + 0.5 * h * k2[3], vy + 0.5 * h * k2[4],
-                          r + 0.5 * h * k2[5], w2, st2, params, effects, np)
+                          r + 0.5 * h * k2[5], w2, st2, params, effects, np, trig2)
         k4 = _derivatives(psi + h * k3[2], vx + h * k3[3], vy + h * k3[4], r + h * k3[5],
                           w4, st4, params, effects, np)
         g = h / 6.0
@@ -301,12 +332,16 @@ def delayed_command(hist_t, hist_u, t_s: float, delay_s: float):
 
 
 def simulate_grid(x0, u, dt_s: float, params: VehicleParams, effects: Effects = NO_EFFECTS,
-                  t0_s: float = 0.0, u_before=None) -> np.ndarray:
+                  t0_s: float = 0.0, u_before=None, n_substeps: int | None = None,
+                  command_transients: bool = False) -> np.ndarray:
     """Open-loop run on a regular grid: commands u[k] held over [t_k, t_k + dt).
 
     x0: (..., 8); u: (..., N, 2). Returns states (..., N + 1, 8) at t0 + k*dt. With `latency`
     the applied command over a step is the delayed one, split exactly at the switch instant;
     `u_before` (..., 2) is the command in effect before the grid starts (default u[..., 0, :]).
+    A fixed `n_substeps` with `command_transients` (a steering transient substep exactly where
+    the applied steering command changes) makes the result a smooth function of the
+    parameters and start states (what a fit needs); the default adapts both to the state.
     """
     x = np.asarray(x0, dtype=float)
     u = np.asarray(u, dtype=float)
@@ -323,16 +358,25 @@ def simulate_grid(x0, u, dt_s: float, params: VehicleParams, effects: Effects = 
     def cmd(j):
         return first if j < 0 else u[..., j, :]
 
+    def changed(j):
+        if not command_transients:
+            return None
+        return bool(np.any(cmd(j)[..., 0] != cmd(j - 1)[..., 0])) if j >= 0 else False
+
+    kw = {"n_substeps": n_substeps}
     for k in range(n):
         t = t0_s + k * dt_s
         if delay <= 0:
-            x = rc_dynamic_step(x, u[..., k, :], dt_s, params, effects, t)
+            x = rc_dynamic_step(x, u[..., k, :], dt_s, params, effects, t,
+                                transient=changed(k), **kw)
         elif frac == 0.0:
-            x = rc_dynamic_step(x, cmd(k - m), dt_s, params, effects, t)
+            x = rc_dynamic_step(x, cmd(k - m), dt_s, params, effects, t,
+                                transient=changed(k - m), **kw)
         else:
-            x = rc_dynamic_step(x, cmd(k - m - 1), frac * dt_s, params, effects, t)
+            x = rc_dynamic_step(x, cmd(k - m - 1), frac * dt_s, params, effects, t,
+                                transient=changed(k - m - 1), **kw)
             x = rc_dynamic_step(x, cmd(k - m), (1 - frac) * dt_s, params, effects,
-                                t + frac * dt_s)
+                                t + frac * dt_s, transient=changed(k - m), **kw)
         out[..., k + 1, :] = x
     return out
 

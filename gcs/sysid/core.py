@@ -15,7 +15,7 @@ API (stable; other packages call these)
     Default initial values and bounds for any `VehicleParams` or `Effects` field names
     (thesis Table 4.1 initial guesses for PWM profiles, the profile's values otherwise).
 
-``fit(prep, params, effects=NO_EFFECTS, free=None, segment_s=DEFAULT_SEGMENT_S (4 s),
+``fit(prep, params, effects=NO_EFFECTS, free=None, segment_s=DEFAULT_SEGMENT_S (2.5 s),
       loss="soft_l1", f_scale=None, progress=None, max_nfev=200) -> FitResult``
     Multiple-shooting least squares (`scipy.optimize.least_squares(method="trf")`, bounds,
     robust loss scaled by the noise level). `free` maps names of `VehicleParams` AND/OR
@@ -97,7 +97,7 @@ import scipy.sparse
 import scipy.sparse.linalg
 from scipy.signal import lfilter
 
-from sitl_rover.dynamics import actuator_targets, observe_pose, simulate_grid
+from sitl_rover.dynamics import actuator_targets, observe_pose, simulate_grid, substeps_for
 from sitl_rover.effects import NO_EFFECTS, Effects
 from sitl_rover.vehicle import SYSID_PARAMS, VehicleParams
 
@@ -134,9 +134,11 @@ TAU_DELTA_STEP_FRACTION = 1.0
 DIVERGED_M = 100.0
 """Residuals beyond this (m, rad) or non-finite mean the simulation diverged; clipped here."""
 """Fitted in a second stage only (see `fit`)."""
-DEFAULT_SEGMENT_S = 4.0
+DEFAULT_SEGMENT_S = 2.5
 """Multiple-shooting segment length (s): long enough to carry the slow (speed) dynamics
-with few start unknowns, short enough that a slightly wrong model does not diverge."""
+(tau_omega is about 1 s) with few start unknowns, short enough that a slightly wrong model
+does not diverge. On the 200 s bench log, 4 s segments needed 40 LM iterations (the cost is
+far more curved) against 11 for 2.5 s, with the same accuracy."""
 DENSE_MAX = 1_500_000
 """Largest dense Jacobian (entries) solved with exact trust-region steps; LSMR beyond."""
 _STATE_STEP = np.array([1e-4, 1e-4, 1e-4, 1e-4, 1e-4, 1e-4])
@@ -148,6 +150,12 @@ _FD_STATES = (0, 1, 2, 3, 4, 5)
 so x, y, yaw (0, 1, 2) have exact columns when left out here; kept by simulation because the
 exact columns move the 200 s bench fit along its flat tau_delta valley (same cost level)."""
 _LOG_STEP = 1e-4
+PARAM_PRIOR_LOG_STD = {"tau_delta": math.log(2.0)}
+"""Weak log-normal priors (std of the natural log) centred on the initial value, for
+parameters the data usually cannot pin: a 1-3 ms servo lag is invisible at 50 Hz, and
+unconstrained it wanders along a flat valley (up to the 20 ms bound) dragging C_alpha with
+it by 10-15 %. Data that do see the lag (faster logs, larger lags) override the prior; the
+report lists every prior used (`FitResult.info["priors"]`)."""
 
 FreeSpec = dict  # name -> (init, lo, hi)
 
@@ -269,6 +277,8 @@ class _Problem:
     sigma: np.ndarray           # (3,) residual scale per channel
     vx_start: float = 0.0       # forward speed at the log start (sets the initial wheel speed)
     groups: tuple = ()          # segment index groups simulated separately (slow / moving)
+    group_vmin: tuple = ()      # slowest smoothed data speed in each group (m/s)
+    n_frozen: Optional[tuple] = None  # fixed RK4 substeps per group once the fit settles
 
 
 def _segments(prep: Prepared, segment_s: float, min_s: float = 0.5):
@@ -338,8 +348,9 @@ def _build(prep: Prepared, segment_s: float, sigma=None) -> _Problem:
     vmin = np.array([sp[a:a + n + 1].min() for a, n in zip(starts, lens)])
     slow = vmin < 0.12
     groups = tuple(g for g in (np.flatnonzero(~slow), np.flatnonzero(slow)) if g.size)
+    group_vmin = tuple(float(vmin[g].min()) for g in groups)
     return _Problem(prep, starts, int(lens.max()), lens, w_free, seg_c, k, lam, idx, sig,
-                    vx_start, groups)
+                    vx_start, groups, group_vmin)
 
 
 def _effective_commands(prep: Prepared, params: VehicleParams, effects: Effects):
@@ -505,15 +516,33 @@ def _simulate_batch(pb: _Problem, plist: list[VehicleParams], effects: Effects,
                 kw[f] = vals[:, None]
         par = plist[0].replace(**kw) if kw else plist[0]
     states = np.empty((P, S, n + 1, 8))
-    for g in (pb.groups or (np.arange(S),)):
+    # a fixed substep schedule per group (from the group's slowest data speed and the
+    # parameters, transients where the steering command changes): the predictions are then
+    # smooth in the parameters and start states, which the solver's steps rely on (the
+    # state-adaptive rule makes the cost jump and the iterations crawl)
+    for i, (g, vmin) in enumerate(zip(pb.groups or (np.arange(S),), pb.group_vmin or (0.0,))):
+        n_sub = pb.n_frozen[i] if pb.n_frozen else substeps_for(dt, 0.8 * vmin, 0.0, par)
         states[:, g] = simulate_grid(x0[:, g], np.broadcast_to(useg[g], (P,) + useg[g].shape),
                                      dt, par, eff, 0.0,
-                                     np.broadcast_to(ub[g], (P,) + ub[g].shape))
+                                     np.broadcast_to(ub[g], (P,) + ub[g].shape),
+                                     n_substeps=n_sub, command_transients=True)
     pose = observe_pose(states, effects)  # (P, S, n+1, 3)
     a = pose[:, pb.m_seg, pb.m_k]
     b = pose[:, pb.m_seg, pb.m_k + 1]
     lam = pb.m_lam[None, :, None]
     return (1 - lam) * a + lam * b
+
+
+def _substeps_now(pb: _Problem, params: VehicleParams) -> tuple:
+    """Substeps per group that the stiffness rule asks for at these parameters."""
+    return tuple(substeps_for(pb.prep.dt_s, 0.8 * v, 0.0, params)
+                 for v in (pb.group_vmin or (0.0,)))
+
+
+FREEZE_REL = 1e-3
+"""`fit` freezes the substep schedule once an iteration gains less than this fraction of the
+cost: the schedule follows the parameters (C_alpha sets the stiffness), and a count that flips
+between iterations makes the cost jump by more than the last iterations gain."""
 
 
 def _resid(pb: _Problem, pred: np.ndarray) -> np.ndarray:
@@ -599,13 +628,15 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
         f_scale: Optional[float] = None, progress: Optional[Callable[[str], None]] = None,
         max_nfev: int = 200, x0_states: Optional[np.ndarray] = None,
         reweight: bool = True, debug: bool = False, method: str = "lm",
-        polish: int = 3) -> FitResult:
+        polish: int = 3, priors: Optional[dict] = None) -> FitResult:
     """Multiple-shooting gray-box fit; see the module docstring.
 
     Residuals are divided by the channel noise std (x, y, yaw); `f_scale` (in those units,
     default 3) sets where the robust loss leaves the quadratic regime. When the first pass
     leaves residuals well above the noise (model error), the channels are re-weighted by
-    the robust residual std and the fit is repeated from there (`reweight`).
+    the robust residual std and the fit is repeated from there (`reweight`). `priors` maps
+    free log-space parameter names to the std of a log-normal prior centred on the initial
+    value (default `PARAM_PRIOR_LOG_STD`; ``{}`` for none; ``method="varpro"`` ignores them).
     """
     t_start = time.perf_counter()
     if free is None:
@@ -895,7 +926,16 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
             x=np.concatenate([res_o.x, st]), fun=r, cost=0.5 * float(np.sum(rho(r))),
             success=bool(res_o.success), message=str(res_o.message), nfev_outer=res_o.nfev)
 
-    sq_prec = np.sqrt(prior_prec)
+    prec_full = np.concatenate([np.zeros(G), prior_prec])
+    pri_full = np.concatenate([z0, prior])
+    priors_used = {}
+    for i, t in enumerate(trs):
+        sd = (PARAM_PRIOR_LOG_STD if priors is None else priors).get(t.name)
+        if sd is not None and t.log and sd > 0:
+            prec_full[i] = 1.0 / sd ** 2
+            priors_used[t.name] = {"centre": float(free[t.name][0]), "log_std": float(sd)}
+
+    sq_prec = np.sqrt(prec_full)
     n_data = 3 * M
 
     def jfun(th):
@@ -903,13 +943,11 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
         # one batched run gives both (`jac` returns the cached one)
         c = cached(th)
         r = c[3] if c is not None else jac_r(th, with_globals=True)[0]
-        return np.concatenate([r, (th[G:] - prior) * sq_prec])
+        return np.concatenate([r, (th - pri_full) * sq_prec])
 
     def jjac(th):
         J = jac(th, with_globals=True)
-        P = scipy.sparse.hstack([scipy.sparse.csr_matrix((n_st, G)),
-                                 scipy.sparse.diags(sq_prec)])
-        return scipy.sparse.vstack([J, P]).tocsr()
+        return scipy.sparse.vstack([J, scipy.sparse.diags(sq_prec)]).tocsr()
 
     dense = (n_data + n_st) * (G + n_st) <= DENSE_MAX
 
@@ -927,9 +965,6 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
 
     def solve_joint(th_init):
         return solve_joint_n(th_init, max_nfev)
-
-    prec_full = np.concatenate([np.zeros(G), prior_prec])
-    pri_full = np.concatenate([np.zeros(G), prior])
 
     def total_cost(th, r):
         return float(np.sum(rho(r)) + np.sum(prec_full * (th - pri_full) ** 2) / fs ** 2)
@@ -971,11 +1006,23 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
                     lam *= 10
             if not improved:
                 return th, r, f"no further decrease after {it} iterations", True
+            th_prev = th
             rel = (c - c_new) / max(c, 1e-12)
             th, r, c, J = th_new, r_new, c_new, J_new
             lam = max(lam / 5, 1e-8)
             say(f"  iteration {it + 1}: cost {c:.6g} (-{100 * rel:.3g} %), "
                 f"{time.perf_counter() - t_start:.1f} s")
+            if debug:
+                say(f"    lam {lam:.2g} dglob {np.round((th_new - th_prev)[:G], 5).tolist()} "
+                    f"dstate max {np.abs((th_new - th_prev)[G:]).max():.3g}")
+            if pb.n_frozen is None and rel < FREEZE_REL:
+                pb.n_frozen = _substeps_now(pb, _apply(base_p, base_e, trs, unpack(th)[0])[0])
+                cache.clear()
+                r, J = jac_r(th, with_globals=True)
+                c = total_cost(th, r)
+                say(f"  RK4 substeps per step frozen at {list(pb.n_frozen)} (segment groups by "
+                    f"slowest speed {[round(v, 2) for v in pb.group_vmin]} m/s); cost {c:.6g}")
+                continue
             if rel < tol:
                 return th, r, f"relative cost decrease {rel:.2g} < {tol:g}", True
         return th, r, "iteration limit", False
@@ -1039,7 +1086,7 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
         else np.ones_like(zr)
     Jw = scipy.sparse.diags(np.sqrt(wts)) @ J
     H = (Jw.T @ Jw).toarray()
-    H[G:, G:] += np.diag(prior_prec)
+    H += np.diag(prec_full)
     dof = max(zr.size - res.x.size, 1)
     sigma2 = float(np.sum(wts * zr * zr) / dof)
     acf = _acf_factor(zr.reshape(M, 3), pb.m_seg)
@@ -1066,7 +1113,7 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
         wts_c = wts
         b_c = J.T @ (wts_c * zr)
         b_c = np.asarray(b_c).ravel()
-        b_c[G:] += prior_prec * (res.x[G:] - prior)
+        b_c += prec_full * (res.x - pri_full)
         gn = -(inv @ b_c)[:G]
         short = np.abs(gn) > sd_z
         sd_z = np.sqrt(sd_z ** 2 + gn ** 2)
@@ -1143,7 +1190,7 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
                      "sigma_residual_scale": pb.sigma.tolist(), "acf_factor": acf,
                      "residual_variance_factor": sigma2, "reweighted": reweighted,
                      "remaining_gn_step": {t.name: float(g) for t, g in zip(trs, gn)},
-                     "profile_check": profile,
+                     "profile_check": profile, "priors": priors_used,
                      "njev": int(counter["njev"]), "loss": loss, "f_scale": fs,
                      "initial": {n: float(free[n][0]) for n in names},
                      "bounds": {n: [float(free[n][1]), float(free[n][2])] for n in names}})
