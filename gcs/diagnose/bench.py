@@ -67,6 +67,8 @@ def run_case(classes: tuple[str, ...], rng: np.random.Generator, params, duratio
             "top1": sel[0] if sel else "none", "shrink_pct": res["final"]["shrink_pct"],
             "shrink_raw_pct": res["final"].get("shrink_raw_pct"),
             "baseline_rmse_xy": res["baseline"]["rmse_xy"], "final_rmse_xy": res["final"]["rmse_xy"],
+            "kstep_floor_xy": res["baseline"].get("kstep_floor_xy"),
+            "noise_floor_xy": res["baseline"].get("noise_floor_xy"),
             "param_rel_error": perr, "elapsed_s": el,
             "candidates": [{k: c[k] for k in ("effect", "shrink_pct", "p_value", "significant")}
                            for c in res["candidates"]]}
@@ -78,13 +80,20 @@ def summarise(cases: list[dict]) -> dict:
     pairs = [c for c in cases if len(c["true"]) == 2]
     correct = [c for c in singles if c["top1"] == c["true"][0]]
     shr = [c["shrink_pct"] for c in correct]
+    shr_raw = [c["shrink_raw_pct"] for c in correct]
     pe = [c["param_rel_error"][c["true"][0]] for c in correct]
     return {
         "n_logs": len(cases),
         "top1_single": len(correct) / len(singles) if singles else None,
         "fp_none": (sum(1 for c in nones if c["selected"]) / len(nones)) if nones else None,
         "shrink_when_correct_pct": {"median": float(np.median(shr)), "min": float(np.min(shr)),
-                                    "mean": float(np.mean(shr))} if shr else None,
+                                    "mean": float(np.mean(shr)),
+                                    "at_least_target": float(np.mean(np.asarray(shr) >= TARGETS["shrink_when_correct_pct"]))}
+        if shr else None,
+        "shrink_raw_when_correct_pct": {"median": float(np.median(shr_raw)), "min": float(np.min(shr_raw)),
+                                        "mean": float(np.mean(shr_raw)),
+                                        "at_least_target": float(np.mean(np.asarray(shr_raw) >= TARGETS["shrink_when_correct_pct"]))}
+        if shr_raw else None,
         "param_rel_error_when_correct": {"median": float(np.median(pe)), "max": float(np.max(pe)),
                                          "within_third": float(np.mean(np.asarray(pe) <= 1 / 3))} if pe else None,
         "pair_both": (sum(1 for c in pairs if set(c["true"]) <= set(c["selected"])) / len(pairs)) if pairs else None,
@@ -169,6 +178,8 @@ def run(args: argparse.Namespace) -> int:
         ok = set(c["true"]) == set(c["selected"])
         print(f"[{i + 1}/{len(classes)}] true={'+'.join(cl) or 'none':<42} selected="
               f"{'+'.join(c['selected']) or 'none':<42} {'OK ' if ok else 'MISS'} shrink {c['shrink_pct']:5.1f} % "
+              f"(raw {c['shrink_raw_pct']:5.1f} %; gap {c['baseline_rmse_xy'] * 100:.2f} -> {c['final_rmse_xy'] * 100:.2f} cm, "
+              f"floor {c['kstep_floor_xy'] * 100:.2f} cm) "
               f"({c['elapsed_s']:.0f} s)  [{tp}] -> [{sp}]", flush=True)
     rows, cols, mat = confusion(cases)
     print()
@@ -180,8 +191,11 @@ def run(args: argparse.Namespace) -> int:
     print(f"top-1 correct (single effects): {f(s['top1_single'])}   target >= 90 %")
     print(f"false positives on none:        {f(s['fp_none'])}   target <= 5 %")
     if s["shrink_when_correct_pct"]:
-        print(f"shrink when correct:            median {s['shrink_when_correct_pct']['median']:.0f} %, "
-              f"min {s['shrink_when_correct_pct']['min']:.0f} %   target >= 60 %")
+        a, r = s["shrink_when_correct_pct"], s["shrink_raw_when_correct_pct"]
+        print(f"shrink when correct (model-attributable gap, headline): median {a['median']:.0f} %, "
+              f"min {a['min']:.0f} %, {100 * a['at_least_target']:.0f} % of cases >= 60 %   target >= 60 %")
+        print(f"shrink when correct (raw rmse, noise included):        median {r['median']:.0f} %, "
+              f"min {r['min']:.0f} %, {100 * r['at_least_target']:.0f} % of cases >= 60 %")
     if s["param_rel_error_when_correct"]:
         pe = s["param_rel_error_when_correct"]
         print(f"effect parameter error:         median {100 * pe['median']:.0f} %, max {100 * pe['max']:.0f} %, "

@@ -8,21 +8,29 @@ Method (research note section 7, condensed to what runs in seconds):
    of `BLOCK_S` seconds of the log is held out, so a time trend such as battery sag is seen
    on both sides).
 2. Nominal fit of the seven `SYSID_PARAMS` on k-step windows of the identification data
-   (`fit.fit`). Baseline gap on the held-out windows: k-step-ahead prediction (default 2 s,
-   windows every 0.5 s, each from the data-derived state), RMS of the position error over all
-   predicted samples (`rmse_xy`, m) and of the yaw error (`rmse_yaw`, rad); also "free run"
-   = 10 s open-loop segments.
+   (`fit.fit`): first from the data-derived start states, then (`NOMINAL_BURN_PASSES`) on
+   windows whose start state the model estimates from their first `BURN_S` (re-estimated,
+   linearised, for every parameter set: fitting from the noisy data-derived states biases the
+   parameters, errors in variables). Baseline gap on the held-out windows: k-step-ahead
+   prediction (default 2 s, windows every 0.5 s, each from a burn-in state estimate), RMS of
+   the position error over all predicted samples (`rmse_xy`, m) and of the yaw error
+   (`rmse_yaw`, rad); also "free run" = 10 s open-loop segments. The k-step noise floor
+   (`kstep_floor`: what a perfect model scores under this log's noise, from a noise twin) gives
+   the model-attributable gap `gap_xy = sqrt(rmse_xy^2 - floor^2)`; `shrink_pct` is its shrink
+   (headline), `shrink_raw_pct` that of `rmse_xy`.
 3. Where: body-frame channels (longitudinal, lateral, heading), regimes (windows split by
    |steering|, steering changes, throttle level and changes, speed, lateral acceleration,
    time in run: share of the squared error against share of the time), time bins, and the
    0.5 s-ahead residual's whiteness and its cross-correlation with the inputs (peak lag).
 4. Which: every catalogue effect (`model.EFFECT_INTERNAL`) is fitted together with the nominal
-   parameters, warm-started from the nominal fit and from the best value of a coarse profile
-   of the effect parameter; scored on the held-out windows; significant when the raw held-out
-   shrink is at least `MIN_SHRINK_PCT` and the removed error at least `min_removed` (relevance) and the block bootstrap of the held-out
-   improvement (blocks of overlapping windows, at least 12 blocks) gives p < alpha / (number of
-   candidates reaching that shrink). Greedy forward selection adds
-   effects while the gain over the current model is significant by the same rule.
+   parameters, warm-started from the best point of a coarse profile of the effect parameter
+   (around the nominal fit, and around it with the profile's `tau_delta`); scored on the
+   held-out windows. Relevant when the raw held-out shrink is at least `MIN_SHRINK_PCT`, the
+   removed error sqrt(MSE_before - MSE_after) at least `min_removed` (max(1 mm, 0.3 x k-step
+   floor)) and the fitted value is physically 'on' (`_material`); significant when, besides,
+   the block bootstrap of the held-out improvement (blocks of overlapping windows, at least
+   12 blocks) gives p < alpha / (number of relevant candidates). Greedy forward selection
+   adds effects while the gain over the current model passes the same rule.
 5. How far: held-out rmse before/after per candidate and for the selected set.
 """
 from __future__ import annotations
@@ -563,8 +571,15 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
         grid = _profile_grid(eff, base)
         start = dict(nom_vals)
         if grid:
-            costs = F.cost_of(base, [{**nom_vals, **gv} for gv in grid], nom_w)
-            start.update(grid[int(np.argmin(costs))])
+            # warm starts: the nominal fit, and the nominal fit with the profile's tau_delta (the
+            # nominal fit's tau_delta absorbs lag-like effects, latency and slew limits, and the
+            # joint fit then crawls along the tau_delta/effect valley)
+            bases = [nom_vals]
+            if abs(math.log(max(nom_vals["tau_delta"], 1e-9) / base.tau_delta)) > math.log(2.0):
+                bases.append({**nom_vals, "tau_delta": float(base.tau_delta)})
+            starts = [{**bv, **gv} for bv in bases for gv in grid]
+            costs = F.cost_of(base, starts, nom_w)
+            start = dict(starts[int(np.argmin(costs))])
         fr, _ = _fit_burn(base, fw, nb, start, (eff,), opts.effect_nfev)
         sc = score(base, fr.values, ewins, opts.burn_s)
         p, lo, hi = bootstrap_shrink(base_sc, sc, boot_block, rng)

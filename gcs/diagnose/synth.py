@@ -3,7 +3,7 @@
 The self-check of the diagnosis (`rover-gcs bench diagnose`) generates logs here, hides which
 effect was on, and scores what the diagnosis selects. Pure (explicit `numpy.random.Generator`).
 
-Manoeuvre (open loop, commands at 10 Hz): steering segments of 0.5-3 s (holds at a random level
+Truth integrated at 200 Hz (`generate(physics_hz=...)`). Manoeuvre (open loop, commands at 10 Hz): steering segments of 0.5-3 s (holds at a random level
 up to full lock, straight runs, sine sweeps of 0.2-1 Hz), throttle levels 1530-1800 us held
 2-8 s with occasional stops at neutral. Vehicle: the profile with each of the seven nominal
 parameters scaled by up to +-`nominal_spread` (default 10 %). Observations, chosen to resemble
@@ -100,16 +100,21 @@ def perturb_params(params: VehicleParams, rng: np.random.Generator, spread: floa
 
 def generate(params: VehicleParams, effects: Effects, duration_s: float, rng: np.random.Generator,
              log_rate_hz: float = 50.0, disturbance: DisturbanceConfig | None = None,
-             nominal_spread: float = 0.1) -> SynthLog:
-    """One withheld-effect log (see the module docstring for the manoeuvre and disturbances)."""
+             nominal_spread: float = 0.1, physics_hz: float = 200.0) -> SynthLog:
+    """One withheld-effect log (see the module docstring for the manoeuvre and disturbances).
+
+    The truth is integrated at `physics_hz` (a multiple of the log rate; 200 Hz like the SITL),
+    not on the diagnosis's own 50 ms grid, so the self-check does not reward matching our
+    integrator's step-by-step numbers."""
     true_params = perturb_params(params, rng, nominal_spread)
     tc, uc = random_commands(duration_s, rng, true_params)
     dt = 1.0 / log_rate_hz
     n = int(round(duration_s * log_rate_hz))
     t = np.arange(n + 1) * dt
-    ci = np.clip(np.searchsorted(tc, t[:-1] + 1e-9, side="right") - 1, 0, len(tc) - 1)
-    u_grid = uc[ci]
-    states = simulate_grid(np.zeros(8), u_grid, dt, true_params, effects, 0.0)
+    sub = max(1, int(round(physics_hz / log_rate_hz)))
+    tf = np.arange(n * sub) * (dt / sub)
+    ci = np.clip(np.searchsorted(tc, tf + 1e-9, side="right") - 1, 0, len(tc) - 1)
+    states = simulate_grid(np.zeros(8), uc[ci], dt / sub, true_params, effects, 0.0)[::sub]
     truth = observe_pose(states, effects)
     if disturbance is None:
         disturbance = default_disturbance(rng)

@@ -351,9 +351,17 @@ class VehicleLoop:
         if tr is not None:
             row.update(truth_t=tr[0], truth_x=tr[1], truth_y=tr[2], truth_yaw=tr[3])
         self.runlog.write(**row)
-        # contract pose log: mocap pose + SERVO1/SERVO3 in effect (commanded if not reported yet)
-        self.poselog.write(t, y[0], y[1], y[2], s1 if s1 else self.cmd_servo[0],
-                           s3 if s3 else self.cmd_servo[1], valid=float(valid),
+        # contract pose log (contracts 5): mocap pose + the actuator command in effect at the
+        # stamp t, i.e. the zero-order hold of the last command SENT, as the SERVO1/SERVO3 PWM it
+        # asks for through the autopilot's RC mapping (`rc_for_servo`). Not the last reported
+        # SERVO_OUTPUT_RAW (servo1/servo3 of the run log): that report arrives at its own rate
+        # (20 Hz) after the command, so sampling it at the mocap stamp lags the command by up to
+        # a report period (~25 ms measured), which a diagnosis then reads as an effect.
+        if self.phase == "drive" and self.sv.action != "drive":
+            sp, tp = float(self.vehicle.steer_trim), float(self.vehicle.throttle_trim)  # neutral sent on hold
+        else:
+            sp, tp = self.cmd_servo
+        self.poselog.write(t, y[0], y[1], y[2], sp, tp, valid=float(valid),
                            seq=float(m["seq"]) if isinstance(m.get("seq"), (int, float)) else math.nan)
 
     # --- periodic --------------------------------------------------------------------------
