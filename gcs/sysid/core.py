@@ -62,7 +62,8 @@ API (stable; other packages call these)
     ``rmse_xy``, ``rmse_yaw``, ``rmse_xy_by_lag`` (list of (lag_s, rmse)).
 
 ``free_run(prep, params, effects=NO_EFFECTS, x0=None) -> FreeRun``
-    Open-loop simulation of the whole log from the (estimated) initial state: ``t_grid``,
+    Open-loop simulation of the whole log from the (estimated) initial state (the candidate
+    start state that best fits the first 2.5 s): ``t_grid``,
     ``pose_grid`` (N, 3), ``resid`` (M, 3) at the stamps, ``rmse_xy``, ``rmse_yaw``.
 
 ``metrics(resid, meas) -> dict(rmse_xy, rmse_yaw, nrmse_pct)``
@@ -1302,11 +1303,31 @@ class FreeRun:
     nrmse_pct: float
 
 
+FREE_RUN_PICK_S = 2.5
+"""`free_run` picks its start state by the open-loop error over the log's first seconds."""
+
+
 def free_run(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
-             x0: Optional[np.ndarray] = None) -> FreeRun:
-    """Open-loop run over the whole log from x0 (6 free states; default from the data)."""
+             x0: Optional[np.ndarray] = None, candidates: tuple = ()) -> FreeRun:
+    """Open-loop run over the whole log from x0 (6 free states). Default: of the data-derived
+    state, the same at rest, and any `candidates` (e.g. the first segment's fitted state), the
+    one whose open-loop run best fits the first `FREE_RUN_PICK_S`: a local regression at the
+    log's first sample has its largest error at that edge, and a 0.2 m/s it invents at
+    standstill sends a 60 s run metres off."""
     nk = len(prep.t_grid)
-    xs = data_states(prep, [0], effects=effects) if x0 is None else np.asarray(x0, float)[None, :6]
+    if x0 is None:
+        xd = data_states(prep, [0], effects=effects)[0]
+        cands = [xd, np.concatenate([xd[:3], np.zeros(3)])] + \
+            [np.asarray(c, float)[:6] for c in candidates]
+        n_pick = max(1, min(nk - 1, int(round(FREE_RUN_PICK_S / prep.dt_s))))
+        errs = []
+        for c in cands:
+            pose = _open_loop(prep, params, effects, np.array([0]), n_pick, c[None])
+            r = _at_stamps(prep, np.array([0]), n_pick, pose)[1]
+            errs.append(float(np.mean(r[:, 0] ** 2 + r[:, 1] ** 2)) if r.size else math.inf)
+        xs = cands[int(np.argmin(errs))][None]
+    else:
+        xs = np.asarray(x0, float)[None, :6]
     pose = _open_loop(prep, params, effects, np.array([0]), nk - 1, xs)
     t, r, _, _ = _at_stamps(prep, np.array([0]), nk - 1, pose)
     meas = prep.pose_meas[np.searchsorted(prep.t_meas, t)]

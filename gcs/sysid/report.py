@@ -17,7 +17,9 @@ def evaluate(prep, params, effects, segment_s: float, horizon_s: float = 1.0) ->
     """Multiple-shooting (segment starts fitted), k-step-ahead and free-run scores."""
     seg = core.predict_segments(prep, params, effects, segment_s=segment_s)
     ks = core.predict_kstep(prep, params, effects, horizon_s=horizon_s)
-    fr = core.free_run(prep, params, effects)
+    # the first segment's fitted state is one more start candidate for the free run
+    first = (seg.x0[0],) if seg.x0.shape[0] and abs(seg.seg_t0[0] - prep.t_grid[0]) < 1e-9 else ()
+    fr = core.free_run(prep, params, effects, candidates=first)
     out = _fit_block(seg.metrics)
     out.update({"segment_s": segment_s,
                 "kstep": {"horizon_s": horizon_s, "rmse_xy": ks.rmse_xy, "rmse_yaw": ks.rmse_yaw,
@@ -29,8 +31,11 @@ def evaluate(prep, params, effects, segment_s: float, horizon_s: float = 1.0) ->
 
 
 def verdict(res: core.FitResult, fit_scores: dict, val_scores: dict | None) -> str:
-    pinned = [n for n in res.values if n not in res.flags]
-    weak = [f"{n} ({', '.join(v)})" for n, v in res.flags.items()]
+    # a value outside the thesis's range is pinned all the same: noted apart
+    NOTE_ONLY = {"outside_thesis_range"}
+    pinned = [n for n in res.values if not set(res.flags.get(n, ())) - NOTE_ONLY]
+    weak = [f"{n} ({', '.join(v)})" for n, v in res.flags.items() if set(v) - NOTE_ONLY]
+    unusual = [n for n, v in res.flags.items() if "outside_thesis_range" in v]
     floor = fit_scores.get("noise_floor_xy", float("nan"))
     parts = [f"Identified {len(res.values)} parameters on {res.info['segments']} segments of "
              f"~{res.info['segment_s']:g} s; the fit error is {fit_scores['rmse_xy'] * 100:.1f} cm "
@@ -39,8 +44,16 @@ def verdict(res: core.FitResult, fit_scores: dict, val_scores: dict | None) -> s
     if val_scores is not None:
         ok = val_scores["rmse_xy"] < max(0.05, 1.5 * val_scores.get("noise_floor_xy", 0))
         parts.append(f"On the validation log the model predicts to {val_scores['rmse_xy'] * 100:.1f} cm "
-                     f"({'good' if ok else 'worse than the 5 cm target'}).")
+                     f"({'good' if ok else 'worse than the 5 cm target'}) with only the "
+                     f"{val_scores.get('segment_s', 0):g}-s segment starts fitted, "
+                     f"{val_scores['kstep']['horizon_s']:g}-s-ahead from the data "
+                     f"{val_scores['kstep']['rmse_xy'] * 100:.1f} cm, free run over "
+                     f"{val_scores['free_run']['duration_s']:.0f} s "
+                     f"{val_scores['free_run']['rmse_xy'] * 100:.1f} cm.")
     parts.append(f"Well determined: {', '.join(pinned) if pinned else 'none'}.")
+    if unusual:
+        parts.append("Outside the thesis's Table 4.1 range (pinned all the same): "
+                     + ", ".join(unusual) + ".")
     if weak:
         parts.append("Not pinned by this data: " + "; ".join(weak) +
                      " (treat these values as assumptions, or excite the vehicle more).")
