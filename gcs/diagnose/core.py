@@ -302,12 +302,26 @@ def kstep_floor(base: VehicleParams, values: dict, wins: list[F.Windows], rng: n
     return float(math.sqrt(np.mean(mse)))
 
 
+BURN_MIN_VALID = 0.8
+"""A window counts only if at least this share of its burn-in poses (and of the first quarter
+of its burn-in) is measured: a start state estimated across a packet loss can be centimetres
+off, and a perfect model would then score like a wrong one."""
+
+
 def _with_burnin(w: F.Windows, burn_s: float) -> F.Windows:
-    """Keep the windows whose burn-in start has a data-derived state."""
+    """Keep the windows whose burn-in start has a data-derived state and whose burn-in
+    segment is measured well enough (`BURN_MIN_VALID`)."""
     nb = int(round(burn_s / w.g.dt))
     sb = w.starts - nb
     ok = sb >= 0
     ok[ok] = _guess_index(w.g, sb[ok]) >= 0
+    fin = np.isfinite(w.g.pose).all(axis=1)
+    q = max(1, (nb + 1) // 4)
+    for i in np.flatnonzero(ok):
+        seg = fin[sb[i]: w.starts[i] + 1]
+        ok[i] = seg.mean() >= BURN_MIN_VALID and seg[:q].mean() >= 0.5
+        if w.g.u_known is not None:
+            ok[i] &= bool(np.all(w.g.u_known[sb[i]: w.starts[i] + 1]))
     return F.Windows(w.g, w.starts[ok], w.k_steps)
 
 

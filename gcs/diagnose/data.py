@@ -49,6 +49,10 @@ class GridLog:
     """Stamps of the log's valid pose rows (same origin as `t`), for noise twins."""
     row_noise_std: np.ndarray | None = None
     """(3,) robust noise std of the raw pose rows (third differences), m, m, rad."""
+    u_known: np.ndarray | None = None
+    """(N,) False where the step lies in a gap of the log's rows longer than the pose gap
+    threshold: the commands there are a hold of the last row, not a record (a writer that
+    drops the rows of lost frames also drops the command changes during the loss)."""
 
     def __len__(self) -> int:
         return int(self.t.shape[0])
@@ -189,6 +193,13 @@ def prepare(t, pose, u, units: str = "pwm", dt_s: float | None = None, max_gap_s
     gp[bad] = np.nan
     counts["grid_missing"] = int(bad.sum())
     ug = _step_average(tc, uc, grid, dt)
+    # command record gaps: a step overlapping a gap of the command rows longer than `gap`
+    u_known = np.ones(grid.size, bool)
+    dc = np.diff(tc)
+    for i in np.flatnonzero(dc > gap):
+        u_known[(grid < tc[i + 1]) & (grid + dt > tc[i])] = False
+    u_known[grid > tc[-1] + gap] = False
+    counts["command_gap_steps"] = int((~u_known).sum())
     # outliers: leave-one-out local quadratic prediction
     n_out = 0
     noise = np.full(3, np.nan)
@@ -228,7 +239,8 @@ def prepare(t, pose, u, units: str = "pwm", dt_s: float | None = None, max_gap_s
     est[:, 3] = c * xd + s * yd
     est[:, 4] = -s * xd + c * yd
     est[:, 5] = psid
-    return GridLog(grid - t_start, gp, ug, est, dt, units, noise, source, counts, tp - t_start, row_noise)
+    return GridLog(grid - t_start, gp, ug, est, dt, units, noise, source, counts, tp - t_start, row_noise,
+                   u_known)
 
 
 def prepare_log(log, dt_s: float | None = None) -> GridLog:

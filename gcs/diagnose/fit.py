@@ -112,6 +112,9 @@ def make_windows(g: GridLog, horizon_s: float, stride_s: float, blocks=None,
     fin = np.isfinite(g.pose).all(axis=1)
     frac = np.array([fin[s:s + k + 1].mean() for s in cand]) if cand.size else np.zeros(0)
     ok &= frac >= min_valid
+    if g.u_known is not None:
+        bad = np.concatenate([[0], np.cumsum(~g.u_known)])
+        ok &= (bad[np.minimum(cand + k + 1, n)] - bad[cand]) == 0   # commands recorded throughout
     if blocks is not None:
         t0, t1 = g.t[cand], g.t[np.minimum(cand + k, n - 1)]
         inb = np.zeros(cand.size, bool)
