@@ -38,7 +38,7 @@ def test_live_latency_is_diagnosed(tmp_path):
     assert best["effect"] == "latency" and best["significant"], [
         (c["effect"], c["shrink_pct"]) for c in d["candidates"]]
     assert [s["effect"] for s in d["selected"]][:1] == ["latency"]
-    # the log's servo lags the command by ~25 ms and the nominal tau_delta absorbs part of the delay:
-    # the fitted delay is below the truth (0.196 s measured), but clearly material
-    assert 0.1 < best["params"]["delay_s"] < 0.35
+    # hidden 0.3 s + the RC transport (~0.05 s of sim time at 10x), minus what the nominal
+    # tau_delta absorbs: 0.314 s measured (docs/LIVE_DIAGNOSIS.md)
+    assert 0.2 < best["params"]["delay_s"] < 0.4
     assert d["final"]["shrink_pct"] > 50

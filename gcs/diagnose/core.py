@@ -804,7 +804,8 @@ def sentences(res: dict) -> list[str]:
     main = "lateral" if ch["lateral_share"] >= 0.5 else "longitudinal"
     top = w["by_regime"][0] if w["by_regime"] else None
     s = (f"k-step ({b['horizon_s']:g} s) gap {b['rmse_xy'] * 100:.2f} cm on held-out data "
-         f"(noise floor ~{b['noise_floor_xy'] * 100:.2f} cm), {max(ch['lateral_share'], ch['longitudinal_share']) * 100:.0f} % "
+         f"(a perfect model would show ~{b.get('kstep_floor_xy', b['noise_floor_xy']) * 100:.2f} cm under this "
+         f"log's noise), {max(ch['lateral_share'], ch['longitudinal_share']) * 100:.0f} % "
          f"of it {main}")
     if top:
         s += (f"; {top['share'] * 100:.0f} % of it {top['phrase']} "

@@ -87,9 +87,9 @@ def _atlas(res: dict, path: Path) -> None:
         hf = wf["by_horizon"]
         ax[1, 1].plot([r["lag_s"] for r in hf], [r["rmse_xy"] * 100 for r in hf], "o-",
                       label="with selected effects")
-    fl = res["baseline"].get("noise_floor_xy")
+    fl = res["baseline"].get("kstep_floor_xy", res["baseline"].get("noise_floor_xy"))
     if fl and math.isfinite(fl):
-        ax[1, 1].axhline(fl * 100, color="gray", ls="--", label="noise floor")
+        ax[1, 1].axhline(fl * 100, color="gray", ls="--", label="k-step noise floor")
     ax[1, 1].set_xlabel("prediction horizon (s)")
     ax[1, 1].set_ylabel("rmse_xy (cm)")
     ax[1, 1].set_title("error growth with the horizon")
