@@ -523,10 +523,12 @@ def _simulate_batch(pb: _Problem, plist: list[VehicleParams], effects: Effects,
     # state-adaptive rule makes the cost jump and the iterations crawl)
     for i, (g, vmin) in enumerate(zip(pb.groups or (np.arange(S),), pb.group_vmin or (0.0,))):
         n_sub = pb.n_frozen[i] if pb.n_frozen else substeps_for(dt, 0.8 * vmin, 0.0, par)
-        states[:, g] = simulate_grid(x0[:, g], np.broadcast_to(useg[g], (P,) + useg[g].shape),
-                                     dt, par, eff, 0.0,
-                                     np.broadcast_to(ub[g], (P,) + ub[g].shape),
-                                     n_substeps=n_sub, command_transients=True)
+        # a trial far outside the data's regime may diverge: `_resid` clips it to DIVERGED_M
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            states[:, g] = simulate_grid(
+                x0[:, g], np.broadcast_to(useg[g], (P,) + useg[g].shape), dt, par, eff, 0.0,
+                np.broadcast_to(ub[g], (P,) + ub[g].shape), n_substeps=n_sub,
+                command_transients=True)
     pose = observe_pose(states, effects)  # (P, S, n+1, 3)
     a = pose[:, pb.m_seg, pb.m_k]
     b = pose[:, pb.m_seg, pb.m_k + 1]
@@ -1232,7 +1234,8 @@ def _open_loop(prep: Prepared, params, effects, starts, n_steps, xs, w_start=Non
     cols = np.asarray(starts)[:, None] + np.arange(n_steps)[None, :]
     useg = ue[np.minimum(cols, nk - 1)]
     ub = ue[np.maximum(np.asarray(starts) - 1, 0)]
-    states = simulate_grid(x0, useg, prep.dt_s, params, eff, 0.0, ub)
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        states = simulate_grid(x0, useg, prep.dt_s, params, eff, 0.0, ub)
     return observe_pose(states, effects)
 
 
