@@ -314,10 +314,35 @@ def _segments(prep: Prepared, segment_s: float, min_s: float = 0.5):
     return np.array(starts, int), np.array(lens, int), np.array(after_gap, bool)
 
 
-def _build(prep: Prepared, segment_s: float, sigma=None) -> _Problem:
+STANDSTILL_MPS = 0.02
+"""A segment whose smoothed speed stays below this (m/s) with the throttle at trim throughout
+is parked: it carries no information on the parameters and is not fitted."""
+
+
+def _parked(prep: Prepared, starts, lens, throttle_trim: float) -> np.ndarray:
+    """(S,) bool: segments at standstill with the throttle at trim all along."""
+    dt = prep.dt_s
+    h = max(1, int(round(0.2 / dt)))
+    sm = prep.smooth[:, :2]
+    ext = np.concatenate([np.repeat(sm[:1], h, 0), sm, np.repeat(sm[-1:], h, 0)])
+    sp = np.hypot(*((ext[2 * h:] - ext[:-2 * h]) / (2 * h * dt)).T)
+    thr = prep.u_grid[:, 1]
+    return np.array([sp[a:a + n + 1].max() < STANDSTILL_MPS and
+                     bool(np.all(thr[a:a + n + 1] == throttle_trim))
+                     for a, n in zip(starts, lens)], bool)
+
+
+def _build(prep: Prepared, segment_s: float, sigma=None,
+           throttle_trim: Optional[float] = None) -> _Problem:
     starts, lens, after_gap = _segments(prep, segment_s)
     if starts.size == 0:
         raise ValueError(f"{prep.source}: no stretch of at least 0.5 s without gaps to fit")
+    if throttle_trim is not None:
+        parked = _parked(prep, starts, lens, throttle_trim)
+        if parked.any() and not parked.all():
+            # a parked segment's start marks a fresh start after it (wheel speed from the
+            # command history is still right: the throttle was at trim)
+            starts, lens, after_gap = starts[~parked], lens[~parked], after_gap[~parked]
     dt = prep.dt_s
     t_s = prep.t_grid[starts]
     t_e = prep.t_grid[starts + lens]
@@ -657,7 +682,7 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
     base_p, base_e = params, effects
     z0 = np.array([t.to_int(free[t.name][0]) for t in trs], float)
     p_init, e_init = _apply(base_p, base_e, trs, z0)
-    pb = _build(prep, segment_s)
+    pb = _build(prep, segment_s, throttle_trim=float(params.throttle_trim))
     S = pb.starts.size
     xs0 = data_states(prep, pb.starts, effects=e_init) if x0_states is None else x0_states
     ue_i, eff_i = _effective_commands(prep, p_init, e_init)
