@@ -145,6 +145,10 @@ DENSE_MAX = 1_500_000
 _STATE_STEP = np.array([1e-4, 1e-4, 1e-4, 1e-4, 1e-4, 1e-4])
 _W_STEP = 1e-2
 LM_BATCH_TRIALS = 2
+GEODESIC = True
+GEODESIC_ALPHA = 0.75
+"""Levenberg-Marquardt steps get the geodesic-acceleration correction (`fit`) where
+2 |a| <= GEODESIC_ALPHA |v| in the Marquardt-scaled norm (Transtrum & Sethna's rule)."""
 """Levenberg-Marquardt damping trials (lambda, 10 lambda, ...) evaluated in one batched run."""
 _FD_STATES = (0, 1, 2, 3, 4, 5)
 """Start unknowns differentiated by simulation. The model is translation and rotation invariant,
@@ -1017,12 +1021,17 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
                 # if it is accepted, its Jacobian); the first that decreases the cost wins,
                 # as when they are tried one after the other
                 k_try = min(LM_BATCH_TRIALS if G == nv else 1, 6 - tried)
-                cand = []
+                cand, lus, vels = [], [], []
                 for q in range(k_try):
                     lam_q = lam * 10.0 ** q
                     A2 = (A + scipy.sparse.diags(lam_q * (dg + 1e-9) + 1e-12)).tocsc()
-                    step = -scipy.sparse.linalg.spsolve(A2, b)
+                    lu = scipy.sparse.linalg.splu(A2)
+                    step = -lu.solve(b)
+                    lus.append(lu)
+                    vels.append(step)
                     cand.append(np.clip(th + step, lb, ub))
+                if GEODESIC and G == nv:
+                    cand = _geodesic(th, r, J, w_, lus, vels, cand, np.sqrt(dg))
                 evs = jac_rs(cand, with_globals=True)
                 for th_q, (r_q, J_q) in zip(cand, evs):
                     tried += 1
@@ -1054,6 +1063,35 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
             if rel < tol:
                 return th, r, f"relative cost decrease {rel:.2g} < {tol:g}", True
         return th, r, "iteration limit", False
+
+    def _geodesic(th, r, J, w_, lus, vels, cand, sd):
+        """Geodesic acceleration (Transtrum & Sethna 2012): second-order correction of each
+        LM step along the curved valleys of the cost, from one residual run per step at a
+        tenth of it (batched). Kept where the correction is small against the step."""
+        hh = 0.1
+        probe = [np.clip(th + hh * v, lb, ub) for v in vels]
+        rp = resid_many(probe)
+        out = []
+        Jd = J.tocsr()
+        for v, lu, c0, r_h in zip(vels, lus, cand, rp):
+            rvv = (2.0 / hh) * ((r_h - r) / hh - Jd @ v)
+            a = -lu.solve(Jd.T @ (w_ * rvv))
+            if np.all(np.isfinite(a)) and \
+                    2.0 * np.linalg.norm(sd * a) <= GEODESIC_ALPHA * np.linalg.norm(sd * v):
+                out.append(np.clip(th + v + 0.5 * a, lb, ub))
+            else:
+                out.append(c0)
+        return out
+
+    def resid_many(ths):
+        """Residuals (no Jacobian) at several points with the same effects, one batched run."""
+        ins = [unpack(t_) for t_ in ths]
+        plist = [_apply(base_p, base_e, trs, z_)[0] for z_, _, _ in ins]
+        e0 = _apply(base_p, base_e, trs, ins[0][0])[1]
+        pred = _simulate_batch(pb, plist, e0, np.stack([x_ for _, x_, _ in ins]),
+                               np.stack([w for _, _, w in ins]))
+        counter["nfev"] += len(ths)
+        return [(_resid(pb, pred[i]) / pb.sigma).reshape(-1) for i in range(len(ths))]
 
     def solve_lm_trf(th_init):
         th, r, msg, ok = solve_lm(th_init)
