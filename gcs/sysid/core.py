@@ -36,8 +36,13 @@ API (stable; other packages call these)
     Jacobian; the Levenberg-Marquardt damping trials (`LM_BATCH_TRIALS`) share one call and
     the last few evaluations are kept for reuse. The default solver (``method="lm"``) is a
     sparse exact Levenberg-Marquardt over parameters and start unknowns jointly (IRLS weights
-    for the robust loss) followed by a short `least_squares(method="trf")` polish
-    (``polish`` evaluations), after a few Gauss-Newton passes over the start unknowns alone.
+    for the robust loss, geodesic acceleration along curved valleys) followed by a short
+    `least_squares(method="trf")` polish (``polish`` evaluations), after a few Gauss-Newton
+    passes over the start unknowns alone. The cost is kept smooth for the solver: the RK4
+    substep count is fixed per segment group and frozen once the fit settles, steering
+    transient substeps sit where the command changes. Segments parked at standstill with
+    the throttle at trim are left out. `tau_delta` has a weak log-normal prior
+    (`PARAM_PRIOR_LOG_STD`) centred on its initial value.
 
 ``FitResult``
     ``params`` (VehicleParams), ``effects`` (Effects), ``values``/``stderr`` (dict name ->
