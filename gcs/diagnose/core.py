@@ -75,6 +75,8 @@ MAX_EFFECTS = 3
 SCREEN_TOP = 2
 REFINE_TOP = 2
 SCREEN_NFEV = 3
+SCREEN_WINDOWS = 30
+"""The short screening fits of forward selection use this many identification windows."""
 NOMINAL_BURN_PASSES = 2
 """Nominal fit: from the data-derived start states, then this many passes on burn-in states."""
 """Forward selection fits only the best `SCREEN_TOP` additions of a profile screen."""
@@ -97,7 +99,7 @@ class Options:
     eval_stride_s: float = 0.5
     fit_horizon_s: float = 2.0
     fit_stride_s: float = 1.0
-    max_fit_windows: int = 120
+    max_fit_windows: int = 60
     nominal_nfev: int = 25
     effect_nfev: int = 10
     seed: int = 0
@@ -128,7 +130,7 @@ def _thin(w: F.Windows, n_max: int) -> F.Windows:
     if w.starts.size <= n_max:
         return w
     idx = np.round(np.linspace(0, w.starts.size - 1, n_max)).astype(int)
-    return F.Windows(w.g, w.starts[idx], w.k_steps)
+    return F.Windows(w.g, w.starts[idx], w.k_steps, None if w.x0 is None else w.x0[idx], w.nb)
 
 
 # --- scoring -------------------------------------------------------------------------------
@@ -268,8 +270,8 @@ def kstep_floor(base: VehicleParams, values: dict, wins: list[F.Windows], rng: n
         return 0.0
     nom = {k: v for k, v in values.items() if k in SYSID_PARAMS}
     # the twin at the log's own pose stamps (the grid interpolation is part of the processing);
-    # simulated on a 5x finer grid so that interpolating it to the stamps adds no error
-    sub = 5
+    # simulated on a 2x finer grid: linear interpolation to the stamps then errs by < 0.2 mm
+    sub = 2
     u_f = np.repeat(g.u, sub, axis=0)
     with np.errstate(over="ignore", invalid="ignore"):
         states = simulate_grid(np.zeros(8), u_f, g.dt / sub, base.replace(**nom))
@@ -556,7 +558,7 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
     boot_block = max(1, int(round(opts.horizon_s / opts.eval_stride_s)), int(ew.starts.size // 12))
     say(f"nominal fit on {fw.starts.size} windows of {opts.fit_horizon_s:g} s; "
         f"{ew.starts.size} held-out windows")
-    nom = _fit_with(base, fwins, {}, (), opts.nominal_nfev)   # from the data-derived states
+    nom = _fit_with(base, fwins, {}, (), opts.effect_nfev)   # warm start, from the data-derived states
     nom, _ = _fit_burn(base, fw, nb, nom.values, (), opts.effect_nfev, passes=NOMINAL_BURN_PASSES)
     nom_vals = {k: nom.values[k] for k in SYSID_PARAMS}
     nom_w = _burn_windows(base, nom_vals, fw, nb)
@@ -653,10 +655,16 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
                          "p_value": best["p_value"]})
         pool = [c["effect"] for c in out_cands if c["effect"] != best["effect"]]
         while pool and len(cur_effects) < MAX_EFFECTS:
+            # no addition can remove more than the model-attributable gap that is left
+            if cur_sc.gap_xy(floor) < need:
+                say(f"forward selection: the remaining gap ({cur_sc.gap_xy(floor) * 1000:.2f} mm above the "
+                    f"floor) is below the materiality threshold ({need * 1000:.2f} mm); stop")
+                break
             # screen every remaining effect on top of the current model (profile grid on the
             # identification windows, one batched evaluation), then fit the most promising
             cur_w = _burn_windows(base, cur_vals, fw, nb)
-            cur_cost = float(F.cost_of(base, [cur_vals], cur_w)[0])
+            scr_w = [_thin(cur_w[0], SCREEN_WINDOWS)]
+            scr_cost = float(F.cost_of(base, [cur_vals], scr_w)[0])
             gains = []
             for eff in pool:
                 cur_eff_vals = {k: cur_vals[k] for e in cur_effects for k in EFFECT_INTERNAL[e]}
@@ -671,8 +679,8 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
                 start.update(grid[j])
                 # a short joint fit ranks the additions (fixed-nominal grids are myopic when the
                 # nominal parameters absorbed part of the effect)
-                short = _fit_with(base, cur_w, start, cur_effects + (eff,), SCREEN_NFEV)
-                gains.append((cur_cost - short.cost, eff, short.values))
+                short = _fit_with(base, scr_w, start, cur_effects + (eff,), SCREEN_NFEV)
+                gains.append((scr_cost - short.cost, eff, short.values))
             gains.sort(key=lambda t: -t[0])
             say(f"forward selection: screened {len(pool)} additions to {'+'.join(cur_effects)}; fitting "
                 + ", ".join(e for _, e, _ in gains[:SCREEN_TOP]))
