@@ -328,13 +328,18 @@ STANDSTILL_MPS = 0.02
 is parked: it carries no information on the parameters and is not fitted."""
 
 
-def _parked(prep: Prepared, starts, lens, throttle_trim: float) -> np.ndarray:
-    """(S,) bool: segments at standstill with the throttle at trim all along."""
+def _grid_speed(prep: Prepared, half_window_s: float = 0.2) -> np.ndarray:
+    """(N,) speed (m/s) of the smoothed grid pose, central differences over +-half_window_s."""
     dt = prep.dt_s
-    h = max(1, int(round(0.2 / dt)))
+    h = max(1, int(round(half_window_s / dt)))
     sm = prep.smooth[:, :2]
     ext = np.concatenate([np.repeat(sm[:1], h, 0), sm, np.repeat(sm[-1:], h, 0)])
-    sp = np.hypot(*((ext[2 * h:] - ext[:-2 * h]) / (2 * h * dt)).T)
+    return np.hypot(*((ext[2 * h:] - ext[:-2 * h]) / (2 * h * dt)).T)
+
+
+def _parked(prep: Prepared, starts, lens, throttle_trim: float) -> np.ndarray:
+    """(S,) bool: segments at standstill with the throttle at trim all along."""
+    sp = _grid_speed(prep)
     thr = prep.u_grid[:, 1]
     return np.array([sp[a:a + n + 1].max() < STANDSTILL_MPS and
                      bool(np.all(thr[a:a + n + 1] == throttle_trim))
@@ -376,10 +381,7 @@ def _build(prep: Prepared, segment_s: float, sigma=None,
     vx_start = float(data_states(prep, [0])[0, 3])
     # the integrator's substeps follow the stiffest batch member (slow vehicles): simulate the
     # segments that come near standstill apart from the moving ones
-    h = max(1, int(round(0.2 / dt)))
-    sm = prep.smooth[:, :2]
-    ext = np.concatenate([np.repeat(sm[:1], h, 0), sm, np.repeat(sm[-1:], h, 0)])
-    sp = np.hypot(*((ext[2 * h:] - ext[:-2 * h]) / (2 * h * dt)).T)
+    sp = _grid_speed(prep)
     vmin = np.array([sp[a:a + n + 1].min() for a, n in zip(starts, lens)])
     slow = vmin < 0.12
     groups = tuple(g for g in (np.flatnonzero(~slow), np.flatnonzero(slow)) if g.size)
@@ -721,19 +723,6 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
     def say(msg):
         if progress is not None:
             progress(msg)
-
-    def fun(th):
-        z, xs, wv = unpack(th)
-        p, e = _apply(base_p, base_e, trs, z)
-        pred = _simulate_batch(pb, [p], e, xs[None], wv[None])[0]
-        r = _resid(pb, pred) / pb.sigma
-        counter["nfev"] += 1
-        now = time.perf_counter()
-        if now - counter["t_last"] > 2.0:
-            counter["t_last"] = now
-            say(f"  eval {counter['nfev']}, jac {counter['njev']}, "
-                f"cost {0.5 * float(np.sum(r * r)):.4g}, {now - t_start:.1f} s")
-        return r.reshape(-1)
 
     # sparse pattern: every row on its segment's state columns and on all globals
     seg_rows = np.repeat(pb.m_seg, 3)
