@@ -3,19 +3,12 @@ path; `rover-gcs diagnose` on the run's contract pose log must select nothing. A
 pose log's command columns: they are the command in effect at each mocap stamp (what the GCS
 sent), so they never lag the servo the SITL applies (its truth log), they lead it by the
 transport delay."""
-import json
-import subprocess
-from pathlib import Path
-
 import numpy as np
 import pytest
 
-from gcs.live.procs import command
 from rover_common.pose_log import read_pose_log
 
 pytestmark = [pytest.mark.e2e, pytest.mark.integration]
-
-PATH = "sine:amplitude=1.5,wavelength=5,length=38"
 
 
 def _best_shift(log, truth, shifts):
@@ -28,23 +21,10 @@ def _best_shift(log, truth, shifts):
     return shifts[int(np.argmax(out))], max(out)
 
 
-def test_live_control_selects_nothing(tmp_path):
-    demo_json = tmp_path / "demo.json"
-    r = subprocess.run(command("rover-gcs", "demo", "--duration", "100", "--speedup", "10", "--quiet",
-                               "--disturbance", "clean", "--path", PATH, "--mocap-rate", "20",
-                               "--truth-hz", "20", "--sitl-truth-log",
-                               "--runs", str(tmp_path / "runs"), "--json", str(demo_json)),
-                       capture_output=True, text=True, timeout=150)
-    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
-    run = Path(json.loads(demo_json.read_text())["run_dir"])
+def test_live_control_selects_nothing(live_drill):
+    _, run, d = live_drill(100, "--sitl-truth-log")
     log = read_pose_log(run / "pose_log.csv")
     truth = read_pose_log(run / "sitl_truth_log.csv")
     shift, agree = _best_shift(log, truth, np.round(np.arange(-0.1, 0.151, 0.025), 3))
     assert 0.0 <= shift <= 0.125 and agree > 0.6, (shift, agree)
-    diag_json = tmp_path / "diag.json"
-    r = subprocess.run(command("rover-gcs", "diagnose", str(run / "pose_log.csv"), "--quiet",
-                               "--json", str(diag_json)),
-                       capture_output=True, text=True, timeout=240)
-    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
-    d = json.loads(diag_json.read_text())
     assert d["selected"] == [], [(c["effect"], c["shrink_pct"], c["removed_xy"]) for c in d["candidates"]]
