@@ -4,7 +4,9 @@ Generates logs from our model (`synth.generate`: random manoeuvre, mocap noise, 
 short packet losses) with each catalogue effect at a random magnitude, with random pairs, and
 with none; runs the diagnosis blind on each (held-out blocks of the same log); prints the
 confusion matrix (true class x top-1 selected), the shrink, the effect-parameter error, the
-false-positive rate on "none" and the pair recovery; `--json` writes everything.
+false-positive rate on "none" and the pair recovery; `--json` writes everything. With
+`--logs DIR` it scores labelled logs of another simulator instead (each `X.csv` with an `X.json`
+holding `{"effects": {EFFECT: {PARAM: value}}}`, as `tests/indep_sim.py` writes them).
 """
 from __future__ import annotations
 
@@ -32,6 +34,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--vehicle", default="dcsc_rover", help="vehicle profile (default dcsc_rover)")
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--effects", default=None, help="comma list: only these single-effect classes")
+    p.add_argument("--logs", default=None, metavar="DIR",
+                   help="instead of generating logs: diagnose every DIR/*.csv pose log that has a DIR/<name>.json "
+                        "with its true effects ({\"effects\": {EFFECT: {PARAM: value}}}, e.g. the sets of "
+                        "tests/indep_sim.py, an independent simulator) and score them the same way")
     p.add_argument("--timing", action="store_true",
                    help="only the speed benchmark: one 200 s log (latency + steering offset) through the whole catalogue")
 
@@ -51,11 +57,16 @@ def run_case(classes: tuple[str, ...], rng: np.random.Generator, params, duratio
     eff = synth.random_effects(classes, rng)
     log = synth.generate(params, eff, duration, rng)
     g = prepare(log.t, log.pose, log.u, "pwm", source="synthetic")
+    return score_case(g, params, {c: eff.of(c) for c in classes}, int(rng.integers(1 << 30)))
+
+
+def score_case(g, params, true_p: dict[str, dict[str, float]], seed: int) -> dict:
+    """Diagnose one prepared log blind and score it against its true effects."""
+    classes = tuple(true_p)
     t0 = time.perf_counter()
-    res = core.diagnose(g, params, opts=core.Options(seed=int(rng.integers(1 << 30))))
+    res = core.diagnose(g, params, opts=core.Options(seed=seed))
     el = time.perf_counter() - t0
     sel = [s["effect"] for s in res["selected"]]
-    true_p = {c: eff.of(c) for c in classes}
     perr = {}
     for c in classes:
         found = next((s["params"] for s in res["selected"] if s["effect"] == c), None)
@@ -126,6 +137,83 @@ def print_confusion(rows, cols, mat, out=sys.stdout) -> None:
     print("  " + ", ".join(f"{ab[c]}={c}" for c in cols), file=out)
 
 
+def _print_case(i: int, n: int, c: dict, name: str = "") -> None:
+    tp = ", ".join(f"{k}={v:.3g}" for e in c["true_params"].values() for k, v in e.items())
+    sp = ", ".join(f"{k}={v:.3g}" for e in c["selected_params"].values() for k, v in e.items())
+    ok = set(c["true"]) == set(c["selected"])
+    print(f"[{i + 1}/{n}] {name}true={'+'.join(c['true']) or 'none':<42} selected="
+          f"{'+'.join(c['selected']) or 'none':<42} {'OK ' if ok else 'MISS'} shrink {c['shrink_pct']:5.1f} % "
+          f"(raw {c['shrink_raw_pct']:5.1f} %; gap {c['baseline_rmse_xy'] * 100:.2f} -> {c['final_rmse_xy'] * 100:.2f} cm, "
+          f"floor {c['kstep_floor_xy'] * 100:.2f} cm) "
+          f"({c['elapsed_s']:.0f} s)  [{tp}] -> [{sp}]", flush=True)
+
+
+def report(cases: list[dict], t_all: float) -> dict:
+    """Print the confusion matrix and the summary against the targets; returns the summary."""
+    rows, cols, mat = confusion(cases)
+    print()
+    print_confusion(rows, cols, mat)
+    s = summarise(cases)
+    print()
+    def f(v, pct=True):
+        return "n/a" if v is None else (f"{100 * v:.0f} %" if pct else f"{v:.1f}")
+    print(f"top-1 correct (single effects): {f(s['top1_single'])}   target >= 90 %")
+    print(f"false positives on none:        {f(s['fp_none'])}   target <= 5 %")
+    if s["shrink_when_correct_pct"]:
+        a, r = s["shrink_when_correct_pct"], s["shrink_raw_when_correct_pct"]
+        print(f"shrink when correct (model-attributable gap, headline): median {a['median']:.0f} %, "
+              f"min {a['min']:.0f} %, {100 * a['at_least_target']:.0f} % of cases >= 60 %   target >= 60 %")
+        print(f"shrink when correct (raw rmse, noise included):        median {r['median']:.0f} %, "
+              f"min {r['min']:.0f} %, {100 * r['at_least_target']:.0f} % of cases >= 60 %")
+    if s["param_rel_error_when_correct"]:
+        pe = s["param_rel_error_when_correct"]
+        print(f"effect parameter error:         median {100 * pe['median']:.0f} %, max {100 * pe['max']:.0f} %, "
+              f"{100 * pe['within_third']:.0f} % within a third")
+    print(f"pairs, both effects found:      {f(s['pair_both'])}   target >= 70 % (at least one: {f(s['pair_any'])})")
+    print(f"time per log: {s['elapsed_per_log_s']:.1f} s; total {time.perf_counter() - t_all:.0f} s")
+    return s
+
+
+def _labelled(args, params, t_all: float) -> int:
+    """`--logs DIR`: score labelled logs of another simulator."""
+    import json
+    from pathlib import Path
+
+    from gcs.cli import write_json
+    from rover_common.pose_log import LogFormatError, read_pose_log
+
+    from .data import prepare_log
+
+    d = Path(args.logs)
+    files = sorted(f for f in d.glob("*.csv") if f.with_suffix(".json").is_file())
+    if not files:
+        print(f"bench diagnose: no *.csv with a matching .json of true effects in {d}", file=sys.stderr)
+        return 2
+    print(f"bench diagnose: {len(files)} labelled logs from {d}", flush=True)
+    cases = []
+    for i, f in enumerate(files):
+        try:
+            truth = json.loads(f.with_suffix(".json").read_text())
+            true_p = {e: {k: float(v) for k, v in ps.items()} for e, ps in truth.get("effects", {}).items()}
+            bad = [e for e in true_p if e not in EFFECT_PARAMS]
+            if bad:
+                raise ValueError(f"unknown effect '{bad[0]}'")
+            g = prepare_log(read_pose_log(f))
+            c = score_case(g, params, true_p, args.seed + i)
+        except (ValueError, KeyError, AttributeError, LogFormatError, json.JSONDecodeError) as exc:
+            print(f"[{i + 1}/{len(files)}] {f.name}: skipped: {exc}", flush=True)
+            continue
+        c["log"] = str(f)
+        cases.append(c)
+        _print_case(i, len(files), c, f"{f.stem} ")
+    s = report(cases, t_all)
+    rows, cols, mat = confusion(cases)
+    write_json(args, {"summary": s, "targets": TARGETS, "confusion": {"rows": rows, "cols": cols, "matrix": mat},
+                      "cases": cases, "setup": {"logs": str(d), "vehicle": args.vehicle},
+                      "elapsed_s": time.perf_counter() - t_all})
+    return 0
+
+
 def _timing(args, params) -> int:
     from gcs.cli import write_json
 
@@ -153,6 +241,8 @@ def run(args: argparse.Namespace) -> int:
     params = load_vehicle(args.vehicle)
     if args.timing:
         return _timing(args, params)
+    if args.logs:
+        return _labelled(args, params, t_all)
     rng = np.random.default_rng(args.seed)
     names = list(EFFECT_PARAMS) if not args.effects else [s.strip() for s in args.effects.split(",")]
     bad = [n for n in names if n not in EFFECT_PARAMS]
@@ -173,35 +263,9 @@ def run(args: argparse.Namespace) -> int:
     for i, cl in enumerate(classes):
         c = run_case(cl, np.random.default_rng(rng.integers(1 << 62)), params, args.duration)
         cases.append(c)
-        tp = ", ".join(f"{k}={v:.3g}" for e in c["true_params"].values() for k, v in e.items())
-        sp = ", ".join(f"{k}={v:.3g}" for e in c["selected_params"].values() for k, v in e.items())
-        ok = set(c["true"]) == set(c["selected"])
-        print(f"[{i + 1}/{len(classes)}] true={'+'.join(cl) or 'none':<42} selected="
-              f"{'+'.join(c['selected']) or 'none':<42} {'OK ' if ok else 'MISS'} shrink {c['shrink_pct']:5.1f} % "
-              f"(raw {c['shrink_raw_pct']:5.1f} %; gap {c['baseline_rmse_xy'] * 100:.2f} -> {c['final_rmse_xy'] * 100:.2f} cm, "
-              f"floor {c['kstep_floor_xy'] * 100:.2f} cm) "
-              f"({c['elapsed_s']:.0f} s)  [{tp}] -> [{sp}]", flush=True)
+        _print_case(i, len(classes), c)
+    s = report(cases, t_all)
     rows, cols, mat = confusion(cases)
-    print()
-    print_confusion(rows, cols, mat)
-    s = summarise(cases)
-    print()
-    def f(v, pct=True):
-        return "n/a" if v is None else (f"{100 * v:.0f} %" if pct else f"{v:.1f}")
-    print(f"top-1 correct (single effects): {f(s['top1_single'])}   target >= 90 %")
-    print(f"false positives on none:        {f(s['fp_none'])}   target <= 5 %")
-    if s["shrink_when_correct_pct"]:
-        a, r = s["shrink_when_correct_pct"], s["shrink_raw_when_correct_pct"]
-        print(f"shrink when correct (model-attributable gap, headline): median {a['median']:.0f} %, "
-              f"min {a['min']:.0f} %, {100 * a['at_least_target']:.0f} % of cases >= 60 %   target >= 60 %")
-        print(f"shrink when correct (raw rmse, noise included):        median {r['median']:.0f} %, "
-              f"min {r['min']:.0f} %, {100 * r['at_least_target']:.0f} % of cases >= 60 %")
-    if s["param_rel_error_when_correct"]:
-        pe = s["param_rel_error_when_correct"]
-        print(f"effect parameter error:         median {100 * pe['median']:.0f} %, max {100 * pe['max']:.0f} %, "
-              f"{100 * pe['within_third']:.0f} % within a third")
-    print(f"pairs, both effects found:      {f(s['pair_both'])}   target >= 70 % (at least one: {f(s['pair_any'])})")
-    print(f"time per log: {s['elapsed_per_log_s']:.1f} s; total {time.perf_counter() - t_all:.0f} s")
     write_json(args, {"summary": s, "targets": TARGETS, "confusion": {"rows": rows, "cols": cols, "matrix": mat},
                       "cases": cases, "setup": {"duration_s": args.duration, "vehicle": args.vehicle,
                                                 "seed": args.seed, "effect_ranges": synth.EFFECT_RANGES,

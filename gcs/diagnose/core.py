@@ -12,7 +12,8 @@ Method (research note section 7, condensed to what runs in seconds):
    windows whose start state the model estimates from their first `BURN_S` (re-estimated,
    linearised, for every parameter set: fitting from the noisy data-derived states biases the
    parameters, errors in variables). Baseline gap on the held-out windows: k-step-ahead
-   prediction (default 2 s, windows every 0.5 s, each from a burn-in state estimate), RMS of
+   prediction (default 2 s, windows every 0.25 s, each from a burn-in state estimate; after a
+   gap in the command record a window is masked, and it needs the first half), RMS of
    the position error over all predicted samples (`rmse_xy`, m) and of the yaw error
    (`rmse_yaw`, rad); also "free run" = 10 s open-loop segments. The k-step noise floor
    (`kstep_floor`: what a perfect model scores under this log's noise, from a noise twin) gives
@@ -24,13 +25,18 @@ Method (research note section 7, condensed to what runs in seconds):
    0.5 s-ahead residual's whiteness and its cross-correlation with the inputs (peak lag).
 4. Which: every catalogue effect (`model.EFFECT_INTERNAL`) is fitted together with the nominal
    parameters, warm-started from the best point of a coarse profile of the effect parameter
-   (around the nominal fit, and around it with the profile's `tau_delta`); scored on the
+   (around the nominal fit, around it with the profile's `tau_delta`, and around the profile's
+   own values when the nominal fit left them far behind); scored on the
    held-out windows. Relevant when the raw held-out shrink is at least `MIN_SHRINK_PCT`, the
    removed error sqrt(MSE_before - MSE_after) at least `min_removed` (max(1 mm, 0.3 x k-step
    floor)) and the fitted value is physically 'on' (`_material`); significant when, besides,
    the block bootstrap of the held-out improvement (blocks of overlapping windows, at least
    12 blocks) gives p < alpha / (number of relevant candidates). Greedy forward selection
-   adds effects while the gain over the current model passes the same rule.
+   adds effects while the gain over the current model passes the same rule. A second path
+   starts from the best relevant single effect that is not the first pick (two effects acting
+   together can each fit poorly alone, and a third effect can be the best single proxy); its
+   pair replaces the first path when it beats it on held-out data (p < alpha), and beats the
+   nominal model and each of its two effects' single fits (each effect is needed).
 5. How far: held-out rmse before/after per candidate and for the selected set.
 """
 from __future__ import annotations
@@ -96,7 +102,7 @@ PROFILE_GRID: dict[str, list[dict[str, float]]] = {
 @dataclass
 class Options:
     horizon_s: float = 2.0
-    eval_stride_s: float = 0.5
+    eval_stride_s: float = 0.25
     fit_horizon_s: float = 2.0
     fit_stride_s: float = 1.0
     max_fit_windows: int = 60
@@ -130,7 +136,8 @@ def _thin(w: F.Windows, n_max: int) -> F.Windows:
     if w.starts.size <= n_max:
         return w
     idx = np.round(np.linspace(0, w.starts.size - 1, n_max)).astype(int)
-    return F.Windows(w.g, w.starts[idx], w.k_steps, None if w.x0 is None else w.x0[idx], w.nb)
+    return F.Windows(w.g, w.starts[idx], w.k_steps, None if w.x0 is None else w.x0[idx], w.nb,
+                     None if w.free_wheel is None else w.free_wheel[idx])
 
 
 # --- scoring -------------------------------------------------------------------------------
@@ -165,7 +172,11 @@ BURN_S = 1.0
 k-step prediction after it starts from a model-consistent, low-noise state."""
 
 
-def _guess_index(g: GridLog, sb: np.ndarray, reach: int = 8) -> np.ndarray:
+GUESS_REACH = 8
+"""A burn-in starts from the nearest data-derived state within this many grid steps."""
+
+
+def _guess_index(g: GridLog, sb: np.ndarray, reach: int = GUESS_REACH) -> np.ndarray:
     """Nearest index to each sb (within `reach`) with a data-derived state; -1 if none."""
     fin = np.isfinite(g.est).all(axis=1)
     out = np.full(sb.shape, -1)
@@ -177,7 +188,28 @@ def _guess_index(g: GridLog, sb: np.ndarray, reach: int = 8) -> np.ndarray:
     return out
 
 
+WHEEL_PRIOR_FIXED = 1e3
+"""Elsewhere: the offset is held at 0 (the command history is recorded)."""
+WHEEL_STEP_MAX = 20.0
+
+
+def wheel_in_doubt(base, vals, g: GridLog, sb: np.ndarray) -> np.ndarray:
+    """(S,) where the wheel speed the model carries over from the command history is in doubt:
+    within three wheel time constants after a gap of the command record across which the
+    throttle changed. Only there is the burn-in's wheel-speed offset free: elsewhere it would
+    only add start-state noise (1 s of burn-in sees it poorly)."""
+    tau_w = float(np.asarray(vals.get("tau_omega", [base.tau_omega]))[0])
+    n_mem = int(math.ceil(3.0 * tau_w / g.dt))
+    doubt = np.zeros(sb.shape, bool)
+    if g.throttle_changed_unseen is not None:
+        unk = np.concatenate([[0], np.cumsum(g.throttle_changed_unseen)])
+        doubt |= unk[np.minimum(sb + 1, len(g))] - unk[np.clip(sb - n_mem, 0, len(g))] > 0
+    return doubt
+
+
 def _burnin_states(base, vals, g: GridLog, sb: np.ndarray, nb: int, iters: int = 3) -> np.ndarray:
+    """(S, 7) start states at `sb` estimated by the model `vals` from the `nb` steps after:
+    the six body states (CoG) and an offset on the wheel speed (rad/s, `model.predict_windows`)."""
     gi = _guess_index(g, sb)
     est = g.est[gi].copy()
     # move the guess from its own time to sb along the data-derived velocity
@@ -195,30 +227,38 @@ def _burnin_states(base, vals, g: GridLog, sb: np.ndarray, nb: int, iters: int =
         x[:, 1] = est[:, 1] - f * s_ - l_ * c
         x[:, 3] = est[:, 3] + est[:, 5] * l_
         x[:, 4] = est[:, 4] - est[:, 5] * f
+    # the seventh state: an offset on the wheel speed the model carries over from the log's
+    # command history (wrong after a gap in the command record, or when a rover at rest at the
+    # log start was taken for moving)
+    x = np.concatenate([x, np.zeros((x.shape[0], 1))], axis=1)
     idx = sb[:, None] + np.arange(nb + 1)[None, :]
     meas = g.pose[idx]
     mask = np.isfinite(meas).all(axis=-1)
-    h = np.array([1e-3, 1e-3, 1e-3, 1e-3, 1e-3, 1e-3])
+    h = np.array([1e-3] * 6 + [1e-2])
+    lim = np.array([0.5] * 6 + [WHEEL_STEP_MAX])
+    n_x = h.size
+    prior = np.zeros((sb.size, n_x))
+    prior[:, 6] = np.where(wheel_in_doubt(base, vals, g, sb), F.WHEEL_PRIOR, WHEEL_PRIOR_FIXED)
     best_x, best_c = x.copy(), np.full(sb.size, np.inf)
     for it in range(iters + 1):
-        xs = np.repeat(x[None], 7 if it < iters else 1, axis=0)
-        for j in range(6 if it < iters else 0):
+        xs = np.repeat(x[None], n_x + 1 if it < iters else 1, axis=0)
+        for j in range(n_x if it < iters else 0):
             xs[j + 1, :, j] += h[j]
         pred = predict_windows(base, vals, g, sb, nb, x0=xs)
         e = F.window_errors(pred, meas[None])
         e[..., 2] *= F.YAW_WEIGHT_M
         e = np.where(mask[None, ..., None], e, 0.0).reshape(xs.shape[0], sb.size, -1)
-        c = np.sum(e[0] ** 2, axis=1)
+        c = np.sum(e[0] ** 2, axis=1) + prior[:, 6] * x[:, 6] ** 2
         better = c < best_c
         best_x[better], best_c[better] = x[better], c[better]
         if it == iters:
             break
-        jac = (e[1:] - e[0][None]) / h[:, None, None]          # (6, S, M)
-        jtj = np.einsum("isk,jsk->sij", jac, jac) + 1e-6 * np.eye(6)
-        jtr = np.einsum("isk,sk->si", jac, e[0])
+        jac = (e[1:] - e[0][None]) / h[:, None, None]          # (7, S, M)
+        jtj = np.einsum("isk,jsk->sij", jac, jac) + (prior + 1e-6)[:, :, None] * np.eye(n_x)[None]
+        jtr = np.einsum("isk,sk->si", jac, e[0]) + prior * x
         step = np.linalg.solve(jtj, jtr[..., None])[..., 0]
         step = np.where(np.isfinite(step), step, 0.0)
-        x = x - np.clip(step, -0.5, 0.5)
+        x = x - np.clip(step, -lim, lim)
     return best_x
 
 
@@ -284,11 +324,19 @@ def kstep_floor(base: VehicleParams, values: dict, wins: list[F.Windows], rng: n
     u_rows = g.u[np.clip(np.searchsorted(g.t, t_rows + 1e-9, side="right") - 1, 0, len(g) - 1)]
     if not np.isfinite(pose).all():
         return float("nan")
+    # the command record as the log had it: rows without a pose at the grid steps whose
+    # commands were recorded (the log's own rows of dropped stale frames still carried them)
+    known = (g.u_known if g.u_known is not None else np.ones(len(g), bool)) & (g.t > t_rows[0]) & (g.t < t_rows[-1])
+    t_all = np.concatenate([t_rows, g.t[known]])
+    order = np.argsort(t_all, kind="stable")
+    t_all = t_all[order]
+    u_all = np.concatenate([u_rows, g.u[known]])[order]
     mse = []
     for _ in range(n_twins):
         noisy = pose + rng.normal(size=pose.shape) * sd[None, :]
+        noisy_all = np.concatenate([noisy, np.full((int(known.sum()), 3), np.nan)])[order]
         try:
-            tw = prepare(t_rows - t_rows[0], noisy, u_rows, g.units, dt_s=g.dt)
+            tw = prepare(t_all - t_rows[0], noisy_all, u_all, g.units, dt_s=g.dt)
         except ValueError:
             return float("nan")
         off = int(round((t_rows[0] - g.t[0]) / g.dt))
@@ -517,7 +565,7 @@ def _burn_windows(base, values: dict, fw: F.Windows, nb: int) -> list[F.Windows]
         return [fw]
     vals = {k: np.array([v]) for k, v in values.items()}
     x0 = _burnin_states(base, vals, fw.g, fw.starts, nb)
-    return [F.Windows(fw.g, fw.starts, fw.k_steps, x0, nb)]
+    return [F.Windows(fw.g, fw.starts, fw.k_steps, x0, nb, wheel_in_doubt(base, vals, fw.g, fw.starts))]
 
 
 def _fit_burn(base, fw: F.Windows, nb: int, start_values: dict, effect_names: tuple[str, ...],
@@ -530,6 +578,107 @@ def _fit_burn(base, fw: F.Windows, nb: int, start_values: dict, effect_names: tu
         fr = _fit_with(base, wins, vals, effect_names, nfev)
         vals = dict(fr.values)
     return fr, wins
+
+
+@dataclass
+class _Ctx:
+    """What forward selection needs of a diagnosis run."""
+    base: VehicleParams
+    fw: F.Windows
+    nb: int
+    ewins: list
+    opts: "Options"
+    floor: float
+    need: float
+    boot_block: int
+    rng: np.random.Generator
+    say: Callable[[str], None]
+    cands: dict
+    base_sc: "Score"
+
+
+@dataclass
+class _Path:
+    """A model on the forward-selection path: its effects, values, held-out score and the
+    `selected` entries (contract section 8) that led to it."""
+    effects: tuple
+    values: dict
+    score: "Score"
+    selected: list
+
+
+def _start(ctx: _Ctx, c: dict, base_sc: "Score") -> _Path:
+    eff = c["effect"]
+    return _Path((eff,), ctx.cands[eff].values, ctx.cands[eff].score,
+                 [{"effect": eff, "params": c["params"], "stderr": c["stderr"], "shrink_pct": c["shrink_pct"],
+                   "shrink_raw_pct": c["shrink_raw_pct"], "p_value": c["p_value"]}])
+
+
+def _forward(ctx: _Ctx, path: _Path, out_cands: list[dict], max_effects: int) -> _Path:
+    """Greedy forward selection from `path`: screen every remaining effect on top of the
+    current model, fit the `SCREEN_TOP` most promising jointly, add the best one whose held-out
+    gain passes the selection rule; stop at `max_effects` or when nothing passes."""
+    base, fw, nb, say, cands = ctx.base, ctx.fw, ctx.nb, ctx.say, ctx.cands
+    cur_effects, cur_vals, cur_sc = path.effects, path.values, path.score
+    selected = [dict(s_) for s_ in path.selected]
+    ref_gap = ctx.base_sc.gap_xy(ctx.floor)
+    pool = [c["effect"] for c in out_cands if c["effect"] not in cur_effects]
+    while pool and len(cur_effects) < max_effects:
+        # no addition can remove more than the model-attributable gap that is left
+        if cur_sc.gap_xy(ctx.floor) < ctx.need:
+            say(f"forward selection: the remaining gap ({cur_sc.gap_xy(ctx.floor) * 1000:.2f} mm above the "
+                f"floor) is below the materiality threshold ({ctx.need * 1000:.2f} mm); stop")
+            break
+        # screen every remaining effect on top of the current model (profile grid on the
+        # identification windows, one batched evaluation), then fit the most promising
+        cur_w = _burn_windows(base, cur_vals, fw, nb)
+        scr_w = [_thin(cur_w[0], SCREEN_WINDOWS)]
+        scr_cost = float(F.cost_of(base, [cur_vals], scr_w)[0])
+        gains = []
+        cur_eff_vals = {k: cur_vals[k] for e in cur_effects for k in EFFECT_INTERNAL[e]}
+        for eff in pool:
+            grid = _profile_grid(eff, base) + [
+                {k: cands[eff].values[k] for k in EFFECT_INTERNAL[eff]},
+                # its own joint fit (nominal parameters too) plus the current effects: the
+                # nominal may have absorbed part of this effect (e.g. tau_delta for latency)
+                {**cands[eff].values, **cur_eff_vals}]
+            costs = F.cost_of(base, [{**cur_vals, **gv} for gv in grid], cur_w)
+            start = dict(cur_vals)
+            start.update(grid[int(np.argmin(costs))])
+            # a short joint fit ranks the additions (fixed-nominal grids are myopic when the
+            # nominal parameters absorbed part of the effect)
+            short = _fit_with(base, scr_w, start, cur_effects + (eff,), SCREEN_NFEV)
+            gains.append((scr_cost - short.cost, eff, short.values))
+        gains.sort(key=lambda t: -t[0])
+        say(f"forward selection: screened {len(pool)} additions to {'+'.join(cur_effects)}; fitting "
+            + ", ".join(e for _, e, _ in gains[:SCREEN_TOP]))
+        trials = []
+        for _gain, eff, vals0 in gains[:SCREEN_TOP]:
+            fr, _ = _fit_burn(base, fw, nb, vals0, cur_effects + (eff,), ctx.opts.effect_nfev)
+            sc = score(base, fr.values, ctx.ewins, ctx.opts.burn_s)
+            p, _, _ = bootstrap_shrink(cur_sc, sc, ctx.boot_block, ctx.rng)
+            on = _material(eff, to_contract(eff, {k: fr.values[k] for k in EFFECT_INTERNAL[eff]}), base)
+            trials.append((eff, fr, sc, p, _shrink(cur_sc.rmse_xy, sc.rmse_xy) if on else 0.0))
+        relevant = [t for t in trials if t[4] >= MIN_SHRINK_PCT and removed_xy(cur_sc, t[2]) >= ctx.need]
+        ok = [t for t in relevant if t[3] < ALPHA / len(relevant)]
+        say("  " + ", ".join(f"{t[0]}: {t[4]:.1f} % p={t[3]:.4f}" for t in trials))
+        if not ok:
+            break
+        eff, fr, sc, p, sh_rel = max(ok, key=lambda t: t[4])
+        cur_effects = cur_effects + (eff,)
+        cur_vals, cur_sc = fr.values, sc
+        # refresh the parameters of the effects already selected (refit jointly)
+        for s_ in selected:
+            ev = {k: fr.values[k] for k in EFFECT_INTERNAL[s_["effect"]]}
+            s_["params"] = to_contract(s_["effect"], ev)
+            s_["stderr"] = _contract_stderr(s_["effect"], ev, fr.stderr)
+        ev = {k: fr.values[k] for k in EFFECT_INTERNAL[eff]}
+        selected.append({"effect": eff, "params": to_contract(eff, ev),
+                         "stderr": _contract_stderr(eff, ev, fr.stderr),
+                         "shrink_pct": _shrink(ref_gap, sc.gap_xy(ctx.floor)),
+                         "added_shrink_pct": sh_rel, "p_value": p})
+        pool = [e for e in pool if e != eff]
+    return _Path(cur_effects, cur_vals, cur_sc, selected)
 
 
 def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None,
@@ -547,21 +696,33 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
     nb = int(round(opts.burn_s / g_id.dt)) if opts.burn_s > 0 else 0
     # fit windows: a burn-in segment (start-state estimate) then the fit horizon, all inside
     # the identification blocks
-    fw = _thin(F.make_windows(g_id, opts.fit_horizon_s + nb * g_id.dt, opts.fit_stride_s, ident_blocks),
+    fw = _thin(F.make_windows(g_id, opts.fit_horizon_s + nb * g_id.dt, opts.fit_stride_s, ident_blocks,
+                              state_reach=GUESS_REACH if nb > 0 else 0,
+                              known_steps=nb + int(math.ceil(F.KNOWN_MIN_FRAC * opts.fit_horizon_s / g_id.dt))),
                opts.max_fit_windows)
-    ew = _with_burnin(F.make_windows(g_ho, opts.horizon_s, opts.eval_stride_s, held_blocks), opts.burn_s)
+    ew = _with_burnin(F.make_windows(g_ho, opts.horizon_s, opts.eval_stride_s, held_blocks,
+                                     state_reach=None if nb > 0 else 0), opts.burn_s)
     if fw.starts.size < 5 or ew.starts.size < 5:
         raise ValueError(f"too little usable data: {fw.starts.size} identification and "
                          f"{ew.starts.size} held-out windows of {opts.horizon_s} s")
-    fwins, ewins = [fw], [ew]
+    ewins = [ew]
+    # the warm-start nominal fit starts from the data-derived states: windows that have one
+    fwins = [F.Windows(fw.g, fw.starts[np.isfinite(fw.g.est[fw.starts]).all(axis=1)], fw.k_steps)]
     # bootstrap blocks: at least the windows that overlap one another, and at least 12 blocks
     boot_block = max(1, int(round(opts.horizon_s / opts.eval_stride_s)), int(ew.starts.size // 12))
     say(f"nominal fit on {fw.starts.size} windows of {opts.fit_horizon_s:g} s; "
         f"{ew.starts.size} held-out windows")
-    nom = _fit_with(base, fwins, {}, (), opts.effect_nfev)   # warm start, from the data-derived states
-    nom, _ = _fit_burn(base, fw, nb, nom.values, (), opts.effect_nfev, passes=NOMINAL_BURN_PASSES)
+    warm = _fit_with(base, fwins, {}, (), opts.effect_nfev)   # warm start, from the data-derived states
+    nom, _ = _fit_burn(base, fw, nb, warm.values, (), opts.effect_nfev, passes=NOMINAL_BURN_PASSES)
     nom_vals = {k: nom.values[k] for k in SYSID_PARAMS}
     nom_w = _burn_windows(base, nom_vals, fw, nb)
+    # each scored with its own burn-in states: the burn-in passes must not end worse than
+    # their warm start (their start-state correction is linearised)
+    warm_vals = {k: warm.values[k] for k in SYSID_PARAMS}
+    warm_w = _burn_windows(base, warm_vals, fw, nb)
+    if F.cost_of(base, [warm_vals], warm_w)[0] < F.cost_of(base, [nom_vals], nom_w)[0]:
+        say("nominal fit: the burn-in passes ended worse than their warm start; keeping the warm start")
+        nom, nom_vals, nom_w = warm, warm_vals, warm_w
     base_sc = score(base, nom_vals, ewins, opts.burn_s)
     pose_floor = float(math.sqrt(2) * g_ho.noise_std[0]) if np.isfinite(g_ho.noise_std[0]) else float("nan")
     kfloor = kstep_floor(base, nom_vals, ewins, np.random.default_rng(opts.seed + 1), opts.burn_s)
@@ -569,7 +730,8 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
     say(f"baseline held-out k-step gap {base_sc.rmse_xy * 100:.2f} cm (k-step noise floor {floor * 100:.2f} cm, "
         f"pose noise {pose_floor * 100:.2f} cm)")
     # free run: 10 s open-loop segments on the held-out data
-    free_w = _with_burnin(F.make_windows(g_ho, 10.0, 10.0, held_blocks, min_valid=0.5), opts.burn_s)
+    free_w = _with_burnin(F.make_windows(g_ho, 10.0, 10.0, held_blocks, min_valid=0.5,
+                                         state_reach=None if nb > 0 else 0), opts.burn_s)
 
     def free_rmse(vals):
         if free_w.starts.size == 0:
@@ -580,6 +742,12 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
     where_base = where(base_sc, ewins, base)
     where_base["residual_correlation"] = residual_correlation(base, nom_vals, g_ho, held_blocks)
     # candidates
+    prof_vals = {k: float(getattr(base, k)) for k in SYSID_PARAMS}
+    base_starts = [(nom_vals, nom_w)]
+    if abs(math.log(max(nom_vals["tau_delta"], 1e-9) / base.tau_delta)) > math.log(2.0):
+        base_starts.append(({**nom_vals, "tau_delta": float(base.tau_delta)}, nom_w))
+    if max(abs(math.log(max(nom_vals[k], 1e-12) / prof_vals[k])) for k in SYSID_PARAMS if k != "tau_delta") > math.log(1.5):
+        base_starts.append((prof_vals, _burn_windows(base, prof_vals, fw, nb)))
     cands: dict[str, Candidate] = {}
     n_c = len(opts.effects)
     out_cands = []
@@ -589,13 +757,16 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
         if grid:
             # warm starts: the nominal fit, and the nominal fit with the profile's tau_delta (the
             # nominal fit's tau_delta absorbs lag-like effects, latency and slew limits, and the
-            # joint fit then crawls along the tau_delta/effect valley)
-            bases = [nom_vals]
-            if abs(math.log(max(nom_vals["tau_delta"], 1e-9) / base.tau_delta)) > math.log(2.0):
-                bases.append({**nom_vals, "tau_delta": float(base.tau_delta)})
-            starts = [{**bv, **gv} for bv in bases for gv in grid]
-            costs = F.cost_of(base, starts, nom_w)
-            start = dict(starts[int(np.argmin(costs))])
+            # joint fit then crawls along the tau_delta/effect valley), and the profile's own
+            # values (a strong effect, e.g. tyre saturation, drags the nominal fit into a
+            # basin of its own, C_alpha at its bound); each scored on its own burn-in states
+            best_c = np.inf
+            for bv, bw in base_starts:
+                starts = [{**bv, **gv} for gv in grid]
+                costs = F.cost_of(base, starts, bw)
+                j = int(np.argmin(costs))
+                if costs[j] < best_c:
+                    best_c, start = float(costs[j]), dict(starts[j])
         fr, _ = _fit_burn(base, fw, nb, start, (eff,), opts.effect_nfev)
         sc = score(base, fr.values, ewins, opts.burn_s)
         p, lo, hi = bootstrap_shrink(base_sc, sc, boot_block, rng)
@@ -641,76 +812,37 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
             say(f"refined {eff}: held-out {sc.rmse_xy * 100:.2f} cm, shrink {c['shrink_pct']:.1f} %")
     out_cands.sort(key=lambda c: -c["shrink_pct"])
     say("significant: " + (", ".join(c["effect"] for c in out_cands if c["significant"]) or "none"))
-    # greedy forward selection
-    selected: list[dict] = []
-    cur_vals, cur_sc, cur_effects = nom_vals, base_sc, ()
+    # greedy forward selection, from the best significant single effect
+    ctx = _Ctx(base, fw, nb, ewins, opts, floor, need, boot_block, rng, say, cands, base_sc)
     sig_first = [c for c in out_cands if c["significant"]]
-    if sig_first:
-        best = sig_first[0]
-        cur_effects = (best["effect"],)
-        cur_vals = cands[best["effect"]].values
-        cur_sc = cands[best["effect"]].score
-        selected.append({"effect": best["effect"], "params": best["params"], "stderr": best["stderr"],
-                         "shrink_pct": best["shrink_pct"], "shrink_raw_pct": best["shrink_raw_pct"],
-                         "p_value": best["p_value"]})
-        pool = [c["effect"] for c in out_cands if c["effect"] != best["effect"]]
-        while pool and len(cur_effects) < MAX_EFFECTS:
-            # no addition can remove more than the model-attributable gap that is left
-            if cur_sc.gap_xy(floor) < need:
-                say(f"forward selection: the remaining gap ({cur_sc.gap_xy(floor) * 1000:.2f} mm above the "
-                    f"floor) is below the materiality threshold ({need * 1000:.2f} mm); stop")
-                break
-            # screen every remaining effect on top of the current model (profile grid on the
-            # identification windows, one batched evaluation), then fit the most promising
-            cur_w = _burn_windows(base, cur_vals, fw, nb)
-            scr_w = [_thin(cur_w[0], SCREEN_WINDOWS)]
-            scr_cost = float(F.cost_of(base, [cur_vals], scr_w)[0])
-            gains = []
-            for eff in pool:
-                cur_eff_vals = {k: cur_vals[k] for e in cur_effects for k in EFFECT_INTERNAL[e]}
-                grid = _profile_grid(eff, base) + [
-                    {k: cands[eff].values[k] for k in EFFECT_INTERNAL[eff]},
-                    # its own joint fit (nominal parameters too) plus the current effects: the
-                    # nominal may have absorbed part of this effect (e.g. tau_delta for latency)
-                    {**cands[eff].values, **cur_eff_vals}]
-                costs = F.cost_of(base, [{**cur_vals, **gv} for gv in grid], cur_w)
-                j = int(np.argmin(costs))
-                start = dict(cur_vals)
-                start.update(grid[j])
-                # a short joint fit ranks the additions (fixed-nominal grids are myopic when the
-                # nominal parameters absorbed part of the effect)
-                short = _fit_with(base, scr_w, start, cur_effects + (eff,), SCREEN_NFEV)
-                gains.append((scr_cost - short.cost, eff, short.values))
-            gains.sort(key=lambda t: -t[0])
-            say(f"forward selection: screened {len(pool)} additions to {'+'.join(cur_effects)}; fitting "
-                + ", ".join(e for _, e, _ in gains[:SCREEN_TOP]))
-            trials = []
-            for gain, eff, vals0 in gains[:SCREEN_TOP]:
-                fr, _ = _fit_burn(base, fw, nb, vals0, cur_effects + (eff,), opts.effect_nfev)
-                sc = score(base, fr.values, ewins, opts.burn_s)
-                p, _, _ = bootstrap_shrink(cur_sc, sc, boot_block, rng)
-                trials.append((eff, fr, sc, p, _shrink(cur_sc.rmse_xy, sc.rmse_xy)
-                               if _material(eff, to_contract(eff, {k: fr.values[k] for k in EFFECT_INTERNAL[eff]}), base)
-                               else 0.0))
-            relevant = [t for t in trials if t[4] >= MIN_SHRINK_PCT and removed_xy(cur_sc, t[2]) >= need]
-            ok = [t for t in relevant if t[3] < ALPHA / len(relevant)]
-            say("  " + ", ".join(f"{t[0]}: {t[4]:.1f} % p={t[3]:.4f}" for t in trials))
-            if not ok:
-                break
-            eff, fr, sc, p, sh_rel = max(ok, key=lambda t: t[4])
-            cur_effects = cur_effects + (eff,)
-            cur_vals, cur_sc = fr.values, sc
-            # refresh the parameters of the effects already selected (refit jointly)
-            for s_ in selected:
-                ev = {k: fr.values[k] for k in EFFECT_INTERNAL[s_["effect"]]}
-                s_["params"] = to_contract(s_["effect"], ev)
-                s_["stderr"] = _contract_stderr(s_["effect"], ev, fr.stderr)
-            ev = {k: fr.values[k] for k in EFFECT_INTERNAL[eff]}
-            selected.append({"effect": eff, "params": to_contract(eff, ev),
-                             "stderr": _contract_stderr(eff, ev, fr.stderr),
-                             "shrink_pct": _shrink(base_sc.gap_xy(floor), sc.gap_xy(floor)),
-                             "added_shrink_pct": sh_rel, "p_value": p})
-            pool = [e for e in pool if e != eff]
+    path = _start(ctx, sig_first[0], base_sc) if sig_first else None
+    if path is not None:
+        path = _forward(ctx, path, out_cands, MAX_EFFECTS)
+    # a second path, from the best relevant single effect that is not the first one: when two
+    # effects act together, each alone may fit poorly (not significant) and a third effect may
+    # be the best single proxy; the pair from here wins if it beats the first path on held-out
+    # data significantly and both its effects are needed (it beats each one's single fit)
+    alt = [c for c in out_cands if (path is None or c["effect"] != path.effects[0])
+           and c["shrink_raw_pct"] >= MIN_SHRINK_PCT and c.get("material", False)]
+    if alt:
+        first = max(alt, key=lambda c: c["shrink_pct"])
+        b_path = _forward(ctx, _start(ctx, first, base_sc), out_cands, 2)
+        if len(b_path.effects) == 2:
+            ref = path.score if path is not None else base_sc
+            p_ref, _, _ = bootstrap_shrink(ref, b_path.score, boot_block, rng)
+            p_nom, _, _ = bootstrap_shrink(base_sc, b_path.score, boot_block, rng)
+            p_each = [bootstrap_shrink(cands[e].score, b_path.score, boot_block, rng)[0] for e in b_path.effects]
+            ok_b = (b_path.score.rmse_xy < ref.rmse_xy and removed_xy(ref, b_path.score) >= need
+                    and max([p_ref, p_nom] + p_each) < ALPHA)
+            say(f"second path {'+'.join(b_path.effects)}: held-out {b_path.score.rmse_xy * 100:.2f} cm against "
+                f"{ref.rmse_xy * 100:.2f} cm (p={p_ref:.4f}; vs nominal p={p_nom:.4f}; vs each single "
+                + ", ".join(f"{q:.4f}" for q in p_each) + (") : taken" if ok_b else ") : not taken"))
+            if ok_b:
+                b_path.selected[0]["p_value"] = p_nom
+                path = _forward(ctx, b_path, out_cands, MAX_EFFECTS)
+    if path is None:
+        path = _Path((), nom_vals, base_sc, [])
+    selected, cur_vals, cur_sc, cur_effects = path.selected, path.values, path.score, path.effects
     final_sc = cur_sc
     where_final = where(final_sc, ewins, base) if selected else None
     result = {

@@ -25,6 +25,9 @@ import numpy as np
 OUTLIER_SIGMA = 6.0
 STATE_HALF_WINDOW_S = 0.3
 LOO_HALF_WINDOW = 4
+HELD_GAP_MAX_S = 1.0
+"""A gap of the log's rows up to this long with the same command on both sides counts as a
+hold of that command (recorded); longer ones, or ones across a command change, do not."""
 
 
 @dataclass(frozen=True)
@@ -51,8 +54,12 @@ class GridLog:
     """(3,) robust noise std of the raw pose rows (third differences), m, m, rad."""
     u_known: np.ndarray | None = None
     """(N,) False where the step lies in a gap of the log's rows longer than the pose gap
-    threshold: the commands there are a hold of the last row, not a record (a writer that
-    drops the rows of lost frames also drops the command changes during the loss)."""
+    threshold and across a command change: the commands there are a guess (the change at the
+    gap's middle), not a record (a writer that drops the rows of lost frames also drops the
+    command changes during the loss)."""
+    throttle_changed_unseen: np.ndarray | None = None
+    """(N,) True on the `u_known` gaps across which the throttle changed (the model's wheel
+    speed history is in doubt after them)."""
 
     def __len__(self) -> int:
         return int(self.t.shape[0])
@@ -192,12 +199,28 @@ def prepare(t, pose, u, units: str = "pwm", dt_s: float | None = None, max_gap_s
     bad = (tb - ta) > gap
     gp[bad] = np.nan
     counts["grid_missing"] = int(bad.sum())
-    ug = _step_average(tc, uc, grid, dt)
     # command record gaps: a step overlapping a gap of the command rows longer than `gap`
     u_known = np.ones(grid.size, bool)
+    thr_unseen = np.zeros(grid.size, bool)
     dc = np.diff(tc)
+    mids = []
     for i in np.flatnonzero(dc > gap):
-        u_known[(grid < tc[i + 1]) & (grid + dt > tc[i])] = False
+        # the same command on both sides of a short gap was held through it (a change and a
+        # change back inside a loss is rare); a differing one changed at an unknown time
+        if dc[i] <= HELD_GAP_MAX_S and np.all(uc[i] == uc[i + 1]):
+            continue
+        in_gap = (grid < tc[i + 1]) & (grid + dt > tc[i])
+        u_known[in_gap] = False
+        if uc[i, 1] != uc[i + 1, 1]:
+            thr_unseen[in_gap] = True
+        mids.append(i)
+    if mids:
+        # the model still runs through the gap (the wheel speed carries the throttle history):
+        # switch at the gap's middle, which halves the expected error of holding the last row
+        mids = np.asarray(mids)
+        tc = np.insert(tc, mids + 1, 0.5 * (tc[mids] + tc[mids + 1]))
+        uc = np.insert(uc, mids + 1, uc[mids + 1], axis=0)
+    ug = _step_average(tc, uc, grid, dt)
     u_known[grid > tc[-1] + gap] = False
     counts["command_gap_steps"] = int((~u_known).sum())
     # outliers: leave-one-out local quadratic prediction
@@ -240,7 +263,7 @@ def prepare(t, pose, u, units: str = "pwm", dt_s: float | None = None, max_gap_s
     est[:, 4] = -s * xd + c * yd
     est[:, 5] = psid
     return GridLog(grid - t_start, gp, ug, est, dt, units, noise, source, counts, tp - t_start, row_noise,
-                   u_known)
+                   u_known, thr_unseen)
 
 
 def prepare_log(log, dt_s: float | None = None) -> GridLog:

@@ -27,6 +27,13 @@ from .model import predict_windows
 YAW_WEIGHT_M = 0.3
 RESID_SCALE_M = 0.005
 PRIOR_WEIGHT = 1.0
+WHEEL_PRIOR = 2e-6
+"""Prior on the burn-in's wheel-speed offset (m^2 of residual per (rad/s)^2) after a command
+record gap: sigma_pose^2 / sigma_offset^2 with about 2 rad/s at 3 mm pose noise (the error a
+switch at the gap's middle leaves after a 0.5 s gap). 1 s of burn-in sees the offset poorly:
+a weaker prior lets it take up noise, and even a perfect model then predicts worse."""
+KNOWN_MIN_FRAC = 0.5
+"""A window needs a command record over at least this share of its horizon."""
 
 
 @dataclass(frozen=True)
@@ -90,31 +97,59 @@ class Windows:
     nb: int = 0
     """With x0: the first `nb` steps are the burn-in the start state was estimated from; the fit
     re-estimates the start state for every parameter set (linearised, see `_Problem`)."""
+    free_wheel: np.ndarray | None = None
+    """With a 7-column x0: (S,) whether the wheel-speed offset is re-estimated too
+    (`core.wheel_in_doubt`); elsewhere it stays at its value."""
 
     def predict(self, base: VehicleParams, vals: dict, b: int) -> np.ndarray:
         x0 = None if self.x0 is None else np.broadcast_to(self.x0[None], (b,) + self.x0.shape)
         return predict_windows(base, vals, self.g, self.starts, self.k_steps, x0=x0)
 
     def measured(self) -> np.ndarray:
-        idx = self.starts[:, None] + np.arange(self.k_steps + 1)[None, :]
-        return self.g.pose[idx]  # (S, K+1, 3)
+        """(S, K+1, 3) measured poses; NaN where unmeasured and, with a command record gap in
+        the window (`GridLog.u_known`), after the gap starts (the prediction there rests on
+        commands nobody recorded)."""
+        return measured_poses(self.g, self.starts, self.k_steps)
+
+
+def measured_poses(g: GridLog, starts: np.ndarray, k_steps: int) -> np.ndarray:
+    """`Windows.measured` for windows at `starts` of `k_steps`."""
+    idx = starts[:, None] + np.arange(k_steps + 1)[None, :]
+    meas = g.pose[np.minimum(idx, len(g) - 1)].copy()
+    if g.u_known is not None:
+        # pose j+1 depends on the command of step j
+        unknown = np.concatenate([[False], ~g.u_known])
+        cut = np.cumsum(unknown[np.minimum(idx, len(g) - 1)], axis=1) > 0
+        meas[cut] = np.nan
+    return meas
 
 
 def make_windows(g: GridLog, horizon_s: float, stride_s: float, blocks=None,
-                 min_valid: float = 0.6) -> Windows:
-    """Windows of `horizon_s` every `stride_s` whose start state is known; with `blocks`
-    (list of (t0, t1)) a window must lie inside one block."""
+                 min_valid: float = 0.6, state_reach: int | None = 0, known_steps: int | None = None) -> Windows:
+    """Windows of `horizon_s` every `stride_s` whose start state is known (a data-derived
+    state within `state_reach` steps of the start; None: no check, the caller estimates it);
+    with `blocks` (list of (t0, t1)) a window must lie inside one block; commands must be
+    recorded over its first `known_steps` steps (default `KNOWN_MIN_FRAC` of it; the rest of
+    the window is masked after a record gap, `measured_poses`)."""
     k = max(1, int(round(horizon_s / g.dt)))
     stride = max(1, int(round(stride_s / g.dt)))
     n = len(g)
     cand = np.arange(0, n - k - 1, stride)
-    ok = np.isfinite(g.est[cand]).all(axis=1)
+    ok = np.ones(cand.size, bool)
+    if state_reach is not None:
+        fin_est = np.isfinite(g.est).all(axis=1)
+        near = np.zeros(cand.size, bool)
+        for d in range(-state_reach, state_reach + 1):
+            j = cand + d
+            near |= (j >= 0) & (j < n) & fin_est[np.clip(j, 0, n - 1)]
+        ok &= near
     fin = np.isfinite(g.pose).all(axis=1)
     frac = np.array([fin[s:s + k + 1].mean() for s in cand]) if cand.size else np.zeros(0)
     ok &= frac >= min_valid
     if g.u_known is not None:
         bad = np.concatenate([[0], np.cumsum(~g.u_known)])
-        ok &= (bad[np.minimum(cand + k + 1, n)] - bad[cand]) == 0   # commands recorded throughout
+        kk = known_steps if known_steps is not None else max(1, int(math.ceil(KNOWN_MIN_FRAC * k)))
+        ok &= (bad[np.minimum(cand + kk, n)] - bad[cand]) == 0
     if blocks is not None:
         t0, t1 = g.t[cand], g.t[np.minimum(cand + k, n - 1)]
         inb = np.zeros(cand.size, bool)
@@ -155,9 +190,10 @@ class _Problem:
     def set_projection(self, z: np.ndarray) -> None:
         """Start-state re-estimation for windows with a burn-in (variable projection).
 
-        At the parameters z: J (S, M, 6), the sensitivity of each window's scaled residuals to
-        its six start states. Every later residual r(p) is corrected by the Gauss-Newton step
-        of the start state on the burn-in rows, r + J dx, dx = -(Jb'Jb)^-1 Jb' rb: the start
+        At the parameters z: J (S, M, n), the sensitivity of each window's scaled residuals to
+        its n start states (six body states, and the wheel-speed offset where x0 has it and
+        `free_wheel`). Every later residual r(p) is corrected by the Gauss-Newton step of the
+        start state on the burn-in rows, r + J dx, dx = -(Jb'Jb)^-1 Jb' rb: the start
         state follows the parameters (to first order) instead of holding the parameters at the
         values it was estimated with."""
         vals = self.values_batch(z[None])
@@ -165,18 +201,27 @@ class _Problem:
         for i, w in enumerate(self.wins):
             if w.x0 is None or w.nb <= 0:
                 continue
-            xs = np.repeat(w.x0[None], 7, axis=0)
-            for j in range(6):
-                xs[j + 1, :, j] += h
-            v7 = {k: np.repeat(a, 7) for k, a in vals.items()}
+            n_x = w.x0.shape[-1]
+            hs = np.array([h] * 6 + [10 * h] * (n_x - 6))
+            xs = np.repeat(w.x0[None], n_x + 1, axis=0)
+            for j in range(n_x):
+                xs[j + 1, :, j] += hs[j]
+            v7 = {k: np.repeat(a, n_x + 1) for k, a in vals.items()}
             pred = predict_windows(self.base, v7, w.g, w.starts, w.k_steps, x0=xs)
-            e = self._scaled(pred, i)                       # (7, S, M)
-            jac = np.moveaxis((e[1:] - e[0][None]) / h, 0, -1)  # (S, M, 6)
+            e = self._scaled(pred, i)                       # (n_x+1, S, M)
+            jac = np.moveaxis((e[1:] - e[0][None]) / hs[:, None, None], 0, -1)  # (S, M, n_x)
             mb = (w.nb + 1) * 3
             jb = jac[:, :mb]
-            jtj = np.einsum("smi,smj->sij", jb, jb) + 1e-9 * np.eye(6)
+            jtj = np.einsum("smi,smj->sij", jb, jb) + 1e-9 * np.eye(n_x)
+            if n_x > 6:
+                # the wheel-speed offset: held where not in doubt, else with the burn-in's prior
+                held = np.ones(w.starts.size, bool) if w.free_wheel is None else ~w.free_wheel
+                jac[held, :, 6:] = 0.0
+                jb = jac[:, :mb]
+                jtj = np.einsum("smi,smj->sij", jb, jb) + 1e-9 * np.eye(n_x)
+                jtj[~held, 6, 6] += WHEEL_PRIOR / RESID_SCALE_M ** 2
             try:
-                gain = np.linalg.solve(jtj, np.swapaxes(jb, 1, 2))   # (S, 6, mb)
+                gain = np.linalg.solve(jtj, np.swapaxes(jb, 1, 2))   # (S, n_x, mb)
             except np.linalg.LinAlgError:
                 continue
             self.proj[i] = (jac, gain, mb)

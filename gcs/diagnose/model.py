@@ -88,7 +88,8 @@ def _step(state, d_tgt, w_tgt, dt_s: float, params: VehicleParams, effects: Effe
     rate = local_rate(vx, params.r_wheel * np.maximum(np.abs(w0), np.abs(w_tgt)), params, np)
     rate = np.broadcast_to(rate, vx.shape)
     rate_w = np.max(rate.reshape(-1, rate.shape[-1]), axis=0)  # per window (last axis)
-    h_w = np.minimum(H_MAX_S, STIFF_GAIN / rate_w)
+    rate_w = np.where(np.isfinite(rate_w), rate_w, 0.0)         # a diverged window: 1 substep
+    h_w = np.minimum(H_MAX_S, STIFF_GAIN / np.maximum(rate_w, 1e-12))
     n_w = np.maximum(1, np.ceil(dt_s / h_w - 1e-9)).astype(int)
     bucket = np.ceil(np.log2(n_w)).astype(int)
     out = np.empty_like(state)
@@ -141,6 +142,18 @@ def _targets(params: VehicleParams, v: Mapping[str, np.ndarray], g: GridLog):
     return d, e
 
 
+def _moving_at_start(g: GridLog, a_max_mps2: float, v_rest_mps: float = 0.05) -> bool:
+    """Whether the log starts in motion: its first data-derived speed, which can come a few
+    tenths of a second in, could not have been reached from rest at the log start with the
+    largest acceleration the tyres give (`a_max_mps2`, C_sigma/m at full slip). A rover
+    pulling away from rest already does 0.1-0.3 m/s there."""
+    fin = np.flatnonzero(np.isfinite(g.est[:, 3]))
+    if fin.size == 0:
+        return False
+    v_f = abs(float(g.est[fin[0], 3]))
+    return v_f > v_rest_mps and v_f > a_max_mps2 * (g.t[fin[0]] - g.t[0])
+
+
 def _group_predict(base: VehicleParams, v: dict, g: GridLog, starts: np.ndarray, k_steps: int,
                    delay: float, inv_rate: float, inv_fmax: float, x0=None, states_out=False) -> np.ndarray:
     """One structural group: v maps names -> (B, 1) arrays. Returns (B, S, K+1, 3)."""
@@ -170,8 +183,7 @@ def _group_predict(base: VehicleParams, v: dict, g: GridLog, starts: np.ndarray,
     e2 = shifted(e_eff, idx - m)
     e1 = shifted(e_eff, idx - m - 1) if frac > 0 else e2
     w_hist = np.empty((b, n + 1))
-    fin = np.flatnonzero(np.isfinite(g.est[:, 3]))
-    moving = bool(fin.size and abs(g.est[fin[0], 3]) > 0.05)  # at rest: wheels start stopped
+    moving = _moving_at_start(g, float(np.max(params.C_sigma)) / params.m)  # at rest: wheels start stopped
     for i in range(b):
         a1 = math.exp(-frac * dt / tau_w[i])
         a2 = math.exp(-(1 - frac) * dt / tau_w[i])
@@ -206,8 +218,10 @@ def _group_predict(base: VehicleParams, v: dict, g: GridLog, starts: np.ndarray,
         x[..., 3] = est[None, :, 3] + est[None, :, 5] * l_
         x[..., 4] = est[None, :, 4] - est[None, :, 5] * f
     if x0 is not None:
-        x[..., :6] = x0
+        x[..., :6] = x0[..., :6]
     x[..., IW] = np.take(w_hist, starts, axis=1)
+    if x0 is not None and x0.shape[-1] > 6:
+        x[..., IW] += x0[..., 6]
     x[..., ID] = st
     eff = Effects(rate_rad_s=(1.0 / inv_rate if inv_rate > 1e-9 else 0.0),
                   force_max_n=(1.0 / inv_fmax if inv_fmax > 1e-9 else 0.0))
@@ -239,7 +253,8 @@ def predict_windows(base: VehicleParams, values: Mapping[str, np.ndarray], g: Gr
 
     values: name -> (B,) array (nominal names of `SYSID_PARAMS` and the internal effect names of
     `EFFECT_INTERNAL`); names not given keep `base` (nominal) or are off (effects).
-    x0: optional (B, S, 6) model (CoG) body states at the window starts instead of the data's.
+    x0: optional (B, S, 6) model (CoG) body states at the window starts instead of the data's;
+    (B, S, 7): a seventh column is an offset (rad/s) on the wheel speed of the command history.
     """
     starts = np.asarray(starts, dtype=int)
     vals = {k: np.atleast_1d(np.asarray(a, float)) for k, a in values.items()}

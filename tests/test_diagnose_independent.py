@@ -1,0 +1,44 @@
+"""The diagnosis on logs of the independent simulator (tests/indep_sim.py, written from the
+contract text only: RK4 at 1 ms with the actuators as ODE states, exact latency, its own
+low-speed handling, manoeuvre and lossy 100 Hz mocap). What the hidden withheld-effect logs of
+an independent simulator look like: nothing may be selected without an effect, and a withheld
+effect must be found with its magnitude."""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import indep_sim as S  # noqa: E402
+
+from gcs.diagnose import core  # noqa: E402
+from gcs.diagnose.data import prepare_log  # noqa: E402
+from rover_common.pose_log import read_pose_log, write_pose_log  # noqa: E402
+from sitl_rover.vehicle import load_vehicle  # noqa: E402
+
+P = load_vehicle()
+
+
+def _diagnose(tmp_path, effects, seed, duration_s=75.0):
+    t, pose, u, _info = S.make_log(effects, seed, duration_s)
+    path = tmp_path / "indep.csv"
+    write_pose_log(path, t, pose, u, "pwm")
+    return core.diagnose(prepare_log(read_pose_log(path)), P, opts=core.Options(seed=seed))
+
+
+@pytest.mark.integration
+def test_nothing_selected_on_an_independent_log_without_effect(tmp_path):
+    res = _diagnose(tmp_path, {}, 21)
+    assert res["selected"] == []
+    # the nominal model explains the log to about the noise floor
+    assert res["baseline"]["gap_xy"] < 0.006
+
+
+@pytest.mark.integration
+def test_finds_a_withheld_dead_band_in_an_independent_log(tmp_path):
+    res = _diagnose(tmp_path, {"throttle_deadband": {"deadband_us": 45.0}}, 22)
+    assert [s["effect"] for s in res["selected"]] == ["throttle_deadband"]
+    assert res["selected"][0]["params"]["deadband_us"] == pytest.approx(45.0, rel=0.15)
+    assert res["final"]["shrink_pct"] >= 60.0
