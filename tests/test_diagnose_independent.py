@@ -42,3 +42,17 @@ def test_finds_a_withheld_dead_band_in_an_independent_log(tmp_path):
     assert [s["effect"] for s in res["selected"]] == ["throttle_deadband"]
     assert res["selected"][0]["params"]["deadband_us"] == pytest.approx(45.0, rel=0.15)
     assert res["final"]["shrink_pct"] >= 60.0
+
+
+@pytest.mark.integration
+def test_finds_latency_and_a_slew_limit_together_in_an_independent_log(tmp_path):
+    # two lag-like effects: each fitted alone overshoots (latency ~0.26 s for 0.13 s) and can
+    # score worse than the nominal model on held-out data; the pair must still be found
+    # (case_10 of `indep_sim.py --seed 1`; on other manoeuvres the pair can still be missed)
+    res = _diagnose(tmp_path, {"steering_rate_limit": {"rate_rad_s": 0.936}, "latency": {"delay_s": 0.133}},
+                    1010, duration_s=90.0)
+    found = {s["effect"]: s["params"] for s in res["selected"]}
+    assert set(found) == {"latency", "steering_rate_limit"}
+    assert found["latency"]["delay_s"] == pytest.approx(0.133, rel=1 / 3)
+    assert found["steering_rate_limit"]["rate_rad_s"] == pytest.approx(0.936, rel=1 / 3)
+    assert res["final"]["shrink_pct"] >= 50.0

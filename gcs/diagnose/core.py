@@ -8,7 +8,8 @@ Method (research note section 7, condensed to what runs in seconds):
    of `BLOCK_S` seconds of the log is held out, so a time trend such as battery sag is seen
    on both sides).
 2. Nominal fit of the seven `SYSID_PARAMS` on k-step windows of the identification data
-   (`fit.fit`): first from the data-derived start states, then (`NOMINAL_BURN_PASSES`) on
+   (`fit.fit`; `tau_delta` within a factor `fit.TAU_DELTA_SPAN` of the profile, since a free
+   steering lag absorbs latency and slew limits): first from the data-derived start states, then (`NOMINAL_BURN_PASSES`) on
    windows whose start state the model estimates from their first `BURN_S` (re-estimated,
    linearised, for every parameter set: fitting from the noisy data-derived states biases the
    parameters, errors in variables). Baseline gap on the held-out windows: k-step-ahead
@@ -26,7 +27,8 @@ Method (research note section 7, condensed to what runs in seconds):
 4. Which: every catalogue effect (`model.EFFECT_INTERNAL`) is fitted together with the nominal
    parameters, warm-started from the best point of a coarse profile of the effect parameter
    (around the nominal fit, around it with the profile's `tau_delta`, and around the profile's
-   own values when the nominal fit left them far behind); scored on the
+   own values when the nominal fit left them far behind; each grid point on burn-in start
+   states of its own); scored on the
    held-out windows. Relevant when the raw held-out shrink is at least `MIN_SHRINK_PCT`, the
    removed error sqrt(MSE_before - MSE_after) at least `min_removed` (max(1 mm, 0.3 x k-step
    floor)) and the fitted value is physically 'on' (`_material`); significant when, besides,
@@ -36,7 +38,12 @@ Method (research note section 7, condensed to what runs in seconds):
    starts from the best relevant single effect that is not the first pick (two effects acting
    together can each fit poorly alone, and a third effect can be the best single proxy); its
    pair replaces the first path when it beats it on held-out data (p < alpha), and beats the
-   nominal model and each of its two effects' single fits (each effect is needed).
+   nominal model and each of its two effects' single fits (each effect is needed). When no
+   single effect is significant, a third path grows a pair the same way from the single that
+   fits the identification data best (latency and a slew limit together: each alone
+   overshoots and loses on held-out data). An addition must also beat the current model
+   refitted from the addition's fit without it (its gain may be the other parameters'), and
+   an effect parameter pinned at the end of its search range does not count (`_on`).
 5. How far: held-out rmse before/after per candidate and for the selected set.
 """
 from __future__ import annotations
@@ -82,6 +89,8 @@ SCREEN_TOP = 2
 REFINE_TOP = 2
 SCREEN_NFEV = 3
 SCREEN_WINDOWS = 30
+MAX_EVAL_WINDOWS = 120
+"""Held-out windows at most (the stride grows beyond `Options.eval_stride_s` on long logs)."""
 """The short screening fits of forward selection use this many identification windows."""
 NOMINAL_BURN_PASSES = 2
 """Nominal fit: from the data-derived start states, then this many passes on burn-in states."""
@@ -614,6 +623,36 @@ def _start(ctx: _Ctx, c: dict, base_sc: "Score") -> _Path:
                    "shrink_raw_pct": c["shrink_raw_pct"], "p_value": c["p_value"]}])
 
 
+def _second_path(ctx: _Ctx, path: Optional[_Path], c: dict, out_cands: list[dict], label: str) -> Optional[_Path]:
+    """Grow a pair from single candidate `c`; it replaces `path` (or nothing) when it beats it
+    on held-out data (p < ALPHA, removes at least `need`), and beats the nominal model and each
+    of its two effects' single fits (p < ALPHA: each effect is needed). Returns the path kept."""
+    b_path = _forward(ctx, _start(ctx, c, ctx.base_sc), out_cands, 2)
+    if len(b_path.effects) != 2:
+        return path
+    boot = lambda ref: bootstrap_shrink(ref, b_path.score, ctx.boot_block, ctx.rng)[0]  # noqa: E731
+    ref = path.score if path is not None else ctx.base_sc
+    p_ref, p_nom = boot(ref), boot(ctx.base_sc)
+    p_each = [boot(ctx.cands[e].score) for e in b_path.effects]
+    ok_b = (b_path.score.rmse_xy < ref.rmse_xy and removed_xy(ref, b_path.score) >= ctx.need
+            and max([p_ref, p_nom] + p_each) < ALPHA)
+    ctx.say(f"{label} {'+'.join(b_path.effects)}: held-out {b_path.score.rmse_xy * 100:.2f} cm against "
+            f"{ref.rmse_xy * 100:.2f} cm (p={p_ref:.4f}; vs nominal p={p_nom:.4f}; vs each single "
+            + ", ".join(f"{q:.4f}" for q in p_each) + (") : taken" if ok_b else ") : not taken"))
+    if not ok_b:
+        return path
+    b_path.selected[0]["p_value"] = p_nom
+    return _forward(ctx, b_path, out_cands, MAX_EFFECTS)
+
+
+def _refresh(selected: list[dict], fr: F.FitResult) -> None:
+    """Update the parameters of `selected` entries from a joint fit."""
+    for s_ in selected:
+        ev = {k: fr.values[k] for k in EFFECT_INTERNAL[s_["effect"]]}
+        s_["params"] = to_contract(s_["effect"], ev)
+        s_["stderr"] = _contract_stderr(s_["effect"], ev, fr.stderr)
+
+
 def _forward(ctx: _Ctx, path: _Path, out_cands: list[dict], max_effects: int) -> _Path:
     """Greedy forward selection from `path`: screen every remaining effect on top of the
     current model, fit the `SCREEN_TOP` most promising jointly, add the best one whose held-out
@@ -657,7 +696,7 @@ def _forward(ctx: _Ctx, path: _Path, out_cands: list[dict], max_effects: int) ->
             fr, _ = _fit_burn(base, fw, nb, vals0, cur_effects + (eff,), ctx.opts.effect_nfev)
             sc = score(base, fr.values, ctx.ewins, ctx.opts.burn_s)
             p, _, _ = bootstrap_shrink(cur_sc, sc, ctx.boot_block, ctx.rng)
-            on = _material(eff, to_contract(eff, {k: fr.values[k] for k in EFFECT_INTERNAL[eff]}), base)
+            on = _on(eff, fr.values, base)
             trials.append((eff, fr, sc, p, _shrink(cur_sc.rmse_xy, sc.rmse_xy) if on else 0.0))
         relevant = [t for t in trials if t[4] >= MIN_SHRINK_PCT and removed_xy(cur_sc, t[2]) >= ctx.need]
         ok = [t for t in relevant if t[3] < ALPHA / len(relevant)]
@@ -665,13 +704,25 @@ def _forward(ctx: _Ctx, path: _Path, out_cands: list[dict], max_effects: int) ->
         if not ok:
             break
         eff, fr, sc, p, sh_rel = max(ok, key=lambda t: t[4])
+        # the joint fit may owe its gain to the parameters it re-fitted on the way (a better
+        # basin for the nominal ones), not to the effect: refit the current model from there
+        # without it, and the addition must beat that too
+        cont = {k: v for k, v in fr.values.items() if k not in EFFECT_INTERNAL[eff]}
+        cfr, _ = _fit_burn(base, fw, nb, cont, cur_effects, ctx.opts.effect_nfev)
+        csc = score(base, cfr.values, ctx.ewins, ctx.opts.burn_s)
+        if csc.rmse_xy < cur_sc.rmse_xy:
+            p_c, _, _ = bootstrap_shrink(csc, sc, ctx.boot_block, ctx.rng)
+            sh_c = _shrink(csc.rmse_xy, sc.rmse_xy)
+            if not (sh_c >= MIN_SHRINK_PCT and removed_xy(csc, sc) >= ctx.need and p_c < ALPHA / len(relevant)):
+                say(f"  {eff}: {'+'.join(cur_effects)} refitted from its fit without it scores "
+                    f"{csc.rmse_xy * 100:.2f} cm (it adds {sh_c:.1f} %, p={p_c:.4f}); stop")
+                cur_vals, cur_sc = cfr.values, csc
+                _refresh(selected, cfr)
+                break
+            p, sh_rel = max(p, p_c), min(sh_rel, sh_c)
         cur_effects = cur_effects + (eff,)
         cur_vals, cur_sc = fr.values, sc
-        # refresh the parameters of the effects already selected (refit jointly)
-        for s_ in selected:
-            ev = {k: fr.values[k] for k in EFFECT_INTERNAL[s_["effect"]]}
-            s_["params"] = to_contract(s_["effect"], ev)
-            s_["stderr"] = _contract_stderr(s_["effect"], ev, fr.stderr)
+        _refresh(selected, fr)   # the effects already selected, refitted jointly
         ev = {k: fr.values[k] for k in EFFECT_INTERNAL[eff]}
         selected.append({"effect": eff, "params": to_contract(eff, ev),
                          "stderr": _contract_stderr(eff, ev, fr.stderr),
@@ -700,7 +751,11 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
                               state_reach=GUESS_REACH if nb > 0 else 0,
                               known_steps=nb + int(math.ceil(F.KNOWN_MIN_FRAC * opts.fit_horizon_s / g_id.dt))),
                opts.max_fit_windows)
-    ew = _with_burnin(F.make_windows(g_ho, opts.horizon_s, opts.eval_stride_s, held_blocks,
+    # held-out windows every eval_stride_s, fewer on long held-out data (each instant is still
+    # covered by >= 2 s / stride windows): MAX_EVAL_WINDOWS bounds the scoring cost
+    held_s = (sum(b - a for a, b in held_blocks) if held_blocks is not None else g_ho.duration_s)
+    stride = max(opts.eval_stride_s, g_ho.dt * math.ceil(held_s / MAX_EVAL_WINDOWS / g_ho.dt - 1e-9))
+    ew = _with_burnin(F.make_windows(g_ho, opts.horizon_s, stride, held_blocks,
                                      state_reach=None if nb > 0 else 0), opts.burn_s)
     if fw.starts.size < 5 or ew.starts.size < 5:
         raise ValueError(f"too little usable data: {fw.starts.size} identification and "
@@ -709,7 +764,7 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
     # the warm-start nominal fit starts from the data-derived states: windows that have one
     fwins = [F.Windows(fw.g, fw.starts[np.isfinite(fw.g.est[fw.starts]).all(axis=1)], fw.k_steps)]
     # bootstrap blocks: at least the windows that overlap one another, and at least 12 blocks
-    boot_block = max(1, int(round(opts.horizon_s / opts.eval_stride_s)), int(ew.starts.size // 12))
+    boot_block = max(1, int(round(opts.horizon_s / stride)), int(ew.starts.size // 12))
     say(f"nominal fit on {fw.starts.size} windows of {opts.fit_horizon_s:g} s; "
         f"{ew.starts.size} held-out windows")
     warm = _fit_with(base, fwins, {}, (), opts.effect_nfev)   # warm start, from the data-derived states
@@ -750,6 +805,7 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
         base_starts.append((prof_vals, _burn_windows(base, prof_vals, fw, nb)))
     cands: dict[str, Candidate] = {}
     n_c = len(opts.effects)
+    rank_w = _thin(fw, SCREEN_WINDOWS)   # ranks the warm starts (a burn-in per grid point)
     out_cands = []
     for i, eff in enumerate(opts.effects):
         grid = _profile_grid(eff, base)
@@ -759,11 +815,18 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
             # nominal fit's tau_delta absorbs lag-like effects, latency and slew limits, and the
             # joint fit then crawls along the tau_delta/effect valley), and the profile's own
             # values (a strong effect, e.g. tyre saturation, drags the nominal fit into a
-            # basin of its own, C_alpha at its bound); each scored on its own burn-in states
+            # basin of its own, C_alpha at its bound); each grid point scored on burn-in states
+            # of its own (those of the model without the effect are off where a strong effect
+            # acts, and rank the grid by how well it matches them: 0.22 N tyre saturation
+            # started from 0.8 N and ended in a basin 4x worse than the truth's)
+            # (the nominal fit's own: its burn-in states, cheaper and enough when the effect is weak)
             best_c = np.inf
-            for bv, bw in base_starts:
+            for bi, (bv, bw) in enumerate(base_starts):
                 starts = [{**bv, **gv} for gv in grid]
-                costs = F.cost_of(base, starts, bw)
+                if bi == 0:
+                    costs = F.cost_of(base, starts, bw)
+                else:
+                    costs = [float(F.cost_of(base, [st], _burn_windows(base, st, rank_w, nb))[0]) for st in starts]
                 j = int(np.argmin(costs))
                 if costs[j] < best_c:
                     best_c, start = float(costs[j]), dict(starts[j])
@@ -790,7 +853,7 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
     need = min_removed(floor)
     contenders = [c for c in out_cands if c["shrink_raw_pct"] >= MIN_SHRINK_PCT and c["removed_xy"] >= need]
     for c in contenders:
-        c["material"] = _material(c["effect"], c["params"], base)
+        c["material"] = _on(c["effect"], cands[c["effect"]].values, base)
         c["significant"] = bool(c["p_value"] < ALPHA / len(contenders) and c["material"])
     # refine the leading significant candidates (a capped fit may not have converged, and an
     # unconverged effect invites a compensating second one), then rank again
@@ -824,22 +887,28 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
     # data significantly and both its effects are needed (it beats each one's single fit)
     alt = [c for c in out_cands if (path is None or c["effect"] != path.effects[0])
            and c["shrink_raw_pct"] >= MIN_SHRINK_PCT and c.get("material", False)]
+    tried = set() if path is None else {path.effects[0]}
     if alt:
         first = max(alt, key=lambda c: c["shrink_pct"])
-        b_path = _forward(ctx, _start(ctx, first, base_sc), out_cands, 2)
-        if len(b_path.effects) == 2:
-            ref = path.score if path is not None else base_sc
-            p_ref, _, _ = bootstrap_shrink(ref, b_path.score, boot_block, rng)
-            p_nom, _, _ = bootstrap_shrink(base_sc, b_path.score, boot_block, rng)
-            p_each = [bootstrap_shrink(cands[e].score, b_path.score, boot_block, rng)[0] for e in b_path.effects]
-            ok_b = (b_path.score.rmse_xy < ref.rmse_xy and removed_xy(ref, b_path.score) >= need
-                    and max([p_ref, p_nom] + p_each) < ALPHA)
-            say(f"second path {'+'.join(b_path.effects)}: held-out {b_path.score.rmse_xy * 100:.2f} cm against "
-                f"{ref.rmse_xy * 100:.2f} cm (p={p_ref:.4f}; vs nominal p={p_nom:.4f}; vs each single "
-                + ", ".join(f"{q:.4f}" for q in p_each) + (") : taken" if ok_b else ") : not taken"))
-            if ok_b:
-                b_path.selected[0]["p_value"] = p_nom
-                path = _forward(ctx, b_path, out_cands, MAX_EFFECTS)
+        tried.add(first["effect"])
+        path = _second_path(ctx, path, first, out_cands, "second path")
+    # nothing yet: a third path, from the single effect that fits the identification data best
+    # (two lag-like effects together, e.g. latency and a slew limit, each fitted alone
+    # overshoot and score worse than the nominal model on held-out data)
+    if path is None:
+        # identification cost of each fit on its own burn-in states (the nominal one's likewise)
+        def id_cost(vals):
+            return float(F.cost_of(base, [vals], _burn_windows(base, vals, fw, nb))[0])
+
+        nom_fit_cost = id_cost(nom_vals)
+        by_fit = [(id_cost(cands[c["effect"]].values), c) for c in out_cands
+                  if c["effect"] not in tried and _on(c["effect"], cands[c["effect"]].values, base)]
+        by_fit = [t for t in by_fit if t[0] < nom_fit_cost]
+        if by_fit:
+            cost1, first = min(by_fit, key=lambda t: t[0])
+            say(f"no single effect is significant; a pair from {first['effect']}, the best fit to the "
+                f"identification data ({cost1 / nom_fit_cost:.3f} x the nominal cost)")
+            path = _second_path(ctx, path, first, out_cands, "pair path")
     if path is None:
         path = _Path((), nom_vals, base_sc, [])
     selected, cur_vals, cur_sc, cur_effects = path.selected, path.values, path.score, path.effects
@@ -879,7 +948,7 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
                                    f"{MIN_REMOVED_FLOOR_FRAC:g} x k-step floor)) and p < {ALPHA}/(number of "
                                    f"candidates reaching that shrink)",
                    "metric": f"k-step-ahead ({opts.horizon_s:g} s) position RMS over all predicted "
-                             f"samples of windows every {opts.eval_stride_s:g} s, data-derived start states"},
+                             f"samples of windows every {stride:g} s, data-derived start states"},
     }
     result["sentences"] = sentences(result)
     result["elapsed_s"] = time.perf_counter() - t_start
@@ -887,6 +956,20 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
                            "nominal_values": nom_vals, "final_values": cur_vals,
                            "candidate_values": {k: c.values for k, c in cands.items()}}
     return result
+
+
+def _on(effect: str, values: dict, base: VehicleParams) -> bool:
+    """A fitted effect counts: physically 'on' (`_material`) and not pinned at the upper end
+    of its search range (there it is no estimate but a proxy pushed as far as it goes: a
+    0.4 s 'latency' beside a strong tyre saturation, truth 0.16 s)."""
+    names = EFFECT_INTERNAL[effect]
+    if not _material(effect, to_contract(effect, {k: values[k] for k in names}), base):
+        return False
+    for spec in F.effect_specs(base, names):
+        z = abs(values[spec.name] / spec.ref)
+        if z >= spec.hi - 0.01 * (spec.hi - max(spec.lo, 0.0)):
+            return False
+    return True
 
 
 def _material(effect: str, p: dict, base: VehicleParams) -> bool:
@@ -907,7 +990,9 @@ def _material(effect: str, p: dict, base: VehicleParams) -> bool:
     if effect == "tire_saturation":
         return 0 < p["force_max_n"] <= 0.5 * base.C_alpha
     if effect == "marker_offset":
-        return math.hypot(p["forward_m"], p["left_m"]) >= 0.01
+        # the CoG itself is known to about a centimetre (l_f, l_r measured on the bench), and a
+        # 1.4 cm 'offset' was a joint fit's proxy for a strong tyre saturation's residual
+        return math.hypot(p["forward_m"], p["left_m"]) >= 0.02
     return True
 
 
@@ -961,13 +1046,20 @@ def sentences(res: dict) -> list[str]:
         best = res["candidates"][0] if res["candidates"] else None
         out.append("No catalogue effect shrinks the held-out gap significantly"
                    + (f" (best: {best['effect']}, {best['shrink_pct']:.1f} %, p={best['p_value']:.3f})." if best else "."))
-    for s_ in res["selected"]:
-        out.append(f"{s_['effect']} at {_fmt_params(s_['params'])} removes {s_['shrink_pct']:.0f} % "
-                   f"of the gap on held-out data (p={s_['p_value']:.4f}).")
-    if res["selected"]:
+    sel = res["selected"]
+    for i, s_ in enumerate(sel):
+        what = f"{s_['effect']} at {_fmt_params(s_['params'])}"
+        if i == 0 and s_["shrink_pct"] <= 0 and len(sel) > 1:
+            out.append(f"{what} does not shrink the held-out gap alone, only together with {sel[1]['effect']}.")
+        elif i == 0:
+            out.append(f"{what} removes {s_['shrink_pct']:.0f} % of the gap on held-out data (p={s_['p_value']:.4f}).")
+        else:
+            out.append(f"Adding {what} brings the gap removed on held-out data to {s_['shrink_pct']:.0f} % "
+                       f"(p={s_['p_value']:.4f} against the model without it).")
+    if sel:
         f = res["final"]
-        out.append(f"With {' + '.join(f['effects'])} the gap is {f['rmse_xy'] * 100:.2f} cm "
-                   f"(-{f['shrink_pct']:.0f} %).")
+        out.append(f"With {' + '.join(f['effects'])} the held-out k-step error is {f['rmse_xy'] * 100:.2f} cm "
+                   f"(was {b['rmse_xy'] * 100:.2f} cm): {f['shrink_pct']:.0f} % of the model-attributable gap is gone.")
     return out
 
 

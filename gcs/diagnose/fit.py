@@ -48,7 +48,8 @@ class ParamSpec:
     step: float = 0.02
 
     def value(self, z):
-        return self.ref * np.exp(z) if self.kind == "log" else self.ref * z
+        # an unconverged standard error can put z + se far out: inf, not an overflow warning
+        return self.ref * np.exp(np.minimum(z, 700.0)) if self.kind == "log" else self.ref * z
 
     def z_of(self, v: float) -> float:
         if self.kind == "log":
@@ -56,9 +57,18 @@ class ParamSpec:
         return float(np.clip(v / self.ref, self.lo, self.hi))
 
 
+TAU_DELTA_SPAN = 5.0
+"""Factor around the profile's `tau_delta` the diagnosis lets the nominal fit move it."""
+
+
 def nominal_specs(params: VehicleParams, names) -> list[ParamSpec]:
     """Log-parameterised nominal parameters around the profile values."""
-    wide = {"tau_delta": (math.log(0.2), math.log(150.0)), "tau_omega": (math.log(0.1), math.log(5.0))}
+    # tau_delta stays within a factor TAU_DELTA_SPAN of the profile: a steering lag far beyond
+    # the profile's is what latency and steering_rate_limit model, and a free first-order lag
+    # absorbs a pure delay of about its own length (equal-area responses: the paths differ by
+    # about a millimetre), which hid a 0.11 s latency completely
+    wide = {"tau_delta": (-math.log(TAU_DELTA_SPAN), math.log(TAU_DELTA_SPAN)),
+            "tau_omega": (math.log(0.1), math.log(5.0))}
     out = []
     for n in names:
         ref = float(getattr(params, n))
