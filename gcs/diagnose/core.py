@@ -27,8 +27,8 @@ Method (research note section 7, condensed to what runs in seconds):
 4. Which: every catalogue effect (`model.EFFECT_INTERNAL`) is fitted together with the nominal
    parameters, warm-started from the best point of a coarse profile of the effect parameter
    (around the nominal fit, around it with the profile's `tau_delta`, and around the profile's
-   own values when the nominal fit left them far behind; each grid point on burn-in start
-   states of its own); scored on the
+   own values when the nominal fit left them far behind, whose grid points get burn-in start
+   states of their own); scored on the
    held-out windows. Relevant when the raw held-out shrink is at least `MIN_SHRINK_PCT`, the
    removed error sqrt(MSE_before - MSE_after) at least `min_removed` (max(1 mm, 0.3 x k-step
    floor)) and the fitted value is physically 'on' (`_material`); significant when, besides,
@@ -815,11 +815,11 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
             # nominal fit's tau_delta absorbs lag-like effects, latency and slew limits, and the
             # joint fit then crawls along the tau_delta/effect valley), and the profile's own
             # values (a strong effect, e.g. tyre saturation, drags the nominal fit into a
-            # basin of its own, C_alpha at its bound); each grid point scored on burn-in states
-            # of its own (those of the model without the effect are off where a strong effect
-            # acts, and rank the grid by how well it matches them: 0.22 N tyre saturation
+            # basin of its own, C_alpha at its bound). Around the nominal fit the grid is scored
+            # on the nominal fit's burn-in states (cheap; enough where the effect is weak), around
+            # the other starts each grid point on burn-in states of its own (those of a model
+            # without the effect are off where a strong effect acts: a 0.22 N tyre saturation
             # started from 0.8 N and ended in a basin 4x worse than the truth's)
-            # (the nominal fit's own: its burn-in states, cheaper and enough when the effect is weak)
             best_c = np.inf
             for bi, (bv, bw) in enumerate(base_starts):
                 starts = [{**bv, **gv} for gv in grid]
