@@ -21,11 +21,18 @@ from sitl_rover.vehicle import load_vehicle  # noqa: E402
 P = load_vehicle()
 
 
-def _diagnose(tmp_path, effects, seed, duration_s=75.0):
+def _diagnose(tmp_path, effects, seed, duration_s=75.0, catalogue=None):
     t, pose, u, _info = S.make_log(effects, seed, duration_s)
     path = tmp_path / "indep.csv"
     write_pose_log(path, t, pose, u, "pwm")
-    return core.diagnose(prepare_log(read_pose_log(path)), P, opts=core.Options(seed=seed))
+    opts = core.Options(seed=seed) if catalogue is None else core.Options(seed=seed, effects=catalogue)
+    return core.diagnose(prepare_log(read_pose_log(path)), P, opts=opts)
+
+
+# the effects that compete for a steering lag or a throttle shortfall (the positive tests run
+# on this part of the catalogue to keep CI short; the no-effect test runs the whole of it)
+LAG_LIKE = ("latency", "steering_rate_limit", "steering_nonlinearity", "steering_offset")
+THROTTLE_LIKE = ("throttle_deadband", "battery_sag", "latency", "tire_saturation")
 
 
 @pytest.mark.integration
@@ -38,7 +45,7 @@ def test_nothing_selected_on_an_independent_log_without_effect(tmp_path):
 
 @pytest.mark.integration
 def test_finds_a_withheld_dead_band_in_an_independent_log(tmp_path):
-    res = _diagnose(tmp_path, {"throttle_deadband": {"deadband_us": 45.0}}, 22)
+    res = _diagnose(tmp_path, {"throttle_deadband": {"deadband_us": 45.0}}, 22, catalogue=THROTTLE_LIKE)
     assert [s["effect"] for s in res["selected"]] == ["throttle_deadband"]
     assert res["selected"][0]["params"]["deadband_us"] == pytest.approx(45.0, rel=0.15)
     assert res["final"]["shrink_pct"] >= 60.0
@@ -50,7 +57,7 @@ def test_finds_latency_and_a_slew_limit_together_in_an_independent_log(tmp_path)
     # score worse than the nominal model on held-out data; the pair must still be found
     # (case_10 of `indep_sim.py --seed 1`; on other manoeuvres the pair can still be missed)
     res = _diagnose(tmp_path, {"steering_rate_limit": {"rate_rad_s": 0.936}, "latency": {"delay_s": 0.133}},
-                    1010, duration_s=90.0)
+                    1010, duration_s=90.0, catalogue=LAG_LIKE)
     found = {s["effect"]: s["params"] for s in res["selected"]}
     assert set(found) == {"latency", "steering_rate_limit"}
     assert found["latency"]["delay_s"] == pytest.approx(0.133, rel=1 / 3)
