@@ -57,8 +57,10 @@ class ParamSpec:
         return float(np.clip(v / self.ref, self.lo, self.hi))
 
 
-TAU_DELTA_SPAN = 5.0
-"""Factor around the profile's `tau_delta` the diagnosis lets the nominal fit move it."""
+TAU_DELTA_SPAN = 150.0
+"""Factor around the profile's `tau_delta` the diagnosis lets the nominal fit move it. A span
+of 5 found 0.05-0.11 s latencies on independent logs, but on the live no-effect drill (SITL +
+GCS) it selected a steering rate limit for the live loop's own command lag: back to 150."""
 
 
 def nominal_specs(params: VehicleParams, names) -> list[ParamSpec]:
