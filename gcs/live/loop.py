@@ -90,9 +90,12 @@ class _Truth:
         self.buf.append((t, x, y, yaw))
 
     def at(self, t: float):
-        if not self.buf:
+        # a snapshot: `add` runs on the Zenoh callback thread (list() copies the deque in one
+        # C call under the GIL; iterating the deque itself raised "deque mutated during iteration")
+        buf = list(self.buf)
+        if not buf:
             return None
-        best = min(self.buf, key=lambda r: abs(r[0] - t))
+        best = min(buf, key=lambda r: abs(r[0] - t))
         return best if abs(best[0] - t) < 0.2 else None
 
 
