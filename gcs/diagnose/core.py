@@ -900,7 +900,7 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
         def id_cost(vals):
             return float(F.cost_of(base, [vals], _burn_windows(base, vals, fw, nb))[0])
 
-        nom_fit_cost = id_cost(nom_vals)
+        nom_fit_cost = float(F.cost_of(base, [nom_vals], nom_w)[0])   # nom_w: its burn-in states already
         by_fit = [(id_cost(cands[c["effect"]].values), c) for c in out_cands
                   if c["effect"] not in tried and _on(c["effect"], cands[c["effect"]].values, base)]
         by_fit = [t for t in by_fit if t[0] < nom_fit_cost]
