@@ -190,7 +190,11 @@ def _run(args) -> int:
                                    mode=ep.mode)
         try:
             session = zs.open_session(ep)
-            pub = session.declare_publisher(zs.truth_key(args.name))
+            import zenoh
+            # as the bridge's: no silent drops of truth frames on a loaded machine (the default,
+            # DROP, lost frames with both cores busy), and no batching delay
+            pub = session.declare_publisher(zs.truth_key(args.name),
+                                            congestion_control=zenoh.CongestionControl.BLOCK, express=True)
         except Exception as e:
             hub.close()
             return fail(f"cannot open zenoh session {ep}: {e}")

@@ -84,3 +84,18 @@ def test_cli_rejects_a_malformed_log(tmp_path, capsys):
     assert gcs_main(["diagnose", str(p)]) == 2
     err = capsys.readouterr().err
     assert "bad.csv:3" in err and "column 2" in err
+
+
+@pytest.mark.integration
+def test_a_process_pool_gives_the_serial_result():
+    from gcs.diagnose.cli import process_map
+
+    s = _log(NO_EFFECTS.replace(delay_s=0.15), 15, duration=24.0, spread=0.0)
+    g = prepare(s.t, s.pose, s.u, "pwm", source="synthetic")
+    opts = core.Options(effects=("latency", "steering_offset"))   # a structural effect and another
+    serial = core.public(core.diagnose(g, P, opts=opts))
+    with process_map(2) as pmap:
+        pooled = core.public(core.diagnose(g, P, opts=opts, pmap=pmap))
+    for r in (serial, pooled):
+        r.pop("elapsed_s")
+    assert json.dumps(pooled, sort_keys=True) == json.dumps(serial, sort_keys=True)

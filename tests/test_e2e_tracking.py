@@ -108,5 +108,8 @@ def test_speedup_1_and_10_agree(tmp_path):
     a, b = out[1]["rmse_lateral"], out[10]["rmse_lateral"]
     pa, pb = out[1]["progress_m"], out[10]["progress_m"]
     print(f"speedup 1: lateral {a:.4f} m, progress {pa:.2f} m; speedup 10: lateral {b:.4f} m, progress {pb:.2f} m")
-    assert abs(a - b) <= 0.2 * max(a, b)
+    # 20 %, or 3 mm where both runs track to a few millimetres: there the difference is which
+    # control tick meets which mocap frame (a clean stream; loopback transport takes 10x more
+    # sim time at speedup 10), 2.3 mm against 1.7 mm in one CI run
+    assert abs(a - b) <= max(0.2 * max(a, b), 0.003)
     assert abs(pa - pb) <= 0.2 * max(pa, pb)

@@ -63,8 +63,9 @@ def test_generic_effect_parameters():
 @pytest.mark.integration
 @pytest.mark.timeout(900)
 def test_full_table_4_1_recovery():
-    """All seven Table 4.1 parameters from the thesis initial guesses (slow: minutes)."""
-    lg = make_log(seed=2, duration_s=120.0)
+    """All seven Table 4.1 parameters from the thesis initial guesses (60 s of data: K_delta
+    within 0.4 % of the truth; 120 s took 100 s of a loaded CI machine)."""
+    lg = make_log(seed=2, duration_s=60.0)
     prep = prepare_arrays(lg.t, lg.pose, lg.u)
     res = core.fit(prep, load_vehicle("dcsc_rover"), max_nfev=60)
     assert set(res.values) == set(SYSID_PARAMS)

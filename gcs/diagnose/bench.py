@@ -40,6 +40,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "tests/indep_sim.py, an independent simulator) and score them the same way")
     p.add_argument("--timing", action="store_true",
                    help="only the speed benchmark: one 200 s log (latency + steering offset) through the whole catalogue")
+    from .cli import add_jobs_argument
+
+    add_jobs_argument(p)
 
 
 def _param_error(true: dict, found: dict) -> float:
@@ -53,18 +56,18 @@ def _param_error(true: dict, found: dict) -> float:
     return max(errs) if errs else float("nan")
 
 
-def run_case(classes: tuple[str, ...], rng: np.random.Generator, params, duration: float) -> dict:
+def run_case(classes: tuple[str, ...], rng: np.random.Generator, params, duration: float, pmap=map) -> dict:
     eff = synth.random_effects(classes, rng)
     log = synth.generate(params, eff, duration, rng)
     g = prepare(log.t, log.pose, log.u, "pwm", source="synthetic")
-    return score_case(g, params, {c: eff.of(c) for c in classes}, int(rng.integers(1 << 30)))
+    return score_case(g, params, {c: eff.of(c) for c in classes}, int(rng.integers(1 << 30)), pmap)
 
 
-def score_case(g, params, true_p: dict[str, dict[str, float]], seed: int) -> dict:
+def score_case(g, params, true_p: dict[str, dict[str, float]], seed: int, pmap=map) -> dict:
     """Diagnose one prepared log blind and score it against its true effects."""
     classes = tuple(true_p)
     t0 = time.perf_counter()
-    res = core.diagnose(g, params, opts=core.Options(seed=seed))
+    res = core.diagnose(g, params, opts=core.Options(seed=seed), pmap=pmap)
     el = time.perf_counter() - t0
     sel = [s["effect"] for s in res["selected"]]
     perr = {}
@@ -174,7 +177,7 @@ def report(cases: list[dict], t_all: float) -> dict:
     return s
 
 
-def _labelled(args, params, t_all: float) -> int:
+def _labelled(args, params, t_all: float, pmap) -> int:
     """`--logs DIR`: score labelled logs of another simulator."""
     import json
     from pathlib import Path
@@ -199,7 +202,7 @@ def _labelled(args, params, t_all: float) -> int:
             if bad:
                 raise ValueError(f"unknown effect '{bad[0]}'")
             g = prepare_log(read_pose_log(f))
-            c = score_case(g, params, true_p, args.seed + i)
+            c = score_case(g, params, true_p, args.seed + i, pmap)
         except (ValueError, KeyError, AttributeError, LogFormatError, json.JSONDecodeError) as exc:
             print(f"[{i + 1}/{len(files)}] {f.name}: skipped: {exc}", flush=True)
             continue
@@ -214,35 +217,47 @@ def _labelled(args, params, t_all: float) -> int:
     return 0
 
 
-def _timing(args, params) -> int:
+def _timing(args, params, pmap) -> int:
     from gcs.cli import write_json
+
+    from .cli import n_jobs
 
     rng = np.random.default_rng(args.seed)
     eff = synth.random_effects(("latency", "steering_offset"), rng)
     log = synth.generate(params, eff, 200.0, rng)
     t0 = time.perf_counter()
     g = prepare(log.t, log.pose, log.u, "pwm", source="synthetic-200s")
-    res = core.diagnose(g, params, progress=lambda s_: print("  " + s_, flush=True))
+    res = core.diagnose(g, params, progress=lambda s_: print("  " + s_, flush=True), pmap=pmap)
     el = time.perf_counter() - t0
     sel = [s_["effect"] for s_ in res["selected"]]
     print(f"200 s log at 50 Hz ({len(log.t)} rows), {len(res['candidates'])} candidates + forward selection: "
-          f"{el:.1f} s wall (target <= 120 s); selected {'+'.join(sel) or 'none'} "
+          f"{el:.1f} s wall with {n_jobs(args.jobs)} worker process(es) (target <= 120 s); selected {'+'.join(sel) or 'none'} "
           f"(true: latency {eff.delay_s:.3f} s, steering_offset {eff.offset_rad:.3f} rad)")
-    write_json(args, {"elapsed_s": el, "rows": int(len(log.t)), "selected": sel,
+    write_json(args, {"elapsed_s": el, "jobs": n_jobs(args.jobs), "rows": int(len(log.t)), "selected": sel,
                       "true": {"delay_s": eff.delay_s, "offset_rad": eff.offset_rad},
                       "final": res["final"], "baseline": res["baseline"]})
     return 0
 
 
 def run(args: argparse.Namespace) -> int:
+    from .cli import process_map
+
+    if args.jobs is not None and args.jobs < 1:
+        print(f"bench diagnose: --jobs must be >= 1 (got {args.jobs})", file=sys.stderr)
+        return 2
+    with process_map(args.jobs) as pmap:
+        return _run(args, pmap)
+
+
+def _run(args: argparse.Namespace, pmap) -> int:
     from gcs.cli import write_json
 
     t_all = time.perf_counter()
     params = load_vehicle(args.vehicle)
     if args.timing:
-        return _timing(args, params)
+        return _timing(args, params, pmap)
     if args.logs:
-        return _labelled(args, params, t_all)
+        return _labelled(args, params, t_all, pmap)
     rng = np.random.default_rng(args.seed)
     names = list(EFFECT_PARAMS) if not args.effects else [s.strip() for s in args.effects.split(",")]
     bad = [n for n in names if n not in EFFECT_PARAMS]
@@ -261,7 +276,7 @@ def run(args: argparse.Namespace) -> int:
           f"({args.per_class}/effect, {classes.count(())} none, {args.pairs} pairs)", flush=True)
     cases = []
     for i, cl in enumerate(classes):
-        c = run_case(cl, np.random.default_rng(rng.integers(1 << 62)), params, args.duration)
+        c = run_case(cl, np.random.default_rng(rng.integers(1 << 62)), params, args.duration, pmap)
         cases.append(c)
         _print_case(i, len(classes), c)
     s = report(cases, t_all)

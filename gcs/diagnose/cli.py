@@ -8,6 +8,8 @@ and before/after overlays.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
 import sys
 from pathlib import Path
 
@@ -33,6 +35,33 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--effects", default=None, help="comma list of effects to test (default: all)")
     p.add_argument("--seed", type=int, default=0, help="bootstrap seed")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
+    add_jobs_argument(p)
+
+
+def add_jobs_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--jobs", type=int, default=None,
+                   help="worker processes for the independent fits (default: one per core, at most 8; "
+                        "1: none). The result does not depend on it")
+
+
+def n_jobs(jobs: int | None, n_tasks: int = 8) -> int:
+    """Worker processes `process_map` uses for `--jobs` (None: one per core, at most 8)."""
+    return max(1, min(jobs if jobs is not None else (os.cpu_count() or 1), n_tasks, 8))
+
+
+@contextlib.contextmanager
+def process_map(jobs: int | None, n_tasks: int = 8):
+    """A `core.PMap` over `jobs` worker processes (spawned: the caller may run threads), or the
+    builtin map for one job."""
+    n = n_jobs(jobs, n_tasks)
+    if n <= 1:
+        yield map
+        return
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(n, mp_context=multiprocessing.get_context("spawn")) as ex:
+        yield ex.map
 
 
 DART_GUESS = Path(__file__).with_name("dart_guess.yaml")
@@ -92,9 +121,13 @@ def run(args: argparse.Namespace) -> int:
         print(f"diagnose: {e}", file=sys.stderr)
         return 2
     progress = None if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
+    if args.jobs is not None and args.jobs < 1:
+        print(f"diagnose: --jobs must be >= 1 (got {args.jobs})", file=sys.stderr)
+        return 2
     try:
-        res = core.diagnose(g, base, gv, core.Options(horizon_s=args.horizon, seed=args.seed, effects=effects),
-                            progress)
+        with process_map(args.jobs, len(effects)) as pmap:
+            res = core.diagnose(g, base, gv, core.Options(horizon_s=args.horizon, seed=args.seed, effects=effects),
+                                progress, pmap)
     except ValueError as e:
         print(f"diagnose: {e}", file=sys.stderr)
         return 2

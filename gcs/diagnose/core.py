@@ -52,7 +52,7 @@ import math
 import time
 import warnings
 from dataclasses import dataclass
-from typing import Callable, Optional
+from typing import Callable, Iterable, Optional
 
 import numpy as np
 
@@ -60,7 +60,7 @@ from sitl_rover.vehicle import SYSID_PARAMS, VehicleParams
 
 from . import fit as F
 from .data import GridLog
-from .model import EFFECT_INTERNAL, predict_windows, to_contract
+from .model import EFFECT_INTERNAL, STRUCTURAL, predict_windows, to_contract
 
 BLOCK_S = 20.0
 N_BOOT = 2000
@@ -84,17 +84,23 @@ def removed_xy(ref: "Score", new: "Score") -> float:
 
 def min_removed(floor: float) -> float:
     return max(MIN_REMOVED_M, MIN_REMOVED_FLOOR_FRAC * (floor if np.isfinite(floor) else 0.0))
+
+
 MAX_EFFECTS = 3
 SCREEN_TOP = 2
+"""Forward selection fits only the best `SCREEN_TOP` additions of a profile screen."""
 REFINE_TOP = 2
 SCREEN_NFEV = 3
 SCREEN_WINDOWS = 30
+"""The short screening fits of forward selection use this many identification windows."""
 MAX_EVAL_WINDOWS = 120
 """Held-out windows at most (the stride grows beyond `Options.eval_stride_s` on long logs)."""
-"""The short screening fits of forward selection use this many identification windows."""
 NOMINAL_BURN_PASSES = 2
 """Nominal fit: from the data-derived start states, then this many passes on burn-in states."""
-"""Forward selection fits only the best `SCREEN_TOP` additions of a profile screen."""
+
+PMap = Callable[[Callable, list], "Iterable"]
+"""`pmap(fn, tasks)`: fn applied to each task, results in task order (the builtin `map`, or a
+process pool's `map`: the shell's choice; every task is a pure function of picklable data)."""
 
 PROFILE_GRID: dict[str, list[dict[str, float]]] = {
     "latency": [{"delay_s": v} for v in (0.03, 0.07, 0.12, 0.2, 0.3)],
@@ -589,6 +595,61 @@ def _fit_burn(base, fw: F.Windows, nb: int, start_values: dict, effect_names: tu
     return fr, wins
 
 
+def _call(task: tuple):
+    """fn(*args) for task = (fn, args), fn a module-level function (a `PMap` task)."""
+    fn, args = task
+    return fn(*args)
+
+
+def _fit_score_task(task: tuple) -> tuple:
+    """(fit, held-out score) of `effects` from `start` on burn-in states (a `PMap` task)."""
+    base, fw, nb, start, effects, nfev, ewins, burn_s = task
+    fr, _ = _fit_burn(base, fw, nb, start, effects, nfev)
+    return fr, score(base, fr.values, ewins, burn_s)
+
+
+def _screen_task(task: tuple) -> tuple:
+    """Forward selection's screen of one addition `eff` to the current model: the best point of
+    `grid` on the current burn-in windows `cur_w`, then a short joint fit on `scr_w` (fixed-
+    nominal grids are myopic when the nominal parameters absorbed part of the effect);
+    (its cost, its values). A `PMap` task."""
+    base, cur_w, scr_w, cur_vals, cur_effects, eff, grid = task
+    costs = F.cost_of(base, [{**cur_vals, **gv} for gv in grid], cur_w)
+    start = dict(cur_vals)
+    start.update(grid[int(np.argmin(costs))])
+    short = _fit_with(base, scr_w, start, cur_effects + (eff,), SCREEN_NFEV)
+    return short.cost, short.values
+
+
+def _candidate_task(task: tuple) -> tuple:
+    """One catalogue effect fitted with the nominal parameters, from the best point of its
+    profile grid around each warm start of `base_starts`; (fit, held-out score). A `PMap` task."""
+    base, fw, nb, rank_w, base_starts, ewins, opts, eff = task
+    grid = _profile_grid(eff, base)
+    start = dict(base_starts[0][0])
+    if grid:
+        # warm starts: the nominal fit, and the nominal fit with the profile's tau_delta (the
+        # nominal fit's tau_delta absorbs lag-like effects, latency and slew limits, and the
+        # joint fit then crawls along the tau_delta/effect valley), and the profile's own
+        # values (a strong effect, e.g. tyre saturation, drags the nominal fit into a
+        # basin of its own, C_alpha at its bound). Around the nominal fit the grid is scored
+        # on the nominal fit's burn-in states (cheap; enough where the effect is weak), around
+        # the other starts each grid point on burn-in states of its own (those of a model
+        # without the effect are off where a strong effect acts: a 0.22 N tyre saturation
+        # started from 0.8 N and ended in a basin 4x worse than the truth's)
+        best_c = np.inf
+        for bi, (bv, bw) in enumerate(base_starts):
+            starts = [{**bv, **gv} for gv in grid]
+            if bi == 0:
+                costs = F.cost_of(base, starts, bw)
+            else:
+                costs = [float(F.cost_of(base, [st], _burn_windows(base, st, rank_w, nb))[0]) for st in starts]
+            j = int(np.argmin(costs))
+            if costs[j] < best_c:
+                best_c, start = float(costs[j]), dict(starts[j])
+    return _fit_score_task((base, fw, nb, start, (eff,), opts.effect_nfev, ewins, opts.burn_s))
+
+
 @dataclass
 class _Ctx:
     """What forward selection needs of a diagnosis run."""
@@ -604,6 +665,7 @@ class _Ctx:
     say: Callable[[str], None]
     cands: dict
     base_sc: "Score"
+    pmap: PMap
 
 
 @dataclass
@@ -673,28 +735,20 @@ def _forward(ctx: _Ctx, path: _Path, out_cands: list[dict], max_effects: int) ->
         cur_w = _burn_windows(base, cur_vals, fw, nb)
         scr_w = [_thin(cur_w[0], SCREEN_WINDOWS)]
         scr_cost = float(F.cost_of(base, [cur_vals], scr_w)[0])
-        gains = []
         cur_eff_vals = {k: cur_vals[k] for e in cur_effects for k in EFFECT_INTERNAL[e]}
-        for eff in pool:
-            grid = _profile_grid(eff, base) + [
-                {k: cands[eff].values[k] for k in EFFECT_INTERNAL[eff]},
-                # its own joint fit (nominal parameters too) plus the current effects: the
-                # nominal may have absorbed part of this effect (e.g. tau_delta for latency)
-                {**cands[eff].values, **cur_eff_vals}]
-            costs = F.cost_of(base, [{**cur_vals, **gv} for gv in grid], cur_w)
-            start = dict(cur_vals)
-            start.update(grid[int(np.argmin(costs))])
-            # a short joint fit ranks the additions (fixed-nominal grids are myopic when the
-            # nominal parameters absorbed part of the effect)
-            short = _fit_with(base, scr_w, start, cur_effects + (eff,), SCREEN_NFEV)
-            gains.append((scr_cost - short.cost, eff, short.values))
+        tasks = [(base, cur_w, scr_w, cur_vals, cur_effects, eff, _profile_grid(eff, base) + [
+            {k: cands[eff].values[k] for k in EFFECT_INTERNAL[eff]},
+            # its own joint fit (nominal parameters too) plus the current effects: the
+            # nominal may have absorbed part of this effect (e.g. tau_delta for latency)
+            {**cands[eff].values, **cur_eff_vals}]) for eff in pool]
+        gains = [(scr_cost - cost, eff, vals) for eff, (cost, vals) in zip(pool, ctx.pmap(_screen_task, tasks))]
         gains.sort(key=lambda t: -t[0])
         say(f"forward selection: screened {len(pool)} additions to {'+'.join(cur_effects)}; fitting "
             + ", ".join(e for _, e, _ in gains[:SCREEN_TOP]))
         trials = []
-        for _gain, eff, vals0 in gains[:SCREEN_TOP]:
-            fr, _ = _fit_burn(base, fw, nb, vals0, cur_effects + (eff,), ctx.opts.effect_nfev)
-            sc = score(base, fr.values, ctx.ewins, ctx.opts.burn_s)
+        tasks = [(base, fw, nb, vals0, cur_effects + (eff,), ctx.opts.effect_nfev, ctx.ewins, ctx.opts.burn_s)
+                 for _gain, eff, vals0 in gains[:SCREEN_TOP]]
+        for (_gain, eff, _v), (fr, sc) in zip(gains[:SCREEN_TOP], ctx.pmap(_fit_score_task, tasks)):
             p, _, _ = bootstrap_shrink(cur_sc, sc, ctx.boot_block, ctx.rng)
             on = _on(eff, fr.values, base)
             trials.append((eff, fr, sc, p, _shrink(cur_sc.rmse_xy, sc.rmse_xy) if on else 0.0))
@@ -733,9 +787,14 @@ def _forward(ctx: _Ctx, path: _Path, out_cands: list[dict], max_effects: int) ->
 
 
 def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None,
-             opts: Optional[Options] = None, progress: Optional[Callable[[str], None]] = None) -> dict:
-    """Run the whole diagnosis; returns the contract section 8 object (plus extra keys)."""
+             opts: Optional[Options] = None, progress: Optional[Callable[[str], None]] = None,
+             pmap: Optional[PMap] = None) -> dict:
+    """Run the whole diagnosis; returns the contract section 8 object (plus extra keys).
+
+    `pmap` runs the independent fits (the catalogue's candidates, the refits, forward
+    selection's screens and trials) and keeps their order, so the result does not depend on it."""
     opts = opts or Options()
+    pmap = pmap or map
     t_start = time.perf_counter()
     say = progress or (lambda s: None)
     rng = np.random.default_rng(opts.seed)
@@ -778,9 +837,10 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
     if F.cost_of(base, [warm_vals], warm_w)[0] < F.cost_of(base, [nom_vals], nom_w)[0]:
         say("nominal fit: the burn-in passes ended worse than their warm start; keeping the warm start")
         nom, nom_vals, nom_w = warm, warm_vals, warm_w
-    base_sc = score(base, nom_vals, ewins, opts.burn_s)
+    base_sc, kfloor = pmap(_call, [(score, (base, nom_vals, ewins, opts.burn_s)),
+                                   (kstep_floor, (base, nom_vals, ewins, np.random.default_rng(opts.seed + 1),
+                                                  opts.burn_s))])
     pose_floor = float(math.sqrt(2) * g_ho.noise_std[0]) if np.isfinite(g_ho.noise_std[0]) else float("nan")
-    kfloor = kstep_floor(base, nom_vals, ewins, np.random.default_rng(opts.seed + 1), opts.burn_s)
     floor = kfloor if np.isfinite(kfloor) else pose_floor
     say(f"baseline held-out k-step gap {base_sc.rmse_xy * 100:.2f} cm (k-step noise floor {floor * 100:.2f} cm, "
         f"pose noise {pose_floor * 100:.2f} cm)")
@@ -807,31 +867,11 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
     n_c = len(opts.effects)
     rank_w = _thin(fw, SCREEN_WINDOWS)   # ranks the warm starts (a burn-in per grid point)
     out_cands = []
-    for i, eff in enumerate(opts.effects):
-        grid = _profile_grid(eff, base)
-        start = dict(nom_vals)
-        if grid:
-            # warm starts: the nominal fit, and the nominal fit with the profile's tau_delta (the
-            # nominal fit's tau_delta absorbs lag-like effects, latency and slew limits, and the
-            # joint fit then crawls along the tau_delta/effect valley), and the profile's own
-            # values (a strong effect, e.g. tyre saturation, drags the nominal fit into a
-            # basin of its own, C_alpha at its bound). Around the nominal fit the grid is scored
-            # on the nominal fit's burn-in states (cheap; enough where the effect is weak), around
-            # the other starts each grid point on burn-in states of its own (those of a model
-            # without the effect are off where a strong effect acts: a 0.22 N tyre saturation
-            # started from 0.8 N and ended in a basin 4x worse than the truth's)
-            best_c = np.inf
-            for bi, (bv, bw) in enumerate(base_starts):
-                starts = [{**bv, **gv} for gv in grid]
-                if bi == 0:
-                    costs = F.cost_of(base, starts, bw)
-                else:
-                    costs = [float(F.cost_of(base, [st], _burn_windows(base, st, rank_w, nb))[0]) for st in starts]
-                j = int(np.argmin(costs))
-                if costs[j] < best_c:
-                    best_c, start = float(costs[j]), dict(starts[j])
-        fr, _ = _fit_burn(base, fw, nb, start, (eff,), opts.effect_nfev)
-        sc = score(base, fr.values, ewins, opts.burn_s)
+    # the structural effects first: their fits cost the most (a simulation group per value), and
+    # a pool that takes them last idles at the end
+    order = sorted(opts.effects, key=lambda e: not any(k in STRUCTURAL for k in EFFECT_INTERNAL[e]))
+    tasks = [(base, fw, nb, rank_w, base_starts, ewins, opts, eff) for eff in order]
+    for i, (eff, (fr, sc)) in enumerate(zip(order, pmap(_candidate_task, tasks))):
         p, lo, hi = bootstrap_shrink(base_sc, sc, boot_block, rng)
         sh_raw = _shrink(base_sc.rmse_xy, sc.rmse_xy)
         sh = _shrink(base_sc.gap_xy(floor), sc.gap_xy(floor))
@@ -857,10 +897,11 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
         c["significant"] = bool(c["p_value"] < ALPHA / len(contenders) and c["material"])
     # refine the leading significant candidates (a capped fit may not have converged, and an
     # unconverged effect invites a compensating second one), then rank again
-    for c in sorted([c for c in out_cands if c["significant"]], key=lambda c: -c["shrink_pct"])[:REFINE_TOP]:
+    lead = sorted([c for c in out_cands if c["significant"]], key=lambda c: -c["shrink_pct"])[:REFINE_TOP]
+    tasks = [(base, fw, nb, cands[c["effect"]].values, (c["effect"],), opts.nominal_nfev, ewins, opts.burn_s)
+             for c in lead]
+    for c, (fr, sc) in zip(lead, pmap(_fit_score_task, tasks)):
         eff = c["effect"]
-        fr, _ = _fit_burn(base, fw, nb, cands[eff].values, (eff,), opts.nominal_nfev)
-        sc = score(base, fr.values, ewins, opts.burn_s)
         if sc.rmse_xy < cands[eff].score.rmse_xy:
             p, lo, hi = bootstrap_shrink(base_sc, sc, boot_block, rng)
             ev = {k: fr.values[k] for k in EFFECT_INTERNAL[eff]}
@@ -876,7 +917,7 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
     out_cands.sort(key=lambda c: -c["shrink_pct"])
     say("significant: " + (", ".join(c["effect"] for c in out_cands if c["significant"]) or "none"))
     # greedy forward selection, from the best significant single effect
-    ctx = _Ctx(base, fw, nb, ewins, opts, floor, need, boot_block, rng, say, cands, base_sc)
+    ctx = _Ctx(base, fw, nb, ewins, opts, floor, need, boot_block, rng, say, cands, base_sc, pmap)
     sig_first = [c for c in out_cands if c["significant"]]
     path = _start(ctx, sig_first[0], base_sc) if sig_first else None
     if path is not None:
