@@ -22,8 +22,8 @@ demo: $(STAMP)
 # Unit and loopback integration tests in parallel on both cores, then the end-to-end runs of
 # the three processes one at a time (each e2e run keeps three processes busy at 10x real time).
 test: $(STAMP)
-	$(PY) -m pytest -q -n 2 --timeout=600 -m "not e2e" $(PYTEST_ARGS)
-	$(PY) -m pytest -q --timeout=600 -m e2e $(PYTEST_ARGS)
+	$(PY) -m pytest -q -n 2 --timeout=600 --durations=15 -m "not e2e" $(PYTEST_ARGS)
+	$(PY) -m pytest -q --timeout=600 --durations=10 -m e2e $(PYTEST_ARGS)
 
 bench: $(STAMP)
 	$(VENV)/bin/rover-gcs bench observers

@@ -10,6 +10,12 @@ REPO = Path(__file__).resolve().parent.parent
 SHARED = Path(os.environ.get("ROVER_SHARED", REPO.parent / "shared"))
 
 
+def pytest_collection_modifyitems(config, items):
+    """The `heavy` tests first (stable otherwise): pytest-xdist hands tests out in this order,
+    and longest-first keeps both workers busy to the end instead of finishing on one."""
+    items.sort(key=lambda it: it.get_closest_marker("heavy") is None)
+
+
 @pytest.fixture(scope="session")
 def vehicle():
     from sitl_rover.vehicle import load_vehicle
@@ -27,32 +33,52 @@ def shared_dir() -> Path:
 LIVE_DRILL_PATH = "sine:amplitude=1.5,wavelength=5,length=38"
 
 
-@pytest.fixture
-def live_drill(tmp_path):
-    """The live diagnosis drill: `rover-gcs demo` on clean mocap at 10x (extra demo arguments,
-    e.g. ``--effects FILE``), then `rover-gcs diagnose` on the run's contract pose log.
-    Returns (demo result dict, run dir, diagnosis result dict)."""
+DRILLS = {"control": (100, ("--sitl-truth-log",)),
+          "latency": (60, ("--effects", str(REPO / "config" / "effects" / "latency_0p3.yaml")))}
+"""The live diagnosis drills: demo duration (s) and extra demo arguments."""
+
+
+@pytest.fixture(scope="session")
+def live_drills(tmp_path_factory):
+    """The live diagnosis drills (`DRILLS`): `rover-gcs demo` on clean mocap at 10x, then
+    `rover-gcs diagnose` on the run's contract pose log. The demos run one after the other
+    (each wants the machine to itself at 10x), then both diagnoses at once (each with its
+    default process pool: the shorter one's workers leave the cores to the longer one's).
+    Returns {name: (demo result dict, run dir, diagnosis result dict)}."""
     import json
     import subprocess
 
     from gcs.live.procs import command
 
-    def run(duration_s: float, *demo_args: str):
-        demo_json = tmp_path / "demo.json"
+    runs = {}
+    for name, (duration_s, demo_args) in DRILLS.items():
+        d = tmp_path_factory.mktemp(f"drill_{name}")
+        demo_json = d / "demo.json"
         r = subprocess.run(command("rover-gcs", "demo", "--duration", str(duration_s),
                                    "--speedup", "10", "--quiet", "--disturbance", "clean",
                                    "--path", LIVE_DRILL_PATH, "--mocap-rate", "20",
                                    "--truth-hz", "20", *demo_args,
-                                   "--runs", str(tmp_path / "runs"), "--json", str(demo_json)),
+                                   "--runs", str(d / "runs"), "--json", str(demo_json)),
                            capture_output=True, text=True, timeout=150)
-        assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+        assert r.returncode == 0, f"{name} demo: " + r.stdout[-2000:] + r.stderr[-2000:]
         demo = json.loads(demo_json.read_text())
-        run_dir = Path(demo["run_dir"])
-        diag_json = tmp_path / "diag.json"
-        r = subprocess.run(command("rover-gcs", "diagnose", str(run_dir / "pose_log.csv"),
-                                   "--quiet", "--json", str(diag_json)),
-                           capture_output=True, text=True, timeout=240)
-        assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
-        return demo, run_dir, json.loads(diag_json.read_text())
-
-    return run
+        runs[name] = (d, demo, Path(demo["run_dir"]))
+    procs = {}
+    for name, (d, _demo, run_dir) in runs.items():
+        with open(d / "diagnose.out", "w") as fo, open(d / "diagnose.err", "w") as fe:
+            procs[name] = subprocess.Popen(command("rover-gcs", "diagnose", str(run_dir / "pose_log.csv"),
+                                                   "--quiet", "--json", str(d / "diag.json")),
+                                           stdout=fo, stderr=fe)
+    out = {}
+    try:
+        for name, p in procs.items():
+            d, demo, run_dir = runs[name]
+            p.wait(timeout=400)
+            assert p.returncode == 0, (f"{name} diagnose: " + (d / "diagnose.out").read_text()[-2000:]
+                                       + (d / "diagnose.err").read_text()[-2000:])
+            out[name] = (demo, run_dir, json.loads((d / "diag.json").read_text()))
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.kill()
+    return out

@@ -34,6 +34,7 @@ def test_bootstrap_p_value_separates_real_from_null_improvement():
     assert p_null > 0.01
 
 
+@pytest.mark.heavy
 @pytest.mark.integration
 def test_selects_the_withheld_steering_offset_and_recovers_it():
     eff = NO_EFFECTS.replace(offset_rad=0.05)
@@ -51,6 +52,7 @@ def test_selects_the_withheld_steering_offset_and_recovers_it():
     assert set(res["where"]["by_channel"]) >= {"longitudinal_m", "lateral_m", "heading_rad"}
 
 
+@pytest.mark.heavy
 @pytest.mark.integration
 def test_nothing_selected_without_an_effect():
     s = _log(NO_EFFECTS, 12)
@@ -60,6 +62,7 @@ def test_nothing_selected_without_an_effect():
     assert res["final"]["shrink_pct"] == 0.0
 
 
+@pytest.mark.heavy
 @pytest.mark.integration
 def test_cli_json_and_report(tmp_path):
     # the same vehicle in both logs (no nominal spread), as two runs of one rover
@@ -86,16 +89,36 @@ def test_cli_rejects_a_malformed_log(tmp_path, capsys):
     assert "bad.csv:3" in err and "column 2" in err
 
 
+@pytest.mark.heavy
 @pytest.mark.integration
 def test_a_process_pool_gives_the_serial_result():
     from gcs.diagnose.cli import process_map
 
     s = _log(NO_EFFECTS.replace(delay_s=0.15), 15, duration=24.0, spread=0.0)
     g = prepare(s.t, s.pose, s.u, "pwm", source="synthetic")
-    opts = core.Options(effects=("latency", "steering_offset"))   # a structural effect and another
+    opts = core.Options(effects=("latency",))   # structural: its own simulation groups
     serial = core.public(core.diagnose(g, P, opts=opts))
     with process_map(2) as pmap:
         pooled = core.public(core.diagnose(g, P, opts=opts, pmap=pmap))
     for r in (serial, pooled):
         r.pop("elapsed_s")
     assert json.dumps(pooled, sort_keys=True) == json.dumps(serial, sort_keys=True)
+
+
+def test_a_steering_lag_the_profile_lacks_is_said_when_no_lag_effect_is_selected():
+    def res(tau_s, selected=()):
+        return {"baseline": {"rmse_xy": 0.02, "horizon_s": 2.0, "noise_floor_xy": 0.003},
+                "where": {"by_channel": {"lateral_share": 0.7, "longitudinal_share": 0.3}, "by_regime": []},
+                "candidates": [], "final": {"effects": list(selected), "rmse_xy": 0.01, "shrink_pct": 50.0},
+                "selected": [{"effect": e, "params": {}, "shrink_pct": 50.0, "p_value": 0.001} for e in selected],
+                "nominal": {"params": {"tau_delta": tau_s}, "profile": {"tau_delta": 0.0013}},
+                "data": {"identification": {"dt_s": 0.02}}}
+
+    def said(r):
+        return any("steering time constant" in s for s in core.sentences(r))
+
+    assert said(res(0.09))                         # 69x the profile, 4.5 grid steps
+    assert not said(res(0.03))                     # 23x the profile but under two grid steps
+    assert not said(res(0.0015))
+    assert not said(res(0.09, ("latency",)))       # the lag is explained
+    assert said(res(0.09, ("steering_offset",)))

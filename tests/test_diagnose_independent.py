@@ -35,6 +35,7 @@ LAG_LIKE = ("latency", "steering_rate_limit", "steering_nonlinearity", "steering
 THROTTLE_LIKE = ("throttle_deadband", "battery_sag", "latency", "tire_saturation")
 
 
+@pytest.mark.heavy
 @pytest.mark.integration
 def test_nothing_selected_on_an_independent_log_without_effect(tmp_path):
     res = _diagnose(tmp_path, {}, 21)
@@ -43,6 +44,7 @@ def test_nothing_selected_on_an_independent_log_without_effect(tmp_path):
     assert res["baseline"]["gap_xy"] < 0.006
 
 
+@pytest.mark.heavy
 @pytest.mark.integration
 def test_finds_a_withheld_dead_band_in_an_independent_log(tmp_path):
     res = _diagnose(tmp_path, {"throttle_deadband": {"deadband_us": 45.0}}, 22, catalogue=THROTTLE_LIKE)
@@ -51,6 +53,7 @@ def test_finds_a_withheld_dead_band_in_an_independent_log(tmp_path):
     assert res["final"]["shrink_pct"] >= 60.0
 
 
+@pytest.mark.heavy
 @pytest.mark.integration
 def test_finds_latency_and_a_slew_limit_together_in_an_independent_log(tmp_path):
     # two lag-like effects: each fitted alone overshoots (latency ~0.26 s for 0.13 s) and can

@@ -21,8 +21,8 @@ def _best_shift(log, truth, shifts):
     return shifts[int(np.argmax(out))], max(out)
 
 
-def test_live_control_selects_nothing(live_drill):
-    _, run, d = live_drill(100, "--sitl-truth-log")
+def test_live_control_selects_nothing(live_drills):
+    _, run, d = live_drills["control"]
     log = read_pose_log(run / "pose_log.csv")
     truth = read_pose_log(run / "sitl_truth_log.csv")
     shift, agree = _best_shift(log, truth, np.round(np.arange(-0.1, 0.151, 0.025), 3))

@@ -12,8 +12,8 @@ ROOT = Path(__file__).resolve().parents[1]
 EFFECTS = ROOT / "config" / "effects" / "latency_0p3.yaml"
 
 
-def test_live_latency_is_diagnosed(live_drill):
-    demo, _, d = live_drill(60, "--effects", str(EFFECTS))
+def test_live_latency_is_diagnosed(live_drills):
+    demo, _, d = live_drills["latency"]
     assert demo["sitl_effects"] == str(EFFECTS)
     best = d["candidates"][0]
     assert best["effect"] == "latency" and best["significant"], [

@@ -49,6 +49,7 @@ def _lsoda_log(path, seed: int, duration_s: float, noise_m: float = 0.01):
     return path
 
 
+@pytest.mark.heavy
 @pytest.mark.integration
 def test_recovers_an_independent_integrators_parameters(tmp_path):
     ident = read_pose_log(_lsoda_log(tmp_path / "ident.csv", 11, 60.0))

@@ -60,6 +60,7 @@ def test_generic_effect_parameters():
     assert ks.resid.shape[1] == 3 and ks.lag_s.shape == ks.resid.shape[:1]
 
 
+@pytest.mark.heavy
 @pytest.mark.integration
 @pytest.mark.timeout(900)
 def test_full_table_4_1_recovery():

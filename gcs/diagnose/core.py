@@ -95,6 +95,10 @@ SCREEN_WINDOWS = 30
 """The short screening fits of forward selection use this many identification windows."""
 MAX_EVAL_WINDOWS = 120
 """Held-out windows at most (the stride grows beyond `Options.eval_stride_s` on long logs)."""
+LAG_HINT_FACTOR = 10.0
+"""A nominal `tau_delta` above this multiple of the profile's (and above two grid steps, where
+it starts to show) gets a sentence: a steering lag the profile lacks (a short latency or slew
+limit absorbed by the free time constant)."""
 NOMINAL_BURN_PASSES = 2
 """Nominal fit: from the data-derived start states, then this many passes on burn-in states."""
 
@@ -960,7 +964,8 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
                      "free_run_10s": free_rmse(nom_vals), "noise_floor_xy": pose_floor,
                      "kstep_floor_xy": floor,
                      "gap_xy": base_sc.gap_xy(floor)},
-        "nominal": {"params": nom_vals, "stderr": {k: nom.stderr.get(k) for k in SYSID_PARAMS}},
+        "nominal": {"params": nom_vals, "stderr": {k: nom.stderr.get(k) for k in SYSID_PARAMS},
+                    "profile": prof_vals},
         "where": where_base,
         "candidates": out_cands,
         "selected": selected,
@@ -1088,6 +1093,14 @@ def sentences(res: dict) -> list[str]:
         out.append("No catalogue effect shrinks the held-out gap significantly"
                    + (f" (best: {best['effect']}, {best['shrink_pct']:.1f} %, p={best['p_value']:.3f})." if best else "."))
     sel = res["selected"]
+    nom = res.get("nominal", {})
+    tau, tau_p = nom.get("params", {}).get("tau_delta"), nom.get("profile", {}).get("tau_delta")
+    lag_sel = {s_["effect"] for s_ in sel} & {"latency", "steering_rate_limit"}
+    dt_s = res.get("data", {}).get("identification", {}).get("dt_s", 0.0)
+    if tau and tau_p and tau > max(LAG_HINT_FACTOR * tau_p, 2.0 * dt_s) and not lag_sel:
+        out.append(f"The nominal fit's steering time constant is {tau * 1000:.0f} ms, {tau / tau_p:.0f}x the "
+                   f"profile's {tau_p * 1000:.1f} ms: the rover steers with a lag the profile lacks. A latency or a "
+                   f"slew limit of about that size looks the same to the model (it is absorbed, not selected).")
     for i, s_ in enumerate(sel):
         what = f"{s_['effect']} at {_fmt_params(s_['params'])}"
         if i == 0 and s_["shrink_pct"] <= 0 and len(sel) > 1:
