@@ -21,8 +21,10 @@ demo: $(STAMP)
 
 # Unit and loopback integration tests in parallel on both cores, then the end-to-end runs of
 # the three processes one at a time (each e2e run keeps three processes busy at 10x real time).
+# --dist loadgroup hands out one test at a time in collection order (the `heavy` ones first,
+# tests/conftest.py); the default `load` sends consecutive chunks and gave one worker them all.
 test: $(STAMP)
-	$(PY) -m pytest -q -n 2 --timeout=600 --durations=15 -m "not e2e" $(PYTEST_ARGS)
+	$(PY) -m pytest -q -n 2 --dist loadgroup --timeout=600 --durations=15 -m "not e2e" $(PYTEST_ARGS)
 	$(PY) -m pytest -q --timeout=600 --durations=10 -m e2e $(PYTEST_ARGS)
 
 bench: $(STAMP)

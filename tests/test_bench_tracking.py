@@ -6,6 +6,7 @@ import pytest
 from gcs.cli import main
 
 
+@pytest.mark.heavy
 def test_bench_tracking_short(tmp_path, capsys):
     pytest.importorskip("filters.registry")
     out = tmp_path / "bench.json"

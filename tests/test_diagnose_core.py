@@ -7,8 +7,8 @@ import pytest
 from gcs.cli import main as gcs_main
 from gcs.diagnose import core, synth
 from gcs.diagnose.core import Score, bootstrap_shrink
-from gcs.diagnose.data import prepare
-from rover_common.pose_log import write_pose_log
+from gcs.diagnose.data import prepare, prepare_log
+from rover_common.pose_log import read_pose_log, write_pose_log
 from sitl_rover.effects import NO_EFFECTS
 from sitl_rover.vehicle import load_vehicle
 
@@ -72,13 +72,22 @@ def test_cli_json_and_report(tmp_path):
     b = write_pose_log(tmp_path / "b.csv", s2.t, s2.pose, s2.u)
     out = tmp_path / "d.json"
     rc = gcs_main(["diagnose", str(a), "--validate", str(b), "--effects", "latency,steering_offset",
-                   "--report", str(tmp_path / "rep"), "--json", str(out), "--quiet"])
+                   "--report", str(tmp_path / "rep"), "--json", str(out), "--quiet", "--jobs", "2"])
     assert rc == 0
     res = json.loads(out.read_text())
     assert KEYS <= set(res)
     assert set(res["baseline"]) >= {"rmse_xy", "rmse_yaw", "horizon_s"}
     assert [x["effect"] for x in res["selected"]][:1] == ["latency"]
     assert (tmp_path / "rep" / "index.html").stat().st_size > 10000
+    # the CLI's process pool gives the serial result, to the last digit
+    ser = core.diagnose(prepare_log(read_pose_log(a)), P, prepare_log(read_pose_log(b)),
+                        core.Options(effects=("latency", "steering_offset")))
+
+    def key(r):
+        return ([(c["effect"], c["params"], c["rmse_xy"], c["p_value"]) for c in r["candidates"]],
+                [(x["effect"], x["params"], x["shrink_pct"]) for x in r["selected"]], r["final"]["rmse_xy"])
+
+    assert key(res) == key(ser)
 
 
 def test_cli_rejects_a_malformed_log(tmp_path, capsys):
@@ -88,21 +97,6 @@ def test_cli_rejects_a_malformed_log(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "bad.csv:3" in err and "column 2" in err
 
-
-@pytest.mark.heavy
-@pytest.mark.integration
-def test_a_process_pool_gives_the_serial_result():
-    from gcs.diagnose.cli import process_map
-
-    s = _log(NO_EFFECTS.replace(delay_s=0.15), 15, duration=24.0, spread=0.0)
-    g = prepare(s.t, s.pose, s.u, "pwm", source="synthetic")
-    opts = core.Options(effects=("latency",))   # structural: its own simulation groups
-    serial = core.public(core.diagnose(g, P, opts=opts))
-    with process_map(2) as pmap:
-        pooled = core.public(core.diagnose(g, P, opts=opts, pmap=pmap))
-    for r in (serial, pooled):
-        r.pop("elapsed_s")
-    assert json.dumps(pooled, sort_keys=True) == json.dumps(serial, sort_keys=True)
 
 
 def test_a_steering_lag_the_profile_lacks_is_said_when_no_lag_effect_is_selected():

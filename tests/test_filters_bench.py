@@ -3,9 +3,12 @@ from __future__ import annotations
 
 import json
 
+import pytest
+
 from gcs.cli import main
 
 
+@pytest.mark.heavy
 def test_bench_observers_writes_the_contract_json(tmp_path):
     out = tmp_path / "obs.json"
     rc = main(["bench", "observers", "--trials", "3", "--steps", "60", "--workers", "1",

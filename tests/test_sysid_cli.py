@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 
 from gcs.cli import main
 from gcs.sysid.synthetic import make_log
@@ -32,6 +33,7 @@ def test_missing_column_and_backwards_time(tmp_path, capsys):
     assert f"{back}:3: column 1 (t)" in capsys.readouterr().err
 
 
+@pytest.mark.heavy
 def test_sysid_json_report_and_validation(tmp_path):
     # low noise and few free parameters keep this end-to-end run short
     from mocap_bridge.disturbances import DisturbanceConfig

@@ -26,6 +26,7 @@ def _check_honest(res, truth: dict):
             assert abs(v - truth[n]) <= 3 * se, f"{n}: {v} vs truth {truth[n]} (stderr {se})"
 
 
+@pytest.mark.heavy
 def test_actuator_gains_from_disturbed_log():
     """K_delta, K_omega, tau_omega with the tyre/drag parameters known (fast)."""
     lg = make_log(seed=21, duration_s=40.0)
@@ -39,6 +40,7 @@ def test_actuator_gains_from_disturbed_log():
     assert res.metrics["rmse_xy"] < 1.15 * np.sqrt(2e-3)
 
 
+@pytest.mark.heavy
 def test_generic_effect_parameters():
     """Effects fields fit like vehicle fields (what gcs.diagnose relies on)."""
     eff_true = Effects(delay_s=0.07, offset_rad=0.03)
