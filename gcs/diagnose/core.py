@@ -1,6 +1,8 @@
 """The sim-to-real gap diagnosis: where it lies, which effect causes it, how far it shrinks.
 
-Pure (no I/O, no clocks except `elapsed_s`; an optional `progress(str)` callback).
+Pure (no I/O, no clocks except `elapsed_s`; an optional `progress(str)` callback). The
+independent fits go through an optional `pmap` (`PMap`; the CLI passes a process pool's map),
+in a fixed order, so the result does not depend on it.
 
 Method (research note section 7, condensed to what runs in seconds):
 

@@ -57,10 +57,11 @@ class ParamSpec:
         return float(np.clip(v / self.ref, self.lo, self.hi))
 
 
-TAU_DELTA_SPAN = 150.0
-"""Factor around the profile's `tau_delta` the diagnosis lets the nominal fit move it. A span
-of 5 found 0.05-0.11 s latencies on independent logs, but on the live no-effect drill (SITL +
-GCS) it selected a steering rate limit for the live loop's own command lag: back to 150."""
+TAU_DELTA_SPAN = 30.0
+"""Factor around the profile's `tau_delta` the diagnosis lets the nominal fit move it. 150 let
+a free first-order lag absorb a 0.11 s latency of an independent log (found at 0.107 s with
+30); 5 made the live no-effect drill (SITL + GCS) select a steering rate limit for the live
+loop's own command lag (30: nothing selected, the lag stays in `tau_delta`, at this bound)."""
 
 
 def nominal_specs(params: VehicleParams, names) -> list[ParamSpec]:
