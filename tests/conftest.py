@@ -42,8 +42,8 @@ DRILLS = {"control": (100, ("--sitl-truth-log",)),
 def live_drills(tmp_path_factory):
     """The live diagnosis drills (`DRILLS`): `rover-gcs demo` on clean mocap at 10x, then
     `rover-gcs diagnose` on the run's contract pose log. The demos run one after the other
-    (each wants the machine to itself at 10x), then both diagnoses at once (each with its
-    default process pool: the shorter one's workers leave the cores to the longer one's).
+    (each wants the machine to itself at 10x), then both diagnoses at once, one core each
+    (130 s for both in CI; 152 s with a 2-process pool each).
     Returns {name: (demo result dict, run dir, diagnosis result dict)}."""
     import json
     import subprocess
@@ -67,7 +67,7 @@ def live_drills(tmp_path_factory):
     for name, (d, _demo, run_dir) in runs.items():
         with open(d / "diagnose.out", "w") as fo, open(d / "diagnose.err", "w") as fe:
             procs[name] = subprocess.Popen(command("rover-gcs", "diagnose", str(run_dir / "pose_log.csv"),
-                                                   "--quiet", "--json", str(d / "diag.json")),
+                                                   "--jobs", "1", "--quiet", "--json", str(d / "diag.json")),
                                            stdout=fo, stderr=fe)
     out = {}
     try:
