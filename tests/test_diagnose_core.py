@@ -90,6 +90,16 @@ def test_cli_json_and_report(tmp_path):
     assert key(res) == key(ser)
 
 
+def test_cli_rejects_a_bad_jobs_count(tmp_path, capsys):
+    for bad in ("0", "two"):
+        try:
+            rc = gcs_main(["diagnose", str(tmp_path / "x.csv"), "--jobs", bad])
+        except SystemExit as e:   # argparse's own exit
+            rc = e.code
+        assert rc == 2
+        assert "--jobs" in capsys.readouterr().err
+
+
 def test_cli_rejects_a_malformed_log(tmp_path, capsys):
     p = tmp_path / "bad.csv"
     p.write_text("t,x,y,yaw,steer_pwm,throttle_pwm\n0,0,0,0,1500,1500\n0.1,zz,0,0,1500,1500\n")

@@ -242,9 +242,6 @@ def _timing(args, params, pmap) -> int:
 def run(args: argparse.Namespace) -> int:
     from .cli import process_map
 
-    if args.jobs is not None and args.jobs < 1:
-        print(f"bench diagnose: --jobs must be >= 1 (got {args.jobs})", file=sys.stderr)
-        return 2
     with process_map(args.jobs) as pmap:
         return _run(args, pmap)
 

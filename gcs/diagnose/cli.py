@@ -38,8 +38,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_jobs_argument(p)
 
 
+def _jobs(text: str) -> int:
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: '{text}'") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1 (got {n})")
+    return n
+
+
 def add_jobs_argument(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--jobs", type=int, default=None,
+    p.add_argument("--jobs", type=_jobs, default=None,
                    help="worker processes for the independent fits (default: one per core, at most 8; "
                         "1: none). The result does not depend on it")
 
@@ -121,9 +131,6 @@ def run(args: argparse.Namespace) -> int:
         print(f"diagnose: {e}", file=sys.stderr)
         return 2
     progress = None if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
-    if args.jobs is not None and args.jobs < 1:
-        print(f"diagnose: --jobs must be >= 1 (got {args.jobs})", file=sys.stderr)
-        return 2
     try:
         with process_map(args.jobs, len(effects)) as pmap:
             res = core.diagnose(g, base, gv, core.Options(horizon_s=args.horizon, seed=args.seed, effects=effects),
