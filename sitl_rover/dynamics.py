@@ -37,7 +37,7 @@ from .vehicle import IPSI, IR, IVX, IVY, IW, IX, IY, ID, VehicleParams
 
 H_MAX_S = 0.02
 """Longest RK4 body substep (s); halving it changes a 20 s run by far less than 1 mm."""
-TAU_KIN_S = 0.05
+TAU_KIN_S = 0.02
 """Relaxation time of vy and yaw rate to their kinematic values at very low speed (s)."""
 _STIFF_GAIN = 1.0
 """Substep h <= _STIFF_GAIN / (largest local rate); RK4 is stable to 2.78."""

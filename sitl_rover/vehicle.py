@@ -53,8 +53,10 @@ class VehicleParams:
     """Floor of the slip-ratio denominator (m/s): regularises eq. 2.3 at standstill."""
     v_kin_lo: float = field_range(0.0, None, default=0.02)
     """Below this |vx| (m/s) the lateral/yaw dynamics are the kinematic model's."""
-    v_kin_hi: float = field_range(0.0, None, lo_open=True, default=0.08)
-    """Above this |vx| (m/s) they are fully dynamic (eq. 3.8); blended in between."""
+    v_kin_hi: float = field_range(0.0, None, lo_open=True, default=0.05)
+    """Above this |vx| (m/s) they are fully dynamic (eq. 3.8); blended in between. Narrow: the
+    contract fixes the model only above it (with 0.08 a strongly saturated tyre's slide at
+    walking pace was 11 cm RMS off an independent simulator after 2 s; with 0.05, 2.5 mm)."""
 
     def __post_init__(self) -> None:
         if self.steer_sign not in (-1.0, 1.0):
