@@ -15,6 +15,7 @@ import indep_sim as S  # noqa: E402
 
 from gcs.diagnose import core  # noqa: E402
 from gcs.diagnose.data import prepare_log  # noqa: E402
+from gcs.diagnose.model import to_contract  # noqa: E402
 from rover_common.pose_log import read_pose_log, write_pose_log  # noqa: E402
 from sitl_rover.vehicle import load_vehicle  # noqa: E402
 
@@ -66,3 +67,6 @@ def test_finds_latency_and_a_slew_limit_together_in_an_independent_log(tmp_path)
     assert found["latency"]["delay_s"] == pytest.approx(0.133, rel=1 / 3)
     assert found["steering_rate_limit"]["rate_rad_s"] == pytest.approx(0.936, rel=1 / 3)
     assert res["final"]["shrink_pct"] >= 50.0
+    # what is reported is the final model (the selected set refitted jointly at the end)
+    for eff, params in found.items():
+        assert to_contract(eff, res["final"]["params"]) == pytest.approx(params)

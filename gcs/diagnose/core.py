@@ -45,7 +45,10 @@ Method (research note section 7, condensed to what runs in seconds):
    fits the identification data best (latency and a slew limit together: each alone
    overshoots and loses on held-out data). An addition must also beat the current model
    refitted from the addition's fit without it (its gain may be the other parameters'), and
-   an effect parameter pinned at the end of its search range does not count (`_on`).
+   an effect parameter pinned at the end of its search range does not count (`_on`). A
+   selected set of two or more effects is refitted at the end as long as a refined single
+   effect (`Options.nominal_nfev`), and kept when it predicts the held-out data better (not
+   when the gap left is below `min_removed`).
 5. How far: held-out rmse before/after per candidate and for the selected set.
 """
 from __future__ import annotations
@@ -959,6 +962,19 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
     if path is None:
         path = _Path((), nom_vals, base_sc, [])
     selected, cur_vals, cur_sc, cur_effects = path.selected, path.values, path.score, path.effects
+    if len(cur_effects) >= 2 and cur_sc.gap_xy(floor) >= need:
+        # forward selection's joint fits are short (effect_nfev): a pair's effects and the
+        # nominal parameters trade along slow valleys (a forward marker offset against C_alpha:
+        # 0.069 m of 0.111 m there, 0.079 m after this), so the selected set is refitted as
+        # long as a single refined effect, kept when it predicts the held-out data better;
+        # not when what is left of the gap is already immaterial
+        pfr, _ = _fit_burn(base, fw, nb, cur_vals, cur_effects, opts.nominal_nfev, passes=NOMINAL_BURN_PASSES)
+        psc = score(base, pfr.values, ewins, opts.burn_s)
+        if psc.rmse_xy < cur_sc.rmse_xy:
+            say(f"refined {'+'.join(cur_effects)}: held-out {psc.rmse_xy * 100:.2f} cm (was {cur_sc.rmse_xy * 100:.2f} cm)")
+            cur_vals, cur_sc = pfr.values, psc
+            _refresh(selected, pfr)
+            selected[-1]["shrink_pct"] = _shrink(base_sc.gap_xy(floor), psc.gap_xy(floor))
     final_sc = cur_sc
     where_final = where(final_sc, ewins, base) if selected else None
     result = {
