@@ -33,7 +33,7 @@ def test_two_second_predictions_from_true_states_agree(force_max_n):
     params = dataclasses.replace(load_vehicle(), **{k: info["params"][k] for k in FIT_NAMES})
     dt = 0.05
     grid = np.arange(0.0, 38.0, dt)
-    u = cmd_u[np.maximum(np.searchsorted(cmd_t, grid + 1e-9, side="right") - 1, 0)]
+    u = S.zoh(cmd_t, cmd_u, grid)
     row = np.round(grid / 0.01).astype(int)
     err = []
     for s0 in range(20, grid.size - 41, 10):
