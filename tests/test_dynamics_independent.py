@@ -15,9 +15,7 @@ import indep_sim as S  # noqa: E402
 
 from sitl_rover.dynamics import simulate_grid  # noqa: E402
 from sitl_rover.effects import Effects  # noqa: E402
-from sitl_rover.vehicle import load_vehicle  # noqa: E402
-
-FIT_NAMES = ("C_alpha", "C_sigma", "mu", "K_delta", "K_omega", "tau_delta", "tau_omega")
+from sitl_rover.vehicle import SYSID_PARAMS, load_vehicle  # noqa: E402
 
 
 @pytest.mark.parametrize("force_max_n", [0.22, 0.0])
@@ -30,7 +28,7 @@ def test_two_second_predictions_from_true_states_agree(force_max_n):
     if force_max_n:
         # the regime this is about: mostly below 0.1 m/s, sliding (|vy| > vx)
         assert np.mean(vx < 0.1) > 0.3 and np.mean(np.abs(st[:, 4]) > vx) > 0.3
-    params = dataclasses.replace(load_vehicle(), **{k: info["params"][k] for k in FIT_NAMES})
+    params = dataclasses.replace(load_vehicle(), **{k: info["params"][k] for k in SYSID_PARAMS})
     dt = 0.05
     grid = np.arange(0.0, 38.0, dt)
     u = S.zoh(cmd_t, cmd_u, grid)
