@@ -4,7 +4,7 @@
 propagated covariance ``F P F^T`` (6 comps, without Q). State ``[X, Y, psi]`` (m, m, rad).
 
 - ``kinematic``: thesis eq. 2.1, Euler-discretised exactly as
-  `sitl_rover.dynamics.kinematic_bicycle_step`; u = ``[delta_rad, v_mps]`` (steering first, the
+  `rover_model.dynamics.kinematic_bicycle_step`; u = ``[delta_rad, v_mps]`` (steering first, the
   order of the controllers' command and of ``[steer_pwm, throttle_pwm]``).
 - ``rc_kinematic``: thesis eq. 3.9, the same bicycle with v = k_v*throttle_pwm + v0 and
   delta = k_delta*steer_pwm + delta0 (eq. 3.6/3.7); u = ``[steer_pwm, throttle_pwm]``.

@@ -53,8 +53,8 @@ def get(name: str) -> FilterSpec:
 @functools.lru_cache(maxsize=4)
 def rc_map_params(vehicle: str = "dcsc_rover") -> dict[str, float]:
     """k_v, v0, k_delta, delta0, wheelbase_m of eq. 3.6/3.7 fitted to the vehicle's dynamics."""
-    from sitl_rover.rc_maps import fit_rc_maps
-    from sitl_rover.vehicle import load_vehicle
+    from rover_model.rc_maps import fit_rc_maps
+    from rover_model.vehicle import load_vehicle
 
     m = fit_rc_maps(load_vehicle(vehicle))
     veh = load_vehicle(vehicle)

@@ -14,6 +14,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from rover_common.jsonout import to_json_text, write_json  # noqa: F401  (re-exported)
+
 COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("gcs.demo", "start SITL + mocap bridge + GCS on loopback and run a tracking trial"),
     "run": ("gcs.live.run_cmd", "drive a vehicle (SITL or real) along a path over MAVLink + Zenoh"),
@@ -36,48 +38,6 @@ BENCHES: dict[str, tuple[str, str]] = {
     "latency": ("gcs.live.bench_latency", "mocap-frame-to-override latency on loopback"),
     "fleet": ("gcs.live.bench_fleet", "one GCS driving many SITL rovers at 10 Hz"),
 }
-
-
-def _json_default(o: Any):
-    import numpy as np
-
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, (np.floating,)):
-        return float(o)
-    if isinstance(o, (np.integer,)):
-        return int(o)
-    if isinstance(o, (np.bool_,)):
-        return bool(o)
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
-
-
-def _finite(o: Any):
-    if isinstance(o, float) and not math.isfinite(o):
-        return None
-    if isinstance(o, dict):
-        return {k: _finite(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [_finite(v) for v in o]
-    return o
-
-
-def to_json_text(obj: Any) -> str:
-    """JSON text with numpy types converted and NaN/inf written as null."""
-    return json.dumps(_finite(json.loads(json.dumps(obj, default=_json_default, allow_nan=True))),
-                      indent=2, allow_nan=False)
-
-
-def write_json(args: argparse.Namespace, obj: Any) -> None:
-    """Write a command's result object to `--json PATH` if given."""
-    path = getattr(args, "json", None)
-    if path:
-        p = Path(path)
-        p.parent.mkdir(parents=True, exist_ok=True)
-        p.write_text(to_json_text(obj) + "\n", encoding="utf-8")
-        print(f"wrote {p}")
 
 
 def _load(table: dict[str, tuple[str, str]], name: str):

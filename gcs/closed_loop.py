@@ -1,7 +1,7 @@
 """The closed loop of thesis Fig. 3.1, offline and batched over trials.
 
 map generator (`gcs.paths`) -> controller (`gcs.controllers`) -> command map (`gcs.command_map`)
--> simulator (RC dynamic model `sitl_rover.dynamics.rc_dynamic_step`, 0.1 s zero-order hold)
+-> simulator (RC dynamic model `rover_model.dynamics.rc_dynamic_step`, 0.1 s zero-order hold)
 -> observation disturbances (`mocap_bridge.disturbances`, the same model `mocap-bridge` streams)
 -> observer (`filters.registry`, or ground-truth feedback) -> controller.
 
@@ -29,9 +29,9 @@ from typing import Any, Callable, Optional, Sequence
 
 import numpy as np
 
-from sitl_rover.dynamics import observe_pose, rc_dynamic_step
-from sitl_rover.effects import NO_EFFECTS, Effects
-from sitl_rover.vehicle import IPSI, IVX, IX, IY, VehicleParams
+from rover_model.dynamics import observe_pose, rc_dynamic_step
+from rover_model.effects import NO_EFFECTS, Effects
+from rover_model.vehicle import IPSI, IVX, IX, IY, VehicleParams
 
 from . import controllers as ctl
 from .command_map import CommandMap, SpeedLoopParams, SpeedLoopState, make_command_map, \

@@ -1,7 +1,7 @@
 """Controller command ``(delta_rad, v_mps)`` -> RC PWM ``(steer_pwm, throttle_pwm)`` (thesis 3.1.1).
 
 Steering: the inverse of eq. 3.7 fitted to the dynamic model's steady state
-(`sitl_rover.rc_maps.fit_rc_maps`, thesis Fig. 3.4). Throttle: constant, as in the thesis, from
+(`rover_model.rc_maps.fit_rc_maps`, thesis Fig. 3.4). Throttle: constant, as in the thesis, from
 the exact steady-state inverse `throttle_for_speed` (default) or the linear eq. 3.6 inverse;
 optionally a PI speed loop on the speed seen in successive pose estimates (`speed_loop_step`).
 Both PWMs are clamped to the profile's [min, max] (1100-1900 us on the DCSC rover).
@@ -19,8 +19,8 @@ from typing import Literal, Optional
 import numpy as np
 
 from rover_common.config import field_range
-from sitl_rover.rc_maps import RcMaps, fit_rc_maps, throttle_for_speed
-from sitl_rover.vehicle import VehicleParams
+from rover_model.rc_maps import RcMaps, fit_rc_maps, throttle_for_speed
+from rover_model.vehicle import VehicleParams
 
 V_REF_MPS = 0.4
 """Reference speed of the tracking runs (contracts section 2)."""
@@ -81,7 +81,7 @@ def to_pwm(cmap: CommandMap, delta_rad, v_mps) -> tuple[np.ndarray, np.ndarray]:
 
 def from_pwm(cmap: CommandMap, steer_pwm, throttle_pwm) -> tuple[np.ndarray, np.ndarray]:
     """Forward maps eq. 3.7/3.6: PWM -> (effective steering angle rad, steady speed m/s)."""
-    from sitl_rover.rc_maps import steady_speed
+    from rover_model.rc_maps import steady_speed
 
     if cmap.throttle_mode == "exact":
         v = steady_speed(throttle_pwm, cmap.vehicle)

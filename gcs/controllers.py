@@ -352,7 +352,7 @@ def controller_params(name: str, vehicle=None, overrides: Optional[dict] = None,
     """Frozen params for controller `name` with geometry (l_f, l_r, L) and the steering clamp
     from `vehicle` (a `VehicleParams`; default `load_vehicle()`), plus overrides (validated,
     unknown keys are errors). Defaults are thesis Table 6.2 (l_d = 0.1 m, k_c = 1.0)."""
-    from sitl_rover.vehicle import load_vehicle
+    from rover_model.vehicle import load_vehicle
 
     spec = get(name)
     veh = vehicle if vehicle is not None else load_vehicle()

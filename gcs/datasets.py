@@ -7,11 +7,11 @@ the pose [X, Y, psi] every step (1e-6 I kinematic, 1e-5 I identified), observati
 R = 1e-3 I, 5 % outliers with R_c = 10 I (kinematic) or 0.1 I (identified), packet loss 1 % per
 sample for 1.5 s (`mocap_bridge.disturbances`, thesis Table 5.1).
 
-- ``kinematic``: `sitl_rover.dynamics.kinematic_bicycle_step` (L = 0.33 m) from the origin,
+- ``kinematic``: `rover_model.dynamics.kinematic_bicycle_step` (L = 0.33 m) from the origin,
   psi = 0; the filter input is u = [delta_rad, v_mps].
-- ``identified``: `sitl_rover.dynamics.rc_dynamic_step` (the identified model, eq. 3.8) batched
+- ``identified``: `rover_model.dynamics.rc_dynamic_step` (the identified model, eq. 3.8) batched
   over trials, from rest at the origin, with the RC commands that the eq. 3.6/3.7 maps
-  (`sitl_rover.rc_maps.fit_rc_maps`) assign to the trial's steering angle and to 0.4 m/s:
+  (`rover_model.rc_maps.fit_rc_maps`) assign to the trial's steering angle and to 0.4 m/s:
   the vehicle has to accelerate from rest and its steady turn differs from the kinematic one,
   which is the model discrepancy of 5.4.1 (Fig. 5.8). The filter input is u = [steer_pwm,
   throttle_pwm].
@@ -97,7 +97,7 @@ def _truth(kind: str, trials: int, steps: int, seed: int):
     x0 = np.zeros((trials, 3))
     truth = np.empty((trials, steps, 3))
     if kind == "kinematic":
-        from sitl_rover.dynamics import kinematic_bicycle_step
+        from rover_model.dynamics import kinematic_bicycle_step
 
         u = np.empty((trials, steps, 2))
         u[..., 0] = steer[:, None]
@@ -108,8 +108,8 @@ def _truth(kind: str, trials: int, steps: int, seed: int):
             truth[:, k] = x
         return x0, truth, u, steer, None
     from filters.registry import rc_map_params
-    from sitl_rover.dynamics import rc_dynamic_step
-    from sitl_rover.vehicle import load_vehicle
+    from rover_model.dynamics import rc_dynamic_step
+    from rover_model.vehicle import load_vehicle
 
     vp = load_vehicle("dcsc_rover")
     maps = rc_map_params("dcsc_rover")

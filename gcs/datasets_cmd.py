@@ -59,7 +59,7 @@ def _plot(all_ds: dict, outdir: Path) -> list[str]:
 
 
 def run(args) -> int:
-    from gcs.cli import write_json
+    from rover_common.jsonout import write_json
     from gcs.datasets import make_all, summary
 
     all_ds, gen_s = make_all(args.trials, args.steps, args.seed)

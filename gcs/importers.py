@@ -96,6 +96,6 @@ def run(args) -> int:
     summary = IMPORTERS[args.format](args.file, args.output)
     print(f"imported {summary['rows']} rows ({summary['duration_s']:.1f} s) from {args.file} "
           f"-> {summary['out']} (normalized commands steer_cmd, throttle_cmd)")
-    from gcs.cli import write_json
+    from rover_common.jsonout import write_json
     write_json(args, summary)
     return 0

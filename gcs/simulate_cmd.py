@@ -86,10 +86,10 @@ def hold_nan(u: np.ndarray, trims: tuple[float, float]) -> np.ndarray:
 
 
 def run(args: argparse.Namespace) -> int:
-    from gcs.cli import write_json
-    from sitl_rover.dynamics import simulate_log
-    from sitl_rover.effects import load_effects
-    from sitl_rover.vehicle import load_vehicle
+    from rover_common.jsonout import write_json
+    from rover_model.dynamics import simulate_log
+    from rover_model.effects import load_effects
+    from rover_model.vehicle import load_vehicle
 
     t0 = time.perf_counter()
     params = load_vehicle(args.vehicle)

@@ -137,7 +137,7 @@ def bench_fleet(rovers: int, rate_hz: float, duration_s: float, dispatch: str = 
 
 
 def run(args) -> int:
-    from gcs.cli import write_json
+    from rover_common.jsonout import write_json
 
     t0 = time.monotonic()
     n = 3000 if args.quick else args.poses

@@ -113,9 +113,9 @@ def _physics_only(cfg, duration_s: float) -> dict:
 
 
 def run(args) -> int:
-    from .effects import load_effects
+    from rover_model.effects import load_effects
     from .sim import SitlConfig
-    from .vehicle import load_vehicle
+    from rover_model.vehicle import load_vehicle
 
     duration = getattr(args, "duration", None) or 60.0
     rate = getattr(args, "rate", 240.0) or 240.0
@@ -157,6 +157,6 @@ def run(args) -> int:
           f"process CPU share {main['cpu_s'] / main['wall_s']:.0%}, other load on this core "
           f"slows the wall figure)", flush=True)
     if getattr(args, "json", None):
-        from gcs.cli import write_json
+        from rover_common.jsonout import write_json
         write_json(args, res)
     return 0

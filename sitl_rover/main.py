@@ -130,11 +130,11 @@ def _run(args) -> int:
 
     from rover_common import zenoh_session as zs
 
-    from .effects import load_effects
+    from rover_model.effects import load_effects
     from .link import LinkHub
     from .params import ParamFileError, default_params_path
     from .sim import ScriptError, Sitl, SitlConfig, load_script
-    from .vehicle import load_vehicle
+    from rover_model.vehicle import load_vehicle
 
     def fail(msg: str) -> int:
         print(f"rover-sitl: error: {msg}", file=sys.stderr, flush=True)

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable
 
-from .vehicle import VehicleParams
+from rover_model.vehicle import VehicleParams
 
 # MAV_PARAM_TYPE values
 INT8, INT16, INT32, REAL32 = 2, 4, 6, 9

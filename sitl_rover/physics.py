@@ -9,9 +9,9 @@ from __future__ import annotations
 import math
 from collections import deque
 
-from .dynamics import rc_dynamic_step_scalar
-from .effects import NO_EFFECTS, Effects
-from .vehicle import IPSI, IX, IY, VehicleParams
+from rover_model.dynamics import rc_dynamic_step_scalar
+from rover_model.effects import NO_EFFECTS, Effects
+from rover_model.vehicle import IPSI, IX, IY, VehicleParams
 
 MIN_VALID_PWM = 500.0
 """Below this a servo output counts as "no pulse" (e.g. MOT_SAFE_DISARM): the actuator holds

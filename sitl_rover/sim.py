@@ -20,12 +20,12 @@ from rover_common.zenoh_session import encode
 
 from . import autopilot as apm
 from .clock import BootClock, Pacer
-from .effects import NO_EFFECTS, Effects
+from rover_model.effects import NO_EFFECTS, Effects
 from .params import LINK_OF, LINKED, ParamStore, build_specs, vehicle_from_params
 from .physics import RoverBody
 from .telemetry import (GROUPS, MSG_GROUP, MSG_NAMES, STREAM_ID_TO_GROUP, STREAMABLE,
                         StreamSchedule, TelemetryBuilder)
-from .vehicle import STATE_NAMES, VehicleParams
+from rover_model.vehicle import STATE_NAMES, VehicleParams
 
 PARAMS_PER_STEP = 10
 """PARAM_VALUEs sent per physics step during a list download (per channel)."""

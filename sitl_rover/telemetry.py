@@ -13,7 +13,7 @@ import math
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from .vehicle import IPSI, IR, IVX, IVY, IX, IY
+from rover_model.vehicle import IPSI, IR, IVX, IVY, IX, IY
 
 # group -> (MAV_DATA_STREAM id, messages of the Rover build that this SITL can produce)
 GROUPS: dict[str, tuple[int, tuple[str, ...]]] = {

@@ -18,7 +18,7 @@ def pytest_collection_modifyitems(config, items):
 
 @pytest.fixture(scope="session")
 def vehicle():
-    from sitl_rover.vehicle import load_vehicle
+    from rover_model.vehicle import load_vehicle
 
     return load_vehicle("dcsc_rover")
 

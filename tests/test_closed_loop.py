@@ -6,7 +6,7 @@ from gcs.closed_loop import Observer, TrialGroup, run_closed_loop
 from gcs.controllers import controller_params
 from gcs.paths import make_path
 from mocap_bridge.disturbances import load_disturbance
-from sitl_rover.vehicle import load_vehicle
+from rover_model.vehicle import load_vehicle
 
 VEH = load_vehicle()
 SHORT = make_path("sine:amplitude=0.5,wavelength=6,length=6")

@@ -8,9 +8,9 @@ from gcs import controllers as ctl
 from gcs.command_map import (SpeedLoopParams, SpeedLoopState, from_pwm, make_command_map,
                              speed_loop_step, to_pwm)
 from gcs.paths import figure8_path, make_path, resample
-from sitl_rover.dynamics import kinematic_bicycle_step
-from sitl_rover.rc_maps import steady_speed, throttle_for_speed
-from sitl_rover.vehicle import load_vehicle
+from rover_model.dynamics import kinematic_bicycle_step
+from rover_model.rc_maps import steady_speed, throttle_for_speed
+from rover_model.vehicle import load_vehicle
 
 VEH = load_vehicle()
 LINE = resample(np.array([[-5.0, 0.0], [30.0, 0.0]]), ds=0.05, name="line")

@@ -54,7 +54,7 @@ def test_deterministic_per_seed(kind):
 
 
 def test_kinematic_truth_follows_the_bicycle():
-    from sitl_rover.dynamics import kinematic_bicycle_step
+    from rover_model.dynamics import kinematic_bicycle_step
 
     ds = D.make_dataset("kinematic", "gaussian", trials=5, steps=100, seed=0)
     pred = kinematic_bicycle_step(ds.truth[:, :-1], 0.4, ds.steer_rad[:, None], 0.1, 0.33)

@@ -9,8 +9,8 @@ from gcs.diagnose import core, synth
 from gcs.diagnose.core import Score, bootstrap_shrink
 from gcs.diagnose.data import prepare, prepare_log
 from rover_common.pose_log import read_pose_log, write_pose_log
-from sitl_rover.effects import NO_EFFECTS
-from sitl_rover.vehicle import load_vehicle
+from rover_model.effects import NO_EFFECTS
+from rover_model.vehicle import load_vehicle
 
 P = load_vehicle()
 KEYS = {"baseline", "where", "candidates", "selected", "final", "elapsed_s"}

@@ -7,8 +7,8 @@ from gcs.diagnose import core, synth
 from gcs.diagnose import fit as F
 from gcs.diagnose.data import prepare
 from mocap_bridge.disturbances import DisturbanceConfig
-from sitl_rover.effects import NO_EFFECTS
-from sitl_rover.vehicle import SYSID_PARAMS, load_vehicle
+from rover_model.effects import NO_EFFECTS
+from rover_model.vehicle import SYSID_PARAMS, load_vehicle
 
 P = load_vehicle()
 
@@ -94,7 +94,7 @@ def test_a_rover_pulling_away_from_rest_is_not_taken_for_moving():
     # wheels start stopped; a log cut from full drive starts in motion
     from gcs.diagnose.model import _moving_at_start
 
-    from sitl_rover.dynamics import simulate_grid
+    from rover_model.dynamics import simulate_grid
 
     dt = 0.01
     u = np.tile([1560.0, 1750.0], (2000, 1))

@@ -17,7 +17,7 @@ from gcs.diagnose import core  # noqa: E402
 from gcs.diagnose.data import prepare_log  # noqa: E402
 from gcs.diagnose.model import to_contract  # noqa: E402
 from rover_common.pose_log import read_pose_log, write_pose_log  # noqa: E402
-from sitl_rover.vehicle import load_vehicle  # noqa: E402
+from rover_model.vehicle import load_vehicle  # noqa: E402
 
 P = load_vehicle()
 

@@ -1,12 +1,12 @@
-"""The diagnosis's batched window predictor against the core integrator (sitl_rover.dynamics)."""
+"""The diagnosis's batched window predictor against the core integrator (rover_model.dynamics)."""
 import numpy as np
 import pytest
 
 from gcs.diagnose import data, model
 from gcs.diagnose.data import GridLog
-from sitl_rover.dynamics import observe_pose, simulate_grid
-from sitl_rover.effects import NO_EFFECTS
-from sitl_rover.vehicle import load_vehicle
+from rover_model.dynamics import observe_pose, simulate_grid
+from rover_model.effects import NO_EFFECTS
+from rover_model.vehicle import load_vehicle
 
 P = load_vehicle()
 DT = 0.05

@@ -6,10 +6,10 @@ import math
 import numpy as np
 import pytest
 
-from sitl_rover import dynamics as D
-from sitl_rover.effects import Effects
-from sitl_rover.rc_maps import fit_rc_maps, steady_speed, throttle_for_speed
-from sitl_rover.vehicle import IPSI, IR, IVX, IVY, IW, ID, load_vehicle
+from rover_model import dynamics as D
+from rover_model.effects import Effects
+from rover_model.rc_maps import fit_rc_maps, steady_speed, throttle_for_speed
+from rover_model.vehicle import IPSI, IR, IVX, IVY, IW, ID, load_vehicle
 
 NEUTRAL = np.array([1500.0, 1500.0])
 
@@ -248,7 +248,7 @@ def test_marker_offset(vehicle):
 
 def test_effects_yaml_forms(tmp_path):
     from rover_common.config import ConfigError
-    from sitl_rover.effects import load_effects
+    from rover_model.effects import load_effects
 
     f = tmp_path / "e.yaml"
     f.write_text("effects:\n  latency: {delay_s: 0.1}\n  marker_offset: {forward_m: 0.05}\n")

@@ -13,9 +13,9 @@ import pytest
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import indep_sim as S  # noqa: E402
 
-from sitl_rover.dynamics import simulate_grid  # noqa: E402
-from sitl_rover.effects import Effects  # noqa: E402
-from sitl_rover.vehicle import SYSID_PARAMS, load_vehicle  # noqa: E402
+from rover_model.dynamics import simulate_grid  # noqa: E402
+from rover_model.effects import Effects  # noqa: E402
+from rover_model.vehicle import SYSID_PARAMS, load_vehicle  # noqa: E402
 
 
 @pytest.mark.parametrize("force_max_n", [0.22, 0.0])

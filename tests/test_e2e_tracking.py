@@ -24,7 +24,7 @@ def offline_lateral_rmse(duration_s: float, filt: str, n: int = 8) -> np.ndarray
     from gcs.closed_loop import TrialGroup, run_closed_loop
     from gcs.paths import make_path
     from mocap_bridge.disturbances import load_disturbance
-    from sitl_rover.vehicle import load_vehicle
+    from rover_model.vehicle import load_vehicle
 
     res = run_closed_loop(make_path(PATH), [TrialGroup("stanley", n, disturbance=load_disturbance("outliers"))],
                           load_vehicle("dcsc_rover"), observer=make_observer(filt, 1e-3, "dcsc_rover"),

@@ -170,7 +170,7 @@ def test_nan_observation_predicts_only(name):
     sp = registry.get(name)
     bel = sp.init(np.array([[1.0, 2.0, 0.3], [0.0, 0.0, 0.0]]), 1e-3, p)
     new, info = sp.step(bel, np.full((2, 3), np.nan), np.array([0.2, 0.4]), 0.1, p)
-    from sitl_rover.dynamics import kinematic_bicycle_step
+    from rover_model.dynamics import kinematic_bicycle_step
 
     np.testing.assert_allclose(new.x, kinematic_bicycle_step(bel.x, 0.4, 0.2, 0.1, 0.33),
                                atol=1e-15)

@@ -8,7 +8,7 @@ import pytest
 
 from gcs.cli import main
 from rover_common.pose_log import LogFormatError, read_pose_log
-from sitl_rover.vehicle import load_vehicle
+from rover_model.vehicle import load_vehicle
 
 DART_DIR = Path(__file__).resolve().parents[2] / "shared" / "data" / "real" / "dart"
 FILES = sorted(DART_DIR.glob("*.csv")) if DART_DIR.is_dir() else []

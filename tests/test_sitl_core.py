@@ -8,11 +8,11 @@ import pytest
 
 from sitl_rover import autopilot as apm
 from sitl_rover.autopilot import Autopilot, pwm_from_angle, pwm_to_angle_dz_trim
-from sitl_rover.effects import Effects
+from rover_model.effects import Effects
 from sitl_rover.params import ParamFileError, ParamStore, build_specs, vehicle_from_params
 from sitl_rover.physics import RoverBody
 from sitl_rover.sim import Sitl, SitlConfig
-from sitl_rover.vehicle import load_vehicle
+from rover_model.vehicle import load_vehicle
 
 IGN = 65535
 DT = 1 / 240

@@ -15,9 +15,9 @@ from scipy.integrate import solve_ivp
 from gcs.sysid import core
 from gcs.sysid.synthetic import manoeuvre
 from rover_common.pose_log import read_pose_log, write_pose_log
-from sitl_rover import dynamics as D
-from sitl_rover.effects import NO_EFFECTS
-from sitl_rover.vehicle import SYSID_PARAMS, load_vehicle
+from rover_model import dynamics as D
+from rover_model.effects import NO_EFFECTS
+from rover_model.vehicle import SYSID_PARAMS, load_vehicle
 
 TRUTH = {"C_alpha": 4.2, "C_sigma": 2.9, "mu": 11.5, "K_delta": 0.00088, "K_omega": 0.15,
          "tau_delta": 0.0015, "tau_omega": 1.1}

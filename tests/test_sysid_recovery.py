@@ -13,8 +13,8 @@ from gcs.sysid import core
 from gcs.sysid.preprocess import prepare_arrays
 from gcs.sysid.synthetic import TRUTH_OVERRIDES, make_log
 from mocap_bridge.disturbances import DisturbanceConfig
-from sitl_rover.effects import Effects
-from sitl_rover.vehicle import SYSID_PARAMS, load_vehicle
+from rover_model.effects import Effects
+from rover_model.vehicle import SYSID_PARAMS, load_vehicle
 
 TRUTH = load_vehicle("dcsc_rover").replace(**TRUTH_OVERRIDES)
 

@@ -101,7 +101,7 @@ def findings(sc: dict, gap: dict | None = None, probe: dict | None = None) -> li
     ekf_small = {d: c.get("ekf") for d, c in sq.items()}
     why_small = ("our identified dataset has less model discrepancy than the thesis's: the EKF "
                  "with the small Q reaches {} m RMSE (thesis 0.126/0.160/0.151 m). The RC maps "
-                 "of eq. 3.6/3.7 (sitl_rover.rc_maps) are fitted to the identified model's own "
+                 "of eq. 3.6/3.7 (rover_model.rc_maps) are fitted to the identified model's own "
                  "steady state, so the RC kinematic model only misses the start-up transient and "
                  "the CoG side-slip; the thesis's maps came from field data (Fig. 3.4) and its "
                  "Fig. 5.8 shows a large open-loop gap. Open-loop gap of our process model: {}. "
@@ -220,7 +220,7 @@ def _fmt(v):
 
 def run(args) -> int:
     from gcs import datasets as D
-    from gcs.cli import write_json
+    from rover_common.jsonout import write_json
 
     t_start = time.perf_counter()
     names = [n.strip() for n in args.filters.split(",") if n.strip()]

@@ -89,7 +89,7 @@ class FilterpyBicycleEKF:
 
 def _problem(n: int, b: int, seed: int):
     rng = np.random.default_rng(seed)
-    from sitl_rover.dynamics import kinematic_bicycle_step
+    from rover_model.dynamics import kinematic_bicycle_step
 
     steer = rng.uniform(-0.3, 0.3, b)
     x = np.zeros((b, 3))
@@ -172,7 +172,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
-    from gcs.cli import write_json
+    from rover_common.jsonout import write_json
 
     t_start = time.perf_counter()
     ys1, u1 = _problem(args.steps, 1, args.seed)

@@ -414,7 +414,7 @@ def _plots(dirpath: FsPath, path, cmap, vehicle, sweep_res, sweep_rows, grid, im
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from sitl_rover.rc_maps import steady_speed, steady_turn, throttle_for_speed
+    from rover_model.rc_maps import steady_speed, steady_turn, throttle_for_speed
 
     dirpath.mkdir(parents=True, exist_ok=True)
     files = []
@@ -549,10 +549,10 @@ def _plots(dirpath: FsPath, path, cmap, vehicle, sweep_res, sweep_rows, grid, im
 # --- entry --------------------------------------------------------------------------------------
 
 def run(args: argparse.Namespace) -> int:
-    from sitl_rover.vehicle import load_vehicle
+    from rover_model.vehicle import load_vehicle
 
     from .. import controllers as ctl
-    from ..cli import write_json
+    from rover_common.jsonout import write_json
     from ..command_map import make_command_map
     from ..paths import make_path
 

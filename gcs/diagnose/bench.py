@@ -17,8 +17,8 @@ import time
 
 import numpy as np
 
-from sitl_rover.effects import EFFECT_PARAMS
-from sitl_rover.vehicle import load_vehicle
+from rover_model.effects import EFFECT_PARAMS
+from rover_model.vehicle import load_vehicle
 
 from . import core, synth
 from .data import prepare
@@ -182,7 +182,7 @@ def _labelled(args, params, t_all: float, pmap) -> int:
     import json
     from pathlib import Path
 
-    from gcs.cli import write_json
+    from rover_common.jsonout import write_json
     from rover_common.pose_log import LogFormatError, read_pose_log
 
     from .data import prepare_log
@@ -218,7 +218,7 @@ def _labelled(args, params, t_all: float, pmap) -> int:
 
 
 def _timing(args, params, pmap) -> int:
-    from gcs.cli import write_json
+    from rover_common.jsonout import write_json
 
     from .cli import n_jobs
 
@@ -247,7 +247,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace, pmap) -> int:
-    from gcs.cli import write_json
+    from rover_common.jsonout import write_json
 
     t_all = time.perf_counter()
     params = load_vehicle(args.vehicle)

@@ -15,8 +15,8 @@ from pathlib import Path
 
 from rover_common.config import ConfigError
 from rover_common.pose_log import LogFormatError, read_pose_log
-from sitl_rover.effects import EFFECT_PARAMS
-from sitl_rover.vehicle import load_vehicle
+from rover_model.effects import EFFECT_PARAMS
+from rover_model.vehicle import load_vehicle
 
 from . import core
 from .dart_io import read_dart
@@ -104,7 +104,7 @@ def _read(path: str):
 
 
 def run(args: argparse.Namespace) -> int:
-    from gcs.cli import write_json
+    from rover_common.jsonout import write_json
 
     try:
         log = _read(args.log)

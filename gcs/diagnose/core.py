@@ -61,7 +61,7 @@ from typing import Callable, Iterable, Optional
 
 import numpy as np
 
-from sitl_rover.vehicle import SYSID_PARAMS, VehicleParams
+from rover_model.vehicle import SYSID_PARAMS, VehicleParams
 
 from . import fit as F
 from .data import GridLog
@@ -323,7 +323,7 @@ def kstep_floor(base: VehicleParams, values: dict, wins: list[F.Windows], rng: n
     model. Its error is what no model can remove: the pose noise (sqrt(2) sigma) plus the
     start-state error the noise causes, which grows along the horizon. 0 for noise-free logs.
     """
-    from sitl_rover.dynamics import simulate_grid
+    from rover_model.dynamics import simulate_grid
 
     from .data import prepare
 

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from rover_common.pose_log import LogFormatError, PoseLog
-from sitl_rover.vehicle import VehicleParams
+from rover_model.vehicle import VehicleParams
 
 DART_COLUMNS = ("throttle", "steering", "safety_value", "vicon time", "vicon x", "vicon y", "vicon yaw")
 

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import least_squares
 
-from sitl_rover.vehicle import VehicleParams
+from rover_model.vehicle import VehicleParams
 
 from .data import GridLog
 from .model import predict_windows

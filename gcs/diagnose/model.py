@@ -23,9 +23,9 @@ from typing import Mapping
 import numpy as np
 from scipy.signal import lfilter
 
-from sitl_rover.dynamics import H_MAX_S, local_rate, step_from_targets
-from sitl_rover.effects import EFFECT_PARAMS, Effects
-from sitl_rover.vehicle import ID, IW, SYSID_PARAMS, VehicleParams
+from rover_model.dynamics import H_MAX_S, local_rate, step_from_targets
+from rover_model.effects import EFFECT_PARAMS, Effects
+from rover_model.vehicle import ID, IW, SYSID_PARAMS, VehicleParams
 
 from .data import GridLog
 
@@ -76,7 +76,7 @@ assert set(EFFECT_INTERNAL) == set(EFFECT_PARAMS)
 
 
 def _step(state, d_tgt, w_tgt, dt_s: float, params: VehicleParams, effects: Effects):
-    """`sitl_rover.dynamics.rc_dynamic_step` given the actuator targets, with batched nominal
+    """`rover_model.dynamics.rc_dynamic_step` given the actuator targets, with batched nominal
     parameters (`dynamics.step_from_targets`) and the substep rule h <= H_MAX_S and
     h * `dynamics.local_rate` <= STIFF_GAIN, applied per bucket of windows with similar
     stiffness (a window at standstill does not force tiny substeps on all the others); the

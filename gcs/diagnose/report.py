@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
-from sitl_rover.vehicle import VehicleParams
+from rover_model.vehicle import VehicleParams
 
 from .core import where
 from .model import predict_windows

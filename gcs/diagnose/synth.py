@@ -19,9 +19,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from mocap_bridge.disturbances import DisturbanceConfig, disturb_batch
-from sitl_rover.dynamics import observe_pose, simulate_grid
-from sitl_rover.effects import EFFECT_PARAMS, NO_EFFECTS, Effects
-from sitl_rover.vehicle import SYSID_PARAMS, VehicleParams
+from rover_model.dynamics import observe_pose, simulate_grid
+from rover_model.effects import EFFECT_PARAMS, NO_EFFECTS, Effects
+from rover_model.vehicle import SYSID_PARAMS, VehicleParams
 
 EFFECT_RANGES: dict[str, dict[str, tuple[float, float]]] = {
     "latency": {"delay_s": (0.05, 0.2)},

@@ -36,7 +36,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
-    from gcs.cli import write_json
+    from rover_common.jsonout import write_json
     from gcs.paths import make_path
     from rover_common.zenoh_session import ZenohEndpoints, free_tcp_port, free_udp_port, open_session
 

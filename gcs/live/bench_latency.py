@@ -32,7 +32,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
-    from gcs.cli import write_json
+    from rover_common.jsonout import write_json
     from rover_common.zenoh_session import (POSE_SCHEMA, TRUTH_SCHEMA, ZenohEndpoints, decode, encode,
                                             free_tcp_port, free_udp_port, open_session, pose_key, truth_key)
 

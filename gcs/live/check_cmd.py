@@ -34,7 +34,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
-    from gcs.cli import write_json
+    from rover_common.jsonout import write_json
 
     from .mavlink_client import MavlinkClient, MavlinkError, firmware_version
     from .params import OPTIONAL_PARAMS, REQUIRED_PARAMS, check_params

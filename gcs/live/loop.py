@@ -108,7 +108,7 @@ class VehicleLoop:
         from gcs import controllers as ctl
         from gcs.command_map import make_command_map, to_pwm
         from gcs.paths import make_path
-        from sitl_rover.vehicle import load_vehicle
+        from rover_model.vehicle import load_vehicle
 
         self.name, self.cfg, self.client, self.run_dir = name, cfg, client, Path(run_dir)
         self.dry_run, self.make_plots = dry_run, plots

@@ -107,7 +107,7 @@ class _Signals:
 
 
 def run(args) -> int:
-    from gcs.cli import write_json
+    from rover_common.jsonout import write_json
 
     from .loop import VehicleLoop, run_loops, wait_for_init
     from .mavlink_client import MavlinkClient, MavlinkError

@@ -11,7 +11,7 @@ import time
 
 import numpy as np
 
-from sitl_rover.vehicle import SYSID_PARAMS, load_vehicle
+from rover_model.vehicle import SYSID_PARAMS, load_vehicle
 
 from . import core
 from .preprocess import prepare_arrays
@@ -53,7 +53,7 @@ def run(args) -> int:
           f"{np.hypot(*prep.noise_std[:2]) * 100:.2f} cm); K_delta error "
           f"{rows['K_delta']['err_pct']:.2f} %; parameters with stderr < 10 % within 3 se: {honest}")
     print(f"elapsed {elapsed:.1f} s (target 30 s) for {prep.duration_s:.0f} s of data")
-    from gcs.cli import write_json
+    from rover_common.jsonout import write_json
     write_json(args, {"elapsed_s": elapsed, "duration_s": args.duration, "rate_hz": args.rate,
                       "params": rows, "rmse_xy": res.metrics["rmse_xy"],
                       "k_delta_err_pct": rows["K_delta"]["err_pct"], "stderr_honest": honest,

@@ -12,8 +12,8 @@ import time
 from pathlib import Path
 
 from rover_common.pose_log import read_pose_log
-from sitl_rover.effects import load_effects
-from sitl_rover.vehicle import SYSID_PARAMS, load_vehicle
+from rover_model.effects import load_effects
+from rover_model.vehicle import SYSID_PARAMS, load_vehicle
 
 from . import core, report
 
@@ -102,6 +102,6 @@ def run(args) -> int:
         from gcs.cli import to_json_text
         (d / "result.json").write_text(to_json_text(obj) + "\n", encoding="utf-8")
         print(f"report: {d} ({', '.join(f.name for f in files)}, result.json)")
-    from gcs.cli import write_json
+    from rover_common.jsonout import write_json
     write_json(args, obj)
     return 0

@@ -27,7 +27,7 @@ API (stable; other packages call these)
     actuator model driven by the command history (a free unknown after a gap, where the
     commands are unknown). A weak Gaussian prior (`PRIOR_STD`) ties the start unknowns to
     the values the data suggest, which only matters where the data cannot (standstill).
-    All segments are simulated in one batched `sitl_rover.dynamics.simulate_grid` call
+    All segments are simulated in one batched `rover_model.dynamics.simulate_grid` call
     (exact latency; whole-step delays are applied by shifting the command grid, dead band
     and battery sag are folded into the commands). Residuals and finite-difference Jacobian
     come from the same batched call (the base run plus the parameter and start-state
@@ -103,9 +103,9 @@ import scipy.sparse
 import scipy.sparse.linalg
 from scipy.signal import lfilter
 
-from sitl_rover.dynamics import actuator_targets, observe_pose, simulate_grid, substeps_for
-from sitl_rover.effects import NO_EFFECTS, Effects
-from sitl_rover.vehicle import SYSID_PARAMS, VehicleParams
+from rover_model.dynamics import actuator_targets, observe_pose, simulate_grid, substeps_for
+from rover_model.effects import NO_EFFECTS, Effects
+from rover_model.vehicle import SYSID_PARAMS, VehicleParams
 
 from .preprocess import Prepared, prepare_log
 

@@ -12,9 +12,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from mocap_bridge.disturbances import DisturbanceConfig, disturb_batch
-from sitl_rover.dynamics import observe_pose, simulate_grid
-from sitl_rover.effects import NO_EFFECTS, Effects
-from sitl_rover.vehicle import VehicleParams, load_vehicle
+from rover_model.dynamics import observe_pose, simulate_grid
+from rover_model.effects import NO_EFFECTS, Effects
+from rover_model.vehicle import VehicleParams, load_vehicle
 
 TRUTH_OVERRIDES = {"C_alpha": 6.5, "C_sigma": 2.0, "mu": 8.0, "K_delta": 0.00075,
                    "K_omega": 0.18, "tau_delta": 0.002, "tau_omega": 0.7}
