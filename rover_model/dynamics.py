@@ -1,336 +1,223 @@
 """The RC vehicle models (contracts section 2) and the one integrator everything uses.
 
-Pure functions of (state, input, params): no I/O, no clocks. Batched over leading dimensions
-(numpy) and with a scalar fast path (`math`) for the SITL's single vehicle; both run the same
-formulas (`_derivatives`).
+Pure functions of (state, input, params): no I/O, no clocks. Every integration of the RC
+dynamic model (the SITL, the datasets, sysid, the diagnosis, the benches, `simulate`) goes
+through `rc_dynamic_step`, `rc_dynamic_step_scalar`, `step_from_targets`, `simulate_grid`
+or `simulate_log`, which run one compiled kernel (`rover_model._kernel`, numba). The
+formulas, the substep rule and the low-speed treatment are documented in the numpy
+reference, `rover_model.dynamics_ref`, which the kernel is tested against.
 
 State (`vehicle.STATE_NAMES`): ``[x, y, yaw, vx, vy, yaw_rate, wheel_speed, steer]``.
 Input: ``[steer_pwm, throttle_pwm]`` (us, or normalized units for `input_units: normalized`).
 
-Integration (`rc_dynamic_step`): over one zero-order-hold input interval the two first-order
-actuators (eq. 3.5) are linear with a constant target, so they are evaluated in closed form at
-every RK4 stage time; `tau_delta = 1.3 ms` is then exact at any step, and with the steering slew
-limit effect the closed form is the piecewise ramp-then-exponential solution. The six body
-states (eq. 3.8 with the eq. 2.12 kinematics) use classical RK4 with substeps no longer than
-`H_MAX_S` and short enough for the local stiffness (slip stiffness grows as 1/(r*w), tyre
-stiffness as 1/vx). Below `v_kin_lo` the lateral velocity and yaw rate relax to the kinematic
-bicycle's values (the tyre slip angles are singular at standstill); between `v_kin_lo` and
-`v_kin_hi` the two are blended smoothly.
+Substeps: every vehicle of a batch gets the substep count and steering-transient substep that
+the stiffness rule asks for on its own state (what the reference does for a batch of one), so
+a vehicle at standstill does not make the others take its short substeps. A caller that needs
+a fixed schedule (a fit) passes `n_substeps` (an int, or one per vehicle) and `transient`.
 
-Slip ratio: contracts eq. 2.3, written as ``(r*w - vx) / max(|r*w|, |vx|, v_slip_min)``: identical
-for forward driving above `v_slip_min` (0.05 m/s), the right sign in reverse, and no 0/0 at
-standstill. The floor is the low-speed convention of the independent reference implementation
-(`shared/reference/model_vectors`, matched to 1e-6 m/s at start-up); without it the slip force
-is infinitely stiff as r*w -> 0.
+`BACKEND` is "numba", or "numpy" (the reference) where numba cannot be imported; parameters
+or effects that no packed float array can hold (an effect parameter given as an array) also
+run on the reference.
 """
 from __future__ import annotations
 
+import importlib.util
 import math
-from typing import Any
 
 import numpy as np
 
-from rover_common.mathns import FLOAT
-
+from . import dynamics_ref as _ref
+from .dynamics_ref import (  # noqa: F401  (the model's helpers, shared with the reference)
+    TAU_KIN_S, _blend_peak_speed, _derivatives, actuator_targets, delayed_command,
+    kinematic_bicycle_step, kinematic_circle_radius, local_rate, observe_pose, substeps_for)
 from .effects import NO_EFFECTS, Effects
-from .vehicle import IPSI, IR, IVX, IVY, IW, IX, IY, ID, VehicleParams
+from .vehicle import VehicleParams
 
-H_MAX_S = 0.02
-"""Longest RK4 body substep (s); halving it changes a 20 s run by far less than 1 mm."""
-TAU_KIN_S = 0.02
-"""Relaxation time of vy and yaw rate to their kinematic values at very low speed (s)."""
-_STIFF_GAIN = 1.0
-"""Substep h <= _STIFF_GAIN / (largest local rate); RK4 is stable to 2.78."""
+H_MAX_S = _ref.H_MAX_S
+"""Longest RK4 body substep (s); read at every call (a test halves it)."""
+PARALLEL_MIN_VEHICLES = 4096
+"""Batches at least this large are split over numba's threads (both cores)."""
 
+# numba is a dependency; the reference serves where it is not installed. Importing numba
+# takes about a second, so it happens at the first integration, not at import.
+BACKEND = "numba" if importlib.util.find_spec("numba") is not None else "numpy"
 
-_S = FLOAT  # the scalar fast path's math namespace
-
-
-def actuator_targets(u_steer: Any, u_throttle: Any, params: VehicleParams,
-                     effects: Effects = NO_EFFECTS, t_s: float = 0.0, xp: Any = np):
-    """Steady-state steering angle (rad) and wheel speed (rad/s) the actuators head for.
-
-    Eq. 3.5 targets, with the steering nonlinearity/offset, throttle dead band and battery sag
-    effects of contracts section 3 applied.
-    """
-    d = params.steer_sign * params.K_delta * (u_steer - params.steer_trim)
-    if effects.delta_max_rad > 0:
-        d = effects.delta_max_rad * xp.tanh(d / effects.delta_max_rad)
-    if effects.offset_rad != 0:
-        d = d + effects.offset_rad
-    e = u_throttle - params.throttle_trim
-    if effects.deadband_us > 0:
-        e = xp.sign(e) * xp.maximum(xp.abs(e) - effects.deadband_us, 0.0)
-    k_omega = params.K_omega
-    if effects.rate_per_s > 0:
-        k_omega = k_omega * xp.maximum(1.0 - effects.rate_per_s * t_s, 0.0)
-    return d, k_omega * e
+_K = None
 
 
-def _first_order(y0, target, tau, elapsed, xp):
-    return target + (y0 - target) * xp.exp(-elapsed / tau)
+def _kernel():
+    global _K
+    if _K is None:
+        from . import _kernel as k
+        _K = k
+    return _K
 
 
-def _slew_limited(y0, target, tau, rate, elapsed, xp):
-    """Exact solution of y' = clip((target - y)/tau, -rate, rate) after `elapsed` seconds."""
-    e0 = y0 - target
-    a = xp.abs(e0)
-    s = xp.sign(e0)
-    band = rate * tau
-    t1 = (a - band) / rate  # time spent on the slew ramp (<= 0 when never saturated)
-    ramp = y0 - s * rate * elapsed
-    expo = target + s * xp.minimum(a, band) * xp.exp(-(elapsed - xp.maximum(t1, 0.0)) / tau)
-    return xp.where(elapsed < t1, ramp, expo)
+# --- parameter packing -------------------------------------------------------------------------
+
+_PARAM_FIELDS = ("m", None, "l_f", "l_r", "C_alpha", "C_sigma", "mu", "K_delta", "K_omega",
+                 "tau_delta", "tau_omega", "r_wheel", "steer_trim", "throttle_trim",
+                 "steer_sign", "v_slip_min", "v_kin_lo", "v_kin_hi", None)
+_EFFECT_FIELDS = ("rate_rad_s", "delta_max_rad", "offset_rad", "deadband_us", "rate_per_s",
+                  "force_max_n")
+_PACKED: dict = {}
 
 
-def _actuators_at(steer0, w0, d_tgt, w_tgt, elapsed, params, effects, xp):
-    if effects.rate_rad_s > 0:
-        steer = _slew_limited(steer0, d_tgt, params.tau_delta, effects.rate_rad_s, elapsed, xp)
-    else:
-        steer = _first_order(steer0, d_tgt, params.tau_delta, elapsed, xp)
-    return steer, _first_order(w0, w_tgt, params.tau_omega, elapsed, xp)
+def _param_columns(params: VehicleParams):
+    cols = [getattr(params, f) if f else None for f in _PARAM_FIELDS]
+    cols[1] = params.inertia
+    cols[18] = _blend_peak_speed(params.v_kin_lo, params.v_kin_hi) \
+        if np.ndim(params.v_kin_lo) == 0 and np.ndim(params.v_kin_hi) == 0 else None
+    return cols
 
 
-def _derivatives(psi, vx, vy, r, w, steer, params: VehicleParams, effects: Effects, xp,
-                 steer_trig=None):
-    """Body derivatives (dX, dY, dpsi, dvx, dvy, dr): thesis eq. 3.8 with eq. 2.12 kinematics.
-
-    `steer_trig` = (cos, sin) of `steer` when the caller has them (RK4 stages 2 and 3 share
-    the steering angle).
-    """
-    m, iz, lf, lr = params.m, params.inertia, params.l_f, params.l_r
-    c, s = xp.cos(psi), xp.sin(psi)
-    dx = vx * c - vy * s
-    dy = vx * s + vy * c
-
-    avx = xp.abs(vx)
-    lo, hi = params.v_kin_lo, params.v_kin_hi
-    # all members above the blend band: the dynamic model alone (skips the kinematic terms)
-    # (ndarray.min: np.min's dispatch took about 7 % of the diagnosis's time at its batch sizes)
-    dynamic = (bool(avx.min() >= hi) if isinstance(avx, np.ndarray) else bool(np.min(avx) >= hi)) \
-        if xp is np else avx >= hi
-    if dynamic:
-        vx_safe = vx
-    else:
-        z = xp.minimum(xp.maximum((avx - lo) / (hi - lo), 0.0), 1.0)  # not clip: numpy's is slow
-        wb = z * z * (3.0 - 2.0 * z)  # smoothstep: 0 kinematic, 1 dynamic
-        # vx is floored where the blend has switched the tyres off
-        vx_safe = xp.where(avx < lo, xp.where(vx < 0, -lo, lo), vx)
-
-    # Tyres (eq. 2.2-2.4). atan(./vx) equals the contract's atan2 for vx > 0 and is the usual
-    # symmetric form in reverse.
-    alpha_f = steer - xp.arctan((vy + lf * r) / vx_safe)
-    alpha_r = -xp.arctan((vy - lr * r) / vx_safe)
-    f_yf = params.C_alpha * alpha_f
-    f_yr = params.C_alpha * alpha_r
-    if effects.force_max_n > 0:
-        fm = effects.force_max_n
-        f_yf = fm * xp.tanh(f_yf / fm)
-        f_yr = fm * xp.tanh(f_yr / fm)
-    rw = params.r_wheel * w
-    denom = xp.maximum(xp.maximum(xp.abs(rw), avx), params.v_slip_min)
-    sigma = xp.minimum(xp.maximum((rw - vx) / denom, -1.0), 1.0)
-    f_xr = params.C_sigma * sigma
-
-    cd, sd = (xp.cos(steer), xp.sin(steer)) if steer_trig is None else steer_trig
-    f_yf_cd = f_yf * cd
-    dvy_dyn = (f_yf_cd + f_yr) / m - r * vx
-    dr_dyn = (lf * f_yf_cd - lr * f_yr) / iz
-    if dynamic:
-        dvx = (f_xr - f_yf * sd - params.mu * vx * avx) / m + r * vy
-        return dx, dy, r, dvx, dvy_dyn, dr_dyn
-    dvx = (f_xr - wb * f_yf * sd - params.mu * vx * avx) / m + r * vy
-    tan_d = xp.tan(xp.minimum(xp.maximum(steer, -1.4), 1.4))
-    r_kin = vx * tan_d / (lf + lr)
-    vy_kin = lr * r_kin
-    dvy = wb * dvy_dyn + (1.0 - wb) * (vy_kin - vy) / TAU_KIN_S
-    dr = wb * dr_dyn + (1.0 - wb) * (r_kin - r) / TAU_KIN_S
-    return dx, dy, r, dvx, dvy, dr
+def _pack(params: VehicleParams, effects: Effects):
+    """(P (1, NP) or None when some field is an array, the array-valued columns' shapes,
+    e (NE,) or None when an effect parameter is an array). Cached per object pair."""
+    key = (id(params), id(effects))
+    hit = _PACKED.get(key)
+    if hit is not None and hit[0] is params and hit[1] is effects:
+        return hit[2]
+    cols = _param_columns(params)
+    shapes = [np.shape(c) for c in cols if c is not None and np.ndim(c) > 0]
+    if cols[18] is None:
+        shapes.append(None)  # an array blend band: no packing
+    P = None
+    if not shapes:
+        P = np.array([cols], dtype=float)
+    ev = [getattr(effects, f) for f in _EFFECT_FIELDS]
+    e = np.array(ev, dtype=float) if all(np.ndim(v) == 0 for v in ev) else None
+    res = (P, tuple(shapes), e)
+    if len(_PACKED) > 64:
+        _PACKED.clear()
+    _PACKED[key] = (params, effects, res)
+    return res
 
 
-_V_PEAK: dict = {}
+def _pack_batch(params: VehicleParams, shape: tuple) -> np.ndarray:
+    """(V, NP) rows for array-valued parameters broadcast to the batch `shape`."""
+    cols = _param_columns(params)
+    n = int(np.prod(shape))
+    P = np.empty((n, len(cols)))
+    for j, c in enumerate(cols):
+        P[:, j] = np.broadcast_to(np.asarray(c, dtype=float), shape).reshape(-1)
+    return P
 
 
-def _blend_peak_speed(lo: float, hi: float) -> float:
-    """Speed (m/s) where the blended tyre stiffness wb(v)/v peaks (lo < v_peak <= hi)."""
-    key = (lo, hi)
-    if key not in _V_PEAK:
-        z = np.linspace(0.0, 1.0, 2001)[1:]
-        v = lo + z * (hi - lo)
-        _V_PEAK[key] = float(v[np.argmax(z * z * (3.0 - 2.0 * z) / v)])
-    return _V_PEAK[key]
+def _packed_for(params, effects, *shapes):
+    """(P, e, batch shape) or None when the reference must serve."""
+    if BACKEND != "numba":
+        return None
+    P, pshapes, e = _pack(params, effects)
+    if e is None or None in pshapes:
+        return None
+    batch = np.broadcast_shapes(*shapes, *pshapes)
+    if P is None:
+        P = _pack_batch(params, batch)
+    return P, e, batch
 
 
-def local_rate(vx, rw, params: VehicleParams, xp: Any = np):
-    """Largest local rate of the body dynamics (1/s) at forward speed vx and wheel rim speed rw.
-
-    Slip stiffness C_sigma / (m max(|rw|, |vx|, v_slip_min)); tyre (lateral and yaw)
-    stiffness 2 C_alpha / (m v) and C_alpha (l_f^2 + l_r^2) / (I_z v), scaled by the
-    kinematic/dynamic blend weight wb(v) that switches the tyres off at standstill. The tyre
-    term is the envelope over all speeds >= |vx| (the speed can rise within a step), which is
-    finite: wb(v)/v peaks at `_blend_peak_speed`.
-    """
-    lo, hi = params.v_kin_lo, params.v_kin_hi
-    avx = xp.abs(vx)
-    ve = xp.maximum(avx, _blend_peak_speed(lo, hi))
-    z = xp.minimum(xp.maximum((ve - lo) / (hi - lo), 0.0), 1.0)
-    tyre = z * z * (3.0 - 2.0 * z) * params.C_alpha / ve
-    slip_rate = params.C_sigma / (params.m * xp.maximum(xp.maximum(xp.abs(rw), avx),
-                                                        params.v_slip_min))
-    lat_rate = tyre * 2.0 / params.m
-    yaw_rate = tyre * (params.l_f ** 2 + params.l_r ** 2) / params.inertia
-    return xp.maximum(xp.maximum(slip_rate, lat_rate), xp.maximum(yaw_rate, 1.0 / TAU_KIN_S))
+def _threads(v: int) -> int:
+    if v < PARALLEL_MIN_VEHICLES:
+        return 1
+    return max(1, int(_kernel().num_threads()))
 
 
-def _n_substeps(dt_s: float, vx, rw, params: VehicleParams, xp) -> int:
-    """Substeps so that h <= H_MAX_S and h * (largest `local_rate`) <= _STIFF_GAIN."""
-    rate = local_rate(vx, rw, params, xp)
-    rate_max = float(np.max(rate)) if xp is np else float(rate)
-    h = min(H_MAX_S, _STIFF_GAIN / rate_max)
-    return max(1, int(math.ceil(dt_s / h - 1e-9)))
+def _n_fixed(n_substeps, batch) -> np.ndarray:
+    if n_substeps is None:
+        return np.zeros(1, dtype=np.int64)
+    if np.ndim(n_substeps) == 0:
+        return np.array([int(n_substeps)], dtype=np.int64)
+    return np.ascontiguousarray(np.broadcast_to(np.asarray(n_substeps, dtype=np.int64),
+                                                batch).reshape(-1))
 
 
-def substeps_for(dt_s: float, vx, rw, params: VehicleParams) -> int:
-    """RK4 substeps per `dt_s` step that the stiffness rule asks for at forward speed(s) vx
-    (m/s) and wheel rim speed(s) rw (m/s); the largest over any batched values/parameters.
-    A caller that needs a fixed schedule (a fit) passes it to `simulate_grid`."""
-    return _n_substeps(dt_s, np.asarray(vx, float), np.asarray(rw, float), params, np)
+def _trans(transient) -> int:
+    return -1 if transient is None else (1 if transient else 0)
 
 
-_TRANSIENT_RAD = 1e-6
-"""A steering error above this (rad) at a step start gets the short transient substeps."""
-_TRANSIENT_TAUS = 6.0
-_TRANSIENT_SUBSTEPS = 1
-"""One RK4 substep over the first 6 tau_delta: 0.35 mm from the reference runs (3 give 0.01 mm
-at 1.85x the cost of a 50 Hz step)."""
-
-
-def _substep_schedule(dt_s: float, n: int, transient: bool, params: VehicleParams):
-    """(start, length) of the RK4 substeps over one step.
-
-    After a steering command change the servo settles within a few `tau_delta` (1.3 ms): that
-    transient gets its own substep over the first min(6 tau_delta, dt/2) so the stages see
-    it, then `n` uniform substeps. The split point is continuous in tau_delta, so a fitted
-    tau_delta sees a continuous cost.
-    """
-    sched = []
-    t0 = 0.0
-    if transient:
-        t1 = min(0.5 * dt_s, _TRANSIENT_TAUS * float(np.max(params.tau_delta)))
-        h1 = t1 / _TRANSIENT_SUBSTEPS
-        sched = [(k * h1, h1) for k in range(_TRANSIENT_SUBSTEPS)]
-        t0 = t1
-    h = (dt_s - t0) / n
-    sched += [(t0 + k * h, h) for k in range(n)]
-    return sched
-
+# --- the public integrators --------------------------------------------------------------------
 
 def rc_dynamic_step(state, u, dt_s: float, params: VehicleParams,
                     effects: Effects = NO_EFFECTS, t_s: float = 0.0,
-                    n_substeps: int | None = None, transient: bool | None = None) -> np.ndarray:
+                    n_substeps=None, transient: bool | None = None) -> np.ndarray:
     """Advance the RC dynamic model (thesis eq. 3.8) by `dt_s` under a held input.
 
     state: (..., 8); u: (..., 2) ``[steer_pwm, throttle_pwm]``; returns the new state (..., 8).
     `t_s` is the time since the log/run start (used by `battery_sag` only). The `latency`
     effect is the caller's: pass the command in effect (`delayed_command`, `simulate_grid`).
-    `n_substeps` and `transient` fix the substep schedule (see `step_from_targets`).
+    `n_substeps` (int, or one per vehicle) and `transient` fix the substep schedule (see
+    `step_from_targets`).
     """
     state = np.asarray(state, dtype=float)
     u = np.asarray(u, dtype=float)
     if dt_s <= 0:
         return state.copy()
-    d_tgt, w_tgt = actuator_targets(u[..., 0], u[..., 1], params, effects, t_s, np)
-    return step_from_targets(state, d_tgt, w_tgt, dt_s, params, effects, n_substeps, transient)
+    pk = _packed_for(params, effects, state.shape[:-1], u.shape[:-1])
+    if pk is None:
+        return _ref.rc_dynamic_step(state, u, dt_s, params, effects, t_s, n_substeps, transient)
+    P, e, batch = pk
+    xs = np.ascontiguousarray(np.broadcast_to(state, batch + (8,))).reshape(-1, 8)
+    us = np.ascontiguousarray(np.broadcast_to(u, batch + (2,))).reshape(-1, 2)
+    out = _step(_kernel(), xs, None, us, None, dt_s, t_s, P, e, _n_fixed(n_substeps, batch),
+                _trans(transient))
+    return out.reshape(batch + (8,))
+
+
+def _step(K, xs, d_tgt, us, w_tgt, dt_s, t_s, P, e, nf, tr):
+    """The kernel call for commands `us` (d_tgt None) or for targets."""
+    nt = _threads(xs.shape[0])
+    if d_tgt is None:
+        if nt == 1:
+            return K.step_commands(xs, us, float(dt_s), float(t_s), P, e, nf, tr, H_MAX_S)
+        return K.step_commands_par(xs, us, float(dt_s), float(t_s), P, e, nf, tr, H_MAX_S, nt)
+    if nt == 1:
+        return K.step_targets(xs, d_tgt, w_tgt, float(dt_s), P, e, nf, tr, H_MAX_S)
+    return K.step_targets_par(xs, d_tgt, w_tgt, float(dt_s), P, e, nf, tr, H_MAX_S, nt)
 
 
 def step_from_targets(state, d_tgt, w_tgt, dt_s: float, params: VehicleParams,
-                      effects: Effects = NO_EFFECTS, n_substeps: int | None = None,
+                      effects: Effects = NO_EFFECTS, n_substeps=None,
                       transient: bool | None = None) -> np.ndarray:
     """`rc_dynamic_step` given the actuator targets (rad, rad/s) instead of the commands.
 
     For callers that transform the commands themselves (the diagnosis fits effect parameters
-    per window). `n_substeps` (uniform RK4 substeps after any steering transient) defaults to
-    the stiffness rule of `_n_substeps` on the current state; `transient` (whether the first
-    substep covers a steering transient) defaults to "some member's steering is away from its
-    target". A fit passes both, so its cost does not jump where the state-dependent rule
-    switches.
+    per window). `n_substeps` (uniform RK4 substeps after any steering transient; an int or
+    one per vehicle) defaults to the stiffness rule on each vehicle's state; `transient`
+    (whether the first substep covers a steering transient) defaults to "this vehicle's
+    steering is away from its target". A fit passes both, so its cost does not jump where
+    the state-dependent rule switches.
     """
-    x, y, psi = state[..., IX], state[..., IY], state[..., IPSI]
-    vx, vy, r = state[..., IVX], state[..., IVY], state[..., IR]
-    w0, steer0 = state[..., IW], state[..., ID]
-    n = n_substeps if n_substeps is not None else _n_substeps(
-        dt_s, vx, params.r_wheel * np.maximum(np.abs(w0), np.abs(w_tgt)), params, np)
-    if transient is None:
-        transient = bool(np.any(np.abs(steer0 - d_tgt) > _TRANSIENT_RAD))
-    for t0, h in _substep_schedule(dt_s, n, transient, params):
-        st1, w1 = _actuators_at(steer0, w0, d_tgt, w_tgt, t0, params, effects, np)
-        st2, w2 = _actuators_at(steer0, w0, d_tgt, w_tgt, t0 + 0.5 * h, params, effects, np)
-        st4, w4 = _actuators_at(steer0, w0, d_tgt, w_tgt, t0 + h, params, effects, np)
-        k1 = _derivatives(psi, vx, vy, r, w1, st1, params, effects, np)
-        trig2 = (np.cos(st2), np.sin(st2))
-        k2 = _derivatives(psi + 0.5 * h * k1[2], vx + 0.5 * h * k1[3], vy + 0.5 * h * k1[4],
-                          r + 0.5 * h * k1[5], w2, st2, params, effects, np, trig2)
-        k3 = _derivatives(psi + 0.5 * h * k2[2], vx + 0.5 * h * k2[3], vy + 0.5 * h * k2[4],
-                          r + 0.5 * h * k2[5], w2, st2, params, effects, np, trig2)
-        k4 = _derivatives(psi + h * k3[2], vx + h * k3[3], vy + h * k3[4], r + h * k3[5],
-                          w4, st4, params, effects, np)
-        g = h / 6.0
-        x = x + g * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
-        y = y + g * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
-        psi = psi + g * (k1[2] + 2 * k2[2] + 2 * k3[2] + k4[2])
-        vx = vx + g * (k1[3] + 2 * k2[3] + 2 * k3[3] + k4[3])
-        vy = vy + g * (k1[4] + 2 * k2[4] + 2 * k3[4] + k4[4])
-        r = r + g * (k1[5] + 2 * k2[5] + 2 * k3[5] + k4[5])
-    steer, w = _actuators_at(steer0, w0, d_tgt, w_tgt, dt_s, params, effects, np)
-    return np.stack([x, y, psi, vx, vy, r, w, steer], axis=-1)
+    state = np.asarray(state, dtype=float)
+    d_tgt = np.asarray(d_tgt, dtype=float)
+    w_tgt = np.asarray(w_tgt, dtype=float)
+    pk = _packed_for(params, effects, state.shape[:-1], d_tgt.shape, w_tgt.shape)
+    if pk is None:
+        return _ref.step_from_targets(state, d_tgt, w_tgt, dt_s, params, effects, n_substeps,
+                                      transient)
+    P, e, batch = pk
+    xs = np.ascontiguousarray(np.broadcast_to(state, batch + (8,))).reshape(-1, 8)
+    d = np.ascontiguousarray(np.broadcast_to(d_tgt, batch)).reshape(-1)
+    w = np.ascontiguousarray(np.broadcast_to(w_tgt, batch)).reshape(-1)
+    out = _step(_kernel(), xs, d, None, w, dt_s, 0.0, P, e, _n_fixed(n_substeps, batch),
+                _trans(transient))
+    return out.reshape(batch + (8,))
 
 
 def rc_dynamic_step_scalar(state: tuple, steer_u: float, throttle_u: float, dt_s: float,
                            params: VehicleParams, effects: Effects = NO_EFFECTS,
                            t_s: float = 0.0) -> tuple:
-    """`rc_dynamic_step` for one vehicle with plain floats (the SITL's 200+ Hz physics).
-
-    Same formulas (`_derivatives`, `_actuators_at`) evaluated with `math` instead of numpy.
-    """
+    """`rc_dynamic_step` for one vehicle with plain floats (the SITL's 200+ Hz physics)."""
     if dt_s <= 0:
         return tuple(state)
-    x, y, psi, vx, vy, r, w0, steer0 = (float(v) for v in state)
-    d_tgt, w_tgt = actuator_targets(float(steer_u), float(throttle_u), params, effects, t_s, _S)
-    n = _n_substeps(dt_s, vx, params.r_wheel * max(abs(w0), abs(w_tgt)), params, _S)
-    f = _derivatives
-    for t0, h in _substep_schedule(dt_s, n, abs(steer0 - d_tgt) > _TRANSIENT_RAD, params):
-        st1, w1 = _actuators_at(steer0, w0, d_tgt, w_tgt, t0, params, effects, _S)
-        st2, w2 = _actuators_at(steer0, w0, d_tgt, w_tgt, t0 + 0.5 * h, params, effects, _S)
-        st4, w4 = _actuators_at(steer0, w0, d_tgt, w_tgt, t0 + h, params, effects, _S)
-        k1 = f(psi, vx, vy, r, w1, st1, params, effects, _S)
-        k2 = f(psi + 0.5 * h * k1[2], vx + 0.5 * h * k1[3], vy + 0.5 * h * k1[4],
-               r + 0.5 * h * k1[5], w2, st2, params, effects, _S)
-        k3 = f(psi + 0.5 * h * k2[2], vx + 0.5 * h * k2[3], vy + 0.5 * h * k2[4],
-               r + 0.5 * h * k2[5], w2, st2, params, effects, _S)
-        k4 = f(psi + h * k3[2], vx + h * k3[3], vy + h * k3[4], r + h * k3[5],
-               w4, st4, params, effects, _S)
-        g = h / 6.0
-        x += g * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
-        y += g * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
-        psi += g * (k1[2] + 2 * k2[2] + 2 * k3[2] + k4[2])
-        vx += g * (k1[3] + 2 * k2[3] + 2 * k3[3] + k4[3])
-        vy += g * (k1[4] + 2 * k2[4] + 2 * k3[4] + k4[4])
-        r += g * (k1[5] + 2 * k2[5] + 2 * k3[5] + k4[5])
-    steer, w = _actuators_at(steer0, w0, d_tgt, w_tgt, dt_s, params, effects, _S)
-    return (x, y, psi, vx, vy, r, w, steer)
-
-
-# --- latency (the `latency` effect needs the command history) ----------------------------------
-
-def delayed_command(hist_t, hist_u, t_s: float, delay_s: float):
-    """Command in effect at `t_s` when commands act `delay_s` late (zero-order hold).
-
-    hist_t: (N,) increasing command times; hist_u: (N, ...) commands. Before the first command
-    the first one is used.
-    """
-    hist_t = np.asarray(hist_t)
-    i = int(np.searchsorted(hist_t, t_s - delay_s + 1e-12, side="right")) - 1
-    return np.asarray(hist_u)[max(i, 0)]
+    if BACKEND == "numba":
+        P, pshapes, e = _pack(params, effects)
+        if P is not None and e is not None:
+            if type(state) is not tuple or len(state) != 8:
+                state = tuple(float(v) for v in state)
+            return _kernel().step_scalar(state, float(steer_u), float(throttle_u), float(dt_s),
+                                         float(t_s), P[0], e, H_MAX_S)
+    return _ref.rc_dynamic_step_scalar(state, steer_u, throttle_u, dt_s, params, effects, t_s)
 
 
 def simulate_grid(x0, u, dt_s: float, params: VehicleParams, effects: Effects = NO_EFFECTS,
@@ -342,45 +229,34 @@ def simulate_grid(x0, u, dt_s: float, params: VehicleParams, effects: Effects = 
     the applied command over a step is the delayed one, split exactly at the switch instant;
     `u_before` (..., 2) is the command in effect before the grid starts (default u[..., 0, :]).
     A fixed `n_substeps` with `command_transients` (a steering transient substep exactly where
-    the applied steering command changes) makes the result a smooth function of the
-    parameters and start states (what a fit needs); the default adapts both to the state.
+    the vehicle's applied steering command changes) makes the result a smooth function of the
+    parameters and start states (what a fit needs); the default adapts both to each
+    vehicle's state.
     """
     x = np.asarray(x0, dtype=float)
     u = np.asarray(u, dtype=float)
-    n = u.shape[-2]
-    out = np.empty(u.shape[:-2] + (n + 1, 8))
-    out[..., 0, :] = x
-    delay = effects.delay_s
     first = u[..., 0, :] if u_before is None else np.asarray(u_before, dtype=float)
-    m = int(math.floor(delay / dt_s + 1e-12))
-    frac = delay / dt_s - m
+    pk = _packed_for(params, effects, x.shape[:-1], u.shape[:-2], first.shape[:-1])
+    if pk is None or (n_substeps is not None and np.ndim(n_substeps) != 0):
+        return _ref.simulate_grid(x0, u, dt_s, params, effects, t0_s, u_before, n_substeps,
+                                  command_transients)
+    P, e, batch = pk
+    n = u.shape[-2]
+    xs = np.ascontiguousarray(np.broadcast_to(x, batch + (8,))).reshape(-1, 8)
+    us = np.ascontiguousarray(np.broadcast_to(u, batch + (n, 2))).reshape(-1, n, 2)
+    ub = np.ascontiguousarray(np.broadcast_to(first, batch + (2,))).reshape(-1, 2)
+    delay = effects.delay_s
+    m = int(math.floor(delay / dt_s + 1e-12)) if delay > 0 else 0
+    frac = delay / dt_s - m if delay > 0 else 0.0
     if frac < 1e-9:
         frac = 0.0
-
-    def cmd(j):
-        return first if j < 0 else u[..., j, :]
-
-    def changed(j):
-        if not command_transients:
-            return None
-        return bool(np.any(cmd(j)[..., 0] != cmd(j - 1)[..., 0])) if j >= 0 else False
-
-    kw = {"n_substeps": n_substeps}
-    for k in range(n):
-        t = t0_s + k * dt_s
-        if delay <= 0:
-            x = rc_dynamic_step(x, u[..., k, :], dt_s, params, effects, t,
-                                transient=changed(k), **kw)
-        elif frac == 0.0:
-            x = rc_dynamic_step(x, cmd(k - m), dt_s, params, effects, t,
-                                transient=changed(k - m), **kw)
-        else:
-            x = rc_dynamic_step(x, cmd(k - m - 1), frac * dt_s, params, effects, t,
-                                transient=changed(k - m - 1), **kw)
-            x = rc_dynamic_step(x, cmd(k - m), (1 - frac) * dt_s, params, effects,
-                                t + frac * dt_s, transient=changed(k - m), **kw)
-        out[..., k + 1, :] = x
-    return out
+    K = _kernel()
+    nf = 0 if n_substeps is None else int(n_substeps)
+    args = (xs, us, ub, float(dt_s), float(t0_s), P, e, nf, m, float(frac), bool(delay > 0),
+            bool(command_transients), H_MAX_S)
+    nt = _threads(xs.shape[0])
+    out = K.grid(*args) if nt == 1 else K.grid_par(*args, nt)
+    return out.reshape(batch + (n + 1, 8))
 
 
 def simulate_log(t_s, u, params: VehicleParams, effects: Effects = NO_EFFECTS,
@@ -394,13 +270,14 @@ def simulate_log(t_s, u, params: VehicleParams, effects: Effects = NO_EFFECTS,
     t = np.asarray(t_s, dtype=float)
     u = np.asarray(u, dtype=float)
     n = t.shape[0]
-    x = np.zeros(8) if x0 is None else np.asarray(x0, dtype=float)
+    x = (0.0,) * 8 if x0 is None else tuple(float(v) for v in np.asarray(x0, dtype=float))
     out = np.empty((n, 8))
     if n == 0:
         return out
     out[0] = x
     d = effects.delay_s
     start = t[0]
+    step = rc_dynamic_step_scalar
     for i in range(1, n):
         ta, tb = t[i - 1], t[i]
         if not tb > ta:
@@ -415,37 +292,29 @@ def simulate_log(t_s, u, params: VehicleParams, effects: Effects = NO_EFFECTS,
         cuts.append(tb)
         for a, b in zip(cuts[:-1], cuts[1:]):
             ua = delayed_command(t, u, a, d) if d > 0 else u[i - 1]
-            x = rc_dynamic_step(x, ua, b - a, params, effects, a - start)
+            x = step(x, ua[0], ua[1], float(b - a), params, effects, float(a - start))
         out[i] = x
     return out
 
 
-def observe_pose(state, effects: Effects = NO_EFFECTS) -> np.ndarray:
-    """Pose ``[x, y, yaw]`` a mocap reports: the CoG, or the `marker_offset` body point."""
-    state = np.asarray(state, dtype=float)
-    x, y, psi = state[..., IX], state[..., IY], state[..., IPSI]
-    if effects.forward_m or effects.left_m:
-        c, s = np.cos(psi), np.sin(psi)
-        x = x + effects.forward_m * c - effects.left_m * s
-        y = y + effects.forward_m * s + effects.left_m * c
-    return np.stack([x, y, psi], axis=-1)
+def warm_up() -> float:
+    """Compile (or load from the on-disk cache) every kernel entry point; returns seconds.
 
+    A process calls it once at start where the first integration must not pay the compile
+    (the SITL before it starts its clock; CI before the tests)."""
+    import time
 
-# --- the filters' process models ---------------------------------------------------------------
-
-def kinematic_bicycle_step(pose, v_mps, delta_rad, dt_s: float, wheelbase_m: float) -> np.ndarray:
-    """Kinematic bicycle (thesis eq. 2.1), rear-axle reference, Euler-discretised as in the
-    thesis's process model: ``x += v cos(psi) dt; y += v sin(psi) dt; psi += v tan(delta)/L dt``.
-
-    pose: (..., 3) ``[x, y, yaw]``; v, delta broadcast against pose[..., 0].
-    """
-    pose = np.asarray(pose, dtype=float)
-    psi = pose[..., 2]
-    return np.stack([pose[..., 0] + v_mps * np.cos(psi) * dt_s,
-                     pose[..., 1] + v_mps * np.sin(psi) * dt_s,
-                     psi + v_mps * np.tan(delta_rad) / wheelbase_m * dt_s], axis=-1)
-
-
-def kinematic_circle_radius(delta_rad: float, wheelbase_m: float) -> float:
-    """Turning radius of the kinematic bicycle's rear axle, L / tan(delta) (m)."""
-    return wheelbase_m / math.tan(delta_rad)
+    t0 = time.perf_counter()
+    from .vehicle import VehicleParams as _V
+    p = _V()
+    x = np.zeros((2, 8))
+    u = np.tile([1600.0, 1600.0], (2, 1))
+    rc_dynamic_step_scalar((0.0,) * 8, 1600.0, 1600.0, 0.01, p)
+    rc_dynamic_step(x, u, 0.05, p)
+    step_from_targets(x, np.zeros(2), np.zeros(2), 0.05, p)
+    simulate_grid(x, np.tile(u[:, None], (1, 3, 1)), 0.05, p)
+    if BACKEND == "numba" and _kernel().num_threads() > 1:
+        big = np.zeros((PARALLEL_MIN_VEHICLES, 8))
+        rc_dynamic_step(big, np.broadcast_to(u[0], big.shape[:1] + (2,)), 0.05, p)
+        simulate_grid(big, np.broadcast_to(u[0], (big.shape[0], 2, 2)), 0.05, p)
+    return time.perf_counter() - t0

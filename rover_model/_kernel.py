@@ -1,0 +1,348 @@
+"""The compiled RC dynamic model: one numba kernel for every integration of the model.
+
+The same formulas and substep rule as the numpy reference `rover_model.dynamics_ref` (thesis
+eq. 3.5 actuators in closed form, eq. 3.8 body with eq. 2.12 kinematics, the effects catalogue
+of contracts section 3), written as loops over vehicles and substeps with plain floats: no
+Python objects inside, constants hoisted out of the substep loop, and every vehicle its own
+substep count and steering-transient substep (a batch of one in the reference). Imported
+lazily by `rover_model.dynamics` on the first integration, so importing the model does not
+import numba; compiled code is cached on disk (`cache=True`), so only the first call after an
+install pays the compile.
+
+Parameters arrive packed (`pack_params`): one row of `NP` floats per vehicle (or one row for
+all) and `NE` effect floats shared by the batch.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import numba
+from numba import njit, prange
+
+# packed vehicle parameter columns
+(P_M, P_IZ, P_LF, P_LR, P_CA, P_CS, P_MU, P_KD, P_KW, P_TD, P_TW, P_RW, P_STRIM, P_TTRIM,
+ P_SSIGN, P_VSMIN, P_VLO, P_VHI, P_VPEAK) = range(19)
+NP = 19
+# packed effect columns (the integrator's; `delay_s` and `marker_offset` are the callers')
+E_RATE, E_DMAX, E_OFF, E_DB, E_SAG, E_FMAX = range(6)
+NE = 6
+
+TAU_KIN_S = 0.02
+STIFF_GAIN = 1.0
+TRANSIENT_RAD = 1e-6
+TRANSIENT_TAUS = 6.0
+
+def num_threads() -> int:
+    """Threads the parallel entry points use (numba's setting, NUMBA_NUM_THREADS)."""
+    return int(numba.get_num_threads())
+
+
+_JIT = dict(cache=True, nogil=True, error_model="numpy")
+
+
+@njit(inline="always", **_JIT)
+def _targets(us, ut, p, e, t_s):
+    """Steering target (rad) and wheel speed target (rad/s): `dynamics_ref.actuator_targets`."""
+    d = p[P_SSIGN] * p[P_KD] * (us - p[P_STRIM])
+    dmax = e[E_DMAX]
+    if dmax > 0:
+        d = dmax * math.tanh(d / dmax)
+    if e[E_OFF] != 0:
+        d = d + e[E_OFF]
+    er = ut - p[P_TTRIM]
+    db = e[E_DB]
+    if db > 0:
+        a = max(abs(er) - db, 0.0)
+        er = a if er > 0 else (-a if er < 0 else 0.0 * a)
+    kw = p[P_KW]
+    if e[E_SAG] > 0:
+        kw = kw * max(1.0 - e[E_SAG] * t_s, 0.0)
+    return d, kw * er
+
+
+@njit(inline="always", **_JIT)
+def _slew(y0, target, tau, rate, elapsed):
+    """Exact y' = clip((target - y)/tau, -rate, rate) after `elapsed` s (`_slew_limited`)."""
+    e0 = y0 - target
+    a = abs(e0)
+    s = 1.0 if e0 > 0 else (-1.0 if e0 < 0 else 0.0)
+    band = rate * tau
+    t1 = (a - band) / rate
+    if elapsed < t1:
+        return y0 - s * rate * elapsed
+    return target + s * min(a, band) * math.exp(-(elapsed - max(t1, 0.0)) / tau)
+
+
+@njit(inline="always", **_JIT)
+def _deriv(psi, vx, vy, r, w, steer, cd, sd, p, fmax):
+    """Body derivatives (dX, dY, dpsi, dvx, dvy, dr): `dynamics_ref._derivatives`."""
+    m, iz, lf, lr = p[P_M], p[P_IZ], p[P_LF], p[P_LR]
+    c = math.cos(psi)
+    s = math.sin(psi)
+    dx = vx * c - vy * s
+    dy = vx * s + vy * c
+    avx = abs(vx)
+    lo, hi = p[P_VLO], p[P_VHI]
+    dynamic = avx >= hi
+    wb = 1.0
+    vx_safe = vx
+    if not dynamic:
+        z = min(max((avx - lo) / (hi - lo), 0.0), 1.0)
+        wb = z * z * (3.0 - 2.0 * z)
+        if avx < lo:
+            vx_safe = -lo if vx < 0 else lo
+    alpha_f = steer - math.atan((vy + lf * r) / vx_safe)
+    alpha_r = -math.atan((vy - lr * r) / vx_safe)
+    ca = p[P_CA]
+    f_yf = ca * alpha_f
+    f_yr = ca * alpha_r
+    if fmax > 0:
+        f_yf = fmax * math.tanh(f_yf / fmax)
+        f_yr = fmax * math.tanh(f_yr / fmax)
+    rw = p[P_RW] * w
+    denom = max(max(abs(rw), avx), p[P_VSMIN])
+    sigma = min(max((rw - vx) / denom, -1.0), 1.0)
+    f_xr = p[P_CS] * sigma
+    f_yf_cd = f_yf * cd
+    dvy_dyn = (f_yf_cd + f_yr) / m - r * vx
+    dr_dyn = (lf * f_yf_cd - lr * f_yr) / iz
+    if dynamic:
+        dvx = (f_xr - f_yf * sd - p[P_MU] * vx * avx) / m + r * vy
+        return dx, dy, r, dvx, dvy_dyn, dr_dyn
+    dvx = (f_xr - wb * f_yf * sd - p[P_MU] * vx * avx) / m + r * vy
+    tan_d = math.tan(min(max(steer, -1.4), 1.4))
+    r_kin = vx * tan_d / (lf + lr)
+    vy_kin = lr * r_kin
+    dvy = wb * dvy_dyn + (1.0 - wb) * (vy_kin - vy) / TAU_KIN_S
+    dr = wb * dr_dyn + (1.0 - wb) * (r_kin - r) / TAU_KIN_S
+    return dx, dy, r, dvx, dvy, dr
+
+
+@njit(inline="always", **_JIT)
+def _local_rate(vx, rw, p):
+    """Largest local rate of the body dynamics (1/s): `dynamics_ref.local_rate`."""
+    lo, hi = p[P_VLO], p[P_VHI]
+    avx = abs(vx)
+    ve = max(avx, p[P_VPEAK])
+    z = min(max((ve - lo) / (hi - lo), 0.0), 1.0)
+    tyre = z * z * (3.0 - 2.0 * z) * p[P_CA] / ve
+    slip_rate = p[P_CS] / (p[P_M] * max(max(abs(rw), avx), p[P_VSMIN]))
+    lat_rate = tyre * 2.0 / p[P_M]
+    yaw_rate = tyre * (p[P_LF] ** 2 + p[P_LR] ** 2) / p[P_IZ]
+    return max(max(slip_rate, lat_rate), max(yaw_rate, 1.0 / TAU_KIN_S))
+
+
+@njit(**_JIT)
+def n_substeps(dt_s, vx, rw, p, h_max):
+    """Uniform RK4 substeps over `dt_s` for one vehicle (`dynamics_ref._n_substeps`)."""
+    h = min(h_max, STIFF_GAIN / _local_rate(vx, rw, p))
+    return max(1, int(math.ceil(dt_s / h - 1e-9)))
+
+
+@njit(**_JIT)
+def _step1(x, y, psi, vx, vy, r, w0, steer0, d_tgt, w_tgt, dt_s, p, e, n_fixed, trans, h_max):
+    """One vehicle over one held-input interval; returns the 8 new state values.
+
+    n_fixed: uniform substeps (<= 0: the stiffness rule); trans: 1 a steering transient
+    substep first, 0 none, -1 when the steering is away from its target.
+    """
+    if not dt_s > 0:
+        return x, y, psi, vx, vy, r, w0, steer0
+    n = n_fixed
+    if n <= 0:
+        n = n_substeps(dt_s, vx, p[P_RW] * max(abs(w0), abs(w_tgt)), p, h_max)
+    tau_d, tau_w = p[P_TD], p[P_TW]
+    rate = e[E_RATE]
+    fmax = e[E_FMAX]
+    if trans < 0:
+        transient = abs(steer0 - d_tgt) > TRANSIENT_RAD
+    else:
+        transient = trans > 0
+    ew = w0 - w_tgt
+    es = steer0 - d_tgt
+    t0 = 0.0
+    t_tr = 0.0
+    if transient:
+        t_tr = min(0.5 * dt_s, TRANSIENT_TAUS * tau_d)
+    h_u = (dt_s - t_tr) / n
+    n_tot = n + 1 if transient else n
+    for k in range(n_tot):
+        if transient and k == 0:
+            h = t_tr
+            t0 = 0.0
+        elif transient:
+            h = h_u
+            t0 = t_tr + (k - 1) * h_u
+        else:
+            h = h_u
+            t0 = k * h_u
+        t2 = t0 + 0.5 * h
+        t4 = t0 + h
+        w1 = w_tgt + ew * math.exp(-t0 / tau_w)
+        w2 = w_tgt + ew * math.exp(-t2 / tau_w)
+        w4 = w_tgt + ew * math.exp(-t4 / tau_w)
+        if rate > 0:
+            st1 = _slew(steer0, d_tgt, tau_d, rate, t0)
+            st2 = _slew(steer0, d_tgt, tau_d, rate, t2)
+            st4 = _slew(steer0, d_tgt, tau_d, rate, t4)
+        else:
+            st1 = d_tgt + es * math.exp(-t0 / tau_d)
+            st2 = d_tgt + es * math.exp(-t2 / tau_d)
+            st4 = d_tgt + es * math.exp(-t4 / tau_d)
+        c2 = math.cos(st2)
+        s2 = math.sin(st2)
+        a0, a1, a2, a3, a4, a5 = _deriv(psi, vx, vy, r, w1, st1, math.cos(st1), math.sin(st1),
+                                        p, fmax)
+        hh = 0.5 * h
+        b0, b1, b2, b3, b4, b5 = _deriv(psi + hh * a2, vx + hh * a3, vy + hh * a4, r + hh * a5,
+                                        w2, st2, c2, s2, p, fmax)
+        c0_, c1_, c2_, c3_, c4_, c5_ = _deriv(psi + hh * b2, vx + hh * b3, vy + hh * b4,
+                                              r + hh * b5, w2, st2, c2, s2, p, fmax)
+        d0, d1, d2, d3, d4, d5 = _deriv(psi + h * c2_, vx + h * c3_, vy + h * c4_, r + h * c5_,
+                                        w4, st4, math.cos(st4), math.sin(st4), p, fmax)
+        g = h / 6.0
+        x = x + g * (a0 + 2 * b0 + 2 * c0_ + d0)
+        y = y + g * (a1 + 2 * b1 + 2 * c1_ + d1)
+        psi = psi + g * (a2 + 2 * b2 + 2 * c2_ + d2)
+        vx = vx + g * (a3 + 2 * b3 + 2 * c3_ + d3)
+        vy = vy + g * (a4 + 2 * b4 + 2 * c4_ + d4)
+        r = r + g * (a5 + 2 * b5 + 2 * c5_ + d5)
+    w = w_tgt + ew * math.exp(-dt_s / tau_w)
+    if rate > 0:
+        steer = _slew(steer0, d_tgt, tau_d, rate, dt_s)
+    else:
+        steer = d_tgt + es * math.exp(-dt_s / tau_d)
+    return x, y, psi, vx, vy, r, w, steer
+
+
+@njit(**_JIT)
+def step_scalar(state, us, ut, dt_s, t_s, p, e, h_max):
+    """`rc_dynamic_step_scalar`: state an 8-tuple of floats; returns the new 8-tuple."""
+    d_tgt, w_tgt = _targets(us, ut, p, e, t_s)
+    return _step1(state[0], state[1], state[2], state[3], state[4], state[5], state[6],
+                  state[7], d_tgt, w_tgt, dt_s, p, e, 0, -1, h_max)
+
+
+@njit(**_JIT)
+def _step_rows(out, xs, d_tgt, w_tgt, dt_s, P, e, n_fixed, trans, h_max, lo, hi):
+    for i in range(lo, hi):
+        p = P[i] if P.shape[0] > 1 else P[0]
+        n_i = n_fixed[i] if n_fixed.shape[0] > 1 else n_fixed[0]
+        r = _step1(xs[i, 0], xs[i, 1], xs[i, 2], xs[i, 3], xs[i, 4], xs[i, 5], xs[i, 6],
+                   xs[i, 7], d_tgt[i], w_tgt[i], dt_s, p, e, n_i, trans, h_max)
+        for j in range(8):
+            out[i, j] = r[j]
+
+
+@njit(**_JIT)
+def step_targets(xs, d_tgt, w_tgt, dt_s, P, e, n_fixed, trans, h_max):
+    """Batched `step_from_targets`: xs (V, 8), targets (V,), P (V or 1, NP), n_fixed (V or
+    1,) ints (<= 0: the stiffness rule per vehicle). Returns (V, 8)."""
+    out = np.empty_like(xs)
+    _step_rows(out, xs, d_tgt, w_tgt, dt_s, P, e, n_fixed, trans, h_max, 0, xs.shape[0])
+    return out
+
+
+@njit(parallel=True, **_JIT)
+def step_targets_par(xs, d_tgt, w_tgt, dt_s, P, e, n_fixed, trans, h_max, n_chunks):
+    """`step_targets` over `n_chunks` threads (large batches)."""
+    out = np.empty_like(xs)
+    v = xs.shape[0]
+    for c in prange(n_chunks):
+        _step_rows(out, xs, d_tgt, w_tgt, dt_s, P, e, n_fixed, trans, h_max,
+                   c * v // n_chunks, (c + 1) * v // n_chunks)
+    return out
+
+
+@njit(**_JIT)
+def _targets_rows(u, t_s, P, e):
+    v = u.shape[0]
+    d = np.empty(v)
+    w = np.empty(v)
+    for i in range(v):
+        p = P[i] if P.shape[0] > 1 else P[0]
+        d[i], w[i] = _targets(u[i, 0], u[i, 1], p, e, t_s)
+    return d, w
+
+
+@njit(**_JIT)
+def step_commands(xs, u, dt_s, t_s, P, e, n_fixed, trans, h_max):
+    """Batched `rc_dynamic_step`: xs (V, 8), u (V, 2) commands. Returns (V, 8)."""
+    d, w = _targets_rows(u, t_s, P, e)
+    return step_targets(xs, d, w, dt_s, P, e, n_fixed, trans, h_max)
+
+
+@njit(parallel=True, **_JIT)
+def step_commands_par(xs, u, dt_s, t_s, P, e, n_fixed, trans, h_max, n_chunks):
+    """`step_commands` over `n_chunks` threads (large batches)."""
+    d, w = _targets_rows(u, t_s, P, e)
+    out = np.empty_like(xs)
+    v = xs.shape[0]
+    for c in prange(n_chunks):
+        _step_rows(out, xs, d, w, dt_s, P, e, n_fixed, trans, h_max,
+                   c * v // n_chunks, (c + 1) * v // n_chunks)
+    return out
+
+
+@njit(**_JIT)
+def _grid_rows(out, x0, u, ub, dt_s, t0_s, P, e, n_fixed, m, frac, delayed, transients,
+               h_max, lo, hi):
+    n = u.shape[1]
+    for i in range(lo, hi):
+        p = P[i] if P.shape[0] > 1 else P[0]
+        s = (x0[i, 0], x0[i, 1], x0[i, 2], x0[i, 3], x0[i, 4], x0[i, 5], x0[i, 6], x0[i, 7])
+        for j in range(8):
+            out[i, 0, j] = s[j]
+        for k in range(n):
+            t = t0_s + k * dt_s
+            # (command index, sub-interval start, length) of the one or two held pieces
+            for piece in range(2 if (delayed and frac > 0) else 1):
+                if not delayed:
+                    jc, ta, hs = k, t, dt_s
+                elif frac == 0.0:
+                    jc, ta, hs = k - m, t, dt_s
+                elif piece == 0:
+                    jc, ta, hs = k - m - 1, t, frac * dt_s
+                else:
+                    jc, ta, hs = k - m, t + frac * dt_s, (1 - frac) * dt_s
+                if jc < 0:
+                    us, ut = ub[i, 0], ub[i, 1]
+                else:
+                    us, ut = u[i, jc, 0], u[i, jc, 1]
+                if transients:
+                    if jc < 0:
+                        tr = 0
+                    else:
+                        prev = ub[i, 0] if jc - 1 < 0 else u[i, jc - 1, 0]
+                        tr = 1 if us != prev else 0
+                else:
+                    tr = -1
+                d_tgt, w_tgt = _targets(us, ut, p, e, ta)
+                s = _step1(s[0], s[1], s[2], s[3], s[4], s[5], s[6], s[7], d_tgt, w_tgt, hs,
+                           p, e, n_fixed, tr, h_max)
+            for j in range(8):
+                out[i, k + 1, j] = s[j]
+
+
+@njit(**_JIT)
+def grid(x0, u, ub, dt_s, t0_s, P, e, n_fixed, m, frac, delayed, transients, h_max):
+    """Batched `simulate_grid`: x0 (V, 8), u (V, N, 2), ub (V, 2) the command before the grid;
+    `delayed` with whole-step delay `m` and fractional part `frac` (the `latency` effect).
+    Returns (V, N + 1, 8)."""
+    out = np.empty((x0.shape[0], u.shape[1] + 1, 8))
+    _grid_rows(out, x0, u, ub, dt_s, t0_s, P, e, n_fixed, m, frac, delayed, transients, h_max,
+               0, x0.shape[0])
+    return out
+
+
+@njit(parallel=True, **_JIT)
+def grid_par(x0, u, ub, dt_s, t0_s, P, e, n_fixed, m, frac, delayed, transients, h_max,
+             n_chunks):
+    """`grid` over `n_chunks` threads (large batches)."""
+    out = np.empty((x0.shape[0], u.shape[1] + 1, 8))
+    v = x0.shape[0]
+    for c in prange(n_chunks):
+        _grid_rows(out, x0, u, ub, dt_s, t0_s, P, e, n_fixed, m, frac, delayed, transients,
+                   h_max, c * v // n_chunks, (c + 1) * v // n_chunks)
+    return out

@@ -1,0 +1,455 @@
+"""The numpy reference implementation of the RC vehicle model (contracts section 2).
+
+`rover_model.dynamics` is the public interface; it runs the compiled kernel
+(`rover_model._kernel`), and this module is the readable reference that kernel is tested
+against (to 1e-9, `tests/test_kernel.py`) and the fallback where numba is unavailable.
+Pure functions of (state, input, params): no I/O, no clocks. Batched over leading dimensions
+(numpy) and with a scalar path (`math`); both run the same formulas (`_derivatives`).
+A batch here shares one substep schedule (its stiffest member's); the kernel gives every
+vehicle its own, which equals this module run on each vehicle alone.
+
+State (`vehicle.STATE_NAMES`): ``[x, y, yaw, vx, vy, yaw_rate, wheel_speed, steer]``.
+Input: ``[steer_pwm, throttle_pwm]`` (us, or normalized units for `input_units: normalized`).
+
+Integration (`rc_dynamic_step`): over one zero-order-hold input interval the two first-order
+actuators (eq. 3.5) are linear with a constant target, so they are evaluated in closed form at
+every RK4 stage time; `tau_delta = 1.3 ms` is then exact at any step, and with the steering slew
+limit effect the closed form is the piecewise ramp-then-exponential solution. The six body
+states (eq. 3.8 with the eq. 2.12 kinematics) use classical RK4 with substeps no longer than
+`H_MAX_S` and short enough for the local stiffness (slip stiffness grows as 1/(r*w), tyre
+stiffness as 1/vx). Below `v_kin_lo` the lateral velocity and yaw rate relax to the kinematic
+bicycle's values (the tyre slip angles are singular at standstill); between `v_kin_lo` and
+`v_kin_hi` the two are blended smoothly.
+
+Slip ratio: contracts eq. 2.3, written as ``(r*w - vx) / max(|r*w|, |vx|, v_slip_min)``: identical
+for forward driving above `v_slip_min` (0.05 m/s), the right sign in reverse, and no 0/0 at
+standstill. The floor is the low-speed convention of the independent reference implementation
+(`shared/reference/model_vectors`, matched to 1e-6 m/s at start-up); without it the slip force
+is infinitely stiff as r*w -> 0.
+"""
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from rover_common.mathns import FLOAT
+
+from .effects import NO_EFFECTS, Effects
+from .vehicle import IPSI, IR, IVX, IVY, IW, IX, IY, ID, VehicleParams
+
+H_MAX_S = 0.02
+"""Longest RK4 body substep (s); halving it changes a 20 s run by far less than 1 mm."""
+TAU_KIN_S = 0.02
+"""Relaxation time of vy and yaw rate to their kinematic values at very low speed (s)."""
+_STIFF_GAIN = 1.0
+"""Substep h <= _STIFF_GAIN / (largest local rate); RK4 is stable to 2.78."""
+
+
+_S = FLOAT  # the scalar fast path's math namespace
+
+
+def actuator_targets(u_steer: Any, u_throttle: Any, params: VehicleParams,
+                     effects: Effects = NO_EFFECTS, t_s: float = 0.0, xp: Any = np):
+    """Steady-state steering angle (rad) and wheel speed (rad/s) the actuators head for.
+
+    Eq. 3.5 targets, with the steering nonlinearity/offset, throttle dead band and battery sag
+    effects of contracts section 3 applied.
+    """
+    d = params.steer_sign * params.K_delta * (u_steer - params.steer_trim)
+    if effects.delta_max_rad > 0:
+        d = effects.delta_max_rad * xp.tanh(d / effects.delta_max_rad)
+    if effects.offset_rad != 0:
+        d = d + effects.offset_rad
+    e = u_throttle - params.throttle_trim
+    if effects.deadband_us > 0:
+        e = xp.sign(e) * xp.maximum(xp.abs(e) - effects.deadband_us, 0.0)
+    k_omega = params.K_omega
+    if effects.rate_per_s > 0:
+        k_omega = k_omega * xp.maximum(1.0 - effects.rate_per_s * t_s, 0.0)
+    return d, k_omega * e
+
+
+def _first_order(y0, target, tau, elapsed, xp):
+    return target + (y0 - target) * xp.exp(-elapsed / tau)
+
+
+def _slew_limited(y0, target, tau, rate, elapsed, xp):
+    """Exact solution of y' = clip((target - y)/tau, -rate, rate) after `elapsed` seconds."""
+    e0 = y0 - target
+    a = xp.abs(e0)
+    s = xp.sign(e0)
+    band = rate * tau
+    t1 = (a - band) / rate  # time spent on the slew ramp (<= 0 when never saturated)
+    ramp = y0 - s * rate * elapsed
+    expo = target + s * xp.minimum(a, band) * xp.exp(-(elapsed - xp.maximum(t1, 0.0)) / tau)
+    return xp.where(elapsed < t1, ramp, expo)
+
+
+def _actuators_at(steer0, w0, d_tgt, w_tgt, elapsed, params, effects, xp):
+    if effects.rate_rad_s > 0:
+        steer = _slew_limited(steer0, d_tgt, params.tau_delta, effects.rate_rad_s, elapsed, xp)
+    else:
+        steer = _first_order(steer0, d_tgt, params.tau_delta, elapsed, xp)
+    return steer, _first_order(w0, w_tgt, params.tau_omega, elapsed, xp)
+
+
+def _derivatives(psi, vx, vy, r, w, steer, params: VehicleParams, effects: Effects, xp,
+                 steer_trig=None):
+    """Body derivatives (dX, dY, dpsi, dvx, dvy, dr): thesis eq. 3.8 with eq. 2.12 kinematics.
+
+    `steer_trig` = (cos, sin) of `steer` when the caller has them (RK4 stages 2 and 3 share
+    the steering angle).
+    """
+    m, iz, lf, lr = params.m, params.inertia, params.l_f, params.l_r
+    c, s = xp.cos(psi), xp.sin(psi)
+    dx = vx * c - vy * s
+    dy = vx * s + vy * c
+
+    avx = xp.abs(vx)
+    lo, hi = params.v_kin_lo, params.v_kin_hi
+    # all members above the blend band: the dynamic model alone (skips the kinematic terms)
+    # (ndarray.min: np.min's dispatch took about 7 % of the diagnosis's time at its batch sizes)
+    dynamic = (bool(avx.min() >= hi) if isinstance(avx, np.ndarray) else bool(np.min(avx) >= hi)) \
+        if xp is np else avx >= hi
+    if dynamic:
+        vx_safe = vx
+    else:
+        z = xp.minimum(xp.maximum((avx - lo) / (hi - lo), 0.0), 1.0)  # not clip: numpy's is slow
+        wb = z * z * (3.0 - 2.0 * z)  # smoothstep: 0 kinematic, 1 dynamic
+        # vx is floored where the blend has switched the tyres off
+        vx_safe = xp.where(avx < lo, xp.where(vx < 0, -lo, lo), vx)
+
+    # Tyres (eq. 2.2-2.4). atan(./vx) equals the contract's atan2 for vx > 0 and is the usual
+    # symmetric form in reverse.
+    alpha_f = steer - xp.arctan((vy + lf * r) / vx_safe)
+    alpha_r = -xp.arctan((vy - lr * r) / vx_safe)
+    f_yf = params.C_alpha * alpha_f
+    f_yr = params.C_alpha * alpha_r
+    if effects.force_max_n > 0:
+        fm = effects.force_max_n
+        f_yf = fm * xp.tanh(f_yf / fm)
+        f_yr = fm * xp.tanh(f_yr / fm)
+    rw = params.r_wheel * w
+    denom = xp.maximum(xp.maximum(xp.abs(rw), avx), params.v_slip_min)
+    sigma = xp.minimum(xp.maximum((rw - vx) / denom, -1.0), 1.0)
+    f_xr = params.C_sigma * sigma
+
+    cd, sd = (xp.cos(steer), xp.sin(steer)) if steer_trig is None else steer_trig
+    f_yf_cd = f_yf * cd
+    dvy_dyn = (f_yf_cd + f_yr) / m - r * vx
+    dr_dyn = (lf * f_yf_cd - lr * f_yr) / iz
+    if dynamic:
+        dvx = (f_xr - f_yf * sd - params.mu * vx * avx) / m + r * vy
+        return dx, dy, r, dvx, dvy_dyn, dr_dyn
+    dvx = (f_xr - wb * f_yf * sd - params.mu * vx * avx) / m + r * vy
+    tan_d = xp.tan(xp.minimum(xp.maximum(steer, -1.4), 1.4))
+    r_kin = vx * tan_d / (lf + lr)
+    vy_kin = lr * r_kin
+    dvy = wb * dvy_dyn + (1.0 - wb) * (vy_kin - vy) / TAU_KIN_S
+    dr = wb * dr_dyn + (1.0 - wb) * (r_kin - r) / TAU_KIN_S
+    return dx, dy, r, dvx, dvy, dr
+
+
+_V_PEAK: dict = {}
+
+
+def _blend_peak_speed(lo: float, hi: float) -> float:
+    """Speed (m/s) where the blended tyre stiffness wb(v)/v peaks (lo < v_peak <= hi)."""
+    key = (lo, hi)
+    if key not in _V_PEAK:
+        z = np.linspace(0.0, 1.0, 2001)[1:]
+        v = lo + z * (hi - lo)
+        _V_PEAK[key] = float(v[np.argmax(z * z * (3.0 - 2.0 * z) / v)])
+    return _V_PEAK[key]
+
+
+def local_rate(vx, rw, params: VehicleParams, xp: Any = np):
+    """Largest local rate of the body dynamics (1/s) at forward speed vx and wheel rim speed rw.
+
+    Slip stiffness C_sigma / (m max(|rw|, |vx|, v_slip_min)); tyre (lateral and yaw)
+    stiffness 2 C_alpha / (m v) and C_alpha (l_f^2 + l_r^2) / (I_z v), scaled by the
+    kinematic/dynamic blend weight wb(v) that switches the tyres off at standstill. The tyre
+    term is the envelope over all speeds >= |vx| (the speed can rise within a step), which is
+    finite: wb(v)/v peaks at `_blend_peak_speed`.
+    """
+    lo, hi = params.v_kin_lo, params.v_kin_hi
+    avx = xp.abs(vx)
+    ve = xp.maximum(avx, _blend_peak_speed(lo, hi))
+    z = xp.minimum(xp.maximum((ve - lo) / (hi - lo), 0.0), 1.0)
+    tyre = z * z * (3.0 - 2.0 * z) * params.C_alpha / ve
+    slip_rate = params.C_sigma / (params.m * xp.maximum(xp.maximum(xp.abs(rw), avx),
+                                                        params.v_slip_min))
+    lat_rate = tyre * 2.0 / params.m
+    yaw_rate = tyre * (params.l_f ** 2 + params.l_r ** 2) / params.inertia
+    return xp.maximum(xp.maximum(slip_rate, lat_rate), xp.maximum(yaw_rate, 1.0 / TAU_KIN_S))
+
+
+def _n_substeps(dt_s: float, vx, rw, params: VehicleParams, xp) -> int:
+    """Substeps so that h <= H_MAX_S and h * (largest `local_rate`) <= _STIFF_GAIN."""
+    rate = local_rate(vx, rw, params, xp)
+    rate_max = float(np.max(rate)) if xp is np else float(rate)
+    h = min(H_MAX_S, _STIFF_GAIN / rate_max)
+    return max(1, int(math.ceil(dt_s / h - 1e-9)))
+
+
+def substeps_for(dt_s: float, vx, rw, params: VehicleParams) -> int:
+    """RK4 substeps per `dt_s` step that the stiffness rule asks for at forward speed(s) vx
+    (m/s) and wheel rim speed(s) rw (m/s); the largest over any batched values/parameters.
+    A caller that needs a fixed schedule (a fit) passes it to `simulate_grid`."""
+    return _n_substeps(dt_s, np.asarray(vx, float), np.asarray(rw, float), params, np)
+
+
+_TRANSIENT_RAD = 1e-6
+"""A steering error above this (rad) at a step start gets the short transient substeps."""
+_TRANSIENT_TAUS = 6.0
+_TRANSIENT_SUBSTEPS = 1
+"""One RK4 substep over the first 6 tau_delta: 0.35 mm from the reference runs (3 give 0.01 mm
+at 1.85x the cost of a 50 Hz step)."""
+
+
+def _substep_schedule(dt_s: float, n: int, transient: bool, params: VehicleParams):
+    """(start, length) of the RK4 substeps over one step.
+
+    After a steering command change the servo settles within a few `tau_delta` (1.3 ms): that
+    transient gets its own substep over the first min(6 tau_delta, dt/2) so the stages see
+    it, then `n` uniform substeps. The split point is continuous in tau_delta, so a fitted
+    tau_delta sees a continuous cost.
+    """
+    sched = []
+    t0 = 0.0
+    if transient:
+        t1 = min(0.5 * dt_s, _TRANSIENT_TAUS * float(np.max(params.tau_delta)))
+        h1 = t1 / _TRANSIENT_SUBSTEPS
+        sched = [(k * h1, h1) for k in range(_TRANSIENT_SUBSTEPS)]
+        t0 = t1
+    h = (dt_s - t0) / n
+    sched += [(t0 + k * h, h) for k in range(n)]
+    return sched
+
+
+def rc_dynamic_step(state, u, dt_s: float, params: VehicleParams,
+                    effects: Effects = NO_EFFECTS, t_s: float = 0.0,
+                    n_substeps: int | None = None, transient: bool | None = None) -> np.ndarray:
+    """Advance the RC dynamic model (thesis eq. 3.8) by `dt_s` under a held input.
+
+    state: (..., 8); u: (..., 2) ``[steer_pwm, throttle_pwm]``; returns the new state (..., 8).
+    `t_s` is the time since the log/run start (used by `battery_sag` only). The `latency`
+    effect is the caller's: pass the command in effect (`delayed_command`, `simulate_grid`).
+    `n_substeps` and `transient` fix the substep schedule (see `step_from_targets`).
+    """
+    state = np.asarray(state, dtype=float)
+    u = np.asarray(u, dtype=float)
+    if dt_s <= 0:
+        return state.copy()
+    d_tgt, w_tgt = actuator_targets(u[..., 0], u[..., 1], params, effects, t_s, np)
+    return step_from_targets(state, d_tgt, w_tgt, dt_s, params, effects, n_substeps, transient)
+
+
+def step_from_targets(state, d_tgt, w_tgt, dt_s: float, params: VehicleParams,
+                      effects: Effects = NO_EFFECTS, n_substeps: int | None = None,
+                      transient: bool | None = None) -> np.ndarray:
+    """`rc_dynamic_step` given the actuator targets (rad, rad/s) instead of the commands.
+
+    For callers that transform the commands themselves (the diagnosis fits effect parameters
+    per window). `n_substeps` (uniform RK4 substeps after any steering transient) defaults to
+    the stiffness rule of `_n_substeps` on the current state; `transient` (whether the first
+    substep covers a steering transient) defaults to "some member's steering is away from its
+    target". A fit passes both, so its cost does not jump where the state-dependent rule
+    switches.
+    """
+    x, y, psi = state[..., IX], state[..., IY], state[..., IPSI]
+    vx, vy, r = state[..., IVX], state[..., IVY], state[..., IR]
+    w0, steer0 = state[..., IW], state[..., ID]
+    n = n_substeps if n_substeps is not None else _n_substeps(
+        dt_s, vx, params.r_wheel * np.maximum(np.abs(w0), np.abs(w_tgt)), params, np)
+    if transient is None:
+        transient = bool(np.any(np.abs(steer0 - d_tgt) > _TRANSIENT_RAD))
+    for t0, h in _substep_schedule(dt_s, n, transient, params):
+        st1, w1 = _actuators_at(steer0, w0, d_tgt, w_tgt, t0, params, effects, np)
+        st2, w2 = _actuators_at(steer0, w0, d_tgt, w_tgt, t0 + 0.5 * h, params, effects, np)
+        st4, w4 = _actuators_at(steer0, w0, d_tgt, w_tgt, t0 + h, params, effects, np)
+        k1 = _derivatives(psi, vx, vy, r, w1, st1, params, effects, np)
+        trig2 = (np.cos(st2), np.sin(st2))
+        k2 = _derivatives(psi + 0.5 * h * k1[2], vx + 0.5 * h * k1[3], vy + 0.5 * h * k1[4],
+                          r + 0.5 * h * k1[5], w2, st2, params, effects, np, trig2)
+        k3 = _derivatives(psi + 0.5 * h * k2[2], vx + 0.5 * h * k2[3], vy + 0.5 * h * k2[4],
+                          r + 0.5 * h * k2[5], w2, st2, params, effects, np, trig2)
+        k4 = _derivatives(psi + h * k3[2], vx + h * k3[3], vy + h * k3[4], r + h * k3[5],
+                          w4, st4, params, effects, np)
+        g = h / 6.0
+        x = x + g * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
+        y = y + g * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
+        psi = psi + g * (k1[2] + 2 * k2[2] + 2 * k3[2] + k4[2])
+        vx = vx + g * (k1[3] + 2 * k2[3] + 2 * k3[3] + k4[3])
+        vy = vy + g * (k1[4] + 2 * k2[4] + 2 * k3[4] + k4[4])
+        r = r + g * (k1[5] + 2 * k2[5] + 2 * k3[5] + k4[5])
+    steer, w = _actuators_at(steer0, w0, d_tgt, w_tgt, dt_s, params, effects, np)
+    return np.stack([x, y, psi, vx, vy, r, w, steer], axis=-1)
+
+
+def rc_dynamic_step_scalar(state: tuple, steer_u: float, throttle_u: float, dt_s: float,
+                           params: VehicleParams, effects: Effects = NO_EFFECTS,
+                           t_s: float = 0.0) -> tuple:
+    """`rc_dynamic_step` for one vehicle with plain floats (the SITL's 200+ Hz physics).
+
+    Same formulas (`_derivatives`, `_actuators_at`) evaluated with `math` instead of numpy.
+    """
+    if dt_s <= 0:
+        return tuple(state)
+    x, y, psi, vx, vy, r, w0, steer0 = (float(v) for v in state)
+    d_tgt, w_tgt = actuator_targets(float(steer_u), float(throttle_u), params, effects, t_s, _S)
+    n = _n_substeps(dt_s, vx, params.r_wheel * max(abs(w0), abs(w_tgt)), params, _S)
+    f = _derivatives
+    for t0, h in _substep_schedule(dt_s, n, abs(steer0 - d_tgt) > _TRANSIENT_RAD, params):
+        st1, w1 = _actuators_at(steer0, w0, d_tgt, w_tgt, t0, params, effects, _S)
+        st2, w2 = _actuators_at(steer0, w0, d_tgt, w_tgt, t0 + 0.5 * h, params, effects, _S)
+        st4, w4 = _actuators_at(steer0, w0, d_tgt, w_tgt, t0 + h, params, effects, _S)
+        k1 = f(psi, vx, vy, r, w1, st1, params, effects, _S)
+        k2 = f(psi + 0.5 * h * k1[2], vx + 0.5 * h * k1[3], vy + 0.5 * h * k1[4],
+               r + 0.5 * h * k1[5], w2, st2, params, effects, _S)
+        k3 = f(psi + 0.5 * h * k2[2], vx + 0.5 * h * k2[3], vy + 0.5 * h * k2[4],
+               r + 0.5 * h * k2[5], w2, st2, params, effects, _S)
+        k4 = f(psi + h * k3[2], vx + h * k3[3], vy + h * k3[4], r + h * k3[5],
+               w4, st4, params, effects, _S)
+        g = h / 6.0
+        x += g * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
+        y += g * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
+        psi += g * (k1[2] + 2 * k2[2] + 2 * k3[2] + k4[2])
+        vx += g * (k1[3] + 2 * k2[3] + 2 * k3[3] + k4[3])
+        vy += g * (k1[4] + 2 * k2[4] + 2 * k3[4] + k4[4])
+        r += g * (k1[5] + 2 * k2[5] + 2 * k3[5] + k4[5])
+    steer, w = _actuators_at(steer0, w0, d_tgt, w_tgt, dt_s, params, effects, _S)
+    return (x, y, psi, vx, vy, r, w, steer)
+
+
+# --- latency (the `latency` effect needs the command history) ----------------------------------
+
+def delayed_command(hist_t, hist_u, t_s: float, delay_s: float):
+    """Command in effect at `t_s` when commands act `delay_s` late (zero-order hold).
+
+    hist_t: (N,) increasing command times; hist_u: (N, ...) commands. Before the first command
+    the first one is used.
+    """
+    hist_t = np.asarray(hist_t)
+    i = int(np.searchsorted(hist_t, t_s - delay_s + 1e-12, side="right")) - 1
+    return np.asarray(hist_u)[max(i, 0)]
+
+
+def simulate_grid(x0, u, dt_s: float, params: VehicleParams, effects: Effects = NO_EFFECTS,
+                  t0_s: float = 0.0, u_before=None, n_substeps: int | None = None,
+                  command_transients: bool = False) -> np.ndarray:
+    """Open-loop run on a regular grid: commands u[k] held over [t_k, t_k + dt).
+
+    x0: (..., 8); u: (..., N, 2). Returns states (..., N + 1, 8) at t0 + k*dt. With `latency`
+    the applied command over a step is the delayed one, split exactly at the switch instant;
+    `u_before` (..., 2) is the command in effect before the grid starts (default u[..., 0, :]).
+    A fixed `n_substeps` with `command_transients` (a steering transient substep exactly where
+    the applied steering command changes) makes the result a smooth function of the
+    parameters and start states (what a fit needs); the default adapts both to the state.
+    """
+    x = np.asarray(x0, dtype=float)
+    u = np.asarray(u, dtype=float)
+    n = u.shape[-2]
+    out = np.empty(u.shape[:-2] + (n + 1, 8))
+    out[..., 0, :] = x
+    delay = effects.delay_s
+    first = u[..., 0, :] if u_before is None else np.asarray(u_before, dtype=float)
+    m = int(math.floor(delay / dt_s + 1e-12))
+    frac = delay / dt_s - m
+    if frac < 1e-9:
+        frac = 0.0
+
+    def cmd(j):
+        return first if j < 0 else u[..., j, :]
+
+    def changed(j):
+        if not command_transients:
+            return None
+        return bool(np.any(cmd(j)[..., 0] != cmd(j - 1)[..., 0])) if j >= 0 else False
+
+    kw = {"n_substeps": n_substeps}
+    for k in range(n):
+        t = t0_s + k * dt_s
+        if delay <= 0:
+            x = rc_dynamic_step(x, u[..., k, :], dt_s, params, effects, t,
+                                transient=changed(k), **kw)
+        elif frac == 0.0:
+            x = rc_dynamic_step(x, cmd(k - m), dt_s, params, effects, t,
+                                transient=changed(k - m), **kw)
+        else:
+            x = rc_dynamic_step(x, cmd(k - m - 1), frac * dt_s, params, effects, t,
+                                transient=changed(k - m - 1), **kw)
+            x = rc_dynamic_step(x, cmd(k - m), (1 - frac) * dt_s, params, effects,
+                                t + frac * dt_s, transient=changed(k - m), **kw)
+        out[..., k + 1, :] = x
+    return out
+
+
+def simulate_log(t_s, u, params: VehicleParams, effects: Effects = NO_EFFECTS,
+                 x0=None) -> np.ndarray:
+    """Open-loop run on an irregular command log (zero-order hold between rows).
+
+    t_s: (N,) non-decreasing stamps; u: (N, 2). Returns (N, 8) states at the rows' times, from
+    `x0` (default rest at the origin, yaw 0) at t_s[0]. Command switches delayed by `latency`
+    are integrated exactly (the step is split at each switch).
+    """
+    t = np.asarray(t_s, dtype=float)
+    u = np.asarray(u, dtype=float)
+    n = t.shape[0]
+    x = np.zeros(8) if x0 is None else np.asarray(x0, dtype=float)
+    out = np.empty((n, 8))
+    if n == 0:
+        return out
+    out[0] = x
+    d = effects.delay_s
+    start = t[0]
+    for i in range(1, n):
+        ta, tb = t[i - 1], t[i]
+        if not tb > ta:
+            out[i] = x
+            continue
+        # applied command switches inside (ta, tb]: at t_j + d for rows j
+        cuts = [ta]
+        if d > 0:
+            lo = np.searchsorted(t, ta - d, side="right")
+            hi = np.searchsorted(t, tb - d, side="left")
+            cuts += [float(tj + d) for tj in t[lo:hi] if ta < tj + d < tb]
+        cuts.append(tb)
+        for a, b in zip(cuts[:-1], cuts[1:]):
+            ua = delayed_command(t, u, a, d) if d > 0 else u[i - 1]
+            x = rc_dynamic_step(x, ua, b - a, params, effects, a - start)
+        out[i] = x
+    return out
+
+
+def observe_pose(state, effects: Effects = NO_EFFECTS) -> np.ndarray:
+    """Pose ``[x, y, yaw]`` a mocap reports: the CoG, or the `marker_offset` body point."""
+    state = np.asarray(state, dtype=float)
+    x, y, psi = state[..., IX], state[..., IY], state[..., IPSI]
+    if effects.forward_m or effects.left_m:
+        c, s = np.cos(psi), np.sin(psi)
+        x = x + effects.forward_m * c - effects.left_m * s
+        y = y + effects.forward_m * s + effects.left_m * c
+    return np.stack([x, y, psi], axis=-1)
+
+
+# --- the filters' process models ---------------------------------------------------------------
+
+def kinematic_bicycle_step(pose, v_mps, delta_rad, dt_s: float, wheelbase_m: float) -> np.ndarray:
+    """Kinematic bicycle (thesis eq. 2.1), rear-axle reference, Euler-discretised as in the
+    thesis's process model: ``x += v cos(psi) dt; y += v sin(psi) dt; psi += v tan(delta)/L dt``.
+
+    pose: (..., 3) ``[x, y, yaw]``; v, delta broadcast against pose[..., 0].
+    """
+    pose = np.asarray(pose, dtype=float)
+    psi = pose[..., 2]
+    return np.stack([pose[..., 0] + v_mps * np.cos(psi) * dt_s,
+                     pose[..., 1] + v_mps * np.sin(psi) * dt_s,
+                     psi + v_mps * np.tan(delta_rad) / wheelbase_m * dt_s], axis=-1)
+
+
+def kinematic_circle_radius(delta_rad: float, wheelbase_m: float) -> float:
+    """Turning radius of the kinematic bicycle's rear axle, L / tan(delta) (m)."""
+    return wheelbase_m / math.tan(delta_rad)
