@@ -129,9 +129,8 @@ def test_batched_equals_scalar(vehicle):
         xb = D.rc_dynamic_step(xb, u, 0.05, vehicle, eff, k * 0.05)
         xs = [D.rc_dynamic_step_scalar(xs[i], u[i, 0], u[i, 1], 0.05, vehicle, eff, k * 0.05)
               for i in range(5)]
-    # the batch shares one substep schedule (the stiffest member's), so agreement is to the
-    # integration accuracy; a batch of one runs exactly the scalar's arithmetic
-    np.testing.assert_allclose(xb, np.array(xs), atol=1e-6)
+    # every member of a batch gets its own substep schedule: the scalar's arithmetic
+    np.testing.assert_allclose(xb, np.array(xs), rtol=1e-12, atol=1e-14)
     x1 = np.zeros((1, 8))
     s1 = tuple(np.zeros(8))
     for k in range(50):

@@ -1,0 +1,179 @@
+"""The compiled kernel (`rover_model.dynamics`) against the numpy reference (`dynamics_ref`).
+
+The kernel gives every vehicle of a batch its own substep schedule, which is what the
+reference does for a batch of one: so each batched kernel result is compared with the
+reference run on each vehicle alone, on random manoeuvres with every effect on.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from rover_model import dynamics as D
+from rover_model import dynamics_ref as R
+from rover_model.effects import Effects
+from rover_model.vehicle import load_vehicle
+
+TOL = 1e-9
+ALL = Effects(rate_rad_s=0.8, delta_max_rad=0.3, offset_rad=0.02, deadband_us=20.0,
+              rate_per_s=0.01, force_max_n=0.5)
+
+
+def _profiles():
+    return [load_vehicle("dcsc_rover"), load_vehicle("dart_jetracer")]
+
+
+def _commands(p, rng, shape):
+    span_s = p.steer_max - p.steer_trim
+    span_t = p.throttle_max - p.throttle_trim
+    steer = p.steer_trim + span_s * rng.uniform(-1, 1, shape)
+    thr = p.throttle_trim + span_t * rng.uniform(-0.2, 1.0, shape)
+    return np.stack([steer, thr], -1)
+
+
+def _effects(p, eff):
+    # dead band in the profile's command units
+    return eff.replace(deadband_us=eff.deadband_us * (p.throttle_max - p.throttle_trim) / 400)
+
+
+def _start_states(rng, v):
+    x = np.zeros((v, 8))
+    x[:, 2] = rng.uniform(-3, 3, v)
+    x[:, 3] = rng.choice([0.0, 0.01, 0.03, 0.3, 1.0], v) * rng.uniform(0.5, 1.5, v)
+    x[:, 4] = rng.normal(0, 0.05, v)
+    x[:, 5] = rng.normal(0, 0.5, v)
+    x[:, 6] = rng.uniform(0, 20, v)
+    return x
+
+
+@pytest.mark.parametrize("eff", [Effects(), ALL], ids=["nominal", "all_effects"])
+@pytest.mark.parametrize("pi", [0, 1], ids=["dcsc", "dart"])
+def test_step_matches_reference_per_vehicle(pi, eff):
+    p = _profiles()[pi]
+    eff = _effects(p, eff)
+    rng = np.random.default_rng(pi)
+    v = 7
+    x = _start_states(rng, v)
+    xr = [x[i].copy() for i in range(v)]
+    for k in range(40):
+        u = _commands(p, rng, (v,))
+        dt = 0.05 if k % 3 else 0.013
+        x = D.rc_dynamic_step(x, u, dt, p, eff, k * dt)
+        xr = [R.rc_dynamic_step(xr[i], u[i], dt, p, eff, k * dt) for i in range(v)]
+    np.testing.assert_allclose(x, np.array(xr), rtol=TOL, atol=TOL)
+    assert np.all(np.isfinite(x))
+
+
+@pytest.mark.parametrize("pi", [0, 1], ids=["dcsc", "dart"])
+def test_scalar_matches_reference(pi):
+    p = _profiles()[pi]
+    eff = _effects(p, ALL)
+    rng = np.random.default_rng(10 + pi)
+    s = sr = tuple(_start_states(rng, 1)[0])
+    for k in range(300):
+        us, ut = _commands(p, rng, ())
+        s = D.rc_dynamic_step_scalar(s, us, ut, 1 / 240, p, eff, k / 240)
+        sr = R.rc_dynamic_step_scalar(sr, us, ut, 1 / 240, p, eff, k / 240)
+    assert isinstance(s, tuple) and len(s) == 8
+    np.testing.assert_allclose(s, sr, rtol=TOL, atol=TOL)
+
+
+def test_step_from_targets_fixed_and_per_vehicle_schedules():
+    p = _profiles()[1]
+    rng = np.random.default_rng(3)
+    v = 5
+    x = _start_states(rng, v)
+    d = rng.uniform(-0.4, 0.4, v)
+    w = rng.uniform(0, 60, v)
+    for n, tr in ((None, None), (4, True), (2, False)):
+        out = D.step_from_targets(x, d, w, 0.05, p, ALL, n, tr)
+        ref = np.array([R.step_from_targets(x[i], d[i], w[i], 0.05, p, ALL, n, tr)
+                        for i in range(v)])
+        np.testing.assert_allclose(out, ref, rtol=TOL, atol=TOL)
+    # one count per vehicle
+    ns = np.array([1, 2, 3, 5, 8])
+    out = D.step_from_targets(x, d, w, 0.05, p, ALL, ns, True)
+    ref = np.array([R.step_from_targets(x[i], d[i], w[i], 0.05, p, ALL, int(ns[i]), True)
+                    for i in range(v)])
+    np.testing.assert_allclose(out, ref, rtol=TOL, atol=TOL)
+
+
+@pytest.mark.parametrize("delay", [0.0, 0.1, 0.13])
+def test_simulate_grid_matches_reference(delay):
+    p = _profiles()[0]
+    eff = ALL.replace(delay_s=delay)
+    rng = np.random.default_rng(4)
+    v, n = 4, 30
+    x0 = _start_states(rng, v)
+    u = _commands(p, rng, (v, n))
+    u[:, 5:9] = u[:, 4:5]  # held commands: no transient there
+    ub = _commands(p, rng, (v,))
+    for ns, ct in ((None, False), (3, True)):
+        g = D.simulate_grid(x0, u, 0.05, p, eff, 1.0, ub, ns, ct)
+        ref = np.array([R.simulate_grid(x0[i], u[i], 0.05, p, eff, 1.0, ub[i], ns, ct)
+                        for i in range(v)])
+        np.testing.assert_allclose(g, ref, rtol=TOL, atol=TOL)
+
+
+def test_batched_parameters_broadcast_like_the_reference():
+    p = _profiles()[0]
+    ca = np.array([[4.0], [6.0]])
+    td = np.array([[0.001], [0.003]])
+    pp = p.replace(C_alpha=ca, tau_delta=td)
+    rng = np.random.default_rng(5)
+    x0 = _start_states(rng, 3)
+    u = _commands(p, rng, (3, 20))
+    g = D.simulate_grid(x0, u, 0.05, pp, ALL, 0.0, None, 3, True)
+    assert g.shape == (2, 3, 21, 8)
+    for i in range(2):
+        pi = p.replace(C_alpha=float(ca[i, 0]), tau_delta=float(td[i, 0]))
+        for j in range(3):
+            ref = R.simulate_grid(x0[j], u[j], 0.05, pi, ALL, 0.0, None, 3, True)
+            np.testing.assert_allclose(g[i, j], ref, rtol=TOL, atol=TOL)
+    s = D.rc_dynamic_step(x0, u[:, 0], 0.05, pp, ALL)
+    assert s.shape == (2, 3, 8)
+    np.testing.assert_allclose(
+        s[1, 2], R.rc_dynamic_step(x0[2], u[2, 0], 0.05, p.replace(C_alpha=6.0, tau_delta=0.003),
+                                   ALL), rtol=TOL, atol=TOL)
+
+
+def test_simulate_log_matches_reference():
+    p = _profiles()[0]
+    rng = np.random.default_rng(6)
+    t = np.cumsum(rng.uniform(0.004, 0.03, 200))
+    u = _commands(p, rng, (200,))
+    eff = ALL.replace(delay_s=0.07)
+    np.testing.assert_allclose(D.simulate_log(t, u, p, eff), R.simulate_log(t, u, p, eff),
+                               rtol=TOL, atol=TOL)
+
+
+def test_large_batch_parallel_path_matches_serial():
+    p = _profiles()[1]
+    rng = np.random.default_rng(7)
+    v = D.PARALLEL_MIN_VEHICLES + 3
+    x = _start_states(rng, v)
+    u = _commands(p, rng, (v,))
+    a = D.rc_dynamic_step(x, u, 0.05, p, ALL)
+    old = D.PARALLEL_MIN_VEHICLES
+    try:
+        D.PARALLEL_MIN_VEHICLES = 10 ** 9
+        b = D.rc_dynamic_step(x, u, 0.05, p, ALL)
+    finally:
+        D.PARALLEL_MIN_VEHICLES = old
+    np.testing.assert_array_equal(a, b)
+
+
+def test_numpy_backend_serves_the_same_interface():
+    p = _profiles()[0]
+    x = np.zeros((2, 8))
+    u = np.array([[1600.0, 1650.0], [1400.0, 1700.0]])
+    a = D.rc_dynamic_step(x, u, 0.05, p, ALL)
+    old = D.BACKEND
+    try:
+        D.BACKEND = "numpy"
+        b = D.rc_dynamic_step(x, u, 0.05, p, ALL)
+        s = D.rc_dynamic_step_scalar((0.0,) * 8, 1600.0, 1650.0, 0.05, p, ALL)
+    finally:
+        D.BACKEND = old
+    np.testing.assert_allclose(a, b, rtol=TOL, atol=TOL)
+    np.testing.assert_allclose(s, a[0], rtol=TOL, atol=TOL)
