@@ -30,6 +30,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
 BENCHES: dict[str, tuple[str, str]] = {
     "observers": ("gcs.bench.observers", "thesis chapter 5: 3 scenarios x 3 disturbances x all filters"),
     "speed": ("gcs.bench.speed", "microseconds per filter step, ours against filterpy"),
+    "kernel": ("gcs.bench.kernel", "ns per vehicle-step of the RC model, numpy vs compiled kernel"),
     "tracking": ("gcs.bench.tracking", "thesis chapter 6: controller sweep, framework grid, improper Q"),
     "sitl": ("sitl_rover.bench", "SITL simulated seconds per wall second with default telemetry"),
     "mocap": ("mocap_bridge.bench", "mocap pipeline throughput and added latency"),

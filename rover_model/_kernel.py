@@ -161,46 +161,57 @@ def _step1(x, y, psi, vx, vy, r, w0, steer0, d_tgt, w_tgt, dt_s, p, e, n_fixed, 
         transient = trans > 0
     ew = w0 - w_tgt
     es = steer0 - d_tgt
-    t0 = 0.0
     t_tr = 0.0
     if transient:
         t_tr = min(0.5 * dt_s, TRANSIENT_TAUS * tau_d)
     h_u = (dt_s - t_tr) / n
     n_tot = n + 1 if transient else n
+    # the actuators' exponentials at the stage times, carried from substep to substep:
+    # exp(-t/tau) at a substep start times the constant half- and full-substep factors
+    qw2_u = math.exp(-0.5 * h_u / tau_w)
+    qw_u = math.exp(-h_u / tau_w)
+    qs2_u = math.exp(-0.5 * h_u / tau_d)
+    qs_u = math.exp(-h_u / tau_d)
+    ew_k = ew   # (w - w_tgt) at the substep start
+    es_k = es   # (steer - d_tgt) at the substep start (no slew limit)
+    st1 = steer0
+    c1 = math.cos(steer0)
+    s1 = math.sin(steer0)
+    t0 = 0.0
     for k in range(n_tot):
         if transient and k == 0:
             h = t_tr
-            t0 = 0.0
-        elif transient:
-            h = h_u
-            t0 = t_tr + (k - 1) * h_u
+            qw2 = math.exp(-0.5 * h / tau_w)
+            qw = math.exp(-h / tau_w)
+            qs2 = math.exp(-0.5 * h / tau_d)
+            qs = math.exp(-h / tau_d)
         else:
             h = h_u
-            t0 = k * h_u
-        t2 = t0 + 0.5 * h
-        t4 = t0 + h
-        w1 = w_tgt + ew * math.exp(-t0 / tau_w)
-        w2 = w_tgt + ew * math.exp(-t2 / tau_w)
-        w4 = w_tgt + ew * math.exp(-t4 / tau_w)
+            qw2, qw, qs2, qs = qw2_u, qw_u, qs2_u, qs_u
+            t0 = t_tr + (k - 1) * h_u if transient else k * h_u
+        w1 = w_tgt + ew_k
+        w2 = w_tgt + ew_k * qw2
+        ew_k = ew_k * qw
+        w4 = w_tgt + ew_k
         if rate > 0:
-            st1 = _slew(steer0, d_tgt, tau_d, rate, t0)
-            st2 = _slew(steer0, d_tgt, tau_d, rate, t2)
-            st4 = _slew(steer0, d_tgt, tau_d, rate, t4)
+            st2 = _slew(steer0, d_tgt, tau_d, rate, t0 + 0.5 * h)
+            st4 = _slew(steer0, d_tgt, tau_d, rate, t0 + h)
         else:
-            st1 = d_tgt + es * math.exp(-t0 / tau_d)
-            st2 = d_tgt + es * math.exp(-t2 / tau_d)
-            st4 = d_tgt + es * math.exp(-t4 / tau_d)
+            st2 = d_tgt + es_k * qs2
+            es_k = es_k * qs
+            st4 = d_tgt + es_k
         c2 = math.cos(st2)
         s2 = math.sin(st2)
-        a0, a1, a2, a3, a4, a5 = _deriv(psi, vx, vy, r, w1, st1, math.cos(st1), math.sin(st1),
-                                        p, fmax)
+        c4 = math.cos(st4)
+        s4 = math.sin(st4)
+        a0, a1, a2, a3, a4, a5 = _deriv(psi, vx, vy, r, w1, st1, c1, s1, p, fmax)
         hh = 0.5 * h
         b0, b1, b2, b3, b4, b5 = _deriv(psi + hh * a2, vx + hh * a3, vy + hh * a4, r + hh * a5,
                                         w2, st2, c2, s2, p, fmax)
         c0_, c1_, c2_, c3_, c4_, c5_ = _deriv(psi + hh * b2, vx + hh * b3, vy + hh * b4,
                                               r + hh * b5, w2, st2, c2, s2, p, fmax)
         d0, d1, d2, d3, d4, d5 = _deriv(psi + h * c2_, vx + h * c3_, vy + h * c4_, r + h * c5_,
-                                        w4, st4, math.cos(st4), math.sin(st4), p, fmax)
+                                        w4, st4, c4, s4, p, fmax)
         g = h / 6.0
         x = x + g * (a0 + 2 * b0 + 2 * c0_ + d0)
         y = y + g * (a1 + 2 * b1 + 2 * c1_ + d1)
@@ -208,6 +219,7 @@ def _step1(x, y, psi, vx, vy, r, w0, steer0, d_tgt, w_tgt, dt_s, p, e, n_fixed, 
         vx = vx + g * (a3 + 2 * b3 + 2 * c3_ + d3)
         vy = vy + g * (a4 + 2 * b4 + 2 * c4_ + d4)
         r = r + g * (a5 + 2 * b5 + 2 * c5_ + d5)
+        st1, c1, s1 = st4, c4, s4
     w = w_tgt + ew * math.exp(-dt_s / tau_w)
     if rate > 0:
         steer = _slew(steer0, d_tgt, tau_d, rate, dt_s)

@@ -61,6 +61,8 @@ _PARAM_FIELDS = ("m", None, "l_f", "l_r", "C_alpha", "C_sigma", "mu", "K_delta",
 _EFFECT_FIELDS = ("rate_rad_s", "delta_max_rad", "offset_rad", "deadband_us", "rate_per_s",
                   "force_max_n")
 _PACKED: dict = {}
+_LAST: tuple = (None, None, None)  # the last pair packed: the SITL's every call
+_LAST_ROW: list = [None, None, None, None]  # the scalar path's: params, effects, row, e
 
 
 def _param_columns(params: VehicleParams):
@@ -74,9 +76,14 @@ def _param_columns(params: VehicleParams):
 def _pack(params: VehicleParams, effects: Effects):
     """(P (1, NP) or None when some field is an array, the array-valued columns' shapes,
     e (NE,) or None when an effect parameter is an array). Cached per object pair."""
+    global _LAST
+    last = _LAST
+    if last[0] is params and last[1] is effects:
+        return last[2]
     key = (id(params), id(effects))
     hit = _PACKED.get(key)
     if hit is not None and hit[0] is params and hit[1] is effects:
+        _LAST = hit
         return hit[2]
     cols = _param_columns(params)
     shapes = [np.shape(c) for c in cols if c is not None and np.ndim(c) > 0]
@@ -90,7 +97,7 @@ def _pack(params: VehicleParams, effects: Effects):
     res = (P, tuple(shapes), e)
     if len(_PACKED) > 64:
         _PACKED.clear()
-    _PACKED[key] = (params, effects, res)
+    _PACKED[key] = _LAST = (params, effects, res)
     return res
 
 
@@ -123,9 +130,12 @@ def _threads(v: int) -> int:
     return max(1, int(_kernel().num_threads()))
 
 
+_RULE = np.zeros(1, dtype=np.int64)  # "the stiffness rule per vehicle" (read only)
+
+
 def _n_fixed(n_substeps, batch) -> np.ndarray:
     if n_substeps is None:
-        return np.zeros(1, dtype=np.int64)
+        return _RULE
     if np.ndim(n_substeps) == 0:
         return np.array([int(n_substeps)], dtype=np.int64)
     return np.ascontiguousarray(np.broadcast_to(np.asarray(n_substeps, dtype=np.int64),
@@ -149,6 +159,17 @@ def rc_dynamic_step(state, u, dt_s: float, params: VehicleParams,
     `n_substeps` (int, or one per vehicle) and `transient` fix the substep schedule (see
     `step_from_targets`).
     """
+    if (n_substeps is None and transient is None and BACKEND == "numba" and dt_s > 0
+            and type(state) is np.ndarray and type(u) is np.ndarray and state.ndim == 2
+            and state.shape[1] == 8 and u.shape == (state.shape[0], 2)
+            and state.dtype == np.float64 and u.dtype == np.float64
+            and state.flags.c_contiguous and u.flags.c_contiguous
+            and state.shape[0] < PARALLEL_MIN_VEHICLES):
+        # the common call, (V, 8) states and (V, 2) commands: no broadcasting or copies
+        P, pshapes, e = _pack(params, effects)
+        if P is not None and e is not None:
+            return _kernel().step_commands(state, u, float(dt_s), float(t_s), P, e, _RULE, -1,
+                                           H_MAX_S)
     state = np.asarray(state, dtype=float)
     u = np.asarray(u, dtype=float)
     if dt_s <= 0:
@@ -211,12 +232,18 @@ def rc_dynamic_step_scalar(state: tuple, steer_u: float, throttle_u: float, dt_s
     if dt_s <= 0:
         return tuple(state)
     if BACKEND == "numba":
-        P, pshapes, e = _pack(params, effects)
-        if P is not None and e is not None:
+        last = _LAST_ROW
+        if last[0] is params and last[1] is effects:
+            row, e = last[2], last[3]
+        else:
+            P, _shapes, e = _pack(params, effects)
+            row = P[0] if P is not None and e is not None else None
+            _LAST_ROW[:] = [params, effects, row, e]
+        if row is not None:
             if type(state) is not tuple or len(state) != 8:
                 state = tuple(float(v) for v in state)
-            return _kernel().step_scalar(state, float(steer_u), float(throttle_u), float(dt_s),
-                                         float(t_s), P[0], e, H_MAX_S)
+            return (_K or _kernel()).step_scalar(state, float(steer_u), float(throttle_u),
+                                                 float(dt_s), float(t_s), row, e, H_MAX_S)
     return _ref.rc_dynamic_step_scalar(state, steer_u, throttle_u, dt_s, params, effects, t_s)
 
 

@@ -27,6 +27,9 @@ class RoverBody:
         self.u = (params.steer_trim, params.throttle_trim)
         # (t_cmd, steer, throttle): commands as sent; the applied one is u(t - delay)
         self.hist: deque = deque([(-math.inf, params.steer_trim, params.throttle_trim)])
+        # the first call loads (or, after an install, compiles) the model kernel: here, before
+        # the SITL's clock starts, not in its first paced step
+        rc_dynamic_step_scalar(self.state, self.u[0], self.u[1], 1e-3, params, effects, 0.0)
 
     def _clean(self, steer: float, thr: float) -> tuple[float, float]:
         p = self.params
