@@ -18,6 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from rover_common.progress import Progress, target_line
+
 TARGET_POSES_S = 2000.0
 TARGET_P99_MS = 2.0
 
@@ -29,6 +31,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--rate", type=float, default=120.0, help="Hz per rover in the fleet run")
     parser.add_argument("--duration", type=float, default=5.0, help="fleet run length (s)")
     parser.add_argument("--quick", action="store_true", help="short runs (smoke test)")
+    parser.add_argument("--quiet", action="store_true", help="no progress lines")
 
 
 def bench_pipeline(n: int, preset: str) -> dict:
@@ -146,13 +149,16 @@ def run(args) -> int:
     res: dict = {"targets": {"poses_per_s": TARGET_POSES_S, "p99_ms": TARGET_P99_MS}}
     print("mocap pipeline (in process, one rover, no network):")
     res["pipeline"] = {}
+    prog = Progress(7, "mocap bench", quiet=getattr(args, "quiet", False))
     for preset in ("clean", "gaussian", "outliers", "packet_loss"):
         r = bench_pipeline(n, preset)
+        prog.step(f"pipeline {preset}")
         res["pipeline"][preset] = r
         print(f"  {preset:<12} {r['poses_per_s']:9.0f} poses/s  ({r['us_per_pose']:.1f} us/pose)",
               flush=True)
     print("live, one rover, burst through a mocap-bridge process (zenoh loopback):", flush=True)
     r = bench_live_burst(live_n)
+    prog.step("live burst")
     res["live_one_rover"] = r
     print(f"  {r['received']}/{r['poses']} poses in {r['elapsed_s']:.2f} s: "
           f"{r['poses_per_s']:.0f} poses/s end to end", flush=True)
@@ -160,6 +166,7 @@ def run(args) -> int:
         print(f"fleet: {args.rovers} rovers at {args.rate:g} Hz for {dur:g} s, clean, "
               f"--dispatch {dispatch}:", flush=True)
         r = bench_fleet(args.rovers, args.rate, dur, dispatch)
+        prog.step(f"fleet, {dispatch} dispatch")
         res["fleet" if dispatch == "inline" else "fleet_queue_dispatch"] = r
         print(f"  offered {r['offered_poses_per_s']:.0f} poses/s, received {r['received']}/{r['sent']}",
               flush=True)
@@ -174,7 +181,12 @@ def run(args) -> int:
     res["meets_targets"] = {"poses_per_s": ok_rate, "in_process_p99": ok_lat,
                             "end_to_end_p99": (r["end_to_end_p99_ms"] or math.inf) < TARGET_P99_MS}
     res["elapsed_s"] = time.monotonic() - t0
-    print(f"targets (>= {TARGET_POSES_S:.0f} poses/s, p99 < {TARGET_P99_MS} ms): "
-          + ", ".join(f"{k} {'ok' if v else 'MISSED'}" for k, v in res["meets_targets"].items()))
+    print(target_line("pipeline, clean", res["pipeline"]["clean"]["poses_per_s"], TARGET_POSES_S,
+                      "poses/s") + ("" if r["received"] == r["sent"] else
+                                    f" (fleet lost {r['sent'] - r['received']} poses: NOT met)"))
+    print(target_line("fleet added latency in process, p99", r["in_process_p99_ms"] or math.inf,
+                      TARGET_P99_MS, "ms", higher_is_better=False))
+    print(target_line("fleet end to end, p99", r["end_to_end_p99_ms"] or math.inf,
+                      TARGET_P99_MS, "ms", higher_is_better=False))
     write_json(args, res)
     return 0

@@ -4,7 +4,8 @@ Runs the real SITL loop unpaced (as fast as it goes) for `--duration` simulated 
 the default streams (Rover SRn_ defaults, 1 Hz groups + 1 Hz HEARTBEAT) sent over a real UDP
 socket on loopback and ground truth published on a real Zenoh session at 120 Hz, the process
 pinned to one CPU. Side by side, in the same run: the physics step alone, and the loop without
-Zenoh. Target: >= 50x real time.
+Zenoh. Targets: >= 50x real time with default telemetry and Zenoh truth, >= 500x without
+Zenoh, and the paced run at `--paced-speedup` within 1 % of the asked real-time factor.
 
     rover-gcs bench sitl [--duration S] [--rate HZ] [--truth-hz HZ] [--no-zenoh]
     rover-sitl --bench [--duration S]
@@ -19,7 +20,11 @@ import time
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from rover_common.progress import Progress, target_line, target_met
+
 TARGET_X = 50.0
+TARGET_X_NO_ZENOH = 500.0
+TARGET_PACED_ERR_PCT = 1.0
 
 
 def add_arguments(parser) -> None:
@@ -33,6 +38,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--paced-speedup", type=float, default=20.0, metavar="K",
                         help="also run paced at this speedup and report the achieved real-time "
                              "factor (0 to skip)")
+    parser.add_argument("--quiet", action="store_true", help="no progress lines")
     parser.add_argument("--cpu", type=int, default=None,
                         help="CPU to pin to (default: the first one allowed)")
 
@@ -127,23 +133,28 @@ def run(args) -> int:
                      truth_hz=truth_hz, speedup=float("inf"), params_path=None)
     print(f"sitl bench: {duration:g} sim s per run, physics {rate:g} Hz, truth {truth_hz:g} Hz, "
           f"default MAVLink streams over UDP, pinned to cpu {cpu}", flush=True)
+    k = getattr(args, "paced_speedup", 20.0) or 0.0
+    prog = Progress(2 + (not no_zenoh) + (k > 0), "sitl bench", quiet=getattr(args, "quiet", False))
     res = {"physics_only": _physics_only(cfg, min(duration, 30.0))}
+    prog.step("physics alone")
     print(f"  physics step alone     {res['physics_only']['x_real_time']:8.1f} x real time "
           f"({res['physics_only']['us_per_step']:.1f} us/step)", flush=True)
     res["loop_no_zenoh"] = _measure(cfg, duration, False)
+    prog.step("loop without zenoh")
     r = res["loop_no_zenoh"]
     print(f"  SITL loop, no zenoh    {r['x_real_time']:8.1f} x real time "
           f"({r['x_real_time_cpu']:.1f} x per CPU second; drove {r['distance_m']:.1f} m)",
           flush=True)
     if not no_zenoh:
         res["loop_with_zenoh"] = _measure(cfg, duration, True)
+        prog.step("loop with zenoh")
         r = res["loop_with_zenoh"]
         print(f"  SITL loop + zenoh truth {r['x_real_time']:7.1f} x real time "
               f"({r['x_real_time_cpu']:.1f} x per CPU second; {r['truth_msgs']} truth, "
               f"{r['mavlink_msgs']} MAVLink out, {r['mavlink_in']} in)", flush=True)
-    k = getattr(args, "paced_speedup", 20.0) or 0.0
     if k > 0:
         r = _measure(cfg, min(duration, 10.0 * k), not no_zenoh, speedup=k)
+        prog.step("paced")
         r["rtf_error_pct"] = 100.0 * (r["x_real_time"] / k - 1.0)
         res[f"paced_speedup_{k:g}"] = r
         print(f"  paced --speedup {k:g}     {r['x_real_time']:8.2f} x real time achieved "
@@ -152,10 +163,18 @@ def run(args) -> int:
     res["x_real_time"] = main["x_real_time"]
     res["target_x"] = TARGET_X
     res["meets_target"] = main["x_real_time"] >= TARGET_X
-    print(f"sitl bench: {main['x_real_time']:.1f} simulated s per wall s with default telemetry "
-          f"(target >= {TARGET_X:g}x: {'met' if res['meets_target'] else 'NOT met'}; "
-          f"process CPU share {main['cpu_s'] / main['wall_s']:.0%}, other load on this core "
-          f"slows the wall figure)", flush=True)
+    print(f"sitl bench: process CPU share {main['cpu_s'] / main['wall_s']:.0%} (other load on "
+          f"this core slows the wall figures)", flush=True)
+    print(target_line("SITL with default telemetry" + ("" if no_zenoh else " + zenoh truth"),
+                      main["x_real_time"], TARGET_X, "x real time"), flush=True)
+    nz = res["loop_no_zenoh"]["x_real_time"]
+    res["meets_target_no_zenoh"] = target_met(nz, TARGET_X_NO_ZENOH)
+    print(target_line("SITL without zenoh", nz, TARGET_X_NO_ZENOH, "x real time"), flush=True)
+    if k > 0:
+        err = abs(res[f"paced_speedup_{k:g}"]["rtf_error_pct"])
+        res["meets_target_paced"] = target_met(err, TARGET_PACED_ERR_PCT, higher_is_better=False)
+        print(target_line(f"paced --speedup {k:g}, real-time factor error", err,
+                          TARGET_PACED_ERR_PCT, "%", higher_is_better=False), flush=True)
     if getattr(args, "json", None):
         from rover_common.jsonout import write_json
         write_json(args, res)

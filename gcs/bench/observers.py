@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from rover_common.progress import Progress
+
 from filters import registry
 from filters import thesis_params as T
 
@@ -252,10 +254,10 @@ def run(args) -> int:
         results = map(_run_cell, cells)
     plots: list = []
     try:
-        for i, (s, d, stats, e) in enumerate(results, 1):
+        prog = Progress(len(cells) * len(names), "observers bench")
+        for s, d, stats, e in results:
             sc[s][d], errs[s][d] = stats, e
-            print(f"[{i * len(names):3d}/{len(cells) * len(names)}] {s} / {d} done "
-                  f"({time.perf_counter() - t_start:5.1f} s)", flush=True)
+            prog.step(f"{s} / {d} done", n=len(names))
         if args.plots:
             jobs = [(s, errs[s], Path(args.plots)) for s in scen]
             plots = list(pool.map(_plot_one, jobs) if pool is not None else map(_plot_one, jobs))

@@ -19,6 +19,7 @@ import time
 import numpy as np
 
 from filters import registry
+from rover_common.progress import Progress, target_line
 from filters.params import FilterParams
 
 
@@ -169,6 +170,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--trials", type=int, default=100, help="batch size B")
     parser.add_argument("--repeats", type=int, default=3, help="best of this many runs")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--quiet", action="store_true", help="no progress lines")
 
 
 def run(args) -> int:
@@ -184,6 +186,7 @@ def run(args) -> int:
     print(f"load average at start: {os.getloadavg()[0]:.1f} (2 cores); wall / CPU microseconds")
     print(f"{'filter':<12} {'i':>3} {'us/step (B=1)':>16} {'us/trial-step (B=%d)' % args.trials:>22}"
           f" {'filterpy/this':>14}")
+    prog = Progress(len(registry.names()), "speed bench", quiet=getattr(args, "quiet", False))
     for name in registry.names():
         s, s_cpu = time_single(name, ys1, u1, args.repeats)
         bt, bt_cpu = time_batched(name, ysb, ub, args.repeats)
@@ -193,6 +196,7 @@ def run(args) -> int:
                                 "cpu_us_per_trial_step_batched": bt_cpu}
         print(f"{name:<12} {n_iter:>3} {s:>7.2f} / {s_cpu:6.2f} {bt:>11.3f} / {bt_cpu:6.3f}"
               f" {fp / s:>14.2f}", flush=True)
+        prog.step(name)
     print(f"{'filterpy EKF':<12} {1:>3} {fp:>7.2f} / {fp_cpu:6.2f}")
     f = res["filters"]
     ratios = {"filterpy_over_ekf": fp / f["ekf"]["us_per_step"],
@@ -208,15 +212,14 @@ def run(args) -> int:
     res["load_average"] = os.getloadavg()[0]
     res["elapsed_s"] = time.perf_counter() - t_start
 
-    def met(k):
-        return "met" if targets[k] else "NOT met"
-
-    print(f"\nfilterpy EKF / our EKF (B=1): {ratios['filterpy_over_ekf']:.2f}x (target >= 3: "
-          f"{met('ekf_3x_faster_than_filterpy')})")
-    print(f"our EKF-B-adp (i=2) / filterpy EKF: {ratios['ekf_b_adp_i2_over_filterpy']:.2f} "
-          f"(target <= 1: {met('ekf_b_adp_i2_not_slower_than_filterpy')})")
-    print(f"our EKF batched: {ratios['ekf_batched_us_per_trial_step']:.3f} us wall, "
-          f"{ratios['ekf_batched_cpu_us_per_trial_step']:.3f} us CPU per trial-step (target <= 1: "
-          f"wall {met('ekf_batched_le_1us')}, CPU {met('ekf_batched_cpu_le_1us')})")
+    print()
+    print(target_line("filterpy EKF / our EKF (B=1)", ratios["filterpy_over_ekf"], 3.0, "x"))
+    print(target_line("our EKF-B-adp (i=2) / filterpy EKF", ratios["ekf_b_adp_i2_over_filterpy"],
+                      1.0, higher_is_better=False))
+    print(target_line("our EKF batched, wall per trial-step",
+                      ratios["ekf_batched_us_per_trial_step"], 1.0, "us", higher_is_better=False))
+    print(target_line("our EKF batched, CPU per trial-step",
+                      ratios["ekf_batched_cpu_us_per_trial_step"], 1.0, "us",
+                      higher_is_better=False))
     write_json(args, res)
     return 0
