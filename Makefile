@@ -12,6 +12,8 @@ $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --disable-pip-version-check -q --upgrade pip
 	$(PY) -m pip install --disable-pip-version-check -q -e '.[test]'
+	# compile the model kernel once into its numba cache, so no test or process pays it
+	$(PY) -c "from rover_model.dynamics import warm_up; warm_up()"
 	@touch $(STAMP)
 
 venv: $(STAMP)

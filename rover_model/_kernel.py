@@ -303,6 +303,7 @@ def _grid_rows(out, x0, u, ub, dt_s, t0_s, P, e, n_fixed, m, frac, delayed, tran
     n = u.shape[1]
     for i in range(lo, hi):
         p = P[i] if P.shape[0] > 1 else P[0]
+        n_i = n_fixed[i] if n_fixed.shape[0] > 1 else n_fixed[0]
         s = (x0[i, 0], x0[i, 1], x0[i, 2], x0[i, 3], x0[i, 4], x0[i, 5], x0[i, 6], x0[i, 7])
         for j in range(8):
             out[i, 0, j] = s[j]
@@ -332,7 +333,7 @@ def _grid_rows(out, x0, u, ub, dt_s, t0_s, P, e, n_fixed, m, frac, delayed, tran
                     tr = -1
                 d_tgt, w_tgt = _targets(us, ut, p, e, ta)
                 s = _step1(s[0], s[1], s[2], s[3], s[4], s[5], s[6], s[7], d_tgt, w_tgt, hs,
-                           p, e, n_fixed, tr, h_max)
+                           p, e, n_i, tr, h_max)
             for j in range(8):
                 out[i, k + 1, j] = s[j]
 

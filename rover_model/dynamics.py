@@ -146,6 +146,15 @@ def _trans(transient) -> int:
     return -1 if transient is None else (1 if transient else 0)
 
 
+def substeps_each(dt_s: float, vx, rw, params: VehicleParams) -> np.ndarray:
+    """RK4 substeps per `dt_s` step that the stiffness rule asks for, one per element of the
+    broadcast of vx (m/s), rw (m/s) and any array-valued parameters: the per-vehicle
+    counts `simulate_grid` / `step_from_targets` accept as `n_substeps`."""
+    rate = local_rate(np.asarray(vx, float), np.asarray(rw, float), params, np)
+    h = np.minimum(H_MAX_S, _ref._STIFF_GAIN / rate)
+    return np.maximum(1, np.ceil(dt_s / h - 1e-9)).astype(np.int64)
+
+
 # --- the public integrators --------------------------------------------------------------------
 
 def rc_dynamic_step(state, u, dt_s: float, params: VehicleParams,
@@ -248,7 +257,7 @@ def rc_dynamic_step_scalar(state: tuple, steer_u: float, throttle_u: float, dt_s
 
 
 def simulate_grid(x0, u, dt_s: float, params: VehicleParams, effects: Effects = NO_EFFECTS,
-                  t0_s: float = 0.0, u_before=None, n_substeps: int | None = None,
+                  t0_s: float = 0.0, u_before=None, n_substeps=None,
                   command_transients: bool = False) -> np.ndarray:
     """Open-loop run on a regular grid: commands u[k] held over [t_k, t_k + dt).
 
@@ -258,13 +267,14 @@ def simulate_grid(x0, u, dt_s: float, params: VehicleParams, effects: Effects = 
     A fixed `n_substeps` with `command_transients` (a steering transient substep exactly where
     the vehicle's applied steering command changes) makes the result a smooth function of the
     parameters and start states (what a fit needs); the default adapts both to each
-    vehicle's state.
+    vehicle's state. `n_substeps` is an int or one per vehicle (broadcast to the batch, e.g.
+    `substeps_each` per segment), so a segment at standstill does not set the others' count.
     """
     x = np.asarray(x0, dtype=float)
     u = np.asarray(u, dtype=float)
     first = u[..., 0, :] if u_before is None else np.asarray(u_before, dtype=float)
     pk = _packed_for(params, effects, x.shape[:-1], u.shape[:-2], first.shape[:-1])
-    if pk is None or (n_substeps is not None and np.ndim(n_substeps) != 0):
+    if pk is None:
         return _ref.simulate_grid(x0, u, dt_s, params, effects, t0_s, u_before, n_substeps,
                                   command_transients)
     P, e, batch = pk
@@ -278,7 +288,7 @@ def simulate_grid(x0, u, dt_s: float, params: VehicleParams, effects: Effects = 
     if frac < 1e-9:
         frac = 0.0
     K = _kernel()
-    nf = 0 if n_substeps is None else int(n_substeps)
+    nf = _n_fixed(n_substeps, batch)
     args = (xs, us, ub, float(dt_s), float(t0_s), P, e, nf, m, float(frac), bool(delay > 0),
             bool(command_transients), H_MAX_S)
     nt = _threads(xs.shape[0])
@@ -324,24 +334,23 @@ def simulate_log(t_s, u, params: VehicleParams, effects: Effects = NO_EFFECTS,
     return out
 
 
-def warm_up() -> float:
-    """Compile (or load from the on-disk cache) every kernel entry point; returns seconds.
+def warm_up() -> None:
+    """Compile (or load from the on-disk cache) every kernel entry point.
 
     A process calls it once at start where the first integration must not pay the compile
-    (the SITL before it starts its clock; CI before the tests)."""
-    import time
-
-    t0 = time.perf_counter()
+    (the SITL before it starts its clock; an install step before the tests)."""
     from .vehicle import VehicleParams as _V
     p = _V()
     x = np.zeros((2, 8))
     u = np.tile([1600.0, 1600.0], (2, 1))
     rc_dynamic_step_scalar((0.0,) * 8, 1600.0, 1600.0, 0.01, p)
     rc_dynamic_step(x, u, 0.05, p)
+    rc_dynamic_step(x[:1], u[:1], 0.05, p, n_substeps=2, transient=True)
     step_from_targets(x, np.zeros(2), np.zeros(2), 0.05, p)
     simulate_grid(x, np.tile(u[:, None], (1, 3, 1)), 0.05, p)
     if BACKEND == "numba" and _kernel().num_threads() > 1:
         big = np.zeros((PARALLEL_MIN_VEHICLES, 8))
-        rc_dynamic_step(big, np.broadcast_to(u[0], big.shape[:1] + (2,)), 0.05, p)
+        ub = np.ascontiguousarray(np.broadcast_to(u[0], (big.shape[0], 2)))
+        rc_dynamic_step(big, ub, 0.05, p)
+        step_from_targets(big, ub[:, 0] * 0, ub[:, 0] * 0, 0.05, p)
         simulate_grid(big, np.broadcast_to(u[0], (big.shape[0], 2, 2)), 0.05, p)
-    return time.perf_counter() - t0

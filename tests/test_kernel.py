@@ -177,3 +177,18 @@ def test_numpy_backend_serves_the_same_interface():
         D.BACKEND = old
     np.testing.assert_allclose(a, b, rtol=TOL, atol=TOL)
     np.testing.assert_allclose(s, a[0], rtol=TOL, atol=TOL)
+
+
+def test_per_vehicle_substep_counts_on_a_grid():
+    p = _profiles()[1]
+    rng = np.random.default_rng(8)
+    v = 4
+    x0 = _start_states(rng, v)
+    u = _commands(p, rng, (v, 12))
+    ns = D.substeps_each(0.05, x0[:, 3], p.r_wheel * x0[:, 6], p)
+    assert ns.shape == (v,) and ns.min() >= 1
+    assert int(ns.max()) == D.substeps_for(0.05, x0[:, 3], p.r_wheel * x0[:, 6], p)
+    g = D.simulate_grid(x0, u, 0.05, p, ALL, 0.0, None, ns, True)
+    for i in range(v):
+        ref = R.simulate_grid(x0[i], u[i], 0.05, p, ALL, 0.0, None, int(ns[i]), True)
+        np.testing.assert_allclose(g[i], ref, rtol=TOL, atol=TOL)
