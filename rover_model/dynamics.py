@@ -35,8 +35,10 @@ from .vehicle import VehicleParams
 
 H_MAX_S = _ref.H_MAX_S
 """Longest RK4 body substep (s); read at every call (a test halves it)."""
-PARALLEL_MIN_VEHICLES = 4096
-"""Batches at least this large are split over numba's threads (both cores)."""
+PARALLEL_MIN_VEHICLES = 1024
+"""Single steps of batches at least this large are split over numba's threads (both cores)."""
+PARALLEL_MIN_WORK = 16384
+"""Grid runs of at least this many vehicle-steps (and 8 vehicles) are split over the threads."""
 
 # numba is a dependency; the reference serves where it is not installed. Importing numba
 # takes about a second, so it happens at the first integration, not at import.
@@ -124,10 +126,11 @@ def _packed_for(params, effects, *shapes):
     return P, e, batch
 
 
-def _threads(v: int) -> int:
-    if v < PARALLEL_MIN_VEHICLES:
+def _threads(v: int, work: int | None = None) -> int:
+    """Threads for a batch of `v` vehicles (`work` vehicle-steps on a grid)."""
+    if (v < PARALLEL_MIN_VEHICLES) if work is None else (v < 8 or work < PARALLEL_MIN_WORK):
         return 1
-    return max(1, int(_kernel().num_threads()))
+    return max(1, min(int(_kernel().num_threads()), v))
 
 
 _RULE = np.zeros(1, dtype=np.int64)  # "the stiffness rule per vehicle" (read only)
@@ -291,7 +294,7 @@ def simulate_grid(x0, u, dt_s: float, params: VehicleParams, effects: Effects = 
     nf = _n_fixed(n_substeps, batch)
     args = (xs, us, ub, float(dt_s), float(t0_s), P, e, nf, m, float(frac), bool(delay > 0),
             bool(command_transients), H_MAX_S)
-    nt = _threads(xs.shape[0])
+    nt = _threads(xs.shape[0], xs.shape[0] * n)
     out = K.grid(*args) if nt == 1 else K.grid_par(*args, nt)
     return out.reshape(batch + (n + 1, 8))
 
@@ -354,3 +357,5 @@ def warm_up() -> None:
         rc_dynamic_step(big, ub, 0.05, p)
         step_from_targets(big, ub[:, 0] * 0, ub[:, 0] * 0, 0.05, p)
         simulate_grid(big, np.broadcast_to(u[0], (big.shape[0], 2, 2)), 0.05, p)
+        simulate_grid(big, np.broadcast_to(u[0], (big.shape[0], 2, 2)), 0.05, p, n_substeps=2,
+                      command_transients=True)
