@@ -40,6 +40,8 @@ def add_arguments(p) -> None:
     p.add_argument("--dt-s", type=float, default=0.05, help="batched step (default 0.05 s)")
     p.add_argument("--repeats", type=int, default=3, help="best of this many runs (default 3)")
     p.add_argument("--sizes", default="1,100,10000", help="batch sizes (default 1,100,10000)")
+    p.add_argument("--budget-s", type=float, default=0.6,
+                   help="seconds of stepping per timed run (default 0.6)")
     p.add_argument("--no-compile", action="store_true",
                    help="skip the compile/start-up measurement in child processes")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
@@ -124,8 +126,9 @@ def run(args) -> int:
     from rover_model import dynamics_ref as R
     from rover_model.vehicle import load_vehicle
 
-    if args.repeats < 1 or args.dt_s <= 0:
-        print("rover-gcs bench kernel: error: --repeats >= 1 and --dt-s > 0", file=sys.stderr)
+    if args.repeats < 1 or args.dt_s <= 0 or args.budget_s <= 0:
+        print("rover-gcs bench kernel: error: --repeats >= 1, --dt-s > 0 and --budget-s > 0",
+              file=sys.stderr)
         return 2
     try:
         sizes = [int(s) for s in args.sizes.split(",") if s.strip()]
@@ -153,12 +156,11 @@ def run(args) -> int:
         res["start"] = {"cold_first_call_s": cold[0], "cold_all_entry_points_s": cold[1],
                         "cold_process_s": cold[2], "cached_first_call_s": warm[0],
                         "cached_all_entry_points_s": warm[1], "cached_process_s": warm[2]}
-    D.warm_up()
     print(f"{'case':<18}{'numpy ns/veh-step':>19}{'compiled ns/veh-step':>22}{'ratio':>9}",
           flush=True)
     for v in sizes:
         x0, u = _fleet(params, v, rng)
-        budget = 0.6
+        budget = args.budget_s
         t_np = _time_batched(R.rc_dynamic_step, x0, u, args.dt_s, params, eff, budget, args.repeats)
         prog.step(f"numpy, {v} vehicles")
         t_k = _time_batched(D.rc_dynamic_step, x0, u, args.dt_s, params, eff, budget, args.repeats)
@@ -168,9 +170,9 @@ def run(args) -> int:
         res["rows"][f"batched_{v}"] = row
         print(f"{'batched ' + str(v):<18}{row['numpy_ns']:>19.0f}{row['compiled_ns']:>22.0f}"
               f"{row['ratio']:>8.1f}x", flush=True)
-    t_np = _time_scalar(R.rc_dynamic_step_scalar, params, eff, 0.5, args.repeats)
+    t_np = _time_scalar(R.rc_dynamic_step_scalar, params, eff, args.budget_s, args.repeats)
     prog.step("numpy scalar")
-    t_k = _time_scalar(D.rc_dynamic_step_scalar, params, eff, 0.5, args.repeats)
+    t_k = _time_scalar(D.rc_dynamic_step_scalar, params, eff, args.budget_s, args.repeats)
     prog.step("compiled scalar")
     row = {"vehicles": 1, "numpy_ns": t_np * 1e9, "compiled_ns": t_k * 1e9, "ratio": t_np / t_k}
     res["rows"]["scalar"] = row
