@@ -14,6 +14,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from rover_common.cli import ArgumentParser
 from rover_common.jsonout import to_json_text, write_json  # noqa: F401  (re-exported)
 
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -78,7 +79,7 @@ def main(argv: list[str] | None = None) -> int:
         print(_usage(), file=sys.stderr)
         return 2
     mod = _load(table, name)
-    parser = argparse.ArgumentParser(prog=prog, description=table[name][1])
+    parser = ArgumentParser(prog=prog, description=table[name][1])
     parser.add_argument("--json", metavar="PATH", help="write the result object as JSON here")
     mod.add_arguments(parser)
     args = parser.parse_args(rest)

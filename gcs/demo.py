@@ -1,8 +1,8 @@
 """`rover-gcs demo`: SITL + mocap bridge + GCS on loopback, one path-tracking trial.
 
-    rover-gcs demo [--duration 60] [--speedup 10] [--filter ekf_b_adp] [--controller stanley]
+    rover-gcs demo [--duration-s 60] [--speedup 10] [--filter ekf_b_adp] [--controller stanley]
                    [--disturbance outliers] [--transport udp|tcp] [--json OUT.json]
-                   [--effects FILE.yaml] [--vehicle-sitl PROFILE]
+                   [--effects FILE.yaml] [--vehicle PROFILE] [--vehicle-sitl PROFILE]
 
 Starts `rover-sitl` (zenoh listener on a free port; MAVLink to the GCS's `udpin:` port, or TCP),
 `mocap-bridge --source sitl` (connects to it) and `rover-gcs run` as a subprocess (the same
@@ -20,30 +20,34 @@ import sys
 import time
 from pathlib import Path
 
+from rover_common.cli import NON_NEGATIVE, POSITIVE, SPEEDUP, add_flag, finite_float, int_range
+
 DEFAULT_PATH = "sine:amplitude=1,wavelength=8,length=32"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--duration", type=float, default=60.0, metavar="S",
-                   help="trial length in simulated seconds (default 60; 0 = the whole path)")
-    p.add_argument("--speedup", type=float, default=10.0, metavar="K", help="SITL speedup (default 10)")
+    add_flag(p, "--duration-s", "--duration", dest="duration", type=NON_NEGATIVE, default=60.0, metavar="S",
+             help="trial length in simulated seconds (default 60; 0 = the whole path)")
+    p.add_argument("--speedup", type=SPEEDUP, default=10.0, metavar="K", help="SITL speedup (default 10)")
     p.add_argument("--filter", default="ekf_b_adp", help="filter (default ekf_b_adp)")
     p.add_argument("--controller", default="stanley", help="controller (default stanley)")
     p.add_argument("--disturbance", default="outliers",
                    help="mocap disturbance preset: clean, gaussian, outliers, packet_loss (default outliers)")
     p.add_argument("--path", default=DEFAULT_PATH, help=f"path spec (default {DEFAULT_PATH})")
-    p.add_argument("--seed", type=int, default=1, help="seed of the SITL and the bridge")
+    p.add_argument("--seed", type=int_range(0, 2**32 - 1), default=1, help="seed of the SITL and the bridge")
     p.add_argument("--transport", choices=("udp", "tcp"), default="udp",
                    help="MAVLink link: udp (SITL --udp-out to the GCS's udpin port) or tcp")
-    p.add_argument("--mocap-rate", type=float, default=10.0, metavar="HZ",
-                   help="bridge output rate in sim time (default 10 Hz, the thesis's 0.1 s sampling "
+    add_flag(p, "--mocap-rate-hz", "--mocap-rate", dest="mocap_rate", type=finite_float(0.0, 1000.0),
+             default=10.0, metavar="HZ", help="bridge output rate in sim time (default 10 Hz, the thesis's 0.1 s sampling "
                         "the filters are tuned for; 0 = every SITL truth sample)")
-    p.add_argument("--truth-hz", type=float, default=20.0, metavar="HZ",
+    p.add_argument("--truth-hz", type=finite_float(1.0, 1000.0), default=20.0, metavar="HZ",
                    help="SITL truth rate the bridge samples (default 20 Hz: 2 per 10 Hz mocap frame; "
                         "less work for the bridge at high speedup on a loaded machine)")
     p.add_argument("--effects", metavar="FILE",
                    help="hidden unmodelled effects YAML for the SITL only (it plays the real rover; the GCS "
                         "does not know them; see config/effects/)")
+    p.add_argument("--vehicle", metavar="PROFILE",
+                   help="vehicle model profile name or YAML for the SITL and the GCS (default dcsc_rover)")
     p.add_argument("--vehicle-sitl", metavar="PROFILE",
                    help="vehicle profile name or YAML for the SITL only (default: the SITL's own default)")
     p.add_argument("--sitl-truth-log", action="store_true",
@@ -52,8 +56,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--runs", default="runs", metavar="DIR", help="parent of the run directory")
     p.add_argument("--config", metavar="FILE", help="GCS config YAML passed to rover-gcs run")
     p.add_argument("--quiet", action="store_true", help="no child output")
-    p.add_argument("--timeout", type=float, default=None, metavar="S",
-                   help="wall-clock limit for the trial (default: from duration and speedup)")
+    add_flag(p, "--timeout-s", "--timeout", dest="timeout", type=POSITIVE, default=None, metavar="S",
+             help="wall-clock limit for the trial (default: from duration and speedup)")
 
 
 def run(args) -> int:
@@ -87,23 +91,25 @@ def run(args) -> int:
                         "--start", f"{x0:.6f},{y0:.6f},{yaw0:.6f}", "--truth-hz", f"{args.truth_hz:g}")
     if args.effects:
         sitl_argv += ["--effects", args.effects]
-    if args.vehicle_sitl:
-        sitl_argv += ["--vehicle", args.vehicle_sitl]
+    if args.vehicle_sitl or args.vehicle:
+        sitl_argv += ["--vehicle", args.vehicle_sitl or args.vehicle]
     if args.sitl_truth_log:
         sitl_argv += ["--truth-log", str(run_dir / "sitl_truth_log.csv")]
     bridge_argv = command("mocap-bridge", "--source", "sitl", "--name", name, "--preset", args.disturbance,
                           "--seed", str(args.seed), "--zenoh-connect", zep)
     if args.mocap_rate:
-        bridge_argv += ["--rate", f"{args.mocap_rate:g}"]
+        bridge_argv += ["--rate-hz", f"{args.mocap_rate:g}"]
     gcs_json = run_dir / "gcs_result.json"
     gport = free_tcp_port()
-    gcs_argv = command("rover-gcs", "run", "--vehicle", gcs_conn, "--zenoh-connect", zep,
+    gcs_argv = command("rover-gcs", "run", "--master", gcs_conn, "--zenoh-connect", zep,
                        "--zenoh-listen", f"tcp/127.0.0.1:{gport}", "--name", name,
                        "--path", args.path, "--filter", args.filter, "--controller", args.controller,
-                       "--duration", f"{args.duration:g}", "--speedup", f"{args.speedup:g}",
+                       "--duration-s", f"{args.duration:g}", "--speedup", f"{args.speedup:g}",
                        "--run-dir", str(run_dir), "--json", str(gcs_json), "--profile", "sitl")
     if args.config:
         gcs_argv += ["--config", args.config]
+    if args.vehicle:
+        gcs_argv += ["--vehicle", args.vehicle]
     result: dict = {}
     code = 1
     stop = {"sig": None}
@@ -154,7 +160,7 @@ def run(args) -> int:
                 "filter": args.filter, "controller": args.controller, "disturbance": args.disturbance,
                 "transport": args.transport, "exit_reason": s.get("exit_reason"), "gcs_exit_code": gcs_code,
                 "hold_events": s.get("hold_events"), "wall_s": time.monotonic() - t0,
-                "sitl_effects": args.effects, "sitl_vehicle": args.vehicle_sitl,
+                "sitl_effects": args.effects, "sitl_vehicle": args.vehicle_sitl or args.vehicle,
             }
             expect = min(s.get("path_length_m") or 0.0, (s.get("v_ref_mps") or 0.4) * (s.get("duration_s") or 0.0))
             result["progress_m"] = s.get("progress_m")

@@ -24,6 +24,7 @@ from pathlib import Path
 from mocap_bridge.config import (BridgeConfig, NatNetConfig, RoverEntry, load_config_file,
                                  replace, resolve_disturbance)
 from mocap_bridge.disturbances import PRESETS
+from rover_common.cli import ArgumentParser, add_flag, finite_float, int_range
 from rover_common.config import ConfigError
 from rover_common.zenoh_session import add_zenoh_args, endpoints_from_args, open_session, pose_key
 
@@ -31,7 +32,7 @@ DEFAULT_NAME = "rover1"
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = ArgumentParser(
         prog="mocap-bridge",
         description="Motion-capture bridge: reads poses (SITL truth, a log replay or OptiTrack "
                     "NatNet), applies the configured disturbances (thesis 5.2) and publishes "
@@ -45,20 +46,22 @@ def build_parser() -> argparse.ArgumentParser:
                    help="disturbance preset (default clean, or the config file's)")
     p.add_argument("--config", metavar="FILE",
                    help="bridge YAML (top-level 'bridge:') or disturbance YAML ('disturbance:')")
-    p.add_argument("--rate", type=float, metavar="HZ", help="decimate the output to at most HZ")
-    p.add_argument("--latency", type=float, metavar="S", help="added latency (s)")
-    p.add_argument("--drop-prob", type=float, metavar="P", help="independent frame-drop probability")
-    p.add_argument("--seed", type=int, default=None, help="random seed (default 0)")
+    add_flag(p, "--rate-hz", "--rate", dest="rate", type=finite_float(0.0, 10000.0, lo_open=True), metavar="HZ",
+             help="decimate the output to at most HZ")
+    add_flag(p, "--latency-s", "--latency", dest="latency", type=finite_float(0.0, 10.0), metavar="S",
+             help="added latency (s, 0-10)")
+    p.add_argument("--drop-prob", type=finite_float(0.0, 1.0), metavar="P", help="independent frame-drop probability")
+    p.add_argument("--seed", type=int_range(0, 2**32 - 1), default=None, help="random seed (default 0)")
     p.add_argument("--metadata", choices=("receive_only", "full"), default=None,
                    help="receive_only: stamps on receipt, t_capture null, seq counts published "
                         "messages; full: source frame numbers and capture times passed through")
     p.add_argument("--debug-fields", action="store_true",
                    help="add outlier/stale/t_source to each message (a real mocap knows none)")
     p.add_argument("--log", metavar="FILE", help="pose log to replay (--source replay)")
-    p.add_argument("--replay-speed", type=float, metavar="K", default=None,
+    p.add_argument("--replay-speed", type=finite_float(0.0, 1000.0), metavar="K", default=None,
                    help="replay at K x recorded speed (default 1; 0 = as fast as possible)")
-    p.add_argument("--replay-delay", type=float, metavar="S", default=0.5,
-                   help="wait S seconds after the ready line before replaying (subscribers connect)")
+    add_flag(p, "--replay-delay-s", "--replay-delay", dest="replay_delay", type=finite_float(0.0, 600.0),
+             metavar="S", default=0.5, help="wait S seconds after the ready line before replaying (subscribers connect)")
     p.add_argument("--natnet-server", metavar="HOST:PORT", help="Motive command address (natnet)")
     p.add_argument("--natnet-local", metavar="IP", help="local interface address (natnet)")
     p.add_argument("--natnet-multicast", action="store_true",
@@ -66,9 +69,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dispatch", choices=("inline", "queue"), default="inline",
                    help="inline: process each pose on the receiving thread (default, lowest "
                         "latency); queue: hand it to the loop thread")
-    p.add_argument("--duration", type=float, metavar="S", help="exit 0 after S wall seconds")
-    p.add_argument("--stats-interval", type=float, metavar="S", default=None,
-                   help="log statistics to stderr every S seconds (default 5; 0 = only at exit)")
+    add_flag(p, "--duration-s", "--duration", dest="duration", type=finite_float(0.0, lo_open=True), metavar="S",
+             help="exit 0 after S wall seconds")
+    add_flag(p, "--stats-interval-s", "--stats-interval", dest="stats_interval", type=finite_float(0.0),
+             metavar="S", default=None, help="log statistics to stderr every S seconds (default 5; 0 = only at exit)")
     p.add_argument("--stats-json", metavar="PATH", help="write the final statistics as JSON")
     add_zenoh_args(p)
     p.add_argument("--no-auto-listen", action="store_true",

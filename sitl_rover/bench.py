@@ -19,13 +19,15 @@ import time
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from rover_common.cli import POSITIVE, add_flag, finite_float
+
 TARGET_X = 50.0
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("--duration", type=float, default=60.0, metavar="S",
+    add_flag(parser, "--duration-s", "--duration", dest="duration", type=POSITIVE, default=60.0, metavar="S",
                         help="simulated seconds per measurement (default 60)")
-    parser.add_argument("--rate", type=float, default=240.0, metavar="HZ", help="physics rate")
+    add_flag(parser, "--rate-hz", "--rate", dest="rate", type=finite_float(50.0, 10000.0), default=240.0, metavar="HZ", help="physics rate")
     parser.add_argument("--truth-hz", type=float, default=120.0, metavar="HZ")
     parser.add_argument("--vehicle", default="dcsc_rover", metavar="PROFILE")
     parser.add_argument("--effects", default=None, metavar="FILE")
@@ -114,8 +116,9 @@ def _physics_only(cfg, duration_s: float) -> dict:
 
 def run(args) -> int:
     from rover_model.effects import load_effects
-    from .sim import SitlConfig
     from rover_model.vehicle import load_vehicle
+
+    from .sim import SitlConfig
 
     duration = getattr(args, "duration", None) or 60.0
     rate = getattr(args, "rate", 240.0) or 240.0

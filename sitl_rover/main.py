@@ -13,6 +13,7 @@ parameter file, a bad profile, a port in use) exit 2 with a message on stderr.
 from __future__ import annotations
 
 import argparse
+import math
 import signal
 import socket
 import sys
@@ -29,6 +30,8 @@ def _floats(text: str, n: int, what: str) -> tuple[float, ...]:
         raise argparse.ArgumentTypeError(f"{what}: expected {n} comma-separated numbers") from None
     if len(vals) != n:
         raise argparse.ArgumentTypeError(f"{what}: expected {n} comma-separated numbers")
+    if not all(math.isfinite(v) for v in vals):
+        raise argparse.ArgumentTypeError(f"{what}: numbers must be finite, got {text!r}")
     return vals
 
 
@@ -59,23 +62,24 @@ def _say(line: str) -> None:
 
 
 def build_parser(prog: str = "rover-sitl") -> argparse.ArgumentParser:
+    from rover_common.cli import ArgumentParser, PORT, SPEEDUP, add_flag, finite_float, int_range
     from rover_common.zenoh_session import add_zenoh_args
 
-    ap = argparse.ArgumentParser(prog=prog, description="Software-in-the-loop ArduPilot Rover "
+    ap = ArgumentParser(prog=prog, description="Software-in-the-loop ArduPilot Rover "
                                  "(RC dynamic model behind a MAVLink endpoint; truth on Zenoh)")
     ap.add_argument("--name", default="rover1", help="vehicle name (zenoh key rover/<name>/truth)")
-    ap.add_argument("--instance", "-I", type=int, default=0,
+    ap.add_argument("--instance", "-I", type=int_range(0, 255), default=0,
                     help="instance N: default TCP port 5760+10N, zenoh 7447+10N")
-    ap.add_argument("--tcp", type=int, default=None, metavar="PORT",
+    ap.add_argument("--tcp", type=PORT, default=None, metavar="PORT",
                     help="TCP server port (default 5760+10*instance; 0 = any free port)")
     ap.add_argument("--no-tcp", action="store_true", help="no TCP server")
     ap.add_argument("--udp-out", type=_hostport, default=None, metavar="HOST:PORT",
                     help="send telemetry to a GCS listening there (e.g. 127.0.0.1:14550) and "
                          "accept its replies")
-    ap.add_argument("--sysid", type=int, default=None, metavar="N",
+    ap.add_argument("--sysid", type=int_range(1, 255), default=None, metavar="N",
                     help="set SYSID_THISMAV (1..255) for this run, like ArduPilot's --sysid")
-    ap.add_argument("--speedup", type=float, default=1.0, help="sim seconds per wall second")
-    ap.add_argument("--seed", type=int, default=0, help="random seed (the model itself is "
+    ap.add_argument("--speedup", type=SPEEDUP, default=1.0, help="sim seconds per wall second (0.01-1000)")
+    ap.add_argument("--seed", type=int_range(0, 2**32 - 1), default=0, help="random seed (the model itself is "
                     "deterministic; reserved for stochastic extensions)")
     ap.add_argument("--vehicle", default="dcsc_rover", metavar="PROFILE",
                     help="vehicle profile name or YAML path")
@@ -90,12 +94,12 @@ def build_parser(prog: str = "rover-sitl") -> argparse.ArgumentParser:
                     metavar="LAT,LON,ALT", help="origin of the local frame (deg, deg, m)")
     ap.add_argument("--start", type=lambda s: _floats(s, 3, "--start"), default=(0.0, 0.0, 0.0),
                     metavar="X,Y,YAW", help="initial ENU pose (m, m, rad CCW from east)")
-    ap.add_argument("--rate", type=float, default=240.0, metavar="HZ",
-                    help="physics rate (default 240 Hz, >= 200 recommended)")
-    ap.add_argument("--truth-hz", type=float, default=120.0, metavar="HZ",
+    add_flag(ap, "--rate-hz", "--rate", dest="rate", type=finite_float(50.0, 10000.0), default=240.0, metavar="HZ",
+             help="physics rate (default 240 Hz, >= 200 recommended)")
+    ap.add_argument("--truth-hz", type=finite_float(1.0, 10000.0), default=120.0, metavar="HZ",
                     help="truth publication rate in sim time (default 120)")
-    ap.add_argument("--duration", type=float, default=None, metavar="S",
-                    help="exit after S simulated seconds")
+    add_flag(ap, "--duration-s", "--duration", dest="duration", type=finite_float(0.0, lo_open=True), default=None,
+             metavar="S", help="exit after S simulated seconds")
     ap.add_argument("--script", default=None, metavar="CSV",
                     help="scripted GCS: CSV t,steer_pwm,throttle_pwm applied as RC overrides at "
                          "those boot times (MANUAL, armed at start; re-sent at 10 Hz)")

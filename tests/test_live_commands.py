@@ -26,13 +26,13 @@ def gcs(*args, timeout=60):
 def test_bad_config_and_flags_are_clear_errors(tmp_path):
     bad = tmp_path / "g.yaml"
     bad.write_text("gcs:\n  control_rate_hz: 10\n  bogus_key: 1\n")
-    r = gcs("run", "--vehicle", "none", "--dry-run", "--config", str(bad), "--run-dir", str(tmp_path / "r"))
+    r = gcs("run", "--master", "none", "--dry-run", "--config", str(bad), "--run-dir", str(tmp_path / "r"))
     assert r.returncode == 2 and "bogus_key" in r.stderr
-    r = gcs("run", "--vehicle", "none", "--dry-run", "--controller", "nope", "--run-dir", str(tmp_path / "r2"))
+    r = gcs("run", "--master", "none", "--dry-run", "--controller", "nope", "--run-dir", str(tmp_path / "r2"))
     assert r.returncode != 0 and "nope" in (r.stderr + r.stdout)
-    r = gcs("run", "--vehicle", "none", "--run-dir", str(tmp_path / "r3"))
+    r = gcs("run", "--master", "none", "--run-dir", str(tmp_path / "r3"))
     assert r.returncode == 1 and "--dry-run" in r.stderr
-    r = gcs("run", "--vehicle", "none", "--dry-run", "--profile", "nosuch", "--run-dir", str(tmp_path / "r4"))
+    r = gcs("run", "--master", "none", "--dry-run", "--profile", "nosuch", "--run-dir", str(tmp_path / "r4"))
     assert r.returncode == 2 and "nosuch" in r.stderr
 
 
@@ -42,7 +42,7 @@ def test_check_reports_and_dry_run_sends_nothing(tmp_path):
         st.start_sitl()
         st.start_bridge("outliers")
         out = tmp_path / "check.json"
-        r = gcs("check", "--vehicle", st.gcs_conn, "--zenoh-connect", st.zep, "--name", st.name,
+        r = gcs("check", "--master", st.gcs_conn, "--zenoh-connect", st.zep, "--name", st.name,
                 "--listen", "2", "--speedup", "5", "--json", str(out))
         assert r.returncode == 0, r.stdout + r.stderr
         c = json.loads(out.read_text())

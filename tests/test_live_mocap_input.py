@@ -24,7 +24,7 @@ def test_bad_mocap_input_is_counted_and_estimates_published(tmp_path):
     got = []
     sub = zs.declare_subscriber(estimate_key("r9"), lambda s: got.append(bytes(s.payload.to_bytes())))
     out = tmp_path / "res.json"
-    gcs = Child("gcs", command("rover-gcs", "run", "--vehicle", "none", "--dry-run", "--name", "r9",
+    gcs = Child("gcs", command("rover-gcs", "run", "--master", "none", "--dry-run", "--name", "r9",
                                "--zenoh-connect", f"tcp/127.0.0.1:{port}", "--duration", "6",
                                "--run-dir", str(tmp_path / "run"), "--json", str(out), "--no-plots",
                                "--filter", "ekf_b_adp"))

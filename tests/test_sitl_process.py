@@ -58,7 +58,7 @@ def test_duration_ends_run(tmp_path):
 
 
 @pytest.mark.parametrize("flags, text", [
-    (["--speedup", "0"], "--speedup must be > 0"),
+    (["--speedup", "0"], "argument --speedup: must be >= 0.01"),
     (["--udp-out", "nohostport"], "expected HOST:PORT"),
     (["--vehicle", "no_such_profile"], "no_such_profile"),
 ])

@@ -29,6 +29,6 @@ profile:
       expected_speedup: 1.0
       auto_resume: false       # a real rover stays in HOLD after a safety stop until the run ends
   notes:
-    - "check: rover-gcs check --vehicle udpin:0.0.0.0:14550 --zenoh-connect tcp/127.0.0.1:7447 --name rover1"
+    - "check: rover-gcs check --master udpin:0.0.0.0:14550 --zenoh-connect tcp/127.0.0.1:7447 --name rover1"
     - "SYSID_MYGCS must be 255 (or start the GCS with --source-system equal to it)"
     - "FS_THR_ENABLE 1, FS_ACTION 2 (Hold), FS_TIMEOUT 1.5"

@@ -32,6 +32,8 @@ from typing import Any
 
 import numpy as np
 
+from rover_common.cli import POSITIVE, add_flag
+
 DISTURBANCES = ("gaussian", "outliers", "packet_loss")
 THESIS_FILTERS = ("ekf", "ekf_iw", "ekf_b", "ekf_b_adp", "ekf_iw_adp")
 CONTROLLER_CONFIGS = {
@@ -64,7 +66,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="comma list of " + ", ".join(CONTROLLER_CONFIGS)
                    + f" (default {','.join(CONTROLLER_ORDER)})")
     p.add_argument("--vehicle", default="dcsc_rover", help="vehicle profile name or YAML")
-    p.add_argument("--duration", type=float, default=100.0,
+    add_flag(p, "--duration-s", "--duration", dest="duration", type=POSITIVE, default=100.0,
                    help="longest trial (s); Table 6.2: 100 s")
     p.add_argument("--skip", default="", help="comma list of parts to skip: sweep,grid,improper")
 
@@ -549,10 +551,10 @@ def _plots(dirpath: FsPath, path, cmap, vehicle, sweep_res, sweep_rows, grid, im
 # --- entry --------------------------------------------------------------------------------------
 
 def run(args: argparse.Namespace) -> int:
+    from rover_common.jsonout import write_json
     from rover_model.vehicle import load_vehicle
 
     from .. import controllers as ctl
-    from rover_common.jsonout import write_json
     from ..command_map import make_command_map
     from ..paths import make_path
 

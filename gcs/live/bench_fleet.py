@@ -19,16 +19,18 @@ from pathlib import Path
 
 import numpy as np
 
+from rover_common.cli import POSITIVE, add_flag, finite_float
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rovers", type=int, default=10, help="number of SITL rovers (default 10)")
-    p.add_argument("--duration", type=float, default=20.0, help="seconds of driving (default 20)")
+    add_flag(p, "--duration-s", "--duration", dest="duration", type=POSITIVE, default=20.0, help="seconds of driving (default 20)")
     p.add_argument("--filter", default="ekf_aqr")
     p.add_argument("--controller", default="stanley")
     p.add_argument("--preset", default="outliers", help="bridge disturbance preset (default outliers)")
     p.add_argument("--deadline-ms", type=float, default=100.0,
                    help="frame-to-override deadline (ms; default one 10 Hz control period)")
-    p.add_argument("--sitl-rate", type=float, default=100.0, help="SITL physics rate (Hz, default 100)")
+    add_flag(p, "--sitl-rate-hz", "--sitl-rate", dest="sitl_rate", type=finite_float(50.0, 10000.0), default=100.0, help="SITL physics rate (Hz, default 100)")
     p.add_argument("--run-dir", metavar="DIR", help="keep the logs here (default: a temp dir)")
     p.add_argument("--nice", type=int, default=0, metavar="N",
                    help="change this GCS process's niceness by N (negative = higher priority, needs "
@@ -36,9 +38,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run(args) -> int:
-    from rover_common.jsonout import write_json
     from gcs.paths import make_path
-    from rover_common.zenoh_session import ZenohEndpoints, free_tcp_port, free_udp_port, open_session
+    from rover_common.jsonout import write_json
+    from rover_common.zenoh_session import (
+        ZenohEndpoints,
+        free_tcp_port,
+        free_udp_port,
+        open_session,
+    )
 
     from .loop import LiveConfig, VehicleLoop, run_loops, wait_for_init
     from .mavlink_client import MavlinkClient

@@ -21,10 +21,12 @@ from pathlib import Path
 
 import numpy as np
 
+from rover_common.cli import add_flag, finite_float
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--frames", type=int, default=600, help="frames to time (default 600)")
-    p.add_argument("--rate", type=float, default=20.0, help="mocap = control rate, Hz (default 20)")
+    add_flag(p, "--rate-hz", "--rate", dest="rate", type=finite_float(0.1, 1000.0), default=20.0, help="mocap = control rate, Hz (default 20)")
     p.add_argument("--filter", default="ekf_b_adp")
     p.add_argument("--controller", default="stanley")
     p.add_argument("--warmup", type=int, default=20, help="frames not counted at the start")
@@ -33,8 +35,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args) -> int:
     from rover_common.jsonout import write_json
-    from rover_common.zenoh_session import (POSE_SCHEMA, TRUTH_SCHEMA, ZenohEndpoints, decode, encode,
-                                            free_tcp_port, free_udp_port, open_session, pose_key, truth_key)
+    from rover_common.zenoh_session import (
+        POSE_SCHEMA,
+        TRUTH_SCHEMA,
+        ZenohEndpoints,
+        decode,
+        encode,
+        free_tcp_port,
+        free_udp_port,
+        open_session,
+        pose_key,
+        truth_key,
+    )
 
     from .loop import LiveConfig, VehicleLoop, run_loops, wait_for_init
     from .mavlink_client import MavlinkClient

@@ -1,6 +1,6 @@
 """`rover-gcs check`: what the vehicle and the mocap look like, without moving anything.
 
-    rover-gcs check --vehicle udpin:0.0.0.0:14550 [--zenoh-connect tcp/127.0.0.1:7447 --name rover1]
+    rover-gcs check --master udpin:0.0.0.0:14550 [--zenoh-connect tcp/127.0.0.1:7447 --name rover1]
 
 Reports the firmware (AUTOPILOT_VERSION, else the banner STATUSTEXT, else inferred from the
 parameters), the heartbeat (type, mode, armed), the parameters the live loop relies on with
@@ -16,21 +16,24 @@ import sys
 import threading
 import time
 
+from rover_common.cli import SPEEDUP, add_flag, finite_float, int_range
 from rover_common.zenoh_session import (POSE_SCHEMA, PayloadError, add_zenoh_args, decode,
                                         endpoints_from_args, open_session, pose_key)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--vehicle", required=True, metavar="CONN", help="pymavlink connection string")
+    p.add_argument("--master", required=True, metavar="CONN",
+                   help="MAVLink connection (MAVProxy's name): tcp:HOST:PORT, udpin:0.0.0.0:14550, ...")
     add_zenoh_args(p)
     p.add_argument("--name", default="rover1", help="rover name for the mocap key")
-    p.add_argument("--listen", type=float, default=5.0, metavar="S",
-                   help="seconds (wall) to measure stream and mocap rates (default 5)")
-    p.add_argument("--speedup", type=float, default=1.0, metavar="K",
+    add_flag(p, "--listen-s", "--listen", dest="listen", type=finite_float(0.1, 600.0), default=5.0,
+             metavar="S", help="seconds (wall) to measure stream and mocap rates")
+    p.add_argument("--speedup", type=SPEEDUP, default=1.0, metavar="K",
                    help="vehicle clock speedup (SITL), to report rates in vehicle time too")
-    p.add_argument("--source-system", type=int, default=255)
-    p.add_argument("--baud", type=int, default=57600)
-    p.add_argument("--timeout", type=float, default=10.0, help="heartbeat timeout (s)")
+    p.add_argument("--source-system", type=int_range(1, 255), default=255, help="MAVLink sysid of this GCS")
+    p.add_argument("--baud", type=int_range(1, 10_000_000), default=57600, help="serial baud rate")
+    add_flag(p, "--timeout-s", "--timeout", dest="timeout", type=finite_float(0.1, 600.0), default=10.0,
+             metavar="S", help="heartbeat timeout (s)")
 
 
 def run(args) -> int:
@@ -39,7 +42,7 @@ def run(args) -> int:
     from .mavlink_client import MavlinkClient, MavlinkError, firmware_version
     from .params import OPTIONAL_PARAMS, REQUIRED_PARAMS, check_params
 
-    out: dict = {"vehicle_conn": args.vehicle, "ok": False}
+    out: dict = {"vehicle_conn": args.master, "ok": False}
     zs = None
     frames: list[tuple[float, float, bool]] = []
     lock = threading.Lock()
@@ -60,7 +63,7 @@ def run(args) -> int:
                     frames.append((now, math.nan, False))
         sub = zs.declare_subscriber(pose_key(args.name), on_pose)
     try:
-        c = MavlinkClient(args.vehicle, tlog=None, source_system=args.source_system, baud=args.baud)
+        c = MavlinkClient(args.master, tlog=None, source_system=args.source_system, baud=args.baud)
     except MavlinkError as e:
         print(f"rover-gcs check: error: {e}", file=sys.stderr)
         return 1

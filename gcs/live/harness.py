@@ -71,7 +71,7 @@ class Stack:
 
     def start_gcs(self, filter: str = "ekf_aqr", controller: str = "stanley", duration_s: float = 20.0,
                   extra: tuple[str, ...] = ()) -> Child:
-        argv = command("rover-gcs", "run", "--vehicle", self.gcs_conn, "--zenoh-connect", self.zep,
+        argv = command("rover-gcs", "run", "--master", self.gcs_conn, "--zenoh-connect", self.zep,
                        "--zenoh-listen", f"tcp/127.0.0.1:{self.gcs_zport}", "--name", self.name,
                        "--path", self.path, "--filter", filter, "--controller", controller,
                        "--duration", f"{duration_s:g}", "--speedup", f"{self.speedup:g}",

@@ -178,7 +178,7 @@ class VehicleLoop:
         """Heartbeat, parameters and their checks, telemetry rates; raises MavlinkError."""
         c = self.client
         if c is None:
-            self.log("no vehicle link (--vehicle none): dry run with default RC calibration")
+            self.log("no vehicle link (--master none): dry run with default RC calibration")
             return
         st = c.wait_heartbeat(hb_timeout_s)
         self.log(f"heartbeat from sysid {st.target_system}/{st.target_component} type {st.vehicle_type} "

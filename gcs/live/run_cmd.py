@@ -1,11 +1,11 @@
 """`rover-gcs run`: drive a vehicle (SITL or real) along a path over MAVLink + Zenoh.
 
-    rover-gcs run --vehicle udpin:127.0.0.1:14550 --zenoh-connect tcp/127.0.0.1:7447 \\
+    rover-gcs run --master udpin:127.0.0.1:14550 --zenoh-connect tcp/127.0.0.1:7447 \\
         --name rover1 --path sine --filter ekf_b_adp --controller stanley [--speedup 10]
 
 Sequence: connect, wait for the HEARTBEAT, read and check the parameters the loop relies on,
 wait for mocap poses (filter initialised at rest), MANUAL, arm, then the loop until the path's
-end, `--duration`, a latched safety stop, Ctrl-C or SIGTERM; always: neutral, overrides
+end, `--duration-s`, a latched safety stop, Ctrl-C or SIGTERM; always: neutral, overrides
 released, disarm, logs flushed, summary written. Exit codes: 0 done, 1 set-up failed, 3 vehicle
 link lost, 4 safety stop (geofence), 130 interrupted.
 """
@@ -20,15 +20,19 @@ import threading
 import time
 from pathlib import Path
 
+from rover_common.cli import POSITIVE, SPEEDUP, add_flag, finite_float, int_range
 from rover_common.config import ConfigError
 from rover_common.zenoh_session import ZenohEndpoints, add_zenoh_args, endpoints_from_args, open_session
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--vehicle", metavar="CONN",
-                   help="pymavlink connection string: tcp:127.0.0.1:5760, udpin:0.0.0.0:14550, "
+    p.add_argument("--master", metavar="CONN",
+                   help="MAVLink connection (MAVProxy's name): tcp:127.0.0.1:5760, udpin:0.0.0.0:14550, "
                         "udpout:HOST:PORT, /dev/ttyUSB0[,BAUD]; 'none' for a dry run without a vehicle "
                         "(default: the --profile's connection)")
+    p.add_argument("--vehicle", metavar="PROFILE",
+                   help="vehicle model profile name or YAML (config/vehicles/; default: the GCS config's, "
+                        "dcsc_rover)")
     add_zenoh_args(p)
     p.add_argument("--name", default="rover1", help="rover name in the zenoh keys (default rover1)")
     p.add_argument("--config", metavar="FILE", help="GCS config YAML (config/gcs/*.yaml, section 'gcs')")
@@ -36,18 +40,24 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="vehicle connection profile (config/profiles/*.yaml): sitl, erlebrain")
     p.add_argument("--path", help="path spec: sine, sine:amplitude=1,wavelength=8,length=32, circle, "
                                   "figure8, FILE.csv, FILE.yaml")
-    p.add_argument("--filter", help="filter name (ekf, ekf_iw, ekf_b, ekf_b_adp, ekf_iw_adp, ...)")
-    p.add_argument("--controller", help="pure_pursuit | stanley | stanley_ff")
-    p.add_argument("--duration", type=float, metavar="S", help="stop after S seconds of mocap time")
-    p.add_argument("--speedup", type=float, metavar="K",
-                   help="expected vehicle clock speedup (SITL --speedup), scales wall-time limits")
-    p.add_argument("--mocap-timeout", type=float, metavar="S", help="mocap silence limit (s, default 1.0)")
-    p.add_argument("--geofence", type=float, nargs=4, metavar=("XMIN", "XMAX", "YMIN", "YMAX"))
+    p.add_argument("--filter", help="filter name (ekf, ekf_iw, ekf_b, ekf_b_adp, ekf_iw_adp, wolf, ekf_aqr)")
+    p.add_argument("--controller", help="pure_pursuit | stanley | stanley_robust")
+    add_flag(p, "--duration-s", "--duration", dest="duration", type=POSITIVE, metavar="S",
+             help="stop after S seconds of mocap time (default: the path's end)")
+    p.add_argument("--speedup", type=SPEEDUP, metavar="K",
+                   help="expected vehicle clock speedup (SITL --speedup), scales wall-time limits "
+                        "(default 1)")
+    add_flag(p, "--mocap-timeout-s", "--mocap-timeout", dest="mocap_timeout",
+             type=finite_float(0.05, 10.0), metavar="S",
+             help="mocap silence limit before a safety hold (s, 0.05-10, default 1.0)")
+    p.add_argument("--geofence", type=finite_float(), nargs=4, metavar=("XMIN_M", "XMAX_M", "YMIN_M", "YMAX_M"),
+                   help="hold outside this box (m, ENU)")
     p.add_argument("--dry-run", action="store_true", help="compute and log commands, send none, do not arm")
     p.add_argument("--run-dir", metavar="DIR", help="write logs here (default runs/<time>-<name>/)")
     p.add_argument("--runs", default="runs", metavar="DIR", help="parent of new run directories")
-    p.add_argument("--baud", type=int, default=57600, help="serial baud rate")
-    p.add_argument("--source-system", type=int, help="MAVLink sysid of this GCS (default 255 = SYSID_MYGCS)")
+    p.add_argument("--baud", type=int_range(1, 10_000_000), default=57600, help="serial baud rate")
+    p.add_argument("--source-system", type=int_range(1, 255),
+                   help="MAVLink sysid of this GCS (default 255, the vehicle's MAV_GCS_SYSID)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
 
@@ -64,7 +74,8 @@ def build_config(args):
     if prof is not None:
         over.update(prof.gcs_overrides())
     for k, a in (("path", "path"), ("filter", "filter"), ("controller", "controller"),
-                 ("duration_s", "duration"), ("source_system", "source_system")):
+                 ("duration_s", "duration"), ("source_system", "source_system"),
+                 ("vehicle_profile", "vehicle")):
         v = getattr(args, a, None)
         if v is not None:
             over[k] = v
@@ -118,18 +129,18 @@ def run(args) -> int:
     except (ConfigError, ValueError) as e:
         print(f"rover-gcs run: error: {e}", file=sys.stderr)
         return 2
-    if not args.vehicle:
+    if not args.master:
         if prof is None or not prof.connection:
-            print("rover-gcs run: error: --vehicle CONN is required (or a --profile with a connection)",
+            print("rover-gcs run: error: --master CONN is required (or a --profile with a connection)",
                   file=sys.stderr)
             return 2
-        args.vehicle = prof.connection
+        args.master = prof.connection
     run_dir = Path(args.run_dir) if args.run_dir else new_run_dir(args.runs, args.name)
     run_dir.mkdir(parents=True, exist_ok=True)
     ep = endpoints_from_args(args)
     if prof is not None and not ep.connect and not ep.listen and prof.zenoh_connect:
         ep = ZenohEndpoints((), tuple(prof.zenoh_connect), ep.mode)
-    print(f"rover-gcs run: {args.name} on {args.vehicle}, zenoh {list(ep.connect) or list(ep.listen)}, "
+    print(f"rover-gcs run: {args.name} on {args.master}, zenoh {list(ep.connect) or list(ep.listen)}, "
           f"path {cfg.path}, filter {cfg.filter}, controller {cfg.controller}, speedup "
           f"{cfg.safety.expected_speedup:g}{', DRY RUN' if args.dry_run else ''}; logs in {run_dir}", flush=True)
     zs = None
@@ -139,11 +150,11 @@ def run(args) -> int:
     with _Signals() as sig:
         try:
             zs = open_session(ep)
-            if args.vehicle.lower() != "none":
-                client = MavlinkClient(args.vehicle, tlog=run_dir / TLOG_NAME,
+            if args.master.lower() != "none":
+                client = MavlinkClient(args.master, tlog=run_dir / TLOG_NAME,
                                        source_system=cfg.source_system, baud=args.baud)
             elif not args.dry_run:
-                raise MavlinkError("--vehicle none needs --dry-run")
+                raise MavlinkError("--master none needs --dry-run")
             lp = VehicleLoop(args.name, cfg, client, run_dir, zs, dry_run=args.dry_run,
                              plots=not args.no_plots)
             lp.setup_vehicle()
