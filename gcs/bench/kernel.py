@@ -21,6 +21,7 @@ import time
 
 import numpy as np
 
+from rover_common.cli import POSITIVE, int_range
 from rover_common.progress import Progress, target_line, target_met
 
 TARGETS = {"batched_1": 50.0, "batched_100": 4.0, "batched_10000": 1.0, "scalar": 10.0}
@@ -37,10 +38,11 @@ def add_arguments(p) -> None:
     p.add_argument("--vehicle", default="dcsc_rover", help="vehicle profile (default dcsc_rover)")
     p.add_argument("--effects", choices=("none", "all"), default="none",
                    help="every catalogue effect off or on (default none)")
-    p.add_argument("--dt-s", type=float, default=0.05, help="batched step (default 0.05 s)")
-    p.add_argument("--repeats", type=int, default=3, help="best of this many runs (default 3)")
+    p.add_argument("--dt-s", type=POSITIVE, default=0.05, help="batched step (default 0.05 s)")
+    p.add_argument("--repeats", type=int_range(1), default=3,
+                   help="best of this many runs (default 3)")
     p.add_argument("--sizes", default="1,100,10000", help="batch sizes (default 1,100,10000)")
-    p.add_argument("--budget-s", type=float, default=0.6,
+    p.add_argument("--budget-s", type=POSITIVE, default=0.6,
                    help="seconds of stepping per timed run (default 0.6)")
     p.add_argument("--no-compile", action="store_true",
                    help="skip the compile/start-up measurement in child processes")
