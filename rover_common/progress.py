@@ -66,7 +66,11 @@ class Progress:
 
     def step(self, note: str = "", n: int = 1) -> None:
         """Count `n` more items done and print the line (unless quiet or too soon)."""
-        self.k += n
+        self.update(self.k + n, note)
+
+    def update(self, k: int, note: str = "") -> None:
+        """`k` items done in all (for callers that count themselves)."""
+        self.k = k
         if self.quiet:
             return
         now = self._clock()

@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 
 from rover_common.cli import POSITIVE, add_flag
+from rover_common.progress import Progress
 
 DISTURBANCES = ("gaussian", "outliers", "packet_loss")
 THESIS_FILTERS = ("ekf", "ekf_iw", "ekf_b", "ekf_b_adp", "ekf_iw_adp")
@@ -97,25 +98,20 @@ def _thesis_sweep(tables: dict) -> dict:
 
 
 class _Progress:
-    def __init__(self, label: str, stream=sys.stdout):
-        self.label, self.stream, self.t0, self.last = label, stream, time.perf_counter(), -1
+    """`run_closed_loop`'s progress callback (k steps of n): `[k/N]` lines with elapsed time
+    and ETA on stderr (`rover_common.progress`), one per 10 s, and a closing time line."""
+
+    def __init__(self, label: str):
+        self.label, self.t0, self.prog = label, time.perf_counter(), None
 
     def __call__(self, k: int, n: int) -> None:
-        pct = int(100 * k / n) // 10 * 10
-        if pct == self.last or pct >= 100:
-            return
-        self.last = pct
-        el = time.perf_counter() - self.t0
-        if self.stream.isatty():
-            self.stream.write(f"\r  {self.label}: {pct:3d}% ({el:.0f} s) ")
-            self.stream.flush()
-        elif pct in (20, 40, 60, 80):
-            print(f"  {self.label}: {pct}% of the steps ({el:.0f} s)", flush=True)
+        if self.prog is None:
+            self.prog = Progress(n, self.label, min_interval_s=10.0)
+            self.prog.t0 = self.t0
+        self.prog.update(k)
 
     def done(self, extra: str = "") -> float:
         dt = time.perf_counter() - self.t0
-        if self.stream.isatty():
-            self.stream.write("\r")
         print(f"  {self.label}: {dt:5.1f} s {extra}", flush=True)
         return dt
 
