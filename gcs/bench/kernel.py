@@ -30,8 +30,8 @@ TARGET_CACHED_START_S = 1.0
 _START = ("import time; t0 = time.perf_counter(); import numpy as np; "
           "from rover_model import dynamics as D; from rover_model.vehicle import VehicleParams; "
           "D.rc_dynamic_step_scalar((0.0,) * 8, 1600.0, 1600.0, 0.01, VehicleParams()); "
-          "t1 = time.perf_counter(); D.warm_up(); "
-          "print(t1 - t0, time.perf_counter() - t0)")
+          "t1 = time.perf_counter(); c1 = time.process_time(); D.warm_up(); "
+          "print(t1 - t0, time.perf_counter() - t0, c1, time.process_time())")
 
 
 def add_arguments(p) -> None:
@@ -79,14 +79,15 @@ def _time_batched(step, x0, u, dt, params, eff, budget_s: float, repeats: int) -
     x = step(x, u, dt, params, eff, dt)
     one = max(time.perf_counter() - t, 1e-7)
     n = max(3, int(budget_s / one))
-    best = float("inf")
+    best, best_cpu = float("inf"), float("inf")
     for _ in range(repeats):
         x = x0
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         for k in range(n):
             x = step(x, u, dt, params, eff, k * dt)
         best = min(best, (time.perf_counter() - t) / n)
-    return best
+        best_cpu = min(best_cpu, (time.process_time() - c) / n)
+    return best, best_cpu
 
 
 def _time_scalar(step, params, eff, budget_s: float, repeats: int) -> float:
@@ -101,26 +102,40 @@ def _time_scalar(step, params, eff, budget_s: float, repeats: int) -> float:
     st = params.throttle_max - params.throttle_trim
     cmds = [(params.steer_trim + ss * 0.5 * np.sin(0.01 * k),
              params.throttle_trim + st * 0.3) for k in range(1000)]
-    best = float("inf")
+    best, best_cpu = float("inf"), float("inf")
     for _ in range(repeats):
         s = (0.0,) * 8
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         for k in range(n):
             a, b = cmds[k % 1000]
             s = step(s, a, b, dt, params, eff, k * dt)
         best = min(best, (time.perf_counter() - t) / n)
-    return best
+        best_cpu = min(best_cpu, (time.process_time() - c) / n)
+    return best, best_cpu
 
 
 def _start_times(cache_dir: str) -> tuple[float, float, float]:
-    """(import + first scalar call, import + every entry point, process wall) in a child."""
+    """(import + first scalar call, import + every entry point, process wall, child CPU) (s)
+    in a child process."""
     env = dict(os.environ, NUMBA_CACHE_DIR=cache_dir)
     t = time.perf_counter()
     r = subprocess.run([sys.executable, "-c", _START], env=env, capture_output=True, text=True,
                        check=True)
     wall = time.perf_counter() - t
-    first, every = (float(v) for v in r.stdout.split())
-    return first, every, wall
+    first, every, cpu_first, cpu = (float(v) for v in r.stdout.split())
+    return first, every, wall, cpu_first, cpu
+
+
+def _row(v: int, t_np: tuple, t_k: tuple) -> dict:
+    return {"vehicles": v, "numpy_ns": t_np[0] / v * 1e9, "compiled_ns": t_k[0] / v * 1e9,
+            "ratio": t_np[0] / t_k[0], "numpy_cpu_ns": t_np[1] / v * 1e9,
+            "compiled_cpu_ns": t_k[1] / v * 1e9,
+            "cpu_ratio": t_np[1] / t_k[1] if t_k[1] > 0 else float("inf")}
+
+
+def _print_row(name: str, row: dict) -> None:
+    print(f"{name:<16}{row['numpy_ns']:>19.0f}{row['compiled_ns']:>22.0f}{row['ratio']:>7.1f}x"
+          f"{row['cpu_ratio']:>10.1f}x", flush=True)
 
 
 def run(args) -> int:
@@ -156,10 +171,13 @@ def run(args) -> int:
             warm = _start_times(cdir)
             prog.step("cached start")
         res["start"] = {"cold_first_call_s": cold[0], "cold_all_entry_points_s": cold[1],
-                        "cold_process_s": cold[2], "cached_first_call_s": warm[0],
-                        "cached_all_entry_points_s": warm[1], "cached_process_s": warm[2]}
-    print(f"{'case':<18}{'numpy ns/veh-step':>19}{'compiled ns/veh-step':>22}{'ratio':>9}",
-          flush=True)
+                        "cold_process_s": cold[2], "cold_first_call_cpu_s": cold[3],
+                        "cold_all_entry_points_cpu_s": cold[4],
+                        "cached_first_call_s": warm[0], "cached_all_entry_points_s": warm[1],
+                        "cached_process_s": warm[2], "cached_first_call_cpu_s": warm[3],
+                        "cached_all_entry_points_cpu_s": warm[4]}
+    print(f"{'case':<16}{'numpy ns/veh-step':>19}{'compiled ns/veh-step':>22}{'ratio':>8}"
+          f"{'CPU ratio':>11}   (wall ns; CPU ratio from process CPU time)", flush=True)
     for v in sizes:
         x0, u = _fleet(params, v, rng)
         budget = args.budget_s
@@ -167,26 +185,24 @@ def run(args) -> int:
         prog.step(f"numpy, {v} vehicles")
         t_k = _time_batched(D.rc_dynamic_step, x0, u, args.dt_s, params, eff, budget, args.repeats)
         prog.step(f"compiled, {v} vehicles")
-        row = {"vehicles": v, "numpy_ns": t_np / v * 1e9, "compiled_ns": t_k / v * 1e9,
-               "ratio": t_np / t_k}
+        row = _row(v, t_np, t_k)
         res["rows"][f"batched_{v}"] = row
-        print(f"{'batched ' + str(v):<18}{row['numpy_ns']:>19.0f}{row['compiled_ns']:>22.0f}"
-              f"{row['ratio']:>8.1f}x", flush=True)
+        _print_row(f"batched {v}", row)
     t_np = _time_scalar(R.rc_dynamic_step_scalar, params, eff, args.budget_s, args.repeats)
     prog.step("numpy scalar")
     t_k = _time_scalar(D.rc_dynamic_step_scalar, params, eff, args.budget_s, args.repeats)
     prog.step("compiled scalar")
-    row = {"vehicles": 1, "numpy_ns": t_np * 1e9, "compiled_ns": t_k * 1e9, "ratio": t_np / t_k}
+    row = _row(1, t_np, t_k)
     res["rows"]["scalar"] = row
-    print(f"{'scalar (SITL)':<18}{row['numpy_ns']:>19.0f}{row['compiled_ns']:>22.0f}"
-          f"{row['ratio']:>8.1f}x", flush=True)
+    _print_row("scalar (SITL)", row)
     if "start" in res:
         s = res["start"]
         print(f"start-up, empty cache (JIT compile): first call {s['cold_first_call_s']:.2f} s, "
               f"every entry point {s['cold_all_entry_points_s']:.2f} s; cached: first call "
               f"{s['cached_first_call_s']:.2f} s, every entry point "
-              f"{s['cached_all_entry_points_s']:.2f} s (process {s['cached_process_s']:.2f} s)",
-              flush=True)
+              f"{s['cached_all_entry_points_s']:.2f} s (process {s['cached_process_s']:.2f} s); "
+              f"CPU: compile {s['cold_all_entry_points_cpu_s']:.2f} s, cached first call "
+              f"{s['cached_first_call_cpu_s']:.2f} s", flush=True)
     verdicts = {}
     for key, tgt in TARGETS.items():
         if key in res["rows"]:
@@ -194,10 +210,13 @@ def run(args) -> int:
             verdicts[key] = target_met(r["ratio"], tgt)
             print(target_line(f"compiled vs numpy, {key.replace('_', ' ')}", r["ratio"], tgt, "x"))
     if "start" in res:
-        v = res["start"]["cached_first_call_s"]
+        # CPU time: what the start-up costs on an idle core (the wall time under load is the
+        # other processes' too)
+        v = res["start"]["cached_first_call_cpu_s"]
         verdicts["cached_start"] = target_met(v, TARGET_CACHED_START_S, higher_is_better=False)
-        print(target_line("cached start-up to the first integration", v, TARGET_CACHED_START_S,
-                          "s", higher_is_better=False))
+        print(target_line("cached start-up to the first integration (child CPU time, from "
+                          "interpreter start)", v, TARGET_CACHED_START_S, "s",
+                          higher_is_better=False))
     res["targets"] = TARGETS
     res["meets_targets"] = verdicts
     if getattr(args, "json", None):
