@@ -165,8 +165,9 @@ def run(args) -> int:
     res["x_real_time"] = main["x_real_time"]
     res["target_x"] = TARGET_X
     res["meets_target"] = main["x_real_time"] >= TARGET_X
-    print(f"sitl bench: process CPU share {main['cpu_s'] / main['wall_s']:.0%} (other load on "
-          f"this core slows the wall figures)", flush=True)
+    print(f"sitl bench: {main['x_real_time']:.1f} simulated s per wall s with default telemetry "
+          f"(process CPU share {main['cpu_s'] / main['wall_s']:.0%}, other load on this core "
+          f"slows the wall figures)", flush=True)
     print(target_line("SITL with default telemetry" + ("" if no_zenoh else " + zenoh truth"),
                       main["x_real_time"], TARGET_X, "x real time"), flush=True)
     nz = res["loop_no_zenoh"]["x_real_time"]
