@@ -103,14 +103,32 @@ def _pack(params: VehicleParams, effects: Effects):
     return res
 
 
+_TABLE: list = [None, None, None]  # params, its row table, the table's index array
+
+
 def _pack_batch(params: VehicleParams, shape: tuple) -> np.ndarray:
-    """(V, NP) rows for array-valued parameters broadcast to the batch `shape`."""
-    cols = _param_columns(params)
-    n = int(np.prod(shape))
-    P = np.empty((n, len(cols)))
-    for j, c in enumerate(cols):
-        P[:, j] = np.broadcast_to(np.asarray(c, dtype=float), shape).reshape(-1)
-    return P
+    """(V, NP) rows for array-valued parameters broadcast to the batch `shape`.
+
+    The distinct rows (one per element of the parameters' own broadcast shape, e.g. (B, 1))
+    are packed once per parameter object; each call only gathers them for its batch."""
+    if _TABLE[0] is params:
+        table, idx = _TABLE[1], _TABLE[2]
+    else:
+        cols = _param_columns(params)
+        pshape = np.broadcast_shapes(*(np.shape(c) for c in cols))
+        table = np.empty((int(np.prod(pshape)), len(cols)))
+        for j, c in enumerate(cols):
+            table[:, j] = np.broadcast_to(np.asarray(c, dtype=float), pshape).reshape(-1)
+        idx = np.arange(table.shape[0]).reshape(pshape)
+        _TABLE[:] = [params, table, idx]
+    return table[np.broadcast_to(idx, shape).reshape(-1)]
+
+
+def _flat(a: np.ndarray, shape: tuple) -> np.ndarray:
+    """`a` broadcast to `shape` as a C-contiguous array (no copy when it already is one)."""
+    if a.shape != shape:
+        a = np.broadcast_to(a, shape)
+    return np.ascontiguousarray(a)
 
 
 def _packed_for(params, effects, *shapes):
@@ -190,8 +208,8 @@ def rc_dynamic_step(state, u, dt_s: float, params: VehicleParams,
     if pk is None:
         return _ref.rc_dynamic_step(state, u, dt_s, params, effects, t_s, n_substeps, transient)
     P, e, batch = pk
-    xs = np.ascontiguousarray(np.broadcast_to(state, batch + (8,))).reshape(-1, 8)
-    us = np.ascontiguousarray(np.broadcast_to(u, batch + (2,))).reshape(-1, 2)
+    xs = _flat(state, batch + (8,)).reshape(-1, 8)
+    us = _flat(u, batch + (2,)).reshape(-1, 2)
     out = _step(_kernel(), xs, None, us, None, dt_s, t_s, P, e, _n_fixed(n_substeps, batch),
                 _trans(transient))
     return out.reshape(batch + (8,))
@@ -229,9 +247,9 @@ def step_from_targets(state, d_tgt, w_tgt, dt_s: float, params: VehicleParams,
         return _ref.step_from_targets(state, d_tgt, w_tgt, dt_s, params, effects, n_substeps,
                                       transient)
     P, e, batch = pk
-    xs = np.ascontiguousarray(np.broadcast_to(state, batch + (8,))).reshape(-1, 8)
-    d = np.ascontiguousarray(np.broadcast_to(d_tgt, batch)).reshape(-1)
-    w = np.ascontiguousarray(np.broadcast_to(w_tgt, batch)).reshape(-1)
+    xs = _flat(state, batch + (8,)).reshape(-1, 8)
+    d = _flat(d_tgt, batch).reshape(-1)
+    w = _flat(w_tgt, batch).reshape(-1)
     out = _step(_kernel(), xs, d, None, w, dt_s, 0.0, P, e, _n_fixed(n_substeps, batch),
                 _trans(transient))
     return out.reshape(batch + (8,))
@@ -282,9 +300,9 @@ def simulate_grid(x0, u, dt_s: float, params: VehicleParams, effects: Effects = 
                                   command_transients)
     P, e, batch = pk
     n = u.shape[-2]
-    xs = np.ascontiguousarray(np.broadcast_to(x, batch + (8,))).reshape(-1, 8)
-    us = np.ascontiguousarray(np.broadcast_to(u, batch + (n, 2))).reshape(-1, n, 2)
-    ub = np.ascontiguousarray(np.broadcast_to(first, batch + (2,))).reshape(-1, 2)
+    xs = _flat(x, batch + (8,)).reshape(-1, 8)
+    us = _flat(u, batch + (n, 2)).reshape(-1, n, 2)
+    ub = _flat(first, batch + (2,)).reshape(-1, 2)
     delay = effects.delay_s
     m = int(math.floor(delay / dt_s + 1e-12)) if delay > 0 else 0
     frac = delay / dt_s - m if delay > 0 else 0.0
