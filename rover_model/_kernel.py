@@ -15,10 +15,15 @@ all) and `NE` effect floats shared by the batch.
 from __future__ import annotations
 
 import math
+import os
 
-import numpy as np
-import numba
-from numba import njit, prange
+# idle OpenMP threads sleep instead of spinning: on a shared machine a spinning pool takes the
+# cores from the other processes (and from this one's next serial call)
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import numba  # noqa: E402
+import numpy as np  # noqa: E402
+from numba import njit, prange  # noqa: E402
 
 # packed vehicle parameter columns
 (P_M, P_IZ, P_LF, P_LR, P_CA, P_CS, P_MU, P_KD, P_KW, P_TD, P_TW, P_RW, P_STRIM, P_TTRIM,

@@ -35,10 +35,13 @@ from .vehicle import VehicleParams
 
 H_MAX_S = _ref.H_MAX_S
 """Longest RK4 body substep (s); read at every call (a test halves it)."""
-PARALLEL_MIN_VEHICLES = 1024
-"""Single steps of batches at least this large are split over numba's threads (both cores)."""
-PARALLEL_MIN_WORK = 16384
-"""Grid runs of at least this many vehicle-steps (and 8 vehicles) are split over the threads."""
+PARALLEL_MIN_VEHICLES = 8192
+"""Batches at least this large are split over numba's threads (both cores). Smaller ones run on
+the calling thread: on a shared machine (or beside other worker processes) the threads'
+hand-over costs more than it gains for a few thousand vehicles."""
+PARALLEL_MIN_WORK = 4_000_000
+"""Grid runs of at least this many vehicle-steps (and `PARALLEL_MIN_VEHICLES` / 8 vehicles)
+are split over the threads."""
 
 # numba is a dependency; the reference serves where it is not installed. Importing numba
 # takes about a second, so it happens at the first integration, not at import.
@@ -146,7 +149,8 @@ def _packed_for(params, effects, *shapes):
 
 def _threads(v: int, work: int | None = None) -> int:
     """Threads for a batch of `v` vehicles (`work` vehicle-steps on a grid)."""
-    if (v < PARALLEL_MIN_VEHICLES) if work is None else (v < 8 or work < PARALLEL_MIN_WORK):
+    if (v < PARALLEL_MIN_VEHICLES) if work is None else \
+            (v < PARALLEL_MIN_VEHICLES // 8 or work < PARALLEL_MIN_WORK):
         return 1
     return max(1, min(int(_kernel().num_threads()), v))
 
@@ -370,10 +374,12 @@ def warm_up() -> None:
     step_from_targets(x, np.zeros(2), np.zeros(2), 0.05, p)
     simulate_grid(x, np.tile(u[:, None], (1, 3, 1)), 0.05, p)
     if BACKEND == "numba" and _kernel().num_threads() > 1:
-        big = np.zeros((PARALLEL_MIN_VEHICLES, 8))
-        ub = np.ascontiguousarray(np.broadcast_to(u[0], (big.shape[0], 2)))
-        rc_dynamic_step(big, ub, 0.05, p)
-        step_from_targets(big, ub[:, 0] * 0, ub[:, 0] * 0, 0.05, p)
-        simulate_grid(big, np.broadcast_to(u[0], (big.shape[0], 2, 2)), 0.05, p)
-        simulate_grid(big, np.broadcast_to(u[0], (big.shape[0], 2, 2)), 0.05, p, n_substeps=2,
-                      command_transients=True)
+        global PARALLEL_MIN_VEHICLES, PARALLEL_MIN_WORK
+        old = PARALLEL_MIN_VEHICLES, PARALLEL_MIN_WORK
+        try:  # the threaded entry points, on a small batch
+            PARALLEL_MIN_VEHICLES, PARALLEL_MIN_WORK = 1, 1
+            rc_dynamic_step(x, u, 0.05, p, t_s=0.0)
+            step_from_targets(x, np.zeros(2), np.zeros(2), 0.05, p)
+            simulate_grid(x, np.tile(u[:, None], (1, 3, 1)), 0.05, p)
+        finally:
+            PARALLEL_MIN_VEHICLES, PARALLEL_MIN_WORK = old

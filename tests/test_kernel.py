@@ -162,14 +162,15 @@ def test_large_batch_parallel_path_matches_serial():
         D.PARALLEL_MIN_VEHICLES = old
     np.testing.assert_array_equal(a, b)
     # a grid run with enough vehicle-steps runs threaded too
-    x0, uu = x[:16], np.repeat(u[:16, None], 64 + D.PARALLEL_MIN_WORK // 16, axis=1)
-    g = D.simulate_grid(x0, uu, 0.05, p, ALL, 0.0, None, 2, True)
-    old = D.PARALLEL_MIN_WORK
+    x0, uu = x[:64], np.repeat(u[:64, None], 50, axis=1)
+    old = D.PARALLEL_MIN_VEHICLES, D.PARALLEL_MIN_WORK
     try:
+        D.PARALLEL_MIN_VEHICLES, D.PARALLEL_MIN_WORK = 64, 1000
+        g = D.simulate_grid(x0, uu, 0.05, p, ALL, 0.0, None, 2, True)
         D.PARALLEL_MIN_WORK = 10 ** 12
         h = D.simulate_grid(x0, uu, 0.05, p, ALL, 0.0, None, 2, True)
     finally:
-        D.PARALLEL_MIN_WORK = old
+        D.PARALLEL_MIN_VEHICLES, D.PARALLEL_MIN_WORK = old
     np.testing.assert_array_equal(g, h)
 
 
