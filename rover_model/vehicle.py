@@ -20,40 +20,49 @@ SYSID_PARAMS = ("C_alpha", "C_sigma", "mu", "K_delta", "K_omega", "tau_delta", "
 """Thesis Table 4.1 parameters identified from pose data (m and geometry stay fixed)."""
 
 
+_CMD_ABS = 1e5
+"""Bound on command trims and limits (us for pwm, units for normalized): any real command."""
+
+
 @dataclass(frozen=True)
 class VehicleParams:
     """RC dynamic model parameters (thesis eq. 3.5, 3.8; Table 4.1).
 
     Units: kg, N/rad, N (per unit slip), kg/m, rad/us (or rad per normalized unit), rad/s/us,
     s, m. `I_z` None means the documented assumption `m*l_f*l_r` (the thesis does not give it).
+
+    Every number has a physical range (checked at load, wherever a value enters: profile YAML,
+    the SITL's `.parm` file and PARAM_SET): wide enough for any wheeled model from a toy car to a
+    tonne-class rover, closed so that no value makes the integrator's substep count unbounded
+    (a stiffness like C_sigma / (m v_slip_min) stays finite).
     """
 
     name: str = "dcsc_rover"
     input_units: Literal["pwm", "normalized"] = "pwm"
-    m: float = field_range(0.0, None, lo_open=True, default=3.70492)
-    I_z: Optional[float] = field_range(0.0, None, lo_open=True, default=None)
-    C_alpha: float = field_range(0.0, None, lo_open=True, default=5.10405)
-    C_sigma: float = field_range(0.0, None, lo_open=True, default=2.3854)
-    mu: float = field_range(0.0, None, default=9.96977)
-    K_delta: float = field_range(0.0, None, default=0.000812959)
-    K_omega: float = field_range(0.0, None, default=0.164756)
-    tau_delta: float = field_range(0.0, None, lo_open=True, default=0.00128383)
-    tau_omega: float = field_range(0.0, None, lo_open=True, default=0.928954)
-    l_f: float = field_range(0.0, None, lo_open=True, default=0.2214)
-    l_r: float = field_range(0.0, None, lo_open=True, default=0.11)
-    r_wheel: float = field_range(0.0, None, lo_open=True, default=0.056)
-    steer_trim: float = 1500.0
-    throttle_trim: float = 1500.0
+    m: float = field_range(0.01, 1000.0, default=3.70492)
+    I_z: Optional[float] = field_range(1e-6, 1000.0, default=None)
+    C_alpha: float = field_range(1e-4, 1e5, default=5.10405)
+    C_sigma: float = field_range(1e-4, 1e5, default=2.3854)
+    mu: float = field_range(0.0, 1e4, default=9.96977)
+    K_delta: float = field_range(0.0, 10.0, default=0.000812959)
+    K_omega: float = field_range(0.0, 1e4, default=0.164756)
+    tau_delta: float = field_range(1e-6, 100.0, default=0.00128383)
+    tau_omega: float = field_range(1e-6, 100.0, default=0.928954)
+    l_f: float = field_range(1e-3, 10.0, default=0.2214)
+    l_r: float = field_range(1e-3, 10.0, default=0.11)
+    r_wheel: float = field_range(1e-3, 2.0, default=0.056)
+    steer_trim: float = field_range(-_CMD_ABS, _CMD_ABS, default=1500.0)
+    throttle_trim: float = field_range(-_CMD_ABS, _CMD_ABS, default=1500.0)
     steer_sign: float = field_range(-1.0, 1.0, default=-1.0)
-    steer_min: float = 1100.0
-    steer_max: float = 1900.0
-    throttle_min: float = 1100.0
-    throttle_max: float = 1900.0
-    v_slip_min: float = field_range(0.0, None, lo_open=True, default=0.05)
+    steer_min: float = field_range(-_CMD_ABS, _CMD_ABS, default=1100.0)
+    steer_max: float = field_range(-_CMD_ABS, _CMD_ABS, default=1900.0)
+    throttle_min: float = field_range(-_CMD_ABS, _CMD_ABS, default=1100.0)
+    throttle_max: float = field_range(-_CMD_ABS, _CMD_ABS, default=1900.0)
+    v_slip_min: float = field_range(1e-3, 10.0, default=0.05)
     """Floor of the slip-ratio denominator (m/s): regularises eq. 2.3 at standstill."""
-    v_kin_lo: float = field_range(0.0, None, default=0.02)
+    v_kin_lo: float = field_range(0.0, 10.0, default=0.02)
     """Below this |vx| (m/s) the lateral/yaw dynamics are the kinematic model's."""
-    v_kin_hi: float = field_range(0.0, None, lo_open=True, default=0.05)
+    v_kin_hi: float = field_range(1e-3, 10.0, default=0.05)
     """Above this |vx| (m/s) they are fully dynamic (eq. 3.8); blended in between. Narrow: the
     contract fixes the model only above it (with 0.08 a strongly saturated tyre's slide at
     walking pace was 11 cm RMS off an independent simulator after 2 s; with 0.05, 2.5 mm)."""

@@ -8,6 +8,7 @@ behaviour and texts follow `design/ardupilot_rover.md` sections 2-3 (ArduPilot m
   0/65535 ignore, 65534 release; ch17-18 ignored; per-channel RC_OVERRIDE_TIME (0 disables,
   negative never times out). Overrides count as RC frames.
 - Radio failsafe: ch3 < FS_THR_VALUE or no new RC frame for > 0.5 s sets the failsafe bit
+  (the no-frame part whatever FS_THR_ENABLE says: no parameter switches the link-loss stop off)
   (MANUAL pilot input forced to 0 at once); after FS_TIMEOUT more, unless in HOLD (FS_OPTIONS
   bit 0) or RTL: STATUSTEXT "Radio Failsafe", overrides cleared, FS_ACTION. "Radio Failsafe
   Cleared" when frames return. GCS failsafe likewise with FS_GCS_ENABLE / FS_GCS_TIMEOUT.
@@ -330,10 +331,12 @@ class Autopilot:
             # the frame's receipt time (ArduPilot stamps it at the next 50 Hz RC read; the
             # receipt time keeps the 0.5 s radio timeout exact at any loop rate)
             self.last_rc_s = self.last_frame_s
-        if int(self.p("FS_THR_ENABLE")):
-            failed = self.radio_in[self._thr_ch] < self.p("FS_THR_VALUE")
-            if self.last_rc_s is not None and now_s - self.last_rc_s > RADIO_TIMEOUT_S:
-                failed = True
+        # the link-loss stop cannot be switched off: FS_THR_ENABLE 0 disables only the
+        # low-throttle (FS_THR_VALUE) check, never "no RC frame for 0.5 s" (safety rule)
+        lost = self.last_rc_s is not None and now_s - self.last_rc_s > RADIO_TIMEOUT_S
+        if int(self.p("FS_THR_ENABLE")) or lost:
+            failed = lost or (int(self.p("FS_THR_ENABLE")) != 0
+                              and self.radio_in[self._thr_ch] < self.p("FS_THR_VALUE"))
             self._failsafe_trigger(FS_THROTTLE, "Radio", failed, now_s)
         elif self.fs_bits & FS_THROTTLE:
             self._failsafe_trigger(FS_THROTTLE, "Radio", False, now_s)

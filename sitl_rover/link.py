@@ -4,17 +4,32 @@ One pymavlink codec (`MAVLink` object, robust parsing) per channel, non-blocking
 `selectors` loop; nothing here ever blocks or raises on bad input. Outgoing MAVLink2; MAVLink1
 input accepted. A slow TCP client gets a bounded send queue (whole packets beyond it are
 dropped and counted) so it can never stall the simulation.
+
+Input is bounded too, as ArduPilot's scheduler gives each link a time slice: parsed messages wait
+in a per-channel queue of at most `MAX_PENDING`, the SITL handles a fixed budget of them per
+loop pass (`take_pending`), and a channel whose queue is full is not read, so a flood backs up in
+the peer's TCP window (or the kernel drops UDP) instead of starving the physics loop.
+
+Signing (see `security`): with a key every codec signs its output and the receive codec drops
+unsigned or badly signed packets (counted per channel in `rx_unsigned_rejected`).
 """
 from __future__ import annotations
 
 import errno
 import selectors
 import socket
+from collections import deque
 
-from pymavlink.dialects.v20 import ardupilotmega as mavlink
+from .security import StrictSigningMAVLink, configure_codec
 
 MAX_TCP_BACKLOG = 1 << 20
 """Bytes queued for one TCP client before new packets are dropped."""
+MAX_PENDING = 512
+"""Parsed messages queued per channel before that channel's socket is left unread."""
+TCP_READ_BYTES = 16384
+"""Bytes read from one TCP client per loop pass."""
+UDP_READS = 64
+"""Datagrams read per loop pass."""
 MAX_TCP_CLIENTS = 32
 """Further connections are closed at once (and counted), so a runaway client cannot exhaust
 file descriptors."""
@@ -26,10 +41,13 @@ class Channel:
     def __init__(self, kind: str, label: str, src_system: int, src_component: int = 1):
         self.kind = kind
         self.label = label
-        self.mav = mavlink.MAVLink(None, srcSystem=src_system, srcComponent=src_component)
+        self.link_id = 0
+        self.signing: tuple[bytes | None, int] = (None, 0)
+        self.mav = StrictSigningMAVLink(None, srcSystem=src_system, srcComponent=src_component)
         self.mav.robust_parsing = True
-        self.rx_mav = mavlink.MAVLink(None, srcSystem=src_system, srcComponent=src_component)
-        self.rx_mav.robust_parsing = True
+        self.rx_mav = self._new_rx()
+        self.pending: deque = deque()
+        self.rx_unsigned_rejected = 0
         self.sched = None
         self.param_queue: list[int] = []
         self.closed = False
@@ -37,6 +55,19 @@ class Channel:
         self.tx_dropped = 0
         self.rx_packets = 0
         self.rx_bad = 0
+
+    def _new_rx(self):
+        rx = StrictSigningMAVLink(None, srcSystem=self.mav.srcSystem,
+                                  srcComponent=self.mav.srcComponent)
+        rx.robust_parsing = True
+        key, ts = getattr(self, "signing", (None, 0))
+        configure_codec(rx, key, self.link_id, ts)
+        return rx
+
+    def set_signing(self, key: bytes | None, timestamp: int) -> None:
+        self.signing = (key, timestamp)
+        configure_codec(self.mav, key, self.link_id, timestamp)
+        configure_codec(self.rx_mav, key, self.link_id, timestamp)
 
     def send(self, msg) -> None:
         try:
@@ -50,22 +81,37 @@ class Channel:
         raise NotImplementedError
 
     def parse(self, data: bytes) -> list:
+        sg = self.rx_mav.signing
+        rejected_before = sg.reject_count + sg.badsig_count
         try:
             msgs = self.rx_mav.parse_buffer(data) or []
         except Exception:
             self.rx_bad += 1
-            self.rx_mav = mavlink.MAVLink(None, srcSystem=self.mav.srcSystem,
-                                          srcComponent=self.mav.srcComponent)
-            self.rx_mav.robust_parsing = True
+            self.rx_mav = self._new_rx()
             return []
+        n_unsigned = sg.reject_count + sg.badsig_count - rejected_before
         good = []
         for m in msgs:
             if m.get_type() == "BAD_DATA":
-                self.rx_bad += 1
+                if n_unsigned > 0:  # the parser's verdict on an unsigned/forged packet
+                    n_unsigned -= 1
+                    self.rx_unsigned_rejected += 1
+                else:
+                    self.rx_bad += 1
             else:
                 good.append(m)
         self.rx_packets += len(good)
         return good
+
+    def queue(self, msgs: list) -> None:
+        """Queue parsed messages for the loop; beyond MAX_PENDING they are dropped (counted)."""
+        room = MAX_PENDING - len(self.pending)
+        if len(msgs) > room:
+            self.rx_dropped += len(msgs) - max(room, 0)
+            msgs = msgs[:max(room, 0)]
+        self.pending.extend(msgs)
+
+    rx_dropped = 0
 
 
 class TcpChannel(Channel):
@@ -137,7 +183,10 @@ class LinkHub:
         self.channels: list[Channel] = []
         self.new_channels: list[Channel] = []
         self.closed_rx_bad = 0
+        self.closed_unsigned = 0
         self.refused_clients = 0
+        self.signing: tuple[bytes | None, int] = (None, 0)
+        self._next_link_id = 0
         self.listener = None
         self.udp = None
         self.tcp_port = None
@@ -160,10 +209,42 @@ class LinkHub:
                 pass
             self.udp = us
             ch = UdpChannel(us, udp_out, src_system)
+            self._setup_channel(ch)
             self.udp_channel = ch
             self.channels.append(ch)
             self.new_channels.append(ch)
             self.sel.register(us, selectors.EVENT_READ, ("udp", ch))
+
+    def _setup_channel(self, ch: Channel) -> None:
+        ch.link_id = self._next_link_id & 0xFF
+        self._next_link_id += 1
+        ch.set_signing(*self.signing)
+
+    def set_signing(self, key: bytes | None, timestamp: int) -> None:
+        """Sign on every channel (present and future) with `key`; None switches it off."""
+        self.signing = (key, timestamp)
+        for ch in self.channels:
+            ch.set_signing(key, timestamp)
+
+    def has_pending(self) -> bool:
+        return any(ch.pending for ch in self.channels)
+
+    def take_pending(self, budget: int) -> list:
+        """Up to `budget` queued (channel, message) pairs, round-robin over the channels."""
+        out = []
+        chans = [c for c in self.channels if c.pending]
+        while chans and len(out) < budget:
+            nxt = []
+            for ch in chans:
+                if ch.closed or not ch.pending:
+                    continue
+                out.append((ch, ch.pending.popleft()))
+                if ch.pending:
+                    nxt.append(ch)
+                if len(out) >= budget:
+                    break
+            chans = nxt
+        return out
 
     def want_write(self, ch: TcpChannel, on: bool) -> None:
         if ch.closed:
@@ -179,6 +260,8 @@ class LinkHub:
             return
         ch.closed = True
         self.closed_rx_bad += ch.rx_bad
+        self.closed_unsigned += ch.rx_unsigned_rejected
+        ch.pending.clear()
         if isinstance(ch, TcpChannel):
             try:
                 self.sel.unregister(ch.sock)
@@ -192,7 +275,11 @@ class LinkHub:
             self.channels.remove(ch)
 
     def poll(self, timeout: float) -> list:
-        out = []
+        """Accept, flush and read whatever is ready (waiting at most `timeout` s); parsed
+        messages go to the channels' queues (`take_pending`). Returns []."""
+        out: list = []
+        if self.has_pending():
+            timeout = 0.0
         try:
             events = self.sel.select(max(timeout, 0.0))
         except InterruptedError:
@@ -229,13 +316,16 @@ class LinkHub:
             except OSError:
                 s.close()
                 continue
+            self._setup_channel(ch)
             self.channels.append(ch)
             self.new_channels.append(ch)
             self.sel.register(s, selectors.EVENT_READ, ("tcp", ch))
 
     def _read_tcp(self, ch: TcpChannel, out: list) -> None:
+        if len(ch.pending) >= MAX_PENDING:
+            return  # leave it in the socket: the peer's window fills, the loop keeps its pace
         try:
-            data = ch.sock.recv(65536)
+            data = ch.sock.recv(TCP_READ_BYTES)
         except (BlockingIOError, InterruptedError):
             return
         except OSError:
@@ -246,10 +336,12 @@ class LinkHub:
             return
         msgs = ch.parse(data)
         if msgs:
-            out.append((ch, msgs))
+            ch.queue(msgs)
 
     def _read_udp(self, ch: UdpChannel, out: list) -> None:
-        for _ in range(64):
+        for _ in range(UDP_READS):
+            if len(ch.pending) >= MAX_PENDING:
+                return
             try:
                 data, addr = self.udp.recvfrom(65536)
             except (BlockingIOError, InterruptedError):
@@ -263,7 +355,7 @@ class LinkHub:
                 continue
             msgs = ch.parse(data)
             if msgs:
-                out.append((ch, msgs))
+                ch.queue(msgs)
 
     def take_new_channels(self) -> list:
         new, self.new_channels = self.new_channels, []

@@ -137,6 +137,7 @@ def _run(args) -> int:
     from rover_model.effects import load_effects
     from .link import LinkHub
     from .params import ParamFileError, default_params_path
+    from .security import SigningKeyError, key_path_for
     from .sim import ScriptError, Sitl, SitlConfig, load_script
     from rover_model.vehicle import load_vehicle
 
@@ -155,8 +156,10 @@ def _run(args) -> int:
         return fail(str(e))
     params_path = Path(args.params) if args.params else default_params_path(args.name,
                                                                               args.instance)
-    if args.wipe and params_path.exists():
-        params_path.unlink()
+    if args.wipe:  # as ArduPilot's -w wipes its storage: parameters and the signing key
+        for f in (params_path, key_path_for(params_path)):
+            if f.exists():
+                f.unlink()
     script = None
     if args.script:
         try:
@@ -170,7 +173,7 @@ def _run(args) -> int:
                      params_path=str(params_path))
     try:
         sitl = Sitl(cfg)
-    except (ParamFileError, ConfigError) as e:
+    except (ParamFileError, ConfigError, SigningKeyError) as e:
         return fail(f"{e}")
 
     if args.sysid is not None:
@@ -184,6 +187,7 @@ def _run(args) -> int:
     except OSError as e:
         return fail(f"cannot open MAVLink sockets (tcp {tcp_port}, udp-out {args.udp_out}): {e}")
     sitl.hub = hub
+    sitl.security.apply(hub)
 
     session = None
     zenoh_desc = "off"
@@ -234,6 +238,7 @@ def _run(args) -> int:
     try:
         sitl.run(args.duration, on_ready=ready)
     finally:
+        sitl.saver.close()  # pending parameter changes reach the file before exit
         _say(sitl.summary())
         hub.close()
         if sitl.truth_log is not None:

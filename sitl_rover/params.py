@@ -8,13 +8,24 @@ as `SIM_*` (defaults from the `--vehicle` profile).
 
 Persistence file: one ``NAME VALUE`` per line (the format of MAVProxy's `param save` and of
 ArduPilot `.parm` files; ``NAME,VALUE`` is accepted too), ``#`` comments. Only values that differ
-from the default are written. A malformed file raises `ParamFileError` naming file and line.
+from the default are written. A bad line (not ``NAME VALUE``, not a finite number, out of the
+parameter's range, refused by the caller's check) is a counted rejection naming file, line and
+reason (`ParamStore.rejected_in_file`); that parameter keeps its default, the rest load. Only a
+file that cannot be read at all raises `ParamFileError`.
+
+Saving is asynchronous, as ArduPilot's (a PARAM_SET queues the write; its storage thread writes
+later): `ParamSaver` writes from its own thread, coalescing any number of changes into one
+atomic write, so a PARAM_SET flood costs the loop a flag per message and never an fsync.
+
+SYSID_ENFORCE (Rover 4.x) and bit 0 of MAV_OPTIONS (4.7, GCS_SYSID_ENFORCE) are one setting:
+setting either sets the other.
 """
 from __future__ import annotations
 
 import math
 import os
 import tempfile
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable
@@ -51,6 +62,18 @@ SIM_FIELDS = {  # SIM_ name -> VehicleParams field (0 for SIM_I_Z means m*l_f*l_
     "SIM_THR_TRIM": "throttle_trim", "SIM_STEER_SIGN": "steer_sign",
 }
 
+RANGES = {  # name -> (lo, hi): values outside are refused (ArduPilot's documented ranges)
+    "SYSID_THISMAV": (1, 255), "SYSID_MYGCS": (1, 255), "MAV_SYSID": (1, 255),
+    "MAV_GCS_SYSID": (1, 255), "SYSID_ENFORCE": (0, 1), "SCHED_LOOP_RATE": (50, 400),
+    "FS_TIMEOUT": (0, 100), "FS_GCS_TIMEOUT": (0, 120), "MODE_CH": (0, 16),
+    "RCMAP_ROLL": (1, 16), "RCMAP_THROTTLE": (1, 16), "RCMAP_PITCH": (1, 16), "RCMAP_YAW": (1, 16),
+}
+for _ch in range(1, 17):
+    for _k in ("MIN", "TRIM", "MAX"):
+        RANGES[f"RC{_ch}_{_k}"] = (800, 2200)
+        RANGES[f"SERVO{_ch}_{_k}"] = (500, 2200)
+    RANGES[f"RC{_ch}_DZ"] = (0, 200)
+
 LINKED = {"MAV_SYSID": "SYSID_THISMAV", "MAV_GCS_SYSID": "SYSID_MYGCS"}
 """4.7-dev names listed too (one value, two names), for scripts written against either."""
 LINK_OF = {**LINKED, **{v: k for k, v in LINKED.items()}}
@@ -70,6 +93,7 @@ def build_specs(vehicle: VehicleParams, rate_hz: float = 240.0,
     add("SYSID_THISMAV", INT16, 1)
     add("SYSID_MYGCS", INT16, 255)
     add("SYSID_ENFORCE", INT8, 0)
+    add("MAV_OPTIONS", INT16, 0)
     add("MAV_SYSID", INT16, 1)
     add("MAV_GCS_SYSID", INT16, 255)
     add("FRAME_CLASS", INT8, 1)
@@ -152,6 +176,7 @@ class ParamStore:
         self.values = {p.name: cast_value(p.ptype, p.default) for p in self.specs}
         self.path = Path(path) if path is not None else None
         self.unknown_in_file: list[str] = []
+        self.rejected_in_file: list[str] = []
 
     def __len__(self) -> int:
         return len(self.specs)
@@ -179,60 +204,173 @@ class ParamStore:
         twin = LINK_OF.get(name)
         if twin is not None and twin in self.values:
             self.values[twin] = v
+        if name == "SYSID_ENFORCE" and "MAV_OPTIONS" in self.values:
+            opts = int(self.values["MAV_OPTIONS"])
+            self.values["MAV_OPTIONS"] = float((opts | 1) if v else (opts & ~1))
+        elif name == "MAV_OPTIONS" and "SYSID_ENFORCE" in self.values:
+            self.values["SYSID_ENFORCE"] = float(int(v) & 1)
         return v
 
+    def out_of_range(self, name: str, value: float) -> str | None:
+        """Why `value` is refused for `name` (finite, within RANGES), or None."""
+        if not math.isfinite(value):
+            return f"{name} must be finite"
+        rng = RANGES.get(name)
+        if rng is not None and not rng[0] <= value <= rng[1]:
+            return f"{name} must be {rng[0]}..{rng[1]}, got {value:g}"
+        return None
+
+    @property
+    def sysid_enforce(self) -> bool:
+        return bool(int(self.values.get("SYSID_ENFORCE", 0)))
+
     # -- persistence -----------------------------------------------------------------------
-    def load(self) -> int:
-        """Apply the file's values; returns how many were applied. Missing file = nothing."""
+    def load(self, check=None) -> int:
+        """Apply the file's values; returns how many were applied. Missing file = nothing.
+
+        `check(name, value) -> str | None` may refuse a value (e.g. a SIM_* value the model
+        cannot take); a refused or malformed line goes to `rejected_in_file` as
+        ``"FILE:LINE: reason"`` and the parameter keeps its value.
+        """
         if self.path is None or not self.path.exists():
             return 0
         try:
-            text = self.path.read_text(encoding="utf-8")
-        except (OSError, UnicodeDecodeError) as e:
+            data = self.path.read_bytes()
+        except OSError as e:
             raise ParamFileError(f"{self.path}: cannot read parameter file: {e}") from None
+        text = data.decode("utf-8", errors="replace")
         n = 0
+
+        def reject(lineno: int, why: str) -> None:
+            self.rejected_in_file.append(f"{self.path}:{lineno}: {why}")
+
         for lineno, raw in enumerate(text.splitlines(), 1):
             line = raw.split("#", 1)[0].strip()
             if not line:
                 continue
             parts = line.replace(",", " ").split()
             if len(parts) != 2:
-                raise ParamFileError(f"{self.path}:{lineno}: expected 'NAME VALUE', got {raw!r}")
+                reject(lineno, f"expected 'NAME VALUE', got {raw[:60]!r}")
+                continue
             name, sval = parts
             try:
                 val = float(sval)
             except ValueError:
-                raise ParamFileError(f"{self.path}:{lineno}: value of {name} is not a number: "
-                                     f"{sval!r}") from None
+                reject(lineno, f"value of {name[:20]} is not a number: {sval[:30]!r}")
+                continue
             if not math.isfinite(val):
-                raise ParamFileError(f"{self.path}:{lineno}: value of {name} is not finite")
+                reject(lineno, f"value of {name[:20]} is not finite")
+                continue
             canon = self.resolve(name)
             if canon is None:
-                self.unknown_in_file.append(name)
+                self.unknown_in_file.append(name[:40])
                 continue
             if self.spec(canon).readonly:
                 continue
-            self.set(canon, val)
+            why = self.out_of_range(canon, val)
+            old = self.values[canon]
+            if why is None:
+                self.set(canon, val)
+                why = check(canon, old) if check is not None else None
+                if why is not None:
+                    self.set(canon, old)
+            if why is not None:
+                reject(lineno, f"{name} {sval} refused ({why}); keeping {old:g}")
+                continue
             n += 1
         return n
 
-    def save(self) -> None:
-        """Write the non-default values atomically (temp file + rename)."""
-        if self.path is None:
-            return
+    def file_text(self, values: dict | None = None) -> str:
+        """The file contents for `values` (default: the current values)."""
+        values = self.values if values is None else values
         lines = ["# rover-sitl parameters that differ from the defaults (NAME VALUE)"]
         for p in self.specs:
-            v = self.values[p.name]
+            v = values[p.name]
             if p.readonly or p.name in LINKED or v == cast_value(p.ptype, p.default):
                 continue
             lines.append(f"{p.name} {int(v) if p.ptype != REAL32 else repr(v)}")
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=".params.", dir=str(self.path.parent))
+        return "\n".join(lines) + "\n"
+
+    def save(self) -> None:
+        """Write the non-default values atomically (temp file + fsync + rename), now."""
+        if self.path is not None:
+            write_atomic(self.path, self.file_text())
+
+
+def write_atomic(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".params.", dir=str(path.parent))
+    try:
         with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write("\n".join(lines) + "\n")
+            f.write(text)
             f.flush()
             os.fsync(f.fileno())
-        os.replace(tmp, self.path)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+
+
+class ParamSaver:
+    """Writes a `ParamStore` to its file from a background thread.
+
+    `request()` only sets a flag (cheap enough for every PARAM_SET of a flood); the thread
+    waits `coalesce_s`, snapshots the values (one dict copy) and writes them once, so N
+    changes inside the window cost one write. `close()` writes any pending change and joins.
+    Write errors are counted (`errors`, `last_error`), never raised into the loop.
+    """
+
+    def __init__(self, store: ParamStore, coalesce_s: float = 0.2):
+        self.store = store
+        self.coalesce_s = coalesce_s
+        self.writes = 0
+        self.requests = 0
+        self.errors = 0
+        self.last_error: str | None = None
+        self._dirty = threading.Event()
+        self._stop = False
+        self._thread = None
+        if store.path is not None:
+            self._thread = threading.Thread(target=self._run, name="param-saver", daemon=True)
+            self._thread.start()
+
+    def request(self) -> None:
+        self.requests += 1
+        self._dirty.set()
+
+    def _write_once(self) -> None:
+        self._dirty.clear()
+        snapshot = dict(self.store.values)
+        try:
+            write_atomic(self.store.path, self.store.file_text(snapshot))
+            self.writes += 1
+        except OSError as e:
+            self.errors += 1
+            self.last_error = str(e)
+
+    def _run(self) -> None:
+        while not self._stop:
+            self._dirty.wait()
+            if self._stop:
+                break
+            # coalesce a burst of changes into one write (an Event wait the stop can cut short)
+            threading.Event().wait(self.coalesce_s)
+            self._write_once()
+
+    def close(self) -> None:
+        """Flush pending changes and stop the thread."""
+        if self._thread is None:
+            return
+        pending = self._dirty.is_set()
+        self._stop = True
+        self._dirty.set()
+        self._thread.join(timeout=5.0)
+        self._thread = None
+        if pending:
+            self._write_once()
 
 
 def default_params_path(name: str, instance: int) -> Path:

@@ -3,13 +3,21 @@
 Pure (no I/O, no clocks): `step(steer_pwm, throttle_pwm, t_s, dt_s)` advances the state by one
 fixed physics step. The `latency` effect keeps the command history in a deque and splits the
 step exactly at every delayed command switch (as `dynamics.simulate_grid` does).
+
+Integrator work is bounded: the stiffness rule (`dynamics.substeps_for`) asks for the most RK4
+substeps at standstill (vx = 0, rim speed 0: slip stiffness C_sigma / (m v_slip_min) and the
+blended tyre stiffness both peak there), so that count bounds every step of a parameter set.
+Parameters needing more than `MAX_SUBSTEPS_PER_STEP` are refused where they enter
+(`check_integrator_work`), and a body handed such parameters anyway holds still instead of
+integrating, so no parameter combination can stall the physics loop.
 """
 from __future__ import annotations
 
 import math
 from collections import deque
 
-from rover_model.dynamics import rc_dynamic_step_scalar
+from rover_common.config import ConfigError
+from rover_model.dynamics import rc_dynamic_step_scalar, substeps_for
 from rover_model.effects import NO_EFFECTS, Effects
 from rover_model.vehicle import IPSI, IX, IY, VehicleParams
 
@@ -18,10 +26,38 @@ MIN_VALID_PWM = 500.0
 trim, like ArduPilot's SIM_Rover treating servo 0 as zero throttle."""
 
 
+MAX_SUBSTEPS_PER_STEP = 64
+"""RK4 substeps one physics step may cost (at 240 Hz: about 15k substeps per simulated second,
+still faster than real time); the profiles need one."""
+
+
+def worst_case_substeps(params: VehicleParams, dt_s: float) -> float:
+    """Substeps the stiffness rule asks for per `dt_s` step in the stiffest state (inf if the
+    count is not a finite number)."""
+    try:
+        n = substeps_for(dt_s, 0.0, 0.0, params)
+    except (OverflowError, ValueError, ZeroDivisionError):
+        return math.inf
+    return float(n) if math.isfinite(n) else math.inf
+
+
+def check_integrator_work(params: VehicleParams, dt_s: float) -> None:
+    """Raise ConfigError if `params` need more than MAX_SUBSTEPS_PER_STEP per `dt_s` step."""
+    n = worst_case_substeps(params, dt_s)
+    if n > MAX_SUBSTEPS_PER_STEP:
+        raise ConfigError(
+            f"vehicle too stiff to simulate: {n:.3g} integrator substeps per {dt_s * 1e3:.3g} ms "
+            f"step (limit {MAX_SUBSTEPS_PER_STEP}); lower C_sigma or C_alpha, or raise m, I_z "
+            f"or v_slip_min (C_sigma/(m v_slip_min) = "
+            f"{params.C_sigma / (params.m * params.v_slip_min):.3g} 1/s)")
+
+
 class RoverBody:
     def __init__(self, params: VehicleParams, effects: Effects = NO_EFFECTS,
                  x0: tuple = (0.0,) * 8):
         self.params = params
+        self._ok = (None, 0.0)  # (params, dt_s) last found within the work bound
+        self.refused_steps = 0
         self.effects = effects
         self.state = tuple(float(v) for v in x0)
         self.u = (params.steer_trim, params.throttle_trim)
@@ -40,6 +76,12 @@ class RoverBody:
         """Advance from `t_s` to `t_s + dt_s` with the servo outputs commanded at `t_s`."""
         u = self._clean(steer_pwm, throttle_pwm)
         p, e = self.params, self.effects
+        if p is not self._ok[0] or dt_s > self._ok[1]:
+            if worst_case_substeps(p, dt_s) > MAX_SUBSTEPS_PER_STEP:
+                self.refused_steps += 1  # hold still: a stalled loop would also stop the link
+                self.state = self.state[:3] + (0.0,) * 5
+                return self.state
+            self._ok = (p, dt_s)
         d = e.delay_s
         if d <= 0:
             self.u = u

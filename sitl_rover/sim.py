@@ -21,12 +21,17 @@ from rover_common.zenoh_session import encode
 from . import autopilot as apm
 from .clock import BootClock, Pacer
 from rover_model.effects import NO_EFFECTS, Effects
-from .params import LINK_OF, LINKED, ParamStore, build_specs, vehicle_from_params
-from .physics import RoverBody
+from .params import LINK_OF, LINKED, ParamSaver, ParamStore, build_specs, vehicle_from_params
+from .physics import RoverBody, check_integrator_work
+from . import security
 from .telemetry import (GROUPS, MSG_GROUP, MSG_NAMES, STREAM_ID_TO_GROUP, STREAMABLE,
                         StreamSchedule, TelemetryBuilder)
 from rover_model.vehicle import STATE_NAMES, VehicleParams
 
+MSGS_PER_POLL = 32
+"""Incoming messages handled per link poll (every few physics steps, and repeatedly while the
+loop waits for the next step): a flood costs the loop a bounded slice, like ArduPilot's
+scheduler budget for its GCS task; the rest waits in the channel queues (`link.MAX_PENDING`)."""
 PARAMS_PER_STEP = 10
 """PARAM_VALUEs sent per physics step during a list download (per channel)."""
 FTP_OPCODE_NAK = 129
@@ -116,14 +121,21 @@ class Sitl:
         self.log = log or _log_stderr
         specs = build_specs(cfg.vehicle, cfg.rate_hz, cfg.home)
         self.params = ParamStore(specs, cfg.params_path)
-        self.params.load()  # ParamFileError propagates: a corrupt file is fatal
+        self.base_vehicle = cfg.vehicle
+        self.counts: dict[str, int] = {}
+        check_integrator_work(cfg.vehicle, 1.0 / cfg.rate_hz)  # a too-stiff profile is fatal
+        # an unreadable file (ParamFileError) is fatal; a bad line is a counted rejection
+        self.params.load(check=lambda name, old: self._check_sim_params(name))
         for n in self.params.unknown_in_file:
             self.log(f"rover-sitl: warning: {cfg.params_path}: unknown parameter {n} ignored")
-        self.base_vehicle = cfg.vehicle
-        try:
-            vp = vehicle_from_params(cfg.vehicle, self.params)
-        except ConfigError as e:
-            raise ConfigError(f"{cfg.params_path}: SIM_* parameters: {e}") from None
+        for r in self.params.rejected_in_file:
+            self.log(f"rover-sitl: warning: {r}")
+        if self.params.rejected_in_file:
+            self.count("param_file_rejected", len(self.params.rejected_in_file))
+        vp = vehicle_from_params(cfg.vehicle, self.params)
+        self.saver = ParamSaver(self.params)
+        self.security = security.LinkSecurity(self.params, cfg.params_path, self.log,
+                                              self.count)
         self.clock = BootClock(cfg.rate_hz)
         self.pacer = Pacer(cfg.speedup)
         x0 = [0.0] * 8
@@ -136,12 +148,13 @@ class Sitl:
         self.ap_every = max(1, int(round(cfg.rate_hz / loop_hz)))
         self.tm = TelemetryBuilder(self)
         self.hub = hub
+        if hub is not None:
+            self.security.apply(hub)
         self.truth_pub = truth_pub
         self.truth_seq = 0
         self.truth_period = 1.0 / cfg.truth_hz if cfg.truth_hz > 0 else 0.0
         self.next_truth = 0.0
         self.unix_base_us = int(time.time() * 1e6)
-        self.counts: dict[str, int] = {}
         self.errors_seen: set = set()
         self.stop_requested = False
         self.truth_log = None  # a PoseLogWriter (set by the shell)
@@ -311,14 +324,25 @@ class Sitl:
             ch.send(self.param_value_msg(self.params.specs[idx].name, idx))
         del q[:n]
 
+    def _check_sim_params(self, name: str, dt_s: float | None = None) -> str | None:
+        """Why the current SIM_* values are refused (model ranges, integrator work), or None."""
+        if not name.startswith("SIM_"):
+            return None
+        try:
+            vp = vehicle_from_params(self.base_vehicle, self.params)
+            check_integrator_work(vp, dt_s if dt_s is not None else 1.0 / self.cfg.rate_hz)
+        except ConfigError as e:
+            return str(e)
+        return None
+
     def _apply_param_side_effects(self, name: str, old: float) -> str | None:
         """React to a changed parameter; returns an error text if the value is refused."""
         if name.startswith("SIM_"):
-            try:
-                self.body.params = vehicle_from_params(self.base_vehicle, self.params)
-            except ConfigError as e:
+            err = self._check_sim_params(name, self.clock.dt_s)
+            if err is not None:
                 self.params.set(name, old)
-                return str(e)
+                return err
+            self.body.params = vehicle_from_params(self.base_vehicle, self.params)
         elif name == "SYSID_THISMAV":
             if not 1 <= self.params[name] <= 255:
                 self.params.set(name, old)
@@ -336,8 +360,11 @@ class Sitl:
 
     def handle(self, ch, msg) -> None:
         kind = msg.get_type()
-        fn = getattr(self, "h_" + kind, None)
         self.count("rx")
+        if not self.security.accept_packet(msg, self.sysid):
+            self.count("rx_sysid_rejected")  # SYSID_ENFORCE: dropped before any handler
+            return
+        fn = getattr(self, "h_" + kind, None)
         if fn is None:
             self.count("rx_ignored")
             return
@@ -354,6 +381,11 @@ class Sitl:
         if key not in self.errors_seen:
             self.errors_seen.add(key)
             self.log(f"rover-sitl: error handling {kind}: {type(e).__name__}: {e}")
+
+    def h_SETUP_SIGNING(self, ch, m):
+        if not self._for_me(m.target_system):
+            return
+        self.security.setup_signing(m, self.hub)
 
     def h_HEARTBEAT(self, ch, m):
         self.ap.handle_gcs_heartbeat(m.get_srcSystem(), self.clock.t_s)
@@ -414,18 +446,20 @@ class Sitl:
             ch.send(self.param_value_msg(name, -1, req))
             return
         old = self.params[name]
-        self.params.set(name, value)
-        err = self._apply_param_side_effects(LINKED.get(name, name), old)
+        err = self.params.out_of_range(name, value)
+        if err is None:
+            self.params.set(name, value)
+            err = self._apply_param_side_effects(LINKED.get(name, name), old)
         if err is not None:
+            # as ArduPilot refuses a write: STATUSTEXT, and PARAM_VALUE with the unchanged value
+            self.count("param_set_refused")
             self.send_text_to(ch, apm.SEV_WARNING, f"Param write denied ({req})")
-            self.log(f"rover-sitl: PARAM_SET {req}={value} refused: {err}")
+            if ("param_set", name) not in self.errors_seen:
+                self.errors_seen.add(("param_set", name))
+                self.log(f"rover-sitl: PARAM_SET {req}={value} refused: {err}")
             ch.send(self.param_value_msg(name, -1, req))
             return
-        try:
-            self.params.save()
-        except OSError as e:
-            self.count("param_save_errors")
-            self._report_error("PARAM_SET save", e)
+        self.saver.request()  # written by the saver thread, never in this loop
         msgs = [self.param_value_msg(name, -1, req)]
         twin = LINK_OF.get(name)
         if twin is not None:  # the other name of the same value changed too
@@ -635,11 +669,11 @@ class Sitl:
             if timeout > 0:
                 time.sleep(timeout)
             return
-        events = self.hub.poll(timeout)
+        self.hub.poll(timeout)
         if self.hub.new_channels:
             self._init_new_channels(self.clock.t_s)
-        for ch, msgs in events:
-            for m in msgs:
+        for ch, m in self.hub.take_pending(MSGS_PER_POLL):
+            if not ch.closed:
                 self.handle(ch, m)
 
     def _init_new_channels(self, t: float) -> None:
@@ -682,10 +716,19 @@ class Sitl:
         chans = self.channels()
         closed_bad = self.hub.closed_rx_bad if self.hub is not None else 0
         udp_rej = getattr(getattr(self.hub, "udp_channel", None), "rejected_sources", 0)
+        unsigned = sum(c.rx_unsigned_rejected for c in chans) + (
+            self.hub.closed_unsigned if self.hub is not None else 0)
+        rx_dropped = sum(c.rx_dropped for c in chans)
+        c = self.counts
         return (f"rover-sitl exit name={self.name} sim_s={sim:.3f} steps={self.clock.steps} "
                 f"rtf={rtf:.2f} overruns={self.pacer.overruns} rx={self.counts.get('rx', 0)} "
                 f"rx_bad={sum(c.rx_bad for c in chans) + closed_bad} "
-                f"udp_rejected={udp_rej} "
+                f"udp_rejected={udp_rej} unsigned_rejected={unsigned} "
+                f"sysid_rejected={c.get('rx_sysid_rejected', 0)} rx_dropped={rx_dropped} "
+                f"param_set_refused={c.get('param_set_refused', 0)} "
+                f"param_file_rejected={c.get('param_file_rejected', 0)} "
+                f"param_writes={self.saver.writes} param_write_errors={self.saver.errors} "
+                f"physics_refused={self.body.refused_steps} "
                 f"overrides={self.ap.overrides_accepted} "
                 f"overrides_rejected={self.ap.overrides_rejected} "
                 f"truth={self.truth_seq} truth_errors={self.counts.get('truth_errors', 0)} "

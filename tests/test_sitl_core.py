@@ -198,15 +198,24 @@ def test_param_file_roundtrip_and_corrupt(tmp_path):
     s2 = store(tmp_path)
     assert s2.load() == 2
     assert s2["FS_TIMEOUT"] == pytest.approx(2.5) and s2["SYSID_MYGCS"] == 254
-    (tmp_path / "p.parm").write_text("FS_TIMEOUT 2.5\nSYSID_MYGCS banana\n")
-    with pytest.raises(ParamFileError, match=r"p.parm:2: value of SYSID_MYGCS is not a number"):
-        store(tmp_path).load()
-    (tmp_path / "p.parm").write_text("JUSTONEWORD\n")
-    with pytest.raises(ParamFileError, match=r":1: expected 'NAME VALUE'"):
-        store(tmp_path).load()
-    (tmp_path / "p.parm").write_bytes(b"\xff\xfe\x00garbage")
+    # a bad line is a named, counted rejection; the parameter keeps its default, the rest load
+    (tmp_path / "p.parm").write_text("FS_TIMEOUT 2.5\nSYSID_MYGCS banana\nJUSTONEWORD\n"
+                                     "SYSID_MYGCS 0\nRC1_MIN inf\n")
+    s3 = store(tmp_path)
+    assert s3.load() == 1 and s3["FS_TIMEOUT"] == pytest.approx(2.5)
+    assert s3["SYSID_MYGCS"] == 255 and s3["RC1_MIN"] == 1100
+    rej = s3.rejected_in_file
+    assert len(rej) == 4
+    assert "p.parm:2: value of SYSID_MYGCS is not a number" in rej[0]
+    assert ":3: expected 'NAME VALUE'" in rej[1]
+    assert ":4: SYSID_MYGCS 0 refused (SYSID_MYGCS must be 1..255" in rej[2]
+    assert ":5: value of RC1_MIN is not finite" in rej[3]
+    (tmp_path / "p.parm").write_bytes(b"\xff\xfe\x00garbage\nFS_TIMEOUT 2\n")
+    s4 = store(tmp_path)
+    assert s4.load() == 1 and len(s4.rejected_in_file) == 1
+    (tmp_path / "d.parm").mkdir()
     with pytest.raises(ParamFileError):
-        store(tmp_path).load()
+        ParamStore(build_specs(load_vehicle()), tmp_path / "d.parm").load()
 
 
 def test_param_types_and_aliases():

@@ -97,14 +97,26 @@ def test_param_set_broadcast_and_persistence(tmp_path):
         assert s2.stop()[0] == 0
 
 
-def test_corrupt_parameter_file_is_a_clear_error(tmp_path):
+def test_bad_parameter_file_lines_are_named_rejections(tmp_path):
+    """A bad line (not a number, a stiff SIM_* value that would stall the loop) is named on
+    stderr and counted; that parameter keeps its default and the vehicle starts."""
     bad = tmp_path / "bad.parm"
-    bad.write_text("FS_TIMEOUT 1.5\nRC1_MIN elevenhundred\n")
-    r = subprocess.run([SITL, "--params", str(bad), "--no-zenoh", "--tcp", "0"],
-                       capture_output=True, text=True, timeout=30)
-    assert r.returncode == 2
-    assert f"{bad}:2: value of RC1_MIN is not a number" in r.stderr
-    assert "Traceback" not in r.stderr
+    bad.write_text("FS_TIMEOUT 2.5\nRC1_MIN elevenhundred\nSIM_C_SIGMA 1e30\nSIM_I_Z 1e-30\n")
+    s = SitlProc(["--no-zenoh"], tmp_path, params=str(bad), wipe=False)
+    try:
+        m = s.connect()
+        m.mav.param_request_read_send(1, 1, b"SIM_C_SIGMA", -1)
+        pv = recv(m, "PARAM_VALUE", 5, lambda p: p.param_id == "SIM_C_SIGMA")
+        assert pv is not None and pv.param_value == pytest.approx(2.3854, rel=1e-6)
+        m.mav.param_request_read_send(1, 1, b"FS_TIMEOUT", -1)
+        pv = recv(m, "PARAM_VALUE", 5, lambda p: p.param_id == "FS_TIMEOUT")
+        assert pv is not None and pv.param_value == pytest.approx(2.5)
+    finally:
+        code, out, err = s.stop()
+    assert code == 0
+    assert f"{bad}:2: value of RC1_MIN is not a number" in err
+    assert f"{bad}:3: SIM_C_SIGMA 1e30 refused" in err and f"{bad}:4: SIM_I_Z 1e-30 refused" in err
+    assert "param_file_rejected=3" in out and "Traceback" not in err
 
 
 def test_manual_arm_drive_turns_right(sitl):
