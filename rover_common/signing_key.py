@@ -102,3 +102,24 @@ def signing_timestamp(now_unix_s: float | None = None) -> int:
     """The signing clock now (10 us units since 2015-01-01), as MAVProxy computes it."""
     now = time.time() if now_unix_s is None else now_unix_s
     return int((max(now, SIGNING_EPOCH_UNIX_S) - SIGNING_EPOCH_UNIX_S) * 1e5)
+
+
+def harden_signature_check(mav) -> None:
+    """Make a pymavlink codec compare the signature before it records the stream timestamp.
+
+    pymavlink records a packet's timestamp for its (link, system, component) stream before it
+    checks the signature, so one forged packet stamped far in the future would make every
+    genuine packet of that stream "old". The reference C implementation checks the signature
+    first; after this call the codec does too.
+    """
+    orig = type(mav).check_signature
+
+    def check_signature(msgbuf, src_system, src_component):
+        h = hashlib.sha256()
+        h.update(mav.signing.secret_key)
+        h.update(msgbuf[:-6])
+        if h.digest()[:6] != bytes(msgbuf[-6:]):
+            return False
+        return orig(mav, msgbuf, src_system, src_component)
+
+    mav.check_signature = check_signature

@@ -32,6 +32,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="vehicle clock speedup (SITL), to report rates in vehicle time too")
     p.add_argument("--source-system", type=int_range(1, 255), default=255, help="MAVLink sysid of this GCS")
     p.add_argument("--baud", type=int_range(1, 10_000_000), default=57600, help="serial baud rate")
+    p.add_argument("--signing-key", metavar="FILE",
+                   help="MAVLink2 signing key file (64 hex digits or a MAVProxy passphrase, mode "
+                        "600): sign every message, drop unsigned input")
+    p.add_argument("--setup-signing", action="store_true",
+                   help="first send the --signing-key to the vehicle (SETUP_SIGNING) and confirm "
+                        "it signs its heartbeats")
     add_flag(p, "--timeout-s", "--timeout", dest="timeout", type=finite_float(0.1, 600.0), default=10.0,
              metavar="S", help="heartbeat timeout (s)")
 
@@ -42,6 +48,15 @@ def run(args) -> int:
     from .mavlink_client import MavlinkClient, MavlinkError, firmware_version
     from .params import OPTIONAL_PARAMS, REQUIRED_PARAMS, check_params
 
+    from .mavlink_client import signing_key_from
+    try:
+        key = signing_key_from(getattr(args, "signing_key", None), None)
+    except ValueError as e:
+        print(f"rover-gcs check: error: {e}", file=sys.stderr)
+        return 2
+    if getattr(args, "setup_signing", False) and key is None:
+        print("rover-gcs check: error: --setup-signing needs --signing-key FILE", file=sys.stderr)
+        return 2
     out: dict = {"vehicle_conn": args.master, "ok": False}
     zs = None
     frames: list[tuple[float, float, bool]] = []
@@ -63,12 +78,21 @@ def run(args) -> int:
                     frames.append((now, math.nan, False))
         sub = zs.declare_subscriber(pose_key(args.name), on_pose)
     try:
-        c = MavlinkClient(args.master, tlog=None, source_system=args.source_system, baud=args.baud)
+        c = MavlinkClient(args.master, tlog=None, source_system=args.source_system, baud=args.baud,
+                          signing_key=None if getattr(args, "setup_signing", False) else key)
     except MavlinkError as e:
         print(f"rover-gcs check: error: {e}", file=sys.stderr)
         return 1
     try:
         st = c.wait_heartbeat(args.timeout)
+        if getattr(args, "setup_signing", False):
+            c.setup_signing(key)
+            if not c.wait_signed_heartbeat(min(args.timeout, 5.0)):
+                raise MavlinkError("the vehicle did not take the signing key (no signed HEARTBEAT "
+                                   "after SETUP_SIGNING; does it already have another key?)")
+        if key is not None:
+            out["signing"] = {"enabled": True, "setup_sent": bool(getattr(args, "setup_signing",
+                                                                          False))}
         out["heartbeat"] = {"sysid": st.target_system, "compid": st.target_component, "type": st.vehicle_type,
                             "autopilot": st.autopilot, "mode": st.mode_name, "armed": st.armed,
                             "system_status": st.system_status}

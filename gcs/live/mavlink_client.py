@@ -7,6 +7,11 @@ read: 8-byte big-endian microsecond timestamp, then the raw packet). pymavlink l
 receives, and not at all on UDP, so both the parser's callback and the sender's callback are
 hooked here.
 
+Signing (`signing_key`, 32 bytes; `rover_common.signing_key` reads the key file): every
+message sent is signed (MAVLink2), and incoming packets without a valid signature are dropped
+and counted (`VehicleState.unsigned_rejected`), except RADIO_STATUS and RADIO, as MAVProxy's
+signing module accepts them; `setup_signing()` hands the key to the vehicle (SETUP_SIGNING).
+
 The client is single-threaded and non-blocking: the caller's loop calls `poll()` often; the
 blocking helpers (`wait_heartbeat`, `read_params`, `set_mode`, `arm`) poll internally and are
 meant for set-up and shut-down only.
@@ -120,6 +125,7 @@ class VehicleState:
     time_boot_ms: int = -1
     vehicle_time_s: float = -math.inf    # latest vehicle boot-clock time seen in telemetry (s)
     bad_data: int = 0
+    unsigned_rejected: int = 0
 
     @property
     def mode_name(self) -> str:
@@ -147,7 +153,7 @@ class MavlinkClient:
     def __init__(self, url: str, tlog: str | Path | TlogWriter | None = None,
                  source_system: int = GCS_SYSID, source_component: int = GCS_COMPID,
                  baud: int = 57600, connect_timeout_s: float = 10.0,
-                 on_message: Callable | None = None):
+                 on_message: Callable | None = None, signing_key: bytes | None = None):
         self.url = url
         self.source_system = source_system
         self.tlog = tlog if isinstance(tlog, TlogWriter) or tlog is None else TlogWriter(tlog)
@@ -161,6 +167,44 @@ class MavlinkClient:
             self.conn.mav, "rc_channels_override_encode")(0, 0, *[0] * 8).get_fieldnames()
         self.conn.mav.set_send_callback(self._on_send)
         self.conn.mav.set_callback(self._on_parsed)
+        self.signing_key = None
+        if signing_key is not None:
+            self.enable_signing(signing_key)
+
+    # --- signing ----------------------------------------------------------------------------
+    def enable_signing(self, key: bytes) -> None:
+        """Sign everything sent from now on; drop unsigned input (RADIO_STATUS/RADIO excepted)."""
+        from rover_common.signing_key import harden_signature_check, signing_timestamp
+
+        if len(key) != 32:
+            raise MavlinkError("a MAVLink signing key is 32 bytes")
+        self.signing_key = bytes(key)
+        unsigned_ok = {mavlink.MAVLINK_MSG_ID_RADIO_STATUS, mavlink.MAVLINK_MSG_ID_RADIO}
+        self.conn.setup_signing(self.signing_key, sign_outgoing=True,
+                                allow_unsigned_callback=lambda mav, mid: mid in unsigned_ok,
+                                initial_timestamp=signing_timestamp())
+        harden_signature_check(self.conn.mav)
+
+    def setup_signing(self, key: bytes) -> None:
+        """SETUP_SIGNING: give the vehicle `key` (sent signed with it), then sign with it.
+
+        A vehicle that already has a different key drops this (it is not signed with its key);
+        the caller confirms with `wait_signed_heartbeat`."""
+        from rover_common.signing_key import signing_timestamp
+
+        self.enable_signing(key)
+        self.conn.mav.setup_signing_send(self.state.target_system, self.state.target_component,
+                                         list(self.signing_key), signing_timestamp())
+
+    def wait_signed_heartbeat(self, timeout_s: float = 5.0) -> bool:
+        """True once a HEARTBEAT with a valid signature arrives (needs a key)."""
+        if self.signing_key is None:
+            return False
+        n0 = self.state.heartbeats
+        good0 = self.conn.mav.signing.goodsig_count
+        return self._wait(lambda: self.state.heartbeats > n0
+                          and self.conn.mav.signing.goodsig_count > good0, timeout_s,
+                          self.send_heartbeat, 1.0)
 
     # --- connection -------------------------------------------------------------------------
     @staticmethod
@@ -205,7 +249,10 @@ class MavlinkClient:
 
     def _on_parsed(self, msg) -> None:
         if msg.get_type() == "BAD_DATA":
-            self.state.bad_data += 1
+            if self.signing_key is not None and "signature" in str(getattr(msg, "reason", "")):
+                self.state.unsigned_rejected += 1
+            else:
+                self.state.bad_data += 1
             return
         if self.tlog is not None:
             self.tlog.write(msg.get_msgbuf(), outgoing=False)
@@ -432,6 +479,23 @@ class MavlinkClient:
                           [mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION], timeout_s / 2, 2)
         self._wait(lambda: self.state.autopilot_version is not None, timeout_s / 2)
         return self.state.autopilot_version
+
+
+def signing_key_from(path: str | None, profile=None) -> bytes | None:
+    """The signing key of `--signing-key FILE`, else of the profile's `signing_key`, else None.
+
+    Raises ValueError (one line, naming the file) for a missing, malformed or world-readable
+    key file: a GCS told to sign never falls back to unsigned."""
+    from rover_common.signing_key import SigningKeyError, load_key
+
+    if not path and profile is not None and getattr(profile, "signing_key", ""):
+        path = os.path.expanduser(profile.signing_key)
+    if not path:
+        return None
+    try:
+        return load_key(path)
+    except SigningKeyError as e:
+        raise ValueError(str(e)) from None
 
 
 def firmware_version(av) -> str | None:

@@ -27,6 +27,8 @@ class Profile:
     zenoh_connect: tuple[str, ...] = ()
     firmware: Literal["sitl", "rover3", "rover4"] = "rover4"
     sysid_mygcs: int = field_range(1, 255, default=255)
+    signing_key: str = ""
+    """MAVLink2 signing key file (`rover_common.signing_key`; `~` expanded); "" = unsigned."""
     rover_name: str = "rover1"
     mocap_axes: MocapAxes = MocapAxes()
     gcs: dict = field(default_factory=dict)

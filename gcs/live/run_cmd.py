@@ -58,6 +58,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--baud", type=int_range(1, 10_000_000), default=57600, help="serial baud rate")
     p.add_argument("--source-system", type=int_range(1, 255),
                    help="MAVLink sysid of this GCS (default 255, the vehicle's MAV_GCS_SYSID)")
+    p.add_argument("--signing-key", metavar="FILE",
+                   help="MAVLink2 signing key file (64 hex digits or a MAVProxy passphrase, mode "
+                        "600): sign every message, drop unsigned input (default: the profile's "
+                        "signing_key, else unsigned)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
 
@@ -129,6 +133,12 @@ def run(args) -> int:
     except (ConfigError, ValueError) as e:
         print(f"rover-gcs run: error: {e}", file=sys.stderr)
         return 2
+    from .mavlink_client import signing_key_from
+    try:
+        key = signing_key_from(getattr(args, "signing_key", None), prof)
+    except ValueError as e:
+        print(f"rover-gcs run: error: {e}", file=sys.stderr)
+        return 2
     if not args.master:
         if prof is None or not prof.connection:
             print("rover-gcs run: error: --master CONN is required (or a --profile with a connection)",
@@ -152,7 +162,8 @@ def run(args) -> int:
             zs = open_session(ep)
             if args.master.lower() != "none":
                 client = MavlinkClient(args.master, tlog=run_dir / TLOG_NAME,
-                                       source_system=cfg.source_system, baud=args.baud)
+                                       source_system=cfg.source_system, baud=args.baud,
+                                       signing_key=key)
             elif not args.dry_run:
                 raise MavlinkError("--master none needs --dry-run")
             lp = VehicleLoop(args.name, cfg, client, run_dir, zs, dry_run=args.dry_run,
