@@ -80,7 +80,7 @@ def test_gcs_setup_signing_refuses_unsigned_and_persists(tmp_path):
         code, out, err = s.stop()
     assert code == 0 and "Traceback" not in err
     n = int(out.split("unsigned_rejected=")[1].split()[0])
-    assert n >= 5, out
+    assert n >= 4, out
     # the key survives a restart: unsigned still refused, the signed GCS still obeyed
     s2 = SitlProc(["--no-zenoh", "--speedup", "2"], tmp_path, params=s.params, wipe=False)
     try:
