@@ -24,10 +24,18 @@ from .security import StrictSigningMAVLink, configure_codec
 
 MAX_TCP_BACKLOG = 1 << 20
 """Bytes queued for one TCP client before new packets are dropped."""
+SOFT_TCP_BACKLOG = 1 << 16
+"""Beyond this many queued bytes a TCP client gets only the messages that keep a GCS in control
+(`ESSENTIAL_IDS`); the rest are dropped and counted, as ArduPilot drops a message when the
+link has no payload space, so replies to a flood never queue up ahead of the heartbeat."""
+ESSENTIAL_IDS = frozenset({0, 77, 253})  # HEARTBEAT, COMMAND_ACK, STATUSTEXT
 MAX_PENDING = 512
-"""Parsed messages queued per channel before that channel's socket is left unread."""
-TCP_READ_BYTES = 16384
-"""Bytes read from one TCP client per loop pass."""
+"""Parsed messages queued per channel at most (beyond it they are dropped and counted)."""
+READ_WATERMARK = 64
+"""A channel with this many parsed messages waiting is not read: parsing costs as much as
+handling, so only what the loop can handle soon is parsed."""
+TCP_READ_BYTES = 2048
+"""Bytes read from one TCP client per loop pass (a few dozen messages)."""
 UDP_READS = 64
 """Datagrams read per loop pass."""
 MAX_TCP_CLIENTS = 32
@@ -70,12 +78,19 @@ class Channel:
         configure_codec(self.rx_mav, key, self.link_id, timestamp)
 
     def send(self, msg) -> None:
+        if self.backlog() > SOFT_TCP_BACKLOG and msg.get_msgId() not in ESSENTIAL_IDS:
+            self.tx_dropped += 1
+            return
         try:
             data = msg.pack(self.mav)
         except Exception:  # a value that does not fit its field: count, never crash
             self.tx_dropped += 1
             return
         self.write(data)
+
+    def backlog(self) -> int:
+        """Bytes queued for this peer and not yet sent."""
+        return 0
 
     def write(self, data: bytes) -> None:  # pragma: no cover - overridden
         raise NotImplementedError
@@ -121,6 +136,9 @@ class TcpChannel(Channel):
         self.sock = sock
         self.hub = hub
         self.out = bytearray()
+
+    def backlog(self) -> int:
+        return len(self.out)
 
     def write(self, data: bytes) -> None:
         if self.closed:
@@ -322,7 +340,7 @@ class LinkHub:
             self.sel.register(s, selectors.EVENT_READ, ("tcp", ch))
 
     def _read_tcp(self, ch: TcpChannel, out: list) -> None:
-        if len(ch.pending) >= MAX_PENDING:
+        if len(ch.pending) >= READ_WATERMARK:
             return  # leave it in the socket: the peer's window fills, the loop keeps its pace
         try:
             data = ch.sock.recv(TCP_READ_BYTES)
@@ -340,7 +358,7 @@ class LinkHub:
 
     def _read_udp(self, ch: UdpChannel, out: list) -> None:
         for _ in range(UDP_READS):
-            if len(ch.pending) >= MAX_PENDING:
+            if len(ch.pending) >= READ_WATERMARK:
                 return
             try:
                 data, addr = self.udp.recvfrom(65536)

@@ -349,7 +349,8 @@ class Sitl:
                 return "SYSID_THISMAV must be 1..255"
             if self.hub is not None:
                 self.hub.set_src_system(self.sysid)
-        self.ap.reload()
+        if name.startswith(("RC", "SERVO", "MODE_CH")):
+            self.ap.reload()  # only the RC/servo tables are cached by the autopilot
         return None
 
     # -- incoming MAVLink ------------------------------------------------------------------
