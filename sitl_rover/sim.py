@@ -29,10 +29,17 @@ from .telemetry import (GROUPS, MSG_GROUP, MSG_NAMES, STREAM_ID_TO_GROUP, STREAM
 from rover_model.vehicle import STATE_NAMES, VehicleParams
 
 MSGS_PER_POLL = 32
-"""Incoming messages handled per link poll (every few physics steps, and repeatedly while the
-loop waits for the next step): a flood costs the loop a bounded slice, like ArduPilot's
-scheduler budget for its GCS task; the rest waits in the channel queues (`link.MAX_PENDING`)."""
+"""Incoming messages handled per link poll at most (every few physics steps, and repeatedly
+while the loop waits for the next step); the rest waits in the channel queues."""
+POLL_BUDGET_S = 0.002
+"""Wall time one poll between physics steps may spend on incoming messages (ArduPilot gives its
+GCS receive task a time slice too); behind schedule a poll handles one small batch only, and a
+poll while the loop waits uses only the time it would wait."""
 PARAMS_PER_STEP = 10
+PARAM_DRIP_BUDGET_S = 0.0005
+"""Wall time per physics step that parameter downloads may take over all channels (ArduPilot
+sends queued parameters within a time and bandwidth slice too), so a PARAM_REQUEST_LIST flood
+costs the loop a bounded share."""
 """PARAM_VALUEs sent per physics step during a list download (per channel)."""
 FTP_OPCODE_NAK = 129
 FTP_ERR_FILE_NOT_FOUND = 10
@@ -293,9 +300,13 @@ class Sitl:
         if hub.new_channels:
             self._init_new_channels(t)
         cache: dict = {}
+        drip_end = None
         for ch in hub.channels:
             if ch.param_queue:
-                self._drip_params(ch)
+                if drip_end is None:
+                    drip_end = time.perf_counter() + PARAM_DRIP_BUDGET_S
+                if time.perf_counter() < drip_end:
+                    self._drip_params(ch, drip_end)
             sched = ch.sched
             if sched is None or t + 1e-9 < sched.next_any:
                 continue
@@ -317,11 +328,14 @@ class Sitl:
             (reply_name or name).encode(), self.params[name], spec.ptype, len(self.params),
             index & 0xFFFF)
 
-    def _drip_params(self, ch) -> None:
+    def _drip_params(self, ch, until: float = math.inf) -> None:
         q = ch.param_queue
-        n = min(PARAMS_PER_STEP, len(q))
-        for idx in q[:n]:
+        n = 0
+        for idx in q[:PARAMS_PER_STEP]:
             ch.send(self.param_value_msg(self.params.specs[idx].name, idx))
+            n += 1
+            if time.perf_counter() > until:
+                break
         del q[:n]
 
     def _check_sim_params(self, name: str, dt_s: float | None = None) -> str | None:
@@ -665,17 +679,26 @@ class Sitl:
         return apm.ACCEPTED
 
     # -- the loop --------------------------------------------------------------------------
-    def poll_links(self, timeout: float) -> None:
+    def poll_links(self, timeout: float, budget_s: float = POLL_BUDGET_S) -> None:
         if self.hub is None:
             if timeout > 0:
                 time.sleep(timeout)
             return
+        deadline = time.perf_counter() + budget_s  # the wait on the sockets counts too
         self.hub.poll(timeout)
         if self.hub.new_channels:
             self._init_new_channels(self.clock.t_s)
-        for ch, m in self.hub.take_pending(MSGS_PER_POLL):
-            if not ch.closed:
-                self.handle(ch, m)
+        n = 0
+        while n < MSGS_PER_POLL:
+            batch = self.hub.take_pending(4)
+            if not batch:
+                break
+            for ch, m in batch:
+                if not ch.closed:
+                    self.handle(ch, m)
+            n += len(batch)
+            if time.perf_counter() > deadline:
+                break
 
     def _init_new_channels(self, t: float) -> None:
         for ch in self.hub.take_new_channels():
@@ -704,12 +727,14 @@ class Sitl:
                 self.step()
                 n += 1
                 if n % 4 == 0:
-                    self.poll_links(0.0)
+                    # physics first: behind schedule, a poll handles one small batch only
+                    behind = target - self.clock.t_s > 4 * dt
+                    self.poll_links(0.0, 0.0 if behind else POLL_BUDGET_S)
                 if self.stop_requested:
                     break
             pacer.check_lag(self.clock.t_s)
             wait = pacer.wall_until(self.clock.t_s + dt)
-            self.poll_links(min(max(wait, 0.0), 0.05))
+            self.poll_links(min(max(wait, 0.0), 0.05), max(wait, 0.0))
 
     def summary(self) -> str:
         sim = self.clock.t_s

@@ -160,6 +160,12 @@ def test_param_set_flood_keeps_heartbeats_and_saves_last_value(tmp_path):
         assert fl.sent > 1000
         assert gap < 2.5, f"heartbeat gap {gap:.2f} s under a PARAM_SET flood of {fl.sent}"
         fl.close()
+        # the flood's backlog drains (no echo for 1 s), then one more write must be the one kept
+        quiet_end = time.monotonic() + 1.0
+        deadline = time.monotonic() + 30
+        while time.monotonic() < quiet_end and time.monotonic() < deadline:
+            if watch.recv_match(type="PARAM_VALUE", blocking=True, timeout=0.1) is not None:
+                quiet_end = time.monotonic() + 1.0
         watch.mav.param_set_send(1, 1, b"FS_TIMEOUT", 3.25, M.MAV_PARAM_TYPE_REAL32)
         # (sysid 250 is not SYSID_MYGCS, but without SYSID_ENFORCE ArduPilot takes its PARAM_SET)
         assert recv(watch, "PARAM_VALUE", 10, lambda p: p.param_id == "FS_TIMEOUT"
