@@ -61,3 +61,14 @@ def test_missing_and_bad_calibration():
     assert "RC1_TRIM" in check_params(p).errors[0]
     assert not check_params({**SITL, "RC3_MIN": 1600}).ok
     assert any("FS_THR_ENABLE" in w for w in check_params({**SITL, "FS_THR_ENABLE": 0}).warnings)
+
+
+def test_sysid_enforcement_either_generation():
+    assert any("SYSID_ENFORCE" in w for w in check_params({**SITL, "SYSID_ENFORCE": 0}).warnings)
+    assert not any("SYSID_ENFORCE" in w for w in check_params({**SITL, "SYSID_ENFORCE": 1}).warnings)
+    p47 = {k: v for k, v in SITL.items() if k != "SYSID_MYGCS"}
+    p47.update({"MAV_GCS_SYSID": 255, "MAV_OPTIONS": 1})
+    rep = check_params(p47)
+    assert rep.ok and not any("SYSID_ENFORCE" in w for w in rep.warnings)
+    assert any("MAV_OPTIONS" in w for w in check_params({**p47, "MAV_OPTIONS": 2}).warnings)
+    assert not check_params({**p47, "MAV_GCS_SYSID": 7}).ok

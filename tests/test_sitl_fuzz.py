@@ -128,3 +128,152 @@ def test_random_messages_over_udp(tmp_path):
     finally:
         gcs.close()
     _check_alive_and_stop(s)
+
+
+def _servo3(m, timeout=3.0):
+    msg = recv(m, "SERVO_OUTPUT_RAW", timeout, lambda x: x.get_srcSystem() == 1)
+    return None if msg is None else msg.servo3_raw
+
+
+def test_fuzz_while_driving_then_the_rover_stops(tmp_path):
+    """Random messages from the GCS's own sysid and others interleaved with full-throttle
+    overrides: no handler error, and once the overrides stop the throttle servo is back at
+    neutral within the radio timeout (0.5 s sim) plus scheduling slack."""
+    s = SitlProc(["--no-zenoh"], tmp_path)
+    gcs = s.connect()
+    from test_sitl_support import command, set_interval
+    set_interval(gcs, 36, 20)  # SERVO_OUTPUT_RAW
+    gcs.mav.set_mode_send(1, 1, 0)
+    assert command(gcs, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1, 2989).result == 0
+    raw = socket.create_connection(("127.0.0.1", s.tcp), timeout=5)
+    drive = lambda: gcs.mav.rc_channels_override_send(  # noqa: E731
+        1, 1, 1500, 65535, 1900, *[65535] * 5)
+
+    @settings(max_examples=120, deadline=None, derandomize=True,
+              suppress_health_check=list(HealthCheck))
+    @given(messages())
+    def feed(item):
+        msg, sysid, compid = item
+        if msg.get_type() in ("PARAM_SET", "SET_MODE", "COMMAND_LONG", "COMMAND_INT",
+                              "SETUP_SIGNING", "RC_CHANNELS_OVERRIDE") and sysid == 255:
+            sysid = 42  # the GCS's own commands stay the GCS's; others may try anything
+        try:
+            raw.sendall(_packed(msg, sysid, compid))
+        except Exception:
+            return
+        drive()
+
+    try:
+        feed()
+        drive()
+        end = time.time() + 3
+        while time.time() < end and (_servo3(gcs) or 0) < 1600:
+            drive()
+        assert (_servo3(gcs) or 0) > 1600, "the fuzzed vehicle no longer drives"
+        t_stop = time.monotonic()
+        while time.monotonic() - t_stop < 3.0:
+            if _servo3(gcs, 0.5) == 1500:
+                break
+        assert _servo3(gcs) == 1500, "throttle not at neutral after the overrides stopped"
+        assert time.monotonic() - t_stop < 2.5
+    finally:
+        raw.close()
+        gcs.close()
+    _check_alive_and_stop(s)
+
+
+def test_fuzz_signed_vehicle_drops_unsigned_and_forged(tmp_path):
+    """With a key set: random unsigned frames, frames signed with another key and random
+    messages correctly signed are all survived; the unsigned and forged ones are counted and
+    none of them changes a parameter."""
+    from rover_common.signing_key import save_key, signing_timestamp
+    key, bad = bytes(range(32)), bytes(range(1, 33))
+    save_key(tmp_path / "sitl.key", key)
+    s = SitlProc(["--no-zenoh", "--speedup", "5"], tmp_path, wipe=False)
+    sock = socket.create_connection(("127.0.0.1", s.tcp), timeout=5)
+    good = mavlink.MAVLink(None, srcSystem=77, srcComponent=1)
+    good.signing.secret_key, good.signing.sign_outgoing = key, True
+    good.signing.timestamp, good.signing.link_id = signing_timestamp(), 3
+    forger = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    forger.signing.secret_key, forger.signing.sign_outgoing = bad, True
+    forger.signing.timestamp = 2 ** 47  # far future: must not lock out the genuine stream
+
+    @settings(max_examples=150, deadline=None, derandomize=True,
+              suppress_health_check=list(HealthCheck))
+    @given(messages(), st.sampled_from(["unsigned", "forged", "signed"]))
+    def feed(item, how):
+        msg, sysid, compid = item
+        if how == "signed" and msg.get_type() in ("PARAM_SET", "SETUP_SIGNING"):
+            how = "forged"  # keep the parameters and the key for the checks below
+        try:
+            if how == "unsigned":
+                data = _packed(msg, sysid, compid)
+            else:
+                data = msg.pack(good if how == "signed" else forger)
+        except Exception:
+            return
+        sock.sendall(data)
+
+    try:
+        feed()
+        forger.srcSystem = 255
+        sock.sendall(mavlink.MAVLink_param_set_message(1, 1, b"FS_TIMEOUT", 9.0, 9).pack(forger))
+        time.sleep(0.5)
+    finally:
+        sock.close()
+    from gcs.live.mavlink_client import MavlinkClient
+    gcs = MavlinkClient(f"tcp:127.0.0.1:{s.tcp}", signing_key=key)
+    try:
+        gcs.wait_heartbeat(10)
+        assert gcs.read_params(["FS_TIMEOUT"], 3.0).get("FS_TIMEOUT") == pytest.approx(1.5)
+    finally:
+        gcs.close()
+    code, out, err = s.stop()
+    assert code == 0 and "handler_errors=0" in out and "Traceback" not in err, out + err
+    assert int(re.search(r"unsigned_rejected=(\d+)", out).group(1)) > 50, out
+
+
+def test_gcs_client_fed_by_a_hostile_vehicle_socket():
+    """The GCS client on a real TCP socket whose far end sends random bytes, random messages and
+    genuine heartbeats: poll() never raises, garbage is counted, the heartbeats are seen; with a
+    signing key, unsigned heartbeats are counted and ignored."""
+    from gcs.live.mavlink_client import MavlinkClient
+
+    for signed in (False, True):
+        srv = socket.socket()
+        srv.bind(("127.0.0.1", 0))
+        srv.listen(1)
+        port = srv.getsockname()[1]
+        client = MavlinkClient(f"tcp:127.0.0.1:{port}",
+                               signing_key=bytes(32 * [7]) if signed else None)
+        conn, _ = srv.accept()
+        vehicle = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+        hb = mavlink.MAVLink_heartbeat_message(10, 3, 193, 0, 4, 3)
+
+        @settings(max_examples=150, deadline=None, derandomize=True,
+                  suppress_health_check=list(HealthCheck))
+        @given(st.one_of(st.binary(min_size=1, max_size=300), messages()))
+        def feed(item):
+            try:
+                data = item if isinstance(item, bytes) else _packed(*item)
+            except Exception:
+                return
+            conn.sendall(data + hb.pack(vehicle))
+            client.poll()
+
+        try:
+            feed()
+            end = time.time() + 3
+            while time.time() < end:
+                client.poll()
+                time.sleep(0.01)
+            st_ = client.state
+            if signed:
+                assert st_.heartbeats == 0 and st_.unsigned_rejected > 100
+            else:
+                assert st_.heartbeats > 100 and st_.target_system == 1
+                assert st_.bad_data > 0
+        finally:
+            client.close()
+            conn.close()
+            srv.close()

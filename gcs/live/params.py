@@ -16,7 +16,10 @@ REQUIRED_PARAMS = ("RC1_MIN", "RC1_TRIM", "RC1_MAX", "RC1_DZ", "RC3_MIN", "RC3_T
                    "RC3_DZ", "FS_ACTION", "FS_TIMEOUT", "FS_THR_ENABLE", "SYSID_MYGCS")
 OPTIONAL_PARAMS = ("RC_OVERRIDE_TIME", "RC1_REVERSED", "RC3_REVERSED", "SERVO1_MIN", "SERVO1_TRIM",
                    "SERVO1_MAX", "SERVO3_MIN", "SERVO3_TRIM", "SERVO3_MAX", "SERVO1_FUNCTION",
-                   "SERVO3_FUNCTION", "FS_GCS_ENABLE", "FS_THR_VALUE", "MAV_GCS_SYSID")
+                   "SERVO3_FUNCTION", "FS_GCS_ENABLE", "FS_THR_VALUE", "MAV_GCS_SYSID",
+                   "SYSID_ENFORCE", "MAV_OPTIONS")
+"""Rover 4.7 names the GCS sysid MAV_GCS_SYSID and keeps system-id enforcement in MAV_OPTIONS
+bit 0; older 4.x firmware has SYSID_MYGCS and SYSID_ENFORCE. Either generation passes."""
 FS_ACTIONS = {0: "Nothing", 1: "RTL", 2: "Hold", 3: "SmartRTL->RTL", 4: "SmartRTL->Hold",
               5: "Terminate/disarm", 6: "Loiter->Hold"}
 
@@ -163,6 +166,12 @@ def check_params(values: dict[str, float], source_sysid: int = 255, override_hz:
                 errs.append(f"RC{n}: MIN/MAX {mn:g}/{mx:g} outside 800-2200 us")
             elif dz < 0 or tr + dz >= mx or tr - dz <= mn:
                 errs.append(f"RC{n}_DZ = {dz:g} leaves no range around TRIM {tr:g}")
+    enforce = values.get("SYSID_ENFORCE")
+    if enforce is None and values.get("MAV_OPTIONS") is not None:
+        enforce = int(values["MAV_OPTIONS"]) & 1
+    if enforce is not None and not int(enforce):
+        warns.append("SYSID_ENFORCE / MAV_OPTIONS bit 0 off: any system on the network may "
+                     "command the vehicle (set it, and sign the link: docs/SAFETY.md)")
     fs_thr = values.get("FS_THR_ENABLE")
     if fs_thr is not None and int(fs_thr) == 0:
         warns.append("FS_THR_ENABLE = 0: the vehicle has no failsafe if this GCS stops sending overrides")
