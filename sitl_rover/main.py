@@ -7,8 +7,9 @@
                [--rate HZ] [--truth-hz HZ] [--duration S] [--bench]
 
 Prints one ready line on stdout (`rover-sitl ready ...`) once every socket is open, and one
-summary line on exit (SIGINT/SIGTERM or `--duration`), exit code 0. Errors (bad flags, a corrupt
-parameter file, a bad profile, a port in use) exit 2 with a message on stderr.
+summary line on exit (SIGINT/SIGTERM or `--duration`), exit code 0. Errors (bad flags, an
+unreadable parameter or signing-key file, a bad or too stiff profile, a port in use) exit 2 with
+a message on stderr; a bad parameter-file line is a named warning and that parameter's default.
 """
 from __future__ import annotations
 
