@@ -36,6 +36,9 @@ POLL_BUDGET_S = 0.002
 GCS receive task a time slice too); behind schedule a poll handles one small batch only, and a
 poll while the loop waits uses only the time it would wait."""
 PARAMS_PER_STEP = 10
+NEUTRAL_TOLERANCE_US = 5.0
+"""Largest allowed gap between the throttle servo's TRIM and the motor's neutral (us); a few us
+are a slow creep at most, as an ESC's own dead band absorbs."""
 PARAM_DRIP_BUDGET_S = 0.0005
 """Wall time per physics step that parameter downloads may take over all channels (ArduPilot
 sends queued parameters within a time and bandwidth slice too), so a PARAM_REQUEST_LIST flood
@@ -132,7 +135,8 @@ class Sitl:
         self.counts: dict[str, int] = {}
         check_integrator_work(cfg.vehicle, 1.0 / cfg.rate_hz)  # a too-stiff profile is fatal
         # an unreadable file (ParamFileError) is fatal; a bad line is a counted rejection
-        self.params.load(check=lambda name, old: self._check_sim_params(name))
+        self.params.load(check=lambda name, old: self._check_sim_params(name)
+                         or self._neutral_error(name))
         for n in self.params.unknown_in_file:
             self.log(f"rover-sitl: warning: {cfg.params_path}: unknown parameter {n} ignored")
         for r in self.params.rejected_in_file:
@@ -349,8 +353,36 @@ class Sitl:
             return str(e)
         return None
 
+    def _neutral_error(self, name: str) -> str | None:
+        """Why the throttle servo's neutral (its TRIM, what every stop and failsafe outputs)
+        would not be the motor's neutral (the model's throttle_trim), or None.
+
+        A trim away from the ESC's neutral makes "stop" drive, so it is refused wherever it
+        enters (PARAM_SET, .parm): no parameter may switch the stop on lost link off."""
+        if not name.startswith(("SERVO", "SIM_THR_TRIM")):
+            return None
+        try:
+            vp = vehicle_from_params(self.base_vehicle, self.params)
+        except ConfigError as e:
+            return str(e)
+        if vp.input_units != "pwm":
+            return None
+        for ch in range(1, 17):
+            if int(self.params[f"SERVO{ch}_FUNCTION"]) == apm.FN_THROTTLE:
+                trim = self.params[f"SERVO{ch}_TRIM"]
+                if abs(trim - vp.throttle_trim) > NEUTRAL_TOLERANCE_US:
+                    return (f"throttle servo SERVO{ch}_TRIM {trim:g} us is not the motor's "
+                            f"neutral {vp.throttle_trim:g} us (SIM_THR_TRIM): the rover would "
+                            f"drive when stopped")
+                return None
+        return None
+
     def _apply_param_side_effects(self, name: str, old: float) -> str | None:
         """React to a changed parameter; returns an error text if the value is refused."""
+        err = self._neutral_error(name)
+        if err is not None:
+            self.params.set(name, old)
+            return err
         if name.startswith("SIM_"):
             err = self._check_sim_params(name, self.clock.dt_s)
             if err is not None:

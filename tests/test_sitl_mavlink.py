@@ -101,7 +101,8 @@ def test_bad_parameter_file_lines_are_named_rejections(tmp_path):
     """A bad line (not a number, a stiff SIM_* value that would stall the loop) is named on
     stderr and counted; that parameter keeps its default and the vehicle starts."""
     bad = tmp_path / "bad.parm"
-    bad.write_text("FS_TIMEOUT 2.5\nRC1_MIN elevenhundred\nSIM_C_SIGMA 1e30\nSIM_I_Z 1e-30\n")
+    bad.write_text("FS_TIMEOUT 2.5\nRC1_MIN elevenhundred\nSIM_C_SIGMA 1e30\nSIM_I_Z 1e-30\n"
+                   "SERVO3_TRIM 1600\n")
     s = SitlProc(["--no-zenoh"], tmp_path, params=str(bad), wipe=False)
     try:
         m = s.connect()
@@ -116,7 +117,8 @@ def test_bad_parameter_file_lines_are_named_rejections(tmp_path):
     assert code == 0
     assert f"{bad}:2: value of RC1_MIN is not a number" in err
     assert f"{bad}:3: SIM_C_SIGMA 1e30 refused" in err and f"{bad}:4: SIM_I_Z 1e-30 refused" in err
-    assert "param_file_rejected=3" in out and "Traceback" not in err
+    assert f"{bad}:5: SERVO3_TRIM 1600 refused (throttle servo" in err
+    assert "param_file_rejected=4" in out and "Traceback" not in err
 
 
 def test_manual_arm_drive_turns_right(sitl):

@@ -68,7 +68,8 @@ def test_hanging_values_are_refused_over_param_set(tmp_path):
     s = SitlProc(["--no-zenoh"], tmp_path)
     try:
         m = s.connect()
-        for name, value in HANGERS + [("SIM_C_SIGMA", 1e5), ("SYSID_MYGCS", 0)]:
+        for name, value in HANGERS + [("SIM_C_SIGMA", 1e5), ("SYSID_MYGCS", 0),
+                                      ("SERVO3_TRIM", 1600), ("SIM_THR_TRIM", 1400)]:
             m.mav.param_request_read_send(1, 1, name.encode(), -1)
             before = recv(m, "PARAM_VALUE", 5, lambda p: p.param_id == name).param_value
             m.mav.param_set_send(1, 1, name.encode(), value, M.MAV_PARAM_TYPE_REAL32)
@@ -82,7 +83,7 @@ def test_hanging_values_are_refused_over_param_set(tmp_path):
         m.close()
     finally:
         code, out, err = s.stop()
-    assert code == 0 and "param_set_refused=6" in out and "Traceback" not in err
+    assert code == 0 and "param_set_refused=8" in out and "Traceback" not in err
     # nothing refused reached the file: a restart comes up
     s2 = SitlProc(["--no-zenoh"], tmp_path, params=s.params, wipe=False)
     assert s2.stop()[0] == 0
