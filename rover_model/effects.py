@@ -39,12 +39,12 @@ class Effects:
     """
 
     delay_s: float = field_range(0.0, 2.0, default=0.0)
-    rate_rad_s: float = field_range(0.0, None, default=0.0)
+    rate_rad_s: float = field_range(0.0, 1e4, default=0.0)
     delta_max_rad: float = field_range(0.0, 1.5, default=0.0)
     offset_rad: float = field_range(-0.5, 0.5, default=0.0)
-    deadband_us: float = field_range(0.0, None, default=0.0)
+    deadband_us: float = field_range(0.0, 1000.0, default=0.0)
     rate_per_s: float = field_range(0.0, 1.0, default=0.0)
-    force_max_n: float = field_range(0.0, None, default=0.0)
+    force_max_n: float = field_range(0.0, 1e5, default=0.0)
     forward_m: float = field_range(-1.0, 1.0, default=0.0)
     left_m: float = field_range(-1.0, 1.0, default=0.0)
 
