@@ -240,6 +240,7 @@ def _run(args) -> int:
         sitl.run(args.duration, on_ready=ready)
     finally:
         sitl.saver.close()  # pending parameter changes reach the file before exit
+        sitl.security.close()
         _say(sitl.summary())
         hub.close()
         if sitl.truth_log is not None:

@@ -20,6 +20,7 @@ never falls back to accepting unsigned commands.
 """
 from __future__ import annotations
 
+import threading
 from pathlib import Path
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
@@ -86,6 +87,53 @@ class LinkSecurity:
         if self.key_path is not None and self.key_path.exists():
             key = load_key(self.key_path)  # SigningKeyError: fatal, never fail open
             self.key = None if key == bytes(32) else key
+        self.key_writes = 0
+        self.key_changes = 0
+        self._saved = self.key
+        self._want_save = threading.Event()
+        self._stop = False
+        self._writer = None
+        if self.key_path is not None:
+            # the key file is written off the loop (as ArduPilot's storage thread writes it),
+            # coalescing a SETUP_SIGNING flood into one write of the latest key
+            self._writer = threading.Thread(target=self._write_loop, name="key-writer",
+                                            daemon=True)
+            self._writer.start()
+
+    def _write_once(self) -> None:
+        self._want_save.clear()
+        key = self.key
+        if key == self._saved:
+            return
+        try:
+            if key is None:
+                if self.key_path.exists():
+                    self.key_path.unlink()
+            else:
+                save_key(self.key_path, key)
+            self._saved = key
+            self.key_writes += 1
+        except OSError as e:
+            self.count("setup_signing_save_errors")
+            self.log(f"rover-sitl: cannot save signing key {self.key_path}: {e}")
+
+    def _write_loop(self) -> None:
+        while not self._stop:
+            self._want_save.wait()
+            if self._stop:
+                break
+            threading.Event().wait(0.1)
+            self._write_once()
+
+    def close(self) -> None:
+        """Write a pending key change and stop the writer thread."""
+        if self._writer is None:
+            return
+        self._stop = True
+        self._want_save.set()
+        self._writer.join(timeout=5.0)
+        self._writer = None
+        self._write_once()
 
     # -- system ids ---------------------------------------------------------------------------
     def accept_packet(self, msg, own_sysid: int) -> bool:
@@ -114,21 +162,15 @@ class LinkSecurity:
             self.count("setup_signing_rejected")
             return False
         new = None if key == bytes(32) else key
-        if self.key_path is not None:
-            try:
-                if new is None:
-                    if self.key_path.exists():
-                        self.key_path.unlink()
-                else:
-                    save_key(self.key_path, new)
-            except OSError as e:
-                self.count("setup_signing_save_errors")
-                self.log(f"rover-sitl: cannot save signing key {self.key_path}: {e}")
-                return False
-        self.key = new
         self.count("setup_signing")
-        self.log(f"rover-sitl: MAVLink signing {'enabled' if new else 'disabled'} by sysid "
-                 f"{msg.get_srcSystem()}")
+        if new == self.key:
+            return True  # the same key again: nothing to change or write
+        self.key = new
+        self._want_save.set()
+        self.key_changes += 1
+        if self.key_changes <= 10:  # a flood of keys is counted, not logged line by line
+            self.log(f"rover-sitl: MAVLink signing {'enabled' if new else 'disabled'} by sysid "
+                     f"{msg.get_srcSystem()}")
         if hub is not None:
             ts = max(int(msg.initial_timestamp), signing_timestamp())
             hub.set_signing(self.key, ts)

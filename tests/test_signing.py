@@ -62,6 +62,9 @@ def test_gcs_setup_signing_refuses_unsigned_and_persists(tmp_path):
         gcs.setup_signing(key)
         assert gcs.wait_signed_heartbeat(5), "no signed HEARTBEAT after SETUP_SIGNING"
         kf = Path(s.params).with_suffix(".key")
+        end = time.time() + 5  # written by the SITL's key-writer thread
+        while not kf.exists() and time.time() < end:
+            time.sleep(0.05)
         assert load_key(kf) == key and stat.S_IMODE(kf.stat().st_mode) == 0o600
         # signed: parameters and commands work
         assert _read(gcs, "FS_TIMEOUT") == pytest.approx(1.5)
@@ -141,7 +144,11 @@ def test_rover_gcs_check_setup_signing(tmp_path):
         assert "Traceback" not in r.stderr, r.stderr
         out = json.loads((tmp_path / "c.json").read_text())
         assert out["signing"]["enabled"] and out.get("params", {}).get("FS_TIMEOUT") == 1.5
-        assert load_key(Path(s.params).with_suffix(".key")) == bytes.fromhex("cd" * 32)
+        kf = Path(s.params).with_suffix(".key")
+        end = time.time() + 5
+        while not kf.exists() and time.time() < end:
+            time.sleep(0.05)
+        assert load_key(kf) == bytes.fromhex("cd" * 32)
         r = subprocess.run(base, capture_output=True, text=True, timeout=60)  # signed, no setup
         assert "Traceback" not in r.stderr
         os.chmod(keyfile, 0o644)
