@@ -150,6 +150,7 @@ class Flooder:
 
 
 @pytest.mark.integration
+@pytest.mark.heavy
 def test_param_set_flood_keeps_heartbeats_and_saves_last_value(tmp_path):
     s = SitlProc(["--no-zenoh"], tmp_path)
     try:
@@ -181,6 +182,7 @@ def test_param_set_flood_keeps_heartbeats_and_saves_last_value(tmp_path):
 
 
 @pytest.mark.integration
+@pytest.mark.heavy
 @pytest.mark.parametrize("kind", ["PARAM_REQUEST_LIST", "COMMAND_LONG"])
 def test_request_floods_keep_real_time(tmp_path, kind):
     s = SitlProc(["--no-zenoh"], tmp_path)
