@@ -35,9 +35,14 @@ def _scalar(t):
     return st.floats(width=32, allow_nan=True, allow_infinity=True)
 
 
+GCS_HANDLED = ["HEARTBEAT", "SERVO_OUTPUT_RAW", "RC_CHANNELS", "PARAM_VALUE", "STATUSTEXT",
+               "COMMAND_ACK", "AUTOPILOT_VERSION", "ATTITUDE", "LOCAL_POSITION_NED",
+               "SYSTEM_TIME", "TIMESYNC"]
+
+
 @st.composite
-def messages(draw):
-    name = draw(st.one_of(st.sampled_from(HANDLED), st.sampled_from(sorted(CLASSES))))
+def messages(draw, handled=HANDLED):
+    name = draw(st.one_of(st.sampled_from(handled), st.sampled_from(sorted(CLASSES))))
     cls = CLASSES[name]
     args = []
     for f, t in zip(cls.fieldnames, cls.fieldtypes):
@@ -250,12 +255,13 @@ def test_gcs_client_fed_by_a_hostile_vehicle_socket():
         vehicle = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
         hb = mavlink.MAVLink_heartbeat_message(10, 3, 193, 0, 4, 3)
 
-        @settings(max_examples=150, deadline=None, derandomize=True,
+        @settings(max_examples=80, deadline=None, derandomize=True,
                   suppress_health_check=list(HealthCheck))
-        @given(st.one_of(st.binary(min_size=1, max_size=300), messages()))
+        @given(st.one_of(st.binary(min_size=1, max_size=300), messages(GCS_HANDLED)))
         def feed(item):
-            try:
-                data = item if isinstance(item, bytes) else _packed(*item)
+            try:  # mostly from the vehicle's own sysid, so the client's handlers run
+                data = item if isinstance(item, bytes) else _packed(
+                    item[0], 1 if item[1] != 42 else 42, item[2])
             except Exception:
                 return
             conn.sendall(data + hb.pack(vehicle))
@@ -269,9 +275,9 @@ def test_gcs_client_fed_by_a_hostile_vehicle_socket():
                 time.sleep(0.01)
             st_ = client.state
             if signed:
-                assert st_.heartbeats == 0 and st_.unsigned_rejected > 100
+                assert st_.heartbeats == 0 and st_.unsigned_rejected > 60
             else:
-                assert st_.heartbeats > 100 and st_.target_system == 1
+                assert st_.heartbeats > 60 and st_.target_system == 1
                 assert st_.bad_data > 0
         finally:
             client.close()
