@@ -6,9 +6,10 @@ input accepted. A slow TCP client gets a bounded send queue (whole packets beyon
 dropped and counted) so it can never stall the simulation.
 
 Input is bounded too, as ArduPilot's scheduler gives each link a time slice: parsed messages wait
-in a per-channel queue of at most `MAX_PENDING`, the SITL handles a fixed budget of them per
-loop pass (`take_pending`), and a channel whose queue is full is not read, so a flood backs up in
-the peer's TCP window (or the kernel drops UDP) instead of starving the physics loop.
+in a per-channel queue, the SITL handles a time-budgeted share of them per loop pass
+(`take_pending`), and a channel with `READ_WATERMARK` messages waiting is not read (parsing costs
+as much as handling), so a flood backs up in the peer's TCP window (or the kernel drops UDP)
+instead of starving the physics loop.
 
 Signing (see `security`): with a key every codec signs its output and the receive codec drops
 unsigned or badly signed packets (counted per channel in `rx_unsigned_rejected`).
@@ -56,6 +57,7 @@ class Channel:
         self.rx_mav = self._new_rx()
         self.pending: deque = deque()
         self.rx_unsigned_rejected = 0
+        self.rx_dropped = 0
         self.sched = None
         self.param_queue: list[int] = []
         self.closed = False
@@ -96,20 +98,16 @@ class Channel:
         raise NotImplementedError
 
     def parse(self, data: bytes) -> list:
-        sg = self.rx_mav.signing
-        rejected_before = sg.reject_count + sg.badsig_count
         try:
             msgs = self.rx_mav.parse_buffer(data) or []
         except Exception:
             self.rx_bad += 1
             self.rx_mav = self._new_rx()
             return []
-        n_unsigned = sg.reject_count + sg.badsig_count - rejected_before
         good = []
         for m in msgs:
             if m.get_type() == "BAD_DATA":
-                if n_unsigned > 0:  # the parser's verdict on an unsigned/forged packet
-                    n_unsigned -= 1
+                if "signature" in str(getattr(m, "reason", "")):  # unsigned or forged
                     self.rx_unsigned_rejected += 1
                 else:
                     self.rx_bad += 1
@@ -125,8 +123,6 @@ class Channel:
             self.rx_dropped += len(msgs) - max(room, 0)
             msgs = msgs[:max(room, 0)]
         self.pending.extend(msgs)
-
-    rx_dropped = 0
 
 
 class TcpChannel(Channel):

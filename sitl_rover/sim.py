@@ -36,6 +36,7 @@ POLL_BUDGET_S = 0.002
 GCS receive task a time slice too); behind schedule a poll handles one small batch only, and a
 poll while the loop waits uses only the time it would wait."""
 PARAMS_PER_STEP = 10
+"""PARAM_VALUEs sent per physics step during a list download (per channel)."""
 NEUTRAL_TOLERANCE_US = 5.0
 """Largest allowed gap between the throttle servo's TRIM and the motor's neutral (us); a few us
 are a slow creep at most, as an ESC's own dead band absorbs."""
@@ -43,7 +44,6 @@ PARAM_DRIP_BUDGET_S = 0.0005
 """Wall time per physics step that parameter downloads may take over all channels (ArduPilot
 sends queued parameters within a time and bandwidth slice too), so a PARAM_REQUEST_LIST flood
 costs the loop a bounded share."""
-"""PARAM_VALUEs sent per physics step during a list download (per channel)."""
 FTP_OPCODE_NAK = 129
 FTP_ERR_FILE_NOT_FOUND = 10
 
