@@ -122,8 +122,10 @@ def _heartbeat_gaps(m, seconds: float, send=None) -> float:
 
 
 class Flooder:
-    """A raw non-blocking TCP client that sends packed messages as fast as the socket takes
-    them (what does not fit is not sent) and throws away whatever comes back."""
+    """A raw non-blocking TCP client that keeps the SITL's input full: it sends a pre-packed
+    burst whenever the socket takes it (what does not fit is not sent), throws away whatever
+    comes back, and sleeps a millisecond between bursts, so that the flooder's own CPU does not
+    decide the measurement on a loaded machine (the TCP window keeps the SITL's side full)."""
 
     def __init__(self, port: int, sysid: int = 255):
         import socket
@@ -132,18 +134,22 @@ class Flooder:
         self.mav = M.MAVLink(None, srcSystem=sysid, srcComponent=190)
         self.sent = 0
 
-    def send(self, msgs) -> None:
-        data = b"".join(m.pack(self.mav) for m in msgs)
+    def pack(self, msgs) -> tuple[bytes, int]:
+        return b"".join(m.pack(self.mav) for m in msgs), len(msgs)
+
+    def send(self, packed: tuple[bytes, int]) -> None:
+        data, n_msgs = packed
         try:
             n = self.sock.send(data)
-            self.sent += n * len(msgs) // max(len(data), 1)
+            self.sent += n * n_msgs // max(len(data), 1)
         except (BlockingIOError, InterruptedError):
             pass
         try:
             while self.sock.recv(1 << 16):
                 pass
-        except (BlockingIOError, InterruptedError):
+        except (BlockingIOError, InterruptedError, ConnectionError):
             pass
+        time.sleep(0.001)
 
     def close(self) -> None:
         self.sock.close()
@@ -156,8 +162,8 @@ def test_param_set_flood_keeps_heartbeats_and_saves_last_value(tmp_path):
     try:
         watch = s.connect(sysid=250)
         fl = Flooder(s.tcp)
-        batch = [M.MAVLink_param_set_message(1, 1, b"FS_TIMEOUT", 1.0 + k / 100, 9)
-                 for k in range(50)]
+        batch = fl.pack([M.MAVLink_param_set_message(1, 1, b"FS_TIMEOUT", 1.0 + k / 100, 9)
+                         for k in range(50)])
         gap = _heartbeat_gaps(watch, 4.0, lambda: fl.send(batch))
         assert fl.sent > 1000
         assert gap < 2.5, f"heartbeat gap {gap:.2f} s under a PARAM_SET flood of {fl.sent}"
@@ -190,11 +196,11 @@ def test_request_floods_keep_real_time(tmp_path, kind):
         m = s.connect()
         fl = Flooder(s.tcp, sysid=200)
         if kind == "PARAM_REQUEST_LIST":
-            batch = [M.MAVLink_param_request_list_message(1, 1)] * 40
+            batch = fl.pack([M.MAVLink_param_request_list_message(1, 1)] * 200)
         else:
-            batch = [M.MAVLink_command_long_message(1, 1, M.MAV_CMD_REQUEST_MESSAGE, 0,
-                                                    M.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
-                                                    0, 0, 0, 0, 0, 0)] * 40
+            batch = fl.pack([M.MAVLink_command_long_message(1, 1, M.MAV_CMD_REQUEST_MESSAGE, 0,
+                                                            M.MAVLINK_MSG_ID_AUTOPILOT_VERSION,
+                                                            0, 0, 0, 0, 0, 0)] * 200)
 
         def flood():
             fl.send(batch)
