@@ -28,7 +28,10 @@ DEFAULT_PATH = "sine:amplitude=1,wavelength=8,length=32"
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_flag(p, "--duration-s", "--duration", dest="duration", type=NON_NEGATIVE, default=60.0, metavar="S",
              help="trial length in simulated seconds (default 60; 0 = the whole path)")
-    p.add_argument("--speedup", type=SPEEDUP, default=10.0, metavar="K", help="SITL speedup (default 10)")
+    p.add_argument("--speedup", type=SPEEDUP, default=None, metavar="K",
+                   help="SITL speedup (default 10; 1 with --ui, so a person can watch the trial)")
+    p.add_argument("--ui", nargs="?", const=8765, type=int_range(0, 65535), metavar="PORT",
+                   help="serve the live page on http://127.0.0.1:PORT/ (PORT 8765 if omitted; docs/UI.md)")
     p.add_argument("--filter", default="ekf_b_adp", help="filter (default ekf_b_adp)")
     p.add_argument("--controller", default="stanley", help="controller (default stanley)")
     p.add_argument("--disturbance", default="outliers",
@@ -66,6 +69,8 @@ def run(args) -> int:
     from gcs.live.runlog import new_run_dir
     from rover_common.zenoh_session import free_tcp_port, free_udp_port
 
+    if args.speedup is None:
+        args.speedup = 1.0 if args.ui is not None else 10.0
     run_dir = new_run_dir(args.runs, "demo")
     name = "rover0"
     zport = free_tcp_port()
@@ -108,6 +113,8 @@ def run(args) -> int:
                        "--run-dir", str(run_dir), "--json", str(gcs_json), "--profile", "sitl")
     if args.config:
         gcs_argv += ["--config", args.config]
+    if args.ui is not None:
+        gcs_argv += ["--ui", str(args.ui)]
     if args.vehicle:
         gcs_argv += ["--vehicle", args.vehicle]
     result: dict = {}
@@ -160,6 +167,7 @@ def run(args) -> int:
                 "filter": args.filter, "controller": args.controller, "disturbance": args.disturbance,
                 "transport": args.transport, "exit_reason": s.get("exit_reason"), "gcs_exit_code": gcs_code,
                 "hold_events": s.get("hold_events"), "wall_s": time.monotonic() - t0,
+                "stalls": s.get("stalls"), "path": args.path,
                 "sitl_effects": args.effects, "sitl_vehicle": args.vehicle_sitl or args.vehicle,
             }
             expect = min(s.get("path_length_m") or 0.0, (s.get("v_ref_mps") or 0.4) * (s.get("duration_s") or 0.0))
@@ -193,11 +201,34 @@ def _fail(args, msg: str, child, run_dir: Path) -> int:
 def _summary_text(r: dict) -> str:
     def f(v, u):
         return "n/a" if v is None or (isinstance(v, float) and not math.isfinite(v)) else f"{v:.4f} {u}"
-    return (f"demo result ({r['filter']} + {r['controller']}, {r['disturbance']}, speedup {r['speedup']:g}):\n"
-            f"  lateral RMSE     {f(r['rmse_lateral'], 'm')}\n"
-            f"  orientation RMSE {f(r['rmse_orientation'], 'rad')}\n"
-            f"  estimate RMSE    {f(r['rmse_estimate_xy'], 'm')}\n"
-            f"  duration {r['duration_s'] or 0:.1f} s sim in {r['wall_s']:.1f} s wall, {r['mocap_frames']} mocap "
-            f"frames, {r['rc_overrides_sent']} RC overrides, {r['exit_reason']}\n"
-            f"  progress {r.get('progress_m') or 0:.1f} m along the path, {100 * (r.get('hold_share') or 0):.0f} % in safety hold\n"
-            f"  tlog {r['tlog']}\n  run dir {r['run_dir']}")
+    d = Path(r["run_dir"])
+    lines = [f"demo result ({r['filter']} + {r['controller']}, {r['disturbance']}, speedup {r['speedup']:g}):",
+             f"  lateral RMSE     {f(r['rmse_lateral'], 'm')}",
+             f"  orientation RMSE {f(r['rmse_orientation'], 'rad')}",
+             f"  estimate RMSE    {f(r['rmse_estimate_xy'], 'm')}",
+             f"  duration {r['duration_s'] or 0:.1f} s sim in {r['wall_s']:.1f} s wall, {r['mocap_frames']} mocap "
+             f"frames, {r['rc_overrides_sent']} RC overrides, {r['exit_reason']}",
+             f"  progress {r.get('progress_m') or 0:.1f} m along the path, "
+             f"{100 * (r.get('hold_share') or 0):.0f} % in safety hold"]
+    st = r.get("stalls")
+    if st:
+        lines.append(f"  control-loop stalls: {st['count']}, longest {st['max_wall_s']:.3f} s wall "
+                     f"({st['max_vehicle_s']:.2f} s sim on a frozen command), total {st['total_vehicle_s']:.2f} s sim")
+    plots = [p for p in ("trajectory.png", "errors.png", "filter.png") if (d / p).exists()]
+    lines.append("plots:")
+    lines += [f"  {d / p}" for p in plots] or ["  (none written)"]
+    lines.append("logs:")
+    for name, what in (("pose_log.csv", "contract pose log (t, x, y, yaw, steer_pwm, throttle_pwm)"),
+                       ("run.csv", "every frame: mocap, estimate, truth, commands, safety"),
+                       ("run.mcap", "MCAP for Foxglove / Rerun: poses, estimates, commands, MAVLink"),
+                       ("mavlink.tlog", "MAVLink telemetry log (MAVProxy, QGroundControl)"),
+                       ("events.log", "mode changes, safety holds, warnings"),
+                       ("summary.json", "the run's figures")):
+        if (d / name).exists():
+            lines.append(f"  {d / name}  {what}")
+    lines += ["next:",
+              f"  rover-gcs diagnose {d / 'pose_log.csv'}     # sim-to-real diagnosis of this run",
+              f"  rover-gcs sysid {d / 'pose_log.csv'}        # identify the model from this run",
+              "  rover-gcs demo --ui                          # watch a trial live at http://127.0.0.1:8765/",
+              f"  rover-gcs demo --filter ekf --disturbance {r['disturbance']}   # the same trial, a baseline filter"]
+    return "\n".join(lines)

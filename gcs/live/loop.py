@@ -28,6 +28,7 @@ from rover_common.zenoh_session import (ESTIMATE_SCHEMA, POSE_SCHEMA, TRUTH_SCHE
                                         decode, encode, estimate_key, pose_key, truth_key)
 
 from . import supervisor as sup
+from .stalls import StallMeter
 from .mavlink_client import ROVER_MODES, MavlinkClient, MavlinkError, mavlink
 from .params import (OPTIONAL_PARAMS, REQUIRED_PARAMS, RcCalibration, calibration_from_params,
                      check_params, neutral_rc, rc_for_servo)
@@ -172,6 +173,11 @@ class VehicleLoop:
         self.stats: dict[str, Any] = {}
         self.param_report = None
         self.rover3 = False
+        self.pose_last: tuple[float, float, float, float] | None = None   # (t, x, y, yaw), live page
+        self.n_inliers = 0
+        self.n_inlier_known = 0
+        self.stalls = StallMeter(cfg.control_rate_hz, cfg.safety.expected_speedup)
+        self.mcap = None   # gcs.live.mcap_log.McapLog when the run records MCAP
 
     # --- set-up ----------------------------------------------------------------------------
     def setup_vehicle(self, hb_timeout_s: float = 15.0) -> None:
@@ -258,6 +264,7 @@ class VehicleLoop:
         now = time.monotonic()
         self.sv = sup.on_frame(self.sv, t, now, valid)
         y = np.array(xyz, float) if valid else np.full(3, np.nan)
+        self.pose_last = (t, float(y[0]), float(y[1]), float(y[2]))
         if self.belief is None:
             if valid:
                 self.init_buf.append(tuple(y))
@@ -279,6 +286,10 @@ class VehicleLoop:
             self.belief, est, var, info = self.filter.step(self.belief, y, self.cmd_servo, max(dt, 1e-4))
             self.est_last, self.var_last = est, var
             self.n_estimates += 1
+            ip = info.get("inlier_prob", math.nan)
+            if math.isfinite(ip):
+                self.n_inlier_known += 1
+                self.n_inliers += ip >= 0.5
             self._publish(t, est, var, info, m.get("seq"))
         ctrl = False
         if self.phase == "drive" and control:
@@ -354,6 +365,8 @@ class VehicleLoop:
         if tr is not None:
             row.update(truth_t=tr[0], truth_x=tr[1], truth_y=tr[2], truth_yaw=tr[3])
         self.runlog.write(**row)
+        if self.mcap is not None:
+            self.mcap.frame(row)
         # contract pose log (contracts 5): mocap pose + the actuator command in effect at the
         # stamp t, i.e. the zero-order hold of the last command SENT, as the SERVO1/SERVO3 PWM it
         # asks for through the autopilot's RC mapping (`rc_for_servo`). Not the last reported
@@ -444,6 +457,8 @@ class VehicleLoop:
     def _send_rc(self, ch1: int, ch3: int) -> None:
         self.client.send_rc_override(ch1, ch3)
         self.n_overrides += 1
+        if self.mcap is not None:
+            self.mcap.override(ch1, ch3)
         self.last_override_wall = time.monotonic()
 
     # --- finish ----------------------------------------------------------------------------
@@ -494,6 +509,8 @@ class VehicleLoop:
                 pass
         self.runlog.close()
         self.poselog.close()
+        if self.mcap is not None:
+            self.mcap.close()
         self.stats = self.summary()
         write_summary(self.run_dir, self.stats)
         if self.make_plots:
@@ -527,7 +544,8 @@ class VehicleLoop:
                                "run_dir": str(self.run_dir), "tlog": str(self.run_dir / TLOG_NAME),
                                "run_log": str(self.run_dir / RUN_LOG_NAME),
                                "pose_log": str(self.run_dir / POSE_LOG_NAME),
-                               "safety_events": [list(e) for e in self.sv.events]}
+                               "safety_events": [list(e) for e in self.sv.events],
+                               "stalls": self.stalls.summary()}
         if self.client is not None:
             res["mavlink"] = {"sent": dict(self.client.sent_counts),
                               "received": dict(self.client.state.msg_counts),
@@ -615,8 +633,9 @@ def _default_filter_params(registry, name, vehicle_name, dt, overrides):
 
 
 def run_loops(loops: list[VehicleLoop], q: queue.SimpleQueue, stop: threading.Event,
-              poll_s: float = 0.002) -> None:
-    """Drive every loop until all are done or `stop` is set (Ctrl-C / SIGTERM)."""
+              poll_s: float = 0.002, ui=None) -> None:
+    """Drive every loop until all are done or `stop` is set (Ctrl-C / SIGTERM). `ui`: a
+    `gcs.ui.hub.UiHub` serviced once per pass (never blocks)."""
     while not stop.is_set():
         active = [lp for lp in loops if lp.phase == "drive"]
         if not active:
@@ -647,13 +666,16 @@ def run_loops(loops: list[VehicleLoop], q: queue.SimpleQueue, stop: threading.Ev
                 pass
         now = time.monotonic()
         for lp in loops:
+            lp.stalls.observe(now, lp.phase == "drive")
             if lp.client is not None:
                 lp.client.poll()
             lp.tick(now)
+        if ui is not None:
+            ui.service(loops, now)
 
 
 def wait_for_init(loops: list[VehicleLoop], q: queue.SimpleQueue, stop: threading.Event,
-                  timeout_wall_s: float) -> None:
+                  timeout_wall_s: float, ui=None) -> None:
     """Feed frames until every filter is initialised (vehicles at rest, not armed yet)."""
     deadline = time.monotonic() + timeout_wall_s
     while not stop.is_set() and any(lp.belief is None for lp in loops):
@@ -672,3 +694,5 @@ def wait_for_init(loops: list[VehicleLoop], q: queue.SimpleQueue, stop: threadin
             if lp.client is not None:
                 lp.client.poll()
             lp.tick(now)
+        if ui is not None:
+            ui.service(loops, now)

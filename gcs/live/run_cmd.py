@@ -59,6 +59,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--source-system", type=int_range(1, 255),
                    help="MAVLink sysid of this GCS (default 255, the vehicle's MAV_GCS_SYSID)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument("--ui", nargs="?", const=8765, type=int_range(0, 65535), metavar="PORT",
+                   help="serve the live page on http://127.0.0.1:PORT/ (PORT 8765 if omitted, 0 = any "
+                        "free port; docs/UI.md)")
+    p.add_argument("--no-mcap", action="store_true", help="skip the MCAP log (run.mcap)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
 
 
@@ -146,6 +150,8 @@ def run(args) -> int:
     zs = None
     client = None
     lp = None
+    ui_srv = None
+    hub = None
     code = 1
     with _Signals() as sig:
         try:
@@ -157,13 +163,21 @@ def run(args) -> int:
                 raise MavlinkError("--master none needs --dry-run")
             lp = VehicleLoop(args.name, cfg, client, run_dir, zs, dry_run=args.dry_run,
                              plots=not args.no_plots)
+            if not args.no_mcap:
+                from .mcap_log import attach_mcap
+
+                attach_mcap(lp)
+            if args.ui is not None:
+                from gcs.ui.server import start_ui
+
+                hub, ui_srv = start_ui([lp], args.ui, echo=lambda s: print(s, flush=True))
             lp.setup_vehicle()
             q: queue.SimpleQueue = queue.SimpleQueue()
             lp.attach_zenoh(q, 0)
-            wait_for_init([lp], q, sig.stop, cfg.first_frame_timeout_wall_s)
+            wait_for_init([lp], q, sig.stop, cfg.first_frame_timeout_wall_s, ui=hub)
             if not sig.stop.is_set():
                 lp.start_driving()
-                run_loops([lp], q, sig.stop)
+                run_loops([lp], q, sig.stop, ui=hub)
             if sig.stop.is_set():
                 lp.finish_request(f"interrupted ({sig.name or 'stop'})", code=130)
             code = lp.exit_code
@@ -184,6 +198,10 @@ def run(args) -> int:
                 # a second Ctrl-C during shutdown must not skip the release/disarm
                 signal.signal(signal.SIGINT, signal.SIG_IGN) if threading.current_thread() is threading.main_thread() else None
                 stats = lp.finish()
+                if hub is not None:
+                    hub.service([lp])   # the page shows the final state
+            if ui_srv is not None:
+                ui_srv.stop()
             if client is not None:
                 client.close()
                 if client.tlog is not None:
@@ -209,6 +227,11 @@ def format_summary(s: dict) -> str:
              f"  lateral RMSE {f(s.get('rmse_lateral'), ' m')}, orientation RMSE "
              f"{f(s.get('rmse_orientation'), ' rad')}, estimate RMSE {f(s.get('rmse_estimate_xy'), ' m')}"
              f" (truth: {s.get('truth_source', 'n/a')})"]
+    st = s.get("stalls")
+    if st:
+        lines.append(f"  control-loop stalls (> {1e3 * (st.get('limit_wall_s') or 0):.0f} ms wall): {st['count']}, "
+                     f"longest {st['max_wall_s']:.3f} s wall = {st['max_vehicle_s']:.2f} s vehicle time, total "
+                     f"{st['total_wall_s']:.3f} s wall = {st['total_vehicle_s']:.2f} s vehicle time on frozen commands")
     if "frame_to_override_ms" in s:
         lat = s["frame_to_override_ms"]
         lines.append(f"  frame-to-override latency p50 {lat['p50']:.2f} ms, p99 {lat['p99']:.2f} ms")
