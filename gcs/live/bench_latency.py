@@ -31,10 +31,53 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--controller", default="stanley")
     p.add_argument("--warmup", type=int, default=20, help="frames not counted at the start")
     p.add_argument("--run-dir", metavar="DIR", help="keep the run logs here (default: a temp dir)")
+    p.add_argument("--ui-compare", choices=("off", "ws", "browser"), default="off",
+                   help="also time the loop with the live page open (--ui) and a client connected: "
+                        "'ws' a WebSocket client, 'browser' headless Chromium; runs without and with "
+                        "the page alternately, --ui-pairs times, and reports both side by side")
+    p.add_argument("--ui-pairs", type=int, default=2, help="(without, with) page pairs for --ui-compare")
 
 
 def run(args) -> int:
     from rover_common.jsonout import write_json
+
+    if args.ui_compare == "off":
+        res = _measure(args, None)
+        if res is None:
+            return 1
+        _print(res)
+        write_json(args, res)
+        return 0
+    base = args.run_dir
+    sides: dict[str, list] = {"without page": [], "with page": []}
+    for k in range(args.ui_pairs):
+        for label, mode in (("without page", None), ("with page", args.ui_compare)):
+            if base:
+                args.run_dir = str(Path(base) / f"{k}-{'ui' if mode else 'noui'}")
+            r = _measure(args, mode)
+            if r is None:
+                return 1
+            print(f"  [{label}, pair {k + 1}] p50 {r['latency_ms']['p50']:.2f} ms, p99 {r['latency_ms']['p99']:.2f} ms"
+                  + (f"  ({r['ui']})" if mode else ""), flush=True)
+            sides[label].append(r)
+    out: dict = {"ui_client": args.ui_compare, "pairs": args.ui_pairs, "frames_per_run": args.frames}
+    for label, rs in sides.items():
+        lat = np.concatenate([r["_lat"] for r in rs])
+        out[label.replace(" ", "_")] = {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
+                                        "max": float(lat.max()), "frames": int(lat.size)}
+    a, b = out["without_page"], out["with_page"]
+    out["p99_ratio_with_over_without"] = b["p99"] / a["p99"] if a["p99"] > 0 else None
+    print(f"frame-to-override latency, {args.ui_pairs} alternating pairs of {args.frames} frames "
+          f"(page client: {args.ui_compare}):")
+    print(f"  without page: p50 {a['p50']:.2f} ms, p99 {a['p99']:.2f} ms, max {a['max']:.2f} ms ({a['frames']} frames)")
+    print(f"  with page:    p50 {b['p50']:.2f} ms, p99 {b['p99']:.2f} ms, max {b['max']:.2f} ms ({b['frames']} frames)")
+    print(f"  p99 ratio with/without: {out['p99_ratio_with_over_without']:.2f}")
+    write_json(args, out)
+    return 0
+
+
+def _measure(args, ui_mode: str | None) -> dict | None:
+    """One timed run; `ui_mode` None (no page), 'ws' or 'browser' (page open, a client on it)."""
     from rover_common.zenoh_session import (
         POSE_SCHEMA,
         TRUTH_SCHEMA,
@@ -90,6 +133,19 @@ def run(args) -> int:
         client = MavlinkClient(f"udpin:127.0.0.1:{udp}", tlog=tmp / TLOG_NAME)
         lp = VehicleLoop(name, cfg, client, tmp, zs, echo=False, plots=False)
         stop = threading.Event()
+        hub = srv = probe = None
+        if ui_mode:
+            import sys
+
+            from gcs.ui.server import start_ui
+
+            hub, srv = start_ui([lp], 0, echo=lambda s: None)
+            probe = kids.add(Child("probe", [sys.executable, "-m", "gcs.ui.probe", srv.url, "--duration-s",
+                                             f"{duration + 40:g}"] + (["--browser"] if ui_mode == "browser" else []),
+                                   tmp / "probe.log"))
+            if not probe.wait_ready("probe: connected", 60):
+                print(f"bench latency: the page client did not connect:\n{probe.tail()}")
+                return None
 
         def publisher():
             seq = 0
@@ -111,7 +167,7 @@ def run(args) -> int:
             lp.attach_zenoh(q, 0)
             th = threading.Thread(target=publisher, daemon=True)
             th.start()
-            wait_for_init([lp], q, stop, 15.0)
+            wait_for_init([lp], q, stop, 15.0, ui=hub)
             lp.start_driving()
             t_end = time.monotonic() + duration + 10.0
 
@@ -120,7 +176,7 @@ def run(args) -> int:
                     time.sleep(0.1)
                 stop.set()
             threading.Thread(target=watchdog, daemon=True).start()
-            run_loops([lp], q, stop)
+            run_loops([lp], q, stop, ui=hub)
         finally:
             stop.set()
             lp.finish()
@@ -129,23 +185,30 @@ def run(args) -> int:
             tsub.undeclare()
             zp.close()
             zs.close()
+            ui_info = ""
+            if srv is not None:
+                ui_info = f"{ui_mode} client, {srv.n_sent} snapshots pushed"
+                srv.stop()
     seqs = sorted(s for s in lp.sent_at_seq if s in pub_t)[args.warmup:args.warmup + args.frames]
     lat = np.array([lp.sent_at_seq[s] - pub_t[s] for s in seqs]) * 1e3
     inloop = np.array(lp.latency_s[args.warmup:]) * 1e3
     if lat.size == 0:
         print("bench latency: no frame produced an override")
-        return 1
+        return None
     res = {"frames": int(lat.size), "rate_hz": args.rate, "filter": args.filter, "controller": args.controller,
            "latency_ms": {"p50": float(np.percentile(lat, 50)), "p90": float(np.percentile(lat, 90)),
                           "p99": float(np.percentile(lat, 99)), "max": float(lat.max()), "mean": float(lat.mean())},
            "in_loop_ms": {"p50": float(np.percentile(inloop, 50)), "p99": float(np.percentile(inloop, 99))},
            "target_p99_ms": 5.0, "meets_target": bool(np.percentile(lat, 99) < 5.0),
-           "overrides_sent": lp.n_overrides, "run_dir": str(tmp)}
+           "overrides_sent": lp.n_overrides, "run_dir": str(tmp), "ui": ui_info, "_lat": lat}
+    return res
+
+
+def _print(res: dict) -> None:
+    lat = res.pop("_lat")
     L = res["latency_ms"]
     print(f"mocap publish -> RC override sent ({lat.size} frames): p50 {L['p50']:.2f} ms, p90 {L['p90']:.2f} ms, "
           f"p99 {L['p99']:.2f} ms, max {L['max']:.2f} ms  (target p99 < 5 ms: "
           f"{'met' if res['meets_target'] else 'NOT met'})")
     print(f"  of which in the loop (frame dequeued... sent): p50 {res['in_loop_ms']['p50']:.2f} ms, "
           f"p99 {res['in_loop_ms']['p99']:.2f} ms")
-    write_json(args, res)
-    return 0
