@@ -115,6 +115,7 @@ def run(args) -> int:
         gcs_argv += ["--config", args.config]
     if args.ui is not None:
         gcs_argv += ["--ui", str(args.ui)]
+    gcs_argv += ["--label", f"{args.disturbance} mocap" + (f", effects {Path(args.effects).stem}" if args.effects else "")]
     if args.vehicle:
         gcs_argv += ["--vehicle", args.vehicle]
     result: dict = {}

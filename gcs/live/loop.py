@@ -178,6 +178,7 @@ class VehicleLoop:
         self.n_inlier_known = 0
         self.stalls = StallMeter(cfg.control_rate_hz, cfg.safety.expected_speedup)
         self.mcap = None   # gcs.live.mcap_log.McapLog when the run records MCAP
+        self.label = ""   # the trial's description in plot titles (e.g. the mocap disturbance)
 
     # --- set-up ----------------------------------------------------------------------------
     def setup_vehicle(self, hb_timeout_s: float = 15.0) -> None:
@@ -517,7 +518,7 @@ class VehicleLoop:
             try:
                 from .plots import plot_run
 
-                plot_run(self.run_dir, self.path)
+                plot_run(self.run_dir, self.path, label=self.label)
             except Exception as e:
                 self.log(f"WARNING: plots failed: {e}")
         self.log.close()

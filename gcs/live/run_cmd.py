@@ -63,6 +63,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="serve the live page on http://127.0.0.1:PORT/ (PORT 8765 if omitted, 0 = any "
                         "free port; docs/UI.md)")
     p.add_argument("--no-mcap", action="store_true", help="skip the MCAP log (run.mcap)")
+    p.add_argument("--label", default="", metavar="TEXT",
+                   help="describes the trial in the plot titles (e.g. 'outliers mocap')")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
 
 
@@ -163,6 +165,7 @@ def run(args) -> int:
                 raise MavlinkError("--master none needs --dry-run")
             lp = VehicleLoop(args.name, cfg, client, run_dir, zs, dry_run=args.dry_run,
                              plots=not args.no_plots)
+            lp.label = args.label
             if not args.no_mcap:
                 from .mcap_log import attach_mcap
 

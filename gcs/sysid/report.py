@@ -89,49 +89,97 @@ def result_object(res: core.FitResult, prep, fit_scores, val_scores, elapsed_s: 
     return obj
 
 
+def _wrap(a):
+    return np.angle(np.exp(1j * np.asarray(a, float)))
+
+
 def plots(report_dir: Path, prep, seg: core.FitResult, fr, title: str, tag: str = "fit") -> list[Path]:
-    """Thesis Fig. 4.4 (x, y, yaw over time) and 4.5 (trajectory) for one log."""
+    """Thesis Fig. 4.4 (x, y, yaw over time), 4.5 (trajectory) and the residuals for one log.
+
+    Yaw is wrapped to (-pi, pi] (a yaw that winds up over laps would flatten the other panels);
+    one colour per signal in every figure: measured grey dots, segments blue, free run red dashed."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    C_MEAS, C_SEG, C_FREE = "0.55", "tab:blue", "tab:red"
     report_dir.mkdir(parents=True, exist_ok=True)
     out = []
     rs = seg.residuals
+    fr_pose = fr.pose_grid[:-1] if len(fr.pose_grid) > len(fr.t_grid) else fr.pose_grid
     fig, ax = plt.subplots(3, 1, figsize=(10, 8), sharex=True)
-    labels = ("x [m]", "y [m]", "yaw [rad]")
+    labels = ("x (m)", "y (m)", "yaw (rad, wrapped)")
     for c in range(3):
-        ax[c].plot(prep.t_meas, prep.pose_meas[:, c], ".", ms=1.5, color="0.5", label="measured")
+        meas = prep.pose_meas[:, c] if c < 2 else _wrap(prep.pose_meas[:, c])
+        ax[c].plot(prep.t_meas, meas, ".", ms=2, color=C_MEAS, label="measured", zorder=1)
         for s in np.unique(rs.seg):
             m = rs.seg == s
-            ax[c].plot(rs.t[m], rs.pred[m, c], "-", color="C0", lw=1,
-                       label="simulated (segments)" if s == rs.seg[0] else None)
-        ax[c].plot(fr.t_grid, fr.pose_grid[:-1, c] if len(fr.pose_grid) > len(fr.t_grid) else fr.pose_grid[:, c],
-                   "--", color="C3", lw=0.8, label="free run")
+            pred = rs.pred[m, c] if c < 2 else _wrap(rs.pred[m, c])
+            if c == 2:   # no vertical line where the wrapped yaw jumps by 2 pi
+                pred = np.where(np.abs(np.diff(pred, prepend=pred[:1])) > np.pi, np.nan, pred)
+            ax[c].plot(rs.t[m], pred, "-", color=C_SEG, lw=1.2, zorder=2,
+                       label="simulated (segments, starts fitted)" if s == rs.seg[0] else None)
+        fp = fr_pose[:, c] if c < 2 else _wrap(fr_pose[:, c])
+        if c == 2:
+            fp = np.where(np.abs(np.diff(fp, prepend=fp[:1])) > np.pi, np.nan, fp)
+        ax[c].plot(fr.t_grid, fp, "--", color=C_FREE, lw=1, label="free run", zorder=3)
         ax[c].set_ylabel(labels[c])
-        lo, hi = np.nanpercentile(prep.pose_meas[:, c], [0, 100])
-        pad = 0.2 * (hi - lo + 1e-3)
-        ax[c].set_ylim(lo - pad, hi + pad)
+        ax[c].grid(alpha=0.3)
+        if c < 2:
+            lo, hi = np.nanpercentile(meas, [0, 100])
+            pad = 0.2 * (hi - lo + 1e-3)
+            ax[c].set_ylim(lo - pad, hi + pad)
+        else:
+            ax[c].set_ylim(-3.4, 3.4)
     ax[0].legend(loc="best", fontsize=8)
-    ax[-1].set_xlabel("t [s]")
+    ax[-1].set_xlabel("t (s)")
     fig.suptitle(f"{title}: measured vs simulated (cf. thesis Fig. 4.4)")
     p = report_dir / f"{tag}_states.png"
     fig.tight_layout()
     fig.savefig(p, dpi=110)
     plt.close(fig)
     out.append(p)
+
     fig, ax = plt.subplots(figsize=(7, 7))
-    ax.plot(prep.pose_meas[:, 0], prep.pose_meas[:, 1], ".", ms=1.5, color="0.5", label="measured")
+    ax.plot(prep.pose_meas[:, 0], prep.pose_meas[:, 1], ".", ms=2, color=C_MEAS, label="measured", zorder=1)
     for s in np.unique(rs.seg):
         m = rs.seg == s
-        ax.plot(rs.pred[m, 0], rs.pred[m, 1], "-", color="C0", lw=1,
-                label="simulated (segments)" if s == rs.seg[0] else None)
-    ax.set_aspect("equal")
-    ax.set_xlabel("x [m]")
-    ax.set_ylabel("y [m]")
+        ax.plot(rs.pred[m, 0], rs.pred[m, 1], "-", color=C_SEG, lw=1.2, zorder=2,
+                label="simulated (segments, starts fitted)" if s == rs.seg[0] else None)
+    ax.plot(fr_pose[:, 0], fr_pose[:, 1], "--", color=C_FREE, lw=1, label="free run", zorder=3)
+    ax.set_aspect("equal", adjustable="datalim")
+    lo, hi = np.nanpercentile(prep.pose_meas[:, :2], [0, 100], axis=0)
+    pad = 0.15 * (hi - lo).max() + 0.05
+    ax.set_xlim(lo[0] - pad, hi[0] + pad)
+    ax.set_ylim(lo[1] - pad, hi[1] + pad)
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     ax.set_title(f"{title}: trajectory (cf. thesis Fig. 4.5)")
     p = report_dir / f"{tag}_trajectory.png"
+    fig.tight_layout()
+    fig.savefig(p, dpi=110)
+    plt.close(fig)
+    out.append(p)
+
+    # residuals (simulated - measured) of the segment fit: structure in time is model error
+    fig, ax = plt.subplots(3, 1, figsize=(10, 7), sharex=True)
+    res = np.asarray(rs.pred, float) - np.asarray(rs.meas, float)
+    res[:, 2] = _wrap(res[:, 2])
+    units = ("x residual (m)", "y residual (m)", "yaw residual (rad)")
+    for c in range(3):
+        ax[c].plot(rs.t, res[:, c], ".", ms=2, color=C_SEG, label="simulated - measured (segments)")
+        ax[c].axhline(0.0, color="k", lw=0.8)
+        r = res[np.isfinite(res[:, c]), c]
+        if r.size:
+            ax[c].set_title(f"RMS {np.sqrt(np.mean(r ** 2)):.4g}", fontsize=8, loc="right")
+        ax[c].set_ylabel(units[c])
+        ax[c].grid(alpha=0.3)
+    ax[0].legend(loc="upper left", fontsize=8)
+    ax[-1].set_xlabel("t (s)")
+    fig.suptitle(f"{title}: residuals of the segment fit")
+    p = report_dir / f"{tag}_residuals.png"
     fig.tight_layout()
     fig.savefig(p, dpi=110)
     plt.close(fig)
