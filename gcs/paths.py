@@ -342,6 +342,18 @@ def csv_path(file: str | FsPath, ds: float = DEFAULT_DS_M, closed: bool = False)
     return resample(load_waypoints_csv(file), ds, closed, FsPath(file).stem)
 
 
+def mission_path(file: str | FsPath, ds: float = DEFAULT_DS_M) -> Path:
+    """A QGroundControl `.plan` or `.waypoints` mission as a path (gcs.paths_qgc: lat/lon to
+    local ENU metres about the plan's home), resampled at spacing `ds`."""
+    from .paths_qgc import QgcFormatError, load_mission
+
+    try:
+        xy = load_mission(file)
+    except QgcFormatError as e:
+        raise PathError(str(e)) from None
+    return resample(xy, ds, False, FsPath(file).stem)
+
+
 _BUILDERS = {
     "sine": lambda c: sine_path(c["amplitude"], c["wavelength"], c["length"], c["ds"]),
     "circle": lambda c: circle_path(c["radius"], c["center_x"], c["center_y"],
@@ -355,7 +367,8 @@ def make_path(cfg: Mapping[str, Any] | str | FsPath) -> Path:
     """A path from a dict ``{"shape": "sine", "amplitude": 1, ...}``, a spec string, or a file.
 
     Spec strings (the GCS's ``--path``): ``sine``, ``sine:amplitude=1,wavelength=6,length=20``,
-    ``circle:radius=1.5``, ``figure8:size=2``, a waypoint ``.csv`` path, or a ``.yaml`` file /
+    ``circle:radius=1.5``, ``figure8:size=2``, a waypoint ``.csv`` path, a QGroundControl
+    ``.plan`` / ``.waypoints`` mission (`mission_path`), or a ``.yaml`` file /
     a name in ``config/paths/`` holding ``path: {shape: ..., ...}``. Unknown keys are errors.
     """
     if isinstance(cfg, (str, FsPath)):
@@ -406,6 +419,8 @@ def path_from_spec(spec: str) -> Path:
     low = spec.lower()
     if low.endswith(".csv"):
         return csv_path(spec)
+    if low.endswith((".plan", ".waypoints")):
+        return mission_path(spec)
     if low.endswith((".yaml", ".yml")) or (FsPath(spec).exists() and not ":" in spec):
         return _from_yaml(FsPath(spec))
     shape, _, rest = spec.partition(":")
