@@ -18,10 +18,13 @@ from rover_common.config import ConfigError, field_range, from_mapping, load_yam
 
 @dataclass(frozen=True)
 class RoverEntry:
-    """One rover of the process; `rigid_body_id` is its NatNet rigid body (natnet source only)."""
+    """One rover of the process; its NatNet rigid body (natnet source only) by streaming id
+    `rigid_body_id` or by Motive asset name `rigid_body_name` (resolved from the model
+    description; a name survives Motive renumbering its assets)."""
 
     name: str
     rigid_body_id: Optional[int] = None
+    rigid_body_name: Optional[str] = None
 
     def __post_init__(self):
         if not self.name or "/" in self.name or any(c in self.name for c in "*$?#"):

@@ -39,8 +39,9 @@ def build_parser() -> argparse.ArgumentParser:
                     "rover/<name>/mocap/pose on Zenoh.")
     p.add_argument("--source", choices=("sitl", "replay", "natnet"), default=None,
                    help="pose source (default sitl, or the config file's)")
-    p.add_argument("--name", action="append", default=[], metavar="NAME[=ID]",
-                   help="rover name (repeatable); with natnet, =ID names its rigid body id "
+    p.add_argument("--name", action="append", default=[], metavar="NAME[=ID|=@BODY]",
+                   help="rover name (repeatable); with natnet, =ID names its rigid body's streaming id, "
+                        "=@BODY its Motive rigid body name (from the model description) "
                         "(default ids 1, 2, ... in order)")
     p.add_argument("--preset", choices=PRESETS, default=None,
                    help="disturbance preset (default clean, or the config file's)")
@@ -87,6 +88,11 @@ def _rovers(args, base: BridgeConfig) -> tuple[RoverEntry, ...]:
     for spec in args.name:
         name, _, rid = spec.partition("=")
         try:
+            if rid.startswith("@"):
+                if not rid[1:]:
+                    raise ValueError("empty rigid body name after '@'")
+                out.append(RoverEntry(name, None, rid[1:]))
+                continue
             out.append(RoverEntry(name, int(rid) if rid else None))
         except ValueError as e:
             raise ConfigError(f"--name {spec!r}: {e}") from None
@@ -95,7 +101,7 @@ def _rovers(args, base: BridgeConfig) -> tuple[RoverEntry, ...]:
     ids = [r.rigid_body_id for r in out if r.rigid_body_id is not None]
     nxt = 1
     for i, r in enumerate(out):
-        if r.rigid_body_id is None:
+        if r.rigid_body_id is None and r.rigid_body_name is None:
             while nxt in ids:
                 nxt += 1
             out[i] = replace(r, rigid_body_id=nxt)
@@ -217,8 +223,9 @@ def main(argv: list[str] | None = None) -> int:
             where = f"replay {cfg.replay_log} ({len(log)} rows, speed {cfg.replay_speed:g})"
         else:
             from mocap_bridge.natnet import NatNetSource
-            ns = NatNetSource(cfg.natnet, {r.rigid_body_id: r.name for r in cfg.rovers},
-                              bridge.inbox)
+            ns = NatNetSource(cfg.natnet, {r.rigid_body_id: r.name for r in cfg.rovers
+                                           if r.rigid_body_id is not None}, bridge.inbox,
+                              names={r.rigid_body_name: r.name for r in cfg.rovers if r.rigid_body_name})
             workers.append(ns)
             where = f"natnet {cfg.natnet.server} ({'multicast' if cfg.natnet.multicast else 'unicast'})"
         d = dist

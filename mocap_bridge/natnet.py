@@ -202,7 +202,89 @@ def split_packet(data: bytes) -> tuple[int, bytes]:
     return msg_id, payload
 
 
+def parse_modeldef(payload: bytes, version) -> dict[str, int]:
+    """Rigid body names -> streaming ids from a NAT_MODELDEF payload (NatNet 2.0+).
+
+    Layout (the SDK's `unpack_data_descriptions`): int32 count, then per description int32 type
+    (0 marker set, 1 rigid body, 2 skeleton, others: force plate, device, camera, asset), from 4.1
+    an int32 size in bytes, then the body. A rigid body is: name, int32 id, int32 parent id, 3
+    float32 offset; from 3.0 int32 marker count, 3 float32 per marker, from 3.0 an int32 active
+    label per marker, from 4.0 a name per marker. A skeleton holds rigid bodies. Descriptions
+    this parser cannot size (other types before 4.1) end the parse: the names found so far are
+    returned, since rigid bodies are what the bridge maps."""
+    r = _Reader(payload)
+    out: dict[str, int] = {}
+    n = r.u32()
+    if n > 100_000:
+        raise NatNetError(f"implausible model description count {n}")
+    for _ in range(n):
+        kind = r.take("i")[0]
+        size = r.u32() if version >= (4, 1) else None
+        start = r.o
+        if kind == 0:
+            r.cstring()
+            for _m in range(_count(r)):
+                r.cstring()
+        elif kind == 1:
+            name, rid = _rb_description(r, version)
+            out[name] = rid
+        elif kind == 2:
+            r.cstring()
+            r.take("i")
+            for _b in range(_count(r)):
+                _rb_description(r, version)
+        elif size is None:
+            break
+        if size is not None:
+            r.o = start
+            r.skip(size)
+    return out
+
+
+def _count(r: _Reader, limit: int = 100_000) -> int:
+    n = r.take("i")[0]
+    if not 0 <= n <= limit:
+        raise NatNetError(f"implausible count {n} at byte {r.o - 4}")
+    return n
+
+
+def _rb_description(r: _Reader, version) -> tuple[str, int]:
+    name = r.cstring() if version >= (2, 0) else ""
+    rid, _parent = r.take("ii")
+    r.take("3f")
+    if version >= (3, 0):
+        nm = _count(r)
+        r.skip(12 * nm + 4 * nm)
+        if version >= (4, 0):
+            for _ in range(nm):
+                r.cstring()
+    return name, rid
+
+
 # --- encoding (the fake server, tests, bench) -------------------------------------------------
+
+def encode_modeldef(bodies: dict[int, str], version=(4, 1), marker_sets=("all",), n_markers: int = 3) -> bytes:
+    """NAT_MODELDEF packet: marker sets (names only), then one rigid body per {id: name}."""
+    descs: list[tuple[int, bytes]] = []
+    for ms in marker_sets:
+        body = ms.encode() + b"\0" + struct.pack("<i", 2) + b"m1\0m2\0"
+        descs.append((0, body))
+    for rid, name in bodies.items():
+        body = name.encode() + b"\0" + struct.pack("<ii3f", rid, -1, 0.0, 0.0, 0.0)
+        if version >= (3, 0):
+            body += struct.pack("<i", n_markers) + struct.pack(f"<{3 * n_markers}f", *([0.01] * 3 * n_markers))
+            body += struct.pack(f"<{n_markers}i", *range(1, n_markers + 1))
+            if version >= (4, 0):
+                body += b"".join(f"{name}_{k}".encode() + b"\0" for k in range(n_markers))
+        descs.append((1, body))
+    out = struct.pack("<i", len(descs))
+    for kind, body in descs:
+        out += struct.pack("<i", kind)
+        if version >= (4, 1):
+            out += struct.pack("<i", len(body))
+        out += body
+    return encode_packet(NAT_MODELDEF, out)
+
 
 def encode_packet(msg_id: int, payload: bytes) -> bytes:
     return struct.pack("<HH", msg_id, len(payload) & 0xFFFF) + payload
@@ -290,12 +372,18 @@ class NatNetSource(threading.Thread):
     Malformed packets, untracked and unknown bodies are counted rejections.
     """
 
-    def __init__(self, cfg, bodies: dict[int, str], inbox):
+    def __init__(self, cfg, bodies: dict[int, str], inbox, names: dict[str, str] | None = None):
+        """`bodies`: streaming id -> rover; `names`: Motive rigid body name -> rover, resolved to
+        ids from the model description (NAT_MODELDEF), requested after the server info and again
+        while a name is unresolved or when frames show an id it does not know (assets changed)."""
         super().__init__(daemon=True, name="natnet")
         from mocap_bridge.frames import MotiveToEnu
 
         self.cfg = cfg
         self.bodies = dict(bodies)
+        self.names = dict(names or {})
+        self.resolved: dict[str, int] = {}
+        self.model_defs = 0
         self.inbox = inbox
         self.to_enu = MotiveToEnu(cfg.axes)
         self.stop = threading.Event()
@@ -326,7 +414,7 @@ class NatNetSource(threading.Thread):
         mono = time.monotonic
         socks = self._sockets()
         cmd = socks[0]
-        last_connect = last_keepalive = -math.inf
+        last_connect = last_keepalive = last_modeldef = -math.inf
         last_frame = mono()
         try:
             import select
@@ -340,6 +428,11 @@ class NatNetSource(threading.Thread):
                         and now - last_keepalive > self.cfg.keepalive_s:
                     self._send(cmd, encode_request(NAT_KEEPALIVE))
                     last_keepalive = now
+                if self.names and self.version is not None and now - last_modeldef > self.cfg.reconnect_s \
+                        and (len(self.resolved) < len(self.names) or self._unknown_seen):
+                    self._send(cmd, encode_request(NAT_REQUEST_MODELDEF))
+                    last_modeldef = now
+                    self._unknown_seen = False
                 ready, _, _ = select.select(socks, [], [], 0.05)
                 for s in ready:
                     try:
@@ -352,6 +445,10 @@ class NatNetSource(threading.Thread):
                         if msg_id == NAT_SERVERINFO:
                             self.server_info = parse_server_info(payload)
                             self.version = tuple(self.server_info.natnet_version[:2])
+                            continue
+                        if msg_id == NAT_MODELDEF:
+                            if self.version is not None:
+                                self._apply_modeldef(parse_modeldef(payload, self.version))
                             continue
                         if msg_id != NAT_FRAMEOFDATA:
                             continue
@@ -367,6 +464,7 @@ class NatNetSource(threading.Thread):
                     for rb in frame.rigid_bodies:
                         name = self.bodies.get(rb.id)
                         if name is None:
+                            self._unknown_seen = bool(self.names)
                             put((REJECT, None, "unknown_body", wall))
                             continue
                         if not rb.tracking_valid:
@@ -382,6 +480,21 @@ class NatNetSource(threading.Thread):
         finally:
             for s in socks:
                 s.close()
+
+    _unknown_seen = False
+
+    def _apply_modeldef(self, ids_by_name: dict[str, int]) -> None:
+        self.model_defs += 1
+        for body_name, rover in self.names.items():
+            rid = ids_by_name.get(body_name)
+            old = self.resolved.get(body_name)
+            if old is not None and old != rid and self.bodies.get(old) == rover:
+                del self.bodies[old]
+            if rid is not None:
+                self.bodies[rid] = rover
+                self.resolved[body_name] = rid
+            else:
+                self.resolved.pop(body_name, None)
 
     def _send(self, sock, data: bytes) -> None:
         try:

@@ -17,8 +17,8 @@ import time
 from typing import Callable, Optional
 
 from mocap_bridge.frames import AxisMap, enu_to_motive
-from mocap_bridge.natnet import (NAT_CONNECT, NAT_KEEPALIVE, RigidBody, encode_frame,
-                                 encode_server_info, split_packet, NatNetError)
+from mocap_bridge.natnet import (NAT_CONNECT, NAT_KEEPALIVE, NAT_REQUEST_MODELDEF, NatNetError, RigidBody,
+                                 encode_frame, encode_modeldef, encode_server_info, split_packet)
 
 
 def circle(body_id: int, t: float) -> tuple[float, float, float, float]:
@@ -35,7 +35,8 @@ class FakeNatNetServer(threading.Thread):
     def __init__(self, host: str = "127.0.0.1", port: int = 0, bodies=(1,), rate_hz: float = 120.0,
                  version=(4, 1), axes: AxisMap = AxisMap(), pose: Callable = circle,
                  untracked: Optional[Callable[[int, int], bool]] = None,
-                 garbage_every: int = 0, max_frames: Optional[int] = None):
+                 garbage_every: int = 0, max_frames: Optional[int] = None,
+                 names: Optional[dict] = None):
         super().__init__(daemon=True, name="fake-natnet")
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind((host, port))
@@ -49,6 +50,8 @@ class FakeNatNetServer(threading.Thread):
         self.untracked = untracked
         self.garbage_every = garbage_every
         self.max_frames = max_frames
+        self.names = dict(names or {})   # rigid body id -> Motive name (answers NAT_REQUEST_MODELDEF)
+        self.modeldef_requests = 0
         self.clients: set = set()
         self.connects = 0
         self.keepalives = 0
@@ -76,6 +79,9 @@ class FakeNatNetServer(threading.Thread):
                     self.connects += 1
                     self.clients.add(addr)
                     self.sock.sendto(info, addr)
+                elif msg_id == NAT_REQUEST_MODELDEF:
+                    self.modeldef_requests += 1
+                    self.sock.sendto(encode_modeldef(self.names, self.version), addr)
                 elif msg_id == NAT_KEEPALIVE:
                     self.keepalives += 1
             except (socket.timeout, BlockingIOError, ConnectionRefusedError):
@@ -115,12 +121,15 @@ def main(argv=None) -> int:
                                 description="fake OptiTrack Motive NatNet server on loopback")
     p.add_argument("--host", default="127.0.0.1")
     p.add_argument("--port", type=int, default=1510)
-    p.add_argument("--bodies", default="1", help="comma-separated rigid body ids")
+    p.add_argument("--bodies", default="1",
+                   help="comma-separated rigid body ids, each optionally ID:NAME (the Motive asset name)")
     p.add_argument("--rate", type=float, default=120.0)
     p.add_argument("--version", default="4.1", help="NatNet version to speak (e.g. 3.1, 4.1)")
     a = p.parse_args(argv)
     ver = tuple(int(v) for v in a.version.split("."))
-    srv = FakeNatNetServer(a.host, a.port, [int(b) for b in a.bodies.split(",")], a.rate, ver)
+    specs = [b.partition(":") for b in a.bodies.split(",")]
+    srv = FakeNatNetServer(a.host, a.port, [int(i) for i, _, _ in specs], a.rate, ver,
+                           names={int(i): n for i, _, n in specs if n})
     print(f"fake natnet on {srv.addr[0]}:{srv.addr[1]} bodies={srv.bodies} rate={a.rate} "
           f"version={a.version}", flush=True)
     srv.start()
