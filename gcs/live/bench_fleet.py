@@ -32,6 +32,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="frame-to-override deadline (ms; default one 10 Hz control period)")
     add_flag(p, "--sitl-rate-hz", "--sitl-rate", dest="sitl_rate", type=finite_float(50.0, 10000.0), default=100.0, help="SITL physics rate (Hz, default 100)")
     p.add_argument("--run-dir", metavar="DIR", help="keep the logs here (default: a temp dir)")
+    p.add_argument("--ui", nargs="?", const=8765, type=int, metavar="PORT",
+                   help="serve the live page of the whole fleet on http://127.0.0.1:PORT/ (8765 if omitted)")
     p.add_argument("--nice", type=int, default=0, metavar="N",
                    help="change this GCS process's niceness by N (negative = higher priority, needs "
                         "privileges), as a real-time GCS host would; default 0")
@@ -111,7 +113,12 @@ def run(args) -> int:
                 loops.append(lp)
                 lp.setup_vehicle()
                 lp.attach_zenoh(q, i)
-            wait_for_init(loops, q, stop, 30.0)
+            hub = srv = None
+            if args.ui is not None:
+                from gcs.ui.server import start_ui
+
+                hub, srv = start_ui(loops, args.ui, echo=lambda s: print(s, flush=True))
+            wait_for_init(loops, q, stop, 30.0, ui=hub)
             for lp in loops:
                 lp.start_driving()
             # arming is sequential (blocking ACKs); frames queued meanwhile are not the loop's
@@ -136,8 +143,10 @@ def run(args) -> int:
                     time.sleep(0.2)
                 stop.set()
             threading.Thread(target=watchdog, daemon=True).start()
-            run_loops(loops, q, stop)
+            run_loops(loops, q, stop, ui=hub)
             t_done = time.monotonic()
+            if srv is not None:
+                srv.stop()
         finally:
             stop.set()
             stats = [lp.finish() for lp in loops]
