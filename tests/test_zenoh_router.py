@@ -68,3 +68,43 @@ def test_port_in_use_is_an_error_not_a_traceback(tmp_path):
     finally:
         r1.signal(signal.SIGTERM)
         r1.stop(10)
+
+
+@pytest.mark.e2e
+def test_three_processes_through_the_router_only(tmp_path):
+    """SITL, bridge and GCS each connected only to the router, in client mode: a trial runs."""
+    import json
+
+    from gcs.live.procs import Children, command
+    from gcs.paths import make_path
+    from rover_common.zenoh_session import free_udp_port
+
+    rport, udp = free_tcp_port(), free_udp_port()
+    R = f"tcp/127.0.0.1:{rport}"
+    x0, y0, yaw0 = make_path("sine").start_pose()
+    with Children() as kids:
+        r = kids.add(Child("router", [sys.executable, "-m", "rover_common.zenoh_router", "--listen", R],
+                           tmp_path / "router.log"))
+        assert r.wait_ready("zenoh router ready", 20), r.tail()
+        s = kids.add(Child("sitl", command(
+            "rover-sitl", "--name", "rover0", "--udp-out", f"127.0.0.1:{udp}", "--no-tcp", "--speedup", "5",
+            "--zenoh-mode", "client", "--zenoh-connect", R, "--wipe", "--params", str(tmp_path / "p.parm"),
+            "--start", f"{x0},{y0},{yaw0}"), tmp_path / "sitl.log"))
+        assert s.wait_ready("ready", 30), s.tail()
+        b = kids.add(Child("bridge", command(
+            "mocap-bridge", "--source", "sitl", "--name", "rover0", "--preset", "clean", "--zenoh-mode", "client",
+            "--zenoh-connect", R, "--rate-hz", "10"), tmp_path / "bridge.log"))
+        assert b.wait_ready("ready", 30), b.tail()
+        g = kids.add(Child("gcs", command(
+            "rover-gcs", "run", "--master", f"udpin:127.0.0.1:{udp}", "--zenoh-mode", "client", "--zenoh-connect", R,
+            "--name", "rover0", "--duration-s", "10", "--speedup", "5", "--profile", "sitl", "--run-dir",
+            str(tmp_path / "gcs"), "--json", str(tmp_path / "g.json"), "--no-plots", "--no-mcap"),
+            tmp_path / "gcs.log"))
+        deadline = time.monotonic() + 90
+        while g.alive() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        code = g.stop(10)
+    res = json.loads((tmp_path / "g.json").read_text())
+    assert code == 0, g.tail()
+    assert res["exit_reason"] == "duration reached"
+    assert res["mocap_frames"] >= 50 and res["progress_m"] > 1.0

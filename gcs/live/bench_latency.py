@@ -187,7 +187,10 @@ def _measure(args, ui_mode: str | None) -> dict | None:
             zs.close()
             ui_info = ""
             if srv is not None:
-                ui_info = f"{ui_mode} client, {srv.n_sent} snapshots pushed"
+                sv = np.array(hub.service_s) * 1e3
+                ui_info = (f"{ui_mode} client, {srv.n_sent} snapshots pushed; the page's work in the loop "
+                           f"thread per pass: p50 {np.percentile(sv, 50):.3f} ms, p99 {np.percentile(sv, 99):.3f} ms, "
+                           f"max {sv.max():.3f} ms over {sv.size} passes")
                 srv.stop()
     seqs = sorted(s for s in lp.sent_at_seq if s in pub_t)[args.warmup:args.warmup + args.frames]
     lat = np.array([lp.sent_at_seq[s] - pub_t[s] for s in seqs]) * 1e3

@@ -15,6 +15,7 @@ releases the overrides). The page confirms each one from the heartbeat (mode, ar
 """
 from __future__ import annotations
 
+import collections
 import math
 import queue
 import time
@@ -44,6 +45,7 @@ class UiHub:
         self._pending: dict[str, tuple[str, float]] = {}
         self.log: list[tuple[float, str, str, str]] = []   # (wall, rover, command, result)
         self.n_commands = 0
+        self.service_s: collections.deque = collections.deque(maxlen=100_000)   # time in the loop (s)
 
     # --- server thread -------------------------------------------------------------------
     def submit(self, rover: str, command: str) -> str:
@@ -80,6 +82,7 @@ class UiHub:
             c.on_message = tap
 
     def service(self, loops: list | None = None, now: float | None = None) -> None:
+        t0 = time.perf_counter()
         now = time.monotonic() if now is None else now
         if loops is not None and len(loops) != len(self.loops):
             self.attach(loops)
@@ -94,6 +97,7 @@ class UiHub:
         if now - self._last_snap >= self.period_s:
             self._last_snap = now
             self.latest = self.snapshot(now)
+        self.service_s.append(time.perf_counter() - t0)
 
     def _apply(self, lp, cmd: str, now: float) -> None:
         from gcs.live import supervisor as sup
