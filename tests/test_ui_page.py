@@ -126,3 +126,20 @@ def test_fleet_page_hold_one_then_all_resume(tmp_path):
         finally:
             srv.stop()
     assert fl.loops[0].hold_events >= 1 and math.isfinite(fl.loops[0].t_prev)
+
+
+def test_run_with_the_ui_port_in_use_is_a_one_line_error(tmp_path):
+    import socket
+    import subprocess
+
+    from gcs.live.procs import command
+
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen(1)
+        port = busy.getsockname()[1]
+        r = subprocess.run(command("rover-gcs", "run", "--master", "none", "--dry-run", "--ui", str(port),
+                                   "--run-dir", str(tmp_path / "run"), "--no-plots", "--quiet"),
+                           capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1, r.stderr
+    assert "live page: cannot serve on 127.0.0.1:" in r.stderr and "Traceback" not in r.stderr

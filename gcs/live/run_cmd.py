@@ -173,7 +173,10 @@ def run(args) -> int:
             if args.ui is not None:
                 from gcs.ui.server import start_ui
 
-                hub, ui_srv = start_ui([lp], args.ui, echo=lambda s: print(s, flush=True))
+                try:
+                    hub, ui_srv = start_ui([lp], args.ui, echo=lambda s: print(s, flush=True))
+                except RuntimeError as e:   # port in use: a one-line error before anything moves
+                    raise MavlinkError(str(e)) from None
             lp.setup_vehicle()
             q: queue.SimpleQueue = queue.SimpleQueue()
             lp.attach_zenoh(q, 0)
@@ -204,6 +207,7 @@ def run(args) -> int:
                 if hub is not None:
                     hub.service([lp])   # the page shows the final state
             if ui_srv is not None:
+                time.sleep(0.3)         # one more push (10 Hz) carries it
                 ui_srv.stop()
             if client is not None:
                 client.close()

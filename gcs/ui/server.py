@@ -37,7 +37,7 @@ class UiServer:
         if not self._ready.wait(timeout_s):
             raise RuntimeError("live page server did not start")
         if self.error is not None:
-            raise RuntimeError(f"live page server: {self.error}")
+            raise RuntimeError(f"live page: cannot serve on {self.host}:{self.port}: {self.error}")
         return self
 
     def stop(self, timeout_s: float = 5.0) -> None:
@@ -52,7 +52,7 @@ class UiServer:
         asyncio.set_event_loop(self._loop)
         try:
             self._loop.run_until_complete(self._serve())
-        except BaseException as e:   # reported to start(); the control loop goes on without a page
+        except BaseException as e:   # reported to start() (e.g. the port is in use)
             self.error = e
             self._ready.set()
         finally:

@@ -12,7 +12,11 @@ function fmt(v, d = 2, unit = "") { return (v === null || v === undefined) ? "â€
 function connect() {
   ws = new WebSocket(`ws://${location.host}/ws`);
   ws.onopen = () => { setConn(true); };
-  ws.onclose = () => { setConn(false); setTimeout(connect, 1000); };
+  ws.onclose = () => {
+    const done = view.state && view.state.rovers.length && view.state.rovers.every((r) => r.phase === "done");
+    setConn(false, done);
+    setTimeout(connect, 1000);
+  };
   ws.onmessage = (ev) => {
     const m = JSON.parse(ev.data);
     if (m.type === "static") { view.static = m; view.bounds = null; buildPanels(); }
@@ -20,9 +24,9 @@ function connect() {
     else if (m.type === "ack") { logLine(`command ${m.request}: ${m.result}`); }
   };
 }
-function setConn(ok) {
+function setConn(ok, done = false) {
   const el = document.getElementById("conn");
-  el.textContent = ok ? "connected" : "disconnected (retrying)";
+  el.textContent = ok ? "connected" : (done ? "run finished (GCS stopped); the page shows its last state" : "disconnected (retrying)");
   el.className = ok ? "ok" : "bad";
 }
 function send(rover, command) {
