@@ -48,8 +48,8 @@ def test_sessions_connected_only_to_the_router_exchange_samples(tmp_path, modes)
     finally:
         a.close()
         b.close()
-        router.signal(signal.SIGTERM)
-        code = router.stop(10)
+        router.signal(signal.SIGTERM)   # once: a second one could land after the handler is gone
+        code = router.p.wait(20)
     assert code == 0
     assert "zenoh router stopped" in router.tail()
 
