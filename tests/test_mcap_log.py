@@ -2,6 +2,7 @@
 pose log of the same run."""
 from __future__ import annotations
 
+import io
 import json
 import math
 import time
@@ -17,19 +18,26 @@ def check_mcap_against_pose_log(run_dir: Path, rover: str, mavlink: bool = False
     """Every valid pose-log row is a `/<rover>/mocap` foxglove.PoseInFrame with the same stamp
     and pose, in order; estimates, commands and (with a vehicle) MAVLink are present."""
     from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
 
     run_dir = Path(run_dir)
     log = read_pose_log(run_dir / "pose_log.csv")
     topics: dict[str, list] = {}
     schemas: dict[str, str] = {}
     with open(run_dir / "run.mcap", "rb") as f:
-        r = make_reader(f)
+        r = make_reader(f, decoder_factories=[DecoderFactory()])
         summ = r.get_summary()
         assert summ is not None and summ.statistics.message_count > 0, "no summary: file not finished"
-        for sch, ch, msg in r.iter_messages():
-            assert ch.message_encoding == "json" and sch.encoding == "jsonschema"
-            topics.setdefault(ch.topic, []).append(json.loads(msg.data))
+        for sch, ch, msg, dec in r.iter_decoded_messages(
+                topics=[c.topic for c in summ.channels.values() if c.message_encoding == "protobuf"]):
+            assert sch.encoding == "protobuf"
+            topics.setdefault(ch.topic, []).append(dec)
             schemas[ch.topic] = sch.name
+        for sch, ch, msg in r.iter_messages():
+            if ch.message_encoding == "json":
+                assert sch.encoding == "jsonschema"
+                topics.setdefault(ch.topic, []).append(json.loads(msg.data))
+                schemas[ch.topic] = sch.name
     assert schemas[f"/{rover}/mocap"] == "foxglove.PoseInFrame"
     assert schemas[f"/{rover}/estimate"] == "foxglove.PoseInFrame"
     assert schemas["/tf"] == "foxglove.FrameTransform"
@@ -37,11 +45,10 @@ def check_mcap_against_pose_log(run_dir: Path, rover: str, mavlink: bool = False
     valid = np.isfinite(log.x) & np.isfinite(log.y) & np.isfinite(log.yaw)
     mo = topics[f"/{rover}/mocap"]
     assert len(mo) == int(valid.sum()) > 10
-    t = np.array([m["timestamp"]["sec"] + 1e-9 * m["timestamp"]["nsec"] for m in mo])
-    x = np.array([m["pose"]["position"]["x"] for m in mo])
-    y = np.array([m["pose"]["position"]["y"] for m in mo])
-    q = [m["pose"]["orientation"] for m in mo]
-    yaw = np.array([2.0 * math.atan2(o["z"], o["w"]) for o in q])
+    t = np.array([m.timestamp.seconds + 1e-9 * m.timestamp.nanos for m in mo])
+    x = np.array([m.pose.position.x for m in mo])
+    y = np.array([m.pose.position.y for m in mo])
+    yaw = np.array([2.0 * math.atan2(m.pose.orientation.z, m.pose.orientation.w) for m in mo])
     np.testing.assert_allclose(t, log.t[valid], atol=1e-6)
     np.testing.assert_allclose(x, log.x[valid], atol=1e-6)
     np.testing.assert_allclose(y, log.y[valid], atol=1e-6)
@@ -74,3 +81,25 @@ def test_dry_run_mcap_matches_pose_log(tmp_path):
     lp.finish()
     topics = check_mcap_against_pose_log(tmp_path, "r1")
     assert topics["/r1/events"], "events missing"
+
+
+def test_flushed_messages_are_on_disk_before_close(tmp_path, monkeypatch):
+    """A process killed mid-run leaves the flushed chunks readable (records up to the last flush)."""
+    from mcap.records import Message
+    from mcap.stream_reader import StreamReader
+
+    from gcs.live import mcap_log
+
+    monkeypatch.setattr(mcap_log, "FLUSH_EVERY_S", 0.0)
+    log = mcap_log.McapLog(tmp_path / "run.mcap", "r1")
+    for k in range(20):
+        log.event(f"event {k}")
+    data = (tmp_path / "run.mcap").read_bytes()   # not closed: no summary, no footer
+    n = 0
+    try:
+        for rec in StreamReader(io.BytesIO(data), skip_magic=False).records:
+            n += isinstance(rec, Message)
+    except Exception:   # the stream ends without a footer: everything before it was read
+        pass
+    log.close()
+    assert n == 20

@@ -1,16 +1,18 @@
-"""MCAP log of a live run (`run.mcap` beside the CSVs), readable by Foxglove and Rerun.
+"""MCAP log of a live run (`run.mcap` beside the CSVs), for Foxglove and Rerun.
 
-JSON messages with JSON-schema schemas: the Foxglove well-known schemas where one fits
-(`foxglove.PoseInFrame` for mocap, estimate and truth, `foxglove.PosesInFrame` for the path,
-`foxglove.FrameTransform` for the estimate's frame), small `rover.*` schemas for the rest
-(filter state with covariance, commands, safety events), and every received MAVLink message as
-`mavlink.<TYPE>` (its pymavlink fields). Topics are `/<rover>/...`. Log times are wall-clock
-(ns since the epoch) so MAVLink and mocap share one timeline; the payload's `timestamp` is the
-mocap stamp (the CSV's `t`).
+Written with the Foxglove SDK (`foxglove-sdk`): poses, the path and the estimate's frame use the
+Foxglove well-known schemas in their protobuf encoding (`foxglove.PoseInFrame` for mocap,
+estimate and truth, `foxglove.PosesInFrame` for the path, `foxglove.FrameTransform` from
+`world` to `<rover>/estimate`), which both Foxglove and Rerun decode into 3D entities; the rest
+is JSON with JSON-schema schemas: `rover.*` (filter state with covariance, commands, RC
+overrides, events) and every received MAVLink message as `mavlink` (its pymavlink fields).
+Topics are `/<rover>/...`. Log times are wall-clock (ns since the epoch) so MAVLink and mocap
+share one timeline; a pose's `timestamp` is its mocap stamp (the CSV's `t`).
 
-The writer uses small zstd chunks: a chunk reaches the file when full and on `close`, which
-`VehicleLoop.finish` calls on every exit path the GCS handles (end, safety stop, Ctrl-C,
-SIGTERM), so those lose nothing; a SIGKILL loses at most the open chunk.
+Each log has its own SDK context (several rovers in one process write separate files). The
+writer is flushed (the open chunk finished and written) at least every `FLUSH_EVERY_S` of wall
+time and closed by `VehicleLoop.finish` on every exit the GCS handles (end, safety stop, Ctrl-C,
+SIGTERM), so those lose nothing and a SIGKILL loses at most the last second.
 """
 from __future__ import annotations
 
@@ -21,26 +23,9 @@ from pathlib import Path
 
 MCAP_NAME = "run.mcap"
 CHUNK_BYTES = 64 * 1024
-
-_TIME = {"type": "object", "title": "time",
-         "properties": {"sec": {"type": "integer", "minimum": 0}, "nsec": {"type": "integer", "minimum": 0}}}
-_VEC3 = {"type": "object", "properties": {k: {"type": "number"} for k in "xyz"}}
-_QUAT = {"type": "object", "properties": {k: {"type": "number"} for k in "xyzw"}}
-_POSE = {"type": "object", "properties": {"position": _VEC3, "orientation": _QUAT}}
+FLUSH_EVERY_S = 1.0
 
 SCHEMAS = {
-    "foxglove.PoseInFrame": {
-        "title": "foxglove.PoseInFrame", "description": "A timestamped pose in a named frame",
-        "type": "object", "properties": {"timestamp": _TIME, "frame_id": {"type": "string"}, "pose": _POSE}},
-    "foxglove.PosesInFrame": {
-        "title": "foxglove.PosesInFrame", "description": "An array of timestamped poses in a named frame",
-        "type": "object", "properties": {"timestamp": _TIME, "frame_id": {"type": "string"},
-                                         "poses": {"type": "array", "items": _POSE}}},
-    "foxglove.FrameTransform": {
-        "title": "foxglove.FrameTransform", "description": "A transform between two reference frames",
-        "type": "object", "properties": {"timestamp": _TIME, "parent_frame_id": {"type": "string"},
-                                         "child_frame_id": {"type": "string"}, "translation": _VEC3,
-                                         "rotation": _QUAT}},
     "rover.FilterState": {
         "title": "rover.FilterState", "type": "object",
         "properties": {"t": {"type": "number", "description": "mocap stamp (s)"},
@@ -67,15 +52,19 @@ SCHEMAS = {
 }
 
 
-def _stamp(t: float) -> dict:
+def _stamp(t: float):
+    from foxglove.messages import Timestamp
+
     t = max(float(t), 0.0)
     sec = int(math.floor(t))
-    return {"sec": sec, "nsec": min(int(round((t - sec) * 1e9)), 999_999_999)}
+    return Timestamp(sec, min(int(round((t - sec) * 1e9)), 999_999_999))
 
 
-def _pose(x: float, y: float, yaw: float) -> dict:
-    return {"position": {"x": float(x), "y": float(y), "z": 0.0},
-            "orientation": {"x": 0.0, "y": 0.0, "z": math.sin(yaw / 2.0), "w": math.cos(yaw / 2.0)}}
+def _pose(x: float, y: float, yaw: float):
+    from foxglove.messages import Pose, Quaternion, Vector3
+
+    return Pose(position=Vector3(x=float(x), y=float(y), z=0.0),
+                orientation=Quaternion(x=0.0, y=0.0, z=math.sin(yaw / 2.0), w=math.cos(yaw / 2.0)))
 
 
 def _clean(v):
@@ -95,72 +84,101 @@ class McapLog:
     """One run's MCAP writer (loop thread only)."""
 
     def __init__(self, path: str | Path, rover: str):
-        from mcap.writer import CompressionType, Writer
+        import foxglove
+        from foxglove.mcap import MCAPWriteOptions
 
         self.path = Path(path)
         self.rover = rover
-        self._fh = self.path.open("wb")
-        self._w = Writer(self._fh, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD)
-        self._w.start(profile="", library="rover-tracking gcs.live.mcap_log")
-        self._schemas: dict[str, int] = {}
-        self._channels: dict[str, int] = {}
-        self._seq: dict[int, int] = {}
+        self._ctx = foxglove.Context()
+        self._w = foxglove.open_mcap(self.path, allow_overwrite=True, context=self._ctx,
+                                     writer_options=MCAPWriteOptions(chunk_size=CHUNK_BYTES, compression_threads=0))
+        self._channels: dict[str, object] = {}
+        self._last_flush = time.monotonic()
         self.n_messages = 0
         self.closed = False
         self.filter = ""
 
-    def _channel(self, topic: str, schema: str) -> int:
+    def _sdk_channel(self, topic: str, cls_name: str):
         ch = self._channels.get(topic)
         if ch is None:
-            sid = self._schemas.get(schema)
-            if sid is None:
-                sid = self._w.register_schema(schema, "jsonschema", json.dumps(SCHEMAS[schema]).encode())
-                self._schemas[schema] = sid
-            ch = self._w.register_channel(topic, "json", sid)
+            import foxglove.channels as fc
+
+            ch = getattr(fc, cls_name)(topic, context=self._ctx)
+            self._channels[topic] = ch
+        return ch
+
+    def _json_channel(self, topic: str, schema: str):
+        ch = self._channels.get(topic)
+        if ch is None:
+            import foxglove
+
+            ch = foxglove.Channel(topic, schema=foxglove.Schema(name=schema, encoding="jsonschema",
+                                                                data=json.dumps(SCHEMAS[schema]).encode()),
+                                  message_encoding="json", context=self._ctx)
             self._channels[topic] = ch
         return ch
 
     def write(self, topic: str, schema: str, msg: dict, wall_ns: int | None = None) -> None:
+        """A JSON message (non-finite numbers become null) on `topic` with a `rover.*` schema."""
         if self.closed:
             return
-        ch = self._channel(topic, schema)
-        now = time.time_ns() if wall_ns is None else wall_ns
-        seq = self._seq.get(ch, 0) + 1
-        self._seq[ch] = seq
-        self._w.add_message(ch, log_time=now, data=json.dumps(_clean(msg), allow_nan=False).encode(),
-                            publish_time=now, sequence=seq)
+        self._json_channel(topic, schema).log(json.dumps(_clean(msg), allow_nan=False).encode(),
+                                              log_time=time.time_ns() if wall_ns is None else wall_ns)
+        self._count()
+
+    def _pose_msg(self, topic: str, t: float, x: float, y: float, yaw: float) -> None:
+        from foxglove.messages import PoseInFrame
+
+        if self.closed:
+            return
+        self._sdk_channel(topic, "PoseInFrameChannel").log(
+            PoseInFrame(timestamp=_stamp(t), frame_id="world", pose=_pose(x, y, yaw)), log_time=time.time_ns())
+        self._count()
+
+    def _count(self) -> None:
         self.n_messages += 1
+        now = time.monotonic()
+        if now - self._last_flush >= FLUSH_EVERY_S:
+            self._last_flush = now
+            self._w.flush()
 
     # --- what the loop records ------------------------------------------------------------
     def path_msg(self, xy) -> None:
-        poses = [_pose(x, y, 0.0) for x, y in xy]
-        self.write("/path", "foxglove.PosesInFrame", {"timestamp": _stamp(0.0), "frame_id": "world", "poses": poses})
+        from foxglove.messages import PosesInFrame
+
+        self._sdk_channel("/path", "PosesInFrameChannel").log(
+            PosesInFrame(timestamp=_stamp(0.0), frame_id="world", poses=[_pose(x, y, 0.0) for x, y in xy]),
+            log_time=time.time_ns())
+        self._count()
 
     def frame(self, row: dict) -> None:
         """One mocap frame's row of the run log (the same values the CSVs get)."""
+        from foxglove.messages import FrameTransform
+
         r = self.rover
         t = row["t"]
+        if self.closed:
+            return
         if row.get("mocap_valid"):
-            self.write(f"/{r}/mocap", "foxglove.PoseInFrame",
-                       {"timestamp": _stamp(t), "frame_id": "world",
-                        "pose": _pose(row["mocap_x"], row["mocap_y"], row["mocap_yaw"])})
+            self._pose_msg(f"/{r}/mocap", t, row["mocap_x"], row["mocap_y"], row["mocap_yaw"])
         if "est_x" in row:
-            self.write(f"/{r}/estimate", "foxglove.PoseInFrame",
-                       {"timestamp": _stamp(t), "frame_id": "world",
-                        "pose": _pose(row["est_x"], row["est_y"], row["est_yaw"])})
-            p = _pose(row["est_x"], row["est_y"], row["est_yaw"])
-            self.write("/tf", "foxglove.FrameTransform",
-                       {"timestamp": _stamp(t), "parent_frame_id": "world", "child_frame_id": f"{r}/estimate",
-                        "translation": p["position"], "rotation": p["orientation"]})
+            self._pose_msg(f"/{r}/estimate", t, row["est_x"], row["est_y"], row["est_yaw"])
+            from foxglove.messages import Quaternion, Vector3
+
+            yaw = row["est_yaw"]
+            self._sdk_channel("/tf", "FrameTransformChannel").log(
+                FrameTransform(timestamp=_stamp(t), parent_frame_id="world", child_frame_id=f"{r}/estimate",
+                               translation=Vector3(x=float(row["est_x"]), y=float(row["est_y"]), z=0.0),
+                               rotation=Quaternion(x=0.0, y=0.0, z=math.sin(yaw / 2.0), w=math.cos(yaw / 2.0))),
+                log_time=time.time_ns())
+            self._count()
             self.write(f"/{r}/filter", "rover.FilterState",
                        {"t": t, "x_m": row["est_x"], "y_m": row["est_y"], "yaw_rad": row["est_yaw"],
                         "cov_diag": [row["var_x"], row["var_y"], row["var_yaw"]],
                         "inlier_prob": row.get("inlier_prob"), "q_norm": row.get("q_norm"),
                         "filter": self.filter})
         if "truth_x" in row:
-            self.write(f"/{r}/truth", "foxglove.PoseInFrame",
-                       {"timestamp": _stamp(row["truth_t"]), "frame_id": "world",
-                        "pose": _pose(row["truth_x"], row["truth_y"], row["truth_yaw"])})
+            self._pose_msg(f"/{r}/truth", row["truth_t"], row["truth_x"], row["truth_y"], row["truth_yaw"])
         if row.get("ctrl"):
             self.write(f"/{r}/command", "rover.Command",
                        {"t": t, "steer_pwm": row["steer_pwm"], "throttle_pwm": row["throttle_pwm"],
@@ -188,9 +206,7 @@ class McapLog:
         if self.closed:
             return
         self.closed = True
-        self._w.finish()
-        self._fh.flush()
-        self._fh.close()
+        self._w.close()
 
 
 def attach_mcap(lp) -> McapLog:
