@@ -27,6 +27,7 @@ import numpy as np
 OPERATOR_HOLD = "operator HOLD (live page)"
 COMMANDS = ("hold", "resume", "disarm")
 SNAPSHOT_PERIOD_S = 0.1
+TRAIL_POINTS = 1500
 
 
 class UiHub:
@@ -45,6 +46,7 @@ class UiHub:
         self._pending: dict[str, tuple[str, float]] = {}
         self.log: list[tuple[float, str, str, str]] = []   # (wall, rover, command, result)
         self.n_commands = 0
+        self.trails: dict[str, collections.deque] = {}   # estimate (x, y) per snapshot, for late pages
         self.service_s: collections.deque = collections.deque(maxlen=100_000)   # time in the loop (s)
 
     # --- server thread -------------------------------------------------------------------
@@ -144,7 +146,13 @@ class UiHub:
         del self.log[:-50]
 
     def snapshot(self, now: float) -> dict:
-        return {"t_wall": now, "rovers": [self._rover(lp, now) for lp in self.loops],
+        rovers = [self._rover(lp, now) for lp in self.loops]
+        for r in rovers:
+            e = r["estimate"]
+            if e is not None:
+                tr = self.trails.setdefault(r["name"], collections.deque(maxlen=TRAIL_POINTS))
+                tr.append((round(e["x"], 4), round(e["y"], 4)))
+        return {"t_wall": now, "rovers": rovers,
                 "commands": [{"rover": r, "command": c, "result": x} for _, r, c, x in self.log[-10:]]}
 
     def _rover(self, lp, now: float) -> dict[str, Any]:

@@ -110,7 +110,9 @@ class UiServer:
         ws = web.WebSocketResponse(heartbeat=10.0)
         await ws.prepare(request)
         self.n_clients += 1
-        await ws.send_str(json.dumps({"type": "static", **self.hub.static}))
+        # the trail so far (list() copies a deque in one step, safe while the loop appends)
+        trails = {n: list(d) for n, d in list(self.hub.trails.items())}
+        await ws.send_str(json.dumps({"type": "static", **self.hub.static, "trails": trails}))
 
         async def pusher():
             last = None

@@ -19,7 +19,9 @@ function connect() {
   };
   ws.onmessage = (ev) => {
     const m = JSON.parse(ev.data);
-    if (m.type === "static") { view.static = m; view.bounds = null; buildPanels(); }
+    if (m.type === "static") {
+      view.static = m; view.bounds = null; view.trails = m.trails || {}; buildPanels();
+    }
     else if (m.type === "state") { view.state = m; addTrails(m); updatePanels(m); draw(); }
     else if (m.type === "ack") { logLine(`command ${m.request}: ${m.result}`); }
   };
