@@ -31,7 +31,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--speedup", type=SPEEDUP, default=None, metavar="K",
                    help="SITL speedup (default 10; 1 with --ui, so a person can watch the trial)")
     p.add_argument("--ui", nargs="?", const=8765, type=int_range(0, 65535), metavar="PORT",
-                   help="serve the live page on http://127.0.0.1:PORT/ (PORT 8765 if omitted; docs/UI.md)")
+                   help="serve the live page on http://127.0.0.1:PORT/ (PORT 8765 if omitted, 0 = any free "
+                        "port; docs/UI.md)")
     p.add_argument("--filter", default="ekf_b_adp", help="filter (default ekf_b_adp)")
     p.add_argument("--controller", default="stanley", help="controller (default stanley)")
     p.add_argument("--disturbance", default="outliers",
@@ -114,7 +115,11 @@ def run(args) -> int:
     if args.config:
         gcs_argv += ["--config", args.config]
     if args.ui is not None:
+        if args.ui == 0:
+            args.ui = free_tcp_port()
         gcs_argv += ["--ui", str(args.ui)]
+        print(f"rover-gcs demo: live page on http://127.0.0.1:{args.ui}/ once the GCS is up; open it in a "
+              f"browser (HOLD, RESUME, DISARM act on the simulated rover)", flush=True)
     gcs_argv += ["--label", f"{args.disturbance} mocap" + (f", effects {Path(args.effects).stem}" if args.effects else "")]
     if args.vehicle:
         gcs_argv += ["--vehicle", args.vehicle]
