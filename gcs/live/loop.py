@@ -28,12 +28,12 @@ from rover_common.zenoh_session import (ESTIMATE_SCHEMA, POSE_SCHEMA, TRUTH_SCHE
                                         decode, encode, estimate_key, pose_key, truth_key)
 
 from . import supervisor as sup
-from .stalls import StallMeter
 from .mavlink_client import ROVER_MODES, MavlinkClient, MavlinkError, mavlink
 from .params import (OPTIONAL_PARAMS, REQUIRED_PARAMS, RcCalibration, calibration_from_params,
                      check_params, neutral_rc, rc_for_servo)
 from .runlog import (EVENTS_NAME, POSE_LOG_NAME, RUN_LOG_NAME, TLOG_NAME, EventLog, RunLog,
                      open_pose_log, write_summary)
+from .stalls import StallMeter
 
 
 @dataclass(frozen=True)
