@@ -94,6 +94,7 @@ def test_state_api_and_command_refusals(tmp_path):
             srv.stop()
 
 
+@pytest.mark.heavy
 def test_fleet_page_hold_one_then_all_resume(tmp_path):
     sync_playwright, launch = browser_or_skip()
     with Fleet(tmp_path, 3) as fl:
