@@ -2,7 +2,6 @@
 pose log of the same run."""
 from __future__ import annotations
 
-import io
 import json
 import math
 import time
@@ -83,23 +82,13 @@ def test_dry_run_mcap_matches_pose_log(tmp_path):
     assert topics["/r1/events"], "events missing"
 
 
-def test_flushed_messages_are_on_disk_before_close(tmp_path, monkeypatch):
-    """A process killed mid-run leaves the flushed chunks readable (records up to the last flush)."""
-    from mcap.records import Message
-    from mcap.stream_reader import StreamReader
+def test_a_killed_runs_mcap_is_rebuilt_from_its_logs(tmp_path):
+    """A run killed outright never reaches `finish`: its flushed CSV/tlog/events rebuild run.mcap."""
+    from gcs.live.mcap_log import main
 
-    from gcs.live import mcap_log
-
-    monkeypatch.setattr(mcap_log, "FLUSH_EVERY_S", 0.0)
-    log = mcap_log.McapLog(tmp_path / "run.mcap", "r1")
-    for k in range(20):
-        log.event(f"event {k}")
-    data = (tmp_path / "run.mcap").read_bytes()   # not closed: no summary, no footer
-    n = 0
-    try:
-        for rec in StreamReader(io.BytesIO(data), skip_magic=False).records:
-            n += isinstance(rec, Message)
-    except Exception:   # the stream ends without a footer: everything before it was read
-        pass
-    log.close()
-    assert n == 20
+    test_dry_run_mcap_matches_pose_log(tmp_path)
+    first = (tmp_path / "run.mcap").read_bytes()
+    (tmp_path / "run.mcap").unlink()
+    assert main([str(tmp_path)]) == 0
+    topics = check_mcap_against_pose_log(tmp_path, "r1")
+    assert topics["/path"] and len((tmp_path / "run.mcap").read_bytes()) > 0.5 * len(first)

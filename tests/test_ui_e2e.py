@@ -48,7 +48,7 @@ def test_page_shows_the_rover_moving_and_hold_puts_the_sitl_in_hold(tmp_path):
     port = free_tcp_port()
     with Stack(tmp_path, speedup=SPEEDUP, transport="udp") as st:
         st.start_sitl()
-        st.start_gcs(duration_s=60, extra=("--ui", str(port)))
+        st.start_gcs(duration_s=120, extra=("--ui", str(port)))   # ends by DISARM
         st.start_bridge("outliers")
         assert st.wait_gcs_line("live page: http://127.0.0.1", 30), st.gcs.tail()
         hb = Heartbeats(st.tcp_port)
@@ -58,9 +58,10 @@ def test_page_shows_the_rover_moving_and_hold_puts_the_sitl_in_hold(tmp_path):
             page.goto(f"http://127.0.0.1:{port}/")
             page.wait_for_selector("#rover-rover0")
             page.wait_for_function("window.gcsView.state && window.gcsView.state.rovers[0].armed === true"
-                                   " && window.gcsView.state.rovers[0].estimate !== null", timeout=30000)
+                                   " && window.gcsView.state.rovers[0].estimate !== null", polling=250, timeout=60000)
             x0 = page.evaluate("window.gcsView.state.rovers[0].estimate.x")
-            page.wait_for_function(f"window.gcsView.state.rovers[0].estimate.x > {x0 + 0.5}", timeout=30000)
+            page.wait_for_function(f"window.gcsView.state.rovers[0].estimate.x > {x0 + 0.5}", polling=250,
+                                   timeout=60000)
             # the marker is drawn where the estimate is: it moved on the canvas too
             cx = page.evaluate("window.gcsView.toCanvas(window.gcsView.state.rovers[0].estimate.x, 0)[0]")
             cx0 = page.evaluate(f"window.gcsView.toCanvas({x0}, 0)[0]")

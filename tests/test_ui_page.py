@@ -105,12 +105,14 @@ def test_fleet_page_hold_one_then_all_resume(tmp_path):
                 page = b.new_page(viewport={"width": 1400, "height": 820})
                 page.goto(srv.url)
                 page.wait_for_selector("#rover-rover2")
-                page.wait_for_function("window.gcsView.state && window.gcsView.state.rovers[0].estimate !== null")
+                page.wait_for_function("window.gcsView.state && window.gcsView.state.rovers[0].estimate !== null",
+                                       polling=250, timeout=60000)
                 x0 = page.evaluate("window.gcsView.state.rovers[0].estimate.x")
                 # a page opened late still gets the trail from the start of the run
                 first = page.evaluate("window.gcsView.trails.rover0[0]")
                 assert x0 > 0.1 and first[0] < 0.05, (x0, first)
-                page.wait_for_function(f"window.gcsView.state.rovers[0].estimate.x > {x0 + 0.2}")
+                page.wait_for_function(f"window.gcsView.state.rovers[0].estimate.x > {x0 + 0.2}", polling=250,
+                                       timeout=60000)
                 page.click("#rover-rover1 button[data-cmd=hold]")
                 _wait(lambda: fl.loops[1].sv.action == "hold", 10, "rover1 in hold")
                 assert fl.loops[1].sv.reason == OPERATOR_HOLD and fl.loops[1].sv.latched

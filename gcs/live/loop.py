@@ -177,7 +177,7 @@ class VehicleLoop:
         self.n_inliers = 0
         self.n_inlier_known = 0
         self.stalls = StallMeter(cfg.control_rate_hz, cfg.safety.expected_speedup)
-        self.mcap = None   # gcs.live.mcap_log.McapLog when the run records MCAP
+        self.mcap = None   # gcs.live.mcap_log.RunMcap: run.mcap written from the logs in `finish`
         self.label = ""   # the trial's description in plot titles (e.g. the mocap disturbance)
 
     # --- set-up ----------------------------------------------------------------------------
@@ -366,8 +366,6 @@ class VehicleLoop:
         if tr is not None:
             row.update(truth_t=tr[0], truth_x=tr[1], truth_y=tr[2], truth_yaw=tr[3])
         self.runlog.write(**row)
-        if self.mcap is not None:
-            self.mcap.frame(row)
         # contract pose log (contracts 5): mocap pose + the actuator command in effect at the
         # stamp t, i.e. the zero-order hold of the last command SENT, as the SERVO1/SERVO3 PWM it
         # asks for through the autopilot's RC mapping (`rc_for_servo`). Not the last reported
@@ -458,8 +456,6 @@ class VehicleLoop:
     def _send_rc(self, ch1: int, ch3: int) -> None:
         self.client.send_rc_override(ch1, ch3)
         self.n_overrides += 1
-        if self.mcap is not None:
-            self.mcap.override(ch1, ch3)
         self.last_override_wall = time.monotonic()
 
     # --- finish ----------------------------------------------------------------------------

@@ -5,14 +5,16 @@ Foxglove well-known schemas in their protobuf encoding (`foxglove.PoseInFrame` f
 estimate and truth, `foxglove.PosesInFrame` for the path, `foxglove.FrameTransform` from
 `world` to `<rover>/estimate`), which both Foxglove and Rerun decode into 3D entities; the rest
 is JSON with JSON-schema schemas: `rover.*` (filter state with covariance, commands, RC
-overrides, events) and every received MAVLink message as `mavlink` (its pymavlink fields).
-Topics are `/<rover>/...`. Log times are wall-clock (ns since the epoch) so MAVLink and mocap
-share one timeline; a pose's `timestamp` is its mocap stamp (the CSV's `t`).
+overrides, events) and every MAVLink message as `mavlink` (its pymavlink fields), received ones
+under `/<rover>/mavlink/<TYPE>`, the GCS's own under `/<rover>/mavlink_out/<TYPE>`. Log times
+are wall-clock (ns since the epoch) so MAVLink and mocap share one timeline; a pose's
+`timestamp` is its mocap stamp (the CSV's `t`).
 
-Each log has its own SDK context (several rovers in one process write separate files). The
-writer is flushed (the open chunk finished and written) at least every `FLUSH_EVERY_S` of wall
-time and closed by `VehicleLoop.finish` on every exit the GCS handles (end, safety stop, Ctrl-C,
-SIGTERM), so those lose nothing and a SIGKILL loses at most the last second.
+The file is written when the run finishes (`VehicleLoop.finish`, on every exit the GCS handles:
+end, safety stop, Ctrl-C, SIGTERM) from the logs the loop flushes as it goes (`run.csv`, every
+frame; `mavlink.tlog`, every message both ways; `events.log`), so encoding it costs the control
+loop nothing while driving and loses nothing those logs hold. A run that was killed outright
+gets its MCAP from the same logs afterwards: `python -m gcs.live.mcap_log RUN_DIR`.
 """
 from __future__ import annotations
 
@@ -22,8 +24,7 @@ import time
 from pathlib import Path
 
 MCAP_NAME = "run.mcap"
-CHUNK_BYTES = 64 * 1024
-FLUSH_EVERY_S = 1.0
+CHUNK_BYTES = 256 * 1024
 
 SCHEMAS = {
     "rover.FilterState": {
@@ -93,7 +94,6 @@ class McapLog:
         self._w = foxglove.open_mcap(self.path, allow_overwrite=True, context=self._ctx,
                                      writer_options=MCAPWriteOptions(chunk_size=CHUNK_BYTES, compression_threads=0))
         self._channels: dict[str, object] = {}
-        self._last_flush = time.monotonic()
         self.n_messages = 0
         self.closed = False
         self.filter = ""
@@ -124,45 +124,34 @@ class McapLog:
             return
         self._json_channel(topic, schema).log(json.dumps(_clean(msg), allow_nan=False).encode(),
                                               log_time=time.time_ns() if wall_ns is None else wall_ns)
-        self._count()
+        self.n_messages += 1
 
-    def _pose_msg(self, topic: str, t: float, x: float, y: float, yaw: float) -> None:
+    def _pose_msg(self, topic: str, t: float, x: float, y: float, yaw: float, wall_ns: int) -> None:
         from foxglove.messages import PoseInFrame
 
-        if self.closed:
-            return
         self._sdk_channel(topic, "PoseInFrameChannel").log(
-            PoseInFrame(timestamp=_stamp(t), frame_id="world", pose=_pose(x, y, yaw)), log_time=time.time_ns())
-        self._count()
-
-    def _count(self) -> None:
+            PoseInFrame(timestamp=_stamp(t), frame_id="world", pose=_pose(x, y, yaw)), log_time=wall_ns)
         self.n_messages += 1
-        now = time.monotonic()
-        if now - self._last_flush >= FLUSH_EVERY_S:
-            self._last_flush = now
-            self._w.flush()
 
     # --- what the loop records ------------------------------------------------------------
-    def path_msg(self, xy) -> None:
+    def path_msg(self, xy, wall_ns: int) -> None:
         from foxglove.messages import PosesInFrame
 
         self._sdk_channel("/path", "PosesInFrameChannel").log(
             PosesInFrame(timestamp=_stamp(0.0), frame_id="world", poses=[_pose(x, y, 0.0) for x, y in xy]),
-            log_time=time.time_ns())
-        self._count()
+            log_time=wall_ns)
+        self.n_messages += 1
 
-    def frame(self, row: dict) -> None:
-        """One mocap frame's row of the run log (the same values the CSVs get)."""
+    def frame(self, row: dict, wall_ns: int) -> None:
+        """One mocap frame's row of the run log (keys absent where the CSV cell is empty)."""
         from foxglove.messages import FrameTransform
 
         r = self.rover
         t = row["t"]
-        if self.closed:
-            return
         if row.get("mocap_valid"):
-            self._pose_msg(f"/{r}/mocap", t, row["mocap_x"], row["mocap_y"], row["mocap_yaw"])
+            self._pose_msg(f"/{r}/mocap", t, row["mocap_x"], row["mocap_y"], row["mocap_yaw"], wall_ns)
         if "est_x" in row:
-            self._pose_msg(f"/{r}/estimate", t, row["est_x"], row["est_y"], row["est_yaw"])
+            self._pose_msg(f"/{r}/estimate", t, row["est_x"], row["est_y"], row["est_yaw"], wall_ns)
             from foxglove.messages import Quaternion, Vector3
 
             yaw = row["est_yaw"]
@@ -170,37 +159,35 @@ class McapLog:
                 FrameTransform(timestamp=_stamp(t), parent_frame_id="world", child_frame_id=f"{r}/estimate",
                                translation=Vector3(x=float(row["est_x"]), y=float(row["est_y"]), z=0.0),
                                rotation=Quaternion(x=0.0, y=0.0, z=math.sin(yaw / 2.0), w=math.cos(yaw / 2.0))),
-                log_time=time.time_ns())
-            self._count()
+                log_time=wall_ns)
+            self.n_messages += 1
             self.write(f"/{r}/filter", "rover.FilterState",
                        {"t": t, "x_m": row["est_x"], "y_m": row["est_y"], "yaw_rad": row["est_yaw"],
                         "cov_diag": [row["var_x"], row["var_y"], row["var_yaw"]],
                         "inlier_prob": row.get("inlier_prob"), "q_norm": row.get("q_norm"),
-                        "filter": self.filter})
+                        "filter": self.filter}, wall_ns)
         if "truth_x" in row:
-            self._pose_msg(f"/{r}/truth", row["truth_t"], row["truth_x"], row["truth_y"], row["truth_yaw"])
+            self._pose_msg(f"/{r}/truth", row["truth_t"], row["truth_x"], row["truth_y"], row["truth_yaw"], wall_ns)
         if row.get("ctrl"):
             self.write(f"/{r}/command", "rover.Command",
                        {"t": t, "steer_pwm": row["steer_pwm"], "throttle_pwm": row["throttle_pwm"],
                         "delta_rad": row["delta_rad"], "v_mps": row["v_mps"], "rc1": int(row["rc1"]),
-                        "rc3": int(row["rc3"]), "action": row["action"]})
+                        "rc3": int(row["rc3"]), "action": row["action"]}, wall_ns)
 
-    def override(self, ch1: int, ch3: int) -> None:
-        """An RC_CHANNELS_OVERRIDE as sent (keep-alives and the neutral of a hold included)."""
-        self.write(f"/{self.rover}/rc_override", "rover.RcOverride", {"ch1": int(ch1), "ch3": int(ch3)})
-
-    def mavlink(self, m) -> None:
+    def mavlink(self, m, outgoing: bool, wall_ns: int) -> None:
+        """One tlog message; an RC_CHANNELS_OVERRIDE the GCS sent also goes to `rc_override`."""
         t = m.get_type()
-        if t == "BAD_DATA":
-            return
         try:
             d = m.to_dict()
         except Exception:
             return
-        self.write(f"/{self.rover}/mavlink/{t}", "mavlink", d)
+        self.write(f"/{self.rover}/{'mavlink_out' if outgoing else 'mavlink'}/{t}", "mavlink", d, wall_ns)
+        if outgoing and t == "RC_CHANNELS_OVERRIDE":
+            self.write(f"/{self.rover}/rc_override", "rover.RcOverride",
+                       {"ch1": int(m.chan1_raw), "ch3": int(m.chan3_raw)}, wall_ns)
 
-    def event(self, text: str) -> None:
-        self.write(f"/{self.rover}/events", "rover.Event", {"text": text})
+    def event(self, text: str, wall_ns: int) -> None:
+        self.write(f"/{self.rover}/events", "rover.Event", {"text": text}, wall_ns)
 
     def close(self) -> None:
         if self.closed:
@@ -209,20 +196,104 @@ class McapLog:
         self._w.close()
 
 
-def attach_mcap(lp) -> McapLog:
-    """Record `lp`'s frames, commands, events and received MAVLink into `<run dir>/run.mcap`."""
-    log = McapLog(lp.run_dir / MCAP_NAME, lp.name)
-    log.path_msg(lp.path.xy)
-    log.filter = lp.cfg.filter
-    lp.mcap = log
-    lp.log.sinks.append(log.event)
-    c = lp.client
-    if c is not None:
-        prev = c.on_message
+_ROW_GROUPS = (("mocap_x", "mocap_y", "mocap_yaw"), ("est_x", "est_y", "est_yaw", "var_x", "var_y", "var_yaw"),
+               ("truth_t", "truth_x", "truth_y", "truth_yaw"))
 
-        def tap(m, _prev=prev):
-            log.mavlink(m)
-            if _prev is not None:
-                _prev(m)
-        c.on_message = tap
-    return log
+
+def write_run_mcap(run_dir: str | Path, rover: str, path=None, filter_name: str = "",
+                   events_t0_mono: float | None = None, gcs_sysid: int = 255) -> Path:
+    """`run_dir/run.mcap` from the run's `run.csv`, `events.log` and `mavlink.tlog`."""
+    import re
+
+    import numpy as np
+
+    from .mavlink_client import read_tlog
+    from .runlog import EVENTS_NAME, RUN_LOG_NAME, TLOG_NAME, read_run_log
+
+    run_dir = Path(run_dir)
+    mono_to_unix_ns = lambda t: int((t + time.time() - time.monotonic()) * 1e9)   # noqa: E731
+    log = McapLog(run_dir / MCAP_NAME, rover)
+    log.filter = filter_name
+    try:
+        d = read_run_log(run_dir / RUN_LOG_NAME) if (run_dir / RUN_LOG_NAME).exists() else {"t": np.zeros(0)}
+        n = len(d["t"])
+        t_first = float(d["wall_s"][0]) if n else time.monotonic()
+        if path is not None:
+            log.path_msg(np.asarray(path.xy, float), mono_to_unix_ns(t_first))
+        num = {k: v for k, v in d.items() if v.dtype != object}
+        for i in range(n):
+            row: dict = {"t": float(d["t"][i]), "action": str(d["action"][i]) if "action" in d else "",
+                         "mocap_valid": num.get("mocap_valid", np.ones(n))[i] > 0,
+                         "ctrl": num.get("ctrl", np.zeros(n))[i] > 0}
+            for group in _ROW_GROUPS:
+                vals = [float(num[k][i]) for k in group if k in num]
+                if len(vals) == len(group) and all(math.isfinite(v) for v in vals):
+                    row.update(zip(group, vals))
+            for k in ("inlier_prob", "q_norm", "steer_pwm", "throttle_pwm", "delta_rad", "v_mps", "rc1", "rc3"):
+                if k in num:
+                    row[k] = float(num[k][i])
+            log.frame(row, mono_to_unix_ns(float(d["wall_s"][i])))
+        ev = run_dir / EVENTS_NAME
+        if ev.exists():
+            t0 = events_t0_mono if events_t0_mono is not None else t_first
+            for line in ev.read_text(encoding="utf-8", errors="replace").splitlines():
+                m = re.match(r"\[\s*([0-9.]+)\]\s?(.*)", line)
+                if m:
+                    log.event(m.group(2), mono_to_unix_ns(t0 + float(m.group(1))))
+        tl = run_dir / TLOG_NAME
+        if tl.exists() and tl.stat().st_size:
+            for m in read_tlog(tl):
+                log.mavlink(m, m.get_srcSystem() == gcs_sysid, int(getattr(m, "_timestamp", time.time()) * 1e9))
+    finally:
+        log.close()
+    return log.path
+
+
+class RunMcap:
+    """`VehicleLoop.mcap`: writes the run's MCAP when the loop closes its logs."""
+
+    def __init__(self, lp):
+        self.lp = lp
+        self.path: Path | None = None
+
+    def close(self) -> None:
+        lp = self.lp
+        if self.path is not None:
+            return
+        try:
+            self.path = write_run_mcap(lp.run_dir, lp.name, lp.path, lp.cfg.filter, lp.log.t0, lp.cfg.source_system)
+        except Exception as e:   # shutting down: report, never lose the other logs over it
+            lp.log(f"WARNING: MCAP log failed: {e}")
+
+
+def attach_mcap(lp) -> RunMcap:
+    """Have `lp` write `<run dir>/run.mcap` from its logs when it finishes."""
+    lp.mcap = RunMcap(lp)
+    return lp.mcap
+
+
+def main(argv=None) -> int:
+    """`python -m gcs.live.mcap_log RUN_DIR [--rover NAME]`: (re)build run.mcap from a run's logs."""
+    import argparse
+
+    p = argparse.ArgumentParser(prog="python -m gcs.live.mcap_log")
+    p.add_argument("run_dir")
+    p.add_argument("--rover", help="rover name (default: the run summary's)")
+    a = p.parse_args(argv)
+    d = Path(a.run_dir)
+    try:
+        s = json.loads((d / "summary.json").read_text())
+    except (OSError, ValueError):
+        s = {}
+    path = None
+    if s.get("path"):
+        from gcs.paths import make_path
+
+        path = make_path(s["path"])
+    out = write_run_mcap(d, a.rover or s.get("name", "rover"), path, s.get("filter", ""))
+    print(f"wrote {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -90,13 +90,10 @@ class EventLog:
         self.prefix = prefix
         self.t0 = time.monotonic()
         self.lines: list[str] = []
-        self.sinks: list = []   # callables given each event line (the MCAP log's events topic)
 
     def __call__(self, msg: str) -> None:
         line = f"[{time.monotonic() - self.t0:8.3f}] {self.prefix}{msg}"
         self.lines.append(line)
-        for sink in self.sinks:
-            sink(line)
         if not self._fh.closed:
             self._fh.write(line + "\n")
             self._fh.flush()
