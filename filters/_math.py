@@ -14,6 +14,7 @@ import math
 import numpy as np
 from scipy.special import digamma as _np_digamma
 
+from rover_common.angles import wrap_pi
 from rover_common.mathns import FloatNS, NumpyNS
 
 TAU = 2.0 * math.pi
@@ -49,9 +50,7 @@ FLOAT = _Float()
 NUMPY = _Numpy()
 
 
-def wrap(a):
-    """Angle wrapped to (-pi, pi] (floats or arrays)."""
-    return PI - (PI - a) % TAU
+wrap = wrap_pi
 
 
 def sym_add(a, b):

@@ -58,7 +58,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(args) -> int:
     from rover_common.jsonout import write_json
-    from gcs.live.procs import Child, Children, command
+    from rover_common.procs import Child, Children, command
     from gcs.live.runlog import new_run_dir
     from rover_common.zenoh_session import free_tcp_port, free_udp_port
 

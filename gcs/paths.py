@@ -35,6 +35,7 @@ from typing import Any, Mapping, NamedTuple
 
 import numpy as np
 
+from rover_common.angles import wrap_pi
 from rover_common.config import ConfigError
 
 DEFAULT_DS_M = 0.05
@@ -53,9 +54,7 @@ class PathError(ConfigError):
     """A path config, spec string or waypoint file is malformed (message names the key/line)."""
 
 
-def wrap_angle(a):
-    """Wrap radians to [-pi, pi)."""
-    return (np.asarray(a, dtype=float) + np.pi) % (2 * np.pi) - np.pi
+wrap_angle = wrap_pi
 
 
 @dataclass(frozen=True, eq=False)

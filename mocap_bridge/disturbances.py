@@ -27,6 +27,7 @@ from typing import NamedTuple, Optional
 
 import numpy as np
 
+from rover_common.angles import wrap_pi
 from rover_common.config import ConfigError, field_range, load_dataclass, resolve_named
 
 PRESETS = ("clean", "gaussian", "outliers", "packet_loss")
@@ -70,9 +71,7 @@ def load_disturbance(name_or_path: str | Path = "clean") -> DisturbanceConfig:
     return load_dataclass(DisturbanceConfig, path, section="disturbance")
 
 
-def wrap_angle(a):
-    """Wrap to (-pi, pi]."""
-    return np.pi - np.mod(np.pi - np.asarray(a, dtype=float), 2 * np.pi)
+wrap_angle = wrap_pi
 
 
 def _noise(rng: np.random.Generator, shape, cfg: DisturbanceConfig):
@@ -98,7 +97,7 @@ def _noise_one(rng: np.random.Generator, pose, cfg: DisturbanceConfig):
         y += float(n[1]) * math.sqrt(var[1])
         yaw += float(n[2]) * math.sqrt(var[2])
     if not -math.pi < yaw <= math.pi:
-        yaw = math.pi - math.fmod(math.pi - yaw, 2 * math.pi)
+        yaw = wrap_pi(yaw)
         if yaw > math.pi:
             yaw -= 2 * math.pi
         elif yaw <= -math.pi:

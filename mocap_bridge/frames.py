@@ -17,6 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from rover_common.angles import wrap_pi
+
 _AXES = {"x": 0, "y": 1, "z": 2}
 
 
@@ -88,7 +90,7 @@ class MotiveToEnu:
         p = self.a @ np.asarray(pos, dtype=float)
         f = self.a @ (quat_to_matrix(*quat) @ self.fwd)
         yaw = math.atan2(f[1], f[0]) + self.axes.yaw_offset_rad
-        yaw = math.atan2(math.sin(yaw), math.cos(yaw))
+        yaw = wrap_pi(yaw)
         return float(p[0]), float(p[1]), float(p[2]), yaw
 
 

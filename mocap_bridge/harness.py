@@ -7,15 +7,14 @@ keys and keeps every decoded message with its receive time.
 from __future__ import annotations
 
 import json
-import os
 import signal
-import subprocess
 import sys
 import threading
 import time
 from pathlib import Path
 from typing import Optional
 
+from rover_common.procs import Child
 from rover_common.zenoh_session import (TRUTH_SCHEMA, ZenohEndpoints, encode, free_tcp_port,
                                         open_session, pose_key, truth_key)
 
@@ -40,58 +39,43 @@ class BridgeProcess:
         if stats_json:
             self.args += ["--stats-json", stats_json]
         self.ready_timeout_s = ready_timeout_s
-        self.proc: Optional[subprocess.Popen] = None
+        self.child: Optional[Child] = None
         self.ready_line = ""
-        self.stdout_lines: list[str] = []
-        self.stderr_text = ""
         self.returncode: Optional[int] = None
 
+    @property
+    def proc(self):
+        return self.child.p if self.child else None
+
+    @property
+    def stdout_lines(self) -> list[str]:
+        return list(self.child.lines) if self.child else []
+
+    @property
+    def stderr_text(self) -> str:
+        return self.child.err() if self.child else ""
+
     def __enter__(self) -> "BridgeProcess":
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
-        self.proc = subprocess.Popen(bridge_command() + self.args, stdout=subprocess.PIPE,
-                                     stderr=subprocess.PIPE, text=True, env=env)
-        self._err_chunks: list[str] = []
-        self._t_err = threading.Thread(target=self._pump_err, daemon=True)
-        self._t_err.start()
-        deadline = time.monotonic() + self.ready_timeout_s
-        while time.monotonic() < deadline:
-            line = self.proc.stdout.readline()
-            if not line:
-                break
-            self.stdout_lines.append(line)
-            if line.startswith("mocap-bridge ready"):
-                self.ready_line = line.strip()
-                threading.Thread(target=self._pump_out, daemon=True).start()
-                return self
+        self.child = Child("mocap-bridge", bridge_command() + self.args, keep=None,
+                           separate_stderr=True)
+        line = self.child.wait_line("mocap-bridge ready", self.ready_timeout_s, start=True)
+        if line is not None:
+            self.ready_line = line.strip()
+            return self
         self.stop()
         raise RuntimeError(f"mocap-bridge did not become ready: rc={self.returncode} "
-                           f"stdout={''.join(self.stdout_lines)!r} stderr={self.stderr_text[-2000:]!r}")
-
-    def _pump_err(self):
-        for line in self.proc.stderr:
-            self._err_chunks.append(line)
-
-    def _pump_out(self):
-        for line in self.proc.stdout:
-            self.stdout_lines.append(line)
+                           f"stdout={self.child.out()!r} stderr={self.stderr_text[-2000:]!r}")
 
     def wait(self, timeout: float) -> int:
-        self.returncode = self.proc.wait(timeout)
-        self._t_err.join(2.0)
-        self.stderr_text = "".join(self._err_chunks)
+        self.returncode = self.child.wait(timeout)
         return self.returncode
 
     def stop(self, timeout: float = 10.0) -> int:
-        if self.proc is None:
+        """SIGINT (the bridge prints and writes its final statistics), SIGKILL after `timeout`."""
+        if self.child is None:
             return -1
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGINT)
-            try:
-                self.proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(5)
-        return self.wait(5)
+        self.returncode = self.child.stop(timeout, sig=signal.SIGINT)
+        return self.returncode
 
     def stats(self) -> dict:
         return json.loads(Path(self.stats_json).read_text()) if self.stats_json else {}

@@ -13,6 +13,7 @@ import math
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from rover_common.angles import wrap_2pi, wrap_pi
 from rover_model.vehicle import IPSI, IR, IVX, IVY, IX, IY
 
 # group -> (MAV_DATA_STREAM id, messages of the Rover build that this SITL can produce)
@@ -93,13 +94,6 @@ class StreamSchedule:
         return out
 
 
-def wrap_2pi(a: float) -> float:
-    a = math.fmod(a, 2 * math.pi)
-    return a + 2 * math.pi if a < 0 else a
-
-
-def wrap_pi(a: float) -> float:
-    return math.atan2(math.sin(a), math.cos(a))
 
 
 class TelemetryBuilder:

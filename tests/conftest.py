@@ -48,7 +48,7 @@ def live_drills(tmp_path_factory):
     import json
     import subprocess
 
-    from gcs.live.procs import command
+    from rover_common.procs import command
 
     runs = {}
     for name, (duration_s, demo_args) in DRILLS.items():

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from gcs.live.procs import command
+from rover_common.procs import command
 
 pytestmark = [pytest.mark.e2e, pytest.mark.integration]
 

@@ -11,7 +11,7 @@ from gcs.cli import main
 @pytest.mark.heavy
 def test_bench_observers_writes_the_contract_json(tmp_path):
     out = tmp_path / "obs.json"
-    rc = main(["bench", "observers", "--trials", "3", "--steps", "60", "--workers", "1",
+    rc = main(["bench", "observers", "--trials", "3", "--steps", "60", "--jobs", "1",
                "--plots", str(tmp_path / "plots"), "--json", str(out)])
     assert rc == 0
     r = json.loads(out.read_text())

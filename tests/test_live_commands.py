@@ -14,7 +14,7 @@ from pymavlink import mavutil  # noqa: E402
 
 from gcs.live.harness import Stack  # noqa: E402
 from gcs.live.mavlink_client import read_tlog  # noqa: E402
-from gcs.live.procs import command  # noqa: E402
+from rover_common.procs import command  # noqa: E402
 
 m = mavutil.mavlink
 

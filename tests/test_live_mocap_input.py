@@ -9,7 +9,7 @@ import time
 
 import pytest
 
-from gcs.live.procs import Child, command
+from rover_common.procs import Child, command
 from gcs.paths import make_path
 from rover_common.zenoh_session import (ESTIMATE_SCHEMA, POSE_SCHEMA, ZenohEndpoints, decode, encode,
                                         estimate_key, free_tcp_port, open_session, pose_key)

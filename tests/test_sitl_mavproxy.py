@@ -2,16 +2,14 @@
 downloads every parameter (after the MAVFTP NAK), `mode MANUAL`, `arm throttle`, `rc` drives."""
 from __future__ import annotations
 
-import os
-import queue
-import subprocess
+import re
 import sys
-import threading
 import time
 from pathlib import Path
 
 import pytest
 
+from rover_common.procs import Child
 from test_sitl_support import SitlProc, recv
 
 pytestmark = pytest.mark.integration
@@ -19,46 +17,29 @@ MAVPROXY = str(Path(sys.executable).parent / "mavproxy.py")
 
 
 class MavProxy:
-    def __init__(self, port: int, cwd: Path):
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
-        self.proc = subprocess.Popen(
-            [sys.executable, MAVPROXY, f"--master=tcp:127.0.0.1:{port}", "--no-state",
-             "--streamrate=4"], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT, text=True, cwd=str(cwd), env=env)
-        self.lines: queue.Queue = queue.Queue()
-        self.log: list[str] = []
-        threading.Thread(target=self._reader, daemon=True).start()
+    """MAVProxy on stdin/stdout; `expect` waits for the next line containing a text."""
 
-    def _reader(self):
-        for line in self.proc.stdout:
-            self.lines.put(line.rstrip("\n"))
+    def __init__(self, port: int, cwd: Path, extra: tuple[str, ...] = ("--streamrate=4",),
+                 stdin: bool = True):
+        self.child = Child("mavproxy", [sys.executable, MAVPROXY, f"--master=tcp:127.0.0.1:{port}",
+                                        "--no-state", *extra], keep=None, stdin=stdin, cwd=cwd)
+        self.pos = 0
 
     def expect(self, text: str, timeout: float = 20.0) -> str:
-        end = time.time() + timeout
-        while time.time() < end:
-            try:
-                line = self.lines.get(timeout=0.2)
-            except queue.Empty:
-                continue
-            self.log.append(line)
-            if text in line:
-                return line
-        raise AssertionError(f"MAVProxy never printed {text!r}; output:\n" + "\n".join(self.log))
+        """The next line (after the last one expected) containing `text`, polled until
+        `timeout` s; an AssertionError with the output otherwise."""
+        hit = self.child.find_line(text, timeout, since=self.pos)
+        if hit is None:
+            raise AssertionError(f"MAVProxy never printed {text!r}; output:\n" + self.child.out())
+        self.pos = hit[0] + 1
+        return hit[1]
 
     def cmd(self, line: str) -> None:
-        self.proc.stdin.write(line + "\n")
-        self.proc.stdin.flush()
+        self.child.send(line)
 
     def close(self) -> None:
-        try:
-            self.proc.stdin.close()
-        except OSError:
-            pass
-        try:
-            self.proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            self.proc.wait()
+        self.child.close_stdin()
+        self.child.stop(10.0)
 
 
 def test_mavproxy_params_mode_arm_and_rc(tmp_path):
@@ -101,26 +82,37 @@ def test_mavproxy_params_mode_arm_and_rc(tmp_path):
     assert code == 0 and "handler_errors=0" in out, out + err
 
 
+ARMED = re.compile(r"\bThrottle armed\b|(?<!DIS)\bARMED\b")
+
+
+def _armed_line(mp: MavProxy, timeout_s: float) -> str | None:
+    """MAVProxy's next arming line ("Throttle armed" or "ARMED", not "DISARMED"), polled."""
+    deadline = time.monotonic() + timeout_s
+    since = 0
+    while True:
+        hit = mp.child.find_line("armed", max(0.0, deadline - time.monotonic()), since=since)
+        if hit is None:
+            return None
+        if ARMED.search(hit[1]):
+            return hit[1]
+        since = hit[0] + 1
+
+
 def test_mavproxy_non_interactive_cmd(tmp_path):
     s = SitlProc(["--no-zenoh", "--speedup", "2"], tmp_path)
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    mp = subprocess.Popen([sys.executable, MAVPROXY, f"--master=tcp:127.0.0.1:{s.tcp}",
-                           "--no-state", "--non-interactive", "--cmd", "mode MANUAL; arm throttle"],
-                          stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
-                          stderr=subprocess.STDOUT, text=True, cwd=str(tmp_path), env=env)
+    mp = MavProxy(s.tcp, tmp_path, ("--non-interactive", "--cmd", "mode MANUAL; arm throttle"),
+                  stdin=False)
     try:
         watcher = s.connect(sysid=250)
         hb = recv(watcher, "HEARTBEAT", 30, lambda h: h.get_srcSystem() == 1
                   and h.base_mode == 193 and h.custom_mode == 0)
         watcher.close()
+        assert hb is not None, mp.child.out()  # MANUAL and armed, driven by MAVProxy's --cmd
+        # MAVProxy prints its arming line when it sees the armed heartbeat, which may be after
+        # ours: wait for it
+        armed = _armed_line(mp, 20.0)
+        assert armed is not None, mp.child.out()
     finally:
-        mp.terminate()
-        try:
-            out, _ = mp.communicate(timeout=10)
-        except subprocess.TimeoutExpired:
-            mp.kill()
-            out, _ = mp.communicate()
+        mp.close()
         code, sout, err = s.stop()
-    assert hb is not None, out  # MANUAL and armed, driven by MAVProxy's --cmd
-    assert "Throttle armed" in out or "ARMED" in out, out
     assert code == 0 and "handler_errors=0" in sout, sout + err

@@ -42,9 +42,8 @@ def test_mavlink1_command_gets_ack(tmp_path):
 def test_sigint_exits_cleanly_with_summary(tmp_path):
     s = SitlProc(["--no-zenoh", "--speedup", "3"], tmp_path)
     time.sleep(0.3)
-    s.proc.send_signal(signal.SIGINT)
-    out, err = s.proc.communicate(timeout=10)
-    assert s.proc.returncode == 0, err
+    code, out, err = s.stop(sig=signal.SIGINT)
+    assert code == 0, err
     assert out.startswith("rover-sitl exit ") and "Traceback" not in err
 
 

@@ -6,10 +6,11 @@ from __future__ import annotations
 
 import os
 import signal
-import subprocess
 import sys
 import time
 from pathlib import Path
+
+from rover_common.procs import Child
 
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
@@ -17,7 +18,8 @@ SITL = str(BIN / "rover-sitl")
 
 
 class SitlProc:
-    """A running `rover-sitl`; parses the ready line for the ports."""
+    """A running `rover-sitl` (a `rover_common.procs.Child`); parses the ready line for the ports.
+    `out`/`err` texts exclude the ready line."""
 
     def __init__(self, args: list[str], tmp_path: Path, params: str | None = None,
                  wipe: bool = True):
@@ -25,13 +27,13 @@ class SitlProc:
         cmd = [SITL, "--params", self.params] + (["--wipe"] if wipe else []) + list(args)
         if "--tcp" not in args and "--no-tcp" not in args:
             cmd += ["--tcp", "0"]
-        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                     text=True, cwd=str(ROOT))
-        self.ready = self.proc.stdout.readline()
+        self.child = Child("rover-sitl", cmd, keep=None, separate_stderr=True, cwd=ROOT)
+        self.proc = self.child.p
+        first = self.child.wait_line("", 30.0)
+        self.ready = (first or "") + "\n"
         if not self.ready.startswith("rover-sitl ready"):
-            err = self.proc.stderr.read() if self.proc.poll() is not None else ""
             self.kill()
-            raise RuntimeError(f"rover-sitl did not start: {self.ready!r} {err}")
+            raise RuntimeError(f"rover-sitl did not start: {self.ready!r} {self.child.err()}")
         self.fields = dict(kv.split("=", 1) for kv in self.ready.split()[2:] if "=" in kv)
         self.tcp = int(self.fields["tcp"]) if self.fields.get("tcp", "off") != "off" else None
 
@@ -44,22 +46,21 @@ class SitlProc:
         return m
 
     def alive(self) -> bool:
-        return self.proc.poll() is None
+        return self.child.alive()
 
-    def stop(self, timeout: float = 10.0) -> tuple[int, str, str]:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-        try:
-            out, err = self.proc.communicate(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            self.proc.kill()
-            out, err = self.proc.communicate()
-        return self.proc.returncode, out, err
+    def output(self) -> tuple[str, str]:
+        """(stdout after the ready line, stderr) so far."""
+        lines = list(self.child.lines)[1:]
+        return "".join(ln + "\n" for ln in lines), "".join(ln + "\n" for ln in self.child.err_lines)
+
+    def stop(self, timeout: float = 10.0, sig: int = signal.SIGTERM) -> tuple[int, str, str]:
+        """`sig` (SIGTERM), SIGKILL after `timeout`; (exit code, stdout after ready, stderr)."""
+        code = self.child.stop(timeout, sig=sig)
+        return (code, *self.output())
 
     def kill(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.kill()
-            self.proc.communicate()
+        self.child.kill()
+        self.child.stop(1.0)
 
 
 def recv(m, types, timeout: float = 5.0, cond=None):

@@ -22,6 +22,7 @@ import numpy as np
 
 from filters import registry
 from filters import thesis_params as T
+from rover_common.pool import add_jobs_argument, n_jobs, process_map
 
 SCENARIO_DATA = {"kinematic": "kinematic", "identified_small_q": "identified",
                  "identified_large_q": "identified"}
@@ -181,8 +182,14 @@ _DATA: dict = {}
 _NAMES: list = []
 
 
+def _set_data(data: dict, names: list) -> None:
+    """Worker initializer: the datasets and filter names every cell reads."""
+    global _DATA, _NAMES
+    _DATA, _NAMES = data, names
+
+
 def _run_cell(cell):
-    """All filters on one (scenario, disturbance) cell (runs in a worker after fork)."""
+    """All filters on one (scenario, disturbance) cell (in a worker of the `--jobs` pool)."""
     s, d = cell
     ds = _DATA[(SCENARIO_DATA[s], d)]
     stats, e = {}, {}
@@ -210,8 +217,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="also run EKF / EKF-B / EKF-B-adp on identified_small_q with the "
                              "process model's speed map scaled by SCALE (a larger discrepancy; "
                              "diagnostic for the findings, not part of the table)")
-    parser.add_argument("--workers", type=int, default=2,
-                        help="processes over the nine cells (the machine has 2 cores)")
+    add_jobs_argument(parser, "the nine cells", hidden_aliases=("--workers",))
 
 
 def _fmt(v):
@@ -239,30 +245,15 @@ def run(args) -> int:
     sc: dict = {s: {d: {} for d in D.DISTURBANCES} for s in scen}
     errs: dict = {s: {d: {} for d in D.DISTURBANCES} for s in scen}
     cells = [(s, d) for s in scen for d in D.DISTURBANCES]
-    global _DATA, _NAMES
-    _DATA, _NAMES = data, names
-    workers = max(1, min(args.workers, len(cells)))
-    if workers > 1:
-        import multiprocessing as mp
-
-        pool = mp.get_context("fork").Pool(workers)
-        results = pool.imap_unordered(_run_cell, cells)
-    else:
-        pool = None
-        results = map(_run_cell, cells)
+    workers = n_jobs(args.jobs, len(cells))
     plots: list = []
-    try:
-        for i, (s, d, stats, e) in enumerate(results, 1):
+    with process_map(args.jobs, len(cells), _set_data, (data, names)) as pmap:
+        for i, (s, d, stats, e) in enumerate(pmap(_run_cell, cells), 1):
             sc[s][d], errs[s][d] = stats, e
             print(f"[{i * len(names):3d}/{len(cells) * len(names)}] {s} / {d} done "
                   f"({time.perf_counter() - t_start:5.1f} s)", flush=True)
         if args.plots:
-            jobs = [(s, errs[s], Path(args.plots)) for s in scen]
-            plots = list(pool.map(_plot_one, jobs) if pool is not None else map(_plot_one, jobs))
-    finally:
-        if pool is not None:
-            pool.close()
-            pool.join()
+            plots = list(pmap(_plot_one, [(s, errs[s], Path(args.plots)) for s in scen]))
     sc = {s: {d: {n: sc[s][d][n] for n in names} for d in D.DISTURBANCES} for s in scen}
     th = thesis_block()
     for s in scen:

@@ -19,6 +19,7 @@ import time
 import numpy as np
 
 from filters import registry
+from rover_common.angles import wrap_pi
 from filters.params import FilterParams
 
 
@@ -59,7 +60,7 @@ class FilterpyBicycleEKF:
     @staticmethod
     def _residual(a, b):
         d = a - b
-        d[2] = math.pi - (math.pi - d[2]) % (2 * math.pi)
+        d[2] = wrap_pi(d[2])
         return d
 
     def step(self, y, u, dt):
@@ -97,7 +98,7 @@ def _problem(n: int, b: int, seed: int):
     for k in range(n):
         x = kinematic_bicycle_step(x, 0.4, steer, 0.1, 0.33)
         ys[k] = x + rng.normal(0, math.sqrt(1e-3), (b, 3))
-    ys[:, :, 2] = math.pi - (math.pi - ys[:, :, 2]) % (2 * math.pi)
+    ys[:, :, 2] = wrap_pi(ys[:, :, 2])
     u = np.stack([steer, np.full(b, 0.4)], axis=1)
     return ys, u
 

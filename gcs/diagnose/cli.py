@@ -8,12 +8,11 @@ and before/after overlays.
 from __future__ import annotations
 
 import argparse
-import contextlib
-import os
 import sys
 from pathlib import Path
 
 from rover_common.config import ConfigError
+from rover_common.pool import add_jobs_argument, n_jobs, process_map  # noqa: F401  (bench uses them)
 from rover_common.pose_log import LogFormatError, read_pose_log
 from rover_model.effects import EFFECT_PARAMS
 from rover_model.vehicle import load_vehicle
@@ -36,42 +35,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="bootstrap seed")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     add_jobs_argument(p)
-
-
-def _jobs(text: str) -> int:
-    try:
-        n = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: '{text}'") from None
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1 (got {n})")
-    return n
-
-
-def add_jobs_argument(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--jobs", type=_jobs, default=None,
-                   help="worker processes for the independent fits (default: one per core, at most 8; "
-                        "1: none). The result does not depend on it")
-
-
-def n_jobs(jobs: int | None, n_tasks: int = 8) -> int:
-    """Worker processes `process_map` uses for `--jobs` (None: one per core, at most 8)."""
-    return max(1, min(jobs if jobs is not None else (os.cpu_count() or 1), n_tasks, 8))
-
-
-@contextlib.contextmanager
-def process_map(jobs: int | None, n_tasks: int = 8):
-    """A `core.PMap` over `jobs` worker processes (spawned: the caller may run threads), or the
-    builtin map for one job."""
-    n = n_jobs(jobs, n_tasks)
-    if n <= 1:
-        yield map
-        return
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
-
-    with ProcessPoolExecutor(n, mp_context=multiprocessing.get_context("spawn")) as ex:
-        yield ex.map
 
 
 DART_GUESS = Path(__file__).with_name("dart_guess.yaml")

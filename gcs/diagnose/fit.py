@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import least_squares
 
+from rover_common.angles import wrap_pi
 from rover_model.vehicle import VehicleParams
 
 from .data import GridLog
@@ -175,7 +176,7 @@ def make_windows(g: GridLog, horizon_s: float, stride_s: float, blocks=None,
 def window_errors(pred: np.ndarray, meas: np.ndarray) -> np.ndarray:
     """(..., S, K+1, 3) errors pred - meas with yaw wrapped; NaN where not measured."""
     e = pred - meas
-    e[..., 2] = (e[..., 2] + np.pi) % (2 * np.pi) - np.pi
+    e[..., 2] = wrap_pi(e[..., 2])
     return e
 
 

@@ -38,7 +38,7 @@ def run(args) -> int:
 
     from .loop import LiveConfig, VehicleLoop, run_loops, wait_for_init
     from .mavlink_client import MavlinkClient
-    from .procs import Child, Children, command
+    from rover_common.procs import Child, Children, command
     from .runlog import TLOG_NAME
 
     tmp = Path(args.run_dir) if args.run_dir else Path(tempfile.mkdtemp(prefix="bench_latency_"))

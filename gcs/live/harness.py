@@ -17,7 +17,7 @@ from pathlib import Path
 
 from rover_common.zenoh_session import free_tcp_port, free_udp_port
 
-from .procs import Child, Children, command
+from rover_common.procs import Child, Children, command
 
 
 class Stack:

@@ -103,6 +103,7 @@ import scipy.sparse
 import scipy.sparse.linalg
 from scipy.signal import lfilter
 
+from rover_common.angles import wrap_pi
 from rover_model.dynamics import actuator_targets, observe_pose, simulate_grid, substeps_for
 from rover_model.effects import NO_EFFECTS, Effects
 from rover_model.vehicle import SYSID_PARAMS, VehicleParams
@@ -588,7 +589,7 @@ def _resid(pb: _Problem, pred: np.ndarray) -> np.ndarray:
     """(..., M, 3) measured - predicted, yaw wrapped."""
     meas = pb.prep.pose_meas[pb.m_idx]
     r = meas - pred
-    r[..., 2] = np.arctan2(np.sin(r[..., 2]), np.cos(r[..., 2]))
+    r[..., 2] = wrap_pi(r[..., 2])
     # a diverged simulation (far outside the data's regime) counts as a large, finite miss
     r = np.where(np.isfinite(r) & (np.abs(r) < DIVERGED_M), r, DIVERGED_M)
     return r
@@ -1311,7 +1312,7 @@ def _at_stamps(prep, starts, n_steps, pose_grid, t_lo=None):
         lam = (tau - k)[:, None]
         pred = (1 - lam) * pose_grid[s, k] + lam * pose_grid[s, k + 1]
         r = prep.pose_meas[a:b] - pred
-        r[:, 2] = np.arctan2(np.sin(r[:, 2]), np.cos(r[:, 2]))
+        r[:, 2] = wrap_pi(r[:, 2])
         r = np.where(np.isfinite(r) & (np.abs(r) < DIVERGED_M), r, DIVERGED_M)
         out_t.append(tt)
         out_r.append(r)

@@ -22,6 +22,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from rover_common.angles import wrap_pi
+
 OUTLIER_SIGMA = 5.0
 """Rejection threshold in robust standard deviations."""
 OUTLIER_FLOOR = np.array([0.01, 0.01, 0.02])
@@ -128,7 +130,7 @@ def prepare_arrays(t, pose, u, dt_s: float | None = None, source: str = "", unit
     if idx.size < 10:
         raise ValueError(f"{source}: only {idx.size} usable pose rows (need at least 10)")
     tk, pk = t[idx], pose[idx]
-    pk[:, 2] = robust_unwrap(np.arctan2(np.sin(pk[:, 2]), np.cos(pk[:, 2])))
+    pk[:, 2] = robust_unwrap(wrap_pi(pk[:, 2]))
     # exact repeats of the previous pose: stale
     rep = np.zeros(idx.size, bool)
     rep[1:] = np.all(pk[1:] == pk[:-1], axis=1)
