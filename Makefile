@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 PY := $(VENV)/bin/python
 PYTEST_ARGS ?=
 
-.PHONY: demo test venv bench clean
+.PHONY: demo test check lint venv bench results clean
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -19,17 +19,35 @@ venv: $(STAMP)
 demo: $(STAMP)
 	$(VENV)/bin/rover-gcs demo
 
-# Unit and loopback integration tests in parallel on both cores, then the end-to-end runs of
-# the three processes one at a time (each e2e run keeps three processes busy at 10x real time).
-# --dist loadgroup hands out one test at a time in collection order (the `heavy` ones first,
-# tests/conftest.py); the default `load` sends consecutive chunks and gave one worker them all.
-test: $(STAMP)
+# The edit loop: the linter, then the unit and property tests (no real processes, no whole
+# fits: everything marked integration, e2e or heavy stays out) on both cores, within a minute.
+UNIT := not integration and not e2e and not heavy
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check .
+
+check: lint
+	$(PY) -m pytest -q -n 2 --timeout=120 --durations=5 -m "$(UNIT)" $(PYTEST_ARGS)
+
+# Everything: the linter, unit and loopback integration tests in parallel on both cores, then the
+# end-to-end runs of the three processes one at a time (each e2e run keeps three processes busy
+# at 10x real time). --dist loadgroup hands out one test at a time in collection order (the
+# `heavy` ones first, tests/conftest.py), so both workers stay busy to the end.
+test: lint
 	$(PY) -m pytest -q -n 2 --dist loadgroup --timeout=600 --durations=15 -m "not e2e" $(PYTEST_ARGS)
 	$(PY) -m pytest -q --timeout=600 --durations=10 -m e2e $(PYTEST_ARGS)
 
 bench: $(STAMP)
 	$(VENV)/bin/rover-gcs bench observers
 	$(VENV)/bin/rover-gcs bench speed
+
+# docs/RESULTS.md: every benchmark with --json into $(RESULTS_DIR) (stamped with the commit and
+# the machine), then the page rendered from those files alone. RESULTS_ONLY=observers,speed
+# runs a subset (the page then shows only what that directory holds).
+RESULTS_DIR ?= runs/results
+RESULTS_ONLY ?=
+results: $(STAMP)
+	$(VENV)/bin/rover-gcs results --run --from $(RESULTS_DIR) $(if $(RESULTS_ONLY),--only $(RESULTS_ONLY)) -o docs/RESULTS.md
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

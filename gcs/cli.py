@@ -8,11 +8,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import json
-import math
 import sys
-from pathlib import Path
-from typing import Any
 
 from rover_common.jsonout import to_json_text, write_json  # noqa: F401  (re-exported)
 
@@ -25,6 +21,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "diagnose": ("gcs.diagnose.cli", "sim-to-real gap diagnosis: where, which effect, how far it shrinks"),
     "import": ("gcs.importers", "convert third-party logs (dart) to the contract pose log"),
     "datasets": ("gcs.datasets_cmd", "generate the thesis chapter-5 synthetic datasets and report them"),
+    "results": ("gcs.results_cmd", "render docs/RESULTS.md from the benchmarks' --json outputs (--run: run them first)"),
 }
 
 BENCHES: dict[str, tuple[str, str]] = {

@@ -31,7 +31,7 @@ import numpy as np
 
 from rover_model.dynamics import observe_pose, rc_dynamic_step
 from rover_model.effects import NO_EFFECTS, Effects
-from rover_model.vehicle import IPSI, IVX, IX, IY, VehicleParams
+from rover_model.vehicle import IPSI, IX, IY, VehicleParams
 
 from . import controllers as ctl
 from .command_map import CommandMap, SpeedLoopParams, SpeedLoopState, make_command_map, \

@@ -28,7 +28,7 @@ from typing import NamedTuple, Optional
 import numpy as np
 
 from rover_common.angles import wrap_pi
-from rover_common.config import ConfigError, field_range, load_dataclass, resolve_named
+from rover_common.config import field_range, load_dataclass, resolve_named
 
 PRESETS = ("clean", "gaussian", "outliers", "packet_loss")
 

@@ -21,7 +21,7 @@ import sys
 import time
 from pathlib import Path
 
-from mocap_bridge.config import (BridgeConfig, NatNetConfig, RoverEntry, load_config_file,
+from mocap_bridge.config import (BridgeConfig, RoverEntry, load_config_file,
                                  replace, resolve_disturbance)
 from mocap_bridge.disturbances import PRESETS
 from rover_common.config import ConfigError

@@ -23,7 +23,6 @@ import socket
 import struct
 import threading
 import time
-from dataclasses import dataclass
 from typing import NamedTuple, Optional
 
 NAT_CONNECT = 0

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from gcs import controllers as ctl
-from gcs.command_map import (SpeedLoopParams, SpeedLoopState, from_pwm, make_command_map,
+from gcs.command_map import (SpeedLoopState, from_pwm, make_command_map,
                              speed_loop_step, to_pwm)
 from gcs.paths import figure8_path, make_path, resample
 from rover_model.dynamics import kinematic_bicycle_step

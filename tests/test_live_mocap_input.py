@@ -3,8 +3,6 @@ payloads, NaN poses, invalid frames and stamps going backwards are counted, neve
 estimate is published as rover.estimate/1."""
 import json
 import math
-import subprocess
-import threading
 import time
 
 import pytest

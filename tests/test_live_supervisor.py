@@ -40,7 +40,6 @@ def test_wall_silence_scaled_by_speedup():
 
 
 def test_invalid_frames_count_on_stamp_clock():
-    L = lim()
     s = feed(sup.start(0.0), 0.0, 1.0, 0.1, 0.0)
     s = feed(s, 1.1, 2.05, 0.1, 1.1, valid=False)   # frames keep coming, all invalid
     s, v = sup.check(s, 2.05, None, None, lim(mocap_timeout_s=5.0))

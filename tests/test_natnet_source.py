@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import math
 import struct
-import time
 
 import numpy as np
 import pytest
@@ -13,7 +12,7 @@ from mocap_bridge.frames import AxisMap, MotiveToEnu, enu_to_motive, quat_to_mat
 from mocap_bridge.harness import BridgeProcess, Collector, client_session
 from mocap_bridge.natnet import (NAT_FRAMEOFDATA, NatNetError, RigidBody, encode_frame,
                                  encode_server_info, parse_frame, parse_server_info, split_packet)
-from mocap_bridge.natnet_fake import FakeNatNetServer, circle
+from mocap_bridge.natnet_fake import FakeNatNetServer
 
 VERSIONS = [(2, 9), (3, 0), (3, 1), (4, 0), (4, 1)]
 

@@ -24,7 +24,6 @@ beside ours there.
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 import time
 from pathlib import Path as FsPath
@@ -180,7 +179,6 @@ def run_sweep(path, vehicle, cmap, controllers, duration_s, thesis) -> tuple[lis
 def waypoint_spacing_study(path_spec: str, truth_pose: np.ndarray) -> list[dict]:
     """Eq. 6.1 verbatim (nearest waypoint) on one trajectory for several waypoint spacings."""
     from ..metrics import thesis_tracking_error, tracking_errors
-    from ..paths import make_path
 
     out = []
     for ds in (0.05, 0.1, 0.2, 0.36, 0.5):
@@ -551,7 +549,6 @@ def _plots(dirpath: FsPath, path, cmap, vehicle, sweep_res, sweep_rows, grid, im
 def run(args: argparse.Namespace) -> int:
     from rover_model.vehicle import load_vehicle
 
-    from .. import controllers as ctl
     from rover_common.jsonout import write_json
     from ..command_map import make_command_map
     from ..paths import make_path

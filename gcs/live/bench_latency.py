@@ -11,8 +11,6 @@ controller + command map + MAVLink pack/send. Target: p99 < 5 ms.
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import math
 import queue
 import tempfile
 import threading

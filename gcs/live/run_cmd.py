@@ -17,7 +17,6 @@ import queue
 import signal
 import sys
 import threading
-import time
 from pathlib import Path
 
 from rover_common.config import ConfigError
@@ -54,7 +53,6 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def build_config(args):
     """LiveConfig from --config, then the profile, then the flags (flags win)."""
-    from . import supervisor as sup
     from .loop import LiveConfig, load_live_config
     from .profiles import load_profile
 
