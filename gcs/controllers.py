@@ -14,7 +14,7 @@ The live GCS calls it once per frame with B = 1::
     spec = CONTROLLERS["stanley"]
     params = controller_params("stanley", load_vehicle())   # geometry from the profile
     state = None
-    (delta, v), state = spec.step(state, est[None, :], path, params)   # ~100 us per call
+    (delta, v), state = spec.step(state, est[None, :], path, params)   # each control tick
     delta, v = float(delta[0]), float(v[0])
     done = is_done(state, path)
 
@@ -90,10 +90,9 @@ class StanleyParams:
 class StanleyRobustParams:
     """`stanley_robust` (ours, beyond the thesis): Stanley on a jump-limited estimate.
 
-    Measured (`rover-gcs bench tracking --controllers stanley,stanley_robust`): slightly lower
-    orientation RMSE but 5-15 % higher lateral RMSE than plain Stanley in all 21 filter x
-    disturbance cells, so it is not in the default grid (the filters already remove the
-    outliers it was meant to absorb); an LQR + gated path-error Kalman variant fared worse.
+    Not in the default grid: the filters already remove the outliers it is meant to absorb,
+    and `rover-gcs bench tracking --controllers stanley,stanley_robust` compares the two
+    (docs/RESULTS.md).
 
     max_jump_m / max_yaw_jump_rad: per-step limits on how far the estimate used may move away
     from the pose dead-reckoned (kinematic bicycle, previous command) from the previous one;

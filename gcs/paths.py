@@ -23,7 +23,7 @@ Every generator samples the curve finely and resamples it at equal arc-length sp
 Call for one frame (B = 1)::
 
     path = make_path("sine:amplitude=1,wavelength=8,length=32")   # once
-    proj = project(path, xy[None, :], s_hint=np.array([s_prev]))    # each frame, ~50 us
+    proj = project(path, xy[None, :], s_hint=np.array([s_prev]))    # each frame
     s_prev = proj.s_m[0]
 """
 from __future__ import annotations

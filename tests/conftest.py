@@ -42,8 +42,8 @@ DRILLS = {"control": (100, ("--sitl-truth-log",)),
 def live_drills(tmp_path_factory):
     """The live diagnosis drills (`DRILLS`): `rover-gcs demo` on clean mocap at 10x, then
     `rover-gcs diagnose` on the run's contract pose log. The demos run one after the other
-    (each wants the machine to itself at 10x), then both diagnoses at once, one core each
-    (130 s for both in CI; 152 s with a 2-process pool each).
+    (each wants the machine to itself at 10x), then both diagnoses at once, one core each (a
+    process pool per diagnosis would only compete for the same two cores).
     Returns {name: (demo result dict, run dir, diagnosis result dict)}."""
     import json
     import subprocess

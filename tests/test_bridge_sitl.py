@@ -14,6 +14,7 @@ import pytest
 from scipy import stats as sps
 
 from mocap_bridge.harness import BridgeProcess, Collector, client_session, truth_payload, wait_matched
+from rover_common.angles import wrap_pi
 from rover_common.zenoh_session import truth_key
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
@@ -28,10 +29,6 @@ def traj(t):
     y = 2.0 * np.sin(0.25 * t)
     yaw = np.mod(0.25 * t + np.pi / 2 + np.pi, 2 * np.pi) - np.pi
     return x, y, yaw
-
-
-def wrap(a):
-    return np.mod(np.asarray(a) + np.pi, 2 * np.pi) - np.pi
 
 
 def run_bridge(tmp_path, bridge_args, n, names=("r1",), rate_hz=RATE_HZ, pace_hz=None,
@@ -82,7 +79,7 @@ def residuals(msgs):
     src = np.array([m["t_source"] for m in msgs])
     x, y, yaw = traj(src)
     got = np.array([[m["x"], m["y"], m["yaw"]] for m in msgs])
-    return np.stack([got[:, 0] - x, got[:, 1] - y, wrap(got[:, 2] - yaw)], axis=1)
+    return np.stack([got[:, 0] - x, got[:, 1] - y, wrap_pi(got[:, 2] - yaw)], axis=1)
 
 
 def test_gaussian_noise_matches_thesis_R(tmp_path):

@@ -40,5 +40,6 @@ def test_two_second_predictions_from_true_states_agree(force_max_n):
         end = st[row[s0 + 40]]
         err.append(np.hypot(out[-1, 0] - end[0], out[-1, 1] - end[1]))
     rms = float(np.sqrt(np.mean(np.square(err))))
-    # with the earlier 0.08 m/s blend band and 0.05 s relaxation: 10.4 cm here at 0.22 N
+    # a wider low-speed blend band or a slower relaxation to the kinematic bicycle fails this
+    # at 0.22 N, where the rover slides sideways at walking pace (docs/MODEL.md)
     assert rms < (0.01 if force_max_n else 1e-3), rms

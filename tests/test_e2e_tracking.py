@@ -110,6 +110,6 @@ def test_speedup_1_and_10_agree(tmp_path):
     print(f"speedup 1: lateral {a:.4f} m, progress {pa:.2f} m; speedup 10: lateral {b:.4f} m, progress {pb:.2f} m")
     # 20 %, or 3 mm where both runs track to a few millimetres: there the difference is which
     # control tick meets which mocap frame (a clean stream; loopback transport takes 10x more
-    # sim time at speedup 10), 2.3 mm against 1.7 mm in one CI run
+    # sim time at speedup 10)
     assert abs(a - b) <= max(0.2 * max(a, b), 0.003)
     assert abs(pa - pb) <= 0.2 * max(pa, pb)

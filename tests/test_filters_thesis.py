@@ -11,6 +11,7 @@ from scipy.stats import chi2
 
 from filters import registry
 from filters.params import params_from_dict
+from rover_common.angles import wrap_pi
 
 
 def _setup(name, **kw):
@@ -195,7 +196,7 @@ def test_ekf_nees_inside_the_95_percent_chi_square_band():
     p = registry.default_params("ekf", "kinematic", "gaussian")
     x, P, _ = _run("ekf", ds, p)
     e = ds.truth - x
-    e[..., 2] = np.pi - (np.pi - e[..., 2]) % (2 * np.pi)
+    e[..., 2] = wrap_pi(e[..., 2])
     nees = np.einsum("bki,bkij,bkj->bk", e, np.linalg.inv(P), e)
     n = ds.trials
     lo, hi = chi2.ppf([0.025, 0.975], n * 3) / n

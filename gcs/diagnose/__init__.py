@@ -1,4 +1,4 @@
-"""Sim-to-real gap diagnosis (issue 9): where the gap lies, which unmodelled effect causes it,
+"""Sim-to-real gap diagnosis: where the gap lies, which unmodelled effect causes it,
 how far it shrinks once that effect is added; checked on logs whose effect is withheld.
 
 Modules: `data` (log -> regular grid, outlier/stale rejection, data-derived start states),

@@ -1055,7 +1055,7 @@ def _material(effect: str, p: dict, base: VehicleParams) -> bool:
         return 0 < p["force_max_n"] <= 0.5 * base.C_alpha
     if effect == "marker_offset":
         # the CoG itself is known to about a centimetre (l_f, l_r measured on the bench), and a
-        # 1.4 cm 'offset' was a joint fit's proxy for a strong tyre saturation's residual
+        # joint fit uses a smaller 'offset' as a proxy for a strong tyre saturation's residual
         return math.hypot(p["forward_m"], p["left_m"]) >= 0.02
     return True
 

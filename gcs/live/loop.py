@@ -359,7 +359,8 @@ class VehicleLoop:
         # asks for through the autopilot's RC mapping (`rc_for_servo`). Not the last reported
         # SERVO_OUTPUT_RAW (servo1/servo3 of the run log): that report arrives at its own rate
         # (20 Hz) after the command, so sampling it at the mocap stamp lags the command by up to
-        # a report period (~25 ms measured), which a diagnosis then reads as an effect.
+        # a report period, which a diagnosis then reads as an effect
+        # (`tests/test_diagnose_live_control.py` checks that the logged command never lags).
         if self.phase == "drive" and self.sv.action != "drive":
             sp, tp = float(self.vehicle.steer_trim), float(self.vehicle.throttle_trim)  # neutral sent on hold
         else:

@@ -5,7 +5,7 @@ stop (end the run). No I/O and no clock reads: the caller passes wall time (`tim
 seconds) and the mocap stamps (the bridge's clock: SITL sim seconds, or the mocap's monotonic
 clock), so the rules are unit-testable with any timeline.
 
-Rules (issue 7, DEVELOPERS.md "Safety"):
+Rules (DEVELOPERS.md "Safety"; `tests/test_live_supervisor.py`):
 - mocap silent: no valid frame for more than `mocap_timeout_s`, measured both on the stamps'
   clock (frames keep arriving but are invalid/NaN) and on wall time scaled by the expected
   speedup (nothing arrives at all) -> HOLD; resumes after `resume_after_s` of good frames when

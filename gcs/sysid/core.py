@@ -683,7 +683,7 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
         free = free_spec(SYSID_PARAMS, params, effects)
     if "tau_delta" in free and free["tau_delta"][2] > TAU_DELTA_STEP_FRACTION * prep.dt_s:
         # a steering lag longer than a fraction of the model step trades off against the tyre
-        # and speed parameters (a false optimum near 15 ms was seen at 50 Hz); lags that long
+        # and speed parameters (the fit finds false optima there); lags that long
         # are the latency effect's business, and shorter ones are invisible, so the fit ends
         # at the bound and the report says so
         init, lo, hi = free["tau_delta"]
