@@ -27,6 +27,7 @@ def test_row_noise_estimate_matches_the_injected_noise():
     assert g.row_noise_std[2] == pytest.approx(2e-3, rel=0.15)
 
 
+@pytest.mark.heavy
 def test_kstep_floor_is_what_the_true_model_scores():
     s = _log(2, 4e-6)
     g = prepare(s.t, s.pose, s.u, "pwm")
@@ -38,6 +39,7 @@ def test_kstep_floor_is_what_the_true_model_scores():
     assert floor == pytest.approx(oracle, rel=0.25)
 
 
+@pytest.mark.heavy
 def test_kstep_floor_is_tiny_without_noise():
     # the third differences see only the motion's jerk: a floor far below a millimetre
     s = _log(3, 0.0, duration=30.0)
@@ -46,6 +48,7 @@ def test_kstep_floor_is_tiny_without_noise():
     assert core.kstep_floor(P, {k: getattr(P, k) for k in SYSID_PARAMS}, [w], np.random.default_rng(0)) < 5e-4
 
 
+@pytest.mark.heavy
 def test_windows_mask_what_follows_a_gap_of_the_command_record():
     # rows of lost frames dropped (commands too): no window may score a prediction that rests on
     # the last command held across the gap; it may end there (masked from the gap on)
@@ -67,6 +70,7 @@ def test_windows_mask_what_follows_a_gap_of_the_command_record():
     assert not any((g.t[a] < t_b) and (g.t[a + half] > t_a + g.dt) for a in w.starts)
 
 
+@pytest.mark.heavy
 def test_a_short_gap_with_the_same_command_on_both_sides_is_a_hold():
     s = _log(5, 1e-6)
     t0 = 12.0

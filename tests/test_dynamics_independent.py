@@ -18,6 +18,7 @@ from rover_model.effects import Effects  # noqa: E402
 from rover_model.vehicle import SYSID_PARAMS, load_vehicle  # noqa: E402
 
 
+@pytest.mark.heavy
 @pytest.mark.parametrize("force_max_n", [0.22, 0.0])
 def test_two_second_predictions_from_true_states_agree(force_max_n):
     eff = {"tire_saturation": {"force_max_n": force_max_n}} if force_max_n else {}

@@ -22,6 +22,7 @@ def gcs(*args, timeout=60):
     return subprocess.run(command("rover-gcs", *args), capture_output=True, text=True, timeout=timeout)
 
 
+@pytest.mark.integration
 def test_bad_config_and_flags_are_clear_errors(tmp_path):
     bad = tmp_path / "g.yaml"
     bad.write_text("gcs:\n  control_rate_hz: 10\n  bogus_key: 1\n")

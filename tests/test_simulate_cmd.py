@@ -6,8 +6,10 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 
+@pytest.mark.integration
 def test_simulate_matches_reference(tmp_path, shared_dir):
     src = shared_dir / "reference/model_vectors/vector22.csv"
     out = tmp_path / "out.csv"
@@ -24,6 +26,7 @@ def test_simulate_matches_reference(tmp_path, shared_dir):
     assert json.loads(js.read_text())["rows"] == len(ref)
 
 
+@pytest.mark.integration
 def test_simulate_rejects_malformed(tmp_path):
     bad = tmp_path / "bad.csv"
     bad.write_text("t,steer_pwm,throttle_pwm\n0,1500,1600\n1,abc,1600\n")
