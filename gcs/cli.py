@@ -56,15 +56,29 @@ def _usage() -> str:
     return "\n".join(lines)
 
 
+def _bench_usage() -> str:
+    lines = ["usage: rover-gcs bench NAME [options]   (rover-gcs bench NAME --help for its options)", "",
+             "Runs one benchmark; every one prints the thesis's or the target's figures beside ours and",
+             "takes --json PATH (`rover-gcs results` renders those into docs/RESULTS.md).", "",
+             "benchmarks:"]
+    lines += [f"  {k:<10} {v[1]}" for k, v in BENCHES.items()]
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["--version"]:
+        from rover_common.version import package_version
+
+        print(f"rover-gcs {package_version()}")
+        return 0
     if not argv or argv[0] in ("-h", "--help", "help"):
         print(_usage())
         return 0 if argv else 2
     cmd, rest = argv[0], argv[1:]
     if cmd == "bench":
         if not rest or rest[0] in ("-h", "--help"):
-            print(_usage())
+            print(_bench_usage())
             return 0 if rest else 2
         table, name, rest, prog = BENCHES, rest[0], rest[1:], f"rover-gcs bench {rest[0]}"
     else:

@@ -25,6 +25,7 @@ from mocap_bridge.config import (BridgeConfig, RoverEntry, load_config_file,
                                  replace, resolve_disturbance)
 from mocap_bridge.disturbances import PRESETS
 from rover_common.config import ConfigError
+from rover_common.version import package_version
 from rover_common.zenoh_session import add_zenoh_args, endpoints_from_args, open_session, pose_key
 
 DEFAULT_NAME = "rover1"
@@ -36,6 +37,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Motion-capture bridge: reads poses (SITL truth, a log replay or OptiTrack "
                     "NatNet), applies the configured disturbances (thesis 5.2) and publishes "
                     "rover/<name>/mocap/pose on Zenoh.")
+    p.add_argument("--version", action="version", version=f"%(prog)s {package_version()}")
     p.add_argument("--source", choices=("sitl", "replay", "natnet"), default=None,
                    help="pose source (default sitl, or the config file's)")
     p.add_argument("--name", action="append", default=[], metavar="NAME[=ID]",

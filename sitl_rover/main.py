@@ -59,10 +59,12 @@ def _say(line: str) -> None:
 
 
 def build_parser(prog: str = "rover-sitl") -> argparse.ArgumentParser:
+    from rover_common.version import package_version
     from rover_common.zenoh_session import add_zenoh_args
 
     ap = argparse.ArgumentParser(prog=prog, description="Software-in-the-loop ArduPilot Rover "
                                  "(RC dynamic model behind a MAVLink endpoint; truth on Zenoh)")
+    ap.add_argument("--version", action="version", version=f"%(prog)s {package_version()}")
     ap.add_argument("--name", default="rover1", help="vehicle name (zenoh key rover/<name>/truth)")
     ap.add_argument("--instance", "-I", type=int, default=0,
                     help="instance N: default TCP port 5760+10N, zenoh 7447+10N")
