@@ -59,10 +59,10 @@ class ParamSpec:
 
 
 TAU_DELTA_SPAN = 30.0
-"""Factor around the profile's `tau_delta` the diagnosis lets the nominal fit move it. 150 let
-a free first-order lag absorb a 0.11 s latency of an independent log (found at 0.107 s with
-30); 5 made the live no-effect drill (SITL + GCS) select a steering rate limit for the live
-loop's own command lag (30: nothing selected, the lag stays in `tau_delta`, at this bound)."""
+"""Factor around the profile's `tau_delta` the diagnosis lets the nominal fit move it. Much
+wider, a free first-order lag absorbs a latency of the log (`tests/test_diagnose_independent.py`);
+much narrower, the live no-effect drill selects a steering rate limit for the live loop's own
+command lag, which belongs in `tau_delta` (`tests/test_diagnose_live_control.py`)."""
 
 
 def nominal_specs(params: VehicleParams, names) -> list[ParamSpec]:
