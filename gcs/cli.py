@@ -6,7 +6,6 @@ others.
 """
 from __future__ import annotations
 
-import argparse
 import importlib
 import sys
 

@@ -552,7 +552,6 @@ def run(args: argparse.Namespace) -> int:
     from rover_common.jsonout import write_json
     from rover_model.vehicle import load_vehicle
 
-    from .. import controllers as ctl
     from ..command_map import make_command_map
     from ..paths import make_path
 
