@@ -208,7 +208,11 @@ def render(d: Path) -> str:
              f"{m['nproc']} x {m['cpu_model']}, load average {', '.join(map(str, m['load_average']))} "
              f"at the start; Python {m['python']}, numpy {m['numpy']}, scipy {m.get('scipy', '?')}.",
              "", "Wall times depend on the load of the machine; ratios measured side by side in one run "
-             "do not. Each section names the command that reproduces it.", ""]
+             "do not. Each section names the command that reproduces it; `make results` reruns them all "
+             "and regenerates this page.", ""]
+    missing = [n for n in RUNS if not (d / f"{n}.json").exists()]
+    if missing:
+        lines += [f"Not in this run: {', '.join(missing)} (`make results` runs every benchmark).", ""]
     if not files:
         lines.append("(no benchmark results in this directory)")
     for p in files:
