@@ -127,12 +127,75 @@ def _flatten(o: Any, prefix: str = "", depth: int = 3) -> list[tuple[str, str]]:
     return rows
 
 
+def _records(name: str, recs: list) -> list[str]:
+    """A list of flat records as a table (scalar fields only)."""
+    cols: list[str] = []
+    for r in recs:
+        cols += [k for k, v in r.items() if k not in cols and not isinstance(v, (dict, list))]
+    out = [f"`{name}`:", "", "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    out += ["| " + " | ".join(_num(r.get(c)) for c in cols) + " |" for r in recs[:MAX_ROWS]]
+    return out + [""]
+
+
+def _findings(res: dict) -> list[str]:
+    out = []
+    for f in res.get("findings") or []:
+        if isinstance(f, dict):
+            ok = f.get("reproduced", f.get("holds"))
+            tag = "" if ok is None else ("[holds] " if ok else "[does NOT hold] ")
+            text = f.get("text") or f.get("finding") or ""
+            detail = f.get("detail") or ("" if ok else f.get("reason", ""))
+            out.append(f"- {tag}{text}" + (f": {detail}" if detail else ""))
+    return (["Findings:", ""] + out + [""]) if out else []
+
+
 def _generic(res: dict) -> list[str]:
-    rows = _flatten(res)
-    out = ["| key | value |", "|---|---|"]
+    out = _findings(res)
+    scalars = {k: v for k, v in res.items() if k != "findings" and not (
+        isinstance(v, list) and v and all(isinstance(r, dict) for r in v))}
+    for k, v in res.items():
+        if k != "findings" and k not in scalars:
+            out += _records(k, v)
+    rows = _flatten(scalars)
+    out += ["| key | value |", "|---|---|"]
     out += [f"| `{k}` | {v} |" for k, v in rows[:MAX_ROWS]]
     if len(rows) > MAX_ROWS:
         out.append(f"| ... | {len(rows) - MAX_ROWS} more in the JSON |")
+    return out
+
+
+def _tracking(res: dict) -> list[str]:
+    from gcs.bench.observers import TITLES
+
+    out = _findings(res)
+    sweep = res.get("controller_sweep") or []
+    if sweep:
+        out += ["Ground-truth feedback, lateral / orientation RMSE against the interpolated path (m, rad); "
+                "the thesis's in brackets:", "",
+                "| controller | parameter | lateral | orientation | eq. 6.1 x_e to the nearest waypoint |",
+                "|---|---|---|---|---|"]
+        out += [f"| {r['controller']} | {_num(r['param'])} | {r['rmse_lateral']:.4f} "
+                f"({_num(r.get('thesis_rmse_lateral'))}) | {r['rmse_orientation']:.4f} "
+                f"({_num(r.get('thesis_rmse_orientation'))}) | {_num(r.get('eq61_nearest_waypoint_rmse_xe'))} |"
+                for r in sweep]
+        out.append("")
+    for part, title in (("framework", "Framework grid (Table 6.2)"),
+                        ("improper_q", "Improper prior Q (thesis 6.5)")):
+        grid = res.get(part) or {}
+        if not grid:
+            continue
+        names = list(next(iter(next(iter(grid.values())).values())))
+        out += [f"{title}: lateral RMSE (estimate RMSE) in m, mean over trials:", "",
+                "| controller / disturbance | " + " | ".join(TITLES.get(n, n) for n in names) + " |",
+                "|---|" + "---|" * len(names)]
+        for c, by_d in grid.items():
+            for d, by_n in by_d.items():
+                out.append(f"| {c} / {d} | " + " | ".join(
+                    f"{by_n[n]['rmse_lateral']:.4f} ({by_n[n]['rmse_estimate_xy']:.4f})" for n in names) + " |")
+        out.append("")
+    if res.get("waypoint_spacing_study"):
+        out += _records("waypoint_spacing_study", res["waypoint_spacing_study"])
+    out += [f"Wall {_num(res.get('elapsed_s'))} s."]
     return out
 
 
@@ -189,7 +252,7 @@ def _speed(res: dict) -> list[str]:
     return out
 
 
-RENDER = {"observers": _observers, "speed": _speed}
+RENDER = {"observers": _observers, "speed": _speed, "tracking": _tracking}
 
 
 def render(d: Path) -> str:
