@@ -128,11 +128,17 @@ def _flatten(o: Any, prefix: str = "", depth: int = 3) -> list[tuple[str, str]]:
 
 
 def _records(name: str, recs: list) -> list[str]:
-    """A list of flat records as a table (scalar fields only)."""
+    """A list of flat records as a table (scalar fields only); transposed (one row per field)
+    when the records have more fields than there are records and more than ten."""
     cols: list[str] = []
     for r in recs:
         cols += [k for k, v in r.items() if k not in cols and not isinstance(v, (dict, list))]
-    out = [f"`{name}`:", "", "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    out = [f"`{name}`:", ""]
+    if len(cols) > 10 and len(cols) > len(recs) and "" in cols:
+        out += ["| | " + " | ".join(_num(r.get("")) for r in recs) + " |", "|---|" + "---|" * len(recs)]
+        out += [f"| {c} | " + " | ".join(_num(r.get(c)) for r in recs) + " |" for c in cols if c][:MAX_ROWS]
+        return out + [""]
+    out += ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
     out += ["| " + " | ".join(_num(r.get(c)) for c in cols) + " |" for r in recs[:MAX_ROWS]]
     return out + [""]
 
@@ -149,13 +155,39 @@ def _findings(res: dict) -> list[str]:
     return (["Findings:", ""] + out + [""]) if out else []
 
 
+def _is_records(v: Any) -> bool:
+    return isinstance(v, list) and bool(v) and all(isinstance(r, dict) for r in v)
+
+
+def _is_table(v: Any) -> bool:
+    """A mapping of row name -> flat mapping (e.g. per-parameter or per-preset results)."""
+    return (isinstance(v, dict) and len(v) >= 2 and all(isinstance(r, dict) for r in v.values())
+            and all(not isinstance(x, (dict, list)) for r in v.values() for x in r.values()))
+
+
 def _generic(res: dict) -> list[str]:
     out = _findings(res)
-    scalars = {k: v for k, v in res.items() if k != "findings" and not (
-        isinstance(v, list) and v and all(isinstance(r, dict) for r in v))}
+    scalars: dict = {}
     for k, v in res.items():
-        if k != "findings" and k not in scalars:
+        if k == "findings":
+            continue
+        if _is_records(v):
             out += _records(k, v)
+        elif _is_table(v):
+            out += _records(k, [{"": name, **row} for name, row in v.items()])
+        elif isinstance(v, dict) and any(_is_table(x) for x in v.values()):
+            for kk, vv in v.items():
+                if _is_table(vv):
+                    out += _records(f"{k}.{kk}", [{"": name, **row} for name, row in vv.items()])
+                else:
+                    scalars[f"{k}.{kk}"] = vv
+        else:
+            scalars[k] = v
+    flat = {k: v for k, v in scalars.items() if isinstance(v, dict) and v
+            and all(not isinstance(x, (dict, list)) for x in v.values())}
+    if len(flat) >= 2:
+        out += _records("runs", [{"": k, **v} for k, v in flat.items()])
+        scalars = {k: v for k, v in scalars.items() if k not in flat}
     rows = _flatten(scalars)
     out += ["| key | value |", "|---|---|"]
     out += [f"| `{k}` | {v} |" for k, v in rows[:MAX_ROWS]]
