@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -13,6 +12,7 @@ import numpy as np
 import pytest
 
 from mocap_bridge.harness import BridgeProcess
+from rover_common.procs import Child
 from rover_common.zenoh_session import (ZenohEndpoints, free_tcp_port, open_session, pose_key,
                                         truth_key)
 
@@ -24,13 +24,11 @@ def test_sitl_packet_loss_stream_seen_by_an_observer(tmp_path):
     if not exe.exists():
         pytest.skip("rover-sitl not installed in this environment")
     ep = f"tcp/127.0.0.1:{free_tcp_port()}"
-    sitl = subprocess.Popen([str(exe), "--name", "e2e", "--tcp", "0", "--speedup", "8", "--wipe",
-                             "--params", str(tmp_path / "p.parm"), "--zenoh-listen", ep],
-                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    sitl = Child("rover-sitl", [str(exe), "--name", "e2e", "--tcp", "0", "--speedup", "8", "--wipe",
+                                "--params", str(tmp_path / "p.parm"), "--zenoh-listen", ep])
     poses, truth = [], []
     try:
-        line = sitl.stdout.readline()
-        assert line.startswith("rover-sitl ready"), line
+        assert sitl.wait_line("rover-sitl ready", 30.0, start=True), sitl.tail()
         with BridgeProcess(["--source", "sitl", "--name", "e2e", "--preset", "packet_loss",
                             "--seed", "4", "--stats-interval", "0"], listen=False, endpoint=ep,
                            stats_json=str(tmp_path / "st.json")) as b:
@@ -42,8 +40,7 @@ def test_sitl_packet_loss_stream_seen_by_an_observer(tmp_path):
             time.sleep(12.0)   # ~96 s of sim time
             obs.close()
     finally:
-        sitl.terminate()
-        sitl.wait(10)
+        sitl.stop(10.0)
     assert b.returncode == 0
     st = b.stats()["totals"]
     assert len(poses) > 5000
