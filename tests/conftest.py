@@ -2,12 +2,44 @@
 from __future__ import annotations
 
 import os
+import time
 from pathlib import Path
 
 import pytest
 
 REPO = Path(__file__).resolve().parent.parent
 SHARED = Path(os.environ.get("ROVER_SHARED", REPO.parent / "shared"))
+
+
+UNIT_BUDGET_CPU_S = 3.0
+"""A unit test (no `heavy`, `integration` or `e2e` marker) using more CPU than this is named at
+the end of the run: `make check` must stay within a minute on two cores, so such a test is
+marked `heavy` (or `integration` if it starts processes). CPU, not wall time: the verdict must
+not depend on the machine's load."""
+_SLOW_UNITS: list[tuple[str, float]] = []
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_call(item):
+    t0 = time.process_time()
+    yield
+    item.user_properties.append(("cpu_s", time.process_time() - t0))
+
+
+def pytest_runtest_logreport(report):
+    if report.when != "call" or {"heavy", "integration", "e2e"} & set(report.keywords):
+        return
+    cpu = dict(report.user_properties).get("cpu_s", 0.0)
+    if cpu > UNIT_BUDGET_CPU_S:
+        _SLOW_UNITS.append((report.nodeid, cpu))
+
+
+def pytest_terminal_summary(terminalreporter):
+    if _SLOW_UNITS:
+        terminalreporter.write_sep("-", f"unit tests over {UNIT_BUDGET_CPU_S:g} s of CPU: mark them "
+                                        "heavy or integration")
+        for nodeid, cpu in sorted(_SLOW_UNITS, key=lambda x: -x[1]):
+            terminalreporter.write_line(f"{cpu:6.1f} s CPU  {nodeid}")
 
 
 def pytest_collection_modifyitems(config, items):
