@@ -106,7 +106,7 @@ def _derivatives(psi, vx, vy, r, w, steer, params: VehicleParams, effects: Effec
     avx = xp.abs(vx)
     lo, hi = params.v_kin_lo, params.v_kin_hi
     # all members above the blend band: the dynamic model alone (skips the kinematic terms)
-    # (ndarray.min: np.min's dispatch took about 7 % of the diagnosis's time at its batch sizes)
+    # (ndarray.min: np.min's dispatch is a measurable share of the diagnosis's time at its batch sizes)
     dynamic = (bool(avx.min() >= hi) if isinstance(avx, np.ndarray) else bool(np.min(avx) >= hi)) \
         if xp is np else avx >= hi
     if dynamic:
