@@ -90,12 +90,15 @@ def run_benches(d: Path, names: list[str]) -> int:
         (d / "machine.json").write_text(to_json_text(machine_stamp()) + "\n", encoding="utf-8")
     failed = 0
     for name in names:
-        (d / f"{name}.stamp.json").write_text(to_json_text(machine_stamp()) + "\n", encoding="utf-8")
+        stamp = machine_stamp()
+        (d / f"{name}.stamp.json").write_text(to_json_text(stamp) + "\n", encoding="utf-8")
         extra = [a.format(dir=d) for a in RUNS[name]]
         argv = command("rover-gcs", "bench", name, "--json", str(d / f"{name}.json"), *extra)
         print(f"results: rover-gcs bench {name} {' '.join(extra)}", flush=True)
         with open(d / f"{name}.out", "w", encoding="utf-8") as out:
             rc = subprocess.run(argv, stdout=out, stderr=subprocess.STDOUT, cwd=ROOT).returncode
+        (d / f"{name}.stamp.json").write_text(to_json_text({**stamp, "exit_code": rc}) + "\n",
+                                              encoding="utf-8")
         if rc != 0:
             failed += 1
             print(f"results: bench {name} exited {rc} (see {d / (name + '.out')})", file=sys.stderr)
@@ -332,7 +335,9 @@ def render(d: Path) -> str:
             lines += [f"Ran {s.get('utc')}" + (f" on commit `{s['commit'][:12]}`"
                                                  f"{' (with uncommitted changes)' if s.get('dirty') else ''}"
                                                  if other else "")
-                      + f", load average {', '.join(map(str, s.get('load_average', [])))} at its start.", ""]
+                      + f", load average {', '.join(map(str, s.get('load_average', [])))} at its start"
+                      + (f"; it exited with code {s['exit_code']} (a target it checks was missed, or an "
+                         f"error: see `{name}.out`)" if s.get("exit_code") else "") + ".", ""]
         try:
             lines += RENDER.get(name, _generic)(res)
         except (KeyError, TypeError, ValueError, StopIteration):
