@@ -6,13 +6,8 @@ others.
 """
 from __future__ import annotations
 
-import argparse
 import importlib
-import json
-import math
 import sys
-from pathlib import Path
-from typing import Any
 
 from rover_common.cli import ArgumentParser
 from rover_common.jsonout import to_json_text, write_json  # noqa: F401  (re-exported)
@@ -26,6 +21,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "diagnose": ("gcs.diagnose.cli", "sim-to-real gap diagnosis: where, which effect, how far it shrinks"),
     "import": ("gcs.importers", "convert third-party logs (dart) to the contract pose log"),
     "datasets": ("gcs.datasets_cmd", "generate the thesis chapter-5 synthetic datasets and report them"),
+    "results": ("gcs.results_cmd", "render docs/RESULTS.md from the benchmarks' --json outputs (--run: run them first)"),
 }
 
 BENCHES: dict[str, tuple[str, str]] = {
@@ -60,15 +56,29 @@ def _usage() -> str:
     return "\n".join(lines)
 
 
+def _bench_usage() -> str:
+    lines = ["usage: rover-gcs bench NAME [options]   (rover-gcs bench NAME --help for its options)", "",
+             "Runs one benchmark; every one prints the thesis's or the target's figures beside ours and",
+             "takes --json PATH (`rover-gcs results` renders those into docs/RESULTS.md).", "",
+             "benchmarks:"]
+    lines += [f"  {k:<10} {v[1]}" for k, v in BENCHES.items()]
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["--version"]:
+        from rover_common.version import package_version
+
+        print(f"rover-gcs {package_version()}")
+        return 0
     if not argv or argv[0] in ("-h", "--help", "help"):
         print(_usage())
         return 0 if argv else 2
     cmd, rest = argv[0], argv[1:]
     if cmd == "bench":
         if not rest or rest[0] in ("-h", "--help"):
-            print(_usage())
+            print(_bench_usage())
             return 0 if rest else 2
         table, name, rest, prog = BENCHES, rest[0], rest[1:], f"rover-gcs bench {rest[0]}"
     else:

@@ -4,7 +4,6 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import time
 
 import pytest
@@ -14,7 +13,7 @@ from pymavlink import mavutil  # noqa: E402
 
 from gcs.live.harness import Stack  # noqa: E402
 from gcs.live.mavlink_client import read_tlog  # noqa: E402
-from gcs.live.procs import command  # noqa: E402
+from rover_common.procs import command  # noqa: E402
 
 m = mavutil.mavlink
 
@@ -23,6 +22,7 @@ def gcs(*args, timeout=60):
     return subprocess.run(command("rover-gcs", *args), capture_output=True, text=True, timeout=timeout)
 
 
+@pytest.mark.integration
 def test_bad_config_and_flags_are_clear_errors(tmp_path):
     bad = tmp_path / "g.yaml"
     bad.write_text("gcs:\n  control_rate_hz: 10\n  bogus_key: 1\n")

@@ -12,6 +12,8 @@ import pytest
 
 from rover_common.pose_log import read_pose_log
 
+pytestmark = pytest.mark.integration   # a dry-run live loop end to end (seconds, files)
+
 
 def check_mcap_against_pose_log(run_dir: Path, rover: str, mavlink: bool = False) -> dict:
     """Every valid pose-log row is a `/<rover>/mocap` foxglove.PoseInFrame with the same stamp

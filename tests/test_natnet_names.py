@@ -59,6 +59,7 @@ def test_bridge_maps_a_rover_by_rigid_body_name(ver):
             assert math.cos(x["yaw"] - tyaw) == pytest.approx(1.0, abs=1e-9)
 
 
+@pytest.mark.integration
 def test_cli_rejects_an_empty_body_name():
     import subprocess
 

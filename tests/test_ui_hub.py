@@ -29,7 +29,7 @@ def test_stall_meter_counts_gaps_longer_than_two_control_periods_of_vehicle_time
 
 
 @pytest.fixture
-def loop(tmp_path):
+def loop(tmp_path):   # a real (dry-run) VehicleLoop: its set-up takes a second or more
     lp = VehicleLoop("r1", LiveConfig(path="sine:amplitude=0.3,wavelength=8,length=10"), None, tmp_path,
                      None, dry_run=True, echo=False, plots=False)
     lp.start_driving()
@@ -37,6 +37,7 @@ def loop(tmp_path):
     lp.finish()
 
 
+@pytest.mark.integration
 def test_commands_are_refused_not_blocked(loop):
     hub = UiHub(max_commands=2)
     hub.attach([loop])
@@ -52,6 +53,7 @@ def test_commands_are_refused_not_blocked(loop):
     assert snap["operator_hold"] and snap["pending"]["command"] == "hold"
 
 
+@pytest.mark.integration
 def test_resume_releases_only_an_operator_hold(loop):
     hub = UiHub()
     hub.attach([loop])
@@ -69,6 +71,7 @@ def test_resume_releases_only_an_operator_hold(loop):
     assert not loop.sv.latched and loop.sv.action == "hold"   # the supervisor resumes on good frames
 
 
+@pytest.mark.integration
 def test_disarm_ends_that_rovers_run(loop):
     hub = UiHub()
     hub.attach([loop])

@@ -24,7 +24,6 @@ beside ours there.
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 import time
 from pathlib import Path as FsPath
@@ -182,7 +181,6 @@ def run_sweep(path, vehicle, cmap, controllers, duration_s, thesis) -> tuple[lis
 def waypoint_spacing_study(path_spec: str, truth_pose: np.ndarray) -> list[dict]:
     """Eq. 6.1 verbatim (nearest waypoint) on one trajectory for several waypoint spacings."""
     from ..metrics import thesis_tracking_error, tracking_errors
-    from ..paths import make_path
 
     out = []
     for ds in (0.05, 0.1, 0.2, 0.36, 0.5):
@@ -554,7 +552,6 @@ def run(args: argparse.Namespace) -> int:
     from rover_common.jsonout import write_json
     from rover_model.vehicle import load_vehicle
 
-    from .. import controllers as ctl
     from ..command_map import make_command_map
     from ..paths import make_path
 
