@@ -17,6 +17,7 @@ import queue
 import signal
 import sys
 import threading
+import time
 from pathlib import Path
 
 from rover_common.cli import POSITIVE, SPEEDUP, add_flag, finite_float, int_range
