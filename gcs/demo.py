@@ -56,6 +56,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--runs", default="runs", metavar="DIR", help="parent of the run directory")
     p.add_argument("--config", metavar="FILE", help="GCS config YAML passed to rover-gcs run")
     p.add_argument("--quiet", action="store_true", help="no child output")
+    p.add_argument("--firmware", metavar="PATH",
+                   help="drive the real ArduPilot Rover SITL binary (rover-sitl --firmware PATH, our RC model as "
+                        "its physics, GCS profile ardupilot_sitl) instead of the emulation")
     add_flag(p, "--timeout-s", "--timeout", dest="timeout", type=POSITIVE, default=None, metavar="S",
              help="wall-clock limit for the trial (default: from duration and speedup)")
 
@@ -70,7 +73,14 @@ def run(args) -> int:
     name = "rover0"
     zport = free_tcp_port()
     zep = f"tcp/127.0.0.1:{zport}"
-    if args.transport == "udp":
+    fw_instance = None
+    if args.firmware:
+        from sitl_rover.firmware import free_instance
+        fw_instance = free_instance()
+        mport = 5760 + 10 * fw_instance
+        sitl_link = ["--firmware", args.firmware, "-I", str(fw_instance)]
+        gcs_conn = f"tcp:127.0.0.1:{mport}"
+    elif args.transport == "udp":
         mport = free_udp_port()
         sitl_link = ["--udp-out", f"127.0.0.1:{mport}", "--tcp", str(free_tcp_port())]
         gcs_conn = f"udpin:127.0.0.1:{mport}"
@@ -81,14 +91,15 @@ def run(args) -> int:
     echo = not args.quiet
     print(f"rover-gcs demo: {args.filter} + {args.controller}, {args.disturbance} mocap, speedup "
           f"{args.speedup:g}, {'%g s' % args.duration if args.duration else 'whole path'}, MAVLink over "
-          f"{args.transport.upper()} ({gcs_conn}), zenoh {zep}; run dir {run_dir}", flush=True)
+          f"{'TCP, ArduPilot firmware ' + args.firmware if args.firmware else args.transport.upper()} ({gcs_conn}), zenoh {zep}; run dir {run_dir}", flush=True)
     from gcs.paths import make_path
 
     x0, y0, yaw0 = make_path(args.path).start_pose()   # start on the first waypoint, as offline
     sitl_argv = command("rover-sitl", "--name", name, *sitl_link, "--speedup", f"{args.speedup:g}",
-                        "--seed", str(args.seed), "--zenoh-listen", zep, "--wipe",
-                        "--params", str(run_dir / "sitl_params.parm"),
+                        "--seed", str(args.seed), "--zenoh-listen", zep,
                         "--start", f"{x0:.6f},{y0:.6f},{yaw0:.6f}", "--truth-hz", f"{args.truth_hz:g}")
+    if not args.firmware:
+        sitl_argv += ["--wipe", "--params", str(run_dir / "sitl_params.parm")]
     if args.effects:
         sitl_argv += ["--effects", args.effects]
     if args.vehicle_sitl or args.vehicle:
@@ -105,7 +116,8 @@ def run(args) -> int:
                        "--zenoh-listen", f"tcp/127.0.0.1:{gport}", "--name", name,
                        "--path", args.path, "--filter", args.filter, "--controller", args.controller,
                        "--duration-s", f"{args.duration:g}", "--speedup", f"{args.speedup:g}",
-                       "--run-dir", str(run_dir), "--json", str(gcs_json), "--profile", "sitl")
+                       "--run-dir", str(run_dir), "--json", str(gcs_json),
+                       "--profile", "ardupilot_sitl" if args.firmware else "sitl")
     if args.config:
         gcs_argv += ["--config", args.config]
     if args.vehicle:
@@ -122,7 +134,7 @@ def run(args) -> int:
     try:
         with Children() as kids:
             sitl = kids.add(Child("sitl", sitl_argv, run_dir / "sitl.log", echo=echo))
-            if not sitl.wait_ready("ready", 30.0):
+            if not sitl.wait_ready("ready", 120.0 if args.firmware else 30.0):
                 return _fail(args, "rover-sitl did not become ready", sitl, run_dir)
             bridge = kids.add(Child("bridge", bridge_argv, run_dir / "bridge.log", echo=echo))
             if not bridge.wait_ready("ready", 30.0):
@@ -160,7 +172,7 @@ def run(args) -> int:
                 "filter": args.filter, "controller": args.controller, "disturbance": args.disturbance,
                 "transport": args.transport, "exit_reason": s.get("exit_reason"), "gcs_exit_code": gcs_code,
                 "hold_events": s.get("hold_events"), "wall_s": time.monotonic() - t0,
-                "sitl_effects": args.effects, "sitl_vehicle": args.vehicle_sitl or args.vehicle,
+                "sitl_effects": args.effects, "firmware": args.firmware, "sitl_vehicle": args.vehicle_sitl or args.vehicle,
             }
             expect = min(s.get("path_length_m") or 0.0, (s.get("v_ref_mps") or 0.4) * (s.get("duration_s") or 0.0))
             result["progress_m"] = s.get("progress_m")

@@ -110,6 +110,8 @@ def build_parser(prog: str = "rover-sitl") -> argparse.ArgumentParser:
                     help="run the speed benchmark (sim s per wall s) and exit")
     add_zenoh_args(ap)
     ap.add_argument("--no-zenoh", action="store_true", help="do not publish truth on zenoh")
+    from .firmware import add_arguments as add_firmware_arguments
+    add_firmware_arguments(ap)
     return ap
 
 
@@ -124,6 +126,9 @@ def main(argv: list[str] | None = None) -> int:
         return bench.run(bp.parse_args(argv))
     args = build_parser().parse_args(argv)
     try:
+        if args.firmware:
+            from .firmware import run as run_firmware
+            return run_firmware(args)
         return _run(args)
     except KeyboardInterrupt:
         return 0

@@ -28,6 +28,7 @@ from rover_common.zenoh_session import (ESTIMATE_SCHEMA, POSE_SCHEMA, TRUTH_SCHE
                                         decode, encode, estimate_key, pose_key, truth_key)
 
 from . import supervisor as sup
+from . import vision
 from .mavlink_client import ROVER_MODES, MavlinkClient, MavlinkError, mavlink
 from .params import (OPTIONAL_PARAMS, REQUIRED_PARAMS, RcCalibration, calibration_from_params,
                      check_params, neutral_rc, rc_for_servo)
@@ -63,6 +64,13 @@ class LiveConfig:
     max_hold_s: float = field_range(0.0, None, default=10.0)
     """A safety hold lasting longer than this (vehicle time) ends the run (exit 4); 0 = never."""
     source_system: int = field_range(1, 255, default=255)
+    vision: str = "off"
+    """Mocap poses to the vehicle's EKF: off, vision_position_estimate or odometry (gcs.live.vision)."""
+    vision_rate_hz: float = field_range(0.0, 100.0, default=30.0)
+    vehicle_params: dict = field(default_factory=dict)
+    """Vehicle parameters set at start-up when they differ (the profile's lab settings)."""
+    arm_wait_s: float = field_range(0.0, 600.0, default=0.0)
+    """Retry a refused arming for this long (wall s): pre-arm checks that pass only later."""
     progress_every_s: float = field_range(0.0, None, default=2.0)
 
 
@@ -172,6 +180,7 @@ class VehicleLoop:
         self.stats: dict[str, Any] = {}
         self.param_report = None
         self.rover3 = False
+        self.vision = None
 
     # --- set-up ----------------------------------------------------------------------------
     def setup_vehicle(self, hb_timeout_s: float = 15.0) -> None:
@@ -194,6 +203,7 @@ class VehicleLoop:
         self.cal = calibration_from_params(vals)
         self.rover3 = rep.firmware_major == 3
         self.cmd_rc = neutral_rc(self.cal)
+        self.vision = vision.setup(self)
         if self.cfg.servo_rate_hz > 0:
             res = c.set_message_interval(mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, self.cfg.servo_rate_hz)
             if res != mavlink.MAV_RESULT_ACCEPTED:   # Rover 3.x: stream groups only
@@ -229,7 +239,8 @@ class VehicleLoop:
         c.set_mode("MANUAL")
         self.want_mode = ROVER_MODES["MANUAL"]
         self._send_rc(*neutral_rc(self.cal))
-        c.arm(force=self.cfg.arm_force)
+        vision.arm_when_ready(c, self.cfg.arm_force, self.cfg.arm_wait_s,
+                              lambda: vision.pump_poses(self), self.log)
         self.drive_wall = time.monotonic()
         self.log("MANUAL, armed: driving")
 
@@ -250,6 +261,8 @@ class VehicleLoop:
         xyz = [m.get(k) for k in ("x", "y", "yaw")]
         valid = bool(m.get("valid", True)) and all(isinstance(v, (int, float)) and not isinstance(v, bool)
                                                    and math.isfinite(v) for v in xyz)
+        if self.vision is not None:
+            self.vision.on_pose(t, *xyz, valid)
         if self.t_prev is not None and t < self.t_prev - 1e-9:
             self.n_rejected += 1   # stamps going backwards: drop (counted)
             return
