@@ -24,8 +24,13 @@ Deliberate differences (documented, because this vehicle has no RC receiver):
 - Disarmed, both servo outputs sit at trim (ArduPilot keeps steering live when disarmed).
 - The steering servo follows the stick when reversing (ArduPilot's two reversals for
   PILOT_STEER_TYPE 0, in Mode::get_pilot_input and AP_MotorsUGV::output_regular, cancel).
-- Only MANUAL and HOLD are simulated; every other Rover mode is refused ("Flight mode change
-  failed"), an unknown number gets "No such mode N", as ArduPilot reports them.
+- Modes: MANUAL and HOLD are simulated. ACRO, STEERING and SIMPLE are accepted and drive like
+  MANUAL (pilot steering and throttle straight to the servos; the firmware's turn-rate and
+  speed controllers are not emulated). LOITER, CIRCLE, RTL, SMART_RTL and GUIDED are accepted
+  (this vehicle always knows its position, as a firmware with a healthy EKF does) and stop the
+  vehicle as HOLD does (no navigation is emulated). AUTO (no mission), FOLLOW (no target), DOCK
+  and INITIALISING are refused ("Flight mode change failed") as the firmware refuses them; an
+  unknown number gets "No such mode N".
 """
 from __future__ import annotations
 
@@ -35,7 +40,10 @@ MODE_NAMES = {0: "MANUAL", 1: "ACRO", 3: "STEERING", 4: "HOLD", 5: "LOITER", 6: 
               7: "SIMPLE", 8: "DOCK", 9: "CIRCLE", 10: "AUTO", 11: "RTL", 12: "SMART_RTL",
               15: "GUIDED", 16: "INITIALISING"}
 MANUAL, HOLD, RTL, SMART_RTL, INITIALISING = 0, 4, 11, 12, 16
-SIMULATED_MODES = frozenset({MANUAL, HOLD})
+SIMULATED_MODES = frozenset({MANUAL, HOLD, 1, 3, 5, 7, 9, RTL, SMART_RTL, 15})
+"""Modes this vehicle enters (see the module docstring for how each one drives)."""
+PILOT_MODES = frozenset({MANUAL, 1, 3, 7})
+"""Modes whose outputs follow the pilot's steering and throttle (MANUAL, ACRO, STEERING, SIMPLE)."""
 _MANUAL_INPUT_MODES = frozenset({0, 1, 3, 16})
 _AUTOPILOT_MODES = frozenset({10, 15, 5, 11, 12, 6, 9, 8})
 
@@ -171,6 +179,24 @@ class Autopilot:
         self.overrides_accepted += 1
         return True
 
+    def handle_manual_control(self, sysid: int, y: int, z: int, now_s: float) -> bool:
+        """MANUAL_CONTROL from the GCS sysid (GCS_MAVLINK_Rover::handle_manual_control_axes):
+        y drives the steering channel, z the throttle channel, each -1000..1000 mapped onto
+        RCn_MIN..RCn_MAX as an RC override; 0 releases the channel, INT16_MAX leaves it."""
+        if sysid != int(self.p("SYSID_MYGCS")):
+            self.overrides_rejected += 1
+            return False
+        for ch, v in ((self._steer_ch, int(y)), (self._thr_ch, int(z))):
+            if v == 32767:
+                continue
+            pwm = 0
+            if v != 0:
+                rmin, _, rmax, _, _ = self._rc[ch]
+                pwm = int(rmin + (rmax - rmin) * (v + 1000) / 2000)
+            self._set_override(ch, pwm, now_s)
+        self.gcs_seen_s = now_s
+        return True
+
     def handle_gcs_heartbeat(self, sysid: int, now_s: float) -> None:
         if sysid == int(self.p("SYSID_MYGCS")):
             self.gcs_seen_s = now_s
@@ -276,7 +302,7 @@ class Autopilot:
             return ACCEPTED
         if param1 == 0:
             if not self.armed:
-                return FAILED
+                return ACCEPTED  # as ArduPilot: already disarmed is success
             self.armed = False
             self.text(SEV_INFO, "Throttle disarmed")
             self._compute_outputs()
@@ -306,9 +332,11 @@ class Autopilot:
                     self.armed = False
                     self.text(SEV_INFO, "Throttle disarmed")
             elif action != 0:
-                # RTL, SmartRTL and Loiter need a position controller this SITL does not have;
-                # ArduPilot falls back to HOLD when they cannot be entered.
-                self.set_mode(HOLD, "failsafe")
+                # Rover/failsafe.cpp: RTL, SmartRTL (falling back to RTL or HOLD), Loiter
+                # (falling back to HOLD), else HOLD; here each of them stops the vehicle
+                target = {1: RTL, 3: SMART_RTL, 4: SMART_RTL, 6: 5}.get(action, HOLD)
+                if not self.set_mode(target, "failsafe"):
+                    self.set_mode(HOLD, "failsafe")
 
     # -- the loop --------------------------------------------------------------------------
     def update(self, now_s: float) -> None:
@@ -361,10 +389,10 @@ class Autopilot:
             self.set_mode(int(self.p(f"MODE{pos + 1}")), "rc")
 
     def _compute_outputs(self) -> None:
-        if self.mode == MANUAL and not (self.fs_bits & FS_THROTTLE):
+        if self.mode in PILOT_MODES and not (self.fs_bits & FS_THROTTLE):
             self.steering = float(self.control_in(self._steer_ch, 4500))
             self.throttle = float(self.control_in(self._thr_ch, 100))
-        else:  # HOLD (and MANUAL in radio failsafe): steering and throttle zero
+        else:  # HOLD, the navigation modes, and pilot modes in radio failsafe: outputs zero
             self.steering = 0.0
             self.throttle = 0.0
         # disarmed: trim on both outputs (the brief's rule; ArduPilot itself keeps throttle at

@@ -16,7 +16,8 @@ and, after a grace period, SIGKILL: once its physics peer is gone it can ignore 
 
 Parameter files, in order (later wins): the `rover.parm` next to the firmware binary (ArduPilot's
 autotest defaults), `config/firmware/indoor_mocap.parm` (the lab settings, docs/REAL_ROVER.md),
-`config/firmware/sitl_json.parm` (simulation-only settings), then `--defaults`. The servo outputs
+`config/firmware/sitl_json.parm` (simulation-only settings), `config/firmware/no_rc_receiver.parm`
+(unless `--rc-receiver`), then `--defaults`. The servo outputs
 that drive the model follow their `SERVOn_FUNCTION` values in those files.
 """
 from __future__ import annotations
@@ -39,6 +40,7 @@ REPO = Path(__file__).resolve().parent.parent
 FIRMWARE_PARM_DIR = REPO / "config" / "firmware"
 LAB_OVERLAY = FIRMWARE_PARM_DIR / "indoor_mocap.parm"
 SIM_OVERLAY = FIRMWARE_PARM_DIR / "sitl_json.parm"
+NO_RECEIVER_OVERLAY = FIRMWARE_PARM_DIR / "no_rc_receiver.parm"
 KILL_GRACE_S = 3.0
 
 
@@ -58,13 +60,13 @@ def read_parm(path: Path) -> dict[str, float]:
     return out
 
 
-def defaults_files(firmware: Path, extra: list[str]) -> list[Path]:
+def defaults_files(firmware: Path, extra: list[str], rc_receiver: bool = False) -> list[Path]:
     files = []
     base = Path(firmware).resolve().parent / "rover.parm"
     if base.exists():
         files.append(base)
-    files += [LAB_OVERLAY, SIM_OVERLAY] + [Path(p).resolve() for p in extra]
-    return files
+    files += [LAB_OVERLAY, SIM_OVERLAY] + ([] if rc_receiver else [NO_RECEIVER_OVERLAY])
+    return files + [Path(p).resolve() for p in extra]
 
 
 def servo_map(files: list[Path]) -> ChannelMap:
@@ -220,6 +222,10 @@ def add_arguments(ap) -> None:
     ap.add_argument("--prearm-timeout-s", type=finite_float(0.0, 600.0), default=0.0, metavar="S",
                     help="with --firmware: wait up to S wall seconds for the pre-arm checks to pass "
                          "before the ready line")
+    ap.add_argument("--rc-receiver", action="store_true",
+                    help="with --firmware: keep ArduPilot SITL's simulated RC receiver (always at "
+                         "neutral; expired overrides fall back to it and the radio failsafe never "
+                         "fires); default: no receiver, as on the lab rover")
     ap.add_argument("--keep-dir", action="store_true",
                     help="with --firmware: keep the firmware's working directory (eeprom, logs)")
 
@@ -247,7 +253,7 @@ def run(args) -> int:
         effects = load_effects(args.effects)
     except (ConfigError, OSError) as e:
         return fail(str(e))
-    files = defaults_files(fw, args.defaults)
+    files = defaults_files(fw, args.defaults, args.rc_receiver)
     for f in files:
         if not f.is_file():
             return fail(f"parameter file {f} not found")

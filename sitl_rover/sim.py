@@ -27,6 +27,7 @@ from .telemetry import (GROUPS, MSG_GROUP, MSG_NAMES, STREAM_ID_TO_GROUP, STREAM
                         StreamSchedule, TelemetryBuilder)
 from rover_model.vehicle import STATE_NAMES, VehicleParams
 
+AVAILABLE_MODES_ID = 435
 PARAMS_PER_STEP = 10
 """PARAM_VALUEs sent per physics step during a list download (per channel)."""
 FTP_OPCODE_NAK = 129
@@ -368,6 +369,12 @@ class Sitl:
         if not self.ap.handle_rc_override(m.get_srcSystem(), chans, self.clock.t_s):
             self.count("overrides_rejected_sysid")
 
+    def h_MANUAL_CONTROL(self, ch, m):
+        if m.target != self.sysid:
+            return
+        if not self.ap.handle_manual_control(m.get_srcSystem(), m.y, m.z, self.clock.t_s):
+            self.count("overrides_rejected_sysid")
+
     def h_SET_MODE(self, ch, m):
         if m.target_system != self.sysid:
             return
@@ -568,10 +575,25 @@ class Sitl:
                     return apm.DENIED
                 after.append(self._message_interval_msg(ch, inner))
                 return apm.ACCEPTED
+            if mid == AVAILABLE_MODES_ID:
+                return self._available_modes(prm, after)
             if mid is None or mid not in MSG_NAMES:
                 return apm.FAILED
             after.append(self.tm.build(MSG_NAMES[mid]))
             return apm.ACCEPTED
+        if cmd == C.MAV_CMD_DO_SET_HOME:
+            # param1 1: here (this vehicle always knows its position); else lat/lon in x/y.
+            # The local frame stays at the start origin (HOME_POSITION keeps reporting it).
+            if prm[0] == 1:
+                return apm.ACCEPTED
+            lat, lon = prm[4], prm[5]
+            if not (math.isfinite(lat) and math.isfinite(lon) and abs(lat) <= 90
+                    and abs(lon) <= 180) or (lat == 0 and lon == 0):
+                return apm.FAILED
+            return apm.ACCEPTED
+        if cmd == C.MAV_CMD_DO_CHANGE_SPEED:
+            # Rover: only modes with a speed controller take it; none of them is emulated
+            return apm.FAILED
         if cmd == C.MAV_CMD_GET_HOME_POSITION:
             after.append(self.tm.m_HOME_POSITION())
             return apm.ACCEPTED
@@ -587,6 +609,22 @@ class Sitl:
                     ap.text(apm.SEV_CRITICAL, f)
             return apm.ACCEPTED
         return apm.UNSUPPORTED
+
+    def _available_modes(self, prm: tuple, after: list) -> int:
+        """REQUEST_MESSAGE(AVAILABLE_MODES): param2 0 = every mode, else the 1-based index."""
+        from pymavlink.dialects.v20 import all as mav_all
+
+        modes = sorted(apm.MODE_NAMES.items())
+        idx = _finite_int(prm[1]) or 0
+        if idx < 0 or idx > len(modes):
+            return apm.DENIED
+        for i, (num, name) in enumerate(modes, start=1):
+            if idx and i != idx:
+                continue
+            props = 2 if num == apm.INITIALISING else 0   # MAV_MODE_PROPERTY_NOT_USER_SELECTABLE
+            after.append(mav_all.MAVLink_available_modes_message(len(modes), i, 0, num, props,
+                                                                 name.encode()))
+        return apm.ACCEPTED
 
     def _message_interval_msg(self, ch, mid: int):
         name = MSG_NAMES[mid]
@@ -619,9 +657,11 @@ class Sitl:
                 rate = self.group_rates(ch).get(MSG_GROUP.get(name, ""), 0.0)
                 ch.sched.set_interval(name, 1.0 / rate if rate > 0 else 0.0, t)
             return apm.ACCEPTED
-        interval_s = min(max(us, 1000), 60_000_000) / 1e6
+        interval_ms = min(max(us // 1000, 1), 60_000)
+        interval_s = interval_ms / 1e3
         loop_hz = max(float(self.params["SCHED_LOOP_RATE"]), 1.0)
-        if interval_s < 1.0 / loop_hz - 1e-9:
+        # GCS_MAVLINK::cap_message_interval: at most 0.8 x the loop rate (40 Hz at 50 Hz)
+        if interval_ms * 800 < 1e6 / loop_hz:
             self.send_text_to(ch, apm.SEV_WARNING,
                               f"Requested rate {1 / interval_s:.0f} too fast. "
                               "Increase SCHED_LOOP_RATE")

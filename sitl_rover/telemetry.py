@@ -17,14 +17,14 @@ from rover_model.vehicle import IPSI, IR, IVX, IVY, IX, IY
 
 # group -> (MAV_DATA_STREAM id, messages of the Rover build that this SITL can produce)
 GROUPS: dict[str, tuple[int, tuple[str, ...]]] = {
-    "RAW_SENS": (1, ("RAW_IMU", "SCALED_PRESSURE")),
+    "RAW_SENS": (1, ("RAW_IMU", "SCALED_IMU2", "SCALED_PRESSURE")),
     "EXT_STAT": (2, ("SYS_STATUS", "POWER_STATUS", "MEMINFO", "MISSION_CURRENT", "GPS_RAW_INT")),
     "RC_CHAN": (3, ("SERVO_OUTPUT_RAW", "RC_CHANNELS")),
     "RAW_CTRL": (4, ("RC_CHANNELS_SCALED",)),
     "POSITION": (6, ("GLOBAL_POSITION_INT", "LOCAL_POSITION_NED")),
-    "EXTRA1": (10, ("ATTITUDE",)),
+    "EXTRA1": (10, ("ATTITUDE", "SIMSTATE", "AHRS2")),
     "EXTRA2": (11, ("VFR_HUD",)),
-    "EXTRA3": (12, ("SYSTEM_TIME", "EKF_STATUS_REPORT")),
+    "EXTRA3": (12, ("AHRS", "SYSTEM_TIME", "BATTERY_STATUS", "EKF_STATUS_REPORT", "VIBRATION")),
 }
 STREAM_ID_TO_GROUP = {sid: g for g, (sid, _) in GROUPS.items()}
 
@@ -34,6 +34,8 @@ MSG_IDS = {
     "MEMINFO": 152, "LOCAL_POSITION_NED": 32, "GLOBAL_POSITION_INT": 33,
     "RC_CHANNELS_SCALED": 34, "SERVO_OUTPUT_RAW": 36, "RC_CHANNELS": 65, "VFR_HUD": 74,
     "AUTOPILOT_VERSION": 148, "EKF_STATUS_REPORT": 193, "HOME_POSITION": 242,
+    "SCALED_IMU2": 116, "BATTERY_STATUS": 147, "AHRS": 163, "SIMSTATE": 164, "AHRS2": 178,
+    "VIBRATION": 241, "EXTENDED_SYS_STATE": 245,
 }
 """Messages this SITL can send on request (REQUEST_MESSAGE / SET_MESSAGE_INTERVAL)."""
 MSG_NAMES = {v: k for k, v in MSG_IDS.items()}
@@ -45,9 +47,12 @@ FIRMWARE_VERSION = (4, 6, 0)
 _CAPABILITIES = (mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
                  | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
                  | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT
-                 | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
-                 | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
-                 | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT)
+                 | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT)
+"""Only what this vehicle implements (no position targets, fence, rally, FTP or compass
+calibration, which the firmware also advertises)."""
+BATTERY_MV = 12600
+BATTERY_REMAINING_PCT = 100
+"""A full, healthy battery (BATT_MONITOR 4: voltage and current; the model has no drain)."""
 
 
 class StreamSchedule:
@@ -149,8 +154,42 @@ class TelemetryBuilder:
         if ap.prearm_failures(self.s.clock.t_s):
             health &= ~mavlink.MAV_SYS_STATUS_PREARM_CHECK
         enabled = present
-        return mavlink.MAVLink_sys_status_message(present, enabled, health, 100, 12600, -1, -1,
-                                                  0, 0, 0, 0, 0, 0)
+        return mavlink.MAVLink_sys_status_message(present, enabled, health, 100, BATTERY_MV, 0,
+                                                  BATTERY_REMAINING_PCT, 0, 0, 0, 0, 0, 0)
+
+    def m_BATTERY_STATUS(self):
+        cells = [BATTERY_MV] + [65535] * 9
+        return mavlink.MAVLink_battery_status_message(
+            0, mavlink.MAV_BATTERY_FUNCTION_UNKNOWN, mavlink.MAV_BATTERY_TYPE_UNKNOWN, 32767,
+            cells, 0, 0, 0, BATTERY_REMAINING_PCT)
+
+    def m_EXTENDED_SYS_STATE(self):
+        return mavlink.MAVLink_extended_sys_state_message(
+            mavlink.MAV_VTOL_STATE_UNDEFINED, mavlink.MAV_LANDED_STATE_UNDEFINED)
+
+    def m_AHRS(self):
+        return mavlink.MAVLink_ahrs_message(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+    def m_AHRS2(self):
+        n, e, _, _, yaw, _, _ = self.ned()
+        lat, lon = self.latlon(e, n)
+        return mavlink.MAVLink_ahrs2_message(0.0, 0.0, yaw, self.s.home[2], int(round(lat * 1e7)),
+                                             int(round(lon * 1e7)))
+
+    def m_SIMSTATE(self):
+        n, e, _, _, yaw, yawspeed, _ = self.ned()
+        lat, lon = self.latlon(e, n)
+        return mavlink.MAVLink_simstate_message(0.0, 0.0, yaw, 0.0, 0.0, -9.80665, 0.0, 0.0,
+                                                yawspeed, int(round(lat * 1e7)),
+                                                int(round(lon * 1e7)))
+
+    def m_VIBRATION(self):
+        return mavlink.MAVLink_vibration_message(self.s.clock.boot_us, 0.0, 0.0, 0.0, 0, 0, 0)
+
+    def m_SCALED_IMU2(self):
+        st = self.s.body.state
+        return mavlink.MAVLink_scaled_imu2_message(self.s.clock.boot_ms, 0, 0, -1000, 0, 0,
+                                                   int(-st[IR] * 1000), 200, 0, -400, 2500)
 
     def m_POWER_STATUS(self):
         return mavlink.MAVLink_power_status_message(5000, 0, 0)
@@ -210,7 +249,8 @@ class TelemetryBuilder:
     def m_RC_CHANNELS(self):
         r = self.s.ap.radio_in
         vals = [min(max(int(v), 0), 65535) for v in r] + [0, 0]
-        return mavlink.MAVLink_rc_channels_message(self.s.clock.boot_ms, 16, *vals, 255)
+        # chancount: the channels of ArduPilot SITL's simulated receiver (8)
+        return mavlink.MAVLink_rc_channels_message(self.s.clock.boot_ms, 8, *vals, 255)
 
     def m_SERVO_OUTPUT_RAW(self):
         sv = [min(max(int(v), 0), 65535) for v in self.s.ap.servo]

@@ -156,8 +156,11 @@ def test_modes_and_heartbeat_fields():
     assert ap.base_mode() == 65 and ap.system_status() == apm.STATE_ACTIVE
     assert ap.set_mode(apm.HOLD)
     assert ap.base_mode() == 1 and ap.system_status() == apm.STATE_STANDBY
-    assert not ap.set_mode(15)  # GUIDED is not simulated
+    assert ap.set_mode(15) and ap.base_mode() == 9  # GUIDED: accepted (stops), guided flag
+    assert ap.set_mode(7) and ap.base_mode() == 1    # SIMPLE: no manual-input flag
+    assert not ap.set_mode(10)  # AUTO without a mission: refused, as the firmware does
     assert (apm.SEV_WARNING, "Flight mode change failed") in ap.texts
+    assert ap.set_mode(apm.HOLD)
     assert not ap.set_mode(2)  # LEARNING: no longer a Rover mode
     assert (apm.SEV_WARNING, "No such mode 2") in ap.texts
     assert ap.set_mode(apm.MANUAL)
@@ -166,7 +169,7 @@ def test_modes_and_heartbeat_fields():
     assert ap.arm_disarm(1, 0, 0.0) == apm.ACCEPTED and ap.base_mode() == 193
     assert ap.arm_disarm(1, 0, 0.0) == apm.ACCEPTED  # already armed
     assert ap.arm_disarm(0, 0, 0.0) == apm.ACCEPTED
-    assert ap.arm_disarm(0, 0, 0.0) == apm.FAILED  # already disarmed
+    assert ap.arm_disarm(0, 0, 0.0) == apm.ACCEPTED  # already disarmed: ACCEPTED, as ArduPilot
     assert ap.arm_disarm(3, 0, 0.0) == apm.UNSUPPORTED
 
 

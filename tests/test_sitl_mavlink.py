@@ -153,8 +153,8 @@ def test_commands_one_ack_each_and_answers(sitl):
             acks.append(a)
     assert [(a.command, a.result) for a in acks] == [(31999, 3)]
     assert acks[0].target_system == 255 and acks[0].target_component == 190
-    # a mode ArduPilot has but this SITL does not simulate is refused properly
-    a = command(m, M.MAV_CMD_DO_SET_MODE, 1, 15)
+    # a mode the firmware refuses here (AUTO without a mission) is refused properly
+    a = command(m, M.MAV_CMD_DO_SET_MODE, 1, 10)
     assert a.result == M.MAV_RESULT_FAILED
     assert recv(m, "STATUSTEXT", 5, lambda t: t.text == "Flight mode change failed")
     assert command(m, M.MAV_CMD_DO_SET_MODE, 1, 4).result == 0

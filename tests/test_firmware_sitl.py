@@ -1,0 +1,130 @@
+"""The real ArduPilot Rover firmware with our physics (`rover-sitl --firmware`): it starts, the
+project's MAVLink client drives it by override in MANUAL, the model moves, the firmware's own
+override timeout stops it, and `rover-gcs check` names the firmware and its version.
+
+Skipped when `../shared/ardupilot/ardurover` is absent. Loopback only, on a free instance (-I).
+"""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from tests.conftest import REPO, SHARED
+
+FIRMWARE = SHARED / "ardupilot" / "ardurover"
+pytestmark = [pytest.mark.integration,
+              pytest.mark.skipif(not FIRMWARE.exists(),
+                                 reason=f"ArduPilot Rover SITL firmware not found at {FIRMWARE}")]
+
+
+@pytest.fixture(scope="module")
+def firmware_vehicle(tmp_path_factory):
+    """`rover-sitl --firmware` at speedup 2 on a free instance, truth on zenoh; yields
+    (tcp port, zenoh endpoint, log path). Stopped (SIGTERM, then SIGKILL) afterwards."""
+    from rover_common.zenoh_session import free_tcp_port
+    from sitl_rover.firmware import free_instance
+
+    d = tmp_path_factory.mktemp("fw")
+    n = free_instance()
+    zep = f"tcp/127.0.0.1:{free_tcp_port()}"
+    log = d / "fw.log"
+    with open(log, "wb") as f:
+        p = subprocess.Popen([sys.executable, "-m", "sitl_rover.main", "--firmware", str(FIRMWARE),
+                              "-I", str(n), "--speedup", "2", "--zenoh-listen", zep,
+                              "--truth-hz", "20"],
+                             cwd=REPO, stdout=f, stderr=subprocess.STDOUT, start_new_session=True)
+    try:
+        deadline = time.monotonic() + 90
+        while b" ready " not in log.read_bytes():
+            assert p.poll() is None, log.read_text()
+            assert time.monotonic() < deadline, log.read_text()
+            time.sleep(0.1)
+        yield 5760 + 10 * n, zep, log
+    finally:
+        if p.poll() is None:
+            os.killpg(p.pid, signal.SIGTERM)
+            try:
+                p.wait(15)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
+                p.wait(5)
+
+
+def test_check_names_the_firmware_and_its_version(firmware_vehicle, tmp_path):
+    port, zep, _ = firmware_vehicle
+    out = tmp_path / "check.json"
+    r = subprocess.run([sys.executable, "-m", "gcs.cli", "check", "--master", f"tcp:127.0.0.1:{port}",
+                        "--json", str(out), "--zenoh-connect", zep, "--listen-s", "2"],
+                       cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert out.exists(), r.stdout + r.stderr
+    fw = json.loads(out.read_text())["firmware"]
+    text = json.dumps(fw)
+    assert "4.7" in text, text
+    assert "Rover" in text or "ArduRover" in text, text
+
+
+def test_override_drives_the_model_and_the_firmware_timeout_stops_it(firmware_vehicle):
+    """MANUAL, arm (retrying while the pre-arm checks settle, vision sent as a lab does),
+    override throttle: the truth moves; then silence: the firmware's RC_OVERRIDE_TIME puts the
+    throttle servo back to trim and the model stops."""
+    import zenoh  # noqa: F401  (the truth subscriber)
+
+    from gcs.live.mavlink_client import MavlinkClient, MavlinkError
+    from gcs.live.vision import VisionForwarder
+    from rover_common import zenoh_session as zs
+
+    port, zep, _ = firmware_vehicle
+    truth: list = []
+    sess = zs.open_session(zs.ZenohEndpoints(connect=(zep,)))
+    sub = sess.declare_subscriber("rover/rover1/truth", lambda s: truth.append(
+        json.loads(bytes(s.payload.to_bytes()))))
+    c = MavlinkClient(f"tcp:127.0.0.1:{port}", source_system=255)
+    try:
+        c.wait_heartbeat(20)
+        vis = VisionForwarder(c, rate_hz=20)
+
+        def pump(seconds, rc=None):
+            end = time.monotonic() + seconds
+            while time.monotonic() < end:
+                if truth:
+                    m = truth[-1]
+                    vis.on_pose(time.monotonic(), m["x"], m["y"], m["yaw"], True)
+                if rc is not None:
+                    c.send_rc_override(*rc)
+                c.poll()
+                time.sleep(0.05)
+
+        pump(1.0, (1500, 1500))
+        c.set_mode("MANUAL")
+        deadline = time.monotonic() + 40
+        while True:
+            try:
+                c.arm()
+                break
+            except MavlinkError:
+                assert time.monotonic() < deadline, c.state.statustexts[-5:]
+                pump(1.0, (1500, 1500))
+        x0 = truth[-1]["x"], truth[-1]["y"]
+        pump(3.0, (1500, 1750))
+        moved = ((truth[-1]["x"] - x0[0]) ** 2 + (truth[-1]["y"] - x0[1]) ** 2) ** 0.5
+        assert moved > 0.2, truth[-1]
+        assert truth[-1]["throttle_pwm"] > 1600
+        # the GCS goes silent: RC_OVERRIDE_TIME (3 s vehicle time, 1.5 s wall at speedup 2)
+        t_silent = truth[-1]["t"]
+        deadline = time.monotonic() + 20
+        while truth[-1]["throttle_pwm"] != 1500:
+            assert time.monotonic() < deadline, truth[-1]
+            pump(0.05)
+        stopped_after = truth[-1]["t"] - t_silent
+        assert 2.0 < stopped_after < 5.0, stopped_after
+        c.disarm()
+    finally:
+        c.close()
+        sub.undeclare()
+        sess.close()
