@@ -83,6 +83,17 @@ KNOWN_DIFFERENCES: dict[str, str] = {
     "cmd.arm_first": "the firmware refuses to arm until its pre-arm checks pass (accelerometers "
                      "and gyros consistent for 10 s after boot, vision healthy); the emulation "
                      "has no sensors to wait for",
+    "heartbeat.base_mode": "without an RC receiver the firmware is in radio failsafe from boot "
+                           "and FS_ACTION puts it in HOLD until the GCS sets a mode; the emulation "
+                           "arms that failsafe with the first RC frame (autopilot.py), so it "
+                           "boots in MANUAL",
+    "heartbeat.custom_mode": "without an RC receiver the firmware is in radio failsafe from boot "
+                             "and FS_ACTION puts it in HOLD until the GCS sets a mode; the "
+                             "emulation arms that failsafe with the first RC frame "
+                             "(autopilot.py), so it boots in MANUAL",
+    "rc_channels.": "without an RC receiver the firmware reports 0 channels and 0 us where no "
+                    "override is active; the emulation reports ArduPilot SITL's receiver "
+                    "(8 channels, neutral values) there",
     "autopilot_version.version": "the emulation presents Rover 4.6 (the 4.0-4.6 parameter "
                                  "names SYSID_MYGCS and SRn_* of the lab's vehicles)",
     "autopilot_version.capabilities": "the emulation advertises only what it implements (no "
@@ -336,12 +347,17 @@ def run_session(port: int, quick: bool = False) -> dict:
         out["cmd.request_message.unknown_id"] = s.command(mav.MAV_CMD_REQUEST_MESSAGE, [60000])
         out["cmd.unsupported.31000"] = s.command(31000, [0])
         out["cmd.unsupported.MAV_CMD_NAV_TAKEOFF"] = s.command(mav.MAV_CMD_NAV_TAKEOFF)
-        out["cmd.DO_SET_HOME.current"] = s.command(mav.MAV_CMD_DO_SET_HOME, [1])
         out["cmd.DO_SET_HOME.location"] = s.command(mav.MAV_CMD_DO_SET_HOME,
                                                     [0, 0, 0, 0, -35.3632, 149.1652, 584.0])
         out["cmd.DO_CHANGE_SPEED"] = s.command(mav.MAV_CMD_DO_CHANGE_SPEED, [1, 1.0, -1])
         out["cmd.GET_HOME_POSITION"] = s.command(mav.MAV_CMD_GET_HOME_POSITION)
-        # modes, disarmed
+        # modes, disarmed, once the vehicle has a position (the firmware's EKF fuses the vision
+        # it has been sent since the start; it refuses LOITER/RTL/SMART_RTL and "home here"
+        # without one)
+        out["ekf.position_known"] = False
+        if s.pump(60.0, lambda m: m.get_type() == "LOCAL_POSITION_NED") is not None:
+            out["ekf.position_known"] = True
+        out["cmd.DO_SET_HOME.current"] = s.command(mav.MAV_CMD_DO_SET_HOME, [1])
         for num in MODES:
             res = s.command(mav.MAV_CMD_DO_SET_MODE, [1, num])
             hb = s.heartbeat(2.5)
@@ -433,6 +449,7 @@ def run_session(port: int, quick: bool = False) -> dict:
             if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1 and t_hold is None \
                     and m.custom_mode == 4:
                 t_hold = s.boot_s - t_stop
+        s.pump(1.5)   # the STATUSTEXTs of the failsafe
         out["failsafe.throttle_to_trim_s"] = None if t_trim is None else round(t_trim, 1)
         out["failsafe.mode_hold_s"] = None if t_hold is None else round(t_hold, 1)
         out["failsafe.texts"] = sorted({t for _, t in s.texts[n0:] if "ailsafe" in t})

@@ -136,6 +136,7 @@ class Sitl:
         loop_hz = max(float(self.params["SCHED_LOOP_RATE"]), 1.0)
         self.ap_every = max(1, int(round(cfg.rate_hz / loop_hz)))
         self.tm = TelemetryBuilder(self)
+        self._hb_mode = self.ap.mode
         self.hub = hub
         self.truth_pub = truth_pub
         self.truth_seq = 0
@@ -222,6 +223,13 @@ class Sitl:
         t = self.clock.advance()
         if ap.texts:
             self.flush_texts()
+        if ap.mode != self._hb_mode:
+            # ArduPilot announces a mode change with an immediate HEARTBEAT
+            self._hb_mode = ap.mode
+            if self.hub is not None:
+                hb = self.tm.m_HEARTBEAT()
+                for ch in self.hub.channels:
+                    ch.send(hb)
         if self.hub is not None:
             self._telemetry(t)
         if self.truth_period > 0 and t + 1e-9 >= self.next_truth:

@@ -69,12 +69,11 @@ def test_check_names_the_firmware_and_its_version(firmware_vehicle, tmp_path):
     assert "Rover" in text or "ArduRover" in text, text
 
 
-def test_override_drives_the_model_and_the_firmware_timeout_stops_it(firmware_vehicle):
+def test_override_drives_the_model_and_the_firmware_failsafe_stops_it(firmware_vehicle):
     """MANUAL, arm (retrying while the pre-arm checks settle, vision sent as a lab does),
-    override throttle: the truth moves; then silence: the firmware's RC_OVERRIDE_TIME puts the
-    throttle servo back to trim and the model stops."""
-    import zenoh  # noqa: F401  (the truth subscriber)
-
+    override throttle: the truth moves; then the GCS goes silent: the firmware's radio failsafe
+    (no RC frame for 0.5 s; this rover has no receiver) zeroes the throttle, and after
+    FS_TIMEOUT (1.5 s) more it says "Radio Failsafe" and enters HOLD (FS_ACTION 2)."""
     from gcs.live.mavlink_client import MavlinkClient, MavlinkError
     from gcs.live.vision import VisionForwarder
     from rover_common import zenoh_session as zs
@@ -89,7 +88,7 @@ def test_override_drives_the_model_and_the_firmware_timeout_stops_it(firmware_ve
         c.wait_heartbeat(20)
         vis = VisionForwarder(c, rate_hz=20)
 
-        def pump(seconds, rc=None):
+        def pump(seconds, rc=None, until=None):
             end = time.monotonic() + seconds
             while time.monotonic() < end:
                 if truth:
@@ -98,7 +97,10 @@ def test_override_drives_the_model_and_the_firmware_timeout_stops_it(firmware_ve
                 if rc is not None:
                     c.send_rc_override(*rc)
                 c.poll()
+                if until is not None and until():
+                    return True
                 time.sleep(0.05)
+            return False
 
         pump(1.0, (1500, 1500))
         c.set_mode("MANUAL")
@@ -113,16 +115,16 @@ def test_override_drives_the_model_and_the_firmware_timeout_stops_it(firmware_ve
         x0 = truth[-1]["x"], truth[-1]["y"]
         pump(3.0, (1500, 1750))
         moved = ((truth[-1]["x"] - x0[0]) ** 2 + (truth[-1]["y"] - x0[1]) ** 2) ** 0.5
-        assert moved > 0.2, truth[-1]
-        assert truth[-1]["throttle_pwm"] > 1600
-        # the GCS goes silent: RC_OVERRIDE_TIME (3 s vehicle time, 1.5 s wall at speedup 2)
+        assert moved > 0.2 and truth[-1]["throttle_pwm"] > 1600, truth[-1]
         t_silent = truth[-1]["t"]
-        deadline = time.monotonic() + 20
-        while truth[-1]["throttle_pwm"] != 1500:
-            assert time.monotonic() < deadline, truth[-1]
-            pump(0.05)
-        stopped_after = truth[-1]["t"] - t_silent
-        assert 2.0 < stopped_after < 5.0, stopped_after
+        assert pump(20, until=lambda: truth[-1]["throttle_pwm"] == 1500), truth[-1]
+        t_trim = truth[-1]["t"] - t_silent
+        assert pump(20, until=lambda: c.state.custom_mode == 4), c.state.statustexts[-5:]
+        t_hold = truth[-1]["t"] - t_silent
+        print(f"throttle at trim {t_trim:.2f} s, HOLD {t_hold:.2f} s after the GCS went silent")
+        assert 0.4 < t_trim < 0.5 + 0.5 + 0.3      # radio timeout + MOT_SLEWRATE ramp
+        assert 1.9 < t_hold < 0.5 + 1.5 + 1.2      # + FS_TIMEOUT, seen in a 1 Hz heartbeat
+        assert any("Radio Failsafe" in t[2] for t in c.state.statustexts)
         c.disarm()
     finally:
         c.close()
