@@ -24,8 +24,8 @@ def sitl(tmp_path):
 
 
 def ready(m):
-    for mid in (36, 65, 0):  # SERVO_OUTPUT_RAW, RC_CHANNELS, HEARTBEAT at 50 Hz
-        set_interval(m, mid, 50)
+    for mid in (36, 65, 0):  # SERVO_OUTPUT_RAW, RC_CHANNELS, HEARTBEAT at 40 Hz
+        set_interval(m, mid, 40)  # the most ArduPilot allows at SCHED_LOOP_RATE 50
     m.set_mode("MANUAL")
     assert recv(m, "COMMAND_ACK", 5, lambda a: a.command == 176).result == 0
     assert command(m, M.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == 0
