@@ -115,6 +115,9 @@ FAILSAFE_TOLERANCE_S = 0.6
 4 Hz the session requests, plus the firmware's 50 Hz loop)."""
 
 
+UNEXPLAINED_MARK = "UNEXPLAINED"
+
+
 def reason_for(key: str) -> str | None:
     best = None
     for k, v in KNOWN_DIFFERENCES.items():
@@ -535,17 +538,28 @@ def write_markdown(path: Path, rows, fw_label: str, meta: dict) -> None:
              "VISION_POSITION_ESTIMATE) ran against the firmware (`rover-sitl --firmware`, "
              "with the project's parameter overlays) and against the emulation (`rover-sitl`). "
              "Stream rates are per second of vehicle time; rates within 20 % (or 0.5 Hz) count "
-             "as the same. The firmware is the reference: every difference has its reason.", "",
+             "as the same; failsafe times within 0.6 s. Parameter ranges are not compared: "
+             "PARAM_VALUE carries only the value and the type. The firmware is the reference: "
+             "every difference has its reason (`KNOWN_DIFFERENCES` and `PARAM_REASONS` in "
+             "`sitl_rover/conformance.py`).", "",
              f"- firmware: {fw_label}",
              f"- rows: {len(rows)}, same: {same}, different: {len(rows) - same}, "
              f"unexplained: {len(unexpl)}",
-             f"- generated: {meta.get('date')}", "",
+             f"- generated: {meta.get('date')} from commit {meta.get('commit')}", "",
              "| item | firmware | rover-sitl | same | reason of the difference |",
              "|---|---|---|---|---|"]
     for k, a, b, ok, why in rows:
         lines.append(f"| `{k}` | {_fmt(a)} | {_fmt(b)} | {'yes' if ok else 'no'} | {why} |")
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("\n".join(lines) + "\n")
+
+
+def _git_commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True,
+                              text=True, timeout=5).stdout.strip() or "?"
+    except (OSError, subprocess.SubprocessError):
+        return "?"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -586,7 +600,8 @@ def main(argv: list[str] | None = None) -> int:
     rows = compare(results["firmware"], results["rover-sitl"], prov)
     label = results["firmware"].get("autopilot_version.version", "?")
     write_markdown(Path(args.out), rows, f"{args.firmware} (flight_sw_version {label})",
-                   {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())})
+                   {"date": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+                    "commit": _git_commit()})
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1, default=str) + "\n")
     unexpl = [r for r in rows if not r[3] and r[4] == "UNEXPLAINED"]

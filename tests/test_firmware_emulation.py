@@ -70,3 +70,26 @@ def test_vision_frame_is_ned():
     assert math.isclose(enu_to_ned(0, 0, math.pi / 2).yaw_ned_rad, 0.0, abs_tol=1e-12)
     cov = pose_covariance(0.01, 0.1)
     assert len(cov) == 21 and cov[0] == 1e-4 and cov[-1] == 0.1 ** 2 and cov[1] == 0.0
+
+
+def test_conformance_compare_gives_every_difference_a_reason():
+    from sitl_rover.conformance import UNEXPLAINED_MARK, compare
+
+    fw = {"heartbeat.type": 10, "mode.5.ack": 4, "stream.default.ATTITUDE": 4.0,
+          "weird.item": 1, "params": {"RC1_MIN": [1100.0, 4], "MAVX": [1.0, 2]}}
+    emu = {"heartbeat.type": 10, "mode.5.ack": 0, "stream.default.ATTITUDE": 3.6,
+           "weird.item": 2, "params": {"RC1_MIN": [1000.0, 4], "SR0_PARAMS": [10.0, 4]}}
+    rows = {r[0]: r for r in compare(fw, emu, {"RC1_MIN": "indoor_mocap.parm"})}
+    assert rows["heartbeat.type"][3] and rows["stream.default.ATTITUDE"][3]   # within 20 %
+    assert not rows["mode.5.ack"][3] and "position" in rows["mode.5.ack"][4]
+    assert rows["weird.item"][4] == UNEXPLAINED_MARK
+    assert rows["param.value:RC1_MIN"][4] == "set at boot by indoor_mocap.parm"
+    assert "MAVm_" in rows["param.exists:SR0_PARAMS"][4]
+    assert rows["param.missing_in_emulation"][1] == 1
+
+
+def test_committed_conformance_table_has_no_unexplained_difference():
+    from tests.conftest import REPO
+
+    text = (REPO / "docs" / "ARDUPILOT_CONFORMANCE.md").read_text()
+    assert "unexplained: 0" in text and "| UNEXPLAINED |" not in text

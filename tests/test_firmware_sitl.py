@@ -70,7 +70,7 @@ def test_check_names_the_firmware_and_its_version(firmware_vehicle, tmp_path):
 
 
 def test_override_drives_the_model_and_the_firmware_failsafe_stops_it(firmware_vehicle):
-    """MANUAL, arm (retrying while the pre-arm checks settle, vision sent as a lab does),
+    """MANUAL, arm (retrying while the pre-arm checks settle, the pose sent as ODOMETRY),
     override throttle: the truth moves; then the GCS goes silent: the firmware's radio failsafe
     (no RC frame for 0.5 s; this rover has no receiver) zeroes the throttle, and after
     FS_TIMEOUT (1.5 s) more it says "Radio Failsafe" and enters HOLD (FS_ACTION 2)."""
@@ -86,7 +86,7 @@ def test_override_drives_the_model_and_the_firmware_failsafe_stops_it(firmware_v
     c = MavlinkClient(f"tcp:127.0.0.1:{port}", source_system=255)
     try:
         c.wait_heartbeat(20)
-        vis = VisionForwarder(c, rate_hz=20)
+        vis = VisionForwarder(c, mode="odometry", rate_hz=20)   # the demo sends VISION_POSITION_ESTIMATE
 
         def pump(seconds, rc=None, until=None):
             end = time.monotonic() + seconds
