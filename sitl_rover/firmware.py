@@ -34,7 +34,7 @@ import threading
 import time
 from pathlib import Path
 
-from .json_physics import ChannelMap, JsonPhysics, channel_map, parse_servo_packet
+from .json_physics import ChannelMap, JsonPhysics, PhysicsServer, channel_map
 
 REPO = Path(__file__).resolve().parent.parent
 FIRMWARE_PARM_DIR = REPO / "config" / "firmware"
@@ -87,64 +87,6 @@ def firmware_argv(firmware: Path, instance: int, files: list[Path], speedup: flo
     if udp_out is not None:
         argv += ["--serial1", f"udpclient:{udp_out[0]}:{udp_out[1]}"]
     return argv
-
-
-class PhysicsServer:
-    """The UDP side of `JsonPhysics`, run in a thread; publishes truth like `rover-sitl`."""
-
-    def __init__(self, phys: JsonPhysics, port: int, truth_hz: float, publish=None,
-                 truth_log=None):
-        self.phys, self.publish, self.truth_log = phys, publish, truth_log
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("127.0.0.1", port))
-        self.sock.settimeout(0.2)
-        self.period = 1.0 / truth_hz
-        self.next_truth = 0.0
-        self.seq = 0
-        self.errors = 0
-        self.stop = threading.Event()
-        self.thread = threading.Thread(target=self._run, name="json-physics", daemon=True)
-
-    def start(self) -> None:
-        self.thread.start()
-
-    def _run(self) -> None:
-        from rover_common.zenoh_session import encode
-        from rover_model.vehicle import IPSI, IR, IVX, IVY, IX, IY
-
-        phys, sock = self.phys, self.sock
-        while not self.stop.is_set():
-            try:
-                data, addr = sock.recvfrom(512)
-            except (socket.timeout, OSError):
-                continue
-            frame = parse_servo_packet(data)
-            if frame is None:
-                phys.rejected += 1
-                continue
-            try:
-                sock.sendto(phys.on_frame(frame), addr)
-            except OSError:
-                self.errors += 1
-            t = phys.t_s
-            if t + 1e-9 >= self.next_truth:
-                self.next_truth = max(self.next_truth + self.period, t)
-                self.seq += 1
-                try:
-                    if self.publish is not None:
-                        self.publish(encode(phys.truth_payload(self.seq, t)))
-                    if self.truth_log is not None:
-                        st, u = phys.body.state, phys.body.u
-                        self.truth_log.write(t, st[IX], st[IY], st[IPSI], u[0], u[1], vx=st[IVX],
-                                             vy=st[IVY], yaw_rate=st[IR], wheel_speed=st[6],
-                                             steer_rad=st[7])
-                except Exception:  # zenoh or disk trouble must not stop the vehicle
-                    self.errors += 1
-
-    def close(self) -> None:
-        self.stop.set()
-        self.thread.join(2.0)
-        self.sock.close()
 
 
 PREARM_BIT = 0x10000000

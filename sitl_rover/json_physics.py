@@ -221,10 +221,75 @@ def build_parser(prog: str = "rover-json-physics"):
     return ap
 
 
+class PhysicsServer:
+    """The UDP side of `JsonPhysics`, in a thread: answers every servo packet from the address it
+    came from, and publishes the truth like `rover-sitl` (at `truth_hz` of physics time)."""
+
+    def __init__(self, phys: JsonPhysics, port: int, truth_hz: float, publish=None,
+                 truth_log=None, clock_offset_s: float = 0.0):
+        import socket
+        import threading
+
+        self.phys, self.publish, self.truth_log = phys, publish, truth_log
+        self.clock_offset_s = clock_offset_s
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", port))
+        self.sock.settimeout(0.2)
+        self.period = 1.0 / truth_hz
+        self.next_truth = 0.0
+        self.seq = 0
+        self.errors = 0
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, name="json-physics", daemon=True)
+
+    def start(self) -> None:
+        self.thread.start()
+
+    def _run(self) -> None:
+        import socket
+
+        from rover_common.zenoh_session import encode
+
+        phys, sock = self.phys, self.sock
+        while not self.stop.is_set():
+            try:
+                data, addr = sock.recvfrom(512)
+            except (socket.timeout, OSError):
+                continue
+            frame = parse_servo_packet(data)
+            if frame is None:
+                phys.rejected += 1
+                continue
+            try:
+                sock.sendto(phys.on_frame(frame), addr)
+            except OSError:
+                self.errors += 1
+            t = phys.t_s
+            if t + 1e-9 >= self.next_truth:
+                self.next_truth = max(self.next_truth + self.period, t)
+                self.seq += 1
+                t += self.clock_offset_s
+                try:
+                    if self.publish is not None:
+                        self.publish(encode(phys.truth_payload(self.seq, t)))
+                    if self.truth_log is not None:
+                        st, u = phys.body.state, phys.body.u
+                        self.truth_log.write(t, st[IX], st[IY], st[IPSI], u[0], u[1], vx=st[IVX],
+                                             vy=st[IVY], yaw_rate=st[IR], wheel_speed=st[6],
+                                             steer_rad=st[7])
+                except Exception:  # zenoh or disk trouble must not stop the vehicle
+                    self.errors += 1
+
+    def close(self) -> None:
+        self.stop.set()
+        self.thread.join(2.0)
+        self.sock.close()
+
+
 def main(argv: list[str] | None = None) -> int:
     import signal
-    import socket
     import sys
+    import threading
 
     from rover_common import zenoh_session as zs
     from rover_common.config import ConfigError
@@ -243,14 +308,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, OSError) as e:
         return fail(str(e))
     port = 9002 + 10 * args.instance if args.port is None else args.port
-    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    try:
-        sock.bind(("127.0.0.1", port))
-    except OSError as e:
-        return fail(f"cannot bind UDP 127.0.0.1:{port}: {e}")
-    sock.settimeout(0.25)
     phys = JsonPhysics(vehicle, effects, ChannelMap(args.steer_servo - 1, args.throttle_servo - 1))
-
     session = pub = None
     zdesc = "off"
     if not args.no_zenoh:
@@ -265,7 +323,6 @@ def main(argv: list[str] | None = None) -> int:
                                             congestion_control=zenoh.CongestionControl.BLOCK,
                                             express=True)
         except Exception as e:
-            sock.close()
             return fail(f"cannot open zenoh session {ep}: {e}")
         zdesc = ",".join(["listen=" + zs.normalize_endpoint(e) for e in ep.listen]
                          + ["connect=" + zs.normalize_endpoint(e) for e in ep.connect])
@@ -276,55 +333,27 @@ def main(argv: list[str] | None = None) -> int:
             log = PoseLogWriter(args.truth_log, "pwm", ("vx", "vy", "yaw_rate", "wheel_speed",
                                                         "steer_rad"))
         except OSError as e:
-            sock.close()
             return fail(f"cannot write --truth-log {args.truth_log}: {e}")
-
-    stop = []
-    signal.signal(signal.SIGINT, lambda *a: stop.append(1))
-    signal.signal(signal.SIGTERM, lambda *a: stop.append(1))
+    try:
+        server = PhysicsServer(phys, port, args.truth_hz, pub.put if pub else None, log,
+                               args.clock_offset_s)
+    except OSError as e:
+        return fail(f"cannot bind UDP 127.0.0.1:{port}: {e}")
+    stop = threading.Event()
+    signal.signal(signal.SIGINT, lambda *a: stop.set())
+    signal.signal(signal.SIGTERM, lambda *a: stop.set())
     print(f"rover-json-physics ready name={args.name} udp=127.0.0.1:{port} zenoh={zdesc} "
           f"truth_key={zs.truth_key(args.name)} steer_servo={args.steer_servo} "
           f"throttle_servo={args.throttle_servo}", flush=True)
-    period = 1.0 / args.truth_hz
-    next_truth = 0.0
-    seq = 0
-    errors = 0
+    server.start()
     try:
-        while not stop:
-            try:
-                data, addr = sock.recvfrom(512)
-            except socket.timeout:
-                continue
-            except OSError:
-                continue
-            frame = parse_servo_packet(data)
-            if frame is None:
-                phys.rejected += 1
-                continue
-            try:
-                sock.sendto(phys.on_frame(frame), addr)
-            except OSError:
-                errors += 1
-            t = phys.t_s
-            if t + 1e-9 >= next_truth:
-                next_truth = max(next_truth + period, t)
-                seq += 1
-                ts = t + args.clock_offset_s
-                try:
-                    if pub is not None:
-                        pub.put(zs.encode(phys.truth_payload(seq, ts)))
-                    if log is not None:
-                        st, u = phys.body.state, phys.body.u
-                        log.write(ts, st[IX], st[IY], st[IPSI], u[0], u[1], vx=st[IVX],
-                                  vy=st[IVY], yaw_rate=st[IR], wheel_speed=st[6],
-                                  steer_rad=st[7])
-                except Exception:
-                    errors += 1
+        while not stop.wait(0.2):
+            pass
     finally:
+        server.close()
         print(f"rover-json-physics summary frames={phys.frames} repeated={phys.repeated} "
-              f"lost={phys.lost} resets={phys.resets} rejected={phys.rejected} truth={seq} "
-              f"errors={errors} t={phys.t_s:.3f}", flush=True)
-        sock.close()
+              f"lost={phys.lost} resets={phys.resets} rejected={phys.rejected} "
+              f"truth={server.seq} errors={server.errors} t={phys.t_s:.3f}", flush=True)
         if log is not None:
             log.close()
         if session is not None:
