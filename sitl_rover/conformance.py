@@ -354,11 +354,17 @@ def run_session(port: int, quick: bool = False) -> dict:
                                                     [0, 0, 0, 0, -35.3632, 149.1652, 584.0])
         out["cmd.DO_CHANGE_SPEED"] = s.command(mav.MAV_CMD_DO_CHANGE_SPEED, [1, 1.0, -1])
         out["cmd.GET_HOME_POSITION"] = s.command(mav.MAV_CMD_GET_HOME_POSITION)
+        n0 = len(s.texts)
+        out["cmd.DO_SEND_BANNER"] = s.command(mav.MAV_CMD_DO_SEND_BANNER)
+        s.pump(0.5)
+        out["banner.firmware_string"] = any(t.startswith("ArduRover V") for _, t in s.texts[n0:])
         # modes, disarmed, once the vehicle has a position (the firmware's EKF fuses the vision
         # it has been sent since the start; it refuses LOITER/RTL/SMART_RTL and "home here"
         # without one)
         out["ekf.position_known"] = False
-        if s.pump(60.0, lambda m: m.get_type() == "LOCAL_POSITION_NED") is not None:
+        # Rover's ekf_position_ok: EKF_STATUS_REPORT POS_HORIZ_ABS (16), not CONST_POS_MODE (128)
+        if s.pump(90.0, lambda m: m.get_type() == "EKF_STATUS_REPORT"
+                  and m.flags & 16 and not m.flags & 128) is not None:
             out["ekf.position_known"] = True
         out["cmd.DO_SET_HOME.current"] = s.command(mav.MAV_CMD_DO_SET_HOME, [1])
         for num in MODES:

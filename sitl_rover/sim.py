@@ -392,11 +392,17 @@ class Sitl:
     def h_PARAM_REQUEST_LIST(self, ch, m):
         if not self._for_me(m.target_system):
             return
-        ma, mi, pa = (4, 6, 0)
+        self.send_banner(ch)
+        ch.param_queue = list(range(len(self.params)))
+
+    def send_banner(self, ch) -> None:
+        """GCS_MAVLINK::send_banner: the firmware string first, then what this vehicle is."""
+        from .telemetry import FIRMWARE_VERSION
+
+        ma, mi, pa = FIRMWARE_VERSION
         self.send_text_to(ch, apm.SEV_INFO, f"ArduRover V{ma}.{mi}.{pa} (rover-sitl)")
         self.send_text_to(ch, apm.SEV_INFO, f"rover-sitl {self.name} I{self.instance} "
                                             f"{self.body.params.name}")
-        ch.param_queue = list(range(len(self.params)))
 
     def send_text_to(self, ch, severity: int, text: str) -> None:
         ch.send(mavlink.MAVLink_statustext_message(severity, text[:50].encode(), 0, 0))
@@ -598,6 +604,9 @@ class Sitl:
             if not (math.isfinite(lat) and math.isfinite(lon) and abs(lat) <= 90
                     and abs(lon) <= 180) or (lat == 0 and lon == 0):
                 return apm.FAILED
+            return apm.ACCEPTED
+        if cmd == C.MAV_CMD_DO_SEND_BANNER:
+            self.send_banner(ch)
             return apm.ACCEPTED
         if cmd == C.MAV_CMD_DO_CHANGE_SPEED:
             # Rover: only modes with a speed controller take it; none of them is emulated

@@ -64,9 +64,8 @@ def test_check_names_the_firmware_and_its_version(firmware_vehicle, tmp_path):
                        cwd=REPO, capture_output=True, text=True, timeout=60)
     assert out.exists(), r.stdout + r.stderr
     fw = json.loads(out.read_text())["firmware"]
-    text = json.dumps(fw)
-    assert "4.7" in text, text
-    assert "Rover" in text or "ArduRover" in text, text
+    assert fw["version"].startswith("4.7"), fw              # AUTOPILOT_VERSION
+    assert fw["banner"].startswith("ArduRover V4.7"), fw     # MAV_CMD_DO_SEND_BANNER
 
 
 def test_override_drives_the_model_and_the_firmware_failsafe_stops_it(firmware_vehicle):

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import re
 import sys
 import threading
 import time
@@ -39,7 +40,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args) -> int:
     from rover_common.jsonout import write_json
 
-    from .mavlink_client import MavlinkClient, MavlinkError, firmware_version
+    from .mavlink_client import MavlinkClient, MavlinkError, firmware_version, mavlink
     from .params import OPTIONAL_PARAMS, REQUIRED_PARAMS, check_params
 
     out: dict = {"vehicle_conn": args.master, "ok": False}
@@ -75,7 +76,11 @@ def run(args) -> int:
         av = c.request_autopilot_version(2.0)
         vals = c.read_params(REQUIRED_PARAMS + OPTIONAL_PARAMS + ("ARMING_CHECK", "MODE_CH", "FRAME_CLASS"), 5.0)
         rep = check_params(vals, args.source_system)
-        banner = [t for _, _, t in st.statustexts if "rover" in t.lower() or "ardu" in t.lower()]
+        c.command_long(mavlink.MAV_CMD_DO_SEND_BANNER, [], 1.0, 1)   # "ArduRover V4.7.0-dev (...)"
+        c.poll()
+        texts = [t for _, _, t in st.statustexts]
+        banner = ([t for t in texts if re.match(r"(Ardu\w+|APM:\w+) V?\d", t)]
+                  or [t for t in texts if "rover" in t.lower() or "ardu" in t.lower()])
         out["firmware"] = {"version": firmware_version(av), "banner": banner[-1] if banner else None,
                            "major_inferred": rep.firmware_major,
                            "note": ("Rover 3.x: overrides never time out; failsafe 2 s + FS_TIMEOUT"
