@@ -366,6 +366,10 @@ def run_session(port: int, quick: bool = False) -> dict:
         if s.pump(90.0, lambda m: m.get_type() == "EKF_STATUS_REPORT"
                   and m.flags & 16 and not m.flags & 128) is not None:
             out["ekf.position_known"] = True
+        # ... and the AHRS must have switched from DCM to the EKF (have_inertial_nav); the
+        # emulation has no such switch and sends no such text
+        if not any("EKF3 active" in t for _, t in s.texts):
+            s.pump(20.0, lambda m: m.get_type() == "STATUSTEXT" and "EKF3 active" in m.text)
         out["cmd.DO_SET_HOME.current"] = s.command(mav.MAV_CMD_DO_SET_HOME, [1])
         for num in MODES:
             res = s.command(mav.MAV_CMD_DO_SET_MODE, [1, num])
