@@ -19,7 +19,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -64,7 +64,7 @@ class LiveConfig:
     max_hold_s: float = field_range(0.0, None, default=10.0)
     """A safety hold lasting longer than this (vehicle time) ends the run (exit 4); 0 = never."""
     source_system: int = field_range(1, 255, default=255)
-    vision: str = "off"
+    vision: Literal["off", "vision_position_estimate", "odometry"] = "off"
     """Mocap poses to the vehicle's EKF: off, vision_position_estimate or odometry (gcs.live.vision)."""
     vision_rate_hz: float = field_range(0.0, 100.0, default=30.0)
     vehicle_params: dict = field(default_factory=dict)
