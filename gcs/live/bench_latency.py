@@ -11,8 +11,6 @@ controller + command map + MAVLink pack/send. Target: p99 < 5 ms.
 from __future__ import annotations
 
 import argparse
-import dataclasses
-import math
 import queue
 import tempfile
 import threading
@@ -50,7 +48,7 @@ def run(args) -> int:
 
     from .loop import LiveConfig, VehicleLoop, run_loops, wait_for_init
     from .mavlink_client import MavlinkClient
-    from .procs import Child, Children, command
+    from rover_common.procs import Child, Children, command
     from .runlog import TLOG_NAME
 
     tmp = Path(args.run_dir) if args.run_dir else Path(tempfile.mkdtemp(prefix="bench_latency_"))
