@@ -19,7 +19,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -28,11 +28,13 @@ from rover_common.zenoh_session import (ESTIMATE_SCHEMA, POSE_SCHEMA, TRUTH_SCHE
                                         decode, encode, estimate_key, pose_key, truth_key)
 
 from . import supervisor as sup
+from . import vision
 from .mavlink_client import ROVER_MODES, MavlinkClient, MavlinkError, mavlink
 from .params import (OPTIONAL_PARAMS, REQUIRED_PARAMS, RcCalibration, calibration_from_params,
                      check_params, neutral_rc, rc_for_servo)
 from .runlog import (EVENTS_NAME, POSE_LOG_NAME, RUN_LOG_NAME, TLOG_NAME, EventLog, RunLog,
                      open_pose_log, write_summary)
+from .stalls import StallMeter
 
 
 @dataclass(frozen=True)
@@ -63,6 +65,13 @@ class LiveConfig:
     max_hold_s: float = field_range(0.0, None, default=10.0)
     """A safety hold lasting longer than this (vehicle time) ends the run (exit 4); 0 = never."""
     source_system: int = field_range(1, 255, default=255)
+    vision: Literal["off", "vision_position_estimate", "odometry"] = "off"
+    """Mocap poses to the vehicle's EKF: off, vision_position_estimate or odometry (gcs.live.vision)."""
+    vision_rate_hz: float = field_range(0.0, 100.0, default=30.0)
+    vehicle_params: dict = field(default_factory=dict)
+    """Vehicle parameters set at start-up when they differ (the profile's lab settings)."""
+    arm_wait_s: float = field_range(0.0, 600.0, default=0.0)
+    """Retry a refused arming for this long (wall s): pre-arm checks that pass only later."""
     progress_every_s: float = field_range(0.0, None, default=2.0)
 
 
@@ -172,6 +181,13 @@ class VehicleLoop:
         self.stats: dict[str, Any] = {}
         self.param_report = None
         self.rover3 = False
+        self.vision = None
+        self.pose_last: tuple[float, float, float, float] | None = None   # (t, x, y, yaw), live page
+        self.n_inliers = 0
+        self.n_inlier_known = 0
+        self.stalls = StallMeter(cfg.control_rate_hz, cfg.safety.expected_speedup)
+        self.mcap = None   # gcs.live.mcap_log.RunMcap: run.mcap written from the logs in `finish`
+        self.label = ""   # the trial's description in plot titles (e.g. the mocap disturbance)
 
     # --- set-up ----------------------------------------------------------------------------
     def setup_vehicle(self, hb_timeout_s: float = 15.0) -> None:
@@ -194,6 +210,7 @@ class VehicleLoop:
         self.cal = calibration_from_params(vals)
         self.rover3 = rep.firmware_major == 3
         self.cmd_rc = neutral_rc(self.cal)
+        self.vision = vision.setup(self)
         if self.cfg.servo_rate_hz > 0:
             res = c.set_message_interval(mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, self.cfg.servo_rate_hz)
             if res != mavlink.MAV_RESULT_ACCEPTED:   # Rover 3.x: stream groups only
@@ -229,7 +246,8 @@ class VehicleLoop:
         c.set_mode("MANUAL")
         self.want_mode = ROVER_MODES["MANUAL"]
         self._send_rc(*neutral_rc(self.cal))
-        c.arm(force=self.cfg.arm_force)
+        vision.arm_when_ready(c, self.cfg.arm_force, self.cfg.arm_wait_s,
+                              lambda: vision.pump_poses(self), self.log)
         self.drive_wall = time.monotonic()
         self.log("MANUAL, armed: driving")
 
@@ -250,6 +268,8 @@ class VehicleLoop:
         xyz = [m.get(k) for k in ("x", "y", "yaw")]
         valid = bool(m.get("valid", True)) and all(isinstance(v, (int, float)) and not isinstance(v, bool)
                                                    and math.isfinite(v) for v in xyz)
+        if self.vision is not None:
+            self.vision.on_pose(t, *xyz, valid)
         if self.t_prev is not None and t < self.t_prev - 1e-9:
             self.n_rejected += 1   # stamps going backwards: drop (counted)
             return
@@ -258,6 +278,7 @@ class VehicleLoop:
         now = time.monotonic()
         self.sv = sup.on_frame(self.sv, t, now, valid)
         y = np.array(xyz, float) if valid else np.full(3, np.nan)
+        self.pose_last = (t, float(y[0]), float(y[1]), float(y[2]))
         if self.belief is None:
             if valid:
                 self.init_buf.append(tuple(y))
@@ -279,6 +300,10 @@ class VehicleLoop:
             self.belief, est, var, info = self.filter.step(self.belief, y, self.cmd_servo, max(dt, 1e-4))
             self.est_last, self.var_last = est, var
             self.n_estimates += 1
+            ip = info.get("inlier_prob", math.nan)
+            if math.isfinite(ip):
+                self.n_inlier_known += 1
+                self.n_inliers += ip >= 0.5
             self._publish(t, est, var, info, m.get("seq"))
         ctrl = False
         if self.phase == "drive" and control:
@@ -359,7 +384,8 @@ class VehicleLoop:
         # asks for through the autopilot's RC mapping (`rc_for_servo`). Not the last reported
         # SERVO_OUTPUT_RAW (servo1/servo3 of the run log): that report arrives at its own rate
         # (20 Hz) after the command, so sampling it at the mocap stamp lags the command by up to
-        # a report period (~25 ms measured), which a diagnosis then reads as an effect.
+        # a report period, which a diagnosis then reads as an effect
+        # (`tests/test_diagnose_live_control.py` checks that the logged command never lags).
         if self.phase == "drive" and self.sv.action != "drive":
             sp, tp = float(self.vehicle.steer_trim), float(self.vehicle.throttle_trim)  # neutral sent on hold
         else:
@@ -494,13 +520,15 @@ class VehicleLoop:
                 pass
         self.runlog.close()
         self.poselog.close()
+        if self.mcap is not None:
+            self.mcap.close()
         self.stats = self.summary()
         write_summary(self.run_dir, self.stats)
         if self.make_plots:
             try:
                 from .plots import plot_run
 
-                plot_run(self.run_dir, self.path)
+                plot_run(self.run_dir, self.path, label=self.label)
             except Exception as e:
                 self.log(f"WARNING: plots failed: {e}")
         self.log.close()
@@ -527,7 +555,8 @@ class VehicleLoop:
                                "run_dir": str(self.run_dir), "tlog": str(self.run_dir / TLOG_NAME),
                                "run_log": str(self.run_dir / RUN_LOG_NAME),
                                "pose_log": str(self.run_dir / POSE_LOG_NAME),
-                               "safety_events": [list(e) for e in self.sv.events]}
+                               "safety_events": [list(e) for e in self.sv.events],
+                               "stalls": self.stalls.summary()}
         if self.client is not None:
             res["mavlink"] = {"sent": dict(self.client.sent_counts),
                               "received": dict(self.client.state.msg_counts),
@@ -615,8 +644,9 @@ def _default_filter_params(registry, name, vehicle_name, dt, overrides):
 
 
 def run_loops(loops: list[VehicleLoop], q: queue.SimpleQueue, stop: threading.Event,
-              poll_s: float = 0.002) -> None:
-    """Drive every loop until all are done or `stop` is set (Ctrl-C / SIGTERM)."""
+              poll_s: float = 0.002, ui=None) -> None:
+    """Drive every loop until all are done or `stop` is set (Ctrl-C / SIGTERM). `ui`: a
+    `gcs.ui.hub.UiHub` serviced once per pass (never blocks)."""
     while not stop.is_set():
         active = [lp for lp in loops if lp.phase == "drive"]
         if not active:
@@ -647,13 +677,16 @@ def run_loops(loops: list[VehicleLoop], q: queue.SimpleQueue, stop: threading.Ev
                 pass
         now = time.monotonic()
         for lp in loops:
+            lp.stalls.observe(now, lp.phase == "drive")
             if lp.client is not None:
                 lp.client.poll()
             lp.tick(now)
+        if ui is not None:
+            ui.service(loops, now)
 
 
 def wait_for_init(loops: list[VehicleLoop], q: queue.SimpleQueue, stop: threading.Event,
-                  timeout_wall_s: float) -> None:
+                  timeout_wall_s: float, ui=None) -> None:
     """Feed frames until every filter is initialised (vehicles at rest, not armed yet)."""
     deadline = time.monotonic() + timeout_wall_s
     while not stop.is_set() and any(lp.belief is None for lp in loops):
@@ -672,3 +705,5 @@ def wait_for_init(loops: list[VehicleLoop], q: queue.SimpleQueue, stop: threadin
             if lp.client is not None:
                 lp.client.poll()
             lp.tick(now)
+        if ui is not None:
+            ui.service(loops, now)
