@@ -23,7 +23,6 @@ firmware run in this project does.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import os
