@@ -95,8 +95,11 @@ def _wolf_update(xm, pf, y, st, params, g, dt, xp):
     e = _resid(y, xm)
     si, _ = M.sym_inv(M.sym_add(pm, params._r6))
     c2 = params.imq_c * params.imq_c
-    w2 = c2 / (c2 + M.quad(si, *e))
-    inv = 1.0 / w2
+    q = M.quad(si, *e)
+    w2 = c2 / (c2 + q)
+    # 1 / w^2 written without the division by w^2: a residual so large that w^2 underflows to 0
+    # gives R / w^2 = inf (the observation ignored) instead of a ZeroDivisionError
+    inv = (c2 + q) / c2
     r = tuple(v * inv for v in params._r6)
     x, p, _ = _kf_r(xm, pm, e, params, r, xp)
     return x, p, st, w2, params._qnorm * g

@@ -50,6 +50,9 @@ class Info(NamedTuple):
 
     inlier_prob: np.ndarray
     q_norm: np.ndarray
+    reinit: Optional[np.ndarray] = None
+    """(B,) bool where the step's belief was not finite and was re-initialised
+    (`filters.registry`); None when the step ran without the guard."""
 
 
 @dataclass(frozen=True)
@@ -234,6 +237,8 @@ class FilterSpec:
     step: Callable[..., Any]
     algorithm: Algorithm
     doc: str = ""
+    raw_step: Optional[Callable[..., Any]] = None
+    """The unguarded step (`filters.registry.guard_step` wraps `step`); None if not wrapped."""
 
 
 def spec(name: str, title: str, alg: Algorithm, doc: str = "") -> FilterSpec:

@@ -4,17 +4,80 @@
 the thesis's tuned parameters for the thesis filters in a chapter-5 cell (Tables 5.3/5.6/5.8),
 Table 6.2's for the closed loop when no cell is given, and our single fixed set for `ekf`,
 `wolf` and `ekf_aqr`. The scenario fixes the process model, the assumed Q and R.
+
+Every registered step is guarded (`guard_step`): a belief that is not finite after a step (an
+absurd but finite observation can overflow a filter's statistics), or a step that raises an
+arithmetic error, is re-initialised row by row from the observation (or the last finite state)
+with the observation noise R as covariance and fresh statistics; `Info.reinit` marks the rows,
+so callers count and report re-initialisations. A filter's output is finite for any finite input.
 """
 from __future__ import annotations
 
 import functools
 from typing import Any, Mapping
 
+import numpy as np
+
 from . import thesis_params as T
 from .algorithms import EKF, EKF_B, EKF_B_ADP, EKF_IW, EKF_IW_ADP, WOLF
-from .core import FilterSpec, spec
+from .core import Belief, FilterSpec, Info, spec
 from .ours import OURS
 from .params import FilterParams, params_from_dict
+
+def _finite_rows(bel: Belief) -> np.ndarray:
+    """(B,) True where x and P are finite."""
+    b = bel.x.shape[0]
+    return np.isfinite(bel.x).all(axis=1) & np.isfinite(bel.P.reshape(b, -1)).all(axis=1)
+
+
+def _reinit_rows(init, bad: np.ndarray, good: Belief | None, prev: Belief, y, params) -> Belief:
+    """`good` with its `bad` rows replaced by a fresh belief at the observation (if finite), else
+    the previous state (if finite), else the origin; covariance R, statistics as at init."""
+    b = prev.x.shape[0]
+    ya = np.broadcast_to(np.asarray(y, dtype=float).reshape(-1, 3), (b, 3))
+    px = np.asarray(prev.x, dtype=float)
+    x0 = np.where(np.isfinite(ya).all(axis=1, keepdims=True), ya,
+                  np.where(np.isfinite(px).all(axis=1, keepdims=True), px, 0.0))
+    r = params.r_matrix()
+    fresh = init(x0, r if np.isfinite(r).all() else np.eye(3), params)
+    if good is None or bad.all():
+        return fresh
+    out = {}
+    for f in Belief._fields:
+        g, n = getattr(good, f), getattr(fresh, f)
+        if g is None or n is None:
+            out[f] = g
+            continue
+        m = bad.reshape((b,) + (1,) * (np.ndim(g) - 1))
+        out[f] = np.where(m, n, g)
+    return Belief(**out)
+
+
+def guard_step(fs: FilterSpec) -> FilterSpec:
+    """`fs` with its step re-initialising non-finite rows (see the module docstring)."""
+    import dataclasses
+
+    raw_step, init = fs.step, fs.init
+
+    def step(belief, y, u, dt, params):
+        try:
+            bel, info = raw_step(belief, y, u, dt, params)
+        except (ArithmeticError, ValueError):   # ZeroDivisionError, OverflowError, math domain
+            b = belief.x.shape[0]
+            bad = np.ones(b, bool)
+            bel = _reinit_rows(init, bad, None, belief, y, params)
+            nan = np.full(b, np.nan)
+            return bel, Info(nan, nan, bad)
+        ok = _finite_rows(bel)
+        if ok.all():
+            return bel, Info(info.inlier_prob, info.q_norm, ~ok)
+        bad = ~ok
+        bel = _reinit_rows(init, bad, bel, belief, y, params)
+        return bel, Info(np.where(bad, np.nan, info.inlier_prob), info.q_norm, bad)
+
+    step.__doc__ = raw_step.__doc__
+    return dataclasses.replace(fs, step=step, raw_step=raw_step)
+
 
 _SPECS = {
     "ekf": spec("ekf", "EKF", EKF, "extended Kalman filter (thesis 2.3.3)"),
@@ -26,6 +89,7 @@ _SPECS = {
     "ekf_aqr": spec("ekf_aqr", "EKF-AQR (ours)", OURS,
                     "ours: adaptive Q, isolated-outlier rejection, stale-frame recognition"),
 }
+_SPECS = {k: guard_step(v) for k, v in _SPECS.items()}
 
 THESIS_FILTERS = ("ekf", "ekf_iw", "ekf_b", "ekf_b_adp", "ekf_iw_adp")
 NAMES = tuple(_SPECS)

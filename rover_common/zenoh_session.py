@@ -1,8 +1,13 @@
 """Zenoh session set-up shared by every process (contracts section 6).
 
-Peer mode, multicast scouting off, explicit `tcp/127.0.0.1:<port>` endpoints. Payloads are UTF-8
-JSON objects with a `schema` field; `decode` turns a broken payload into a counted rejection
-instead of an exception.
+Peer mode, multicast scouting off, explicit `tcp/127.0.0.1:<port>` endpoints; `--zenoh-config FILE`
+loads a full zenoh JSON5 configuration first (TLS, authentication, access control: see
+docs/SAFETY.md and config/zenoh/), and the explicit flags then override its endpoints and mode.
+
+Payloads are UTF-8 JSON objects with a `schema` field. `decode` never raises anything but
+`PayloadError`, whose `reason` names the rejection for the counters: the size is checked before
+parsing (`MAX_PAYLOAD_BYTES`), numbers must be finite (`1e400`, `NaN`) and integers short,
+nesting is bounded, and required fields have their type.
 """
 from __future__ import annotations
 
@@ -53,38 +58,81 @@ def normalize_endpoint(ep: str) -> str:
 
 @dataclass(frozen=True)
 class ZenohEndpoints:
-    """Where a process listens and what it connects to; `mode` is peer or client."""
+    """Where a process listens and what it connects to; `mode` is peer or client (None: the
+    config file's); `config_file` a zenoh JSON5 configuration loaded first."""
 
     listen: tuple[str, ...] = ()
     connect: tuple[str, ...] = ()
-    mode: str = "peer"
+    mode: str | None = "peer"
+    config_file: str | None = None
+
+
+class ZenohConfigError(ValueError):
+    """A `--zenoh-config` file that zenoh cannot load, or a session that cannot open."""
+
+
+def make_config(ep: ZenohEndpoints):
+    """The zenoh.Config of `ep`: the file (if any), then scouting off and the explicit flags."""
+    import zenoh
+
+    if ep.config_file:
+        import os
+
+        if not os.path.isfile(ep.config_file):
+            raise ZenohConfigError(f"--zenoh-config {ep.config_file}: no such file")
+        try:
+            conf = zenoh.Config.from_file(ep.config_file)
+        except Exception as e:   # zenoh.ZError: one line naming the file
+            raise ZenohConfigError(f"--zenoh-config {ep.config_file}: "
+                                   f"{str(e).strip().splitlines()[0] if str(e).strip() else e!r}") from None
+    else:
+        conf = zenoh.Config()
+    mode = ep.mode or (None if ep.config_file else "peer")
+    if mode:
+        conf.insert_json5("mode", json.dumps(mode))
+    # never multicast on a shared lab network: every peer is named explicitly
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    if not ep.config_file:
+        conf.insert_json5("scouting/gossip/enabled", "true")
+    if ep.listen or not ep.config_file:
+        conf.insert_json5("listen/endpoints", json.dumps([normalize_endpoint(e) for e in ep.listen]))
+    if ep.connect or not ep.config_file:
+        conf.insert_json5("connect/endpoints", json.dumps([normalize_endpoint(e) for e in ep.connect]))
+    return conf
 
 
 def open_session(ep: ZenohEndpoints):
     """Open a zenoh session with multicast scouting disabled and only explicit endpoints."""
     import zenoh
 
-    conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps(ep.mode))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("scouting/gossip/enabled", "true")
-    conf.insert_json5("listen/endpoints", json.dumps([normalize_endpoint(e) for e in ep.listen]))
-    conf.insert_json5("connect/endpoints", json.dumps([normalize_endpoint(e) for e in ep.connect]))
-    return zenoh.open(conf)
+    conf = make_config(ep)
+    try:
+        return zenoh.open(conf)
+    except Exception as e:
+        msg = str(e).strip().splitlines()[0] if str(e).strip() else repr(e)
+        raise ZenohConfigError(f"cannot open the zenoh session: {msg}") from None
 
 
 def add_zenoh_args(parser) -> None:
-    """The `--zenoh-listen EP | --zenoh-connect EP` flags of contracts section 7."""
+    """The `--zenoh-listen EP | --zenoh-connect EP` flags of contracts section 7, and
+    `--zenoh-config FILE` (TLS, authentication, access control: docs/SAFETY.md)."""
     parser.add_argument("--zenoh-listen", action="append", default=[], metavar="EP",
                         help="zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable)")
     parser.add_argument("--zenoh-connect", action="append", default=[], metavar="EP",
                         help="zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
-    parser.add_argument("--zenoh-mode", choices=("peer", "client"), default="peer",
-                        help="zenoh session mode (default peer; client to use a router)")
+    parser.add_argument("--zenoh-mode", choices=("peer", "client"), default=None,
+                        help="zenoh session mode (default peer, or the --zenoh-config file's; "
+                             "client to use a router)")
+    parser.add_argument("--zenoh-config", metavar="FILE", default=None,
+                        help="zenoh JSON5 configuration loaded first (TLS, user/password, access "
+                             "control; config/zenoh/lab-*.json5); the flags above override its "
+                             "endpoints and mode")
 
 
 def endpoints_from_args(args) -> ZenohEndpoints:
-    return ZenohEndpoints(tuple(args.zenoh_listen), tuple(args.zenoh_connect), args.zenoh_mode)
+    cfg = getattr(args, "zenoh_config", None)
+    mode = getattr(args, "zenoh_mode", None) or (None if cfg else "peer")
+    return ZenohEndpoints(tuple(args.zenoh_listen), tuple(args.zenoh_connect), mode, cfg)
 
 
 def encode(obj: dict[str, Any]) -> bytes:
@@ -98,24 +146,120 @@ def encode(obj: dict[str, Any]) -> bytes:
     return json.dumps({k: fix(v) for k, v in obj.items()}, separators=(",", ":")).encode()
 
 
+MAX_PAYLOAD_BYTES = 16384
+"""Largest payload decoded (a pose or truth message is about 200 bytes); larger ones are
+rejected before any parsing, so a flood of big payloads costs a length check each."""
+
+MAX_INT_DIGITS = 20
+"""Longest integer literal accepted (a 64-bit counter has 20 digits); a 5000-digit integer is a
+rejection, not seconds of big-number arithmetic."""
+
+MAX_DEPTH = 8
+"""Deepest nesting of arrays/objects accepted (payloads are flat objects with short lists)."""
+
+
 class PayloadError(ValueError):
-    """A zenoh payload that is not the expected JSON object; counted, never fatal."""
+    """A zenoh payload that is not the expected JSON object; counted by `reason`, never fatal."""
+
+    def __init__(self, message: str, reason: str = "bad_payload"):
+        super().__init__(message)
+        self.reason = reason
 
 
-def decode(payload: bytes, schema: str, required: tuple[str, ...] = ()) -> dict[str, Any]:
-    """Parse a JSON payload and check its schema and the finite numeric `required` fields."""
+def _parse_int(text: str) -> int:
+    if len(text.lstrip("-")) > MAX_INT_DIGITS:
+        raise PayloadError(f"integer of {len(text)} digits", "number_too_long")
+    return int(text)
+
+
+def _parse_float(text: str) -> float:
+    v = float(text)
+    if not math.isfinite(v):
+        raise PayloadError(f"number {text[:40]!r} overflows to {v}", "nonfinite")
+    return v
+
+
+def _parse_constant(text: str):
+    raise PayloadError(f"{text} is not JSON", "nonfinite")
+
+
+def _max_depth(b: bytes) -> int:
+    """Nesting depth of brackets outside strings; a cheap pre-check before `json.loads`."""
+    if b.count(b"[") + b.count(b"{") <= MAX_DEPTH:
+        return 0
+    depth = top = 0
+    in_str = esc = False
+    for c in b:
+        if in_str:
+            if esc:
+                esc = False
+            elif c == 0x5C:
+                esc = True
+            elif c == 0x22:
+                in_str = False
+        elif c == 0x22:
+            in_str = True
+        elif c in (0x5B, 0x7B):
+            depth += 1
+            if depth > top:
+                top = depth
+                if top > MAX_DEPTH:
+                    return top
+        elif c in (0x5D, 0x7D):
+            depth -= 1
+    return top
+
+
+def loads(payload, max_bytes: int = MAX_PAYLOAD_BYTES) -> Any:
+    """`json.loads` of untrusted bytes; raises only `PayloadError` (with a `reason`)."""
     try:
-        obj = json.loads(bytes(payload).decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise PayloadError(f"not UTF-8 JSON: {e}") from None
+        n = len(payload)
+    except TypeError:
+        raise PayloadError("payload has no length", "bad_payload") from None
+    if n > max_bytes:
+        raise PayloadError(f"payload of {n} bytes > {max_bytes}", "too_large")
+    try:
+        b = bytes(payload)
+    except Exception as e:
+        raise PayloadError(f"unreadable payload: {e!r}", "bad_payload") from None
+    if _max_depth(b) > MAX_DEPTH:
+        raise PayloadError(f"nesting deeper than {MAX_DEPTH}", "too_deep")
+    try:
+        text = b.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise PayloadError(f"not UTF-8: {e}", "bad_json") from None
+    try:
+        return json.loads(text, parse_int=_parse_int, parse_float=_parse_float,
+                          parse_constant=_parse_constant)
+    except PayloadError:
+        raise
+    except (ValueError, RecursionError, MemoryError) as e:   # JSONDecodeError is a ValueError
+        raise PayloadError(f"not JSON: {str(e)[:80]}", "bad_json") from None
+
+
+def finite_number(v: Any) -> bool:
+    """A JSON number that is finite (bool is not a number here)."""
+    return not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
+
+
+def decode(payload: bytes, schema: str, required: tuple[str, ...] = (),
+           max_bytes: int = MAX_PAYLOAD_BYTES) -> dict[str, Any]:
+    """Parse a JSON payload and check its schema and the finite numeric `required` fields;
+    an optional `seq` must be a non-negative integer. Raises only `PayloadError`."""
+    obj = loads(payload, max_bytes)
     if not isinstance(obj, dict):
-        raise PayloadError("payload is not a JSON object")
+        raise PayloadError("payload is not a JSON object", "not_object")
     if obj.get("schema") != schema:
-        raise PayloadError(f"schema {obj.get('schema')!r} != {schema!r}")
+        s = obj.get("schema")
+        raise PayloadError(f"schema {str(s)[:40]!r} != {schema!r}", "wrong_schema")
     for k in required:
         v = obj.get(k)
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            raise PayloadError(f"field {k!r} is not a finite number: {v!r}")
+        if not finite_number(v):
+            raise PayloadError(f"field {k!r} is not a finite number: {str(v)[:40]!r}",
+                               "missing_field" if k not in obj else "bad_field")
+    seq = obj.get("seq")
+    if seq is not None and (isinstance(seq, bool) or not isinstance(seq, int) or seq < 0):
+        raise PayloadError(f"field 'seq' is not a non-negative integer: {str(seq)[:40]!r}", "bad_field")
     return obj
 
 

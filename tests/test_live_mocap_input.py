@@ -64,8 +64,11 @@ def test_bad_mocap_input_is_counted_and_estimates_published(tmp_path):
     s = json.loads(out.read_text())
     assert s["exit_reason"] == "duration reached"
     assert 5 <= s["mocap_rejected"] <= bad   # frames sent before the subscription are lost
+    by = s["mocap_rejected_by_reason"]
+    assert by.get("bad_json", 0) >= 1 and by.get("wrong_schema", 0) >= 1 and by.get("backwards", 0) >= 1
+    assert s["ok"] is True and s["mocap_conflict"] is None
     assert s["mocap_valid"] < s["mocap_frames"]
     est = [decode(p, ESTIMATE_SCHEMA, ("t", "x", "y", "yaw")) for p in got]
     assert len(est) > 30
-    e = est[-1]
+    e = [m for m in est if m["inlier_prob"] is not None][-1]   # a NaN frame's step is predict-only
     assert len(e["cov_diag"]) == 3 and 0 <= e["inlier_prob"] <= 1 and e["q_norm"] > 0

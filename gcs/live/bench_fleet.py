@@ -47,6 +47,7 @@ def run(args) -> int:
         open_session,
     )
 
+    from .mocap_input import FrameQueue
     from .loop import LiveConfig, VehicleLoop, run_loops, wait_for_init
     from .mavlink_client import MavlinkClient
     from .procs import Child, Children, command
@@ -98,7 +99,7 @@ def run(args) -> int:
                 os.nice(args.nice)
             except PermissionError:
                 print(f"bench fleet: --nice {args.nice}: not permitted; running at normal priority")
-        q: queue.SimpleQueue = queue.SimpleQueue()
+        q = FrameQueue(maxsize=256 * max(1, n))
         stop = threading.Event()
         try:
             for i, nm in enumerate(names):

@@ -48,6 +48,7 @@ def run(args) -> int:
         truth_key,
     )
 
+    from .mocap_input import FrameQueue
     from .loop import LiveConfig, VehicleLoop, run_loops, wait_for_init
     from .mavlink_client import MavlinkClient
     from .procs import Child, Children, command
@@ -107,7 +108,7 @@ def run(args) -> int:
                 time.sleep(max(0.0, nxt - time.monotonic()))
         try:
             lp.setup_vehicle()
-            q: queue.SimpleQueue = queue.SimpleQueue()
+            q = FrameQueue(maxsize=256)
             lp.attach_zenoh(q, 0)
             th = threading.Thread(target=publisher, daemon=True)
             th.start()

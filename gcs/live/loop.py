@@ -28,6 +28,7 @@ from rover_common.zenoh_session import (ESTIMATE_SCHEMA, POSE_SCHEMA, TRUTH_SCHE
                                         decode, encode, estimate_key, pose_key, truth_key)
 
 from . import supervisor as sup
+from .mocap_input import PoseIntake, SizeGate
 from .mavlink_client import ROVER_MODES, MavlinkClient, MavlinkError, mavlink
 from .params import (OPTIONAL_PARAMS, REQUIRED_PARAMS, RcCalibration, calibration_from_params,
                      check_params, neutral_rc, rc_for_servo)
@@ -133,6 +134,14 @@ class VehicleLoop:
         self.truth = _Truth()
         self.limits = cfg.safety
         self.sv = sup.start(time.monotonic())
+        # the Zenoh boundary (gcs.live.mocap_input) and the supervisor's own deadline
+        self.intake = PoseIntake(speedup=cfg.safety.expected_speedup)
+        self.gate = SizeGate()
+        self.watchdog: sup.Watchdog | None = None
+        self.rc_lock = threading.Lock()
+        self.last_tick_wall = time.monotonic()
+        self.filter_reinits = 0
+        self.internal_errors = 0
         self.phase = "setup"
         self.exit_reason = ""
         self.exit_code = 0
@@ -205,8 +214,7 @@ class VehicleLoop:
             return
         self._pub = self.zs.declare_publisher(estimate_key(self.name))
 
-        def on_pose(sample, _i=idx):
-            q.put((_i, "pose", bytes(sample.payload.to_bytes()), time.monotonic()))
+        on_pose = self.gate.pose_callback(q, idx)   # size check before any copy; bounded queue
 
         def on_truth(sample):
             try:
@@ -221,6 +229,7 @@ class VehicleLoop:
         """MANUAL, neutral overrides, arm (skipped in a dry run)."""
         self.phase = "drive"
         self.drive_wall = time.monotonic()
+        self._start_watchdog()
         if self.dry_run or self.client is None:
             self.log("dry run: not arming, no overrides will be sent")
             return
@@ -233,26 +242,50 @@ class VehicleLoop:
         self.drive_wall = time.monotonic()
         self.log("MANUAL, armed: driving")
 
+    def _start_watchdog(self) -> None:
+        def send_neutral():
+            if not self.dry_run and self.client is not None:
+                with self.rc_lock:
+                    self.client.send_rc_override(*neutral_rc(self.cal))
+
+        def request_hold():
+            if not self.dry_run and self.client is not None:
+                with self.rc_lock:
+                    self._request_mode(ROVER_MODES["HOLD"])
+
+        self.last_tick_wall = time.monotonic()
+        self.watchdog = sup.Watchdog(self.limits, override_hz=self.cfg.override_hz,
+                                     last_valid_wall=lambda: self.intake.last_valid_wall,
+                                     last_tick_wall=lambda: self.last_tick_wall,
+                                     send_neutral=send_neutral, request_hold=request_hold,
+                                     log=self.log).start()
+
     # --- per frame ------------------------------------------------------------------------
     def handle_pose(self, payload: bytes, wall_rx: float, control: bool = True) -> None:
         """One mocap frame: filter step (dt from the stamps), and, if `control` and the stamp
         crossed a control tick, the controller and an override. A burst of queued frames is
-        filtered frame by frame but controlled once, on its newest frame."""
-        self._t_deq = time.monotonic()
+        filtered frame by frame but controlled once, on its newest frame. Never raises: a bug
+        on one frame is counted (`internal_error`) and the loop goes on."""
         try:
-            m = decode(payload, POSE_SCHEMA, ("t",))
-        except PayloadError as e:
-            self.n_rejected += 1
+            self._handle_pose(payload, wall_rx, control)
+        except Exception as e:
+            self.internal_errors += 1
+            self.intake.reject("internal_error")
+            self.n_rejected = self.intake.n_rejected
+            if self.internal_errors <= 3:
+                self.log(f"WARNING: internal error on a mocap frame (counted): {e!r}")
+
+    def _handle_pose(self, payload: bytes, wall_rx: float, control: bool) -> None:
+        self._t_deq = time.monotonic()
+        fr, why = self.intake.accept(payload, wall_rx, initialising=self.belief is None)
+        self.n_rejected = self.intake.n_rejected + sum(self.gate.too_large.values())
+        if fr is None:
             if self.n_rejected <= 5:
-                self.log(f"rejected mocap payload: {e}")
+                self.log(f"rejected mocap payload: {why}")
             return
-        t = float(m["t"])
-        xyz = [m.get(k) for k in ("x", "y", "yaw")]
-        valid = bool(m.get("valid", True)) and all(isinstance(v, (int, float)) and not isinstance(v, bool)
-                                                   and math.isfinite(v) for v in xyz)
-        if self.t_prev is not None and t < self.t_prev - 1e-9:
-            self.n_rejected += 1   # stamps going backwards: drop (counted)
-            return
+        if fr.restarted:
+            self.init_buf.clear()   # the stamps restarted during initialisation: start over
+        m, t, valid, xyz = fr.msg, fr.t, fr.valid, [fr.x, fr.y, fr.yaw]
         self.n_frames += 1
         self.n_valid += valid
         now = time.monotonic()
@@ -277,6 +310,10 @@ class VehicleLoop:
         info: dict = {}
         if dt > 0 or valid:
             self.belief, est, var, info = self.filter.step(self.belief, y, self.cmd_servo, max(dt, 1e-4))
+            if info.get("reinit", 0.0) > 0:
+                self.filter_reinits += 1
+                if self.filter_reinits <= 5:
+                    self.log(f"WARNING: filter {self.cfg.filter} not finite at t={t:.3f}: re-initialised")
             self.est_last, self.var_last = est, var
             self.n_estimates += 1
             self._publish(t, est, var, info, m.get("seq"))
@@ -295,8 +332,10 @@ class VehicleLoop:
                         self.latency_split.append((self._t_deq - wall_rx, now_s - self._t_deq))
                     if len(self.latency_s) > 100000:
                         del self.latency_s[:50000]
-                    if m.get("seq") is not None:
-                        self.sent_at_seq[int(m["seq"])] = time.monotonic()
+                    if fr.seq is not None:
+                        self.sent_at_seq[fr.seq] = time.monotonic()
+                        if len(self.sent_at_seq) > 100000:
+                            self.sent_at_seq.clear()
         self._log_row(m, t, valid, y, info, {"ctrl": ctrl})
         if self.phase == "drive" and self.t_start is not None:
             el = t - self.t_start
@@ -370,6 +409,7 @@ class VehicleLoop:
     # --- periodic --------------------------------------------------------------------------
     def tick(self, now: float) -> None:
         """Safety, keep-alive overrides, GCS heartbeat, mode re-requests, progress."""
+        self.last_tick_wall = now
         c = self.client
         if c is not None:
             if c.state.heartbeats:
@@ -383,6 +423,11 @@ class VehicleLoop:
         var = (float(self.var_last[0]), float(self.var_last[1])) if self.var_last is not None else None
         vt = c.state.vehicle_time_s if c is not None else None
         self.sv, v = sup.check(self.sv, now, pos, var, self.limits, vt)
+        wd = self.watchdog
+        if not v.changed and wd is not None and wd.tripped and self.sv.action == "drive":
+            self.sv, v = sup.force_hold(self.sv, now, wd.tripped)
+        if not v.changed and self.intake.conflict and not (self.sv.latched and self.sv.action == "hold"):
+            self.sv, v = sup.force_hold(self.sv, now, self.intake.conflict, latch=True)
         if v.changed:
             self._on_verdict(v)
             self.hold_since_wall = now if v.action == "hold" else None
@@ -442,7 +487,11 @@ class VehicleLoop:
             c.conn.mav.set_mode_send(c.state.target_system, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, num)
 
     def _send_rc(self, ch1: int, ch3: int) -> None:
-        self.client.send_rc_override(ch1, ch3)
+        wd = self.watchdog
+        if wd is not None and wd.tripped and self.phase == "drive":
+            ch1, ch3 = neutral_rc(self.cal)   # the watchdog holds: nothing but neutral
+        with self.rc_lock:
+            self.client.send_rc_override(ch1, ch3)
         self.n_overrides += 1
         self.last_override_wall = time.monotonic()
 
@@ -460,7 +509,10 @@ class VehicleLoop:
         if self.phase == "done":
             return self.stats
         if self.phase != "finishing":
-            self.finish_request(self.exit_reason or "stopped")
+            # only an exit path that forgot to say why gets here: never report it as a success
+            self.finish_request(self.exit_reason or "ended without a reason (internal error)", code=1)
+        if self.watchdog is not None:
+            self.watchdog.stop()
         c = self.client
         link_ok = c is not None and c.heartbeat_age_s() < max(self.limits.wall_limit(self.limits.heartbeat_timeout_s), 0.5)
         if c is not None and not self.dry_run and self.n_overrides == 0:
@@ -527,7 +579,18 @@ class VehicleLoop:
                                "run_dir": str(self.run_dir), "tlog": str(self.run_dir / TLOG_NAME),
                                "run_log": str(self.run_dir / RUN_LOG_NAME),
                                "pose_log": str(self.run_dir / POSE_LOG_NAME),
-                               "safety_events": [list(e) for e in self.sv.events]}
+                               "safety_events": [list(e) for e in self.sv.events],
+                               "ok": self.exit_code == 0,
+                               "mocap_rejected_by_reason": {**self.intake.rejected,
+                                                            **({"too_large": sum(self.gate.too_large.values())}
+                                                               if sum(self.gate.too_large.values()) else {})},
+                               "mocap_source": self.intake.src, "mocap_conflict": self.intake.conflict or None,
+                               "mocap_init_restarts": self.intake.restarts,
+                               "filter_reinits": self.filter_reinits, "internal_errors": self.internal_errors,
+                               "watchdog": self.watchdog.stats() if self.watchdog is not None else None}
+        if self.q is not None and hasattr(self.q, "dropped"):
+            res["mocap_rejected_by_reason"]["queue_overflow"] = int(self.q.dropped)
+            res["mocap_rejected"] = int(self.n_rejected + self.q.dropped)
         if self.client is not None:
             res["mavlink"] = {"sent": dict(self.client.sent_counts),
                               "received": dict(self.client.state.msg_counts),
@@ -602,7 +665,7 @@ class _FilterRunner:
         x = np.asarray(belief.x)[0]
         P = np.asarray(belief.P)[0]
         d = info._asdict() if hasattr(info, "_asdict") else dict(info or {})
-        return belief, x.copy(), np.diag(P).copy(), {k: _f(d.get(k)) for k in ("inlier_prob", "q_norm")}
+        return belief, x.copy(), np.diag(P).copy(), {k: _f(d.get(k)) for k in ("inlier_prob", "q_norm", "reinit")}
 
 
 def _default_filter_params(registry, name, vehicle_name, dt, overrides):
@@ -625,7 +688,10 @@ def run_loops(loops: list[VehicleLoop], q: queue.SimpleQueue, stop: threading.Ev
             items = [q.get(timeout=poll_s)]
         except queue.Empty:
             items = []
-        while items:
+        # a pass has a budget: frames arriving faster than they are handled wait for the next
+        # pass, so the safety checks and keep-alives of `tick` run whatever the input rate
+        pass_end = time.monotonic() + max(poll_s, 0.02)
+        while items and time.monotonic() < pass_end:
             try:
                 while True:
                     items.append(q.get_nowait())

@@ -6,8 +6,9 @@
 Sequence: connect, wait for the HEARTBEAT, read and check the parameters the loop relies on,
 wait for mocap poses (filter initialised at rest), MANUAL, arm, then the loop until the path's
 end, `--duration-s`, a latched safety stop, Ctrl-C or SIGTERM; always: neutral, overrides
-released, disarm, logs flushed, summary written. Exit codes: 0 done, 1 set-up failed, 3 vehicle
-link lost, 4 safety stop (geofence), 130 interrupted.
+released, disarm, logs flushed, summary written. Exit codes: 0 done, 1 set-up failed or internal
+error, 2 bad arguments, 3 vehicle link lost, 4 safety stop (geofence, long hold, second pose
+publisher), 130 interrupted.
 """
 from __future__ import annotations
 
@@ -121,7 +122,10 @@ def run(args) -> int:
     from rover_common.jsonout import write_json
 
     from .loop import VehicleLoop, run_loops, wait_for_init
+    from rover_common.zenoh_session import ZenohConfigError
+
     from .mavlink_client import MavlinkClient, MavlinkError
+    from .mocap_input import FrameQueue
     from .runlog import TLOG_NAME, new_run_dir
 
     try:
@@ -158,7 +162,7 @@ def run(args) -> int:
             lp = VehicleLoop(args.name, cfg, client, run_dir, zs, dry_run=args.dry_run,
                              plots=not args.no_plots)
             lp.setup_vehicle()
-            q: queue.SimpleQueue = queue.SimpleQueue()
+            q = FrameQueue(maxsize=256)   # bounded: a flood drops the oldest frames (counted)
             lp.attach_zenoh(q, 0)
             wait_for_init([lp], q, sig.stop, cfg.first_frame_timeout_wall_s)
             if not sig.stop.is_set():
@@ -174,10 +178,18 @@ def run(args) -> int:
                 code = lp.exit_code
             else:
                 code = 1
+        except ZenohConfigError as e:
+            print(f"rover-gcs run: error: {e}", file=sys.stderr, flush=True)
+            code = 2
         except KeyboardInterrupt:
             if lp is not None:
                 lp.finish_request("interrupted (KeyboardInterrupt)", code=130)
             code = 130
+        except Exception as e:   # a bug: the summary says so (never "stopped, exit 0")
+            print(f"rover-gcs run: internal error: {e!r}", file=sys.stderr, flush=True)
+            if lp is not None:
+                lp.finish_request(f"internal error: {e!r}", code=1)
+            code = 1
         finally:
             stats = {}
             if lp is not None:

@@ -1,9 +1,17 @@
-"""Safety supervisor of the live loop: pure functions of (state, observation, limits).
+"""Safety supervisor of the live loop: pure rules, and a watchdog thread with its own deadline.
 
-Decides each loop pass whether the GCS may drive, must hold (neutral throttle, HOLD mode) or must
-stop (end the run). No I/O and no clock reads: the caller passes wall time (`time.monotonic()`
-seconds) and the mocap stamps (the bridge's clock: SITL sim seconds, or the mocap's monotonic
-clock), so the rules are unit-testable with any timeline.
+The rules (`start`, `on_frame`, `check`, `force_hold`) are pure functions of (state, observation,
+limits): each loop pass they decide whether the GCS may drive, must hold (neutral throttle, HOLD
+mode) or must stop (end the run). No I/O and no clock reads: the caller passes wall time
+(`time.monotonic()` seconds) and the mocap stamps (the bridge's clock: SITL sim seconds, or the
+mocap's monotonic clock), so the rules are unit-testable with any timeline.
+
+`Watchdog` is the imperative backstop: a thread of its own that wakes every `period_s` whatever
+the data path does (a flood, a slow filter, a stuck callback). When no valid frame has been
+processed for the mocap limit, or the loop has not ticked for `stall_s`, it trips: it sends
+neutral overrides itself at the override rate and asks for HOLD, and the loop, once it runs
+again, turns the trip into a counted hold (`force_hold`) that resumes only after a fresh run of
+good frames.
 
 Rules (issue 7, DEVELOPERS.md "Safety"):
 - mocap silent: no valid frame for more than `mocap_timeout_s`, measured both on the stamps'
@@ -173,6 +181,107 @@ def check(s: SupervisorState, now_wall: float, pos_xy: tuple[float, float] | Non
     return (replace(s, action=action, reason=reason, latched=latched, events=events,
                     good_since_stamp=good),
             Verdict(action, reason, changed))
+
+
+def force_hold(s: SupervisorState, now_wall: float, reason: str,
+               latch: bool = False) -> tuple[SupervisorState, Verdict]:
+    """Hold now for an outside reason (the watchdog's trip, a second publisher on the pose key);
+    `latch`: for the rest of the run. A resume needs a fresh run of good frames."""
+    if s.action == "stop" or (s.latched and s.action == "hold"):
+        return s, Verdict(s.action, s.reason, False)
+    changed = s.action != "hold"
+    events = s.events + ((now_wall, "hold", reason),) if changed else s.events
+    s = replace(s, action="hold", reason=reason, latched=s.latched or latch, events=events,
+                good_since_stamp=math.nan)
+    return s, Verdict("hold", reason, changed)
+
+
+class Watchdog:
+    """The supervisor's own deadline: a daemon thread that holds the rover when the data path
+    stops delivering valid frames or stops ticking, whatever it is doing meanwhile.
+
+    `last_valid_wall()` and `last_tick_wall()` read the loop's wall stamps (floats written by the
+    loop's thread); `send_neutral()` and `request_hold()` act on the vehicle (the caller makes
+    them safe to call from this thread). Trips and clears are counted in `events`."""
+
+    def __init__(self, lim: SafetyLimits, *, override_hz: float, last_valid_wall, last_tick_wall,
+                 send_neutral, request_hold, log=None, period_s: float = 0.02,
+                 stall_s: float | None = None):
+        import threading
+        import time
+
+        self.lim = lim
+        self.silence_s = max(lim.wall_limit(lim.mocap_timeout_s), 0.25) + lim.confirm_wall_s
+        self.stall_s = stall_s if stall_s is not None else max(self.silence_s, 0.5)
+        self.neutral_period_s = lim.wall_limit(1.0 / override_hz)
+        self._valid, self._tick = last_valid_wall, last_tick_wall
+        self._send, self._hold, self._log = send_neutral, request_hold, log
+        self.period_s = period_s
+        self.tripped = ""
+        self.trips = 0
+        self.neutral_sent = 0
+        self.errors = 0
+        self.events: list[tuple[float, str, str]] = []
+        self.max_late_s = 0.0
+        self._clock = time.monotonic
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="gcs-watchdog", daemon=True)
+
+    def start(self) -> "Watchdog":
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread.is_alive():
+            self._thread.join(1.0)
+
+    def verdict(self, now: float) -> str:
+        """Why the rover must be held now ("" when it need not)."""
+        gap = now - self._valid()
+        if gap > self.silence_s:
+            return f"watchdog: no valid mocap frame processed for {gap:.2f} s wall (> {self.silence_s:.2f} s)"
+        late = now - self._tick()
+        if late > self.stall_s:
+            return f"watchdog: control loop stalled for {late:.2f} s wall (> {self.stall_s:.2f} s)"
+        return ""
+
+    def _run(self) -> None:
+        last_neutral = -math.inf
+        expect = self._clock() + self.period_s
+        while not self._stop.wait(self.period_s):
+            now = self._clock()
+            self.max_late_s = max(self.max_late_s, now - expect)
+            expect = now + self.period_s
+            try:
+                why = self.verdict(now)
+                if why and not self.tripped:
+                    self.tripped = why
+                    self.trips += 1
+                    self.events.append((now, "trip", why))
+                    if self._log is not None:
+                        self._log(f"SAFETY HOLD (watchdog): {why}")
+                    self._send()
+                    self.neutral_sent += 1
+                    last_neutral = now
+                    self._hold()
+                elif why and now - last_neutral >= self.neutral_period_s:
+                    self._send()
+                    self.neutral_sent += 1
+                    last_neutral = now
+                elif not why and self.tripped:
+                    self.events.append((now, "clear", self.tripped))
+                    self.tripped = ""
+            except Exception as e:   # the watchdog never dies of a send error: count, go on
+                self.errors += 1
+                if self.errors == 1 and self._log is not None:
+                    self._log(f"WARNING: watchdog action failed: {e!r}")
+
+    def stats(self) -> dict:
+        return {"trips": self.trips, "neutral_overrides_sent": self.neutral_sent, "errors": self.errors,
+                "silence_limit_wall_s": round(self.silence_s, 4), "stall_limit_wall_s": round(self.stall_s, 4),
+                "max_late_s": round(self.max_late_s, 4),
+                "events": [list(e) for e in self.events[:100]]}
 
 
 def _outside_fence(pos_xy, lim: SafetyLimits) -> str:
