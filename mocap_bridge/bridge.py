@@ -22,7 +22,7 @@ import numpy as np
 from mocap_bridge.clocks import MonotonicClock, ReplayClock, SimClock
 from mocap_bridge.disturbances import DisturbanceConfig
 from mocap_bridge.pipeline import RoverPipeline, rover_rng
-from rover_common.zenoh_session import TRUTH_SCHEMA
+from rover_common.zenoh_session import TRUTH_SCHEMA, BoundedQueue, PayloadError, loads
 
 TRUTH = 0      # (TRUTH, name, payload bytes, recv wall)
 POSE = 1       # (POSE, name, (t, x, y, yaw, z, frame, t_capture), recv wall)
@@ -36,9 +36,9 @@ RESET_BACK_S = 1.0
 def parse_truth(payload: bytes):
     """-> (t, x, y, yaw, seq) or a rejection reason string (contracts section 6 truth)."""
     try:
-        obj = json.loads(payload)
-    except (UnicodeDecodeError, ValueError):
-        return "bad_json"
+        obj = loads(payload)   # size, nesting, finite numbers, short integers: see zenoh_session
+    except PayloadError as e:
+        return e.reason
     if not isinstance(obj, dict):
         return "not_object"
     if obj.get("schema") != TRUTH_SCHEMA:
@@ -90,7 +90,8 @@ class Bridge:
         self.inline = inline
         self.lock = threading.Lock()
         self._wake = threading.Event()
-        self.inbox = _InlineInbox(self) if inline else queue.SimpleQueue()
+        # queue mode: bounded, so a flood on the truth key cannot grow memory (oldest dropped, counted)
+        self.inbox = _InlineInbox(self) if inline else BoundedQueue(maxsize=65536)
         self.internal_errors = 0
         self.publish = publish or (lambda name, data: None)
         self.unattributed: dict[str, int] = {}
@@ -282,6 +283,9 @@ class Bridge:
         rej = tot.setdefault("rejected", {})
         for k, v in self.unattributed.items():
             rej[k] = rej.get(k, 0) + v
+        dropped = getattr(self.inbox, "dropped", 0)
+        if dropped:
+            rej["queue_overflow"] = rej.get("queue_overflow", 0) + dropped
         return {"elapsed_s": time.monotonic() - self.t_start, "source": self.source,
                 "disturbance": self.dist.name, "totals": tot, "rovers": rovers,
                 "unattributed_rejected": dict(self.unattributed),

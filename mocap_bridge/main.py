@@ -197,7 +197,13 @@ def main(argv: list[str] | None = None) -> int:
     pubs = {n: session.declare_publisher(pose_key(n), congestion_control=zenoh.CongestionControl.BLOCK,
                                          express=True) for n in names}
 
+    # `src`: this publisher's id in every pose, so the GCS tells a second publisher on the key
+    # (gcs.live.mocap_input) from this one
+    src_tail = {n: f',"src":"{session.zid()}/{pubs[n].id.eid}"}}'.encode() for n in names}
+
     def publish(name: str, data: bytes) -> None:
+        if data.endswith(b"}"):
+            data = data[:-1] + src_tail[name]
         pubs[name].put(data)
 
     bridge = Bridge(names, dist, source=cfg.source, metadata=cfg.metadata, seed=cfg.seed,

@@ -5,7 +5,7 @@ import threading
 import time
 
 from mocap_bridge.bridge import DONE, POSE, REJECT, TRUTH
-from rover_common.zenoh_session import truth_key
+from rover_common.zenoh_session import MAX_PAYLOAD_BYTES, truth_key
 
 
 def start_sitl(session, names, inbox) -> list:
@@ -16,7 +16,11 @@ def start_sitl(session, names, inbox) -> list:
     for name in names:
         def cb(sample, _n=name):
             try:
-                data = sample.payload.to_bytes()
+                pl = sample.payload
+                if len(pl) > MAX_PAYLOAD_BYTES:   # dropped on its length: no copy, no parse
+                    put((REJECT, _n, "too_large", mono()))
+                    return
+                data = pl.to_bytes()
             except Exception:  # a payload we cannot even read is a counted rejection
                 put((REJECT, _n, "bad_payload", mono()))
                 return

@@ -11,9 +11,12 @@ nesting is bounded, and required fields have their type.
 """
 from __future__ import annotations
 
+import collections
 import json
 import math
+import queue
 import socket
+import threading
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -271,3 +274,46 @@ class Counter:
 
     def inc(self, key: str, n: int = 1) -> None:
         self.counts[key] = self.counts.get(key, 0) + n
+
+
+class BoundedQueue:
+    """A bounded multi-producer queue with `queue.SimpleQueue`'s `put`/`get`/`get_nowait`.
+
+    Full: the oldest item is dropped and counted (`dropped`); a producer never blocks (a Zenoh
+    callback thread must not stall) and memory never grows past `maxsize` items."""
+
+    def __init__(self, maxsize: int = 256):
+        self.maxsize = int(maxsize)
+        self._dq: collections.deque = collections.deque()
+        self._cv = threading.Condition(threading.Lock())
+        self.dropped = 0
+        self.dropped_by_vehicle: dict[int, int] = {}
+
+    def put(self, item) -> None:
+        with self._cv:
+            if len(self._dq) >= self.maxsize:
+                old = self._dq.popleft()
+                self.dropped += 1
+                i = old[0] if isinstance(old, tuple) and old else -1
+                self.dropped_by_vehicle[i] = self.dropped_by_vehicle.get(i, 0) + 1
+            self._dq.append(item)
+            self._cv.notify()
+
+    def get(self, block: bool = True, timeout: Optional[float] = None):
+        with self._cv:
+            if not self._dq:
+                if not block:
+                    raise queue.Empty
+                self._cv.wait(timeout)
+                if not self._dq:
+                    raise queue.Empty
+            return self._dq.popleft()
+
+    def get_nowait(self):
+        return self.get(block=False)
+
+    def qsize(self) -> int:
+        return len(self._dq)
+
+    def empty(self) -> bool:
+        return not self._dq

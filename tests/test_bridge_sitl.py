@@ -223,8 +223,11 @@ def test_decimation_and_frame_drop(tmp_path):
 def test_same_seed_same_stream_and_no_debug_fields(tmp_path):
     a, _, _, _ = run_bridge(tmp_path, ["--preset", "outliers", "--seed", "7"], 300, debug=False)
     b, _, _, _ = run_bridge(tmp_path, ["--preset", "outliers", "--seed", "7"], 300, debug=False)
-    assert a["r1"] == b["r1"]
-    assert set(a["r1"][0]) == {"schema", "seq", "t", "t_capture", "x", "y", "z", "yaw", "valid"}
+    # `src` names the publishing process (the GCS's second-publisher check), the rest repeats
+    assert len({m["src"] for m in a["r1"]}) == 1 and a["r1"][0]["src"] != b["r1"][0]["src"]
+    strip = lambda ms: [{k: v for k, v in m.items() if k != "src"} for m in ms]  # noqa: E731
+    assert strip(a["r1"]) == strip(b["r1"])
+    assert set(a["r1"][0]) == {"schema", "seq", "t", "t_capture", "x", "y", "z", "yaw", "valid", "src"}
 
 
 def test_subscriber_connected_only_to_the_sitl_sees_the_poses(tmp_path):

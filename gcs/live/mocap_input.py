@@ -26,56 +26,15 @@ from __future__ import annotations
 
 import collections
 import math
-import queue
-import threading
 import time
 from dataclasses import dataclass, field
 from typing import Any, Optional
 
-from rover_common.zenoh_session import MAX_PAYLOAD_BYTES, POSE_SCHEMA, PayloadError, decode, finite_number
+from rover_common.zenoh_session import (MAX_PAYLOAD_BYTES, POSE_SCHEMA, BoundedQueue, PayloadError, decode,
+                                        finite_number)
 
 
-class FrameQueue:
-    """A bounded multi-producer queue with `queue.SimpleQueue`'s `put`/`get`/`get_nowait`.
-
-    Full: the oldest item is dropped and counted (`dropped`); a producer never blocks (a Zenoh
-    callback thread must not stall) and memory never grows past `maxsize` items."""
-
-    def __init__(self, maxsize: int = 256):
-        self.maxsize = int(maxsize)
-        self._dq: collections.deque = collections.deque()
-        self._cv = threading.Condition(threading.Lock())
-        self.dropped = 0
-        self.dropped_by_vehicle: dict[int, int] = {}
-
-    def put(self, item) -> None:
-        with self._cv:
-            if len(self._dq) >= self.maxsize:
-                old = self._dq.popleft()
-                self.dropped += 1
-                i = old[0] if isinstance(old, tuple) and old else -1
-                self.dropped_by_vehicle[i] = self.dropped_by_vehicle.get(i, 0) + 1
-            self._dq.append(item)
-            self._cv.notify()
-
-    def get(self, block: bool = True, timeout: Optional[float] = None):
-        with self._cv:
-            if not self._dq:
-                if not block:
-                    raise queue.Empty
-                self._cv.wait(timeout)
-                if not self._dq:
-                    raise queue.Empty
-            return self._dq.popleft()
-
-    def get_nowait(self):
-        return self.get(block=False)
-
-    def qsize(self) -> int:
-        return len(self._dq)
-
-    def empty(self) -> bool:
-        return not self._dq
+FrameQueue = BoundedQueue
 
 
 class SizeGate:
