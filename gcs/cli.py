@@ -10,6 +10,7 @@ import argparse
 import importlib
 import json
 import math
+import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -88,14 +89,52 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130
-    except Exception as e:  # a clear message instead of a traceback for expected failures
-        from rover_common.config import ConfigError
-        from rover_common.pose_log import LogFormatError
-
-        if isinstance(e, (ConfigError, LogFormatError, FileNotFoundError)):
-            print(f"rover-gcs {cmd}: error: {e}", file=sys.stderr)
-            return 2
+    except SystemExit:
         raise
+    except BaseException as e:  # noqa: BLE001 - every failure is one line, never a traceback
+        print(f"{prog}: error: {error_line(e)}", file=sys.stderr, flush=True)
+        if os.environ.get("ROVER_GCS_TRACEBACK"):
+            import traceback
+
+            traceback.print_exc()
+        return 2
+
+
+def error_line(e: BaseException) -> str:
+    """One line saying what went wrong with the input, for any exception a command raises.
+
+    Input errors (a missing, unreadable or non-UTF-8 file, a directory given as a file, a
+    malformed log or config, too little data, a log whose time span would not fit in memory)
+    are named as such; anything else is reported with its type so a bug is still recognisable.
+    Set ROVER_GCS_TRACEBACK=1 to also print the traceback."""
+    from rover_common.config import ConfigError
+    from rover_common.pose_log import LogFormatError
+
+    def first(msg: str) -> str:
+        lines = [ln.strip() for ln in str(msg).strip().splitlines() if ln.strip()]
+        return lines[0][:300] if lines else ""
+
+    if isinstance(e, (ConfigError, LogFormatError)):
+        return first(e) or type(e).__name__
+    if isinstance(e, UnicodeDecodeError):
+        where = f" at byte {e.start}" if e.start is not None else ""
+        return f"input is not UTF-8 text{where} ({e.encoding}: {first(e.reason)})"
+    if isinstance(e, IsADirectoryError):
+        return f"{e.filename}: is a directory, expected a file"
+    if isinstance(e, FileNotFoundError):
+        return f"{e.filename}: no such file" if e.filename else first(e)
+    if isinstance(e, PermissionError):
+        return f"{e.filename}: permission denied"
+    if isinstance(e, OSError):
+        return f"{e.filename + ': ' if e.filename else ''}{e.strerror or first(e)}"
+    if isinstance(e, MemoryError):
+        return "out of memory (a log whose time span is far larger than its rows?)"
+    if isinstance(e, KeyError) and e.args and isinstance(e.args[0], str) and " " in e.args[0]:
+        return first(e.args[0])   # registries raise KeyError("unknown filter 'x' (available: ...)")
+    if isinstance(e, (ValueError, ArithmeticError, KeyError, IndexError, TypeError, RecursionError)):
+        msg = first(e)
+        return f"{msg} ({type(e).__name__})" if msg else type(e).__name__
+    return f"{type(e).__name__}: {first(e)}"
 
 
 if __name__ == "__main__":

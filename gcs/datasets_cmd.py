@@ -11,12 +11,13 @@ import argparse
 from pathlib import Path
 
 import numpy as np
+from rover_common.cli import finite_float, int_range
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--trials", type=int, default=100)
-    parser.add_argument("--steps", type=int, default=1000)
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--trials", type=int_range(1, 100000), default=100)
+    parser.add_argument("--steps", type=int_range(1, 10**7), default=1000)
+    parser.add_argument("--seed", type=int_range(0, 2**32 - 1), default=0)
     parser.add_argument("--save", metavar="DIR", help="write each dataset as DIR/<kind>_<dist>.npz")
     parser.add_argument("--plots", metavar="DIR", help="write trajectory plots here")
 

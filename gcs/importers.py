@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rover_common.pose_log import LogFormatError, PoseLogWriter
+from rover_common.pose_log import LogFormatError, PoseLogWriter, check_span
 
 DART_COLUMNS = ("vicon time", "vicon x", "vicon y", "vicon yaw", "steering", "throttle",
                 "safety_value")
@@ -36,7 +36,12 @@ def read_dart(path: str | Path) -> dict[str, np.ndarray]:
     except OSError as e:
         raise LogFormatError(f"{p}: cannot open: {e.strerror}") from None
     with fh:
-        rows = list(csv.reader(fh))
+        try:
+            rows = list(csv.reader(fh))
+        except UnicodeDecodeError as e:
+            raise LogFormatError(f"{p}: not UTF-8 text (byte {e.start}): not a DART CSV") from None
+        except csv.Error as e:
+            raise LogFormatError(f"{p}: not a CSV file: {e}") from None
     if not rows:
         raise LogFormatError(f"{p}:1: empty file")
     header = [h.strip() for h in rows[0]]
@@ -55,6 +60,8 @@ def read_dart(path: str | Path) -> dict[str, np.ndarray]:
             cell = row[idx[c]].strip()
             try:
                 v = float(cell) if cell not in ("", "nan", "NaN") else math.nan
+                if not math.isfinite(v):
+                    v = math.nan
             except ValueError:
                 raise LogFormatError(f"{p}:{ln}: column {idx[c] + 1} ({c}): not a number: "
                                      f"{cell!r}") from None
@@ -69,8 +76,16 @@ def dart_to_pose_log(src: str | Path, dst: str | Path) -> dict:
     """Convert one DART CSV; returns a summary dict."""
     d = read_dart(src)
     t_abs = d["vicon time"]
-    order = np.argsort(t_abs, kind="stable")  # the Vicon clock is monotonic; sort defensively
+    # a row without a finite stamp cannot be placed in time: dropped and counted, never written
+    # as a NaN stamp (every tool would reject the log)
+    keep = np.flatnonzero(np.isfinite(t_abs))
+    dropped = int(t_abs.size - keep.size)
+    if keep.size < 2:
+        raise LogFormatError(f"{src}: {keep.size} rows with a finite 'vicon time' "
+                             f"({dropped} without): nothing to convert")
+    order = keep[np.argsort(t_abs[keep], kind="stable")]  # the Vicon clock is monotonic; sort defensively
     t0 = float(t_abs[order[0]])
+    check_span(t_abs[order] - t0, str(src))
     dst = Path(dst)
     extra_cols = tuple(DART_EXTRA[c] for c in DART_EXTRA if c in d)
     with PoseLogWriter(dst, "normalized", extra_cols, flush_every=1000) as w:
@@ -80,7 +95,8 @@ def dart_to_pose_log(src: str | Path, dst: str | Path) -> dict:
             ex = {DART_EXTRA[c]: float(d[c][i]) for c in DART_EXTRA if c in d}
             w.write(float(t_abs[i] - t0), float(d["vicon x"][i]), float(d["vicon y"][i]),
                     float(d["vicon yaw"][i]), float(d["steering"][i]), float(thr), **ex)
-    return {"rows": int(t_abs.size), "duration_s": float(t_abs.max() - t0), "out": str(dst)}
+    return {"rows": int(order.size), "dropped_rows": dropped,
+            "duration_s": float(t_abs[order[-1]] - t0), "out": str(dst)}
 
 
 IMPORTERS = {"dart": dart_to_pose_log}
@@ -95,7 +111,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args) -> int:
     summary = IMPORTERS[args.format](args.file, args.output)
     print(f"imported {summary['rows']} rows ({summary['duration_s']:.1f} s) from {args.file} "
-          f"-> {summary['out']} (normalized commands steer_cmd, throttle_cmd)")
+          f"-> {summary['out']} (normalized commands steer_cmd, throttle_cmd)"
+          + (f"; dropped {summary['dropped_rows']} rows without a finite stamp" if summary["dropped_rows"] else ""))
     from rover_common.jsonout import write_json
     write_json(args, summary)
     return 0

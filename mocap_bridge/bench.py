@@ -18,16 +18,16 @@ from pathlib import Path
 
 import numpy as np
 
-from rover_common.cli import POSITIVE, add_flag, finite_float
+from rover_common.cli import POSITIVE, add_flag, finite_float, int_range
 
 TARGET_POSES_S = 2000.0
 TARGET_P99_MS = 2.0
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("--poses", type=int, default=30000, help="poses per pipeline run")
-    parser.add_argument("--live-poses", type=int, default=20000, help="poses in the live burst")
-    parser.add_argument("--rovers", type=int, default=20)
+    parser.add_argument("--poses", type=int_range(1, 10**8), default=30000, help="poses per pipeline run")
+    parser.add_argument("--live-poses", type=int_range(1, 10**8), default=20000, help="poses in the live burst")
+    parser.add_argument("--rovers", type=int_range(1, 1000), default=20)
     add_flag(parser, "--rate-hz", "--rate", dest="rate", type=finite_float(0.1, 10000.0), default=120.0, help="Hz per rover in the fleet run")
     add_flag(parser, "--duration-s", "--duration", dest="duration", type=POSITIVE, default=5.0, help="fleet run length (s)")
     parser.add_argument("--quick", action="store_true", help="short runs (smoke test)")

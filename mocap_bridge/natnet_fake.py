@@ -19,6 +19,7 @@ from typing import Callable, Optional
 from mocap_bridge.frames import AxisMap, enu_to_motive
 from mocap_bridge.natnet import (NAT_CONNECT, NAT_KEEPALIVE, RigidBody, encode_frame,
                                  encode_server_info, split_packet, NatNetError)
+from rover_common.cli import finite_float, int_range
 
 
 def circle(body_id: int, t: float) -> tuple[float, float, float, float]:
@@ -114,9 +115,9 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m mocap_bridge.natnet_fake",
                                 description="fake OptiTrack Motive NatNet server on loopback")
     p.add_argument("--host", default="127.0.0.1")
-    p.add_argument("--port", type=int, default=1510)
+    p.add_argument("--port", type=int_range(0, 65535), default=1510)
     p.add_argument("--bodies", default="1", help="comma-separated rigid body ids")
-    p.add_argument("--rate", type=float, default=120.0)
+    p.add_argument("--rate", type=finite_float(0.1, 1e4), default=120.0)
     p.add_argument("--version", default="4.1", help="NatNet version to speak (e.g. 3.1, 4.1)")
     a = p.parse_args(argv)
     ver = tuple(int(v) for v in a.version.split("."))

@@ -126,9 +126,36 @@ def read_pose_log(path: str | Path) -> PoseLog:
         line = _data_line(rows, start, back[0] + 1)
         raise LogFormatError(f"{p}:{line}: column {idx['t'] + 1} (t): time goes backwards "
                              f"({t[back[0]]:.6f} -> {t[back[0] + 1]:.6f})")
+    check_span(t, p, lambda i: _data_line(rows, start, i))
     extra = {c: arr[:, i] for c, i in idx.items() if c not in POSE_COLUMNS + cmd_cols}
     return PoseLog(t, arr[:, idx["x"]], arr[:, idx["y"]], arr[:, idx["yaw"]],
                    arr[:, idx[cmd_cols[0]]], arr[:, idx[cmd_cols[1]]], units, extra, p)
+
+
+MAX_GRID_PER_ROW = 100
+"""A log's span may hold at most this many of its median steps per row (plus `MAX_GRID_EXTRA`):
+the tools resample onto a uniform grid, so memory must follow the rows, not the time span."""
+MAX_GRID_EXTRA = 1_000_000
+
+
+def check_span(t: np.ndarray, path: str = "log", line_of=None) -> None:
+    """Raise `LogFormatError` naming the largest gap when the uniform grid of `t` at its median
+    step would need far more samples than the log has rows (a gap of 1e9 s between two rows)."""
+    if t.size < 3:
+        return
+    d = np.diff(t)
+    pos = d[d > 0]
+    if pos.size == 0:
+        return
+    step = float(np.median(pos))
+    span = float(t[-1] - t[0])
+    if span / step <= MAX_GRID_PER_ROW * t.size + MAX_GRID_EXTRA:
+        return
+    k = int(np.argmax(d))
+    line = line_of(k + 1) if line_of is not None else k + 2
+    raise LogFormatError(f"{path}:{line}: column 1 (t): gap of {d[k]:.6g} s between rows (median step "
+                         f"{step:.3g} s); a span of {span:.6g} s for {t.size} rows is not one log: "
+                         f"split it at the gap")
 
 
 def _data_line(rows, start: int, i: int) -> int:

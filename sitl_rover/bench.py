@@ -19,7 +19,7 @@ import time
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from rover_common.cli import POSITIVE, add_flag, finite_float
+from rover_common.cli import POSITIVE, add_flag, finite_float, int_range
 
 TARGET_X = 50.0
 
@@ -28,14 +28,14 @@ def add_arguments(parser) -> None:
     add_flag(parser, "--duration-s", "--duration", dest="duration", type=POSITIVE, default=60.0, metavar="S",
                         help="simulated seconds per measurement (default 60)")
     add_flag(parser, "--rate-hz", "--rate", dest="rate", type=finite_float(50.0, 10000.0), default=240.0, metavar="HZ", help="physics rate")
-    parser.add_argument("--truth-hz", type=float, default=120.0, metavar="HZ")
+    parser.add_argument("--truth-hz", type=finite_float(1.0, 1e4), default=120.0, metavar="HZ")
     parser.add_argument("--vehicle", default="dcsc_rover", metavar="PROFILE")
     parser.add_argument("--effects", default=None, metavar="FILE")
     parser.add_argument("--no-zenoh", action="store_true", help="skip the Zenoh measurement")
-    parser.add_argument("--paced-speedup", type=float, default=20.0, metavar="K",
+    parser.add_argument("--paced-speedup", type=finite_float(0.01, 1000.0), default=20.0, metavar="K",
                         help="also run paced at this speedup and report the achieved real-time "
                              "factor (0 to skip)")
-    parser.add_argument("--cpu", type=int, default=None,
+    parser.add_argument("--cpu", type=int_range(0, 4096), default=None,
                         help="CPU to pin to (default: the first one allowed)")
 
 

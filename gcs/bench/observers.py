@@ -22,6 +22,7 @@ import numpy as np
 
 from filters import registry
 from filters import thesis_params as T
+from rover_common.cli import finite_float, int_range
 
 SCENARIO_DATA = {"kinematic": "kinematic", "identified_small_q": "identified",
                  "identified_large_q": "identified"}
@@ -198,19 +199,19 @@ def _run_cell(cell):
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--trials", type=int, default=100)
-    parser.add_argument("--steps", type=int, default=1000)
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--trials", type=int_range(1, 10**6), default=100)
+    parser.add_argument("--steps", type=int_range(1, 10**7), default=1000)
+    parser.add_argument("--seed", type=int_range(0, 2**32 - 1), default=0)
     parser.add_argument("--plots", default="runs/bench_observers", metavar="DIR",
                         help="box plots like thesis Fig. 5.3/5.9/5.13 go here ('' for none)")
     parser.add_argument("--filters", default=",".join(registry.names()),
                         help="comma-separated subset of filters")
     parser.add_argument("--scenarios", default=",".join(T.SCENARIOS))
-    parser.add_argument("--discrepancy-probe", type=float, default=None, metavar="SCALE",
+    parser.add_argument("--discrepancy-probe", type=finite_float(0.0, 1e6), default=None, metavar="SCALE",
                         help="also run EKF / EKF-B / EKF-B-adp on identified_small_q with the "
                              "process model's speed map scaled by SCALE (a larger discrepancy; "
                              "diagnostic for the findings, not part of the table)")
-    parser.add_argument("--workers", type=int, default=2,
+    parser.add_argument("--workers", type=int_range(1, 256), default=2,
                         help="processes over the nine cells (the machine has 2 cores)")
 
 

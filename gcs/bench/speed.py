@@ -20,6 +20,7 @@ import numpy as np
 
 from filters import registry
 from filters.params import FilterParams
+from rover_common.cli import finite_float, int_range
 
 
 class FilterpyBicycleEKF:
@@ -164,11 +165,11 @@ def time_filterpy(ys, u, repeats: int) -> tuple[float, float]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--steps", type=int, default=2000, help="single-filter steps per run")
-    parser.add_argument("--batched-steps", type=int, default=300, help="batched steps per run")
-    parser.add_argument("--trials", type=int, default=100, help="batch size B")
-    parser.add_argument("--repeats", type=int, default=3, help="best of this many runs")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--steps", type=int_range(1, 10**8), default=2000, help="single-filter steps per run")
+    parser.add_argument("--batched-steps", type=int_range(1, 10**8), default=300, help="batched steps per run")
+    parser.add_argument("--trials", type=int_range(1, 10**6), default=100, help="batch size B")
+    parser.add_argument("--repeats", type=int_range(1, 1000), default=3, help="best of this many runs")
+    parser.add_argument("--seed", type=int_range(0, 2**32 - 1), default=0)
 
 
 def run(args) -> int:

@@ -32,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from rover_common.cli import POSITIVE, add_flag
+from rover_common.cli import POSITIVE, add_flag, finite_float, int_range
 
 DISTURBANCES = ("gaussian", "outliers", "packet_loss")
 THESIS_FILTERS = ("ekf", "ekf_iw", "ekf_b", "ekf_b_adp", "ekf_iw_adp")
@@ -54,11 +54,11 @@ ADAPTIVE = ("ekf_b_adp", "ekf_iw_adp")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--trials", type=int, default=20, help="seeded trials per cell (default 20)")
+    p.add_argument("--trials", type=int_range(1, 10**6), default=20, help="seeded trials per cell (default 20)")
     p.add_argument("--plots", default="runs/bench_tracking", metavar="DIR",
                    help="directory for the figures (default runs/bench_tracking/)")
     p.add_argument("--no-plots", action="store_true", help="skip the figures")
-    p.add_argument("--seed", type=int, default=0, help="base seed of the noise draws")
+    p.add_argument("--seed", type=int_range(0, 2**32 - 1), default=0, help="base seed of the noise draws")
     p.add_argument("--path", default="winding", help="path spec (gcs.paths.make_path)")
     p.add_argument("--filters", default=None,
                    help="comma list (default: every registered filter)")

@@ -22,17 +22,18 @@ from rover_model.vehicle import load_vehicle
 
 from . import core, synth
 from .data import prepare
+from rover_common.cli import finite_float, int_range
 
 TARGETS = {"top1_single": 0.90, "fp_none": 0.05, "shrink_when_correct_pct": 60.0, "pair_both": 0.70}
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--per-class", type=int, default=1, help="logs per single-effect class (default 1)")
-    p.add_argument("--none", type=int, default=None, help="logs without effect (default 2*per-class)")
-    p.add_argument("--pairs", type=int, default=2, help="logs with two random effects (default 2)")
-    p.add_argument("--duration", type=float, default=90.0, help="log length in s (default 90)")
+    p.add_argument("--per-class", type=int_range(0, 1000), default=1, help="logs per single-effect class (default 1)")
+    p.add_argument("--none", type=int_range(0, 1000), default=None, help="logs without effect (default 2*per-class)")
+    p.add_argument("--pairs", type=int_range(0, 1000), default=2, help="logs with two random effects (default 2)")
+    p.add_argument("--duration", type=finite_float(1.0, 1e5), default=90.0, help="log length in s (default 90)")
     p.add_argument("--vehicle", default="dcsc_rover", help="vehicle profile (default dcsc_rover)")
-    p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--seed", type=int_range(0, 2**32 - 1), default=1)
     p.add_argument("--effects", default=None, help="comma list: only these single-effect classes")
     p.add_argument("--logs", default=None, metavar="DIR",
                    help="instead of generating logs: diagnose every DIR/*.csv pose log that has a DIR/<name>.json "

@@ -24,16 +24,18 @@ from .data import prepare_log
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from rover_common.cli import finite_float, int_range
+
     p.add_argument("log", help="pose log (contracts section 5, or a raw DART CSV) to identify on")
     p.add_argument("--vehicle", default=None,
                    help="vehicle profile name or YAML (default: dcsc_rover; for normalized logs dart_jetracer, "
                         "else gcs/diagnose/dart_guess.yaml)")
     p.add_argument("--validate", default=None, help="held-out log (default: every third 20 s block of LOG)")
     p.add_argument("--report", default=None, help="directory for the HTML/PNG report")
-    p.add_argument("--horizon", type=float, default=2.0, help="k-step prediction horizon in s (default 2)")
-    p.add_argument("--dt", type=float, default=None, help="model grid step in s (default 0.05 or the log's)")
+    p.add_argument("--horizon", type=finite_float(0.01, 1e4), default=2.0, help="k-step prediction horizon in s (default 2)")
+    p.add_argument("--dt", type=finite_float(1e-4, 10.0), default=None, help="model grid step in s (default 0.05 or the log's)")
     p.add_argument("--effects", default=None, help="comma list of effects to test (default: all)")
-    p.add_argument("--seed", type=int, default=0, help="bootstrap seed")
+    p.add_argument("--seed", type=int_range(0, 2**32 - 1), default=0, help="bootstrap seed")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     add_jobs_argument(p)
 

@@ -19,20 +19,20 @@ from pathlib import Path
 
 import numpy as np
 
-from rover_common.cli import POSITIVE, add_flag, finite_float
+from rover_common.cli import POSITIVE, add_flag, finite_float, int_range
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--rovers", type=int, default=10, help="number of SITL rovers (default 10)")
+    p.add_argument("--rovers", type=int_range(1, 200), default=10, help="number of SITL rovers (default 10)")
     add_flag(p, "--duration-s", "--duration", dest="duration", type=POSITIVE, default=20.0, help="seconds of driving (default 20)")
     p.add_argument("--filter", default="ekf_aqr")
     p.add_argument("--controller", default="stanley")
     p.add_argument("--preset", default="outliers", help="bridge disturbance preset (default outliers)")
-    p.add_argument("--deadline-ms", type=float, default=100.0,
+    p.add_argument("--deadline-ms", type=finite_float(0.1, 1e5), default=100.0,
                    help="frame-to-override deadline (ms; default one 10 Hz control period)")
     add_flag(p, "--sitl-rate-hz", "--sitl-rate", dest="sitl_rate", type=finite_float(50.0, 10000.0), default=100.0, help="SITL physics rate (Hz, default 100)")
     p.add_argument("--run-dir", metavar="DIR", help="keep the logs here (default: a temp dir)")
-    p.add_argument("--nice", type=int, default=0, metavar="N",
+    p.add_argument("--nice", type=int_range(0, 19), default=0, metavar="N",
                    help="change this GCS process's niceness by N (negative = higher priority, needs "
                         "privileges), as a real-time GCS host would; default 0")
 

@@ -21,15 +21,15 @@ from pathlib import Path
 
 import numpy as np
 
-from rover_common.cli import add_flag, finite_float
+from rover_common.cli import add_flag, finite_float, int_range
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--frames", type=int, default=600, help="frames to time (default 600)")
+    p.add_argument("--frames", type=int_range(1, 10**7), default=600, help="frames to time (default 600)")
     add_flag(p, "--rate-hz", "--rate", dest="rate", type=finite_float(0.1, 1000.0), default=20.0, help="mocap = control rate, Hz (default 20)")
     p.add_argument("--filter", default="ekf_b_adp")
     p.add_argument("--controller", default="stanley")
-    p.add_argument("--warmup", type=int, default=20, help="frames not counted at the start")
+    p.add_argument("--warmup", type=int_range(0, 10**6), default=20, help="frames not counted at the start")
     p.add_argument("--run-dir", metavar="DIR", help="keep the run logs here (default: a temp dir)")
 
 

@@ -11,13 +11,14 @@ Exit 0 when `rover-gcs run` would accept the vehicle, 1 otherwise.
 from __future__ import annotations
 
 import argparse
+import collections
 import math
 import sys
 import threading
 import time
 
 from rover_common.cli import SPEEDUP, add_flag, finite_float, int_range
-from rover_common.zenoh_session import (POSE_SCHEMA, PayloadError, add_zenoh_args, decode,
+from rover_common.zenoh_session import (MAX_PAYLOAD_BYTES, POSE_SCHEMA, PayloadError, add_zenoh_args, decode,
                                         endpoints_from_args, open_session, pose_key)
 
 
@@ -44,7 +45,7 @@ def run(args) -> int:
 
     out: dict = {"vehicle_conn": args.master, "ok": False}
     zs = None
-    frames: list[tuple[float, float, bool]] = []
+    frames: collections.deque = collections.deque(maxlen=100_000)   # bounded under a flood
     lock = threading.Lock()
     sub = None
     if args.zenoh_connect or args.zenoh_listen:
@@ -53,6 +54,8 @@ def run(args) -> int:
         def on_pose(sample):
             now = time.monotonic()
             try:
+                if len(sample.payload) > MAX_PAYLOAD_BYTES:
+                    raise PayloadError("too large", "too_large")
                 m = decode(bytes(sample.payload.to_bytes()), POSE_SCHEMA, ("t",))
                 ok = bool(m.get("valid", True)) and all(isinstance(m.get(k), (int, float)) and
                                                        math.isfinite(m.get(k)) for k in ("x", "y", "yaw"))
@@ -66,6 +69,11 @@ def run(args) -> int:
         c = MavlinkClient(args.master, tlog=None, source_system=args.source_system, baud=args.baud)
     except MavlinkError as e:
         print(f"rover-gcs check: error: {e}", file=sys.stderr)
+        # the zenoh session's threads would keep the process alive: close it on every exit path
+        if sub is not None:
+            sub.undeclare()
+        if zs is not None:
+            zs.close()
         return 1
     try:
         st = c.wait_heartbeat(args.timeout)

@@ -21,7 +21,7 @@ import threading
 import time
 from pathlib import Path
 
-from rover_common.cli import POSITIVE, SPEEDUP, add_flag, finite_float, int_range
+from rover_common.cli import NON_NEGATIVE, SPEEDUP, add_flag, finite_float, int_range
 from rover_common.config import ConfigError
 from rover_common.zenoh_session import ZenohEndpoints, add_zenoh_args, endpoints_from_args, open_session
 
@@ -43,8 +43,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                                   "figure8, FILE.csv, FILE.yaml")
     p.add_argument("--filter", help="filter name (ekf, ekf_iw, ekf_b, ekf_b_adp, ekf_iw_adp, wolf, ekf_aqr)")
     p.add_argument("--controller", help="pure_pursuit | stanley | stanley_robust")
-    add_flag(p, "--duration-s", "--duration", dest="duration", type=POSITIVE, metavar="S",
-             help="stop after S seconds of mocap time (default: the path's end)")
+    add_flag(p, "--duration-s", "--duration", dest="duration", type=NON_NEGATIVE, metavar="S",
+             help="stop after S seconds of mocap time (0 or default: the path's end)")
     p.add_argument("--speedup", type=SPEEDUP, metavar="K",
                    help="expected vehicle clock speedup (SITL --speedup), scales wall-time limits "
                         "(default 1)")
@@ -81,6 +81,7 @@ def build_config(args):
         if v is not None:
             over[k] = v
     cfg = dataclasses.replace(cfg, **over)
+    _check_names(cfg)
     s_over: dict = {}
     if getattr(args, "speedup", None):
         s_over["expected_speedup"] = float(args.speedup)
@@ -93,6 +94,18 @@ def build_config(args):
     if getattr(args, "quiet", False):
         cfg = dataclasses.replace(cfg, progress_every_s=0.0)
     return cfg, prof
+
+
+def _check_names(cfg) -> None:
+    """Unknown filter or controller names are a one-line error listing the known ones."""
+    from filters import registry
+
+    from gcs import controllers as ctl
+
+    if cfg.filter not in registry.names():
+        raise ConfigError(f"unknown filter {cfg.filter!r} (available: {', '.join(registry.names())})")
+    if cfg.controller not in ctl.CONTROLLERS:
+        raise ConfigError(f"unknown controller {cfg.controller!r} (available: {', '.join(ctl.CONTROLLERS)})")
 
 
 class _Signals:

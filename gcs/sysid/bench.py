@@ -16,14 +16,15 @@ from rover_model.vehicle import SYSID_PARAMS, load_vehicle
 from . import core
 from .preprocess import prepare_arrays
 from .synthetic import TRUTH_OVERRIDES, make_log
+from rover_common.cli import finite_float, int_range
 
 
 def add_arguments(p) -> None:
-    p.add_argument("--duration", type=float, default=200.0, help="log length (s)")
-    p.add_argument("--rate", type=float, default=50.0, help="log rate (Hz)")
-    p.add_argument("--seed", type=int, default=7)
-    p.add_argument("--segment-s", type=float, default=core.DEFAULT_SEGMENT_S)
-    p.add_argument("--max-nfev", type=int, default=40)
+    p.add_argument("--duration", type=finite_float(1.0, 1e5), default=200.0, help="log length (s)")
+    p.add_argument("--rate", type=finite_float(0.1, 1e4), default=50.0, help="log rate (Hz)")
+    p.add_argument("--seed", type=int_range(0, 2**32 - 1), default=7)
+    p.add_argument("--segment-s", type=finite_float(0.05, 1e4), default=core.DEFAULT_SEGMENT_S)
+    p.add_argument("--max-nfev", type=int_range(1, 100000), default=40)
 
 
 def run(args) -> int:

@@ -19,6 +19,8 @@ from . import core, report
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from rover_common.cli import finite_float, int_range
+
     p.add_argument("log", help="pose log CSV (contracts section 5)")
     p.add_argument("--vehicle", default="dcsc_rover", help="profile name or YAML path")
     p.add_argument("--effects", default=None, help="effects YAML held fixed during the fit")
@@ -31,11 +33,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--fit-effects", default="", help="extra Effects fields to fit, e.g. delay_s")
     p.add_argument("--profile-guess", action="store_true",
                    help="start from the profile's values instead of the thesis initial guesses")
-    p.add_argument("--segment-s", type=float, default=core.DEFAULT_SEGMENT_S, help="multiple-shooting segment length (s)")
-    p.add_argument("--dt", type=float, default=None, help="model step (s); default from the log")
+    p.add_argument("--segment-s", type=finite_float(0.05, 1e4), default=core.DEFAULT_SEGMENT_S, help="multiple-shooting segment length (s)")
+    p.add_argument("--dt", type=finite_float(1e-4, 10.0), default=None, help="model step (s); default from the log")
     p.add_argument("--loss", default="soft_l1", choices=("soft_l1", "huber", "linear", "cauchy"))
-    p.add_argument("--max-nfev", type=int, default=60)
-    p.add_argument("--horizon-s", type=float, default=1.0, help="k-step-ahead horizon")
+    p.add_argument("--max-nfev", type=int_range(1, 100000), default=60)
+    p.add_argument("--horizon-s", type=finite_float(0.01, 1e4), default=1.0, help="k-step-ahead horizon")
 
 
 def _progress(msg: str) -> None:
