@@ -153,3 +153,82 @@ def test_silence_needs_confirmation():
     assert v.action == "drive"
     s, v = sup.check(s, 3.24, None, None, L)
     assert v.action == "hold"
+
+
+def test_force_hold_counts_and_needs_fresh_good_frames():
+    L = lim()
+    s = feed(sup.start(0.0), 0.0, 2.0, 0.1, 0.0)
+    s, v = sup.force_hold(s, 2.0, "watchdog: test")
+    assert v.action == "hold" and v.changed and s.events[-1][1:] == ("hold", "watchdog: test")
+    s, v2 = sup.force_hold(s, 2.05, "watchdog: test")
+    assert not v2.changed                                   # one event per hold, not per call
+    s, v = sup.check(s, 2.1, (0.0, 0.0), (1e-3, 1e-3), L)
+    assert v.action == "hold"                               # no good run of frames since
+    s = feed(s, 2.1, 2.6, 0.1, 2.1)
+    s, v = sup.check(s, 2.6, (0.0, 0.0), (1e-3, 1e-3), L)
+    assert v.action == "drive" and v.changed
+
+
+def test_force_hold_latched_stays():
+    L = lim()
+    s = feed(sup.start(0.0), 0.0, 1.0, 0.1, 0.0)
+    s, v = sup.force_hold(s, 1.0, "second publisher", latch=True)
+    s = feed(s, 1.0, 3.0, 0.1, 1.0)
+    s, v = sup.check(s, 3.0, (0.0, 0.0), (1e-3, 1e-3), L)
+    assert v.action == "hold" and s.latched
+
+
+def _wait(pred, timeout_s):
+    import time
+
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(0.005)
+    return pred()
+
+
+def test_watchdog_holds_on_its_own_deadline_and_clears():
+    """The data path is stuck (no valid frame is processed, nobody ticks): the watchdog thread
+    still trips within its limit, sends neutral at the override rate, and clears afterwards."""
+    import time
+
+    L = lim(mocap_timeout_s=0.1, confirm_wall_s=0.0)
+    now = time.monotonic()
+    stamps = {"valid": now, "tick": now}
+    sent, holds = [], []
+    wd = sup.Watchdog(L, override_hz=50.0, last_valid_wall=lambda: stamps["valid"],
+                      last_tick_wall=lambda: stamps["tick"], send_neutral=lambda: sent.append(time.monotonic()),
+                      request_hold=lambda: holds.append(1), period_s=0.01, stall_s=10.0).start()
+    try:
+        t0 = time.monotonic()
+        assert _wait(lambda: bool(wd.tripped), 2.0)
+        waited = time.monotonic() - t0
+        assert waited >= wd.silence_s * 0.9 and waited < wd.silence_s + 0.5
+        assert "no valid mocap frame" in wd.tripped and holds == [1]
+        assert _wait(lambda: len(sent) >= 5, 2.0)
+        stamps["valid"] = time.monotonic() + 100.0          # frames flow again
+        assert _wait(lambda: not wd.tripped, 1.0)
+        assert wd.trips == 1 and [e[1] for e in wd.events] == ["trip", "clear"]
+    finally:
+        wd.stop()
+
+
+def test_watchdog_trips_on_a_stalled_loop_and_survives_send_errors():
+    import time
+
+    L = lim(mocap_timeout_s=1.0)
+    far = time.monotonic() + 1e6
+    stamps = {"tick": time.monotonic()}
+
+    def boom():
+        raise OSError("link down")
+
+    wd = sup.Watchdog(L, override_hz=10.0, last_valid_wall=lambda: far, last_tick_wall=lambda: stamps["tick"],
+                      send_neutral=boom, request_hold=lambda: None, period_s=0.01, stall_s=0.1).start()
+    try:
+        assert _wait(lambda: bool(wd.tripped), 2.0) and "stalled" in wd.tripped
+        assert _wait(lambda: wd.errors >= 1, 1.0) and wd._thread.is_alive()
+    finally:
+        wd.stop()

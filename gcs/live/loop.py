@@ -417,6 +417,8 @@ class VehicleLoop:
             if now - self.last_hb_sent_wall >= 1.0 / self.cfg.heartbeat_hz:
                 self.last_hb_sent_wall = now
                 c.send_heartbeat()
+        else:
+            self.sv = sup.on_heartbeat(self.sv, now)   # no vehicle link (--master none): none to lose
         if self.phase not in ("drive",):
             return
         pos = (float(self.est_last[0]), float(self.est_last[1])) if self.est_last is not None else None
