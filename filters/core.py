@@ -52,7 +52,7 @@ class Info(NamedTuple):
     q_norm: np.ndarray
     reinit: Optional[np.ndarray] = None
     """(B,) bool where the step's belief was not finite and was re-initialised
-    (`filters.registry`); None when the step ran without the guard."""
+    (`filters.registry`); None when no row was."""
 
 
 @dataclass(frozen=True)

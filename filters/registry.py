@@ -8,8 +8,8 @@ Table 6.2's for the closed loop when no cell is given, and our single fixed set 
 Every registered step is guarded (`guard_step`): a belief that is not finite after a step (an
 absurd but finite observation can overflow a filter's statistics), or a step that raises an
 arithmetic error, is re-initialised row by row from the observation (or the last finite state)
-with the observation noise R as covariance and fresh statistics; `Info.reinit` marks the rows,
-so callers count and report re-initialisations. A filter's output is finite for any finite input.
+with the observation noise R as covariance and fresh statistics; `Info.reinit` marks the rows
+(None when nothing was re-initialised), so callers count and report re-initialisations. A filter's output is finite for any finite input.
 """
 from __future__ import annotations
 
@@ -68,9 +68,13 @@ def guard_step(fs: FilterSpec) -> FilterSpec:
             bel = _reinit_rows(init, bad, None, belief, y, params)
             nan = np.full(b, np.nan)
             return bel, Info(nan, nan, bad)
-        ok = _finite_rows(bel)
+        # fast path: the sum of finite entries minus itself is 0; inf - inf and NaN are NaN
+        tot = float(bel.x.sum()) + float(bel.P.sum())
+        if tot - tot == 0.0:
+            return bel, info
+        ok = _finite_rows(bel)   # a sum can overflow on huge finite entries: check exactly
         if ok.all():
-            return bel, Info(info.inlier_prob, info.q_norm, ~ok)
+            return bel, info
         bad = ~ok
         bel = _reinit_rows(init, bad, bel, belief, y, params)
         return bel, Info(np.where(bad, np.nan, info.inlier_prob), info.q_norm, bad)

@@ -51,7 +51,7 @@ def test_batched_rows_reinitialise_alone(params, name, y, row):
         bel2, info = sp.step(bel, ys, np.array([1500.0, 1500.0]), 0.1, p)
     assert np.isfinite(bel2.x).all() and np.isfinite(bel2.P).all()
     others = np.arange(4) != row
-    assert not info.reinit[others].any()
+    assert info.reinit is None or not info.reinit[others].any()
 
 
 @pytest.mark.parametrize("name", ["ekf_b_adp", "ekf_iw", "ekf_iw_adp", "wolf"])
@@ -61,10 +61,10 @@ def test_absurd_pose_is_counted_and_recovered(params, name):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         bel, info = sp.step(bel, np.array([[1e155, 0.0, 0.0]]), np.array([1500.0, 1500.0]), 0.1, p)
-        n = int(info.reinit.sum())
+        n = int(info.reinit.sum()) if info.reinit is not None else 0
         for _ in range(5):
             bel, info = sp.step(bel, np.array([[0.01, 0.0, 0.0]]), np.array([1500.0, 1500.0]), 0.1, p)
-            n += int(info.reinit.sum())
+            n += int(info.reinit.sum()) if info.reinit is not None else 0
     assert n >= 1                                     # the non-finite belief was re-initialised
     assert abs(bel.x[0, 0] - 0.01) < 0.1 and np.isfinite(bel.P).all()
 
@@ -76,4 +76,4 @@ def test_guard_leaves_finite_steps_unchanged(params):
         y, uu = np.array([[0.02, -0.01, 0.05]]), np.array([1600.0, 1550.0])
         a, ia = sp.step(bel, y, uu, 0.1, p)
         b, ib = sp.raw_step(bel, y, uu, 0.1, p)
-        assert np.array_equal(a.x, b.x) and np.array_equal(a.P, b.P) and not ia.reinit.any()
+        assert np.array_equal(a.x, b.x) and np.array_equal(a.P, b.P) and ia.reinit is None
