@@ -26,7 +26,8 @@ from mocap_bridge.config import (BridgeConfig, NatNetConfig, RoverEntry, load_co
 from mocap_bridge.disturbances import PRESETS
 from rover_common.cli import ArgumentParser, add_flag, finite_float, int_range
 from rover_common.config import ConfigError
-from rover_common.zenoh_session import add_zenoh_args, endpoints_from_args, open_session, pose_key
+from rover_common.zenoh_session import (ZenohConfigError, add_zenoh_args, endpoints_from_args, open_session,
+                                        pose_key)
 
 DEFAULT_NAME = "rover1"
 
@@ -192,7 +193,11 @@ def main(argv: list[str] | None = None) -> int:
         # zenoh peers do not forward for each other: a subscriber that only connects to the SITL
         # reaches us through gossip + autoconnect, which needs a listener here
         eps = replace(eps, listen=("tcp/127.0.0.1:0",))
-    session = open_session(eps)
+    try:
+        session = open_session(eps)
+    except ZenohConfigError as e:
+        print(f"mocap-bridge: error: {e}", file=sys.stderr)
+        return 2
     import zenoh
     pubs = {n: session.declare_publisher(pose_key(n), congestion_control=zenoh.CongestionControl.BLOCK,
                                          express=True) for n in names}

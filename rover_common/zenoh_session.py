@@ -86,8 +86,7 @@ def make_config(ep: ZenohEndpoints):
         try:
             conf = zenoh.Config.from_file(ep.config_file)
         except Exception as e:   # zenoh.ZError: one line naming the file
-            raise ZenohConfigError(f"--zenoh-config {ep.config_file}: "
-                                   f"{str(e).strip().splitlines()[0] if str(e).strip() else e!r}") from None
+            raise ZenohConfigError(f"--zenoh-config {ep.config_file}: {_one_line(e)}") from None
     else:
         conf = zenoh.Config()
     mode = ep.mode or (None if ep.config_file else "peer")
@@ -112,8 +111,18 @@ def open_session(ep: ZenohEndpoints):
     try:
         return zenoh.open(conf)
     except Exception as e:
-        msg = str(e).strip().splitlines()[0] if str(e).strip() else repr(e)
-        raise ZenohConfigError(f"cannot open the zenoh session: {msg}") from None
+        where = f" (--zenoh-config {ep.config_file})" if ep.config_file else ""
+        raise ZenohConfigError(f"cannot open the zenoh session{where}: {_one_line(e)}") from None
+
+
+def _one_line(e: BaseException, limit: int = 240) -> str:
+    """A zenoh error (multi-line, with a Rust source location) as one line."""
+    import re
+
+    text = " ".join(part.strip(" |") for part in str(e).splitlines() if part.strip(" |"))
+    text = re.sub(r" at /\S+\.rs:\d+\.?", "", text)
+    text = re.sub(r"\s+", " ", text).strip()
+    return (text or repr(e))[:limit]
 
 
 def add_zenoh_args(parser) -> None:

@@ -189,7 +189,7 @@ def _run(args) -> int:
     zenoh_desc = "off"
     if not args.no_zenoh:
         ep = zs.endpoints_from_args(args)
-        if not ep.listen and not ep.connect:
+        if not ep.listen and not ep.connect and not ep.config_file:
             ep = zs.ZenohEndpoints(listen=(f"tcp/127.0.0.1:{7447 + 10 * args.instance}",),
                                    mode=ep.mode)
         try:
