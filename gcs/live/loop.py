@@ -426,8 +426,13 @@ class VehicleLoop:
         vt = c.state.vehicle_time_s if c is not None else None
         self.sv, v = sup.check(self.sv, now, pos, var, self.limits, vt)
         wd = self.watchdog
+        trips = wd.take_trips() if wd is not None else 0
         if not v.changed and wd is not None and wd.tripped and self.sv.action == "drive":
             self.sv, v = sup.force_hold(self.sv, now, wd.tripped)
+            trips -= 1
+        if trips > 0 and self.sv.action == "drive":   # a watchdog hold that cleared before this tick
+            self.hold_events += trips
+            self.log(f"SAFETY HOLD (watchdog, {trips}x, already cleared): the loop was late")
         if not v.changed and self.intake.conflict and not (self.sv.latched and self.sv.action == "hold"):
             self.sv, v = sup.force_hold(self.sv, now, self.intake.conflict, latch=True)
         if v.changed:
@@ -515,6 +520,7 @@ class VehicleLoop:
             self.finish_request(self.exit_reason or "ended without a reason (internal error)", code=1)
         if self.watchdog is not None:
             self.watchdog.stop()
+            self.hold_events += self.watchdog.take_trips()   # trips the loop never saw
         c = self.client
         link_ok = c is not None and c.heartbeat_age_s() < max(self.limits.wall_limit(self.limits.heartbeat_timeout_s), 0.5)
         if c is not None and not self.dry_run and self.n_overrides == 0:

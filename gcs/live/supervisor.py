@@ -224,6 +224,8 @@ class Watchdog:
         self.events: list[tuple[float, str, str]] = []
         self.max_late_s = 0.0
         self._clock = time.monotonic
+        self._lock = threading.Lock()
+        self._unacked = 0
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="gcs-watchdog", daemon=True)
 
@@ -235,6 +237,12 @@ class Watchdog:
         self._stop.set()
         if self._thread.is_alive():
             self._thread.join(1.0)
+
+    def take_trips(self) -> int:
+        """Trips since the last call (the loop counts each as a hold even if it has cleared)."""
+        with self._lock:
+            n, self._unacked = self._unacked, 0
+        return n
 
     def verdict(self, now: float) -> str:
         """Why the rover must be held now ("" when it need not)."""
@@ -258,6 +266,8 @@ class Watchdog:
                 if why and not self.tripped:
                     self.tripped = why
                     self.trips += 1
+                    with self._lock:
+                        self._unacked += 1
                     self.events.append((now, "trip", why))
                     if self._log is not None:
                         self._log(f"SAFETY HOLD (watchdog): {why}")
