@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from rover_common.config import field_range
-from rover_common.zenoh_session import (ESTIMATE_SCHEMA, POSE_SCHEMA, TRUTH_SCHEMA, PayloadError,
+from rover_common.zenoh_session import (ESTIMATE_SCHEMA, TRUTH_SCHEMA, PayloadError,
                                         decode, encode, estimate_key, pose_key, truth_key)
 
 from . import supervisor as sup
