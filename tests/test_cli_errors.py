@@ -177,3 +177,43 @@ def test_import_dart_drops_nan_stamps(files, tmp_path, capsys):
 
     log = read_pose_log(out)
     assert np.isfinite(log.t).all() and log.t.size == 3
+
+
+cell = st.one_of(st.sampled_from(["nan", "inf", "-inf", "1e400", "", "x", "1e308", "-0", "0x10"]),
+                 st.floats(allow_nan=True, allow_infinity=True).map(repr), st.integers(-10 ** 6, 10 ** 6).map(str),
+                 st.text(max_size=5))
+log_text = st.tuples(st.sampled_from(["t,x,y,yaw,steer_pwm,throttle_pwm", "t,x,y,yaw,steer_cmd,throttle_cmd",
+                                      "vicon time,vicon x,vicon y,vicon yaw,steering,throttle,safety_value",
+                                      "t,x", ""]),
+                     st.lists(st.lists(cell, min_size=2, max_size=7), max_size=8))
+
+
+@settings(max_examples=int(__import__("os").environ.get("FUZZ_EXAMPLES", "40")), deadline=None)
+@given(data=log_text, cmd=st.sampled_from(["sysid", "diagnose", "simulate", "import"]),
+       raw=st.booleans(), junk=st.binary(max_size=64))
+def test_fuzzed_files_never_traceback(tmp_path_factory, data, cmd, raw, junk):
+    import contextlib
+    import io
+
+    d = tmp_path_factory.mktemp("ff")
+    f = d / "in.csv"
+    header, rows = data
+    if raw:
+        f.write_bytes(junk)
+    else:
+        f.write_text(header + "\n" + "\n".join(",".join(r) for r in rows) + "\n", encoding="utf-8",
+                     errors="replace")
+    argv = {"sysid": ["sysid", str(f)], "diagnose": ["diagnose", str(f)],
+            "simulate": ["simulate", str(f), "-o", str(d / "o.csv")],
+            "import": ["import", "dart", str(f), "-o", str(d / "o.csv")]}[cmd]
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+        try:
+            code = cli.main(argv)
+        except SystemExit as e:
+            code = e.code
+    text = err.getvalue()
+    assert "Traceback" not in text
+    assert code in (0, 2), (code, text)
+    if code == 2:
+        assert len([ln for ln in text.strip().splitlines() if ln.strip()]) == 1, text

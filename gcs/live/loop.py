@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from rover_common.config import field_range
-from rover_common.zenoh_session import (ESTIMATE_SCHEMA, TRUTH_SCHEMA, PayloadError,
+from rover_common.zenoh_session import (ESTIMATE_SCHEMA, MAX_PAYLOAD_BYTES, TRUTH_SCHEMA,
                                         decode, encode, estimate_key, pose_key, truth_key)
 
 from . import supervisor as sup
@@ -218,8 +218,10 @@ class VehicleLoop:
 
         def on_truth(sample):
             try:
+                if len(sample.payload) > MAX_PAYLOAD_BYTES:
+                    return
                 m = decode(bytes(sample.payload.to_bytes()), TRUTH_SCHEMA, ("t", "x", "y", "yaw"))
-            except PayloadError:
+            except Exception:   # PayloadError, or a sample that cannot be read: ignored
                 return
             self.truth.add(m["t"], m["x"], m["y"], m["yaw"])
         self._subs.append(self.zs.declare_subscriber(pose_key(self.name), on_pose))
