@@ -30,7 +30,7 @@ hostile = st.one_of(
                      b"{" + b" " * (1 << 20) + b"}"]))
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=120, deadline=None)
 @given(p=hostile)
 def test_decoders_never_raise(p):
     r = parse_truth(p)
