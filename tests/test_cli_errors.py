@@ -217,3 +217,19 @@ def test_fuzzed_files_never_traceback(tmp_path_factory, data, cmd, raw, junk):
     assert code in (0, 2), (code, text)
     if code == 2:
         assert len([ln for ln in text.strip().splitlines() if ln.strip()]) == 1, text
+
+
+@pytest.mark.integration
+def test_check_exits_after_a_connection_error_with_zenoh():
+    """`check` with a zenoh endpoint and a MAVLink connection that fails: exit 1, no hang (its
+    zenoh session's threads would otherwise keep the process alive)."""
+    import subprocess
+    import sys
+
+    from rover_common.zenoh_session import free_tcp_port
+
+    p = subprocess.run([sys.executable, "-m", "gcs.cli", "check", "--master", f"tcp:127.0.0.1:{free_tcp_port()}",
+                        "--zenoh-connect", f"tcp/127.0.0.1:{free_tcp_port()}", "--timeout-s", "1"],
+                       capture_output=True, text=True, timeout=60)
+    assert p.returncode == 1 and "Traceback" not in p.stderr
+    assert len(p.stderr.strip().splitlines()) == 1
