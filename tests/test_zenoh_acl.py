@@ -118,3 +118,39 @@ def test_gcs_with_lab_profile_ignores_an_intruder(tmp_path, certs):
     assert s["mocap_source"] == "bridge-1"
     assert "foreign_source" not in s["mocap_rejected_by_reason"], s["mocap_rejected_by_reason"]
     assert s["mocap_valid"] > 20 and math.isfinite(s["duration_s"])
+
+
+@pytest.mark.e2e
+def test_three_processes_drive_on_the_lab_profile(tmp_path, certs):
+    """rover-sitl, mocap-bridge and rover-gcs, each with its lab --zenoh-config (mutual TLS and
+    the access control), drive the SITL rover; a plain TCP peer gets nothing in."""
+    from gcs.live.harness import Stack
+
+    lab, _ = certs
+    cfg = {r: str(write_lab_config(tmp_path / f"lab-{r}.json5", r, lab)) for r in ("gcs", "mocap-bridge", "rover-sitl")}
+    with Stack(tmp_path / "stack", speedup=5.0, transport="tcp") as st:
+        st.zep = f"tls/127.0.0.1:{st.zport}"
+        st.start_sitl(extra=("--zenoh-config", cfg["rover-sitl"]))
+        st.start_bridge("clean", extra=("--zenoh-config", cfg["mocap-bridge"]))
+        argv = command("rover-gcs", "run", "--master", st.gcs_conn, "--zenoh-config", cfg["gcs"],
+                       "--zenoh-connect", st.zep, "--zenoh-listen", f"tls/127.0.0.1:{st.gcs_zport}",
+                       "--name", st.name, "--path", st.path, "--duration-s", "6", "--speedup", "5",
+                       "--run-dir", str(st.gcs_dir), "--json", str(st.gcs_json), "--profile", "sitl", "--no-plots")
+        st.gcs = st.kids.add(Child("gcs", argv, st.dir / "gcs.log", echo=False))
+        plain = open_session(ZenohEndpoints(connect=(f"tcp/127.0.0.1:{st.gcs_zport}", f"tcp/127.0.0.1:{st.zport}")))
+        try:
+            end = time.monotonic() + 60
+            k = 0
+            while st.gcs.alive() and time.monotonic() < end:
+                k += 1
+                plain.put(pose_key(st.name), encode({"schema": POSE_SCHEMA, "seq": k, "t": 0.0, "x": 0.0, "y": 0.6,
+                                                     "yaw": 0.0, "valid": True}))
+                time.sleep(0.02)
+        finally:
+            plain.close()
+        code = st.wait_gcs(30)
+        s = st.gcs_summary()
+    assert code == 0, s.get("exit_reason")
+    assert s["exit_reason"] == "duration reached" and s["mocap_conflict"] is None
+    assert s["mocap_source"] and s["mocap_valid"] > 20 and s["rmse_lateral"] is not None
+    assert s["rmse_lateral"] < 0.1 and s["progress_m"] > 0.5
