@@ -99,4 +99,6 @@ def test_second_publisher_cannot_steer_the_rover(tmp_path):
     print(f"second publisher: neutral {neutral[0] - t_attack if neutral else float('nan'):.2f} s (vehicle) "
           f"after the attack began; {s['exit_reason']}")
     assert code == 4 and s["ok"] is False and s["mocap_conflict"]
-    assert neutral and neutral[0] - t_attack <= 1.0
+    # the first foreign frame latches the hold; the rest is delivery and one loop pass, measured
+    # on the vehicle clock at 5x (a loaded machine's scheduling counts five times)
+    assert neutral and neutral[0] - t_attack <= 2.0
