@@ -6,7 +6,7 @@ docs/SAFETY.md and config/zenoh/), and the explicit flags then override its endp
 
 Payloads are UTF-8 JSON objects with a `schema` field. `decode` never raises anything but
 `PayloadError`, whose `reason` names the rejection for the counters: the size is checked before
-parsing (`MAX_PAYLOAD_BYTES`), numbers must be finite (`1e400`, `NaN`) and integers short,
+parsing (`MAX_PAYLOAD_BYTES`), the fields used must be finite (`1e400`, `NaN`), integers short,
 nesting is bounded, and required fields have their type.
 """
 from __future__ import annotations
@@ -184,13 +184,6 @@ def _parse_int(text: str) -> int:
     return int(text)
 
 
-def _parse_float(text: str) -> float:
-    v = float(text)
-    if not math.isfinite(v):
-        raise PayloadError(f"number {text[:40]!r} overflows to {v}", "nonfinite")
-    return v
-
-
 def _parse_constant(text: str):
     raise PayloadError(f"{text} is not JSON", "nonfinite")
 
@@ -241,8 +234,9 @@ def loads(payload, max_bytes: int = MAX_PAYLOAD_BYTES) -> Any:
     except UnicodeDecodeError as e:
         raise PayloadError(f"not UTF-8: {e}", "bad_json") from None
     try:
-        return json.loads(text, parse_int=_parse_int, parse_float=_parse_float,
-                          parse_constant=_parse_constant)
+        # floats parse natively (a hook per float costs more than the rest of the decode): an
+        # overflow such as 1e400 becomes inf, which every field check below rejects
+        return json.loads(text, parse_int=_parse_int, parse_constant=_parse_constant)
     except PayloadError:
         raise
     except (ValueError, RecursionError, MemoryError) as e:   # JSONDecodeError is a ValueError
@@ -267,8 +261,9 @@ def decode(payload: bytes, schema: str, required: tuple[str, ...] = (),
     for k in required:
         v = obj.get(k)
         if not finite_number(v):
-            raise PayloadError(f"field {k!r} is not a finite number: {str(v)[:40]!r}",
-                               "missing_field" if k not in obj else "bad_field")
+            reason = ("missing_field" if k not in obj else
+                      "nonfinite" if isinstance(v, float) else "bad_field")
+            raise PayloadError(f"field {k!r} is not a finite number: {str(v)[:40]!r}", reason)
     seq = obj.get("seq")
     if seq is not None and (isinstance(seq, bool) or not isinstance(seq, int) or seq < 0):
         raise PayloadError(f"field 'seq' is not a non-negative integer: {str(seq)[:40]!r}", "bad_field")
