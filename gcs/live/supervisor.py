@@ -13,7 +13,7 @@ neutral overrides itself at the override rate and asks for HOLD, and the loop, o
 again, turns the trip into a counted hold (`force_hold`) that resumes only after a fresh run of
 good frames.
 
-Rules (issue 7, DEVELOPERS.md "Safety"):
+Rules (DEVELOPERS.md "Safety"; `tests/test_live_supervisor.py`):
 - mocap silent: no valid frame for more than `mocap_timeout_s`, measured both on the stamps'
   clock (frames keep arriving but are invalid/NaN) and on wall time scaled by the expected
   speedup (nothing arrives at all) -> HOLD; resumes after `resume_after_s` of good frames when
