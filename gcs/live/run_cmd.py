@@ -6,21 +6,21 @@
 Sequence: connect, wait for the HEARTBEAT, read and check the parameters the loop relies on,
 wait for mocap poses (filter initialised at rest), MANUAL, arm, then the loop until the path's
 end, `--duration-s`, a latched safety stop, Ctrl-C or SIGTERM; always: neutral, overrides
-released, disarm, logs flushed, summary written. Exit codes: 0 done, 1 set-up failed, 3 vehicle
-link lost, 4 safety stop (geofence), 130 interrupted.
+released, disarm, logs flushed, summary written. Exit codes: 0 done, 1 set-up failed or internal
+error, 2 bad arguments, 3 vehicle link lost, 4 safety stop (geofence, long hold, second pose
+publisher), 130 interrupted.
 """
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import queue
 import signal
 import sys
 import threading
 import time
 from pathlib import Path
 
-from rover_common.cli import POSITIVE, SPEEDUP, add_flag, finite_float, int_range
+from rover_common.cli import NON_NEGATIVE, SPEEDUP, add_flag, finite_float, int_range
 from rover_common.config import ConfigError
 from rover_common.zenoh_session import ZenohEndpoints, add_zenoh_args, endpoints_from_args, open_session
 
@@ -42,8 +42,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                                   "figure8, FILE.csv, FILE.yaml")
     p.add_argument("--filter", help="filter name (ekf, ekf_iw, ekf_b, ekf_b_adp, ekf_iw_adp, wolf, ekf_aqr)")
     p.add_argument("--controller", help="pure_pursuit | stanley | stanley_robust")
-    add_flag(p, "--duration-s", "--duration", dest="duration", type=POSITIVE, metavar="S",
-             help="stop after S seconds of mocap time (default: the path's end)")
+    add_flag(p, "--duration-s", "--duration", dest="duration", type=NON_NEGATIVE, metavar="S",
+             help="stop after S seconds of mocap time (0 or default: the path's end)")
     p.add_argument("--speedup", type=SPEEDUP, metavar="K",
                    help="expected vehicle clock speedup (SITL --speedup), scales wall-time limits "
                         "(default 1)")
@@ -85,6 +85,7 @@ def build_config(args):
         if v is not None:
             over[k] = v
     cfg = dataclasses.replace(cfg, **over)
+    _check_names(cfg)
     s_over: dict = {}
     if getattr(args, "speedup", None):
         s_over["expected_speedup"] = float(args.speedup)
@@ -97,6 +98,18 @@ def build_config(args):
     if getattr(args, "quiet", False):
         cfg = dataclasses.replace(cfg, progress_every_s=0.0)
     return cfg, prof
+
+
+def _check_names(cfg) -> None:
+    """Unknown filter or controller names are a one-line error listing the known ones."""
+    from filters import registry
+
+    from gcs import controllers as ctl
+
+    if cfg.filter not in registry.names():
+        raise ConfigError(f"unknown filter {cfg.filter!r} (available: {', '.join(registry.names())})")
+    if cfg.controller not in ctl.CONTROLLERS:
+        raise ConfigError(f"unknown controller {cfg.controller!r} (available: {', '.join(ctl.CONTROLLERS)})")
 
 
 class _Signals:
@@ -126,7 +139,10 @@ def run(args) -> int:
     from rover_common.jsonout import write_json
 
     from .loop import VehicleLoop, run_loops, wait_for_init
+    from rover_common.zenoh_session import ZenohConfigError
+
     from .mavlink_client import MavlinkClient, MavlinkError
+    from .mocap_input import FrameQueue
     from .runlog import TLOG_NAME, new_run_dir
 
     try:
@@ -177,7 +193,7 @@ def run(args) -> int:
                 except RuntimeError as e:   # port in use: a one-line error before anything moves
                     raise MavlinkError(str(e)) from None
             lp.setup_vehicle()
-            q: queue.SimpleQueue = queue.SimpleQueue()
+            q = FrameQueue(maxsize=256)   # bounded: a flood drops the oldest frames (counted)
             lp.attach_zenoh(q, 0)
             wait_for_init([lp], q, sig.stop, cfg.first_frame_timeout_wall_s, ui=hub)
             if not sig.stop.is_set():
@@ -193,10 +209,18 @@ def run(args) -> int:
                 code = lp.exit_code
             else:
                 code = 1
+        except ZenohConfigError as e:
+            print(f"rover-gcs run: error: {e}", file=sys.stderr, flush=True)
+            code = 2
         except KeyboardInterrupt:
             if lp is not None:
                 lp.finish_request("interrupted (KeyboardInterrupt)", code=130)
             code = 130
+        except Exception as e:   # a bug: the summary says so (never "stopped, exit 0")
+            print(f"rover-gcs run: internal error: {e!r}", file=sys.stderr, flush=True)
+            if lp is not None:
+                lp.finish_request(f"internal error: {e!r}", code=1)
+            code = 1
         finally:
             stats = {}
             if lp is not None:
