@@ -11,7 +11,6 @@ controller + command map + MAVLink pack/send. Target: p99 < 5 ms.
 from __future__ import annotations
 
 import argparse
-import queue
 import tempfile
 import threading
 import time
@@ -19,15 +18,15 @@ from pathlib import Path
 
 import numpy as np
 
-from rover_common.cli import add_flag, finite_float
+from rover_common.cli import add_flag, finite_float, int_range
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--frames", type=int, default=600, help="frames to time (default 600)")
+    p.add_argument("--frames", type=int_range(1, 10**7), default=600, help="frames to time (default 600)")
     add_flag(p, "--rate-hz", "--rate", dest="rate", type=finite_float(0.1, 1000.0), default=20.0, help="mocap = control rate, Hz (default 20)")
     p.add_argument("--filter", default="ekf_b_adp")
     p.add_argument("--controller", default="stanley")
-    p.add_argument("--warmup", type=int, default=20, help="frames not counted at the start")
+    p.add_argument("--warmup", type=int_range(0, 10**6), default=20, help="frames not counted at the start")
     p.add_argument("--run-dir", metavar="DIR", help="keep the run logs here (default: a temp dir)")
     p.add_argument("--ui-compare", choices=("off", "ws", "browser"), default="off",
                    help="also time the loop with the live page open (--ui) and a client connected: "
@@ -89,6 +88,7 @@ def _measure(args, ui_mode: str | None) -> dict | None:
         truth_key,
     )
 
+    from .mocap_input import FrameQueue
     from .loop import LiveConfig, VehicleLoop, run_loops, wait_for_init
     from .mavlink_client import MavlinkClient
     from rover_common.procs import Child, Children, command
@@ -161,7 +161,7 @@ def _measure(args, ui_mode: str | None) -> dict | None:
                 time.sleep(max(0.0, nxt - time.monotonic()))
         try:
             lp.setup_vehicle()
-            q: queue.SimpleQueue = queue.SimpleQueue()
+            q = FrameQueue(maxsize=256)
             lp.attach_zenoh(q, 0)
             th = threading.Thread(target=publisher, daemon=True)
             th.start()
