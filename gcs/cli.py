@@ -93,7 +93,10 @@ def main(argv: list[str] | None = None) -> int:
     parser = ArgumentParser(prog=prog, description=table[name][1])
     parser.add_argument("--json", metavar="PATH", help="write the result object as JSON here")
     mod.add_arguments(parser)
-    args = parser.parse_args(rest)
+    try:
+        args = parser.parse_args(rest)
+    except SystemExit as e:  # argparse's usage error (exit 2) or --help (exit 0): main returns it
+        return int(e.code or 0)
     try:
         return int(mod.run(args) or 0)
     except KeyboardInterrupt:

@@ -32,7 +32,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="also time the loop with the live page open (--ui) and a client connected: "
                         "'ws' a WebSocket client, 'browser' headless Chromium; runs without and with "
                         "the page alternately, --ui-pairs times, and reports both side by side")
-    p.add_argument("--ui-pairs", type=int, default=2, help="(without, with) page pairs for --ui-compare")
+    p.add_argument("--ui-pairs", type=int_range(1, 100), default=2, help="(without, with) page pairs for --ui-compare")
 
 
 def run(args) -> int:
