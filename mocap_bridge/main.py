@@ -21,12 +21,14 @@ import sys
 import time
 from pathlib import Path
 
-from mocap_bridge.config import (BridgeConfig, NatNetConfig, RoverEntry, load_config_file,
+from mocap_bridge.config import (BridgeConfig, RoverEntry, load_config_file,
                                  replace, resolve_disturbance)
 from mocap_bridge.disturbances import PRESETS
 from rover_common.cli import ArgumentParser, add_flag, finite_float, int_range
 from rover_common.config import ConfigError
-from rover_common.zenoh_session import add_zenoh_args, endpoints_from_args, open_session, pose_key
+from rover_common.version import package_version
+from rover_common.zenoh_session import (ZenohConfigError, add_zenoh_args, endpoints_from_args, open_session,
+                                        pose_key)
 
 DEFAULT_NAME = "rover1"
 
@@ -37,10 +39,12 @@ def build_parser() -> argparse.ArgumentParser:
         description="Motion-capture bridge: reads poses (SITL truth, a log replay or OptiTrack "
                     "NatNet), applies the configured disturbances (thesis 5.2) and publishes "
                     "rover/<name>/mocap/pose on Zenoh.")
+    p.add_argument("--version", action="version", version=f"%(prog)s {package_version()}")
     p.add_argument("--source", choices=("sitl", "replay", "natnet"), default=None,
                    help="pose source (default sitl, or the config file's)")
-    p.add_argument("--name", action="append", default=[], metavar="NAME[=ID]",
-                   help="rover name (repeatable); with natnet, =ID names its rigid body id "
+    p.add_argument("--name", action="append", default=[], metavar="NAME[=ID|=@BODY]",
+                   help="rover name (repeatable); with natnet, =ID names its rigid body's streaming id, "
+                        "=@BODY its Motive rigid body name (from the model description) "
                         "(default ids 1, 2, ... in order)")
     p.add_argument("--preset", choices=PRESETS, default=None,
                    help="disturbance preset (default clean, or the config file's)")
@@ -87,6 +91,11 @@ def _rovers(args, base: BridgeConfig) -> tuple[RoverEntry, ...]:
     for spec in args.name:
         name, _, rid = spec.partition("=")
         try:
+            if rid.startswith("@"):
+                if not rid[1:]:
+                    raise ValueError("empty rigid body name after '@'")
+                out.append(RoverEntry(name, None, rid[1:]))
+                continue
             out.append(RoverEntry(name, int(rid) if rid else None))
         except ValueError as e:
             raise ConfigError(f"--name {spec!r}: {e}") from None
@@ -95,7 +104,7 @@ def _rovers(args, base: BridgeConfig) -> tuple[RoverEntry, ...]:
     ids = [r.rigid_body_id for r in out if r.rigid_body_id is not None]
     nxt = 1
     for i, r in enumerate(out):
-        if r.rigid_body_id is None:
+        if r.rigid_body_id is None and r.rigid_body_name is None:
             while nxt in ids:
                 nxt += 1
             out[i] = replace(r, rigid_body_id=nxt)
@@ -192,12 +201,22 @@ def main(argv: list[str] | None = None) -> int:
         # zenoh peers do not forward for each other: a subscriber that only connects to the SITL
         # reaches us through gossip + autoconnect, which needs a listener here
         eps = replace(eps, listen=("tcp/127.0.0.1:0",))
-    session = open_session(eps)
+    try:
+        session = open_session(eps)
+    except ZenohConfigError as e:
+        print(f"mocap-bridge: error: {e}", file=sys.stderr)
+        return 2
     import zenoh
     pubs = {n: session.declare_publisher(pose_key(n), congestion_control=zenoh.CongestionControl.BLOCK,
                                          express=True) for n in names}
 
+    # `src`: this publisher's id in every pose, so the GCS tells a second publisher on the key
+    # (gcs.live.mocap_input) from this one
+    src_tail = {n: f',"src":"{session.zid()}/{pubs[n].id.eid}"}}'.encode() for n in names}
+
     def publish(name: str, data: bytes) -> None:
+        if data.endswith(b"}"):
+            data = data[:-1] + src_tail[name]
         pubs[name].put(data)
 
     bridge = Bridge(names, dist, source=cfg.source, metadata=cfg.metadata, seed=cfg.seed,
@@ -217,8 +236,9 @@ def main(argv: list[str] | None = None) -> int:
             where = f"replay {cfg.replay_log} ({len(log)} rows, speed {cfg.replay_speed:g})"
         else:
             from mocap_bridge.natnet import NatNetSource
-            ns = NatNetSource(cfg.natnet, {r.rigid_body_id: r.name for r in cfg.rovers},
-                              bridge.inbox)
+            ns = NatNetSource(cfg.natnet, {r.rigid_body_id: r.name for r in cfg.rovers
+                                           if r.rigid_body_id is not None}, bridge.inbox,
+                              names={r.rigid_body_name: r.name for r in cfg.rovers if r.rigid_body_name})
             workers.append(ns)
             where = f"natnet {cfg.natnet.server} ({'multicast' if cfg.natnet.multicast else 'unicast'})"
         d = dist

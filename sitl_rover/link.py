@@ -4,17 +4,41 @@ One pymavlink codec (`MAVLink` object, robust parsing) per channel, non-blocking
 `selectors` loop; nothing here ever blocks or raises on bad input. Outgoing MAVLink2; MAVLink1
 input accepted. A slow TCP client gets a bounded send queue (whole packets beyond it are
 dropped and counted) so it can never stall the simulation.
+
+Input is bounded too, as ArduPilot's scheduler gives each link a time slice: parsed messages wait
+in a per-channel queue, the SITL handles a time-budgeted share of them per loop pass
+(`take_pending`), and a channel with `READ_WATERMARK` messages waiting is not read (parsing costs
+as much as handling), so a flood backs up in the peer's TCP window (or the kernel drops UDP)
+instead of starving the physics loop.
+
+Signing (see `security`): with a key every codec signs its output and the receive codec drops
+unsigned or badly signed packets (counted per channel in `rx_unsigned_rejected`).
 """
 from __future__ import annotations
 
 import errno
 import selectors
 import socket
+from collections import deque
 
-from pymavlink.dialects.v20 import ardupilotmega as mavlink
+from .security import StrictSigningMAVLink, configure_codec
 
 MAX_TCP_BACKLOG = 1 << 20
 """Bytes queued for one TCP client before new packets are dropped."""
+SOFT_TCP_BACKLOG = 1 << 16
+"""Beyond this many queued bytes a TCP client gets only the messages that keep a GCS in control
+(`ESSENTIAL_IDS`); the rest are dropped and counted, as ArduPilot drops a message when the
+link has no payload space, so replies to a flood never queue up ahead of the heartbeat."""
+ESSENTIAL_IDS = frozenset({0, 77, 253})  # HEARTBEAT, COMMAND_ACK, STATUSTEXT
+MAX_PENDING = 512
+"""Parsed messages queued per channel at most (beyond it they are dropped and counted)."""
+READ_WATERMARK = 64
+"""A channel with this many parsed messages waiting is not read: parsing costs as much as
+handling, so only what the loop can handle soon is parsed."""
+TCP_READ_BYTES = 2048
+"""Bytes read from one TCP client per loop pass (a few dozen messages)."""
+UDP_READS = 64
+"""Datagrams read per loop pass."""
 MAX_TCP_CLIENTS = 32
 """Further connections are closed at once (and counted), so a runaway client cannot exhaust
 file descriptors."""
@@ -26,10 +50,14 @@ class Channel:
     def __init__(self, kind: str, label: str, src_system: int, src_component: int = 1):
         self.kind = kind
         self.label = label
-        self.mav = mavlink.MAVLink(None, srcSystem=src_system, srcComponent=src_component)
+        self.link_id = 0
+        self.signing: tuple[bytes | None, int] = (None, 0)
+        self.mav = StrictSigningMAVLink(None, srcSystem=src_system, srcComponent=src_component)
         self.mav.robust_parsing = True
-        self.rx_mav = mavlink.MAVLink(None, srcSystem=src_system, srcComponent=src_component)
-        self.rx_mav.robust_parsing = True
+        self.rx_mav = self._new_rx()
+        self.pending: deque = deque()
+        self.rx_unsigned_rejected = 0
+        self.rx_dropped = 0
         self.sched = None
         self.param_queue: list[int] = []
         self.closed = False
@@ -38,13 +66,33 @@ class Channel:
         self.rx_packets = 0
         self.rx_bad = 0
 
+    def _new_rx(self):
+        rx = StrictSigningMAVLink(None, srcSystem=self.mav.srcSystem,
+                                  srcComponent=self.mav.srcComponent)
+        rx.robust_parsing = True
+        key, ts = getattr(self, "signing", (None, 0))
+        configure_codec(rx, key, self.link_id, ts)
+        return rx
+
+    def set_signing(self, key: bytes | None, timestamp: int) -> None:
+        self.signing = (key, timestamp)
+        configure_codec(self.mav, key, self.link_id, timestamp)
+        configure_codec(self.rx_mav, key, self.link_id, timestamp)
+
     def send(self, msg) -> None:
+        if self.backlog() > SOFT_TCP_BACKLOG and msg.get_msgId() not in ESSENTIAL_IDS:
+            self.tx_dropped += 1
+            return
         try:
             data = msg.pack(self.mav)
         except Exception:  # a value that does not fit its field: count, never crash
             self.tx_dropped += 1
             return
         self.write(data)
+
+    def backlog(self) -> int:
+        """Bytes queued for this peer and not yet sent."""
+        return 0
 
     def write(self, data: bytes) -> None:  # pragma: no cover - overridden
         raise NotImplementedError
@@ -54,18 +102,27 @@ class Channel:
             msgs = self.rx_mav.parse_buffer(data) or []
         except Exception:
             self.rx_bad += 1
-            self.rx_mav = mavlink.MAVLink(None, srcSystem=self.mav.srcSystem,
-                                          srcComponent=self.mav.srcComponent)
-            self.rx_mav.robust_parsing = True
+            self.rx_mav = self._new_rx()
             return []
         good = []
         for m in msgs:
             if m.get_type() == "BAD_DATA":
-                self.rx_bad += 1
+                if "signature" in str(getattr(m, "reason", "")):  # unsigned or forged
+                    self.rx_unsigned_rejected += 1
+                else:
+                    self.rx_bad += 1
             else:
                 good.append(m)
         self.rx_packets += len(good)
         return good
+
+    def queue(self, msgs: list) -> None:
+        """Queue parsed messages for the loop; beyond MAX_PENDING they are dropped (counted)."""
+        room = MAX_PENDING - len(self.pending)
+        if len(msgs) > room:
+            self.rx_dropped += len(msgs) - max(room, 0)
+            msgs = msgs[:max(room, 0)]
+        self.pending.extend(msgs)
 
 
 class TcpChannel(Channel):
@@ -75,6 +132,9 @@ class TcpChannel(Channel):
         self.sock = sock
         self.hub = hub
         self.out = bytearray()
+
+    def backlog(self) -> int:
+        return len(self.out)
 
     def write(self, data: bytes) -> None:
         if self.closed:
@@ -137,7 +197,10 @@ class LinkHub:
         self.channels: list[Channel] = []
         self.new_channels: list[Channel] = []
         self.closed_rx_bad = 0
+        self.closed_unsigned = 0
         self.refused_clients = 0
+        self.signing: tuple[bytes | None, int] = (None, 0)
+        self._next_link_id = 0
         self.listener = None
         self.udp = None
         self.tcp_port = None
@@ -160,10 +223,42 @@ class LinkHub:
                 pass
             self.udp = us
             ch = UdpChannel(us, udp_out, src_system)
+            self._setup_channel(ch)
             self.udp_channel = ch
             self.channels.append(ch)
             self.new_channels.append(ch)
             self.sel.register(us, selectors.EVENT_READ, ("udp", ch))
+
+    def _setup_channel(self, ch: Channel) -> None:
+        ch.link_id = self._next_link_id & 0xFF
+        self._next_link_id += 1
+        ch.set_signing(*self.signing)
+
+    def set_signing(self, key: bytes | None, timestamp: int) -> None:
+        """Sign on every channel (present and future) with `key`; None switches it off."""
+        self.signing = (key, timestamp)
+        for ch in self.channels:
+            ch.set_signing(key, timestamp)
+
+    def has_pending(self) -> bool:
+        return any(ch.pending for ch in self.channels)
+
+    def take_pending(self, budget: int) -> list:
+        """Up to `budget` queued (channel, message) pairs, round-robin over the channels."""
+        out = []
+        chans = [c for c in self.channels if c.pending]
+        while chans and len(out) < budget:
+            nxt = []
+            for ch in chans:
+                if ch.closed or not ch.pending:
+                    continue
+                out.append((ch, ch.pending.popleft()))
+                if ch.pending:
+                    nxt.append(ch)
+                if len(out) >= budget:
+                    break
+            chans = nxt
+        return out
 
     def want_write(self, ch: TcpChannel, on: bool) -> None:
         if ch.closed:
@@ -179,6 +274,8 @@ class LinkHub:
             return
         ch.closed = True
         self.closed_rx_bad += ch.rx_bad
+        self.closed_unsigned += ch.rx_unsigned_rejected
+        ch.pending.clear()
         if isinstance(ch, TcpChannel):
             try:
                 self.sel.unregister(ch.sock)
@@ -192,7 +289,11 @@ class LinkHub:
             self.channels.remove(ch)
 
     def poll(self, timeout: float) -> list:
-        out = []
+        """Accept, flush and read whatever is ready (waiting at most `timeout` s); parsed
+        messages go to the channels' queues (`take_pending`). Returns []."""
+        out: list = []
+        if self.has_pending():
+            timeout = 0.0
         try:
             events = self.sel.select(max(timeout, 0.0))
         except InterruptedError:
@@ -229,13 +330,16 @@ class LinkHub:
             except OSError:
                 s.close()
                 continue
+            self._setup_channel(ch)
             self.channels.append(ch)
             self.new_channels.append(ch)
             self.sel.register(s, selectors.EVENT_READ, ("tcp", ch))
 
     def _read_tcp(self, ch: TcpChannel, out: list) -> None:
+        if len(ch.pending) >= READ_WATERMARK:
+            return  # leave it in the socket: the peer's window fills, the loop keeps its pace
         try:
-            data = ch.sock.recv(65536)
+            data = ch.sock.recv(TCP_READ_BYTES)
         except (BlockingIOError, InterruptedError):
             return
         except OSError:
@@ -246,10 +350,12 @@ class LinkHub:
             return
         msgs = ch.parse(data)
         if msgs:
-            out.append((ch, msgs))
+            ch.queue(msgs)
 
     def _read_udp(self, ch: UdpChannel, out: list) -> None:
-        for _ in range(64):
+        for _ in range(UDP_READS):
+            if len(ch.pending) >= READ_WATERMARK:
+                return
             try:
                 data, addr = self.udp.recvfrom(65536)
             except (BlockingIOError, InterruptedError):
@@ -263,7 +369,7 @@ class LinkHub:
                 continue
             msgs = ch.parse(data)
             if msgs:
-                out.append((ch, msgs))
+                ch.queue(msgs)
 
     def take_new_channels(self) -> list:
         new, self.new_channels = self.new_channels, []

@@ -24,7 +24,6 @@ beside ours there.
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 import time
 from pathlib import Path as FsPath
@@ -32,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from rover_common.cli import POSITIVE, add_flag
+from rover_common.cli import POSITIVE, add_flag, int_range
 from rover_common.progress import Progress
 
 DISTURBANCES = ("gaussian", "outliers", "packet_loss")
@@ -55,11 +54,11 @@ ADAPTIVE = ("ekf_b_adp", "ekf_iw_adp")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--trials", type=int, default=20, help="seeded trials per cell (default 20)")
+    p.add_argument("--trials", type=int_range(1, 10**6), default=20, help="seeded trials per cell (default 20)")
     p.add_argument("--plots", default="runs/bench_tracking", metavar="DIR",
                    help="directory for the figures (default runs/bench_tracking/)")
     p.add_argument("--no-plots", action="store_true", help="skip the figures")
-    p.add_argument("--seed", type=int, default=0, help="base seed of the noise draws")
+    p.add_argument("--seed", type=int_range(0, 2**32 - 1), default=0, help="base seed of the noise draws")
     p.add_argument("--path", default="winding", help="path spec (gcs.paths.make_path)")
     p.add_argument("--filters", default=None,
                    help="comma list (default: every registered filter)")
@@ -178,7 +177,6 @@ def run_sweep(path, vehicle, cmap, controllers, duration_s, thesis) -> tuple[lis
 def waypoint_spacing_study(path_spec: str, truth_pose: np.ndarray) -> list[dict]:
     """Eq. 6.1 verbatim (nearest waypoint) on one trajectory for several waypoint spacings."""
     from ..metrics import thesis_tracking_error, tracking_errors
-    from ..paths import make_path
 
     out = []
     for ds in (0.05, 0.1, 0.2, 0.36, 0.5):
@@ -550,7 +548,6 @@ def run(args: argparse.Namespace) -> int:
     from rover_common.jsonout import write_json
     from rover_model.vehicle import load_vehicle
 
-    from .. import controllers as ctl
     from ..command_map import make_command_map
     from ..paths import make_path
 

@@ -8,12 +8,11 @@ and before/after overlays.
 from __future__ import annotations
 
 import argparse
-import contextlib
-import os
 import sys
 from pathlib import Path
 
 from rover_common.config import ConfigError
+from rover_common.pool import add_jobs_argument, n_jobs, process_map  # noqa: F401  (bench uses them)
 from rover_common.pose_log import LogFormatError, read_pose_log
 from rover_model.effects import EFFECT_PARAMS
 from rover_model.vehicle import load_vehicle
@@ -24,54 +23,20 @@ from .data import prepare_log
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
+    from rover_common.cli import finite_float, int_range
+
     p.add_argument("log", help="pose log (contracts section 5, or a raw DART CSV) to identify on")
     p.add_argument("--vehicle", default=None,
                    help="vehicle profile name or YAML (default: dcsc_rover; for normalized logs dart_jetracer, "
                         "else gcs/diagnose/dart_guess.yaml)")
     p.add_argument("--validate", default=None, help="held-out log (default: every third 20 s block of LOG)")
     p.add_argument("--report", default=None, help="directory for the HTML/PNG report")
-    p.add_argument("--horizon", type=float, default=2.0, help="k-step prediction horizon in s (default 2)")
-    p.add_argument("--dt", type=float, default=None, help="model grid step in s (default 0.05 or the log's)")
+    p.add_argument("--horizon", type=finite_float(0.01, 1e4), default=2.0, help="k-step prediction horizon in s (default 2)")
+    p.add_argument("--dt", type=finite_float(1e-4, 10.0), default=None, help="model grid step in s (default 0.05 or the log's)")
     p.add_argument("--effects", default=None, help="comma list of effects to test (default: all)")
-    p.add_argument("--seed", type=int, default=0, help="bootstrap seed")
+    p.add_argument("--seed", type=int_range(0, 2**32 - 1), default=0, help="bootstrap seed")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     add_jobs_argument(p)
-
-
-def _jobs(text: str) -> int:
-    try:
-        n = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not an integer: '{text}'") from None
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1 (got {n})")
-    return n
-
-
-def add_jobs_argument(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--jobs", type=_jobs, default=None,
-                   help="worker processes for the independent fits (default: one per core, at most 8; "
-                        "1: none). The result does not depend on it")
-
-
-def n_jobs(jobs: int | None, n_tasks: int = 8) -> int:
-    """Worker processes `process_map` uses for `--jobs` (None: one per core, at most 8)."""
-    return max(1, min(jobs if jobs is not None else (os.cpu_count() or 1), n_tasks, 8))
-
-
-@contextlib.contextmanager
-def process_map(jobs: int | None, n_tasks: int = 8):
-    """A `core.PMap` over `jobs` worker processes (spawned: the caller may run threads), or the
-    builtin map for one job."""
-    n = n_jobs(jobs, n_tasks)
-    if n <= 1:
-        yield map
-        return
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
-
-    with ProcessPoolExecutor(n, mp_context=multiprocessing.get_context("spawn")) as ex:
-        yield ex.map
 
 
 DART_GUESS = Path(__file__).with_name("dart_guess.yaml")
