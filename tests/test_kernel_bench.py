@@ -23,11 +23,7 @@ def test_bench_kernel_smoke(tmp_path, capsys):
 
 
 def test_bench_kernel_bad_value_exits_2(capsys):
-    import pytest
-
-    with pytest.raises(SystemExit) as e:
-        main(["bench", "kernel", "--repeats", "0"])
-    assert e.value.code == 2
+    assert main(["bench", "kernel", "--repeats", "0"]) == 2
     assert "error" in capsys.readouterr().err
     assert main(["bench", "kernel", "--sizes", "1,x", "--no-compile"]) == 2
 
