@@ -32,7 +32,7 @@ def add_arguments(parser) -> None:
     parser.add_argument("--vehicle", default="dcsc_rover", metavar="PROFILE")
     parser.add_argument("--effects", default=None, metavar="FILE")
     parser.add_argument("--no-zenoh", action="store_true", help="skip the Zenoh measurement")
-    parser.add_argument("--paced-speedup", type=finite_float(0.01, 1000.0), default=20.0, metavar="K",
+    parser.add_argument("--paced-speedup", type=finite_float(0.0, 1000.0), default=20.0, metavar="K",
                         help="also run paced at this speedup and report the achieved real-time "
                              "factor (0 to skip)")
     parser.add_argument("--cpu", type=int_range(0, 4096), default=None,

@@ -122,7 +122,9 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if "--bench" in argv:
         from . import bench
-        bp = argparse.ArgumentParser(prog="rover-sitl --bench",
+        from rover_common.cli import ArgumentParser
+
+        bp = ArgumentParser(prog="rover-sitl --bench",
                                      description="SITL speed benchmark (see sitl_rover.bench)")
         bp.add_argument("--bench", action="store_true")
         bench.add_arguments(bp)

@@ -19,7 +19,7 @@ from gcs.live.mavlink_client import MavlinkClient
 from rover_common.signing_key import (SigningKeyError, load_key, parse_key_text,
                                       passphrase_to_key)
 from test_sitl_mavproxy import MavProxy
-from test_sitl_support import SitlProc, command, recv
+from test_sitl_support import SitlProc, command
 
 pytestmark = pytest.mark.integration
 M = mavutil.mavlink

@@ -3,13 +3,12 @@ override driving (turn direction), commands, streams, persistence, corrupt param
 from __future__ import annotations
 
 import math
-import subprocess
 import time
 
 import pytest
 from pymavlink import mavutil
 
-from test_sitl_support import SITL, SitlProc, command, recv, set_interval, wait_boot_time
+from test_sitl_support import SitlProc, command, recv, set_interval, wait_boot_time
 
 pytestmark = pytest.mark.integration
 M = mavutil.mavlink
