@@ -110,7 +110,7 @@ def test_fleet_page_hold_one_then_all_resume(tmp_path):
                 x0 = page.evaluate("window.gcsView.state.rovers[0].estimate.x")
                 # a page opened late still gets the trail from the start of the run
                 first = page.evaluate("window.gcsView.trails.rover0[0]")
-                assert x0 > 0.1 and first[0] < 0.05, (x0, first)
+                assert x0 > 0.1 and first[0] < 0.25 * x0, (x0, first)  # the trail starts near the start, not at the page's opening
                 page.wait_for_function(f"window.gcsView.state.rovers[0].estimate.x > {x0 + 0.2}", polling=250,
                                        timeout=60000)
                 page.click("#rover-rover1 button[data-cmd=hold]")
