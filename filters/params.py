@@ -18,6 +18,24 @@ from . import _math as M
 
 MODELS = ("kinematic", "rc_kinematic", "linear")
 
+@dataclass(frozen=True)
+class Range:
+    """One tunable hyperparameter of a filter's search space (`gcs.tune`): the closed interval
+    [lo, hi], sampled log-uniformly if `log`, as integers if `integer`."""
+
+    lo: float
+    hi: float
+    log: bool = False
+    integer: bool = False
+
+    def __post_init__(self) -> None:
+        if not self.lo < self.hi or (self.log and self.lo <= 0):
+            raise ValueError(f"bad search range [{self.lo}, {self.hi}] (log={self.log})")
+
+    def contains(self, v: float) -> bool:
+        return self.lo <= v <= self.hi
+
+
 PARAM_FLOOR = 1e-3
 """Beta shape parameters are floored here: the thesis tables list beta0 = 0.0 (a value rounded
 to one decimal by the optimiser's report); psi(0) is -inf, so 0 itself is not a Beta prior."""

@@ -14,7 +14,7 @@ from . import thesis_params as T
 from .algorithms import EKF, EKF_B, EKF_B_ADP, EKF_IW, EKF_IW_ADP, WOLF
 from .core import FilterSpec, spec
 from .ours import OURS
-from .params import FilterParams, params_from_dict
+from .params import FilterParams, Range, params_from_dict
 
 _SPECS = {
     "ekf": spec("ekf", "EKF", EKF, "extended Kalman filter (thesis 2.3.3)"),
@@ -37,6 +37,23 @@ OUR_PARAMS: dict[str, dict[str, Any]] = {
     "ekf_aqr": {"gate": 16.27, "max_run": 2, "lam": 0.98, "stale_gap_s": 0.5, "margin": 0.25},
 }
 """One fixed parameter set per non-thesis filter, used in every cell."""
+
+OUR_SEARCH_SPACE: dict[str, dict[str, Range]] = {
+    "ekf": {},
+    "wolf": {"imq_c": Range(0.5, 10.0)},
+    "ekf_aqr": {"gate": Range(7.81, 60.0, log=True), "max_run": Range(0, 6, integer=True),
+                "lam": Range(0.8, 0.995), "margin": Range(0.0, 1.0),
+                "stale_gap_s": Range(0.15, 2.0)},
+}
+"""Search boxes of the non-thesis filters for `gcs.tune`: the gate from chi-square(3) 95 %
+(7.81) up, a forgetting factor between a 0.5 s and a 20 s memory at 10 Hz, a stale gap above
+one frame period."""
+
+
+def search_space(name: str) -> dict[str, Range]:
+    """The declared hyperparameter box of `name` ({} when it has nothing to tune)."""
+    get(name)
+    return dict(OUR_SEARCH_SPACE.get(name) or T.SEARCH_SPACE.get(name) or {})
 
 
 def names() -> tuple[str, ...]:
@@ -102,11 +119,12 @@ def params_for(name: str, overrides: Mapping[str, Any] | None = None,
     return params_from_dict(overrides or {}, base=default_params(name, scenario, disturbance))
 
 
-def load_filter_config(name_or_path: str, vehicle: str = "dcsc_rover"):
-    """(name, FilterParams) from `config/filters/<name>.yaml` or a YAML path.
+def read_filter_config(name_or_path: str) -> tuple[str, dict[str, Any]]:
+    """(name, params overrides) of a filter config: `config/filters/<name>.yaml` or a YAML path.
 
-    The file holds ``filter: {name: NAME, params: {...}}``; params not given keep
-    `default_params(NAME)`; ``model: rc_kinematic`` without maps takes the vehicle's.
+    The file holds ``filter: {name: NAME, params: {...}}`` (the schema `rover-gcs tune --out`
+    writes); the overrides are not merged with any defaults, so one file serves the closed loop
+    (`load_filter_config`) and a chapter-5 cell (`params_for(name, overrides, scenario, ...)`).
     """
     from rover_common.config import ConfigError, load_yaml, resolve_named
 
@@ -122,7 +140,22 @@ def load_filter_config(name_or_path: str, vehicle: str = "dcsc_rover"):
     if name not in _SPECS:
         raise ConfigError(f"{path}: key 'filter.name': unknown filter {name!r} "
                           f"(available: {', '.join(NAMES)})")
-    over = dict(sec.get("params") or {})
+    params = sec.get("params") or {}
+    if not isinstance(params, Mapping):
+        raise ConfigError(f"{path}: key 'filter.params': expected a mapping")
+    return name, dict(params)
+
+
+def load_filter_config(name_or_path: str, vehicle: str = "dcsc_rover"):
+    """(name, FilterParams) from `config/filters/<name>.yaml` or a YAML path.
+
+    The file holds ``filter: {name: NAME, params: {...}}``; params not given keep
+    `default_params(NAME)`; ``model: rc_kinematic`` without maps takes the vehicle's.
+    """
+    from rover_common.config import ConfigError, resolve_named
+
+    name, over = read_filter_config(name_or_path)
+    path = resolve_named("filters", name_or_path)
     base = default_params(name, vehicle=vehicle)
     if over.get("model", base.model) == "rc_kinematic":
         for k, v in rc_map_params(vehicle).items():

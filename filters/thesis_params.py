@@ -2,6 +2,8 @@
 transcribed from shared/reference/thesis_tables.yaml (filters stay free of file I/O)."""
 from __future__ import annotations
 
+from .params import Range
+
 SCENARIOS = ("kinematic", "identified_small_q", "identified_large_q")
 DISTURBANCES = ("gaussian", "outliers", "packet_loss")
 
@@ -56,6 +58,21 @@ TABLES = {
                         "ekf_iw_adp": {"nuQ0": 88.8, "nuR0": 15.41, "i": 2.0}},
     },
 }
+
+SEARCH_SPACE = {
+    "ekf": {},
+    "ekf_iw": {"i": Range(2.0, 10.0), "nu0": Range(3.0, 100.0)},
+    "ekf_b": {"alpha0": Range(0.0, 10.0), "beta0": Range(0.0, 10.0), "i": Range(2.0, 10.0)},
+    "ekf_b_adp": {"alpha0": Range(0.0, 10.0), "beta0": Range(0.0, 10.0), "i": Range(2.0, 10.0),
+                  "nu0": Range(3.0, 100.0)},
+    "ekf_iw_adp": {"nuQ0": Range(3.0, 100.0), "nuR0": Range(3.0, 100.0), "i": Range(2.0, 10.0)},
+}
+"""The hyperparameter box of each thesis filter's Bayesian optimisation (section 5.3.2).
+
+The thesis names the parameters but not the bounds; they are the box its optimiser reported
+from: every tuned value in Tables 5.3/5.6/5.8/6.2 lies in it and the values pile up on its
+faces (i = 2.0 and 10.0, nu = 3.0 and 100.0, alpha0/beta0 = 0.0 and 10.0). nu >= 3 keeps the
+3x3 inverse-Wishart proper. The EKF has no hyperparameters (Q and R belong to the scenario)."""
 
 FRAMEWORK = {  # Table 6.2 (chapter 6 closed loop, prior Q = 1e-3 I)
     "ekf_b": {"alpha0": 1.31, "beta0": 3.92, "i": 8.0},

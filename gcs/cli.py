@@ -25,6 +25,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "diagnose": ("gcs.diagnose.cli", "sim-to-real gap diagnosis: where, which effect, how far it shrinks"),
     "import": ("gcs.importers", "convert third-party logs (dart) to the contract pose log"),
     "datasets": ("gcs.datasets_cmd", "generate the thesis chapter-5 synthetic datasets and report them"),
+    "tune": ("gcs.tune.cli", "Bayesian optimisation (Optuna TPE) of filter hyperparameters on a cell or logs"),
 }
 
 BENCHES: dict[str, tuple[str, str]] = {

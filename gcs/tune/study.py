@@ -1,0 +1,203 @@
+"""Optuna studies: storage, the sampler, and the worker loop that processes and machines share.
+
+Storage is any database URL Optuna's RDB storage takes (``sqlite:///FILE`` by default, or
+``postgresql://user@host/db``, ``mysql+pymysql://...``): every worker, on this machine or
+another, runs `work` against the same study. Trials are created in the database (their number
+is unique there), each running trial writes a heartbeat every `HEARTBEAT_S`, and a trial whose
+heartbeat is older than `GRACE_S` (its worker was killed) is failed and re-queued with the same
+parameters; so killing a worker loses no trial, and restarting the command continues the study.
+A study ends when `n_trials` trials are complete; workers only start a trial while
+complete + running < n_trials, so the count can exceed it only when two workers start their
+last trials in the same instant.
+
+Sampler: TPE (multivariate, constant liar). The filters' search boxes mix real and integer
+parameters (`i` uses only its integer part, `max_run` is an integer), the objective is noisy in
+places (a diverging trial) and several workers sample concurrently; TPE handles all three and
+costs microseconds per suggestion, and its constant liar keeps concurrent workers from
+proposing the same point. A Gaussian-process sampler would model 2 to 5 dimensions well too,
+but assumes a smooth objective over continuous parameters and its fit grows cubically with
+the trials shared by many machines.
+"""
+from __future__ import annotations
+
+import math
+import re
+import sys
+import threading
+import time
+import warnings
+from pathlib import Path
+from typing import Any, Callable, Optional
+
+import optuna
+from optuna.distributions import FloatDistribution, IntDistribution
+from optuna.trial import TrialState
+
+from rover_common.config import ConfigError
+
+warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)
+warnings.filterwarnings("ignore", message="Heartbeat of storage is supposed to be used")
+# (`work` runs the ask/tell loop itself, with its own heartbeat thread)
+
+HEARTBEAT_S = 2
+GRACE_S = 8
+N_STARTUP = 10
+"""Random trials before TPE models the history (Optuna's default)."""
+
+
+def redact(url: str) -> str:
+    """The URL with its password replaced (for logs and JSON)."""
+    return re.sub(r"(://[^:/@]+:)[^@]*@", r"\1***@", url)
+
+
+def make_storage(url: str) -> optuna.storages.RDBStorage:
+    """RDB storage with heartbeats and the retry of stale trials; a SQLite file's folder is
+    created and its writers wait for the lock instead of failing."""
+    kw: dict[str, Any] = {}
+    if url.startswith("sqlite:///"):
+        path = Path(url[len("sqlite:///"):])
+        if str(path) not in ("", ":memory:"):
+            path.parent.mkdir(parents=True, exist_ok=True)
+        kw["engine_kwargs"] = {"connect_args": {"timeout": 120}}
+    try:
+        return optuna.storages.RDBStorage(
+            url, heartbeat_interval=HEARTBEAT_S, grace_period=GRACE_S,
+            heartbeat_stale_trial_callback=optuna.storages.RetryHeartbeatStaleTrialCallback(
+                max_retry=3), **kw)
+    except Exception as e:  # an unreachable server or a driver missing is a one-line error
+        raise ConfigError(f"--storage {redact(url)}: {type(e).__name__}: {e}") from None
+
+
+def distributions(space: dict) -> dict:
+    """Optuna distributions of a filter's declared search space (`filters.registry`)."""
+    out = {}
+    for k, r in space.items():
+        if r.integer:
+            out[k] = IntDistribution(int(r.lo), int(r.hi), log=r.log)
+        else:
+            out[k] = FloatDistribution(float(r.lo), float(r.hi), log=r.log)
+    return out
+
+
+def make_sampler(seed: Optional[int]) -> optuna.samplers.BaseSampler:
+    return optuna.samplers.TPESampler(seed=seed, multivariate=True, constant_liar=True,
+                                      n_startup_trials=N_STARTUP)
+
+
+def open_study(storage, name: str, key: dict, sampler_seed: Optional[int] = None,
+               create: bool = True) -> optuna.Study:
+    """Create or load study `name`; a study made for another objective is an error."""
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    study = optuna.create_study(storage=storage, study_name=name, direction="minimize",
+                                sampler=make_sampler(sampler_seed), load_if_exists=True)
+    have = study.user_attrs.get("objective")
+    if have is None:
+        study.set_user_attr("objective", key)
+    elif have != key:
+        raise ConfigError(f"study {name!r} in this storage tunes {have}, not {key}; "
+                          "choose another --study name")
+    return study
+
+
+def counts(study: optuna.Study) -> dict[str, int]:
+    c = {s.name: 0 for s in TrialState}
+    for t in study.get_trials(deepcopy=False):
+        c[t.state.name] += 1
+    return c
+
+
+class _Heartbeat:
+    """Writes the running trial's heartbeat every HEARTBEAT_S on a thread."""
+
+    def __init__(self, storage, trial_id: int) -> None:
+        self.storage, self.trial_id = storage, trial_id
+        self.stop = threading.Event()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        while True:
+            try:
+                self.storage.record_heartbeat(self.trial_id)
+            except Exception:  # a busy database: the next beat retries
+                pass
+            if self.stop.wait(HEARTBEAT_S):
+                return
+
+    def __enter__(self):
+        self.storage.record_heartbeat(self.trial_id)
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop.set()
+        self.thread.join()
+
+
+def work(study: optuna.Study, score: Callable[[dict], float], space: dict, n_trials: int,
+         on_trial: Optional[Callable[[optuna.Study, Any, float, float], None]] = None,
+         poll_s: float = 0.5, max_wait_s: float = 3600.0) -> list[int]:
+    """Run trials until the study has `n_trials` complete; returns the numbers this worker ran.
+
+    While the remaining trials are running elsewhere it waits: they complete, or their worker
+    died and they go stale, are re-queued (WAITING) and one of the workers runs them.
+    """
+    dists = distributions(space)
+    done: list[int] = []
+    storage = study._storage
+    waited_since = None
+    while True:
+        optuna.storages.fail_stale_trials(study)
+        c = counts(study)
+        if c["COMPLETE"] >= n_trials:
+            return done
+        if c["COMPLETE"] + c["RUNNING"] >= n_trials and c["WAITING"] == 0:
+            waited_since = waited_since or time.monotonic()
+            if time.monotonic() - waited_since > max_wait_s:
+                return done
+            time.sleep(poll_s)
+            continue
+        waited_since = None
+        trial = study.ask(dists)
+        t0 = time.perf_counter()
+        with _Heartbeat(storage, trial._trial_id):
+            try:
+                value = float(score(dict(trial.params)))
+            except BaseException:
+                study.tell(trial, state=TrialState.FAIL)
+                raise
+        study.tell(trial, value)
+        done.append(trial.number)
+        if on_trial is not None:
+            on_trial(study, trial, value, time.perf_counter() - t0)
+
+
+def progress_printer(n_trials: int, label: str, stream=None) -> Callable:
+    """One line per trial this worker finishes: trial k/N, value, best so far, ETA."""
+    stream = stream or sys.stdout
+    durs: list[float] = []
+
+    def show(study: optuna.Study, trial, value: float, dt: float) -> None:
+        durs.append(dt)
+        c = counts(study)
+        k = c["COMPLETE"]
+        best = study.best_value
+        per = sum(durs[-10:]) / len(durs[-10:])
+        workers = max(1, c["RUNNING"] + 1)
+        eta = max(0, n_trials - k) * per / workers
+        print(f"[{label}] trial {k}/{n_trials} (#{trial.number}) rmse {value:.5f}  "
+              f"best {best:.5f}  {dt:.2f} s/trial  ETA {int(eta // 60)}:{int(eta % 60):02d}",
+              file=stream, flush=True)
+
+    return show
+
+
+def trial_rows(study: optuna.Study) -> list[dict]:
+    """Complete trials as plain rows (number, value, params, seconds)."""
+    rows = []
+    for t in study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)):
+        dur = (t.datetime_complete - t.datetime_start).total_seconds() \
+            if t.datetime_complete and t.datetime_start else math.nan
+        rows.append({"number": t.number, "value": t.value, "params": dict(t.params),
+                     "seconds": dur, "baseline": bool(t.user_attrs.get("baseline", False)),
+                     "retry_of": t.system_attrs.get("failed_trial")})
+    return rows
