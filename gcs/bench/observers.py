@@ -179,6 +179,7 @@ def _plot_one(job) -> str:
 
 _DATA: dict = {}
 _NAMES: list = []
+_OVERRIDES: dict = {}
 
 
 def _run_cell(cell):
@@ -187,7 +188,8 @@ def _run_cell(cell):
     ds = _DATA[(SCENARIO_DATA[s], d)]
     stats, e = {}, {}
     for n in _NAMES:
-        p = registry.default_params(n, s, d)
+        p = registry.params_for(n, _OVERRIDES[n], s, d) if n in _OVERRIDES else \
+            registry.default_params(n, s, d)
         est, el = run_filter(n, p, ds)
         rm, em = xy_errors(est, ds.truth)
         stats[n] = {"rmse_xy_mean": float(np.mean(rm)), "rmse_xy_median": float(np.median(rm)),
@@ -210,6 +212,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="also run EKF / EKF-B / EKF-B-adp on identified_small_q with the "
                              "process model's speed map scaled by SCALE (a larger discrepancy; "
                              "diagnostic for the findings, not part of the table)")
+    parser.add_argument("--filter-config", action="append", default=[], metavar="FILE",
+                        help="a filter config (config/filters schema, e.g. `rover-gcs tune --out`): "
+                             "its params replace that filter's table parameters in every cell "
+                             "(repeatable, one per filter)")
     parser.add_argument("--workers", type=int, default=2,
                         help="processes over the nine cells (the machine has 2 cores)")
 
@@ -227,6 +233,12 @@ def run(args) -> int:
     for n in names:
         registry.get(n)
     scen = [s.strip() for s in args.scenarios.split(",") if s.strip()]
+    overrides = {}
+    for fc in args.filter_config:
+        fname, over = registry.read_filter_config(fc)
+        registry.params_for(fname, over, scen[0] if scen else None, D.DISTURBANCES[0])
+        overrides[fname] = over
+        print(f"{fname}: parameters from {fc}: {over}", flush=True)
     for n in [registry.OURS_NAME] if registry.OURS_NAME in names else []:
         registry.default_params(n, "identified_small_q")  # fit the RC maps before timing
     t0 = time.perf_counter()
@@ -239,8 +251,9 @@ def run(args) -> int:
     sc: dict = {s: {d: {} for d in D.DISTURBANCES} for s in scen}
     errs: dict = {s: {d: {} for d in D.DISTURBANCES} for s in scen}
     cells = [(s, d) for s in scen for d in D.DISTURBANCES]
-    global _DATA, _NAMES
+    global _DATA, _NAMES, _OVERRIDES
     _DATA, _NAMES = data, names
+    _OVERRIDES = overrides
     workers = max(1, min(args.workers, len(cells)))
     if workers > 1:
         import multiprocessing as mp

@@ -126,7 +126,7 @@ def _child(spec: dict, storage_url: str, study_name: str, n_trials: int, sampler
     from . import study as S
 
     obj = _objective(spec)
-    st = S.open_study(S.make_storage(storage_url), study_name, obj.key, sampler_seed)
+    st, _ = S.open_study(S.make_storage(storage_url), study_name, obj.key, sampler_seed)
     show = None if quiet else S.progress_printer(n_trials, label)
     queue.put(S.work(st, obj.score, registry.search_space(spec["filter"]), n_trials, show))
 
@@ -170,9 +170,9 @@ def tune_one(args, name: str, cell: Optional[str]) -> dict:
     obj = _objective(spec)
     space = registry.search_space(name)
     storage = S.make_storage(args.storage)
-    st = S.open_study(storage, study_name, obj.key, args.sampler_seed)
-    if not args.no_warm_start and not st.get_trials(deepcopy=False):
-        st.enqueue_trial(base, user_attrs={"baseline": True}, skip_if_exists=True)
+    st, created = S.open_study(storage, study_name, obj.key, args.sampler_seed)
+    if created and not args.no_warm_start:
+        st.enqueue_trial(base, user_attrs={"baseline": True})
     label = f"{name} {cell or 'logs'}"
     before = S.counts(st)
     if not args.quiet:

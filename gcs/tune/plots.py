@@ -8,7 +8,9 @@ from typing import Optional
 def plot_study(study, outdir: Path, stem: str, title: str, unit: str,
                baseline: Optional[float] = None) -> list[str]:
     """`<stem>_history.png` (score per trial, best so far, the baseline) and
-    `<stem>_importance.png` (fANOVA importances, when there are two or more parameters)."""
+    `<stem>_importance.png` (PED-ANOVA importances, when there are two or more parameters:
+    how much each parameter's distribution in the best 10 % of the trials differs from its
+    distribution over all of them; numpy only, where fANOVA would need scikit-learn)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -48,14 +50,14 @@ def plot_study(study, outdir: Path, stem: str, title: str, unit: str,
     if len(names) >= 2 and len(trials) >= 4:
         try:
             imp = optuna.importance.get_param_importances(
-                study, evaluator=optuna.importance.FanovaImportanceEvaluator(seed=0))
-        except Exception:  # too few distinct values to fit the forest
+                study, evaluator=optuna.importance.PedAnovaImportanceEvaluator())
+        except Exception:  # too few distinct trials for the quantile
             imp = {}
         if imp:
             keys = list(imp)[::-1]
             fig, ax = plt.subplots(figsize=(6, 0.5 * len(keys) + 1.6))
             ax.barh(keys, [imp[k] for k in keys], color="tab:green")
-            ax.set_xlabel("importance (fANOVA share of the score's variance, 0-1)")
+            ax.set_xlabel("importance for reaching the best 10 % of trials (PED-ANOVA share, 0-1)")
             ax.set_xlim(0, 1)
             ax.set_title(f"Parameter importances: {title}")
             ax.grid(True, axis="x", alpha=0.3)

@@ -35,9 +35,16 @@ from optuna.trial import TrialState
 
 from rover_common.config import ConfigError
 
-warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)
-warnings.filterwarnings("ignore", message="Heartbeat of storage is supposed to be used")
-# (`work` runs the ask/tell loop itself, with its own heartbeat thread)
+
+
+def _quiet():
+    """Silence Optuna's notes that heartbeats are experimental and meant for `optimize`
+    (`work` runs the ask/tell loop itself, with its own heartbeat thread)."""
+    cm = warnings.catch_warnings()
+    cm.__enter__()
+    warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+    warnings.filterwarnings("ignore", message="Heartbeat of storage is supposed to be used")
+    return cm
 
 HEARTBEAT_S = 2
 GRACE_S = 8
@@ -59,6 +66,7 @@ def make_storage(url: str) -> optuna.storages.RDBStorage:
         if str(path) not in ("", ":memory:"):
             path.parent.mkdir(parents=True, exist_ok=True)
         kw["engine_kwargs"] = {"connect_args": {"timeout": 120}}
+    cm = _quiet()
     try:
         return optuna.storages.RDBStorage(
             url, heartbeat_interval=HEARTBEAT_S, grace_period=GRACE_S,
@@ -66,6 +74,8 @@ def make_storage(url: str) -> optuna.storages.RDBStorage:
                 max_retry=3), **kw)
     except Exception as e:  # an unreachable server or a driver missing is a one-line error
         raise ConfigError(f"--storage {redact(url)}: {type(e).__name__}: {e}") from None
+    finally:
+        cm.__exit__(None, None, None)
 
 
 def distributions(space: dict) -> dict:
@@ -84,19 +94,27 @@ def make_sampler(seed: Optional[int]) -> optuna.samplers.BaseSampler:
                                       n_startup_trials=N_STARTUP)
 
 
-def open_study(storage, name: str, key: dict, sampler_seed: Optional[int] = None,
-               create: bool = True) -> optuna.Study:
-    """Create or load study `name`; a study made for another objective is an error."""
+def open_study(storage, name: str, key: dict, sampler_seed: Optional[int] = None
+               ) -> tuple[optuna.Study, bool]:
+    """Create or load study `name`; returns (study, created here). A study made for another
+    objective is an error. Creation is atomic in the database (unique study name), so of
+    several workers started together exactly one is the creator."""
     optuna.logging.set_verbosity(optuna.logging.WARNING)
-    study = optuna.create_study(storage=storage, study_name=name, direction="minimize",
-                                sampler=make_sampler(sampler_seed), load_if_exists=True)
+    sampler = make_sampler(sampler_seed)
+    try:
+        study = optuna.create_study(storage=storage, study_name=name, direction="minimize",
+                                    sampler=sampler)
+        created = True
+    except optuna.exceptions.DuplicatedStudyError:
+        study = optuna.load_study(storage=storage, study_name=name, sampler=sampler)
+        created = False
     have = study.user_attrs.get("objective")
     if have is None:
         study.set_user_attr("objective", key)
     elif have != key:
         raise ConfigError(f"study {name!r} in this storage tunes {have}, not {key}; "
                           "choose another --study name")
-    return study
+    return study, created
 
 
 def counts(study: optuna.Study) -> dict[str, int]:
@@ -142,6 +160,14 @@ def work(study: optuna.Study, score: Callable[[dict], float], space: dict, n_tri
     died and they go stale, are re-queued (WAITING) and one of the workers runs them.
     """
     dists = distributions(space)
+    cm = _quiet()
+    try:
+        return _work(study, score, dists, n_trials, on_trial, poll_s, max_wait_s)
+    finally:
+        cm.__exit__(None, None, None)
+
+
+def _work(study, score, dists, n_trials, on_trial, poll_s, max_wait_s) -> list[int]:
     done: list[int] = []
     storage = study._storage
     waited_since = None
