@@ -37,6 +37,7 @@ from typing import Any, Callable, NamedTuple, Optional
 import numpy as np
 
 from rover_common.config import field_range, from_mapping
+from filters.params import Range
 
 from .paths import Path, project, wrap_angle
 
@@ -336,6 +337,16 @@ CONTROLLERS: dict[str, ControllerSpec] = {
 
 SWEEP_PARAM = {"pure_pursuit": "lookahead_m", "stanley": "gain", "stanley_robust": "gain"}
 """The hyper-parameter each controller's Table 6.1 sweep varies."""
+
+SEARCH_SPACE = {
+    "pure_pursuit": {"lookahead_m": Range(0.1, 3.0, log=True)},
+    "stanley": {"gain": Range(0.1, 15.0, log=True), "softening_mps": Range(0.01, 1.0, log=True)},
+    "stanley_robust": {"gain": Range(0.1, 15.0, log=True), "smooth": Range(0.0, 0.9),
+                       "preview_s": Range(0.0, 0.5), "max_jump_m": Range(0.005, 0.2, log=True)},
+}
+"""Hyperparameter boxes for `rover-gcs tune CONTROLLER --path ...`: the look-ahead and the
+lateral gain over Table 6.1's sweep (0.1 to 3 m, 0.1 to 15), log-uniform because their effect
+is multiplicative; the softening and our controller's filters around their defaults."""
 
 
 def get(name: str) -> ControllerSpec:

@@ -29,15 +29,24 @@ DEFAULT_STORAGE = "sqlite:///tune_runs/tune.db"
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.formatter_class = argparse.ArgumentDefaultsHelpFormatter
-    p.add_argument("filter", nargs="?", metavar="FILTER",
+    p.add_argument("filter", nargs="?", metavar="FILTER|CONTROLLER",
                    help="filter name, comma-separated names, or 'all' (every filter with a "
-                        "declared search space)")
+                        "declared search space); or a controller with --path")
     p.add_argument("--cell", metavar="SCENARIO/DISTURBANCE",
                    help="chapter-5 cell(s): e.g. identified_small_q/outliers, comma-separated, "
                         "or 'all' (the nine cells)")
     p.add_argument("--log", action="append", default=[], metavar="FILE",
                    help="tune on recorded pose logs (repeatable) by the censored one-step "
                         "predictive log-likelihood instead of a cell's truth RMSE")
+    p.add_argument("--path", metavar="SPEC",
+                   help="tune a CONTROLLER on this path (gcs.paths spec, e.g. winding, sine)")
+    p.add_argument("--observer", metavar="FILTER",
+                   help="with --path: the filter in the loop (default: ground-truth feedback, "
+                        "as thesis Table 6.1)")
+    p.add_argument("--disturbance", metavar="NAME",
+                   help="with --observer: mocap disturbance preset (default gaussian)")
+    p.add_argument("--duration-s", type=float, default=100.0,
+                   help="with --path: longest closed-loop trial (s; Table 6.2)")
     p.add_argument("--trials", type=int, default=50, metavar="N",
                    help="complete optimisation trials the study ends with")
     p.add_argument("--jobs", type=int, default=1, metavar="J",
@@ -47,8 +56,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--study", metavar="NAME",
                    help="study name (default FILTER-SCENARIO-DISTURBANCE-<trials>x<steps>-s<seed>)")
     p.add_argument("--seed", type=int, default=0, help="dataset seed (the bench's --seed)")
-    p.add_argument("--bench-trials", type=int, default=100, metavar="B",
-                   help="seeded trials per evaluation (the bench's --trials)")
+    p.add_argument("--bench-trials", type=int, default=None, metavar="B",
+                   help="seeded trials per evaluation: the bench's --trials (default 100 on a "
+                        "cell; on a path 1 with ground truth, 10 with --observer)")
     p.add_argument("--steps", type=int, default=1000, help="steps per trial (the bench's --steps)")
     p.add_argument("--sampler-seed", type=int, default=None, metavar="S",
                    help="TPE seed (worker w uses S+w; give each machine its own); default: fresh")
@@ -103,39 +113,59 @@ def _cells(arg: Optional[str]) -> list[str]:
 def _validate(args) -> None:
     for flag, v, lo in (("--trials", args.trials, 1), ("--jobs", args.jobs, 1),
                         ("--bench-trials", args.bench_trials, 1), ("--steps", args.steps, 2)):
-        if v < lo:
+        if v is not None and v < lo:
             raise ConfigError(f"{flag} must be >= {lo}, got {v}")
-    if args.log and args.cell:
-        raise ConfigError("give --cell or --log, not both")
+    if sum(bool(x) for x in (args.log, args.cell, args.path)) > 1:
+        raise ConfigError("give one of --cell, --log, --path")
+    if (args.observer or args.disturbance) and not args.path:
+        raise ConfigError("--observer and --disturbance go with --path")
+    if args.disturbance and not args.observer:
+        raise ConfigError("--disturbance needs --observer (ground truth sees no disturbance)")
+    if not args.duration_s > 0:
+        raise ConfigError(f"--duration-s must be > 0, got {args.duration_s}")
 
 
 def _objective(spec: dict):
-    from .objective import CellObjective, LogObjective
+    from .objective import CellObjective, LogObjective, PathObjective
 
     if spec["kind"] == "cell":
         return CellObjective(spec["filter"], spec["scenario"], spec["disturbance"],
                              spec["trials"], spec["steps"], spec["seed"])
+    if spec["kind"] == "path":
+        return PathObjective(spec["filter"], spec["path"], spec["observer"],
+                             spec["disturbance"], spec["trials"], spec["seed"],
+                             spec["duration_s"])
     return LogObjective(spec["filter"], spec["logs"])
+
+
+def _space(spec: dict) -> dict:
+    from filters import registry
+
+    if spec["kind"] == "path":
+        from gcs import controllers as ctl
+
+        return dict(ctl.SEARCH_SPACE[spec["filter"]])
+    return registry.search_space(spec["filter"])
 
 
 def _child(spec: dict, storage_url: str, study_name: str, n_trials: int, sampler_seed,
            label: str, quiet: bool, queue) -> None:
     """One extra worker process of `--jobs`."""
-    from filters import registry
-
     from . import study as S
 
     obj = _objective(spec)
     st, _ = S.open_study(S.make_storage(storage_url), study_name, obj.key, sampler_seed)
     show = None if quiet else S.progress_printer(n_trials, label)
-    queue.put(S.work(st, obj.score, registry.search_space(spec["filter"]), n_trials, show))
+    queue.put(S.work(st, obj.score, _space(spec), n_trials, show))
 
 
-def _write_config(path: Path, name: str, params: dict, header: list[str]) -> None:
+def _write_config(path: Path, name: str, params: dict, header: list[str],
+                  section: str = "filter") -> None:
+    """``SECTION: {name, params}``: the config/filters (config/controllers) schema."""
     import yaml
 
     path.parent.mkdir(parents=True, exist_ok=True)
-    body = yaml.safe_dump({"filter": {"name": name, "params": {k: (int(v) if isinstance(v, int)
+    body = yaml.safe_dump({section: {"name": name, "params": {k: (int(v) if isinstance(v, int)
                                                                    else float(v))
                                                                for k, v in params.items()}}},
                           sort_keys=False)
@@ -156,11 +186,24 @@ def tune_one(args, name: str, cell: Optional[str]) -> dict:
     t_start = time.perf_counter()
     if cell is not None:
         scen, dist = parse_cell(cell)
+        bt = args.bench_trials or 100
         spec = {"kind": "cell", "filter": name, "scenario": scen, "disturbance": dist,
-                "trials": args.bench_trials, "steps": args.steps, "seed": args.seed}
-        default_study = f"{name}-{scen}-{dist}-{args.bench_trials}x{args.steps}-s{args.seed}"
+                "trials": bt, "steps": args.steps, "seed": args.seed}
+        default_study = f"{name}-{scen}-{dist}-{bt}x{args.steps}-s{args.seed}"
         base = baseline_values(name, scen, dist)
         unit = "mean RMSE X-Y [m]"
+    elif args.path:
+        from .objective import controller_baseline
+
+        bt = args.bench_trials or (10 if args.observer else 1)
+        spec = {"kind": "path", "filter": name, "path": args.path, "observer": args.observer,
+                "disturbance": (args.disturbance or "gaussian") if args.observer else None,
+                "trials": bt, "seed": args.seed, "duration_s": args.duration_s}
+        fb = f"{args.observer}-{spec['disturbance']}" if args.observer else "truth"
+        default_study = f"{name}-path-{args.path}-{fb}-{bt}-s{args.seed}".replace("/", "_")
+        base = controller_baseline(name)
+        unit = "mean lateral RMSE [m]"
+        cell = f"path {args.path}, {fb.replace('-', ' / ')}"
     else:
         spec = {"kind": "logs", "filter": name, "logs": [str(p) for p in args.log]}
         default_study = f"{name}-logs-" + "-".join(Path(p).stem for p in args.log)[:80]
@@ -168,7 +211,7 @@ def tune_one(args, name: str, cell: Optional[str]) -> dict:
         unit = "-mean log-likelihood per frame [nats]"
     study_name = args.study or default_study
     obj = _objective(spec)
-    space = registry.search_space(name)
+    space = _space(spec)
     storage = S.make_storage(args.storage)
     st, created = S.open_study(storage, study_name, obj.key, args.sampler_seed)
     if created and not args.no_warm_start:
@@ -224,6 +267,12 @@ def tune_one(args, name: str, cell: Optional[str]) -> dict:
             ho = _objective({**spec, "seed": hs})
             res["holdout"] = {"seed": hs, "best_rmse_xy": ho.score(best_params),
                               "baseline_rmse_xy": ho.score(base)}
+    elif spec["kind"] == "path":
+        res.update({"path": spec["path"], "observer": spec["observer"],
+                    "disturbance": spec["disturbance"], "bench_trials": spec["trials"],
+                    "seed": args.seed, "best_rmse_lateral": best.value,
+                    "baseline_rmse_lateral": baseline_val,
+                    "change_pct": 100.0 * (best.value - baseline_val) / baseline_val})
     else:
         res.update({"logs": spec["logs"], "best_neg_loglik": best.value,
                     "baseline_neg_loglik": baseline_val})
@@ -236,20 +285,28 @@ def tune_one(args, name: str, cell: Optional[str]) -> dict:
     out = Path(args.out) if args.out else (Path(args.out_dir) / f"{study_name}.yaml"
                                            if args.out_dir else None)
     if out is not None:
-        what = (f"mean RMSE X-Y {best.value:.6f} m (thesis parameters {baseline_val:.6f} m) on "
-                f"{args.bench_trials} trials x {args.steps} steps, seed {args.seed}"
-                if spec["kind"] == "cell" else f"-loglik {best.value:.4f} nats/frame "
-                f"(defaults {baseline_val:.4f}) on {', '.join(spec['logs'])}")
+        if spec["kind"] == "cell":
+            what = (f"mean RMSE X-Y {best.value:.6f} m (thesis parameters {baseline_val:.6f} m) "
+                    f"on {spec['trials']} trials x {args.steps} steps, seed {args.seed}")
+            load = ("Load: rover-gcs bench observers --filter-config THIS; "
+                    "filters.registry.load_filter_config(THIS).")
+        elif spec["kind"] == "path":
+            what = (f"mean lateral RMSE {best.value:.6f} m (Table 6.2 parameters "
+                    f"{baseline_val:.6f} m) on {spec['trials']} trial(s), seed {args.seed}")
+            load = "Load: rover-gcs run --controller THIS (gcs.controllers.load_controller)."
+        else:
+            what = (f"-loglik {best.value:.4f} nats/frame (defaults {baseline_val:.4f}) on "
+                    f"{', '.join(spec['logs'])}")
+            load = "Load: filters.registry.load_filter_config(THIS)."
         _write_config(out, name, best_params, [
             f"{name} tuned by `rover-gcs tune` on {cell or 'pose logs'}: study {study_name!r}, "
-            f"{len(rows)} trials (TPE)", what,
-            "Load: rover-gcs bench observers --filter-config THIS; "
-            "filters.registry.load_filter_config(THIS)."])
+            f"{len(rows)} trials (TPE)", what, load],
+            section="controller" if spec["kind"] == "path" else "filter")
         res["out"] = str(out)
     res["elapsed_s"] = time.perf_counter() - t_start
     if not args.quiet:
         extra = (f"best {best.value:.6f} m vs thesis {baseline_val:.6f} m "
-                 f"({res['change_pct']:+.1f} %)" if spec["kind"] == "cell" else
+                 f"({res['change_pct']:+.1f} %)" if spec["kind"] != "logs" else
                  f"best {best.value:.4f} vs default {baseline_val:.4f} nats/frame")
         print(f"[{label}] done: {extra}; best {best_params}", flush=True)
     if args.json_dir:
@@ -273,8 +330,33 @@ def run(args) -> int:
     _validate(args)
     if not args.filter:
         raise ConfigError("give FILTER (a name, comma-separated names or 'all')")
-    names = _filters(args.filter)
-    cells = [None] if args.log else _cells(args.cell)
+    if args.path:
+        from gcs import controllers as ctl
+
+        if args.filter not in ctl.SEARCH_SPACE:
+            raise ConfigError(f"--path tunes a controller: one of {', '.join(ctl.SEARCH_SPACE)}, "
+                              f"got {args.filter!r}")
+        if args.observer:
+            from filters import registry
+
+            try:
+                registry.get(args.observer)
+            except KeyError as e:
+                raise ConfigError(str(e.args[0])) from None
+        from mocap_bridge.disturbances import load_disturbance
+
+        if args.disturbance:
+            load_disturbance(args.disturbance)
+        from gcs.paths import make_path
+
+        try:
+            make_path(args.path)
+        except (ValueError, KeyError) as e:
+            raise ConfigError(f"--path {args.path!r}: {e}") from None
+        names, cells = [args.filter], [None]
+    else:
+        names = _filters(args.filter)
+        cells = [None] if args.log else _cells(args.cell)
     jobs = [(n, c) for c in cells for n in names]
     if len(jobs) > 1 and (args.out or args.study):
         raise ConfigError("--out and --study name one study; use --out-dir for several")

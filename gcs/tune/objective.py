@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any, Mapping, Optional
 
 import numpy as np
 
@@ -139,3 +139,81 @@ class LogObjective:
             ns.append(y.shape[1])
         m = float(np.average(lls, weights=ns))
         return -m if math.isfinite(m) else 1e6
+
+
+UNFINISHED_RMSE_M = 1.0
+"""A closed-loop trial that does not reach the path's end within the time limit is charged at
+least this lateral RMSE, so a controller cannot score well by stalling or wandering off."""
+
+
+@dataclass
+class PathObjective:
+    """Mean lateral RMSE (interpolated path, `gcs.metrics`) of a controller's closed loops on a
+    path (lower is better, metres): ground-truth feedback as in Table 6.1 when `observer` is
+    None, else the filter in the loop on disturbed mocap as in `rover-gcs bench tracking`'s
+    grid (Table 6.2 priors, process noise 1e-5 I, seeded trials)."""
+
+    controller: str
+    path: str = "winding"
+    observer: Optional[str] = None
+    disturbance: Optional[str] = None
+    trials: int = 1
+    seed: int = 0
+    duration_s: float = 100.0
+    vehicle: str = "dcsc_rover"
+    _setup: Any = field(default=None, repr=False)
+
+    def __post_init__(self) -> None:
+        from rover_model.vehicle import load_vehicle
+
+        from gcs.command_map import make_command_map
+        from gcs.paths import make_path
+
+        veh = load_vehicle(self.vehicle)
+        pth = make_path(self.path)
+        obs = dist = None
+        if self.observer is not None:
+            from mocap_bridge.disturbances import load_disturbance
+
+            from gcs.bench import tracking as TR
+
+            registry.get(self.observer)
+            q = TR.SMALL_Q if self.observer in TR.ADAPTIVE else TR.PRIOR_Q
+            obs = TR.make_observer(self.observer, q, self.vehicle)
+            dist = load_disturbance(self.disturbance or "gaussian")
+        dur = self.duration_s if self.observer else max(self.duration_s, 1.5 * pth.length / 0.4)
+        self._setup = (veh, pth, make_command_map(veh), obs, dist, dur)
+
+    @property
+    def key(self) -> dict[str, Any]:
+        return {"kind": "path", "controller": self.controller, "path": self.path,
+                "observer": self.observer, "disturbance": self.disturbance,
+                "trials": self.trials, "seed": self.seed, "duration_s": self.duration_s}
+
+    def lateral_rmse(self, values: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+        from gcs import controllers as ctl
+        from gcs.bench import tracking as TR
+        from gcs.closed_loop import TrialGroup, run_closed_loop
+
+        veh, pth, cmap, obs, dist, dur = self._setup
+        prm = ctl.controller_params(self.controller, veh, dict(values))
+        g = TrialGroup(self.controller, self.trials, prm, dist, "tune", observer=obs,
+                       seed=(self.seed, 0, 0))
+        res = run_closed_loop(pth, [g], veh, cmap=cmap, rng=np.random.default_rng(self.seed),
+                              max_duration_s=dur,
+                              process_noise_var=None if obs is None else [TR.SIM_PROCESS_NOISE] * 3)
+        return np.asarray(res.rmse("lateral_m"), float), np.asarray(res.finished, bool)
+
+    def score(self, values: Mapping[str, Any]) -> float:
+        lat, fin = self.lateral_rmse(values)
+        lat = np.where(np.isfinite(lat), lat, RMSE_CAP_M)
+        lat = np.where(fin, lat, np.maximum(lat, UNFINISHED_RMSE_M))
+        return float(min(np.mean(lat), RMSE_CAP_M))
+
+
+def controller_baseline(controller: str) -> dict[str, Any]:
+    """Table 6.2's values (the registry defaults) of the searched keys."""
+    from gcs import controllers as ctl
+
+    p = ctl.controller_params(controller)
+    return {k: getattr(p, k) for k in ctl.SEARCH_SPACE[controller]}
