@@ -144,9 +144,16 @@ def test_plots_and_report(tmp_path):
     (["tune", "nope", "--cell", "kinematic/gaussian"], "unknown filter"),
     (["tune", "ekf_b", "--cell", "kinematic/gaussian", "--trials", "0"], "--trials"),
     (["tune", "ekf_b"], "--cell"),
+    (["tune", "ekf_b", "--path", "sine"], "tunes a controller"),
+    (["tune", "stanley", "--path", "sine", "--disturbance", "outliers"], "needs --observer"),
+    (["tune", "stanley", "--path", "sine", "--duration-s", "nan"], "--duration-s"),
 ])
 def test_bad_arguments_are_one_line_errors(argv, needle, capsys):
-    assert main(argv + ["--plots", ""]) == 2
+    try:
+        rc = main(argv + ["--plots", ""])
+    except SystemExit as e:  # argparse's own checks
+        rc = e.code
+    assert rc == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and needle in err[0]
 
@@ -158,3 +165,21 @@ def test_a_study_of_another_objective_is_refused(tmp_path):
     S.open_study(st, "x", {"a": 1})
     with pytest.raises(ConfigError, match="choose another --study"):
         S.open_study(st, "x", {"a": 2})
+
+
+def test_tune_a_controller_on_a_path(tmp_path):
+    """Stanley on a short path with ground-truth feedback (Table 6.1's setting): the result
+    beats or equals Table 6.2's gain, and `--out` is a controller config `run` loads."""
+    from gcs.controllers import load_controller
+
+    out = tmp_path / "stanley.yaml"
+    js = tmp_path / "r.json"
+    assert main(["tune", "stanley", "--path", "sine:amplitude=0.5,wavelength=4,length=4",
+                 "--trials", "3", "--storage", f"sqlite:///{tmp_path / 't.db'}", "--out",
+                 str(out), "--json", str(js), "--plots", "", "--quiet",
+                 "--sampler-seed", "0"]) == 0
+    r = json.loads(js.read_text())
+    assert r["kind"] == "path" and r["baseline_params"] == {"gain": 1.0, "softening_mps": 0.1}
+    assert r["best_rmse_lateral"] <= r["baseline_rmse_lateral"]
+    spec, prm = load_controller(str(out))
+    assert prm.gain == pytest.approx(r["best_params"]["gain"])

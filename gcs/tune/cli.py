@@ -22,13 +22,13 @@ import time
 from pathlib import Path
 from typing import Any, Optional
 
+from rover_common.cli import finite_float, int_range
 from rover_common.config import ConfigError
 
 DEFAULT_STORAGE = "sqlite:///tune_runs/tune.db"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.formatter_class = argparse.ArgumentDefaultsHelpFormatter
     p.add_argument("filter", nargs="?", metavar="FILTER|CONTROLLER",
                    help="filter name, comma-separated names, or 'all' (every filter with a "
                         "declared search space); or a controller with --path")
@@ -45,21 +45,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "as thesis Table 6.1)")
     p.add_argument("--disturbance", metavar="NAME",
                    help="with --observer: mocap disturbance preset (default gaussian)")
-    p.add_argument("--duration-s", type=float, default=100.0,
+    p.add_argument("--duration-s", type=finite_float(0.0, lo_open=True), default=100.0,
                    help="with --path: longest closed-loop trial (s; Table 6.2)")
-    p.add_argument("--trials", type=int, default=50, metavar="N",
+    p.add_argument("--trials", type=int_range(1), default=50, metavar="N",
                    help="complete optimisation trials the study ends with")
-    p.add_argument("--jobs", type=int, default=1, metavar="J",
+    p.add_argument("--jobs", type=int_range(1), default=1, metavar="J",
                    help="worker processes on this machine (one study)")
     p.add_argument("--storage", default=DEFAULT_STORAGE, metavar="URL",
                    help="Optuna RDB URL: sqlite:///FILE, postgresql://user@host/db, ...")
     p.add_argument("--study", metavar="NAME",
                    help="study name (default FILTER-SCENARIO-DISTURBANCE-<trials>x<steps>-s<seed>)")
     p.add_argument("--seed", type=int, default=0, help="dataset seed (the bench's --seed)")
-    p.add_argument("--bench-trials", type=int, default=None, metavar="B",
+    p.add_argument("--bench-trials", type=int_range(1), default=None, metavar="B",
                    help="seeded trials per evaluation: the bench's --trials (default 100 on a "
                         "cell; on a path 1 with ground truth, 10 with --observer)")
-    p.add_argument("--steps", type=int, default=1000, help="steps per trial (the bench's --steps)")
+    p.add_argument("--steps", type=int_range(2), default=1000, help="steps per trial (the bench's --steps)")
     p.add_argument("--sampler-seed", type=int, default=None, metavar="S",
                    help="TPE seed (worker w uses S+w; give each machine its own); default: fresh")
     p.add_argument("--holdout-seed", type=int, default=None, metavar="S",
@@ -111,18 +111,13 @@ def _cells(arg: Optional[str]) -> list[str]:
 
 
 def _validate(args) -> None:
-    for flag, v, lo in (("--trials", args.trials, 1), ("--jobs", args.jobs, 1),
-                        ("--bench-trials", args.bench_trials, 1), ("--steps", args.steps, 2)):
-        if v is not None and v < lo:
-            raise ConfigError(f"{flag} must be >= {lo}, got {v}")
     if sum(bool(x) for x in (args.log, args.cell, args.path)) > 1:
         raise ConfigError("give one of --cell, --log, --path")
     if (args.observer or args.disturbance) and not args.path:
         raise ConfigError("--observer and --disturbance go with --path")
     if args.disturbance and not args.observer:
         raise ConfigError("--disturbance needs --observer (ground truth sees no disturbance)")
-    if not args.duration_s > 0:
-        raise ConfigError(f"--duration-s must be > 0, got {args.duration_s}")
+
 
 
 def _objective(spec: dict):
