@@ -183,3 +183,22 @@ def test_tune_a_controller_on_a_path(tmp_path):
     assert r["best_rmse_lateral"] <= r["baseline_rmse_lateral"]
     spec, prm = load_controller(str(out))
     assert prm.gain == pytest.approx(r["best_params"]["gain"])
+
+
+def test_run_loads_a_tuned_filter_config(tmp_path):
+    """`rover-gcs run --filter FILE.yaml` (and `demo`, which passes --filter on to run) takes
+    the filter's name and the tuned parameters from the config file."""
+    import argparse
+
+    from gcs.live import run_cmd
+    from gcs.live.loop import _FilterRunner
+
+    cfg_file = tmp_path / "tuned.yaml"
+    cfg_file.write_text("filter:\n  name: ekf_iw_adp\n  params:\n    nuQ0: 42.5\n    i: 3.0\n")
+    p = argparse.ArgumentParser()
+    run_cmd.add_arguments(p)
+    cfg, _ = run_cmd.build_config(p.parse_args(["--filter", str(cfg_file)]))
+    assert cfg.filter == "ekf_iw_adp"
+    fr = _FilterRunner(cfg.filter, cfg.filter_params, cfg.vehicle_profile, 0.1)
+    assert fr.params.nuQ0 == 42.5 and fr.params.i == 3.0
+    assert fr.params.model == "rc_kinematic"  # the closed loop's process model stays

@@ -40,7 +40,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="vehicle connection profile (config/profiles/*.yaml): sitl, erlebrain")
     p.add_argument("--path", help="path spec: sine, sine:amplitude=1,wavelength=8,length=32, circle, "
                                   "figure8, FILE.csv, FILE.yaml")
-    p.add_argument("--filter", help="filter name (ekf, ekf_iw, ekf_b, ekf_b_adp, ekf_iw_adp, wolf, ekf_aqr)")
+    p.add_argument("--filter", help="filter name (ekf, ekf_iw, ekf_b, ekf_b_adp, ekf_iw_adp, wolf, ekf_aqr) "
+                                    "or a filter config FILE.yaml (config/filters schema)")
     p.add_argument("--controller", help="pure_pursuit | stanley | stanley_robust")
     add_flag(p, "--duration-s", "--duration", dest="duration", type=POSITIVE, metavar="S",
              help="stop after S seconds of mocap time (default: the path's end)")
@@ -79,6 +80,12 @@ def build_config(args):
         v = getattr(args, a, None)
         if v is not None:
             over[k] = v
+    f = over.get("filter", cfg.filter)
+    if f.endswith((".yaml", ".yml")) or "/" in f:  # a filter config (`rover-gcs tune --out`)
+        from filters.registry import read_filter_config
+
+        over["filter"], params = read_filter_config(f)
+        over["filter_params"] = {**cfg.filter_params, **params}
     cfg = dataclasses.replace(cfg, **over)
     s_over: dict = {}
     if getattr(args, "speedup", None):
