@@ -12,7 +12,7 @@ import time
 
 import pytest
 
-pytestmark = pytest.mark.integration
+pytestmark = [pytest.mark.integration, pytest.mark.heavy]
 
 CELL = ["--cell", "identified_small_q/outliers", "--bench-trials", "20", "--steps", "300",
         "--plots", "", "--holdout-seed", "-1"]

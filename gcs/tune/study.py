@@ -68,12 +68,23 @@ def make_storage(url: str) -> optuna.storages.RDBStorage:
         kw["engine_kwargs"] = {"connect_args": {"timeout": 120}}
     cm = _quiet()
     try:
-        return optuna.storages.RDBStorage(
-            url, heartbeat_interval=HEARTBEAT_S, grace_period=GRACE_S,
-            heartbeat_stale_trial_callback=optuna.storages.RetryHeartbeatStaleTrialCallback(
-                max_retry=3), **kw)
-    except Exception as e:  # an unreachable server or a driver missing is a one-line error
-        raise ConfigError(f"--storage {redact(url)}: {type(e).__name__}: {e}") from None
+        for attempt in range(6):
+            try:
+                return optuna.storages.RDBStorage(
+                    url, heartbeat_interval=HEARTBEAT_S, grace_period=GRACE_S,
+                    heartbeat_stale_trial_callback=optuna.storages.RetryHeartbeatStaleTrialCallback(
+                        max_retry=3), **kw)
+            except Exception as e:
+                # workers started together on a fresh database race to create its schema; the
+                # loser sees a unique-constraint error and succeeds once the schema is there
+                last = e
+                import sqlalchemy.exc as sx
+
+                if not isinstance(e, (sx.IntegrityError, sx.OperationalError)):
+                    break
+                time.sleep(0.2 * (attempt + 1))
+        raise ConfigError(f"--storage {redact(url)}: {type(last).__name__}: "
+                          f"{str(last).splitlines()[0]}") from None
     finally:
         cm.__exit__(None, None, None)
 
