@@ -80,7 +80,7 @@ def test_tune_cell_writes_a_config_bench_loads(tmp_path, capsys):
                "--json", str(js), *TINY])
     assert rc == 0
     r = json.loads(js.read_text())
-    assert r["n_trials_complete"] == 5
+    assert r["n_trials_complete"] == 5 and r["bench_trials"] == 3 and r["steps"] == 60
     assert r["best_rmse_xy"] <= r["baseline_rmse_xy"]
     assert r["baseline_params"] == T.TABLES["kinematic"]["outliers"]["ekf_b_adp"]
     assert set(r["best_params"]) == {"alpha0", "beta0", "i", "nu0"}

@@ -254,7 +254,7 @@ def tune_one(args, name: str, cell: Optional[str]) -> dict:
     }
     if spec["kind"] == "cell":
         res.update({"cell": cell, "scenario": spec["scenario"], "disturbance": spec["disturbance"],
-                    "bench_trials": args.bench_trials, "steps": args.steps, "seed": args.seed,
+                    "bench_trials": spec["trials"], "steps": args.steps, "seed": args.seed,
                     "best_rmse_xy": best.value, "baseline_rmse_xy": baseline_val,
                     "change_pct": 100.0 * (best.value - baseline_val) / baseline_val})
         hs = args.seed + 1 if args.holdout_seed is None else args.holdout_seed

@@ -69,6 +69,14 @@ def table(results: list[dict], source: str) -> str:
     return "\n".join(lines)
 
 
+def _from_name(r: dict):
+    """Bench trials from a default study name `...-<trials>x<steps>-s<seed>`."""
+    import re
+
+    m = re.search(r"-(\d+)x(\d+)-s\d+$", r.get("study", ""))
+    return int(m.group(1)) if m else None
+
+
 def load_results(d: Path) -> list[dict]:
     out = []
     for p in sorted(d.glob("*.json")):
@@ -77,6 +85,8 @@ def load_results(d: Path) -> list[dict]:
         except (OSError, ValueError):
             continue
         if isinstance(r, dict) and r.get("kind") == "cell" and "best_rmse_xy" in r:
+            if r.get("bench_trials") is None:  # the objective's own record of it
+                r["bench_trials"] = (r.get("objective") or {}).get("trials") or _from_name(r)
             out.append(r)
     return out
 
