@@ -3,13 +3,11 @@ payloads, NaN poses, invalid frames and stamps going backwards are counted, neve
 estimate is published as rover.estimate/1."""
 import json
 import math
-import subprocess
-import threading
 import time
 
 import pytest
 
-from gcs.live.procs import Child, command
+from rover_common.procs import Child, command
 from gcs.paths import make_path
 from rover_common.zenoh_session import (ESTIMATE_SCHEMA, POSE_SCHEMA, ZenohEndpoints, decode, encode,
                                         estimate_key, free_tcp_port, open_session, pose_key)

@@ -89,7 +89,7 @@ def test_tune_cell_writes_a_config_bench_loads(tmp_path, capsys):
     assert name == "ekf_b_adp" and p.alpha0 == pytest.approx(r["best_params"]["alpha0"])
     bj = tmp_path / "b.json"
     assert main(["bench", "observers", "--trials", "3", "--steps", "60", "--filters",
-                 "ekf_b_adp", "--scenarios", "kinematic", "--plots", "", "--workers", "1",
+                 "ekf_b_adp", "--scenarios", "kinematic", "--plots", "", "--jobs", "1",
                  "--filter-config", str(out), "--json", str(bj)]) == 0
     b = json.loads(bj.read_text())
     got = b["scenarios"]["kinematic"]["outliers"]["ekf_b_adp"]["rmse_xy_mean"]
