@@ -8,6 +8,7 @@ behaviour and texts follow `design/ardupilot_rover.md` sections 2-3 (ArduPilot m
   0/65535 ignore, 65534 release; ch17-18 ignored; per-channel RC_OVERRIDE_TIME (0 disables,
   negative never times out). Overrides count as RC frames.
 - Radio failsafe: ch3 < FS_THR_VALUE or no new RC frame for > 0.5 s sets the failsafe bit
+  (the no-frame part whatever FS_THR_ENABLE says: no parameter switches the link-loss stop off)
   (MANUAL pilot input forced to 0 at once); after FS_TIMEOUT more, unless in HOLD (FS_OPTIONS
   bit 0) or RTL: STATUSTEXT "Radio Failsafe", overrides cleared, FS_ACTION. "Radio Failsafe
   Cleared" when frames return. GCS failsafe likewise with FS_GCS_ENABLE / FS_GCS_TIMEOUT.
@@ -24,8 +25,13 @@ Deliberate differences (documented, because this vehicle has no RC receiver):
 - Disarmed, both servo outputs sit at trim (ArduPilot keeps steering live when disarmed).
 - The steering servo follows the stick when reversing (ArduPilot's two reversals for
   PILOT_STEER_TYPE 0, in Mode::get_pilot_input and AP_MotorsUGV::output_regular, cancel).
-- Only MANUAL and HOLD are simulated; every other Rover mode is refused ("Flight mode change
-  failed"), an unknown number gets "No such mode N", as ArduPilot reports them.
+- Modes: MANUAL and HOLD are simulated. ACRO, STEERING and SIMPLE are accepted and drive like
+  MANUAL (pilot steering and throttle straight to the servos; the firmware's turn-rate and
+  speed controllers are not emulated). LOITER, CIRCLE, RTL, SMART_RTL and GUIDED are accepted
+  (this vehicle always knows its position, as a firmware with a healthy EKF does) and stop the
+  vehicle as HOLD does (no navigation is emulated). AUTO (no mission), FOLLOW (no target), DOCK
+  and INITIALISING are refused ("Flight mode change failed") as the firmware refuses them; an
+  unknown number gets "No such mode N".
 """
 from __future__ import annotations
 
@@ -35,7 +41,10 @@ MODE_NAMES = {0: "MANUAL", 1: "ACRO", 3: "STEERING", 4: "HOLD", 5: "LOITER", 6: 
               7: "SIMPLE", 8: "DOCK", 9: "CIRCLE", 10: "AUTO", 11: "RTL", 12: "SMART_RTL",
               15: "GUIDED", 16: "INITIALISING"}
 MANUAL, HOLD, RTL, SMART_RTL, INITIALISING = 0, 4, 11, 12, 16
-SIMULATED_MODES = frozenset({MANUAL, HOLD})
+SIMULATED_MODES = frozenset({MANUAL, HOLD, 1, 3, 5, 7, 9, RTL, SMART_RTL, 15})
+"""Modes this vehicle enters (see the module docstring for how each one drives)."""
+PILOT_MODES = frozenset({MANUAL, 1, 3, 7})
+"""Modes whose outputs follow the pilot's steering and throttle (MANUAL, ACRO, STEERING, SIMPLE)."""
 _MANUAL_INPUT_MODES = frozenset({0, 1, 3, 16})
 _AUTOPILOT_MODES = frozenset({10, 15, 5, 11, 12, 6, 9, 8})
 
@@ -171,6 +180,24 @@ class Autopilot:
         self.overrides_accepted += 1
         return True
 
+    def handle_manual_control(self, sysid: int, y: int, z: int, now_s: float) -> bool:
+        """MANUAL_CONTROL from the GCS sysid (GCS_MAVLINK_Rover::handle_manual_control_axes):
+        y drives the steering channel, z the throttle channel, each -1000..1000 mapped onto
+        RCn_MIN..RCn_MAX as an RC override; 0 releases the channel, INT16_MAX leaves it."""
+        if sysid != int(self.p("SYSID_MYGCS")):
+            self.overrides_rejected += 1
+            return False
+        for ch, v in ((self._steer_ch, int(y)), (self._thr_ch, int(z))):
+            if v == 32767:
+                continue
+            pwm = 0
+            if v != 0:
+                rmin, _, rmax, _, _ = self._rc[ch]
+                pwm = int(rmin + (rmax - rmin) * (v + 1000) / 2000)
+            self._set_override(ch, pwm, now_s)
+        self.gcs_seen_s = now_s
+        return True
+
     def handle_gcs_heartbeat(self, sysid: int, now_s: float) -> None:
         if sysid == int(self.p("SYSID_MYGCS")):
             self.gcs_seen_s = now_s
@@ -276,7 +303,7 @@ class Autopilot:
             return ACCEPTED
         if param1 == 0:
             if not self.armed:
-                return FAILED
+                return ACCEPTED  # as ArduPilot: already disarmed is success
             self.armed = False
             self.text(SEV_INFO, "Throttle disarmed")
             self._compute_outputs()
@@ -306,9 +333,11 @@ class Autopilot:
                     self.armed = False
                     self.text(SEV_INFO, "Throttle disarmed")
             elif action != 0:
-                # RTL, SmartRTL and Loiter need a position controller this SITL does not have;
-                # ArduPilot falls back to HOLD when they cannot be entered.
-                self.set_mode(HOLD, "failsafe")
+                # Rover/failsafe.cpp: RTL, SmartRTL (falling back to RTL or HOLD), Loiter
+                # (falling back to HOLD), else HOLD; here each of them stops the vehicle
+                target = {1: RTL, 3: SMART_RTL, 4: SMART_RTL, 6: 5}.get(action, HOLD)
+                if not self.set_mode(target, "failsafe"):
+                    self.set_mode(HOLD, "failsafe")
 
     # -- the loop --------------------------------------------------------------------------
     def update(self, now_s: float) -> None:
@@ -330,10 +359,12 @@ class Autopilot:
             # the frame's receipt time (ArduPilot stamps it at the next 50 Hz RC read; the
             # receipt time keeps the 0.5 s radio timeout exact at any loop rate)
             self.last_rc_s = self.last_frame_s
-        if int(self.p("FS_THR_ENABLE")):
-            failed = self.radio_in[self._thr_ch] < self.p("FS_THR_VALUE")
-            if self.last_rc_s is not None and now_s - self.last_rc_s > RADIO_TIMEOUT_S:
-                failed = True
+        # the link-loss stop cannot be switched off: FS_THR_ENABLE 0 disables only the
+        # low-throttle (FS_THR_VALUE) check, never "no RC frame for 0.5 s" (safety rule)
+        lost = self.last_rc_s is not None and now_s - self.last_rc_s > RADIO_TIMEOUT_S
+        if int(self.p("FS_THR_ENABLE")) or lost:
+            failed = lost or (int(self.p("FS_THR_ENABLE")) != 0
+                              and self.radio_in[self._thr_ch] < self.p("FS_THR_VALUE"))
             self._failsafe_trigger(FS_THROTTLE, "Radio", failed, now_s)
         elif self.fs_bits & FS_THROTTLE:
             self._failsafe_trigger(FS_THROTTLE, "Radio", False, now_s)
@@ -361,10 +392,10 @@ class Autopilot:
             self.set_mode(int(self.p(f"MODE{pos + 1}")), "rc")
 
     def _compute_outputs(self) -> None:
-        if self.mode == MANUAL and not (self.fs_bits & FS_THROTTLE):
+        if self.mode in PILOT_MODES and not (self.fs_bits & FS_THROTTLE):
             self.steering = float(self.control_in(self._steer_ch, 4500))
             self.throttle = float(self.control_in(self._thr_ch, 100))
-        else:  # HOLD (and MANUAL in radio failsafe): steering and throttle zero
+        else:  # HOLD, the navigation modes, and pilot modes in radio failsafe: outputs zero
             self.steering = 0.0
             self.throttle = 0.0
         # disarmed: trim on both outputs (the brief's rule; ArduPilot itself keeps throttle at

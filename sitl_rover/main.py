@@ -7,8 +7,9 @@
                [--rate HZ] [--truth-hz HZ] [--duration S] [--bench]
 
 Prints one ready line on stdout (`rover-sitl ready ...`) once every socket is open, and one
-summary line on exit (SIGINT/SIGTERM or `--duration`), exit code 0. Errors (bad flags, a corrupt
-parameter file, a bad profile, a port in use) exit 2 with a message on stderr.
+summary line on exit (SIGINT/SIGTERM or `--duration`), exit code 0. Errors (bad flags, an
+unreadable parameter or signing-key file, a bad or too stiff profile, a port in use) exit 2 with
+a message on stderr; a bad parameter-file line is a named warning and that parameter's default.
 """
 from __future__ import annotations
 
@@ -112,6 +113,8 @@ def build_parser(prog: str = "rover-sitl") -> argparse.ArgumentParser:
                     help="run the speed benchmark (sim s per wall s) and exit")
     add_zenoh_args(ap)
     ap.add_argument("--no-zenoh", action="store_true", help="do not publish truth on zenoh")
+    from .firmware import add_arguments as add_firmware_arguments
+    add_firmware_arguments(ap)
     return ap
 
 
@@ -119,13 +122,18 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if "--bench" in argv:
         from . import bench
-        bp = argparse.ArgumentParser(prog="rover-sitl --bench",
+        from rover_common.cli import ArgumentParser
+
+        bp = ArgumentParser(prog="rover-sitl --bench",
                                      description="SITL speed benchmark (see sitl_rover.bench)")
         bp.add_argument("--bench", action="store_true")
         bench.add_arguments(bp)
         return bench.run(bp.parse_args(argv))
     args = build_parser().parse_args(argv)
     try:
+        if args.firmware:
+            from .firmware import run as run_firmware
+            return run_firmware(args)
         return _run(args)
     except KeyboardInterrupt:
         return 0
@@ -139,6 +147,7 @@ def _run(args) -> int:
     from rover_model.effects import load_effects
     from .link import LinkHub
     from .params import ParamFileError, default_params_path
+    from .security import SigningKeyError, key_path_for
     from .sim import ScriptError, Sitl, SitlConfig, load_script
     from rover_model.vehicle import load_vehicle
 
@@ -157,8 +166,10 @@ def _run(args) -> int:
         return fail(str(e))
     params_path = Path(args.params) if args.params else default_params_path(args.name,
                                                                               args.instance)
-    if args.wipe and params_path.exists():
-        params_path.unlink()
+    if args.wipe:  # as ArduPilot's -w wipes its storage: parameters and the signing key
+        for f in (params_path, key_path_for(params_path)):
+            if f.exists():
+                f.unlink()
     script = None
     if args.script:
         try:
@@ -172,7 +183,7 @@ def _run(args) -> int:
                      params_path=str(params_path))
     try:
         sitl = Sitl(cfg)
-    except (ParamFileError, ConfigError) as e:
+    except (ParamFileError, ConfigError, SigningKeyError) as e:
         return fail(f"{e}")
 
     if args.sysid is not None:
@@ -186,12 +197,13 @@ def _run(args) -> int:
     except OSError as e:
         return fail(f"cannot open MAVLink sockets (tcp {tcp_port}, udp-out {args.udp_out}): {e}")
     sitl.hub = hub
+    sitl.security.apply(hub)
 
     session = None
     zenoh_desc = "off"
     if not args.no_zenoh:
         ep = zs.endpoints_from_args(args)
-        if not ep.listen and not ep.connect:
+        if not ep.listen and not ep.connect and not ep.config_file:
             ep = zs.ZenohEndpoints(listen=(f"tcp/127.0.0.1:{7447 + 10 * args.instance}",),
                                    mode=ep.mode)
         try:
@@ -236,6 +248,8 @@ def _run(args) -> int:
     try:
         sitl.run(args.duration, on_ready=ready)
     finally:
+        sitl.saver.close()  # pending parameter changes reach the file before exit
+        sitl.security.close()
         _say(sitl.summary())
         hub.close()
         if sitl.truth_log is not None:

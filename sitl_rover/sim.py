@@ -21,14 +21,30 @@ from rover_common.zenoh_session import encode
 from . import autopilot as apm
 from .clock import BootClock, Pacer
 from rover_model.effects import NO_EFFECTS, Effects
-from .params import LINK_OF, LINKED, ParamStore, build_specs, vehicle_from_params
-from .physics import RoverBody
+from .params import LINK_OF, LINKED, ParamSaver, ParamStore, build_specs, vehicle_from_params
+from .physics import RoverBody, check_integrator_work
+from . import security
 from .telemetry import (GROUPS, MSG_GROUP, MSG_NAMES, STREAM_ID_TO_GROUP, STREAMABLE,
                         StreamSchedule, TelemetryBuilder)
 from rover_model.vehicle import STATE_NAMES, VehicleParams
 
+AVAILABLE_MODES_ID = 435
+MSGS_PER_POLL = 32
+"""Incoming messages handled per link poll at most (every few physics steps, and repeatedly
+while the loop waits for the next step); the rest waits in the channel queues."""
+POLL_BUDGET_S = 0.002
+"""Wall time one poll between physics steps may spend on incoming messages (ArduPilot gives its
+GCS receive task a time slice too); behind schedule a poll handles one small batch only, and a
+poll while the loop waits uses only the time it would wait."""
 PARAMS_PER_STEP = 10
 """PARAM_VALUEs sent per physics step during a list download (per channel)."""
+NEUTRAL_TOLERANCE_US = 5.0
+"""Largest allowed gap between the throttle servo's TRIM and the motor's neutral (us); a few us
+are a slow creep at most, as an ESC's own dead band absorbs."""
+PARAM_DRIP_BUDGET_S = 0.0005
+"""Wall time per physics step that parameter downloads may take over all channels (ArduPilot
+sends queued parameters within a time and bandwidth slice too), so a PARAM_REQUEST_LIST flood
+costs the loop a bounded share."""
 FTP_OPCODE_NAK = 129
 FTP_ERR_FILE_NOT_FOUND = 10
 
@@ -116,14 +132,22 @@ class Sitl:
         self.log = log or _log_stderr
         specs = build_specs(cfg.vehicle, cfg.rate_hz, cfg.home)
         self.params = ParamStore(specs, cfg.params_path)
-        self.params.load()  # ParamFileError propagates: a corrupt file is fatal
+        self.base_vehicle = cfg.vehicle
+        self.counts: dict[str, int] = {}
+        check_integrator_work(cfg.vehicle, 1.0 / cfg.rate_hz)  # a too-stiff profile is fatal
+        # an unreadable file (ParamFileError) is fatal; a bad line is a counted rejection
+        self.params.load(check=lambda name, old: self._check_sim_params(name)
+                         or self._neutral_error(name))
         for n in self.params.unknown_in_file:
             self.log(f"rover-sitl: warning: {cfg.params_path}: unknown parameter {n} ignored")
-        self.base_vehicle = cfg.vehicle
-        try:
-            vp = vehicle_from_params(cfg.vehicle, self.params)
-        except ConfigError as e:
-            raise ConfigError(f"{cfg.params_path}: SIM_* parameters: {e}") from None
+        for r in self.params.rejected_in_file:
+            self.log(f"rover-sitl: warning: {r}")
+        if self.params.rejected_in_file:
+            self.count("param_file_rejected", len(self.params.rejected_in_file))
+        vp = vehicle_from_params(cfg.vehicle, self.params)
+        self.saver = ParamSaver(self.params)
+        self.security = security.LinkSecurity(self.params, cfg.params_path, self.log,
+                                              self.count)
         self.clock = BootClock(cfg.rate_hz)
         self.pacer = Pacer(cfg.speedup)
         x0 = [0.0] * 8
@@ -135,13 +159,15 @@ class Sitl:
         loop_hz = max(float(self.params["SCHED_LOOP_RATE"]), 1.0)
         self.ap_every = max(1, int(round(cfg.rate_hz / loop_hz)))
         self.tm = TelemetryBuilder(self)
+        self._hb_mode = self.ap.mode
         self.hub = hub
+        if hub is not None:
+            self.security.apply(hub)
         self.truth_pub = truth_pub
         self.truth_seq = 0
         self.truth_period = 1.0 / cfg.truth_hz if cfg.truth_hz > 0 else 0.0
         self.next_truth = 0.0
         self.unix_base_us = int(time.time() * 1e6)
-        self.counts: dict[str, int] = {}
         self.errors_seen: set = set()
         self.stop_requested = False
         self.truth_log = None  # a PoseLogWriter (set by the shell)
@@ -221,6 +247,13 @@ class Sitl:
         t = self.clock.advance()
         if ap.texts:
             self.flush_texts()
+        if ap.mode != self._hb_mode:
+            # ArduPilot announces a mode change with an immediate HEARTBEAT
+            self._hb_mode = ap.mode
+            if self.hub is not None:
+                hb = self.tm.m_HEARTBEAT()
+                for ch in self.hub.channels:
+                    ch.send(hb)
         if self.hub is not None:
             self._telemetry(t)
         if self.truth_period > 0 and t + 1e-9 >= self.next_truth:
@@ -280,9 +313,13 @@ class Sitl:
         if hub.new_channels:
             self._init_new_channels(t)
         cache: dict = {}
+        drip_end = None
         for ch in hub.channels:
             if ch.param_queue:
-                self._drip_params(ch)
+                if drip_end is None:
+                    drip_end = time.perf_counter() + PARAM_DRIP_BUDGET_S
+                if time.perf_counter() < drip_end:
+                    self._drip_params(ch, drip_end)
             sched = ch.sched
             if sched is None or t + 1e-9 < sched.next_any:
                 continue
@@ -304,28 +341,71 @@ class Sitl:
             (reply_name or name).encode(), self.params[name], spec.ptype, len(self.params),
             index & 0xFFFF)
 
-    def _drip_params(self, ch) -> None:
+    def _drip_params(self, ch, until: float = math.inf) -> None:
         q = ch.param_queue
-        n = min(PARAMS_PER_STEP, len(q))
-        for idx in q[:n]:
+        n = 0
+        for idx in q[:PARAMS_PER_STEP]:
             ch.send(self.param_value_msg(self.params.specs[idx].name, idx))
+            n += 1
+            if time.perf_counter() > until:
+                break
         del q[:n]
+
+    def _check_sim_params(self, name: str, dt_s: float | None = None) -> str | None:
+        """Why the current SIM_* values are refused (model ranges, integrator work), or None."""
+        if not name.startswith("SIM_"):
+            return None
+        try:
+            vp = vehicle_from_params(self.base_vehicle, self.params)
+            check_integrator_work(vp, dt_s if dt_s is not None else 1.0 / self.cfg.rate_hz)
+        except ConfigError as e:
+            return str(e)
+        return None
+
+    def _neutral_error(self, name: str) -> str | None:
+        """Why the throttle servo's neutral (its TRIM, what every stop and failsafe outputs)
+        would not be the motor's neutral (the model's throttle_trim), or None.
+
+        A trim away from the ESC's neutral makes "stop" drive, so it is refused wherever it
+        enters (PARAM_SET, .parm): no parameter may switch the stop on lost link off."""
+        if not name.startswith(("SERVO", "SIM_THR_TRIM")):
+            return None
+        try:
+            vp = vehicle_from_params(self.base_vehicle, self.params)
+        except ConfigError as e:
+            return str(e)
+        if vp.input_units != "pwm":
+            return None
+        for ch in range(1, 17):
+            if int(self.params[f"SERVO{ch}_FUNCTION"]) == apm.FN_THROTTLE:
+                trim = self.params[f"SERVO{ch}_TRIM"]
+                if abs(trim - vp.throttle_trim) > NEUTRAL_TOLERANCE_US:
+                    return (f"throttle servo SERVO{ch}_TRIM {trim:g} us is not the motor's "
+                            f"neutral {vp.throttle_trim:g} us (SIM_THR_TRIM): the rover would "
+                            f"drive when stopped")
+                return None
+        return None
 
     def _apply_param_side_effects(self, name: str, old: float) -> str | None:
         """React to a changed parameter; returns an error text if the value is refused."""
+        err = self._neutral_error(name)
+        if err is not None:
+            self.params.set(name, old)
+            return err
         if name.startswith("SIM_"):
-            try:
-                self.body.params = vehicle_from_params(self.base_vehicle, self.params)
-            except ConfigError as e:
+            err = self._check_sim_params(name, self.clock.dt_s)
+            if err is not None:
                 self.params.set(name, old)
-                return str(e)
+                return err
+            self.body.params = vehicle_from_params(self.base_vehicle, self.params)
         elif name == "SYSID_THISMAV":
             if not 1 <= self.params[name] <= 255:
                 self.params.set(name, old)
                 return "SYSID_THISMAV must be 1..255"
             if self.hub is not None:
                 self.hub.set_src_system(self.sysid)
-        self.ap.reload()
+        if name.startswith(("RC", "SERVO", "MODE_CH")):
+            self.ap.reload()  # only the RC/servo tables are cached by the autopilot
         return None
 
     # -- incoming MAVLink ------------------------------------------------------------------
@@ -336,8 +416,11 @@ class Sitl:
 
     def handle(self, ch, msg) -> None:
         kind = msg.get_type()
-        fn = getattr(self, "h_" + kind, None)
         self.count("rx")
+        if not self.security.accept_packet(msg, self.sysid):
+            self.count("rx_sysid_rejected")  # SYSID_ENFORCE: dropped before any handler
+            return
+        fn = getattr(self, "h_" + kind, None)
         if fn is None:
             self.count("rx_ignored")
             return
@@ -355,6 +438,11 @@ class Sitl:
             self.errors_seen.add(key)
             self.log(f"rover-sitl: error handling {kind}: {type(e).__name__}: {e}")
 
+    def h_SETUP_SIGNING(self, ch, m):
+        if not self._for_me(m.target_system):
+            return
+        self.security.setup_signing(m, self.hub)
+
     def h_HEARTBEAT(self, ch, m):
         self.ap.handle_gcs_heartbeat(m.get_srcSystem(), self.clock.t_s)
 
@@ -368,6 +456,12 @@ class Sitl:
         if not self.ap.handle_rc_override(m.get_srcSystem(), chans, self.clock.t_s):
             self.count("overrides_rejected_sysid")
 
+    def h_MANUAL_CONTROL(self, ch, m):
+        if m.target != self.sysid:
+            return
+        if not self.ap.handle_manual_control(m.get_srcSystem(), m.y, m.z, self.clock.t_s):
+            self.count("overrides_rejected_sysid")
+
     def h_SET_MODE(self, ch, m):
         if m.target_system != self.sysid:
             return
@@ -377,11 +471,17 @@ class Sitl:
     def h_PARAM_REQUEST_LIST(self, ch, m):
         if not self._for_me(m.target_system):
             return
-        ma, mi, pa = (4, 6, 0)
+        self.send_banner(ch)
+        ch.param_queue = list(range(len(self.params)))
+
+    def send_banner(self, ch) -> None:
+        """GCS_MAVLINK::send_banner: the firmware string first, then what this vehicle is."""
+        from .telemetry import FIRMWARE_VERSION
+
+        ma, mi, pa = FIRMWARE_VERSION
         self.send_text_to(ch, apm.SEV_INFO, f"ArduRover V{ma}.{mi}.{pa} (rover-sitl)")
         self.send_text_to(ch, apm.SEV_INFO, f"rover-sitl {self.name} I{self.instance} "
                                             f"{self.body.params.name}")
-        ch.param_queue = list(range(len(self.params)))
 
     def send_text_to(self, ch, severity: int, text: str) -> None:
         ch.send(mavlink.MAVLink_statustext_message(severity, text[:50].encode(), 0, 0))
@@ -414,18 +514,20 @@ class Sitl:
             ch.send(self.param_value_msg(name, -1, req))
             return
         old = self.params[name]
-        self.params.set(name, value)
-        err = self._apply_param_side_effects(LINKED.get(name, name), old)
+        err = self.params.out_of_range(name, value)
+        if err is None:
+            self.params.set(name, value)
+            err = self._apply_param_side_effects(LINKED.get(name, name), old)
         if err is not None:
+            # as ArduPilot refuses a write: STATUSTEXT, and PARAM_VALUE with the unchanged value
+            self.count("param_set_refused")
             self.send_text_to(ch, apm.SEV_WARNING, f"Param write denied ({req})")
-            self.log(f"rover-sitl: PARAM_SET {req}={value} refused: {err}")
+            if ("param_set", name) not in self.errors_seen:
+                self.errors_seen.add(("param_set", name))
+                self.log(f"rover-sitl: PARAM_SET {req}={value} refused: {err}")
             ch.send(self.param_value_msg(name, -1, req))
             return
-        try:
-            self.params.save()
-        except OSError as e:
-            self.count("param_save_errors")
-            self._report_error("PARAM_SET save", e)
+        self.saver.request()  # written by the saver thread, never in this loop
         msgs = [self.param_value_msg(name, -1, req)]
         twin = LINK_OF.get(name)
         if twin is not None:  # the other name of the same value changed too
@@ -568,10 +670,28 @@ class Sitl:
                     return apm.DENIED
                 after.append(self._message_interval_msg(ch, inner))
                 return apm.ACCEPTED
+            if mid == AVAILABLE_MODES_ID:
+                return self._available_modes(prm, after)
             if mid is None or mid not in MSG_NAMES:
                 return apm.FAILED
             after.append(self.tm.build(MSG_NAMES[mid]))
             return apm.ACCEPTED
+        if cmd == C.MAV_CMD_DO_SET_HOME:
+            # param1 1: here (this vehicle always knows its position); else lat/lon in x/y.
+            # The local frame stays at the start origin (HOME_POSITION keeps reporting it).
+            if prm[0] == 1:
+                return apm.ACCEPTED
+            lat, lon = prm[4], prm[5]
+            if not (math.isfinite(lat) and math.isfinite(lon) and abs(lat) <= 90
+                    and abs(lon) <= 180) or (lat == 0 and lon == 0):
+                return apm.FAILED
+            return apm.ACCEPTED
+        if cmd == C.MAV_CMD_DO_SEND_BANNER:
+            self.send_banner(ch)
+            return apm.ACCEPTED
+        if cmd == C.MAV_CMD_DO_CHANGE_SPEED:
+            # Rover: only modes with a speed controller take it; none of them is emulated
+            return apm.FAILED
         if cmd == C.MAV_CMD_GET_HOME_POSITION:
             after.append(self.tm.m_HOME_POSITION())
             return apm.ACCEPTED
@@ -587,6 +707,22 @@ class Sitl:
                     ap.text(apm.SEV_CRITICAL, f)
             return apm.ACCEPTED
         return apm.UNSUPPORTED
+
+    def _available_modes(self, prm: tuple, after: list) -> int:
+        """REQUEST_MESSAGE(AVAILABLE_MODES): param2 0 = every mode, else the 1-based index."""
+        from pymavlink.dialects.v20 import all as mav_all
+
+        modes = sorted(apm.MODE_NAMES.items())
+        idx = _finite_int(prm[1]) or 0
+        if idx < 0 or idx > len(modes):
+            return apm.DENIED
+        for i, (num, name) in enumerate(modes, start=1):
+            if idx and i != idx:
+                continue
+            props = 2 if num == apm.INITIALISING else 0   # MAV_MODE_PROPERTY_NOT_USER_SELECTABLE
+            after.append(mav_all.MAVLink_available_modes_message(len(modes), i, 0, num, props,
+                                                                 name.encode()))
+        return apm.ACCEPTED
 
     def _message_interval_msg(self, ch, mid: int):
         name = MSG_NAMES[mid]
@@ -619,9 +755,11 @@ class Sitl:
                 rate = self.group_rates(ch).get(MSG_GROUP.get(name, ""), 0.0)
                 ch.sched.set_interval(name, 1.0 / rate if rate > 0 else 0.0, t)
             return apm.ACCEPTED
-        interval_s = min(max(us, 1000), 60_000_000) / 1e6
+        interval_ms = min(max(us // 1000, 1), 60_000)
+        interval_s = interval_ms / 1e3
         loop_hz = max(float(self.params["SCHED_LOOP_RATE"]), 1.0)
-        if interval_s < 1.0 / loop_hz - 1e-9:
+        # GCS_MAVLINK::cap_message_interval: at most 0.8 x the loop rate (40 Hz at 50 Hz)
+        if interval_ms * 800 < 1e6 / loop_hz:
             self.send_text_to(ch, apm.SEV_WARNING,
                               f"Requested rate {1 / interval_s:.0f} too fast. "
                               "Increase SCHED_LOOP_RATE")
@@ -630,17 +768,26 @@ class Sitl:
         return apm.ACCEPTED
 
     # -- the loop --------------------------------------------------------------------------
-    def poll_links(self, timeout: float) -> None:
+    def poll_links(self, timeout: float, budget_s: float = POLL_BUDGET_S) -> None:
         if self.hub is None:
             if timeout > 0:
                 time.sleep(timeout)
             return
-        events = self.hub.poll(timeout)
+        deadline = time.perf_counter() + budget_s  # the wait on the sockets counts too
+        self.hub.poll(timeout)
         if self.hub.new_channels:
             self._init_new_channels(self.clock.t_s)
-        for ch, msgs in events:
-            for m in msgs:
-                self.handle(ch, m)
+        n = 0
+        while n < MSGS_PER_POLL:
+            batch = self.hub.take_pending(4)
+            if not batch:
+                break
+            for ch, m in batch:
+                if not ch.closed:
+                    self.handle(ch, m)
+            n += len(batch)
+            if time.perf_counter() > deadline:
+                break
 
     def _init_new_channels(self, t: float) -> None:
         for ch in self.hub.take_new_channels():
@@ -669,12 +816,14 @@ class Sitl:
                 self.step()
                 n += 1
                 if n % 4 == 0:
-                    self.poll_links(0.0)
+                    # physics first: behind schedule, a poll handles one small batch only
+                    behind = target - self.clock.t_s > 4 * dt
+                    self.poll_links(0.0, 0.0 if behind else POLL_BUDGET_S)
                 if self.stop_requested:
                     break
             pacer.check_lag(self.clock.t_s)
             wait = pacer.wall_until(self.clock.t_s + dt)
-            self.poll_links(min(max(wait, 0.0), 0.05))
+            self.poll_links(min(max(wait, 0.0), 0.05), max(wait, 0.0))
 
     def summary(self) -> str:
         sim = self.clock.t_s
@@ -682,10 +831,19 @@ class Sitl:
         chans = self.channels()
         closed_bad = self.hub.closed_rx_bad if self.hub is not None else 0
         udp_rej = getattr(getattr(self.hub, "udp_channel", None), "rejected_sources", 0)
+        unsigned = sum(c.rx_unsigned_rejected for c in chans) + (
+            self.hub.closed_unsigned if self.hub is not None else 0)
+        rx_dropped = sum(c.rx_dropped for c in chans)
+        c = self.counts
         return (f"rover-sitl exit name={self.name} sim_s={sim:.3f} steps={self.clock.steps} "
                 f"rtf={rtf:.2f} overruns={self.pacer.overruns} rx={self.counts.get('rx', 0)} "
                 f"rx_bad={sum(c.rx_bad for c in chans) + closed_bad} "
-                f"udp_rejected={udp_rej} "
+                f"udp_rejected={udp_rej} unsigned_rejected={unsigned} "
+                f"sysid_rejected={c.get('rx_sysid_rejected', 0)} rx_dropped={rx_dropped} "
+                f"param_set_refused={c.get('param_set_refused', 0)} "
+                f"param_file_rejected={c.get('param_file_rejected', 0)} "
+                f"param_writes={self.saver.writes} param_write_errors={self.saver.errors} "
+                f"physics_refused={self.body.refused_steps} "
                 f"overrides={self.ap.overrides_accepted} "
                 f"overrides_rejected={self.ap.overrides_rejected} "
                 f"truth={self.truth_seq} truth_errors={self.counts.get('truth_errors', 0)} "

@@ -156,8 +156,11 @@ def test_modes_and_heartbeat_fields():
     assert ap.base_mode() == 65 and ap.system_status() == apm.STATE_ACTIVE
     assert ap.set_mode(apm.HOLD)
     assert ap.base_mode() == 1 and ap.system_status() == apm.STATE_STANDBY
-    assert not ap.set_mode(15)  # GUIDED is not simulated
+    assert ap.set_mode(15) and ap.base_mode() == 9  # GUIDED: accepted (stops), guided flag
+    assert ap.set_mode(7) and ap.base_mode() == 1    # SIMPLE: no manual-input flag
+    assert not ap.set_mode(10)  # AUTO without a mission: refused, as the firmware does
     assert (apm.SEV_WARNING, "Flight mode change failed") in ap.texts
+    assert ap.set_mode(apm.HOLD)
     assert not ap.set_mode(2)  # LEARNING: no longer a Rover mode
     assert (apm.SEV_WARNING, "No such mode 2") in ap.texts
     assert ap.set_mode(apm.MANUAL)
@@ -166,7 +169,7 @@ def test_modes_and_heartbeat_fields():
     assert ap.arm_disarm(1, 0, 0.0) == apm.ACCEPTED and ap.base_mode() == 193
     assert ap.arm_disarm(1, 0, 0.0) == apm.ACCEPTED  # already armed
     assert ap.arm_disarm(0, 0, 0.0) == apm.ACCEPTED
-    assert ap.arm_disarm(0, 0, 0.0) == apm.FAILED  # already disarmed
+    assert ap.arm_disarm(0, 0, 0.0) == apm.ACCEPTED  # already disarmed: ACCEPTED, as ArduPilot
     assert ap.arm_disarm(3, 0, 0.0) == apm.UNSUPPORTED
 
 
@@ -198,15 +201,24 @@ def test_param_file_roundtrip_and_corrupt(tmp_path):
     s2 = store(tmp_path)
     assert s2.load() == 2
     assert s2["FS_TIMEOUT"] == pytest.approx(2.5) and s2["SYSID_MYGCS"] == 254
-    (tmp_path / "p.parm").write_text("FS_TIMEOUT 2.5\nSYSID_MYGCS banana\n")
-    with pytest.raises(ParamFileError, match=r"p.parm:2: value of SYSID_MYGCS is not a number"):
-        store(tmp_path).load()
-    (tmp_path / "p.parm").write_text("JUSTONEWORD\n")
-    with pytest.raises(ParamFileError, match=r":1: expected 'NAME VALUE'"):
-        store(tmp_path).load()
-    (tmp_path / "p.parm").write_bytes(b"\xff\xfe\x00garbage")
+    # a bad line is a named, counted rejection; the parameter keeps its default, the rest load
+    (tmp_path / "p.parm").write_text("FS_TIMEOUT 2.5\nSYSID_MYGCS banana\nJUSTONEWORD\n"
+                                     "SYSID_MYGCS 0\nRC1_MIN inf\n")
+    s3 = store(tmp_path)
+    assert s3.load() == 1 and s3["FS_TIMEOUT"] == pytest.approx(2.5)
+    assert s3["SYSID_MYGCS"] == 255 and s3["RC1_MIN"] == 1100
+    rej = s3.rejected_in_file
+    assert len(rej) == 4
+    assert "p.parm:2: value of SYSID_MYGCS is not a number" in rej[0]
+    assert ":3: expected 'NAME VALUE'" in rej[1]
+    assert ":4: SYSID_MYGCS 0 refused (SYSID_MYGCS must be 1..255" in rej[2]
+    assert ":5: value of RC1_MIN is not finite" in rej[3]
+    (tmp_path / "p.parm").write_bytes(b"\xff\xfe\x00garbage\nFS_TIMEOUT 2\n")
+    s4 = store(tmp_path)
+    assert s4.load() == 1 and len(s4.rejected_in_file) == 1
+    (tmp_path / "d.parm").mkdir()
     with pytest.raises(ParamFileError):
-        store(tmp_path).load()
+        ParamStore(build_specs(load_vehicle()), tmp_path / "d.parm").load()
 
 
 def test_param_types_and_aliases():

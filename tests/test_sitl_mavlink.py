@@ -3,13 +3,12 @@ override driving (turn direction), commands, streams, persistence, corrupt param
 from __future__ import annotations
 
 import math
-import subprocess
 import time
 
 import pytest
 from pymavlink import mavutil
 
-from test_sitl_support import SITL, SitlProc, command, recv, set_interval, wait_boot_time
+from test_sitl_support import SitlProc, command, recv, set_interval, wait_boot_time
 
 pytestmark = pytest.mark.integration
 M = mavutil.mavlink
@@ -97,14 +96,28 @@ def test_param_set_broadcast_and_persistence(tmp_path):
         assert s2.stop()[0] == 0
 
 
-def test_corrupt_parameter_file_is_a_clear_error(tmp_path):
+def test_bad_parameter_file_lines_are_named_rejections(tmp_path):
+    """A bad line (not a number, a stiff SIM_* value that would stall the loop) is named on
+    stderr and counted; that parameter keeps its default and the vehicle starts."""
     bad = tmp_path / "bad.parm"
-    bad.write_text("FS_TIMEOUT 1.5\nRC1_MIN elevenhundred\n")
-    r = subprocess.run([SITL, "--params", str(bad), "--no-zenoh", "--tcp", "0"],
-                       capture_output=True, text=True, timeout=30)
-    assert r.returncode == 2
-    assert f"{bad}:2: value of RC1_MIN is not a number" in r.stderr
-    assert "Traceback" not in r.stderr
+    bad.write_text("FS_TIMEOUT 2.5\nRC1_MIN elevenhundred\nSIM_C_SIGMA 1e30\nSIM_I_Z 1e-30\n"
+                   "SERVO3_TRIM 1600\n")
+    s = SitlProc(["--no-zenoh"], tmp_path, params=str(bad), wipe=False)
+    try:
+        m = s.connect()
+        m.mav.param_request_read_send(1, 1, b"SIM_C_SIGMA", -1)
+        pv = recv(m, "PARAM_VALUE", 5, lambda p: p.param_id == "SIM_C_SIGMA")
+        assert pv is not None and pv.param_value == pytest.approx(2.3854, rel=1e-6)
+        m.mav.param_request_read_send(1, 1, b"FS_TIMEOUT", -1)
+        pv = recv(m, "PARAM_VALUE", 5, lambda p: p.param_id == "FS_TIMEOUT")
+        assert pv is not None and pv.param_value == pytest.approx(2.5)
+    finally:
+        code, out, err = s.stop()
+    assert code == 0
+    assert f"{bad}:2: value of RC1_MIN is not a number" in err
+    assert f"{bad}:3: SIM_C_SIGMA 1e30 refused" in err and f"{bad}:4: SIM_I_Z 1e-30 refused" in err
+    assert f"{bad}:5: SERVO3_TRIM 1600 refused (throttle servo" in err
+    assert "param_file_rejected=4" in out and "Traceback" not in err
 
 
 def test_manual_arm_drive_turns_right(sitl):
@@ -153,8 +166,8 @@ def test_commands_one_ack_each_and_answers(sitl):
             acks.append(a)
     assert [(a.command, a.result) for a in acks] == [(31999, 3)]
     assert acks[0].target_system == 255 and acks[0].target_component == 190
-    # a mode ArduPilot has but this SITL does not simulate is refused properly
-    a = command(m, M.MAV_CMD_DO_SET_MODE, 1, 15)
+    # a mode the firmware refuses here (AUTO without a mission) is refused properly
+    a = command(m, M.MAV_CMD_DO_SET_MODE, 1, 10)
     assert a.result == M.MAV_RESULT_FAILED
     assert recv(m, "STATUSTEXT", 5, lambda t: t.text == "Flight mode change failed")
     assert command(m, M.MAV_CMD_DO_SET_MODE, 1, 4).result == 0

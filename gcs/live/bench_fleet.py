@@ -11,7 +11,6 @@ missed deadlines, latency percentiles and each rover's tracking error.
 from __future__ import annotations
 
 import argparse
-import queue
 import tempfile
 import threading
 import time
@@ -19,20 +18,22 @@ from pathlib import Path
 
 import numpy as np
 
-from rover_common.cli import POSITIVE, add_flag, finite_float
+from rover_common.cli import POSITIVE, add_flag, finite_float, int_range
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--rovers", type=int, default=10, help="number of SITL rovers (default 10)")
+    p.add_argument("--rovers", type=int_range(1, 200), default=10, help="number of SITL rovers (default 10)")
     add_flag(p, "--duration-s", "--duration", dest="duration", type=POSITIVE, default=20.0, help="seconds of driving (default 20)")
     p.add_argument("--filter", default="ekf_aqr")
     p.add_argument("--controller", default="stanley")
     p.add_argument("--preset", default="outliers", help="bridge disturbance preset (default outliers)")
-    p.add_argument("--deadline-ms", type=float, default=100.0,
+    p.add_argument("--deadline-ms", type=finite_float(0.1, 1e5), default=100.0,
                    help="frame-to-override deadline (ms; default one 10 Hz control period)")
     add_flag(p, "--sitl-rate-hz", "--sitl-rate", dest="sitl_rate", type=finite_float(50.0, 10000.0), default=100.0, help="SITL physics rate (Hz, default 100)")
     p.add_argument("--run-dir", metavar="DIR", help="keep the logs here (default: a temp dir)")
-    p.add_argument("--nice", type=int, default=0, metavar="N",
+    p.add_argument("--ui", nargs="?", const=8765, type=int_range(1, 65535), metavar="PORT",
+                   help="serve the live page of the whole fleet on http://127.0.0.1:PORT/ (8765 if omitted)")
+    p.add_argument("--nice", type=int_range(0, 19), default=0, metavar="N",
                    help="change this GCS process's niceness by N (negative = higher priority, needs "
                         "privileges), as a real-time GCS host would; default 0")
 
@@ -47,6 +48,7 @@ def run(args) -> int:
         open_session,
     )
 
+    from .mocap_input import FrameQueue
     from .loop import LiveConfig, VehicleLoop, run_loops, wait_for_init
     from .mavlink_client import MavlinkClient
     from rover_common.procs import Child, Children, command
@@ -98,7 +100,7 @@ def run(args) -> int:
                 os.nice(args.nice)
             except PermissionError:
                 print(f"bench fleet: --nice {args.nice}: not permitted; running at normal priority")
-        q: queue.SimpleQueue = queue.SimpleQueue()
+        q = FrameQueue(maxsize=256 * max(1, n))
         stop = threading.Event()
         try:
             for i, nm in enumerate(names):
@@ -111,7 +113,12 @@ def run(args) -> int:
                 loops.append(lp)
                 lp.setup_vehicle()
                 lp.attach_zenoh(q, i)
-            wait_for_init(loops, q, stop, 30.0)
+            hub = srv = None
+            if args.ui is not None:
+                from gcs.ui.server import start_ui
+
+                hub, srv = start_ui(loops, args.ui, echo=lambda s: print(s, flush=True))
+            wait_for_init(loops, q, stop, 30.0, ui=hub)
             for lp in loops:
                 lp.start_driving()
             # arming is sequential (blocking ACKs); frames queued meanwhile are not the loop's
@@ -136,8 +143,10 @@ def run(args) -> int:
                     time.sleep(0.2)
                 stop.set()
             threading.Thread(target=watchdog, daemon=True).start()
-            run_loops(loops, q, stop)
+            run_loops(loops, q, stop, ui=hub)
             t_done = time.monotonic()
+            if srv is not None:
+                srv.stop()
         finally:
             stop.set()
             stats = [lp.finish() for lp in loops]

@@ -11,13 +11,15 @@ Exit 0 when `rover-gcs run` would accept the vehicle, 1 otherwise.
 from __future__ import annotations
 
 import argparse
+import collections
 import math
+import re
 import sys
 import threading
 import time
 
 from rover_common.cli import SPEEDUP, add_flag, finite_float, int_range
-from rover_common.zenoh_session import (POSE_SCHEMA, PayloadError, add_zenoh_args, decode,
+from rover_common.zenoh_session import (MAX_PAYLOAD_BYTES, POSE_SCHEMA, PayloadError, add_zenoh_args, decode,
                                         endpoints_from_args, open_session, pose_key)
 
 
@@ -32,6 +34,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="vehicle clock speedup (SITL), to report rates in vehicle time too")
     p.add_argument("--source-system", type=int_range(1, 255), default=255, help="MAVLink sysid of this GCS")
     p.add_argument("--baud", type=int_range(1, 10_000_000), default=57600, help="serial baud rate")
+    p.add_argument("--signing-key", metavar="FILE",
+                   help="MAVLink2 signing key file (64 hex digits or a MAVProxy passphrase, mode "
+                        "600): sign every message, drop unsigned input")
+    p.add_argument("--setup-signing", action="store_true",
+                   help="first send the --signing-key to the vehicle (SETUP_SIGNING) and confirm "
+                        "it signs its heartbeats")
     add_flag(p, "--timeout-s", "--timeout", dest="timeout", type=finite_float(0.1, 600.0), default=10.0,
              metavar="S", help="heartbeat timeout (s)")
 
@@ -39,12 +47,21 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args) -> int:
     from rover_common.jsonout import write_json
 
-    from .mavlink_client import MavlinkClient, MavlinkError, firmware_version
+    from .mavlink_client import MavlinkClient, MavlinkError, firmware_version, mavlink
     from .params import OPTIONAL_PARAMS, REQUIRED_PARAMS, check_params
 
+    from .mavlink_client import signing_key_from
+    try:
+        key = signing_key_from(getattr(args, "signing_key", None), None)
+    except ValueError as e:
+        print(f"rover-gcs check: error: {e}", file=sys.stderr)
+        return 2
+    if getattr(args, "setup_signing", False) and key is None:
+        print("rover-gcs check: error: --setup-signing needs --signing-key FILE", file=sys.stderr)
+        return 2
     out: dict = {"vehicle_conn": args.master, "ok": False}
     zs = None
-    frames: list[tuple[float, float, bool]] = []
+    frames: collections.deque = collections.deque(maxlen=100_000)   # bounded under a flood
     lock = threading.Lock()
     sub = None
     if args.zenoh_connect or args.zenoh_listen:
@@ -53,6 +70,8 @@ def run(args) -> int:
         def on_pose(sample):
             now = time.monotonic()
             try:
+                if len(sample.payload) > MAX_PAYLOAD_BYTES:
+                    raise PayloadError("too large", "too_large")
                 m = decode(bytes(sample.payload.to_bytes()), POSE_SCHEMA, ("t",))
                 ok = bool(m.get("valid", True)) and all(isinstance(m.get(k), (int, float)) and
                                                        math.isfinite(m.get(k)) for k in ("x", "y", "yaw"))
@@ -63,19 +82,37 @@ def run(args) -> int:
                     frames.append((now, math.nan, False))
         sub = zs.declare_subscriber(pose_key(args.name), on_pose)
     try:
-        c = MavlinkClient(args.master, tlog=None, source_system=args.source_system, baud=args.baud)
+        c = MavlinkClient(args.master, tlog=None, source_system=args.source_system, baud=args.baud,
+                          signing_key=None if getattr(args, "setup_signing", False) else key)
     except MavlinkError as e:
         print(f"rover-gcs check: error: {e}", file=sys.stderr)
+        # the zenoh session's threads would keep the process alive: close it on every exit path
+        if sub is not None:
+            sub.undeclare()
+        if zs is not None:
+            zs.close()
         return 1
     try:
         st = c.wait_heartbeat(args.timeout)
+        if getattr(args, "setup_signing", False):
+            c.setup_signing(key)
+            if not c.wait_signed_heartbeat(min(args.timeout, 5.0)):
+                raise MavlinkError("the vehicle did not take the signing key (no signed HEARTBEAT "
+                                   "after SETUP_SIGNING; does it already have another key?)")
+        if key is not None:
+            out["signing"] = {"enabled": True, "setup_sent": bool(getattr(args, "setup_signing",
+                                                                          False))}
         out["heartbeat"] = {"sysid": st.target_system, "compid": st.target_component, "type": st.vehicle_type,
                             "autopilot": st.autopilot, "mode": st.mode_name, "armed": st.armed,
                             "system_status": st.system_status}
         av = c.request_autopilot_version(2.0)
         vals = c.read_params(REQUIRED_PARAMS + OPTIONAL_PARAMS + ("ARMING_CHECK", "MODE_CH", "FRAME_CLASS"), 5.0)
         rep = check_params(vals, args.source_system)
-        banner = [t for _, _, t in st.statustexts if "rover" in t.lower() or "ardu" in t.lower()]
+        c.command_long(mavlink.MAV_CMD_DO_SEND_BANNER, [], 1.0, 1)   # "ArduRover V4.7.0-dev (...)"
+        c.poll()
+        texts = [t for _, _, t in st.statustexts]
+        banner = ([t for t in texts if re.match(r"(Ardu\w+|APM:\w+) V?\d", t)]
+                  or [t for t in texts if "rover" in t.lower() or "ardu" in t.lower()])
         out["firmware"] = {"version": firmware_version(av), "banner": banner[-1] if banner else None,
                            "major_inferred": rep.firmware_major,
                            "note": ("Rover 3.x: overrides never time out; failsafe 2 s + FS_TIMEOUT"

@@ -19,20 +19,23 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
 from rover_common.config import field_range
-from rover_common.zenoh_session import (ESTIMATE_SCHEMA, POSE_SCHEMA, TRUTH_SCHEMA, PayloadError,
+from rover_common.zenoh_session import (ESTIMATE_SCHEMA, MAX_PAYLOAD_BYTES, TRUTH_SCHEMA,
                                         decode, encode, estimate_key, pose_key, truth_key)
 
 from . import supervisor as sup
+from . import vision
+from .mocap_input import PoseIntake, SizeGate
 from .mavlink_client import ROVER_MODES, MavlinkClient, MavlinkError, mavlink
 from .params import (OPTIONAL_PARAMS, REQUIRED_PARAMS, RcCalibration, calibration_from_params,
                      check_params, neutral_rc, rc_for_servo)
 from .runlog import (EVENTS_NAME, POSE_LOG_NAME, RUN_LOG_NAME, TLOG_NAME, EventLog, RunLog,
                      open_pose_log, write_summary)
+from .stalls import StallMeter
 
 
 @dataclass(frozen=True)
@@ -63,6 +66,13 @@ class LiveConfig:
     max_hold_s: float = field_range(0.0, None, default=10.0)
     """A safety hold lasting longer than this (vehicle time) ends the run (exit 4); 0 = never."""
     source_system: int = field_range(1, 255, default=255)
+    vision: Literal["off", "vision_position_estimate", "odometry"] = "off"
+    """Mocap poses to the vehicle's EKF: off, vision_position_estimate or odometry (gcs.live.vision)."""
+    vision_rate_hz: float = field_range(0.0, 100.0, default=30.0)
+    vehicle_params: dict = field(default_factory=dict)
+    """Vehicle parameters set at start-up when they differ (the profile's lab settings)."""
+    arm_wait_s: float = field_range(0.0, 600.0, default=0.0)
+    """Retry a refused arming for this long (wall s): pre-arm checks that pass only later."""
     progress_every_s: float = field_range(0.0, None, default=2.0)
 
 
@@ -133,6 +143,14 @@ class VehicleLoop:
         self.truth = _Truth()
         self.limits = cfg.safety
         self.sv = sup.start(time.monotonic())
+        # the Zenoh boundary (gcs.live.mocap_input) and the supervisor's own deadline
+        self.intake = PoseIntake(speedup=cfg.safety.expected_speedup)
+        self.gate = SizeGate()
+        self.watchdog: sup.Watchdog | None = None
+        self.rc_lock = threading.Lock()
+        self.last_tick_wall = time.monotonic()
+        self.filter_reinits = 0
+        self.internal_errors = 0
         self.phase = "setup"
         self.exit_reason = ""
         self.exit_code = 0
@@ -172,6 +190,13 @@ class VehicleLoop:
         self.stats: dict[str, Any] = {}
         self.param_report = None
         self.rover3 = False
+        self.vision = None
+        self.pose_last: tuple[float, float, float, float] | None = None   # (t, x, y, yaw), live page
+        self.n_inliers = 0
+        self.n_inlier_known = 0
+        self.stalls = StallMeter(cfg.control_rate_hz, cfg.safety.expected_speedup)
+        self.mcap = None   # gcs.live.mcap_log.RunMcap: run.mcap written from the logs in `finish`
+        self.label = ""   # the trial's description in plot titles (e.g. the mocap disturbance)
 
     # --- set-up ----------------------------------------------------------------------------
     def setup_vehicle(self, hb_timeout_s: float = 15.0) -> None:
@@ -194,6 +219,7 @@ class VehicleLoop:
         self.cal = calibration_from_params(vals)
         self.rover3 = rep.firmware_major == 3
         self.cmd_rc = neutral_rc(self.cal)
+        self.vision = vision.setup(self)
         if self.cfg.servo_rate_hz > 0:
             res = c.set_message_interval(mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, self.cfg.servo_rate_hz)
             if res != mavlink.MAV_RESULT_ACCEPTED:   # Rover 3.x: stream groups only
@@ -205,13 +231,14 @@ class VehicleLoop:
             return
         self._pub = self.zs.declare_publisher(estimate_key(self.name))
 
-        def on_pose(sample, _i=idx):
-            q.put((_i, "pose", bytes(sample.payload.to_bytes()), time.monotonic()))
+        on_pose = self.gate.pose_callback(q, idx)   # size check before any copy; bounded queue
 
         def on_truth(sample):
             try:
+                if len(sample.payload) > MAX_PAYLOAD_BYTES:
+                    return
                 m = decode(bytes(sample.payload.to_bytes()), TRUTH_SCHEMA, ("t", "x", "y", "yaw"))
-            except PayloadError:
+            except Exception:   # PayloadError, or a sample that cannot be read: ignored
                 return
             self.truth.add(m["t"], m["x"], m["y"], m["yaw"])
         self._subs.append(self.zs.declare_subscriber(pose_key(self.name), on_pose))
@@ -221,6 +248,7 @@ class VehicleLoop:
         """MANUAL, neutral overrides, arm (skipped in a dry run)."""
         self.phase = "drive"
         self.drive_wall = time.monotonic()
+        self._start_watchdog()
         if self.dry_run or self.client is None:
             self.log("dry run: not arming, no overrides will be sent")
             return
@@ -229,35 +257,63 @@ class VehicleLoop:
         c.set_mode("MANUAL")
         self.want_mode = ROVER_MODES["MANUAL"]
         self._send_rc(*neutral_rc(self.cal))
-        c.arm(force=self.cfg.arm_force)
+        vision.arm_when_ready(c, self.cfg.arm_force, self.cfg.arm_wait_s,
+                              lambda: vision.pump_poses(self), self.log)
         self.drive_wall = time.monotonic()
         self.log("MANUAL, armed: driving")
+
+    def _start_watchdog(self) -> None:
+        def send_neutral():
+            if not self.dry_run and self.client is not None:
+                with self.rc_lock:
+                    self.client.send_rc_override(*neutral_rc(self.cal))
+
+        def request_hold():
+            if not self.dry_run and self.client is not None:
+                with self.rc_lock:
+                    self._request_mode(ROVER_MODES["HOLD"])
+
+        self.last_tick_wall = time.monotonic()
+        self.watchdog = sup.Watchdog(self.limits, override_hz=self.cfg.override_hz,
+                                     last_valid_wall=lambda: self.intake.last_valid_wall,
+                                     last_tick_wall=lambda: self.last_tick_wall,
+                                     send_neutral=send_neutral, request_hold=request_hold,
+                                     log=self.log).start()
 
     # --- per frame ------------------------------------------------------------------------
     def handle_pose(self, payload: bytes, wall_rx: float, control: bool = True) -> None:
         """One mocap frame: filter step (dt from the stamps), and, if `control` and the stamp
         crossed a control tick, the controller and an override. A burst of queued frames is
-        filtered frame by frame but controlled once, on its newest frame."""
-        self._t_deq = time.monotonic()
+        filtered frame by frame but controlled once, on its newest frame. Never raises: a bug
+        on one frame is counted (`internal_error`) and the loop goes on."""
         try:
-            m = decode(payload, POSE_SCHEMA, ("t",))
-        except PayloadError as e:
-            self.n_rejected += 1
+            self._handle_pose(payload, wall_rx, control)
+        except Exception as e:
+            self.internal_errors += 1
+            self.intake.reject("internal_error")
+            self.n_rejected = self.intake.n_rejected
+            if self.internal_errors <= 3:
+                self.log(f"WARNING: internal error on a mocap frame (counted): {e!r}")
+
+    def _handle_pose(self, payload: bytes, wall_rx: float, control: bool) -> None:
+        self._t_deq = time.monotonic()
+        fr, why = self.intake.accept(payload, wall_rx, initialising=self.belief is None)
+        self.n_rejected = self.intake.n_rejected + sum(self.gate.too_large.values())
+        if fr is None:
             if self.n_rejected <= 5:
-                self.log(f"rejected mocap payload: {e}")
+                self.log(f"rejected mocap payload: {why}")
             return
-        t = float(m["t"])
-        xyz = [m.get(k) for k in ("x", "y", "yaw")]
-        valid = bool(m.get("valid", True)) and all(isinstance(v, (int, float)) and not isinstance(v, bool)
-                                                   and math.isfinite(v) for v in xyz)
-        if self.t_prev is not None and t < self.t_prev - 1e-9:
-            self.n_rejected += 1   # stamps going backwards: drop (counted)
-            return
+        if fr.restarted:
+            self.init_buf.clear()   # the stamps restarted during initialisation: start over
+        m, t, valid, xyz = fr.msg, fr.t, fr.valid, [fr.x, fr.y, fr.yaw]
+        if self.vision is not None:
+            self.vision.on_pose(t, *xyz, valid)
         self.n_frames += 1
         self.n_valid += valid
         now = time.monotonic()
         self.sv = sup.on_frame(self.sv, t, now, valid)
         y = np.array(xyz, float) if valid else np.full(3, np.nan)
+        self.pose_last = (t, float(y[0]), float(y[1]), float(y[2]))
         if self.belief is None:
             if valid:
                 self.init_buf.append(tuple(y))
@@ -277,8 +333,16 @@ class VehicleLoop:
         info: dict = {}
         if dt > 0 or valid:
             self.belief, est, var, info = self.filter.step(self.belief, y, self.cmd_servo, max(dt, 1e-4))
+            if info.get("reinit", 0.0) > 0:
+                self.filter_reinits += 1
+                if self.filter_reinits <= 5:
+                    self.log(f"WARNING: filter {self.cfg.filter} not finite at t={t:.3f}: re-initialised")
             self.est_last, self.var_last = est, var
             self.n_estimates += 1
+            ip = info.get("inlier_prob", math.nan)
+            if math.isfinite(ip):
+                self.n_inlier_known += 1
+                self.n_inliers += ip >= 0.5
             self._publish(t, est, var, info, m.get("seq"))
         ctrl = False
         if self.phase == "drive" and control:
@@ -295,8 +359,10 @@ class VehicleLoop:
                         self.latency_split.append((self._t_deq - wall_rx, now_s - self._t_deq))
                     if len(self.latency_s) > 100000:
                         del self.latency_s[:50000]
-                    if m.get("seq") is not None:
-                        self.sent_at_seq[int(m["seq"])] = time.monotonic()
+                    if fr.seq is not None:
+                        self.sent_at_seq[fr.seq] = time.monotonic()
+                        if len(self.sent_at_seq) > 100000:
+                            self.sent_at_seq.clear()
         self._log_row(m, t, valid, y, info, {"ctrl": ctrl})
         if self.phase == "drive" and self.t_start is not None:
             el = t - self.t_start
@@ -371,6 +437,7 @@ class VehicleLoop:
     # --- periodic --------------------------------------------------------------------------
     def tick(self, now: float) -> None:
         """Safety, keep-alive overrides, GCS heartbeat, mode re-requests, progress."""
+        self.last_tick_wall = now
         c = self.client
         if c is not None:
             if c.state.heartbeats:
@@ -378,12 +445,24 @@ class VehicleLoop:
             if now - self.last_hb_sent_wall >= 1.0 / self.cfg.heartbeat_hz:
                 self.last_hb_sent_wall = now
                 c.send_heartbeat()
+        else:
+            self.sv = sup.on_heartbeat(self.sv, now)   # no vehicle link (--master none): none to lose
         if self.phase not in ("drive",):
             return
         pos = (float(self.est_last[0]), float(self.est_last[1])) if self.est_last is not None else None
         var = (float(self.var_last[0]), float(self.var_last[1])) if self.var_last is not None else None
         vt = c.state.vehicle_time_s if c is not None else None
         self.sv, v = sup.check(self.sv, now, pos, var, self.limits, vt)
+        wd = self.watchdog
+        trips = wd.take_trips() if wd is not None else 0
+        if not v.changed and wd is not None and wd.tripped and self.sv.action == "drive":
+            self.sv, v = sup.force_hold(self.sv, now, wd.tripped)
+            trips -= 1
+        if trips > 0 and self.sv.action == "drive":   # a watchdog hold that cleared before this tick
+            self.hold_events += trips
+            self.log(f"SAFETY HOLD (watchdog, {trips}x, already cleared): the loop was late")
+        if not v.changed and self.intake.conflict and not (self.sv.latched and self.sv.action == "hold"):
+            self.sv, v = sup.force_hold(self.sv, now, self.intake.conflict, latch=True)
         if v.changed:
             self._on_verdict(v)
             self.hold_since_wall = now if v.action == "hold" else None
@@ -443,7 +522,11 @@ class VehicleLoop:
             c.conn.mav.set_mode_send(c.state.target_system, mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, num)
 
     def _send_rc(self, ch1: int, ch3: int) -> None:
-        self.client.send_rc_override(ch1, ch3)
+        wd = self.watchdog
+        if wd is not None and wd.tripped and self.phase == "drive":
+            ch1, ch3 = neutral_rc(self.cal)   # the watchdog holds: nothing but neutral
+        with self.rc_lock:
+            self.client.send_rc_override(ch1, ch3)
         self.n_overrides += 1
         self.last_override_wall = time.monotonic()
 
@@ -461,7 +544,11 @@ class VehicleLoop:
         if self.phase == "done":
             return self.stats
         if self.phase != "finishing":
-            self.finish_request(self.exit_reason or "stopped")
+            # only an exit path that forgot to say why gets here: never report it as a success
+            self.finish_request(self.exit_reason or "ended without a reason (internal error)", code=1)
+        if self.watchdog is not None:
+            self.watchdog.stop()
+            self.hold_events += self.watchdog.take_trips()   # trips the loop never saw
         c = self.client
         link_ok = c is not None and c.heartbeat_age_s() < max(self.limits.wall_limit(self.limits.heartbeat_timeout_s), 0.5)
         if c is not None and not self.dry_run and self.n_overrides == 0:
@@ -495,13 +582,15 @@ class VehicleLoop:
                 pass
         self.runlog.close()
         self.poselog.close()
+        if self.mcap is not None:
+            self.mcap.close()
         self.stats = self.summary()
         write_summary(self.run_dir, self.stats)
         if self.make_plots:
             try:
                 from .plots import plot_run
 
-                plot_run(self.run_dir, self.path)
+                plot_run(self.run_dir, self.path, label=self.label)
             except Exception as e:
                 self.log(f"WARNING: plots failed: {e}")
         self.log.close()
@@ -528,7 +617,18 @@ class VehicleLoop:
                                "run_dir": str(self.run_dir), "tlog": str(self.run_dir / TLOG_NAME),
                                "run_log": str(self.run_dir / RUN_LOG_NAME),
                                "pose_log": str(self.run_dir / POSE_LOG_NAME),
-                               "safety_events": [list(e) for e in self.sv.events]}
+                               "safety_events": [list(e) for e in self.sv.events],
+                               "stalls": self.stalls.summary(), "ok": self.exit_code == 0,
+                               "mocap_rejected_by_reason": {**self.intake.rejected,
+                                                            **({"too_large": sum(self.gate.too_large.values())}
+                                                               if sum(self.gate.too_large.values()) else {})},
+                               "mocap_source": self.intake.src, "mocap_conflict": self.intake.conflict or None,
+                               "mocap_init_restarts": self.intake.restarts,
+                               "filter_reinits": self.filter_reinits, "internal_errors": self.internal_errors,
+                               "watchdog": self.watchdog.stats() if self.watchdog is not None else None}
+        if self.q is not None and hasattr(self.q, "dropped"):
+            res["mocap_rejected_by_reason"]["queue_overflow"] = int(self.q.dropped)
+            res["mocap_rejected"] = int(self.n_rejected + self.q.dropped)
         if self.client is not None:
             res["mavlink"] = {"sent": dict(self.client.sent_counts),
                               "received": dict(self.client.state.msg_counts),
@@ -603,7 +703,7 @@ class _FilterRunner:
         x = np.asarray(belief.x)[0]
         P = np.asarray(belief.P)[0]
         d = info._asdict() if hasattr(info, "_asdict") else dict(info or {})
-        return belief, x.copy(), np.diag(P).copy(), {k: _f(d.get(k)) for k in ("inlier_prob", "q_norm")}
+        return belief, x.copy(), np.diag(P).copy(), {k: _f(d.get(k)) for k in ("inlier_prob", "q_norm", "reinit")}
 
 
 def _default_filter_params(registry, name, vehicle_name, dt, overrides):
@@ -616,8 +716,9 @@ def _default_filter_params(registry, name, vehicle_name, dt, overrides):
 
 
 def run_loops(loops: list[VehicleLoop], q: queue.SimpleQueue, stop: threading.Event,
-              poll_s: float = 0.002) -> None:
-    """Drive every loop until all are done or `stop` is set (Ctrl-C / SIGTERM)."""
+              poll_s: float = 0.002, ui=None) -> None:
+    """Drive every loop until all are done or `stop` is set (Ctrl-C / SIGTERM). `ui`: a
+    `gcs.ui.hub.UiHub` serviced once per pass (never blocks)."""
     while not stop.is_set():
         active = [lp for lp in loops if lp.phase == "drive"]
         if not active:
@@ -626,7 +727,10 @@ def run_loops(loops: list[VehicleLoop], q: queue.SimpleQueue, stop: threading.Ev
             items = [q.get(timeout=poll_s)]
         except queue.Empty:
             items = []
-        while items:
+        # a pass has a budget: frames arriving faster than they are handled wait for the next
+        # pass, so the safety checks and keep-alives of `tick` run whatever the input rate
+        pass_end = time.monotonic() + max(poll_s, 0.02)
+        while items and time.monotonic() < pass_end:
             try:
                 while True:
                     items.append(q.get_nowait())
@@ -648,13 +752,16 @@ def run_loops(loops: list[VehicleLoop], q: queue.SimpleQueue, stop: threading.Ev
                 pass
         now = time.monotonic()
         for lp in loops:
+            lp.stalls.observe(now, lp.phase == "drive")
             if lp.client is not None:
                 lp.client.poll()
             lp.tick(now)
+        if ui is not None:
+            ui.service(loops, now)
 
 
 def wait_for_init(loops: list[VehicleLoop], q: queue.SimpleQueue, stop: threading.Event,
-                  timeout_wall_s: float) -> None:
+                  timeout_wall_s: float, ui=None) -> None:
     """Feed frames until every filter is initialised (vehicles at rest, not armed yet)."""
     deadline = time.monotonic() + timeout_wall_s
     while not stop.is_set() and any(lp.belief is None for lp in loops):
@@ -673,3 +780,5 @@ def wait_for_init(loops: list[VehicleLoop], q: queue.SimpleQueue, stop: threadin
             if lp.client is not None:
                 lp.client.poll()
             lp.tick(now)
+        if ui is not None:
+            ui.service(loops, now)
