@@ -23,6 +23,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "import": ("gcs.importers", "convert third-party logs (dart) to the contract pose log"),
     "datasets": ("gcs.datasets_cmd", "generate the thesis chapter-5 synthetic datasets and report them"),
     "results": ("gcs.results_cmd", "render docs/RESULTS.md from the benchmarks' --json outputs (--run: run them first)"),
+    "tune": ("gcs.tune.cli", "Bayesian optimisation (Optuna TPE) of filter hyperparameters on a cell or logs"),
 }
 
 BENCHES: dict[str, tuple[str, str]] = {

@@ -183,12 +183,14 @@ def _plot_one(job) -> str:
 
 _DATA: dict = {}
 _NAMES: list = []
+_OVERRIDES: dict = {}
 
 
-def _set_data(data: dict, names: list) -> None:
-    """Worker initializer: the datasets and filter names every cell reads."""
-    global _DATA, _NAMES
-    _DATA, _NAMES = data, names
+def _set_data(data: dict, names: list, overrides: dict | None = None) -> None:
+    """Worker initializer: the datasets, filter names and `--filter-config` parameters every
+    cell reads."""
+    global _DATA, _NAMES, _OVERRIDES
+    _DATA, _NAMES, _OVERRIDES = data, names, dict(overrides or {})
 
 
 def _run_cell(cell):
@@ -197,7 +199,8 @@ def _run_cell(cell):
     ds = _DATA[(SCENARIO_DATA[s], d)]
     stats, e = {}, {}
     for n in _NAMES:
-        p = registry.default_params(n, s, d)
+        p = registry.params_for(n, _OVERRIDES[n], s, d) if n in _OVERRIDES else \
+            registry.default_params(n, s, d)
         est, el = run_filter(n, p, ds)
         rm, em = xy_errors(est, ds.truth)
         stats[n] = {"rmse_xy_mean": float(np.mean(rm)), "rmse_xy_median": float(np.median(rm)),
@@ -220,6 +223,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="also run EKF / EKF-B / EKF-B-adp on identified_small_q with the "
                              "process model's speed map scaled by SCALE (a larger discrepancy; "
                              "diagnostic for the findings, not part of the table)")
+    parser.add_argument("--filter-config", action="append", default=[], metavar="FILE",
+                        help="a filter config (config/filters schema, e.g. `rover-gcs tune --out`): "
+                             "its params replace that filter's table parameters in every cell "
+                             "(repeatable, one per filter)")
     add_jobs_argument(parser, "the nine cells", hidden_aliases=("--workers",))
 
 
@@ -236,6 +243,12 @@ def run(args) -> int:
     for n in names:
         registry.get(n)
     scen = [s.strip() for s in args.scenarios.split(",") if s.strip()]
+    overrides = {}
+    for fc in args.filter_config:
+        fname, over = registry.read_filter_config(fc)
+        registry.params_for(fname, over, scen[0] if scen else None, D.DISTURBANCES[0])
+        overrides[fname] = over
+        print(f"{fname}: parameters from {fc}: {over}", flush=True)
     for n in [registry.OURS_NAME] if registry.OURS_NAME in names else []:
         registry.default_params(n, "identified_small_q")  # fit the RC maps before timing
     t0 = time.perf_counter()
@@ -250,7 +263,7 @@ def run(args) -> int:
     cells = [(s, d) for s in scen for d in D.DISTURBANCES]
     workers = n_jobs(args.jobs, len(cells))
     plots: list = []
-    with process_map(args.jobs, len(cells), _set_data, (data, names)) as pmap:
+    with process_map(args.jobs, len(cells), _set_data, (data, names, overrides)) as pmap:
         prog = Progress(len(cells) * len(names), "observers bench")
         for s, d, stats, e in pmap(_run_cell, cells):
             sc[s][d], errs[s][d] = stats, e
