@@ -16,8 +16,6 @@ the reference (`baseline_rmse_xy`); `--holdout-seed` re-scores both on fresh tri
 from __future__ import annotations
 
 import argparse
-import json
-import os
 import time
 from pathlib import Path
 from typing import Any, Optional
@@ -171,9 +169,7 @@ def tune_one(args, name: str, cell: Optional[str]) -> dict:
     """One study: run it to --trials complete trials, then report best against baseline."""
     import multiprocessing as mp
 
-    import optuna
 
-    from filters import registry
 
     from . import study as S
     from .objective import baseline_values, parse_cell
