@@ -22,7 +22,8 @@ ALLOWED: dict[str, set[str]] = {
     "gcs": {"rover_common", "rover_model", "filters", "sitl_rover", "mocap_bridge"},
 }
 # The pure core never imports transports, clocks or file formats (DEVELOPERS.md).
-PURE_MODULES = ["rover_model/dynamics.py", "rover_model/rc_maps.py"]
+PURE_MODULES = ["rover_model/dynamics.py", "rover_model/dynamics_ref.py", "rover_model/_kernel.py",
+                "rover_model/rc_maps.py"]
 IMPURE = {"pymavlink", "zenoh", "yaml", "socket", "time", "threading", "asyncio"}
 
 
