@@ -42,7 +42,7 @@ def test_actuator_gains_from_disturbed_log():
 
 @pytest.mark.heavy
 def test_generic_effect_parameters():
-    """Effects fields fit like vehicle fields (what gcs.diagnose relies on)."""
+    """Effects fields fit like vehicle fields."""
     eff_true = Effects(delay_s=0.07, offset_rad=0.03)
     dist = DisturbanceConfig(noise_var=(1e-5, 1e-5, 1e-5))
     lg = make_log(seed=5, duration_s=30.0, params=TRUTH, effects=eff_true, disturbance=dist)

@@ -3,7 +3,8 @@
 Pure numpy (no I/O). The steps, in order:
 
 - rows with a non-finite stamp or pose are dropped, duplicate stamps keep their first row; yaw is
-  unwrapped against a running median so one outlier cannot shift the rest by 2 pi;
+  unwrapped against a running median so one outlier cannot shift the rest by 2 pi
+  (`gcs.ident.signals.robust_unwrap`, shared with `gcs.sysid`);
 - the grid has step `dt_s` (default: 0.05 s, or the log's own step if coarser); the command of a
   grid step is the time average of the zero-order-held log commands over ``[t_k, t_k + dt)``
   (sampling the ZOH at ``t_k`` instead would add a systematic delay of about dt/2, which the
@@ -22,7 +23,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-OUTLIER_SIGMA = 6.0
+from gcs.ident.signals import OUTLIER_SIGMA, mad_std, robust_unwrap
+
 STATE_HALF_WINDOW_S = 0.3
 LOO_HALF_WINDOW = 4
 HELD_GAP_MAX_S = 1.0
@@ -67,20 +69,6 @@ class GridLog:
     @property
     def duration_s(self) -> float:
         return float(self.t[-1] - self.t[0]) if len(self.t) > 1 else 0.0
-
-
-def robust_unwrap(yaw: np.ndarray, ref_len: int = 5) -> np.ndarray:
-    """Unwrap against the median of the last `ref_len` unwrapped samples (outlier-proof)."""
-    out = np.empty_like(yaw)
-    hist: list[float] = []
-    for i, a in enumerate(yaw):
-        if not hist:
-            out[i] = a
-        else:
-            ref = float(np.median(hist[-ref_len:]))
-            out[i] = a + 2 * np.pi * np.round((ref - a) / (2 * np.pi))
-        hist.append(out[i])
-    return out
 
 
 def _step_average(t_rows: np.ndarray, u_rows: np.ndarray, grid: np.ndarray, dt: float) -> np.ndarray:
@@ -129,7 +117,7 @@ def _mad_std(r: np.ndarray) -> float:
     r = r[np.isfinite(r)]
     if r.size < 5:
         return float("nan")
-    return float(1.4826 * np.median(np.abs(r - np.median(r))))
+    return float(mad_std(r))
 
 
 def _row_noise(tp: np.ndarray, pp: np.ndarray) -> np.ndarray:

@@ -1,6 +1,7 @@
 """Gray-box fitting of nominal + effect parameters on k-step prediction windows.
 
-scipy `least_squares` (TRF, bounds) over normalised parameters z; the Jacobian is a forward
+scipy's TRF (`gcs.ident.solvers.least_squares_trf`, bounds) over normalised parameters z
+(`gcs.ident.transform`); the Jacobian is a forward
 difference computed as ONE batched simulation of all perturbed parameter sets (nominal
 parameters are batched inside `VehicleParams`; the structural effect parameters each add one
 group, see `model.predict_windows`). Residuals are the position errors and the yaw error
@@ -17,8 +18,10 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.optimize import least_squares
 
+from gcs.ident.signals import wrap_angle
+from gcs.ident.solvers import least_squares_trf
+from gcs.ident.transform import ParamTransform
 from rover_model.vehicle import VehicleParams
 
 from .data import GridLog
@@ -36,25 +39,8 @@ KNOWN_MIN_FRAC = 0.5
 """A window needs a command record over at least this share of its horizon."""
 
 
-@dataclass(frozen=True)
-class ParamSpec:
-    """How one fitted parameter maps to z: value = ref*exp(z) (log) or ref*z (lin)."""
-
-    name: str
-    kind: str  # "log" | "lin"
-    ref: float
-    lo: float
-    hi: float
-    step: float = 0.02
-
-    def value(self, z):
-        # an unconverged standard error can put z + se far out: inf, not an overflow warning
-        return self.ref * np.exp(np.minimum(z, 700.0)) if self.kind == "log" else self.ref * z
-
-    def z_of(self, v: float) -> float:
-        if self.kind == "log":
-            return float(np.clip(math.log(max(v, 1e-300) / self.ref), self.lo, self.hi))
-        return float(np.clip(v / self.ref, self.lo, self.hi))
+ParamSpec = ParamTransform
+"""How one fitted parameter maps to z: value = ref*exp(z) (log) or ref*z (lin)."""
 
 
 TAU_DELTA_SPAN = 30.0
@@ -175,7 +161,7 @@ def make_windows(g: GridLog, horizon_s: float, stride_s: float, blocks=None,
 def window_errors(pred: np.ndarray, meas: np.ndarray) -> np.ndarray:
     """(..., S, K+1, 3) errors pred - meas with yaw wrapped; NaN where not measured."""
     e = pred - meas
-    e[..., 2] = (e[..., 2] + np.pi) % (2 * np.pi) - np.pi
+    e[..., 2] = wrap_angle(e[..., 2])
     return e
 
 
@@ -294,8 +280,7 @@ def fit(base: VehicleParams, specs: list[ParamSpec], wins: list[Windows], start:
     hi = np.array([s.hi for s in specs])
     z0 = np.clip(z0, lo, hi)
     prob.set_projection(z0)
-    res = least_squares(prob.fun, z0, jac=prob.jac, bounds=(lo, hi), method="trf",
-                        max_nfev=max_nfev, x_scale=1.0)
+    res = least_squares_trf(prob.fun, prob.jac, z0, lo, hi, max_nfev)
     z = res.x
     values = {s.name: float(s.value(z[i])) for i, s in enumerate(specs)}
     values.update(fixed or {})

@@ -21,8 +21,8 @@ import math
 from typing import Mapping
 
 import numpy as np
-from scipy.signal import lfilter
 
+from gcs.ident.signals import first_order_zoh, slew, throttle_effective
 from rover_model.dynamics import H_MAX_S, local_rate, step_from_targets
 from rover_model.effects import EFFECT_PARAMS, Effects
 from rover_model.vehicle import ID, IW, SYSID_PARAMS, VehicleParams
@@ -108,18 +108,10 @@ def _step_n(state, d_tgt, w_tgt, dt_s, n, params, effects):
 
 def _steer_step(s0, target, tau, inv_rate, h):
     """Exact steering actuator over h seconds with a constant target (slew limit if inv_rate>0)."""
-    e0 = s0 - target
-    expo = target + e0 * np.exp(-h / tau)
+    expo = target + (s0 - target) * np.exp(-h / tau)
     if not np.any(inv_rate > 0):
         return expo
-    rate = 1.0 / np.maximum(inv_rate, 1e-12)
-    a = np.abs(e0)
-    tau = np.maximum(tau, 1e-9)
-    band = rate * tau
-    t1 = (a - band) / rate
-    ramp = s0 - np.sign(e0) * rate * h
-    lim = target + np.sign(e0) * np.minimum(a, band) * np.exp(-np.maximum(h - np.maximum(t1, 0.0), 0.0) / tau)
-    out = np.where(h < t1, ramp, lim)
+    out = slew(s0, target, tau, 1.0 / np.maximum(inv_rate, 1e-12), h)
     return np.where(inv_rate > 0, out, expo)
 
 
@@ -134,11 +126,8 @@ def _targets(params: VehicleParams, v: Mapping[str, np.ndarray], g: GridLog):
         d = np.where(on, np.tanh(d * safe) / safe, d)
     if "offset_rad" in v:
         d = d + v["offset_rad"]
-    e = ut - params.throttle_trim
-    if "deadband" in v:
-        e = np.sign(e) * np.maximum(np.abs(e) - v["deadband"], 0.0)
-    if "sag_per_s" in v:
-        e = e * np.maximum(1.0 - v["sag_per_s"] * g.t[None, :], 0.0)
+    e = throttle_effective(ut - params.throttle_trim, v.get("deadband"), v.get("sag_per_s"),
+                           g.t[None, :])
     return d, e
 
 
@@ -185,13 +174,8 @@ def _group_predict(base: VehicleParams, v: dict, g: GridLog, starts: np.ndarray,
     w_hist = np.empty((b, n + 1))
     moving = _moving_at_start(g, float(np.max(params.C_sigma)) / params.m)  # at rest: wheels start stopped
     for i in range(b):
-        a1 = math.exp(-frac * dt / tau_w[i])
-        a2 = math.exp(-(1 - frac) * dt / tau_w[i])
-        bk = k_w[i] * (a2 * (1 - a1) * e1[i] + (1 - a2) * e2[i])
         w0 = k_w[i] * e_eff[i, 0] if moving else 0.0
-        y, _ = lfilter([1.0], [1.0, -a1 * a2], bk, zi=[a1 * a2 * w0])
-        w_hist[i, 0] = w0
-        w_hist[i, 1:] = y
+        w_hist[i] = first_order_zoh(e2[i], e1[i], tau_w[i], frac * dt, (1 - frac) * dt, w0, k_w[i])
     # steering warm-up before each window start
     tau_d = np.broadcast_to(np.asarray(params.tau_delta, float), (b, 1))
     ir = np.full((b, 1), inv_rate)

@@ -10,7 +10,7 @@ are also checked instead of trusted, and every rejection is counted:
   but close to the frames before it (the packet-loss machine of contracts section 4 delivers
   the stored pre-loss frame with the reconnection stamp).
 - outlier: robust residual against a local moving-median smoother above `outlier_sigma`
-  robust standard deviations (MAD) in any channel.
+  robust standard deviations (MAD) in any channel (`gcs.ident.signals.OUTLIER_SIGMA`).
 
 Measurements stay at their own stamps; the fixed-step grid carries the commands (zero-order
 hold of the last row's command at or before each grid time) and the smoothed pose.
@@ -22,8 +22,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-OUTLIER_SIGMA = 5.0
-"""Rejection threshold in robust standard deviations."""
+from gcs.ident.signals import OUTLIER_SIGMA, mad_std, robust_unwrap, wrap_angle
+
 OUTLIER_FLOOR = np.array([0.01, 0.01, 0.02])
 """Smallest deviation from the local median called an outlier (m, m, rad)."""
 MEDIAN_WINDOW_S = 0.15
@@ -56,25 +56,6 @@ class Prepared:
         return float(self.t_grid[-1] - self.t_grid[0]) if len(self.t_grid) else 0.0
 
 
-def robust_unwrap(yaw: np.ndarray, ref_len: int = 3) -> np.ndarray:
-    """Unwrap yaw against the median of the last `ref_len` unwrapped samples.
-
-    Plain `np.unwrap` can shift everything after an outlier by 2 pi; a median reference
-    does not follow a single wild sample.
-    """
-    yaw = np.asarray(yaw, float)
-    out = np.empty_like(yaw)
-    if yaw.size == 0:
-        return out
-    out[0] = yaw[0]
-    two_pi = 2 * np.pi
-    for i in range(1, yaw.size):
-        lo = max(0, i - ref_len)
-        ref = float(np.median(out[lo:i])) if i - lo > 1 else out[i - 1]
-        out[i] = yaw[i] + two_pi * np.round((ref - yaw[i]) / two_pi)
-    return out
-
-
 def moving_median(t: np.ndarray, v: np.ndarray, window_s: float) -> np.ndarray:
     """Centered moving median of (M, C) samples over +-window_s/2 in time (by index count)."""
     m = v.shape[0]
@@ -87,11 +68,6 @@ def moving_median(t: np.ndarray, v: np.ndarray, window_s: float) -> np.ndarray:
     return np.median(win, axis=-1)
 
 
-def _mad_std(r: np.ndarray) -> np.ndarray:
-    med = np.nanmedian(r, axis=0)
-    return 1.4826 * np.nanmedian(np.abs(r - med), axis=0)
-
-
 def noise_std_estimate(t: np.ndarray, pose: np.ndarray) -> np.ndarray:
     """Measurement-noise std per channel from second differences (robust, MAD).
 
@@ -100,7 +76,7 @@ def noise_std_estimate(t: np.ndarray, pose: np.ndarray) -> np.ndarray:
     if pose.shape[0] < 5:
         return np.full(3, 1e-3)
     d2 = pose[2:] - 2 * pose[1:-1] + pose[:-2]
-    return np.maximum(_mad_std(d2) / np.sqrt(6.0), 1e-5)
+    return np.maximum(mad_std(d2) / np.sqrt(6.0), 1e-5)
 
 
 def prepare_arrays(t, pose, u, dt_s: float | None = None, source: str = "", units: str = "pwm",
@@ -128,7 +104,7 @@ def prepare_arrays(t, pose, u, dt_s: float | None = None, source: str = "", unit
     if idx.size < 10:
         raise ValueError(f"{source}: only {idx.size} usable pose rows (need at least 10)")
     tk, pk = t[idx], pose[idx]
-    pk[:, 2] = robust_unwrap(np.arctan2(np.sin(pk[:, 2]), np.cos(pk[:, 2])))
+    pk[:, 2] = robust_unwrap(wrap_angle(pk[:, 2]))
     # exact repeats of the previous pose: stale
     rep = np.zeros(idx.size, bool)
     rep[1:] = np.all(pk[1:] == pk[:-1], axis=1)
@@ -163,7 +139,7 @@ def prepare_arrays(t, pose, u, dt_s: float | None = None, source: str = "", unit
         med = moving_median(tk[sel], pk[sel], median_window_s)
         medi = np.stack([np.interp(tk, tk[sel], med[:, c]) for c in range(3)], axis=1)
         r = pk - medi
-        s = np.maximum(_mad_std(r[sel]), 1e-5)
+        s = np.maximum(mad_std(r[sel]), 1e-5)
         # floor: a moving median lags a curving trajectory by millimetres, which a sub-mm
         # mocap's MAD would otherwise call outliers
         thr_o = np.maximum(outlier_sigma * s, OUTLIER_FLOOR)

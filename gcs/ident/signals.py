@@ -1,0 +1,93 @@
+"""Log-side primitives of both preparations and both predictors.
+
+Angle wrapping, outlier-proof yaw unwrapping, the robust (MAD) standard deviation, the
+throttle effects on commands (dead band, battery sag) and the closed-form actuator
+responses (first-order lag over a zero-order-held target split at a delay switch, and the
+slew-limited lag).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from scipy.signal import lfilter
+
+MAD_TO_STD = 1.4826
+"""Standard deviation of a Gaussian per unit median absolute deviation."""
+UNWRAP_REF_LEN = 5
+"""Yaw is unwrapped against the median of this many previous samples (`robust_unwrap`)."""
+OUTLIER_SIGMA = 6.0
+"""A pose sample further than this many robust standard deviations from its local smoother
+is an outlier (both preparations; each states its smoother and floors)."""
+
+
+def wrap_angle(a):
+    """Angle(s) wrapped to [-pi, pi) (rad)."""
+    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
+
+
+def robust_unwrap(yaw: np.ndarray, ref_len: int = UNWRAP_REF_LEN) -> np.ndarray:
+    """Unwrap yaw against the median of the last `ref_len` unwrapped samples.
+
+    Plain `np.unwrap` shifts everything after one wild sample by 2 pi; a median reference
+    does not follow a single outlier.
+    """
+    yaw = np.asarray(yaw, float)
+    out = np.empty_like(yaw)
+    if yaw.size == 0:
+        return out
+    out[0] = yaw[0]
+    two_pi = 2 * np.pi
+    for i in range(1, yaw.size):
+        lo = max(0, i - ref_len)
+        ref = float(np.median(out[lo:i])) if i - lo > 1 else out[i - 1]
+        out[i] = yaw[i] + two_pi * np.round((ref - yaw[i]) / two_pi)
+    return out
+
+
+def mad_std(r: np.ndarray, axis: int = 0) -> np.ndarray:
+    """Robust std (MAD times `MAD_TO_STD`) along `axis`, NaNs ignored."""
+    r = np.asarray(r, float)
+    med = np.nanmedian(r, axis=axis, keepdims=True)
+    return MAD_TO_STD * np.nanmedian(np.abs(r - med), axis=axis)
+
+
+def throttle_effective(e, deadband=None, sag_per_s=None, t_s=None):
+    """Throttle command offset from trim after the dead band and battery sag effects
+    (contracts section 3): the dead band removes `deadband` around trim, the sag scales the
+    rest by max(1 - rate t, 0). None leaves an effect out."""
+    if deadband is not None:
+        e = np.sign(e) * np.maximum(np.abs(e) - deadband, 0.0)
+    if sag_per_s is not None:
+        e = e * np.maximum(1.0 - sag_per_s * t_s, 0.0)
+    return e
+
+
+def first_order_zoh(target, target_prev, tau: float, h1: float, h2: float, y0: float,
+                    gain: float = 1.0) -> np.ndarray:
+    """Exact response of y' = (gain * target_k - y) / tau on a grid of steps h1 + h2.
+
+    Over step k the input is `target_prev[k]` for h1 s (the command before a delayed
+    switch), then `target[k]` for h2 s. Returns y at the N + 1 grid times from y(0) = y0.
+    """
+    a1 = math.exp(-h1 / tau)
+    a2 = math.exp(-h2 / tau)
+    b = gain * (a2 * (1 - a1) * target_prev + (1 - a2) * target)
+    out = np.empty(np.shape(target)[0] + 1)
+    out[0] = y0
+    if out.size > 1:
+        out[1:], _ = lfilter([1.0], [1.0, -a1 * a2], b, zi=[a1 * a2 * y0])
+    return out
+
+
+def slew(y0, target, tau, rate, h):
+    """Exact solution of y' = clip((target - y) / tau, -rate, rate) after h s (elementwise)."""
+    e0 = y0 - target
+    a = np.abs(e0)
+    tau = np.maximum(tau, 1e-9)
+    band = rate * tau
+    t1 = (a - band) / rate          # time on the slew ramp (<= 0 when never saturated)
+    ramp = y0 - np.sign(e0) * rate * h
+    lim = target + np.sign(e0) * np.minimum(a, band) * np.exp(
+        -np.maximum(h - np.maximum(t1, 0.0), 0.0) / tau)
+    return np.where(h < t1, ramp, lim)
