@@ -7,10 +7,11 @@ out of the profile (they regularise the point estimate, they are not data). The 
 holds the z_i whose profile cost rises by less than chi2_1(level) times the residual scale
 (robust residual variance times the autocorrelation factor, as for the standard errors).
 
-Each side is located by one profile evaluation (a few Levenberg-Marquardt iterations from the
-linearised valley point) at the Wald endpoint, then the endpoint is moved by the quadratic
-rule d* = d sqrt(chi2 / delta) (at most `MAX_GROWTH` times d, never past the bounds). A side
-whose profile stays below the threshold up to the parameter's bound ends at the bound.
+Each side starts at the Wald endpoint: a profile evaluation there (a few Levenberg-Marquardt
+iterations from the linearised valley point) gives the cost rise delta, and the endpoint moves
+by the quadratic rule d* = d sqrt(chi2 / delta) (at most `MAX_GROWTH` times d, never past the
+bounds), up to `MAX_EVALS` evaluations, each warm-started from the previous profile point. A
+side whose profile stays below the threshold up to the parameter's bound ends at the bound.
 """
 from __future__ import annotations
 
@@ -23,8 +24,12 @@ from .solvers import levenberg_marquardt
 
 PROFILE_ITERS = 3
 """Levenberg-Marquardt iterations per profile point (from the linearised valley point)."""
-MAX_GROWTH = 4.0
-"""Largest factor by which one profile evaluation moves a side beyond the Wald endpoint."""
+MAX_GROWTH = 10.0
+"""Largest factor by which one profile evaluation moves a side's endpoint."""
+MAX_EVALS = 3
+"""Profile evaluations per side at most (each moves the endpoint by the quadratic rule)."""
+CRIT_TOL = 0.15
+"""A side ends at a profile point whose cost rise is within this fraction of the threshold."""
 PIN_PREC = 1e12
 """Prior precision that holds the profiled coordinate (removes it from the steps)."""
 
@@ -58,23 +63,35 @@ def profile_intervals(pb, th_hat, sd_z, cov_z, resid_scale: float, level: float 
                 if not np.isfinite(d) or d <= 1e-12:
                     ends.append(zi + s * (0.0 if not np.isfinite(d) else d))
                     continue
-                target = zi + s * d
-                th0 = th_hat.copy()
-                if np.isfinite(cov_z[i, i]) and cov_z[i, i] > 0:
-                    th0[:G] += cov_z[:, i] / cov_z[i, i] * (target - zi)
-                th0[i] = target
-                th0 = np.clip(th0, pb.lb, pb.ub)
-                prec = prec_data.copy()
-                prec[i] = PIN_PREC
-                pm = mean0.copy()
-                pm[i] = target
-                pb.prec, pb.prior_mean = prec, pm
-                th_p, r_p, _, _ = levenberg_marquardt(pb, th0, iters=iters, freeze=False)
-                pb.prec, pb.prior_mean = prec_data, mean0
-                delta = (pb.total_cost(th_p, r_p) - c_ref) / scale
-                info["delta_chi2_" + ("lo" if s < 0 else "hi")] = float(delta)
-                grow = MAX_GROWTH if delta <= crit / MAX_GROWTH ** 2 else math.sqrt(crit / delta)
-                ends.append(zi + s * min(d * grow, room))
+                th_prev, z_prev = th_hat, zi
+                end = zi + s * d
+                for k in range(MAX_EVALS):
+                    target = zi + s * d
+                    th0 = th_prev.copy()
+                    if np.isfinite(cov_z[i, i]) and cov_z[i, i] > 0:
+                        th0[:G] += cov_z[:, i] / cov_z[i, i] * (target - z_prev)
+                    th0[i] = target
+                    th0 = np.clip(th0, pb.lb, pb.ub)
+                    prec = prec_data.copy()
+                    prec[i] = PIN_PREC
+                    pm = mean0.copy()
+                    pm[i] = target
+                    pb.prec, pb.prior_mean = prec, pm
+                    th_p, r_p, _, _ = levenberg_marquardt(pb, th0, iters=iters, freeze=False)
+                    pb.prec, pb.prior_mean = prec_data, mean0
+                    delta = (pb.total_cost(th_p, r_p) - c_ref) / scale
+                    info[("lo" if s < 0 else "hi") + f"_{k}"] = [float(target), float(delta)]
+                    th_prev, z_prev = th_p, target
+                    if delta < crit and d >= room:
+                        end = zi + s * room            # flat up to the bound
+                        break
+                    grow = MAX_GROWTH if delta <= crit / MAX_GROWTH ** 2 else math.sqrt(crit / delta)
+                    end = zi + s * min(d * grow, room)
+                    if abs(delta - crit) <= CRIT_TOL * crit:
+                        end = target
+                        break
+                    d = min(d * grow, room)
+                ends.append(end)
             if say is not None:
                 say(f"  [{len(out) + 1}/{G if which is None else len(which)}] profile of "
                     f"{pb.trs[i].name}: {info}")
