@@ -64,6 +64,10 @@ def test_sysid_json_report_and_validation(tmp_path):
     assert obj["preprocessing"]["outlier"] > 0
     assert isinstance(obj["verdict"], str) and obj["verdict"]
     assert abs(obj["params"]["K_delta"] / 0.00075 - 1) < 0.03
+    for n, v in obj["params"].items():
+        lo, hi = obj["ci95"][n]
+        assert lo <= v <= hi
+    assert obj["ci_method"].startswith("profile likelihood")
     for f in ("fit_states.png", "fit_trajectory.png", "validation0_states.png", "result.json"):
         assert (rep / f).stat().st_size > 0
     assert np.isfinite(obj["elapsed_s"])

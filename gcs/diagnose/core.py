@@ -880,6 +880,7 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
     # a pool that takes them last idles at the end
     order = sorted(opts.effects, key=lambda e: not any(k in STRUCTURAL for k in EFFECT_INTERNAL[e]))
     tasks = [(base, fw, nb, rank_w, base_starts, ewins, opts, eff) for eff in order]
+    t_cand = time.perf_counter()
     for i, (eff, (fr, sc)) in enumerate(zip(order, pmap(_candidate_task, tasks))):
         p, lo, hi = bootstrap_shrink(base_sc, sc, boot_block, rng)
         sh_raw = _shrink(base_sc.rmse_xy, sc.rmse_xy)
@@ -895,8 +896,9 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
                           "removed_xy": removed_xy(base_sc, sc),
                           "p_value": p, "significant": sig,
                           "nominal": {k: fr.values[k] for k in SYSID_PARAMS}})
+        el = time.perf_counter() - t_cand
         say(f"[{i + 1}/{n_c}] {eff:<22} held-out {sc.rmse_xy * 100:6.2f} cm  shrink {sh:6.1f} % (raw {sh_raw:5.1f} %)  "
-            f"p={p:.4f}")
+            f"p={p:.4f}  ({el:.0f} s, ETA {el / (i + 1) * (n_c - i - 1):.0f} s)")
     # relevance, then significance: Bonferroni over the candidates whose raw held-out shrink
     # reaches MIN_SHRINK_PCT (the others cannot be selected anyway)
     need = min_removed(floor)

@@ -77,12 +77,15 @@ def run(args) -> int:
     elapsed = time.perf_counter() - t0
     extra = {"log": args.log, "validation_all": [v[4] for v in val_runs]} if val_runs else {"log": args.log}
     obj = report.result_object(res, prep, fit_scores, val_scores, elapsed, extra)
-    print(f"{'param':<14}{'value':>14}{'stderr':>12}{'rel %':>8}  flags")
+    print(f"{'param':<14}{'value':>14}{'stderr':>12}{'rel %':>8}{'95 % interval':>28}  flags")
     for n, v in res.values.items():
         se = res.stderr[n]
         rel = obj["rel_stderr_pct"][n]
-        print(f"{n:<14}{v:>14.6g}{se:>12.3g}{(rel if rel is not None else float('nan')):>8.1f}  "
-              f"{','.join(res.flags.get(n, []))}")
+        lo, hi = res.intervals.get(n, (float("nan"), float("nan")))
+        print(f"{n:<14}{v:>14.6g}{se:>12.3g}{(rel if rel is not None else float('nan')):>8.1f}"
+              f"{f'[{lo:.4g}, {hi:.4g}]':>28}  {','.join(res.flags.get(n, []))}")
+    if res.intervals:
+        print(f"  intervals: {res.info['intervals_method']}")
     print(f"fit:        rmse_xy {fit_scores['rmse_xy'] * 100:.2f} cm, rmse_yaw "
           f"{fit_scores['rmse_yaw']:.4f} rad, nrmse {fit_scores['nrmse_pct']:.2f} %; "
           f"{args.horizon_s:g}-s-ahead {fit_scores['kstep']['rmse_xy'] * 100:.2f} cm; "

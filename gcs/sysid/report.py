@@ -70,6 +70,8 @@ def result_object(res: core.FitResult, prep, fit_scores, val_scores, elapsed_s: 
     obj = {"params": res.values, "stderr": res.stderr,
            "rel_stderr_pct": {n: (100 * res.stderr[n] / abs(v) if v else None)
                               for n, v in res.values.items()},
+           "ci95": {n: list(v) for n, v in res.intervals.items()},
+           "ci_method": res.info.get("intervals_method"),
            "fit": {k: fit_scores[k] for k in ("rmse_xy", "rmse_yaw", "nrmse_pct")},
            "validation": (None if val_scores is None else
                           {k: val_scores[k] for k in ("rmse_xy", "rmse_yaw", "nrmse_pct")}),
