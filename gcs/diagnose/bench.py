@@ -11,7 +11,6 @@ holding `{"effects": {EFFECT: {PARAM: value}}}`, as `tests/indep_sim.py` writes 
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 import time
 

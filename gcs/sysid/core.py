@@ -31,7 +31,9 @@ API (stable; the CLI, the bench and the report call these)
     ``params``, ``effects``, ``values``/``stderr`` (dict name -> float; linearised standard
     error scaled by the robust residual variance and the residual autocorrelation factor,
     widened by the remaining Gauss-Newton step; inf when the data cannot pin it),
-    ``intervals`` (name -> (lo, hi), 95 % profile-likelihood interval, `gcs.ident.intervals`),
+    ``intervals`` (name -> (lo, hi), 95 %: the profile-likelihood interval of
+    `gcs.ident.intervals` joined with the linearised one in solver coordinates; the bounds of
+    the search range where the data do not pin a parameter),
     ``corr`` (names, matrix), ``flags`` (name -> reasons: at_lower_bound, not_identifiable,
     large_stderr, not_converged, profile_flat, outside_thesis_range), ``cost``,
     ``residuals`` (SegmentResiduals), ``metrics``, ``x0`` (S, 8) segment start states,
@@ -56,7 +58,7 @@ import scipy.sparse
 
 from gcs.ident.intervals import profile_intervals
 from gcs.ident.losses import get_loss
-from gcs.ident.shooting import (DIVERGED_M, EFFECT_FIELDS, N_STATE_FREE, VEHICLE_FIELDS,
+from gcs.ident.shooting import (DIVERGED_M, EFFECT_FIELDS, VEHICLE_FIELDS,
                                 BATCHABLE_FIELDS, ShootingProblem, actuator_history,
                                 apply_values, build_segments, data_states, effective_commands,
                                 residuals, w_steady)
@@ -446,7 +448,15 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
             # from the fit plus its remaining Gauss-Newton step: the best point known
             prof = profile_intervals(pb, res.x, sd_w, cov_z, sigma2 * acf, CI_LEVEL, say=say)
             for i, t in enumerate(trs):
+                # the union with the linearised interval in z (widened by the remaining
+                # Gauss-Newton step): a profile point from a few iterations can only
+                # overestimate the profile cost, so the profile may widen an interval, never
+                # narrow it
                 lo_z, hi_z, _ = prof[i]
+                half = 1.96 * sd_w[i] if np.isfinite(sd_w[i]) and np.isfinite(stderr[t.name]) \
+                    else math.inf
+                lo_z = max(min(lo_z, z[i] - half), t.lo)
+                hi_z = min(max(hi_z, z[i] + half), t.hi)
                 ci[t.name] = (float(t.value(lo_z)), float(t.value(hi_z)))
                 if "at_lower_bound" in flags.get(t.name, ()):
                     ci[t.name] = (float(t.value(t.lo)), ci[t.name][1])
@@ -475,7 +485,8 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
                       "residual_variance_factor": sigma2, "reweighted": reweighted,
                       "remaining_gn_step": {t.name: float(g) for t, g in zip(trs, gn)},
                       "profile_check": profile, "priors": priors_used,
-                      "intervals_method": "profile likelihood (priors left out)" if ci else None,
+                      "intervals_method": ("profile likelihood (priors left out), joined with the "
+                                           "linearised interval in solver coordinates") if ci else None,
                       "interval_level": CI_LEVEL, "interval_profile": profile_ci,
                       "njev": int(pb.njev), "loss": loss, "f_scale": fs, "method": method,
                       "initial": {n: float(free[n][0]) for n in names},
