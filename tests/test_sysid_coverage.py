@@ -34,7 +34,7 @@ def test_profile_intervals_cover_the_truth(tmp_path):
         t, pose, u, info = S.make_log({}, seed, DURATION_S)
         path = tmp_path / f"s{seed}.csv"
         write_pose_log(path, t, pose, u, "pwm")
-        res = core.fit(core.prepare(read_pose_log(path), base), base, max_nfev=60)
+        res = core.fit(core.prepare(read_pose_log(path), base), base, max_nfev=60, intervals=True)
         for n in SYSID_PARAMS:
             lo, hi = res.intervals[n]
             truth = info["params"][n]

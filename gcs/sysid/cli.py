@@ -59,7 +59,7 @@ def run(args) -> int:
     names = [n for n in args.free.split(",") if n] + [n for n in args.fit_effects.split(",") if n]
     free = core.free_spec(names, params, effects, thesis_guess=not args.profile_guess)
     res = core.fit(prep, params, effects, free=free, segment_s=args.segment_s, loss=args.loss,
-                   progress=_progress, max_nfev=args.max_nfev)
+                   progress=_progress, max_nfev=args.max_nfev, intervals=True)
     print(f"  optimizer: {res.message} ({res.nfev} evaluations, {res.elapsed_s:.1f} s)")
     fit_scores, seg, ks, fr = report.evaluate(prep, res.params, res.effects, args.segment_s,
                                               args.horizon_s)

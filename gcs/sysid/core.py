@@ -13,7 +13,7 @@ API (stable; the CLI, the bench and the report call these)
     (thesis Table 4.1 initial guesses for PWM profiles, the profile's values otherwise).
 
 ``fit(prep, params, effects=NO_EFFECTS, free=None, segment_s=DEFAULT_SEGMENT_S, loss="soft_l1",
-      f_scale=None, progress=None, max_nfev=200, method="lm", intervals=True) -> FitResult``
+      f_scale=None, progress=None, max_nfev=200, method="lm", intervals=False) -> FitResult``
     Multiple-shooting least squares (`gcs.ident.shooting.ShootingProblem`): `free` maps
     names of `VehicleParams` and/or `Effects` fields to ``(init, lo, hi)`` (positive ones in
     log space, `gcs.ident.transform`); None means the thesis list `SYSID_PARAMS`; ``{}`` fits
@@ -376,7 +376,7 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
         f_scale: Optional[float] = None, progress: Optional[Callable[[str], None]] = None,
         max_nfev: int = 200, x0_states: Optional[np.ndarray] = None,
         reweight: bool = True, method: str = "lm", polish: int = 3,
-        priors: Optional[dict] = None, intervals: bool = True) -> FitResult:
+        priors: Optional[dict] = None, intervals: bool = False) -> FitResult:
     """Multiple-shooting gray-box fit; see the module docstring.
 
     Residuals are divided by the channel noise std (x, y, yaw); `f_scale` (in those units,
@@ -385,7 +385,8 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
     the robust residual std and the fit is repeated from there (`reweight`). `priors` maps
     free log-space parameter names to the std of a log-normal prior centred on the initial
     value (default `PARAM_PRIOR_LOG_STD`; ``{}`` for none). `intervals` adds the 95 %
-    profile-likelihood interval of every free parameter (`FitResult.intervals`).
+    interval of every free parameter (`FitResult.intervals`; `rover-gcs sysid` asks for
+    them; they cost a few profile fits per parameter).
     """
     t_start = time.perf_counter()
 
