@@ -63,10 +63,12 @@ def _say(line: str) -> None:
 
 def build_parser(prog: str = "rover-sitl") -> argparse.ArgumentParser:
     from rover_common.cli import ArgumentParser, PORT, SPEEDUP, add_flag, finite_float, int_range
+    from rover_common.version import package_version
     from rover_common.zenoh_session import add_zenoh_args
 
     ap = ArgumentParser(prog=prog, description="Software-in-the-loop ArduPilot Rover "
                                  "(RC dynamic model behind a MAVLink endpoint; truth on Zenoh)")
+    ap.add_argument("--version", action="version", version=f"%(prog)s {package_version()}")
     ap.add_argument("--name", default="rover1", help="vehicle name (zenoh key rover/<name>/truth)")
     ap.add_argument("--instance", "-I", type=int_range(0, 255), default=0,
                     help="instance N: default TCP port 5760+10N, zenoh 7447+10N")
@@ -110,6 +112,8 @@ def build_parser(prog: str = "rover-sitl") -> argparse.ArgumentParser:
                     help="run the speed benchmark (sim s per wall s) and exit")
     add_zenoh_args(ap)
     ap.add_argument("--no-zenoh", action="store_true", help="do not publish truth on zenoh")
+    from .firmware import add_arguments as add_firmware_arguments
+    add_firmware_arguments(ap)
     return ap
 
 
@@ -124,6 +128,9 @@ def main(argv: list[str] | None = None) -> int:
         return bench.run(bp.parse_args(argv))
     args = build_parser().parse_args(argv)
     try:
+        if args.firmware:
+            from .firmware import run as run_firmware
+            return run_firmware(args)
         return _run(args)
     except KeyboardInterrupt:
         return 0
@@ -189,7 +196,7 @@ def _run(args) -> int:
     zenoh_desc = "off"
     if not args.no_zenoh:
         ep = zs.endpoints_from_args(args)
-        if not ep.listen and not ep.connect:
+        if not ep.listen and not ep.connect and not ep.config_file:
             ep = zs.ZenohEndpoints(listen=(f"tcp/127.0.0.1:{7447 + 10 * args.instance}",),
                                    mode=ep.mode)
         try:

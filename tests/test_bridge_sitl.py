@@ -14,6 +14,7 @@ import pytest
 from scipy import stats as sps
 
 from mocap_bridge.harness import BridgeProcess, Collector, client_session, truth_payload, wait_matched
+from rover_common.angles import wrap_pi
 from rover_common.zenoh_session import truth_key
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
@@ -28,10 +29,6 @@ def traj(t):
     y = 2.0 * np.sin(0.25 * t)
     yaw = np.mod(0.25 * t + np.pi / 2 + np.pi, 2 * np.pi) - np.pi
     return x, y, yaw
-
-
-def wrap(a):
-    return np.mod(np.asarray(a) + np.pi, 2 * np.pi) - np.pi
 
 
 def run_bridge(tmp_path, bridge_args, n, names=("r1",), rate_hz=RATE_HZ, pace_hz=None,
@@ -82,7 +79,7 @@ def residuals(msgs):
     src = np.array([m["t_source"] for m in msgs])
     x, y, yaw = traj(src)
     got = np.array([[m["x"], m["y"], m["yaw"]] for m in msgs])
-    return np.stack([got[:, 0] - x, got[:, 1] - y, wrap(got[:, 2] - yaw)], axis=1)
+    return np.stack([got[:, 0] - x, got[:, 1] - y, wrap_pi(got[:, 2] - yaw)], axis=1)
 
 
 def test_gaussian_noise_matches_thesis_R(tmp_path):
@@ -223,8 +220,11 @@ def test_decimation_and_frame_drop(tmp_path):
 def test_same_seed_same_stream_and_no_debug_fields(tmp_path):
     a, _, _, _ = run_bridge(tmp_path, ["--preset", "outliers", "--seed", "7"], 300, debug=False)
     b, _, _, _ = run_bridge(tmp_path, ["--preset", "outliers", "--seed", "7"], 300, debug=False)
-    assert a["r1"] == b["r1"]
-    assert set(a["r1"][0]) == {"schema", "seq", "t", "t_capture", "x", "y", "z", "yaw", "valid"}
+    # `src` names the publishing process (the GCS's second-publisher check), the rest repeats
+    assert len({m["src"] for m in a["r1"]}) == 1 and a["r1"][0]["src"] != b["r1"][0]["src"]
+    strip = lambda ms: [{k: v for k, v in m.items() if k != "src"} for m in ms]  # noqa: E731
+    assert strip(a["r1"]) == strip(b["r1"])
+    assert set(a["r1"][0]) == {"schema", "seq", "t", "t_capture", "x", "y", "z", "yaw", "valid", "src"}
 
 
 def test_subscriber_connected_only_to_the_sitl_sees_the_poses(tmp_path):

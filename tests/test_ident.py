@@ -9,6 +9,7 @@ import scipy.sparse
 
 from gcs.ident import intervals, losses, signals, solvers, transform
 from gcs.ident.losses import LOSSES, get_loss
+from rover_common.angles import wrap_pi
 
 
 # --- transform ---------------------------------------------------------------------------------
@@ -71,19 +72,12 @@ def test_robust_losses_agree_with_scipy_least_squares():
 
 # --- signals -----------------------------------------------------------------------------------
 
-def test_wrap_angle_range():
-    a = np.linspace(-20, 20, 1001)
-    w = signals.wrap_angle(a)
-    assert np.all(w >= -np.pi) and np.all(w < np.pi)
-    assert np.allclose(np.sin(w), np.sin(a)) and np.allclose(np.cos(w), np.cos(a))
-
-
 def test_robust_unwrap_ignores_a_wild_sample():
     t = np.linspace(0, 10, 500)
     yaw = 1.5 * t
     wild = yaw.copy()
     wild[200] += 3.5    # one outlier: plain np.unwrap would shift the rest
-    un = signals.robust_unwrap(signals.wrap_angle(wild))
+    un = signals.robust_unwrap(wrap_pi(wild))
     keep = np.arange(t.size) != 200
     assert np.allclose(un[keep], yaw[keep], atol=1e-9)
 

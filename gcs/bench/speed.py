@@ -19,7 +19,9 @@ import time
 import numpy as np
 
 from filters import registry
+from rover_common.angles import wrap_pi
 from filters.params import FilterParams
+from rover_common.cli import int_range
 
 
 class FilterpyBicycleEKF:
@@ -59,7 +61,7 @@ class FilterpyBicycleEKF:
     @staticmethod
     def _residual(a, b):
         d = a - b
-        d[2] = math.pi - (math.pi - d[2]) % (2 * math.pi)
+        d[2] = wrap_pi(d[2])
         return d
 
     def step(self, y, u, dt):
@@ -97,7 +99,7 @@ def _problem(n: int, b: int, seed: int):
     for k in range(n):
         x = kinematic_bicycle_step(x, 0.4, steer, 0.1, 0.33)
         ys[k] = x + rng.normal(0, math.sqrt(1e-3), (b, 3))
-    ys[:, :, 2] = math.pi - (math.pi - ys[:, :, 2]) % (2 * math.pi)
+    ys[:, :, 2] = wrap_pi(ys[:, :, 2])
     u = np.stack([steer, np.full(b, 0.4)], axis=1)
     return ys, u
 
@@ -164,11 +166,11 @@ def time_filterpy(ys, u, repeats: int) -> tuple[float, float]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--steps", type=int, default=2000, help="single-filter steps per run")
-    parser.add_argument("--batched-steps", type=int, default=300, help="batched steps per run")
-    parser.add_argument("--trials", type=int, default=100, help="batch size B")
-    parser.add_argument("--repeats", type=int, default=3, help="best of this many runs")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--steps", type=int_range(1, 10**8), default=2000, help="single-filter steps per run")
+    parser.add_argument("--batched-steps", type=int_range(1, 10**8), default=300, help="batched steps per run")
+    parser.add_argument("--trials", type=int_range(1, 10**6), default=100, help="batch size B")
+    parser.add_argument("--repeats", type=int_range(1, 1000), default=3, help="best of this many runs")
+    parser.add_argument("--seed", type=int_range(0, 2**32 - 1), default=0)
 
 
 def run(args) -> int:

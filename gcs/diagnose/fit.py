@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from gcs.ident.signals import wrap_angle
+from rover_common.angles import wrap_pi
 from gcs.ident.solvers import least_squares_trf
 from gcs.ident.transform import ParamTransform
 from rover_model.vehicle import VehicleParams
@@ -161,7 +161,7 @@ def make_windows(g: GridLog, horizon_s: float, stride_s: float, blocks=None,
 def window_errors(pred: np.ndarray, meas: np.ndarray) -> np.ndarray:
     """(..., S, K+1, 3) errors pred - meas with yaw wrapped; NaN where not measured."""
     e = pred - meas
-    e[..., 2] = wrap_angle(e[..., 2])
+    e[..., 2] = wrap_pi(e[..., 2])
     return e
 
 

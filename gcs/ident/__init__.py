@@ -3,8 +3,7 @@
 - `transform`: one parameter transform (log space for positive parameters, linear otherwise)
   between physical values and the solver's coordinates;
 - `losses`: one registry of robust losses (cost and IRLS weight of each);
-- `signals`: the log-side primitives both preparations use (angle wrap, outlier-proof yaw
-  unwrapping, robust std, the throttle/steering effect maps on commands, the closed-form
+- `signals`: the log-side primitives both preparations use (outlier-proof yaw unwrapping, robust std, the throttle/steering effect maps on commands, the closed-form
   actuator histories);
 - `shooting`: the multiple-shooting problem object (segments of a prepared log, the batched
   predictor over `rover_model.dynamics.simulate_grid`, residuals and sparse Jacobian);

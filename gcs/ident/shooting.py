@@ -23,7 +23,9 @@ from rover_model.effects import Effects
 from rover_model.vehicle import VehicleParams
 
 from .losses import Loss
-from .signals import first_order_zoh, slew, throttle_effective, wrap_angle
+from rover_common.angles import wrap_pi
+
+from .signals import first_order_zoh, slew, throttle_effective
 from .transform import ParamTransform
 
 VEHICLE_FIELDS = tuple(f.name for f in dataclasses.fields(VehicleParams))
@@ -334,7 +336,7 @@ def residuals(sg: Segments, pred: np.ndarray) -> np.ndarray:
     """(..., M, 3) measured - predicted, yaw wrapped; a diverged run as a large finite miss."""
     meas = sg.prep.pose_meas[sg.m_idx]
     r = meas - pred
-    r[..., 2] = wrap_angle(r[..., 2])
+    r[..., 2] = wrap_pi(r[..., 2])
     return np.where(np.isfinite(r) & (np.abs(r) < DIVERGED_M), r, DIVERGED_M)
 
 

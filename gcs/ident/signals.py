@@ -1,8 +1,8 @@
 """Log-side primitives of both preparations and both predictors.
 
-Angle wrapping, outlier-proof yaw unwrapping, the robust (MAD) standard deviation, the
-throttle effects on commands (dead band, battery sag) and the closed-form actuator
-responses (first-order lag over a zero-order-held target split at a delay switch, and the
+Outlier-proof yaw unwrapping (angles are wrapped by `rover_common.angles.wrap_pi`), the
+robust (MAD) standard deviation, the throttle effects on commands (dead band, battery sag)
+and the closed-form actuator responses (first-order lag over a zero-order-held target split at a delay switch, and the
 slew-limited lag).
 """
 from __future__ import annotations
@@ -19,11 +19,6 @@ UNWRAP_REF_LEN = 5
 OUTLIER_SIGMA = 6.0
 """A pose sample further than this many robust standard deviations from its local smoother
 is an outlier (both preparations; each states its smoother and floors)."""
-
-
-def wrap_angle(a):
-    """Angle(s) wrapped to [-pi, pi) (rad)."""
-    return (np.asarray(a) + np.pi) % (2 * np.pi) - np.pi
 
 
 def robust_unwrap(yaw: np.ndarray, ref_len: int = UNWRAP_REF_LEN) -> np.ndarray:

@@ -11,13 +11,15 @@ Exit 0 when `rover-gcs run` would accept the vehicle, 1 otherwise.
 from __future__ import annotations
 
 import argparse
+import collections
 import math
+import re
 import sys
 import threading
 import time
 
 from rover_common.cli import SPEEDUP, add_flag, finite_float, int_range
-from rover_common.zenoh_session import (POSE_SCHEMA, PayloadError, add_zenoh_args, decode,
+from rover_common.zenoh_session import (MAX_PAYLOAD_BYTES, POSE_SCHEMA, PayloadError, add_zenoh_args, decode,
                                         endpoints_from_args, open_session, pose_key)
 
 
@@ -39,12 +41,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args) -> int:
     from rover_common.jsonout import write_json
 
-    from .mavlink_client import MavlinkClient, MavlinkError, firmware_version
+    from .mavlink_client import MavlinkClient, MavlinkError, firmware_version, mavlink
     from .params import OPTIONAL_PARAMS, REQUIRED_PARAMS, check_params
 
     out: dict = {"vehicle_conn": args.master, "ok": False}
     zs = None
-    frames: list[tuple[float, float, bool]] = []
+    frames: collections.deque = collections.deque(maxlen=100_000)   # bounded under a flood
     lock = threading.Lock()
     sub = None
     if args.zenoh_connect or args.zenoh_listen:
@@ -53,6 +55,8 @@ def run(args) -> int:
         def on_pose(sample):
             now = time.monotonic()
             try:
+                if len(sample.payload) > MAX_PAYLOAD_BYTES:
+                    raise PayloadError("too large", "too_large")
                 m = decode(bytes(sample.payload.to_bytes()), POSE_SCHEMA, ("t",))
                 ok = bool(m.get("valid", True)) and all(isinstance(m.get(k), (int, float)) and
                                                        math.isfinite(m.get(k)) for k in ("x", "y", "yaw"))
@@ -66,6 +70,11 @@ def run(args) -> int:
         c = MavlinkClient(args.master, tlog=None, source_system=args.source_system, baud=args.baud)
     except MavlinkError as e:
         print(f"rover-gcs check: error: {e}", file=sys.stderr)
+        # the zenoh session's threads would keep the process alive: close it on every exit path
+        if sub is not None:
+            sub.undeclare()
+        if zs is not None:
+            zs.close()
         return 1
     try:
         st = c.wait_heartbeat(args.timeout)
@@ -75,7 +84,11 @@ def run(args) -> int:
         av = c.request_autopilot_version(2.0)
         vals = c.read_params(REQUIRED_PARAMS + OPTIONAL_PARAMS + ("ARMING_CHECK", "MODE_CH", "FRAME_CLASS"), 5.0)
         rep = check_params(vals, args.source_system)
-        banner = [t for _, _, t in st.statustexts if "rover" in t.lower() or "ardu" in t.lower()]
+        c.command_long(mavlink.MAV_CMD_DO_SEND_BANNER, [], 1.0, 1)   # "ArduRover V4.7.0-dev (...)"
+        c.poll()
+        texts = [t for _, _, t in st.statustexts]
+        banner = ([t for t in texts if re.match(r"(Ardu\w+|APM:\w+) V?\d", t)]
+                  or [t for t in texts if "rover" in t.lower() or "ardu" in t.lower()])
         out["firmware"] = {"version": firmware_version(av), "banner": banner[-1] if banner else None,
                            "major_inferred": rep.firmware_major,
                            "note": ("Rover 3.x: overrides never time out; failsafe 2 s + FS_TIMEOUT"

@@ -62,7 +62,7 @@ from gcs.ident.shooting import (DIVERGED_M, EFFECT_FIELDS, VEHICLE_FIELDS,
                                 BATCHABLE_FIELDS, ShootingProblem, actuator_history,
                                 apply_values, build_segments, data_states, effective_commands,
                                 residuals, w_steady)
-from gcs.ident.signals import wrap_angle
+from rover_common.angles import wrap_pi
 from gcs.ident.solvers import fit_starts, solve
 from gcs.ident.transform import ParamTransform, from_value_bounds
 from rover_model.dynamics import observe_pose, simulate_grid
@@ -550,7 +550,7 @@ def _at_stamps(prep, starts, n_steps, pose_grid, t_lo=None):
         lam = (tau - k)[:, None]
         pred = (1 - lam) * pose_grid[s, k] + lam * pose_grid[s, k + 1]
         r = prep.pose_meas[a:b] - pred
-        r[:, 2] = wrap_angle(r[:, 2])
+        r[:, 2] = wrap_pi(r[:, 2])
         r = np.where(np.isfinite(r) & (np.abs(r) < DIVERGED_M), r, DIVERGED_M)
         out_t.append(tt)
         out_r.append(r)

@@ -22,7 +22,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from gcs.ident.signals import OUTLIER_SIGMA, mad_std, robust_unwrap, wrap_angle
+from gcs.ident.signals import OUTLIER_SIGMA, mad_std, robust_unwrap
+from rover_common.angles import wrap_pi
 
 OUTLIER_FLOOR = np.array([0.01, 0.01, 0.02])
 """Smallest deviation from the local median called an outlier (m, m, rad)."""
@@ -104,7 +105,7 @@ def prepare_arrays(t, pose, u, dt_s: float | None = None, source: str = "", unit
     if idx.size < 10:
         raise ValueError(f"{source}: only {idx.size} usable pose rows (need at least 10)")
     tk, pk = t[idx], pose[idx]
-    pk[:, 2] = robust_unwrap(wrap_angle(pk[:, 2]))
+    pk[:, 2] = robust_unwrap(wrap_pi(pk[:, 2]))
     # exact repeats of the previous pose: stale
     rep = np.zeros(idx.size, bool)
     rep[1:] = np.all(pk[1:] == pk[:-1], axis=1)
