@@ -7,14 +7,14 @@
 - `trust_region_reflective`: scipy's `least_squares(method="trf")` on the same problem.
 
 `solve` is the default: Levenberg-Marquardt then a short TRF polish. Evidence for the
-choice (the comparison the default rests on): clean 90 s, 100 Hz logs of the independent
-simulator (`tests/indep_sim.py` `make_log({}, seed)`, parameters drawn 10 % around nominal),
-the seven Table 4.1 parameters from the thesis guesses, `max_nfev=60`, both methods on the
-same machine one after the other. LM ended at a lower cost on every log (seed 101: 1405
-against 1806 for TRF alone; seed 102: 1286 against 1639), with lower fit residuals (3.35 vs
-4.29 mm and 2.75 vs 3.46 mm) in comparable time; TRF stops at its evaluation limit inside the
-curved C_sigma/mu valley where the LM's batched damping trials and geodesic steps keep going.
-So LM is the default, and TRF the polish and the alternative (`method="trf"`).
+choice: the seven Table 4.1 parameters from the thesis guesses, `max_nfev=60`. On clean 90 s,
+100 Hz logs of the independent simulator (`tests/indep_sim.py` `make_log({}, seed)`,
+parameters drawn 10 % around nominal) LM ended at a clearly lower cost (seed 101: 1405
+against 1806 for TRF alone; seed 102: 1286 against 1639) and lower fit residuals (3.35 vs
+4.29 mm, 2.75 vs 3.46 mm): TRF stops at its evaluation limit inside the curved C_sigma/mu
+valley. On a 30 s synthetic log of our own model (`gcs.sysid.synthetic.make_log(seed=31)`,
+3 cm noise) both reach the same cost (219.20 and 219.16). So LM is the default, and TRF the
+polish and the alternative (`method="trf"`).
 """
 from __future__ import annotations
 
