@@ -12,8 +12,8 @@ choice: the seven Table 4.1 parameters from the thesis guesses, `max_nfev=60`. O
 parameters drawn 10 % around nominal) LM ended at a clearly lower cost (seed 101: 1405
 against 1806 for TRF alone; seed 102: 1286 against 1639) and lower fit residuals (3.35 vs
 4.29 mm, 2.75 vs 3.46 mm): TRF stops at its evaluation limit inside the curved C_sigma/mu
-valley. On a 30 s synthetic log of our own model (`gcs.sysid.synthetic.make_log(seed=31)`,
-3 cm noise) both reach the same cost (219.20 and 219.16). So LM is the default, and TRF the
+valley. On 30 s synthetic logs of our own model (`gcs.sysid.synthetic.make_log`, 3 cm
+noise) both reach the same cost (seed 31: 219.20 and 219.16; seed 32: 198.76 and 198.76). So LM is the default, and TRF the
 polish and the alternative (`method="trf"`).
 """
 from __future__ import annotations
