@@ -1,6 +1,7 @@
 """Gray-box fitting of nominal + effect parameters on k-step prediction windows.
 
-scipy `least_squares` (TRF, bounds) over normalised parameters z; the Jacobian is a forward
+scipy's TRF (`gcs.ident.solvers.least_squares_trf`, bounds) over normalised parameters z
+(`gcs.ident.transform`); the Jacobian is a forward
 difference computed as ONE batched simulation of all perturbed parameter sets (nominal
 parameters are batched inside `VehicleParams`; the structural effect parameters each add one
 group, see `model.predict_windows`). Residuals are the position errors and the yaw error
@@ -17,9 +18,10 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.optimize import least_squares
 
 from rover_common.angles import wrap_pi
+from gcs.ident.solvers import least_squares_trf
+from gcs.ident.transform import ParamTransform
 from rover_model.vehicle import VehicleParams
 
 from .data import GridLog
@@ -37,32 +39,15 @@ KNOWN_MIN_FRAC = 0.5
 """A window needs a command record over at least this share of its horizon."""
 
 
-@dataclass(frozen=True)
-class ParamSpec:
-    """How one fitted parameter maps to z: value = ref*exp(z) (log) or ref*z (lin)."""
-
-    name: str
-    kind: str  # "log" | "lin"
-    ref: float
-    lo: float
-    hi: float
-    step: float = 0.02
-
-    def value(self, z):
-        # an unconverged standard error can put z + se far out: inf, not an overflow warning
-        return self.ref * np.exp(np.minimum(z, 700.0)) if self.kind == "log" else self.ref * z
-
-    def z_of(self, v: float) -> float:
-        if self.kind == "log":
-            return float(np.clip(math.log(max(v, 1e-300) / self.ref), self.lo, self.hi))
-        return float(np.clip(v / self.ref, self.lo, self.hi))
+ParamSpec = ParamTransform
+"""How one fitted parameter maps to z: value = ref*exp(z) (log) or ref*z (lin)."""
 
 
 TAU_DELTA_SPAN = 30.0
-"""Factor around the profile's `tau_delta` the diagnosis lets the nominal fit move it. Much
-wider, a free first-order lag absorbs a latency of the log (`tests/test_diagnose_independent.py`);
-much narrower, the live no-effect drill selects a steering rate limit for the live loop's own
-command lag, which belongs in `tau_delta` (`tests/test_diagnose_live_control.py`)."""
+"""Factor around the profile's `tau_delta` the diagnosis lets the nominal fit move it. 150 let
+a free first-order lag absorb a 0.11 s latency of an independent log (found at 0.107 s with
+30); 5 made the live no-effect drill (SITL + GCS) select a steering rate limit for the live
+loop's own command lag (30: nothing selected, the lag stays in `tau_delta`, at this bound)."""
 
 
 def nominal_specs(params: VehicleParams, names) -> list[ParamSpec]:
@@ -295,8 +280,7 @@ def fit(base: VehicleParams, specs: list[ParamSpec], wins: list[Windows], start:
     hi = np.array([s.hi for s in specs])
     z0 = np.clip(z0, lo, hi)
     prob.set_projection(z0)
-    res = least_squares(prob.fun, z0, jac=prob.jac, bounds=(lo, hi), method="trf",
-                        max_nfev=max_nfev, x_scale=1.0)
+    res = least_squares_trf(prob.fun, prob.jac, z0, lo, hi, max_nfev)
     z = res.x
     values = {s.name: float(s.value(z[i])) for i, s in enumerate(specs)}
     values.update(fixed or {})

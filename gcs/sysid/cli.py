@@ -61,7 +61,7 @@ def run(args) -> int:
     names = [n for n in args.free.split(",") if n] + [n for n in args.fit_effects.split(",") if n]
     free = core.free_spec(names, params, effects, thesis_guess=not args.profile_guess)
     res = core.fit(prep, params, effects, free=free, segment_s=args.segment_s, loss=args.loss,
-                   progress=_progress, max_nfev=args.max_nfev)
+                   progress=_progress, max_nfev=args.max_nfev, intervals=True)
     print(f"  optimizer: {res.message} ({res.nfev} evaluations, {res.elapsed_s:.1f} s)")
     fit_scores, seg, ks, fr = report.evaluate(prep, res.params, res.effects, args.segment_s,
                                               args.horizon_s)
@@ -79,12 +79,15 @@ def run(args) -> int:
     elapsed = time.perf_counter() - t0
     extra = {"log": args.log, "validation_all": [v[4] for v in val_runs]} if val_runs else {"log": args.log}
     obj = report.result_object(res, prep, fit_scores, val_scores, elapsed, extra)
-    print(f"{'param':<14}{'value':>14}{'stderr':>12}{'rel %':>8}  flags")
+    print(f"{'param':<14}{'value':>14}{'stderr':>12}{'rel %':>8}{'95 % interval':>28}  flags")
     for n, v in res.values.items():
         se = res.stderr[n]
         rel = obj["rel_stderr_pct"][n]
-        print(f"{n:<14}{v:>14.6g}{se:>12.3g}{(rel if rel is not None else float('nan')):>8.1f}  "
-              f"{','.join(res.flags.get(n, []))}")
+        lo, hi = res.intervals.get(n, (float("nan"), float("nan")))
+        print(f"{n:<14}{v:>14.6g}{se:>12.3g}{(rel if rel is not None else float('nan')):>8.1f}"
+              f"{f'[{lo:.4g}, {hi:.4g}]':>28}  {','.join(res.flags.get(n, []))}")
+    if res.intervals:
+        print(f"  intervals: {res.info['intervals_method']}")
     print(f"fit:        rmse_xy {fit_scores['rmse_xy'] * 100:.2f} cm, rmse_yaw "
           f"{fit_scores['rmse_yaw']:.4f} rad, nrmse {fit_scores['nrmse_pct']:.2f} %; "
           f"{args.horizon_s:g}-s-ahead {fit_scores['kstep']['rmse_xy'] * 100:.2f} cm; "
