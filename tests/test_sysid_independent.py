@@ -15,7 +15,7 @@ from scipy.integrate import solve_ivp
 from gcs.sysid import core
 from gcs.sysid.synthetic import manoeuvre
 from rover_common.pose_log import read_pose_log, write_pose_log
-from rover_model import dynamics as D
+from rover_model import dynamics_ref as D  # the numpy reference: its scalar derivative and math namespace
 from rover_model.effects import NO_EFFECTS
 from rover_model.vehicle import SYSID_PARAMS, load_vehicle
 

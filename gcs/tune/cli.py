@@ -53,14 +53,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="Optuna RDB URL: sqlite:///FILE, postgresql://user@host/db, ...")
     p.add_argument("--study", metavar="NAME",
                    help="study name (default FILTER-SCENARIO-DISTURBANCE-<trials>x<steps>-s<seed>)")
-    p.add_argument("--seed", type=int, default=0, help="dataset seed (the bench's --seed)")
+    p.add_argument("--seed", type=int_range(0, 2**32 - 1), default=0, help="dataset seed (the bench's --seed)")
     p.add_argument("--bench-trials", type=int_range(1), default=None, metavar="B",
                    help="seeded trials per evaluation: the bench's --trials (default 100 on a "
                         "cell; on a path 1 with ground truth, 10 with --observer)")
     p.add_argument("--steps", type=int_range(2), default=1000, help="steps per trial (the bench's --steps)")
-    p.add_argument("--sampler-seed", type=int, default=None, metavar="S",
+    p.add_argument("--sampler-seed", type=int_range(0, 2**32 - 1), default=None, metavar="S",
                    help="TPE seed (worker w uses S+w; give each machine its own); default: fresh")
-    p.add_argument("--holdout-seed", type=int, default=None, metavar="S",
+    p.add_argument("--holdout-seed", type=int_range(0, 2**32 - 1), default=None, metavar="S",
                    help="also score the best and the baseline on this dataset seed "
                         "(default --seed + 1; -1: skip)")
     p.add_argument("--no-warm-start", action="store_true",
