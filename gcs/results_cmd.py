@@ -28,6 +28,7 @@ RUNS: dict[str, tuple[str, ...]] = {
     "observers": ("--plots", "{dir}/plots_observers"),
     "speed": (),
     "tracking": ("--plots", "{dir}/plots_tracking"),
+    "kernel": (),
     "sitl": (),
     "mocap": (),
     "sysid": (),
