@@ -461,6 +461,12 @@ class VehicleLoop:
         if trips > 0 and self.sv.action == "drive":   # a watchdog hold that cleared before this tick
             self.hold_events += trips
             self.log(f"SAFETY HOLD (watchdog, {trips}x, already cleared): the loop was late")
+        if (self.phase == "drive" and self.sv.action == "drive" and not self.dry_run and self.client is not None
+                and self.want_mode == ROVER_MODES["HOLD"]):
+            # The watchdog's own HOLD request outlived its trip (it cleared before this tick, e.g.
+            # while a fleet was arming): the loop decides, it drives, so the vehicle goes back to
+            # MANUAL instead of sitting in HOLD under driving overrides (bench fleet: progress).
+            self._request_mode(ROVER_MODES["MANUAL"])
         if not v.changed and self.intake.conflict and not (self.sv.latched and self.sv.action == "hold"):
             self.sv, v = sup.force_hold(self.sv, now, self.intake.conflict, latch=True)
         if v.changed:
