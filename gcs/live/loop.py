@@ -380,8 +380,14 @@ class VehicleLoop:
         delta, v = float(np.asarray(delta)[0]), float(np.asarray(v)[0])
         self.n_ctrl += 1
         if self.sv.action != "drive":
-            v = 0.0
-        sp, tp = self._to_pwm(self.cmap, delta, v)
+            # what a held vehicle does (ArduPilot's HOLD zeroes the throttle and centres the
+            # steering; the overrides sent are neutral): the filter's input and the logged command
+            # are that, not the controller's saturated steering, so the estimate does not drift and
+            # a resume does not start at full lock
+            delta, v = 0.0, 0.0
+            sp, tp = float(self.vehicle.steer_trim), float(self.vehicle.throttle_trim)
+        else:
+            sp, tp = self._to_pwm(self.cmap, delta, v)
         self.cmd_delta_v = (delta, v)
         self.cmd_servo = (float(sp), float(tp))
         self.cmd_rc = rc_for_servo(float(sp), float(tp), self.cal)
@@ -501,8 +507,8 @@ class VehicleLoop:
         if v.action == "hold":
             self.hold_events += 1
             self.log(f"SAFETY HOLD: {v.reason}")
-            self.cmd_delta_v = (self.cmd_delta_v[0], 0.0)
-            self.cmd_servo = (self.cmd_servo[0], float(self.vehicle.throttle_trim))
+            self.cmd_delta_v = (0.0, 0.0)
+            self.cmd_servo = (float(self.vehicle.steer_trim), float(self.vehicle.throttle_trim))
             if not self.dry_run and self.client is not None:
                 self._send_rc(*neutral_rc(self.cal))
                 self._request_mode(ROVER_MODES["HOLD"])

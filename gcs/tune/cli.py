@@ -60,7 +60,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--steps", type=int_range(2), default=1000, help="steps per trial (the bench's --steps)")
     p.add_argument("--sampler-seed", type=int_range(0, 2**32 - 1), default=None, metavar="S",
                    help="TPE seed (worker w uses S+w; give each machine its own); default: fresh")
-    p.add_argument("--holdout-seed", type=int_range(0, 2**32 - 1), default=None, metavar="S",
+    p.add_argument("--holdout-seed", type=int_range(-1, 2**32 - 1), default=None, metavar="S",
                    help="also score the best and the baseline on this dataset seed "
                         "(default --seed + 1; -1: skip)")
     p.add_argument("--no-warm-start", action="store_true",
