@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -129,3 +130,59 @@ def test_override_drives_the_model_and_the_firmware_failsafe_stops_it(firmware_v
         c.close()
         sub.undeclare()
         sess.close()
+
+
+SERVO = re.compile(r"servo1_raw\s*:\s*(\d+).*servo3_raw\s*:\s*(\d+)")
+
+
+def _mavproxy_servos(port: int, cwd, arm: str) -> tuple[int, int]:
+    """MAVProxy (a third-party GCS, on stdin) on a vehicle: MANUAL, `arm`, `rc 1 1700`,
+    `rc 3 1650`; the servo outputs once two reports in a row agree; then released and disarmed."""
+    from test_sitl_mavproxy import MavProxy
+
+    mp = MavProxy(port, cwd, ("--streamrate=10",))
+    try:
+        mp.expect("Detected vehicle", timeout=60)
+        mp.cmd("mode MANUAL")
+        mp.expect("MANUAL", timeout=30)
+        mp.cmd(arm)
+        mp.expect("armed", timeout=30)
+        mp.cmd("rc 1 1700")
+        mp.cmd("rc 3 1650")
+        last, deadline = None, time.monotonic() + 30
+        while time.monotonic() < deadline:
+            mp.cmd("status SERVO_OUTPUT_RAW")
+            hit = mp.child.find_line("servo1_raw", 2.0, since=mp.pos)
+            if hit is not None:
+                mp.pos = hit[0] + 1
+                m = SERVO.search(hit[1])
+                if m:
+                    now = (int(m.group(1)), int(m.group(2)))
+                    if now == last and now != (1500, 1500):
+                        return now
+                    last = now
+            time.sleep(0.5)
+        raise AssertionError(f"servo outputs never settled (last {last}); output:\n{mp.child.out()}")
+    finally:
+        mp.cmd("rc 1 0")
+        mp.cmd("rc 3 0")
+        mp.cmd("disarm force")
+        time.sleep(0.5)
+        mp.close()
+
+
+def test_mavproxy_drives_the_firmware_and_rover_sitl_the_same_way(firmware_vehicle, tmp_path):
+    """The same MAVProxy session gives the same servo outputs on the firmware and on rover-sitl.
+    The firmware needs `arm throttle force`: its indoor-lab settings refuse to arm without mocap
+    (MAVProxy sends none), which `test_override_drives_...` covers with the pose forwarded."""
+    from test_sitl_support import SitlProc
+
+    port, _, _ = firmware_vehicle
+    fw = _mavproxy_servos(port, tmp_path, "arm throttle force")
+    s = SitlProc(["--no-zenoh", "--speedup", "2"], tmp_path)
+    try:
+        emu = _mavproxy_servos(s.tcp, tmp_path, "arm throttle")
+    finally:
+        s.stop()
+    print(f"servo 1, 3 under rc 1700, 1650: firmware {fw}, rover-sitl {emu}")
+    assert abs(fw[0] - emu[0]) <= 2 and abs(fw[1] - emu[1]) <= 2, (fw, emu)
