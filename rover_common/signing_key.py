@@ -10,11 +10,11 @@ ssh insists for its keys); a looser file is refused with the command to fix it.
 from __future__ import annotations
 
 import hashlib
-import os
 import stat
-import tempfile
 import time
 from pathlib import Path
+
+from rover_common.atomic import write_atomic
 
 SIGNING_EPOCH_UNIX_S = 1420070400
 """MAVLink signing timestamps count 10 us units since 2015-01-01 00:00 UTC."""
@@ -80,22 +80,7 @@ def save_key(path: str | Path, key: bytes) -> None:
     """Write `key` as hex, mode 0600, atomically."""
     if len(key) != 32:
         raise ValueError("a MAVLink signing key is 32 bytes")
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".key.", dir=str(p.parent))
-    try:
-        os.fchmod(fd, 0o600)
-        with os.fdopen(fd, "w", encoding="ascii") as f:
-            f.write("# MAVLink2 signing key (hex); keep private\n" + key.hex() + "\n")
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, p)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
+    write_atomic(path, "# MAVLink2 signing key (hex); keep private\n" + key.hex() + "\n", mode=0o600)
 
 
 def signing_timestamp(now_unix_s: float | None = None) -> int:

@@ -24,12 +24,12 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 import threading
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable
 
+from rover_common.atomic import write_atomic
 from rover_model.vehicle import VehicleParams
 
 # MAV_PARAM_TYPE values
@@ -295,23 +295,6 @@ class ParamStore:
         """Write the non-default values atomically (temp file + fsync + rename), now."""
         if self.path is not None:
             write_atomic(self.path, self.file_text())
-
-
-def write_atomic(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".params.", dir=str(path.parent))
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
 
 
 class ParamSaver:
