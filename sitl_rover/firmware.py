@@ -34,7 +34,7 @@ import threading
 import time
 from pathlib import Path
 
-from .json_physics import ChannelMap, JsonPhysics, PhysicsServer, channel_map
+from .json_physics import ChannelMap, JsonPhysics, PhysicsServer, SetupError, channel_map, open_truth_outputs
 
 REPO = Path(__file__).resolve().parent.parent
 FIRMWARE_PARM_DIR = REPO / "config" / "firmware"
@@ -206,30 +206,10 @@ def run(args) -> int:
     x0[0], x0[1], x0[2] = args.start
     phys = JsonPhysics(vehicle, effects, chmap, tuple(x0))
 
-    session = pub = None
-    zdesc = "off"
-    if not args.no_zenoh:
-        ep = zs.endpoints_from_args(args)
-        if not ep.listen and not ep.connect:
-            ep = zs.ZenohEndpoints(listen=(f"tcp/127.0.0.1:{7447 + 10 * n}",), mode=ep.mode)
-        try:
-            import zenoh
-            session = zs.open_session(ep)
-            pub = session.declare_publisher(zs.truth_key(args.name),
-                                            congestion_control=zenoh.CongestionControl.BLOCK,
-                                            express=True)
-        except Exception as e:
-            return fail(f"cannot open zenoh session {ep}: {e}")
-        zdesc = ",".join(["listen=" + zs.normalize_endpoint(e) for e in ep.listen]
-                         + ["connect=" + zs.normalize_endpoint(e) for e in ep.connect])
-    log = None
-    if args.truth_log:
-        from rover_common.pose_log import PoseLogWriter
-        try:
-            log = PoseLogWriter(args.truth_log, "pwm", ("vx", "vy", "yaw_rate", "wheel_speed",
-                                                        "steer_rad"))
-        except OSError as e:
-            return fail(f"cannot write --truth-log {args.truth_log}: {e}")
+    try:
+        session, pub, zdesc, log = open_truth_outputs(args, n)
+    except SetupError as e:
+        return fail(str(e))
     try:
         server = PhysicsServer(phys, phys_port, args.truth_hz, pub.put if pub else None, log)
     except OSError as e:

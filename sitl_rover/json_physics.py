@@ -286,6 +286,45 @@ class PhysicsServer:
         self.sock.close()
 
 
+class SetupError(Exception):
+    """A truth output that cannot be opened (the message names it)."""
+
+
+def open_truth_outputs(args, instance: int):
+    """The truth outputs both physics shells share: the Zenoh truth publisher (default: listen
+    on 7447+10N, like rover-sitl) and the optional `--truth-log` pose log.
+    Returns (session, publisher, description, log writer); SetupError names what failed."""
+    from rover_common import zenoh_session as zs
+
+    session = pub = None
+    zdesc = "off"
+    if not args.no_zenoh:
+        ep = zs.endpoints_from_args(args)
+        if not ep.listen and not ep.connect:
+            ep = zs.ZenohEndpoints(listen=(f"tcp/127.0.0.1:{7447 + 10 * instance}",), mode=ep.mode)
+        try:
+            import zenoh
+            session = zs.open_session(ep)
+            pub = session.declare_publisher(zs.truth_key(args.name),
+                                            congestion_control=zenoh.CongestionControl.BLOCK,
+                                            express=True)
+        except Exception as e:
+            raise SetupError(f"cannot open zenoh session {ep}: {e}") from None
+        zdesc = ",".join(["listen=" + zs.normalize_endpoint(e) for e in ep.listen]
+                         + ["connect=" + zs.normalize_endpoint(e) for e in ep.connect])
+    log = None
+    if args.truth_log:
+        from rover_common.pose_log import PoseLogWriter
+        try:
+            log = PoseLogWriter(args.truth_log, "pwm", ("vx", "vy", "yaw_rate", "wheel_speed",
+                                                        "steer_rad"))
+        except OSError as e:
+            if session is not None:
+                session.close()
+            raise SetupError(f"cannot write --truth-log {args.truth_log}: {e}") from None
+    return session, pub, zdesc, log
+
+
 def main(argv: list[str] | None = None) -> int:
     import signal
     import sys
@@ -309,31 +348,10 @@ def main(argv: list[str] | None = None) -> int:
         return fail(str(e))
     port = 9002 + 10 * args.instance if args.port is None else args.port
     phys = JsonPhysics(vehicle, effects, ChannelMap(args.steer_servo - 1, args.throttle_servo - 1))
-    session = pub = None
-    zdesc = "off"
-    if not args.no_zenoh:
-        ep = zs.endpoints_from_args(args)
-        if not ep.listen and not ep.connect:
-            ep = zs.ZenohEndpoints(listen=(f"tcp/127.0.0.1:{7447 + 10 * args.instance}",),
-                                   mode=ep.mode)
-        try:
-            import zenoh
-            session = zs.open_session(ep)
-            pub = session.declare_publisher(zs.truth_key(args.name),
-                                            congestion_control=zenoh.CongestionControl.BLOCK,
-                                            express=True)
-        except Exception as e:
-            return fail(f"cannot open zenoh session {ep}: {e}")
-        zdesc = ",".join(["listen=" + zs.normalize_endpoint(e) for e in ep.listen]
-                         + ["connect=" + zs.normalize_endpoint(e) for e in ep.connect])
-    log = None
-    if args.truth_log:
-        from rover_common.pose_log import PoseLogWriter
-        try:
-            log = PoseLogWriter(args.truth_log, "pwm", ("vx", "vy", "yaw_rate", "wheel_speed",
-                                                        "steer_rad"))
-        except OSError as e:
-            return fail(f"cannot write --truth-log {args.truth_log}: {e}")
+    try:
+        session, pub, zdesc, log = open_truth_outputs(args, args.instance)
+    except SetupError as e:
+        return fail(str(e))
     try:
         server = PhysicsServer(phys, port, args.truth_hz, pub.put if pub else None, log,
                                args.clock_offset_s)
