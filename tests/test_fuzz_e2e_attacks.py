@@ -16,6 +16,7 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from gcs.live.harness import Stack  # noqa: E402
 from gcs.live.runlog import read_run_log  # noqa: E402
+from mocap_bridge.harness import wait_matched  # noqa: E402
 from rover_common.zenoh_session import POSE_SCHEMA, ZenohEndpoints, encode, open_session, pose_key  # noqa: E402
 from test_e2e_failsafe import SPEEDUP, Observer  # noqa: E402
 from test_fuzz_zenoh_gcs import _rss_peak_mb  # noqa: E402
@@ -85,6 +86,10 @@ def test_second_publisher_cannot_steer_the_rover(tmp_path):
         z = open_session(ZenohEndpoints(connect=(f"tcp/127.0.0.1:{st.gcs_zport}",)))
         try:
             p = z.declare_publisher(pose_key(st.name))
+            # the clock starts once the GCS's subscription has reached this session: frames put
+            # before that are dropped by Zenoh, not ignored by the GCS
+            assert wait_matched(p, 10.0), "attacker's publisher never matched the GCS's subscriber"
+            obs.pump(0.05)
             t_attack = obs.t_boot
             for k in range(60):
                 p.put(encode({"schema": POSE_SCHEMA, "seq": k, "t": obs.t_boot, "x": 0.0, "y": 0.6, "yaw": 0.0,
