@@ -18,7 +18,6 @@ polish and the alternative (`method="trf"`).
 """
 from __future__ import annotations
 
-import time
 from typing import Callable, Optional
 
 import numpy as np
@@ -41,6 +40,11 @@ DENSE_MAX = 1_500_000
 """Largest dense Jacobian (entries) solved with exact trust-region steps; LSMR beyond."""
 
 Say = Optional[Callable[[str], None]]
+
+
+class Timed(str):
+    """A progress line the shell stamps with its own elapsed time (", 12.3 s"): the solvers
+    read no clock, and a plain `print` callback still shows the line."""
 
 
 def _say(say: Say, msg: str) -> None:
@@ -106,7 +110,7 @@ def _geodesic(pb, th, r, J, w_, lus, vels, cand, sd, lb, ub):
 
 
 def levenberg_marquardt(pb, th, lb=None, ub=None, iters: int = 200, tol: float = 1e-6,
-                        say: Say = None, freeze: bool = True, t_start: Optional[float] = None):
+                        say: Say = None, freeze: bool = True):
     """Levenberg-Marquardt on parameters and start unknowns jointly with IRLS weights for
     the robust loss; the normal equations are sparse (arrow-shaped: dense in the parameters,
     block-diagonal in the segment starts), so each step is an exact solve. With `freeze`, the
@@ -116,7 +120,6 @@ def levenberg_marquardt(pb, th, lb=None, ub=None, iters: int = 200, tol: float =
     """
     lb = pb.lb if lb is None else lb
     ub = pb.ub if ub is None else ub
-    t_start = time.perf_counter() if t_start is None else t_start
     G, nv = pb.G, pb.nv
     r, J = pb.eval(th, with_globals=True)
     c = pb.total_cost(th, r)
@@ -159,8 +162,7 @@ def levenberg_marquardt(pb, th, lb=None, ub=None, iters: int = 200, tol: float =
         rel = (c - c_new) / max(c, 1e-12)
         th, r, c, J = th_new, r_new, c_new, J_new
         lam = max(lam / 5, 1e-8)
-        _say(say, f"  [{it + 1}/{iters}] cost {c:.6g} (-{100 * rel:.3g} %), "
-                  f"{time.perf_counter() - t_start:.1f} s")
+        _say(say, Timed(f"  [{it + 1}/{iters}] cost {c:.6g} (-{100 * rel:.3g} %)"))
         if freeze and pb.sg.n_frozen is None and rel < FREEZE_REL:
             pb.freeze_substeps(th)
             r, J = pb.eval(th, with_globals=True)
@@ -206,8 +208,7 @@ def trust_region_reflective(pb, th, max_nfev: int, lb=None, ub=None):
                                          success=bool(r0.success), message=str(r0.message))
 
 
-def solve(pb, th, method: str = "lm", max_nfev: int = 200, polish: int = 3, say: Say = None,
-          t_start: Optional[float] = None):
+def solve(pb, th, method: str = "lm", max_nfev: int = 200, polish: int = 3, say: Say = None):
     """The joint solve from th: "lm" (default, see the module docstring) is
     `levenberg_marquardt` followed by `polish` TRF evaluations (kept when not worse); "trf" is
     `trust_region_reflective` alone with `max_nfev` evaluations."""
@@ -217,7 +218,7 @@ def solve(pb, th, method: str = "lm", max_nfev: int = 200, polish: int = 3, say:
         return res
     if method != "lm":
         raise ValueError(f"unknown method '{method}' (lm or trf)")
-    th, r, msg, ok = levenberg_marquardt(pb, th, iters=max_nfev, say=say, t_start=t_start)
+    th, r, msg, ok = levenberg_marquardt(pb, th, iters=max_nfev, say=say)
     out = scipy.optimize.OptimizeResult(x=th, fun=r, cost=0.5 * float(np.sum(pb.rho(r))),
                                         success=ok, message="LM: " + msg)
     if polish > 0:

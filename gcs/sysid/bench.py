@@ -14,6 +14,7 @@ import numpy as np
 from rover_model.vehicle import SYSID_PARAMS, load_vehicle
 
 from . import core
+from .cli import progress_printer
 from .preprocess import prepare_arrays
 from .synthetic import TRUTH_OVERRIDES, make_log
 from rover_common.cli import finite_float, int_range
@@ -35,7 +36,7 @@ def run(args) -> int:
     t0 = time.perf_counter()
     prep = prepare_arrays(lg.t, lg.pose, lg.u)
     res = core.fit(prep, base, segment_s=args.segment_s, max_nfev=args.max_nfev,
-                   progress=lambda m: print(m, flush=True))
+                   progress=progress_printer(time.perf_counter()))
     elapsed = time.perf_counter() - t0
     rows = {}
     print(f"{'param':<11}{'truth':>12}{'fitted':>12}{'err %':>8}{'stderr %':>10}{'err/se':>8}")

@@ -40,8 +40,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--horizon-s", type=finite_float(0.01, 1e4), default=1.0, help="k-step-ahead horizon")
 
 
-def _progress(msg: str) -> None:
-    print(msg, flush=True)
+def progress_printer(t0: float):
+    """A `core.fit` progress callback that prints each line, the solver's `Timed` lines
+    stamped with the seconds since t0 (the shell's clock; the fit reads none)."""
+    from gcs.ident.solvers import Timed
+
+    def show(msg: str) -> None:
+        print(f"{msg}, {time.perf_counter() - t0:.1f} s" if isinstance(msg, Timed) else msg,
+              flush=True)
+    return show
 
 
 def run(args) -> int:
@@ -60,9 +67,11 @@ def run(args) -> int:
           f"{prep.noise_std[0] * 1000:.2f} mm / {prep.noise_std[2] * 1000:.2f} mrad")
     names = [n for n in args.free.split(",") if n] + [n for n in args.fit_effects.split(",") if n]
     free = core.free_spec(names, params, effects, thesis_guess=not args.profile_guess)
+    t_fit = time.perf_counter()
     res = core.fit(prep, params, effects, free=free, segment_s=args.segment_s, loss=args.loss,
-                   progress=_progress, max_nfev=args.max_nfev, intervals=True)
-    print(f"  optimizer: {res.message} ({res.nfev} evaluations, {res.elapsed_s:.1f} s)")
+                   progress=progress_printer(t_fit), max_nfev=args.max_nfev, intervals=True)
+    print(f"  optimizer: {res.message} ({res.nfev} evaluations, "
+          f"{time.perf_counter() - t_fit:.1f} s)")
     fit_scores, seg, ks, fr = report.evaluate(prep, res.params, res.effects, args.segment_s,
                                               args.horizon_s)
     val_scores, val_runs = None, []

@@ -37,18 +37,18 @@ API (stable; the CLI, the bench and the report call these)
     ``corr`` (names, matrix), ``flags`` (name -> reasons: at_lower_bound, not_identifiable,
     large_stderr, not_converged, profile_flat, outside_thesis_range), ``cost``,
     ``residuals`` (SegmentResiduals), ``metrics``, ``x0`` (S, 8) segment start states,
-    ``seg_t0``, ``nfev``, ``success``, ``message``, ``elapsed_s``, ``info``.
+    ``seg_t0``, ``nfev``, ``success``, ``message``, ``info``.
 
 ``predict_segments``, ``predict_kstep``, ``free_run``, ``metrics``, ``data_states``: scoring
 with fixed parameters (multiple shooting, k-step-ahead from data-derived states, one open-loop
 run of the whole log).
 
-All functions are pure: no I/O, no clocks except the elapsed time in `FitResult`.
+All functions are pure: no I/O, no clocks (the shell times the fit and stamps the
+`gcs.ident.solvers.Timed` progress lines).
 """
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass, field
 from typing import Callable, Optional
 
@@ -219,7 +219,6 @@ class FitResult:
     nfev: int
     success: bool
     message: str
-    elapsed_s: float
     info: dict = field(default_factory=dict)
     intervals: dict = field(default_factory=dict)
 
@@ -388,8 +387,6 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
     interval of every free parameter (`FitResult.intervals`; `rover-gcs sysid` asks for
     them; they cost a few profile fits per parameter).
     """
-    t_start = time.perf_counter()
-
     def say(msg):
         if progress is not None:
             progress(msg)
@@ -416,7 +413,7 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
             success=True, message="segment starts only")
     else:
         st, _ = fit_starts(pb, pb.th0[:G], pb.th0[G:].copy(), iters=4)
-        res = solve(pb, np.concatenate([pb.th0[:G], st]), method, max_nfev, polish, say, t_start)
+        res = solve(pb, np.concatenate([pb.th0[:G], st]), method, max_nfev, polish, say)
     reweighted = False
     if reweight and G:
         r = res.fun.reshape(M, 3) * sg.sigma
@@ -424,7 +421,7 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
         if np.any(rob > REWEIGHT_RATIO * sg.sigma):
             say("  residuals well above the noise level: re-weighting the channels and refining")
             sg.sigma = np.maximum(rob, sg.sigma)
-            res = solve(pb, res.x, method, max_nfev, polish, say, t_start)
+            res = solve(pb, res.x, method, max_nfev, polish, say)
             reweighted = True
     z, xs, wv = pb.unpack(res.x)
     p_fit, e_fit = pb.models(z)
@@ -480,7 +477,7 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
     x0_full[:, 7] = st_h[sg.starts]
     return FitResult(p_fit, e_fit, values, stderr, (names, corr), flags, float(res.cost), sres,
                      metrics(rr, meas), x0_full, prep.t_grid[sg.starts], int(pb.nfev),
-                     bool(res.success), str(res.message), time.perf_counter() - t_start,
+                     bool(res.success), str(res.message),
                      {"segments": int(S), "segment_s": float(segment_s), "w_free": int(pb.nw),
                       "sigma_residual_scale": sg.sigma.tolist(), "acf_factor": acf,
                       "residual_variance_factor": sigma2, "reweighted": reweighted,
