@@ -105,7 +105,7 @@ def test_prepare_rejects_outliers_gaps_and_stale_frames():
     ok = np.isfinite(g.pose).all(axis=1)
     ref = np.stack([np.interp(g.t, t, clean[:, j]) for j in range(3)], axis=1)
     assert np.abs(g.pose[ok] - ref[ok]).max() < 0.01
-    assert g.counts["outliers"] >= 1 and g.counts["stale"] >= 1 and g.counts["nan"] == 1
+    assert g.counts["outlier"] >= 1 and g.counts["stale"] >= 1 and g.counts["nan"] == 1
     assert g.counts["duplicate"] == 1
     assert 5e-4 < g.noise_std[0] < 2e-3
     # speed estimate from the local fits

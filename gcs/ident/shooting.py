@@ -1,6 +1,7 @@
 """The multiple-shooting identification problem of a prepared log.
 
-`build_segments` cuts the fixed-step grid of a `gcs.sysid.preprocess.Prepared` log into
+`build_segments` cuts the fixed-step grid of a `gcs.sysid.preprocess.Prepared` log (a view
+of `gcs.ident.prepare.PreparedLog`) into
 segments of about `segment_s` (and at gaps); `ShootingProblem` holds the unknowns (the free
 parameters in `transform` coordinates, then six start states per segment, then the start
 wheel speeds that the command history cannot give) and evaluates residuals and their sparse
@@ -23,6 +24,7 @@ from rover_model.effects import Effects
 from rover_model.vehicle import VehicleParams
 
 from .losses import Loss
+from .prepare import local_states
 from rover_common.angles import wrap_pi
 
 from .signals import first_order_zoh, slew, throttle_effective
@@ -233,35 +235,26 @@ def w_steady(vx, params: VehicleParams):
 def data_states(prep, k_idx, window_s: float = 0.4, effects: Effects = Effects()) -> np.ndarray:
     """Start states [x, y, yaw, vx, vy, yaw_rate] (K, 6) at grid indices from the data.
 
-    Local quadratic regression of the kept measurements within +-window_s (the smoothed grid
-    pose where too few); body velocities from the world-frame derivatives. With a marker
+    `gcs.ident.prepare.local_states` over the kept measurements within [t - 0.1 window_s,
+    t + window_s] (forward: a segment start may follow a gap, with nothing trustworthy before
+    it); the smoothed grid pose and its central difference where too few. With a marker
     offset the CoG is placed behind the marker.
     """
     k_idx = np.asarray(k_idx, int)
-    out = np.empty((k_idx.size, 6))
-    tm, pm = prep.t_meas, prep.pose_meas
-    for i, k in enumerate(k_idx):
-        t0 = prep.t_grid[k]
-        # forward window: a segment start may follow a gap (nothing trustworthy before it)
-        a, b = np.searchsorted(tm, [t0 - 0.1 * window_s, t0 + window_s])
-        if b - a >= 6:
-            tt = tm[a:b] - t0
-            A = np.stack([np.ones_like(tt), tt, tt * tt], axis=1)
-            coef, *_ = np.linalg.lstsq(A, pm[a:b], rcond=None)
-            p, dp = coef[0], coef[1]
-        else:
-            lo, hi = max(0, k - 5), min(len(prep.t_grid) - 1, k + 5)
-            p = prep.smooth[k]
-            dp = (prep.smooth[hi] - prep.smooth[lo]) / max(prep.t_grid[hi] - prep.t_grid[lo], 1e-6)
-        c, s = math.cos(p[2]), math.sin(p[2])
-        vx = c * dp[0] + s * dp[1]
-        vy = -s * dp[0] + c * dp[1]
-        x, y = p[0], p[1]
-        if effects.forward_m or effects.left_m:
-            x -= effects.forward_m * c - effects.left_m * s
-            y -= effects.forward_m * s + effects.left_m * c
-            vy -= effects.forward_m * dp[2]
-        out[i] = (x, y, p[2], vx, vy, dp[2])
+    out = local_states(prep.t_meas, prep.pose_meas, prep.t_grid[k_idx], 0.1 * window_s, window_s)
+    bad = ~np.isfinite(out).all(axis=1)
+    for i in np.flatnonzero(bad):
+        k = k_idx[i]
+        lo, hi = max(0, k - 5), min(len(prep.t_grid) - 1, k + 5)
+        p = prep.smooth[k]
+        dp = (prep.smooth[hi] - prep.smooth[lo]) / max(prep.t_grid[hi] - prep.t_grid[lo], 1e-6)
+        c, s_ = math.cos(p[2]), math.sin(p[2])
+        out[i] = (p[0], p[1], p[2], c * dp[0] + s_ * dp[1], -s_ * dp[0] + c * dp[1], dp[2])
+    if effects.forward_m or effects.left_m:
+        c, s_ = np.cos(out[:, 2]), np.sin(out[:, 2])
+        out[:, 0] -= effects.forward_m * c - effects.left_m * s_
+        out[:, 1] -= effects.forward_m * s_ + effects.left_m * c
+        out[:, 4] -= effects.forward_m * out[:, 5]
     return out
 
 

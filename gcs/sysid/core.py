@@ -3,8 +3,9 @@
 API (stable; the CLI, the bench and the report call these)
 -------------------------------------------------------
 ``prepare(log, params=None, dt_s=None) -> Prepared``
-    Pre-process a `rover_common.pose_log.PoseLog` (`gcs.sysid.preprocess`: unwrap yaw,
-    moving median, fixed-step grid; NaN, duplicate, stale and outlier rows are counted in
+    Pre-process a `rover_common.pose_log.PoseLog` (`gcs.ident.prepare`, the preparation the
+    diagnosis shares, viewed by `gcs.sysid.preprocess`: unwrap yaw, leave-one-out outlier
+    test, fixed-step grid; NaN, duplicate, stale and outlier rows are counted in
     `Prepared.counts`). Measurements stay at their own stamps; the model runs on the grid
     and predictions are interpolated to the stamps. Nothing interpolated is treated as data.
 
@@ -106,11 +107,10 @@ CI_LEVEL = 0.95
 FreeSpec = dict  # name -> (init, lo, hi)
 
 
-def prepare(log, params: Optional[VehicleParams] = None, dt_s: Optional[float] = None,
-            **kw) -> Prepared:
+def prepare(log, params: Optional[VehicleParams] = None, dt_s: Optional[float] = None) -> Prepared:
     """Pre-process a `PoseLog` (see `gcs.sysid.preprocess`). `params` is accepted for API
     symmetry (the cleaning does not depend on the model)."""
-    return prepare_log(log, dt_s=dt_s, **kw)
+    return prepare_log(log, dt_s=dt_s)
 
 
 # --- parameter specifications ------------------------------------------------------------------
