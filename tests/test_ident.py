@@ -277,3 +277,64 @@ def test_start_states_then_lm_recover_the_truth(short_log):
                                               freeze=False)
     assert math.exp(th[0]) == pytest.approx(p.K_delta, rel=2e-3)
     assert np.sqrt(np.mean((r * pb.sg.sigma[np.arange(r.size) % 3]) ** 2)) < 1e-3
+
+
+# --- the one log preparation -------------------------------------------------------------------
+
+def _curve_log(n=600, dt=0.01, seed=1, sd=1e-3):
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) * dt
+    clean = np.stack([0.5 * t, 0.2 * np.sin(t), 0.3 * t], axis=1)
+    return t, clean, clean + rng.normal(0, sd, clean.shape), np.tile([1500.0, 1600.0], (n, 1))
+
+
+def test_prepare_rejects_a_spike_but_keeps_its_neighbours():
+    from gcs.ident import prepare as P
+    t, clean, pose, u = _curve_log()
+    pose[300] += [0.05, -0.04, 0.3]
+    lg = P.prepare(t, pose, u, dt_s=0.02)
+    assert lg.counts["outlier"] == 1
+    assert not np.any(np.isclose(lg.row_t, t[300]))
+    assert np.all([np.any(np.isclose(lg.row_t, t[k])) for k in (296, 299, 301, 304)])
+    # noise std from the rows' third differences
+    assert lg.noise_std[0] == pytest.approx(1e-3, rel=0.15)
+
+
+def test_prepare_grid_starts_at_the_first_fresh_row_and_states_follow_the_curve():
+    from gcs.ident import prepare as P
+    t, clean, pose, u = _curve_log()
+    pose[0] += [0.2, 0.2, 0.0]              # an outlier at the very start moves no grid point
+    lg = P.prepare(t, pose, u, dt_s=0.05)
+    assert lg.t[0] == pytest.approx(0.0) and np.allclose(np.diff(lg.t), 0.05)
+    ok = np.isfinite(lg.est).all(axis=1)
+    assert ok.mean() > 0.8
+    speed = np.hypot(lg.est[ok, 3], lg.est[ok, 4])
+    true = np.hypot(0.5, 0.2 * np.cos(lg.t[ok]))
+    assert np.median(np.abs(speed - true)) < 0.01
+    assert np.median(np.abs(lg.est[ok, 5] - 0.3)) < 0.01
+
+
+def test_sysid_and_diagnosis_views_share_one_preparation():
+    from gcs.diagnose.data import prepare as prepare_grid
+    from gcs.sysid.preprocess import prepare_arrays
+    t, clean, pose, u = _curve_log()
+    pose[200] += [0.1, 0.0, 0.0]
+    a = prepare_arrays(t, pose, u, dt_s=0.05)
+    b = prepare_grid(t, pose, u, "pwm", dt_s=0.05)
+    np.testing.assert_array_equal(a.t_meas, b.row_t)
+    np.testing.assert_array_equal(a.u_grid, b.u)
+    np.testing.assert_array_equal(a.t_grid, b.t)
+    assert a.counts == b.counts
+
+
+def test_the_identification_core_reads_no_clock():
+    import ast
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[1]
+    files = sorted((root / "gcs" / "ident").glob("*.py")) + [root / "gcs" / "sysid" / "core.py",
+                                                          root / "gcs" / "sysid" / "preprocess.py"]
+    for f in files:
+        for node in ast.walk(ast.parse(f.read_text(encoding="utf-8"))):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else \
+                [node.module or ""] if isinstance(node, ast.ImportFrom) else []
+            assert not any(n.split(".")[0] == "time" for n in names), f"{f.name} imports time"
