@@ -1,39 +1,31 @@
-"""Batched k-step prediction of the RC dynamic model with any catalogue effect (contracts 3).
+"""The diagnosis's catalogue view of the one k-step predictor (`gcs.ident.predict`).
 
 `predict_windows` runs many parameter sets (B) over many windows (S) of a prepared log in one
-vectorised simulation: the nominal parameters are (B, 1) arrays inside `VehicleParams` (the
-dynamics broadcast them), the input-side effects (steering nonlinearity and offset, throttle
-dead band, battery sag) are applied to the commands exactly (the dynamics only sees commands
-whose linear target equals the transformed one), the `latency` effect shifts the command index
-and splits each step at the switch instant, `marker_offset` is the output map. Only
-`steering_rate_limit`, `tire_saturation` and `latency` are structural for the integrator and
-must be scalars per call, so parameter sets are grouped by them.
+vectorised simulation: the nominal parameters are (B,) arrays, the effect parameters come in
+the internal names of `EFFECT_INTERNAL` (inverses where the contract's 'off' value is 0 =
+infinity) and map to `gcs.ident.predict.EffectSet`. `steering_rate_limit`, `tire_saturation`
+and `latency` are structural for the integrator and must be scalars per call, so parameter
+sets are grouped by them.
 
-Each window starts from the data-derived body state (`data.GridLog.est`, moved from the measured
-point to the CoG for a marker-offset candidate) and the actuator states implied by the command
-history: the wheel speed by the exact first-order recursion over the whole log, the steering by
-a warm-up of `STEER_WARMUP_S`.
+Each window starts from the data-derived body state (`data.GridLog.est`, moved from the
+measured point to the CoG for a marker-offset candidate) and the actuator states of the
+command history (`gcs.ident.predict.actuator_history`); the wheel history starts at rest
+unless the log starts in motion (`_moving_at_start`).
 """
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import Mapping
 
 import numpy as np
 
-from gcs.ident.signals import first_order_zoh, slew, throttle_effective
-from rover_model.dynamics import H_MAX_S, local_rate, step_from_targets
-from rover_model.effects import EFFECT_PARAMS, Effects
-from rover_model.vehicle import ID, IW, SYSID_PARAMS, VehicleParams
+from gcs.ident.predict import (EffectSet, actuator_history, applied_commands, cog_states,
+                               predict_windows as predict_shared, window_min_speed)
+from rover_model.effects import EFFECT_PARAMS
+from rover_model.vehicle import SYSID_PARAMS, VehicleParams
 
 from .data import GridLog
 
-STEER_WARMUP_S = 2.5
-STIFF_GAIN = 1.0
-"""Substep h <= STIFF_GAIN / `dynamics.local_rate` (and <= `dynamics.H_MAX_S`): the diagnosis's
-own accuracy rule (RK4 is stable to 2.78; 1.0 keeps the integration error far below the mocap
-noise, so the predictions do not depend on any simulator's exact substep count)."""
 
 EFFECT_INTERNAL: dict[str, tuple[str, ...]] = {
     "latency": ("delay_s",),
@@ -75,62 +67,6 @@ def to_contract(effect: str, vals: Mapping[str, float]) -> dict[str, float]:
 assert set(EFFECT_INTERNAL) == set(EFFECT_PARAMS)
 
 
-def _step(state, d_tgt, w_tgt, dt_s: float, params: VehicleParams, effects: Effects):
-    """`rover_model.dynamics.rc_dynamic_step` given the actuator targets, with batched nominal
-    parameters (`dynamics.step_from_targets`) and the substep rule h <= H_MAX_S and
-    h * `dynamics.local_rate` <= STIFF_GAIN, applied per bucket of windows with similar
-    stiffness (a window at standstill does not force tiny substeps on all the others); the
-    short substeps after a steering change use the batch's largest `tau_delta`."""
-    if dt_s <= 0:
-        return state
-    vx = state[..., 3]
-    w0 = state[..., IW]
-    rate = local_rate(vx, params.r_wheel * np.maximum(np.abs(w0), np.abs(w_tgt)), params, np)
-    rate = np.broadcast_to(rate, vx.shape)
-    rate_w = np.max(rate.reshape(-1, rate.shape[-1]), axis=0)  # per window (last axis)
-    rate_w = np.where(np.isfinite(rate_w), rate_w, 0.0)         # a diverged window: 1 substep
-    h_w = np.minimum(H_MAX_S, STIFF_GAIN / np.maximum(rate_w, 1e-12))
-    n_w = np.maximum(1, np.ceil(dt_s / h_w - 1e-9)).astype(int)
-    bucket = np.ceil(np.log2(n_w)).astype(int)
-    out = np.empty_like(state)
-    for bk in np.unique(bucket):
-        sel = np.flatnonzero(bucket == bk)
-        n = int(n_w[sel].max())
-        sub = state[..., sel, :]
-        out[..., sel, :] = _step_n(sub, d_tgt[..., sel], w_tgt[..., sel], dt_s, n, params, effects)
-    return out
-
-
-def _step_n(state, d_tgt, w_tgt, dt_s, n, params, effects):
-    with np.errstate(over="ignore", invalid="ignore"):
-        return step_from_targets(state, d_tgt, w_tgt, dt_s, params, effects, n_substeps=n)
-
-
-def _steer_step(s0, target, tau, inv_rate, h):
-    """Exact steering actuator over h seconds with a constant target (slew limit if inv_rate>0)."""
-    expo = target + (s0 - target) * np.exp(-h / tau)
-    if not np.any(inv_rate > 0):
-        return expo
-    out = slew(s0, target, tau, 1.0 / np.maximum(inv_rate, 1e-12), h)
-    return np.where(inv_rate > 0, out, expo)
-
-
-def _targets(params: VehicleParams, v: Mapping[str, np.ndarray], g: GridLog):
-    """Steering target (B, N) rad and effective throttle (B, N) (after dead band and sag)."""
-    us, ut = g.u[:, 0][None, :], g.u[:, 1][None, :]
-    d = params.steer_sign * params.K_delta * (us - params.steer_trim)
-    inv_dmax = v.get("inv_dmax")
-    if inv_dmax is not None:
-        on = inv_dmax > 1e-9
-        safe = np.where(on, inv_dmax, 1.0)
-        d = np.where(on, np.tanh(d * safe) / safe, d)
-    if "offset_rad" in v:
-        d = d + v["offset_rad"]
-    e = throttle_effective(ut - params.throttle_trim, v.get("deadband"), v.get("sag_per_s"),
-                           g.t[None, :])
-    return d, e
-
-
 def _moving_at_start(g: GridLog, a_max_mps2: float, v_rest_mps: float = 0.05) -> bool:
     """Whether the log starts in motion: its first data-derived speed, which can come a few
     tenths of a second in, could not have been reached from rest at the log start with the
@@ -149,86 +85,41 @@ def _group_predict(base: VehicleParams, v: dict, g: GridLog, starts: np.ndarray,
     nom = {k: v[k] for k in SYSID_PARAMS if k in v}
     params = dataclasses.replace(base, **nom) if nom else base
     b = next(iter(v.values())).shape[0] if v else 1
-    dt = g.dt
-    n = len(g)
-    d_tgt, e_eff = _targets(params, v, g)
-    d_tgt = np.broadcast_to(d_tgt, (b, n))
-    e_eff = np.broadcast_to(e_eff, (b, n))
-    m = int(math.floor(delay / dt + 1e-9))
-    frac = delay / dt - m
-    if frac < 1e-6:
-        frac = 0.0
 
-    rows = np.arange(b)[:, None]
+    def inv(x):
+        x = np.asarray(x, float)
+        return np.where(x > 1e-9, 1.0 / np.maximum(x, 1e-12), 0.0)
 
-    def shifted(arr, j):  # arr (B, N) at index j ((N',) or (1, S)), clipped to the log
-        j = np.clip(j, 0, n - 1)
-        return arr[:, j] if j.ndim == 1 else arr[rows, j]
-
-    # wheel speed over the whole log: exact first-order recursion w_{k+1} = a w_k + b_k
-    tau_w = np.broadcast_to(np.asarray(params.tau_omega, float), (b, 1))[:, 0]
-    k_w = np.broadcast_to(np.asarray(params.K_omega, float), (b, 1))[:, 0]
-    idx = np.arange(n)
-    e2 = shifted(e_eff, idx - m)
-    e1 = shifted(e_eff, idx - m - 1) if frac > 0 else e2
-    w_hist = np.empty((b, n + 1))
-    moving = _moving_at_start(g, float(np.max(params.C_sigma)) / params.m)  # at rest: wheels start stopped
-    for i in range(b):
-        w0 = k_w[i] * e_eff[i, 0] if moving else 0.0
-        w_hist[i] = first_order_zoh(e2[i], e1[i], tau_w[i], frac * dt, (1 - frac) * dt, w0, k_w[i])
-    # steering warm-up before each window start
-    tau_d = np.broadcast_to(np.asarray(params.tau_delta, float), (b, 1))
-    ir = np.full((b, 1), inv_rate)
-    nw = int(math.ceil(STEER_WARMUP_S / dt)) if inv_rate > 0 else int(math.ceil(
-        min(STEER_WARMUP_S, 8 * float(np.max(tau_d))) / dt))
-    st = shifted(d_tgt, starts[None, :] - nw - m)  # (B, S) steady state before the warm-up
-    for j in range(-nw, 0):
-        gi = starts[None, :] + j
-        if frac > 0:
-            st = _steer_step(st, shifted(d_tgt, gi - m - 1), tau_d, ir, frac * dt)
-        st = _steer_step(st, shifted(d_tgt, gi - m), tau_d, ir, (1 - frac) * dt)
+    zero = np.zeros((b, 1))
+    eff = EffectSet(delay_s=delay, rate_rad_s=float(inv(inv_rate)), force_max_n=float(inv(inv_fmax)),
+                    delta_max_rad=inv(v["inv_dmax"]) if "inv_dmax" in v else 0.0,
+                    offset_rad=v.get("offset_rad", 0.0), deadband_us=v.get("deadband", 0.0),
+                    rate_per_s=v.get("sag_per_s", 0.0), forward_m=v.get("forward_m", zero),
+                    left_m=v.get("left_m", zero))
+    # the wheel history starts at rest unless the log starts in motion
+    moving = _moving_at_start(g, float(np.max(params.C_sigma)) / params.m)
+    if moving:
+        ua, _ = applied_commands(g.t, g.u, g.dt, params, eff)
+        w0 = np.broadcast_to(params.K_omega * (ua[:, 0, 1] - params.throttle_trim)[:, None], (b, 1))[:, 0]
+    else:
+        w0 = np.zeros(b)
     # initial body state from the data, moved to the CoG for a marker-offset candidate
     est = g.est[starts]  # (S, 6)
-    x = np.empty((b, starts.size, 8))
-    x[..., :6] = est[None]
-    fwd = v.get("forward_m")
-    lft = v.get("left_m")
-    if fwd is not None or lft is not None:
-        f = fwd if fwd is not None else np.zeros((b, 1))
-        l_ = lft if lft is not None else np.zeros((b, 1))
-        c, s = np.cos(est[None, :, 2]), np.sin(est[None, :, 2])
-        x[..., 0] = est[None, :, 0] - f * c + l_ * s
-        x[..., 1] = est[None, :, 1] - f * s - l_ * c
-        x[..., 3] = est[None, :, 3] + est[None, :, 5] * l_
-        x[..., 4] = est[None, :, 4] - est[None, :, 5] * f
+    body = np.broadcast_to(cog_states(est[None], eff.forward_m, eff.left_m), (b, starts.size, 6))
+    wheel_off = None
     if x0 is not None:
-        x[..., :6] = x0[..., :6]
-    x[..., IW] = np.take(w_hist, starts, axis=1)
-    if x0 is not None and x0.shape[-1] > 6:
-        x[..., IW] += x0[..., 6]
-    x[..., ID] = st
-    eff = Effects(rate_rad_s=(1.0 / inv_rate if inv_rate > 1e-9 else 0.0),
-                  force_max_n=(1.0 / inv_fmax if inv_fmax > 1e-9 else 0.0))
-    w_all = np.broadcast_to(np.asarray(params.K_omega, float), (b, 1)) * e_eff  # (B, N)
-    out = np.empty((b, starts.size, k_steps + 1, 8))
-    out[:, :, 0] = x
-    for k in range(k_steps):
-        gi = starts[None, :] + k
-        if frac > 0:
-            x = _step(x, shifted(d_tgt, gi - m - 1), shifted(w_all, gi - m - 1), frac * dt, params, eff)
-        x = _step(x, shifted(d_tgt, gi - m), shifted(w_all, gi - m), (1 - frac) * dt, params, eff)
-        out[:, :, k + 1] = x
-    if states_out:
-        return out
-    # output map
-    px, py, psi = out[..., 0], out[..., 1], out[..., 2]
-    if fwd is not None or lft is not None:
-        f = (fwd if fwd is not None else np.zeros((b, 1)))[..., None]
-        l_ = (lft if lft is not None else np.zeros((b, 1)))[..., None]
-        c, s = np.cos(psi), np.sin(psi)
-        px = px + f * c - l_ * s
-        py = py + f * s + l_ * c
-    return np.stack([px, py, psi], axis=-1)
+        body = np.array(x0[..., :6], float)
+        if x0.shape[-1] > 6:
+            wheel_off = x0[..., 6]
+    v_min = window_min_speed(g.est[:, 3], starts, k_steps)
+    if wheel_off is None:
+        return predict_shared(g.t, g.u, g.dt, params, eff, starts, k_steps, body, w0,
+                               v_min=v_min, states_out=states_out)
+    # an offset on the history's start wheel speed
+    ua, rest = applied_commands(g.t, g.u, g.dt, params, eff)
+    w_h, _ = actuator_history(np.broadcast_to(ua, (b,) + ua.shape[1:]), g.dt, params, eff, rest, w0)
+    return predict_shared(g.t, g.u, g.dt, params, eff, starts, k_steps, body, w0,
+                          v_min=v_min, wheel0=w_h[:, starts] + wheel_off, states_out=states_out)
 
 
 def predict_windows(base: VehicleParams, values: Mapping[str, np.ndarray], g: GridLog,

@@ -19,7 +19,6 @@ from typing import Optional
 import numpy as np
 import scipy.sparse
 
-from rover_model.dynamics import actuator_targets, observe_pose, simulate_grid, substeps_for
 from rover_model.effects import Effects
 from rover_model.vehicle import VehicleParams
 
@@ -27,7 +26,8 @@ from .losses import Loss
 from .prepare import local_states
 from rover_common.angles import wrap_pi
 
-from .signals import first_order_zoh, slew, throttle_effective
+from .predict import EffectSet, applied_commands, predict_windows, window_substeps
+from .predict import actuator_history as _actuator_history
 from .transform import ParamTransform
 
 VEHICLE_FIELDS = tuple(f.name for f in dataclasses.fields(VehicleParams))
@@ -53,9 +53,6 @@ W_STEP = 1e-2
 STANDSTILL_MPS = 0.02
 """A segment whose smoothed speed stays below this (m/s) with the throttle at trim throughout
 is parked: it carries no information on the parameters and is not fitted."""
-SLOW_GROUP_MPS = 0.12
-"""Segments slower than this somewhere are simulated apart from the others: the integrator's
-substeps follow the stiffest batch member."""
 
 
 @dataclass
@@ -73,9 +70,8 @@ class Segments:
     m_idx: np.ndarray           # (M,) index into prep.t_meas
     sigma: np.ndarray           # (3,) residual scale per channel
     vx_start: float = 0.0       # forward speed at the log start (sets the initial wheel speed)
-    groups: tuple = ()          # segment index groups simulated separately (slow / moving)
-    group_vmin: tuple = ()      # slowest smoothed data speed in each group (m/s)
-    n_frozen: Optional[tuple] = None  # fixed RK4 substeps per group once the fit settles
+    seg_vmin: Optional[np.ndarray] = None  # (S,) slowest smoothed data speed (m/s)
+    n_frozen: Optional[np.ndarray] = None  # (S,) fixed RK4 substeps once the fit settles
 
 
 def cut_segments(prep, segment_s: float, min_s: float = 0.5):
@@ -164,64 +160,25 @@ def build_segments(prep, segment_s: float, sigma=None,
     vx_start = float(data_states(prep, [0])[0, 3])
     sp = grid_speed(prep)
     vmin = np.array([sp[a:a + n + 1].min() for a, n in zip(starts, lens)])
-    slow = vmin < SLOW_GROUP_MPS
-    groups = tuple(g for g in (np.flatnonzero(~slow), np.flatnonzero(slow)) if g.size)
-    group_vmin = tuple(float(vmin[g].min()) for g in groups)
     return Segments(prep, starts, int(lens.max()), lens, w_free, seg_c, k, lam, idx, sig,
-                    vx_start, groups, group_vmin)
+                    vx_start, vmin)
 
 
-# --- the predictor -----------------------------------------------------------------------------
+# --- the predictor (`gcs.ident.predict`) -------------------------------------------------------
 
 def effective_commands(prep, params: VehicleParams, effects: Effects):
-    """Commands with the latency whole-step shift, dead band and battery sag folded in.
-
-    Returns (u_eff (N, 2), effects for `simulate_grid` with only the fractional delay left).
-    Battery sag is applied per grid step (its factor changes by rate*dt within a step).
-    """
-    u = prep.u_grid
-    dt = prep.dt_s
-    n = u.shape[0]
-    d = float(effects.delay_s)
-    m = int(math.floor(d / dt + 1e-9))
-    rest = d - m * dt
-    if rest < 1e-9:
-        rest = 0.0
-    src = np.clip(np.arange(n) - m, 0, None)
-    ue = u[src].copy()
-    e = throttle_effective(ue[:, 1] - params.throttle_trim,
-                           effects.deadband_us if effects.deadband_us > 0 else None,
-                           effects.rate_per_s if effects.rate_per_s > 0 else None, prep.t_grid)
-    ue[:, 1] = params.throttle_trim + e
-    eff = effects.replace(delay_s=rest, deadband_us=0.0, rate_per_s=0.0)
-    return ue, eff
+    """The integrator's commands (N, 2) and its `Effects` (the fractional delay and the
+    structural effects) for one parameter set (`predict.applied_commands`)."""
+    eff = EffectSet.of(effects)
+    ua, rest = applied_commands(prep.t_grid, prep.u_grid, prep.dt_s, params, eff)
+    return ua[0], eff.structural(rest)
 
 
 def actuator_history(ue, eff: Effects, params: VehicleParams, dt: float, w0: float):
-    """Wheel speed and steering angle (N,) at the grid times from the command history."""
-    d_t, w_t = actuator_targets(ue[:, 0], ue[:, 1], params, eff.replace(rate_rad_s=0.0), 0.0)
-    d_t = np.broadcast_to(d_t, ue.shape[:1]).astype(float)
-    w_t = np.broadcast_to(w_t, ue.shape[:1]).astype(float)
-    fa = eff.delay_s
-    fb = dt - fa
-
-    def first_order(tgt, tau, y0):
-        prev = np.concatenate([tgt[:1], tgt[:-1]])
-        return first_order_zoh(tgt, prev, tau, fa, fb, y0)[:tgt.size]
-
-    w = first_order(w_t, float(params.tau_omega), w0)
-    if eff.rate_rad_s > 0:
-        st = np.empty(d_t.size)
-        st[0] = d_t[0]
-        tau, rate = float(params.tau_delta), float(eff.rate_rad_s)
-        for k in range(d_t.size - 1):
-            y = st[k]
-            if fa > 0:
-                y = slew(y, d_t[k - 1] if k > 0 else d_t[0], tau, rate, fa)
-            st[k + 1] = slew(y, d_t[k], tau, rate, fb)
-    else:
-        st = first_order(d_t, float(params.tau_delta), d_t[0])
-    return w, st
+    """Wheel speed and steering angle (N,) at the grid times from `effective_commands`."""
+    w, st = _actuator_history(np.asarray(ue)[None], dt, params, EffectSet.of(eff),
+                              float(eff.delay_s), np.array([w0]))
+    return w[0], st[0]
 
 
 def w_steady(vx, params: VehicleParams):
@@ -265,64 +222,45 @@ def apply_values(params: VehicleParams, effects: Effects, trs: list[ParamTransfo
     return (params.replace(**vk) if vk else params), (effects.replace(**ek) if ek else effects)
 
 
+def stack_params(plist: list[VehicleParams]) -> VehicleParams:
+    """P parameter sets as one `VehicleParams`: fields that differ become (P, 1) arrays."""
+    if len(plist) == 1:
+        return plist[0]
+    names = [f for f in VEHICLE_FIELDS if isinstance(getattr(plist[0], f), float)]
+    kw = {}
+    for f in names:
+        vals = np.array([getattr(p, f) for p in plist], float)
+        if np.any(vals != vals[0]):
+            kw[f] = vals[:, None]
+    return plist[0].replace(**kw) if kw else plist[0]
+
+
 def simulate_batch(sg: Segments, plist: list[VehicleParams], effects: Effects,
                    xs: np.ndarray, wfree_vals: np.ndarray) -> np.ndarray:
-    """Predicted poses (P, M, 3) at the scored stamps.
+    """Predicted poses (P, M, 3) at the scored stamps (`predict.predict_windows`).
 
     plist: P vehicle parameter sets (same effects); xs (P, S, 6) free start states;
-    wfree_vals (P, S) start wheel speeds used where `sg.w_free`.
+    wfree_vals (P, S) start wheel speeds used where `sg.w_free`. The substeps per segment
+    follow `predict.window_substeps` until the fit freezes them (`sg.n_frozen`).
     """
     prep = sg.prep
-    dt = prep.dt_s
-    P, S = xs.shape[0], xs.shape[1]
-    n = sg.n_steps
-    nk = len(prep.t_grid)
-    x0 = np.empty((P, S, 8))
-    x0[..., :6] = xs
-    ue, eff = effective_commands(prep, plist[0], effects)
-    for p_i, par in enumerate(plist):
-        w_h, st_h = actuator_history(ue, eff, par, dt, float(w_steady(sg.vx_start, par)))
-        x0[p_i, :, 6] = np.where(sg.w_free, wfree_vals[p_i], w_h[sg.starts])
-        x0[p_i, :, 7] = st_h[sg.starts]
-    # per-segment command windows (padded with the last command)
-    cols = sg.starts[:, None] + np.arange(n)[None, :]
-    useg = ue[np.minimum(cols, nk - 1)]
-    ub = ue[np.maximum(sg.starts - 1, 0)]
-    if P == 1:
-        par = plist[0]
-    else:
-        # stack parameters along the batch axis: fields that differ become (P, 1) arrays
-        names = [f for f in VEHICLE_FIELDS if isinstance(getattr(plist[0], f), float)]
-        kw = {}
-        for f in names:
-            vals = np.array([getattr(p, f) for p in plist], float)
-            if np.any(vals != vals[0]):
-                kw[f] = vals[:, None]
-        par = plist[0].replace(**kw) if kw else plist[0]
-    states = np.empty((P, S, n + 1, 8))
-    # a fixed substep schedule per group (from the group's slowest data speed and the
-    # parameters, transients where the steering command changes): the predictions are then
-    # smooth in the parameters and start states, which the solver's steps rely on (the
-    # state-adaptive rule makes the cost jump and the iterations crawl)
-    for i, (g, vmin) in enumerate(zip(sg.groups or (np.arange(S),), sg.group_vmin or (0.0,))):
-        n_sub = sg.n_frozen[i] if sg.n_frozen else substeps_for(dt, 0.8 * vmin, 0.0, par)
-        # a trial far outside the data's regime may diverge: `residuals` clips it to DIVERGED_M
-        with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-            states[:, g] = simulate_grid(
-                x0[:, g], np.broadcast_to(useg[g], (P,) + useg[g].shape), dt, par, eff, 0.0,
-                np.broadcast_to(ub[g], (P,) + ub[g].shape), n_substeps=n_sub,
-                command_transients=True)
-    pose = observe_pose(states, effects)  # (P, S, n+1, 3)
+    P = xs.shape[0]
+    par = stack_params(plist)
+    w0 = np.array([float(w_steady(sg.vx_start, p)) for p in plist])
+    wheel0 = np.where(sg.w_free[None, :], wfree_vals, np.nan)
+    n_sub = None if sg.n_frozen is None else np.broadcast_to(sg.n_frozen, (P, sg.starts.size))
+    pose = predict_windows(prep.t_grid, prep.u_grid, prep.dt_s, par, EffectSet.of(effects),
+                           sg.starts, sg.n_steps, xs, w0, n_substeps=n_sub, v_min=sg.seg_vmin,
+                           wheel0=wheel0)
     a = pose[:, sg.m_seg, sg.m_k]
     b = pose[:, sg.m_seg, sg.m_k + 1]
     lam = sg.m_lam[None, :, None]
     return (1 - lam) * a + lam * b
 
 
-def substeps_now(sg: Segments, params: VehicleParams) -> tuple:
-    """Substeps per group that the stiffness rule asks for at these parameters."""
-    return tuple(substeps_for(sg.prep.dt_s, 0.8 * v, 0.0, params)
-                 for v in (sg.group_vmin or (0.0,)))
+def substeps_now(sg: Segments, params: VehicleParams) -> np.ndarray:
+    """(S,) substeps per segment that the stiffness rule asks for at these parameters."""
+    return window_substeps(sg.prep.dt_s, sg.seg_vmin, params, 1)[0]
 
 
 def residuals(sg: Segments, pred: np.ndarray) -> np.ndarray:

@@ -167,8 +167,9 @@ def levenberg_marquardt(pb, th, lb=None, ub=None, iters: int = 200, tol: float =
             pb.freeze_substeps(th)
             r, J = pb.eval(th, with_globals=True)
             c = pb.total_cost(th, r)
-            _say(say, f"  RK4 substeps per step frozen at {list(pb.sg.n_frozen)} (segment groups "
-                      f"by slowest speed {[round(v, 2) for v in pb.sg.group_vmin]} m/s); cost {c:.6g}")
+            nf = pb.sg.n_frozen
+            _say(say, f"  RK4 substeps per step frozen at {int(nf.min())}-{int(nf.max())} per segment "
+                      f"(by its slowest speed); cost {c:.6g}")
             continue
         if rel < tol:
             return th, r, f"relative cost decrease {rel:.2g} < {tol:g}", True

@@ -59,14 +59,14 @@ import scipy.sparse
 
 from gcs.ident.intervals import profile_intervals
 from gcs.ident.losses import get_loss
+from gcs.ident.predict import EffectSet, predict_windows, window_min_speed
 from gcs.ident.shooting import (DIVERGED_M, EFFECT_FIELDS, VEHICLE_FIELDS,
                                 BATCHABLE_FIELDS, ShootingProblem, actuator_history,
                                 apply_values, build_segments, data_states, effective_commands,
-                                residuals, w_steady)
+                                grid_speed, residuals, w_steady)
 from rover_common.angles import wrap_pi
 from gcs.ident.solvers import fit_starts, solve
 from gcs.ident.transform import ParamTransform, from_value_bounds
-from rover_model.dynamics import observe_pose, simulate_grid
 from rover_model.effects import NO_EFFECTS, Effects
 from rover_model.vehicle import SYSID_PARAMS, VehicleParams
 
@@ -514,22 +514,14 @@ class KStep:
 
 
 def _open_loop(prep: Prepared, params, effects, starts, n_steps, xs, w_start=None):
-    """Simulate from grid indices `starts` with free states xs (S, 6); returns grid poses
-    (S, n+1, 3)."""
-    nk = len(prep.t_grid)
-    ue, eff = effective_commands(prep, params, effects)
-    w_h, st_h = actuator_history(ue, eff, params, prep.dt_s,
-                                  float(w_steady(xs[0, 3], params)) if w_start is None else w_start)
-    x0 = np.empty((len(starts), 8))
-    x0[:, :6] = xs
-    x0[:, 6] = w_h[starts]
-    x0[:, 7] = st_h[starts]
-    cols = np.asarray(starts)[:, None] + np.arange(n_steps)[None, :]
-    useg = ue[np.minimum(cols, nk - 1)]
-    ub = ue[np.maximum(np.asarray(starts) - 1, 0)]
-    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-        states = simulate_grid(x0, useg, prep.dt_s, params, eff, 0.0, ub)
-    return observe_pose(states, effects)
+    """Simulate from grid indices `starts` with free states xs (S, 6) (`gcs.ident.predict`,
+    the substeps per window at its slowest data speed); returns grid poses (S, n+1, 3)."""
+    starts = np.asarray(starts, int)
+    w0 = float(w_steady(xs[0, 3], params)) if w_start is None else w_start
+    v_min = window_min_speed(grid_speed(prep), starts, n_steps)
+    return predict_windows(prep.t_grid, prep.u_grid, prep.dt_s, params, EffectSet.of(effects),
+                           starts, n_steps, np.asarray(xs, float)[None], np.array([w0]),
+                           v_min=v_min)[0]
 
 
 def _at_stamps(prep, starts, n_steps, pose_grid, t_lo=None):

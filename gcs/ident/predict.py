@@ -1,0 +1,237 @@
+"""The one k-step predictor of both identifications (`gcs.sysid` and `gcs.diagnose`).
+
+`predict_windows` runs B parameter sets over S windows of a prepared grid (`t` (N,), `u`
+(N, 2), step `dt`) in ONE `rover_model.dynamics.simulate_grid` call:
+
+- parameters: a `VehicleParams` whose fields may be (B, 1) arrays (the dynamics broadcast
+  them), and `EffectSet`: the structural effects (latency, steering rate limit, tyre
+  saturation) as scalars of the call, the input-side effects (steering nonlinearity and
+  offset, throttle dead band, battery sag) and the marker offset as scalars or (B, 1) arrays;
+- effects applied one way (`applied_commands`): the latency shifts the commands by its whole
+  steps, the input-side effects map the shifted commands to their actuator targets at the
+  time they act (contracts section 3), and the commands handed to the integrator are the ones
+  whose linear targets are those targets; the fractional delay stays with the integrator,
+  which splits each step at the switch instant;
+- actuator states at a window start from the command history (`actuator_history`: the exact
+  first-order wheel response over the whole log from a given start wheel speed, the
+  steering by its exact lag or slew), body states given by the caller (data-derived ones
+  move from the measured point to the CoG with `cog_states`), the output map `observe`;
+- one substep rule (`window_substeps`): per window, the stiffness rule of
+  `rover_model.dynamics.substeps_each` at the window's slowest data speed (0.8 of it) and the
+  batch's stiffest parameters, held over the window, with a transient substep where the
+  applied steering command changes. The prediction is then a smooth function of the
+  parameters and start states (finite-difference Jacobians and solver steps rely on that),
+  and a window at standstill does not set the others' count.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Optional
+
+import numpy as np
+
+from rover_model.dynamics import simulate_grid, substeps_each
+from rover_model.effects import Effects
+from rover_model.vehicle import ID, IW, VehicleParams
+
+from .signals import first_order_zoh, slew, throttle_effective
+
+SUBSTEP_SPEED_MARGIN = 0.8
+"""The substep rule uses this fraction of a window's slowest data speed (the model's speed may
+dip below the data's)."""
+
+
+@dataclass(frozen=True)
+class EffectSet:
+    """Effect parameters of one predictor call (contracts section 3 names and units).
+
+    delay_s, rate_rad_s, force_max_n: scalars (0 = off); delta_max_rad, offset_rad,
+    deadband_us, rate_per_s, forward_m, left_m: scalars or (B, 1) arrays (0 = off)."""
+
+    delay_s: float = 0.0
+    rate_rad_s: float = 0.0
+    force_max_n: float = 0.0
+    delta_max_rad: object = 0.0
+    offset_rad: object = 0.0
+    deadband_us: object = 0.0
+    rate_per_s: object = 0.0
+    forward_m: object = 0.0
+    left_m: object = 0.0
+
+    @classmethod
+    def of(cls, e: Effects) -> "EffectSet":
+        return cls(e.delay_s, e.rate_rad_s, e.force_max_n, e.delta_max_rad, e.offset_rad,
+                   e.deadband_us, e.rate_per_s, e.forward_m, e.left_m)
+
+    def structural(self, delay_s: float) -> Effects:
+        """The `Effects` the integrator applies itself (`delay_s`: the fractional rest)."""
+        return Effects(delay_s=delay_s, rate_rad_s=float(self.rate_rad_s),
+                       force_max_n=float(self.force_max_n))
+
+    @property
+    def has_marker(self) -> bool:
+        return bool(np.any(np.asarray(self.forward_m) != 0) or np.any(np.asarray(self.left_m) != 0))
+
+
+def _on(x) -> bool:
+    return bool(np.any(np.asarray(x) != 0))
+
+
+def applied_commands(t: np.ndarray, u: np.ndarray, dt: float, params: VehicleParams,
+                     eff: EffectSet):
+    """Commands (B, N, 2) for the integrator and the fractional delay (s) it keeps.
+
+    The latency's whole steps shift the commands; the steering nonlinearity and offset, the
+    dead band and the battery sag (at the time the command acts, t[k]) are folded into
+    equivalent commands whose linear eq. 3.5 targets equal the affected ones."""
+    n = u.shape[0]
+    d = float(eff.delay_s)
+    m = int(math.floor(d / dt + 1e-9))
+    rest = d - m * dt
+    if rest < 1e-9:
+        rest = 0.0
+    ue = u[np.clip(np.arange(n) - m, 0, None)]
+    us, ut = ue[None, :, 0], ue[None, :, 1]
+    if _on(eff.delta_max_rad) or _on(eff.offset_rad):
+        k = params.steer_sign * params.K_delta
+        dl = k * (us - params.steer_trim)
+        if _on(eff.delta_max_rad):
+            dm = np.asarray(eff.delta_max_rad, float)
+            safe = np.where(dm > 0, dm, 1.0)
+            dl = np.where(dm > 0, safe * np.tanh(dl / safe), dl)
+        dl = dl + eff.offset_rad
+        us = params.steer_trim + dl / k
+    if _on(eff.deadband_us) or _on(eff.rate_per_s):
+        db = np.asarray(eff.deadband_us, float)
+        sag = np.asarray(eff.rate_per_s, float)
+        e = throttle_effective(ut - params.throttle_trim, db if _on(db) else None,
+                               sag if _on(sag) else None, t[None, :])
+        ut = params.throttle_trim + e
+    b = max(np.shape(us)[0], np.shape(ut)[0])
+    out = np.empty((b, n, 2))
+    out[..., 0] = us
+    out[..., 1] = ut
+    return out, rest
+
+
+def actuator_history(ua: np.ndarray, dt: float, params: VehicleParams, eff: EffectSet,
+                     rest_s: float, w0) -> tuple[np.ndarray, np.ndarray]:
+    """Wheel speed (rad/s) and steering angle (rad), (B, N) at the grid times, from the
+    integrator's commands `ua` (B, N, 2) with the fractional delay `rest_s`, from wheel speed
+    w0 (B,) and the steering at its first target."""
+    b, n = ua.shape[0], ua.shape[1]
+    d_t = np.broadcast_to(params.steer_sign * params.K_delta * (ua[..., 0] - params.steer_trim),
+                          (b, n))
+    w_t = np.broadcast_to(params.K_omega * (ua[..., 1] - params.throttle_trim), (b, n))
+    tau_w = np.broadcast_to(np.asarray(params.tau_omega, float), (b, 1))[:, 0]
+    tau_d = np.broadcast_to(np.asarray(params.tau_delta, float), (b, 1))[:, 0]
+    w0 = np.broadcast_to(np.asarray(w0, float), (b,))
+    fa, fb = rest_s, dt - rest_s
+
+    def first_order(tgt, tau, y0):
+        prev = np.concatenate([tgt[:1], tgt[:-1]])
+        return first_order_zoh(tgt, prev, tau, fa, fb, y0)[:n]
+
+    w = np.stack([first_order(w_t[i], float(tau_w[i]), float(w0[i])) for i in range(b)])
+    if eff.rate_rad_s > 0:
+        st = np.empty((b, n))
+        st[:, 0] = d_t[:, 0]
+        rate = float(eff.rate_rad_s)
+        for k in range(n - 1):
+            y = st[:, k]
+            if fa > 0:
+                y = slew(y, d_t[:, k - 1] if k > 0 else d_t[:, 0], tau_d, rate, fa)
+            st[:, k + 1] = slew(y, d_t[:, k], tau_d, rate, fb)
+    else:
+        st = np.stack([first_order(d_t[i], float(tau_d[i]), float(d_t[i, 0])) for i in range(b)])
+    return w, st
+
+
+def cog_states(est: np.ndarray, forward_m, left_m) -> np.ndarray:
+    """Body states (..., 6) of the measured point moved to the CoG for a marker offset
+    (forward_m, left_m: scalars or arrays broadcasting against est[..., 0])."""
+    out = np.array(est, float, copy=True)
+    f = np.asarray(forward_m, float)
+    lf = np.asarray(left_m, float)
+    if not (np.any(f != 0) or np.any(lf != 0)):
+        return out
+    out = np.broadcast_to(out, np.broadcast_shapes(out.shape, f.shape + (1,))).copy()
+    c, s = np.cos(est[..., 2]), np.sin(est[..., 2])
+    out[..., 0] = est[..., 0] - f * c + lf * s
+    out[..., 1] = est[..., 1] - f * s - lf * c
+    out[..., 3] = est[..., 3] + est[..., 5] * lf
+    out[..., 4] = est[..., 4] - est[..., 5] * f
+    return out
+
+
+def observe(states: np.ndarray, forward_m, left_m) -> np.ndarray:
+    """Pose ``[x, y, yaw]`` a mocap reports (the marker point); forward_m/left_m broadcast
+    against states[..., 0]."""
+    x, y, psi = states[..., 0], states[..., 1], states[..., 2]
+    f = np.asarray(forward_m, float)
+    lf = np.asarray(left_m, float)
+    if np.any(f != 0) or np.any(lf != 0):
+        c, s = np.cos(psi), np.sin(psi)
+        x = x + f * c - lf * s
+        y = y + f * s + lf * c
+    return np.stack([x, y, psi], axis=-1)
+
+
+def window_substeps(dt: float, v_min, params: VehicleParams, b: int) -> np.ndarray:
+    """(B, S) RK4 substeps per step: the stiffness rule at each window's slowest data speed
+    v_min (S,) (`SUBSTEP_SPEED_MARGIN`), the largest over the B parameter sets."""
+    v = SUBSTEP_SPEED_MARGIN * np.nan_to_num(np.abs(np.asarray(v_min, float)), nan=0.0)
+    n = substeps_each(dt, v[None, :], 0.0, params)
+    n = np.broadcast_to(n, (max(b, n.shape[0]) if n.ndim == 2 else b, v.size))
+    return np.broadcast_to(n.max(axis=0), (b, v.size)).astype(np.int64)
+
+
+def predict_windows(t: np.ndarray, u: np.ndarray, dt: float, params: VehicleParams,
+                    eff: EffectSet, starts, n_steps: int, body0: np.ndarray, w0_log,
+                    n_substeps: Optional[np.ndarray] = None, v_min=None,
+                    wheel0: Optional[np.ndarray] = None, states_out: bool = False) -> np.ndarray:
+    """Predicted observed poses (B, S, n_steps + 1, 3) (states (..., 8) with `states_out`).
+
+    body0 (B, S, 6): CoG body states at the window starts; w0_log (B,): the wheel speed at the
+    log start (the wheel history's initial value); wheel0 (B, S): start wheel speeds that
+    replace the history's where finite. n_substeps (B, S) fixes the schedule (a fit's frozen
+    one); default `window_substeps` at v_min (S,) (0: the slowest rule)."""
+    starts = np.asarray(starts, int)
+    b, s = body0.shape[0], body0.shape[1]
+    nk = u.shape[0]
+    ua, rest = applied_commands(t, u, dt, params, eff)
+    ua = np.broadcast_to(ua, (b,) + ua.shape[1:])
+    w_h, st_h = actuator_history(ua, dt, params, eff, rest, w0_log)
+    x0 = np.empty((b, s, 8))
+    x0[..., :6] = body0
+    x0[..., IW] = w_h[:, starts]
+    if wheel0 is not None:
+        x0[..., IW] = np.where(np.isfinite(wheel0), wheel0, x0[..., IW])
+    x0[..., ID] = st_h[:, starts]
+    cols = np.minimum(starts[:, None] + np.arange(n_steps)[None, :], nk - 1)
+    useg = ua[:, cols]                                    # (B, S, n, 2)
+    ub = ua[:, np.maximum(starts - 1, 0)]                 # (B, S, 2)
+    if n_substeps is None:
+        n_substeps = window_substeps(dt, np.zeros(s) if v_min is None else v_min, params, b)
+    # a trial far outside the data's regime may diverge: callers treat non-finite output
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        states = simulate_grid(x0, useg, dt, params, eff.structural(rest), 0.0, ub,
+                               n_substeps=np.asarray(n_substeps, np.int64),
+                               command_transients=True)
+    if states_out:
+        return states
+    f = np.asarray(eff.forward_m, float)
+    lf = np.asarray(eff.left_m, float)
+    return observe(states, f[..., None] if f.ndim == 2 else f, lf[..., None] if lf.ndim == 2 else lf)
+
+
+def window_min_speed(speed: np.ndarray, starts, n_steps: int) -> np.ndarray:
+    """(S,) slowest of the (N,) data speeds over each window [start, start + n_steps]."""
+    starts = np.asarray(starts, int)
+    n = speed.shape[0]
+    idx = np.minimum(starts[:, None] + np.arange(n_steps + 1)[None, :], n - 1)
+    sp = np.abs(speed[idx])
+    with np.errstate(all="ignore"):
+        out = np.nanmin(np.where(np.isfinite(sp), sp, np.inf), axis=1)
+    return np.where(np.isfinite(out), out, 0.0)
