@@ -63,7 +63,7 @@ def _values(effects):
 def test_windows_match_core_integrator(kw):
     eff = NO_EFFECTS.replace(**kw)
     g, states = _truth_grid(eff)
-    starts = np.array([60, 100])  # past the steering warm-up and the latency
+    starts = np.array([60, 100])  # past the latency
     pred = model.predict_windows(P, _values(eff), g, starts, 40)[0]
     for i, s in enumerate(starts):
         ref = observe_pose(states[s:s + 41], eff)

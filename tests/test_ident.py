@@ -338,3 +338,60 @@ def test_the_identification_core_reads_no_clock():
             names = [a.name for a in node.names] if isinstance(node, ast.Import) else \
                 [node.module or ""] if isinstance(node, ast.ImportFrom) else []
             assert not any(n.split(".")[0] == "time" for n in names), f"{f.name} imports time"
+
+
+# --- the one k-step predictor ------------------------------------------------------------------
+
+def _grid_commands(n=200, dt=0.05, seed=2):
+    from rover_model.vehicle import load_vehicle
+    p = load_vehicle("dcsc_rover")
+    rng = np.random.default_rng(seed)
+    k = np.repeat(np.arange(n // 5 + 1), 5)[:n]
+    u = np.stack([1500 + rng.uniform(-300, 300, k.max() + 1)[k],
+                  1500 + rng.uniform(80, 300, k.max() + 1)[k]], axis=1)
+    return p, np.arange(n) * dt, u, dt
+
+
+def test_applied_commands_give_the_effects_targets():
+    from gcs.ident.predict import EffectSet, applied_commands
+    from rover_model.dynamics import actuator_targets
+    from rover_model.effects import Effects
+    p, t, u, dt = _grid_commands()
+    e = Effects(delta_max_rad=0.2, offset_rad=0.03, deadband_us=40.0, rate_per_s=0.01)
+    ua, rest = applied_commands(t, u, dt, p, EffectSet.of(e))
+    d0, w0 = actuator_targets(ua[0, :, 0], ua[0, :, 1], p)
+    d1, w1 = actuator_targets(u[:, 0], u[:, 1], p, e, t)
+    np.testing.assert_allclose(d0, d1, atol=1e-12)
+    np.testing.assert_allclose(w0, w1, atol=1e-9)
+    # the latency: whole steps shift the commands, the rest stays with the integrator
+    ua, rest = applied_commands(t, u, dt, p, EffectSet(delay_s=0.12))
+    np.testing.assert_array_equal(ua[0, 10], u[8])
+    assert rest == pytest.approx(0.02)
+
+
+def test_predictor_windows_follow_a_full_run_and_batch_like_single_runs():
+    from gcs.ident.predict import EffectSet, actuator_history, applied_commands, predict_windows
+    from rover_model.dynamics import simulate_grid
+    p, t, u, dt = _grid_commands()
+    eff = EffectSet(delay_s=0.07, offset_rad=0.02)
+    ua, rest = applied_commands(t, u, dt, p, eff)
+    w_h, st_h = actuator_history(ua, dt, p, eff, rest, np.zeros(1))
+    x0 = np.zeros(8)
+    x0[7] = st_h[0, 0]
+    full = simulate_grid(x0, ua[0], dt, p, eff.structural(rest), 0.0, n_substeps=4,
+                         command_transients=True)
+    starts = np.array([40, 120])
+    pred = predict_windows(t, u, dt, p, eff, starts, 30, full[starts, :6][None], np.zeros(1))[0]
+    for i, s in enumerate(starts):
+        assert np.abs(pred[i] - full[s:s + 31, :3]).max() < 1e-3
+    # three parameter sets in one call equal three calls
+    k = np.array([[0.0008], [0.0009], [0.00075]])
+    off = np.array([[0.0], [0.02], [-0.01]])
+    body = np.broadcast_to(full[starts, :6], (3, 2, 6))
+    batch = predict_windows(t, u, dt, p.replace(K_delta=k), EffectSet(offset_rad=off), starts, 30,
+                            body, np.zeros(3))
+    for b in range(3):
+        one = predict_windows(t, u, dt, p.replace(K_delta=float(k[b, 0])),
+                              EffectSet(offset_rad=float(off[b, 0])), starts, 30, body[b:b + 1],
+                              np.zeros(1))[0]
+        np.testing.assert_allclose(batch[b], one, atol=1e-9)

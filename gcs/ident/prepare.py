@@ -51,8 +51,6 @@ OUTLIER_FLOOR_RAD = 0.02
 OUTLIER_XY_FACTOR = 1.2
 """The radial position test widens the per-axis threshold by this factor (the radius of two
 Gaussian axes has a longer tail than one axis)."""
-LOO_INFLATION = 1.35
-"""Std of a leave-one-out residual over the noise std for a quadratic through 8 neighbours."""
 STATE_HALF_WINDOW_S = 0.3
 """Half width of the centred window of the grid state estimate (s)."""
 HELD_GAP_MAX_S = 1.0

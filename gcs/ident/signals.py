@@ -1,4 +1,4 @@
-"""Log-side primitives of both preparations and both predictors.
+"""Log-side primitives of the preparation (`prepare`) and the predictor (`predict`).
 
 Outlier-proof yaw unwrapping (angles are wrapped by `rover_common.angles.wrap_pi`), the
 robust (MAD) standard deviation, the throttle effects on commands (dead band, battery sag)
@@ -18,7 +18,7 @@ UNWRAP_REF_LEN = 5
 """Yaw is unwrapped against the median of this many previous samples (`robust_unwrap`)."""
 OUTLIER_SIGMA = 6.0
 """A pose sample further than this many robust standard deviations from its local smoother
-is an outlier (both preparations; each states its smoother and floors)."""
+is an outlier (`prepare` states its smoother and floors)."""
 
 
 def robust_unwrap(yaw: np.ndarray, ref_len: int = UNWRAP_REF_LEN) -> np.ndarray:
