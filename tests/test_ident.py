@@ -369,21 +369,25 @@ def test_applied_commands_give_the_effects_targets():
     assert rest == pytest.approx(0.02)
 
 
-def test_predictor_windows_follow_a_full_run_and_batch_like_single_runs():
+@pytest.mark.parametrize("rate", [0.0, 0.8])
+def test_predictor_windows_follow_a_full_run_and_batch_like_single_runs(rate):
     from gcs.ident.predict import EffectSet, actuator_history, applied_commands, predict_windows
     from rover_model.dynamics import simulate_grid
     p, t, u, dt = _grid_commands()
-    eff = EffectSet(delay_s=0.07, offset_rad=0.02)
+    eff = EffectSet(delay_s=0.07, offset_rad=0.02, rate_rad_s=rate)
     ua, rest = applied_commands(t, u, dt, p, eff)
-    w_h, st_h = actuator_history(ua, dt, p, eff, rest, np.zeros(1))
+    _, st0 = actuator_history(ua, dt, p, eff, rest, np.zeros(1), [0])
     x0 = np.zeros(8)
-    x0[7] = st_h[0, 0]
+    x0[7] = st0[0, 0]
     full = simulate_grid(x0, ua[0], dt, p, eff.structural(rest), 0.0, n_substeps=4,
                          command_transients=True)
     starts = np.array([40, 120])
     pred = predict_windows(t, u, dt, p, eff, starts, 30, full[starts, :6][None], np.zeros(1))[0]
     for i, s in enumerate(starts):
         assert np.abs(pred[i] - full[s:s + 31, :3]).max() < 1e-3
+        # the actuators at the window start are the full run's (the slew remembers its start)
+        _, st = actuator_history(ua, dt, p, eff, rest, np.zeros(1), [s])
+        assert st[0, 0] == pytest.approx(full[s, 7], abs=1e-9)
     # three parameter sets in one call equal three calls
     k = np.array([[0.0008], [0.0009], [0.00075]])
     off = np.array([[0.0], [0.02], [-0.01]])

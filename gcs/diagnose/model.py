@@ -117,9 +117,10 @@ def _group_predict(base: VehicleParams, v: dict, g: GridLog, starts: np.ndarray,
                                v_min=v_min, states_out=states_out)
     # an offset on the history's start wheel speed
     ua, rest = applied_commands(g.t, g.u, g.dt, params, eff)
-    w_h, _ = actuator_history(np.broadcast_to(ua, (b,) + ua.shape[1:]), g.dt, params, eff, rest, w0)
+    w_s, _ = actuator_history(np.broadcast_to(ua, (b,) + ua.shape[1:]), g.dt, params, eff, rest, w0,
+                              starts)
     return predict_shared(g.t, g.u, g.dt, params, eff, starts, k_steps, body, w0,
-                          v_min=v_min, wheel0=w_h[:, starts] + wheel_off, states_out=states_out)
+                          v_min=v_min, wheel0=w_s + wheel_off, states_out=states_out)
 
 
 def predict_windows(base: VehicleParams, values: Mapping[str, np.ndarray], g: GridLog,

@@ -35,7 +35,7 @@ from rover_model.dynamics import simulate_grid, substeps_each
 from rover_model.effects import Effects
 from rover_model.vehicle import ID, IW, VehicleParams
 
-from .signals import first_order_zoh, slew, throttle_effective
+from .signals import first_order_zoh, slew_history, throttle_effective
 
 SUBSTEP_SPEED_MARGIN = 0.8
 """The substep rule uses this fraction of a window's slowest data speed (the model's speed may
@@ -116,16 +116,20 @@ def applied_commands(t: np.ndarray, u: np.ndarray, dt: float, params: VehiclePar
 
 
 def actuator_history(ua: np.ndarray, dt: float, params: VehicleParams, eff: EffectSet,
-                     rest_s: float, w0) -> tuple[np.ndarray, np.ndarray]:
-    """Wheel speed (rad/s) and steering angle (rad), (B, N) at the grid times, from the
-    integrator's commands `ua` (B, N, 2) with the fractional delay `rest_s`, from wheel speed
-    w0 (B,) and the steering at its first target."""
+                     rest_s: float, w0, starts) -> tuple[np.ndarray, np.ndarray]:
+    """Wheel speed (rad/s) and steering angle (rad), (B, S) at the grid indices `starts`, from
+    the integrator's commands `ua` (B, N, 2) with the fractional delay `rest_s`, the wheel from
+    w0 (B,) at the log start and the steering from its first target.
+
+    Both are exact responses over the whole history (a slew-limited steering never forgets
+    its start when the targets move faster than the slew)."""
+    starts = np.asarray(starts, int)
     b, n = ua.shape[0], ua.shape[1]
     d_t = np.broadcast_to(params.steer_sign * params.K_delta * (ua[..., 0] - params.steer_trim),
                           (b, n))
     w_t = np.broadcast_to(params.K_omega * (ua[..., 1] - params.throttle_trim), (b, n))
     tau_w = np.broadcast_to(np.asarray(params.tau_omega, float), (b, 1))[:, 0]
-    tau_d = np.broadcast_to(np.asarray(params.tau_delta, float), (b, 1))[:, 0]
+    tau_d = np.broadcast_to(np.asarray(params.tau_delta, float), (b, 1))
     w0 = np.broadcast_to(np.asarray(w0, float), (b,))
     fa, fb = rest_s, dt - rest_s
 
@@ -133,19 +137,17 @@ def actuator_history(ua: np.ndarray, dt: float, params: VehicleParams, eff: Effe
         prev = np.concatenate([tgt[:1], tgt[:-1]])
         return first_order_zoh(tgt, prev, tau, fa, fb, y0)[:n]
 
-    w = np.stack([first_order(w_t[i], float(tau_w[i]), float(w0[i])) for i in range(b)])
-    if eff.rate_rad_s > 0:
-        st = np.empty((b, n))
-        st[:, 0] = d_t[:, 0]
-        rate = float(eff.rate_rad_s)
-        for k in range(n - 1):
-            y = st[:, k]
-            if fa > 0:
-                y = slew(y, d_t[:, k - 1] if k > 0 else d_t[:, 0], tau_d, rate, fa)
-            st[:, k + 1] = slew(y, d_t[:, k], tau_d, rate, fb)
-    else:
-        st = np.stack([first_order(d_t[i], float(tau_d[i]), float(d_t[i, 0])) for i in range(b)])
-    return w, st
+    w = np.stack([first_order(w_t[i], float(tau_w[i]), float(w0[i]))[starts] for i in range(b)])
+    if eff.rate_rad_s <= 0:
+        st = np.stack([first_order(d_t[i], float(tau_d[i, 0]), float(d_t[i, 0]))[starts]
+                       for i in range(b)])
+        return w, st
+    rate = float(eff.rate_rad_s)
+    # parameter sets that differ only off the steering share its history
+    key = np.concatenate([d_t, tau_d], axis=1)
+    uniq, inv = np.unique(key, axis=0, return_inverse=True)
+    hist = np.stack([slew_history(row[:n], float(row[n]), rate, fa, fb) for row in uniq])
+    return w, hist[np.asarray(inv).reshape(-1)][:, starts]
 
 
 def cog_states(est: np.ndarray, forward_m, left_m) -> np.ndarray:
@@ -202,13 +204,13 @@ def predict_windows(t: np.ndarray, u: np.ndarray, dt: float, params: VehiclePara
     nk = u.shape[0]
     ua, rest = applied_commands(t, u, dt, params, eff)
     ua = np.broadcast_to(ua, (b,) + ua.shape[1:])
-    w_h, st_h = actuator_history(ua, dt, params, eff, rest, w0_log)
+    w_s, st_s = actuator_history(ua, dt, params, eff, rest, w0_log, starts)
     x0 = np.empty((b, s, 8))
     x0[..., :6] = body0
-    x0[..., IW] = w_h[:, starts]
+    x0[..., IW] = w_s
     if wheel0 is not None:
-        x0[..., IW] = np.where(np.isfinite(wheel0), wheel0, x0[..., IW])
-    x0[..., ID] = st_h[:, starts]
+        x0[..., IW] = np.where(np.isfinite(wheel0), wheel0, w_s)
+    x0[..., ID] = st_s
     cols = np.minimum(starts[:, None] + np.arange(n_steps)[None, :], nk - 1)
     useg = ua[:, cols]                                    # (B, S, n, 2)
     ub = ua[:, np.maximum(starts - 1, 0)]                 # (B, S, 2)

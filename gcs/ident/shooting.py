@@ -174,10 +174,11 @@ def effective_commands(prep, params: VehicleParams, effects: Effects):
     return ua[0], eff.structural(rest)
 
 
-def actuator_history(ue, eff: Effects, params: VehicleParams, dt: float, w0: float):
-    """Wheel speed and steering angle (N,) at the grid times from `effective_commands`."""
+def actuator_history(ue, eff: Effects, params: VehicleParams, dt: float, w0: float, starts):
+    """Wheel speed and steering angle (S,) at the grid indices `starts` from
+    `effective_commands` (`predict.actuator_history`)."""
     w, st = _actuator_history(np.asarray(ue)[None], dt, params, EffectSet.of(eff),
-                              float(eff.delay_s), np.array([w0]))
+                              float(eff.delay_s), np.array([w0]), starts)
     return w[0], st[0]
 
 
@@ -296,7 +297,7 @@ class ShootingProblem:
         p_init, e_init = apply_values(params, effects, trs, z0)
         ue_i, eff_i = effective_commands(prep, p_init, e_init)
         self.w0 = actuator_history(ue_i, eff_i, p_init, prep.dt_s,
-                                   float(w_steady(sg.vx_start, p_init)))[0][sg.starts]
+                                   float(w_steady(sg.vx_start, p_init)), sg.starts)[0]
         self.wi = np.flatnonzero(sg.w_free)
         self.nw = int(self.wi.size)
         self.n_st = N_STATE_FREE * self.S + self.nw

@@ -75,14 +75,29 @@ def first_order_zoh(target, target_prev, tau: float, h1: float, h2: float, y0: f
     return out
 
 
-def slew(y0, target, tau, rate, h):
-    """Exact solution of y' = clip((target - y) / tau, -rate, rate) after h s (elementwise)."""
+def slew(y0: float, target: float, tau: float, rate: float, h: float) -> float:
+    """Exact solution of y' = clip((target - y) / tau, -rate, rate) after h s (scalars)."""
+    tau = max(tau, 1e-9)
     e0 = y0 - target
-    a = np.abs(e0)
-    tau = np.maximum(tau, 1e-9)
+    a = abs(e0)
     band = rate * tau
     t1 = (a - band) / rate          # time on the slew ramp (<= 0 when never saturated)
-    ramp = y0 - np.sign(e0) * rate * h
-    lim = target + np.sign(e0) * np.minimum(a, band) * np.exp(
-        -np.maximum(h - np.maximum(t1, 0.0), 0.0) / tau)
-    return np.where(h < t1, ramp, lim)
+    if h < t1:
+        return y0 - math.copysign(rate * h, e0)
+    return target + math.copysign(min(a, band), e0) * math.exp(-max(h - max(t1, 0.0), 0.0) / tau)
+
+
+def slew_history(d_t: np.ndarray, tau: float, rate: float, h1: float, h2: float) -> np.ndarray:
+    """(N,) slew-limited lag at the grid times from y(0) = d_t[0]: over step k the target is
+    d_t[k - 1] for h1 s (the command before a delayed switch), then d_t[k] for h2 s. Scalar
+    arithmetic: the recursion cannot be vectorised over time, and numpy's per-call cost
+    dominates on scalars."""
+    d = np.asarray(d_t, float).tolist()
+    out = [d[0]]
+    y = d[0]
+    for k in range(len(d) - 1):
+        if h1 > 0:
+            y = slew(y, d[k - 1] if k > 0 else d[0], tau, rate, h1)
+        y = slew(y, d[k], tau, rate, h2)
+        out.append(y)
+    return np.array(out)

@@ -472,9 +472,10 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
     x0_full = np.zeros((S, 8))
     x0_full[:, :6] = xs
     ue, eff = effective_commands(prep, p_fit, e_fit)
-    w_h, st_h = actuator_history(ue, eff, p_fit, prep.dt_s, float(w_steady(sg.vx_start, p_fit)))
-    x0_full[:, 6] = np.where(sg.w_free, wv, w_h[sg.starts])
-    x0_full[:, 7] = st_h[sg.starts]
+    w_h, st_h = actuator_history(ue, eff, p_fit, prep.dt_s, float(w_steady(sg.vx_start, p_fit)),
+                                 sg.starts)
+    x0_full[:, 6] = np.where(sg.w_free, wv, w_h)
+    x0_full[:, 7] = st_h
     return FitResult(p_fit, e_fit, values, stderr, (names, corr), flags, float(res.cost), sres,
                      metrics(rr, meas), x0_full, prep.t_grid[sg.starts], int(pb.nfev),
                      bool(res.success), str(res.message),
