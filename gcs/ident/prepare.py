@@ -13,8 +13,9 @@ is counted (`PreparedLog.counts`). The rules, in order:
   contracts section 4 delivers the stored pre-loss frame with the reconnection stamp);
 - outliers (``outlier``): a row further than `signals.OUTLIER_SIGMA` robust standard
   deviations (absolute floors `OUTLIER_FLOOR_M`, `OUTLIER_FLOOR_RAD`) from the leave-one-out
-  local quadratic through its `LOO_HALF` neighbours on each side, two passes; a row with
-  fewer than five neighbours cannot be checked and is dropped (``unverified``). A local
+  local quadratic through its `LOO_HALF` neighbours on each side (2 `LOO_HALF` on one side
+  at an edge of the log or of a gap), the worst rows first; a row with fewer than five
+  neighbours on either side cannot be checked and is dropped (``unverified``). A local
   quadratic follows a curving path where a moving median lags it by millimetres, so the
   floors can stay at the mocap's scale;
 - noise: the robust std of third differences of evenly spaced kept rows (`noise_std`);
@@ -145,15 +146,24 @@ def _loo_outliers(tk: np.ndarray, pk: np.ndarray, ok: np.ndarray, reach_s: float
     off, so each pass rejects only the rows that fail worst within their neighbourhood and
     the fits are repeated without them. Returns (outlier, unverified)."""
     m = tk.size
-    offs = np.concatenate([np.arange(-LOO_HALF, 0), np.arange(1, LOO_HALF + 1)])
-    raw = np.arange(m)[:, None] + offs[None, :]
-    idx = np.clip(raw, 0, m - 1)
-    near = (raw >= 0) & (raw < m) & (np.abs(tk[idx] - tk[:, None]) <= reach_s)
+    sides = [np.concatenate([np.arange(-LOO_HALF, 0), np.arange(1, LOO_HALF + 1)]),
+             np.arange(1, 2 * LOO_HALF + 1), -np.arange(1, 2 * LOO_HALF + 1)]
+    windows = []
+    for offs in sides:
+        raw = np.arange(m)[:, None] + offs[None, :]
+        idx_s = np.clip(raw, 0, m - 1)
+        windows.append((idx_s, (raw >= 0) & (raw < m) & (np.abs(tk[idx_s] - tk[:, None]) <= reach_s)))
     out = np.zeros(m, bool)
     score = np.zeros(m)
     checked = np.zeros(m, bool)
     for it in range(max_passes):
         good = ok & ~out
+        # centred neighbours; at an edge of the log or of a gap, the side that has them
+        idx, near = windows[0]
+        cnt = [(nr & good[ix]).sum(axis=1) for ix, nr in windows]
+        side = np.where(cnt[0] >= 5, 0, np.where(cnt[1] >= cnt[2], 1, 2))
+        idx = np.choose(side[:, None], [w[0] for w in windows])
+        near = np.choose(side[:, None], [w[1] for w in windows])
         pred, _ = local_quadratic(tk, pk, tk, idx, near & good[idx])
         r = pk - pred
         checked = np.isfinite(r).all(axis=1)
