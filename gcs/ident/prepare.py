@@ -12,7 +12,8 @@ is counted (`PreparedLog.counts`). The rules, in order:
   the frames after it but close to the frames before it (the packet-loss machine of
   contracts section 4 delivers the stored pre-loss frame with the reconnection stamp);
 - outliers (``outlier``): a row further than `signals.OUTLIER_SIGMA` robust standard
-  deviations (absolute floors `OUTLIER_FLOOR_M`, `OUTLIER_FLOOR_RAD`) from the leave-one-out
+  deviations of the residuals (radially in x, y; absolute floors `OUTLIER_FLOOR_M`,
+  `OUTLIER_FLOOR_RAD`) from the leave-one-out
   local quadratic through its `LOO_HALF` neighbours on each side (2 `LOO_HALF` on one side
   at an edge of the log or of a gap), the worst rows first; a row with fewer than five
   neighbours on either side cannot be checked and is dropped (``unverified``). A local
@@ -43,15 +44,14 @@ from rover_common.angles import wrap_pi
 
 from .signals import OUTLIER_SIGMA, mad_std, robust_unwrap
 
-LOO_HALF = 4
-"""Neighbours on each side of a row in its leave-one-out outlier check."""
+LOO_HALF = 6
+"""Neighbours on each side of a row in its leave-one-out outlier check: with 12 the
+prediction's own error adds little to the residual (a test in units of the residual's std is
+then nearly one in units of the noise), and 6 rows still span well under a manoeuvre."""
 OUTLIER_FLOOR_M = 0.005
 """Smallest position deviation (m, radial) called an outlier."""
 OUTLIER_FLOOR_RAD = 0.02
 """Smallest yaw deviation (rad) called an outlier."""
-OUTLIER_XY_FACTOR = 1.2
-"""The radial position test widens the per-axis threshold by this factor (the radius of two
-Gaussian axes has a longer tail than one axis)."""
 STATE_HALF_WINDOW_S = 0.3
 """Half width of the centred window of the grid state estimate (s)."""
 HELD_GAP_MAX_S = 1.0
@@ -170,7 +170,7 @@ def _loo_outliers(tk: np.ndarray, pk: np.ndarray, ok: np.ndarray, reach_s: float
         ref = good & checked
         sx = float(mad_std(np.concatenate([r[ref, 0], r[ref, 1]])))
         sy = float(mad_std(r[ref, 2]))
-        thr_xy = max(OUTLIER_SIGMA * sx * OUTLIER_XY_FACTOR, OUTLIER_FLOOR_M)
+        thr_xy = max(OUTLIER_SIGMA * sx, OUTLIER_FLOOR_M)
         thr_yaw = max(OUTLIER_SIGMA * sy, OUTLIER_FLOOR_RAD)
         score = np.where(checked & good, np.maximum(np.hypot(r[:, 0], r[:, 1]) / thr_xy,
                                                     np.abs(r[:, 2]) / thr_yaw), 0.0)
