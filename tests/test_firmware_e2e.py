@@ -18,7 +18,7 @@ import time
 import pytest
 
 from gcs.live.harness import Stack
-from gcs.live.procs import Child, command
+from rover_common.procs import Child, command
 from tests.conftest import SHARED
 
 os.environ.setdefault("MAVLINK20", "1")

@@ -12,7 +12,7 @@ import pytest
 from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
-from gcs.live.procs import Child, command
+from rover_common.procs import Child, command
 from gcs.paths import make_path
 from rover_common.zenoh_session import POSE_SCHEMA, ZenohEndpoints, encode, free_tcp_port, open_session, pose_key
 

@@ -92,3 +92,47 @@ def test_client_round_trip_and_tlog(tmp_path):
     assert "COMMAND_LONG" in types_out and "PARAM_REQUEST_READ" in types_out
     assert "HEARTBEAT" in types_in and "COMMAND_ACK" in types_in and "PARAM_VALUE" in types_in
     assert c.tlog.n_out == len(types_out) and c.tlog.n_in == len(types_in)
+
+
+def test_concurrent_signed_sends_keep_signing_timestamps_increasing():
+    """The loop, the watchdog and the UI send from their own threads; a signing timestamp
+    repeated by interleaved sends is dropped by the vehicle as a replay."""
+    key = bytes(range(32))
+    port = free_udp_port()
+    rx = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=1, source_component=1)
+    rx.setup_signing(key, sign_outgoing=False)
+    client = MavlinkClient(f"udpout:127.0.0.1:{port}", signing_key=key)
+
+    def burst(k):
+        for i in range(300):
+            if k % 2:
+                client.send_heartbeat()
+            else:
+                client.send_rc_override(1500 + i % 10, 1500)
+
+    got = 0
+    try:
+        threads = [threading.Thread(target=burst, args=(k,)) for k in range(4)]
+        for th in threads:
+            th.start()
+        quiet_since = None
+        while True:
+            msg = rx.recv_msg()
+            if msg is not None:
+                quiet_since = None
+                got += msg.get_type() in ("HEARTBEAT", "RC_CHANNELS_OVERRIDE")
+                continue
+            if any(th.is_alive() for th in threads):
+                time.sleep(0.001)
+                continue
+            # every sender is done: stop once the socket has been empty for 0.3 s
+            quiet_since = quiet_since or time.monotonic()
+            if time.monotonic() - quiet_since > 0.3:
+                break
+            time.sleep(0.005)
+    finally:
+        client.close()
+        rx.close()
+    sig = rx.mav.signing
+    assert got > 0
+    assert sig.badsig_count == 0 and sig.reject_count == 0, (sig.badsig_count, sig.reject_count, got)

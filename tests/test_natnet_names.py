@@ -63,7 +63,7 @@ def test_bridge_maps_a_rover_by_rigid_body_name(ver):
 def test_cli_rejects_an_empty_body_name():
     import subprocess
 
-    from gcs.live.procs import command
+    from rover_common.procs import command
 
     r = subprocess.run(command("mocap-bridge", "--source", "natnet", "--name", "alpha=@"),
                        capture_output=True, text=True, timeout=60)

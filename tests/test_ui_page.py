@@ -138,7 +138,7 @@ def test_run_with_the_ui_port_in_use_is_a_one_line_error(tmp_path):
     import socket
     import subprocess
 
-    from gcs.live.procs import command
+    from rover_common.procs import command
 
     with socket.socket() as busy:
         busy.bind(("127.0.0.1", 0))

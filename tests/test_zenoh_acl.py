@@ -9,7 +9,7 @@ import pytest
 
 pytest.importorskip("cryptography")
 
-from gcs.live.procs import Child, command
+from rover_common.procs import Child, command
 from gcs.paths import make_path
 from rover_common.zenoh_lab import make_lab_certs, write_lab_config
 from rover_common.zenoh_session import (POSE_SCHEMA, ZenohConfigError, ZenohEndpoints, encode,

@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from gcs.live.procs import Child
+from rover_common.procs import Child
 from rover_common.zenoh_session import ZenohEndpoints, free_tcp_port, open_session
 
 pytestmark = pytest.mark.integration
@@ -75,7 +75,7 @@ def test_three_processes_through_the_router_only(tmp_path):
     """SITL, bridge and GCS each connected only to the router, in client mode: a trial runs."""
     import json
 
-    from gcs.live.procs import Children, command
+    from rover_common.procs import Children, command
     from gcs.paths import make_path
     from rover_common.zenoh_session import free_udp_port
 

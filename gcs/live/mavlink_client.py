@@ -167,9 +167,24 @@ class MavlinkClient:
             self.conn.mav, "rc_channels_override_encode")(0, 0, *[0] * 8).get_fieldnames()
         self.conn.mav.set_send_callback(self._on_send)
         self.conn.mav.set_callback(self._on_parsed)
+        self._serialise_sends()
         self.signing_key = None
         if signing_key is not None:
             self.enable_signing(signing_key)
+
+    def _serialise_sends(self) -> None:
+        """One send at a time: pymavlink's `MAVLink.send` bumps the sequence number and the
+        signing timestamp, then writes, with no lock of its own, and the loop, the watchdog and
+        the UI send from different threads. Interleaved sends would repeat a signing timestamp,
+        which the vehicle drops as a replay (tests/test_live_mavlink_client.py guards it)."""
+        raw_send = self.conn.mav.send
+        lock = threading.RLock()
+
+        def send(*a, **kw):
+            with lock:
+                return raw_send(*a, **kw)
+
+        self.conn.mav.send = send
 
     # --- signing ----------------------------------------------------------------------------
     def enable_signing(self, key: bytes) -> None:
