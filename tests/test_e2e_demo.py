@@ -16,7 +16,7 @@ KEYS = {"rmse_lateral", "rmse_orientation", "rmse_estimate_xy", "duration_s", "s
 
 def test_demo_short_run(tmp_path):
     out = tmp_path / "demo.json"
-    r = subprocess.run(command("rover-gcs", "demo", "--duration", "15", "--speedup", "10", "--quiet",
+    r = subprocess.run(command("rover-gcs", "demo", "--duration-s", "15", "--speedup", "10", "--quiet",
                                "--runs", str(tmp_path / "runs"), "--json", str(out)),
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
