@@ -37,6 +37,11 @@ TAU_KIN_S = 0.02
 STIFF_GAIN = 1.0
 TRANSIENT_RAD = 1e-6
 TRANSIENT_TAUS = 6.0
+ETD_ON = 0.25
+ETD_FULL = 0.5
+JAC_REL = 1e-7
+TAYLOR_TERMS = 11
+_INV_FACT = np.array([1.0 / math.factorial(k + 3) for k in range(TAYLOR_TERMS + 1)])
 
 def num_threads() -> int:
     """Threads the parallel entry points use (numba's setting, NUMBA_NUM_THREADS)."""
@@ -126,16 +131,129 @@ def _deriv(psi, vx, vy, r, w, steer, cd, sd, p, fmax):
 
 @njit(inline="always", **_JIT)
 def _local_rate(vx, rw, p):
-    """Largest local rate of the body dynamics (1/s): `dynamics_ref.local_rate`."""
+    """The rate the substep rule resolves (1/s): `dynamics_ref.local_rate`."""
+    return p[P_CS] / (p[P_M] * max(max(abs(rw), abs(vx)), p[P_VSMIN]))
+
+
+@njit(inline="always", **_JIT)
+def _tyre_rate(vx, p):
+    """Envelope rate of the lateral/yaw tyre modes (1/s): `dynamics_ref.tyre_rate`."""
     lo, hi = p[P_VLO], p[P_VHI]
-    avx = abs(vx)
-    ve = max(avx, p[P_VPEAK])
+    ve = max(abs(vx), p[P_VPEAK])
     z = min(max((ve - lo) / (hi - lo), 0.0), 1.0)
     tyre = z * z * (3.0 - 2.0 * z) * p[P_CA] / ve
-    slip_rate = p[P_CS] / (p[P_M] * max(max(abs(rw), avx), p[P_VSMIN]))
-    lat_rate = tyre * 2.0 / p[P_M]
-    yaw_rate = tyre * (p[P_LF] ** 2 + p[P_LR] ** 2) / p[P_IZ]
-    return max(max(slip_rate, lat_rate), max(yaw_rate, 1.0 / TAU_KIN_S))
+    iz = p[P_IZ]
+    return tyre * max(2.0 / p[P_M], (p[P_LF] ** 2 + p[P_LR] ** 2) / iz)
+
+
+@njit(inline="always", **_JIT)
+def _mm(a0, a1, a2, a3, b0, b1, b2, b3):
+    return (a0 * b0 + a1 * b2, a0 * b1 + a1 * b3, a2 * b0 + a3 * b2, a2 * b1 + a3 * b3)
+
+
+@njit(inline="always", **_JIT)
+def _phi_double(e, p1, p2, p3):
+    """`dynamics_ref._phi_double` on row-major 4-tuples."""
+    e2 = _mm(e[0], e[1], e[2], e[3], e[0], e[1], e[2], e[3])
+    q1 = _mm(p1[0], p1[1], p1[2], p1[3], e[0] + 1.0, e[1], e[2], e[3] + 1.0)
+    ep2 = _mm(e[0], e[1], e[2], e[3], p2[0], p2[1], p2[2], p2[3])
+    ep3 = _mm(e[0], e[1], e[2], e[3], p3[0], p3[1], p3[2], p3[3])
+    n1 = (0.5 * q1[0], 0.5 * q1[1], 0.5 * q1[2], 0.5 * q1[3])
+    n2 = (0.25 * (ep2[0] + p1[0] + p2[0]), 0.25 * (ep2[1] + p1[1] + p2[1]),
+          0.25 * (ep2[2] + p1[2] + p2[2]), 0.25 * (ep2[3] + p1[3] + p2[3]))
+    n3 = (0.125 * (ep3[0] + 0.5 * p1[0] + p2[0] + p3[0]),
+          0.125 * (ep3[1] + 0.5 * p1[1] + p2[1] + p3[1]),
+          0.125 * (ep3[2] + 0.5 * p1[2] + p2[2] + p3[2]),
+          0.125 * (ep3[3] + 0.5 * p1[3] + p2[3] + p3[3]))
+    return e2, n1, n2, n3
+
+
+@njit(**_JIT)
+def _etd_matrices(l0, l1, l2, l3, h):
+    """`dynamics_ref._etd_matrices`: (E, E2, Q, F1, F2, F3) as row-major 4-tuples."""
+    m0, m1, m2, m3 = 0.5 * h * l0, 0.5 * h * l1, 0.5 * h * l2, 0.5 * h * l3
+    nrm = max(abs(m0) + abs(m1), abs(m2) + abs(m3))
+    f, ex = math.frexp(nrm)
+    s = max(0, ex + (1 if f > 0.5 else 0))
+    sc = 2.0 ** -s
+    x0, x1, x2, x3 = m0 * sc, m1 * sc, m2 * sc, m3 * sc
+    c = _INV_FACT[TAYLOR_TERMS]
+    p3 = (c, 0.0, 0.0, c)
+    for k in range(TAYLOR_TERMS - 1, -1, -1):
+        c = _INV_FACT[k]
+        t = _mm(x0, x1, x2, x3, p3[0], p3[1], p3[2], p3[3])
+        p3 = (t[0] + c, t[1], t[2], t[3] + c)
+    t = _mm(x0, x1, x2, x3, p3[0], p3[1], p3[2], p3[3])
+    p2 = (t[0] + 0.5, t[1], t[2], t[3] + 0.5)
+    t = _mm(x0, x1, x2, x3, p2[0], p2[1], p2[2], p2[3])
+    p1 = (t[0] + 1.0, t[1], t[2], t[3] + 1.0)
+    t = _mm(x0, x1, x2, x3, p1[0], p1[1], p1[2], p1[3])
+    e = (t[0] + 1.0, t[1], t[2], t[3] + 1.0)
+    for _k in range(s):
+        e, p1, p2, p3 = _phi_double(e, p1, p2, p3)
+    e_half = e
+    hh = 0.5 * h
+    q = (hh * p1[0], hh * p1[1], hh * p1[2], hh * p1[3])
+    e, p1, p2, p3 = _phi_double(e, p1, p2, p3)
+    f1 = (h * (p1[0] - 3.0 * p2[0] + 4.0 * p3[0]), h * (p1[1] - 3.0 * p2[1] + 4.0 * p3[1]),
+          h * (p1[2] - 3.0 * p2[2] + 4.0 * p3[2]), h * (p1[3] - 3.0 * p2[3] + 4.0 * p3[3]))
+    f2 = (h * (p2[0] - 2.0 * p3[0]), h * (p2[1] - 2.0 * p3[1]),
+          h * (p2[2] - 2.0 * p3[2]), h * (p2[3] - 2.0 * p3[3]))
+    f3 = (h * (4.0 * p3[0] - p2[0]), h * (4.0 * p3[1] - p2[1]),
+          h * (4.0 * p3[2] - p2[2]), h * (4.0 * p3[3] - p2[3]))
+    return e, e_half, q, f1, f2, f3
+
+
+@njit(**_JIT)
+def _etd_substep(psi, vx, vy, r, h, sig, w1, st1, c1, s1, w2, st2, c2, s2, w4, st4, c4, s4,
+                 a0, a1, a2, a3, a4, a5, p, fmax):
+    """`dynamics_ref._substep` where the weight `sig` > 0, given the first stage's
+    derivatives (a0..a5): the increments (dx, dy, dpsi, dvx) and the new (vy, r)."""
+    ev = JAC_REL * (abs(vx) + abs(vy) + p[P_VHI])
+    er = ev / (p[P_LF] + p[P_LR])
+    kv = _deriv(psi, vx, vy + ev, r, w1, st1, c1, s1, p, fmax)
+    kr = _deriv(psi, vx, vy, r + er, w1, st1, c1, s1, p, fmax)
+    l0 = sig * (kv[4] - a4) / ev
+    l1 = sig * (kr[4] - a4) / er
+    l2 = sig * (kv[5] - a5) / ev
+    l3 = sig * (kr[5] - a5) / er
+    E, E2, Q, F1, F2, F3 = _etd_matrices(l0, l1, l2, l3, h)
+    nav = a4 - (l0 * vy + l1 * r)
+    nar = a5 - (l2 * vy + l3 * r)
+    e2v = E2[0] * vy + E2[1] * r
+    e2r = E2[2] * vy + E2[3] * r
+    av = e2v + (Q[0] * nav + Q[1] * nar)
+    ar = e2r + (Q[2] * nav + Q[3] * nar)
+    hh = 0.5 * h
+    b0, b1, b2, b3, b4, b5 = _deriv(psi + hh * a2, vx + hh * a3, av, ar, w2, st2, c2, s2, p,
+                                    fmax)
+    nbv = b4 - (l0 * av + l1 * ar)
+    nbr = b5 - (l2 * av + l3 * ar)
+    bv = e2v + (Q[0] * nbv + Q[1] * nbr)
+    br = e2r + (Q[2] * nbv + Q[3] * nbr)
+    k0, k1_, k2_, k3_, k4_, k5_ = _deriv(psi + hh * b2, vx + hh * b3, bv, br, w2, st2, c2, s2,
+                                         p, fmax)
+    ncv = k4_ - (l0 * bv + l1 * br)
+    ncr = k5_ - (l2 * bv + l3 * br)
+    eav = E2[0] * av + E2[1] * ar
+    ear = E2[2] * av + E2[3] * ar
+    gv = 2.0 * ncv - nav
+    gr = 2.0 * ncr - nar
+    cv = eav + (Q[0] * gv + Q[1] * gr)
+    cr = ear + (Q[2] * gv + Q[3] * gr)
+    d0, d1, d2, d3, d4, d5 = _deriv(psi + h * k2_, vx + h * k3_, cv, cr, w4, st4, c4, s4, p,
+                                    fmax)
+    ndv = d4 - (l0 * cv + l1 * cr)
+    ndr = d5 - (l2 * cv + l3 * cr)
+    g = h / 6.0
+    sv = nbv + ncv
+    sr = nbr + ncr
+    vy_n = (E[0] * vy + E[1] * r) + (F1[0] * nav + F1[1] * nar) \
+        + 2.0 * (F2[0] * sv + F2[1] * sr) + (F3[0] * ndv + F3[1] * ndr)
+    r_n = (E[2] * vy + E[3] * r) + (F1[2] * nav + F1[3] * nar) \
+        + 2.0 * (F2[2] * sv + F2[3] * sr) + (F3[2] * ndv + F3[3] * ndr)
+    return (g * (a0 + 2 * b0 + 2 * k0 + d0), g * (a1 + 2 * b1 + 2 * k1_ + d1),
+            g * (a2 + 2 * b2 + 2 * k2_ + d2), g * (a3 + 2 * b3 + 2 * k3_ + d3), vy_n, r_n)
 
 
 @njit(**_JIT)
@@ -210,6 +328,18 @@ def _step1(x, y, psi, vx, vy, r, w0, steer0, d_tgt, w_tgt, dt_s, p, e, n_fixed, 
         c4 = math.cos(st4)
         s4 = math.sin(st4)
         a0, a1, a2, a3, a4, a5 = _deriv(psi, vx, vy, r, w1, st1, c1, s1, p, fmax)
+        zs = min(max((h * _tyre_rate(vx, p) - ETD_ON) / (ETD_FULL - ETD_ON), 0.0), 1.0)
+        if zs > 0:
+            sig = zs * zs * (3.0 - 2.0 * zs)
+            dx_, dy_, dpsi, dvx, vy, r = _etd_substep(
+                psi, vx, vy, r, h, sig, w1, st1, c1, s1, w2, st2, c2, s2, w4, st4, c4, s4,
+                a0, a1, a2, a3, a4, a5, p, fmax)
+            x = x + dx_
+            y = y + dy_
+            psi = psi + dpsi
+            vx = vx + dvx
+            st1, c1, s1 = st4, c4, s4
+            continue
         hh = 0.5 * h
         b0, b1, b2, b3, b4, b5 = _deriv(psi + hh * a2, vx + hh * a3, vy + hh * a4, r + hh * a5,
                                         w2, st2, c2, s2, p, fmax)

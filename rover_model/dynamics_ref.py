@@ -165,25 +165,197 @@ def _blend_peak_speed(lo: float, hi: float) -> float:
     return _V_PEAK[key]
 
 
-def local_rate(vx, rw, params: VehicleParams, xp: Any = np):
-    """Largest local rate of the body dynamics (1/s) at forward speed vx and wheel rim speed rw.
+def tyre_rate(vx, params: VehicleParams, xp: Any = np):
+    """Largest rate (1/s) of the lateral/yaw tyre modes at forward speed vx and above.
 
-    Slip stiffness C_sigma / (m max(|rw|, |vx|, v_slip_min)); tyre (lateral and yaw)
-    stiffness 2 C_alpha / (m v) and C_alpha (l_f^2 + l_r^2) / (I_z v), scaled by the
-    kinematic/dynamic blend weight wb(v) that switches the tyres off at standstill. The tyre
-    term is the envelope over all speeds >= |vx| (the speed can rise within a step), which is
-    finite: wb(v)/v peaks at `_blend_peak_speed`.
+    Tyre (lateral and yaw) stiffness 2 C_alpha / (m v) and C_alpha (l_f^2 + l_r^2) / (I_z v),
+    scaled by the kinematic/dynamic blend weight wb(v) that switches the tyres off at
+    standstill; the envelope over all speeds >= |vx| (the speed can rise within a step), which
+    is finite: wb(v)/v peaks at `_blend_peak_speed`. It sets how much of the lateral/yaw
+    Jacobian the exponential substep takes (`_etd_weight`), not the substep count.
     """
     lo, hi = params.v_kin_lo, params.v_kin_hi
-    avx = xp.abs(vx)
-    ve = xp.maximum(avx, _blend_peak_speed(lo, hi))
+    ve = xp.maximum(xp.abs(vx), _blend_peak_speed(lo, hi))
     z = xp.minimum(xp.maximum((ve - lo) / (hi - lo), 0.0), 1.0)
     tyre = z * z * (3.0 - 2.0 * z) * params.C_alpha / ve
-    slip_rate = params.C_sigma / (params.m * xp.maximum(xp.maximum(xp.abs(rw), avx),
-                                                        params.v_slip_min))
-    lat_rate = tyre * 2.0 / params.m
-    yaw_rate = tyre * (params.l_f ** 2 + params.l_r ** 2) / params.inertia
-    return xp.maximum(xp.maximum(slip_rate, lat_rate), xp.maximum(yaw_rate, 1.0 / TAU_KIN_S))
+    return tyre * xp.maximum(2.0 / params.m,
+                             (params.l_f ** 2 + params.l_r ** 2) / params.inertia)
+
+
+def local_rate(vx, rw, params: VehicleParams, xp: Any = np):
+    """Largest local rate (1/s) the substep rule resolves, at forward speed vx and wheel rim
+    speed rw: the slip stiffness C_sigma / (m max(|rw|, |vx|, v_slip_min)).
+
+    The stiff lateral/yaw tyre modes (rate `tyre_rate`, up to C_alpha / (m v) near
+    standstill) and the relaxation to the kinematic bicycle (1 / TAU_KIN_S) are integrated
+    by the exponential substep (`_etd_substep`): they do not shorten the substeps.
+    """
+    avx = xp.abs(vx)
+    return params.C_sigma / (params.m * xp.maximum(xp.maximum(xp.abs(rw), avx),
+                                                   params.v_slip_min))
+
+
+# --- the exponential substep for the stiff lateral/yaw modes ------------------------------------
+
+ETD_ON = 0.25
+"""h * `tyre_rate` below this: plain RK4 (the lateral/yaw modes are not stiff at this substep)."""
+ETD_FULL = 0.5
+"""h * `tyre_rate` above this: the full lateral/yaw Jacobian goes into the exponential part; in
+between its weight rises smoothly (smoothstep), so a prediction is a smooth function of the
+state and parameters where the treatment changes."""
+JAC_REL = 1e-7
+"""Finite-difference step of the lateral/yaw Jacobian, relative to the speed scale."""
+_TAYLOR_TERMS = 11
+"""Taylor terms of phi_3 at a 2x2 argument of norm <= 1/2 (truncation below 1e-15)."""
+
+
+def _etd_weight(h, vx, params: VehicleParams, xp):
+    """Weight (0..1) of the lateral/yaw Jacobian in the exponential part of a substep of h s."""
+    z = xp.minimum(xp.maximum((h * tyre_rate(vx, params, xp) - ETD_ON) / (ETD_FULL - ETD_ON),
+                              0.0), 1.0)
+    return z * z * (3.0 - 2.0 * z)
+
+
+def _mm(a, b):
+    """2x2 product of row-major 4-tuples (entries scalars or arrays)."""
+    return (a[0] * b[0] + a[1] * b[2], a[0] * b[1] + a[1] * b[3],
+            a[2] * b[0] + a[3] * b[2], a[2] * b[1] + a[3] * b[3])
+
+
+def _halvings(m, xp):
+    """Halvings s >= 0 so that ||m / 2^s||_inf <= 1/2 (exact: from the binary exponent)."""
+    nrm = xp.maximum(xp.abs(m[0]) + xp.abs(m[1]), xp.abs(m[2]) + xp.abs(m[3]))
+    if xp is np:
+        f, e = np.frexp(nrm)
+        return np.maximum(0, e + (f > 0.5)).astype(int)
+    f, e = math.frexp(nrm)
+    return max(0, e + (1 if f > 0.5 else 0))
+
+
+def _phi_double(e, p1, p2, p3):
+    """(e^Y, phi_1..3(Y)) at Y = 2X from their values at X (the phi functions' doubling rules:
+    phi_k(2X) = 2^-k (e^X phi_k(X) + sum_j phi_j(X) / (k - j)!))."""
+    i = (1.0, 0.0, 0.0, 1.0)
+    e2 = _mm(e, e)
+    q1 = _mm(p1, tuple(a + b for a, b in zip(e, i)))
+    ep2 = _mm(e, p2)
+    ep3 = _mm(e, p3)
+    return (e2, tuple(0.5 * a for a in q1),
+            tuple(0.25 * (a + b + c) for a, b, c in zip(ep2, p1, p2)),
+            tuple(0.125 * (a + 0.5 * b + c + d) for a, b, c, d in zip(ep3, p1, p2, p3)))
+
+
+def _etd_matrices(L, h, xp):
+    """The ETDRK4 (Cox & Matthews 2002) coefficient matrices of the 2x2 linear part L (1/s)
+    over a substep of h s: e^{hL}, e^{hL/2}, (h/2) phi_1(hL/2), and h times
+    phi_1 - 3 phi_2 + 4 phi_3, phi_2 - 2 phi_3, 4 phi_3 - phi_2 at hL.
+
+    Scaling and squaring: phi_3 by its Taylor series at hL / 2^(s+1) of norm <= 1/2, phi_2,
+    phi_1 and the exponential from it exactly (phi_k = X phi_{k+1} + 1/k!), then s doublings
+    to hL/2 and one more to hL. Any L: no eigenvalues, no division by L.
+    """
+    half = tuple(0.5 * h * a for a in L)
+    s = _halvings(half, xp)
+    sc = xp.exp2(-s) if xp is np else 2.0 ** -s
+    x = tuple(a * sc for a in half)
+    fact = [1.0 / math.factorial(k + 3) for k in range(_TAYLOR_TERMS + 1)]
+    p3 = (fact[-1], 0.0, 0.0, fact[-1])
+    for c in fact[-2::-1]:
+        t = _mm(x, p3)
+        p3 = (t[0] + c, t[1], t[2], t[3] + c)
+    t = _mm(x, p3)
+    p2 = (t[0] + 0.5, t[1], t[2], t[3] + 0.5)
+    t = _mm(x, p2)
+    p1 = (t[0] + 1.0, t[1], t[2], t[3] + 1.0)
+    t = _mm(x, p1)
+    e = (t[0] + 1.0, t[1], t[2], t[3] + 1.0)
+    if xp is np:
+        for k in range(int(np.max(s)) if np.size(s) else 0):
+            on = k < s
+            nxt = _phi_double(e, p1, p2, p3)
+            e, p1, p2, p3 = (tuple(np.where(on, a, b) for a, b in zip(new, old))
+                             for new, old in zip(nxt, (e, p1, p2, p3)))
+    else:
+        for _k in range(s):
+            e, p1, p2, p3 = _phi_double(e, p1, p2, p3)
+    e_half = e
+    q = tuple(0.5 * h * a for a in p1)
+    e, p1, p2, p3 = _phi_double(e, p1, p2, p3)
+    f1 = tuple(h * (a - 3.0 * b + 4.0 * c) for a, b, c in zip(p1, p2, p3))
+    f2 = tuple(h * (b - 2.0 * c) for b, c in zip(p2, p3))
+    f3 = tuple(h * (4.0 * c - b) for b, c in zip(p2, p3))
+    return e, e_half, q, f1, f2, f3
+
+
+def _mv(a, x0, x1):
+    return a[0] * x0 + a[1] * x1, a[2] * x0 + a[3] * x1
+
+
+def _substep(psi, vx, vy, r, h, act1, act2, act4, params: VehicleParams, effects: Effects,
+             xp, trig2=None):
+    """One body substep of h s: the increments (dx, dy, dpsi, dvx) and the new (vy, r).
+
+    act1, act2, act4: (steer, wheel speed) at the substep's start, middle and end. Classical
+    RK4, except that the stiff lateral/yaw modes go into the linear part of an exponential
+    RK4 (ETDRK4, Cox & Matthews 2002): the Jacobian of (dvy, dr) in (vy, r) at the substep
+    start (finite differences of `_derivatives`, so any tyre model), weighted by
+    `_etd_weight`. The method is exact for the linear part at any h and is classical RK4 for
+    the other states and wherever the weight is 0, so the substep count follows only the
+    non-stiff rates (`local_rate`).
+    """
+    f = _derivatives
+    (st1, w1), (st2, w2), (st4, w4) = act1, act2, act4
+    k1 = f(psi, vx, vy, r, w1, st1, params, effects, xp)
+    sig = _etd_weight(h, vx, params, xp)
+    etd = bool(np.any(sig > 0)) if xp is np else sig > 0
+    if not etd:
+        k2 = f(psi + 0.5 * h * k1[2], vx + 0.5 * h * k1[3], vy + 0.5 * h * k1[4],
+               r + 0.5 * h * k1[5], w2, st2, params, effects, xp, trig2)
+        k3 = f(psi + 0.5 * h * k2[2], vx + 0.5 * h * k2[3], vy + 0.5 * h * k2[4],
+               r + 0.5 * h * k2[5], w2, st2, params, effects, xp, trig2)
+        k4 = f(psi + h * k3[2], vx + h * k3[3], vy + h * k3[4], r + h * k3[5],
+               w4, st4, params, effects, xp)
+        g = h / 6.0
+        return (tuple(g * (k1[j] + 2 * k2[j] + 2 * k3[j] + k4[j]) for j in range(4))
+                + (vy + g * (k1[4] + 2 * k2[4] + 2 * k3[4] + k4[4]),
+                   r + g * (k1[5] + 2 * k2[5] + 2 * k3[5] + k4[5])))
+    # the lateral/yaw Jacobian by forward differences, times the weight
+    ev = JAC_REL * (xp.abs(vx) + xp.abs(vy) + params.v_kin_hi)
+    er = ev / params.wheelbase
+    kv = f(psi, vx, vy + ev, r, w1, st1, params, effects, xp)
+    kr = f(psi, vx, vy, r + er, w1, st1, params, effects, xp)
+    L = (sig * (kv[4] - k1[4]) / ev, sig * (kr[4] - k1[4]) / er,
+         sig * (kv[5] - k1[5]) / ev, sig * (kr[5] - k1[5]) / er)
+    E, E2, Q, F1, F2, F3 = _etd_matrices(L, h, xp)
+
+    def nl(k, zv, zr):  # the nonlinear remainder N = f - L z of (dvy, dr)
+        lv, lr_ = _mv(L, zv, zr)
+        return k[4] - lv, k[5] - lr_
+
+    na = nl(k1, vy, r)
+    e2v, e2r = _mv(E2, vy, r)
+    qa = _mv(Q, *na)
+    av, ar = e2v + qa[0], e2r + qa[1]
+    k2 = f(psi + 0.5 * h * k1[2], vx + 0.5 * h * k1[3], av, ar, w2, st2, params, effects, xp,
+           trig2)
+    nb = nl(k2, av, ar)
+    qb = _mv(Q, *nb)
+    bv, br = e2v + qb[0], e2r + qb[1]
+    k3 = f(psi + 0.5 * h * k2[2], vx + 0.5 * h * k2[3], bv, br, w2, st2, params, effects, xp,
+           trig2)
+    nc = nl(k3, bv, br)
+    ea = _mv(E2, av, ar)
+    qc = _mv(Q, 2.0 * nc[0] - na[0], 2.0 * nc[1] - na[1])
+    cv, cr = ea[0] + qc[0], ea[1] + qc[1]
+    k4 = f(psi + h * k3[2], vx + h * k3[3], cv, cr, w4, st4, params, effects, xp)
+    nd = nl(k4, cv, cr)
+    g = h / 6.0
+    ez = _mv(E, vy, r)
+    t1 = _mv(F1, *na)
+    t2 = _mv(F2, nb[0] + nc[0], nb[1] + nc[1])
+    t3 = _mv(F3, *nd)
+    return (tuple(g * (k1[j] + 2 * k2[j] + 2 * k3[j] + k4[j]) for j in range(4))
+            + (ez[0] + t1[0] + 2.0 * t2[0] + t3[0], ez[1] + t1[1] + 2.0 * t2[1] + t3[1]))
 
 
 def _n_substeps(dt_s: float, vx, rw, params: VehicleParams, xp) -> int:
@@ -267,24 +439,12 @@ def step_from_targets(state, d_tgt, w_tgt, dt_s: float, params: VehicleParams,
     if transient is None:
         transient = bool(np.any(np.abs(steer0 - d_tgt) > _TRANSIENT_RAD))
     for t0, h in _substep_schedule(dt_s, n, transient, params):
-        st1, w1 = _actuators_at(steer0, w0, d_tgt, w_tgt, t0, params, effects, np)
-        st2, w2 = _actuators_at(steer0, w0, d_tgt, w_tgt, t0 + 0.5 * h, params, effects, np)
-        st4, w4 = _actuators_at(steer0, w0, d_tgt, w_tgt, t0 + h, params, effects, np)
-        k1 = _derivatives(psi, vx, vy, r, w1, st1, params, effects, np)
-        trig2 = (np.cos(st2), np.sin(st2))
-        k2 = _derivatives(psi + 0.5 * h * k1[2], vx + 0.5 * h * k1[3], vy + 0.5 * h * k1[4],
-                          r + 0.5 * h * k1[5], w2, st2, params, effects, np, trig2)
-        k3 = _derivatives(psi + 0.5 * h * k2[2], vx + 0.5 * h * k2[3], vy + 0.5 * h * k2[4],
-                          r + 0.5 * h * k2[5], w2, st2, params, effects, np, trig2)
-        k4 = _derivatives(psi + h * k3[2], vx + h * k3[3], vy + h * k3[4], r + h * k3[5],
-                          w4, st4, params, effects, np)
-        g = h / 6.0
-        x = x + g * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
-        y = y + g * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
-        psi = psi + g * (k1[2] + 2 * k2[2] + 2 * k3[2] + k4[2])
-        vx = vx + g * (k1[3] + 2 * k2[3] + 2 * k3[3] + k4[3])
-        vy = vy + g * (k1[4] + 2 * k2[4] + 2 * k3[4] + k4[4])
-        r = r + g * (k1[5] + 2 * k2[5] + 2 * k3[5] + k4[5])
+        a1 = _actuators_at(steer0, w0, d_tgt, w_tgt, t0, params, effects, np)
+        a2 = _actuators_at(steer0, w0, d_tgt, w_tgt, t0 + 0.5 * h, params, effects, np)
+        a4 = _actuators_at(steer0, w0, d_tgt, w_tgt, t0 + h, params, effects, np)
+        dx_, dy_, dpsi, dvx, vy, r = _substep(psi, vx, vy, r, h, a1, a2, a4, params, effects,
+                                              np, (np.cos(a2[0]), np.sin(a2[0])))
+        x, y, psi, vx = x + dx_, y + dy_, psi + dpsi, vx + dvx
     steer, w = _actuators_at(steer0, w0, d_tgt, w_tgt, dt_s, params, effects, np)
     return np.stack([x, y, psi, vx, vy, r, w, steer], axis=-1)
 
@@ -301,25 +461,13 @@ def rc_dynamic_step_scalar(state: tuple, steer_u: float, throttle_u: float, dt_s
     x, y, psi, vx, vy, r, w0, steer0 = (float(v) for v in state)
     d_tgt, w_tgt = actuator_targets(float(steer_u), float(throttle_u), params, effects, t_s, _S)
     n = _n_substeps(dt_s, vx, params.r_wheel * max(abs(w0), abs(w_tgt)), params, _S)
-    f = _derivatives
     for t0, h in _substep_schedule(dt_s, n, abs(steer0 - d_tgt) > _TRANSIENT_RAD, params):
-        st1, w1 = _actuators_at(steer0, w0, d_tgt, w_tgt, t0, params, effects, _S)
-        st2, w2 = _actuators_at(steer0, w0, d_tgt, w_tgt, t0 + 0.5 * h, params, effects, _S)
-        st4, w4 = _actuators_at(steer0, w0, d_tgt, w_tgt, t0 + h, params, effects, _S)
-        k1 = f(psi, vx, vy, r, w1, st1, params, effects, _S)
-        k2 = f(psi + 0.5 * h * k1[2], vx + 0.5 * h * k1[3], vy + 0.5 * h * k1[4],
-               r + 0.5 * h * k1[5], w2, st2, params, effects, _S)
-        k3 = f(psi + 0.5 * h * k2[2], vx + 0.5 * h * k2[3], vy + 0.5 * h * k2[4],
-               r + 0.5 * h * k2[5], w2, st2, params, effects, _S)
-        k4 = f(psi + h * k3[2], vx + h * k3[3], vy + h * k3[4], r + h * k3[5],
-               w4, st4, params, effects, _S)
-        g = h / 6.0
-        x += g * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
-        y += g * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
-        psi += g * (k1[2] + 2 * k2[2] + 2 * k3[2] + k4[2])
-        vx += g * (k1[3] + 2 * k2[3] + 2 * k3[3] + k4[3])
-        vy += g * (k1[4] + 2 * k2[4] + 2 * k3[4] + k4[4])
-        r += g * (k1[5] + 2 * k2[5] + 2 * k3[5] + k4[5])
+        a1 = _actuators_at(steer0, w0, d_tgt, w_tgt, t0, params, effects, _S)
+        a2 = _actuators_at(steer0, w0, d_tgt, w_tgt, t0 + 0.5 * h, params, effects, _S)
+        a4 = _actuators_at(steer0, w0, d_tgt, w_tgt, t0 + h, params, effects, _S)
+        dx_, dy_, dpsi, dvx, vy, r = _substep(psi, vx, vy, r, h, a1, a2, a4, params, effects,
+                                              _S)
+        x, y, psi, vx = x + dx_, y + dy_, psi + dpsi, vx + dvx
     steer, w = _actuators_at(steer0, w0, d_tgt, w_tgt, dt_s, params, effects, _S)
     return (x, y, psi, vx, vy, r, w, steer)
 
