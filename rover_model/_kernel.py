@@ -37,8 +37,9 @@ TAU_KIN_S = 0.02
 STIFF_GAIN = 1.0
 TRANSIENT_RAD = 1e-6
 TRANSIENT_TAUS = 6.0
-ETD_ON = 0.25
-ETD_FULL = 0.5
+TYRE_GAIN = 8.0
+ETD_ON = 0.7
+ETD_FULL = 1.0
 JAC_REL = 1e-7
 TAYLOR_TERMS = 11
 _INV_FACT = np.array([1.0 / math.factorial(k + 3) for k in range(TAYLOR_TERMS + 1)])
@@ -132,7 +133,8 @@ def _deriv(psi, vx, vy, r, w, steer, cd, sd, p, fmax):
 @njit(inline="always", **_JIT)
 def _local_rate(vx, rw, p):
     """The rate the substep rule resolves (1/s): `dynamics_ref.local_rate`."""
-    return p[P_CS] / (p[P_M] * max(max(abs(rw), abs(vx)), p[P_VSMIN]))
+    slip_rate = p[P_CS] / (p[P_M] * max(max(abs(rw), abs(vx)), p[P_VSMIN]))
+    return max(slip_rate, _tyre_rate(vx, p) / TYRE_GAIN)
 
 
 @njit(inline="always", **_JIT)
@@ -286,7 +288,7 @@ def _step1(x, y, psi, vx, vy, r, w0, steer0, d_tgt, w_tgt, dt_s, p, e, n_fixed, 
     es = steer0 - d_tgt
     t_tr = 0.0
     if transient:
-        t_tr = min(0.5 * dt_s, TRANSIENT_TAUS * tau_d)
+        t_tr = min(dt_s / (n + 1), TRANSIENT_TAUS * tau_d)
     h_u = (dt_s - t_tr) / n
     n_tot = n + 1 if transient else n
     # the actuators' exponentials at the stage times, carried from substep to substep:

@@ -191,15 +191,20 @@ def local_rate(vx, rw, params: VehicleParams, xp: Any = np):
     by the exponential substep (`_etd_substep`): they do not shorten the substeps.
     """
     avx = xp.abs(vx)
-    return params.C_sigma / (params.m * xp.maximum(xp.maximum(xp.abs(rw), avx),
-                                                   params.v_slip_min))
+    slip_rate = params.C_sigma / (params.m * xp.maximum(xp.maximum(xp.abs(rw), avx),
+                                                        params.v_slip_min))
+    return xp.maximum(slip_rate, tyre_rate(vx, params, xp) / TYRE_GAIN)
 
 
 # --- the exponential substep for the stiff lateral/yaw modes ------------------------------------
 
-ETD_ON = 0.25
+TYRE_GAIN = 8.0
+"""Substep h <= TYRE_GAIN / `tyre_rate`: the exponential substep's linear part is the
+Jacobian at the substep start, and a tyre leaving a slide within a substep stiffens by up to
+the full `tyre_rate`; the explicit remainder stays stable only while h * tyre_rate is bounded."""
+ETD_ON = 0.7
 """h * `tyre_rate` below this: plain RK4 (the lateral/yaw modes are not stiff at this substep)."""
-ETD_FULL = 0.5
+ETD_FULL = 1.0
 """h * `tyre_rate` above this: the full lateral/yaw Jacobian goes into the exponential part; in
 between its weight rises smoothly (smoothstep), so a prediction is a smooth function of the
 state and parameters where the treatment changes."""
@@ -385,14 +390,15 @@ def _substep_schedule(dt_s: float, n: int, transient: bool, params: VehicleParam
     """(start, length) of the RK4 substeps over one step.
 
     After a steering command change the servo settles within a few `tau_delta` (1.3 ms): that
-    transient gets its own substep over the first min(6 tau_delta, dt/2) so the stages see
-    it, then `n` uniform substeps. The split point is continuous in tau_delta, so a fitted
-    tau_delta sees a continuous cost.
+    transient gets its own substep over the first min(6 tau_delta, dt/(n+1)) so the stages
+    see it, then `n` uniform substeps. The transient substep is no longer than the others (a
+    slow servo must not make a substep longer than the stiffness rule allows). The split point
+    is continuous in tau_delta, so a fitted tau_delta sees a continuous cost.
     """
     sched = []
     t0 = 0.0
     if transient:
-        t1 = min(0.5 * dt_s, _TRANSIENT_TAUS * float(np.max(params.tau_delta)))
+        t1 = min(dt_s / (n + 1), _TRANSIENT_TAUS * float(np.max(params.tau_delta)))
         h1 = t1 / _TRANSIENT_SUBSTEPS
         sched = [(k * h1, h1) for k in range(_TRANSIENT_SUBSTEPS)]
         t0 = t1
