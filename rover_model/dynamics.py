@@ -29,7 +29,8 @@ import numpy as np
 from . import dynamics_ref as _ref
 from .dynamics_ref import (  # noqa: F401  (the model's helpers, shared with the reference)
     TAU_KIN_S, _blend_peak_speed, _derivatives, actuator_targets, delayed_command,
-    kinematic_bicycle_step, kinematic_circle_radius, local_rate, observe_pose, substeps_for)
+    kinematic_bicycle_step, kinematic_circle_radius, local_rate, observe_pose, substeps_for,
+    tyre_rate)
 from .effects import NO_EFFECTS, Effects
 from .vehicle import VehicleParams
 

@@ -16,8 +16,10 @@ actuators (eq. 3.5) are linear with a constant target, so they are evaluated in 
 every RK4 stage time; `tau_delta = 1.3 ms` is then exact at any step, and with the steering slew
 limit effect the closed form is the piecewise ramp-then-exponential solution. The six body
 states (eq. 3.8 with the eq. 2.12 kinematics) use classical RK4 with substeps no longer than
-`H_MAX_S` and short enough for the local stiffness (slip stiffness grows as 1/(r*w), tyre
-stiffness as 1/vx). Below `v_kin_lo` the lateral velocity and yaw rate relax to the kinematic
+`H_MAX_S` and short enough for the slip stiffness (it grows as 1/(r*w)). The lateral/yaw tyre
+modes stiffen as 1/vx towards standstill; where a substep would not resolve them they go into
+the linear part of an exponential RK4 substep (`_substep`), so the substep count does not grow
+with them (only `TYRE_GAIN` bounds it, for a tyre leaving a slide within a substep). Below `v_kin_lo` the lateral velocity and yaw rate relax to the kinematic
 bicycle's values (the tyre slip angles are singular at standstill); between `v_kin_lo` and
 `v_kin_hi` the two are blended smoothly.
 

@@ -277,3 +277,24 @@ def test_vehicle_profile_errors_name_key(tmp_path):
         load_vehicle(f)
     with pytest.raises(ConfigError, match="available"):
         load_vehicle("no_such_rover")
+
+
+def test_low_speed_needs_few_substeps_and_matches_a_fine_step_run():
+    """Near standstill the lateral/yaw tyre modes of the DART car are stiff (rate up to
+    C_alpha / (m v)); the exponential substep takes them, so a stop-and-go run from rest needs
+    a handful of substeps per 50 ms step and stays on a run with 100 times shorter substeps."""
+    from rover_model.dynamics import simulate_grid, substeps_for, tyre_rate
+    p = load_vehicle("dart_jetracer")
+    assert 0.05 * tyre_rate(0.0, p) > 20          # what RK4 alone would have to resolve
+    assert substeps_for(0.05, 0.0, 0.0, p) <= 4
+    rng = np.random.default_rng(0)
+    n = 120
+    u = np.zeros((n, 2))
+    for k in range(0, n, 15):
+        u[k:k + 15] = [rng.uniform(-1, 1), rng.choice([0.0, 0.15, 0.4])]
+    x = np.zeros(8)
+    a = simulate_grid(x, u, 0.05, p)
+    b = simulate_grid(x, u, 0.05, p, n_substeps=400)
+    assert np.mean(np.abs(b[:, 3]) < 0.1) > 0.2    # the run spends time at walking pace
+    assert np.max(np.hypot(a[:, 0] - b[:, 0], a[:, 1] - b[:, 1])) < 2e-3
+    assert np.max(np.abs(a[:, 2] - b[:, 2])) < 2e-3

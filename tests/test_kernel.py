@@ -203,3 +203,35 @@ def test_per_vehicle_substep_counts_on_a_grid():
     for i in range(v):
         ref = R.simulate_grid(x0[i], u[i], 0.05, p, ALL, 0.0, None, int(ns[i]), True)
         np.testing.assert_allclose(g[i], ref, rtol=TOL, atol=TOL)
+
+
+def _phi_reference(m):
+    """e^M and phi_1..3(M) of a 2x2 M from one 8x8 matrix exponential (scipy)."""
+    import scipy.linalg
+    b = np.zeros((8, 8))
+    b[:2, :2] = m
+    b[:2, 2:4] = b[2:4, 4:6] = b[4:6, 6:8] = np.eye(2)
+    ex = scipy.linalg.expm(b)
+    return ex[:2, :2], ex[:2, 2:4], ex[:2, 4:6], ex[:2, 6:8]
+
+
+def test_exponential_substep_matrices_match_a_matrix_exponential():
+    from rover_common.mathns import FLOAT
+    rng = np.random.default_rng(9)
+    h = 0.02
+    for scale in (1e-3, 1.0, 30.0, 1e3, 1e5):
+        for _ in range(20):
+            lm = rng.normal(size=(2, 2)) * scale
+            lm -= np.eye(2) * np.abs(lm).sum()      # dissipative, as the tyre modes are
+            e, p1, p2, p3 = _phi_reference(h * lm)
+            eh, ph1, _, _ = _phi_reference(0.5 * h * lm)
+            want = [e, eh, 0.5 * h * ph1, h * (p1 - 3 * p2 + 4 * p3), h * (p2 - 2 * p3),
+                    h * (4 * p3 - p2)]
+            got = R._etd_matrices(tuple(lm.ravel()), h, FLOAT)
+            batched = R._etd_matrices(tuple(np.array([v, 0.0]) for v in lm.ravel()), h, np)
+            compiled = D._kernel()._etd_matrices(*lm.ravel(), h)
+            for w, g, b, c in zip(want, got, batched, compiled):
+                sc = np.abs(w).max()
+                np.testing.assert_allclose(np.reshape(g, (2, 2)), w, rtol=0, atol=1e-9 * sc)
+                np.testing.assert_allclose(np.array(b)[:, 0], np.ravel(g), rtol=1e-13, atol=0)
+                np.testing.assert_allclose(np.ravel(c), np.ravel(g), rtol=1e-13, atol=1e-300)
