@@ -217,6 +217,10 @@ def _labelled(args, params, t_all: float, pmap) -> int:
     return 0
 
 
+TIMING_TARGET_S = 20.0
+"""Wall time target of `--timing` (the 200 s log through the whole diagnosis, s)."""
+
+
 def _timing(args, params, pmap) -> int:
     from rover_common.jsonout import write_json
 
@@ -231,9 +235,13 @@ def _timing(args, params, pmap) -> int:
     el = time.perf_counter() - t0
     sel = [s_["effect"] for s_ in res["selected"]]
     print(f"200 s log at 50 Hz ({len(log.t)} rows), {len(res['candidates'])} candidates + forward selection: "
-          f"{el:.1f} s wall with {n_jobs(args.jobs)} worker process(es) (target <= 120 s); selected {'+'.join(sel) or 'none'} "
+          f"{el:.1f} s wall with {n_jobs(args.jobs)} worker process(es) ; selected {'+'.join(sel) or 'none'} "
           f"(true: latency {eff.delay_s:.3f} s, steering_offset {eff.offset_rad:.3f} rad)")
-    write_json(args, {"elapsed_s": el, "jobs": n_jobs(args.jobs), "rows": int(len(log.t)), "selected": sel,
+    from rover_common.progress import target_line, target_met
+    print(target_line("bench diagnose --timing wall time", el, TIMING_TARGET_S, "s",
+                      higher_is_better=False))
+    write_json(args, {"elapsed_s": el, "jobs": n_jobs(args.jobs), "target_s": TIMING_TARGET_S,
+                      "target_met": target_met(el, TIMING_TARGET_S, higher_is_better=False), "rows": int(len(log.t)), "selected": sel,
                       "true": {"delay_s": eff.delay_s, "offset_rad": eff.offset_rad},
                       "final": res["final"], "baseline": res["baseline"]})
     return 0

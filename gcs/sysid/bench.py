@@ -1,4 +1,4 @@
-"""`rover-gcs bench sysid`: identify a 200 s, 50 Hz synthetic log (target: within 30 s).
+"""`rover-gcs bench sysid`: identify a 200 s, 50 Hz synthetic log (target: within `TARGET_S`).
 
 The log comes from our model with known non-nominal parameters (`synthetic.TRUTH_OVERRIDES`)
 through mocap noise (variance 1e-3), 1 % outliers, packet loss with stale frames and
@@ -17,6 +17,10 @@ from . import core
 from .preprocess import prepare_arrays
 from .synthetic import TRUTH_OVERRIDES, make_log
 from rover_common.cli import finite_float, int_range
+from rover_common.progress import target_line, target_met
+
+TARGET_S = 5.0
+"""Wall time target of the default run (200 s of 50 Hz data, s)."""
 
 
 def add_arguments(p) -> None:
@@ -53,10 +57,12 @@ def run(args) -> int:
     print(f"fit rmse_xy {res.metrics['rmse_xy'] * 100:.2f} cm (noise floor "
           f"{np.hypot(*prep.noise_std[:2]) * 100:.2f} cm); K_delta error "
           f"{rows['K_delta']['err_pct']:.2f} %; parameters with stderr < 10 % within 3 se: {honest}")
-    print(f"elapsed {elapsed:.1f} s (target 30 s) for {prep.duration_s:.0f} s of data")
+    print(f"elapsed {elapsed:.1f} s for {prep.duration_s:.0f} s of data")
+    print(target_line("bench sysid wall time", elapsed, TARGET_S, "s", higher_is_better=False))
     from rover_common.jsonout import write_json
     write_json(args, {"elapsed_s": elapsed, "duration_s": args.duration, "rate_hz": args.rate,
                       "params": rows, "rmse_xy": res.metrics["rmse_xy"],
                       "k_delta_err_pct": rows["K_delta"]["err_pct"], "stderr_honest": honest,
-                      "preprocessing": prep.counts, "nfev": res.nfev})
+                      "preprocessing": prep.counts, "nfev": res.nfev, "target_s": TARGET_S,
+                      "target_met": target_met(elapsed, TARGET_S, higher_is_better=False)})
     return 0
