@@ -38,8 +38,9 @@ STIFF_GAIN = 1.0
 TRANSIENT_RAD = 1e-6
 TRANSIENT_TAUS = 6.0
 TYRE_GAIN = 8.0
-ETD_ON = 0.7
-ETD_FULL = 1.0
+ETD_COST = 2.5
+ETD_ON = 1.0
+ETD_FULL = 1.5
 JAC_REL = 1e-7
 TAYLOR_TERMS = 11
 _INV_FACT = np.array([1.0 / math.factorial(k + 3) for k in range(TAYLOR_TERMS + 1)])
@@ -131,10 +132,13 @@ def _deriv(psi, vx, vy, r, w, steer, cd, sd, p, fmax):
 
 
 @njit(inline="always", **_JIT)
-def _local_rate(vx, rw, p):
+def _local_rate(vx, rw, p, h_max):
     """The rate the substep rule resolves (1/s): `dynamics_ref.local_rate`."""
     slip_rate = p[P_CS] / (p[P_M] * max(max(abs(rw), abs(vx)), p[P_VSMIN]))
-    return max(slip_rate, _tyre_rate(vx, p) / TYRE_GAIN)
+    tyre = _tyre_rate(vx, p)
+    etd = max(slip_rate, tyre / TYRE_GAIN)
+    rk4 = max(slip_rate, tyre)
+    return rk4 if rk4 <= ETD_COST * max(etd, 1.0 / h_max) else etd
 
 
 @njit(inline="always", **_JIT)
@@ -261,7 +265,7 @@ def _etd_substep(psi, vx, vy, r, h, sig, w1, st1, c1, s1, w2, st2, c2, s2, w4, s
 @njit(**_JIT)
 def n_substeps(dt_s, vx, rw, p, h_max):
     """Uniform RK4 substeps over `dt_s` for one vehicle (`dynamics_ref._n_substeps`)."""
-    h = min(h_max, STIFF_GAIN / _local_rate(vx, rw, p))
+    h = min(h_max, STIFF_GAIN / _local_rate(vx, rw, p, h_max))
     return max(1, int(math.ceil(dt_s / h - 1e-9)))
 
 

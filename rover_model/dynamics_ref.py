@@ -186,16 +186,19 @@ def tyre_rate(vx, params: VehicleParams, xp: Any = np):
 
 def local_rate(vx, rw, params: VehicleParams, xp: Any = np):
     """Largest local rate (1/s) the substep rule resolves, at forward speed vx and wheel rim
-    speed rw: the slip stiffness C_sigma / (m max(|rw|, |vx|, v_slip_min)).
-
-    The stiff lateral/yaw tyre modes (rate `tyre_rate`, up to C_alpha / (m v) near
-    standstill) and the relaxation to the kinematic bicycle (1 / TAU_KIN_S) are integrated
-    by the exponential substep (`_etd_substep`): they do not shorten the substeps.
+    speed rw: the slip stiffness C_sigma / (m max(|rw|, |vx|, v_slip_min)) and the tyre
+    modes' `tyre_rate`, or, where resolving the tyre modes would take more than ETD_COST times
+    the substeps, only `tyre_rate` / TYRE_GAIN: the exponential substep (`_substep`) then
+    takes the stiff lateral/yaw modes (and the relaxation to the kinematic bicycle) exactly.
     """
     avx = xp.abs(vx)
     slip_rate = params.C_sigma / (params.m * xp.maximum(xp.maximum(xp.abs(rw), avx),
                                                         params.v_slip_min))
-    return xp.maximum(slip_rate, tyre_rate(vx, params, xp) / TYRE_GAIN)
+    tyre = tyre_rate(vx, params, xp)
+    etd = xp.maximum(slip_rate, tyre / TYRE_GAIN)
+    # RK4 resolving the tyre modes where that costs less than the exponential substeps
+    rk4 = xp.maximum(slip_rate, tyre)
+    return xp.where(rk4 <= ETD_COST * xp.maximum(etd, 1.0 / H_MAX_S), rk4, etd)
 
 
 # --- the exponential substep for the stiff lateral/yaw modes ------------------------------------
@@ -204,9 +207,13 @@ TYRE_GAIN = 8.0
 """Substep h <= TYRE_GAIN / `tyre_rate`: the exponential substep's linear part is the
 Jacobian at the substep start, and a tyre leaving a slide within a substep stiffens by up to
 the full `tyre_rate`; the explicit remainder stays stable only while h * tyre_rate is bounded."""
-ETD_ON = 0.7
-"""h * `tyre_rate` below this: plain RK4 (the lateral/yaw modes are not stiff at this substep)."""
-ETD_FULL = 1.0
+ETD_COST = 2.5
+"""An exponential substep costs about this many RK4 substeps (two more derivative calls and
+the 2x2 matrix functions)."""
+ETD_ON = 1.0
+"""h * `tyre_rate` below this: plain RK4 (the lateral/yaw modes are not stiff at this substep;
+where the substep rule resolves the tyre modes it is below 1)."""
+ETD_FULL = 1.5
 """h * `tyre_rate` above this: the full lateral/yaw Jacobian goes into the exponential part; in
 between its weight rises smoothly (smoothstep), so a prediction is a smooth function of the
 state and parameters where the treatment changes."""
