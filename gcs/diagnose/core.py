@@ -56,7 +56,7 @@ from __future__ import annotations
 import math
 import time
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Callable, Iterable, Optional
 
 import numpy as np
@@ -89,6 +89,37 @@ def removed_xy(ref: "Score", new: "Score") -> float:
 
 def min_removed(floor: float) -> float:
     return max(MIN_REMOVED_M, MIN_REMOVED_FLOOR_FRAC * (floor if np.isfinite(floor) else 0.0))
+
+
+PROXY_RATIO = 0.5
+"""An effect (alone, or as an addition to those selected) counts as a cause of the gap only if
+the held-out error it removes, sqrt(MSE_before - MSE_after), is at least this multiple of the
+model-attributable gap it leaves (`gap_xy` after): it removes at least a fifth of the squared
+gap in front of it. The cause of a gap removes most of it (a withheld effect, alone or as the
+second of a pair, leaves a gap at the noise floor), so it passes with a wide margin. An effect
+that removes a sliver of a large gap the catalogue cannot explain is a proxy: its fitted form
+correlates with part of a structure it does not describe (a forward 'marker offset' of several
+centimetres standing in for a tyre or drivetrain the model lacks), its parameter is no
+estimate, and the rest of the gap is reported as unexplained instead."""
+
+
+def explains(ref: "Score", new: "Score", floor: float) -> bool:
+    """`new` removes enough of `ref`'s gap to count as its cause (`PROXY_RATIO`)."""
+    return removed_xy(ref, new) >= PROXY_RATIO * new.gap_xy(floor)
+
+
+NOTHING_LEFT_FLOOR_FRAC = 0.75
+"""Nothing is left to explain when the model-attributable gap is below max(`min_removed`,
+this share of the k-step noise floor): the held-out error is then within 25 % of what a
+perfect model shows under the log's noise."""
+UNEXPLAINED_PCT = 50.0
+"""Below this shrink of the model-attributable gap (and with a gap above 'nothing left'), the
+sentences say how much of the gap no catalogue effect explains, and where it lies."""
+
+
+def nothing_left(gap_xy: float, floor: float) -> bool:
+    f = floor if np.isfinite(floor) else 0.0
+    return gap_xy <= max(min_removed(floor), NOTHING_LEFT_FLOOR_FRAC * f)
 
 
 MAX_EFFECTS = 3
@@ -135,6 +166,27 @@ class Options:
     seed: int = 0
     effects: tuple = tuple(EFFECT_INTERNAL)
     burn_s: float = 1.0
+    fixed: dict = field(default_factory=dict)
+    """Effects held in the model (internal names, `EFFECT_INTERNAL`; `fixed_internal` converts
+    the contract's): the nominal model is the profile with these, and the diagnosis looks for
+    what is left beyond them."""
+
+
+def fixed_internal(effects: dict[str, dict[str, float]]) -> dict[str, float]:
+    """{effect: {contract parameter: value}} -> internal values (`EFFECT_INTERNAL`; the
+    parameters correspond in order, an `inv_` one is the reciprocal, 0 = off = infinity)."""
+    out = {}
+    for eff, params in effects.items():
+        for p_int, p_con in zip(EFFECT_INTERNAL[eff], _CONTRACT[eff]):
+            v = float(params.get(p_con, 0.0))
+            out[p_int] = (1.0 / v if v > 0 else 0.0) if p_int.startswith("inv_") else v
+    return out
+
+
+def fixed_contract(fixed: dict[str, float]) -> dict[str, dict[str, float]]:
+    """Internal values of whole effects -> {effect: contract parameters}."""
+    return {eff: to_contract(eff, {k: fixed[k] for k in names})
+            for eff, names in EFFECT_INTERNAL.items() if all(k in fixed for k in names)}
 
 
 def _profile_grid(effect: str, base: VehicleParams) -> list[dict[str, float]]:
@@ -421,30 +473,63 @@ def _shrink(ref: float, new: float) -> float:
 # --- where ---------------------------------------------------------------------------------
 
 def _window_features(g_list: list[GridLog], wins: list[F.Windows], base: VehicleParams) -> dict:
+    """Per held-out window: the regime variables (`REGIME_UNITS`), means over the window (the
+    steering and throttle rates: largest step change per second)."""
     s_span = max(base.steer_max - base.steer_trim, base.steer_trim - base.steer_min)
     t_span = base.throttle_max - base.throttle_trim
-    feats: dict[str, list] = {k: [] for k in ("abs_steer", "steer_rate", "throttle", "throttle_change",
-                                              "speed", "lat_acc", "t_start")}
+    feats: dict[str, list] = {k: [] for k in REGIME_UNITS}
     for w in wins:
         g = w.g
-        idx = w.starts[:, None] + np.arange(w.k_steps + 1)[None, :]
-        us = (g.u[np.minimum(idx, len(g) - 1), 0] - base.steer_trim) / s_span
-        ut = (g.u[np.minimum(idx, len(g) - 1), 1] - base.throttle_trim) / t_span
-        est = g.est[np.minimum(idx, len(g) - 1)]
-        feats["abs_steer"].append(np.nanmean(np.abs(us), axis=1))
-        feats["steer_rate"].append(np.nanmax(np.abs(np.diff(us, axis=1)), axis=1) / g.dt)
-        feats["throttle"].append(np.nanmean(ut, axis=1))
-        feats["throttle_change"].append(np.nanmax(np.abs(np.diff(ut, axis=1)), axis=1) / g.dt)
-        feats["speed"].append(np.nanmean(np.abs(est[..., 3]), axis=1))
-        feats["lat_acc"].append(np.nanmean(np.abs(est[..., 3] * est[..., 5]), axis=1))
+        idx = np.minimum(w.starts[:, None] + np.arange(w.k_steps + 1)[None, :], len(g) - 1)
+        us = (g.u[idx, 0] - base.steer_trim) / s_span
+        ut = (g.u[idx, 1] - base.throttle_trim) / t_span
+        est = g.est[idx]
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)   # a window without data-derived states
+            feats["abs_steer"].append(np.nanmean(np.abs(us), axis=1))
+            feats["steer_rate"].append(np.nanmax(np.abs(np.diff(us, axis=1)), axis=1) / g.dt)
+            feats["throttle"].append(np.nanmean(ut, axis=1))
+            feats["throttle_change"].append(np.nanmax(np.abs(np.diff(ut, axis=1)), axis=1) / g.dt)
+            feats["speed"].append(np.nanmean(np.abs(est[..., 3]), axis=1))
+            feats["lat_acc"].append(np.nanmean(np.abs(est[..., 3] * est[..., 5]), axis=1))
+            feats["yaw_rate"].append(np.nanmean(np.abs(est[..., 5]), axis=1))
+            feats["slip"].append(np.nanmean(np.abs(_slip_proxy(est[..., 3], est[..., 4])), axis=1))
         feats["t_start"].append(g.t[w.starts])
     return {k: np.concatenate(v) for k, v in feats.items()}
+
+
+SLIP_MIN_SPEED = 0.3
+"""Below this |vx| (m/s) the slip proxy is 0: the side-slip angle of a slow car is mostly the
+noise of the data-derived velocities."""
+
+
+def _slip_proxy(vx: np.ndarray, vy: np.ndarray) -> np.ndarray:
+    """Body side-slip angle atan(vy/|vx|) (rad) of the measured point, 0 below `SLIP_MIN_SPEED`."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(np.abs(vx) >= SLIP_MIN_SPEED, np.arctan2(vy, np.abs(vx)), 0.0)
+
+
+REGIME_UNITS = {
+    "abs_steer": "of full scale", "steer_rate": "full scale/s", "throttle": "of full scale",
+    "throttle_change": "full scale/s", "speed": "m/s", "lat_acc": "m/s^2", "yaw_rate": "rad/s",
+    "slip": "rad", "t_start": "s",
+}
+"""The regime variables of `where` and their units (steering and throttle relative to the
+profile's trim-to-limit span)."""
+REGIME_NAMES = {
+    "abs_steer": "|steering|", "steer_rate": "steering rate", "throttle": "throttle",
+    "throttle_change": "throttle rate", "speed": "speed", "lat_acc": "lateral acceleration",
+    "yaw_rate": "|yaw rate|", "slip": "side slip", "t_start": "time in run",
+}
+REGIME_BINS = 4
+"""Quantile bins per regime variable in `where`'s `by_regime_bins`."""
 
 
 REGIME_PHRASES = {
     "abs_steer": "at large |steering|", "steer_rate": "during steering transients",
     "throttle": "at high throttle", "throttle_change": "during throttle changes",
     "speed": "at high speed", "lat_acc": "at high lateral acceleration",
+    "yaw_rate": "at high yaw rate", "slip": "at large side slip",
     "t_start": "in the last third of the run",
 }
 REGIME_LABELS = {
@@ -454,6 +539,8 @@ REGIME_LABELS = {
     "throttle_change": ("throttle changes", "steady throttle"),
     "speed": ("high speed", "low speed"),
     "lat_acc": ("high lateral acceleration", "low lateral acceleration"),
+    "yaw_rate": ("high yaw rate", "low yaw rate"),
+    "slip": ("large side slip", "small side slip"),
     "t_start": ("late in the run", "early in the run"),
 }
 
@@ -511,7 +598,62 @@ def where(sc: Score, wins: list[F.Windows], base: VehicleParams, n_time_bins: in
         if m.any():
             by_time.append({"t0": float(a), "t1": float(b),
                             "rmse_xy": float(math.sqrt(sc.sse_xy[m].sum() / max(sc.count[m].sum(), 1)))})
-    return {"by_channel": by_channel, "by_regime": regimes, "by_time": by_time, "by_horizon": by_horizon}
+    w_lon = np.sum(np.where(ok, e_lon ** 2, 0.0), axis=1)
+    w_lat = np.sum(np.where(ok, e_lat ** 2, 0.0), axis=1)
+    bins = regime_bins(feats, sc.sse_xy, sc.count, w_lat / np.maximum(w_lon + w_lat, 1e-30))
+    return {"by_channel": by_channel, "by_regime": regimes, "by_time": by_time, "by_horizon": by_horizon,
+            "by_regime_bins": bins, "channel_ranking": _channel_ranking(by_channel)}
+
+
+def _channel_ranking(ch: dict) -> list[dict]:
+    """The body-frame position channels, largest share of the squared xy error first."""
+    rows = [{"channel": "lateral", "rmse_m": ch["lateral_m"], "share": ch["lateral_share"]},
+            {"channel": "longitudinal", "rmse_m": ch["longitudinal_m"], "share": ch["longitudinal_share"]}]
+    return sorted(rows, key=lambda r: -r["share"])
+
+
+def regime_bins(feats: dict, sse: np.ndarray, count: np.ndarray, lat_share: np.ndarray,
+                n_bins: int = REGIME_BINS) -> list[dict]:
+    """The held-out gap by regime: each variable of `feats` ((S,) per window) cut at its
+    quantiles into `n_bins` bins; per bin its range, share of the squared error against share
+    of the time, rmse_xy and the lateral share of its error. Variables ranked by `eta2`, the
+    share of the variance of the windows' mean squared error that the bins explain (the
+    correlation ratio: 1 = the error is a function of the bin, 0 = the same everywhere)."""
+    total_sse, total_n = float(sse.sum()), float(count.sum())
+    if total_n <= 0 or total_sse <= 0:
+        return []
+    mse = sse / np.maximum(count, 1)
+    mbar = total_sse / total_n
+    ss_tot = float(np.sum(count * (mse - mbar) ** 2))
+    out = []
+    for name, vals in feats.items():
+        fin = np.isfinite(vals) & (count > 0)
+        if fin.sum() < 2 * n_bins or np.nanstd(vals[fin]) < 1e-9:
+            continue
+        edges = np.unique(np.percentile(vals[fin], np.linspace(0, 100, n_bins + 1)))
+        if edges.size < 3:
+            continue
+        b = np.clip(np.searchsorted(edges[1:-1], vals, side="right"), 0, edges.size - 2)
+        rows, ss_b = [], 0.0
+        for i in range(edges.size - 1):
+            m = fin & (b == i)
+            if not m.any():
+                continue
+            n_i, s_i = float(count[m].sum()), float(sse[m].sum())
+            ss_b += n_i * (s_i / max(n_i, 1) - mbar) ** 2
+            ts = n_i / total_n
+            rows.append({"lo": float(edges[i]), "hi": float(edges[i + 1]), "windows": int(m.sum()),
+                         "time_share": ts, "share": s_i / total_sse,
+                         "ratio": (s_i / total_sse) / max(ts, 1e-12),
+                         "rmse_xy": math.sqrt(s_i / max(n_i, 1)),
+                         "lateral_share": float(np.average(lat_share[m], weights=np.maximum(sse[m], 1e-30)))})
+        if len(rows) < 2:
+            continue
+        worst = max(range(len(rows)), key=lambda i: rows[i]["ratio"])
+        out.append({"variable": name, "name": REGIME_NAMES[name], "unit": REGIME_UNITS[name],
+                    "eta2": ss_b / ss_tot if ss_tot > 0 else 0.0, "worst": worst, "bins": rows})
+    out.sort(key=lambda r: -r["eta2"])
+    return out
 
 
 def residual_correlation(base: VehicleParams, values: dict, g: GridLog, blocks, horizon_s: float = 0.5,
@@ -561,7 +703,78 @@ def residual_correlation(base: VehicleParams, values: dict, g: GridLog, blocks, 
                                              "peak_lag_s": float(lags[j] * g.dt), "peak": float(cc[j]),
                                              "significant": bool(abs(cc[j]) > band)})
     del t_end, contiguous
+    out.update(state_correlation(chans, state_features(base, g, w.starts), w.k_steps))
     return out
+
+
+STATE_FEATURES = {
+    "speed": "speed vx (m/s)", "lon_acc": "longitudinal acceleration (m/s^2)",
+    "yaw_rate": "yaw rate (rad/s)", "abs_yaw_rate": "|yaw rate| (rad/s)",
+    "lat_acc": "lateral acceleration vx*r (m/s^2)", "abs_lat_acc": "|lateral acceleration| (m/s^2)",
+    "steer": "steering (of full scale)", "abs_steer": "|steering| (of full scale)",
+    "steer_rate": "steering rate (full scale/s)", "throttle": "throttle (of full scale)",
+    "throttle_rate": "throttle rate (full scale/s)", "slip": "side slip atan(vy/|vx|) (rad)",
+    "abs_slip": "|side slip| (rad)",
+}
+"""Candidate state features the residual is correlated with: signed and, where the sign of a
+turn flips the sign of its effect on one channel but not on another, also in magnitude."""
+
+
+def state_features(base: VehicleParams, g: GridLog, idx: np.ndarray) -> dict[str, np.ndarray]:
+    """`STATE_FEATURES` at grid indices `idx`: data-derived states, commands relative to the
+    profile's trim-to-limit span, rates by central differences (per s)."""
+    s_span = max(base.steer_max - base.steer_trim, base.steer_trim - base.steer_min)
+    t_span = base.throttle_max - base.throttle_trim
+    us = (g.u[:, 0] - base.steer_trim) / s_span
+    ut = (g.u[:, 1] - base.throttle_trim) / t_span
+    vx, vy, r = g.est[:, 3], g.est[:, 4], g.est[:, 5]
+    slip = _slip_proxy(vx, vy)
+    lat = vx * r
+    full = {"speed": vx, "lon_acc": np.gradient(vx, g.dt) if len(g) > 1 else np.zeros_like(vx),
+            "yaw_rate": r, "abs_yaw_rate": np.abs(r), "lat_acc": lat, "abs_lat_acc": np.abs(lat),
+            "steer": us, "abs_steer": np.abs(us),
+            "steer_rate": np.gradient(us, g.dt) if len(g) > 1 else np.zeros_like(us),
+            "throttle": ut, "throttle_rate": np.gradient(ut, g.dt) if len(g) > 1 else np.zeros_like(ut),
+            "slip": slip, "abs_slip": np.abs(slip)}
+    return {k: np.asarray(v, float)[idx] for k, v in full.items()}
+
+
+def state_correlation(chans: dict[str, np.ndarray], feats: dict[str, np.ndarray], k_steps: int) -> dict:
+    """Pearson r of each residual channel with each state feature (`state_correlation`, largest
+    |r| first) and the adjusted R^2 of a linear fit of each channel on all of them together
+    (`state_r2`): how much of the residual is a function of the state the model lacks.
+
+    The residuals of windows that start within one horizon of each other share their errors,
+    so the significance band counts N / k_steps independent samples (`state_band`)."""
+    names = list(feats)
+    X = np.stack([feats[k] for k in names], axis=1)
+    rows, r2 = [], {}
+    for cname, e in chans.items():
+        ok = np.isfinite(e) & np.isfinite(X).all(axis=1)
+        n = int(ok.sum())
+        if n < 30:
+            continue
+        ez = e[ok] - e[ok].mean()
+        sd_e = float(np.sqrt(np.mean(ez ** 2)))
+        Xo = X[ok] - X[ok].mean(axis=0)
+        sd_x = np.sqrt(np.mean(Xo ** 2, axis=0))
+        for j, k in enumerate(names):
+            if sd_e <= 0 or sd_x[j] <= 1e-12:
+                continue
+            rows.append({"residual": cname, "feature": k, "r": float(np.mean(ez * Xo[:, j]) / (sd_e * sd_x[j]))})
+        use = sd_x > 1e-12
+        p = int(use.sum())
+        if sd_e > 0 and p and n > p + 2:
+            coef, *_ = np.linalg.lstsq(Xo[:, use], ez, rcond=None)
+            res = ez - Xo[:, use] @ coef
+            raw = 1.0 - float(np.sum(res ** 2) / np.sum(ez ** 2))
+            r2[cname] = max(0.0, 1.0 - (1.0 - raw) * (n - 1) / (n - p - 1))
+    n_all = max(int(np.isfinite(X).all(axis=1).sum()), 1)
+    band = 1.96 / math.sqrt(max(n_all / max(k_steps, 1), 3.0))
+    for row in rows:
+        row["significant"] = bool(abs(row["r"]) > band)
+    rows.sort(key=lambda row: -abs(row["r"]))
+    return {"state_correlation": rows, "state_r2": r2, "state_band": band}
 
 
 # --- which / how far -------------------------------------------------------------------------
@@ -576,9 +789,16 @@ class Candidate:
 
 
 def _fit_with(base, ident_wins, start_values, effect_names: tuple[str, ...], nfev: int) -> F.FitResult:
+    """Fit the nominal parameters and `effect_names`; the other effect parameters of
+    `start_values` (`Options.fixed`) are held at their values."""
     internal = [p for e in effect_names for p in EFFECT_INTERNAL[e]]
     specs = F.nominal_specs(base, SYSID_PARAMS) + F.effect_specs(base, internal)
-    return F.fit(base, specs, ident_wins, start_values, max_nfev=nfev)
+    held = {k: float(v) for k, v in start_values.items()
+            if k in _INTERNAL_NAMES and k not in internal}
+    return F.fit(base, specs, ident_wins, start_values, fixed=held or None, max_nfev=nfev)
+
+
+_INTERNAL_NAMES = frozenset(k for names in EFFECT_INTERNAL.values() for k in names)
 
 
 def _burn_windows(base, values: dict, fw: F.Windows, nb: int) -> list[F.Windows]:
@@ -675,6 +895,8 @@ class _Ctx:
     cands: dict
     base_sc: "Score"
     pmap: PMap
+    refused: list = field(default_factory=list)
+    """Significant additions refused as proxies (`PROXY_RATIO`), `_refusal` entries."""
 
 
 @dataclass
@@ -706,7 +928,7 @@ def _second_path(ctx: _Ctx, path: Optional[_Path], c: dict, out_cands: list[dict
     p_ref, p_nom = boot(ref), boot(ctx.base_sc)
     p_each = [boot(ctx.cands[e].score) for e in b_path.effects]
     ok_b = (b_path.score.rmse_xy < ref.rmse_xy and removed_xy(ref, b_path.score) >= ctx.need
-            and max([p_ref, p_nom] + p_each) < ALPHA)
+            and explains(ref, b_path.score, ctx.floor) and max([p_ref, p_nom] + p_each) < ALPHA)
     ctx.say(f"{label} {'+'.join(b_path.effects)}: held-out {b_path.score.rmse_xy * 100:.2f} cm against "
             f"{ref.rmse_xy * 100:.2f} cm (p={p_ref:.4f}; vs nominal p={p_nom:.4f}; vs each single "
             + ", ".join(f"{q:.4f}" for q in p_each) + (") : taken" if ok_b else ") : not taken"))
@@ -714,6 +936,13 @@ def _second_path(ctx: _Ctx, path: Optional[_Path], c: dict, out_cands: list[dict
         return path
     b_path.selected[0]["p_value"] = p_nom
     return _forward(ctx, b_path, out_cands, MAX_EFFECTS)
+
+
+def _refusal(eff: str, on_top_of: tuple, ref: "Score", new: "Score", floor: float, p: float) -> dict:
+    """The `refused` entry of an effect that passes significance but not `explains`."""
+    return {"effect": eff, "on_top_of": list(on_top_of), "removed_xy": removed_xy(ref, new),
+            "gap_before_xy": ref.gap_xy(floor), "gap_left_xy": new.gap_xy(floor),
+            "shrink_pct": _shrink(ref.gap_xy(floor), new.gap_xy(floor)), "p_value": p}
 
 
 def _refresh(selected: list[dict], fr: F.FitResult) -> None:
@@ -764,6 +993,11 @@ def _forward(ctx: _Ctx, path: _Path, out_cands: list[dict], max_effects: int) ->
         relevant = [t for t in trials if t[4] >= MIN_SHRINK_PCT and removed_xy(cur_sc, t[2]) >= ctx.need]
         ok = [t for t in relevant if t[3] < ALPHA / len(relevant)]
         say("  " + ", ".join(f"{t[0]}: {t[4]:.1f} % p={t[3]:.4f}" for t in trials))
+        for t in [t for t in ok if not explains(cur_sc, t[2], ctx.floor)]:
+            ctx.refused.append(_refusal(t[0], cur_effects, cur_sc, t[2], ctx.floor, t[3]))
+            say(f"  {t[0]}: removes {removed_xy(cur_sc, t[2]) * 100:.2f} cm, leaves {t[2].gap_xy(ctx.floor) * 100:.2f} cm: "
+                f"a proxy, not added")
+        ok = [t for t in ok if explains(cur_sc, t[2], ctx.floor)]
         if not ok:
             break
         eff, fr, sc, p, sh_rel = max(ok, key=lambda t: t[4])
@@ -776,7 +1010,8 @@ def _forward(ctx: _Ctx, path: _Path, out_cands: list[dict], max_effects: int) ->
         if csc.rmse_xy < cur_sc.rmse_xy:
             p_c, _, _ = bootstrap_shrink(csc, sc, ctx.boot_block, ctx.rng)
             sh_c = _shrink(csc.rmse_xy, sc.rmse_xy)
-            if not (sh_c >= MIN_SHRINK_PCT and removed_xy(csc, sc) >= ctx.need and p_c < ALPHA / len(relevant)):
+            if not (sh_c >= MIN_SHRINK_PCT and removed_xy(csc, sc) >= ctx.need and p_c < ALPHA / len(relevant)
+                    and explains(csc, sc, ctx.floor)):
                 say(f"  {eff}: {'+'.join(cur_effects)} refitted from its fit without it scores "
                     f"{csc.rmse_xy * 100:.2f} cm (it adds {sh_c:.1f} %, p={p_c:.4f}); stop")
                 cur_vals, cur_sc = cfr.values, csc
@@ -835,13 +1070,14 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
     boot_block = max(1, int(round(opts.horizon_s / stride)), int(ew.starts.size // 12))
     say(f"nominal fit on {fw.starts.size} windows of {opts.fit_horizon_s:g} s; "
         f"{ew.starts.size} held-out windows")
-    warm = _fit_with(base, fwins, {}, (), opts.effect_nfev)   # warm start, from the data-derived states
+    fixed = dict(opts.fixed)
+    warm = _fit_with(base, fwins, fixed, (), opts.effect_nfev)   # warm start, from the data-derived states
     nom, _ = _fit_burn(base, fw, nb, warm.values, (), opts.effect_nfev, passes=NOMINAL_BURN_PASSES)
-    nom_vals = {k: nom.values[k] for k in SYSID_PARAMS}
+    nom_vals = {**{k: nom.values[k] for k in SYSID_PARAMS}, **fixed}
     nom_w = _burn_windows(base, nom_vals, fw, nb)
     # each scored with its own burn-in states: the burn-in passes must not end worse than
     # their warm start (their start-state correction is linearised)
-    warm_vals = {k: warm.values[k] for k in SYSID_PARAMS}
+    warm_vals = {**{k: warm.values[k] for k in SYSID_PARAMS}, **fixed}
     warm_w = _burn_windows(base, warm_vals, fw, nb)
     if F.cost_of(base, [warm_vals], warm_w)[0] < F.cost_of(base, [nom_vals], nom_w)[0]:
         say("nominal fit: the burn-in passes ended worse than their warm start; keeping the warm start")
@@ -867,11 +1103,12 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
     where_base["residual_correlation"] = residual_correlation(base, nom_vals, g_ho, held_blocks)
     # candidates
     prof_vals = {k: float(getattr(base, k)) for k in SYSID_PARAMS}
+    prof_start = {**prof_vals, **fixed}
     base_starts = [(nom_vals, nom_w)]
     if abs(math.log(max(nom_vals["tau_delta"], 1e-9) / base.tau_delta)) > math.log(2.0):
         base_starts.append(({**nom_vals, "tau_delta": float(base.tau_delta)}, nom_w))
     if max(abs(math.log(max(nom_vals[k], 1e-12) / prof_vals[k])) for k in SYSID_PARAMS if k != "tau_delta") > math.log(1.5):
-        base_starts.append((prof_vals, _burn_windows(base, prof_vals, fw, nb)))
+        base_starts.append((prof_start, _burn_windows(base, prof_start, fw, nb)))
     cands: dict[str, Candidate] = {}
     n_c = len(opts.effects)
     rank_w = _thin(fw, SCREEN_WINDOWS)   # ranks the warm starts (a burn-in per grid point)
@@ -903,9 +1140,11 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
     # reaches MIN_SHRINK_PCT (the others cannot be selected anyway)
     need = min_removed(floor)
     contenders = [c for c in out_cands if c["shrink_raw_pct"] >= MIN_SHRINK_PCT and c["removed_xy"] >= need]
+    refused = []
     for c in contenders:
         c["material"] = _on(c["effect"], cands[c["effect"]].values, base)
-        c["significant"] = bool(c["p_value"] < ALPHA / len(contenders) and c["material"])
+        c["explains"] = explains(base_sc, cands[c["effect"]].score, floor)
+        c["significant"] = bool(c["p_value"] < ALPHA / len(contenders) and c["material"] and c["explains"])
     # refine the leading significant candidates (a capped fit may not have converged, and an
     # unconverged effect invites a compensating second one), then rank again
     lead = sorted([c for c in out_cands if c["significant"]], key=lambda c: -c["shrink_pct"])[:REFINE_TOP]
@@ -923,12 +1162,18 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
                       "shrink_raw_pct": _shrink(base_sc.rmse_xy, sc.rmse_xy), "shrink_raw_ci90_pct": [lo, hi],
                       "removed_xy": removed_xy(base_sc, sc),
                       "p_value": p, "nominal": {k: fr.values[k] for k in SYSID_PARAMS}, "refined": True})
-            c["significant"] = bool(c["significant"] and p < ALPHA)
+            c["explains"] = explains(base_sc, sc, floor)
+            c["significant"] = bool(c["significant"] and p < ALPHA and c["explains"])
             say(f"refined {eff}: held-out {sc.rmse_xy * 100:.2f} cm, shrink {c['shrink_pct']:.1f} %")
     out_cands.sort(key=lambda c: -c["shrink_pct"])
+    for c in contenders:
+        if c["material"] and not c["explains"] and c["p_value"] < ALPHA / len(contenders):
+            refused.append(_refusal(c["effect"], (), base_sc, cands[c["effect"]].score, floor, c["p_value"]))
+            say(f"{c['effect']}: removes {c['removed_xy'] * 100:.2f} cm of a {base_sc.gap_xy(floor) * 100:.2f} cm "
+                f"gap, leaving {c['gap_xy'] * 100:.2f} cm: a proxy, not a cause (PROXY_RATIO {PROXY_RATIO:g})")
     say("significant: " + (", ".join(c["effect"] for c in out_cands if c["significant"]) or "none"))
     # greedy forward selection, from the best significant single effect
-    ctx = _Ctx(base, fw, nb, ewins, opts, floor, need, boot_block, rng, say, cands, base_sc, pmap)
+    ctx = _Ctx(base, fw, nb, ewins, opts, floor, need, boot_block, rng, say, cands, base_sc, pmap, refused)
     sig_first = [c for c in out_cands if c["significant"]]
     path = _start(ctx, sig_first[0], base_sc) if sig_first else None
     if path is not None:
@@ -979,6 +1224,8 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
             selected[-1]["shrink_pct"] = _shrink(base_sc.gap_xy(floor), psc.gap_xy(floor))
     final_sc = cur_sc
     where_final = where(final_sc, ewins, base) if selected else None
+    if where_final is not None:
+        where_final["residual_correlation"] = residual_correlation(base, cur_vals, g_ho, held_blocks)
     result = {
         "baseline": {"rmse_xy": base_sc.rmse_xy, "rmse_yaw": base_sc.rmse_yaw, "horizon_s": opts.horizon_s,
                      "free_run_10s": free_rmse(nom_vals), "noise_floor_xy": pose_floor,
@@ -996,6 +1243,9 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
                   "effects": list(cur_effects), "free_run_10s": free_rmse(cur_vals),
                   "params": {k: float(v) for k, v in cur_vals.items()}},
         "where_final": where_final,
+        "refused": ctx.refused,
+        "unexplained": unexplained(base_sc.gap_xy(floor), final_sc, floor, where_final or where_base),
+        "fixed_effects": fixed_contract(opts.fixed),
         "data": {"identification": {"source": g_id.source, "duration_s": g_id.duration_s,
                                     "dt_s": g_id.dt, "counts": g_id.counts,
                                     "noise_std": g_id.noise_std.tolist(), "blocks": ident_blocks,
@@ -1022,6 +1272,29 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
                            "nominal_values": nom_vals, "final_values": cur_vals,
                            "candidate_values": {k: c.values for k, c in cands.items()}}
     return result
+
+
+def unexplained(gap0: float, final: "Score", floor: float, w: dict) -> dict:
+    """What the selected effects leave: the model-attributable gap after them (m), its share of
+    the nominal model's, whether that is nothing (`nothing_left`) or more than half the gap
+    (`UNEXPLAINED_PCT`), where it lies (the best-ranked regime bins and the channel) and the
+    residual's strongest correlations with the state (`state_correlation`)."""
+    gap = final.gap_xy(floor)
+    share = 100.0 * gap / gap0 if gap0 > 0 else 0.0
+    top = []
+    for r in (w.get("by_regime_bins") or [])[:3]:
+        b = r["bins"][r["worst"]]
+        top.append({"variable": r["variable"], "name": r["name"], "unit": r["unit"], "eta2": r["eta2"],
+                    "lo": b["lo"], "hi": b["hi"], "share": b["share"], "time_share": b["time_share"],
+                    "rmse_xy": b["rmse_xy"]})
+    rc = w.get("residual_correlation") or {}
+    corr = [c for c in rc.get("state_correlation", []) if c["significant"]][:5]
+    ch = (w.get("channel_ranking") or [{}])[0]
+    return {"gap_xy": gap, "rmse_xy": final.rmse_xy, "kstep_floor_xy": floor, "share_of_gap_pct": share,
+            "nothing_left": nothing_left(gap, floor),
+            "unexplained": bool(not nothing_left(gap, floor) and 100.0 - share < UNEXPLAINED_PCT),
+            "channel": ch.get("channel"), "channel_share": ch.get("share"),
+            "concentrated_in": top, "state_correlation": corr, "state_r2": rc.get("state_r2", {})}
 
 
 def _on(effect: str, values: dict, base: VehicleParams) -> bool:
@@ -1134,6 +1407,47 @@ def sentences(res: dict) -> list[str]:
         f = res["final"]
         out.append(f"With {' + '.join(f['effects'])} the held-out k-step error is {f['rmse_xy'] * 100:.2f} cm "
                    f"(was {b['rmse_xy'] * 100:.2f} cm): {f['shrink_pct']:.0f} % of the model-attributable gap is gone.")
+    for r in res.get("refused", []):
+        top = f" on top of {' + '.join(r['on_top_of'])}" if r["on_top_of"] else ""
+        out.append(f"{r['effect']}{top} would remove {r['removed_xy'] * 100:.2f} cm of the "
+                   f"{r['gap_before_xy'] * 100:.2f} cm gap and leave {r['gap_left_xy'] * 100:.2f} cm (p={r['p_value']:.4f}): "
+                   f"too little to be its cause, a proxy for structure the catalogue lacks; not selected.")
+    u = res.get("unexplained")
+    if u:
+        out += _unexplained_sentences(u, [s_["effect"] for s_ in sel])
+    return out
+
+
+def _bin_phrase(c: dict) -> str:
+    return (f"{c['name']} {c['lo']:.3g}-{c['hi']:.3g} {c['unit']} ({c['share'] * 100:.0f} % of the squared "
+            f"error in {c['time_share'] * 100:.0f} % of the time)")
+
+
+def _unexplained_sentences(u: dict, selected: list[str]) -> list[str]:
+    if u["nothing_left"]:
+        with_ = f" with {' + '.join(selected)}" if selected else ""
+        return [f"Nothing left{with_}: the model-attributable held-out gap is {u['gap_xy'] * 100:.2f} cm, the k-step "
+                f"error {u['rmse_xy'] * 100:.2f} cm at the noise floor ({u['kstep_floor_xy'] * 100:.2f} cm)."]
+    if not u["unexplained"]:
+        return []
+    after = f" after {' + '.join(selected)}" if selected else ""
+    s = (f"Unexplained gap of {u['gap_xy'] * 100:.1f} cm{after} ({u['share_of_gap_pct']:.0f} % of the "
+         f"model-attributable gap; no catalogue effect explains it)")
+    where_ = [_bin_phrase(c) for c in u["concentrated_in"][:2] if c["share"] > c["time_share"]]
+    if where_:
+        s += ", concentrated at " + " and at ".join(where_)
+    if u.get("channel"):
+        s += f", {u['channel_share'] * 100:.0f} % of it {u['channel']}"
+    out = [s + "."]
+    if u["state_correlation"]:
+        cs = u["state_correlation"][:3]
+        t = ("Its residual correlates with candidate state features: "
+             + "; ".join(f"{c['residual']} with {STATE_FEATURES[c['feature']].split(' (')[0]} (r={c['r']:+.2f})" for c in cs))
+        r2 = u.get("state_r2") or {}
+        if r2:
+            ch, v = max(r2.items(), key=lambda kv: kv[1])
+            t += f"; a linear function of them explains {v * 100:.0f} % of the variance of the {ch} residual"
+        out.append(t + " (structure the model lacks).")
     return out
 
 
