@@ -600,7 +600,11 @@ def where(sc: Score, wins: list[F.Windows], base: VehicleParams, n_time_bins: in
                             "rmse_xy": float(math.sqrt(sc.sse_xy[m].sum() / max(sc.count[m].sum(), 1)))})
     w_lon = np.sum(np.where(ok, e_lon ** 2, 0.0), axis=1)
     w_lat = np.sum(np.where(ok, e_lat ** 2, 0.0), axis=1)
-    bins = regime_bins(feats, sc.sse_xy, sc.count, w_lat / np.maximum(w_lon + w_lat, 1e-30))
+    st_all = np.concatenate([w.starts for w in wins])
+    step = float(np.median(np.diff(np.sort(st_all)))) if st_all.size > 1 else 1.0
+    overlap = max(1.0, wins[0].k_steps / max(step, 1.0))
+    bins = regime_bins(feats, sc.sse_xy, sc.count, w_lat / np.maximum(w_lon + w_lat, 1e-30),
+                       n_independent=st_all.size / overlap)
     return {"by_channel": by_channel, "by_regime": regimes, "by_time": by_time, "by_horizon": by_horizon,
             "by_regime_bins": bins, "channel_ranking": _channel_ranking(by_channel)}
 
@@ -613,12 +617,15 @@ def _channel_ranking(ch: dict) -> list[dict]:
 
 
 def regime_bins(feats: dict, sse: np.ndarray, count: np.ndarray, lat_share: np.ndarray,
-                n_bins: int = REGIME_BINS) -> list[dict]:
+                n_bins: int = REGIME_BINS, n_independent: Optional[float] = None) -> list[dict]:
     """The held-out gap by regime: each variable of `feats` ((S,) per window) cut at its
     quantiles into `n_bins` bins; per bin its range, share of the squared error against share
-    of the time, rmse_xy and the lateral share of its error. Variables ranked by `eta2`, the
-    share of the variance of the windows' mean squared error that the bins explain (the
-    correlation ratio: 1 = the error is a function of the bin, 0 = the same everywhere)."""
+    of the time, rmse_xy and the lateral share of its error. `eta2` is the share of the
+    variance of the windows' mean squared error that the bins explain (the correlation ratio:
+    1 = the error is a function of the bin, 0 = the same everywhere), `eta2_chance` its mean
+    for bins of a variable unrelated to the error, (bins - 1) / (n - 1) for `n_independent`
+    windows (overlapping windows share their errors: held-out windows per horizon; default
+    every window). Variables ranked by eta2 above chance (their bin counts differ)."""
     total_sse, total_n = float(sse.sum()), float(count.sum())
     if total_n <= 0 or total_sse <= 0:
         return []
@@ -630,7 +637,14 @@ def regime_bins(feats: dict, sse: np.ndarray, count: np.ndarray, lat_share: np.n
         fin = np.isfinite(vals) & (count > 0)
         if fin.sum() < 2 * n_bins or np.nanstd(vals[fin]) < 1e-9:
             continue
-        edges = np.unique(np.percentile(vals[fin], np.linspace(0, 100, n_bins + 1)))
+        q = np.percentile(vals[fin], np.linspace(0, 100, n_bins + 1))
+        tol = 1e-6 * (q[-1] - q[0])
+        q = np.where(np.abs(q) <= tol, 0.0, q)   # averaging leaves 1e-12 where a command is 0
+        edges = [q[0]]
+        for e in q[1:]:
+            if e - edges[-1] > tol:
+                edges.append(e)
+        edges = np.array(edges)
         if edges.size < 3:
             continue
         b = np.clip(np.searchsorted(edges[1:-1], vals, side="right"), 0, edges.size - 2)
@@ -650,9 +664,11 @@ def regime_bins(feats: dict, sse: np.ndarray, count: np.ndarray, lat_share: np.n
         if len(rows) < 2:
             continue
         worst = max(range(len(rows)), key=lambda i: rows[i]["ratio"])
+        n_ind = max(float(n_independent if n_independent is not None else fin.sum()), 2.0)
         out.append({"variable": name, "name": REGIME_NAMES[name], "unit": REGIME_UNITS[name],
-                    "eta2": ss_b / ss_tot if ss_tot > 0 else 0.0, "worst": worst, "bins": rows})
-    out.sort(key=lambda r: -r["eta2"])
+                    "eta2": ss_b / ss_tot if ss_tot > 0 else 0.0,
+                    "eta2_chance": min(1.0, (len(rows) - 1) / (n_ind - 1)), "worst": worst, "bins": rows})
+    out.sort(key=lambda r: -(r["eta2"] - r["eta2_chance"]))   # above chance: bin counts differ
     return out
 
 

@@ -34,6 +34,52 @@ def ranked_table(res: dict) -> str:
     f = res["final"]
     lines.append(f"selected: {sel}; final held-out rmse {f['rmse_xy'] * 100:.2f} cm, gap "
                  f"{f['gap_xy'] * 100:.2f} cm (shrink {f['shrink_pct']:.0f} %, raw {f['shrink_raw_pct']:.0f} %)")
+    for r in res.get("refused", []):
+        on = f" on top of {'+'.join(r['on_top_of'])}" if r["on_top_of"] else ""
+        lines.append(f"refused as a proxy: {r['effect']}{on} removes {r['removed_xy'] * 100:.2f} cm, leaves "
+                     f"{r['gap_left_xy'] * 100:.2f} cm (p={r['p_value']:.4f})")
+    u = res.get("unexplained")
+    if u:
+        verdict = ("nothing left" if u["nothing_left"] else "unexplained" if u["unexplained"] else "partly explained")
+        lines.append(f"left: {verdict}; gap {u['gap_xy'] * 100:.2f} cm ({u['share_of_gap_pct']:.0f} % of the "
+                     f"nominal model's), k-step floor {u['kstep_floor_xy'] * 100:.2f} cm")
+    lines.append("")
+    lines.append(where_table(res.get("where_final") or res["where"],
+                             "with the selected effects" if res.get("where_final") else "nominal model"))
+    return "\n".join(lines)
+
+
+def where_table(w: dict, label: str, n_vars: int = 5) -> str:
+    """Plain-text ranking of where the held-out gap lies: channels, then the regime variables
+    (best-ranked first, `eta2`) with their quantile bins (share of the squared error / share of
+    the time, rmse_xy), then the residual's strongest correlations with the state."""
+    lines = [f"where ({label}):"]
+    ch = w.get("channel_ranking") or []
+    if ch:
+        lines.append("  channels: " + ", ".join(f"{c['channel']} {c['share'] * 100:.0f} % "
+                                              f"({c['rmse_m'] * 100:.2f} cm)" for c in ch)
+                     + f", heading {w['by_channel']['heading_rad']:.4f} rad")
+    bins = w.get("by_regime_bins") or []
+    if bins:
+        lines.append(f"  {'regime':<32}{'eta2':>5}{'chance':>7}  bins: range (error share / time share, rmse_xy)")
+        for r in bins[:n_vars]:
+            cells = [f"{b['lo']:.3g}-{b['hi']:.3g}: {b['share'] * 100:.0f}/{b['time_share'] * 100:.0f} % "
+                     f"{b['rmse_xy'] * 100:.1f} cm" + ("*" if i == r["worst"] else "")
+                     for i, b in enumerate(r["bins"])]
+            lines.append(f"  {r['name'] + ' (' + r['unit'] + ')':<32}{r['eta2']:>5.2f}{r.get('eta2_chance', float('nan')):>7.2f}  "
+                         + " | ".join(cells))
+        lines.append("  (* the bin where the error is densest; eta2: share of the windows' error variance the bins "
+                     "explain, chance: its mean for an unrelated variable)")
+    rc = w.get("residual_correlation") or {}
+    sc = rc.get("state_correlation") or []
+    if sc:
+        top = sc[:6]
+        lines.append(f"  {rc['horizon_s']:g} s-ahead residual vs state (|r| > {rc['state_band']:.2f} significant): "
+                     + ", ".join(f"{c['residual']}~{c['feature']} {c['r']:+.2f}{'' if c['significant'] else '(ns)'}"
+                                 for c in top))
+        if rc.get("state_r2"):
+            lines.append("  R^2 of a linear fit on all state features: "
+                         + ", ".join(f"{k} {v:.2f}" for k, v in rc["state_r2"].items()))
     return "\n".join(lines)
 
 
@@ -99,6 +145,40 @@ def _atlas(res: dict, path: Path) -> None:
     plt.close(fig)
 
 
+def _regimes(res: dict, path: Path, n_vars: int = 6) -> None:
+    """Gap by regime: per regime variable (best-ranked first), rmse_xy per quantile bin of the
+    nominal model and with the selected effects, the bins' error share against time share."""
+    plt = _plt()
+    wb, wf = res["where"], res.get("where_final")
+    rows = (wb.get("by_regime_bins") or [])[:n_vars]
+    if not rows:
+        return
+    fin = {r["variable"]: r for r in (wf or {}).get("by_regime_bins", [])}
+    ncol = min(3, len(rows))
+    nrow = int(math.ceil(len(rows) / ncol))
+    fig, axs = plt.subplots(nrow, ncol, figsize=(5 * ncol, 3.6 * nrow), squeeze=False)
+    for a, r in zip(axs.flat, rows):
+        x = np.arange(len(r["bins"]))
+        a.bar(x - 0.2, [b["rmse_xy"] * 100 for b in r["bins"]], 0.4, label="nominal")
+        if r["variable"] in fin and len(fin[r["variable"]]["bins"]) == len(r["bins"]):
+            a.bar(x + 0.2, [b["rmse_xy"] * 100 for b in fin[r["variable"]]["bins"]], 0.4,
+                  label="with selected effects")
+        a.set_xticks(x, [f"{b['lo']:.2g}-{b['hi']:.2g}" for b in r["bins"]], fontsize=8)
+        for i, b in enumerate(r["bins"]):
+            a.annotate(f"{b['share'] * 100:.0f}/{b['time_share'] * 100:.0f}%", (i - 0.2, b["rmse_xy"] * 100),
+                       ha="center", va="bottom", fontsize=7)
+        a.set_xlabel(f"{r['name']} ({r['unit']})")
+        a.set_ylabel("rmse_xy (cm)")
+        a.set_title(f"eta2 = {r['eta2']:.2f}", fontsize=9)
+    for a in list(axs.flat)[len(rows):]:
+        a.axis("off")
+    axs.flat[0].legend(fontsize=7)
+    fig.suptitle("held-out gap by regime (quantile bins; labels: share of squared error / share of time)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
 def _candidates(res: dict, path: Path) -> None:
     plt = _plt()
     cs = res["candidates"]
@@ -154,10 +234,11 @@ def _overlay(res: dict, base: VehicleParams, path: Path) -> None:
 def write_report(res: dict, base: VehicleParams, out_dir: str | Path) -> Path:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    imgs = {"atlas.png": _atlas, "candidates.png": _candidates}
+    imgs = {"atlas.png": _atlas, "regimes.png": _regimes, "candidates.png": _candidates}
     for name, fn in imgs.items():
+        (out / name).unlink(missing_ok=True)
         fn(res, out / name)
-    names = list(imgs)
+    names = [n for n in imgs if (out / n).exists()]
     if "_internal" in res:
         _overlay(res, base, out / "overlay.png")
         names.append("overlay.png")
@@ -177,4 +258,4 @@ def write_report(res: dict, base: VehicleParams, out_dir: str | Path) -> Path:
     return out / "index.html"
 
 
-__all__ = ["ranked_table", "write_report", "where"]
+__all__ = ["ranked_table", "where_table", "write_report", "where"]
