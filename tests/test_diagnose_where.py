@@ -1,0 +1,128 @@
+"""Where the held-out gap lies (regime bins, state correlations), the proxy rule and the
+'unexplained' / 'nothing left' sentences: unit tests on constructed scores (sub-second)."""
+import numpy as np
+import pytest
+
+from gcs.diagnose import core
+from gcs.diagnose.core import Score
+from gcs.diagnose.report import where_table
+
+
+def _score(sse, count=None):
+    sse = np.asarray(sse, float)
+    count = np.ones_like(sse) if count is None else np.asarray(count, float)
+    return Score(sse, np.zeros_like(sse), count, np.zeros((sse.size, 1, 3)))
+
+
+def test_regime_bins_rank_the_variable_the_error_depends_on_and_find_its_bin():
+    rng = np.random.default_rng(0)
+    n = 400
+    speed = rng.uniform(0.0, 3.0, n)
+    other = rng.uniform(0.0, 1.0, n)
+    sse = 1e-4 * rng.gamma(4.0, 1.0, n) * (1 + 20 * (speed > 2.25))   # the gap lives at high speed
+    rows = core.regime_bins({"abs_steer": other, "speed": speed}, sse, np.ones(n), np.full(n, 0.8))
+    assert [r["variable"] for r in rows] == ["speed", "abs_steer"]
+    sp = rows[0]
+    assert len(sp["bins"]) == core.REGIME_BINS
+    assert sum(b["share"] for b in sp["bins"]) == pytest.approx(1.0)
+    assert sum(b["time_share"] for b in sp["bins"]) == pytest.approx(1.0)
+    worst = sp["bins"][sp["worst"]]
+    assert worst["lo"] >= 2.2 and worst["share"] > 0.7 and worst["time_share"] == pytest.approx(0.25, abs=0.01)
+    assert sp["eta2"] > 0.3 > rows[1]["eta2"]
+    assert rows[1]["eta2"] < 5 * rows[1]["eta2_chance"] + 0.02
+    assert worst["lateral_share"] == pytest.approx(0.8)
+
+
+def test_regime_bins_merge_tied_quantiles_and_skip_constant_variables():
+    n = 100
+    thr_rate = np.r_[np.zeros(70), np.linspace(1, 5, 30)] + 1e-13   # steady throttle most of the time
+    rows = core.regime_bins({"throttle_change": thr_rate, "throttle": np.full(n, 0.3)},
+                            np.linspace(1e-4, 2e-4, n), np.ones(n), np.zeros(n))
+    assert [r["variable"] for r in rows] == ["throttle_change"]
+    b = rows[0]["bins"]
+    assert b[0]["lo"] == 0.0 and all(x["hi"] > x["lo"] for x in b)
+    assert sum(x["windows"] for x in b) == n
+
+
+def test_state_correlation_names_the_feature_the_residual_follows():
+    rng = np.random.default_rng(1)
+    n = 2000
+    feats = {k: rng.normal(size=n) for k in ("speed", "lat_acc", "steer", "throttle")}
+    lat = 0.02 * feats["lat_acc"] + 0.005 * rng.normal(size=n)
+    out = core.state_correlation({"lateral": lat, "longitudinal": 0.01 * rng.normal(size=n)}, feats, k_steps=10)
+    top = out["state_correlation"][0]
+    assert (top["residual"], top["feature"]) == ("lateral", "lat_acc") and top["r"] > 0.9 and top["significant"]
+    assert out["state_r2"]["lateral"] > 0.9 and out["state_r2"]["longitudinal"] < 0.05
+    assert out["state_band"] == pytest.approx(1.96 / np.sqrt(n / 10))
+    assert not any(c["significant"] for c in out["state_correlation"] if c["residual"] == "longitudinal")
+
+
+def test_a_proxy_removing_a_sliver_of_a_large_gap_does_not_explain_it():
+    ref = _score(np.full(50, 0.5 ** 2))                  # 50 cm gap
+    sliver = _score(np.full(50, 0.47 ** 2))              # removes 17 cm, leaves 47 cm
+    cause = _score(np.full(50, 0.05 ** 2))               # leaves 5 cm
+    floor = 0.0
+    assert not core.explains(ref, sliver, floor)
+    assert core.explains(ref, cause, floor)
+    # the rule is the removed error against the gap it leaves: a fifth of the squared gap
+    just = _score(np.full(50, 0.5 ** 2 * (1 - 0.21)))
+    below = _score(np.full(50, 0.5 ** 2 * (1 - 0.19)))
+    assert core.explains(ref, just, floor) and not core.explains(ref, below, floor)
+
+
+def _res(gap0, final_rmse, floor, selected=(), refused=()):
+    w = {"by_channel": {"lateral_share": 0.2, "longitudinal_share": 0.8, "lateral_m": 0.1,
+                        "longitudinal_m": 0.3, "heading_rad": 0.01},
+         "by_regime": [],
+         "channel_ranking": [{"channel": "longitudinal", "share": 0.8, "rmse_m": 0.3},
+                             {"channel": "lateral", "share": 0.2, "rmse_m": 0.1}],
+         "by_regime_bins": [{"variable": "speed", "name": "speed", "unit": "m/s", "eta2": 0.6, "eta2_chance": 0.1,
+                             "worst": 1, "bins": [{"lo": 0.0, "hi": 1.5, "share": 0.2, "time_share": 0.5,
+                                                   "rmse_xy": 0.1, "windows": 10, "ratio": 0.4, "lateral_share": 0.2},
+                                                  {"lo": 1.5, "hi": 2.9, "share": 0.8, "time_share": 0.5,
+                                                   "rmse_xy": 0.4, "windows": 10, "ratio": 1.6, "lateral_share": 0.2}]}],
+         "residual_correlation": {"horizon_s": 0.5, "state_band": 0.1, "cross_correlation": [],
+                                  "state_correlation": [{"residual": "longitudinal", "feature": "throttle_rate",
+                                                         "r": -0.7, "significant": True}],
+                                  "state_r2": {"longitudinal": 0.55}}}
+    fin = _score(np.full(20, final_rmse ** 2))
+    u = core.unexplained(gap0, fin, floor, w)
+    return {"baseline": {"rmse_xy": gap0, "horizon_s": 2.0, "noise_floor_xy": floor, "kstep_floor_xy": floor,
+                         "gap_xy": gap0},
+            "where": w, "candidates": [], "refused": list(refused), "unexplained": u,
+            "final": {"effects": list(selected), "rmse_xy": final_rmse, "gap_xy": u["gap_xy"],
+                      "shrink_pct": 100 * (1 - u["gap_xy"] / gap0), "shrink_raw_pct": 0.0},
+            "selected": [{"effect": e, "params": {}, "shrink_pct": 10.0, "p_value": 0.001} for e in selected],
+            "nominal": {}, "data": {}}
+
+
+def test_an_unexplained_gap_is_said_with_where_and_the_state_it_follows():
+    r = _res(0.60, 0.60, 0.0001, refused=[{"effect": "marker_offset", "on_top_of": [], "removed_xy": 0.17,
+                                           "gap_before_xy": 0.6, "gap_left_xy": 0.575, "shrink_pct": 4.0,
+                                           "p_value": 0.001}])
+    assert r["unexplained"]["unexplained"] and not r["unexplained"]["nothing_left"]
+    text = " ".join(core.sentences(r))
+    assert "Unexplained gap of 60.0 cm" in text and "speed 1.5-2.9 m/s" in text
+    assert "80 % of it longitudinal" in text and "throttle rate (r=-0.70)" in text and "55 %" in text
+    assert "marker_offset would remove 17.00 cm" in text and "proxy" in text
+    table = where_table(r["where"], "nominal model")
+    assert "speed (m/s)" in table and "longitudinal~throttle_rate -0.70" in table
+
+
+def test_nothing_left_at_the_noise_floor_and_a_half_explained_gap_is_not_unexplained():
+    r = _res(0.05, 0.0032, 0.003, selected=("latency",))
+    assert r["unexplained"]["nothing_left"]
+    assert any(s.startswith("Nothing left with latency") for s in core.sentences(r))
+    half = _res(0.05, 0.02, 0.0, selected=("latency",))          # 60 % of the gap removed
+    assert not half["unexplained"]["unexplained"] and not half["unexplained"]["nothing_left"]
+    assert not any("Unexplained" in s or "Nothing left" in s for s in core.sentences(half))
+    most = _res(0.05, 0.04, 0.0, selected=("latency",))          # 20 % removed
+    assert any(s.startswith("Unexplained gap of 4.0 cm after latency") for s in core.sentences(most))
+
+
+def test_fixed_effects_convert_between_contract_and_internal_names():
+    fx = core.fixed_internal({"latency": {"delay_s": 0.1}, "steering_rate_limit": {"rate_rad_s": 2.0},
+                              "marker_offset": {"forward_m": 0.02, "left_m": -0.01}})
+    assert fx == {"delay_s": 0.1, "inv_rate": 0.5, "forward_m": 0.02, "left_m": -0.01}
+    assert core.fixed_contract(fx) == {"latency": {"delay_s": 0.1}, "steering_rate_limit": {"rate_rad_s": 2.0},
+                                       "marker_offset": {"forward_m": 0.02, "left_m": -0.01}}
