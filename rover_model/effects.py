@@ -94,3 +94,21 @@ def load_effects(path: str | Path | None) -> Effects:
     except ConfigError as e:
         msg = str(e)
         raise ConfigError(msg if msg.startswith(str(path)) else f"{path}: {msg}") from None
+
+
+def dump_effects(effects: Effects, header: str = "") -> str:
+    """The effects YAML of `effects` that `load_effects` reads back (`rover-sitl --effects`,
+    `rover-gcs simulate --effects`): the nested form, one line per effect switched on (all of
+    its parameters); a field outside `EFFECT_PARAMS` that differs from its default is written
+    flat. Every `Effects` field is covered; all off gives ``effects: {}``."""
+    grouped = {p for ps in EFFECT_PARAMS.values() for p in ps}
+    body = []
+    for name, ps in EFFECT_PARAMS.items():
+        if any(getattr(effects, p) != 0 for p in ps):
+            body.append(f"  {name}: {{{', '.join(f'{p}: {float(getattr(effects, p))!r}' for p in ps)}}}")
+    for f in dataclasses.fields(effects):
+        if f.init and f.name not in grouped and getattr(effects, f.name) != f.default:
+            body.append(f"  {f.name}: {getattr(effects, f.name)!r}")
+    lines = [f"# {h}" if h else "#" for h in header.splitlines()] if header else []
+    lines += ["effects:"] + body if body else ["effects: {}"]
+    return "\n".join(lines) + "\n"

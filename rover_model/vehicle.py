@@ -97,3 +97,27 @@ def load_vehicle(name_or_path: str | Path = "dcsc_rover") -> VehicleParams:
     """Load a profile by name (`dcsc_rover`, `dart_jetracer`) or path; errors name file and key."""
     path = resolve_named("vehicles", name_or_path)
     return load_dataclass(VehicleParams, path, section="vehicle")
+
+
+def _yaml_scalar(v) -> str:
+    """A YAML scalar that `load_vehicle` reads back to the same value (floats exactly: repr)."""
+    import json
+
+    if v is None:
+        return "null"
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(float(v))
+    return json.dumps(str(v))   # a JSON string is a YAML double-quoted scalar
+
+
+def dump_vehicle(params: VehicleParams, header: str = "") -> str:
+    """The profile YAML of `params` (every field, under `vehicle:`), the schema `load_vehicle`
+    loads; `header` becomes leading comment lines."""
+    lines = [f"# {h}" if h else "#" for h in header.splitlines()] if header else []
+    lines.append("vehicle:")
+    for f in dataclasses.fields(params):
+        if f.init:
+            lines.append(f"  {f.name}: {_yaml_scalar(getattr(params, f.name))}")
+    return "\n".join(lines) + "\n"

@@ -1,4 +1,4 @@
-"""`rover-gcs diagnose LOG.csv [--vehicle PROFILE] [--validate LOG2.csv] [--report DIR]`.
+"""`rover-gcs diagnose LOG.csv [--vehicle PROFILE] [--validate LOG2.csv] [--report DIR] [--with-effects FILE.yaml] [--write-effects FILE.yaml]`.
 
 Fits the nominal model, measures the held-out gap, localises it, fits every catalogue effect,
 selects the significant ones and prints a ranked table and one sentence per finding; `--json`
@@ -14,7 +14,7 @@ from pathlib import Path
 from rover_common.config import ConfigError
 from rover_common.pool import add_jobs_argument, n_jobs, process_map  # noqa: F401  (bench uses them)
 from rover_common.pose_log import LogFormatError, read_pose_log
-from rover_model.effects import EFFECT_PARAMS
+from rover_model.effects import EFFECT_PARAMS, NO_EFFECTS, Effects, dump_effects, load_effects
 from rover_model.vehicle import load_vehicle
 
 from . import core
@@ -36,6 +36,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--effects", default=None, help="comma list of effects to test (default: all)")
     p.add_argument("--seed", type=int_range(0, 2**32 - 1), default=0, help="bootstrap seed")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.add_argument("--with-effects", metavar="FILE.yaml", default=None,
+                   help="effects YAML (rover-sitl --effects format) held in the model: the diagnosis looks for what "
+                        "is left beyond them (default: none)")
+    p.add_argument("--write-effects", metavar="FILE.yaml", default=None,
+                   help="write the selected effects (with those of --with-effects) there, in the format "
+                        "rover-sitl --effects and rover-gcs simulate --effects take (default: none)")
     add_jobs_argument(p)
 
 
@@ -90,6 +96,7 @@ def run(args: argparse.Namespace) -> int:
             if bad:
                 print(f"diagnose: unknown effect '{bad[0]}' (known: {', '.join(EFFECT_PARAMS)})", file=sys.stderr)
                 return 2
+        held = load_effects(args.with_effects)
         g = prepare_log(log, args.dt)
         gv = prepare_log(val, args.dt) if val is not None else None
     except (LogFormatError, ConfigError, ValueError, OSError) as e:
@@ -98,8 +105,9 @@ def run(args: argparse.Namespace) -> int:
     progress = None if args.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
     try:
         with process_map(args.jobs, len(effects)) as pmap:
-            res = core.diagnose(g, base, gv, core.Options(horizon_s=args.horizon, seed=args.seed, effects=effects),
-                                progress, pmap)
+            opts = core.Options(horizon_s=args.horizon, seed=args.seed, effects=effects,
+                                fixed=core.fixed_internal({e: held.of(e) for e in held.active()}))
+            res = core.diagnose(g, base, gv, opts, progress, pmap)
     except ValueError as e:
         print(f"diagnose: {e}", file=sys.stderr)
         return 2
@@ -115,6 +123,39 @@ def run(args: argparse.Namespace) -> int:
         path = write_report(res, base, args.report)
         res["report"] = str(path)
         print(f"report: {path}")
+    if args.write_effects:
+        try:
+            path = write_effects(args.write_effects, res, held, args.log, args.with_effects)
+        except OSError as e:
+            print(f"diagnose: cannot write {args.write_effects}: {e.strerror or e}", file=sys.stderr)
+            return 2
+        res["effects_written"] = str(path)
+        print(f"effects: {path}")
     print(f"elapsed {res['elapsed_s']:.1f} s")
     write_json(args, core.public(res))
     return 0
+
+
+def model_effects(res: dict, held: Effects = NO_EFFECTS) -> Effects:
+    """The effects of the diagnosed model: `held` (`--with-effects`) with the selected ones'
+    fitted parameters (contract names) on top."""
+    out = held
+    for s in res["selected"]:
+        out = out.replace(**{k: float(v) for k, v in s["params"].items()})
+    return out
+
+
+def write_effects(path: str | Path, res: dict, held: Effects, log_name: str, held_name: str | None) -> Path:
+    """Write `model_effects` atomically in the `load_effects` format."""
+    from rover_common.atomic import write_atomic
+
+    f = res["final"]
+    sel = " + ".join(s["effect"] for s in res["selected"]) or "nothing"
+    header = (f"Effects selected by `rover-gcs diagnose {Path(log_name).name}`: {sel} (held-out "
+              f"{res['baseline'].get('horizon_s', 0):g}-s gap {res['baseline']['gap_xy'] * 100:.2f} cm -> "
+              f"{f['gap_xy'] * 100:.2f} cm)"
+              + (f";\nheld in the model from {held_name}: {', '.join(held.active()) or 'none'}" if held_name else "")
+              + ".\nFor rover-sitl --effects, rover-gcs simulate --effects, rover-gcs diagnose --with-effects.")
+    p = Path(path)
+    write_atomic(p, dump_effects(model_effects(res, held), header))
+    return p

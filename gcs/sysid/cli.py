@@ -1,4 +1,4 @@
-"""`rover-gcs sysid LOG.csv [--vehicle PROFILE] [--validate LOG2.csv] [--report DIR]`.
+"""`rover-gcs sysid LOG.csv [--vehicle PROFILE] [--validate LOG2.csv] [--report DIR] [--write-profile FILE.yaml]`.
 
 Gray-box identification of the RC dynamic model (thesis chapter 4) from a pose log; JSON as
 contracts section 8 plus k-step, free-run, correlations, flags, pre-processing counts and a
@@ -38,6 +38,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--loss", default="soft_l1", choices=("soft_l1", "huber", "linear", "cauchy"))
     p.add_argument("--max-nfev", type=int_range(1, 100000), default=60)
     p.add_argument("--horizon-s", type=finite_float(0.01, 1e4), default=1.0, help="k-step-ahead horizon")
+    p.add_argument("--write-profile", metavar="FILE.yaml", default=None,
+                   help="write the identified vehicle profile (fitted values on top of --vehicle) there; "
+                        "every command's --vehicle loads it (default: none)")
 
 
 def _progress(msg: str) -> None:
@@ -98,6 +101,14 @@ def run(args) -> int:
               f"{sc['kstep']['rmse_xy'] * 100:.2f} cm; free run {sc['free_run']['rmse_xy'] * 100:.1f} cm"
               f"  [{vpath}]")
     print("verdict:", obj["verdict"])
+    if args.write_profile:
+        try:
+            wp = report.write_profile(args.write_profile, res, params.name, Path(args.log).name)
+        except OSError as e:
+            print(f"rover-gcs sysid: cannot write {args.write_profile}: {e.strerror or e}", file=sys.stderr)
+            return 2
+        obj["profile_written"] = str(wp)
+        print(f"profile: {wp}")
     print(f"elapsed {elapsed:.1f} s")
     if args.report:
         d = Path(args.report)

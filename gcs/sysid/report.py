@@ -187,3 +187,19 @@ def plots(report_dir: Path, prep, seg: core.FitResult, fr, title: str, tag: str 
     plt.close(fig)
     out.append(p)
     return out
+
+
+def write_profile(path: str | Path, res: core.FitResult, base_name: str, log_name: str) -> Path:
+    """Write the identified vehicle profile (the fitted parameters on top of the base profile,
+    the schema `load_vehicle` loads) to `path`, atomically; its `name` is the file's stem.
+    Effects fitted with `--fit-effects` are not part of a profile (they go in an effects file)."""
+    from rover_common.atomic import write_atomic
+    from rover_model.vehicle import dump_vehicle
+
+    p = Path(path)
+    params = res.params.replace(name=p.stem)
+    fitted = ", ".join(f"{k}={v:.6g}" for k, v in res.values.items())
+    header = (f"Vehicle profile identified by `rover-gcs sysid {log_name}` on top of '{base_name}':\n"
+              f"fitted {fitted};\nevery other value is the base profile's.")
+    write_atomic(p, dump_vehicle(params, header))
+    return p
