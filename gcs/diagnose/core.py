@@ -1246,7 +1246,7 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
         "baseline": {"rmse_xy": base_sc.rmse_xy, "rmse_yaw": base_sc.rmse_yaw, "horizon_s": opts.horizon_s,
                      "free_run_10s": free_rmse(nom_vals), "noise_floor_xy": pose_floor,
                      "kstep_floor_xy": floor,
-                     "gap_xy": base_sc.gap_xy(floor)},
+                     "gap_xy": base_sc.gap_xy(floor), "min_removed_xy": need},
         "nominal": {"params": nom_vals, "stderr": {k: nom.stderr.get(k) for k in SYSID_PARAMS},
                     "profile": prof_vals},
         "where": where_base,
@@ -1399,8 +1399,12 @@ def sentences(res: dict) -> list[str]:
                    f"{c['input'].replace('_', ' ')} (r={c['peak']:.2f} at lag {c['peak_lag_s']:+.2f} s).")
     if not res["selected"]:
         best = res["candidates"][0] if res["candidates"] else None
+        need = b.get("min_removed_xy")
+        small = best is not None and need is not None and best.get("removed_xy", need) < need
         out.append("No catalogue effect shrinks the held-out gap significantly"
-                   + (f" (best: {best['effect']}, {best['shrink_pct']:.1f} %, p={best['p_value']:.3f})." if best else "."))
+                   + (f" (best: {best['effect']}, {best['shrink_pct']:.1f} %, p={best['p_value']:.3f}"
+                      + (f", removing {best['removed_xy'] * 1000:.2f} mm, below the {need * 1000:.2f} mm that counts"
+                         if small else "") + ")." if best else "."))
     sel = res["selected"]
     nom = res.get("nominal", {})
     tau, tau_p = nom.get("params", {}).get("tau_delta"), nom.get("profile", {}).get("tau_delta")
