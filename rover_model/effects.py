@@ -101,14 +101,16 @@ def dump_effects(effects: Effects, header: str = "") -> str:
     `rover-gcs simulate --effects`): the nested form, one line per effect switched on (all of
     its parameters); a field outside `EFFECT_PARAMS` that differs from its default is written
     flat. Every `Effects` field is covered; all off gives ``effects: {}``."""
+    from .vehicle import yaml_scalar
+
     grouped = {p for ps in EFFECT_PARAMS.values() for p in ps}
     body = []
     for name, ps in EFFECT_PARAMS.items():
         if any(getattr(effects, p) != 0 for p in ps):
-            body.append(f"  {name}: {{{', '.join(f'{p}: {float(getattr(effects, p))!r}' for p in ps)}}}")
+            body.append(f"  {name}: {{{', '.join(f'{p}: {yaml_scalar(getattr(effects, p))}' for p in ps)}}}")
     for f in dataclasses.fields(effects):
         if f.init and f.name not in grouped and getattr(effects, f.name) != f.default:
-            body.append(f"  {f.name}: {getattr(effects, f.name)!r}")
+            body.append(f"  {f.name}: {yaml_scalar(getattr(effects, f.name))}")
     lines = [f"# {h}" if h else "#" for h in header.splitlines()] if header else []
     lines += ["effects:"] + body if body else ["effects: {}"]
     return "\n".join(lines) + "\n"

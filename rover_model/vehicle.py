@@ -99,16 +99,25 @@ def load_vehicle(name_or_path: str | Path = "dcsc_rover") -> VehicleParams:
     return load_dataclass(VehicleParams, path, section="vehicle")
 
 
-def _yaml_scalar(v) -> str:
-    """A YAML scalar that `load_vehicle` reads back to the same value (floats exactly: repr)."""
+def yaml_scalar(v) -> str:
+    """A YAML scalar the config loader reads back to the same value: floats exactly (repr),
+    with the mantissa dot YAML 1.1 needs to read an exponent form as a number (1.0e-05)."""
     import json
+    import math
 
     if v is None:
         return "null"
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, (int, float)):
-        return repr(float(v))
+        x = float(v)
+        if not math.isfinite(x):
+            return ".nan" if math.isnan(x) else (".inf" if x > 0 else "-.inf")
+        t = repr(x)
+        if "e" in t and "." not in t.split("e")[0]:
+            m, e = t.split("e")
+            t = f"{m}.0e{e}"
+        return t
     return json.dumps(str(v))   # a JSON string is a YAML double-quoted scalar
 
 
@@ -119,5 +128,5 @@ def dump_vehicle(params: VehicleParams, header: str = "") -> str:
     lines.append("vehicle:")
     for f in dataclasses.fields(params):
         if f.init:
-            lines.append(f"  {f.name}: {_yaml_scalar(getattr(params, f.name))}")
+            lines.append(f"  {f.name}: {yaml_scalar(getattr(params, f.name))}")
     return "\n".join(lines) + "\n"

@@ -97,6 +97,8 @@ def run(args: argparse.Namespace) -> int:
                 print(f"diagnose: unknown effect '{bad[0]}' (known: {', '.join(EFFECT_PARAMS)})", file=sys.stderr)
                 return 2
         held = load_effects(args.with_effects)
+        if args.write_effects:   # before the fit: a bad output path fails at once
+            Path(args.write_effects).parent.mkdir(parents=True, exist_ok=True)
         g = prepare_log(log, args.dt)
         gv = prepare_log(val, args.dt) if val is not None else None
     except (LogFormatError, ConfigError, ValueError, OSError) as e:

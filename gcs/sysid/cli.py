@@ -49,6 +49,12 @@ def _progress(msg: str) -> None:
 
 def run(args) -> int:
     t0 = time.perf_counter()
+    if args.write_profile:
+        try:   # before the fit: a bad output path fails in a second, not after minutes
+            Path(args.write_profile).parent.mkdir(parents=True, exist_ok=True)
+        except OSError as e:
+            print(f"rover-gcs sysid: cannot write {args.write_profile}: {e.strerror or e}", file=sys.stderr)
+            return 2
     params = load_vehicle(args.vehicle)
     effects = load_effects(args.effects)
     log = read_pose_log(args.log)
