@@ -57,17 +57,13 @@ def test_state_correlation_names_the_feature_the_residual_follows():
     assert not any(c["significant"] for c in out["state_correlation"] if c["residual"] == "longitudinal")
 
 
-def test_a_proxy_removing_a_sliver_of_a_large_gap_does_not_explain_it():
-    ref = _score(np.full(50, 0.5 ** 2))                  # 50 cm gap
-    sliver = _score(np.full(50, 0.47 ** 2))              # removes 17 cm, leaves 47 cm
-    cause = _score(np.full(50, 0.05 ** 2))               # leaves 5 cm
-    floor = 0.0
-    assert not core.explains(ref, sliver, floor)
-    assert core.explains(ref, cause, floor)
-    # the rule is the removed error against the gap it leaves: a fifth of the squared gap
-    just = _score(np.full(50, 0.5 ** 2 * (1 - 0.21)))
-    below = _score(np.full(50, 0.5 ** 2 * (1 - 0.19)))
-    assert core.explains(ref, just, floor) and not core.explains(ref, below, floor)
+def test_a_proxy_is_an_effect_that_removed_little_against_the_gap_the_selection_leaves():
+    assert core.is_proxy(removed=0.17, gap_left=0.47)       # a sliver of a 50 cm gap
+    assert not core.is_proxy(removed=0.49, gap_left=0.05)   # the cause: little is left
+    # two real effects that each remove a part of a large gap are both kept when together they
+    # leave less than twice what each removed
+    assert not core.is_proxy(removed=0.45, gap_left=0.70) and not core.is_proxy(removed=1.0, gap_left=0.70)
+    assert core.is_proxy(removed=0.34, gap_left=0.70)
 
 
 def _res(gap0, final_rmse, floor, selected=(), refused=()):
@@ -97,14 +93,14 @@ def _res(gap0, final_rmse, floor, selected=(), refused=()):
 
 
 def test_an_unexplained_gap_is_said_with_where_and_the_state_it_follows():
-    r = _res(0.60, 0.60, 0.0001, refused=[{"effect": "marker_offset", "on_top_of": [], "removed_xy": 0.17,
-                                           "gap_before_xy": 0.6, "gap_left_xy": 0.575, "shrink_pct": 4.0,
-                                           "p_value": 0.001}])
+    r = _res(0.60, 0.60, 0.0001, refused=[{"effect": "marker_offset", "with": [], "removed_xy": 0.17,
+                                           "params": {"forward_m": 0.07, "left_m": 0.0},
+                                           "gap_before_xy": 0.6, "gap_left_xy": 0.60, "p_value": 0.001}])
     assert r["unexplained"]["unexplained"] and not r["unexplained"]["nothing_left"]
     text = " ".join(core.sentences(r))
     assert "Unexplained gap of 60.0 cm" in text and "speed 1.5-2.9 m/s" in text
     assert "80 % of it longitudinal" in text and "throttle rate (r=-0.70)" in text and "55 %" in text
-    assert "marker_offset would remove 17.00 cm" in text and "proxy" in text
+    assert "marker_offset at forward_m=0.07 m, left_m=0 m would remove 17.00 cm" in text and "proxy" in text
     table = where_table(r["where"], "nominal model")
     assert "speed (m/s)" in table and "longitudinal~throttle_rate -0.70" in table
 

@@ -92,20 +92,23 @@ def min_removed(floor: float) -> float:
 
 
 PROXY_RATIO = 0.5
-"""An effect (alone, or as an addition to those selected) counts as a cause of the gap only if
-the held-out error it removes, sqrt(MSE_before - MSE_after), is at least this multiple of the
-model-attributable gap it leaves (`gap_xy` after): it removes at least a fifth of the squared
-gap in front of it. The cause of a gap removes most of it (a withheld effect, alone or as the
-second of a pair, leaves a gap at the noise floor), so it passes with a wide margin. An effect
-that removes a sliver of a large gap the catalogue cannot explain is a proxy: its fitted form
-correlates with part of a structure it does not describe (a forward 'marker offset' of several
-centimetres standing in for a tyre or drivetrain the model lacks), its parameter is no
-estimate, and the rest of the gap is reported as unexplained instead."""
+"""A selected effect counts as a cause of the gap only if the held-out error it removed when
+it was added, sqrt(MSE_before - MSE_after), is at least this multiple of the model-
+attributable gap the whole selection leaves (`gap_xy` of the final model); the others are
+refused as proxies (`_prune_proxies`) and the rest of the gap is reported as unexplained. The
+cause of a gap removes most of it (a withheld effect, alone or in a pair, leaves a gap at the
+noise floor, so the ratio is large); an effect that removes a sliver of a gap the catalogue
+cannot explain is a proxy: its fitted form correlates with part of a structure it does not
+describe (a forward 'marker offset' of several centimetres standing in for a tyre or a
+drivetrain the model lacks), and its parameter is no estimate. The test is against the gap
+the selection leaves, not the one in front of the addition: a real effect that opens the way
+for another (each removing a part of a large gap) is kept when together they leave less."""
 
 
-def explains(ref: "Score", new: "Score", floor: float) -> bool:
-    """`new` removes enough of `ref`'s gap to count as its cause (`PROXY_RATIO`)."""
-    return removed_xy(ref, new) >= PROXY_RATIO * new.gap_xy(floor)
+def is_proxy(removed: float, gap_left: float) -> bool:
+    """An effect that removed `removed` (m) of a gap of which `gap_left` (m) stays unexplained
+    is a proxy (`PROXY_RATIO`)."""
+    return removed < PROXY_RATIO * gap_left
 
 
 NOTHING_LEFT_FLOOR_FRAC = 0.75
@@ -929,7 +932,8 @@ def _start(ctx: _Ctx, c: dict, base_sc: "Score") -> _Path:
     eff = c["effect"]
     return _Path((eff,), ctx.cands[eff].values, ctx.cands[eff].score,
                  [{"effect": eff, "params": c["params"], "stderr": c["stderr"], "shrink_pct": c["shrink_pct"],
-                   "shrink_raw_pct": c["shrink_raw_pct"], "p_value": c["p_value"]}])
+                   "shrink_raw_pct": c["shrink_raw_pct"], "p_value": c["p_value"],
+                   "removed_xy": removed_xy(base_sc, ctx.cands[eff].score)}])
 
 
 def _second_path(ctx: _Ctx, path: Optional[_Path], c: dict, out_cands: list[dict], label: str) -> Optional[_Path]:
@@ -944,21 +948,46 @@ def _second_path(ctx: _Ctx, path: Optional[_Path], c: dict, out_cands: list[dict
     p_ref, p_nom = boot(ref), boot(ctx.base_sc)
     p_each = [boot(ctx.cands[e].score) for e in b_path.effects]
     ok_b = (b_path.score.rmse_xy < ref.rmse_xy and removed_xy(ref, b_path.score) >= ctx.need
-            and explains(ref, b_path.score, ctx.floor) and max([p_ref, p_nom] + p_each) < ALPHA)
+            and max([p_ref, p_nom] + p_each) < ALPHA)
     ctx.say(f"{label} {'+'.join(b_path.effects)}: held-out {b_path.score.rmse_xy * 100:.2f} cm against "
             f"{ref.rmse_xy * 100:.2f} cm (p={p_ref:.4f}; vs nominal p={p_nom:.4f}; vs each single "
             + ", ".join(f"{q:.4f}" for q in p_each) + (") : taken" if ok_b else ") : not taken"))
     if not ok_b:
         return path
     b_path.selected[0]["p_value"] = p_nom
+    for s_ in b_path.selected:   # the pair acts together: each is credited with what both remove
+        s_["removed_xy"] = removed_xy(ctx.base_sc, b_path.score)
     return _forward(ctx, b_path, out_cands, MAX_EFFECTS)
 
 
-def _refusal(eff: str, on_top_of: tuple, ref: "Score", new: "Score", floor: float, p: float) -> dict:
-    """The `refused` entry of an effect that passes significance but not `explains`."""
-    return {"effect": eff, "on_top_of": list(on_top_of), "removed_xy": removed_xy(ref, new),
-            "gap_before_xy": ref.gap_xy(floor), "gap_left_xy": new.gap_xy(floor),
-            "shrink_pct": _shrink(ref.gap_xy(floor), new.gap_xy(floor)), "p_value": p}
+def _prune_proxies(ctx: _Ctx, path: _Path) -> _Path:
+    """Drop the selected effects that `is_proxy` against the gap the selection leaves; the
+    others are refitted without them and scored, until none is left to drop (a larger gap left
+    can make another one a proxy). The dropped ones go to `ctx.refused`."""
+    effects, vals, sc, selected = path.effects, path.values, path.score, [dict(s_) for s_ in path.selected]
+    while selected:
+        left = sc.gap_xy(ctx.floor)
+        drop = [s_ for s_ in selected if is_proxy(s_.get("removed_xy", 0.0), left)]
+        if not drop:
+            break
+        for s_ in drop:
+            ctx.refused.append({"effect": s_["effect"], "params": s_["params"], "removed_xy": s_.get("removed_xy", 0.0),
+                                "gap_left_xy": left, "gap_before_xy": ctx.base_sc.gap_xy(ctx.floor),
+                                "with": [e for e in effects if e != s_["effect"]], "p_value": s_.get("p_value")})
+            ctx.say(f"{s_['effect']}: removed {s_.get('removed_xy', 0.0) * 100:.2f} cm, the selection leaves "
+                    f"{left * 100:.2f} cm: a proxy (PROXY_RATIO {PROXY_RATIO:g}); dropped")
+        gone = {s_["effect"] for s_ in drop}
+        effects = tuple(e for e in effects if e not in gone)
+        selected = [s_ for s_ in selected if s_["effect"] not in gone]
+        start = {k: v for k, v in vals.items() if not any(k in EFFECT_INTERNAL[e] for e in gone)}
+        if not effects:
+            vals, sc = start, ctx.base_sc
+            break
+        fr, _ = _fit_burn(ctx.base, ctx.fw, ctx.nb, start, effects, ctx.opts.effect_nfev)
+        vals, sc = fr.values, score(ctx.base, fr.values, ctx.ewins, ctx.opts.burn_s)
+        _refresh(selected, fr)
+        selected[-1]["shrink_pct"] = _shrink(ctx.base_sc.gap_xy(ctx.floor), sc.gap_xy(ctx.floor))
+    return _Path(effects, vals, sc, selected)
 
 
 def _refresh(selected: list[dict], fr: F.FitResult) -> None:
@@ -1009,11 +1038,6 @@ def _forward(ctx: _Ctx, path: _Path, out_cands: list[dict], max_effects: int) ->
         relevant = [t for t in trials if t[4] >= MIN_SHRINK_PCT and removed_xy(cur_sc, t[2]) >= ctx.need]
         ok = [t for t in relevant if t[3] < ALPHA / len(relevant)]
         say("  " + ", ".join(f"{t[0]}: {t[4]:.1f} % p={t[3]:.4f}" for t in trials))
-        for t in [t for t in ok if not explains(cur_sc, t[2], ctx.floor)]:
-            ctx.refused.append(_refusal(t[0], cur_effects, cur_sc, t[2], ctx.floor, t[3]))
-            say(f"  {t[0]}: removes {removed_xy(cur_sc, t[2]) * 100:.2f} cm, leaves {t[2].gap_xy(ctx.floor) * 100:.2f} cm: "
-                f"a proxy, not added")
-        ok = [t for t in ok if explains(cur_sc, t[2], ctx.floor)]
         if not ok:
             break
         eff, fr, sc, p, sh_rel = max(ok, key=lambda t: t[4])
@@ -1026,14 +1050,14 @@ def _forward(ctx: _Ctx, path: _Path, out_cands: list[dict], max_effects: int) ->
         if csc.rmse_xy < cur_sc.rmse_xy:
             p_c, _, _ = bootstrap_shrink(csc, sc, ctx.boot_block, ctx.rng)
             sh_c = _shrink(csc.rmse_xy, sc.rmse_xy)
-            if not (sh_c >= MIN_SHRINK_PCT and removed_xy(csc, sc) >= ctx.need and p_c < ALPHA / len(relevant)
-                    and explains(csc, sc, ctx.floor)):
+            if not (sh_c >= MIN_SHRINK_PCT and removed_xy(csc, sc) >= ctx.need and p_c < ALPHA / len(relevant)):
                 say(f"  {eff}: {'+'.join(cur_effects)} refitted from its fit without it scores "
                     f"{csc.rmse_xy * 100:.2f} cm (it adds {sh_c:.1f} %, p={p_c:.4f}); stop")
                 cur_vals, cur_sc = cfr.values, csc
                 _refresh(selected, cfr)
                 break
             p, sh_rel = max(p, p_c), min(sh_rel, sh_c)
+        removed = removed_xy(cur_sc, sc)
         cur_effects = cur_effects + (eff,)
         cur_vals, cur_sc = fr.values, sc
         _refresh(selected, fr)   # the effects already selected, refitted jointly
@@ -1041,7 +1065,7 @@ def _forward(ctx: _Ctx, path: _Path, out_cands: list[dict], max_effects: int) ->
         selected.append({"effect": eff, "params": to_contract(eff, ev),
                          "stderr": _contract_stderr(eff, ev, fr.stderr),
                          "shrink_pct": _shrink(ref_gap, sc.gap_xy(ctx.floor)),
-                         "added_shrink_pct": sh_rel, "p_value": p})
+                         "added_shrink_pct": sh_rel, "p_value": p, "removed_xy": removed})
         pool = [e for e in pool if e != eff]
     return _Path(cur_effects, cur_vals, cur_sc, selected)
 
@@ -1159,8 +1183,7 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
     refused = []
     for c in contenders:
         c["material"] = _on(c["effect"], cands[c["effect"]].values, base)
-        c["explains"] = explains(base_sc, cands[c["effect"]].score, floor)
-        c["significant"] = bool(c["p_value"] < ALPHA / len(contenders) and c["material"] and c["explains"])
+        c["significant"] = bool(c["p_value"] < ALPHA / len(contenders) and c["material"])
     # refine the leading significant candidates (a capped fit may not have converged, and an
     # unconverged effect invites a compensating second one), then rank again
     lead = sorted([c for c in out_cands if c["significant"]], key=lambda c: -c["shrink_pct"])[:REFINE_TOP]
@@ -1178,15 +1201,9 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
                       "shrink_raw_pct": _shrink(base_sc.rmse_xy, sc.rmse_xy), "shrink_raw_ci90_pct": [lo, hi],
                       "removed_xy": removed_xy(base_sc, sc),
                       "p_value": p, "nominal": {k: fr.values[k] for k in SYSID_PARAMS}, "refined": True})
-            c["explains"] = explains(base_sc, sc, floor)
-            c["significant"] = bool(c["significant"] and p < ALPHA and c["explains"])
+            c["significant"] = bool(c["significant"] and p < ALPHA)
             say(f"refined {eff}: held-out {sc.rmse_xy * 100:.2f} cm, shrink {c['shrink_pct']:.1f} %")
     out_cands.sort(key=lambda c: -c["shrink_pct"])
-    for c in contenders:
-        if c["material"] and not c["explains"] and c["p_value"] < ALPHA / len(contenders):
-            refused.append(_refusal(c["effect"], (), base_sc, cands[c["effect"]].score, floor, c["p_value"]))
-            say(f"{c['effect']}: removes {c['removed_xy'] * 100:.2f} cm of a {base_sc.gap_xy(floor) * 100:.2f} cm "
-                f"gap, leaving {c['gap_xy'] * 100:.2f} cm: a proxy, not a cause (PROXY_RATIO {PROXY_RATIO:g})")
     say("significant: " + (", ".join(c["effect"] for c in out_cands if c["significant"]) or "none"))
     # greedy forward selection, from the best significant single effect
     ctx = _Ctx(base, fw, nb, ewins, opts, floor, need, boot_block, rng, say, cands, base_sc, pmap, refused)
@@ -1238,6 +1255,11 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
             cur_vals, cur_sc = pfr.values, psc
             _refresh(selected, pfr)
             selected[-1]["shrink_pct"] = _shrink(base_sc.gap_xy(floor), psc.gap_xy(floor))
+    if selected:
+        pruned = _prune_proxies(ctx, _Path(cur_effects, cur_vals, cur_sc, selected))
+        selected, cur_vals, cur_sc, cur_effects = pruned.selected, pruned.values, pruned.score, pruned.effects
+        if not selected:
+            cur_vals = nom_vals
     final_sc = cur_sc
     where_final = where(final_sc, ewins, base) if selected else None
     if where_final is not None:
@@ -1428,10 +1450,11 @@ def sentences(res: dict) -> list[str]:
         out.append(f"With {' + '.join(f['effects'])} the held-out k-step error is {f['rmse_xy'] * 100:.2f} cm "
                    f"(was {b['rmse_xy'] * 100:.2f} cm): {f['shrink_pct']:.0f} % of the model-attributable gap is gone.")
     for r in res.get("refused", []):
-        top = f" on top of {' + '.join(r['on_top_of'])}" if r["on_top_of"] else ""
-        out.append(f"{r['effect']}{top} would remove {r['removed_xy'] * 100:.2f} cm of the "
-                   f"{r['gap_before_xy'] * 100:.2f} cm gap and leave {r['gap_left_xy'] * 100:.2f} cm (p={r['p_value']:.4f}): "
-                   f"too little to be its cause, a proxy for structure the catalogue lacks; not selected.")
+        with_ = f" with {' + '.join(r['with'])}" if r["with"] else ""
+        out.append(f"{r['effect']} at {_fmt_params(r['params'])} would remove {r['removed_xy'] * 100:.2f} cm of the "
+                   f"{r['gap_before_xy'] * 100:.2f} cm gap, and the selection{with_} would leave "
+                   f"{r['gap_left_xy'] * 100:.2f} cm: too little to be its cause (a proxy for structure the catalogue "
+                   f"lacks); not selected.")
     u = res.get("unexplained")
     if u:
         out += _unexplained_sentences(u, [s_["effect"] for s_ in sel])

@@ -35,9 +35,9 @@ def ranked_table(res: dict) -> str:
     lines.append(f"selected: {sel}; final held-out rmse {f['rmse_xy'] * 100:.2f} cm, gap "
                  f"{f['gap_xy'] * 100:.2f} cm (shrink {f['shrink_pct']:.0f} %, raw {f['shrink_raw_pct']:.0f} %)")
     for r in res.get("refused", []):
-        on = f" on top of {'+'.join(r['on_top_of'])}" if r["on_top_of"] else ""
-        lines.append(f"refused as a proxy: {r['effect']}{on} removes {r['removed_xy'] * 100:.2f} cm, leaves "
-                     f"{r['gap_left_xy'] * 100:.2f} cm (p={r['p_value']:.4f})")
+        with_ = f" with {'+'.join(r['with'])}" if r["with"] else ""
+        lines.append(f"refused as a proxy: {r['effect']} removed {r['removed_xy'] * 100:.2f} cm, the selection{with_} "
+                     f"leaves {r['gap_left_xy'] * 100:.2f} cm")
     u = res.get("unexplained")
     if u:
         verdict = ("nothing left" if u["nothing_left"] else "unexplained" if u["unexplained"] else "partly explained")
