@@ -122,3 +122,11 @@ def test_fixed_effects_convert_between_contract_and_internal_names():
     assert fx == {"delay_s": 0.1, "inv_rate": 0.5, "forward_m": 0.02, "left_m": -0.01}
     assert core.fixed_contract(fx) == {"latency": {"delay_s": 0.1}, "steering_rate_limit": {"rate_rad_s": 2.0},
                                        "marker_offset": {"forward_m": 0.02, "left_m": -0.01}}
+
+
+def test_the_gap_by_regime_plot_is_drawn(tmp_path):
+    from gcs.diagnose.report import _regimes
+
+    r = _res(0.60, 0.60, 0.0001)
+    _regimes(r, tmp_path / "regimes.png")
+    assert (tmp_path / "regimes.png").stat().st_size > 1000

@@ -169,7 +169,7 @@ def _regimes(res: dict, path: Path, n_vars: int = 6) -> None:
                        ha="center", va="bottom", fontsize=7)
         a.set_xlabel(f"{r['name']} ({r['unit']})")
         a.set_ylabel("rmse_xy (cm)")
-        a.set_title(f"eta2 = {r['eta2']:.2f}", fontsize=9)
+        a.set_title(f"eta2 = {r['eta2']:.2f} (chance {r.get('eta2_chance', float('nan')):.2f})", fontsize=9)
     for a in list(axs.flat)[len(rows):]:
         a.axis("off")
     axs.flat[0].legend(fontsize=7)
