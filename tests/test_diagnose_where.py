@@ -111,7 +111,9 @@ def test_nothing_left_at_the_noise_floor_and_a_half_explained_gap_is_not_unexpla
     assert any(s.startswith("Nothing left with latency") for s in core.sentences(r))
     half = _res(0.05, 0.02, 0.0, selected=("latency",))          # 60 % of the gap removed
     assert not half["unexplained"]["unexplained"] and not half["unexplained"]["nothing_left"]
-    assert not any("Unexplained" in s or "Nothing left" in s for s in core.sentences(half))
+    text = core.sentences(half)
+    assert any(s.startswith("Unexplained rest of 2.0 cm after latency (40 %") for s in text)
+    assert not any("Unexplained gap" in s or "Nothing left" in s for s in text)
     most = _res(0.05, 0.04, 0.0, selected=("latency",))          # 20 % removed
     assert any(s.startswith("Unexplained gap of 4.0 cm after latency") for s in core.sentences(most))
 

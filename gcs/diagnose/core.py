@@ -116,8 +116,9 @@ NOTHING_LEFT_FLOOR_FRAC = 0.75
 this share of the k-step noise floor): the held-out error is then within 25 % of what a
 perfect model shows under the log's noise."""
 UNEXPLAINED_PCT = 50.0
-"""Below this shrink of the model-attributable gap (and with a gap above 'nothing left'), the
-sentences say how much of the gap no catalogue effect explains, and where it lies."""
+"""Below this shrink of the model-attributable gap (and with a gap above 'nothing left') the
+gap counts as unexplained (the catalogue explains less than half of it); any rest above
+'nothing left' is reported with where it lies and what it correlates with."""
 
 
 def nothing_left(gap_xy: float, floor: float) -> bool:
@@ -1471,11 +1472,13 @@ def _unexplained_sentences(u: dict, selected: list[str]) -> list[str]:
         with_ = f" with {' + '.join(selected)}" if selected else ""
         return [f"Nothing left{with_}: the model-attributable held-out gap is {u['gap_xy'] * 100:.2f} cm, the k-step "
                 f"error {u['rmse_xy'] * 100:.2f} cm at the noise floor ({u['kstep_floor_xy'] * 100:.2f} cm)."]
-    if not u["unexplained"]:
-        return []
     after = f" after {' + '.join(selected)}" if selected else ""
-    s = (f"Unexplained gap of {u['gap_xy'] * 100:.1f} cm{after} ({u['share_of_gap_pct']:.0f} % of the "
-         f"model-attributable gap; no catalogue effect explains it)")
+    if u["unexplained"]:
+        s = (f"Unexplained gap of {u['gap_xy'] * 100:.1f} cm{after} ({u['share_of_gap_pct']:.0f} % of the "
+             f"model-attributable gap; no catalogue effect explains it)")
+    else:
+        s = (f"Unexplained rest of {u['gap_xy'] * 100:.1f} cm{after} ({u['share_of_gap_pct']:.0f} % of the "
+             f"model-attributable gap)")
     where_ = [_bin_phrase(c) for c in u["concentrated_in"][:2] if c["share"] > c["time_share"]]
     if where_:
         s += ", concentrated at " + " and at ".join(where_)
