@@ -25,6 +25,7 @@
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Optional
@@ -40,6 +41,10 @@ from .signals import first_order_zoh, slew_history, throttle_effective
 SUBSTEP_SPEED_MARGIN = 0.8
 """The substep rule uses this fraction of a window's slowest data speed (the model's speed may
 dip below the data's)."""
+
+
+_MAPPED = ("delay_s", "rate_rad_s", "force_max_n", "delta_max_rad", "offset_rad", "deadband_us",
+           "rate_per_s", "forward_m", "left_m")
 
 
 @dataclass(frozen=True)
@@ -61,6 +66,12 @@ class EffectSet:
 
     @classmethod
     def of(cls, e: Effects) -> "EffectSet":
+        """The set of an `Effects`; an effect field this predictor does not map is an error
+        (a new catalogue effect needs its place in `applied_commands` or `structural`)."""
+        unknown = [f.name for f in dataclasses.fields(e)
+                   if f.name not in _MAPPED and getattr(e, f.name) != f.default]
+        if unknown:
+            raise ValueError(f"the predictor does not map the effect field(s) {unknown}")
         return cls(e.delay_s, e.rate_rad_s, e.force_max_n, e.delta_max_rad, e.offset_rad,
                    e.deadband_us, e.rate_per_s, e.forward_m, e.left_m)
 
