@@ -300,12 +300,14 @@ def test_prepare_rejects_a_spike_but_keeps_its_neighbours():
     assert lg.noise_std[0] == pytest.approx(1e-3, rel=0.15)
 
 
-def test_prepare_grid_starts_at_the_first_fresh_row_and_states_follow_the_curve():
+def test_prepare_grid_starts_at_the_first_kept_row_and_states_follow_the_curve():
     from gcs.ident import prepare as P
     t, clean, pose, u = _curve_log()
-    pose[0] += [0.2, 0.2, 0.0]              # an outlier at the very start moves no grid point
+    pose[0] += [0.2, 0.2, 0.0]              # an outlier at the very start: the grid starts after it
     lg = P.prepare(t, pose, u, dt_s=0.05)
-    assert lg.t[0] == pytest.approx(0.0) and np.allclose(np.diff(lg.t), 0.05)
+    assert lg.counts["outlier"] == 1
+    assert lg.t[0] == pytest.approx(t[1]) and lg.row_t[0] == lg.t[0]
+    assert np.allclose(np.diff(lg.t), 0.05)
     ok = np.isfinite(lg.est).all(axis=1)
     assert ok.mean() > 0.8
     speed = np.hypot(lg.est[ok, 3], lg.est[ok, 4])

@@ -16,11 +16,12 @@ is counted (`PreparedLog.counts`). The rules, in order:
   `OUTLIER_FLOOR_RAD`) from the leave-one-out
   local quadratic through its `LOO_HALF` neighbours on each side (2 `LOO_HALF` on one side
   at an edge of the log or of a gap), the worst rows first; a row with fewer than five
-  neighbours on either side cannot be checked and is dropped (``unverified``). A local
+  neighbours on either side cannot be checked and is kept (``unverified``: an isolated row
+  is as likely a measurement as an outlier, and the first row of a log sets its time origin). A local
   quadratic follows a curving path where a moving median lags it by millimetres, so the
   floors can stay at the mocap's scale;
 - noise: the robust std of third differences of evenly spaced kept rows (`noise_std`);
-- the grid: a fixed step `dt_s` from the first fresh (not stale) row to the last. The command of a step
+- the grid: a fixed step `dt_s` from the first kept row to the last. The command of a step
   is the time average of the zero-order-held log commands over ``[t_k, t_k + dt)``
   (sampling the hold at ``t_k`` adds a systematic delay of about dt/2). A gap of the command
   rows longer than the gap threshold across a command change marks its steps unknown
@@ -304,7 +305,7 @@ def prepare(t, pose, u, units: str = "pwm", dt_s=None, source: str = "",
     out, unver = _loo_outliers(tp, pp, ~stale, (LOO_HALF + 1) * max(native, 0.5 * gap))
     counts["outlier"] = int(out.sum())
     counts["unverified"] = int(unver.sum())
-    good = ~stale & ~out & ~unver
+    good = ~stale & ~out
     tm, pm = tp[good], pp[good]
     counts["kept"] = int(good.sum())
     if tm.size < MIN_ROWS:
@@ -313,9 +314,9 @@ def prepare(t, pose, u, units: str = "pwm", dt_s=None, source: str = "",
     # the grid
     dt = float(dt_s(native) if callable(dt_s) else dt_s if dt_s else native)
     gap = max(gap, 1.5 * dt)
-    # the grid spans the fresh rows (its origin does not move when an edge row fails the
-    # outlier test; a noise twin of the kept rows then lands on the same grid)
-    t_first, t_last = float(tp[~stale][0]), float(tp[~stale][-1])
+    # the grid spans the kept rows: a noise twin of the kept rows (`gcs.diagnose.core.
+    # kstep_floor`) then lands on the same grid
+    t_first, t_last = float(tm[0]), float(tm[-1])
     n = int(np.floor((t_last - t_first) / dt + 1e-9)) + 1
     grid = t_first + dt * np.arange(n)
     j = np.clip(np.searchsorted(tm, grid, side="right"), 1, tm.size - 1)
