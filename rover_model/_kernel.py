@@ -29,9 +29,12 @@ from numba import njit, prange  # noqa: E402
 (P_M, P_IZ, P_LF, P_LR, P_CA, P_CS, P_MU, P_KD, P_KW, P_TD, P_TW, P_RW, P_STRIM, P_TTRIM,
  P_SSIGN, P_VSMIN, P_VLO, P_VHI, P_VPEAK) = range(19)
 NP = 19
-# packed effect columns (the integrator's; `delay_s` and `marker_offset` are the callers')
-E_RATE, E_DMAX, E_OFF, E_DB, E_SAG, E_FMAX = range(6)
-NE = 6
+# packed effect columns (the integrator's; `delay_s`, `marker_offset` and `pose_time_offset`
+# are the callers'; `lag_s` is the grid's)
+(E_RATE, E_DMAX, E_OFF, E_DB, E_SAG, E_FMAX, E_LEFT, E_RIGHT, E_TRIM, E_MUF, E_MUR, E_C, E_E,
+ E_LAG, E_VFREE) = range(15)
+NE = 15
+G_MPS2 = 9.81
 
 TAU_KIN_S = 0.02
 STIFF_GAIN = 1.0
@@ -50,6 +53,11 @@ _JIT = dict(cache=True, nogil=True, error_model="numpy")
 def _targets(us, ut, p, e, t_s):
     """Steering target (rad) and wheel speed target (rad/s): `dynamics_ref.actuator_targets`."""
     d = p[P_SSIGN] * p[P_KD] * (us - p[P_STRIM])
+    if e[E_LEFT] != 0 or e[E_RIGHT] != 0 or e[E_TRIM] != 0:
+        d = d + e[E_TRIM]
+        lim = e[E_LEFT] if d > 0 else e[E_RIGHT]
+        if lim > 0:
+            d = lim * math.tanh(d / lim)
     dmax = e[E_DMAX]
     if dmax > 0:
         d = dmax * math.tanh(d / dmax)
@@ -80,7 +88,15 @@ def _slew(y0, target, tau, rate, elapsed):
 
 
 @njit(inline="always", **_JIT)
-def _deriv(psi, vx, vy, r, w, steer, cd, sd, p, fmax):
+def _magic(alpha, mu, load_n, c_alpha, shape_c, curv_e):
+    """`dynamics_ref._magic`: Pacejka's lateral force with slope C_alpha at zero slip."""
+    d = mu * load_n
+    ba = c_alpha / (shape_c * d) * alpha
+    return d * math.sin(shape_c * math.atan(ba - curv_e * (ba - math.atan(ba))))
+
+
+@njit(inline="always", **_JIT)
+def _deriv(psi, vx, vy, r, w, steer, cd, sd, p, e):
     """Body derivatives (dX, dY, dpsi, dvx, dvy, dr): `dynamics_ref._derivatives`."""
     m, iz, lf, lr = p[P_M], p[P_IZ], p[P_LF], p[P_LR]
     c = math.cos(psi)
@@ -102,6 +118,13 @@ def _deriv(psi, vx, vy, r, w, steer, cd, sd, p, fmax):
     ca = p[P_CA]
     f_yf = ca * alpha_f
     f_yr = ca * alpha_r
+    if e[E_MUF] != 0 or e[E_MUR] != 0:
+        wl = m * G_MPS2 / (lf + lr)
+        if e[E_MUF] != 0:
+            f_yf = _magic(alpha_f, e[E_MUF], wl * lr, ca, e[E_C], e[E_E])
+        if e[E_MUR] != 0:
+            f_yr = _magic(alpha_r, e[E_MUR], wl * lf, ca, e[E_C], e[E_E])
+    fmax = e[E_FMAX]
     if fmax > 0:
         f_yf = fmax * math.tanh(f_yf / fmax)
         f_yr = fmax * math.tanh(f_yr / fmax)
@@ -109,6 +132,9 @@ def _deriv(psi, vx, vy, r, w, steer, cd, sd, p, fmax):
     denom = max(max(abs(rw), avx), p[P_VSMIN])
     sigma = min(max((rw - vx) / denom, -1.0), 1.0)
     f_xr = p[P_CS] * sigma
+    vfree = e[E_VFREE]
+    if vfree > 0 and f_xr * vx > 0:
+        f_xr = f_xr * max(1.0 - avx / vfree, 0.0)
     f_yf_cd = f_yf * cd
     dvy_dyn = (f_yf_cd + f_yr) / m - r * vx
     dr_dyn = (lf * f_yf_cd - lr * f_yr) / iz
@@ -159,7 +185,6 @@ def _step1(x, y, psi, vx, vy, r, w0, steer0, d_tgt, w_tgt, dt_s, p, e, n_fixed, 
         n = n_substeps(dt_s, vx, p[P_RW] * max(abs(w0), abs(w_tgt)), p, h_max)
     tau_d, tau_w = p[P_TD], p[P_TW]
     rate = e[E_RATE]
-    fmax = e[E_FMAX]
     if trans < 0:
         transient = abs(steer0 - d_tgt) > TRANSIENT_RAD
     else:
@@ -209,14 +234,14 @@ def _step1(x, y, psi, vx, vy, r, w0, steer0, d_tgt, w_tgt, dt_s, p, e, n_fixed, 
         s2 = math.sin(st2)
         c4 = math.cos(st4)
         s4 = math.sin(st4)
-        a0, a1, a2, a3, a4, a5 = _deriv(psi, vx, vy, r, w1, st1, c1, s1, p, fmax)
+        a0, a1, a2, a3, a4, a5 = _deriv(psi, vx, vy, r, w1, st1, c1, s1, p, e)
         hh = 0.5 * h
         b0, b1, b2, b3, b4, b5 = _deriv(psi + hh * a2, vx + hh * a3, vy + hh * a4, r + hh * a5,
-                                        w2, st2, c2, s2, p, fmax)
+                                        w2, st2, c2, s2, p, e)
         c0_, c1_, c2_, c3_, c4_, c5_ = _deriv(psi + hh * b2, vx + hh * b3, vy + hh * b4,
-                                              r + hh * b5, w2, st2, c2, s2, p, fmax)
+                                              r + hh * b5, w2, st2, c2, s2, p, e)
         d0, d1, d2, d3, d4, d5 = _deriv(psi + h * c2_, vx + h * c3_, vy + h * c4_, r + h * c5_,
-                                        w4, st4, c4, s4, p, fmax)
+                                        w4, st4, c4, s4, p, e)
         g = h / 6.0
         x = x + g * (a0 + 2 * b0 + 2 * c0_ + d0)
         y = y + g * (a1 + 2 * b1 + 2 * c1_ + d1)
@@ -306,9 +331,11 @@ def step_commands_par(xs, u, dt_s, t_s, P, e, n_fixed, trans, h_max, n_chunks):
 def _grid_rows(out, x0, u, ub, dt_s, t0_s, P, e, n_fixed, m, frac, delayed, transients,
                h_max, lo, hi):
     n = u.shape[1]
+    lag = e[E_LAG]
     for i in range(lo, hi):
         p = P[i] if P.shape[0] > 1 else P[0]
         n_i = n_fixed[i] if n_fixed.shape[0] > 1 else n_fixed[0]
+        uf = ub[i, 1]  # the lagged throttle (`drivetrain`), settled before the grid
         s = (x0[i, 0], x0[i, 1], x0[i, 2], x0[i, 3], x0[i, 4], x0[i, 5], x0[i, 6], x0[i, 7])
         for j in range(8):
             out[i, 0, j] = s[j]
@@ -336,6 +363,12 @@ def _grid_rows(out, x0, u, ub, dt_s, t0_s, P, e, n_fixed, m, frac, delayed, tran
                         tr = 1 if us != prev else 0
                 else:
                     tr = -1
+                if lag > 0:
+                    # `dynamics_ref.lagged_throttle`: the interval mean of the lagged command
+                    g = -math.expm1(-hs / lag)
+                    e0 = uf - ut
+                    ut = ut + e0 * g * (lag / hs)
+                    uf = uf - e0 * g
                 d_tgt, w_tgt = _targets(us, ut, p, e, ta)
                 s = _step1(s[0], s[1], s[2], s[3], s[4], s[5], s[6], s[7], d_tgt, w_tgt, hs,
                            p, e, n_i, tr, h_max)

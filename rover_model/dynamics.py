@@ -26,10 +26,13 @@ import math
 
 import numpy as np
 
+from rover_common.mathns import FLOAT as _FLOAT
+
 from . import dynamics_ref as _ref
 from .dynamics_ref import (  # noqa: F401  (the model's helpers, shared with the reference)
     TAU_KIN_S, _blend_peak_speed, _derivatives, actuator_targets, delayed_command,
-    kinematic_bicycle_step, kinematic_circle_radius, local_rate, observe_pose, substeps_for)
+    kinematic_bicycle_step, kinematic_circle_radius, lagged_throttle, local_rate, observe_pose,
+    pose_stream, substeps_for)
 from .effects import NO_EFFECTS, Effects
 from .vehicle import VehicleParams
 
@@ -64,7 +67,8 @@ _PARAM_FIELDS = ("m", None, "l_f", "l_r", "C_alpha", "C_sigma", "mu", "K_delta",
                  "tau_delta", "tau_omega", "r_wheel", "steer_trim", "throttle_trim",
                  "steer_sign", "v_slip_min", "v_kin_lo", "v_kin_hi", None)
 _EFFECT_FIELDS = ("rate_rad_s", "delta_max_rad", "offset_rad", "deadband_us", "rate_per_s",
-                  "force_max_n")
+                  "force_max_n", "delta_left_max_rad", "delta_right_max_rad", "trim_offset_rad",
+                  "mu_front", "mu_rear", "shape_c", "curvature_e", "lag_s", "v_free_mps")
 _PACKED: dict = {}
 _LAST: tuple = (None, None, None)  # the last pair packed: the SITL's every call
 _LAST_ROW: list = [None, None, None, None]  # the scalar path's: params, effects, row, e
@@ -189,7 +193,9 @@ def rc_dynamic_step(state, u, dt_s: float, params: VehicleParams,
 
     state: (..., 8); u: (..., 2) ``[steer_pwm, throttle_pwm]``; returns the new state (..., 8).
     `t_s` is the time since the log/run start (used by `battery_sag` only). The `latency`
-    effect is the caller's: pass the command in effect (`delayed_command`, `simulate_grid`).
+    effect and the `drivetrain` lag are the caller's: pass the command in effect
+    (`delayed_command`, `lagged_throttle`, `simulate_grid`), and the poses of
+    `pose_time_offset` come from `pose_stream`.
     `n_substeps` (int, or one per vehicle) and `transient` fix the substep schedule (see
     `step_from_targets`).
     """
@@ -338,6 +344,8 @@ def simulate_log(t_s, u, params: VehicleParams, effects: Effects = NO_EFFECTS,
         return out
     out[0] = x
     d = effects.delay_s
+    lag = effects.lag_s
+    uf = float(u[0, 1])  # the lagged throttle (`drivetrain`), settled on the first command
     start = t[0]
     step = rc_dynamic_step_scalar
     for i in range(1, n):
@@ -354,7 +362,10 @@ def simulate_log(t_s, u, params: VehicleParams, effects: Effects = NO_EFFECTS,
         cuts.append(tb)
         for a, b in zip(cuts[:-1], cuts[1:]):
             ua = delayed_command(t, u, a, d) if d > 0 else u[i - 1]
-            x = step(x, ua[0], ua[1], float(b - a), params, effects, float(a - start))
+            ut = ua[1]
+            if lag > 0:
+                ut, uf = lagged_throttle(uf, float(ut), float(b - a), lag, _FLOAT)
+            x = step(x, ua[0], ut, float(b - a), params, effects, float(a - start))
         out[i] = x
     return out
 

@@ -58,6 +58,9 @@ def actuator_targets(u_steer: Any, u_throttle: Any, params: VehicleParams,
     effects of contracts section 3 applied.
     """
     d = params.steer_sign * params.K_delta * (u_steer - params.steer_trim)
+    left, right = effects.delta_left_max_rad, effects.delta_right_max_rad
+    if left != 0 or right != 0 or effects.trim_offset_rad != 0:
+        d = _asymmetric_map(d + effects.trim_offset_rad, left, right, xp)
     if effects.delta_max_rad > 0:
         d = effects.delta_max_rad * xp.tanh(d / effects.delta_max_rad)
     if effects.offset_rad != 0:
@@ -69,6 +72,26 @@ def actuator_targets(u_steer: Any, u_throttle: Any, params: VehicleParams,
     if effects.rate_per_s > 0:
         k_omega = k_omega * xp.maximum(1.0 - effects.rate_per_s * t_s, 0.0)
     return d, k_omega * e
+
+
+def _asymmetric_map(d, left, right, xp):
+    """`steering_asymmetric`: L*tanh(d/L) with L the left limit for d > 0 and the right one
+    for d < 0 (rad); a limit of 0 leaves its side linear. Slope 1 at 0 on both sides."""
+    pos = left * xp.tanh(d / left) if left > 0 else d
+    neg = right * xp.tanh(d / right) if right > 0 else d
+    return xp.where(d > 0, pos, neg)
+
+
+def lagged_throttle(uf0, u_throttle, h_s, lag_s: float, xp: Any = np):
+    """The `drivetrain` lag over one held interval of `h_s` seconds.
+
+    The lagged throttle command follows uf' = (u - uf)/lag_s from `uf0`; returns (its mean over
+    the interval, which the model applies over it; its value at the end). Like
+    `latency`, the lag is the caller's: it needs the command history, which the state lacks.
+    """
+    g = -xp.expm1(-h_s / lag_s) if xp is np else -math.expm1(-h_s / lag_s)
+    e0 = uf0 - u_throttle
+    return u_throttle + e0 * g * (lag_s / h_s), u_throttle + e0 * (1.0 - g)
 
 
 def _first_order(y0, target, tau, elapsed, xp):
@@ -127,6 +150,8 @@ def _derivatives(psi, vx, vy, r, w, steer, params: VehicleParams, effects: Effec
     alpha_r = -xp.arctan((vy - lr * r) / vx_safe)
     f_yf = params.C_alpha * alpha_f
     f_yr = params.C_alpha * alpha_r
+    if effects.mu_front != 0 or effects.mu_rear != 0:
+        f_yf, f_yr = _pacejka(alpha_f, alpha_r, f_yf, f_yr, params, effects, xp)
     if effects.force_max_n > 0:
         fm = effects.force_max_n
         f_yf = fm * xp.tanh(f_yf / fm)
@@ -135,6 +160,10 @@ def _derivatives(psi, vx, vy, r, w, steer, params: VehicleParams, effects: Effec
     denom = xp.maximum(xp.maximum(xp.abs(rw), avx), params.v_slip_min)
     sigma = xp.minimum(xp.maximum((rw - vx) / denom, -1.0), 1.0)
     f_xr = params.C_sigma * sigma
+    if effects.v_free_mps > 0:
+        # the driving force (along the motion) falls off with speed; braking is not scaled
+        fall = xp.maximum(1.0 - avx / effects.v_free_mps, 0.0)
+        f_xr = xp.where(f_xr * vx > 0, f_xr * fall, f_xr)
 
     cd, sd = (xp.cos(steer), xp.sin(steer)) if steer_trig is None else steer_trig
     f_yf_cd = f_yf * cd
@@ -150,6 +179,31 @@ def _derivatives(psi, vx, vy, r, w, steer, params: VehicleParams, effects: Effec
     dvy = wb * dvy_dyn + (1.0 - wb) * (vy_kin - vy) / TAU_KIN_S
     dr = wb * dr_dyn + (1.0 - wb) * (r_kin - r) / TAU_KIN_S
     return dx, dy, r, dvx, dvy, dr
+
+
+G_MPS2 = 9.81
+"""Gravity (m/s^2): the static axle loads of `tire_pacejka`."""
+
+
+def _magic(alpha, mu, load_n, c_alpha, shape_c, curv_e, xp):
+    """Pacejka's magic formula D sin(C atan(B a - E (B a - atan(B a)))), D = mu * load,
+    B = C_alpha / (C D) (so the slope at zero slip is C_alpha)."""
+    d = mu * load_n
+    ba = c_alpha / (shape_c * d) * alpha
+    return d * xp.sin(shape_c * xp.arctan(ba - curv_e * (ba - xp.arctan(ba))))
+
+
+def _pacejka(alpha_f, alpha_r, f_yf, f_yr, params: VehicleParams, effects: Effects, xp):
+    """`tire_pacejka`: the lateral force of each axle whose peak coefficient is set follows the
+    magic formula on that axle's static load; an axle with mu 0 keeps the linear force."""
+    w = params.m * G_MPS2 / (params.l_f + params.l_r)
+    c, e = effects.shape_c, effects.curvature_e
+    mf, mr = effects.mu_front, effects.mu_rear
+    if mf != 0:
+        f_yf = _magic(alpha_f, mf, w * params.l_r, params.C_alpha, c, e, xp)
+    if mr != 0:
+        f_yr = _magic(alpha_r, mr, w * params.l_f, params.C_alpha, c, e, xp)
+    return f_yf, f_yr
 
 
 _V_PEAK: dict = {}
@@ -236,7 +290,8 @@ def rc_dynamic_step(state, u, dt_s: float, params: VehicleParams,
 
     state: (..., 8); u: (..., 2) ``[steer_pwm, throttle_pwm]``; returns the new state (..., 8).
     `t_s` is the time since the log/run start (used by `battery_sag` only). The `latency`
-    effect is the caller's: pass the command in effect (`delayed_command`, `simulate_grid`).
+    effect and the `drivetrain` lag are the caller's: pass the command in effect
+    (`delayed_command`, `lagged_throttle`, `simulate_grid`).
     `n_substeps` and `transient` fix the substep schedule (see `step_from_targets`).
     """
     state = np.asarray(state, dtype=float)
@@ -369,20 +424,24 @@ def simulate_grid(x0, u, dt_s: float, params: VehicleParams, effects: Effects = 
             return None
         return bool(np.any(cmd(j)[..., 0] != cmd(j - 1)[..., 0])) if j >= 0 else False
 
-    kw = {"n_substeps": n_substeps}
+    lag = effects.lag_s
+    uf = [first[..., 1]]  # the lagged throttle (`drivetrain`), settled before the grid
+
+    def step(x, uj, h, t, tr):
+        if lag > 0:
+            mean, uf[0] = lagged_throttle(uf[0], uj[..., 1], h, lag)
+            uj = np.stack(np.broadcast_arrays(uj[..., 0], mean), axis=-1)
+        return rc_dynamic_step(x, uj, h, params, effects, t, n_substeps, tr)
+
     for k in range(n):
         t = t0_s + k * dt_s
         if delay <= 0:
-            x = rc_dynamic_step(x, u[..., k, :], dt_s, params, effects, t,
-                                transient=changed(k), **kw)
+            x = step(x, u[..., k, :], dt_s, t, changed(k))
         elif frac == 0.0:
-            x = rc_dynamic_step(x, cmd(k - m), dt_s, params, effects, t,
-                                transient=changed(k - m), **kw)
+            x = step(x, cmd(k - m), dt_s, t, changed(k - m))
         else:
-            x = rc_dynamic_step(x, cmd(k - m - 1), frac * dt_s, params, effects, t,
-                                transient=changed(k - m - 1), **kw)
-            x = rc_dynamic_step(x, cmd(k - m), (1 - frac) * dt_s, params, effects,
-                                t + frac * dt_s, transient=changed(k - m), **kw)
+            x = step(x, cmd(k - m - 1), frac * dt_s, t, changed(k - m - 1))
+            x = step(x, cmd(k - m), (1 - frac) * dt_s, t + frac * dt_s, changed(k - m))
         out[..., k + 1, :] = x
     return out
 
@@ -404,6 +463,8 @@ def simulate_log(t_s, u, params: VehicleParams, effects: Effects = NO_EFFECTS,
         return out
     out[0] = x
     d = effects.delay_s
+    lag = effects.lag_s
+    uf = float(u[0, 1])  # the lagged throttle (`drivetrain`), settled on the first command
     start = t[0]
     for i in range(1, n):
         ta, tb = t[i - 1], t[i]
@@ -419,9 +480,30 @@ def simulate_log(t_s, u, params: VehicleParams, effects: Effects = NO_EFFECTS,
         cuts.append(tb)
         for a, b in zip(cuts[:-1], cuts[1:]):
             ua = delayed_command(t, u, a, d) if d > 0 else u[i - 1]
+            if lag > 0:
+                mean, uf = lagged_throttle(uf, float(ua[1]), float(b - a), lag, _S)
+                ua = np.array([ua[0], mean])
             x = rc_dynamic_step(x, ua, b - a, params, effects, a - start)
         out[i] = x
     return out
+
+
+def pose_stream(t_s, pose, effects: Effects = NO_EFFECTS) -> np.ndarray:
+    """Poses (N, 3) the stream stamps `t_s` with, from the true poses `pose` (N, 3) at `t_s`.
+
+    `pose_time_offset`: the pose stamped t is the one at t - pose_lag_s (linear interpolation,
+    yaw unwrapped; held at the ends of the run). It shifts the pose time axis only: the
+    vehicle and its commands are untouched (unlike `latency`).
+    """
+    pose = np.asarray(pose, dtype=float)
+    lag = effects.pose_lag_s
+    if lag == 0:
+        return pose.copy()
+    t = np.asarray(t_s, dtype=float)
+    q = t - lag
+    yaw = np.unwrap(pose[:, 2])
+    return np.stack([np.interp(q, t, pose[:, 0]), np.interp(q, t, pose[:, 1]),
+                     np.interp(q, t, yaw)], axis=-1)
 
 
 def observe_pose(state, effects: Effects = NO_EFFECTS) -> np.ndarray:

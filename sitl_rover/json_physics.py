@@ -271,7 +271,9 @@ class PhysicsServer:
                 t += self.clock_offset_s
                 try:
                     if self.publish is not None:
-                        self.publish(encode(phys.truth_payload(self.seq, t)))
+                        # `pose_time_offset` shifts the pose stream's stamps only
+                        self.publish(encode(phys.truth_payload(
+                            self.seq, t + phys.effects.pose_lag_s)))
                     if self.truth_log is not None:
                         st, u = phys.body.state, phys.body.u
                         self.truth_log.write(t, st[IX], st[IY], st[IPSI], u[0], u[1], vx=st[IVX],

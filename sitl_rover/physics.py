@@ -17,7 +17,8 @@ import math
 from collections import deque
 
 from rover_common.config import ConfigError
-from rover_model.dynamics import rc_dynamic_step_scalar, substeps_for
+from rover_common.mathns import FLOAT
+from rover_model.dynamics import lagged_throttle, rc_dynamic_step_scalar, substeps_for
 from rover_model.effects import NO_EFFECTS, Effects
 from rover_model.vehicle import IPSI, IX, IY, VehicleParams
 
@@ -61,6 +62,7 @@ class RoverBody:
         self.effects = effects
         self.state = tuple(float(v) for v in x0)
         self.u = (params.steer_trim, params.throttle_trim)
+        self.uf = params.throttle_trim  # the lagged throttle of the `drivetrain` effect
         # (t_cmd, steer, throttle): commands as sent; the applied one is u(t - delay)
         self.hist: deque = deque([(-math.inf, params.steer_trim, params.throttle_trim)])
         # the first call loads (or, after an install, compiles) the model kernel: here, before
@@ -88,7 +90,7 @@ class RoverBody:
         d = e.delay_s
         if d <= 0:
             self.u = u
-            self.state = rc_dynamic_step_scalar(self.state, u[0], u[1], dt_s, p, e, t_s)
+            self._advance(u[0], u[1], dt_s, t_s)
             return self.state
         h = self.hist
         if u != (h[-1][1], h[-1][2]):
@@ -103,14 +105,20 @@ class RoverBody:
             nxt_t = h[i + 1][0] + d if i + 1 < len(h) else math.inf
             seg_end = min(nxt_t, t_end)
             if seg_end - t > 1e-12:
-                self.state = rc_dynamic_step_scalar(self.state, cur[1], cur[2], seg_end - t, p,
-                                                    e, t)
+                self._advance(cur[1], cur[2], seg_end - t, t)
             self.u = (cur[1], cur[2])
             t = seg_end
             if t >= t_end - 1e-12:
                 break
             i += 1
         return self.state
+
+    def _advance(self, steer: float, thr: float, h_s: float, t_s: float) -> None:
+        """Integrate `h_s` seconds under the applied command (through the throttle lag)."""
+        e = self.effects
+        if e.lag_s > 0:
+            thr, self.uf = lagged_throttle(self.uf, thr, h_s, e.lag_s, FLOAT)
+        self.state = rc_dynamic_step_scalar(self.state, steer, thr, h_s, self.params, e, t_s)
 
     def marker_xy(self) -> tuple[float, float]:
         """Position of the `marker_offset` body point (the CoG when the effect is off)."""

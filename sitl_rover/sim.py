@@ -303,7 +303,9 @@ class Sitl:
     def publish_truth(self, t: float) -> None:
         self.truth_seq += 1
         try:
-            self.truth_pub(self.truth_bytes(t))
+            # `pose_time_offset`: the pose stream (what the mocap bridge stamps poses with) runs
+            # pose_lag_s behind the vehicle's clock; the truth log keeps the vehicle's
+            self.truth_pub(self.truth_bytes(t + self.body.effects.pose_lag_s))
         except Exception as e:  # zenoh trouble must not stop the vehicle
             self.count("truth_errors")
             self._report_error("truth", e)

@@ -33,8 +33,18 @@ latency (command schedule shifted by ``delay_s``, trim before the first command)
 the target *after* the tanh when both are on), throttle_deadband (on ``e = pwm - trim``),
 battery_sag (``K_omega*max(1 - rate*t, 0)``, ``t`` = simulation time from log start),
 tire_saturation (both lateral forces), marker_offset (reported point = CoG + R(psi)(fwd, left)).
+The structure of real cars (the project's docs/MODEL.md catalogue): steering_asymmetric (the
+linear target plus ``trim_offset_rad`` through ``L tanh(./L)``, L the left limit for a positive
+argument and the right one otherwise, before the symmetric tanh and the offset); tire_pacejka
+(magic formula on each axle with a peak coefficient, D = mu * static axle load, B = C_alpha/(C D),
+before the force cap); drivetrain (the throttle command through a first-order lag, integrated
+here as a ninth ODE state starting at the trim, ahead of the dead band; the driving force times
+``max(1 - |vx|/v_free, 0)`` when it acts along vx); pose_time_offset (the pose stamped t is the
+state at t - pose_lag_s, the start state before 0).  ``--catalogue full`` adds their single
+cases to a set.
 
-CLI: ``python tests/indep_sim.py --out DIR --seed S [--duration 90]`` writes a case set.
+CLI: ``python tests/indep_sim.py --out DIR --seed S [--duration 90] [--catalogue full]`` writes a
+case set.
 """
 from __future__ import annotations
 
@@ -66,7 +76,14 @@ EFFECT_PARAMS = {
     "battery_sag": ("rate_per_s",),
     "tire_saturation": ("force_max_n",),
     "marker_offset": ("forward_m", "left_m"),
+    "steering_asymmetric": ("delta_left_max_rad", "delta_right_max_rad", "trim_offset_rad"),
+    "tire_pacejka": ("mu_front", "mu_rear", "shape_c", "curvature_e"),
+    "drivetrain": ("lag_s", "v_free_mps"),
+    "pose_time_offset": ("pose_lag_s",),
 }
+BASE_EFFECTS = ("latency", "steering_rate_limit", "steering_nonlinearity", "steering_offset",
+                "throttle_deadband", "battery_sag", "tire_saturation", "marker_offset")
+GRAVITY = 9.81
 SCALED_PARAMS = ("C_alpha", "C_sigma", "mu", "K_delta", "K_omega", "tau_delta", "tau_omega")
 
 
@@ -117,12 +134,34 @@ def _make_deriv(p: dict, effects: dict | None):
     db = effect_value(effects, "throttle_deadband", "deadband_us")
     sag = effect_value(effects, "battery_sag", "rate_per_s")
     fmax = effect_value(effects, "tire_saturation", "force_max_n")
+    lim_l = effect_value(effects, "steering_asymmetric", "delta_left_max_rad")
+    lim_r = effect_value(effects, "steering_asymmetric", "delta_right_max_rad")
+    trim_off = effect_value(effects, "steering_asymmetric", "trim_offset_rad")
+    mu_f = effect_value(effects, "tire_pacejka", "mu_front")
+    mu_r = effect_value(effects, "tire_pacejka", "mu_rear")
+    mf_c = effect_value(effects, "tire_pacejka", "shape_c")
+    mf_e = effect_value(effects, "tire_pacejka", "curvature_e")
+    lag = effect_value(effects, "drivetrain", "lag_s")
+    v_free = effect_value(effects, "drivetrain", "v_free_mps")
+    # magic-formula peaks on the static axle loads (front axle carries m g l_r / L)
+    peak_f = mu_f * m * GRAVITY * lr / L
+    peak_r = mu_r * m * GRAVITY * lf / L
     sin, cos, atan2, tanh, tan = math.sin, math.cos, math.atan2, math.tanh, math.tan
     dv = V_HI - V_LO
 
-    def deriv(t, X, Y, psi, vx, vy, wz, om, st, spwm, tpwm):
+    def magic(alpha, peak):
+        b = Ca / (mf_c * peak)
+        x = b * alpha
+        return peak * sin(mf_c * math.atan(x - mf_e * (x - math.atan(x))))
+
+    def deriv(t, X, Y, psi, vx, vy, wz, om, st, thf, spwm, tpwm):
         # actuators (eq. 3.5 + effects)
         d = s_sign * Kd * (spwm - s_trim)
+        if lim_l or lim_r or trim_off:
+            d = d + trim_off
+            lim = lim_l if d > 0.0 else lim_r
+            if lim > 0.0:
+                d = lim * tanh(d / lim)
         if dmax > 0.0:
             d = dmax * tanh(d / dmax)
         d = d + off
@@ -132,7 +171,7 @@ def _make_deriv(p: dict, effects: dict | None):
                 sd = rate_lim
             elif sd < -rate_lim:
                 sd = -rate_lim
-        e = tpwm - t_trim
+        e = (thf if lag > 0.0 else tpwm) - t_trim
         if db > 0.0:
             a = abs(e) - db
             e = (a if e > 0 else -a) if a > 0.0 else 0.0
@@ -149,6 +188,8 @@ def _make_deriv(p: dict, effects: dict | None):
         elif sig < -1.0:
             sig = -1.0
         Fx = Cs * sig
+        if v_free > 0.0 and Fx * vx > 0.0:
+            Fx *= max(1.0 - abs(vx) / v_free, 0.0)
         # lateral tyre forces (eq. 2.2/2.4), blended off below V_HI
         w = (vx - V_LO) / dv
         if w > 1.0:
@@ -157,8 +198,8 @@ def _make_deriv(p: dict, effects: dict | None):
         if w > 0.0:
             af = st - atan2(vy + lf * wz, vx)
             ar = -atan2(vy - lr * wz, vx)
-            Fyf = Ca * af
-            Fyr = Ca * ar
+            Fyf = magic(af, peak_f) if mu_f > 0.0 else Ca * af
+            Fyr = magic(ar, peak_r) if mu_r > 0.0 else Ca * ar
             if fmax > 0.0:
                 Fyf = fmax * tanh(Fyf / fmax)
                 Fyr = fmax * tanh(Fyr / fmax)
@@ -179,7 +220,8 @@ def _make_deriv(p: dict, effects: dict | None):
             wzd = (wk - wz) / TAU_KIN
         # kinematics (eq. 2.12)
         cp, sp = cos(psi), sin(psi)
-        return (vx * cp - vy * sp, vx * sp + vy * cp, wz, vxd, vyd, wzd, omd, sd)
+        thd = (tpwm - thf) / lag if lag > 0.0 else 0.0
+        return (vx * cp - vy * sp, vx * sp + vy * cp, wz, vxd, vyd, wzd, omd, sd, thd)
 
     return deriv
 
@@ -210,6 +252,7 @@ def simulate(cmd_t, cmd_u, out_t, params: dict, effects: dict | None = None, x0=
         if x - bps[-1] > 1e-9:
             bps.append(x)
     state = list(map(float, x0)) if x0 is not None else [0.0] * 8
+    thf = trim[1]  # the lagged throttle (drivetrain), at the trim before any command
     out = {}
     ci = -1  # index of the applied command in effect
     ncmd = len(app_t)
@@ -224,16 +267,20 @@ def simulate(cmd_t, cmd_u, out_t, params: dict, effects: dict | None = None, x0=
         n = max(1, math.ceil((b - a) / h_max - 1e-6))
         h = (b - a) / n
         X, Y, ps, vx, vy, wz, om, st = state
+        th = thf
         for i in range(n):
             t = a + i * h
             h2 = 0.5 * h
-            k1 = f(t, X, Y, ps, vx, vy, wz, om, st, su, tu)
+            k1 = f(t, X, Y, ps, vx, vy, wz, om, st, th, su, tu)
             k2 = f(t + h2, X + h2 * k1[0], Y + h2 * k1[1], ps + h2 * k1[2], vx + h2 * k1[3],
-                   vy + h2 * k1[4], wz + h2 * k1[5], om + h2 * k1[6], st + h2 * k1[7], su, tu)
+                   vy + h2 * k1[4], wz + h2 * k1[5], om + h2 * k1[6], st + h2 * k1[7],
+                   th + h2 * k1[8], su, tu)
             k3 = f(t + h2, X + h2 * k2[0], Y + h2 * k2[1], ps + h2 * k2[2], vx + h2 * k2[3],
-                   vy + h2 * k2[4], wz + h2 * k2[5], om + h2 * k2[6], st + h2 * k2[7], su, tu)
+                   vy + h2 * k2[4], wz + h2 * k2[5], om + h2 * k2[6], st + h2 * k2[7],
+                   th + h2 * k2[8], su, tu)
             k4 = f(t + h, X + h * k3[0], Y + h * k3[1], ps + h * k3[2], vx + h * k3[3],
-                   vy + h * k3[4], wz + h * k3[5], om + h * k3[6], st + h * k3[7], su, tu)
+                   vy + h * k3[4], wz + h * k3[5], om + h * k3[6], st + h * k3[7],
+                   th + h * k3[8], su, tu)
             h6 = h / 6.0
             X += h6 * (k1[0] + 2 * k2[0] + 2 * k3[0] + k4[0])
             Y += h6 * (k1[1] + 2 * k2[1] + 2 * k3[1] + k4[1])
@@ -243,7 +290,9 @@ def simulate(cmd_t, cmd_u, out_t, params: dict, effects: dict | None = None, x0=
             wz += h6 * (k1[5] + 2 * k2[5] + 2 * k3[5] + k4[5])
             om += h6 * (k1[6] + 2 * k2[6] + 2 * k3[6] + k4[6])
             st += h6 * (k1[7] + 2 * k2[7] + 2 * k3[7] + k4[7])
+            th += h6 * (k1[8] + 2 * k2[8] + 2 * k3[8] + k4[8])
         state = [X, Y, ps, vx, vy, wz, om, st]
+        thf = th
     res = np.empty((out_t.size, 8))
     keys = np.array(bps)
     k = np.clip(np.searchsorted(keys, out_t), 1, len(keys) - 1) if len(keys) > 1 else \
@@ -399,8 +448,14 @@ def make_log(effects: dict | None, seed: int, duration_s: float = 90.0, obs_rate
     nobs = int(round(duration_s * obs_rate_hz))
     t_obs = np.arange(nobs + 1) / obs_rate_hz
     x0 = [0.0, 0.0, psi0, 0, 0, 0, 0, 0]
-    state = simulate(cmd_t, cmd_u, t_obs, p, effects, x0)
-    pose_true = reported_pose(state, effects)
+    pose_lag = effect_value(effects, "pose_time_offset", "pose_lag_s")
+    if pose_lag:
+        both = simulate(cmd_t, cmd_u, np.concatenate([t_obs, np.maximum(t_obs - pose_lag, 0.0)]),
+                        p, effects, x0)
+        state, shown = both[:t_obs.size], both[t_obs.size:]
+    else:
+        state = shown = simulate(cmd_t, cmd_u, t_obs, p, effects, x0)
+    pose_true = reported_pose(shown, effects)
     drng = np.random.default_rng([seed, 7])
     dist = {
         "noise_xy_std_m": float(drng.uniform(0.001, 0.003)),
@@ -449,6 +504,13 @@ RANGES = {
     "battery_sag": {"rate_per_s": (0.0015, 0.004, False)},
     "tire_saturation": {"force_max_n": (0.15, 0.35, False)},
     "marker_offset": {"forward_m": (0.06, 0.15, True), "left_m": (-0.04, 0.04, False)},
+    "steering_asymmetric": {"delta_left_max_rad": (0.12, 0.25, False),
+                            "delta_right_max_rad": (0.12, 0.25, False),
+                            "trim_offset_rad": (0.01, 0.03, True)},
+    "tire_pacejka": {"mu_front": (0.012, 0.025, False), "mu_rear": (0.006, 0.012, False),
+                     "shape_c": (1.2, 1.6, False), "curvature_e": (-0.5, 0.5, False)},
+    "drivetrain": {"lag_s": (0.08, 0.25, False), "v_free_mps": (0.6, 1.2, False)},
+    "pose_time_offset": {"pose_lag_s": (0.03, 0.1, True)},
 }
 
 
@@ -462,24 +524,29 @@ def draw_effect(rng: np.random.Generator, name: str) -> dict:
     return out
 
 
-def case_plan(seed: int) -> list[dict]:
-    """2 nominal cases, one per single effect, 3 with two distinct random effects."""
+def case_plan(seed: int, catalogue: str = "base") -> list[dict]:
+    """2 nominal cases, one per single effect, 3 with two distinct random effects of the base
+    catalogue; ``full`` appends one single case per effect of the real-car structure."""
     rng = np.random.default_rng([seed, 99])
-    names = list(EFFECT_PARAMS)
+    names = list(BASE_EFFECTS)
     plan = [{}, {}]
     plan += [{n: draw_effect(rng, n)} for n in names]
     for _ in range(3):
         a, b = rng.choice(len(names), 2, replace=False)
         plan.append({names[a]: draw_effect(rng, names[a]), names[b]: draw_effect(rng, names[b])})
+    if catalogue == "full":
+        xrng = np.random.default_rng([seed, 98])
+        plan += [{n: draw_effect(xrng, n)} for n in EFFECT_PARAMS if n not in BASE_EFFECTS]
     return plan
 
 
-def write_set(out_dir: str | Path, seed: int, duration_s: float = 90.0, log=print) -> dict:
+def write_set(out_dir: str | Path, seed: int, duration_s: float = 90.0, log=print,
+              catalogue: str = "base") -> dict:
     from rover_common.pose_log import write_pose_log
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    plan = case_plan(seed)
+    plan = case_plan(seed, catalogue)
     index = {"seed": int(seed), "duration_s": float(duration_s), "cases": []}
     t_all = time.perf_counter()
     for i, eff in enumerate(plan):
@@ -509,9 +576,11 @@ def main(argv=None) -> int:
     ap.add_argument("--out", required=True, help="output directory")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--duration", type=float, default=90.0, help="log duration (s)")
+    ap.add_argument("--catalogue", choices=("base", "full"), default="base",
+                    help="full: also one case per real-car structure effect")
     a = ap.parse_args(argv)
     sys.path.insert(0, str(REPO))
-    write_set(a.out, a.seed, a.duration)
+    write_set(a.out, a.seed, a.duration, catalogue=a.catalogue)
     return 0
 
 

@@ -245,6 +245,137 @@ def test_marker_offset(vehicle):
     np.testing.assert_allclose(p, [-0.05, 0.1, math.pi / 2], atol=1e-12)
 
 
+def test_steering_asymmetric_map(vehicle):
+    d = vehicle.steer_sign * vehicle.K_delta * 200  # 1700 us: right (< 0)
+    eff = Effects(delta_left_max_rad=0.3, delta_right_max_rad=0.1, trim_offset_rad=0.01)
+    _, s = _step_response(vehicle, eff)
+    assert d < 0 and s[-1, ID] == pytest.approx(0.1 * math.tanh((d + 0.01) / 0.1), rel=1e-6)
+    left, _ = D.actuator_targets(1300.0, 1500.0, vehicle, eff)
+    assert left == pytest.approx(0.3 * math.tanh((-d + 0.01) / 0.3), rel=1e-12)
+    # slope 1 at the switch point, from both sides: the map is smooth where it changes limit
+    u0 = vehicle.steer_trim + 0.01 / (vehicle.steer_sign * vehicle.K_delta) * -1
+    lo, _ = D.actuator_targets(u0 - 1e-3, 1500.0, vehicle, eff)
+    hi, _ = D.actuator_targets(u0 + 1e-3, 1500.0, vehicle, eff)
+    lin = vehicle.steer_sign * vehicle.K_delta * 2e-3
+    assert (hi - lo) == pytest.approx(lin, rel=1e-6)
+    # a limit of 0 leaves its side linear
+    e1 = Effects(delta_left_max_rad=0.2)
+    assert D.actuator_targets(1700.0, 1500.0, vehicle, e1)[0] == pytest.approx(d, rel=1e-12)
+
+
+def test_tire_pacejka_slope_and_peak(vehicle):
+    mu, c, e = 0.02, 1.4, -0.5
+    eff = Effects(mu_front=mu, mu_rear=mu, shape_c=c, curvature_e=e)
+    load_f = vehicle.m * 9.81 * vehicle.l_r / vehicle.wheelbase
+    psi, vx, w = 0.0, 0.4, 7.0
+    # lateral force of the front axle alone (vy = r = 0): m*(dvy + r vx) = F_yf cos(steer)
+    for steer in (1e-5, 0.05, 0.3, 0.8):
+        dp = D._derivatives(psi, vx, 0.0, 0.0, w, steer, vehicle, eff, np)
+        dn = D._derivatives(psi, vx, 0.0, 0.0, w, steer, vehicle, Effects(), np)
+        f = dp[4] * vehicle.m / math.cos(steer)
+        assert abs(f) <= mu * load_f * (1 + 1e-12)
+        if steer == 1e-5:  # slope C_alpha at zero slip
+            assert f == pytest.approx(dn[4] * vehicle.m / math.cos(steer), rel=1e-6)
+    # the peak D = mu * load is reached (C > 1 has a peak)
+    a = np.linspace(0, 1.4, 4001)
+    f = [D._derivatives(psi, vx, 0.0, 0.0, w, st, vehicle, eff, np)[4] * vehicle.m / math.cos(st)
+         for st in a]
+    assert max(f) == pytest.approx(mu * load_f, rel=1e-4)
+    # mu_rear 0: the rear axle keeps its linear force (recovered from dvy and dr at r = 0)
+    vy = 0.05
+    dp = D._derivatives(psi, vx, vy, 0.0, w, 0.0, vehicle, Effects(mu_front=mu, shape_c=c), np)
+    f_yr = (vehicle.l_f * vehicle.m * dp[4] - vehicle.inertia * dp[5]) / vehicle.wheelbase
+    f_yf = vehicle.m * dp[4] - f_yr
+    assert f_yr == pytest.approx(-vehicle.C_alpha * math.atan(vy / vx), rel=1e-9)
+    assert abs(f_yf) < 0.9 * abs(f_yr)  # the front saturates at this slip
+
+
+def test_drivetrain_lag_and_free_speed(vehicle):
+    lag = 0.3
+    t = np.arange(0, 4.0, 0.005)
+    u = np.tile([1500.0, 1650.0], (t.size, 1))
+    u[t < 0.5, 1] = 1500.0
+    x = D.simulate_log(t, u, vehicle, Effects(lag_s=lag))
+    # two first-order lags in series: w = K e (1 - (tw e^-s/tw - tl e^-s/tl) / (tw - tl))
+    tw, s = vehicle.tau_omega, t - 0.5
+    on = s > 0
+    ref = vehicle.K_omega * 150 * (1 - (tw * np.exp(-s[on] / tw) - lag * np.exp(-s[on] / lag))
+                                   / (tw - lag))
+    np.testing.assert_allclose(x[on, IW], ref, atol=1e-3 * vehicle.K_omega * 150)
+    g = D.simulate_grid(np.zeros(8), u[::10], 0.05, vehicle, Effects(lag_s=lag))
+    np.testing.assert_allclose(g[1:-1, IW], x[10::10, IW], atol=0.02 * vehicle.K_omega * 150)
+    # the driving force vanishes at the free speed: the top speed stays below it
+    fast = run(vehicle, np.array([1500.0, 1900.0]), 20.0)
+    slow = run(vehicle, np.array([1500.0, 1900.0]), 20.0, effects=Effects(v_free_mps=0.3))
+    assert fast[-1, IVX] > 0.4 and 0.2 < slow[-1, IVX] < 0.3
+    # above the free speed no driving force is left; braking (wheels slower) is not scaled
+    ev = Effects(v_free_mps=0.3)
+    drive = D._derivatives(0.0, 0.5, 0.0, 0.0, 20.0, 0.0, vehicle, ev, np)[3]
+    assert drive == pytest.approx(-vehicle.mu * 0.25 / vehicle.m, rel=1e-12)
+    brake = [D._derivatives(0.0, 0.5, 0.0, 0.0, 2.0, 0.0, vehicle, e, np)[3] for e in (ev, Effects())]
+    assert brake[0] == brake[1] < 0
+
+
+def test_pose_time_offset_shifts_the_pose_time_axis_only(vehicle):
+    t = np.arange(0, 6.0, 0.01)
+    u = np.tile([1650.0, 1700.0], (t.size, 1))
+    eff = Effects(pose_lag_s=0.05)
+    x = D.simulate_log(t, u, vehicle, eff)
+    np.testing.assert_array_equal(x, D.simulate_log(t, u, vehicle))  # the vehicle is untouched
+    pose = D.observe_pose(x, eff)
+    late = D.pose_stream(t, pose, eff)
+    np.testing.assert_allclose(late[5:], pose[:-5], atol=1e-12)  # stamped 5 rows late
+    early = D.pose_stream(t, pose, Effects(pose_lag_s=-0.03))
+    np.testing.assert_allclose(early[:-3], pose[3:], atol=1e-12)
+    np.testing.assert_array_equal(D.pose_stream(t, pose, Effects()), pose)
+
+
+NEW_EFFECTS = ("steering_asymmetric", "tire_pacejka", "drivetrain", "pose_time_offset")
+
+
+def test_new_effects_off_at_zero_equal_nominal(vehicle):
+    from rover_model.effects import EFFECT_PARAMS
+    zero = Effects(**{k: 0.0 for n in NEW_EFFECTS for k in EFFECT_PARAMS[n]})
+    assert zero.active() == () and zero == Effects()
+    rng = np.random.default_rng(2)
+    t = np.cumsum(rng.uniform(0.005, 0.03, 300))
+    u = np.stack([rng.uniform(1100, 1900, 300), rng.uniform(1450, 1900, 300)], 1)
+    np.testing.assert_array_equal(D.simulate_log(t, u, vehicle, zero), D.simulate_log(t, u, vehicle))
+    g = D.simulate_grid(np.zeros(8), u[:80], 0.05, vehicle, zero)
+    np.testing.assert_array_equal(g, D.simulate_grid(np.zeros(8), u[:80], 0.05, vehicle))
+
+
+def test_new_effects_validate_their_ranges(tmp_path):
+    from rover_common.config import ConfigError
+    from rover_model.effects import load_effects
+
+    f = tmp_path / "e.yaml"
+    for body, key in (("steering_asymmetric: {delta_left_max_rad: 2.0}", "delta_left_max_rad"),
+                      ("tire_pacejka: {mu_front: -0.1, shape_c: 1.3}", "mu_front"),
+                      ("tire_pacejka: {mu_front: 0.5}", "shape_c"),
+                      ("tire_pacejka: {shape_c: 1.3}", "shape_c"),
+                      ("tire_pacejka: {mu_rear: 0.5, shape_c: 1.3, curvature_e: 1.5}",
+                       "curvature_e"),
+                      ("drivetrain: {lag_s: -0.1}", "lag_s"),
+                      ("drivetrain: {v_free: 2.0}", "drivetrain.v_free"),
+                      ("pose_time_offset: {pose_lag_s: 1.5}", "pose_lag_s")):
+        f.write_text("effects:\n  " + body + "\n")
+        with pytest.raises(ConfigError, match=key):
+            load_effects(f)
+
+
+def test_effects_examples_load():
+    from pathlib import Path
+
+    from rover_model.effects import load_effects
+
+    root = Path(__file__).resolve().parent.parent / "config" / "effects"
+    seen = set()
+    for f in sorted(root.glob("*.yaml")):
+        seen.update(load_effects(f).active())
+    assert set(NEW_EFFECTS) <= seen
+
+
 def test_effects_yaml_forms(tmp_path):
     from rover_common.config import ConfigError
     from rover_model.effects import load_effects

@@ -44,3 +44,44 @@ def test_two_second_predictions_from_true_states_agree(force_max_n):
     # a wider low-speed blend band or a slower relaxation to the kinematic bicycle fails this
     # at 0.22 N, where the rover slides sideways at walking pace (docs/MODEL.md)
     assert rms < (0.01 if force_max_n else 1e-3), rms
+
+
+REAL_CAR = {
+    "steering_asymmetric": {"delta_left_max_rad": 0.15, "delta_right_max_rad": 0.24,
+                            "trim_offset_rad": -0.02},
+    "tire_pacejka": {"mu_front": 0.015, "mu_rear": 0.009, "shape_c": 1.4, "curvature_e": -0.3},
+    "drivetrain": {"lag_s": 0.2, "v_free_mps": 0.7},
+    "pose_time_offset": {"pose_lag_s": -0.06},
+}
+
+
+@pytest.mark.parametrize("name", list(REAL_CAR))
+def test_real_car_effects_agree_with_the_independent_simulator(name):
+    """An open-loop run from rest with one real-car effect on: our model (50 Hz grid, the lag
+    as the interval mean of the lagged command) against the independent simulator (1 ms RK4,
+    the lag as a ninth ODE state), written separately from the definitions in docs/MODEL.md."""
+    eff = {name: REAL_CAR[name]}
+    t, pose, u_rows, info = S.make_log(eff, 1011, 12.0, disturbances=False, cmd_rate_hz=20.0,
+                                       scale_params=False)
+    arr = info["arrays"]
+    ours = Effects(**REAL_CAR[name])
+    params = load_vehicle()
+    dt = 0.05
+    grid = np.arange(0.0, 12.0 + 1e-9, dt)
+    u = S.zoh(arr["cmd_t"], arr["cmd_u"], grid[:-1])
+    x0 = np.array([0.0, 0.0, info["psi0_rad"], 0, 0, 0, 0, 0])
+    trim = np.array([params.steer_trim, params.throttle_trim])
+    states = simulate_grid(x0, u, dt, params, ours, u_before=trim)
+    row = np.round(grid / 0.01).astype(int)
+    from rover_model.dynamics import observe_pose, pose_stream
+    mine = pose_stream(grid, observe_pose(states, ours), ours)
+    theirs = arr["pose_true"][row]
+    # (an early pose stream needs states past the run's end: `pose_stream` holds the last one)
+    keep = grid <= grid[-1] - 0.1
+    mine, theirs, states = mine[keep], theirs[keep], states[keep]
+    err = np.hypot(mine[:, 0] - theirs[:, 0], mine[:, 1] - theirs[:, 1])
+    # the effect matters: without it the two differ by far more
+    plain = simulate_grid(x0, u, dt, params, Effects(), u_before=trim)[keep]
+    err0 = np.hypot(plain[:, 0] - theirs[:, 0], plain[:, 1] - theirs[:, 1])
+    assert err0.max() > 0.02, err0.max()
+    assert err.max() < 0.1 * err0.max() and err.max() < 5e-3, (err.max(), err0.max())

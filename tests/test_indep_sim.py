@@ -232,7 +232,7 @@ def test_cli_writes_readable_set(tmp_path):
     index = json.loads((tmp_path / "index.json").read_text())
     assert len(index["cases"]) == 13
     singles = [c for c in index["cases"] if len(c["effects"]) == 1]
-    assert sorted(next(iter(c["effects"])) for c in singles) == sorted(S.EFFECT_PARAMS)
+    assert sorted(next(iter(c["effects"])) for c in singles) == sorted(S.BASE_EFFECTS)
     assert sum(len(c["effects"]) == 0 for c in index["cases"]) == 2
     assert sum(len(c["effects"]) == 2 for c in index["cases"]) == 3
     for c in index["cases"]:

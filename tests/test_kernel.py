@@ -16,7 +16,9 @@ from rover_model.vehicle import load_vehicle
 
 TOL = 1e-9
 ALL = Effects(rate_rad_s=0.8, delta_max_rad=0.3, offset_rad=0.02, deadband_us=20.0,
-              rate_per_s=0.01, force_max_n=0.5)
+              rate_per_s=0.01, force_max_n=0.5, delta_left_max_rad=0.25,
+              delta_right_max_rad=0.35, trim_offset_rad=-0.015, mu_front=0.03, mu_rear=0.04,
+              shape_c=1.5, curvature_e=-0.4, lag_s=0.09, v_free_mps=0.8)
 
 
 def _profiles():
@@ -32,8 +34,12 @@ def _commands(p, rng, shape):
 
 
 def _effects(p, eff):
-    # dead band in the profile's command units
-    return eff.replace(deadband_us=eff.deadband_us * (p.throttle_max - p.throttle_trim) / 400)
+    # dead band in the profile's command units; tyre peaks and free speed of the profile's size
+    big = p.input_units == "normalized"
+    return eff.replace(deadband_us=eff.deadband_us * (p.throttle_max - p.throttle_trim) / 400,
+                       mu_front=eff.mu_front * (15 if big else 1),
+                       mu_rear=eff.mu_rear * (15 if big else 1),
+                       v_free_mps=eff.v_free_mps * (4 if big else 1))
 
 
 def _start_states(rng, v):

@@ -262,6 +262,34 @@ def test_latency_effect_delays_commands_exactly():
         assert xb[k][3] == pytest.approx(xa[k - 24][3], abs=1e-9)
 
 
+def test_real_car_effects_in_the_body_match_simulate_log():
+    import numpy as np
+
+    from rover_model.dynamics import simulate_log
+
+    v = load_vehicle()
+    eff = Effects(delta_left_max_rad=0.2, delta_right_max_rad=0.3, trim_offset_rad=0.01,
+                  mu_front=0.02, mu_rear=0.03, shape_c=1.3, lag_s=0.1, v_free_mps=0.4,
+                  delay_s=0.05)
+    body = RoverBody(v, eff)
+    t = np.arange(720) * DT
+    u = np.stack([np.where(t < 1.0, 1500.0, 1250.0), np.where(t < 0.3, 1500.0, 1750.0)], 1)
+    xs = [body.state] + [body.step(u[k, 0], u[k, 1], t[k], DT) for k in range(719)]
+    # the body starts from trim commands; simulate_log starts settled on its first row (trim)
+    ref = simulate_log(t, u, v, eff)
+    np.testing.assert_allclose(np.array(xs), ref, atol=1e-9)
+    assert xs[-1][3] > 0.1
+
+
+def test_pose_time_offset_shifts_the_truth_stamps_only():
+    s = Sitl(SitlConfig(vehicle=load_vehicle(), effects=Effects(pose_lag_s=0.04)))
+    sent = []
+    s.truth_pub = sent.append
+    s.publish_truth(1.0)
+    import json
+    assert json.loads(sent[0])["t"] == pytest.approx(1.04)
+
+
 def _drive(cfg, steps=720):
     s = Sitl(cfg)
     traj = []

@@ -21,6 +21,7 @@ from rover_model.vehicle import load_vehicle
 
 from . import core, synth
 from .data import prepare
+from .model import DIAGNOSED
 from rover_common.cli import finite_float, int_range
 
 TARGETS = {"top1_single": 0.90, "fp_none": 0.05, "shrink_when_correct_pct": 60.0, "pair_both": 0.70}
@@ -256,16 +257,16 @@ def _run(args: argparse.Namespace, pmap) -> int:
     if args.logs:
         return _labelled(args, params, t_all, pmap)
     rng = np.random.default_rng(args.seed)
-    names = list(EFFECT_PARAMS) if not args.effects else [s.strip() for s in args.effects.split(",")]
-    bad = [n for n in names if n not in EFFECT_PARAMS]
+    names = list(DIAGNOSED) if not args.effects else [s.strip() for s in args.effects.split(",")]
+    bad = [n for n in names if n not in DIAGNOSED]
     if bad:
-        print(f"bench diagnose: unknown effect '{bad[0]}' (known: {', '.join(EFFECT_PARAMS)})", file=sys.stderr)
+        print(f"bench diagnose: unknown effect '{bad[0]}' (known: {', '.join(DIAGNOSED)})", file=sys.stderr)
         return 2
     classes: list[tuple[str, ...]] = []
     for _ in range(args.per_class):
         classes += [(n,) for n in names]
     classes += [()] * (2 * args.per_class if args.none is None else args.none)
-    all_names = list(EFFECT_PARAMS)
+    all_names = list(DIAGNOSED)
     for _ in range(args.pairs):
         a, b = rng.choice(len(all_names), size=2, replace=False)
         classes.append((all_names[a], all_names[b]))

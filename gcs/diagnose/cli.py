@@ -14,12 +14,12 @@ from pathlib import Path
 from rover_common.config import ConfigError
 from rover_common.pool import add_jobs_argument, n_jobs, process_map  # noqa: F401  (bench uses them)
 from rover_common.pose_log import LogFormatError, read_pose_log
-from rover_model.effects import EFFECT_PARAMS
 from rover_model.vehicle import load_vehicle
 
 from . import core
 from .dart_io import read_dart
 from .data import prepare_log
+from .model import DIAGNOSED
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -86,9 +86,9 @@ def run(args: argparse.Namespace) -> int:
         effects = tuple(core.Options().effects)
         if args.effects:
             effects = tuple(s.strip() for s in args.effects.split(",") if s.strip())
-            bad = [e for e in effects if e not in EFFECT_PARAMS]
+            bad = [e for e in effects if e not in DIAGNOSED]
             if bad:
-                print(f"diagnose: unknown effect '{bad[0]}' (known: {', '.join(EFFECT_PARAMS)})", file=sys.stderr)
+                print(f"diagnose: unknown effect '{bad[0]}' (known: {', '.join(DIAGNOSED)})", file=sys.stderr)
                 return 2
         g = prepare_log(log, args.dt)
         gv = prepare_log(val, args.dt) if val is not None else None

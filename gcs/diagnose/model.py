@@ -72,7 +72,10 @@ def to_contract(effect: str, vals: Mapping[str, float]) -> dict[str, float]:
     raise KeyError(effect)
 
 
-assert set(EFFECT_INTERNAL) == set(EFFECT_PARAMS)
+assert set(EFFECT_INTERNAL) <= set(EFFECT_PARAMS)
+DIAGNOSED = tuple(EFFECT_INTERNAL)
+"""The catalogue entries the diagnosis fits (every other entry of `EFFECT_PARAMS` it leaves
+to the nominal fit and the unexplained gap)."""
 
 
 def _step(state, d_tgt, w_tgt, dt_s: float, params: VehicleParams, effects: Effects):

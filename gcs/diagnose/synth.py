@@ -20,7 +20,7 @@ import numpy as np
 
 from mocap_bridge.disturbances import DisturbanceConfig, disturb_batch
 from rover_model.dynamics import observe_pose, simulate_grid
-from rover_model.effects import EFFECT_PARAMS, NO_EFFECTS, Effects
+from rover_model.effects import NO_EFFECTS, Effects
 from rover_model.vehicle import SYSID_PARAMS, VehicleParams
 
 EFFECT_RANGES: dict[str, dict[str, tuple[float, float]]] = {
@@ -134,7 +134,7 @@ def default_disturbance(rng: np.random.Generator) -> DisturbanceConfig:
 
 def effect_classes(pairs: int, rng: np.random.Generator) -> list[tuple[str, ...]]:
     """The bench's classes: each single effect, `pairs` random pairs, and none."""
-    names = list(EFFECT_PARAMS)
+    names = list(EFFECT_RANGES)
     out = [(n,) for n in names] + [()]
     for _ in range(pairs):
         a, b = rng.choice(len(names), size=2, replace=False)
