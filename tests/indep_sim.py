@@ -510,7 +510,7 @@ RANGES = {
     "tire_pacejka": {"mu_front": (0.012, 0.025, False), "mu_rear": (0.006, 0.012, False),
                      "shape_c": (1.2, 1.6, False), "curvature_e": (-0.5, 0.5, False)},
     "drivetrain": {"lag_s": (0.08, 0.25, False), "v_free_mps": (0.6, 1.2, False)},
-    "pose_time_offset": {"pose_lag_s": (0.03, 0.1, True)},
+    "pose_time_offset": {"pose_lag_s": (-0.1, -0.03, False)},  # early: late ones are latency
 }
 
 

@@ -23,6 +23,8 @@ def _truth_grid(effects, n=160, seed=0):
     rng = np.random.default_rng(seed)
     u = _commands(n, rng)
     states = simulate_grid(np.zeros(8), u, DT, P, effects, 0.0)
+    k = int(round(-effects.pose_lag_s / DT))  # early stamps by whole steps: row j shows j + k
+    states = states[k:]
     pose = observe_pose(states, effects)[:n]
     est = np.concatenate([pose, states[:n, 3:6]], axis=1)
     if effects.forward_m or effects.left_m:
@@ -52,6 +54,14 @@ def _values(effects):
         v["inv_fmax"] = 1 / effects.force_max_n
     if effects.forward_m or effects.left_m:
         v["forward_m"], v["left_m"] = effects.forward_m, effects.left_m
+    inv = {"delta_left_max_rad": "inv_left", "delta_right_max_rad": "inv_right",
+           "mu_front": "inv_mu_front", "mu_rear": "inv_mu_rear", "v_free_mps": "inv_vfree"}
+    for k, ki in inv.items():
+        if getattr(effects, k):
+            v[ki] = 1 / getattr(effects, k)
+    for k in ("trim_offset_rad", "lag_s", "pose_lag_s"):
+        if getattr(effects, k):
+            v[k] = getattr(effects, k)
     return {k: np.array([x]) for k, x in v.items()}
 
 
@@ -59,6 +69,10 @@ def _values(effects):
     {}, {"delay_s": 0.13}, {"rate_rad_s": 0.9}, {"delta_max_rad": 0.2}, {"offset_rad": 0.04},
     {"deadband_us": 50.0}, {"rate_per_s": 0.01}, {"force_max_n": 0.3},
     {"forward_m": 0.1, "left_m": -0.03}, {"delay_s": 0.07, "rate_rad_s": 1.5},
+    {"delta_left_max_rad": 0.15, "delta_right_max_rad": 0.25, "trim_offset_rad": -0.02},
+    {"mu_front": 0.015, "mu_rear": 0.008, "shape_c": model.PACEJKA_SHAPE_C},
+    {"lag_s": 0.15}, {"v_free_mps": 0.5}, {"lag_s": 0.1, "delay_s": 0.1},
+    {"pose_lag_s": -0.1},
 ])
 def test_windows_match_core_integrator(kw):
     eff = NO_EFFECTS.replace(**kw)

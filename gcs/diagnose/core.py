@@ -61,6 +61,8 @@ from typing import Callable, Iterable, Optional
 
 import numpy as np
 
+from rover_model.dynamics_ref import G_MPS2
+from rover_model.effects import EFFECT_PARAMS
 from rover_model.vehicle import SYSID_PARAMS, VehicleParams
 
 from . import fit as F
@@ -120,7 +122,20 @@ PROFILE_GRID: dict[str, list[dict[str, float]]] = {
     "battery_sag": [{"sag_per_s": v} for v in (0.0005, 0.0015, 0.003)],
     "tire_saturation": [],     # filled per profile (mass)
     "marker_offset": [{"forward_m": f, "left_m": 0.0} for f in (-0.08, 0.0, 0.08)],
+    "steering_asymmetric": [{"inv_left": a, "inv_right": b, "trim_offset_rad": 0.0}
+                            for a, b in ((3.0, 3.0), (2.5, 5.0), (5.0, 2.5), (4.0, 7.0), (7.0, 4.0))],
+    "tire_pacejka": [],        # filled per profile (mass, axle loads)
+    "drivetrain": [{"lag_s": lag, "inv_vfree": iv} for lag, iv in
+                   ((0.05, 0.0), (0.15, 0.0), (0.0, 0.8), (0.1, 1.5))],
+    "pose_time_offset": [{"pose_lag_s": v} for v in (-0.03, -0.07, -0.12)],
 }
+NESTED: dict[str, tuple[str, ...]] = {
+    "steering_asymmetric": ("steering_nonlinearity", "steering_offset"),
+    "tire_pacejka": ("tire_saturation",),
+}
+"""A generalisation -> the simpler entries it contains (or nearly: a Pacejka curve and a
+tanh-capped linear tyre): it is significant only when it also beats each of them that is
+significant on held-out data (p < ALPHA), so the simpler entry is reported when it suffices."""
 
 
 @dataclass
@@ -143,6 +158,10 @@ def _profile_grid(effect: str, base: VehicleParams) -> list[dict[str, float]]:
         return [{"deadband": f * span} for f in (0.05, 0.1, 0.2)]
     if effect == "tire_saturation":
         return [{"inv_fmax": 1.0 / (f * base.C_alpha)} for f in (0.02, 0.04, 0.08, 0.16)]
+    if effect == "tire_pacejka":
+        w = base.m * G_MPS2 / base.wheelbase
+        return [{"inv_mu_front": w * base.l_r / (f * base.C_alpha),
+                 "inv_mu_rear": w * base.l_f / (f * base.C_alpha)} for f in (0.03, 0.06, 0.12)]
     return PROFILE_GRID[effect]
 
 
@@ -906,6 +925,7 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
     for c in contenders:
         c["material"] = _on(c["effect"], cands[c["effect"]].values, base)
         c["significant"] = bool(c["p_value"] < ALPHA / len(contenders) and c["material"])
+    _prefer_simpler(out_cands, cands, boot_block, rng, say)
     # refine the leading significant candidates (a capped fit may not have converged, and an
     # unconverged effect invites a compensating second one), then rank again
     lead = sorted([c for c in out_cands if c["significant"]], key=lambda c: -c["shrink_pct"])[:REFINE_TOP]
@@ -1024,6 +1044,25 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
     return result
 
 
+def _prefer_simpler(out_cands: list[dict], cands: dict, boot_block: int, rng, say) -> None:
+    """A significant generalisation (`NESTED`) stays significant only when it beats each
+    significant simpler entry it contains on held-out data (p < ALPHA)."""
+    by = {c["effect"]: c for c in out_cands}
+    for gen, simpler in NESTED.items():
+        c = by.get(gen)
+        if c is None or not c["significant"]:
+            continue
+        for s_ in simpler:
+            cs = by.get(s_)
+            if cs is None or not cs["significant"]:
+                continue
+            p, _, _ = bootstrap_shrink(cands[s_].score, cands[gen].score, boot_block, rng)
+            if not p < ALPHA:
+                c["significant"] = False
+                say(f"{gen}: not better than {s_} on held-out data (p={p:.4f}); {s_} suffices")
+                break
+
+
 def _on(effect: str, values: dict, base: VehicleParams) -> bool:
     """A fitted effect counts: physically 'on' (`_material`) and not pinned at the upper end
     of its search range (there it is no estimate but a proxy pushed as far as it goes: a
@@ -1033,7 +1072,9 @@ def _on(effect: str, values: dict, base: VehicleParams) -> bool:
         return False
     for spec in F.effect_specs(base, names):
         z = abs(values[spec.name] / spec.ref)
-        if z >= spec.hi - 0.01 * (spec.hi - max(spec.lo, 0.0)):
+        end = max(abs(spec.lo), abs(spec.hi))      # the bound of the largest magnitude
+        near = min(abs(spec.lo), abs(spec.hi)) if spec.lo * spec.hi >= 0 else 0.0
+        if z >= end - 0.01 * (end - near):
             return False
     return True
 
@@ -1059,6 +1100,17 @@ def _material(effect: str, p: dict, base: VehicleParams) -> bool:
         # the CoG itself is known to about a centimetre (l_f, l_r measured on the bench), and a
         # joint fit uses a smaller 'offset' as a proxy for a strong tyre saturation's residual
         return math.hypot(p["forward_m"], p["left_m"]) >= 0.02
+    if effect == "steering_asymmetric":
+        return (any(0 < p[k] <= 1.0 for k in ("delta_left_max_rad", "delta_right_max_rad"))
+                or abs(p["trim_offset_rad"]) >= 0.005)
+    if effect == "tire_pacejka":
+        w = base.m * G_MPS2 / base.wheelbase
+        peaks = (p["mu_front"] * w * base.l_r, p["mu_rear"] * w * base.l_f)
+        return any(0 < d <= 0.5 * base.C_alpha for d in peaks)
+    if effect == "drivetrain":
+        return p["lag_s"] >= 0.02 or 0 < p["v_free_mps"] <= 20.0
+    if effect == "pose_time_offset":
+        return p["pose_lag_s"] <= -0.02
     return True
 
 
@@ -1074,15 +1126,14 @@ def _contract_stderr(eff: str, ev: dict, se: dict) -> dict:
     return out
 
 
-_CONTRACT = {"latency": ("delay_s",), "steering_rate_limit": ("rate_rad_s",),
-             "steering_nonlinearity": ("delta_max_rad",), "steering_offset": ("offset_rad",),
-             "throttle_deadband": ("deadband_us",), "battery_sag": ("rate_per_s",),
-             "tire_saturation": ("force_max_n",), "marker_offset": ("forward_m", "left_m")}
+_CONTRACT = EFFECT_PARAMS
 
 
 def _fmt_params(p: dict) -> str:
     units = {"delay_s": "s", "rate_rad_s": "rad/s", "delta_max_rad": "rad", "offset_rad": "rad",
-             "deadband_us": "", "rate_per_s": "1/s", "force_max_n": "N", "forward_m": "m", "left_m": "m"}
+             "deadband_us": "", "rate_per_s": "1/s", "force_max_n": "N", "forward_m": "m", "left_m": "m",
+             "delta_left_max_rad": "rad", "delta_right_max_rad": "rad", "trim_offset_rad": "rad",
+             "lag_s": "s", "v_free_mps": "m/s", "pose_lag_s": "s"}
     return ", ".join(f"{k}={v:.4g}{(' ' + units.get(k, '')) if units.get(k) else ''}" for k, v in p.items())
 
 

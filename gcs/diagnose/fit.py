@@ -22,6 +22,7 @@ import numpy as np
 from rover_common.angles import wrap_pi
 from gcs.ident.solvers import least_squares_trf
 from gcs.ident.transform import ParamTransform
+from rover_model.dynamics_ref import G_MPS2
 from rover_model.vehicle import VehicleParams
 
 from .data import GridLog
@@ -69,6 +70,8 @@ def nominal_specs(params: VehicleParams, names) -> list[ParamSpec]:
 def effect_specs(params: VehicleParams, names) -> list[ParamSpec]:
     """Internal effect parameters (see `model.EFFECT_INTERNAL`), scaled to O(1)."""
     thr_span = float(params.throttle_max - params.throttle_trim)
+    w = params.m * G_MPS2 / params.wheelbase
+    load_f, load_r = w * params.l_r, w * params.l_f   # static axle loads (N)
     table = {
         "delay_s": ParamSpec("delay_s", "lin", 0.1, 0.0, 4.0, 0.03),
         "inv_rate": ParamSpec("inv_rate", "lin", 1.0, 0.0, 4.0, 0.03),
@@ -80,6 +83,16 @@ def effect_specs(params: VehicleParams, names) -> list[ParamSpec]:
         "inv_fmax": ParamSpec("inv_fmax", "lin", 1.0 / (0.02 * params.C_alpha), 0.0, 8.0, 0.03),
         "forward_m": ParamSpec("forward_m", "lin", 0.05, -6.0, 6.0, 0.01),
         "left_m": ParamSpec("left_m", "lin", 0.05, -6.0, 6.0, 0.01),
+        "inv_left": ParamSpec("inv_left", "lin", 10.0, 0.0, 1.0, 0.01),
+        "inv_right": ParamSpec("inv_right", "lin", 10.0, 0.0, 1.0, 0.01),
+        "trim_offset_rad": ParamSpec("trim_offset_rad", "lin", 0.05, -4.0, 4.0, 0.01),
+        # peak forces mu * F_z scale with C_alpha like the force cap's: D >= 0.0025 C_alpha
+        "inv_mu_front": ParamSpec("inv_mu_front", "lin", load_f / (0.02 * params.C_alpha), 0.0, 8.0, 0.03),
+        "inv_mu_rear": ParamSpec("inv_mu_rear", "lin", load_r / (0.02 * params.C_alpha), 0.0, 8.0, 0.03),
+        "lag_s": ParamSpec("lag_s", "lin", 0.1, 0.0, 4.0, 0.03),
+        "inv_vfree": ParamSpec("inv_vfree", "lin", 1.0, 0.0, 10.0, 0.03),
+        # early stamps only: a late pose stream is a latency on a log (the diagnosis names it so)
+        "pose_lag_s": ParamSpec("pose_lag_s", "lin", 0.05, -4.0, 0.0, 0.02),
     }
     return [table[n] for n in names]
 
@@ -318,4 +331,5 @@ def cost_of(base: VehicleParams, values_list: list[dict[str, float]], wins: list
 
 
 _EFFECT_NAMES = {"delay_s", "inv_rate", "inv_dmax", "offset_rad", "deadband", "sag_per_s",
-                 "inv_fmax", "forward_m", "left_m"}
+                 "inv_fmax", "forward_m", "left_m", "inv_left", "inv_right", "trim_offset_rad",
+                 "inv_mu_front", "inv_mu_rear", "lag_s", "inv_vfree", "pose_lag_s"}

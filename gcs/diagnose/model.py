@@ -44,9 +44,18 @@ EFFECT_INTERNAL: dict[str, tuple[str, ...]] = {
     "battery_sag": ("sag_per_s",),
     "tire_saturation": ("inv_fmax",),
     "marker_offset": ("forward_m", "left_m"),
+    "steering_asymmetric": ("inv_left", "inv_right", "trim_offset_rad"),
+    "tire_pacejka": ("inv_mu_front", "inv_mu_rear"),
+    "drivetrain": ("lag_s", "inv_vfree"),
+    "pose_time_offset": ("pose_lag_s",),
 }
 """Effect -> its internal parameters (inverses where the contract's 'off' value is 0 = infinity)."""
-STRUCTURAL = ("delay_s", "inv_rate", "inv_fmax")
+STRUCTURAL = ("delay_s", "inv_rate", "inv_fmax", "inv_mu_front", "inv_mu_rear", "inv_vfree",
+              "pose_lag_s")
+PACEJKA_SHAPE_C = 1.5
+"""The magic formula's shape factor the diagnosis fits the peak coefficients with (curvature
+0): one log rarely tells the shape from the peak, and a fixed shape keeps the fit to two
+parameters."""
 
 
 def to_contract(effect: str, vals: Mapping[str, float]) -> dict[str, float]:
@@ -69,6 +78,18 @@ def to_contract(effect: str, vals: Mapping[str, float]) -> dict[str, float]:
         return {"force_max_n": inv(vals["inv_fmax"])}
     if effect == "marker_offset":
         return {"forward_m": float(vals["forward_m"]), "left_m": float(vals["left_m"])}
+    if effect == "steering_asymmetric":
+        return {"delta_left_max_rad": inv(vals["inv_left"]),
+                "delta_right_max_rad": inv(vals["inv_right"]),
+                "trim_offset_rad": float(vals["trim_offset_rad"])}
+    if effect == "tire_pacejka":
+        mf, mr = inv(vals["inv_mu_front"]), inv(vals["inv_mu_rear"])
+        return {"mu_front": mf, "mu_rear": mr,
+                "shape_c": PACEJKA_SHAPE_C if (mf or mr) else 0.0, "curvature_e": 0.0}
+    if effect == "drivetrain":
+        return {"lag_s": float(vals["lag_s"]), "v_free_mps": inv(vals["inv_vfree"])}
+    if effect == "pose_time_offset":
+        return {"pose_lag_s": float(vals["pose_lag_s"])}
     raise KeyError(effect)
 
 
@@ -127,11 +148,47 @@ def _targets(params: VehicleParams, v: Mapping[str, np.ndarray], g: GridLog):
         on = inv_dmax > 1e-9
         safe = np.where(on, inv_dmax, 1.0)
         d = np.where(on, np.tanh(d * safe) / safe, d)
+    if "inv_left" in v or "inv_right" in v or "trim_offset_rad" in v:
+        d = d + v.get("trim_offset_rad", 0.0)
+        pos = _tanh_limit(d, v.get("inv_left"))
+        neg = _tanh_limit(d, v.get("inv_right"))
+        d = np.where(d > 0, pos, neg)
     if "offset_rad" in v:
         d = d + v["offset_rad"]
+    if "lag_s" in v:
+        ut = _lagged(ut, v["lag_s"], g.dt)
     e = throttle_effective(ut - params.throttle_trim, v.get("deadband"), v.get("sag_per_s"),
                            g.t[None, :])
     return d, e
+
+
+def _tanh_limit(d, inv_lim):
+    """L tanh(d / L) with L = 1/inv_lim where inv_lim > 0, else d (`steering_asymmetric`)."""
+    if inv_lim is None:
+        return d
+    on = inv_lim > 1e-9
+    safe = np.where(on, inv_lim, 1.0)
+    return np.where(on, np.tanh(d * safe) / safe, d)
+
+
+def _lagged(ut, lag_s, dt_s: float):
+    """The `drivetrain` lag: per grid step the mean of the lagged throttle command (what
+    `dynamics.lagged_throttle` hands the integrator), settled on the first command.
+    ut (1, N); lag_s (B, 1). Returns (B, N)."""
+    from scipy.signal import lfilter
+
+    lag = np.asarray(lag_s, float).reshape(-1)
+    u = np.asarray(ut, float).reshape(-1)
+    out = np.broadcast_to(u, (lag.size, u.size)).copy()
+    for i, tl in enumerate(lag):
+        if tl <= 1e-9:
+            continue
+        q = math.exp(-dt_s / tl)
+        gm = tl / dt_s * (1.0 - q)
+        end, _ = lfilter([1.0 - q], [1.0, -q], u, zi=[q * u[0]])   # lagged command at k + 1
+        start = np.concatenate([u[:1], end[:-1]])
+        out[i] = u + (start - u) * gm
+    return out
 
 
 def _moving_at_start(g: GridLog, a_max_mps2: float, v_rest_mps: float = 0.05) -> bool:
@@ -147,8 +204,10 @@ def _moving_at_start(g: GridLog, a_max_mps2: float, v_rest_mps: float = 0.05) ->
 
 
 def _group_predict(base: VehicleParams, v: dict, g: GridLog, starts: np.ndarray, k_steps: int,
-                   delay: float, inv_rate: float, inv_fmax: float, x0=None, states_out=False) -> np.ndarray:
-    """One structural group: v maps names -> (B, 1) arrays. Returns (B, S, K+1, 3)."""
+                   delay: float, inv_rate: float, inv_fmax: float, x0=None, states_out=False,
+                   body: Effects | None = None) -> np.ndarray:
+    """One structural group: v maps names -> (B, 1) arrays; `body` the group's structural
+    effects of the body derivatives (tyres, drivetrain fall-off). Returns (B, S, K+1, 3)."""
     nom = {k: v[k] for k in SYSID_PARAMS if k in v}
     params = dataclasses.replace(base, **nom) if nom else base
     b = next(iter(v.values())).shape[0] if v else 1
@@ -210,8 +269,8 @@ def _group_predict(base: VehicleParams, v: dict, g: GridLog, starts: np.ndarray,
     if x0 is not None and x0.shape[-1] > 6:
         x[..., IW] += x0[..., 6]
     x[..., ID] = st
-    eff = Effects(rate_rad_s=(1.0 / inv_rate if inv_rate > 1e-9 else 0.0),
-                  force_max_n=(1.0 / inv_fmax if inv_fmax > 1e-9 else 0.0))
+    eff = (body or Effects()).replace(rate_rad_s=(1.0 / inv_rate if inv_rate > 1e-9 else 0.0),
+                                      force_max_n=(1.0 / inv_fmax if inv_fmax > 1e-9 else 0.0))
     w_all = np.broadcast_to(np.asarray(params.K_omega, float), (b, 1)) * e_eff  # (B, N)
     out = np.empty((b, starts.size, k_steps + 1, 8))
     out[:, :, 0] = x
@@ -232,6 +291,17 @@ def _group_predict(base: VehicleParams, v: dict, g: GridLog, starts: np.ndarray,
         px = px + f * c - l_ * s
         py = py + f * s + l_ * c
     return np.stack([px, py, psi], axis=-1)
+
+
+def _body_effects(s: dict) -> Effects | None:
+    """The structural body effects of one group (`tire_pacejka`, the `drivetrain` fall-off)."""
+    def inv(x):
+        return 1.0 / x if x > 1e-9 else 0.0
+    mf, mr, vf = inv(s["inv_mu_front"]), inv(s["inv_mu_rear"]), inv(s["inv_vfree"])
+    if not (mf or mr or vf):
+        return None
+    return Effects(mu_front=mf, mu_rear=mr, shape_c=PACEJKA_SHAPE_C if (mf or mr) else 0.0,
+                   v_free_mps=vf)
 
 
 def predict_windows(base: VehicleParams, values: Mapping[str, np.ndarray], g: GridLog,
@@ -258,7 +328,11 @@ def predict_windows(base: VehicleParams, values: Mapping[str, np.ndarray], g: Gr
             sub = {}
         if not sub:
             sub = {"_": np.zeros((sel.size, 1))}
-        res = _group_predict(base, sub, g, starts, k_steps, float(row[0]), float(row[1]),
-                             float(row[2]), None if x0 is None else x0[sel])
+        # a pose stream stamped `pose_lag_s` late is, in stamp time, a vehicle whose commands
+        # act that late (`pose_time_offset` on the stamps: the delays add, and may be < 0)
+        s_ = dict(zip(STRUCTURAL, (float(r) for r in row)))
+        res = _group_predict(base, sub, g, starts, k_steps, s_["delay_s"] + s_["pose_lag_s"],
+                             s_["inv_rate"], s_["inv_fmax"], None if x0 is None else x0[sel],
+                             body=_body_effects(s_))
         out[sel] = res
     return out

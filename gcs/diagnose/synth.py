@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mocap_bridge.disturbances import DisturbanceConfig, disturb_batch
-from rover_model.dynamics import observe_pose, simulate_grid
+from rover_model.dynamics import observe_pose, pose_stream, simulate_grid
 from rover_model.effects import NO_EFFECTS, Effects
 from rover_model.vehicle import SYSID_PARAMS, VehicleParams
 
@@ -115,7 +115,7 @@ def generate(params: VehicleParams, effects: Effects, duration_s: float, rng: np
     tf = np.arange(n * sub) * (dt / sub)
     ci = np.clip(np.searchsorted(tc, tf + 1e-9, side="right") - 1, 0, len(tc) - 1)
     states = simulate_grid(np.zeros(8), uc[ci], dt / sub, true_params, effects, 0.0)[::sub]
-    truth = observe_pose(states, effects)
+    truth = pose_stream(t, observe_pose(states, effects), effects)
     if disturbance is None:
         disturbance = default_disturbance(rng)
     obs = disturb_batch(truth[None], t, disturbance, rng)

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mocap_bridge.disturbances import DisturbanceConfig, disturb_batch
-from rover_model.dynamics import observe_pose, simulate_grid
+from rover_model.dynamics import observe_pose, pose_stream, simulate_grid
 from rover_model.effects import NO_EFFECTS, Effects
 from rover_model.vehicle import VehicleParams, load_vehicle
 
@@ -76,8 +76,8 @@ def make_log(seed: int = 0, duration_s: float = 60.0, dt_s: float = 0.02,
     x0[:2] = rng.uniform(-1, 1, 2)
     x0[2] = rng.uniform(-np.pi, np.pi)
     states = simulate_grid(x0, u, dt_s, params, effects)
-    pose = observe_pose(states[:-1], effects)
     t = np.arange(n) * dt_s
+    pose = pose_stream(t, observe_pose(states[:-1], effects), effects)
     obs = disturb_batch(pose[None], t, disturbance, rng)
     y, stamp = obs.y[0], obs.stamp[0]
     keep = np.isfinite(stamp)
