@@ -193,6 +193,48 @@ def test_marker_offset_pose_is_rotated_body_point():
     assert np.array_equal(a[1][:, :2], st[:, :2])
 
 
+def test_steering_asymmetric_limits_each_side():
+    eff = {"steering_asymmetric": {"delta_left_max_rad": 0.1, "delta_right_max_rad": 0.2,
+                                   "trim_offset_rad": 0.01}}
+    for pwm in (1100, 1300, 1700, 1900):
+        _, st = run(0.5, pwm, 1500, eff)
+        a = -P["K_delta"] * (pwm - 1500) + 0.01
+        lim = 0.1 if a > 0 else 0.2
+        assert st[-1, 7] == pytest.approx(lim * math.tanh(a / lim), abs=1e-9)
+
+
+def test_tire_pacejka_bounds_each_axle_by_its_peak():
+    mu = 0.01
+    eff = {"tire_pacejka": {"mu_front": mu, "mu_rear": mu, "shape_c": 1.4, "curvature_e": 0.0}}
+    _, nom = run(15.0, 1150, 1700)
+    _, st = run(15.0, 1150, 1700, eff)
+    L = P["l_f"] + P["l_r"]
+    peak_sum = mu * P["m"] * 9.81 * (P["l_r"] + P["l_f"]) / L
+    assert abs(nom[-1, 3] * nom[-1, 5]) > peak_sum / P["m"]
+    assert abs(st[-1, 3] * st[-1, 5]) < peak_sum / P["m"] * 1.01
+    assert np.all(np.isfinite(st))
+
+
+def test_drivetrain_lag_is_a_second_first_order_stage():
+    lag = 0.3
+    to, st = run(4.0, 1500, 1650, {"drivetrain": {"lag_s": lag}})
+    tw = P["tau_omega"]
+    ref = P["K_omega"] * 150 * (1 - (tw * np.exp(-to / tw) - lag * np.exp(-to / lag)) / (tw - lag))
+    assert np.abs(st[:, 6] - ref).max() < 1e-6 * P["K_omega"] * 150
+    _, fast = run(20.0, 1500, 1900)
+    _, slow = run(20.0, 1500, 1900, {"drivetrain": {"v_free_mps": 0.3}})
+    assert fast[-1, 3] > 0.4 and slow[-1, 3] < 0.3
+
+
+def test_pose_time_offset_shifts_the_reported_time_axis():
+    a = S.make_log({}, 8, duration_s=10.0, disturbances=False)
+    b = S.make_log({"pose_time_offset": {"pose_lag_s": -0.05}}, 8, duration_s=10.0,
+                   disturbances=False)
+    # (the extra output instants split the RK4 steps differently: equal to rounding)
+    np.testing.assert_allclose(a[3]["arrays"]["state"], b[3]["arrays"]["state"], atol=1e-9)
+    np.testing.assert_allclose(b[1][:-5], a[1][5:], atol=1e-9)  # 5 rows (50 ms) early
+
+
 # ---------------------------------------------------------------------------- sections 4/5
 def test_packet_loss_delivers_stale_frame_with_reconnection_stamp():
     rng = np.random.default_rng(0)
