@@ -107,6 +107,9 @@ LAG_HINT_FACTOR = 10.0
 it starts to show) gets a sentence: a steering lag the profile lacks (a short latency or slew
 limit absorbed by the free time constant)."""
 NOMINAL_BURN_PASSES = 2
+WEAK_SINGLE_PCT = 50.0
+"""A selected single effect removing less of the gap than this (%) may stand in for two effects
+acting together: the pair path from the best identification fit is tried against it."""
 """Nominal fit: from the data-derived start states, then this many passes on burn-in states."""
 
 PMap = Callable[[Callable, list], "Iterable"]
@@ -964,10 +967,13 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
         first = max(alt, key=lambda c: c["shrink_pct"])
         tried.add(first["effect"])
         path = _second_path(ctx, path, first, out_cands, "second path")
-    # nothing yet: a third path, from the single effect that fits the identification data best
-    # (two lag-like effects together, e.g. latency and a slew limit, each fitted alone
-    # overshoot and score worse than the nominal model on held-out data)
-    if path is None:
+    # nothing yet, or one effect that removes little of the gap: a third path, from the single
+    # effect that fits the identification data best (two lag-like effects together, e.g.
+    # latency and a slew limit, each fitted alone overshoot and score worse than the nominal
+    # model on held-out data, while a throttle lag takes up a small part of both)
+    weak = path is not None and len(path.effects) == 1 and \
+        path.selected[0]["shrink_pct"] < WEAK_SINGLE_PCT
+    if path is None or weak:
         # identification cost of each fit on its own burn-in states (the nominal one's likewise)
         def id_cost(vals):
             return float(F.cost_of(base, [vals], _burn_windows(base, vals, fw, nb))[0])
@@ -978,8 +984,9 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
         by_fit = [t for t in by_fit if t[0] < nom_fit_cost]
         if by_fit:
             cost1, first = min(by_fit, key=lambda t: t[0])
-            say(f"no single effect is significant; a pair from {first['effect']}, the best fit to the "
-                f"identification data ({cost1 / nom_fit_cost:.3f} x the nominal cost)")
+            say(f"{'only a weak single effect' if weak else 'no single effect'} is significant; a pair "
+                f"from {first['effect']}, the best fit to the identification data "
+                f"({cost1 / nom_fit_cost:.3f} x the nominal cost)")
             path = _second_path(ctx, path, first, out_cands, "pair path")
     if path is None:
         path = _Path((), nom_vals, base_sc, [])
