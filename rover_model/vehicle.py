@@ -97,3 +97,36 @@ def load_vehicle(name_or_path: str | Path = "dcsc_rover") -> VehicleParams:
     """Load a profile by name (`dcsc_rover`, `dart_jetracer`) or path; errors name file and key."""
     path = resolve_named("vehicles", name_or_path)
     return load_dataclass(VehicleParams, path, section="vehicle")
+
+
+def yaml_scalar(v) -> str:
+    """A YAML scalar the config loader reads back to the same value: floats exactly (repr),
+    with the mantissa dot YAML 1.1 needs to read an exponent form as a number (1.0e-05)."""
+    import json
+    import math
+
+    if v is None:
+        return "null"
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        x = float(v)
+        if not math.isfinite(x):
+            return ".nan" if math.isnan(x) else (".inf" if x > 0 else "-.inf")
+        t = repr(x)
+        if "e" in t and "." not in t.split("e")[0]:
+            m, e = t.split("e")
+            t = f"{m}.0e{e}"
+        return t
+    return json.dumps(str(v))   # a JSON string is a YAML double-quoted scalar
+
+
+def dump_vehicle(params: VehicleParams, header: str = "") -> str:
+    """The profile YAML of `params` (every field, under `vehicle:`), the schema `load_vehicle`
+    loads; `header` becomes leading comment lines."""
+    lines = [f"# {h}" if h else "#" for h in header.splitlines()] if header else []
+    lines.append("vehicle:")
+    for f in dataclasses.fields(params):
+        if f.init:
+            lines.append(f"  {f.name}: {yaml_scalar(getattr(params, f.name))}")
+    return "\n".join(lines) + "\n"
