@@ -408,3 +408,14 @@ def test_vehicle_profile_errors_name_key(tmp_path):
         load_vehicle(f)
     with pytest.raises(ConfigError, match="available"):
         load_vehicle("no_such_rover")
+
+
+def test_real_car_effects_dump_and_load_back(tmp_path):
+    from rover_model.effects import dump_effects, load_effects
+
+    eff = Effects(delta_left_max_rad=0.3, delta_right_max_rad=0.45, trim_offset_rad=-0.0123,
+                  mu_front=0.6, mu_rear=0.7, shape_c=1.4, curvature_e=-0.3, lag_s=0.084,
+                  v_free_mps=3.0, pose_lag_s=-0.05)
+    f = tmp_path / "e.yaml"
+    f.write_text(dump_effects(eff, "real car"))
+    assert load_effects(f) == eff
