@@ -14,12 +14,13 @@ from pathlib import Path
 from rover_common.config import ConfigError
 from rover_common.pool import add_jobs_argument, n_jobs, process_map  # noqa: F401  (bench uses them)
 from rover_common.pose_log import LogFormatError, read_pose_log
-from rover_model.effects import EFFECT_PARAMS, NO_EFFECTS, Effects, dump_effects, load_effects
+from rover_model.effects import NO_EFFECTS, Effects, dump_effects, load_effects
 from rover_model.vehicle import load_vehicle
 
 from . import core
 from .dart_io import read_dart
 from .data import prepare_log
+from .model import DIAGNOSED
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -92,9 +93,9 @@ def run(args: argparse.Namespace) -> int:
         effects = tuple(core.Options().effects)
         if args.effects:
             effects = tuple(s.strip() for s in args.effects.split(",") if s.strip())
-            bad = [e for e in effects if e not in EFFECT_PARAMS]
+            bad = [e for e in effects if e not in DIAGNOSED]
             if bad:
-                print(f"diagnose: unknown effect '{bad[0]}' (known: {', '.join(EFFECT_PARAMS)})", file=sys.stderr)
+                print(f"diagnose: unknown effect '{bad[0]}' (known: {', '.join(DIAGNOSED)})", file=sys.stderr)
                 return 2
         held = load_effects(args.with_effects)
         if args.write_effects:   # before the fit: a bad output path fails at once
