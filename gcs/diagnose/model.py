@@ -1,39 +1,30 @@
-"""Batched k-step prediction of the RC dynamic model with any catalogue effect (contracts 3).
+"""The diagnosis's catalogue view of the one k-step predictor (`gcs.ident.predict`).
 
 `predict_windows` runs many parameter sets (B) over many windows (S) of a prepared log in one
-vectorised simulation: the nominal parameters are (B, 1) arrays inside `VehicleParams` (the
-dynamics broadcast them), the input-side effects (steering nonlinearity and offset, throttle
-dead band, battery sag) are applied to the commands exactly (the dynamics only sees commands
-whose linear target equals the transformed one), the `latency` effect shifts the command index
-and splits each step at the switch instant, `marker_offset` is the output map. Only
-`steering_rate_limit`, `tire_saturation` and `latency` are structural for the integrator and
-must be scalars per call, so parameter sets are grouped by them.
+vectorised simulation: the nominal parameters are (B,) arrays, the effect parameters come in
+the internal names of `EFFECT_INTERNAL` (inverses where the contract's 'off' value is 0 =
+infinity) and map to `gcs.ident.predict.EffectSet`. The names in `STRUCTURAL` (latency, pose
+time offset, steering rate limit, tyre saturation, Pacejka peaks, drivetrain fall-off) are
+scalars of one predictor call, so parameter sets are grouped by them.
 
-Each window starts from the data-derived body state (`data.GridLog.est`, moved from the measured
-point to the CoG for a marker-offset candidate) and the actuator states implied by the command
-history: the wheel speed by the exact first-order recursion over the whole log, the steering by
-a warm-up of `STEER_WARMUP_S`.
+Each window starts from the data-derived body state (`data.GridLog.est`, moved from the
+measured point to the CoG for a marker-offset candidate) and the actuator states of the
+command history (`gcs.ident.predict.actuator_history`); the wheel history starts at rest
+unless the log starts in motion (`_moving_at_start`).
 """
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import Mapping
 
 import numpy as np
 
-from gcs.ident.signals import first_order_zoh, slew, throttle_effective
-from rover_model.dynamics import H_MAX_S, local_rate, step_from_targets
-from rover_model.effects import EFFECT_PARAMS, Effects
-from rover_model.vehicle import ID, IW, SYSID_PARAMS, VehicleParams
+from gcs.ident.predict import (EffectSet, actuator_history, applied_commands, cog_states,
+                               predict_windows as predict_shared, window_min_speed)
+from rover_model.effects import EFFECT_PARAMS
+from rover_model.vehicle import SYSID_PARAMS, VehicleParams
 
 from .data import GridLog
-
-STEER_WARMUP_S = 2.5
-STIFF_GAIN = 1.0
-"""Substep h <= STIFF_GAIN / `dynamics.local_rate` (and <= `dynamics.H_MAX_S`): the diagnosis's
-own accuracy rule (RK4 is stable to 2.78; 1.0 keeps the integration error far below the mocap
-noise, so the predictions do not depend on any simulator's exact substep count)."""
 
 EFFECT_INTERNAL: dict[str, tuple[str, ...]] = {
     "latency": ("delay_s",),
@@ -99,98 +90,6 @@ DIAGNOSED = tuple(EFFECT_INTERNAL)
 to the nominal fit and the unexplained gap)."""
 
 
-def _step(state, d_tgt, w_tgt, dt_s: float, params: VehicleParams, effects: Effects):
-    """`rover_model.dynamics.rc_dynamic_step` given the actuator targets, with batched nominal
-    parameters (`dynamics.step_from_targets`) and the substep rule h <= H_MAX_S and
-    h * `dynamics.local_rate` <= STIFF_GAIN, applied per bucket of windows with similar
-    stiffness (a window at standstill does not force tiny substeps on all the others); the
-    short substeps after a steering change use the batch's largest `tau_delta`."""
-    if dt_s <= 0:
-        return state
-    vx = state[..., 3]
-    w0 = state[..., IW]
-    rate = local_rate(vx, params.r_wheel * np.maximum(np.abs(w0), np.abs(w_tgt)), params, np)
-    rate = np.broadcast_to(rate, vx.shape)
-    rate_w = np.max(rate.reshape(-1, rate.shape[-1]), axis=0)  # per window (last axis)
-    rate_w = np.where(np.isfinite(rate_w), rate_w, 0.0)         # a diverged window: 1 substep
-    h_w = np.minimum(H_MAX_S, STIFF_GAIN / np.maximum(rate_w, 1e-12))
-    n_w = np.maximum(1, np.ceil(dt_s / h_w - 1e-9)).astype(int)
-    bucket = np.ceil(np.log2(n_w)).astype(int)
-    out = np.empty_like(state)
-    for bk in np.unique(bucket):
-        sel = np.flatnonzero(bucket == bk)
-        n = int(n_w[sel].max())
-        sub = state[..., sel, :]
-        out[..., sel, :] = _step_n(sub, d_tgt[..., sel], w_tgt[..., sel], dt_s, n, params, effects)
-    return out
-
-
-def _step_n(state, d_tgt, w_tgt, dt_s, n, params, effects):
-    with np.errstate(over="ignore", invalid="ignore"):
-        return step_from_targets(state, d_tgt, w_tgt, dt_s, params, effects, n_substeps=n)
-
-
-def _steer_step(s0, target, tau, inv_rate, h):
-    """Exact steering actuator over h seconds with a constant target (slew limit if inv_rate>0)."""
-    expo = target + (s0 - target) * np.exp(-h / tau)
-    if not np.any(inv_rate > 0):
-        return expo
-    out = slew(s0, target, tau, 1.0 / np.maximum(inv_rate, 1e-12), h)
-    return np.where(inv_rate > 0, out, expo)
-
-
-def _targets(params: VehicleParams, v: Mapping[str, np.ndarray], g: GridLog):
-    """Steering target (B, N) rad and effective throttle (B, N) (after dead band and sag)."""
-    us, ut = g.u[:, 0][None, :], g.u[:, 1][None, :]
-    d = params.steer_sign * params.K_delta * (us - params.steer_trim)
-    inv_dmax = v.get("inv_dmax")
-    if inv_dmax is not None:
-        on = inv_dmax > 1e-9
-        safe = np.where(on, inv_dmax, 1.0)
-        d = np.where(on, np.tanh(d * safe) / safe, d)
-    if "inv_left" in v or "inv_right" in v or "trim_offset_rad" in v:
-        d = d + v.get("trim_offset_rad", 0.0)
-        pos = _tanh_limit(d, v.get("inv_left"))
-        neg = _tanh_limit(d, v.get("inv_right"))
-        d = np.where(d > 0, pos, neg)
-    if "offset_rad" in v:
-        d = d + v["offset_rad"]
-    if "lag_s" in v:
-        ut = _lagged(ut, v["lag_s"], g.dt)
-    e = throttle_effective(ut - params.throttle_trim, v.get("deadband"), v.get("sag_per_s"),
-                           g.t[None, :])
-    return d, e
-
-
-def _tanh_limit(d, inv_lim):
-    """L tanh(d / L) with L = 1/inv_lim where inv_lim > 0, else d (`steering_asymmetric`)."""
-    if inv_lim is None:
-        return d
-    on = inv_lim > 1e-9
-    safe = np.where(on, inv_lim, 1.0)
-    return np.where(on, np.tanh(d * safe) / safe, d)
-
-
-def _lagged(ut, lag_s, dt_s: float):
-    """The `drivetrain` lag: per grid step the mean of the lagged throttle command (what
-    `dynamics.lagged_throttle` hands the integrator), settled on the first command.
-    ut (1, N); lag_s (B, 1). Returns (B, N)."""
-    from scipy.signal import lfilter
-
-    lag = np.asarray(lag_s, float).reshape(-1)
-    u = np.asarray(ut, float).reshape(-1)
-    out = np.broadcast_to(u, (lag.size, u.size)).copy()
-    for i, tl in enumerate(lag):
-        if tl <= 1e-9:
-            continue
-        q = math.exp(-dt_s / tl)
-        gm = tl / dt_s * (1.0 - q)
-        end, _ = lfilter([1.0 - q], [1.0, -q], u, zi=[q * u[0]])   # lagged command at k + 1
-        start = np.concatenate([u[:1], end[:-1]])
-        out[i] = u + (start - u) * gm
-    return out
-
-
 def _moving_at_start(g: GridLog, a_max_mps2: float, v_rest_mps: float = 0.05) -> bool:
     """Whether the log starts in motion: its first data-derived speed, which can come a few
     tenths of a second in, could not have been reached from rest at the log start with the
@@ -203,105 +102,59 @@ def _moving_at_start(g: GridLog, a_max_mps2: float, v_rest_mps: float = 0.05) ->
     return v_f > v_rest_mps and v_f > a_max_mps2 * (g.t[fin[0]] - g.t[0])
 
 
+def _inv(x):
+    x = np.asarray(x, float)
+    return np.where(x > 1e-9, 1.0 / np.maximum(x, 1e-12), 0.0)
+
+
+def _effect_set(v: Mapping[str, np.ndarray], s_: Mapping[str, float], b: int) -> EffectSet:
+    """The predictor's `EffectSet` of one structural group: v maps the non-structural internal
+    names -> (B, 1) arrays, s_ the structural names -> scalars."""
+    mf, mr = float(_inv(s_["inv_mu_front"])), float(_inv(s_["inv_mu_rear"]))
+    zero = np.zeros((b, 1))
+    return EffectSet(
+        delay_s=s_["delay_s"], pose_lag_s=s_["pose_lag_s"],
+        rate_rad_s=float(_inv(s_["inv_rate"])), force_max_n=float(_inv(s_["inv_fmax"])),
+        mu_front=mf, mu_rear=mr, shape_c=PACEJKA_SHAPE_C if (mf or mr) else 0.0,
+        v_free_mps=float(_inv(s_["inv_vfree"])),
+        delta_max_rad=_inv(v["inv_dmax"]) if "inv_dmax" in v else 0.0,
+        offset_rad=v.get("offset_rad", 0.0), deadband_us=v.get("deadband", 0.0),
+        rate_per_s=v.get("sag_per_s", 0.0), lag_s=v.get("lag_s", 0.0),
+        delta_left_max_rad=_inv(v["inv_left"]) if "inv_left" in v else 0.0,
+        delta_right_max_rad=_inv(v["inv_right"]) if "inv_right" in v else 0.0,
+        trim_offset_rad=v.get("trim_offset_rad", 0.0),
+        forward_m=v.get("forward_m", zero), left_m=v.get("left_m", zero))
+
+
 def _group_predict(base: VehicleParams, v: dict, g: GridLog, starts: np.ndarray, k_steps: int,
-                   delay: float, inv_rate: float, inv_fmax: float, x0=None, states_out=False,
-                   body: Effects | None = None) -> np.ndarray:
-    """One structural group: v maps names -> (B, 1) arrays; `body` the group's structural
-    effects of the body derivatives (tyres, drivetrain fall-off). Returns (B, S, K+1, 3)."""
+                   s_: Mapping[str, float], x0=None) -> np.ndarray:
+    """One structural group: v maps names -> (B, 1) arrays, s_ the group's structural values.
+    Returns (B, S, K+1, 3)."""
     nom = {k: v[k] for k in SYSID_PARAMS if k in v}
     params = dataclasses.replace(base, **nom) if nom else base
     b = next(iter(v.values())).shape[0] if v else 1
-    dt = g.dt
-    n = len(g)
-    d_tgt, e_eff = _targets(params, v, g)
-    d_tgt = np.broadcast_to(d_tgt, (b, n))
-    e_eff = np.broadcast_to(e_eff, (b, n))
-    m = int(math.floor(delay / dt + 1e-9))
-    frac = delay / dt - m
-    if frac < 1e-6:
-        frac = 0.0
-
-    rows = np.arange(b)[:, None]
-
-    def shifted(arr, j):  # arr (B, N) at index j ((N',) or (1, S)), clipped to the log
-        j = np.clip(j, 0, n - 1)
-        return arr[:, j] if j.ndim == 1 else arr[rows, j]
-
-    # wheel speed over the whole log: exact first-order recursion w_{k+1} = a w_k + b_k
-    tau_w = np.broadcast_to(np.asarray(params.tau_omega, float), (b, 1))[:, 0]
-    k_w = np.broadcast_to(np.asarray(params.K_omega, float), (b, 1))[:, 0]
-    idx = np.arange(n)
-    e2 = shifted(e_eff, idx - m)
-    e1 = shifted(e_eff, idx - m - 1) if frac > 0 else e2
-    w_hist = np.empty((b, n + 1))
-    moving = _moving_at_start(g, float(np.max(params.C_sigma)) / params.m)  # at rest: wheels start stopped
-    for i in range(b):
-        w0 = k_w[i] * e_eff[i, 0] if moving else 0.0
-        w_hist[i] = first_order_zoh(e2[i], e1[i], tau_w[i], frac * dt, (1 - frac) * dt, w0, k_w[i])
-    # steering warm-up before each window start
-    tau_d = np.broadcast_to(np.asarray(params.tau_delta, float), (b, 1))
-    ir = np.full((b, 1), inv_rate)
-    nw = int(math.ceil(STEER_WARMUP_S / dt)) if inv_rate > 0 else int(math.ceil(
-        min(STEER_WARMUP_S, 8 * float(np.max(tau_d))) / dt))
-    st = shifted(d_tgt, starts[None, :] - nw - m)  # (B, S) steady state before the warm-up
-    for j in range(-nw, 0):
-        gi = starts[None, :] + j
-        if frac > 0:
-            st = _steer_step(st, shifted(d_tgt, gi - m - 1), tau_d, ir, frac * dt)
-        st = _steer_step(st, shifted(d_tgt, gi - m), tau_d, ir, (1 - frac) * dt)
+    eff = _effect_set(v, s_, b)
+    ua, rest = applied_commands(g.t, g.u, g.dt, params, eff)
+    # the wheel history starts at rest unless the log starts in motion
+    if _moving_at_start(g, float(np.max(params.C_sigma)) / params.m):
+        w0 = np.broadcast_to(params.K_omega * (ua[:, 0, 1] - params.throttle_trim)[:, None],
+                             (b, 1))[:, 0]
+    else:
+        w0 = np.zeros(b)
     # initial body state from the data, moved to the CoG for a marker-offset candidate
     est = g.est[starts]  # (S, 6)
-    x = np.empty((b, starts.size, 8))
-    x[..., :6] = est[None]
-    fwd = v.get("forward_m")
-    lft = v.get("left_m")
-    if fwd is not None or lft is not None:
-        f = fwd if fwd is not None else np.zeros((b, 1))
-        l_ = lft if lft is not None else np.zeros((b, 1))
-        c, s = np.cos(est[None, :, 2]), np.sin(est[None, :, 2])
-        x[..., 0] = est[None, :, 0] - f * c + l_ * s
-        x[..., 1] = est[None, :, 1] - f * s - l_ * c
-        x[..., 3] = est[None, :, 3] + est[None, :, 5] * l_
-        x[..., 4] = est[None, :, 4] - est[None, :, 5] * f
-    if x0 is not None:
-        x[..., :6] = x0[..., :6]
-    x[..., IW] = np.take(w_hist, starts, axis=1)
-    if x0 is not None and x0.shape[-1] > 6:
-        x[..., IW] += x0[..., 6]
-    x[..., ID] = st
-    eff = (body or Effects()).replace(rate_rad_s=(1.0 / inv_rate if inv_rate > 1e-9 else 0.0),
-                                      force_max_n=(1.0 / inv_fmax if inv_fmax > 1e-9 else 0.0))
-    w_all = np.broadcast_to(np.asarray(params.K_omega, float), (b, 1)) * e_eff  # (B, N)
-    out = np.empty((b, starts.size, k_steps + 1, 8))
-    out[:, :, 0] = x
-    for k in range(k_steps):
-        gi = starts[None, :] + k
-        if frac > 0:
-            x = _step(x, shifted(d_tgt, gi - m - 1), shifted(w_all, gi - m - 1), frac * dt, params, eff)
-        x = _step(x, shifted(d_tgt, gi - m), shifted(w_all, gi - m), (1 - frac) * dt, params, eff)
-        out[:, :, k + 1] = x
-    if states_out:
-        return out
-    # output map
-    px, py, psi = out[..., 0], out[..., 1], out[..., 2]
-    if fwd is not None or lft is not None:
-        f = (fwd if fwd is not None else np.zeros((b, 1)))[..., None]
-        l_ = (lft if lft is not None else np.zeros((b, 1)))[..., None]
-        c, s = np.cos(psi), np.sin(psi)
-        px = px + f * c - l_ * s
-        py = py + f * s + l_ * c
-    return np.stack([px, py, psi], axis=-1)
-
-
-def _body_effects(s: dict) -> Effects | None:
-    """The structural body effects of one group (`tire_pacejka`, the `drivetrain` fall-off)."""
-    def inv(x):
-        return 1.0 / x if x > 1e-9 else 0.0
-    mf, mr, vf = inv(s["inv_mu_front"]), inv(s["inv_mu_rear"]), inv(s["inv_vfree"])
-    if not (mf or mr or vf):
-        return None
-    return Effects(mu_front=mf, mu_rear=mr, shape_c=PACEJKA_SHAPE_C if (mf or mr) else 0.0,
-                   v_free_mps=vf)
+    body = np.broadcast_to(cog_states(est[None], eff.forward_m, eff.left_m), (b, starts.size, 6))
+    v_min = window_min_speed(g.est[:, 3], starts, k_steps)
+    if x0 is None:
+        return predict_shared(g.t, g.u, g.dt, params, eff, starts, k_steps, body, w0, v_min=v_min)
+    body = np.array(x0[..., :6], float)
+    if x0.shape[-1] <= 6:
+        return predict_shared(g.t, g.u, g.dt, params, eff, starts, k_steps, body, w0, v_min=v_min)
+    # a seventh column: an offset on the history's wheel speed at the window start
+    w_h, _ = actuator_history(np.broadcast_to(ua, (b,) + ua.shape[1:]), g.dt, params, eff, rest,
+                              w0, starts)
+    return predict_shared(g.t, g.u, g.dt, params, eff, starts, k_steps, body, w0, v_min=v_min,
+                          wheel0=w_h + x0[..., 6])
 
 
 def predict_windows(base: VehicleParams, values: Mapping[str, np.ndarray], g: GridLog,
@@ -325,14 +178,8 @@ def predict_windows(base: VehicleParams, values: Mapping[str, np.ndarray], g: Gr
         sel = np.flatnonzero(inv == gi)
         sub = {k: a[sel][:, None] for k, a in vals.items() if k not in STRUCTURAL}
         if not sub:
-            sub = {}
-        if not sub:
             sub = {"_": np.zeros((sel.size, 1))}
-        # a pose stream stamped `pose_lag_s` late is, in stamp time, a vehicle whose commands
-        # act that late (`pose_time_offset` on the stamps: the delays add, and may be < 0)
         s_ = dict(zip(STRUCTURAL, (float(r) for r in row)))
-        res = _group_predict(base, sub, g, starts, k_steps, s_["delay_s"] + s_["pose_lag_s"],
-                             s_["inv_rate"], s_["inv_fmax"], None if x0 is None else x0[sel],
-                             body=_body_effects(s_))
-        out[sel] = res
+        out[sel] = _group_predict(base, sub, g, starts, k_steps, s_,
+                                  None if x0 is None else x0[sel])
     return out

@@ -4,14 +4,17 @@
 (N, 2), step `dt`) in ONE `rover_model.dynamics.simulate_grid` call:
 
 - parameters: a `VehicleParams` whose fields may be (B, 1) arrays (the dynamics broadcast
-  them), and `EffectSet`: the structural effects (latency, steering rate limit, tyre
-  saturation) as scalars of the call, the input-side effects (steering nonlinearity and
-  offset, throttle dead band, battery sag) and the marker offset as scalars or (B, 1) arrays;
-- effects applied one way (`applied_commands`): the latency shifts the commands by its whole
-  steps, the input-side effects map the shifted commands to their actuator targets at the
-  time they act (contracts section 3), and the commands handed to the integrator are the ones
-  whose linear targets are those targets; the fractional delay stays with the integrator,
-  which splits each step at the switch instant;
+  them), and `EffectSet`: the structural effects (latency, pose time offset, steering rate
+  limit, tyre saturation, Pacejka tyres, drivetrain fall-off) as scalars of the call, the
+  input-side effects (steering nonlinearity, asymmetry and offset, throttle lag, dead band,
+  battery sag) and the marker offset as scalars or (B, 1) arrays;
+- effects applied one way (`applied_commands`): the latency plus the pose time offset (a pose
+  stream stamped late is, in stamp time, a vehicle whose commands act that much later; the
+  sum may be < 0) shifts the commands by its whole steps, the input-side effects map the
+  shifted commands to their actuator targets at the time they act (contracts section 3), and
+  the commands handed to the integrator are the ones whose linear targets are those targets;
+  the throttle lag becomes, per grid step, the mean of the lagged command; the fractional
+  delay stays with the integrator, which splits each step at the switch instant;
 - actuator states at a window start from the command history (`actuator_history`: the exact
   first-order wheel response over the whole log from a given start wheel speed, the
   steering by its exact lag or slew), body states given by the caller (data-derived ones
@@ -44,15 +47,19 @@ dip below the data's)."""
 
 
 _MAPPED = ("delay_s", "rate_rad_s", "force_max_n", "delta_max_rad", "offset_rad", "deadband_us",
-           "rate_per_s", "forward_m", "left_m")
+           "rate_per_s", "forward_m", "left_m", "delta_left_max_rad", "delta_right_max_rad",
+           "trim_offset_rad", "mu_front", "mu_rear", "shape_c", "curvature_e", "lag_s",
+           "v_free_mps", "pose_lag_s")
 
 
 @dataclass(frozen=True)
 class EffectSet:
     """Effect parameters of one predictor call (contracts section 3 names and units).
 
-    delay_s, rate_rad_s, force_max_n: scalars (0 = off); delta_max_rad, offset_rad,
-    deadband_us, rate_per_s, forward_m, left_m: scalars or (B, 1) arrays (0 = off)."""
+    delay_s, rate_rad_s, force_max_n, mu_front, mu_rear, shape_c, curvature_e, v_free_mps,
+    pose_lag_s: scalars (0 = off); delta_max_rad, offset_rad, deadband_us, rate_per_s,
+    forward_m, left_m, delta_left_max_rad, delta_right_max_rad, trim_offset_rad, lag_s:
+    scalars or (B, 1) arrays (0 = off)."""
 
     delay_s: float = 0.0
     rate_rad_s: float = 0.0
@@ -63,6 +70,16 @@ class EffectSet:
     rate_per_s: object = 0.0
     forward_m: object = 0.0
     left_m: object = 0.0
+    delta_left_max_rad: object = 0.0
+    delta_right_max_rad: object = 0.0
+    trim_offset_rad: object = 0.0
+    mu_front: float = 0.0
+    mu_rear: float = 0.0
+    shape_c: float = 0.0
+    curvature_e: float = 0.0
+    lag_s: object = 0.0
+    v_free_mps: float = 0.0
+    pose_lag_s: float = 0.0
 
     @classmethod
     def of(cls, e: Effects) -> "EffectSet":
@@ -72,13 +89,21 @@ class EffectSet:
                    if f.name not in _MAPPED and getattr(e, f.name) != f.default]
         if unknown:
             raise ValueError(f"the predictor does not map the effect field(s) {unknown}")
-        return cls(e.delay_s, e.rate_rad_s, e.force_max_n, e.delta_max_rad, e.offset_rad,
-                   e.deadband_us, e.rate_per_s, e.forward_m, e.left_m)
+        return cls(**{n: getattr(e, n) for n in _MAPPED})
+
+    @property
+    def command_delay_s(self) -> float:
+        """How late the commands act in the pose stamps' time (s): latency plus pose offset."""
+        return float(self.delay_s) + float(self.pose_lag_s)
 
     def structural(self, delay_s: float) -> Effects:
-        """The `Effects` the integrator applies itself (`delay_s`: the fractional rest)."""
+        """The `Effects` the integrator applies itself (`delay_s`: the fractional rest): the
+        steering rate limit and the body's (tyre saturation, Pacejka tyres, drivetrain
+        fall-off); the input-side effects are in the commands already."""
         return Effects(delay_s=delay_s, rate_rad_s=float(self.rate_rad_s),
-                       force_max_n=float(self.force_max_n))
+                       force_max_n=float(self.force_max_n), mu_front=float(self.mu_front),
+                       mu_rear=float(self.mu_rear), shape_c=float(self.shape_c),
+                       curvature_e=float(self.curvature_e), v_free_mps=float(self.v_free_mps))
 
     @property
     def has_marker(self) -> bool:
@@ -89,28 +114,61 @@ def _on(x) -> bool:
     return bool(np.any(np.asarray(x) != 0))
 
 
+def _tanh_limit(d, lim):
+    """L tanh(d / L) where the limit L > 0, else d."""
+    lim = np.asarray(lim, float)
+    safe = np.where(lim > 0, lim, 1.0)
+    return np.where(lim > 0, safe * np.tanh(d / safe), d)
+
+
+def lagged_command(u: np.ndarray, lag_s, dt: float) -> np.ndarray:
+    """The `drivetrain` throttle lag on a grid: per step the mean of the first-order lagged
+    command over it (what `rover_model.dynamics.lagged_throttle` hands the integrator),
+    settled on the first command. u (N,) or (1, N); lag_s scalar or (B, 1). Returns (B, N)."""
+    from scipy.signal import lfilter
+
+    lag = np.asarray(lag_s, float).reshape(-1)
+    u = np.asarray(u, float).reshape(-1)
+    out = np.broadcast_to(u, (lag.size, u.size)).copy()
+    for i, tl in enumerate(lag):
+        if tl <= 1e-9:
+            continue
+        q = math.exp(-dt / tl)
+        gm = tl / dt * (1.0 - q)
+        end, _ = lfilter([1.0 - q], [1.0, -q], u, zi=[q * u[0]])   # lagged command at k + 1
+        start = np.concatenate([u[:1], end[:-1]])
+        out[i] = u + (start - u) * gm
+    return out
+
+
 def applied_commands(t: np.ndarray, u: np.ndarray, dt: float, params: VehicleParams,
                      eff: EffectSet):
     """Commands (B, N, 2) for the integrator and the fractional delay (s) it keeps.
 
-    The latency's whole steps shift the commands; the steering nonlinearity and offset, the
-    dead band and the battery sag (at the time the command acts, t[k]) are folded into
-    equivalent commands whose linear eq. 3.5 targets equal the affected ones."""
+    The whole steps of the command delay (`EffectSet.command_delay_s`) shift the commands; the
+    steering nonlinearity, asymmetry (trim offset, then the side's limit) and offset, the
+    throttle lag (on the issued commands), the dead band and the battery sag (at the time the command acts, t[k]) are
+    folded into equivalent commands whose linear eq. 3.5 targets equal the affected ones."""
     n = u.shape[0]
-    d = float(eff.delay_s)
+    d = eff.command_delay_s
     m = int(math.floor(d / dt + 1e-9))
     rest = d - m * dt
     if rest < 1e-9:
         rest = 0.0
-    ue = u[np.clip(np.arange(n) - m, 0, None)]
-    us, ut = ue[None, :, 0], ue[None, :, 1]
-    if _on(eff.delta_max_rad) or _on(eff.offset_rad):
+    idx = np.clip(np.arange(n) - m, 0, n - 1)
+    us = u[None, idx, 0]
+    # the lag acts on the issued commands (settled on the first), then the delay shifts them
+    ut = lagged_command(u[:, 1], eff.lag_s, dt)[:, idx] if _on(eff.lag_s) else u[None, idx, 1]
+    asym = _on(eff.delta_left_max_rad) or _on(eff.delta_right_max_rad) or _on(eff.trim_offset_rad)
+    if _on(eff.delta_max_rad) or _on(eff.offset_rad) or asym:
         k = params.steer_sign * params.K_delta
         dl = k * (us - params.steer_trim)
         if _on(eff.delta_max_rad):
-            dm = np.asarray(eff.delta_max_rad, float)
-            safe = np.where(dm > 0, dm, 1.0)
-            dl = np.where(dm > 0, safe * np.tanh(dl / safe), dl)
+            dl = _tanh_limit(dl, eff.delta_max_rad)
+        if asym:
+            dl = dl + np.asarray(eff.trim_offset_rad, float)
+            dl = np.where(dl > 0, _tanh_limit(dl, eff.delta_left_max_rad),
+                          _tanh_limit(dl, eff.delta_right_max_rad))
         dl = dl + eff.offset_rad
         us = params.steer_trim + dl / k
     if _on(eff.deadband_us) or _on(eff.rate_per_s):
