@@ -365,10 +365,23 @@ def test_applied_commands_give_the_effects_targets():
     d1, w1 = actuator_targets(u[:, 0], u[:, 1], p, e, t)
     np.testing.assert_allclose(d0, d1, atol=1e-12)
     np.testing.assert_allclose(w0, w1, atol=1e-9)
+    e = Effects(delta_left_max_rad=0.15, delta_right_max_rad=0.25, trim_offset_rad=-0.02)
+    ua, _ = applied_commands(t, u, dt, p, EffectSet.of(e))
+    d0, _ = actuator_targets(ua[0, :, 0], ua[0, :, 1], p)
+    d1, _ = actuator_targets(u[:, 0], u[:, 1], p, e, t)
+    np.testing.assert_allclose(d0, d1, atol=1e-12)
     # the latency: whole steps shift the commands, the rest stays with the integrator
     ua, rest = applied_commands(t, u, dt, p, EffectSet(delay_s=0.12))
     np.testing.assert_array_equal(ua[0, 10], u[8])
     assert rest == pytest.approx(0.02)
+    # an early pose stream shifts the commands the other way (the delays add)
+    ua, rest = applied_commands(t, u, dt, p, EffectSet(delay_s=0.12, pose_lag_s=-0.2))
+    np.testing.assert_array_equal(ua[0, 8], u[10])
+    assert rest == pytest.approx(0.02)
+    # the body effects go to the integrator, the throttle lag stays in the commands
+    e = Effects(mu_front=0.5, mu_rear=0.4, shape_c=1.5, v_free_mps=2.0, lag_s=0.1)
+    st = EffectSet.of(e).structural(0.0)
+    assert (st.mu_front, st.mu_rear, st.shape_c, st.v_free_mps, st.lag_s) == (0.5, 0.4, 1.5, 2.0, 0.0)
 
 
 @pytest.mark.parametrize("rate", [0.0, 0.8])
