@@ -35,6 +35,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "mocap": ("mocap_bridge.bench", "mocap pipeline throughput and added latency"),
     "sysid": ("gcs.sysid.bench", "identify a 200 s, 50 Hz synthetic log"),
     "diagnose": ("gcs.diagnose.bench", "withheld-effect self-check of the diagnosis"),
+    "dart": ("gcs.diagnose.bench_dart", "diagnose and sysid on the shared DART logs, beside the authors' values"),
     "latency": ("gcs.live.bench_latency", "mocap-frame-to-override latency on loopback"),
     "fleet": ("gcs.live.bench_fleet", "one GCS driving many SITL rovers at 10 Hz"),
 }

@@ -33,6 +33,7 @@ RUNS: dict[str, tuple[str, ...]] = {
     "mocap": (),
     "sysid": (),
     "diagnose": (),
+    "dart": (),
     "latency": (),
     "fleet": (),
 }

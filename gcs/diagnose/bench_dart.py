@@ -1,0 +1,306 @@
+"""`rover-gcs bench dart`: the diagnosis and the identification on the shared DART logs.
+
+For every ordered pair of the logs in `shared/data/real/dart/` (`--logs DIR`) it identifies on
+one and validates on the other, the way `rover-gcs diagnose A --validate B` does, and records
+the selected effects with their parameters and standard errors, the held-out 2-s-ahead error
+before and after them and its shrink, the "unexplained" verdict, wall and CPU time. It then
+times `rover-gcs import dart` + `rover-gcs sysid --vehicle dart_jetracer` on each log. It prints
+our parameters beside the DART authors' (`dart_authors.yaml`) and the target lines: held-out
+shrink >= 50 %, >= 3 documented effects within 30 % of the authors' values, diagnose <= 120 s
+and sysid <= 60 s per log.
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import io
+import math
+import os
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+from rover_common.cli import finite_float
+
+ROOT = Path(__file__).resolve().parents[2]
+DEFAULT_LOGS = ROOT.parent / "shared" / "data" / "real" / "dart"
+AUTHORS = Path(__file__).with_name("dart_authors.yaml")
+TARGETS = {"shrink_pct": 50.0, "n_within": 3, "within_rel": 0.30, "diagnose_s": 120.0, "sysid_s": 60.0}
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    from rover_common.pool import add_jobs_argument
+
+    p.add_argument("--logs", default=str(DEFAULT_LOGS), metavar="DIR",
+                   help="directory of raw DART CSVs (default: ROOT/../shared/data/real/dart)")
+    p.add_argument("--pairs", choices=("all", "rotation"), default="all",
+                   help="all ordered pairs (identify on A, validate on B), or the rotation A->B, B->C, C->A "
+                        "(default all)")
+    p.add_argument("--max-s", type=finite_float(1.0, 1e5), default=None,
+                   help="use only the first this many seconds of each log (default: whole logs)")
+    p.add_argument("--no-sysid", action="store_true", help="skip the sysid timing")
+    p.add_argument("--quiet", action="store_true", help="no progress lines")
+    add_jobs_argument(p)
+
+
+# ---------------------------------------------------------------- pure parts
+
+def load_authors(path: str | Path = AUTHORS) -> dict:
+    from rover_common.config import load_yaml
+
+    return load_yaml(path)
+
+
+def marker_forward_of_cog(geom: dict) -> float:
+    """The Vicon point's distance ahead of the CoG (m): its distance ahead of the rear axle less
+    the CoG's, wheelbase * front-axle load / total load."""
+    m = geom["mass_front_kg"] + geom["mass_rear_kg"]
+    return geom["marker_ahead_of_rear_axle_m"] - geom["wheelbase_m"] * geom["mass_front_kg"] / m
+
+
+def our_values(pair: dict, key: str = "selected") -> dict[str, float]:
+    """`EFFECT.PARAM` -> value of the selected effects (`key="candidates"`: of every catalogue
+    candidate, each fitted alone) of one pair, plus `nominal.PARAM` of the nominal fit and the
+    asymmetric map's smaller/larger limit (`min_limit_rad`, `max_limit_rad`)."""
+    out = {f"nominal.{k}": float(v) for k, v in (pair.get("nominal") or {}).items()}
+    for s in pair.get(key, []):
+        for k, v in s["params"].items():
+            out[f"{s['effect']}.{k}"] = float(v)
+        if s["effect"] == "steering_asymmetric":
+            lims = [float(s["params"].get("delta_left_max_rad", 0.0)), float(s["params"].get("delta_right_max_rad", 0.0))]
+            out["steering_asymmetric.min_limit_rad"] = min(lims)
+            out["steering_asymmetric.max_limit_rad"] = max(lims)
+    return out
+
+
+def compare(authors: list[dict], pairs: list[dict], within: float = TARGETS["within_rel"]) -> list[dict]:
+    """One row per authors' value: our value on each pair where the effect was selected (None
+    elsewhere), their median, its relative error and whether it counts as found within `within`
+    (selected on at least half of the pairs, median within `within` of the authors' value)."""
+    rows = []
+    vals = [our_values(p) for p in pairs]
+    cand = [our_values(p, "candidates") for p in pairs]
+    for a in authors:
+        par = a.get("param")
+        ours = [v.get(par) if par else None for v in vals]
+        alone = [x for x in (v.get(par) if par else None for v in cand) if x is not None and math.isfinite(x)]
+        got = [x for x in ours if x is not None and math.isfinite(x)]
+        med = statistics.median(got) if got else None
+        rel = abs(med - a["value"]) / abs(a["value"]) if med is not None and a["value"] else None
+        often = bool(pairs) and len(got) * 2 >= len(pairs)
+        rows.append({"name": a["name"], "authors": a["value"], "unit": a.get("unit", ""), "param": par,
+                     "ours_per_pair": ours, "selected_in": len(got), "pairs": len(pairs), "ours_median": med,
+                     "rel_error": rel, "fitted_alone_median": statistics.median(alone) if alone else None, "within": bool(par and often and rel is not None and rel <= within),
+                     "note": a.get("note", "")})
+    return rows
+
+
+def verdicts(pairs: list[dict], comparison: list[dict], sysid: list[dict], targets: dict = TARGETS) -> list[dict]:
+    """The target lines as findings: {"text", "holds", "detail"}."""
+    out = []
+    sh = [p["shrink_pct"] for p in pairs if p.get("shrink_pct") is not None]
+    med = statistics.median(sh) if sh else float("nan")
+    per = ", ".join(f"{p['ident']}->{p['validate']} {p['shrink_pct']:.0f} %" for p in pairs
+                    if p.get("shrink_pct") is not None)
+    out.append({"text": f"held-out shrink >= {targets['shrink_pct']:g} %",
+                "holds": bool(sh) and med >= targets["shrink_pct"],
+                "detail": f"median {med:.0f} % (per pair: {per or 'none'})"})
+    ok = [c for c in comparison if c["within"]]
+    lst = "; ".join(f"{c['name']} ({c['param']}: ours {c['ours_median']:.4g}, authors {c['authors']:g}, "
+                    f"{c['rel_error'] * 100:.0f} %)" for c in ok)
+    out.append({"text": f">= {targets['n_within']} documented effects within {targets['within_rel'] * 100:g} % "
+                        f"of the authors' values",
+                "holds": len(ok) >= targets["n_within"], "detail": f"{len(ok)}: {lst or 'none'}"})
+    by_log: dict[str, float] = {}
+    for p in pairs:
+        by_log[p["ident"]] = max(by_log.get(p["ident"], 0.0), p["wall_s"])
+    if by_log:
+        worst = max(by_log.values())
+        out.append({"text": f"diagnose <= {targets['diagnose_s']:g} s per log",
+                    "holds": worst <= targets["diagnose_s"],
+                    "detail": f"slowest {worst:.0f} s (" + ", ".join(f"{k} {v:.0f} s" for k, v in by_log.items()) + ")"})
+    if sysid:
+        worst = max(s["wall_s"] for s in sysid)
+        out.append({"text": f"sysid <= {targets['sysid_s']:g} s per log", "holds": worst <= targets["sysid_s"],
+                    "detail": f"slowest {worst:.0f} s (" + ", ".join(f"{s['log']} {s['wall_s']:.0f} s" for s in sysid) + ")"})
+    return out
+
+
+def pair_list(names: list[str], mode: str) -> list[tuple[str, str]]:
+    """Ordered (identify, validate) pairs: all of them, or each log validated on the next."""
+    if mode == "rotation":
+        n = len(names)
+        return [(names[i], names[(i + 1) % n]) for i in range(n)] if n > 2 else [(names[0], names[1])]
+    return [(a, b) for a in names for b in names if a != b]
+
+
+def short_name(path: str | Path) -> str:
+    """`steering_identification_25_sept...csv` -> `steering`; `81_throttle_ramps...` -> `throttle`."""
+    stem = Path(path).stem
+    for key in ("steering", "throttle", "free_driving"):
+        if key in stem:
+            return key.split("_")[0] if key != "free_driving" else "free"
+    return stem[:16]
+
+
+# ---------------------------------------------------------------- measurement
+
+def _cpu() -> float:
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
+
+
+def _truncate(path: Path, max_s: float | None, tmp: Path) -> Path:
+    """The first `max_s` seconds of a DART CSV (by its Vicon clock), or the file itself."""
+    if max_s is None:
+        return path
+    import csv
+
+    out = tmp / path.name
+    with open(path, encoding="utf-8", newline="") as fi, open(out, "w", encoding="utf-8", newline="") as fo:
+        r, w = csv.reader(fi), csv.writer(fo)
+        head = next(r)
+        w.writerow(head)
+        it = head.index("vicon time")
+        t0 = None
+        for row in r:
+            try:
+                t = float(row[it])
+            except (ValueError, IndexError):
+                w.writerow(row)
+                continue
+            t0 = t if t0 is None else t0
+            if t - t0 > max_s:
+                break
+            w.writerow(row)
+    return out
+
+
+def diagnose_pair(a: Path, b: Path, jobs) -> dict:
+    """`rover-gcs diagnose A --validate B`, in-process: the same reading, profile and core calls."""
+    from rover_common.pool import process_map
+
+    from . import core
+    from .cli import _read, _vehicle
+    from .data import prepare_log
+
+    w0, c0 = time.perf_counter(), _cpu()
+    log, val = _read(str(a)), _read(str(b))
+    base = _vehicle(None, log.units)
+    effects = tuple(core.Options().effects)
+    g, gv = prepare_log(log, None), prepare_log(val, None)
+    with process_map(jobs, len(effects)) as pmap:
+        res = core.diagnose(g, base, gv, core.Options(effects=effects), None, pmap)
+    wall, cpu = time.perf_counter() - w0, _cpu() - c0
+    nom = res["nominal"]["params"]
+    unexpl = [s for s in res["sentences"] if s.startswith("Unexplained") or "nothing left" in s.lower()
+              or s.startswith("No catalogue effect")]
+    return {"ident": short_name(a), "validate": short_name(b),
+            "selected": [{"effect": s["effect"], "params": s["params"], "stderr": s.get("stderr", {})}
+                         for s in res["selected"]],
+            "candidates": [{"effect": c["effect"], "params": c["params"]} for c in res["candidates"]],
+            "nominal": {k: nom[k] for k in ("tau_delta", "K_delta", "tau_omega") if k in nom},
+            "before_rmse_xy": res["baseline"]["rmse_xy"], "after_rmse_xy": res["final"]["rmse_xy"],
+            "before_gap_xy": res["baseline"]["gap_xy"], "after_gap_xy": res["final"]["gap_xy"],
+            "shrink_pct": res["final"]["shrink_pct"], "shrink_raw_pct": res["final"]["shrink_raw_pct"],
+            "unexplained": bool(res["unexplained"]["unexplained"]),
+            "nothing_left": bool(res["unexplained"]["nothing_left"]),
+            "verdict": unexpl[-1] if unexpl else (res["sentences"][-1] if res["sentences"] else ""),
+            "sentences": res["sentences"], "wall_s": wall, "cpu_s": cpu}
+
+
+def sysid_log(path: Path, tmp: Path) -> dict:
+    """`rover-gcs import dart` then `rover-gcs sysid --vehicle dart_jetracer`, in-process, timed."""
+    from gcs.importers import dart_to_pose_log
+    from gcs.sysid import cli as sysid_cli
+
+    w0, c0 = time.perf_counter(), _cpu()
+    pose = tmp / (path.stem + ".pose.csv")
+    dart_to_pose_log(path, pose)
+    p = argparse.ArgumentParser()
+    sysid_cli.add_arguments(p)
+    p.add_argument("--json", default=None)
+    args = p.parse_args([str(pose), "--vehicle", "dart_jetracer", "--json", str(tmp / (path.stem + ".sysid.json"))])
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        rc = sysid_cli.run(args)
+    wall, cpu = time.perf_counter() - w0, _cpu() - c0
+    verdict = next((ln[len("verdict: "):] for ln in buf.getvalue().splitlines() if ln.startswith("verdict: ")), "")
+    return {"log": short_name(path), "exit_code": rc, "wall_s": wall, "cpu_s": cpu, "verdict": verdict}
+
+
+def _table(comparison: list[dict], pair_names: list[str]) -> str:
+    head = (f"{'authors value':<34}{'authors':>9}  {'ours (median)':>13}{'rel':>7}  {'sel':>5}{'alone':>9}"
+            f"  param [selected value per pair]")
+    lines = [head, "-" * len(head)]
+    for c in comparison:
+        med = "-" if c["ours_median"] is None else f"{c['ours_median']:.4g}"
+        rel = "-" if c["rel_error"] is None else f"{c['rel_error'] * 100:.0f} %"
+        per = ", ".join("-" if v is None else f"{v:.3g}" for v in c["ours_per_pair"])
+        alone = "-" if c["fitted_alone_median"] is None else f"{c['fitted_alone_median']:.4g}"
+        lines.append(f"{c['name']:<34}{c['authors']:>9.4g}  {med:>13}{rel:>7}  {c['selected_in']}/{c['pairs']:<3}{alone:>9}"
+                     f"  {c['param'] or '(no catalogue parameter)'}" + (f" [{per}]" if c["param"] else ""))
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    from rover_common.jsonout import write_json
+    from rover_common.pool import n_jobs
+    from rover_common.progress import Progress
+
+    d = Path(args.logs)
+    logs = sorted(d.glob("*.csv")) if d.is_dir() else []
+    if len(logs) < 2:
+        print(f"bench dart: {d}: needs a directory with at least two DART CSVs", file=sys.stderr)
+        return 2
+    authors = load_authors()
+    with tempfile.TemporaryDirectory(prefix="bench_dart_") as td:
+        tmp = Path(td)
+        logs = [_truncate(p, args.max_s, tmp) for p in logs]
+        pairs_ab = pair_list([str(p) for p in logs], args.pairs)
+        n = len(pairs_ab) + (0 if args.no_sysid else len(logs))
+        prog = Progress(n, "dart", quiet=args.quiet)
+        pairs, sysid = [], []
+        for a, b in pairs_ab:
+            r = diagnose_pair(Path(a), Path(b), args.jobs)
+            pairs.append(r)
+            prog.step(f"diagnose {r['ident']} -> {r['validate']}: shrink {r['shrink_pct']:.0f} %, {r['wall_s']:.0f} s")
+        if not args.no_sysid:
+            for p in logs:
+                r = sysid_log(p, tmp)
+                sysid.append(r)
+                prog.step(f"sysid {r['log']}: {r['wall_s']:.0f} s")
+    comparison = compare(authors["values"], pairs)
+    findings = verdicts(pairs, comparison, sysid)
+    print(f"{'identify -> validate':<22}{'selected effects (contract parameters)':<70}{'before':>9}{'after':>9}"
+          f"{'shrink':>8}{'wall':>7}{'cpu':>7}")
+    for r in pairs:
+        sel = "; ".join(f"{s['effect']} " + ", ".join(f"{k}={v:.3g}" for k, v in s["params"].items())
+                        for s in r["selected"]) or "nothing"
+        print(f"{r['ident'] + ' -> ' + r['validate']:<22}{sel:<70}{r['before_rmse_xy'] * 100:>7.1f}cm"
+              f"{r['after_rmse_xy'] * 100:>7.1f}cm{r['shrink_pct']:>7.0f}%{r['wall_s']:>6.0f}s{r['cpu_s']:>6.0f}s")
+        print(f"{'':<22}{r['verdict']}")
+    for s in sysid:
+        print(f"sysid {s['log']}: {s['wall_s']:.1f} s wall, {s['cpu_s']:.1f} s CPU (exit {s['exit_code']}); {s['verdict']}")
+    print()
+    print(_table(comparison, [f"{r['ident']}->{r['validate']}" for r in pairs]))
+    print("(ours: median over the pairs that selected the effect; sel: pairs that selected it; alone: median "
+          "of the effect fitted alone as a candidate, selected or not)")
+    print()
+    for f in findings:
+        print(f"{f['text']}: {'met' if f['holds'] else 'NOT met'} ({f['detail']})")
+    load = [round(x, 2) for x in os.getloadavg()]
+    print(f"jobs {n_jobs(args.jobs)}, load average {', '.join(map(str, load))}")
+    flat_pairs = [{k: v for k, v in r.items() if k not in ("sentences", "candidates")} for r in pairs]
+    for r in flat_pairs:
+        r["selected_effects"] = "; ".join(s["effect"] + " " + ", ".join(f"{k}={v:.4g}" for k, v in s["params"].items())
+                                          for s in r["selected"]) or "nothing"
+    write_json(args, {"findings": findings,
+                      "pairs": flat_pairs,
+                      "authors_vs_ours": [{k: v for k, v in c.items() if k != "ours_per_pair"} for c in comparison],
+                      "sysid": sysid, "targets": TARGETS, "jobs": n_jobs(args.jobs), "load_average": load,
+                      "max_s": args.max_s, "pair_mode": args.pairs,
+                      "sources": {"authors": str(AUTHORS.relative_to(ROOT)), "logs": [p.name for p in logs]}})
+    return 0 if all(f["holds"] for f in findings) else 1
