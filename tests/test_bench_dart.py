@@ -1,0 +1,104 @@
+"""`rover-gcs bench dart`: the comparison against the DART authors' values, the target verdicts
+(pure, sub-second) and one smoke run of the CLI on the first seconds of two DART logs."""
+from __future__ import annotations
+
+import json
+import subprocess
+
+import pytest
+
+from gcs.diagnose import bench_dart as B
+
+
+def _pair(ident, val, selected, shrink=60.0, wall=30.0, nominal=None):
+    return {"ident": ident, "validate": val, "selected": selected, "nominal": nominal or {},
+            "shrink_pct": shrink, "wall_s": wall}
+
+
+def test_authors_file_maps_to_catalogue_parameters():
+    from rover_model.effects import EFFECT_PARAMS
+
+    a = B.load_authors()
+    derived = {"min_limit_rad", "max_limit_rad"}
+    for v in a["values"]:
+        if v["param"] is None or v["param"].startswith("nominal."):
+            continue
+        eff, par = v["param"].split(".")
+        assert par in EFFECT_PARAMS[eff] or (eff == "steering_asymmetric" and par in derived)
+    fwd = next(v for v in a["values"] if v["param"] == "marker_offset.forward_m")["value"]
+    assert B.marker_forward_of_cog(a["geometry"]) == pytest.approx(fwd, abs=5e-4)
+
+
+def test_compare_counts_effects_selected_often_and_close():
+    authors = [{"name": "dead band", "value": 0.164, "param": "throttle_deadband.deadband_us"},
+               {"name": "small limit", "value": 0.37, "param": "steering_asymmetric.min_limit_rad"},
+               {"name": "big limit", "value": 0.51, "param": "steering_asymmetric.max_limit_rad"},
+               {"name": "lag", "value": 0.084, "param": "drivetrain.lag_s"},
+               {"name": "yaw", "value": 0.0077, "param": None}]
+    asym = {"effect": "steering_asymmetric",
+            "params": {"delta_left_max_rad": 0.50, "delta_right_max_rad": 0.35, "trim_offset_rad": 0.0}}
+    pairs = [_pair("a", "b", [{"effect": "throttle_deadband", "params": {"deadband_us": 0.15}}, asym]),
+             _pair("b", "a", [{"effect": "throttle_deadband", "params": {"deadband_us": 0.16}},
+                              {"effect": "drivetrain", "params": {"lag_s": 0.084, "v_free_mps": 0.0}}]),
+             _pair("a", "c", [])]
+    rows = {r["name"]: r for r in B.compare(authors, pairs)}
+    assert rows["dead band"]["within"] and rows["dead band"]["ours_median"] == pytest.approx(0.155)
+    assert rows["dead band"]["selected_in"] == 2
+    assert rows["small limit"]["ours_median"] == pytest.approx(0.35)   # the smaller side, whichever it is
+    assert rows["big limit"]["ours_median"] == pytest.approx(0.50)
+    assert not rows["small limit"]["within"]      # close, but selected on 1 of 3 pairs only
+    assert not rows["lag"]["within"]
+    assert not rows["yaw"]["within"] and rows["yaw"]["ours_median"] is None
+
+
+def test_verdicts_report_median_shrink_and_timing():
+    comp = [{"name": n, "param": "x.y", "ours_median": 1.0, "authors": 1.1, "rel_error": 0.09, "within": True}
+            for n in ("p", "q")]
+    pairs = [_pair("a", "b", [], shrink=70.0, wall=100.0), _pair("b", "a", [], shrink=20.0, wall=130.0),
+             _pair("a", "c", [], shrink=55.0, wall=90.0)]
+    v = {f["text"]: f for f in B.verdicts(pairs, comp, [{"log": "a", "wall_s": 10.0}])}
+    sh = v["held-out shrink >= 50 %"]
+    assert sh["holds"] and "median 55 %" in sh["detail"]
+    assert not v[">= 3 documented effects within 30 % of the authors' values"]["holds"]
+    assert not v["diagnose <= 120 s per log"]["holds"]          # b took 130 s
+    assert v["sysid <= 60 s per log"]["holds"]
+
+
+def test_pair_lists():
+    assert B.pair_list(["a", "b", "c"], "all") == [("a", "b"), ("a", "c"), ("b", "a"), ("b", "c"), ("c", "a"), ("c", "b")]
+    assert B.pair_list(["a", "b", "c"], "rotation") == [("a", "b"), ("b", "c"), ("c", "a")]
+    assert B.pair_list(["a", "b"], "rotation") == [("a", "b")]
+
+
+def test_missing_logs_dir_is_one_line_exit_2(tmp_path, capsys):
+    from gcs.cli import main
+
+    assert main(["bench", "dart", "--logs", str(tmp_path / "nope")]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "DART" in err
+
+
+@pytest.mark.heavy
+@pytest.mark.integration
+def test_cli_smoke_on_the_first_seconds_of_two_logs(shared_dir, tmp_path):
+    from rover_common.procs import command
+
+    src = sorted((shared_dir / "data" / "real" / "dart").glob("*.csv"))
+    if len(src) < 2:
+        pytest.skip("the shared DART logs are not there")
+    d = tmp_path / "logs"
+    d.mkdir()
+    for p in (s for s in src if "free_driving" in s.name or "steering" in s.name):
+        (d / p.name).symlink_to(p)
+    out = tmp_path / "dart.json"
+    r = subprocess.run(command("rover-gcs", "bench", "dart", "--logs", str(d), "--pairs", "rotation",
+                               "--max-s", "12", "--jobs", "1", "--quiet", "--json", str(out)),
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode in (0, 1), r.stderr        # 1: a target missed on 12 s of data
+    res = json.loads(out.read_text())
+    assert len(res["pairs"]) == 1 and len(res["sysid"]) == 2
+    p = res["pairs"][0]
+    assert p["before_rmse_xy"] > 0 and p["wall_s"] > 0 and p["cpu_s"] > 0 and p["verdict"]
+    texts = [f["text"] for f in res["findings"]]
+    assert "diagnose <= 120 s per log" in texts and "sysid <= 60 s per log" in texts
+    assert "held-out shrink >= 50 %" in r.stdout and "throttle dead band" in r.stdout
