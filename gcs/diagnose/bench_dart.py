@@ -263,8 +263,20 @@ def run(args: argparse.Namespace) -> int:
         n = len(pairs_ab) + (0 if args.no_sysid else len(logs))
         prog = Progress(n, "dart", quiet=args.quiet)
         pairs, sysid = [], []
+        failed = []
         for a, b in pairs_ab:
-            r = diagnose_pair(Path(a), Path(b), args.jobs)
+            w0 = time.perf_counter()
+            try:
+                r = diagnose_pair(Path(a), Path(b), args.jobs)
+            except ValueError as e:   # what `rover-gcs diagnose` reports as a one-line error (exit 2)
+                import traceback
+
+                tb = traceback.extract_tb(e.__traceback__)[-1]
+                failed.append({"ident": short_name(a), "validate": short_name(b), "error": str(e),
+                               "where": f"{Path(tb.filename).name}:{tb.lineno} {tb.name}",
+                               "wall_s": time.perf_counter() - w0})
+                prog.step(f"diagnose {short_name(a)} -> {short_name(b)}: FAILED: {e}")
+                continue
             pairs.append(r)
             prog.step(f"diagnose {r['ident']} -> {r['validate']}: shrink {r['shrink_pct']:.0f} %, {r['wall_s']:.0f} s")
         if not args.no_sysid:
@@ -274,6 +286,10 @@ def run(args: argparse.Namespace) -> int:
                 prog.step(f"sysid {r['log']}: {r['wall_s']:.0f} s")
     comparison = compare(authors["values"], pairs)
     findings = verdicts(pairs, comparison, sysid)
+    if failed:
+        findings.insert(0, {"text": "every pair diagnosed", "holds": False,
+                            "detail": f"{len(failed)} of {len(pairs_ab)} failed: "
+                                      + "; ".join(f"{f['ident']}->{f['validate']}: {f['error']}" for f in failed)})
     print(f"{'identify -> validate':<22}{'selected effects (contract parameters)':<70}{'before':>9}{'after':>9}"
           f"{'shrink':>8}{'wall':>7}{'cpu':>7}")
     for r in pairs:
@@ -282,6 +298,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"{r['ident'] + ' -> ' + r['validate']:<22}{sel:<70}{r['before_rmse_xy'] * 100:>7.1f}cm"
               f"{r['after_rmse_xy'] * 100:>7.1f}cm{r['shrink_pct']:>7.0f}%{r['wall_s']:>6.0f}s{r['cpu_s']:>6.0f}s")
         print(f"{'':<22}{r['verdict']}")
+    for f in failed:
+        print(f"{f['ident'] + ' -> ' + f['validate']:<22}FAILED after {f['wall_s']:.0f} s: {f['error']} ({f['where']})")
     for s in sysid:
         print(f"sysid {s['log']}: {s['wall_s']:.1f} s wall, {s['cpu_s']:.1f} s CPU (exit {s['exit_code']}); {s['verdict']}")
     print()
@@ -300,7 +318,7 @@ def run(args: argparse.Namespace) -> int:
     write_json(args, {"findings": findings,
                       "pairs": flat_pairs,
                       "authors_vs_ours": [{k: v for k, v in c.items() if k != "ours_per_pair"} for c in comparison],
-                      "sysid": sysid, "targets": TARGETS, "jobs": n_jobs(args.jobs), "load_average": load,
+                      "failed": failed, "sysid": sysid, "targets": TARGETS, "jobs": n_jobs(args.jobs), "load_average": load,
                       "max_s": args.max_s, "pair_mode": args.pairs,
                       "sources": {"authors": str(AUTHORS.relative_to(ROOT)), "logs": [p.name for p in logs]}})
     return 0 if all(f["holds"] for f in findings) else 1
