@@ -64,6 +64,12 @@ def test_verdicts_report_median_shrink_and_timing():
     assert v["sysid <= 60 s per log"]["holds"]
 
 
+def test_short_names_of_the_shared_logs():
+    assert B.short_name("81_throttle_ramps__car_1_Datarecording_09_09_2024_16_28_34steering_025_ramp.csv") == "throttle"
+    assert B.short_name("91_free_driving_16_sept_2024__car_1_Datarecording_09_16_2024_10_12_05.csv") == "free"
+    assert B.short_name("steering_identification_25_sept_2024__car_1_Datarecording.csv") == "steering"
+
+
 def test_pair_lists():
     assert B.pair_list(["a", "b", "c"], "all") == [("a", "b"), ("a", "c"), ("b", "a"), ("b", "c"), ("c", "a"), ("c", "b")]
     assert B.pair_list(["a", "b", "c"], "rotation") == [("a", "b"), ("b", "c"), ("c", "a")]

@@ -137,12 +137,13 @@ def pair_list(names: list[str], mode: str) -> list[tuple[str, str]]:
 
 
 def short_name(path: str | Path) -> str:
-    """`steering_identification_25_sept...csv` -> `steering`; `81_throttle_ramps...` -> `throttle`."""
+    """`81_throttle_ramps_..._steering_025_ramp.csv` -> `throttle`, `91_free_driving_...` -> `free`,
+    `steering_identification_...` -> `steering` (the first key of `SHORT` in the name)."""
     stem = Path(path).stem
-    for key in ("steering", "throttle", "free_driving"):
-        if key in stem:
-            return key.split("_")[0] if key != "free_driving" else "free"
-    return stem[:16]
+    return next((v for k, v in SHORT.items() if k in stem), stem[:16])
+
+
+SHORT = {"throttle_ramps": "throttle", "free_driving": "free", "steering_identification": "steering"}
 
 
 # ---------------------------------------------------------------- measurement
