@@ -94,7 +94,7 @@ def test_cli_smoke_on_the_first_seconds_of_two_logs(shared_dir, tmp_path):
         pytest.skip("the shared DART logs are not there")
     d = tmp_path / "logs"
     d.mkdir()
-    for p in (s for s in src if "free_driving" in s.name or "steering" in s.name):
+    for p in (s for s in src if "free_driving" in s.name or s.name.startswith("steering_identification")):
         (d / p.name).symlink_to(p)
     out = tmp_path / "dart.json"
     r = subprocess.run(command("rover-gcs", "bench", "dart", "--logs", str(d), "--pairs", "rotation",
