@@ -77,7 +77,7 @@ def _values(effects):
 def test_windows_match_core_integrator(kw):
     eff = NO_EFFECTS.replace(**kw)
     g, states = _truth_grid(eff)
-    starts = np.array([60, 100])  # past the steering warm-up and the latency
+    starts = np.array([60, 100])  # past the latency
     pred = model.predict_windows(P, _values(eff), g, starts, 40)[0]
     for i, s in enumerate(starts):
         ref = observe_pose(states[s:s + 41], eff)
@@ -119,7 +119,7 @@ def test_prepare_rejects_outliers_gaps_and_stale_frames():
     ok = np.isfinite(g.pose).all(axis=1)
     ref = np.stack([np.interp(g.t, t, clean[:, j]) for j in range(3)], axis=1)
     assert np.abs(g.pose[ok] - ref[ok]).max() < 0.01
-    assert g.counts["outliers"] >= 1 and g.counts["stale"] >= 1 and g.counts["nan"] == 1
+    assert g.counts["outlier"] >= 1 and g.counts["stale"] >= 1 and g.counts["nan"] == 1
     assert g.counts["duplicate"] == 1
     assert 5e-4 < g.noise_std[0] < 2e-3
     # speed estimate from the local fits

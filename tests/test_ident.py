@@ -277,3 +277,127 @@ def test_start_states_then_lm_recover_the_truth(short_log):
                                               freeze=False)
     assert math.exp(th[0]) == pytest.approx(p.K_delta, rel=2e-3)
     assert np.sqrt(np.mean((r * pb.sg.sigma[np.arange(r.size) % 3]) ** 2)) < 1e-3
+
+
+# --- the one log preparation -------------------------------------------------------------------
+
+def _curve_log(n=600, dt=0.01, seed=1, sd=1e-3):
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) * dt
+    clean = np.stack([0.5 * t, 0.2 * np.sin(t), 0.3 * t], axis=1)
+    return t, clean, clean + rng.normal(0, sd, clean.shape), np.tile([1500.0, 1600.0], (n, 1))
+
+
+def test_prepare_rejects_a_spike_but_keeps_its_neighbours():
+    from gcs.ident import prepare as P
+    t, clean, pose, u = _curve_log()
+    pose[300] += [0.05, -0.04, 0.3]
+    lg = P.prepare(t, pose, u, dt_s=0.02)
+    assert lg.counts["outlier"] == 1
+    assert not np.any(np.isclose(lg.row_t, t[300]))
+    assert np.all([np.any(np.isclose(lg.row_t, t[k])) for k in (296, 299, 301, 304)])
+    # noise std from the rows' third differences
+    assert lg.noise_std[0] == pytest.approx(1e-3, rel=0.15)
+
+
+def test_prepare_grid_starts_at_the_first_kept_row_and_states_follow_the_curve():
+    from gcs.ident import prepare as P
+    t, clean, pose, u = _curve_log()
+    pose[0] += [0.2, 0.2, 0.0]              # an outlier at the very start: the grid starts after it
+    lg = P.prepare(t, pose, u, dt_s=0.05)
+    assert lg.counts["outlier"] == 1
+    assert lg.t[0] == pytest.approx(t[1]) and lg.row_t[0] == lg.t[0]
+    assert np.allclose(np.diff(lg.t), 0.05)
+    ok = np.isfinite(lg.est).all(axis=1)
+    assert ok.mean() > 0.8
+    speed = np.hypot(lg.est[ok, 3], lg.est[ok, 4])
+    true = np.hypot(0.5, 0.2 * np.cos(lg.t[ok]))
+    assert np.median(np.abs(speed - true)) < 0.01
+    assert np.median(np.abs(lg.est[ok, 5] - 0.3)) < 0.01
+
+
+def test_sysid_and_diagnosis_views_share_one_preparation():
+    from gcs.diagnose.data import prepare as prepare_grid
+    from gcs.sysid.preprocess import prepare_arrays
+    t, clean, pose, u = _curve_log()
+    pose[200] += [0.1, 0.0, 0.0]
+    a = prepare_arrays(t, pose, u, dt_s=0.05)
+    b = prepare_grid(t, pose, u, "pwm", dt_s=0.05)
+    np.testing.assert_array_equal(a.t_meas, b.row_t)
+    np.testing.assert_array_equal(a.u_grid, b.u)
+    np.testing.assert_array_equal(a.t_grid, b.t)
+    assert a.counts == b.counts
+
+
+def test_the_identification_core_reads_no_clock():
+    import ast
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[1]
+    files = sorted((root / "gcs" / "ident").glob("*.py")) + [root / "gcs" / "sysid" / "core.py",
+                                                          root / "gcs" / "sysid" / "preprocess.py"]
+    for f in files:
+        for node in ast.walk(ast.parse(f.read_text(encoding="utf-8"))):
+            names = [a.name for a in node.names] if isinstance(node, ast.Import) else \
+                [node.module or ""] if isinstance(node, ast.ImportFrom) else []
+            assert not any(n.split(".")[0] == "time" for n in names), f"{f.name} imports time"
+
+
+# --- the one k-step predictor ------------------------------------------------------------------
+
+def _grid_commands(n=200, dt=0.05, seed=2):
+    from rover_model.vehicle import load_vehicle
+    p = load_vehicle("dcsc_rover")
+    rng = np.random.default_rng(seed)
+    k = np.repeat(np.arange(n // 5 + 1), 5)[:n]
+    u = np.stack([1500 + rng.uniform(-300, 300, k.max() + 1)[k],
+                  1500 + rng.uniform(80, 300, k.max() + 1)[k]], axis=1)
+    return p, np.arange(n) * dt, u, dt
+
+
+def test_applied_commands_give_the_effects_targets():
+    from gcs.ident.predict import EffectSet, applied_commands
+    from rover_model.dynamics import actuator_targets
+    from rover_model.effects import Effects
+    p, t, u, dt = _grid_commands()
+    e = Effects(delta_max_rad=0.2, offset_rad=0.03, deadband_us=40.0, rate_per_s=0.01)
+    ua, rest = applied_commands(t, u, dt, p, EffectSet.of(e))
+    d0, w0 = actuator_targets(ua[0, :, 0], ua[0, :, 1], p)
+    d1, w1 = actuator_targets(u[:, 0], u[:, 1], p, e, t)
+    np.testing.assert_allclose(d0, d1, atol=1e-12)
+    np.testing.assert_allclose(w0, w1, atol=1e-9)
+    # the latency: whole steps shift the commands, the rest stays with the integrator
+    ua, rest = applied_commands(t, u, dt, p, EffectSet(delay_s=0.12))
+    np.testing.assert_array_equal(ua[0, 10], u[8])
+    assert rest == pytest.approx(0.02)
+
+
+@pytest.mark.parametrize("rate", [0.0, 0.8])
+def test_predictor_windows_follow_a_full_run_and_batch_like_single_runs(rate):
+    from gcs.ident.predict import EffectSet, actuator_history, applied_commands, predict_windows
+    from rover_model.dynamics import simulate_grid
+    p, t, u, dt = _grid_commands()
+    eff = EffectSet(delay_s=0.07, offset_rad=0.02, rate_rad_s=rate)
+    ua, rest = applied_commands(t, u, dt, p, eff)
+    _, st0 = actuator_history(ua, dt, p, eff, rest, np.zeros(1), [0])
+    x0 = np.zeros(8)
+    x0[7] = st0[0, 0]
+    full = simulate_grid(x0, ua[0], dt, p, eff.structural(rest), 0.0, n_substeps=4,
+                         command_transients=True)
+    starts = np.array([40, 120])
+    pred = predict_windows(t, u, dt, p, eff, starts, 30, full[starts, :6][None], np.zeros(1))[0]
+    for i, s in enumerate(starts):
+        assert np.abs(pred[i] - full[s:s + 31, :3]).max() < 1e-3
+        # the actuators at the window start are the full run's (the slew remembers its start)
+        _, st = actuator_history(ua, dt, p, eff, rest, np.zeros(1), [s])
+        assert st[0, 0] == pytest.approx(full[s, 7], abs=1e-9)
+    # three parameter sets in one call equal three calls
+    k = np.array([[0.0008], [0.0009], [0.00075]])
+    off = np.array([[0.0], [0.02], [-0.01]])
+    body = np.broadcast_to(full[starts, :6], (3, 2, 6))
+    batch = predict_windows(t, u, dt, p.replace(K_delta=k), EffectSet(offset_rad=off), starts, 30,
+                            body, np.zeros(3))
+    for b in range(3):
+        one = predict_windows(t, u, dt, p.replace(K_delta=float(k[b, 0])),
+                              EffectSet(offset_rad=float(off[b, 0])), starts, 30, body[b:b + 1],
+                              np.zeros(1))[0]
+        np.testing.assert_allclose(batch[b], one, atol=1e-9)

@@ -1,4 +1,4 @@
-"""Log-side primitives of both preparations and both predictors.
+"""Log-side primitives of the preparation (`prepare`) and the predictor (`predict`).
 
 Outlier-proof yaw unwrapping (angles are wrapped by `rover_common.angles.wrap_pi`), the
 robust (MAD) standard deviation, the throttle effects on commands (dead band, battery sag)
@@ -18,7 +18,7 @@ UNWRAP_REF_LEN = 5
 """Yaw is unwrapped against the median of this many previous samples (`robust_unwrap`)."""
 OUTLIER_SIGMA = 6.0
 """A pose sample further than this many robust standard deviations from its local smoother
-is an outlier (both preparations; each states its smoother and floors)."""
+is an outlier (`prepare` states its smoother and floors)."""
 
 
 def robust_unwrap(yaw: np.ndarray, ref_len: int = UNWRAP_REF_LEN) -> np.ndarray:
@@ -86,3 +86,31 @@ def slew(y0, target, tau, rate, h):
     lim = target + np.sign(e0) * np.minimum(a, band) * np.exp(
         -np.maximum(h - np.maximum(t1, 0.0), 0.0) / tau)
     return np.where(h < t1, ramp, lim)
+
+
+def _slew1(y0: float, target: float, tau: float, rate: float, h: float) -> float:
+    """`slew` for plain floats (the history's recursion runs on scalars)."""
+    tau = max(tau, 1e-9)
+    e0 = y0 - target
+    a = abs(e0)
+    band = rate * tau
+    t1 = (a - band) / rate
+    if h < t1:
+        return y0 - math.copysign(rate * h, e0)
+    return target + math.copysign(min(a, band), e0) * math.exp(-max(h - max(t1, 0.0), 0.0) / tau)
+
+
+def slew_history(d_t: np.ndarray, tau: float, rate: float, h1: float, h2: float) -> np.ndarray:
+    """(N,) slew-limited lag at the grid times from y(0) = d_t[0]: over step k the target is
+    d_t[k - 1] for h1 s (the command before a delayed switch), then d_t[k] for h2 s. Scalar
+    arithmetic: the recursion cannot be vectorised over time, and numpy's per-call cost
+    dominates on scalars."""
+    d = np.asarray(d_t, float).tolist()
+    out = [d[0]]
+    y = d[0]
+    for k in range(len(d) - 1):
+        if h1 > 0:
+            y = _slew1(y, d[k - 1] if k > 0 else d[0], tau, rate, h1)
+        y = _slew1(y, d[k], tau, rate, h2)
+        out.append(y)
+    return np.array(out)

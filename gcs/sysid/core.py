@@ -3,8 +3,9 @@
 API (stable; the CLI, the bench and the report call these)
 -------------------------------------------------------
 ``prepare(log, params=None, dt_s=None) -> Prepared``
-    Pre-process a `rover_common.pose_log.PoseLog` (`gcs.sysid.preprocess`: unwrap yaw,
-    moving median, fixed-step grid; NaN, duplicate, stale and outlier rows are counted in
+    Pre-process a `rover_common.pose_log.PoseLog` (`gcs.ident.prepare`, the preparation the
+    diagnosis shares, viewed by `gcs.sysid.preprocess`: unwrap yaw, leave-one-out outlier
+    test, fixed-step grid; NaN, duplicate, stale and outlier rows are counted in
     `Prepared.counts`). Measurements stay at their own stamps; the model runs on the grid
     and predictions are interpolated to the stamps. Nothing interpolated is treated as data.
 
@@ -37,18 +38,18 @@ API (stable; the CLI, the bench and the report call these)
     ``corr`` (names, matrix), ``flags`` (name -> reasons: at_lower_bound, not_identifiable,
     large_stderr, not_converged, profile_flat, outside_thesis_range), ``cost``,
     ``residuals`` (SegmentResiduals), ``metrics``, ``x0`` (S, 8) segment start states,
-    ``seg_t0``, ``nfev``, ``success``, ``message``, ``elapsed_s``, ``info``.
+    ``seg_t0``, ``nfev``, ``success``, ``message``, ``info``.
 
 ``predict_segments``, ``predict_kstep``, ``free_run``, ``metrics``, ``data_states``: scoring
 with fixed parameters (multiple shooting, k-step-ahead from data-derived states, one open-loop
 run of the whole log).
 
-All functions are pure: no I/O, no clocks except the elapsed time in `FitResult`.
+All functions are pure: no I/O, no clocks (the shell times the fit and stamps the
+`gcs.ident.solvers.Timed` progress lines).
 """
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import dataclass, field
 from typing import Callable, Optional
 
@@ -58,14 +59,14 @@ import scipy.sparse
 
 from gcs.ident.intervals import profile_intervals
 from gcs.ident.losses import get_loss
+from gcs.ident.predict import EffectSet, predict_windows, window_min_speed
 from gcs.ident.shooting import (DIVERGED_M, EFFECT_FIELDS, VEHICLE_FIELDS,
                                 BATCHABLE_FIELDS, ShootingProblem, actuator_history,
                                 apply_values, build_segments, data_states, effective_commands,
-                                residuals, w_steady)
+                                grid_speed, residuals, w_steady)
 from rover_common.angles import wrap_pi
 from gcs.ident.solvers import fit_starts, solve
 from gcs.ident.transform import ParamTransform, from_value_bounds
-from rover_model.dynamics import observe_pose, simulate_grid
 from rover_model.effects import NO_EFFECTS, Effects
 from rover_model.vehicle import SYSID_PARAMS, VehicleParams
 
@@ -106,11 +107,10 @@ CI_LEVEL = 0.95
 FreeSpec = dict  # name -> (init, lo, hi)
 
 
-def prepare(log, params: Optional[VehicleParams] = None, dt_s: Optional[float] = None,
-            **kw) -> Prepared:
+def prepare(log, params: Optional[VehicleParams] = None, dt_s: Optional[float] = None) -> Prepared:
     """Pre-process a `PoseLog` (see `gcs.sysid.preprocess`). `params` is accepted for API
     symmetry (the cleaning does not depend on the model)."""
-    return prepare_log(log, dt_s=dt_s, **kw)
+    return prepare_log(log, dt_s=dt_s)
 
 
 # --- parameter specifications ------------------------------------------------------------------
@@ -219,7 +219,6 @@ class FitResult:
     nfev: int
     success: bool
     message: str
-    elapsed_s: float
     info: dict = field(default_factory=dict)
     intervals: dict = field(default_factory=dict)
 
@@ -388,8 +387,6 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
     interval of every free parameter (`FitResult.intervals`; `rover-gcs sysid` asks for
     them; they cost a few profile fits per parameter).
     """
-    t_start = time.perf_counter()
-
     def say(msg):
         if progress is not None:
             progress(msg)
@@ -416,7 +413,7 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
             success=True, message="segment starts only")
     else:
         st, _ = fit_starts(pb, pb.th0[:G], pb.th0[G:].copy(), iters=4)
-        res = solve(pb, np.concatenate([pb.th0[:G], st]), method, max_nfev, polish, say, t_start)
+        res = solve(pb, np.concatenate([pb.th0[:G], st]), method, max_nfev, polish, say)
     reweighted = False
     if reweight and G:
         r = res.fun.reshape(M, 3) * sg.sigma
@@ -424,7 +421,7 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
         if np.any(rob > REWEIGHT_RATIO * sg.sigma):
             say("  residuals well above the noise level: re-weighting the channels and refining")
             sg.sigma = np.maximum(rob, sg.sigma)
-            res = solve(pb, res.x, method, max_nfev, polish, say, t_start)
+            res = solve(pb, res.x, method, max_nfev, polish, say)
             reweighted = True
     z, xs, wv = pb.unpack(res.x)
     p_fit, e_fit = pb.models(z)
@@ -475,12 +472,13 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
     x0_full = np.zeros((S, 8))
     x0_full[:, :6] = xs
     ue, eff = effective_commands(prep, p_fit, e_fit)
-    w_h, st_h = actuator_history(ue, eff, p_fit, prep.dt_s, float(w_steady(sg.vx_start, p_fit)))
-    x0_full[:, 6] = np.where(sg.w_free, wv, w_h[sg.starts])
-    x0_full[:, 7] = st_h[sg.starts]
+    w_h, st_h = actuator_history(ue, eff, p_fit, prep.dt_s, float(w_steady(sg.vx_start, p_fit)),
+                                 sg.starts)
+    x0_full[:, 6] = np.where(sg.w_free, wv, w_h)
+    x0_full[:, 7] = st_h
     return FitResult(p_fit, e_fit, values, stderr, (names, corr), flags, float(res.cost), sres,
                      metrics(rr, meas), x0_full, prep.t_grid[sg.starts], int(pb.nfev),
-                     bool(res.success), str(res.message), time.perf_counter() - t_start,
+                     bool(res.success), str(res.message),
                      {"segments": int(S), "segment_s": float(segment_s), "w_free": int(pb.nw),
                       "sigma_residual_scale": sg.sigma.tolist(), "acf_factor": acf,
                       "residual_variance_factor": sigma2, "reweighted": reweighted,
@@ -517,22 +515,14 @@ class KStep:
 
 
 def _open_loop(prep: Prepared, params, effects, starts, n_steps, xs, w_start=None):
-    """Simulate from grid indices `starts` with free states xs (S, 6); returns grid poses
-    (S, n+1, 3)."""
-    nk = len(prep.t_grid)
-    ue, eff = effective_commands(prep, params, effects)
-    w_h, st_h = actuator_history(ue, eff, params, prep.dt_s,
-                                  float(w_steady(xs[0, 3], params)) if w_start is None else w_start)
-    x0 = np.empty((len(starts), 8))
-    x0[:, :6] = xs
-    x0[:, 6] = w_h[starts]
-    x0[:, 7] = st_h[starts]
-    cols = np.asarray(starts)[:, None] + np.arange(n_steps)[None, :]
-    useg = ue[np.minimum(cols, nk - 1)]
-    ub = ue[np.maximum(np.asarray(starts) - 1, 0)]
-    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
-        states = simulate_grid(x0, useg, prep.dt_s, params, eff, 0.0, ub)
-    return observe_pose(states, effects)
+    """Simulate from grid indices `starts` with free states xs (S, 6) (`gcs.ident.predict`,
+    the substeps per window at its slowest data speed); returns grid poses (S, n+1, 3)."""
+    starts = np.asarray(starts, int)
+    w0 = float(w_steady(xs[0, 3], params)) if w_start is None else w_start
+    v_min = window_min_speed(grid_speed(prep), starts, n_steps)
+    return predict_windows(prep.t_grid, prep.u_grid, prep.dt_s, params, EffectSet.of(effects),
+                           starts, n_steps, np.asarray(xs, float)[None], np.array([w0]),
+                           v_min=v_min)[0]
 
 
 def _at_stamps(prep, starts, n_steps, pose_grid, t_lo=None):
