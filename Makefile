@@ -31,12 +31,13 @@ lint: $(STAMP)
 check: lint
 	$(PY) -m pytest -q -n 2 --timeout=120 --durations=5 -m "$(UNIT)" $(PYTEST_ARGS)
 
-# Everything: the linter, unit and loopback integration tests in parallel on both cores, then the
+# Everything: the linter, unit and loopback integration tests in parallel (three workers on two
+# cores: the loopback tests spend much of their time waiting for processes), then the
 # end-to-end runs of the three processes one at a time (each e2e run keeps three processes busy
 # at 10x real time). --dist loadgroup hands out one test at a time in collection order (the
-# `heavy` ones first, tests/conftest.py), so both workers stay busy to the end.
+# `heavy` ones first, tests/conftest.py), so every worker stays busy to the end.
 test: lint
-	$(PY) -m pytest -q -n 2 --dist loadgroup --timeout=600 --durations=15 -m "not e2e" $(PYTEST_ARGS)
+	$(PY) -m pytest -q -n 3 --dist loadgroup --timeout=600 --durations=15 -m "not e2e" $(PYTEST_ARGS)
 	$(PY) -m pytest -q --timeout=600 --durations=10 -m e2e $(PYTEST_ARGS)
 
 bench: $(STAMP)

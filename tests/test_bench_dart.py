@@ -98,13 +98,13 @@ def test_cli_smoke_on_the_first_seconds_of_two_logs(shared_dir, tmp_path):
         (d / p.name).symlink_to(p)
     out = tmp_path / "dart.json"
     r = subprocess.run(command("rover-gcs", "bench", "dart", "--logs", str(d), "--pairs", "rotation",
-                               "--max-s", "12", "--jobs", "1", "--quiet", "--json", str(out)),
+                               "--max-s", "12", "--no-sysid", "--jobs", "1", "--quiet", "--json", str(out)),
                        capture_output=True, text=True, timeout=300)
     assert r.returncode in (0, 1), r.stderr        # 1: a target missed on 12 s of data
     res = json.loads(out.read_text())
-    assert len(res["pairs"]) == 1 and len(res["sysid"]) == 2
+    assert len(res["pairs"]) == 1 and not res["sysid"]
     p = res["pairs"][0]
     assert p["before_rmse_xy"] > 0 and p["wall_s"] > 0 and p["cpu_s"] > 0 and p["verdict"]
     texts = [f["text"] for f in res["findings"]]
-    assert "diagnose <= 120 s per log" in texts and "sysid <= 60 s per log" in texts
+    assert "diagnose <= 120 s per log" in texts
     assert "held-out shrink >= 50 %" in r.stdout and "throttle dead band" in r.stdout

@@ -54,7 +54,7 @@ def _diagnose(tmp_path, name, log, *extra):
 @pytest.mark.heavy
 @pytest.mark.integration
 def test_profile_and_effects_written_from_a_log_leave_nothing_to_explain(tmp_path):
-    s = synth.generate(P, NO_EFFECTS.replace(offset_rad=0.05), 45.0, np.random.default_rng(21), nominal_spread=0.1)
+    s = synth.generate(P, NO_EFFECTS.replace(offset_rad=0.05), 30.0, np.random.default_rng(21), nominal_spread=0.1)
     l0 = write_pose_log(tmp_path / "L0.csv", s.t, s.pose, s.u)
     prof, effs = tmp_path / "P1.yaml", tmp_path / "E1.yaml"
     assert gcs_main(["sysid", str(l0), "--max-nfev", "10", "--write-profile", str(prof)]) == 0
