@@ -132,3 +132,37 @@ def test_the_gap_by_regime_plot_is_drawn(tmp_path):
     r = _res(0.60, 0.60, 0.0001)
     _regimes(r, tmp_path / "regimes.png")
     assert (tmp_path / "regimes.png").stat().st_size > 1000
+
+
+def test_coverage_counts_the_held_out_error_where_the_identification_data_never_went():
+    n = 40
+    held = {"speed": np.r_[np.full(20, 1.0), np.full(20, 2.8)], "steer": np.full(n, 0.5),
+            "throttle": np.full(n, 0.4)}
+    ident = {"speed": np.linspace(0.4, 1.2, 30), "steer": np.linspace(0.45, 0.55, 30),
+             "throttle": np.linspace(0.3, 0.45, 30)}
+    sse = np.r_[np.full(20, 1e-4), np.full(20, 9e-4)]   # the fast windows carry 90 % of the error
+    cov = core.coverage(_score(sse), held, ident)
+    sp = {r["variable"]: r for r in cov["by_variable"]}
+    assert sp["speed"]["window_share"] == pytest.approx(0.5) and sp["speed"]["error_share"] == pytest.approx(0.9)
+    assert sp["speed"]["rmse_xy_outside"] == pytest.approx(0.03) and sp["speed"]["rmse_xy_inside"] == pytest.approx(0.01)
+    assert sp["steer"]["window_share"] == 0 and sp["throttle"]["window_share"] == 0
+    assert cov["any"]["error_share"] == pytest.approx(0.9)
+    # a value just past the identification range (within the margin) is covered
+    edge = core.coverage(_score(sse), {**held, "speed": np.full(n, 1.2 + 0.05 * 0.8)}, ident)
+    assert edge["any"]["window_share"] == 0
+
+
+def test_an_extrapolated_gap_is_said_so():
+    r = _res(0.60, 0.60, 0.0001)
+    r["where"]["coverage"] = core.coverage(
+        _score(np.r_[np.full(10, 1e-4), np.full(10, 9e-4)]),
+        {"speed": np.r_[np.full(10, 1.0), np.full(10, 2.8)], "steer": np.zeros(20), "throttle": np.full(20, 0.4)},
+        {"speed": np.linspace(0.4, 1.2, 9), "steer": np.zeros(9), "throttle": np.full(9, 0.4)})
+    r["unexplained"] = core.unexplained(0.60, _score(np.full(20, 0.36)), 0.0001, r["where"])
+    assert r["unexplained"]["extrapolated"]
+    text = " ".join(core.sentences(r))
+    assert "90 % of the squared error lies in the 50 % of the held-out windows outside the identification" in text
+    assert "speed 0.40-1.20 identified, 1.00-2.80 held out (m/s)" in text and "extrapolates" in text
+    assert "do not determine there" in text
+    # inside the identification data's range: no such sentence
+    assert not any("extrapolates" in s for s in core.sentences(_res(0.60, 0.60, 0.0001)))

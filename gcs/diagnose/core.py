@@ -635,6 +635,72 @@ def where(sc: Score, wins: list[F.Windows], base: VehicleParams, n_time_bins: in
             "by_regime_bins": bins, "channel_ranking": _channel_ranking(by_channel)}
 
 
+COVERAGE_VARS = ("speed", "steer", "throttle")
+"""The regime variables `coverage` compares (window means; steering signed: a car's two
+steering sides differ)."""
+COVERAGE_MARGIN = 0.1
+"""A held-out window lies outside the identification data on a variable when its mean is
+beyond the identification windows' range by more than this share of the variable's spread
+over both (so an edge value a little past the last identification window still counts as
+covered)."""
+EXTRAPOLATED_SHARE = 0.5
+"""The sentences say the gap is mostly extrapolation when the windows outside the
+identification data carry more than this share of the squared error (more than half, as
+`unexplained` counts a gap)."""
+
+
+def coverage_features(wins: list[F.Windows], base: VehicleParams) -> dict[str, np.ndarray]:
+    """Per window: mean speed |vx| (m/s), signed steering and throttle (share of the
+    profile's trim-to-limit span) over the window."""
+    s_span = max(base.steer_max - base.steer_trim, base.steer_trim - base.steer_min)
+    t_span = base.throttle_max - base.throttle_trim
+    out: dict[str, list] = {k: [] for k in COVERAGE_VARS}
+    for w in wins:
+        g = w.g
+        idx = np.minimum(w.starts[:, None] + np.arange(w.k_steps + 1)[None, :], len(g) - 1)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)   # a window without data-derived states
+            out["speed"].append(np.nanmean(np.abs(g.est[idx, 3]), axis=1))
+            out["steer"].append(np.nanmean((g.u[idx, 0] - base.steer_trim) / s_span, axis=1))
+            out["throttle"].append(np.nanmean((g.u[idx, 1] - base.throttle_trim) / t_span, axis=1))
+    return {k: np.concatenate(v) for k, v in out.items()}
+
+
+def coverage(sc: Score, held: dict[str, np.ndarray], ident: dict[str, np.ndarray]) -> dict:
+    """How much of the held-out gap lies where the identification data never went.
+
+    held, ident: `coverage_features` of the held-out and the identification windows. Per
+    variable the identification range, widened by `COVERAGE_MARGIN` of the spread over both;
+    per variable and for "any" of them: the share of the held-out windows outside it and
+    their share of the squared xy error (`sc.sse_xy`), and rmse_xy inside and outside. A
+    model fitted on the identification data extrapolates there: its error is no evidence of
+    a missing effect, and an effect fitted on the identification data is not checked there."""
+    total = max(float(sc.sse_xy.sum()), 1e-30)
+    any_out = np.zeros(sc.sse_xy.shape[0], bool)
+    rows = []
+
+    def stats(m):
+        n_out, n_in = float(sc.count[m].sum()), float(sc.count[~m].sum())
+        return {"window_share": float(m.mean()) if m.size else 0.0,
+                "error_share": float(sc.sse_xy[m].sum() / total),
+                "rmse_xy_outside": math.sqrt(float(sc.sse_xy[m].sum()) / n_out) if n_out > 0 else None,
+                "rmse_xy_inside": math.sqrt(float(sc.sse_xy[~m].sum()) / n_in) if n_in > 0 else None}
+
+    for name in COVERAGE_VARS:
+        h, i = held[name], ident[name][np.isfinite(ident[name])]
+        if i.size == 0:
+            continue
+        both = np.concatenate([i, h[np.isfinite(h)]])
+        margin = COVERAGE_MARGIN * float(np.ptp(both))
+        lo, hi = float(i.min()), float(i.max())
+        out = np.isfinite(h) & ((h < lo - margin) | (h > hi + margin))
+        any_out |= out
+        rows.append({"variable": name, "unit": "m/s" if name == "speed" else "of full scale",
+                     "ident_lo": lo, "ident_hi": hi, "held_lo": float(np.nanmin(h)), "held_hi": float(np.nanmax(h)),
+                     **stats(out)})
+    return {"by_variable": rows, "any": stats(any_out), "margin_share": COVERAGE_MARGIN}
+
+
 def _channel_ranking(ch: dict) -> list[dict]:
     """The body-frame position channels, largest share of the squared xy error first."""
     rows = [{"channel": "lateral", "rmse_m": ch["lateral_m"], "share": ch["lateral_share"]},
@@ -1164,6 +1230,8 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
 
     where_base = where(base_sc, ewins, base)
     where_base["residual_correlation"] = residual_correlation(base, nom_vals, g_ho, held_blocks)
+    cov_held, cov_ident = coverage_features(ewins, base), coverage_features([fw], base)
+    where_base["coverage"] = coverage(base_sc, cov_held, cov_ident)
     # candidates
     prof_vals = {k: float(getattr(base, k)) for k in SYSID_PARAMS}
     prof_start = {**prof_vals, **fixed}
@@ -1292,6 +1360,7 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
     where_final = where(final_sc, ewins, base) if selected else None
     if where_final is not None:
         where_final["residual_correlation"] = residual_correlation(base, cur_vals, g_ho, held_blocks)
+        where_final["coverage"] = coverage(final_sc, cov_held, cov_ident)
     result = {
         "baseline": {"rmse_xy": base_sc.rmse_xy, "rmse_yaw": base_sc.rmse_yaw, "horizon_s": opts.horizon_s,
                      "free_run_10s": free_rmse(nom_vals), "noise_floor_xy": pose_floor,
@@ -1375,7 +1444,10 @@ def unexplained(gap0: float, final: "Score", floor: float, w: dict) -> dict:
     rc = w.get("residual_correlation") or {}
     corr = [c for c in rc.get("state_correlation", []) if c["significant"]][:5]
     ch = (w.get("channel_ranking") or [{}])[0]
+    cov = w.get("coverage") or {}
+    extrap = bool(cov and cov["any"]["error_share"] > EXTRAPOLATED_SHARE)
     return {"gap_xy": gap, "rmse_xy": final.rmse_xy, "kstep_floor_xy": floor, "share_of_gap_pct": share,
+            "extrapolated": extrap, "coverage": cov,
             "nothing_left": nothing_left(gap, floor),
             "unexplained": bool(not nothing_left(gap, floor) and 100.0 - share < UNEXPLAINED_PCT),
             "channel": ch.get("channel"), "channel_share": ch.get("share"),
@@ -1543,6 +1615,16 @@ def _unexplained_sentences(u: dict, selected: list[str]) -> list[str]:
     if u.get("channel"):
         s += f", {u['channel_share'] * 100:.0f} % of it {u['channel']}"
     out = [s + "."]
+    cov = u.get("coverage") or {}
+    if u.get("extrapolated"):
+        a = cov["any"]
+        outside = [r for r in cov["by_variable"] if r["window_share"] > 0]
+        rng_ = "; ".join(f"{r['variable']} {r['ident_lo']:.2f}-{r['ident_hi']:.2f} identified, "
+                         f"{r['held_lo']:.2f}-{r['held_hi']:.2f} held out ({r['unit']})" for r in outside)
+        out.append(f"{a['error_share'] * 100:.0f} % of the squared error lies in the {a['window_share'] * 100:.0f} % "
+                   f"of the held-out windows outside the identification data's range ({rng_}): there the model "
+                   f"extrapolates, so that part of the gap shows what the identification data leave undetermined, "
+                   f"not which effect is missing.")
     if u["state_correlation"]:
         cs = u["state_correlation"][:3]
         t = ("Its residual correlates with candidate state features: "
@@ -1551,7 +1633,8 @@ def _unexplained_sentences(u: dict, selected: list[str]) -> list[str]:
         if r2:
             ch, v = max(r2.items(), key=lambda kv: kv[1])
             t += f"; a linear function of them explains {v * 100:.0f} % of the variance of the {ch} residual"
-        out.append(t + " (structure the model lacks).")
+        out.append(t + (" (structure the model lacks, or parameters the identification data do not determine "
+                        "there)." if u.get("extrapolated") else " (structure the model lacks)."))
     return out
 
 
