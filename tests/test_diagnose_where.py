@@ -164,5 +164,6 @@ def test_an_extrapolated_gap_is_said_so():
     assert "90 % of the squared error lies in the 50 % of the held-out windows outside the identification" in text
     assert "speed 0.40-1.20 identified, 1.00-2.80 held out (m/s)" in text and "extrapolates" in text
     assert "do not determine there" in text
+    assert "speed 50 % of the windows (90 % of the error)" in where_table(r["where"], "nominal model")
     # inside the identification data's range: no such sentence
     assert not any("extrapolates" in s for s in core.sentences(_res(0.60, 0.60, 0.0001)))

@@ -70,6 +70,13 @@ def where_table(w: dict, label: str, n_vars: int = 5) -> str:
                          + " | ".join(cells))
         lines.append("  (* the bin where the error is densest; eta2: share of the windows' error variance the bins "
                      "explain, chance: its mean for an unrelated variable)")
+    cov = w.get("coverage") or {}
+    if cov.get("by_variable"):
+        a = cov["any"]
+        lines.append("  outside the identification data's range: "
+                     + ", ".join(f"{r['variable']} {r['window_share'] * 100:.0f} % of the windows "
+                                 f"({r['error_share'] * 100:.0f} % of the error)" for r in cov["by_variable"])
+                     + f"; any {a['window_share'] * 100:.0f} % ({a['error_share'] * 100:.0f} %)")
     rc = w.get("residual_correlation") or {}
     sc = rc.get("state_correlation") or []
     if sc:
