@@ -105,6 +105,7 @@ def test_cli_smoke_on_the_first_seconds_of_two_logs(shared_dir, tmp_path):
     assert len(res["pairs"]) == 1 and not res["sysid"]
     p = res["pairs"][0]
     assert p["before_rmse_xy"] > 0 and p["wall_s"] > 0 and p["cpu_s"] > 0 and p["verdict"]
+    assert 0 <= p["outside_ident_window_share"] <= 1 and 0 <= p["outside_ident_error_share"] <= 1
     texts = [f["text"] for f in res["findings"]]
     assert "diagnose <= 120 s per log" in texts
     assert "held-out shrink >= 50 %" in r.stdout and "throttle dead band" in r.stdout

@@ -3,7 +3,8 @@
 For every ordered pair of the logs in `shared/data/real/dart/` (`--logs DIR`) it identifies on
 one and validates on the other, the way `rover-gcs diagnose A --validate B` does, and records
 the selected effects with their parameters and standard errors, the held-out 2-s-ahead error
-before and after them and its shrink, the "unexplained" verdict, wall and CPU time. It then
+before and after them and its shrink, the "unexplained" verdict, the share of the held-out
+windows and of their error outside the identification log's regimes, wall and CPU time. It then
 times `rover-gcs import dart` + `rover-gcs sysid --vehicle dart_jetracer` on each log. It prints
 our parameters beside the DART authors' (`dart_authors.yaml`) and the target lines: held-out
 shrink >= 50 %, >= 3 documented effects within 30 % of the authors' values, diagnose <= 120 s
@@ -196,6 +197,7 @@ def diagnose_pair(a: Path, b: Path, jobs) -> dict:
         res = core.diagnose(g, base, gv, core.Options(effects=effects), None, pmap)
     wall, cpu = time.perf_counter() - w0, _cpu() - c0
     nom = res["nominal"]["params"]
+    cov = res["where"]["coverage"]["any"]
     unexpl = [s for s in res["sentences"] if s.startswith("Unexplained") or "nothing left" in s.lower()
               or s.startswith("No catalogue effect")]
     return {"ident": short_name(a), "validate": short_name(b),
@@ -207,6 +209,8 @@ def diagnose_pair(a: Path, b: Path, jobs) -> dict:
             "before_gap_xy": res["baseline"]["gap_xy"], "after_gap_xy": res["final"]["gap_xy"],
             "shrink_pct": res["final"]["shrink_pct"], "shrink_raw_pct": res["final"]["shrink_raw_pct"],
             "unexplained": bool(res["unexplained"]["unexplained"]),
+            # the nominal model's held-out error outside the identification data's regimes
+            "outside_ident_window_share": cov["window_share"], "outside_ident_error_share": cov["error_share"],
             "nothing_left": bool(res["unexplained"]["nothing_left"]),
             "verdict": unexpl[-1] if unexpl else (res["sentences"][-1] if res["sentences"] else ""),
             "sentences": res["sentences"], "wall_s": wall, "cpu_s": cpu}
@@ -299,6 +303,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"{r['ident'] + ' -> ' + r['validate']:<22}{sel:<70}{r['before_rmse_xy'] * 100:>7.1f}cm"
               f"{r['after_rmse_xy'] * 100:>7.1f}cm{r['shrink_pct']:>7.0f}%{r['wall_s']:>6.0f}s{r['cpu_s']:>6.0f}s")
         print(f"{'':<22}{r['verdict']}")
+        print(f"{'':<22}outside the identification log's speed/steering/throttle range: "
+              f"{r['outside_ident_window_share'] * 100:.0f} % of the held-out windows, "
+              f"{r['outside_ident_error_share'] * 100:.0f} % of the nominal model's squared error")
     for f in failed:
         print(f"{f['ident'] + ' -> ' + f['validate']:<22}FAILED after {f['wall_s']:.0f} s: {f['error']} ({f['where']})")
     for s in sysid:
