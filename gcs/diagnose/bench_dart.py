@@ -203,7 +203,8 @@ def diagnose_pair(a: Path, b: Path, jobs) -> dict:
     return {"ident": short_name(a), "validate": short_name(b),
             "selected": [{"effect": s["effect"], "params": s["params"], "stderr": s.get("stderr", {})}
                          for s in res["selected"]],
-            "candidates": [{"effect": c["effect"], "params": c["params"]} for c in res["candidates"]],
+            "candidates": [{"effect": c["effect"], "params": c["params"], "shrink_pct": c["shrink_pct"],
+                            "p_value": c["p_value"], "significant": c["significant"]} for c in res["candidates"]],
             "nominal": {k: nom[k] for k in ("tau_delta", "K_delta", "tau_omega") if k in nom},
             "before_rmse_xy": res["baseline"]["rmse_xy"], "after_rmse_xy": res["final"]["rmse_xy"],
             "before_gap_xy": res["baseline"]["gap_xy"], "after_gap_xy": res["final"]["gap_xy"],
@@ -326,6 +327,9 @@ def run(args: argparse.Namespace) -> int:
     write_json(args, {"findings": findings,
                       "pairs": flat_pairs,
                       "authors_vs_ours": [{k: v for k, v in c.items() if k != "ours_per_pair"} for c in comparison],
+                      "candidates": [{"ident": r["ident"], "validate": r["validate"], **{k: c[k] for k in
+                                      ("effect", "shrink_pct", "p_value", "significant")}}
+                                     for r in pairs for c in r["candidates"]],
                       "failed": failed, "sysid": sysid, "targets": TARGETS, "jobs": n_jobs(args.jobs), "load_average": load,
                       "max_s": args.max_s, "pair_mode": args.pairs,
                       "sources": {"authors": str(AUTHORS.relative_to(ROOT)), "logs": [p.name for p in logs]}})
