@@ -1,8 +1,10 @@
 """Live no-effect control: the SITL runs the nominal model (no hidden effect), the GCS tracks a
-path; `rover-gcs diagnose` on the run's contract pose log must select nothing. Also checks the
-pose log's command columns: they are the command in effect at each mocap stamp (what the GCS
+path; `rover-gcs diagnose` on the run's contract pose log must select nothing the run does not
+have. The pose log's command columns are the command in effect at each mocap stamp (what the GCS
 sent), so they never lag the servo the SITL applies (its truth log), they lead it by the
-transport delay."""
+transport delay. That delay is real: at 10x a few ms of wall time on a loaded machine are tens of
+ms of vehicle time, so the one effect the diagnosis may find is a latency no longer than the
+transport delay measured from the truth log."""
 import numpy as np
 import pytest
 
@@ -21,10 +23,17 @@ def _best_shift(log, truth, shifts):
     return shifts[int(np.argmax(out))], max(out)
 
 
-def test_live_control_selects_nothing(live_drills):
+def test_live_control_selects_nothing_beyond_the_transport_delay(live_drills):
     _, run, d = live_drills["control"]
     log = read_pose_log(run / "pose_log.csv")
     truth = read_pose_log(run / "sitl_truth_log.csv")
-    shift, agree = _best_shift(log, truth, np.round(np.arange(-0.1, 0.151, 0.025), 3))
+    step_s = 0.025
+    shift, agree = _best_shift(log, truth, np.round(np.arange(-0.1, 0.151, step_s), 3))
     assert 0.0 <= shift <= 0.125 and agree > 0.6, (shift, agree)
-    assert d["selected"] == [], [(c["effect"], c["shrink_pct"], c["removed_xy"]) for c in d["candidates"]]
+    # a ZOH lookup sees the new servo only from the first truth row after it changed, so the
+    # best shift is at least the transport delay (to within the shift grid)
+    transport_max_s = shift + step_s
+    found = [(c["effect"], c["params"], c["shrink_pct"], c["removed_xy"]) for c in d["candidates"]]
+    for s in d["selected"]:
+        assert s["effect"] == "latency" and s["params"]["delay_s"] <= transport_max_s, (
+            s, shift, transport_max_s, found)
