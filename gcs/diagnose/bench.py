@@ -22,7 +22,7 @@ from rover_model.vehicle import load_vehicle
 from . import core, synth
 from .data import prepare
 from .model import DIAGNOSED
-from rover_common.cli import finite_float, int_range
+from rover_common.cli import add_flag, finite_float, int_range
 
 TARGETS = {"top1_single": 0.90, "fp_none": 0.05, "shrink_when_correct_pct": 60.0, "pair_both": 0.70}
 
@@ -31,7 +31,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--per-class", type=int_range(0, 1000), default=1, help="logs per single-effect class (default 1)")
     p.add_argument("--none", type=int_range(0, 1000), default=None, help="logs without effect (default 2*per-class)")
     p.add_argument("--pairs", type=int_range(0, 1000), default=2, help="logs with two random effects (default 2)")
-    p.add_argument("--duration", type=finite_float(1.0, 1e5), default=90.0, help="log length in s (default 90)")
+    add_flag(p, "--duration-s", "--duration", type=finite_float(1.0, 1e5), default=90.0,
+             help="log length in s (default 90)")
     p.add_argument("--vehicle", default="dcsc_rover", help="vehicle profile (default dcsc_rover)")
     p.add_argument("--seed", type=int_range(0, 2**32 - 1), default=1)
     p.add_argument("--effects", default=None, help="comma list: only these single-effect classes")
@@ -278,17 +279,17 @@ def _run(args: argparse.Namespace, pmap) -> int:
     for _ in range(args.pairs):
         a, b = rng.choice(len(all_names), size=2, replace=False)
         classes.append((all_names[a], all_names[b]))
-    print(f"bench diagnose: {len(classes)} logs of {args.duration:g} s "
+    print(f"bench diagnose: {len(classes)} logs of {args.duration_s:g} s "
           f"({args.per_class}/effect, {classes.count(())} none, {args.pairs} pairs)", flush=True)
     cases = []
     for i, cl in enumerate(classes):
-        c = run_case(cl, np.random.default_rng(rng.integers(1 << 62)), params, args.duration, pmap)
+        c = run_case(cl, np.random.default_rng(rng.integers(1 << 62)), params, args.duration_s, pmap)
         cases.append(c)
         _print_case(i, len(classes), c)
     s = report(cases, t_all)
     rows, cols, mat = confusion(cases)
     write_json(args, {"summary": s, "targets": TARGETS, "confusion": {"rows": rows, "cols": cols, "matrix": mat},
-                      "cases": cases, "setup": {"duration_s": args.duration, "vehicle": args.vehicle,
+                      "cases": cases, "setup": {"duration_s": args.duration_s, "vehicle": args.vehicle,
                                                 "seed": args.seed, "effect_ranges": synth.EFFECT_RANGES,
                                                 "disturbance": "noise var U(1e-6,1e-5) m^2/rad^2, 0.5 % outliers "
                                                                "var 1e-2, loss 1 %/10 Hz sample for 0.3 s, 50 Hz",
