@@ -266,16 +266,19 @@ def _run(args: argparse.Namespace, pmap) -> int:
     if args.logs:
         return _labelled(args, params, t_all, pmap)
     rng = np.random.default_rng(args.seed)
-    names = list(DIAGNOSED) if not args.effects else [s.strip() for s in args.effects.split(",")]
-    bad = [n for n in names if n not in DIAGNOSED]
+    # the synthetic logs draw the effects that have realistic magnitudes for the rover
+    # (`synth.EFFECT_RANGES`); the real-car entries are checked on the independent simulator
+    synthesised = [n for n in DIAGNOSED if n in synth.EFFECT_RANGES]
+    names = synthesised if not args.effects else [s.strip() for s in args.effects.split(",")]
+    bad = [n for n in names if n not in synthesised]
     if bad:
-        print(f"bench diagnose: unknown effect '{bad[0]}' (known: {', '.join(DIAGNOSED)})", file=sys.stderr)
+        print(f"bench diagnose: unknown effect '{bad[0]}' (known: {', '.join(synthesised)})", file=sys.stderr)
         return 2
     classes: list[tuple[str, ...]] = []
     for _ in range(args.per_class):
         classes += [(n,) for n in names]
     classes += [()] * (2 * args.per_class if args.none is None else args.none)
-    all_names = list(DIAGNOSED)
+    all_names = synthesised
     for _ in range(args.pairs):
         a, b = rng.choice(len(all_names), size=2, replace=False)
         classes.append((all_names[a], all_names[b]))
