@@ -36,7 +36,8 @@ Method (research note section 7, condensed to what runs in seconds):
    floor)) and the fitted value is physically 'on' (`_material`); significant when, besides,
    the block bootstrap of the held-out improvement (blocks of overlapping windows, at least
    12 blocks) gives p < alpha / (number of relevant candidates). Greedy forward selection
-   adds effects while the gain over the current model passes the same rule. A second path
+   adds effects while the gain over the current model passes the same rule (it fits the two
+   best screens on the identification data and the best remaining held-out-significant single). A second path
    starts from the best relevant single effect that is not the first pick (two effects acting
    together can each fit poorly alone, and a third effect can be the best single proxy); its
    pair replaces the first path when it beats it on held-out data (p < alpha), and beats the
