@@ -58,6 +58,17 @@ def process_map(jobs: int | None, n_tasks: int = MAX_JOBS,
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
+    threads = max(1, (os.cpu_count() or 1) // n)
     with ProcessPoolExecutor(n, mp_context=multiprocessing.get_context("spawn"),
-                             initializer=initializer, initargs=initargs) as ex:
+                             initializer=_worker_init,
+                             initargs=(threads, initializer, initargs)) as ex:
         yield ex.map
+
+
+def _worker_init(threads: int, initializer, initargs) -> None:
+    """A worker's start: the workers share the cores, so each one's compiled kernels
+    (numba, read at its import) use its share of the threads; then `initializer`."""
+    own = os.environ.get("NUMBA_NUM_THREADS", "")
+    os.environ["NUMBA_NUM_THREADS"] = str(max(1, min(threads, int(own))) if own.isdigit() else threads)
+    if initializer is not None:
+        initializer(*initargs)

@@ -14,14 +14,44 @@ all) and `NE` effect floats shared by the batch.
 """
 from __future__ import annotations
 
+import contextlib
 import math
 import os
+import sys
 
 # idle OpenMP threads sleep instead of spinning: on a shared machine a spinning pool takes the
 # cores from the other processes (and from this one's next serial call)
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
-import numba  # noqa: E402
+_OPTIONAL_FOR_NUMBA = ("scipy.linalg", "cffi")
+"""Modules numba imports while it sets up its typing and lowering registries, for features
+this kernel does not use: `scipy.linalg` (only to note whether BLAS is there, for `np.dot`
+and friends; their compilation looks again) and `cffi` (cffi function pointers). Together
+they are most of the cost of a cached start-up, so they stay hidden during that setup."""
+
+
+@contextlib.contextmanager
+def _without_optional_imports():
+    """Make `_OPTIONAL_FOR_NUMBA` modules that are not imported yet fail to import inside
+    the block (a None entry in `sys.modules`), and importable again after it."""
+    hidden = [m for m in _OPTIONAL_FOR_NUMBA if m not in sys.modules]
+    for m in hidden:
+        sys.modules[m] = None
+    try:
+        yield
+    finally:
+        for m in hidden:
+            if m in sys.modules and sys.modules[m] is None:
+                del sys.modules[m]
+
+
+with _without_optional_imports():
+    import numba  # noqa: E402
+    from numba.core.registry import cpu_target as _cpu_target  # noqa: E402
+
+    # the registries set up now (the first compile or cache load would do it)
+    _cpu_target.target_context.refresh()
+
 import numpy as np  # noqa: E402
 from numba import njit, prange  # noqa: E402
 
@@ -451,16 +481,12 @@ def step_commands(xs, u, dt_s, t_s, P, e, n_fixed, trans, h_max):
     return step_targets(xs, d, w, dt_s, P, e, n_fixed, trans, h_max)
 
 
-@njit(parallel=True, **_JIT)
+@njit(**_JIT)
 def step_commands_par(xs, u, dt_s, t_s, P, e, n_fixed, trans, h_max, n_chunks):
-    """`step_commands` over `n_chunks` threads (large batches)."""
+    """`step_commands` over `n_chunks` threads (large batches): the targets, then
+    `step_targets_par`."""
     d, w = _targets_rows(u, t_s, P, e)
-    out = np.empty_like(xs)
-    v = xs.shape[0]
-    for c in prange(n_chunks):
-        _step_rows(out, xs, d, w, dt_s, P, e, n_fixed, trans, h_max,
-                   c * v // n_chunks, (c + 1) * v // n_chunks)
-    return out
+    return step_targets_par(xs, d, w, dt_s, P, e, n_fixed, trans, h_max, n_chunks)
 
 
 @njit(**_JIT)

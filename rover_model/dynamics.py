@@ -42,9 +42,11 @@ PARALLEL_MIN_VEHICLES = 8192
 """Batches at least this large are split over numba's threads (both cores). Smaller ones run on
 the calling thread: on a shared machine (or beside other worker processes) the threads'
 hand-over costs more than it gains for a few thousand vehicles."""
-PARALLEL_MIN_WORK = 4_000_000
-"""Grid runs of at least this many vehicle-steps (and `PARALLEL_MIN_VEHICLES` / 8 vehicles)
-are split over the threads."""
+PARALLEL_MIN_WORK = 50_000
+"""Grid runs of at least this many vehicle-steps (and `PARALLEL_MIN_GRID_VEHICLES` vehicles)
+are split over the threads: such a run takes tens of milliseconds on one thread, far more than
+the threads' hand-over, and the split changes no result (each vehicle runs on one thread)."""
+PARALLEL_MIN_GRID_VEHICLES = 16
 
 # numba is a dependency; the reference serves where it is not installed. Importing numba
 # takes about a second, so it happens at the first integration, not at import.
@@ -154,7 +156,7 @@ def _packed_for(params, effects, *shapes):
 def _threads(v: int, work: int | None = None) -> int:
     """Threads for a batch of `v` vehicles (`work` vehicle-steps on a grid)."""
     if (v < PARALLEL_MIN_VEHICLES) if work is None else \
-            (v < PARALLEL_MIN_VEHICLES // 8 or work < PARALLEL_MIN_WORK):
+            (v < PARALLEL_MIN_GRID_VEHICLES or work < PARALLEL_MIN_WORK):
         return 1
     return max(1, min(int(_kernel().num_threads()), v))
 
@@ -385,12 +387,12 @@ def warm_up() -> None:
     step_from_targets(x, np.zeros(2), np.zeros(2), 0.05, p)
     simulate_grid(x, np.tile(u[:, None], (1, 3, 1)), 0.05, p)
     if BACKEND == "numba" and _kernel().num_threads() > 1:
-        global PARALLEL_MIN_VEHICLES, PARALLEL_MIN_WORK
-        old = PARALLEL_MIN_VEHICLES, PARALLEL_MIN_WORK
+        global PARALLEL_MIN_VEHICLES, PARALLEL_MIN_WORK, PARALLEL_MIN_GRID_VEHICLES
+        old = PARALLEL_MIN_VEHICLES, PARALLEL_MIN_WORK, PARALLEL_MIN_GRID_VEHICLES
         try:  # the threaded entry points, on a small batch
-            PARALLEL_MIN_VEHICLES, PARALLEL_MIN_WORK = 1, 1
+            PARALLEL_MIN_VEHICLES, PARALLEL_MIN_WORK, PARALLEL_MIN_GRID_VEHICLES = 1, 1, 1
             rc_dynamic_step(x, u, 0.05, p, t_s=0.0)
             step_from_targets(x, np.zeros(2), np.zeros(2), 0.05, p)
             simulate_grid(x, np.tile(u[:, None], (1, 3, 1)), 0.05, p)
         finally:
-            PARALLEL_MIN_VEHICLES, PARALLEL_MIN_WORK = old
+            PARALLEL_MIN_VEHICLES, PARALLEL_MIN_WORK, PARALLEL_MIN_GRID_VEHICLES = old

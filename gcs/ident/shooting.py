@@ -237,19 +237,23 @@ def stack_params(plist: list[VehicleParams]) -> VehicleParams:
 
 
 def simulate_batch(sg: Segments, plist: list[VehicleParams], effects: Effects,
-                   xs: np.ndarray, wfree_vals: np.ndarray) -> np.ndarray:
+                   xs: np.ndarray, wfree_vals: np.ndarray, n_sub=None) -> np.ndarray:
     """Predicted poses (P, M, 3) at the scored stamps (`predict.predict_windows`).
 
     plist: P vehicle parameter sets (same effects); xs (P, S, 6) free start states;
     wfree_vals (P, S) start wheel speeds used where `sg.w_free`. The substeps per segment
-    follow `predict.window_substeps` until the fit freezes them (`sg.n_frozen`).
+    (n_sub (S,), default `batch_substeps` of plist) follow `predict.window_substeps` until
+    the fit freezes them (`sg.n_frozen`).
     """
     prep = sg.prep
     P = xs.shape[0]
     par = stack_params(plist)
     w0 = np.array([float(w_steady(sg.vx_start, p)) for p in plist])
     wheel0 = np.where(sg.w_free[None, :], wfree_vals, np.nan)
-    n_sub = None if sg.n_frozen is None else np.broadcast_to(sg.n_frozen, (P, sg.starts.size))
+    if n_sub is None and sg.n_frozen is not None:
+        n_sub = sg.n_frozen
+    if n_sub is not None:
+        n_sub = np.broadcast_to(n_sub, (P, sg.starts.size))
     pose = predict_windows(prep.t_grid, prep.u_grid, prep.dt_s, par, EffectSet.of(effects),
                            sg.starts, sg.n_steps, xs, w0, n_substeps=n_sub, v_min=sg.seg_vmin,
                            wheel0=wheel0)
@@ -257,6 +261,14 @@ def simulate_batch(sg: Segments, plist: list[VehicleParams], effects: Effects,
     b = pose[:, sg.m_seg, sg.m_k + 1]
     lam = sg.m_lam[None, :, None]
     return (1 - lam) * a + lam * b
+
+
+def batch_substeps(sg: Segments, plist: list[VehicleParams]) -> np.ndarray:
+    """(S,) substeps per segment of one `simulate_batch` run of plist: the frozen schedule,
+    else the stiffness rule at the stiffest of the parameter sets."""
+    if sg.n_frozen is not None:
+        return sg.n_frozen
+    return window_substeps(sg.prep.dt_s, sg.seg_vmin, stack_params(plist), len(plist))[0]
 
 
 def substeps_now(sg: Segments, params: VehicleParams) -> np.ndarray:
@@ -366,12 +378,13 @@ class ShootingProblem:
         """(scaled residual (3M,), sparse Jacobian) at th."""
         return self.eval_many([th], with_globals)[0]
 
-    def eval_many(self, ths, with_globals=True):
-        """`eval` at several points in one batched simulation (same effects at all)."""
+    def eval_many(self, ths, with_globals=True, n_sub=None):
+        """`eval` at several points in one batched simulation (same effects at all); n_sub
+        (S,) substeps per segment (default: `batch_substeps` of this run)."""
         ins = [self._jac_inputs(th, with_globals) for th in ths]
         plist = [p for b in ins for p in b[0]]
         pred = simulate_batch(self.sg, plist, ins[0][7], np.concatenate([b[1] for b in ins]),
-                              np.concatenate([b[2] for b in ins]))
+                              np.concatenate([b[2] for b in ins]), n_sub)
         out, a = [], 0
         for th, b in zip(ths, ins):
             n_b = len(b[0])
@@ -379,13 +392,22 @@ class ShootingProblem:
             a += n_b
         return out
 
-    def resid_many(self, ths):
-        """Scaled residuals (no Jacobian) at several points with the same effects."""
+    def eval_substeps(self, ths, with_globals=True) -> np.ndarray:
+        """(S,) the substeps per segment `eval_many(ths, with_globals)` runs with: passed to
+        `resid_many` and `eval_many` on some of ths, it gives them exactly its numbers."""
+        if self.sg.n_frozen is not None:
+            return self.sg.n_frozen
+        return batch_substeps(self.sg, [p for th in ths
+                                        for p in self._param_sets(th, with_globals)[0]])
+
+    def resid_many(self, ths, n_sub=None):
+        """Scaled residuals (no Jacobian) at several points with the same effects; n_sub as
+        in `eval_many`."""
         ins = [self.unpack(t_) for t_ in ths]
         plist = [self.models(z_)[0] for z_, _, _ in ins]
         e0 = self.models(ins[0][0])[1]
         pred = simulate_batch(self.sg, plist, e0, np.stack([x_ for _, x_, _ in ins]),
-                              np.stack([w for _, _, w in ins]))
+                              np.stack([w for _, _, w in ins]), n_sub)
         self.nfev += len(ths)
         return [(residuals(self.sg, pred[i]) / self.sg.sigma).reshape(-1)
                 for i in range(len(ths))]
@@ -396,9 +418,9 @@ class ShootingProblem:
         p, e = self.models(z)
         return simulate_batch(self.sg, [p], e, xs[None], wv[None])[0]
 
-    def _jac_inputs(self, th, with_globals):
-        self.njev += 1
-        self.nfev += 1
+    def _param_sets(self, th, with_globals):
+        """(vehicle parameter sets of th's batched Jacobian run, their parameter steps, z,
+        xs, wv, effects)."""
         z, xs, wv = self.unpack(th)
         p0, e0 = self.models(z)
         plist = [p0]
@@ -409,16 +431,21 @@ class ShootingProblem:
             zz[i] += h
             plist.append(self.models(zz)[0])
             steps.append(h)
-        P = len(plist) + N_STATE_FREE + (1 if self.nw else 0)
+        plist += [p0] * (N_STATE_FREE + (1 if self.nw else 0))
+        return plist, steps, z, xs, wv, e0
+
+    def _jac_inputs(self, th, with_globals):
+        self.njev += 1
+        self.nfev += 1
+        plist, steps, z, xs, wv, e0 = self._param_sets(th, with_globals)
+        P = len(plist)
         xsb = np.broadcast_to(xs, (P,) + xs.shape).copy()
         wvb = np.broadcast_to(wv, (P,) + wv.shape).copy()
-        base = len(plist)
+        base = 1 + len(steps)
         for j in range(N_STATE_FREE):
             xsb[base + j, :, j] += STATE_STEP[j]
-            plist.append(p0)
         if self.nw:
             wvb[-1, self.wi] += W_STEP
-            plist.append(p0)
         return plist, xsb, wvb, steps, z, xs, wv, e0
 
     def _jac_assemble(self, th, with_globals, pred, steps, z, xs, wv, e0):

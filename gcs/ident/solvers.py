@@ -28,7 +28,8 @@ import scipy.sparse.linalg
 from .losses import get_loss
 
 LM_BATCH_TRIALS = 2
-"""Levenberg-Marquardt damping trials (lambda, 10 lambda, ...) evaluated in one batched run."""
+"""Levenberg-Marquardt damping trials (lambda, 10 lambda, ...) whose residuals come from one
+batched run."""
 GEODESIC_ALPHA = 0.75
 """Levenberg-Marquardt steps get the geodesic-acceleration correction where
 2 |a| <= GEODESIC_ALPHA |v| in the Marquardt-scaled norm (Transtrum & Sethna's rule)."""
@@ -148,11 +149,22 @@ def levenberg_marquardt(pb, th, lb=None, ub=None, iters: int = 200, tol: float =
                 cand.append(np.clip(th + step, lb, ub))
             if G == nv:
                 cand = _geodesic(pb, th, r, J, w_, lus, vels, cand, np.sqrt(dg), lb, ub)
-            evs = pb.eval_many(cand, with_globals=True)
-            for th_q, (r_q, J_q) in zip(cand, evs):
+            if len(cand) > 1:
+                # the trials' residuals first, then the Jacobian of the accepted one only,
+                # on the substep schedule of one run of all the trials' Jacobians (the same
+                # numbers that run would give, for half of its work)
+                n_sub = pb.eval_substeps(cand, with_globals=True)
+                rs = pb.resid_many(cand, n_sub)
+            else:
+                n_sub, rs = None, [None]
+            for th_q, r_q in zip(cand, rs):
                 tried += 1
+                if r_q is None:
+                    r_q, J_q = pb.eval_many([th_q], True, n_sub)[0]
                 c_q = pb.total_cost(th_q, r_q)
                 if np.isfinite(c_q) and c_q < c:
+                    if len(cand) > 1:
+                        r_q, J_q = pb.eval_many([th_q], True, n_sub)[0]
                     th_new, r_new, J_new, c_new = th_q, r_q, J_q, c_q
                     improved = True
                     break
