@@ -26,7 +26,7 @@ from .losses import Loss
 from .prepare import local_states
 from rover_common.angles import wrap_pi
 
-from .predict import EffectSet, applied_commands, predict_windows, window_substeps
+from .predict import EffectSet, applied_commands, observe, predict_windows, window_substeps
 from .predict import actuator_history as _actuator_history
 from .transform import ParamTransform
 
@@ -254,11 +254,14 @@ def simulate_batch(sg: Segments, plist: list[VehicleParams], effects: Effects,
         n_sub = sg.n_frozen
     if n_sub is not None:
         n_sub = np.broadcast_to(n_sub, (P, sg.starts.size))
-    pose = predict_windows(prep.t_grid, prep.u_grid, prep.dt_s, par, EffectSet.of(effects),
-                           sg.starts, sg.n_steps, xs, w0, n_substeps=n_sub, v_min=sg.seg_vmin,
-                           wheel0=wheel0)
-    a = pose[:, sg.m_seg, sg.m_k]
-    b = pose[:, sg.m_seg, sg.m_k + 1]
+    eff = EffectSet.of(effects)
+    states = predict_windows(prep.t_grid, prep.u_grid, prep.dt_s, par, eff, sg.starts,
+                             sg.n_steps, xs, w0, n_substeps=n_sub, v_min=sg.seg_vmin,
+                             wheel0=wheel0, states_out=True)
+    # the output map at the grid points the scored stamps lie between only
+    fm, lm = np.asarray(eff.forward_m, float), np.asarray(eff.left_m, float)
+    a = observe(states[:, sg.m_seg, sg.m_k], fm, lm)
+    b = observe(states[:, sg.m_seg, sg.m_k + 1], fm, lm)
     lam = sg.m_lam[None, :, None]
     return (1 - lam) * a + lam * b
 
