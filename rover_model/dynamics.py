@@ -134,10 +134,14 @@ def _pack_batch(params: VehicleParams, shape: tuple) -> np.ndarray:
 
 
 def _flat(a: np.ndarray, shape: tuple) -> np.ndarray:
-    """`a` broadcast to `shape` as a C-contiguous array (no copy when it already is one)."""
+    """`a` broadcast to `shape` as a writable C-contiguous array (no copy when it already is
+    one). Read-only arrays are copied too: numba compiles (and caches) one more variant of an
+    entry point for each read-only argument."""
     if a.shape != shape:
         a = np.broadcast_to(a, shape)
-    return np.ascontiguousarray(a)
+    if a.flags.c_contiguous and a.flags.writeable:
+        return a
+    return np.array(a, order="C")
 
 
 def _packed_for(params, effects, *shapes):
@@ -169,8 +173,9 @@ def _n_fixed(n_substeps, batch) -> np.ndarray:
         return _RULE
     if np.ndim(n_substeps) == 0:
         return np.array([int(n_substeps)], dtype=np.int64)
-    return np.ascontiguousarray(np.broadcast_to(np.asarray(n_substeps, dtype=np.int64),
-                                                batch).reshape(-1))
+    # a writable copy (see `_flat`)
+    return np.array(np.broadcast_to(np.asarray(n_substeps, dtype=np.int64), batch).reshape(-1),
+                    order="C")
 
 
 def _trans(transient) -> int:

@@ -206,17 +206,34 @@ def actuator_history(ua: np.ndarray, dt: float, params: VehicleParams, eff: Effe
         prev = np.concatenate([tgt[:1], tgt[:-1]])
         return first_order_zoh(tgt, prev, tau, fa, fb, y0)[:n]
 
-    w = np.stack([first_order(w_t[i], float(tau_w[i]), float(w0[i]))[starts] for i in range(b)])
+    # parameter sets that differ only off the wheel (or the steering) share its history
+    rows = np.concatenate([w_t, tau_w[:, None], w0[:, None]], axis=1)
+    first, inv = _distinct_rows(rows)
+    w = np.stack([first_order(w_t[i], float(tau_w[i]), float(w0[i]))[starts] for i in first])[inv]
+    key = np.concatenate([d_t, tau_d], axis=1)
+    first, inv = _distinct_rows(key)
     if eff.rate_rad_s <= 0:
         st = np.stack([first_order(d_t[i], float(tau_d[i, 0]), float(d_t[i, 0]))[starts]
-                       for i in range(b)])
-        return w, st
+                       for i in first])
+        return w, st[inv]
     rate = float(eff.rate_rad_s)
-    # parameter sets that differ only off the steering share its history
-    key = np.concatenate([d_t, tau_d], axis=1)
-    uniq, inv = np.unique(key, axis=0, return_inverse=True)
-    hist = np.stack([slew_history(row[:n], float(row[n]), rate, fa, fb) for row in uniq])
-    return w, hist[np.asarray(inv).reshape(-1)][:, starts]
+    hist = np.stack([slew_history(d_t[i], float(tau_d[i, 0]), rate, fa, fb)[starts]
+                     for i in first])
+    return w, hist[inv]
+
+
+def _distinct_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(index of the first row of each distinct row of the 2-D `rows`, the distinct row of
+    each row): rows are equal when their bytes are (a hash per row, no sort of long rows)."""
+    seen: dict = {}
+    first = []
+    inv = np.empty(rows.shape[0], int)
+    for i in range(rows.shape[0]):
+        j = seen.setdefault(rows[i].tobytes(), len(first))
+        if j == len(first):
+            first.append(i)
+        inv[i] = j
+    return np.array(first, int), inv
 
 
 def cog_states(est: np.ndarray, forward_m, left_m) -> np.ndarray:
