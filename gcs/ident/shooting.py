@@ -258,10 +258,13 @@ def simulate_batch(sg: Segments, plist: list[VehicleParams], effects: Effects,
     states = predict_windows(prep.t_grid, prep.u_grid, prep.dt_s, par, eff, sg.starts,
                              sg.n_steps, xs, w0, n_substeps=n_sub, v_min=sg.seg_vmin,
                              wheel0=wheel0, states_out=True)
-    # the output map at the grid points the scored stamps lie between only
+    # the output map at the grid points the scored stamps lie between only (gathered by
+    # flat index: numpy's fastest gather)
     fm, lm = np.asarray(eff.forward_m, float), np.asarray(eff.left_m, float)
-    a = observe(states[:, sg.m_seg, sg.m_k], fm, lm)
-    b = observe(states[:, sg.m_seg, sg.m_k + 1], fm, lm)
+    flat = states.reshape(P, -1)
+    at = ((sg.m_seg * states.shape[2] + sg.m_k) * 8)[:, None] + np.arange(3)[None, :]
+    a = observe(np.take(flat, at.reshape(-1), axis=1).reshape(P, -1, 3), fm, lm)
+    b = observe(np.take(flat, (at + 8).reshape(-1), axis=1).reshape(P, -1, 3), fm, lm)
     lam = sg.m_lam[None, :, None]
     return (1 - lam) * a + lam * b
 

@@ -28,16 +28,29 @@ def robust_unwrap(yaw: np.ndarray, ref_len: int = UNWRAP_REF_LEN) -> np.ndarray:
     does not follow a single outlier.
     """
     yaw = np.asarray(yaw, float)
-    out = np.empty_like(yaw)
     if yaw.size == 0:
-        return out
-    out[0] = yaw[0]
+        return np.empty_like(yaw)
+    # plain floats: numpy's per-call cost dominates on a five-sample median
+    y = yaw.tolist()
+    out = [y[0]]
     two_pi = 2 * np.pi
-    for i in range(1, yaw.size):
+    for i in range(1, len(y)):
         lo = max(0, i - ref_len)
-        ref = float(np.median(out[lo:i])) if i - lo > 1 else out[i - 1]
-        out[i] = yaw[i] + two_pi * np.round((ref - yaw[i]) / two_pi)
-    return out
+        if i - lo > 1:
+            ref = _median(out[lo:i])
+        else:
+            ref = out[i - 1]
+        out.append(y[i] + two_pi * float(np.round((ref - y[i]) / two_pi)))
+    return np.array(out, dtype=float).reshape(yaw.shape)
+
+
+def _median(v: list) -> float:
+    """`np.median` of a short list of floats (NaN if any is NaN)."""
+    w = sorted(v)
+    if any(x != x for x in w):
+        return math.nan
+    k = len(w) // 2
+    return w[k] if len(w) % 2 else (w[k - 1] + w[k]) / 2
 
 
 def mad_std(r: np.ndarray, axis: int = 0) -> np.ndarray:
