@@ -121,9 +121,28 @@ def slew_history(d_t: np.ndarray, tau: float, rate: float, h1: float, h2: float)
     d = np.asarray(d_t, float).tolist()
     out = [d[0]]
     y = d[0]
+    # `_slew1` inlined (the same operations in the same order), its constants hoisted
+    tau = max(tau, 1e-9)
+    band = rate * tau
+    rh1, rh2 = rate * h1, rate * h2
+    exp, copysign = math.exp, math.copysign
     for k in range(len(d) - 1):
         if h1 > 0:
-            y = _slew1(y, d[k - 1] if k > 0 else d[0], tau, rate, h1)
-        y = _slew1(y, d[k], tau, rate, h2)
+            tg = d[k - 1] if k > 0 else d[0]
+            e0 = y - tg
+            a = abs(e0)
+            t1 = (a - band) / rate
+            if h1 < t1:
+                y = y - copysign(rh1, e0)
+            else:
+                y = tg + copysign(min(a, band), e0) * exp(-max(h1 - max(t1, 0.0), 0.0) / tau)
+        tg = d[k]
+        e0 = y - tg
+        a = abs(e0)
+        t1 = (a - band) / rate
+        if h2 < t1:
+            y = y - copysign(rh2, e0)
+        else:
+            y = tg + copysign(min(a, band), e0) * exp(-max(h2 - max(t1, 0.0), 0.0) / tau)
         out.append(y)
     return np.array(out)
