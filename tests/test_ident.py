@@ -147,10 +147,13 @@ class LinearProblem:
     def eval(self, th, with_globals=True):
         return self._r(th), scipy.sparse.csr_matrix(self.A / self.sigma)
 
-    def eval_many(self, ths, with_globals=True):
+    def eval_many(self, ths, with_globals=True, n_sub=None):
         return [self.eval(t) for t in ths]
 
-    def resid_many(self, ths):
+    def eval_substeps(self, ths, with_globals=True):
+        return None
+
+    def resid_many(self, ths, n_sub=None):
         return [self._r(t) for t in ths]
 
     def weights(self, r):
