@@ -10,8 +10,13 @@ import importlib
 import os
 import sys
 
-from rover_common.cli import ArgumentParser
-from rover_common.jsonout import to_json_text, write_json  # noqa: F401  (re-exported)
+# idle OpenBLAS threads sleep at once instead of spinning (read when numpy loads, and
+# inherited by the worker processes): a spinning pool takes the cores from the other
+# workers and processes, and the thread count, so every result, stays the same
+os.environ.setdefault("OPENBLAS_THREAD_TIMEOUT", "4")
+
+from rover_common.cli import ArgumentParser  # noqa: E402
+from rover_common.jsonout import to_json_text, write_json  # noqa: F401,E402  (re-exported)
 
 COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("gcs.demo", "start SITL + mocap bridge + GCS on loopback and run a tracking trial"),
