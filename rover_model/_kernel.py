@@ -33,8 +33,12 @@ they are most of the cost of a cached start-up, so they stay hidden during that 
 @contextlib.contextmanager
 def _without_optional_imports():
     """Make `_OPTIONAL_FOR_NUMBA` modules that are not imported yet fail to import inside
-    the block (a None entry in `sys.modules`), and importable again after it."""
-    hidden = [m for m in _OPTIONAL_FOR_NUMBA if m not in sys.modules]
+    the block (a None entry in `sys.modules`), and importable again after it. Only while this
+    is the process's one thread: another one may import them meanwhile."""
+    import threading
+
+    alone = threading.active_count() == 1
+    hidden = [m for m in _OPTIONAL_FOR_NUMBA if alone and m not in sys.modules]
     for m in hidden:
         sys.modules[m] = None
     try:
