@@ -35,9 +35,8 @@ def _without_optional_imports():
     """Make `_OPTIONAL_FOR_NUMBA` modules that are not imported yet fail to import inside
     the block (a None entry in `sys.modules`), and importable again after it. Only while this
     is the process's one thread: another one may import them meanwhile."""
-    import threading
-
-    alone = threading.active_count() == 1
+    threads = sys.modules.get("threading")  # not imported: no other thread started by it
+    alone = threads is None or threads.active_count() == 1
     hidden = [m for m in _OPTIONAL_FOR_NUMBA if alone and m not in sys.modules]
     for m in hidden:
         sys.modules[m] = None
