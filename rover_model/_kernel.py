@@ -26,8 +26,8 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 _OPTIONAL_FOR_NUMBA = ("scipy.linalg", "cffi")
 """Modules numba imports while it sets up its typing and lowering registries, for features
 this kernel does not use: `scipy.linalg` (only to note whether BLAS is there, for `np.dot`
-and friends; their compilation looks again) and `cffi` (cffi function pointers). Together
-they are most of the cost of a cached start-up, so they stay hidden during that setup."""
+and friends; their compilation looks again) and `cffi` (cffi function pointers). Their imports
+are a large part of a cached start-up, so they stay hidden during that setup."""
 
 
 @contextlib.contextmanager

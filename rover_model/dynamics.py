@@ -47,6 +47,7 @@ PARALLEL_MIN_WORK = 50_000
 are split over the threads: such a run takes tens of milliseconds on one thread, far more than
 the threads' hand-over, and the split changes no result (each vehicle runs on one thread)."""
 PARALLEL_MIN_GRID_VEHICLES = 16
+"""Fewest vehicles of a grid run split over the threads."""
 
 # numba is a dependency; the reference serves where it is not installed. Importing numba
 # takes about a second, so it happens at the first integration, not at import.

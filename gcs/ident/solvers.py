@@ -151,8 +151,8 @@ def levenberg_marquardt(pb, th, lb=None, ub=None, iters: int = 200, tol: float =
                 cand = _geodesic(pb, th, r, J, w_, lus, vels, cand, np.sqrt(dg), lb, ub)
             if len(cand) > 1:
                 # the trials' residuals first, then the Jacobian of the accepted one only,
-                # on the substep schedule of one run of all the trials' Jacobians (the same
-                # numbers that run would give, for half of its work)
+                # both on the substep schedule of one run of all the trials' Jacobians: the
+                # numbers that run gives, without the other trials' Jacobian simulations
                 n_sub = pb.eval_substeps(cand, with_globals=True)
                 rs = pb.resid_many(cand, n_sub)
             else:
