@@ -7,6 +7,11 @@ from pathlib import Path
 
 import pytest
 
+# idle OpenBLAS threads sleep at once instead of spinning, as in `rover-gcs` (gcs/cli.py): the
+# tests' in-process fits and the processes they start share two cores, and a spinning pool takes
+# them from the others. Read when numpy loads, which no test module has done yet here.
+os.environ.setdefault("OPENBLAS_THREAD_TIMEOUT", "4")
+
 REPO = Path(__file__).resolve().parent.parent
 SHARED = Path(os.environ.get("ROVER_SHARED", REPO.parent / "shared"))
 
