@@ -42,9 +42,12 @@ PARALLEL_MIN_VEHICLES = 8192
 """Batches at least this large are split over numba's threads (both cores). Smaller ones run on
 the calling thread: on a shared machine (or beside other worker processes) the threads'
 hand-over costs more than it gains for a few thousand vehicles."""
-PARALLEL_MIN_WORK = 4_000_000
-"""Grid runs of at least this many vehicle-steps (and `PARALLEL_MIN_VEHICLES` / 8 vehicles)
-are split over the threads."""
+PARALLEL_MIN_WORK = 50_000
+"""Grid runs of at least this many vehicle-steps (and `PARALLEL_MIN_GRID_VEHICLES` vehicles)
+are split over the threads: such a run takes tens of milliseconds on one thread, far more than
+the threads' hand-over, and the split changes no result (each vehicle runs on one thread)."""
+PARALLEL_MIN_GRID_VEHICLES = 16
+"""Fewest vehicles of a grid run split over the threads."""
 
 # numba is a dependency; the reference serves where it is not installed. Importing numba
 # takes about a second, so it happens at the first integration, not at import.
@@ -132,10 +135,14 @@ def _pack_batch(params: VehicleParams, shape: tuple) -> np.ndarray:
 
 
 def _flat(a: np.ndarray, shape: tuple) -> np.ndarray:
-    """`a` broadcast to `shape` as a C-contiguous array (no copy when it already is one)."""
+    """`a` broadcast to `shape` as a writable C-contiguous array (no copy when it already is
+    one). Read-only arrays are copied too: numba compiles (and caches) one more variant of an
+    entry point for each read-only argument."""
     if a.shape != shape:
         a = np.broadcast_to(a, shape)
-    return np.ascontiguousarray(a)
+    if a.flags.c_contiguous and a.flags.writeable:
+        return a
+    return np.array(a, order="C")
 
 
 def _packed_for(params, effects, *shapes):
@@ -154,7 +161,7 @@ def _packed_for(params, effects, *shapes):
 def _threads(v: int, work: int | None = None) -> int:
     """Threads for a batch of `v` vehicles (`work` vehicle-steps on a grid)."""
     if (v < PARALLEL_MIN_VEHICLES) if work is None else \
-            (v < PARALLEL_MIN_VEHICLES // 8 or work < PARALLEL_MIN_WORK):
+            (v < PARALLEL_MIN_GRID_VEHICLES or work < PARALLEL_MIN_WORK):
         return 1
     return max(1, min(int(_kernel().num_threads()), v))
 
@@ -167,8 +174,9 @@ def _n_fixed(n_substeps, batch) -> np.ndarray:
         return _RULE
     if np.ndim(n_substeps) == 0:
         return np.array([int(n_substeps)], dtype=np.int64)
-    return np.ascontiguousarray(np.broadcast_to(np.asarray(n_substeps, dtype=np.int64),
-                                                batch).reshape(-1))
+    # a writable copy (see `_flat`)
+    return np.array(np.broadcast_to(np.asarray(n_substeps, dtype=np.int64), batch).reshape(-1),
+                    order="C")
 
 
 def _trans(transient) -> int:
@@ -385,12 +393,12 @@ def warm_up() -> None:
     step_from_targets(x, np.zeros(2), np.zeros(2), 0.05, p)
     simulate_grid(x, np.tile(u[:, None], (1, 3, 1)), 0.05, p)
     if BACKEND == "numba" and _kernel().num_threads() > 1:
-        global PARALLEL_MIN_VEHICLES, PARALLEL_MIN_WORK
-        old = PARALLEL_MIN_VEHICLES, PARALLEL_MIN_WORK
+        global PARALLEL_MIN_VEHICLES, PARALLEL_MIN_WORK, PARALLEL_MIN_GRID_VEHICLES
+        old = PARALLEL_MIN_VEHICLES, PARALLEL_MIN_WORK, PARALLEL_MIN_GRID_VEHICLES
         try:  # the threaded entry points, on a small batch
-            PARALLEL_MIN_VEHICLES, PARALLEL_MIN_WORK = 1, 1
+            PARALLEL_MIN_VEHICLES, PARALLEL_MIN_WORK, PARALLEL_MIN_GRID_VEHICLES = 1, 1, 1
             rc_dynamic_step(x, u, 0.05, p, t_s=0.0)
             step_from_targets(x, np.zeros(2), np.zeros(2), 0.05, p)
             simulate_grid(x, np.tile(u[:, None], (1, 3, 1)), 0.05, p)
         finally:
-            PARALLEL_MIN_VEHICLES, PARALLEL_MIN_WORK = old
+            PARALLEL_MIN_VEHICLES, PARALLEL_MIN_WORK, PARALLEL_MIN_GRID_VEHICLES = old
