@@ -36,8 +36,7 @@ Method (research note section 7, condensed to what runs in seconds):
    floor)) and the fitted value is physically 'on' (`_material`); significant when, besides,
    the block bootstrap of the held-out improvement (blocks of overlapping windows, at least
    12 blocks) gives p < alpha / (number of relevant candidates). Greedy forward selection
-   adds effects while the gain over the current model passes the same rule (it fits the two
-   best screens on the identification data and the best remaining held-out-significant single). A second path
+   adds effects while the gain over the current model passes the same rule. A second path
    starts from the best relevant single effect that is not the first pick (two effects acting
    together can each fit poorly alone, and a third effect can be the best single proxy); its
    pair replaces the first path when it beats it on held-out data (p < alpha), and beats the
@@ -1090,9 +1089,8 @@ def _refresh(selected: list[dict], fr: F.FitResult) -> None:
 
 def _forward(ctx: _Ctx, path: _Path, out_cands: list[dict], max_effects: int) -> _Path:
     """Greedy forward selection from `path`: screen every remaining effect on top of the
-    current model, fit the `SCREEN_TOP` most promising jointly, and the best remaining single
-    effect significant on held-out data when the screen left it out; add the best one whose
-    held-out gain passes the selection rule; stop at `max_effects` or when nothing passes."""
+    current model, fit the `SCREEN_TOP` most promising jointly, add the best one whose held-out
+    gain passes the selection rule; stop at `max_effects` or when nothing passes."""
     base, fw, nb, say, cands = ctx.base, ctx.fw, ctx.nb, ctx.say, ctx.cands
     cur_effects, cur_vals, cur_sc = path.effects, path.values, path.score
     selected = [dict(s_) for s_ in path.selected]
@@ -1117,21 +1115,12 @@ def _forward(ctx: _Ctx, path: _Path, out_cands: list[dict], max_effects: int) ->
             {**cands[eff].values, **cur_eff_vals}]) for eff in pool]
         gains = [(scr_cost - cost, eff, vals) for eff, (cost, vals) in zip(pool, ctx.pmap(_screen_task, tasks))]
         gains.sort(key=lambda t: -t[0])
-        tries = gains[:SCREEN_TOP]
-        # besides the best screens on the identification data, the best single effect that is
-        # significant on held-out data: an effect whose evidence is on the held-out side (a
-        # regime the identification data barely visit) can screen low on the identification
-        # data; its addition passes the same held-out rule as any other
-        sig_single = [c["effect"] for c in out_cands if c.get("significant") and c["effect"] in pool]
-        extra = [t for t in gains[SCREEN_TOP:] if sig_single and t[1] == sig_single[0]]
-        if extra and sig_single[0] not in {e for _, e, _ in tries}:
-            tries = tries + extra
         say(f"forward selection: screened {len(pool)} additions to {'+'.join(cur_effects)}; fitting "
-            + ", ".join(e for _, e, _ in tries))
+            + ", ".join(e for _, e, _ in gains[:SCREEN_TOP]))
         trials = []
         tasks = [(base, fw, nb, vals0, cur_effects + (eff,), ctx.opts.effect_nfev, ctx.ewins, ctx.opts.burn_s)
-                 for _gain, eff, vals0 in tries]
-        for (_gain, eff, _v), (fr, sc) in zip(tries, ctx.pmap(_fit_score_task, tasks)):
+                 for _gain, eff, vals0 in gains[:SCREEN_TOP]]
+        for (_gain, eff, _v), (fr, sc) in zip(gains[:SCREEN_TOP], ctx.pmap(_fit_score_task, tasks)):
             p, _, _ = bootstrap_shrink(cur_sc, sc, ctx.boot_block, ctx.rng)
             on = _on(eff, fr.values, base)
             trials.append((eff, fr, sc, p, _shrink(cur_sc.rmse_xy, sc.rmse_xy) if on else 0.0))
