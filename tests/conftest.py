@@ -47,21 +47,10 @@ def pytest_terminal_summary(terminalreporter):
             terminalreporter.write_line(f"{cpu:6.1f} s CPU  {nodeid}")
 
 
-def _drill_order(item) -> int:
-    """0 for the test that starts the live drills (`live_drill_runs`), 2 for those that wait for
-    their diagnoses (`live_drills`), 1 for the rest."""
-    names = getattr(item, "fixturenames", ())
-    if "live_drills" in names:
-        return 2
-    return 0 if "live_drill_runs" in names else 1
-
-
 def pytest_collection_modifyitems(config, items):
     """The `heavy` tests first (stable otherwise): pytest-xdist hands tests out in this order,
-    and longest-first keeps both workers busy to the end instead of finishing on one. The live
-    drills start first and are checked last, so their diagnoses (niced, CPU only) run while
-    the other end-to-end tests do."""
-    items.sort(key=lambda it: (_drill_order(it), it.get_closest_marker("heavy") is None))
+    and longest-first keeps both workers busy to the end instead of finishing on one."""
+    items.sort(key=lambda it: it.get_closest_marker("heavy") is None)
 
 
 @pytest.fixture(scope="session")
@@ -87,19 +76,18 @@ DRILLS = {"control": (100, ("--sitl-truth-log",)),
 
 
 @pytest.fixture(scope="session")
-def live_drill_runs(tmp_path_factory):
-    """The live diagnosis drills (`DRILLS`) started: `rover-gcs demo` on clean mocap at 10x, one
-    after the other (each wants the machine to itself at 10x), then `rover-gcs diagnose` on each
-    run's contract pose log in the background, one core each at nice 19, so the end-to-end
-    tests that follow keep the CPU they ask for and the diagnoses take what is left.
-    Returns {name: (work dir, demo return code, demo output, demo result dict or None,
-    diagnosis process or None)}."""
+def live_drills(tmp_path_factory):
+    """The live diagnosis drills (`DRILLS`): `rover-gcs demo` on clean mocap at 10x, then
+    `rover-gcs diagnose` on the run's contract pose log. The demos run one after the other
+    (each wants the machine to itself at 10x), then both diagnoses at once, one core each (a
+    process pool per diagnosis would only compete for the same two cores).
+    Returns {name: (demo result dict, run dir, diagnosis result dict)}."""
     import json
     import subprocess
 
     from rover_common.procs import command
 
-    runs, procs = {}, []
+    runs = {}
     for name, (duration_s, demo_args) in DRILLS.items():
         d = tmp_path_factory.mktemp(f"drill_{name}")
         demo_json = d / "demo.json"
@@ -109,36 +97,25 @@ def live_drill_runs(tmp_path_factory):
                                    "--truth-hz", "20", *demo_args,
                                    "--runs", str(d / "runs"), "--json", str(demo_json)),
                            capture_output=True, text=True, timeout=150)
-        demo = json.loads(demo_json.read_text()) if r.returncode == 0 and demo_json.exists() else None
-        runs[name] = [d, r.returncode, r.stdout[-2000:] + r.stderr[-2000:], demo, None]
-    for name, run in runs.items():
-        d, demo = run[0], run[3]
-        if demo is None:
-            continue
+        assert r.returncode == 0, f"{name} demo: " + r.stdout[-2000:] + r.stderr[-2000:]
+        demo = json.loads(demo_json.read_text())
+        runs[name] = (d, demo, Path(demo["run_dir"]))
+    procs = {}
+    for name, (d, _demo, run_dir) in runs.items():
         with open(d / "diagnose.out", "w") as fo, open(d / "diagnose.err", "w") as fe:
-            run[4] = subprocess.Popen(command("rover-gcs", "diagnose",
-                                              str(Path(demo["run_dir"]) / "pose_log.csv"),
-                                              "--jobs", "1", "--quiet", "--json", str(d / "diag.json")),
-                                      stdout=fo, stderr=fe, preexec_fn=lambda: os.nice(19))
-        procs.append(run[4])
-    yield {name: tuple(run) for name, run in runs.items()}
-    for p in procs:
-        if p.poll() is None:
-            p.kill()
-            p.wait()
-
-
-@pytest.fixture(scope="session")
-def live_drills(live_drill_runs):
-    """The live drills' results, once their diagnoses have finished.
-    Returns {name: (demo result dict, run dir, diagnosis result dict)}."""
-    import json
-
+            procs[name] = subprocess.Popen(command("rover-gcs", "diagnose", str(run_dir / "pose_log.csv"),
+                                                   "--jobs", "1", "--quiet", "--json", str(d / "diag.json")),
+                                           stdout=fo, stderr=fe)
     out = {}
-    for name, (d, rc, demo_out, demo, proc) in live_drill_runs.items():
-        assert rc == 0 and demo is not None, f"{name} demo: " + demo_out
-        proc.wait(timeout=600)
-        assert proc.returncode == 0, (f"{name} diagnose: " + (d / "diagnose.out").read_text()[-2000:]
-                                      + (d / "diagnose.err").read_text()[-2000:])
-        out[name] = (demo, Path(demo["run_dir"]), json.loads((d / "diag.json").read_text()))
+    try:
+        for name, p in procs.items():
+            d, demo, run_dir = runs[name]
+            p.wait(timeout=400)
+            assert p.returncode == 0, (f"{name} diagnose: " + (d / "diagnose.out").read_text()[-2000:]
+                                       + (d / "diagnose.err").read_text()[-2000:])
+            out[name] = (demo, run_dir, json.loads((d / "diag.json").read_text()))
+    finally:
+        for p in procs.values():
+            if p.poll() is None:
+                p.kill()
     return out

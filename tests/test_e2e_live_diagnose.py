@@ -12,14 +12,6 @@ ROOT = Path(__file__).resolve().parents[1]
 EFFECTS = ROOT / "config" / "effects" / "latency_0p3.yaml"
 
 
-def test_live_drill_demos_end_cleanly_and_write_their_pose_logs(live_drill_runs):
-    # collected first (tests/conftest.py): the drills' diagnoses then run behind the other tests
-    for name, (_d, rc, out, demo, proc) in live_drill_runs.items():
-        assert rc == 0 and demo is not None, f"{name} demo: {out}"
-        assert (Path(demo["run_dir"]) / "pose_log.csv").stat().st_size > 1000
-        assert proc is not None
-
-
 def test_live_latency_is_diagnosed(live_drills):
     demo, _, d = live_drills["latency"]
     assert demo["sitl_effects"] == str(EFFECTS)
