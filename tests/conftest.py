@@ -74,13 +74,19 @@ DRILLS = {"control": (100, ("--sitl-truth-log",)),
           "latency": (60, ("--effects", str(REPO / "config" / "effects" / "latency_0p3.yaml")))}
 """The live diagnosis drills: demo duration (s) and extra demo arguments."""
 
+LIVE_DRILL_SPEEDUP = 5
+"""Sim seconds per wall second of the drills. The RC-override transport's wall-clock delay is
+this many times as long in sim time: at 10x its jitter spreads the logged command's lead over
+several 50 ms rows and, added to the hidden 0.3 s latency, reaches the fit's 0.4 s bound
+(`gcs/diagnose/fit.py`); at 5x the lead stays within about one row."""
+
 
 @pytest.fixture(scope="session")
 def live_drills(tmp_path_factory):
-    """The live diagnosis drills (`DRILLS`): `rover-gcs demo` on clean mocap at 10x, then
-    `rover-gcs diagnose` on the run's contract pose log. The demos run one after the other
-    (each wants the machine to itself at 10x), then both diagnoses at once, one core each (a
-    process pool per diagnosis would only compete for the same two cores).
+    """The live diagnosis drills (`DRILLS`): `rover-gcs demo` on clean mocap at
+    `LIVE_DRILL_SPEEDUP`, then `rover-gcs diagnose` on the run's contract pose log. The demos
+    run one after the other (each wants the machine to itself), then both diagnoses at once,
+    one core each (a process pool per diagnosis would only compete for the same two cores).
     Returns {name: (demo result dict, run dir, diagnosis result dict)}."""
     import json
     import subprocess
@@ -92,7 +98,7 @@ def live_drills(tmp_path_factory):
         d = tmp_path_factory.mktemp(f"drill_{name}")
         demo_json = d / "demo.json"
         r = subprocess.run(command("rover-gcs", "demo", "--duration", str(duration_s),
-                                   "--speedup", "10", "--quiet", "--disturbance", "clean",
+                                   "--speedup", str(LIVE_DRILL_SPEEDUP), "--quiet", "--disturbance", "clean",
                                    "--path", LIVE_DRILL_PATH, "--mocap-rate", "20",
                                    "--truth-hz", "20", *demo_args,
                                    "--runs", str(d / "runs"), "--json", str(demo_json)),

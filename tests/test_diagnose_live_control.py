@@ -2,8 +2,8 @@
 path; `rover-gcs diagnose` on the run's contract pose log must select nothing the run does not
 have. The pose log's command columns are the command in effect at each mocap stamp (what the GCS
 sent), so they never lag the servo the SITL applies (its truth log), they lead it by the
-transport delay. That delay is real: at 10x a few ms of wall time on a loaded machine are tens of
-ms of vehicle time, so the one effect the diagnosis may find is a latency no longer than the
+transport delay. That delay is real (a few ms of wall time are `LIVE_DRILL_SPEEDUP` times as
+long in vehicle time), so the one effect the diagnosis may find is a latency no longer than the
 transport delay measured from the truth log."""
 import numpy as np
 import pytest
@@ -14,13 +14,17 @@ pytestmark = [pytest.mark.e2e, pytest.mark.integration]
 
 
 def _best_shift(log, truth, shifts):
-    """Shift s (s) for which log.steer(t) best equals truth.steer(t + s) (ZOH lookup)."""
+    """Shift s (s) for which log.steer(t) is closest to truth.steer(t + s) (ZOH lookup, least
+    mean absolute difference), and the share of rows where the two are equal at that shift."""
     m = log.t > log.t[0] + 5.0
-    out = []
+    mae, agree = [], []
     for s in shifts:
         i = np.clip(np.searchsorted(truth.t, log.t[m] + s + 1e-9, side="right") - 1, 0, len(truth.t) - 1)
-        out.append(np.mean(np.abs(log.steer[m] - truth.steer[i]) < 0.5))
-    return shifts[int(np.argmax(out))], max(out)
+        d = np.abs(log.steer[m] - truth.steer[i])
+        mae.append(np.mean(d))
+        agree.append(np.mean(d < 0.5))
+    k = int(np.argmin(mae))
+    return shifts[k], agree[k]
 
 
 def test_live_control_selects_nothing_beyond_the_transport_delay(live_drills):

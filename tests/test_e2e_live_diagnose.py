@@ -19,7 +19,7 @@ def test_live_latency_is_diagnosed(live_drills):
     assert best["effect"] == "latency" and best["significant"], [
         (c["effect"], c["shrink_pct"]) for c in d["candidates"]]
     assert [s["effect"] for s in d["selected"]][:1] == ["latency"]
-    # hidden 0.3 s + the RC transport (a few ms of wall time, ten times that in sim time at
-    # 10x), minus what the nominal tau_delta absorbs (docs/LIVE_DIAGNOSIS.md)
+    # hidden 0.3 s + the RC transport (a few ms of wall time, `LIVE_DRILL_SPEEDUP` times that
+    # in sim time), minus what the nominal tau_delta absorbs (docs/LIVE_DIAGNOSIS.md)
     assert 0.2 < best["params"]["delay_s"] < 0.4
     assert d["final"]["shrink_pct"] > 50
