@@ -1,5 +1,7 @@
 # Two set-up commands: `make demo` and `make test`. Each bootstraps .venv from pyproject.toml
-# on first use (and again whenever pyproject.toml changes), using only python3 -m venv and pip.
+# on first use (and again whenever pyproject.toml changes), using only python3 -m venv and pip:
+# pip fetches uv from PyPI, and uv installs the project (the same requirements, several times
+# faster than pip); where uv cannot be had, pip installs it.
 PYTHON ?= python3
 VENV := .venv
 STAMP := $(VENV)/.installed
@@ -10,8 +12,10 @@ PYTEST_ARGS ?=
 
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --disable-pip-version-check -q --upgrade pip
-	$(PY) -m pip install --disable-pip-version-check -q -e '.[test]'
+	$(PY) -m pip install --disable-pip-version-check -q 'uv>=0.4,<1' \
+	  && $(PY) -m uv pip install --python $(PY) -q -e '.[test]' \
+	  || { $(PY) -m pip install --disable-pip-version-check -q --upgrade pip \
+	       && $(PY) -m pip install --disable-pip-version-check -q -e '.[test]'; }
 	# compile the model kernel once into its numba cache, so no test or process pays it
 	$(PY) -c "from rover_model.dynamics import warm_up; warm_up()"
 	@touch $(STAMP)

@@ -53,6 +53,24 @@ def pytest_collection_modifyitems(config, items):
     items.sort(key=lambda it: it.get_closest_marker("heavy") is None)
 
 
+@pytest.fixture(scope="session", autouse=True)
+def _worker_share_of_kernel_threads():
+    """An xdist worker's compiled kernels use its share of the cores (numba's thread count, as
+    `rover_common.pool` gives a pool worker): threaded grid runs in three workers on two cores
+    would wait for each other's descheduled threads. Tests of the threaded path raise it back
+    (`tests/test_kernel.py`)."""
+    workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "0") or 0)
+    if workers > 1:
+        from rover_model import dynamics
+
+        if dynamics.BACKEND == "numba":
+            import numba
+
+            numba.set_num_threads(max(1, min(numba.config.NUMBA_NUM_THREADS,
+                                             (os.cpu_count() or 1) // workers)))
+    yield
+
+
 @pytest.fixture(scope="session")
 def vehicle():
     from rover_model.vehicle import load_vehicle

@@ -153,7 +153,22 @@ def test_simulate_log_matches_reference():
                                rtol=TOL, atol=TOL)
 
 
-def test_large_batch_parallel_path_matches_serial():
+@pytest.fixture
+def all_kernel_threads():
+    """numba's full thread count for this test (an xdist worker runs on its share,
+    tests/conftest.py), so the threaded entry points really run threaded."""
+    if D.BACKEND != "numba":
+        yield
+        return
+    import numba
+
+    old = numba.get_num_threads()
+    numba.set_num_threads(numba.config.NUMBA_NUM_THREADS)
+    yield
+    numba.set_num_threads(old)
+
+
+def test_large_batch_parallel_path_matches_serial(all_kernel_threads):
     p = _profiles()[1]
     rng = np.random.default_rng(7)
     v = D.PARALLEL_MIN_VEHICLES + 3
