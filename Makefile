@@ -36,15 +36,16 @@ check: lint
 	$(PY) -m pytest -q -n 2 --timeout=120 --durations=5 -m "$(UNIT)" $(PYTEST_ARGS)
 
 # Everything: the linter, unit and loopback integration tests in parallel (three workers on two
-# cores: the loopback tests spend much of their time waiting for processes), then the live
-# diagnosis drills on their own (their diagnoses take both cores), then the other end-to-end
-# runs of the three processes two at a time (one e2e run keeps well under one core busy, most of
-# it waiting on the clock). --dist loadgroup hands out one test at a time in collection order
+# cores: the loopback tests spend much of their time waiting for processes), then the e2e runs
+# that need the machine to themselves (`alone`: the live drills, whose diagnoses take both cores,
+# and the tracking runs, which hold frame timing at 10x) one at a time, then the other end-to-end
+# runs of the three processes two at a time (one keeps well under a core busy, most of it waiting
+# on the clock). --dist loadgroup hands out one test at a time in collection order
 # (the `heavy` ones first, tests/conftest.py), so every worker stays busy to the end.
 test: lint
 	$(PY) -m pytest -q -n 3 --dist loadgroup --timeout=600 --durations=15 -m "not e2e" $(PYTEST_ARGS)
-	$(PY) -m pytest -q --timeout=600 --durations=5 -m "e2e and drill" $(PYTEST_ARGS)
-	$(PY) -m pytest -q -n 2 --dist loadgroup --timeout=600 --durations=10 -m "e2e and not drill" $(PYTEST_ARGS)
+	$(PY) -m pytest -q --timeout=600 --durations=5 -m "e2e and alone" $(PYTEST_ARGS)
+	$(PY) -m pytest -q -n 2 --dist loadgroup --timeout=600 --durations=10 -m "e2e and not alone" $(PYTEST_ARGS)
 
 bench: $(STAMP)
 	$(VENV)/bin/rover-gcs bench observers

@@ -10,7 +10,7 @@ import pytest
 
 from rover_common.pose_log import read_pose_log
 
-pytestmark = [pytest.mark.e2e, pytest.mark.integration, pytest.mark.drill]
+pytestmark = [pytest.mark.e2e, pytest.mark.integration, pytest.mark.alone]
 
 
 def _best_shift(log, truth, shifts):

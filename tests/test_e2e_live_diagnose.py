@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-pytestmark = [pytest.mark.e2e, pytest.mark.integration, pytest.mark.drill]
+pytestmark = [pytest.mark.e2e, pytest.mark.integration, pytest.mark.alone]
 
 ROOT = Path(__file__).resolve().parents[1]
 EFFECTS = ROOT / "config" / "effects" / "latency_0p3.yaml"

@@ -12,7 +12,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from gcs.live.harness import Stack, frame_stall_s  # noqa: E402
 from gcs.live.mavlink_client import RC_IGNORE, read_tlog  # noqa: E402
 
-pytestmark = [pytest.mark.e2e, pytest.mark.integration]
+pytestmark = [pytest.mark.e2e, pytest.mark.integration, pytest.mark.alone]
 
 PATH = "sine:amplitude=1,wavelength=8,length=32"
 FILTER = "ekf_aqr"
