@@ -16,7 +16,10 @@ pytestmark = [pytest.mark.e2e, pytest.mark.integration, pytest.mark.alone]
 
 PATH = "sine:amplitude=1,wavelength=8,length=32"
 FILTER = "ekf_aqr"
-SPEEDUP = float(os.environ.get("E2E_SPEEDUP", "10"))
+SPEEDUP = float(os.environ.get("E2E_SPEEDUP", "5"))
+"""Sim seconds per wall second of the tracking run: a stall of the machine is this many times as
+long in vehicle time (`MAX_STALL_S`), and at 10x a shared VM's stalls of tens of ms of wall time
+exceed it even with nothing beside the run."""
 
 
 def offline_lateral_rmse(duration_s: float, filt: str, n: int = 8) -> np.ndarray:
