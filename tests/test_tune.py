@@ -3,6 +3,7 @@ generated results table. Tiny studies (a few trials on a few short benchmark tri
 from __future__ import annotations
 
 import json
+import time
 
 import numpy as np
 import pytest
@@ -202,3 +203,29 @@ def test_run_loads_a_tuned_filter_config(tmp_path):
     fr = _FilterRunner(cfg.filter, cfg.filter_params, cfg.vehicle_profile, 0.1)
     assert fr.params.nuQ0 == 42.5 and fr.params.i == 3.0
     assert fr.params.model == "rc_kinematic"  # the closed loop's process model stays
+
+
+def test_a_trial_killed_before_its_first_heartbeat_is_failed_and_requeued(tmp_path):
+    # a worker killed between `ask` and its first beat leaves a running trial with no heartbeat;
+    # Optuna never counts it stale, so a restarted study would wait for it for ever
+    import optuna
+    from optuna.trial import TrialState
+
+    from gcs.tune import study as S
+
+    storage = S.make_storage(f"sqlite:///{tmp_path / 's.db'}")
+    storage.no_beat_grace_s = 0.2
+    st, _ = S.open_study(storage, "zombie", {"objective": "test"})
+    orphan = st.ask({"x": optuna.distributions.FloatDistribution(0.0, 1.0)})
+    alive = st.ask({"x": optuna.distributions.FloatDistribution(0.0, 1.0)})
+    storage.record_heartbeat(alive._trial_id)
+    deadline = time.monotonic() + 20
+    while storage.get_trial(orphan._trial_id).state == TrialState.RUNNING:
+        assert time.monotonic() < deadline, "the trial without a heartbeat never went stale"
+        optuna.storages.fail_stale_trials(st)
+        storage.record_heartbeat(alive._trial_id)
+        time.sleep(0.05)
+    assert storage.get_trial(orphan._trial_id).state == TrialState.FAIL
+    assert storage.get_trial(alive._trial_id).state == TrialState.RUNNING
+    waiting = st.get_trials(deepcopy=False, states=(TrialState.WAITING,))
+    assert len(waiting) == 1 and waiting[0].params == orphan.params

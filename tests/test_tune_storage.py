@@ -85,13 +85,14 @@ def test_sigkill_then_restart_resumes_the_study(tmp_path):
     assert sorted(r["trials_run_here"]) == sorted(t.number for t in done
                                                   if t.number not in
                                                   [x.number for x in killed.get("COMPLETE", [])])
-    # the trial the kill interrupted is failed and re-run with its parameters, not lost
+    # the trial the kill interrupted is failed and re-run with the parameters it had, not lost
+    # (a kill inside `ask` leaves some unsampled: the retry samples those)
     failed = [t.number for t in s.get("FAIL", [])]
     assert failed == zombies
     for z in zombies:
         zt = next(t for t in s["FAIL"] if t.number == z)
         retry = [t for t in done if t.system_attrs.get("failed_trial") == z]
-        assert len(retry) == 1 and retry[0].params == zt.params
+        assert len(retry) == 1 and zt.params.items() <= retry[0].params.items()
     assert not s.get("RUNNING") and not s.get("WAITING")
 
 

@@ -4,8 +4,10 @@ Storage is any database URL Optuna's RDB storage takes (``sqlite:///FILE`` by de
 ``postgresql://user@host/db``, ``mysql+pymysql://...``): every worker, on this machine or
 another, runs `work` against the same study. Trials are created in the database (their number
 is unique there), each running trial writes a heartbeat every `HEARTBEAT_S`, and a trial whose
-heartbeat is older than `GRACE_S` (its worker was killed) is failed and re-queued with the same
-parameters; so killing a worker loses no trial, and restarting the command continues the study.
+heartbeat is older than `GRACE_S` (its worker was killed), or that never wrote one and started
+more than `NO_BEAT_GRACE_S` ago (its worker was killed between creating it and its first beat), is
+failed and re-queued with the parameters it has; so killing a worker loses no trial, and
+restarting the command continues the study.
 A study ends when `n_trials` trials are complete; workers only start a trial while
 complete + running < n_trials, so the count can exceed it only when two workers start their
 last trials in the same instant.
@@ -26,6 +28,7 @@ import sys
 import threading
 import time
 import warnings
+from datetime import datetime, timedelta
 from pathlib import Path
 from typing import Any, Callable, Optional
 
@@ -48,6 +51,11 @@ def _quiet():
 
 HEARTBEAT_S = 2
 GRACE_S = 8
+NO_BEAT_GRACE_S = 30
+"""A running trial with no heartbeat at all is stale once it started this long ago (s). Optuna
+skips such trials (a worker killed between `ask` and its first beat leaves one that waits for
+ever, and a restarted study waits with it); the margin is wide because the start stamp is the
+creating worker's clock, not the database's (tests/test_tune_storage.py guards it)."""
 N_STARTUP = 10
 """Random trials before TPE models the history (Optuna's default)."""
 
@@ -55,6 +63,35 @@ N_STARTUP = 10
 def redact(url: str) -> str:
     """The URL with its password replaced (for logs and JSON)."""
     return re.sub(r"(://[^:/@]+:)[^@]*@", r"\1***@", url)
+
+
+class _Storage(optuna.storages.RDBStorage):
+    """Optuna's RDB storage whose stale trials include the running ones that never wrote a
+    heartbeat and started more than `no_beat_grace_s` ago (`NO_BEAT_GRACE_S`)."""
+
+    no_beat_grace_s: float = NO_BEAT_GRACE_S
+
+    def _get_stale_trial_ids(self, study_id: int) -> list[int]:
+        from optuna.storages._rdb import models
+
+        stale = list(super()._get_stale_trial_ids(study_id))
+        running = self.get_all_trials(study_id, deepcopy=False, states=(TrialState.RUNNING,))
+        if not running:
+            return stale
+        ids = [t._trial_id for t in running]
+        session = self.scoped_session()
+        try:
+            beating = {tid for (tid,) in session.query(models.TrialHeartbeatModel.trial_id)
+                       .filter(models.TrialHeartbeatModel.trial_id.in_(ids))}
+        finally:
+            session.close()
+        # datetime_start is the creating worker's datetime.now(), as Optuna stamps it
+        cut = datetime.now() - timedelta(seconds=self.no_beat_grace_s)
+        for t in running:
+            if (t._trial_id not in beating and t._trial_id not in stale
+                    and t.datetime_start is not None and t.datetime_start < cut):
+                stale.append(t._trial_id)
+        return stale
 
 
 def make_storage(url: str) -> optuna.storages.RDBStorage:
@@ -70,7 +107,7 @@ def make_storage(url: str) -> optuna.storages.RDBStorage:
     try:
         for attempt in range(6):
             try:
-                return optuna.storages.RDBStorage(
+                return _Storage(
                     url, heartbeat_interval=HEARTBEAT_S, grace_period=GRACE_S,
                     heartbeat_stale_trial_callback=optuna.storages.RetryHeartbeatStaleTrialCallback(
                         max_retry=3), **kw)
