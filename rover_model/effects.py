@@ -26,6 +26,8 @@ EFFECT_PARAMS: dict[str, tuple[str, ...]] = {
     "tire_pacejka": ("mu_front", "mu_rear", "shape_c", "curvature_e"),
     "drivetrain": ("lag_s", "v_free_mps"),
     "pose_time_offset": ("pose_lag_s",),
+    "rolling_friction": ("force_n",),
+    "steering_drag": ("drag_n_per_rad",),
 }
 """Effect name -> its parameter names (contracts section 3)."""
 
@@ -49,6 +51,9 @@ class Effects:
     lag_s: first-order lag of the throttle command (s). v_free_mps: the driving force falls
     linearly to 0 at this ground speed (m/s).
     pose_lag_s: the pose stamped t is the vehicle's at t - pose_lag_s (s; < 0: stamped early).
+    force_n: a Coulomb-like rolling resistance force_n*tanh(vx/RESIST_SIGN_MPS) against the
+    motion (N). drag_n_per_rad: a drag drag_n_per_rad*|steer|*tanh(vx/RESIST_SIGN_MPS) against
+    the motion (N per rad of steering angle; scrub of the steered wheels).
     """
 
     delay_s: float = field_range(0.0, 2.0, default=0.0)
@@ -70,6 +75,8 @@ class Effects:
     lag_s: float = field_range(0.0, 2.0, default=0.0)
     v_free_mps: float = field_range(0.0, 100.0, default=0.0)
     pose_lag_s: float = field_range(-1.0, 1.0, default=0.0)
+    force_n: float = field_range(0.0, 1e4, default=0.0)
+    drag_n_per_rad: float = field_range(0.0, 1e4, default=0.0)
 
     def __post_init__(self) -> None:
         # the magic formula needs its shape factor; shape factors alone would be silently off
