@@ -65,8 +65,8 @@ NP = 19
 # packed effect columns (the integrator's; `delay_s`, `marker_offset` and `pose_time_offset`
 # are the callers'; `lag_s` is the grid's)
 (E_RATE, E_DMAX, E_OFF, E_DB, E_SAG, E_FMAX, E_LEFT, E_RIGHT, E_TRIM, E_MUF, E_MUR, E_C, E_E,
- E_LAG, E_VFREE, E_ROLL, E_STDRAG) = range(17)
-NE = 17
+ E_LAG, E_VFREE, E_ROLL) = range(16)
+NE = 16
 G_MPS2 = 9.81
 RESIST_SIGN_MPS = 0.1  # `dynamics_ref.RESIST_SIGN_MPS`
 
@@ -176,8 +176,8 @@ def _deriv(psi, vx, vy, r, w, steer, cd, sd, p, e):
     vfree = e[E_VFREE]
     if vfree > 0 and f_xr * vx > 0:
         f_xr = f_xr * max(1.0 - avx / vfree, 0.0)
-    if e[E_ROLL] > 0 or e[E_STDRAG] > 0:
-        f_xr = f_xr - (e[E_ROLL] + e[E_STDRAG] * abs(steer)) * math.tanh(vx / RESIST_SIGN_MPS)
+    if e[E_ROLL] > 0:
+        f_xr = f_xr - e[E_ROLL] * math.tanh(vx / RESIST_SIGN_MPS)
     f_yf_cd = f_yf * cd
     dvy_dyn = (f_yf_cd + f_yr) / m - r * vx
     dr_dyn = (lf * f_yf_cd - lr * f_yr) / iz

@@ -50,8 +50,8 @@ _STIFF_GAIN = 1.0
 
 
 RESIST_SIGN_MPS = 0.1
-"""Speed scale (m/s) of the smoothed sign tanh(vx / RESIST_SIGN_MPS) of `rolling_friction` and
-`steering_drag`: the force is within 4 % of its full value above 0.2 m/s, and its stiffness at
+"""Speed scale (m/s) of the smoothed sign tanh(vx / RESIST_SIGN_MPS) of `rolling_friction`: the
+force is within 4 % of its full value above 0.2 m/s, and its stiffness at
 standstill, F / (m RESIST_SIGN_MPS), keeps RK4 stable at the longest substep (`H_MAX_S`) for a
 resistance up to m * g (H_MAX_S * g / RESIST_SIGN_MPS = 1.96 < 2.78) without a term in the
 substep rule."""
@@ -173,10 +173,9 @@ def _derivatives(psi, vx, vy, r, w, steer, params: VehicleParams, effects: Effec
         # the driving force (along the motion) falls off with speed; braking is not scaled
         fall = xp.maximum(1.0 - avx / effects.v_free_mps, 0.0)
         f_xr = xp.where(f_xr * vx > 0, f_xr * fall, f_xr)
-    if effects.force_n > 0 or effects.drag_n_per_rad > 0:
-        # rolling friction and steering drag, against the motion (smoothed sign)
-        f_xr = f_xr - (effects.force_n + effects.drag_n_per_rad * xp.abs(steer)) \
-            * xp.tanh(vx / RESIST_SIGN_MPS)
+    if effects.force_n > 0:
+        # rolling friction, against the motion (smoothed sign)
+        f_xr = f_xr - effects.force_n * xp.tanh(vx / RESIST_SIGN_MPS)
 
     cd, sd = (xp.cos(steer), xp.sin(steer)) if steer_trig is None else steer_trig
     f_yf_cd = f_yf * cd

@@ -27,7 +27,6 @@ EFFECT_PARAMS: dict[str, tuple[str, ...]] = {
     "drivetrain": ("lag_s", "v_free_mps"),
     "pose_time_offset": ("pose_lag_s",),
     "rolling_friction": ("force_n",),
-    "steering_drag": ("drag_n_per_rad",),
 }
 """Effect name -> its parameter names (contracts section 3)."""
 
@@ -52,8 +51,7 @@ class Effects:
     linearly to 0 at this ground speed (m/s).
     pose_lag_s: the pose stamped t is the vehicle's at t - pose_lag_s (s; < 0: stamped early).
     force_n: a Coulomb-like rolling resistance force_n*tanh(vx/RESIST_SIGN_MPS) against the
-    motion (N). drag_n_per_rad: a drag drag_n_per_rad*|steer|*tanh(vx/RESIST_SIGN_MPS) against
-    the motion (N per rad of steering angle; scrub of the steered wheels).
+    motion (N; `dynamics_ref.RESIST_SIGN_MPS`).
     """
 
     delay_s: float = field_range(0.0, 2.0, default=0.0)
@@ -76,7 +74,6 @@ class Effects:
     v_free_mps: float = field_range(0.0, 100.0, default=0.0)
     pose_lag_s: float = field_range(-1.0, 1.0, default=0.0)
     force_n: float = field_range(0.0, 1e4, default=0.0)
-    drag_n_per_rad: float = field_range(0.0, 1e4, default=0.0)
 
     def __post_init__(self) -> None:
         # the magic formula needs its shape factor; shape factors alone would be silently off

@@ -59,7 +59,7 @@ def _values(effects):
     for k, ki in inv.items():
         if getattr(effects, k):
             v[ki] = 1 / getattr(effects, k)
-    for k in ("trim_offset_rad", "lag_s", "pose_lag_s", "force_n", "drag_n_per_rad"):
+    for k in ("trim_offset_rad", "lag_s", "pose_lag_s", "force_n"):
         if getattr(effects, k):
             v[k] = getattr(effects, k)
     return {k: np.array([x]) for k, x in v.items()}
@@ -72,7 +72,7 @@ def _values(effects):
     {"delta_left_max_rad": 0.15, "delta_right_max_rad": 0.25, "trim_offset_rad": -0.02},
     {"mu_front": 0.015, "mu_rear": 0.008, "shape_c": model.PACEJKA_SHAPE_C},
     {"lag_s": 0.15}, {"v_free_mps": 0.5}, {"lag_s": 0.1, "delay_s": 0.1},
-    {"pose_lag_s": -0.1}, {"force_n": 3.0}, {"drag_n_per_rad": 8.0},
+    {"pose_lag_s": -0.1}, {"force_n": 3.0},
 ])
 def test_windows_match_core_integrator(kw):
     eff = NO_EFFECTS.replace(**kw)

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from rover_model import dynamics as D
+from rover_model import dynamics_ref as R
 from rover_model.effects import Effects
 from rover_model.rc_maps import fit_rc_maps, steady_speed, throttle_for_speed
 from rover_model.vehicle import IPSI, IR, IVX, IVY, IW, ID, load_vehicle
@@ -316,34 +317,27 @@ def test_drivetrain_lag_and_free_speed(vehicle):
     assert brake[0] == brake[1] < 0
 
 
-def test_rolling_friction_and_steering_drag_resist_the_motion(vehicle):
+def test_rolling_friction_resists_the_motion(vehicle):
+    from rover_model import _kernel as K
+
+    assert K.RESIST_SIGN_MPS == R.RESIST_SIGN_MPS
     # off (0) is the nominal model exactly
-    for eff in (Effects(force_n=0.0), Effects(drag_n_per_rad=0.0)):
-        assert D._derivatives(0.1, 0.8, 0.02, 0.3, 30.0, 0.2, vehicle, eff, np) == \
-            D._derivatives(0.1, 0.8, 0.02, 0.3, 30.0, 0.2, vehicle, Effects(), np)
-    # against the motion, forwards and in reverse, full above a few RESIST_SIGN_MPS
+    assert D._derivatives(0.1, 0.8, 0.02, 0.3, 30.0, 0.2, vehicle, Effects(force_n=0.0), np) == \
+        D._derivatives(0.1, 0.8, 0.02, 0.3, 30.0, 0.2, vehicle, Effects(), np)
+    # against the motion, forwards and in reverse, full a few RESIST_SIGN_MPS away from rest
     for vx in (1.0, -1.0):
         w = vx / vehicle.r_wheel
         nom = D._derivatives(0.0, vx, 0.0, 0.0, w, 0.3, vehicle, Effects(), np)[3]
         roll = D._derivatives(0.0, vx, 0.0, 0.0, w, 0.3, vehicle, Effects(force_n=2.0), np)[3]
-        drag = D._derivatives(0.0, vx, 0.0, 0.0, w, 0.3, vehicle, Effects(drag_n_per_rad=5.0), np)[3]
         assert (roll - nom) * vehicle.m == pytest.approx(-2.0 * np.sign(vx), rel=1e-6)
-        assert (drag - nom) * vehicle.m == pytest.approx(-5.0 * 0.3 * np.sign(vx), rel=1e-6)
-    # the steering drag is even in the steering angle, and none at zero steering or standstill
-    d = [D._derivatives(0.0, 1.0, 0.0, 0.0, 1.0 / vehicle.r_wheel, s, vehicle,
-                        Effects(drag_n_per_rad=5.0), np)[3]
-         - D._derivatives(0.0, 1.0, 0.0, 0.0, 1.0 / vehicle.r_wheel, s, vehicle, Effects(), np)[3]
-         for s in (0.25, -0.25, 0.0)]
-    assert d[0] == pytest.approx(d[1], rel=1e-9) and d[0] < 0 and d[2] == 0.0
+    # none at standstill (a smoothed sign, no chatter)
     rest = D._derivatives(0.0, 0.0, 0.0, 0.0, 0.0, 0.3, vehicle, Effects(force_n=2.0), np)[3]
     assert rest == D._derivatives(0.0, 0.0, 0.0, 0.0, 0.0, 0.3, vehicle, Effects(), np)[3]
-    # a run: the resistances lower the speed a throttle holds, and the car still coasts to rest
+    # a run: the friction lowers the speed a throttle holds, and the car coasts to rest
     u = np.array([1500.0, 1700.0])
     fast = run(vehicle, u, 8.0)
     slow = run(vehicle, u, 8.0, effects=Effects(force_n=3.0))
-    turn = run(vehicle, np.array([1800.0, 1700.0]), 8.0)
-    scrub = run(vehicle, np.array([1800.0, 1700.0]), 8.0, effects=Effects(drag_n_per_rad=10.0))
-    assert slow[-1, IVX] < fast[-1, IVX] - 0.01 and scrub[-1, IVX] < turn[-1, IVX] - 0.01
+    assert slow[-1, IVX] < fast[-1, IVX] - 0.01
     coast = run(vehicle, np.array([1500.0, 1500.0]), 6.0, effects=Effects(force_n=3.0),
                 x0=slow[-1])
     assert abs(coast[-1, IVX]) < 0.05 and np.all(np.isfinite(coast))
@@ -364,7 +358,7 @@ def test_pose_time_offset_shifts_the_pose_time_axis_only(vehicle):
 
 
 NEW_EFFECTS = ("steering_asymmetric", "tire_pacejka", "drivetrain", "pose_time_offset",
-               "rolling_friction", "steering_drag")
+               "rolling_friction")
 
 
 def test_new_effects_off_at_zero_equal_nominal(vehicle):
@@ -394,7 +388,7 @@ def test_new_effects_validate_their_ranges(tmp_path):
                       ("drivetrain: {v_free: 2.0}", "drivetrain.v_free"),
                       ("pose_time_offset: {pose_lag_s: 1.5}", "pose_lag_s"),
                       ("rolling_friction: {force_n: -1.0}", "force_n"),
-                      ("steering_drag: {drag_n: 2.0}", "steering_drag.drag_n")):
+                      ("rolling_friction: {force: 2.0}", "rolling_friction.force")):
         f.write_text("effects:\n  " + body + "\n")
         with pytest.raises(ConfigError, match=key):
             load_effects(f)

@@ -164,7 +164,6 @@ PROFILE_GRID: dict[str, list[dict[str, float]]] = {
                             for a, b in ((3.0, 3.0), (2.5, 5.0), (5.0, 2.5), (4.0, 7.0), (7.0, 4.0))],
     "tire_pacejka": [],        # filled per profile (mass, axle loads)
     "rolling_friction": [],    # filled per profile (weight)
-    "steering_drag": [],       # filled per profile (weight)
     "drivetrain": [{"lag_s": lag, "inv_vfree": iv} for lag, iv in
                    ((0.05, 0.0), (0.15, 0.0), (0.0, 0.8), (0.1, 1.5))],
     "pose_time_offset": [{"pose_lag_s": v} for v in (-0.03, -0.07, -0.12)],
@@ -225,8 +224,6 @@ def _profile_grid(effect: str, base: VehicleParams) -> list[dict[str, float]]:
                  "inv_mu_rear": w * base.l_f / (f * base.C_alpha)} for f in (0.03, 0.06, 0.12)]
     if effect == "rolling_friction":
         return [{"force_n": f * base.m * G_MPS2} for f in (0.02, 0.05, 0.1, 0.2)]
-    if effect == "steering_drag":
-        return [{"drag_n_per_rad": f * base.m * G_MPS2} for f in (0.1, 0.3, 0.6)]
     return PROFILE_GRID[effect]
 
 
@@ -1511,9 +1508,6 @@ def _material(effect: str, p: dict, base: VehicleParams) -> bool:
     if effect == "rolling_friction":
         # a rolling resistance coefficient of 0.005 is the low end of tyres on a hard floor
         return p["force_n"] >= 0.005 * base.m * G_MPS2
-    if effect == "steering_drag":
-        # 0.5 % of the weight at a quarter radian of steering
-        return p["drag_n_per_rad"] >= 0.02 * base.m * G_MPS2
     return True
 
 
@@ -1536,8 +1530,7 @@ def _fmt_params(p: dict) -> str:
     units = {"delay_s": "s", "rate_rad_s": "rad/s", "delta_max_rad": "rad", "offset_rad": "rad",
              "deadband_us": "", "rate_per_s": "1/s", "force_max_n": "N", "forward_m": "m", "left_m": "m",
              "delta_left_max_rad": "rad", "delta_right_max_rad": "rad", "trim_offset_rad": "rad",
-             "lag_s": "s", "v_free_mps": "m/s", "pose_lag_s": "s", "force_n": "N",
-             "drag_n_per_rad": "N/rad"}
+             "lag_s": "s", "v_free_mps": "m/s", "pose_lag_s": "s", "force_n": "N"}
     return ", ".join(f"{k}={v:.4g}{(' ' + units.get(k, '')) if units.get(k) else ''}" for k, v in p.items())
 
 

@@ -16,6 +16,11 @@ values:
     unit: normalized throttle
     param: throttle_deadband.deadband_us
     note: the catalogue's dead band, in the log's normalized units for DART
+  - name: rolling friction
+    value: 1.27
+    unit: N
+    param: rolling_friction.force_n
+    note: "the authors' a_f (their friction a_f tanh(b_f vx) + c_f vx + d_f vx^2, b_f = 7.67 s/m); the catalogue's Coulomb-like force_n tanh(vx / 0.1 m/s); their linear and quadratic terms go to our nominal drag"
   - name: throttle first-order lag
     value: 0.084
     unit: s

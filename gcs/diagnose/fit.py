@@ -93,10 +93,9 @@ def effect_specs(params: VehicleParams, names) -> list[ParamSpec]:
         "inv_vfree": ParamSpec("inv_vfree", "lin", 1.0, 0.0, 10.0, 0.03),
         # early stamps only: a late pose stream is a latency on a log (the diagnosis names it so)
         "pose_lag_s": ParamSpec("pose_lag_s", "lin", 0.05, -4.0, 0.0, 0.02),
-        # resistances scale with the weight: rolling friction up to 0.5 m g, steering drag up to
-        # m g per rad (together within the stability bound of `dynamics_ref.RESIST_SIGN_MPS`)
+        # rolling friction scales with the weight: up to 0.5 m g (within the stability bound of
+        # `dynamics_ref.RESIST_SIGN_MPS`)
         "force_n": ParamSpec("force_n", "lin", 0.1 * params.m * G_MPS2, 0.0, 5.0, 0.03),
-        "drag_n_per_rad": ParamSpec("drag_n_per_rad", "lin", 0.2 * params.m * G_MPS2, 0.0, 5.0, 0.03),
     }
     return [table[n] for n in names]
 
@@ -336,5 +335,4 @@ def cost_of(base: VehicleParams, values_list: list[dict[str, float]], wins: list
 
 _EFFECT_NAMES = {"delay_s", "inv_rate", "inv_dmax", "offset_rad", "deadband", "sag_per_s",
                  "inv_fmax", "forward_m", "left_m", "inv_left", "inv_right", "trim_offset_rad",
-                 "inv_mu_front", "inv_mu_rear", "lag_s", "inv_vfree", "pose_lag_s", "force_n",
-                 "drag_n_per_rad"}
+                 "inv_mu_front", "inv_mu_rear", "lag_s", "inv_vfree", "pose_lag_s", "force_n"}

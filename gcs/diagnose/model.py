@@ -5,8 +5,7 @@ vectorised simulation: the nominal parameters are (B,) arrays, the effect parame
 the internal names of `EFFECT_INTERNAL` (inverses where the contract's 'off' value is 0 =
 infinity) and map to `gcs.ident.predict.EffectSet`. The names in `STRUCTURAL` (latency, pose
 time offset, steering rate limit, tyre saturation, Pacejka peaks, drivetrain fall-off, rolling
-friction, steering drag) are scalars of one predictor call, so parameter sets are grouped by
-them.
+friction) are scalars of one predictor call, so parameter sets are grouped by them.
 
 Each window starts from the data-derived body state (`data.GridLog.est`, moved from the
 measured point to the CoG for a marker-offset candidate) and the actuator states of the
@@ -41,11 +40,10 @@ EFFECT_INTERNAL: dict[str, tuple[str, ...]] = {
     "drivetrain": ("lag_s", "inv_vfree"),
     "pose_time_offset": ("pose_lag_s",),
     "rolling_friction": ("force_n",),
-    "steering_drag": ("drag_n_per_rad",),
 }
 """Effect -> its internal parameters (inverses where the contract's 'off' value is 0 = infinity)."""
 STRUCTURAL = ("delay_s", "inv_rate", "inv_fmax", "inv_mu_front", "inv_mu_rear", "inv_vfree",
-              "pose_lag_s", "force_n", "drag_n_per_rad")
+              "pose_lag_s", "force_n")
 PACEJKA_SHAPE_C = 1.5
 """The magic formula's shape factor the diagnosis fits the peak coefficients with (curvature
 0): one log rarely tells the shape from the peak, and a fixed shape keeps the fit to two
@@ -86,8 +84,6 @@ def to_contract(effect: str, vals: Mapping[str, float]) -> dict[str, float]:
         return {"pose_lag_s": float(vals["pose_lag_s"])}
     if effect == "rolling_friction":
         return {"force_n": float(vals["force_n"])}
-    if effect == "steering_drag":
-        return {"drag_n_per_rad": float(vals["drag_n_per_rad"])}
     raise KeyError(effect)
 
 
@@ -124,7 +120,7 @@ def _effect_set(v: Mapping[str, np.ndarray], s_: Mapping[str, float], b: int) ->
         rate_rad_s=float(_inv(s_["inv_rate"])), force_max_n=float(_inv(s_["inv_fmax"])),
         mu_front=mf, mu_rear=mr, shape_c=PACEJKA_SHAPE_C if (mf or mr) else 0.0,
         v_free_mps=float(_inv(s_["inv_vfree"])),
-        force_n=s_["force_n"], drag_n_per_rad=s_["drag_n_per_rad"],
+        force_n=s_["force_n"],
         delta_max_rad=_inv(v["inv_dmax"]) if "inv_dmax" in v else 0.0,
         offset_rad=v.get("offset_rad", 0.0), deadband_us=v.get("deadband", 0.0),
         rate_per_s=v.get("sag_per_s", 0.0), lag_s=v.get("lag_s", 0.0),

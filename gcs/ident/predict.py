@@ -5,8 +5,8 @@
 
 - parameters: a `VehicleParams` whose fields may be (B, 1) arrays (the dynamics broadcast
   them), and `EffectSet`: the structural effects (latency, pose time offset, steering rate
-  limit, tyre saturation, Pacejka tyres, drivetrain fall-off, rolling friction, steering
-  drag) as scalars of the call, the
+  limit, tyre saturation, Pacejka tyres, drivetrain fall-off, rolling friction) as scalars
+  of the call, the
   input-side effects (steering nonlinearity, asymmetry and offset, throttle lag, dead band,
   battery sag) and the marker offset as scalars or (B, 1) arrays;
 - effects applied one way (`applied_commands`): the latency plus the pose time offset (a pose
@@ -50,7 +50,7 @@ dip below the data's)."""
 _MAPPED = ("delay_s", "rate_rad_s", "force_max_n", "delta_max_rad", "offset_rad", "deadband_us",
            "rate_per_s", "forward_m", "left_m", "delta_left_max_rad", "delta_right_max_rad",
            "trim_offset_rad", "mu_front", "mu_rear", "shape_c", "curvature_e", "lag_s",
-           "v_free_mps", "pose_lag_s", "force_n", "drag_n_per_rad")
+           "v_free_mps", "pose_lag_s", "force_n")
 
 
 @dataclass(frozen=True)
@@ -58,7 +58,7 @@ class EffectSet:
     """Effect parameters of one predictor call (contracts section 3 names and units).
 
     delay_s, rate_rad_s, force_max_n, mu_front, mu_rear, shape_c, curvature_e, v_free_mps,
-    pose_lag_s, force_n, drag_n_per_rad: scalars (0 = off); delta_max_rad, offset_rad, deadband_us, rate_per_s,
+    pose_lag_s, force_n: scalars (0 = off); delta_max_rad, offset_rad, deadband_us, rate_per_s,
     forward_m, left_m, delta_left_max_rad, delta_right_max_rad, trim_offset_rad, lag_s:
     scalars or (B, 1) arrays (0 = off)."""
 
@@ -82,7 +82,6 @@ class EffectSet:
     v_free_mps: float = 0.0
     pose_lag_s: float = 0.0
     force_n: float = 0.0
-    drag_n_per_rad: float = 0.0
 
     @classmethod
     def of(cls, e: Effects) -> "EffectSet":
@@ -102,13 +101,12 @@ class EffectSet:
     def structural(self, delay_s: float) -> Effects:
         """The `Effects` the integrator applies itself (`delay_s`: the fractional rest): the
         steering rate limit and the body's (tyre saturation, Pacejka tyres, drivetrain
-        fall-off, rolling friction, steering drag); the input-side effects are in the commands
-        already."""
+        fall-off, rolling friction); the input-side effects are in the commands already."""
         return Effects(delay_s=delay_s, rate_rad_s=float(self.rate_rad_s),
                        force_max_n=float(self.force_max_n), mu_front=float(self.mu_front),
                        mu_rear=float(self.mu_rear), shape_c=float(self.shape_c),
                        curvature_e=float(self.curvature_e), v_free_mps=float(self.v_free_mps),
-                       force_n=float(self.force_n), drag_n_per_rad=float(self.drag_n_per_rad))
+                       force_n=float(self.force_n))
 
     @property
     def has_marker(self) -> bool:
