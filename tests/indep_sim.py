@@ -40,7 +40,8 @@ argument and the right one otherwise, before the symmetric tanh and the offset);
 before the force cap); drivetrain (the throttle command through a first-order lag, integrated
 here as a ninth ODE state starting at the trim, ahead of the dead band; the driving force times
 ``max(1 - |vx|/v_free, 0)`` when it acts along vx); pose_time_offset (the pose stamped t is the
-state at t - pose_lag_s, the start state before 0).  ``--catalogue full`` adds their single
+state at t - pose_lag_s, the start state before 0); rolling_friction (``force_n*tanh(vx/0.1)``
+against the motion on the longitudinal force).  ``--catalogue full`` adds their single
 cases to a set.
 
 CLI: ``python tests/indep_sim.py --out DIR --seed S [--duration 90] [--catalogue full]`` writes a
@@ -80,6 +81,7 @@ EFFECT_PARAMS = {
     "tire_pacejka": ("mu_front", "mu_rear", "shape_c", "curvature_e"),
     "drivetrain": ("lag_s", "v_free_mps"),
     "pose_time_offset": ("pose_lag_s",),
+    "rolling_friction": ("force_n",),
 }
 BASE_EFFECTS = ("latency", "steering_rate_limit", "steering_nonlinearity", "steering_offset",
                 "throttle_deadband", "battery_sag", "tire_saturation", "marker_offset")
@@ -143,6 +145,7 @@ def _make_deriv(p: dict, effects: dict | None):
     mf_e = effect_value(effects, "tire_pacejka", "curvature_e")
     lag = effect_value(effects, "drivetrain", "lag_s")
     v_free = effect_value(effects, "drivetrain", "v_free_mps")
+    f_roll = effect_value(effects, "rolling_friction", "force_n")
     # magic-formula peaks on the static axle loads (front axle carries m g l_r / L)
     peak_f = mu_f * m * GRAVITY * lr / L
     peak_r = mu_r * m * GRAVITY * lf / L
@@ -190,6 +193,8 @@ def _make_deriv(p: dict, effects: dict | None):
         Fx = Cs * sig
         if v_free > 0.0 and Fx * vx > 0.0:
             Fx *= max(1.0 - abs(vx) / v_free, 0.0)
+        if f_roll > 0.0:
+            Fx -= f_roll * tanh(vx / 0.1)
         # lateral tyre forces (eq. 2.2/2.4), blended off below V_HI
         w = (vx - V_LO) / dv
         if w > 1.0:
@@ -511,6 +516,7 @@ RANGES = {
                      "shape_c": (1.2, 1.6, False), "curvature_e": (-0.5, 0.5, False)},
     "drivetrain": {"lag_s": (0.08, 0.25, False), "v_free_mps": (0.6, 1.2, False)},
     "pose_time_offset": {"pose_lag_s": (-0.1, -0.03, False)},  # early: late ones are latency
+    "rolling_friction": {"force_n": (1.0, 3.0, False)},
 }
 
 

@@ -52,6 +52,7 @@ REAL_CAR = {
     "tire_pacejka": {"mu_front": 0.015, "mu_rear": 0.009, "shape_c": 1.4, "curvature_e": -0.3},
     "drivetrain": {"lag_s": 0.2, "v_free_mps": 0.7},
     "pose_time_offset": {"pose_lag_s": -0.06},
+    "rolling_friction": {"force_n": 2.0},
 }
 
 

@@ -382,9 +382,10 @@ def test_applied_commands_give_the_effects_targets():
     np.testing.assert_array_equal(ua[0, 8], u[10])
     assert rest == pytest.approx(0.02)
     # the body effects go to the integrator, the throttle lag stays in the commands
-    e = Effects(mu_front=0.5, mu_rear=0.4, shape_c=1.5, v_free_mps=2.0, lag_s=0.1)
+    e = Effects(mu_front=0.5, mu_rear=0.4, shape_c=1.5, v_free_mps=2.0, lag_s=0.1, force_n=1.2)
     st = EffectSet.of(e).structural(0.0)
-    assert (st.mu_front, st.mu_rear, st.shape_c, st.v_free_mps, st.lag_s) == (0.5, 0.4, 1.5, 2.0, 0.0)
+    assert (st.mu_front, st.mu_rear, st.shape_c, st.v_free_mps, st.lag_s, st.force_n) == \
+        (0.5, 0.4, 1.5, 2.0, 0.0, 1.2)
 
 
 @pytest.mark.parametrize("rate", [0.0, 0.8])
