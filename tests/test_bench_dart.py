@@ -98,7 +98,7 @@ def test_cli_smoke_on_the_first_seconds_of_two_logs(shared_dir, tmp_path):
         (d / p.name).symlink_to(p)
     out = tmp_path / "dart.json"
     r = subprocess.run(command("rover-gcs", "bench", "dart", "--logs", str(d), "--pairs", "rotation",
-                               "--max-s", "12", "--no-sysid", "--jobs", "1", "--quiet", "--json", str(out)),
+                               "--max-s", "12", "--no-sysid", "--no-within", "--jobs", "1", "--quiet", "--json", str(out)),
                        capture_output=True, text=True, timeout=300)
     assert r.returncode in (0, 1), r.stderr        # 1: a target missed on 12 s of data
     res = json.loads(out.read_text())
@@ -109,3 +109,16 @@ def test_cli_smoke_on_the_first_seconds_of_two_logs(shared_dir, tmp_path):
     texts = [f["text"] for f in res["findings"]]
     assert "diagnose <= 120 s per log" in texts
     assert "held-out shrink >= 50 %" in r.stdout and "throttle dead band" in r.stdout
+
+
+def test_within_summary_is_a_median_line_not_a_target():
+    w = [{"ident": "a", "shrink_pct": 70.0, "before_rmse_xy": 0.5, "after_rmse_xy": 0.15,
+          "selected": [{"effect": "throttle_deadband"}]},
+         {"ident": "b", "shrink_pct": 0.0, "before_rmse_xy": 0.6, "after_rmse_xy": 0.6, "selected": []},
+         {"ident": "c", "shrink_pct": 40.0, "before_rmse_xy": 0.03, "after_rmse_xy": 0.02,
+          "selected": [{"effect": "tire_saturation"}, {"effect": "marker_offset"}]}]
+    s = B.within_summary(w)
+    assert s["median_shrink_pct"] == 40.0 and "holds" not in s
+    assert "a 70 % (50.0 -> 15.0 cm: throttle_deadband)" in s["detail"]
+    assert "b 0 % (60.0 -> 60.0 cm: nothing)" in s["detail"]
+    assert "tire_saturation + marker_offset" in s["detail"]

@@ -4,7 +4,9 @@ For every ordered pair of the logs in `shared/data/real/dart/` (`--logs DIR`) it
 one and validates on the other, the way `rover-gcs diagnose A --validate B` does, and records
 the selected effects with their parameters and standard errors, the held-out 2-s-ahead error
 before and after them and its shrink, the "unexplained" verdict, the share of the held-out
-windows and of their error outside the identification log's regimes, wall and CPU time. It then
+windows and of their error outside the identification log's regimes, wall and CPU time. Beside the
+pairs (and apart from the target lines) it diagnoses each log on its own held-out blocks, the way
+`rover-gcs diagnose A` does: the same day and the same regimes on both sides. It then
 times `rover-gcs import dart` + `rover-gcs sysid --vehicle dart_jetracer` on each log. It prints
 our parameters beside the DART authors' (`dart_authors.yaml`) and the target lines: held-out
 shrink >= 50 %, >= 3 documented effects within 30 % of the authors' values, diagnose <= 120 s
@@ -22,6 +24,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Optional
 
 from rover_common.cli import finite_float
 
@@ -42,6 +45,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-s", type=finite_float(1.0, 1e5), default=None,
                    help="use only the first this many seconds of each log (default: whole logs)")
     p.add_argument("--no-sysid", action="store_true", help="skip the sysid timing")
+    p.add_argument("--no-within", action="store_true",
+                   help="skip the within-log diagnoses (each log on its own held-out blocks)")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     add_jobs_argument(p)
 
@@ -96,6 +101,18 @@ def compare(authors: list[dict], pairs: list[dict], within: float = TARGETS["wit
                      "rel_error": rel, "fitted_alone_median": statistics.median(alone) if alone else None, "within": bool(par and often and rel is not None and rel <= within),
                      "note": a.get("note", "")})
     return rows
+
+
+def within_summary(within: list[dict]) -> dict:
+    """The within-log diagnoses in one line: {"text", "detail", "median_shrink_pct"} (not a
+    target: the issue's targets are on held-out logs of other days)."""
+    sh = [w["shrink_pct"] for w in within if w.get("shrink_pct") is not None]
+    med = statistics.median(sh) if sh else float("nan")
+    per = ", ".join(f"{w['ident']} {w['shrink_pct']:.0f} % ({w['before_rmse_xy'] * 100:.1f} -> "
+                    f"{w['after_rmse_xy'] * 100:.1f} cm: " + (" + ".join(s["effect"] for s in w["selected"]) or "nothing") + ")"
+                    for w in within if w.get("shrink_pct") is not None)
+    return {"text": "within-log held-out shrink (each log's own held-out blocks; not a target)",
+            "detail": f"median {med:.0f} % (per log: {per or 'none'})", "median_shrink_pct": med}
 
 
 def verdicts(pairs: list[dict], comparison: list[dict], sysid: list[dict], targets: dict = TARGETS) -> list[dict]:
@@ -180,8 +197,9 @@ def _truncate(path: Path, max_s: float | None, tmp: Path) -> Path:
     return out
 
 
-def diagnose_pair(a: Path, b: Path, jobs) -> dict:
-    """`rover-gcs diagnose A --validate B`, in-process: the same reading, profile and core calls."""
+def diagnose_pair(a: Path, b: Optional[Path], jobs) -> dict:
+    """`rover-gcs diagnose A --validate B` (b None: `rover-gcs diagnose A`, every third block of A
+    held out), in-process: the same reading, profile and core calls."""
     from rover_common.pool import process_map
 
     from . import core
@@ -189,10 +207,10 @@ def diagnose_pair(a: Path, b: Path, jobs) -> dict:
     from .data import prepare_log
 
     w0, c0 = time.perf_counter(), _cpu()
-    log, val = _read(str(a)), _read(str(b))
+    log, val = _read(str(a)), (_read(str(b)) if b is not None else None)
     base = _vehicle(None, log.units)
     effects = tuple(core.Options().effects)
-    g, gv = prepare_log(log, None), prepare_log(val, None)
+    g, gv = prepare_log(log, None), (prepare_log(val, None) if val is not None else None)
     with process_map(jobs, len(effects)) as pmap:
         res = core.diagnose(g, base, gv, core.Options(effects=effects), None, pmap)
     wall, cpu = time.perf_counter() - w0, _cpu() - c0
@@ -200,7 +218,7 @@ def diagnose_pair(a: Path, b: Path, jobs) -> dict:
     cov = res["where"]["coverage"]["any"]
     unexpl = [s for s in res["sentences"] if s.startswith("Unexplained") or "nothing left" in s.lower()
               or s.startswith("No catalogue effect")]
-    return {"ident": short_name(a), "validate": short_name(b),
+    return {"ident": short_name(a), "validate": short_name(b) if b is not None else "(own blocks)",
             "selected": [{"effect": s["effect"], "params": s["params"], "stderr": s.get("stderr", {})}
                          for s in res["selected"]],
             "candidates": [{"effect": c["effect"], "params": c["params"], "shrink_pct": c["shrink_pct"],
@@ -266,7 +284,7 @@ def run(args: argparse.Namespace) -> int:
         tmp = Path(td)
         logs = [_truncate(p, args.max_s, tmp) for p in logs]
         pairs_ab = pair_list([str(p) for p in logs], args.pairs)
-        n = len(pairs_ab) + (0 if args.no_sysid else len(logs))
+        n = len(pairs_ab) + (0 if args.no_sysid else len(logs)) + (0 if args.no_within else len(logs))
         prog = Progress(n, "dart", quiet=args.quiet)
         pairs, sysid = [], []
         failed = []
@@ -285,6 +303,19 @@ def run(args: argparse.Namespace) -> int:
                 continue
             pairs.append(r)
             prog.step(f"diagnose {r['ident']} -> {r['validate']}: shrink {r['shrink_pct']:.0f} %, {r['wall_s']:.0f} s")
+        within = []
+        if not args.no_within:
+            for p in logs:
+                w0 = time.perf_counter()
+                try:
+                    r = diagnose_pair(p, None, args.jobs)
+                except ValueError as e:
+                    failed.append({"ident": short_name(p), "validate": "(own blocks)", "error": str(e),
+                                   "where": "within-log", "wall_s": time.perf_counter() - w0})
+                    prog.step(f"diagnose {short_name(p)} on its own blocks: FAILED: {e}")
+                    continue
+                within.append(r)
+                prog.step(f"diagnose {r['ident']} on its own blocks: shrink {r['shrink_pct']:.0f} %, {r['wall_s']:.0f} s")
         if not args.no_sysid:
             for p in logs:
                 r = sysid_log(p, tmp)
@@ -307,6 +338,12 @@ def run(args: argparse.Namespace) -> int:
         print(f"{'':<22}outside the identification log's speed/steering/throttle range: "
               f"{r['outside_ident_window_share'] * 100:.0f} % of the held-out windows, "
               f"{r['outside_ident_error_share'] * 100:.0f} % of the nominal model's squared error")
+    for r in within:
+        sel = "; ".join(f"{s['effect']} " + ", ".join(f"{k}={v:.3g}" for k, v in s["params"].items())
+                        for s in r["selected"]) or "nothing"
+        print(f"{r['ident'] + ' (own blocks)':<22}{sel:<70}{r['before_rmse_xy'] * 100:>7.1f}cm"
+              f"{r['after_rmse_xy'] * 100:>7.1f}cm{r['shrink_pct']:>7.0f}%{r['wall_s']:>6.0f}s{r['cpu_s']:>6.0f}s")
+        print(f"{'':<22}{r['verdict']}")
     for f in failed:
         print(f"{f['ident'] + ' -> ' + f['validate']:<22}FAILED after {f['wall_s']:.0f} s: {f['error']} ({f['where']})")
     for s in sysid:
@@ -318,14 +355,22 @@ def run(args: argparse.Namespace) -> int:
     print()
     for f in findings:
         print(f"{f['text']}: {'met' if f['holds'] else 'NOT met'} ({f['detail']})")
+    ws = within_summary(within) if within else None
+    if ws:
+        print(f"{ws['text']}: {ws['detail']}")
     load = [round(x, 2) for x in os.getloadavg()]
     print(f"jobs {n_jobs(args.jobs)}, load average {', '.join(map(str, load))}")
     flat_pairs = [{k: v for k, v in r.items() if k not in ("sentences", "candidates")} for r in pairs]
     for r in flat_pairs:
         r["selected_effects"] = "; ".join(s["effect"] + " " + ", ".join(f"{k}={v:.4g}" for k, v in s["params"].items())
                                           for s in r["selected"]) or "nothing"
+    flat_within = [{k: v for k, v in r.items() if k not in ("sentences", "candidates")} for r in within]
+    for r in flat_within:
+        r["selected_effects"] = "; ".join(s["effect"] + " " + ", ".join(f"{k}={v:.4g}" for k, v in s["params"].items())
+                                          for s in r["selected"]) or "nothing"
     write_json(args, {"findings": findings,
                       "pairs": flat_pairs,
+                      "within": flat_within, "within_summary": ws,
                       "authors_vs_ours": [{k: v for k, v in c.items() if k != "ours_per_pair"} for c in comparison],
                       "candidates": [{"ident": r["ident"], "validate": r["validate"], **{k: c[k] for k in
                                       ("effect", "shrink_pct", "p_value", "significant")}}
