@@ -16,8 +16,29 @@ ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-net
 ARTIFACTS = Path(__file__).resolve().parent.parent / "test-artifacts"
 
 
+PENDING_WAIT_S = 900.0
+"""How long a browser test waits for an installer still running (`ROVER_CHROMIUM_PENDING`)."""
+
+
+def _wait_for_installer() -> None:
+    """While `.ci/run` installs Chromium beside the first tests, wait until the installer has
+    written its exit code to the file `ROVER_CHROMIUM_PENDING` names (a binary that is there
+    before the package is configured is not yet usable)."""
+    import time
+
+    marker = os.environ.get("ROVER_CHROMIUM_PENDING")
+    if not marker:
+        return
+    deadline = time.monotonic() + PENDING_WAIT_S
+    while not Path(marker).exists():
+        if time.monotonic() > deadline:
+            pytest.fail(f"the Chromium install ({marker}) did not end within {PENDING_WAIT_S:g} s")
+        time.sleep(0.5)
+
+
 def browser_or_skip():
     """(playwright context manager, launch kwargs) or pytest.skip with the reason."""
+    _wait_for_installer()
     if not Path(CHROMIUM).exists():
         pytest.skip(f"no Chromium at {CHROMIUM} (Debian package `chromium`; .ci/run installs it)")
     try:
