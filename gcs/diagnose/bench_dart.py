@@ -269,6 +269,23 @@ def _table(comparison: list[dict], pair_names: list[str]) -> str:
     return "\n".join(lines)
 
 
+def _selected_text(r: dict, fmt: str = ".3g") -> str:
+    return "; ".join(f"{s['effect']} " + ", ".join(f"{k}={v:{fmt}}" for k, v in s["params"].items())
+                     for s in r["selected"]) or "nothing"
+
+
+def _print_row(r: dict, label: str) -> None:
+    print(f"{label:<22}{_selected_text(r):<70}{r['before_rmse_xy'] * 100:>7.1f}cm"
+          f"{r['after_rmse_xy'] * 100:>7.1f}cm{r['shrink_pct']:>7.0f}%{r['wall_s']:>6.0f}s{r['cpu_s']:>6.0f}s")
+    print(f"{'':<22}{r['verdict']}")
+
+
+def _flat(rows: list[dict]) -> list[dict]:
+    """The JSON rows: without the sentences and candidates, with the selection as one string."""
+    return [{**{k: v for k, v in r.items() if k not in ("sentences", "candidates")},
+             "selected_effects": _selected_text(r, ".4g")} for r in rows]
+
+
 def run(args: argparse.Namespace) -> int:
     from rover_common.jsonout import write_json
     from rover_common.pool import n_jobs
@@ -330,20 +347,12 @@ def run(args: argparse.Namespace) -> int:
     print(f"{'identify -> validate':<22}{'selected effects (contract parameters)':<70}{'before':>9}{'after':>9}"
           f"{'shrink':>8}{'wall':>7}{'cpu':>7}")
     for r in pairs:
-        sel = "; ".join(f"{s['effect']} " + ", ".join(f"{k}={v:.3g}" for k, v in s["params"].items())
-                        for s in r["selected"]) or "nothing"
-        print(f"{r['ident'] + ' -> ' + r['validate']:<22}{sel:<70}{r['before_rmse_xy'] * 100:>7.1f}cm"
-              f"{r['after_rmse_xy'] * 100:>7.1f}cm{r['shrink_pct']:>7.0f}%{r['wall_s']:>6.0f}s{r['cpu_s']:>6.0f}s")
-        print(f"{'':<22}{r['verdict']}")
+        _print_row(r, r["ident"] + " -> " + r["validate"])
         print(f"{'':<22}outside the identification log's speed/steering/throttle range: "
               f"{r['outside_ident_window_share'] * 100:.0f} % of the held-out windows, "
               f"{r['outside_ident_error_share'] * 100:.0f} % of the nominal model's squared error")
     for r in within:
-        sel = "; ".join(f"{s['effect']} " + ", ".join(f"{k}={v:.3g}" for k, v in s["params"].items())
-                        for s in r["selected"]) or "nothing"
-        print(f"{r['ident'] + ' (own blocks)':<22}{sel:<70}{r['before_rmse_xy'] * 100:>7.1f}cm"
-              f"{r['after_rmse_xy'] * 100:>7.1f}cm{r['shrink_pct']:>7.0f}%{r['wall_s']:>6.0f}s{r['cpu_s']:>6.0f}s")
-        print(f"{'':<22}{r['verdict']}")
+        _print_row(r, r["ident"] + " (own blocks)")
     for f in failed:
         print(f"{f['ident'] + ' -> ' + f['validate']:<22}FAILED after {f['wall_s']:.0f} s: {f['error']} ({f['where']})")
     for s in sysid:
@@ -360,14 +369,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"{ws['text']}: {ws['detail']}")
     load = [round(x, 2) for x in os.getloadavg()]
     print(f"jobs {n_jobs(args.jobs)}, load average {', '.join(map(str, load))}")
-    flat_pairs = [{k: v for k, v in r.items() if k not in ("sentences", "candidates")} for r in pairs]
-    for r in flat_pairs:
-        r["selected_effects"] = "; ".join(s["effect"] + " " + ", ".join(f"{k}={v:.4g}" for k, v in s["params"].items())
-                                          for s in r["selected"]) or "nothing"
-    flat_within = [{k: v for k, v in r.items() if k not in ("sentences", "candidates")} for r in within]
-    for r in flat_within:
-        r["selected_effects"] = "; ".join(s["effect"] + " " + ", ".join(f"{k}={v:.4g}" for k, v in s["params"].items())
-                                          for s in r["selected"]) or "nothing"
+    flat_pairs, flat_within = _flat(pairs), _flat(within)
     write_json(args, {"findings": findings,
                       "pairs": flat_pairs,
                       "within": flat_within, "within_summary": ws,
