@@ -362,11 +362,20 @@ def run(args: argparse.Namespace) -> int:
     print("(ours: median over the pairs that selected the effect; sel: pairs that selected it; alone: median "
           "of the effect fitted alone as a candidate, selected or not)")
     print()
+    within_cmp = compare(authors["values"], within) if within else []
+    if within_cmp:
+        print("within-log runs (each log on its own held-out blocks):")
+        print(_table(within_cmp, [r["ident"] for r in within]))
+        print()
     for f in findings:
         print(f"{f['text']}: {'met' if f['holds'] else 'NOT met'} ({f['detail']})")
     ws = within_summary(within) if within else None
     if ws:
-        print(f"{ws['text']}: {ws['detail']}")
+        ok = [c for c in within_cmp if c["within"]]
+        ws["documented_within"] = [c["name"] for c in ok]
+        print(f"{ws['text']}: {ws['detail']}; documented effects within "
+              f"{TARGETS['within_rel'] * 100:g} % of the authors' values there: {len(ok)}"
+              + (f" ({', '.join(ws['documented_within'])})" if ok else ""))
     load = [round(x, 2) for x in os.getloadavg()]
     print(f"jobs {n_jobs(args.jobs)}, load average {', '.join(map(str, load))}")
     flat_pairs, flat_within = _flat(pairs), _flat(within)
@@ -374,6 +383,8 @@ def run(args: argparse.Namespace) -> int:
                       "pairs": flat_pairs,
                       "within": flat_within, "within_summary": ws,
                       "authors_vs_ours": [{k: v for k, v in c.items() if k != "ours_per_pair"} for c in comparison],
+                      "authors_vs_ours_within": [{k: v for k, v in c.items() if k != "ours_per_pair"}
+                                                 for c in within_cmp],
                       "candidates": [{"ident": r["ident"], "validate": r["validate"], **{k: c[k] for k in
                                       ("effect", "shrink_pct", "p_value", "significant")}}
                                      for r in pairs for c in r["candidates"]],
