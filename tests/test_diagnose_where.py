@@ -105,6 +105,24 @@ def test_an_unexplained_gap_is_said_with_where_and_the_state_it_follows():
     assert "speed (m/s)" in table and "longitudinal~throttle_rate -0.70" in table
 
 
+def test_an_effect_the_joint_refit_switched_off_is_said_as_not_selected():
+    r = _res(0.58, 0.17, 0.0001, selected=("tire_saturation", "throttle_deadband"),
+             refused=[{"effect": "drivetrain", "with": ["tire_saturation", "throttle_deadband"],
+                       "removed_xy": 0.16, "params": {"lag_s": 2.6e-12, "v_free_mps": 1.2e4},
+                       "gap_before_xy": 0.58, "gap_left_xy": 0.17, "p_value": 0.001, "reason": "off"}])
+    text = " ".join(core.sentences(r))
+    assert ("drivetrain helped on the way, but the joint refit with tire_saturation + throttle_deadband "
+            "switched it off") in text and "proxy" not in text
+
+
+def test_an_effect_switched_off_is_not_on():
+    from rover_model.vehicle import load_vehicle
+
+    base = load_vehicle("dart_jetracer")
+    assert not core._on("drivetrain", {"lag_s": 2.6e-12, "inv_vfree": 1.0 / 1.2e4}, base)
+    assert core._on("drivetrain", {"lag_s": 0.08, "inv_vfree": 0.0}, base)
+
+
 def test_nothing_left_at_the_noise_floor_and_a_half_explained_gap_is_not_unexplained():
     r = _res(0.05, 0.0032, 0.003, selected=("latency",))
     assert r["unexplained"]["nothing_left"]

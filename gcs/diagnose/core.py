@@ -1050,21 +1050,30 @@ def _second_path(ctx: _Ctx, path: Optional[_Path], c: dict, out_cands: list[dict
 
 
 def _prune_proxies(ctx: _Ctx, path: _Path) -> _Path:
-    """Drop the selected effects that `is_proxy` against the gap the selection leaves; the
-    others are refitted without them and scored, until none is left to drop (a larger gap left
-    can make another one a proxy). The dropped ones go to `ctx.refused`."""
+    """Drop the selected effects that `is_proxy` against the gap the selection leaves, and those
+    the selection's joint refit switched off (`_on` fails: their gain was the other
+    parameters'); the others are refitted without them and scored, until none is left to drop
+    (a larger gap left can make another one a proxy). The dropped ones go to `ctx.refused`
+    (`reason` "proxy" or "off")."""
     effects, vals, sc, selected = path.effects, path.values, path.score, [dict(s_) for s_ in path.selected]
     while selected:
         left = sc.gap_xy(ctx.floor)
-        drop = [s_ for s_ in selected if is_proxy(s_.get("removed_xy", 0.0), left)]
+        reason = {s_["effect"]: "off" if not _on(s_["effect"], vals, ctx.base) else "proxy"
+                  for s_ in selected if not _on(s_["effect"], vals, ctx.base)
+                  or is_proxy(s_.get("removed_xy", 0.0), left)}
+        drop = [s_ for s_ in selected if s_["effect"] in reason]
         if not drop:
             break
         for s_ in drop:
+            why = reason[s_["effect"]]
             ctx.refused.append({"effect": s_["effect"], "params": s_["params"], "removed_xy": s_.get("removed_xy", 0.0),
                                 "gap_left_xy": left, "gap_before_xy": ctx.base_sc.gap_xy(ctx.floor),
-                                "with": [e for e in effects if e != s_["effect"]], "p_value": s_.get("p_value")})
-            ctx.say(f"{s_['effect']}: removed {s_.get('removed_xy', 0.0) * 100:.2f} cm, the selection leaves "
-                    f"{left * 100:.2f} cm: a proxy (PROXY_RATIO {PROXY_RATIO:g}); dropped")
+                                "with": [e for e in effects if e != s_["effect"]], "p_value": s_.get("p_value"),
+                                "reason": why})
+            ctx.say(f"{s_['effect']}: " + (f"switched off by the joint refit ({_fmt_params(s_['params'])}); dropped"
+                                           if why == "off" else
+                                           f"removed {s_.get('removed_xy', 0.0) * 100:.2f} cm, the selection leaves "
+                                           f"{left * 100:.2f} cm: a proxy (PROXY_RATIO {PROXY_RATIO:g}); dropped"))
         gone = {s_["effect"] for s_ in drop}
         effects = tuple(e for e in effects if e not in gone)
         selected = [s_ for s_ in selected if s_["effect"] not in gone]
@@ -1293,7 +1302,10 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
                       "shrink_raw_pct": _shrink(base_sc.rmse_xy, sc.rmse_xy), "shrink_raw_ci90_pct": [lo, hi],
                       "removed_xy": removed_xy(base_sc, sc),
                       "p_value": p, "nominal": {k: fr.values[k] for k in SYSID_PARAMS}, "refined": True})
-            c["significant"] = bool(c["significant"] and p < ALPHA)
+            # the refined fit may have moved the effect to 'off' (its gain then is the nominal
+            # parameters'): it counts only while it stays on
+            c["material"] = _on(eff, fr.values, base)
+            c["significant"] = bool(c["significant"] and p < ALPHA and c["material"])
             say(f"refined {eff}: held-out {sc.rmse_xy * 100:.2f} cm, shrink {c['shrink_pct']:.1f} %")
     out_cands.sort(key=lambda c: -c["shrink_pct"])
     say("significant: " + (", ".join(c["effect"] for c in out_cands if c["significant"]) or "none"))
@@ -1582,6 +1594,10 @@ def sentences(res: dict) -> list[str]:
                    f"(was {b['rmse_xy'] * 100:.2f} cm): {f['shrink_pct']:.0f} % of the model-attributable gap is gone.")
     for r in res.get("refused", []):
         with_ = f" with {' + '.join(r['with'])}" if r["with"] else ""
+        if r.get("reason") == "off":
+            out.append(f"{r['effect']} helped on the way, but the joint refit{with_} switched it off "
+                       f"({_fmt_params(r['params'])}): not selected.")
+            continue
         out.append(f"{r['effect']} at {_fmt_params(r['params'])} would remove {r['removed_xy'] * 100:.2f} cm of the "
                    f"{r['gap_before_xy'] * 100:.2f} cm gap, and the selection{with_} would leave "
                    f"{r['gap_left_xy'] * 100:.2f} cm: too little to be its cause (a proxy for structure the catalogue "

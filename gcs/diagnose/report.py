@@ -36,6 +36,9 @@ def ranked_table(res: dict) -> str:
                  f"{f['gap_xy'] * 100:.2f} cm (shrink {f['shrink_pct']:.0f} %, raw {f['shrink_raw_pct']:.0f} %)")
     for r in res.get("refused", []):
         with_ = f" with {'+'.join(r['with'])}" if r["with"] else ""
+        if r.get("reason") == "off":
+            lines.append(f"refused: {r['effect']} switched off by the joint refit{with_}")
+            continue
         lines.append(f"refused as a proxy: {r['effect']} removed {r['removed_xy'] * 100:.2f} cm, the selection{with_} "
                      f"leaves {r['gap_left_xy'] * 100:.2f} cm")
     u = res.get("unexplained")
