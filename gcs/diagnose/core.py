@@ -342,25 +342,28 @@ def _burnin_states(base, vals, g: GridLog, sb: np.ndarray, nb: int, iters: int =
     prior = np.zeros((sb.size, n_x))
     prior[:, 6] = np.where(wheel_in_doubt(base, vals, g, sb), F.WHEEL_PRIOR, WHEEL_PRIOR_FIXED)
     best_x, best_c = x.copy(), np.full(sb.size, np.inf)
-    for it in range(iters + 1):
-        xs = np.repeat(x[None], n_x + 1 if it < iters else 1, axis=0)
-        for j in range(n_x if it < iters else 0):
-            xs[j + 1, :, j] += h[j]
-        pred = predict_windows(base, vals, g, sb, nb, x0=xs)
-        e = F.window_errors(pred, meas[None])
-        e[..., 2] *= F.YAW_WEIGHT_M
-        e = np.where(mask[None, ..., None], e, 0.0).reshape(xs.shape[0], sb.size, -1)
-        c = np.sum(e[0] ** 2, axis=1) + prior[:, 6] * x[:, 6] ** 2
-        better = c < best_c
-        best_x[better], best_c[better] = x[better], c[better]
-        if it == iters:
-            break
-        jac = (e[1:] - e[0][None]) / h[:, None, None]          # (7, S, M)
-        jtj = np.einsum("isk,jsk->sij", jac, jac) + (prior + 1e-6)[:, :, None] * np.eye(n_x)[None]
-        jtr = np.einsum("isk,sk->si", jac, e[0]) + prior * x
-        step = np.linalg.solve(jtj, jtr[..., None])[..., 0]
-        step = np.where(np.isfinite(step), step, 0.0)
-        x = x - np.clip(step, -lim, lim)
+    # a parameter set far from the data's diverges on some windows: their costs are inf or nan,
+    # never better, and their Gauss-Newton steps are zeroed, so the overflow is no news
+    with np.errstate(over="ignore", invalid="ignore"):
+        for it in range(iters + 1):
+            xs = np.repeat(x[None], n_x + 1 if it < iters else 1, axis=0)
+            for j in range(n_x if it < iters else 0):
+                xs[j + 1, :, j] += h[j]
+            pred = predict_windows(base, vals, g, sb, nb, x0=xs)
+            e = F.window_errors(pred, meas[None])
+            e[..., 2] *= F.YAW_WEIGHT_M
+            e = np.where(mask[None, ..., None], e, 0.0).reshape(xs.shape[0], sb.size, -1)
+            c = np.sum(e[0] ** 2, axis=1) + prior[:, 6] * x[:, 6] ** 2
+            better = c < best_c
+            best_x[better], best_c[better] = x[better], c[better]
+            if it == iters:
+                break
+            jac = (e[1:] - e[0][None]) / h[:, None, None]          # (7, S, M)
+            jtj = np.einsum("isk,jsk->sij", jac, jac) + (prior + 1e-6)[:, :, None] * np.eye(n_x)[None]
+            jtr = np.einsum("isk,sk->si", jac, e[0]) + prior * x
+            step = np.linalg.solve(jtj, jtr[..., None])[..., 0]
+            step = np.where(np.isfinite(step), step, 0.0)
+            x = x - np.clip(step, -lim, lim)
     return best_x
 
 
