@@ -10,12 +10,20 @@ PYTEST_ARGS ?=
 
 .PHONY: demo test check lint venv bench results clean
 
+# Every process the tests start imports numpy, scipy, numba, pymavlink and zenoh: without
+# bytecode files each one compiles those sources again (about 2 s of CPU a process), and an
+# environment with PYTHONDONTWRITEBYTECODE set never writes them. So the install compiles the
+# packages' bytecode and this project's, and make's commands may write bytecode.
+unexport PYTHONDONTWRITEBYTECODE
+SOURCES := gcs rover_model sitl_rover mocap_bridge filters rover_common
+
 $(STAMP): pyproject.toml
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --disable-pip-version-check -q 'uv>=0.4,<1' \
-	  && $(PY) -m uv pip install --python $(PY) -q -e '.[test]' \
+	  && $(PY) -m uv pip install --python $(PY) -q --compile-bytecode -e '.[test]' \
 	  || { $(PY) -m pip install --disable-pip-version-check -q --upgrade pip \
-	       && $(PY) -m pip install --disable-pip-version-check -q -e '.[test]'; }
+	       && $(PY) -m pip install --disable-pip-version-check -q --compile -e '.[test]'; }
+	$(PY) -m compileall -q -j 0 $(SOURCES) > /dev/null
 	# compile the model kernel once into its numba cache, so no test or process pays it
 	$(PY) -c "from rover_model.dynamics import warm_up; warm_up()"
 	@touch $(STAMP)

@@ -64,6 +64,14 @@ def _kernel():
     return _K
 
 
+def load_kernel() -> None:
+    """Import the compiled kernel now (numba's set-up, about a second), without compiling or
+    loading an entry point. A process that starts threads calls it first: the set-up leaves out
+    numba's optional imports only while the process has one thread (`_kernel`)."""
+    if BACKEND == "numba":
+        _kernel()
+
+
 # --- parameter packing -------------------------------------------------------------------------
 
 _PARAM_FIELDS = ("m", None, "l_f", "l_r", "C_alpha", "C_sigma", "mu", "K_delta", "K_omega",

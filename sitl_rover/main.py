@@ -142,6 +142,10 @@ def main(argv: list[str] | None = None) -> int:
 def _run(args) -> int:
     from pathlib import Path
 
+    from rover_model.dynamics import load_kernel
+
+    load_kernel()   # before the parameter saver's and the link's threads start
+
     from rover_common import zenoh_session as zs
 
     from rover_model.effects import load_effects
