@@ -216,15 +216,19 @@ def test_a_trial_killed_before_its_first_heartbeat_is_failed_and_requeued(tmp_pa
     storage = S.make_storage(f"sqlite:///{tmp_path / 's.db'}")
     storage.no_beat_grace_s = 0.2
     st, _ = S.open_study(storage, "zombie", {"objective": "test"})
-    orphan = st.ask({"x": optuna.distributions.FloatDistribution(0.0, 1.0)})
-    alive = st.ask({"x": optuna.distributions.FloatDistribution(0.0, 1.0)})
-    storage.record_heartbeat(alive._trial_id)
-    deadline = time.monotonic() + 20
-    while storage.get_trial(orphan._trial_id).state == TrialState.RUNNING:
-        assert time.monotonic() < deadline, "the trial without a heartbeat never went stale"
-        optuna.storages.fail_stale_trials(st)
+    quiet = S._quiet()    # Optuna's notes that heartbeats are experimental, as `work` has them
+    try:
+        orphan = st.ask({"x": optuna.distributions.FloatDistribution(0.0, 1.0)})
+        alive = st.ask({"x": optuna.distributions.FloatDistribution(0.0, 1.0)})
         storage.record_heartbeat(alive._trial_id)
-        time.sleep(0.05)
+        deadline = time.monotonic() + 20
+        while storage.get_trial(orphan._trial_id).state == TrialState.RUNNING:
+            assert time.monotonic() < deadline, "the trial without a heartbeat never went stale"
+            optuna.storages.fail_stale_trials(st)
+            storage.record_heartbeat(alive._trial_id)
+            time.sleep(0.05)
+    finally:
+        quiet.__exit__(None, None, None)
     assert storage.get_trial(orphan._trial_id).state == TrialState.FAIL
     assert storage.get_trial(alive._trial_id).state == TrialState.RUNNING
     waiting = st.get_trials(deepcopy=False, states=(TrialState.WAITING,))
