@@ -54,6 +54,17 @@ def test_selects_the_withheld_steering_offset_and_recovers_it():
 
 @pytest.mark.heavy
 @pytest.mark.integration
+def test_selects_a_withheld_rolling_friction_and_recovers_it():
+    s = _log(NO_EFFECTS.replace(force_n=2.0), 21)
+    g = prepare(s.t, s.pose, s.u, "pwm")
+    res = core.diagnose(g, P, opts=core.Options(effects=("latency", "rolling_friction", "throttle_deadband")))
+    assert [x["effect"] for x in res["selected"]] == ["rolling_friction"]
+    assert res["selected"][0]["params"]["force_n"] == pytest.approx(2.0, rel=0.2)
+    assert res["final"]["shrink_pct"] >= 50
+
+
+@pytest.mark.heavy
+@pytest.mark.integration
 def test_nothing_selected_without_an_effect():
     s = _log(NO_EFFECTS, 12)
     g = prepare(s.t, s.pose, s.u, "pwm")

@@ -329,7 +329,8 @@ def cost_of(base: VehicleParams, values_list: list[dict[str, float]], wins: list
         e = window_errors(pred, meas[None])
         e[..., 2] *= YAW_WEIGHT_M
         e = np.where(mask[None, ..., None], e, 0.0) / RESID_SCALE_M
-        tot += 0.5 * np.sum(e.reshape(len(values_list), -1) ** 2, axis=1)
+        with np.errstate(over="ignore"):   # a diverging parameter set costs inf: never chosen
+            tot += 0.5 * np.sum(e.reshape(len(values_list), -1) ** 2, axis=1)
     return tot
 
 
