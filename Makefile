@@ -43,7 +43,7 @@ lint: $(STAMP)
 check: lint
 	$(PY) -m pytest -q -n 2 --timeout=120 --durations=5 -m "$(UNIT)" $(PYTEST_ARGS)
 
-# Everything: the linter, unit and loopback integration tests in parallel (four workers on two
+# Everything: the linter, unit and loopback integration tests in parallel (three workers on two
 # cores: the loopback tests spend much of their time waiting for processes), then the e2e runs
 # that need the machine to themselves (`alone`: the live drills, whose diagnoses take both cores,
 # and the tracking runs, which hold frame timing at 10x) one at a time, then the other end-to-end
@@ -51,7 +51,7 @@ check: lint
 # on the clock). --dist loadgroup hands out one test at a time in collection order
 # (the `heavy` ones first, tests/conftest.py), so every worker stays busy to the end.
 test: lint
-	$(PY) -m pytest -q -n 4 --dist loadgroup --timeout=600 --durations=15 -m "not e2e" $(PYTEST_ARGS)
+	$(PY) -m pytest -q -n 3 --dist loadgroup --timeout=600 --durations=15 -m "not e2e" $(PYTEST_ARGS)
 	$(PY) -m pytest -q --timeout=600 --durations=5 -m "e2e and alone" $(PYTEST_ARGS)
 	$(PY) -m pytest -q -n 2 --dist loadgroup --timeout=600 --durations=10 -m "e2e and not alone" $(PYTEST_ARGS)
 

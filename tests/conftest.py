@@ -56,7 +56,7 @@ def pytest_collection_modifyitems(config, items):
 @pytest.fixture(scope="session", autouse=True)
 def _worker_share_of_kernel_threads():
     """An xdist worker's compiled kernels use its share of the cores (numba's thread count, as
-    `rover_common.pool` gives a pool worker): threaded grid runs in several workers on two cores
+    `rover_common.pool` gives a pool worker): threaded grid runs in three workers on two cores
     would wait for each other's descheduled threads. Tests of the threaded path raise it back
     (`tests/test_kernel.py`)."""
     workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "0") or 0)
