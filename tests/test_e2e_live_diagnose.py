@@ -18,8 +18,13 @@ def test_live_latency_is_diagnosed(live_drills):
     best = d["candidates"][0]
     assert best["effect"] == "latency" and best["significant"], [
         (c["effect"], c["shrink_pct"]) for c in d["candidates"]]
-    assert [s["effect"] for s in d["selected"]][:1] == ["latency"]
+    # selected, and alone unless something stands beside it: on a slow phase of a shared machine
+    # the RC transport's wall-clock jitter (`LIVE_DRILL_SPEEDUP` times as long in sim time) makes
+    # the applied delay vary, and the diagnosis can pair the latency with a steering slew limit
+    # (a varying delay looks like a delay plus smoothing; docs/LIVE_DIAGNOSIS.md)
+    sel = {s["effect"]: s["params"] for s in d["selected"]}
+    assert "latency" in sel and set(sel) <= {"latency", "steering_rate_limit"}, d["selected"]
     # hidden 0.3 s + the RC transport (a few ms of wall time, `LIVE_DRILL_SPEEDUP` times that
     # in sim time), minus what the nominal tau_delta absorbs (docs/LIVE_DIAGNOSIS.md)
-    assert 0.2 < best["params"]["delay_s"] < 0.4
+    assert 0.2 < best["params"]["delay_s"] < 0.4 and 0.2 < sel["latency"]["delay_s"] < 0.4
     assert d["final"]["shrink_pct"] > 50
