@@ -503,7 +503,9 @@ class VehicleLoop:
         return (f"t={el:6.1f} s  progress {s:5.1f}/{self.path.length:.1f} m  lateral {lat:+.3f} m  "
                 f"frames {self.n_frames}  overrides {self.n_overrides}  {self.sv.action}")
 
-    def _on_verdict(self, v: sup.Verdict) -> None:
+    def _on_verdict(self, v: sup.Verdict, end_if_latched: bool = True) -> None:
+        """Act on a supervisor verdict; a latched hold ends the run unless `end_if_latched` is
+        False (the operator's hold from the live page: latched, and the run goes on)."""
         if v.action == "hold":
             self.hold_events += 1
             self.log(f"SAFETY HOLD: {v.reason}")
@@ -512,7 +514,7 @@ class VehicleLoop:
             if not self.dry_run and self.client is not None:
                 self._send_rc(*neutral_rc(self.cal))
                 self._request_mode(ROVER_MODES["HOLD"])
-            if self.sv.latched:
+            if self.sv.latched and end_if_latched:
                 self.finish_request(v.reason, code=4)
         elif v.action == "drive":
             self.log(f"SAFETY OK: {v.reason}; back to MANUAL")

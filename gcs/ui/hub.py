@@ -112,13 +112,14 @@ class UiHub:
             if lp.sv.action != "hold" or not lp.sv.latched:
                 reason = OPERATOR_HOLD
                 was_hold = lp.sv.action == "hold"
-                lp.sv = replace(lp.sv, action="hold", reason=reason,
+                # one state change, hold and latched together: a reader (the loop, the page)
+                # never sees the operator's hold unlatched
+                lp.sv = replace(lp.sv, action="hold", reason=reason, latched=True,
                                 events=lp.sv.events + ((now, "hold", reason),))
                 if not was_hold:
-                    lp._on_verdict(sup.Verdict("hold", reason, True))
+                    lp._on_verdict(sup.Verdict("hold", reason, True), end_if_latched=False)
                 elif not lp.dry_run and lp.client is not None:
                     lp._request_mode(4)   # HOLD (ROVER_MODES)
-                lp.sv = replace(lp.sv, latched=True)
                 lp.hold_since_wall = None   # the operator's hold does not time the run out
             self._pending[lp.name] = ("hold", now)
             if cmd == "disarm":
