@@ -14,15 +14,21 @@ KEYS = {"rmse_lateral", "rmse_orientation", "rmse_estimate_xy", "duration_s", "s
         "rc_overrides_sent", "mocap_frames", "tlog", "run_dir"}
 
 
+SPEEDUP = 5
+"""At 10x a shared VM's wall-clock stalls of a tenth of a second are a second of vehicle time:
+the bridge's frames come late, the GCS holds for mocap silence (as it must) and sends fewer
+overrides than the run has frames (seen on a slow phase: 61 overrides for 153 frames)."""
+
+
 def test_demo_short_run(tmp_path):
     out = tmp_path / "demo.json"
-    r = subprocess.run(command("rover-gcs", "demo", "--duration-s", "15", "--speedup", "10", "--quiet",
+    r = subprocess.run(command("rover-gcs", "demo", "--duration-s", "15", "--speedup", str(SPEEDUP), "--quiet",
                                "--runs", str(tmp_path / "runs"), "--json", str(out)),
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     d = json.loads(out.read_text())
     assert KEYS <= set(d)
-    assert d["speedup"] == 10 and d["duration_s"] == pytest.approx(15, abs=0.3)
+    assert d["speedup"] == SPEEDUP and d["duration_s"] == pytest.approx(15, abs=0.3)
     assert d["rmse_lateral"] < 0.15 and d["rmse_estimate_xy"] < 0.10
     assert d["mocap_frames"] >= 140 and d["rc_overrides_sent"] >= 140
     run = Path(d["run_dir"])
