@@ -1076,7 +1076,7 @@ def _prune_proxies(ctx: _Ctx, path: _Path) -> _Path:
                                 "gap_left_xy": left, "gap_before_xy": ctx.base_sc.gap_xy(ctx.floor),
                                 "with": [e for e in effects if e != s_["effect"]], "p_value": s_.get("p_value"),
                                 "reason": why})
-            ctx.say(f"{s_['effect']}: " + (f"switched off by the joint refit ({_fmt_params(s_['params'])}); dropped"
+            ctx.say(f"{s_['effect']}: " + (f"switched off or pinned by the joint refit ({_fmt_params(s_['params'])}); dropped"
                                            if why == "off" else
                                            f"removed {s_.get('removed_xy', 0.0) * 100:.2f} cm, the selection leaves "
                                            f"{left * 100:.2f} cm: a proxy (PROXY_RATIO {PROXY_RATIO:g}); dropped"))
@@ -1605,7 +1605,7 @@ def sentences(res: dict) -> list[str]:
         with_ = f" with {' + '.join(r['with'])}" if r["with"] else ""
         if r.get("reason") == "off":
             out.append(f"{r['effect']} helped on the way, but the joint refit{with_} switched it off "
-                       f"({_fmt_params(r['params'])}): not selected.")
+                       f"or pinned it at the end of its range ({_fmt_params(r['params'])}): not selected.")
             continue
         out.append(f"{r['effect']} at {_fmt_params(r['params'])} would remove {r['removed_xy'] * 100:.2f} cm of the "
                    f"{r['gap_before_xy'] * 100:.2f} cm gap, and the selection{with_} would leave "
