@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -51,6 +52,19 @@ def pytest_collection_modifyitems(config, items):
     """The `heavy` tests first (stable otherwise): pytest-xdist hands tests out in this order,
     and longest-first keeps both workers busy to the end instead of finishing on one."""
     items.sort(key=lambda it: it.get_closest_marker("heavy") is None)
+
+
+@pytest.fixture(autouse=True)
+def _no_sitl_left_running():
+    """A test that fails before it stops its `SitlProc` leaves no `rover-sitl` behind."""
+    yield
+    mod = sys.modules.get("test_sitl_support")
+    if mod is None:
+        return
+    while mod.LIVE:
+        s = mod.LIVE.pop()
+        if s.alive():
+            s.kill()
 
 
 @pytest.fixture(scope="session", autouse=True)

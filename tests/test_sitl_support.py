@@ -17,6 +17,11 @@ BIN = Path(sys.executable).parent
 SITL = str(BIN / "rover-sitl")
 
 
+LIVE: list = []
+"""Every `SitlProc` started; `tests/conftest.py` kills those a test leaves running (one whose
+assertion failed before it stopped the process)."""
+
+
 class SitlProc:
     """A running `rover-sitl` (a `rover_common.procs.Child`); parses the ready line for the ports.
     `out`/`err` texts exclude the ready line."""
@@ -28,6 +33,7 @@ class SitlProc:
         if "--tcp" not in args and "--no-tcp" not in args:
             cmd += ["--tcp", "0"]
         self.child = Child("rover-sitl", cmd, keep=None, separate_stderr=True, cwd=ROOT)
+        LIVE.append(self)
         self.proc = self.child.p
         first = self.child.wait_line("", 30.0)
         self.ready = (first or "") + "\n"
