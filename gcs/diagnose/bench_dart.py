@@ -103,16 +103,18 @@ def compare(authors: list[dict], pairs: list[dict], within: float = TARGETS["wit
     return rows
 
 
-def within_summary(within: list[dict]) -> dict:
-    """The within-log diagnoses in one line: {"text", "detail", "median_shrink_pct"} (not a
-    target: the issue's targets are on held-out logs of other days)."""
+def within_summary(within: list[dict], comparison: list[dict] = ()) -> dict:
+    """The within-log diagnoses in one line: {"text", "detail", "median_shrink_pct",
+    "documented_within"} (not a target: the issue's targets are on held-out logs of other
+    days); `comparison`: `compare` of the within-log runs."""
     sh = [w["shrink_pct"] for w in within if w.get("shrink_pct") is not None]
     med = statistics.median(sh) if sh else float("nan")
     per = ", ".join(f"{w['ident']} {w['shrink_pct']:.0f} % ({w['before_rmse_xy'] * 100:.1f} -> "
                     f"{w['after_rmse_xy'] * 100:.1f} cm: " + (" + ".join(s["effect"] for s in w["selected"]) or "nothing") + ")"
                     for w in within if w.get("shrink_pct") is not None)
     return {"text": "within-log held-out shrink (each log's own held-out blocks; not a target)",
-            "detail": f"median {med:.0f} % (per log: {per or 'none'})", "median_shrink_pct": med}
+            "detail": f"median {med:.0f} % (per log: {per or 'none'})", "median_shrink_pct": med,
+            "documented_within": [c["name"] for c in comparison if c["within"]]}
 
 
 def verdicts(pairs: list[dict], comparison: list[dict], sysid: list[dict], targets: dict = TARGETS) -> list[dict]:
@@ -305,34 +307,25 @@ def run(args: argparse.Namespace) -> int:
         prog = Progress(n, "dart", quiet=args.quiet)
         pairs, sysid = [], []
         failed = []
-        for a, b in pairs_ab:
+        # the pairs, then (unless --no-within) each log on its own held-out blocks (b None)
+        runs = [(Path(a), Path(b)) for a, b in pairs_ab] + ([] if args.no_within else [(p, None) for p in logs])
+        within = []
+        for a, b in runs:
+            label = f"{short_name(a)} -> {short_name(b)}" if b is not None else f"{short_name(a)} on its own blocks"
             w0 = time.perf_counter()
             try:
-                r = diagnose_pair(Path(a), Path(b), args.jobs)
+                r = diagnose_pair(a, b, args.jobs)
             except ValueError as e:   # what `rover-gcs diagnose` reports as a one-line error (exit 2)
                 import traceback
 
                 tb = traceback.extract_tb(e.__traceback__)[-1]
-                failed.append({"ident": short_name(a), "validate": short_name(b), "error": str(e),
-                               "where": f"{Path(tb.filename).name}:{tb.lineno} {tb.name}",
+                failed.append({"ident": short_name(a), "validate": short_name(b) if b is not None else "(own blocks)",
+                               "error": str(e), "where": f"{Path(tb.filename).name}:{tb.lineno} {tb.name}",
                                "wall_s": time.perf_counter() - w0})
-                prog.step(f"diagnose {short_name(a)} -> {short_name(b)}: FAILED: {e}")
+                prog.step(f"diagnose {label}: FAILED: {e}")
                 continue
-            pairs.append(r)
-            prog.step(f"diagnose {r['ident']} -> {r['validate']}: shrink {r['shrink_pct']:.0f} %, {r['wall_s']:.0f} s")
-        within = []
-        if not args.no_within:
-            for p in logs:
-                w0 = time.perf_counter()
-                try:
-                    r = diagnose_pair(p, None, args.jobs)
-                except ValueError as e:
-                    failed.append({"ident": short_name(p), "validate": "(own blocks)", "error": str(e),
-                                   "where": "within-log", "wall_s": time.perf_counter() - w0})
-                    prog.step(f"diagnose {short_name(p)} on its own blocks: FAILED: {e}")
-                    continue
-                within.append(r)
-                prog.step(f"diagnose {r['ident']} on its own blocks: shrink {r['shrink_pct']:.0f} %, {r['wall_s']:.0f} s")
+            (pairs if b is not None else within).append(r)
+            prog.step(f"diagnose {label}: shrink {r['shrink_pct']:.0f} %, {r['wall_s']:.0f} s")
         if not args.no_sysid:
             for p in logs:
                 r = sysid_log(p, tmp)
@@ -369,13 +362,12 @@ def run(args: argparse.Namespace) -> int:
         print()
     for f in findings:
         print(f"{f['text']}: {'met' if f['holds'] else 'NOT met'} ({f['detail']})")
-    ws = within_summary(within) if within else None
+    ws = within_summary(within, within_cmp) if within else None
     if ws:
-        ok = [c for c in within_cmp if c["within"]]
-        ws["documented_within"] = [c["name"] for c in ok]
+        ok = ws["documented_within"]
         print(f"{ws['text']}: {ws['detail']}; documented effects within "
               f"{TARGETS['within_rel'] * 100:g} % of the authors' values there: {len(ok)}"
-              + (f" ({', '.join(ws['documented_within'])})" if ok else ""))
+              + (f" ({', '.join(ok)})" if ok else ""))
     load = [round(x, 2) for x in os.getloadavg()]
     print(f"jobs {n_jobs(args.jobs)}, load average {', '.join(map(str, load))}")
     flat_pairs, flat_within = _flat(pairs), _flat(within)

@@ -55,7 +55,7 @@ NO_BEAT_GRACE_S = 30
 """A running trial with no heartbeat at all is stale once it started this long ago (s). Optuna
 skips such trials (a worker killed between `ask` and its first beat leaves one that waits for
 ever, and a restarted study waits with it); the margin is wide because the start stamp is the
-creating worker's clock, not the database's (tests/test_tune_storage.py guards it)."""
+creating worker's clock, not the database's (tests/test_tune.py guards it)."""
 N_STARTUP = 10
 """Random trials before TPE models the history (Optuna's default)."""
 
