@@ -46,7 +46,7 @@ check: lint
 # Everything: the linter, unit and loopback integration tests in parallel (three workers on two
 # cores: the loopback tests spend much of their time waiting for processes), then the e2e runs
 # that need the machine to themselves (`alone`: the live drills, whose diagnoses take both cores,
-# and the tracking runs, which hold frame timing at 10x) one at a time, then the other end-to-end
+# and the tracking runs, which hold the frame timing) one at a time, then the other end-to-end
 # runs of the three processes two at a time (one keeps well under a core busy, most of it waiting
 # on the clock). --dist loadgroup hands out one test at a time in collection order
 # (the `heavy` ones first, tests/conftest.py), so every worker stays busy to the end.
