@@ -1064,9 +1064,12 @@ def _prune_proxies(ctx: _Ctx, path: _Path) -> _Path:
     effects, vals, sc, selected = path.effects, path.values, path.score, [dict(s_) for s_ in path.selected]
     while selected:
         left = sc.gap_xy(ctx.floor)
-        reason = {s_["effect"]: "off" if not _on(s_["effect"], vals, ctx.base) else "proxy"
-                  for s_ in selected if not _on(s_["effect"], vals, ctx.base)
-                  or is_proxy(s_.get("removed_xy", 0.0), left)}
+        reason = {}
+        for s_ in selected:
+            if not _on(s_["effect"], vals, ctx.base):
+                reason[s_["effect"]] = "off"
+            elif is_proxy(s_.get("removed_xy", 0.0), left):
+                reason[s_["effect"]] = "proxy"
         drop = [s_ for s_ in selected if s_["effect"] in reason]
         if not drop:
             break
