@@ -51,7 +51,8 @@ def test_sessions_connected_only_to_the_router_exchange_samples(tmp_path, modes)
         router.signal(signal.SIGTERM)   # once: a second one could land after the handler is gone
         code = router.p.wait(20)
     assert code == 0
-    assert "zenoh router stopped" in router.tail()
+    # the process has ended, its reader thread may still hold the last lines: wait for them
+    assert router.wait_line("zenoh router stopped", 10) is not None, router.tail()
 
 
 def test_port_in_use_is_an_error_not_a_traceback(tmp_path):
@@ -64,7 +65,8 @@ def test_port_in_use_is_an_error_not_a_traceback(tmp_path):
         while c.alive() and time.monotonic() < deadline:
             time.sleep(0.05)
         assert c.p.returncode == 1
-        assert "cannot open the router session" in c.tail() and "Traceback" not in c.tail()
+        assert c.wait_line("cannot open the router session", 10) is not None, c.tail()
+        assert "Traceback" not in c.tail()
     finally:
         r1.signal(signal.SIGTERM)
         r1.stop(10)
