@@ -65,8 +65,8 @@ NP = 19
 # packed effect columns (the integrator's; `delay_s`, `marker_offset` and `pose_time_offset`
 # are the callers'; `lag_s` is the grid's)
 (E_RATE, E_DMAX, E_OFF, E_DB, E_SAG, E_FMAX, E_LEFT, E_RIGHT, E_TRIM, E_MUF, E_MUR, E_C, E_E,
- E_LAG, E_VFREE, E_ROLL) = range(16)
-NE = 16
+ E_LAG, E_VFREE, E_ROLL, E_MOTOR) = range(17)
+NE = 17
 G_MPS2 = 9.81
 RESIST_SIGN_MPS = 0.1  # `dynamics_ref.RESIST_SIGN_MPS`
 
@@ -169,10 +169,13 @@ def _deriv(psi, vx, vy, r, w, steer, cd, sd, p, e):
     if fmax > 0:
         f_yf = fmax * math.tanh(f_yf / fmax)
         f_yr = fmax * math.tanh(f_yr / fmax)
-    rw = p[P_RW] * w
-    denom = max(max(abs(rw), avx), p[P_VSMIN])
-    sigma = min(max((rw - vx) / denom, -1.0), 1.0)
-    f_xr = p[P_CS] * sigma
+    if e[E_MOTOR] > 0:
+        f_xr = e[E_MOTOR] * w / p[P_KW]
+    else:
+        rw = p[P_RW] * w
+        denom = max(max(abs(rw), avx), p[P_VSMIN])
+        sigma = min(max((rw - vx) / denom, -1.0), 1.0)
+        f_xr = p[P_CS] * sigma
     vfree = e[E_VFREE]
     if vfree > 0 and f_xr * vx > 0:
         f_xr = f_xr * max(1.0 - avx / vfree, 0.0)

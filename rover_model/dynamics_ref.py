@@ -165,10 +165,14 @@ def _derivatives(psi, vx, vy, r, w, steer, params: VehicleParams, effects: Effec
         fm = effects.force_max_n
         f_yf = fm * xp.tanh(f_yf / fm)
         f_yr = fm * xp.tanh(f_yr / fm)
-    rw = params.r_wheel * w
-    denom = xp.maximum(xp.maximum(xp.abs(rw), avx), params.v_slip_min)
-    sigma = xp.minimum(xp.maximum((rw - vx) / denom, -1.0), 1.0)
-    f_xr = params.C_sigma * sigma
+    if effects.gain_n_per_unit > 0:
+        # motor_force: the wheel-speed state is K_omega times the lagged command; no slip
+        f_xr = effects.gain_n_per_unit * w / params.K_omega
+    else:
+        rw = params.r_wheel * w
+        denom = xp.maximum(xp.maximum(xp.abs(rw), avx), params.v_slip_min)
+        sigma = xp.minimum(xp.maximum((rw - vx) / denom, -1.0), 1.0)
+        f_xr = params.C_sigma * sigma
     if effects.v_free_mps > 0:
         # the driving force (along the motion) falls off with speed; braking is not scaled
         fall = xp.maximum(1.0 - avx / effects.v_free_mps, 0.0)

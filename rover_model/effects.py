@@ -27,6 +27,7 @@ EFFECT_PARAMS: dict[str, tuple[str, ...]] = {
     "drivetrain": ("lag_s", "v_free_mps"),
     "pose_time_offset": ("pose_lag_s",),
     "rolling_friction": ("force_n",),
+    "motor_force": ("gain_n_per_unit",),
 }
 """Effect name -> its parameter names (contracts section 3)."""
 
@@ -52,6 +53,9 @@ class Effects:
     pose_lag_s: the pose stamped t is the vehicle's at t - pose_lag_s (s; < 0: stamped early).
     force_n: a Coulomb-like rolling resistance force_n*tanh(vx/RESIST_SIGN_MPS) against the
     motion (N; `dynamics_ref.RESIST_SIGN_MPS`).
+    gain_n_per_unit: the drive force is this gain times the wheel-speed actuator's state over
+    K_omega (the lagged throttle command above trim and dead band), without wheel slip (N per
+    throttle unit: per us, or per normalized unit).
     """
 
     delay_s: float = field_range(0.0, 2.0, default=0.0)
@@ -74,6 +78,7 @@ class Effects:
     v_free_mps: float = field_range(0.0, 100.0, default=0.0)
     pose_lag_s: float = field_range(-1.0, 1.0, default=0.0)
     force_n: float = field_range(0.0, 1e4, default=0.0)
+    gain_n_per_unit: float = field_range(0.0, 1e5, default=0.0)
 
     def __post_init__(self) -> None:
         # the magic formula needs its shape factor; shape factors alone would be silently off

@@ -41,7 +41,8 @@ before the force cap); drivetrain (the throttle command through a first-order la
 here as a ninth ODE state starting at the trim, ahead of the dead band; the driving force times
 ``max(1 - |vx|/v_free, 0)`` when it acts along vx); pose_time_offset (the pose stamped t is the
 state at t - pose_lag_s, the start state before 0); rolling_friction (``force_n*tanh(vx/0.1)``
-against the motion on the longitudinal force).  ``--catalogue full`` adds their single
+against the motion on the longitudinal force); motor_force (the longitudinal force is
+``gain_n_per_unit * om / K_omega`` of the wheel-speed state, no slip).  ``--catalogue full`` adds their single
 cases to a set.
 
 CLI: ``python tests/indep_sim.py --out DIR --seed S [--duration 90] [--catalogue full]`` writes a
@@ -82,6 +83,7 @@ EFFECT_PARAMS = {
     "drivetrain": ("lag_s", "v_free_mps"),
     "pose_time_offset": ("pose_lag_s",),
     "rolling_friction": ("force_n",),
+    "motor_force": ("gain_n_per_unit",),
 }
 BASE_EFFECTS = ("latency", "steering_rate_limit", "steering_nonlinearity", "steering_offset",
                 "throttle_deadband", "battery_sag", "tire_saturation", "marker_offset")
@@ -146,6 +148,7 @@ def _make_deriv(p: dict, effects: dict | None):
     lag = effect_value(effects, "drivetrain", "lag_s")
     v_free = effect_value(effects, "drivetrain", "v_free_mps")
     f_roll = effect_value(effects, "rolling_friction", "force_n")
+    motor = effect_value(effects, "motor_force", "gain_n_per_unit")
     # magic-formula peaks on the static axle loads (front axle carries m g l_r / L)
     peak_f = mu_f * m * GRAVITY * lr / L
     peak_r = mu_r * m * GRAVITY * lf / L
@@ -190,7 +193,7 @@ def _make_deriv(p: dict, effects: dict | None):
             sig = 1.0
         elif sig < -1.0:
             sig = -1.0
-        Fx = Cs * sig
+        Fx = Cs * sig if motor <= 0.0 else motor * om / Kw
         if v_free > 0.0 and Fx * vx > 0.0:
             Fx *= max(1.0 - abs(vx) / v_free, 0.0)
         if f_roll > 0.0:

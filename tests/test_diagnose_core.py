@@ -65,6 +65,18 @@ def test_selects_a_withheld_rolling_friction_and_recovers_it():
 
 @pytest.mark.heavy
 @pytest.mark.integration
+def test_selects_a_withheld_motor_force_when_asked_and_recovers_it():
+    s = _log(NO_EFFECTS.replace(gain_n_per_unit=0.008), 23)
+    g = prepare(s.t, s.pose, s.u, "pwm")
+    assert "motor_force" not in core.Options().effects   # on request only
+    res = core.diagnose(g, P, opts=core.Options(effects=("motor_force", "rolling_friction", "throttle_deadband")))
+    assert [x["effect"] for x in res["selected"]] == ["motor_force"]
+    assert res["selected"][0]["params"]["gain_n_per_unit"] == pytest.approx(0.008, rel=0.2)
+    assert res["final"]["shrink_pct"] >= 50
+
+
+@pytest.mark.heavy
+@pytest.mark.integration
 def test_nothing_selected_without_an_effect():
     s = _log(NO_EFFECTS, 12)
     g = prepare(s.t, s.pose, s.u, "pwm")

@@ -343,6 +343,31 @@ def test_rolling_friction_resists_the_motion(vehicle):
     assert abs(coast[-1, IVX]) < 0.05 and np.all(np.isfinite(coast))
 
 
+def test_motor_force_replaces_the_slip_force(vehicle):
+    ev = Effects(gain_n_per_unit=0.01)
+    assert D._derivatives(0.1, 0.8, 0.02, 0.3, 30.0, 0.2, vehicle, Effects(gain_n_per_unit=0.0), np) == \
+        D._derivatives(0.1, 0.8, 0.02, 0.3, 30.0, 0.2, vehicle, Effects(), np)
+    # the force is the gain times the command the wheel-speed state stands for, whatever vx
+    for vx, w in ((0.0, 30.0), (0.5, 30.0), (2.0, 30.0), (0.5, -10.0)):
+        dvx = D._derivatives(0.0, vx, 0.0, 0.0, w, 0.0, vehicle, ev, np)[3]
+        expect = (0.01 * w / vehicle.K_omega - vehicle.mu * vx * abs(vx)) / vehicle.m
+        assert dvx == pytest.approx(expect, rel=1e-12, abs=1e-15)
+    # at zero throttle the rover coasts (drag only) where the slip force brakes it hard
+    u0 = np.array([1500.0, 1500.0])
+    x0 = run(vehicle, np.array([1500.0, 1800.0]), 6.0)[-1].copy()
+    x0[IW] = 0.0   # the motor's lagged command already at zero
+    coast = run(vehicle, u0, 0.5, effects=ev, x0=x0)
+    brake = run(vehicle, u0, 0.5, x0=x0)
+    drag_only = x0[IVX] / (1 + vehicle.mu * x0[IVX] * 0.5 / vehicle.m)  # v' = -mu v^2 / m
+    assert coast[-1, IVX] == pytest.approx(drag_only, rel=0.02)
+    assert brake[-1, IVX] < coast[-1, IVX] - 0.05
+    # the dead band and the fall-off act on it: no force inside the band, none at v_free
+    still = run(vehicle, np.array([1500.0, 1540.0]), 2.0, effects=ev.replace(deadband_us=50.0))
+    assert np.abs(still[:, IVX]).max() < 1e-9
+    capped = run(vehicle, np.array([1500.0, 1900.0]), 20.0, effects=ev.replace(v_free_mps=0.3))
+    assert 0.2 < capped[-1, IVX] < 0.3
+
+
 def test_pose_time_offset_shifts_the_pose_time_axis_only(vehicle):
     t = np.arange(0, 6.0, 0.01)
     u = np.tile([1650.0, 1700.0], (t.size, 1))
@@ -358,7 +383,7 @@ def test_pose_time_offset_shifts_the_pose_time_axis_only(vehicle):
 
 
 NEW_EFFECTS = ("steering_asymmetric", "tire_pacejka", "drivetrain", "pose_time_offset",
-               "rolling_friction")
+               "rolling_friction", "motor_force")
 
 
 def test_new_effects_off_at_zero_equal_nominal(vehicle):
@@ -388,7 +413,8 @@ def test_new_effects_validate_their_ranges(tmp_path):
                       ("drivetrain: {v_free: 2.0}", "drivetrain.v_free"),
                       ("pose_time_offset: {pose_lag_s: 1.5}", "pose_lag_s"),
                       ("rolling_friction: {force_n: -1.0}", "force_n"),
-                      ("rolling_friction: {force: 2.0}", "rolling_friction.force")):
+                      ("rolling_friction: {force: 2.0}", "rolling_friction.force"),
+                      ("motor_force: {gain_n_per_unit: -1.0}", "gain_n_per_unit")):
         f.write_text("effects:\n  " + body + "\n")
         with pytest.raises(ConfigError, match=key):
             load_effects(f)

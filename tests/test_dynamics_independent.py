@@ -53,6 +53,7 @@ REAL_CAR = {
     "drivetrain": {"lag_s": 0.2, "v_free_mps": 0.7},
     "pose_time_offset": {"pose_lag_s": -0.06},
     "rolling_friction": {"force_n": 2.0},
+    "motor_force": {"gain_n_per_unit": 0.008},
 }
 
 

@@ -19,6 +19,7 @@ ALL = Effects(rate_rad_s=0.8, delta_max_rad=0.3, offset_rad=0.02, deadband_us=20
               rate_per_s=0.01, force_max_n=0.5, delta_left_max_rad=0.25,
               delta_right_max_rad=0.35, trim_offset_rad=-0.015, mu_front=0.03, mu_rear=0.04,
               shape_c=1.5, curvature_e=-0.4, lag_s=0.09, v_free_mps=0.8, force_n=0.5)
+MOTOR = ALL.replace(gain_n_per_unit=1.5)  # the motor force in place of the slip force
 
 
 def _profiles():
@@ -39,7 +40,8 @@ def _effects(p, eff):
     return eff.replace(deadband_us=eff.deadband_us * (p.throttle_max - p.throttle_trim) / 400,
                        mu_front=eff.mu_front * (15 if big else 1),
                        mu_rear=eff.mu_rear * (15 if big else 1),
-                       v_free_mps=eff.v_free_mps * (4 if big else 1))
+                       v_free_mps=eff.v_free_mps * (4 if big else 1),
+                       gain_n_per_unit=eff.gain_n_per_unit * p.C_sigma / (p.throttle_max - p.throttle_trim))
 
 
 def _start_states(rng, v):
@@ -52,7 +54,7 @@ def _start_states(rng, v):
     return x
 
 
-@pytest.mark.parametrize("eff", [Effects(), ALL], ids=["nominal", "all_effects"])
+@pytest.mark.parametrize("eff", [Effects(), ALL, MOTOR], ids=["nominal", "all_effects", "motor"])
 @pytest.mark.parametrize("pi", [0, 1], ids=["dcsc", "dart"])
 def test_step_matches_reference_per_vehicle(pi, eff):
     p = _profiles()[pi]

@@ -20,7 +20,7 @@ from rover_model.vehicle import load_vehicle
 from . import core
 from .dart_io import read_dart
 from .data import prepare_log
-from .model import DIAGNOSED
+from .model import DIAGNOSED, ON_REQUEST
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -34,7 +34,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--report", default=None, help="directory for the HTML/PNG report")
     p.add_argument("--horizon", type=finite_float(0.01, 1e4), default=2.0, help="k-step prediction horizon in s (default 2)")
     p.add_argument("--dt", type=finite_float(1e-4, 10.0), default=None, help="model grid step in s (default 0.05 or the log's)")
-    p.add_argument("--effects", default=None, help="comma list of effects to test (default: all)")
+    p.add_argument("--effects", default=None, help="comma list of effects to test (default: every catalogue entry but "
+                        "the on-request ones: " + ", ".join(ON_REQUEST) + ")")
     p.add_argument("--seed", type=int_range(0, 2**32 - 1), default=0, help="bootstrap seed")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     p.add_argument("--with-effects", metavar="FILE.yaml", default=None,

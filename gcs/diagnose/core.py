@@ -67,7 +67,7 @@ from rover_model.vehicle import SYSID_PARAMS, VehicleParams
 
 from . import fit as F
 from .data import GridLog
-from .model import EFFECT_INTERNAL, STRUCTURAL, predict_windows, to_contract
+from .model import DEFAULT_CANDIDATES, EFFECT_INTERNAL, STRUCTURAL, predict_windows, to_contract
 
 BLOCK_S = 20.0
 N_BOOT = 2000
@@ -164,6 +164,7 @@ PROFILE_GRID: dict[str, list[dict[str, float]]] = {
                             for a, b in ((3.0, 3.0), (2.5, 5.0), (5.0, 2.5), (4.0, 7.0), (7.0, 4.0))],
     "tire_pacejka": [],        # filled per profile (mass, axle loads)
     "rolling_friction": [],    # filled per profile (weight)
+    "motor_force": [],         # filled per profile (slip force, units)
     "drivetrain": [{"lag_s": lag, "inv_vfree": iv} for lag, iv in
                    ((0.05, 0.0), (0.15, 0.0), (0.0, 0.8), (0.1, 1.5))],
     "pose_time_offset": [{"pose_lag_s": v} for v in (-0.03, -0.07, -0.12)],
@@ -187,7 +188,7 @@ class Options:
     nominal_nfev: int = 25
     effect_nfev: int = 10
     seed: int = 0
-    effects: tuple = tuple(EFFECT_INTERNAL)
+    effects: tuple = DEFAULT_CANDIDATES
     burn_s: float = 1.0
     fixed: dict = field(default_factory=dict)
     """Effects held in the model (internal names, `EFFECT_INTERNAL`; `fixed_internal` converts
@@ -224,6 +225,9 @@ def _profile_grid(effect: str, base: VehicleParams) -> list[dict[str, float]]:
                  "inv_mu_rear": w * base.l_f / (f * base.C_alpha)} for f in (0.03, 0.06, 0.12)]
     if effect == "rolling_friction":
         return [{"force_n": f * base.m * G_MPS2} for f in (0.02, 0.05, 0.1, 0.2)]
+    if effect == "motor_force":
+        span = base.throttle_max - base.throttle_trim
+        return [{"gain_n_per_unit": f * base.C_sigma / span} for f in (1.0, 2.0, 4.0, 8.0)]
     return PROFILE_GRID[effect]
 
 
@@ -1526,6 +1530,8 @@ def _material(effect: str, p: dict, base: VehicleParams) -> bool:
     if effect == "rolling_friction":
         # a rolling resistance coefficient of 0.005 is the low end of tyres on a hard floor
         return p["force_n"] >= 0.005 * base.m * G_MPS2
+    if effect == "motor_force":
+        return p["gain_n_per_unit"] > 0
     return True
 
 
@@ -1548,7 +1554,8 @@ def _fmt_params(p: dict) -> str:
     units = {"delay_s": "s", "rate_rad_s": "rad/s", "delta_max_rad": "rad", "offset_rad": "rad",
              "deadband_us": "", "rate_per_s": "1/s", "force_max_n": "N", "forward_m": "m", "left_m": "m",
              "delta_left_max_rad": "rad", "delta_right_max_rad": "rad", "trim_offset_rad": "rad",
-             "lag_s": "s", "v_free_mps": "m/s", "pose_lag_s": "s", "force_n": "N"}
+             "lag_s": "s", "v_free_mps": "m/s", "pose_lag_s": "s", "force_n": "N",
+             "gain_n_per_unit": "N/unit"}
     return ", ".join(f"{k}={v:.4g}{(' ' + units.get(k, '')) if units.get(k) else ''}" for k, v in p.items())
 
 

@@ -21,6 +21,16 @@ values:
     unit: N
     param: rolling_friction.force_n
     note: "the authors' a_f (their friction a_f tanh(b_f vx) + c_f vx + d_f vx^2, b_f = 7.67 s/m); the catalogue's Coulomb-like force_n tanh(vx / 0.1 m/s); their linear and quadratic terms go to our nominal drag"
+  - name: motor force gain
+    value: 25.36
+    unit: N per normalized throttle
+    param: motor_force.gain_n_per_unit
+    note: "the authors' a_m (their motor force (a_m - b_m vx)(u_f - 0.164)); motor_force is fitted only on request (rover-gcs diagnose --effects)"
+  - name: motor force fall-off speed
+    value: 5.27
+    unit: m/s
+    param: drivetrain.v_free_mps
+    note: "a_m / b_m = 25.36 / 4.815: where the authors' motor force (a_m - b_m vx) reaches 0, the catalogue's max(1 - |vx|/v_free_mps, 0)"
   - name: throttle first-order lag
     value: 0.084
     unit: s

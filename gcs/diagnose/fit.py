@@ -96,6 +96,8 @@ def effect_specs(params: VehicleParams, names) -> list[ParamSpec]:
         # rolling friction scales with the weight: up to 0.5 m g (within the stability bound of
         # `dynamics_ref.RESIST_SIGN_MPS`)
         "force_n": ParamSpec("force_n", "lin", 0.1 * params.m * G_MPS2, 0.0, 5.0, 0.03),
+        # the motor's force per throttle unit around the slip force at full throttle
+        "gain_n_per_unit": ParamSpec("gain_n_per_unit", "lin", params.C_sigma / thr_span, 0.0, 20.0, 0.02),
     }
     return [table[n] for n in names]
 
@@ -336,4 +338,5 @@ def cost_of(base: VehicleParams, values_list: list[dict[str, float]], wins: list
 
 _EFFECT_NAMES = {"delay_s", "inv_rate", "inv_dmax", "offset_rad", "deadband", "sag_per_s",
                  "inv_fmax", "forward_m", "left_m", "inv_left", "inv_right", "trim_offset_rad",
-                 "inv_mu_front", "inv_mu_rear", "lag_s", "inv_vfree", "pose_lag_s", "force_n"}
+                 "inv_mu_front", "inv_mu_rear", "lag_s", "inv_vfree", "pose_lag_s", "force_n",
+                 "gain_n_per_unit"}

@@ -5,7 +5,7 @@ vectorised simulation: the nominal parameters are (B,) arrays, the effect parame
 the internal names of `EFFECT_INTERNAL` (inverses where the contract's 'off' value is 0 =
 infinity) and map to `gcs.ident.predict.EffectSet`. The names in `STRUCTURAL` (latency, pose
 time offset, steering rate limit, tyre saturation, Pacejka peaks, drivetrain fall-off, rolling
-friction) are scalars of one predictor call, so parameter sets are grouped by them.
+friction, motor force) are scalars of one predictor call, so parameter sets are grouped by them.
 
 Each window starts from the data-derived body state (`data.GridLog.est`, moved from the
 measured point to the CoG for a marker-offset candidate) and the actuator states of the
@@ -40,10 +40,11 @@ EFFECT_INTERNAL: dict[str, tuple[str, ...]] = {
     "drivetrain": ("lag_s", "inv_vfree"),
     "pose_time_offset": ("pose_lag_s",),
     "rolling_friction": ("force_n",),
+    "motor_force": ("gain_n_per_unit",),
 }
 """Effect -> its internal parameters (inverses where the contract's 'off' value is 0 = infinity)."""
 STRUCTURAL = ("delay_s", "inv_rate", "inv_fmax", "inv_mu_front", "inv_mu_rear", "inv_vfree",
-              "pose_lag_s", "force_n")
+              "pose_lag_s", "force_n", "gain_n_per_unit")
 PACEJKA_SHAPE_C = 1.5
 """The magic formula's shape factor the diagnosis fits the peak coefficients with (curvature
 0): one log rarely tells the shape from the peak, and a fixed shape keeps the fit to two
@@ -84,6 +85,8 @@ def to_contract(effect: str, vals: Mapping[str, float]) -> dict[str, float]:
         return {"pose_lag_s": float(vals["pose_lag_s"])}
     if effect == "rolling_friction":
         return {"force_n": float(vals["force_n"])}
+    if effect == "motor_force":
+        return {"gain_n_per_unit": float(vals["gain_n_per_unit"])}
     raise KeyError(effect)
 
 
@@ -91,12 +94,19 @@ assert set(EFFECT_INTERNAL) <= set(EFFECT_PARAMS)
 DIAGNOSED = tuple(EFFECT_INTERNAL)
 """The catalogue entries the diagnosis fits (every other entry of `EFFECT_PARAMS` it leaves
 to the nominal fit and the unexplained gap)."""
+ON_REQUEST = ("motor_force",)
+"""Entries the diagnosis fits only when named (`rover-gcs diagnose --effects`): `motor_force`
+replaces the slip force instead of adding to it, so as a default candidate a weak motor fit
+(a proxy for whatever else slows the car) can take the place of a better path."""
+DEFAULT_CANDIDATES = tuple(e for e in DIAGNOSED if e not in ON_REQUEST)
+"""The candidates of a diagnosis that names none."""
 
 
 def _moving_at_start(g: GridLog, a_max_mps2: float, v_rest_mps: float = 0.05) -> bool:
     """Whether the log starts in motion: its first data-derived speed, which can come a few
     tenths of a second in, could not have been reached from rest at the log start with the
-    largest acceleration the tyres give (`a_max_mps2`, C_sigma/m at full slip). A rover
+    largest acceleration the drive gives (`a_max_mps2`: C_sigma/m at full slip, or the
+    motor force's at full throttle). A rover
     pulling away from rest already does 0.1-0.3 m/s there."""
     fin = np.flatnonzero(np.isfinite(g.est[:, 3]))
     if fin.size == 0:
@@ -120,7 +130,7 @@ def _effect_set(v: Mapping[str, np.ndarray], s_: Mapping[str, float], b: int) ->
         rate_rad_s=float(_inv(s_["inv_rate"])), force_max_n=float(_inv(s_["inv_fmax"])),
         mu_front=mf, mu_rear=mr, shape_c=PACEJKA_SHAPE_C if (mf or mr) else 0.0,
         v_free_mps=float(_inv(s_["inv_vfree"])),
-        force_n=s_["force_n"],
+        force_n=s_["force_n"], gain_n_per_unit=s_["gain_n_per_unit"],
         delta_max_rad=_inv(v["inv_dmax"]) if "inv_dmax" in v else 0.0,
         offset_rad=v.get("offset_rad", 0.0), deadband_us=v.get("deadband", 0.0),
         rate_per_s=v.get("sag_per_s", 0.0), lag_s=v.get("lag_s", 0.0),
@@ -140,7 +150,10 @@ def _group_predict(base: VehicleParams, v: dict, g: GridLog, starts: np.ndarray,
     eff = _effect_set(v, s_, b)
     ua, rest = applied_commands(g.t, g.u, g.dt, params, eff)
     # the wheel history starts at rest unless the log starts in motion
-    if _moving_at_start(g, float(np.max(params.C_sigma)) / params.m):
+    # the largest drive force: the slip force at full slip, or the motor's at full throttle
+    f_max = float(np.max(params.C_sigma)) if not eff.gain_n_per_unit else \
+        eff.gain_n_per_unit * float(np.max(params.throttle_max - params.throttle_trim))
+    if _moving_at_start(g, f_max / params.m):
         w0 = np.broadcast_to(params.K_omega * (ua[:, 0, 1] - params.throttle_trim)[:, None],
                              (b, 1))[:, 0]
     else:
