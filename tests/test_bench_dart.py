@@ -122,3 +122,15 @@ def test_within_summary_is_a_median_line_not_a_target():
     assert "a 70 % (50.0 -> 15.0 cm: throttle_deadband)" in s["detail"]
     assert "b 0 % (60.0 -> 60.0 cm: nothing)" in s["detail"]
     assert "tire_saturation + marker_offset" in s["detail"]
+
+
+def test_candidate_list_defaults_adds_and_rejects():
+    from gcs.diagnose.core import Options
+
+    assert B.candidate_list(None) == tuple(Options().effects)
+    assert "motor_force" not in B.candidate_list(None)
+    plus = B.candidate_list("+motor_force")
+    assert plus[:-1] == tuple(Options().effects) and plus[-1] == "motor_force"
+    assert B.candidate_list("latency, throttle_deadband") == ("latency", "throttle_deadband")
+    with pytest.raises(ValueError, match="unknown effect 'nope'"):
+        B.candidate_list("latency,nope")

@@ -47,8 +47,30 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-sysid", action="store_true", help="skip the sysid timing")
     p.add_argument("--no-within", action="store_true",
                    help="skip the within-log diagnoses (each log on its own held-out blocks)")
+    p.add_argument("--effects", default=None, metavar="LIST",
+                   help="comma list of the candidates (default: the diagnosis's, every entry but the "
+                        "on-request ones); +NAME adds an entry to the default list")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
     add_jobs_argument(p)
+
+
+def candidate_list(spec: str | None) -> tuple[str, ...]:
+    """The candidates of `--effects` (None: the diagnosis's default); ValueError names an
+    unknown entry."""
+    from .core import Options
+    from .model import DIAGNOSED
+
+    default = tuple(Options().effects)
+    if not spec:
+        return default
+    items = [s.strip() for s in spec.split(",") if s.strip()]
+    add = [s[1:] for s in items if s.startswith("+")]
+    names = [s for s in items if not s.startswith("+")]
+    out = tuple(dict.fromkeys((names or list(default)) + add))
+    bad = [e for e in out if e not in DIAGNOSED]
+    if bad:
+        raise ValueError(f"unknown effect '{bad[0]}' (known: {', '.join(DIAGNOSED)})")
+    return out
 
 
 # ---------------------------------------------------------------- pure parts
@@ -199,7 +221,7 @@ def _truncate(path: Path, max_s: float | None, tmp: Path) -> Path:
     return out
 
 
-def diagnose_pair(a: Path, b: Optional[Path], jobs) -> dict:
+def diagnose_pair(a: Path, b: Optional[Path], jobs, effects: tuple[str, ...] | None = None) -> dict:
     """`rover-gcs diagnose A --validate B` (b None: `rover-gcs diagnose A`, every third block of A
     held out), in-process: the same reading, profile and core calls."""
     from rover_common.pool import process_map
@@ -211,7 +233,7 @@ def diagnose_pair(a: Path, b: Optional[Path], jobs) -> dict:
     w0, c0 = time.perf_counter(), _cpu()
     log, val = _read(str(a)), (_read(str(b)) if b is not None else None)
     base = _vehicle(None, log.units)
-    effects = tuple(core.Options().effects)
+    effects = tuple(effects or core.Options().effects)
     g, gv = prepare_log(log, None), (prepare_log(val, None) if val is not None else None)
     with process_map(jobs, len(effects)) as pmap:
         res = core.diagnose(g, base, gv, core.Options(effects=effects), None, pmap)
@@ -298,6 +320,11 @@ def run(args: argparse.Namespace) -> int:
     if len(logs) < 2:
         print(f"bench dart: {d}: needs a directory with at least two DART CSVs", file=sys.stderr)
         return 2
+    try:
+        effects = candidate_list(args.effects)
+    except ValueError as e:
+        print(f"bench dart: --effects: {e}", file=sys.stderr)
+        return 2
     authors = load_authors()
     with tempfile.TemporaryDirectory(prefix="bench_dart_") as td:
         tmp = Path(td)
@@ -314,7 +341,7 @@ def run(args: argparse.Namespace) -> int:
             label = f"{short_name(a)} -> {short_name(b)}" if b is not None else f"{short_name(a)} on its own blocks"
             w0 = time.perf_counter()
             try:
-                r = diagnose_pair(a, b, args.jobs)
+                r = diagnose_pair(a, b, args.jobs, effects)
             except ValueError as e:   # what `rover-gcs diagnose` reports as a one-line error (exit 2)
                 import traceback
 
@@ -380,7 +407,8 @@ def run(args: argparse.Namespace) -> int:
                       "candidates": [{"ident": r["ident"], "validate": r["validate"], **{k: c[k] for k in
                                       ("effect", "shrink_pct", "p_value", "significant")}}
                                      for r in pairs for c in r["candidates"]],
-                      "failed": failed, "sysid": sysid, "targets": TARGETS, "jobs": n_jobs(args.jobs), "load_average": load,
+                      "failed": failed, "sysid": sysid, "targets": TARGETS, "effects": list(effects),
+                      "jobs": n_jobs(args.jobs), "load_average": load,
                       "max_s": args.max_s, "pair_mode": args.pairs,
                       "sources": {"authors": str(AUTHORS.relative_to(ROOT)), "logs": [p.name for p in logs]}})
     return 0 if all(f["holds"] for f in findings) else 1
