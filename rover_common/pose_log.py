@@ -138,6 +138,41 @@ the tools resample onto a uniform grid, so memory must follow the rows, not the 
 MAX_GRID_EXTRA = 1_000_000
 
 
+JOIN_GAP_S = 10.0
+"""Gap (s) `join_logs` puts between two runs: far longer than a pose-gap threshold, the
+command-hold limit and the tools' windows, so nothing reaches from one run into the next."""
+
+
+def join_logs(logs: list[PoseLog], gap_s: float = JOIN_GAP_S) -> PoseLog:
+    """Several runs of one vehicle as one log: each run's stamps follow the previous run's last
+    stamp after `gap_s` seconds (a record gap to the tools); extra columns all runs share are
+    kept. ValueError when the runs' command units differ or a run is empty."""
+    if not logs:
+        raise ValueError("join_logs: no logs")
+    if len(logs) == 1:
+        return logs[0]
+    units = {lg.units for lg in logs}
+    if len(units) > 1:
+        raise ValueError("the logs to join have different command units: "
+                         + ", ".join(f"{lg.source or '?'} {lg.units}" for lg in logs))
+    parts, t_end = [], None
+    for lg in logs:
+        fin = lg.t[np.isfinite(lg.t)]
+        if fin.size == 0:
+            raise ValueError(f"{lg.source or 'log'}: no finite stamp to join on")
+        shift = 0.0 if t_end is None else t_end + gap_s - float(fin[0])
+        parts.append(lg.t + shift)
+        t_end = float(fin[-1]) + shift
+    keys = set.intersection(*(set(lg.extra) for lg in logs))
+
+    def cat(name):
+        return np.concatenate([getattr(lg, name) for lg in logs])
+    return PoseLog(np.concatenate(parts), cat("x"), cat("y"), cat("yaw"), cat("steer"),
+                   cat("throttle"), logs[0].units,
+                   {k: np.concatenate([lg.extra[k] for lg in logs]) for k in sorted(keys)},
+                   " + ".join(lg.source or "?" for lg in logs))
+
+
 def check_span(t: np.ndarray, path: str = "log", line_of=None) -> None:
     """Raise `LogFormatError` naming the largest gap when the uniform grid of `t` at its median
     step would need far more samples than the log has rows (a gap of 1e9 s between two rows)."""

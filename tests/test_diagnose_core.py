@@ -113,6 +113,30 @@ def test_cli_json_and_report(tmp_path):
     assert key(res) == key(ser)
 
 
+@pytest.mark.heavy
+@pytest.mark.integration
+def test_cli_identifies_on_several_runs_together(tmp_path, capsys):
+    # two short runs of one rover identified on together find what neither is long enough for
+    runs = [_log(NO_EFFECTS.replace(delay_s=0.15), seed, duration=25.0, spread=0.0) for seed in (15, 16)]
+    val = _log(NO_EFFECTS.replace(delay_s=0.15), 17, duration=30.0, spread=0.0)
+    paths = [str(write_pose_log(tmp_path / f"r{i}.csv", r.t, r.pose, r.u)) for i, r in enumerate(runs)]
+    v = write_pose_log(tmp_path / "v.csv", val.t, val.pose, val.u)
+    out, eff = tmp_path / "d.json", tmp_path / "e.yaml"
+    rc = gcs_main(["diagnose", *paths, "--validate", str(v), "--effects", "latency,steering_offset",
+                   "--json", str(out), "--write-effects", str(eff), "--quiet", "--jobs", "1"])
+    assert rc == 0
+    res = json.loads(out.read_text())
+    assert [x["effect"] for x in res["selected"]] == ["latency"]
+    assert res["selected"][0]["params"]["delay_s"] == pytest.approx(0.15, rel=0.2)
+    assert "r0.csv r1.csv" in eff.read_text()
+    # runs with other command units are refused with one line
+    norm = tmp_path / "n.csv"
+    norm.write_text("t,x,y,yaw,steer_cmd,throttle_cmd\n" + "".join(
+        f"{0.01 * i:.2f},{0.001 * i:.4f},0,0,0,0.2\n" for i in range(300)))
+    assert gcs_main(["diagnose", paths[0], str(norm), "--quiet"]) == 2
+    assert "different command units" in capsys.readouterr().err
+
+
 def test_cli_rejects_a_bad_jobs_count(tmp_path, capsys):
     for bad in ("0", "two"):
         try:

@@ -49,3 +49,29 @@ def test_writer_flushes_each_row(tmp_path):
     # readable before close: a crash loses nothing already written
     assert read_pose_log(f).x[0] == 1.0
     w.close()
+
+
+def test_join_logs_puts_a_record_gap_between_runs():
+    import numpy as np
+
+    from rover_common.pose_log import JOIN_GAP_S, PoseLog, join_logs
+    from gcs.diagnose.data import prepare
+
+    def run(n, t0, x0, thr):
+        t = t0 + 0.01 * np.arange(n)
+        return PoseLog(t, x0 + 0.01 * np.arange(n), np.zeros(n), np.zeros(n), np.full(n, 1500.0),
+                       np.full(n, thr), "pwm", {"q": np.ones(n)}, f"run{x0}")
+
+    a, b = run(800, 5.0, 0.0, 1600.0), run(600, 100.0, 50.0, 1500.0)
+    j = join_logs([a, b])
+    assert j.t.size == 1400 and j.source == "run0.0 + run50.0" and set(j.extra) == {"q"}
+    assert j.t[800] - j.t[799] == pytest.approx(JOIN_GAP_S)
+    assert np.all(np.diff(j.t) > 0)
+    assert join_logs([a]) is a
+    with pytest.raises(ValueError, match="different command units"):
+        join_logs([a, PoseLog(b.t, b.x, b.y, b.yaw, b.steer, b.throttle, "normalized")])
+    # to the tools the seam is a record gap: no pose, state or known command across it
+    g = prepare(j.t, j.pose, j.u, "pwm")
+    seam = (g.t > j.t[799] - j.t[0] + 0.5) & (g.t < j.t[800] - j.t[0] - 0.5)
+    assert seam.sum() > 100
+    assert np.isnan(g.pose[seam]).all() and np.isnan(g.est[seam]).all() and not g.u_known[seam].any()

@@ -47,6 +47,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-sysid", action="store_true", help="skip the sysid timing")
     p.add_argument("--no-within", action="store_true",
                    help="skip the within-log diagnoses (each log on its own held-out blocks)")
+    p.add_argument("--no-joint", action="store_true",
+                   help="skip the leave-one-out diagnoses (each log validating the others identified on "
+                        "together; with three or more logs)")
     p.add_argument("--effects", default=None, metavar="LIST",
                    help="comma list of the candidates (default: the diagnosis's, every entry but the "
                         "on-request ones); +NAME adds an entry to the default list")
@@ -125,16 +128,21 @@ def compare(authors: list[dict], pairs: list[dict], within: float = TARGETS["wit
     return rows
 
 
-def within_summary(within: list[dict], comparison: list[dict] = ()) -> dict:
-    """The within-log diagnoses in one line: {"text", "detail", "median_shrink_pct",
-    "documented_within"} (not a target: the issue's targets are on held-out logs of other
-    days); `comparison`: `compare` of the within-log runs."""
+WITHIN_TEXT = "within-log held-out shrink (each log's own held-out blocks; not a target)"
+JOINT_TEXT = ("leave-one-out held-out shrink (identified on the other logs together, validated on "
+              "this one; not the target's pair protocol)")
+
+
+def within_summary(within: list[dict], comparison: list[dict] = (), text: str = WITHIN_TEXT) -> dict:
+    """The within-log (or leave-one-out) diagnoses in one line: {"text", "detail",
+    "median_shrink_pct", "documented_within"} (not a target: the issue's targets are on pairs
+    of logs of other days); `comparison`: `compare` of those runs."""
     sh = [w["shrink_pct"] for w in within if w.get("shrink_pct") is not None]
     med = statistics.median(sh) if sh else float("nan")
     per = ", ".join(f"{w['ident']} {w['shrink_pct']:.0f} % ({w['before_rmse_xy'] * 100:.1f} -> "
                     f"{w['after_rmse_xy'] * 100:.1f} cm: " + (" + ".join(s["effect"] for s in w["selected"]) or "nothing") + ")"
                     for w in within if w.get("shrink_pct") is not None)
-    return {"text": "within-log held-out shrink (each log's own held-out blocks; not a target)",
+    return {"text": text,
             "detail": f"median {med:.0f} % (per log: {per or 'none'})", "median_shrink_pct": med,
             "documented_within": [c["name"] for c in comparison if c["within"]]}
 
@@ -221,17 +229,20 @@ def _truncate(path: Path, max_s: float | None, tmp: Path) -> Path:
     return out
 
 
-def diagnose_pair(a: Path, b: Optional[Path], jobs, effects: tuple[str, ...] | None = None) -> dict:
+def diagnose_pair(a, b: Optional[Path], jobs, effects: tuple[str, ...] | None = None) -> dict:
     """`rover-gcs diagnose A --validate B` (b None: `rover-gcs diagnose A`, every third block of A
-    held out), in-process: the same reading, profile and core calls."""
+    held out; `a` a list: `rover-gcs diagnose A1 A2 ... --validate B`, the runs identified on
+    together), in-process: the same reading, joining, profile and core calls."""
     from rover_common.pool import process_map
+    from rover_common.pose_log import join_logs
 
     from . import core
     from .cli import _read, _vehicle
     from .data import prepare_log
 
     w0, c0 = time.perf_counter(), _cpu()
-    log, val = _read(str(a)), (_read(str(b)) if b is not None else None)
+    idents = list(a) if isinstance(a, (list, tuple)) else [a]
+    log, val = join_logs([_read(str(x)) for x in idents]), (_read(str(b)) if b is not None else None)
     base = _vehicle(None, log.units)
     effects = tuple(effects or core.Options().effects)
     g, gv = prepare_log(log, None), (prepare_log(val, None) if val is not None else None)
@@ -242,7 +253,7 @@ def diagnose_pair(a: Path, b: Optional[Path], jobs, effects: tuple[str, ...] | N
     cov = res["where"]["coverage"]["any"]
     unexpl = [s for s in res["sentences"] if s.startswith("Unexplained") or "nothing left" in s.lower()
               or s.startswith("No catalogue effect")]
-    return {"ident": short_name(a), "validate": short_name(b) if b is not None else "(own blocks)",
+    return {"ident": "+".join(short_name(x) for x in idents), "validate": short_name(b) if b is not None else "(own blocks)",
             "selected": [{"effect": s["effect"], "params": s["params"], "stderr": s.get("stderr", {})}
                          for s in res["selected"]],
             "candidates": [{"effect": c["effect"], "params": c["params"], "shrink_pct": c["shrink_pct"],
@@ -330,15 +341,22 @@ def run(args: argparse.Namespace) -> int:
         tmp = Path(td)
         logs = [_truncate(p, args.max_s, tmp) for p in logs]
         pairs_ab = pair_list([str(p) for p in logs], args.pairs)
-        n = len(pairs_ab) + (0 if args.no_sysid else len(logs)) + (0 if args.no_within else len(logs))
+        joint_runs = [] if args.no_joint or len(logs) < 3 else \
+            [([q for q in logs if q != p], p) for p in logs]
+        n = len(pairs_ab) + (0 if args.no_sysid else len(logs)) + (0 if args.no_within else len(logs)) \
+            + len(joint_runs)
         prog = Progress(n, "dart", quiet=args.quiet)
         pairs, sysid = [], []
         failed = []
-        # the pairs, then (unless --no-within) each log on its own held-out blocks (b None)
-        runs = [(Path(a), Path(b)) for a, b in pairs_ab] + ([] if args.no_within else [(p, None) for p in logs])
-        within = []
-        for a, b in runs:
-            label = f"{short_name(a)} -> {short_name(b)}" if b is not None else f"{short_name(a)} on its own blocks"
+        # the pairs, then (unless --no-within) each log on its own held-out blocks (b None),
+        # then (unless --no-joint) each log validating the others identified on together
+        runs = [(Path(a), Path(b), "pair") for a, b in pairs_ab] \
+            + ([] if args.no_within else [(p, None, "within") for p in logs]) \
+            + [(a, b, "joint") for a, b in joint_runs]
+        within, joint = [], []
+        for a, b, kind in runs:
+            a_name = "+".join(short_name(x) for x in a) if kind == "joint" else short_name(a)
+            label = f"{a_name} -> {short_name(b)}" if b is not None else f"{a_name} on its own blocks"
             w0 = time.perf_counter()
             try:
                 r = diagnose_pair(a, b, args.jobs, effects)
@@ -346,12 +364,12 @@ def run(args: argparse.Namespace) -> int:
                 import traceback
 
                 tb = traceback.extract_tb(e.__traceback__)[-1]
-                failed.append({"ident": short_name(a), "validate": short_name(b) if b is not None else "(own blocks)",
+                failed.append({"ident": a_name, "validate": short_name(b) if b is not None else "(own blocks)",
                                "error": str(e), "where": f"{Path(tb.filename).name}:{tb.lineno} {tb.name}",
                                "wall_s": time.perf_counter() - w0})
                 prog.step(f"diagnose {label}: FAILED: {e}")
                 continue
-            (pairs if b is not None else within).append(r)
+            {"pair": pairs, "within": within, "joint": joint}[kind].append(r)
             prog.step(f"diagnose {label}: shrink {r['shrink_pct']:.0f} %, {r['wall_s']:.0f} s")
         if not args.no_sysid:
             for p in logs:
@@ -373,6 +391,8 @@ def run(args: argparse.Namespace) -> int:
               f"{r['outside_ident_error_share'] * 100:.0f} % of the nominal model's squared error")
     for r in within:
         _print_row(r, r["ident"] + " (own blocks)")
+    for r in joint:
+        _print_row(r, r["ident"] + " -> " + r["validate"])
     for f in failed:
         print(f"{f['ident'] + ' -> ' + f['validate']:<22}FAILED after {f['wall_s']:.0f} s: {f['error']} ({f['where']})")
     for s in sysid:
@@ -387,6 +407,11 @@ def run(args: argparse.Namespace) -> int:
         print("within-log runs (each log on its own held-out blocks):")
         print(_table(within_cmp, [r["ident"] for r in within]))
         print()
+    joint_cmp = compare(authors["values"], joint) if joint else []
+    if joint_cmp:
+        print("leave-one-out runs (identified on the other logs together):")
+        print(_table(joint_cmp, [f"{r['ident']}->{r['validate']}" for r in joint]))
+        print()
     for f in findings:
         print(f"{f['text']}: {'met' if f['holds'] else 'NOT met'} ({f['detail']})")
     ws = within_summary(within, within_cmp) if within else None
@@ -395,15 +420,24 @@ def run(args: argparse.Namespace) -> int:
         print(f"{ws['text']}: {ws['detail']}; documented effects within "
               f"{TARGETS['within_rel'] * 100:g} % of the authors' values there: {len(ok)}"
               + (f" ({', '.join(ok)})" if ok else ""))
+    js = within_summary(joint, joint_cmp, JOINT_TEXT) if joint else None
+    if js:
+        ok = js["documented_within"]
+        print(f"{js['text']}: {js['detail']}; documented effects within "
+              f"{TARGETS['within_rel'] * 100:g} % of the authors' values there: {len(ok)}"
+              + (f" ({', '.join(ok)})" if ok else ""))
     load = [round(x, 2) for x in os.getloadavg()]
     print(f"jobs {n_jobs(args.jobs)}, load average {', '.join(map(str, load))}")
-    flat_pairs, flat_within = _flat(pairs), _flat(within)
+    flat_pairs, flat_within, flat_joint = _flat(pairs), _flat(within), _flat(joint)
     write_json(args, {"findings": findings,
                       "pairs": flat_pairs,
                       "within": flat_within, "within_summary": ws,
+                      "joint": flat_joint, "joint_summary": js,
                       "authors_vs_ours": [{k: v for k, v in c.items() if k != "ours_per_pair"} for c in comparison],
                       "authors_vs_ours_within": [{k: v for k, v in c.items() if k != "ours_per_pair"}
                                                  for c in within_cmp],
+                      "authors_vs_ours_joint": [{k: v for k, v in c.items() if k != "ours_per_pair"}
+                                                for c in joint_cmp],
                       "candidates": [{"ident": r["ident"], "validate": r["validate"], **{k: c[k] for k in
                                       ("effect", "shrink_pct", "p_value", "significant")}}
                                      for r in pairs for c in r["candidates"]],

@@ -1,9 +1,10 @@
-"""`rover-gcs diagnose LOG.csv [--vehicle PROFILE] [--validate LOG2.csv] [--report DIR] [--with-effects FILE.yaml] [--write-effects FILE.yaml]`.
+"""`rover-gcs diagnose LOG.csv [LOG2.csv ...] [--vehicle PROFILE] [--validate LOG2.csv] [--report DIR] [--with-effects FILE.yaml] [--write-effects FILE.yaml]`.
 
 Fits the nominal model, measures the held-out gap, localises it, fits every catalogue effect,
 selects the significant ones and prints a ranked table and one sentence per finding; `--json`
 writes the contracts section 8 object, `--report DIR` an HTML report with the residual atlas
-and before/after overlays.
+and before/after overlays. Several identification logs (runs of one vehicle) are identified on
+together, joined with a record gap between runs (`rover_common.pose_log.join_logs`).
 """
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ from pathlib import Path
 
 from rover_common.config import ConfigError
 from rover_common.pool import add_jobs_argument, n_jobs, process_map  # noqa: F401  (bench uses them)
-from rover_common.pose_log import LogFormatError, read_pose_log
+from rover_common.pose_log import LogFormatError, join_logs, read_pose_log
 from rover_model.effects import NO_EFFECTS, Effects, dump_effects, load_effects
 from rover_model.vehicle import load_vehicle
 
@@ -26,7 +27,8 @@ from .model import DIAGNOSED, ON_REQUEST
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from rover_common.cli import finite_float, int_range
 
-    p.add_argument("log", help="pose log (contracts section 5, or a raw DART CSV) to identify on")
+    p.add_argument("log", nargs="+", help="pose log(s) (contracts section 5, or raw DART CSVs) to identify on; "
+                                          "several runs of one vehicle are identified on together")
     p.add_argument("--vehicle", default=None,
                    help="vehicle profile name or YAML (default: dcsc_rover; for normalized logs dart_jetracer, "
                         "else gcs/diagnose/dart_guess.yaml)")
@@ -80,16 +82,18 @@ def run(args: argparse.Namespace) -> int:
     from rover_common.jsonout import write_json
 
     try:
-        log = _read(args.log)
+        logs = [_read(p) for p in args.log]
+        log = join_logs(logs)
+        name = " + ".join(args.log)
         val = _read(args.validate) if args.validate else None
         if val is not None and val.units != log.units:
-            print(f"diagnose: {args.validate} has {val.units} commands, {args.log} has {log.units}",
+            print(f"diagnose: {args.validate} has {val.units} commands, {name} has {log.units}",
                   file=sys.stderr)
             return 2
         base = _vehicle(args.vehicle, log.units)
         if base.input_units != log.units:
             print(f"diagnose: profile '{base.name}' expects {base.input_units} commands but "
-                  f"{args.log} has {log.units}", file=sys.stderr)
+                  f"{name} has {log.units}", file=sys.stderr)
             return 2
         effects = tuple(core.Options().effects)
         if args.effects:
@@ -149,13 +153,14 @@ def model_effects(res: dict, held: Effects = NO_EFFECTS) -> Effects:
     return out
 
 
-def write_effects(path: str | Path, res: dict, held: Effects, log_name: str, held_name: str | None) -> Path:
+def write_effects(path: str | Path, res: dict, held: Effects, log_name, held_name: str | None) -> Path:
     """Write `model_effects` atomically in the `load_effects` format."""
     from rover_common.atomic import write_atomic
 
     f = res["final"]
     sel = " + ".join(s["effect"] for s in res["selected"]) or "nothing"
-    header = (f"Effects selected by `rover-gcs diagnose {Path(log_name).name}`: {sel} (held-out "
+    names = " ".join(Path(n).name for n in ([log_name] if isinstance(log_name, (str, Path)) else log_name))
+    header = (f"Effects selected by `rover-gcs diagnose {names}`: {sel} (held-out "
               f"{res['baseline'].get('horizon_s', 0):g}-s gap {res['baseline']['gap_xy'] * 100:.2f} cm -> "
               f"{f['gap_xy'] * 100:.2f} cm)"
               + (f";\nheld in the model from {held_name}: {', '.join(held.active()) or 'none'}" if held_name else "")
