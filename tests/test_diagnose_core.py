@@ -77,6 +77,24 @@ def test_selects_a_withheld_motor_force_when_asked_and_recovers_it():
 
 @pytest.mark.heavy
 @pytest.mark.integration
+def test_selects_a_withheld_drivetrain_with_its_fall_off_above_the_driven_speeds():
+    s = _log(NO_EFFECTS.replace(lag_s=0.15, v_free_mps=0.9), 24)
+    g = prepare(s.t, s.pose, s.u, "pwm")
+    res = core.diagnose(g, P, opts=core.Options(effects=("drivetrain", "throttle_deadband", "latency")))
+    assert [x["effect"] for x in res["selected"]] == ["drivetrain"]
+    found = res["selected"][0]["params"]
+    assert found["v_free_mps"] == pytest.approx(0.9, rel=0.3)
+    assert found["lag_s"] == pytest.approx(0.15, rel=0.5)
+    # the fit's bound: no fall-off below the speeds the data drives at
+    w = core.F.make_windows(g, 2.0, 1.0)
+    v = core.drive_speed(P, [w])
+    assert 0.1 < v < found["v_free_mps"]
+    spec = next(x for x in core.effect_specs_for(P, ["lag_s", "inv_vfree"], [w]) if x.name == "inv_vfree")
+    assert spec.value(spec.hi) == pytest.approx(1.0 / v)
+
+
+@pytest.mark.heavy
+@pytest.mark.integration
 def test_nothing_selected_without_an_effect():
     s = _log(NO_EFFECTS, 12)
     g = prepare(s.t, s.pose, s.u, "pwm")

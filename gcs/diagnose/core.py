@@ -53,6 +53,7 @@ Method (research note section 7, condensed to what runs in seconds):
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 import warnings
@@ -906,11 +907,42 @@ class Candidate:
     fit_cost: float
 
 
+DRIVE_SPEED_PCT = 95.0
+"""`drivetrain`'s fall-off speed is at least this percentile of the identification data's
+speed under throttle: the model's drive gives no force above the fall-off speed, so a lower
+one cannot be the drive of a car the data shows driving there (a joint fit on runs the slip
+drive cannot fit together switched the drive off that way, and called it a fall-off)."""
+
+
+def drive_speed(base: VehicleParams, wins: list[F.Windows]) -> float:
+    """`DRIVE_SPEED_PCT` percentile of the data-derived |vx| (m/s) over the windows' steps
+    with the throttle above trim; 0 without any."""
+    v = []
+    for w in wins:
+        idx = np.unique((w.starts[:, None] + np.arange(w.k_steps + 1)[None, :]).ravel())
+        idx = idx[idx < len(w.g)]
+        sel = idx[(w.g.u[idx, 1] > base.throttle_trim) & np.isfinite(w.g.est[idx, 3])]
+        v.append(np.abs(w.g.est[sel, 3]))
+    v = np.concatenate(v) if v else np.zeros(0)
+    return float(np.percentile(v, DRIVE_SPEED_PCT)) if v.size else 0.0
+
+
+def effect_specs_for(base: VehicleParams, internal, wins: list[F.Windows]) -> list:
+    """`fit.effect_specs` with the data's bounds: the fall-off speed at least `drive_speed`."""
+    specs = F.effect_specs(base, internal)
+    if "inv_vfree" in internal:
+        v = drive_speed(base, wins)
+        if v > 0:
+            specs = [dataclasses.replace(s, hi=min(s.hi, 1.0 / (v * s.ref))) if s.name == "inv_vfree" else s
+                     for s in specs]
+    return specs
+
+
 def _fit_with(base, ident_wins, start_values, effect_names: tuple[str, ...], nfev: int) -> F.FitResult:
     """Fit the nominal parameters and `effect_names`; the other effect parameters of
     `start_values` (`Options.fixed`) are held at their values."""
     internal = [p for e in effect_names for p in EFFECT_INTERNAL[e]]
-    specs = F.nominal_specs(base, SYSID_PARAMS) + F.effect_specs(base, internal)
+    specs = F.nominal_specs(base, SYSID_PARAMS) + effect_specs_for(base, internal, ident_wins)
     held = {k: float(v) for k, v in start_values.items()
             if k in _INTERNAL_NAMES and k not in internal}
     return F.fit(base, specs, ident_wins, start_values, fixed=held or None, max_nfev=nfev)
