@@ -122,6 +122,9 @@ def test_within_summary_is_a_median_line_not_a_target():
     assert "a 70 % (50.0 -> 15.0 cm: throttle_deadband)" in s["detail"]
     assert "b 0 % (60.0 -> 60.0 cm: nothing)" in s["detail"]
     assert "tire_saturation + marker_offset" in s["detail"]
+    # the leave-one-out line names both sides
+    j = B.within_summary([{**w[0], "ident": "a+b", "validate": "c"}], text=B.JOINT_TEXT)
+    assert j["text"] == B.JOINT_TEXT and "a+b -> c 70 %" in j["detail"]
 
 
 def test_candidate_list_defaults_adds_and_rejects():

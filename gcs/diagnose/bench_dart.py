@@ -139,7 +139,10 @@ def within_summary(within: list[dict], comparison: list[dict] = (), text: str = 
     of logs of other days); `comparison`: `compare` of those runs."""
     sh = [w["shrink_pct"] for w in within if w.get("shrink_pct") is not None]
     med = statistics.median(sh) if sh else float("nan")
-    per = ", ".join(f"{w['ident']} {w['shrink_pct']:.0f} % ({w['before_rmse_xy'] * 100:.1f} -> "
+    def label(w):
+        v = w.get("validate", "(own blocks)")
+        return w["ident"] if v == "(own blocks)" else f"{w['ident']} -> {v}"
+    per = ", ".join(f"{label(w)} {w['shrink_pct']:.0f} % ({w['before_rmse_xy'] * 100:.1f} -> "
                     f"{w['after_rmse_xy'] * 100:.1f} cm: " + (" + ".join(s["effect"] for s in w["selected"]) or "nothing") + ")"
                     for w in within if w.get("shrink_pct") is not None)
     return {"text": text,
@@ -310,9 +313,9 @@ def _selected_text(r: dict, fmt: str = ".3g") -> str:
 
 
 def _print_row(r: dict, label: str) -> None:
-    print(f"{label:<22}{_selected_text(r):<70}{r['before_rmse_xy'] * 100:>7.1f}cm"
+    print(f"{label:<25}{_selected_text(r):<70}{r['before_rmse_xy'] * 100:>7.1f}cm"
           f"{r['after_rmse_xy'] * 100:>7.1f}cm{r['shrink_pct']:>7.0f}%{r['wall_s']:>6.0f}s{r['cpu_s']:>6.0f}s")
-    print(f"{'':<22}{r['verdict']}")
+    print(f"{'':<25}{r['verdict']}")
 
 
 def _flat(rows: list[dict]) -> list[dict]:
@@ -382,11 +385,11 @@ def run(args: argparse.Namespace) -> int:
         findings.insert(0, {"text": "every pair diagnosed", "holds": False,
                             "detail": f"{len(failed)} of {len(pairs_ab)} failed: "
                                       + "; ".join(f"{f['ident']}->{f['validate']}: {f['error']}" for f in failed)})
-    print(f"{'identify -> validate':<22}{'selected effects (contract parameters)':<70}{'before':>9}{'after':>9}"
+    print(f"{'identify -> validate':<25}{'selected effects (contract parameters)':<70}{'before':>9}{'after':>9}"
           f"{'shrink':>8}{'wall':>7}{'cpu':>7}")
     for r in pairs:
         _print_row(r, r["ident"] + " -> " + r["validate"])
-        print(f"{'':<22}outside the identification log's speed/steering/throttle range: "
+        print(f"{'':<25}outside the identification log's speed/steering/throttle range: "
               f"{r['outside_ident_window_share'] * 100:.0f} % of the held-out windows, "
               f"{r['outside_ident_error_share'] * 100:.0f} % of the nominal model's squared error")
     for r in within:
@@ -394,7 +397,7 @@ def run(args: argparse.Namespace) -> int:
     for r in joint:
         _print_row(r, r["ident"] + " -> " + r["validate"])
     for f in failed:
-        print(f"{f['ident'] + ' -> ' + f['validate']:<22}FAILED after {f['wall_s']:.0f} s: {f['error']} ({f['where']})")
+        print(f"{f['ident'] + ' -> ' + f['validate']:<25}FAILED after {f['wall_s']:.0f} s: {f['error']} ({f['where']})")
     for s in sysid:
         print(f"sysid {s['log']}: {s['wall_s']:.1f} s wall, {s['cpu_s']:.1f} s CPU (exit {s['exit_code']}); {s['verdict']}")
     print()
