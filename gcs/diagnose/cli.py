@@ -1,4 +1,4 @@
-"""`rover-gcs diagnose LOG.csv [LOG2.csv ...] [--vehicle PROFILE] [--validate LOG2.csv] [--report DIR] [--with-effects FILE.yaml] [--write-effects FILE.yaml]`.
+"""`rover-gcs diagnose LOG.csv [LOG2.csv ...] [--vehicle PROFILE] [--validate LOGV.csv] [--report DIR] [--with-effects FILE.yaml] [--write-effects FILE.yaml]`.
 
 Fits the nominal model, measures the held-out gap, localises it, fits every catalogue effect,
 selects the significant ones and prints a ranked table and one sentence per finding; `--json`

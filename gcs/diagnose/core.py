@@ -911,7 +911,8 @@ DRIVE_SPEED_PCT = 95.0
 """`drivetrain`'s fall-off speed is at least this percentile of the identification data's
 speed under throttle: the model's drive gives no force above the fall-off speed, so a lower
 one cannot be the drive of a car the data shows driving there (a joint fit on runs the slip
-drive cannot fit together switched the drive off that way, and called it a fall-off)."""
+drive cannot fit together otherwise switches the drive off that way and calls it a fall-off;
+`tests/test_diagnose_core.py::test_selects_a_withheld_drivetrain_with_its_fall_off_above_the_driven_speeds`)."""
 
 
 def drive_speed(base: VehicleParams, wins: list[F.Windows]) -> float:

@@ -5,10 +5,9 @@
 
 - parameters: a `VehicleParams` whose fields may be (B, 1) arrays (the dynamics broadcast
   them), and `EffectSet`: the structural effects (latency, pose time offset, steering rate
-  limit, tyre saturation, Pacejka tyres, drivetrain fall-off, rolling friction) as scalars
-  of the call, the
-  input-side effects (steering nonlinearity, asymmetry and offset, throttle lag, dead band,
-  battery sag) and the marker offset as scalars or (B, 1) arrays;
+  limit, tyre saturation, Pacejka tyres, drivetrain fall-off, rolling friction, motor force) as
+  scalars of the call, the input-side effects (steering nonlinearity, asymmetry and offset,
+  throttle lag, dead band, battery sag) and the marker offset as scalars or (B, 1) arrays;
 - effects applied one way (`applied_commands`): the latency plus the pose time offset (a pose
   stream stamped late is, in stamp time, a vehicle whose commands act that much later; the
   sum may be < 0) shifts the commands by its whole steps, the input-side effects map the
@@ -58,9 +57,9 @@ class EffectSet:
     """Effect parameters of one predictor call (contracts section 3 names and units).
 
     delay_s, rate_rad_s, force_max_n, mu_front, mu_rear, shape_c, curvature_e, v_free_mps,
-    pose_lag_s, force_n, gain_n_per_unit: scalars (0 = off); delta_max_rad, offset_rad, deadband_us, rate_per_s,
-    forward_m, left_m, delta_left_max_rad, delta_right_max_rad, trim_offset_rad, lag_s:
-    scalars or (B, 1) arrays (0 = off)."""
+    pose_lag_s, force_n, gain_n_per_unit: scalars (0 = off); delta_max_rad, offset_rad,
+    deadband_us, rate_per_s, forward_m, left_m, delta_left_max_rad, delta_right_max_rad,
+    trim_offset_rad, lag_s: scalars or (B, 1) arrays (0 = off)."""
 
     delay_s: float = 0.0
     rate_rad_s: float = 0.0
@@ -102,7 +101,8 @@ class EffectSet:
     def structural(self, delay_s: float) -> Effects:
         """The `Effects` the integrator applies itself (`delay_s`: the fractional rest): the
         steering rate limit and the body's (tyre saturation, Pacejka tyres, drivetrain
-        fall-off, rolling friction, motor force); the input-side effects are in the commands already."""
+        fall-off, rolling friction, motor force); the input-side effects are in the commands
+        already."""
         return Effects(delay_s=delay_s, rate_rad_s=float(self.rate_rad_s),
                        force_max_n=float(self.force_max_n), mu_front=float(self.mu_front),
                        mu_rear=float(self.mu_rear), shape_c=float(self.shape_c),
