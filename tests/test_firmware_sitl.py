@@ -137,7 +137,9 @@ SERVO = re.compile(r"servo1_raw\s*:\s*(\d+).*servo3_raw\s*:\s*(\d+)")
 
 def _mavproxy_servos(port: int, cwd, arm: str) -> tuple[int, int]:
     """MAVProxy (a third-party GCS, on stdin) on a vehicle: MANUAL, `arm`, `rc 1 1700`,
-    `rc 3 1650`; the servo outputs once two reports in a row agree; then released and disarmed."""
+    `rc 3 1650`; the servo outputs once both have left trim and two reports in a row agree
+    (MAVProxy sends the two overrides one after the other, and `status` can show the same report
+    from between them twice); then released and disarmed."""
     from test_sitl_mavproxy import MavProxy
 
     mp = MavProxy(port, cwd, ("--streamrate=10",))
@@ -158,7 +160,7 @@ def _mavproxy_servos(port: int, cwd, arm: str) -> tuple[int, int]:
                 m = SERVO.search(hit[1])
                 if m:
                     now = (int(m.group(1)), int(m.group(2)))
-                    if now == last and now != (1500, 1500):
+                    if now == last and 1500 not in now:
                         return now
                     last = now
             time.sleep(0.5)
