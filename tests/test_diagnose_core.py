@@ -21,6 +21,14 @@ def _log(effects, seed, duration=75.0, spread=0.1):
     return synth.generate(P, effects, duration, rng, nominal_spread=spread)
 
 
+def _diagnose(effects, seed, candidates):
+    """(result, prepared log) of the diagnosis of a 75 s synthetic log with `effects`, testing
+    the `candidates`."""
+    s = _log(effects, seed)
+    g = prepare(s.t, s.pose, s.u, "pwm")
+    return core.diagnose(g, P, opts=core.Options(effects=candidates)), g
+
+
 def test_bootstrap_p_value_separates_real_from_null_improvement():
     rng = np.random.default_rng(0)
     base = rng.gamma(2.0, 1.0, size=200)
@@ -37,10 +45,7 @@ def test_bootstrap_p_value_separates_real_from_null_improvement():
 @pytest.mark.heavy
 @pytest.mark.integration
 def test_selects_the_withheld_steering_offset_and_recovers_it():
-    eff = NO_EFFECTS.replace(offset_rad=0.05)
-    s = _log(eff, 11)
-    g = prepare(s.t, s.pose, s.u, "pwm")
-    res = core.diagnose(g, P, opts=core.Options(effects=("latency", "steering_offset", "battery_sag")))
+    res, _ = _diagnose(NO_EFFECTS.replace(offset_rad=0.05), 11, ("latency", "steering_offset", "battery_sag"))
     assert KEYS <= set(res)
     assert [x["effect"] for x in res["selected"]] == ["steering_offset"]
     assert res["selected"][0]["params"]["offset_rad"] == pytest.approx(0.05, rel=0.33)
@@ -55,9 +60,7 @@ def test_selects_the_withheld_steering_offset_and_recovers_it():
 @pytest.mark.heavy
 @pytest.mark.integration
 def test_selects_a_withheld_rolling_friction_and_recovers_it():
-    s = _log(NO_EFFECTS.replace(force_n=2.0), 21)
-    g = prepare(s.t, s.pose, s.u, "pwm")
-    res = core.diagnose(g, P, opts=core.Options(effects=("latency", "rolling_friction", "throttle_deadband")))
+    res, _ = _diagnose(NO_EFFECTS.replace(force_n=2.0), 21, ("latency", "rolling_friction", "throttle_deadband"))
     assert [x["effect"] for x in res["selected"]] == ["rolling_friction"]
     assert res["selected"][0]["params"]["force_n"] == pytest.approx(2.0, rel=0.2)
     assert res["final"]["shrink_pct"] >= 50
@@ -66,10 +69,9 @@ def test_selects_a_withheld_rolling_friction_and_recovers_it():
 @pytest.mark.heavy
 @pytest.mark.integration
 def test_selects_a_withheld_motor_force_when_asked_and_recovers_it():
-    s = _log(NO_EFFECTS.replace(gain_n_per_unit=0.008), 23)
-    g = prepare(s.t, s.pose, s.u, "pwm")
     assert "motor_force" not in core.Options().effects   # on request only
-    res = core.diagnose(g, P, opts=core.Options(effects=("motor_force", "rolling_friction", "throttle_deadband")))
+    res, _ = _diagnose(NO_EFFECTS.replace(gain_n_per_unit=0.008), 23,
+                       ("motor_force", "rolling_friction", "throttle_deadband"))
     assert [x["effect"] for x in res["selected"]] == ["motor_force"]
     assert res["selected"][0]["params"]["gain_n_per_unit"] == pytest.approx(0.008, rel=0.2)
     assert res["final"]["shrink_pct"] >= 50
@@ -78,9 +80,7 @@ def test_selects_a_withheld_motor_force_when_asked_and_recovers_it():
 @pytest.mark.heavy
 @pytest.mark.integration
 def test_selects_a_withheld_drivetrain_with_its_fall_off_above_the_driven_speeds():
-    s = _log(NO_EFFECTS.replace(lag_s=0.15, v_free_mps=0.9), 24)
-    g = prepare(s.t, s.pose, s.u, "pwm")
-    res = core.diagnose(g, P, opts=core.Options(effects=("drivetrain", "throttle_deadband", "latency")))
+    res, g = _diagnose(NO_EFFECTS.replace(lag_s=0.15, v_free_mps=0.9), 24, ("drivetrain", "throttle_deadband", "latency"))
     assert [x["effect"] for x in res["selected"]] == ["drivetrain"]
     found = res["selected"][0]["params"]
     assert found["v_free_mps"] == pytest.approx(0.9, rel=0.3)
@@ -96,9 +96,7 @@ def test_selects_a_withheld_drivetrain_with_its_fall_off_above_the_driven_speeds
 @pytest.mark.heavy
 @pytest.mark.integration
 def test_nothing_selected_without_an_effect():
-    s = _log(NO_EFFECTS, 12)
-    g = prepare(s.t, s.pose, s.u, "pwm")
-    res = core.diagnose(g, P, opts=core.Options(effects=("latency", "steering_offset", "marker_offset")))
+    res, _ = _diagnose(NO_EFFECTS, 12, ("latency", "steering_offset", "marker_offset"))
     assert res["selected"] == []
     assert res["final"]["shrink_pct"] == 0.0
 
