@@ -8,6 +8,7 @@ import subprocess
 import pytest
 
 from gcs.diagnose import bench_dart as B
+from gcs.diagnose import dart_reference as R
 
 
 def _pair(ident, val, selected, shrink=60.0, wall=30.0, nominal=None):
@@ -109,6 +110,10 @@ def test_cli_smoke_on_the_first_seconds_of_two_logs(shared_dir, tmp_path):
     texts = [f["text"] for f in res["findings"]]
     assert "diagnose <= 120 s per log" in texts
     assert "held-out shrink >= 50 %" in r.stdout and "throttle dead band" in r.stdout
+    # the authors' model on the same held-out windows, whole and ablated term by term
+    assert [x["log"] for x in res["reference"]] == ["free", "steering"]
+    assert all(x["rmse_xy"] > 0 and set(x["ablations"]) == set(R.ABLATIONS) for x in res["reference"])
+    assert "the DART authors' published model" in r.stdout and res["reference_summary"]["detail"]
 
 
 def test_within_summary_is_a_median_line_not_a_target():

@@ -23,7 +23,7 @@ ALLOWED: dict[str, set[str]] = {
 }
 # The pure core never imports transports, clocks or file formats (DEVELOPERS.md).
 PURE_MODULES = ["rover_model/dynamics.py", "rover_model/dynamics_ref.py", "rover_model/_kernel.py",
-                "rover_model/rc_maps.py"]
+                "rover_model/rc_maps.py", "gcs/diagnose/dart_reference.py"]
 IMPURE = {"pymavlink", "zenoh", "yaml", "socket", "time", "threading", "asyncio"}
 
 

@@ -10,7 +10,10 @@ pairs (and apart from the target lines) it diagnoses each log on its own held-ou
 times `rover-gcs import dart` + `rover-gcs sysid --vehicle dart_jetracer` on each log. It prints
 our parameters beside the DART authors' (`dart_authors.yaml`) and the target lines: held-out
 shrink >= 50 %, >= 3 documented effects within 30 % of the authors' values, diagnose <= 120 s
-and sysid <= 60 s per log.
+and sysid <= 60 s per log. Last, apart from the targets, it scores the authors' own published
+model (`dart_reference`: their structure and values) on each log's held-out windows, the ones a
+pair validated on that log scores, whole and with each of its terms ablated in turn: how far a
+model of this car can go on these windows, and which terms carry it.
 """
 from __future__ import annotations
 
@@ -50,6 +53,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-joint", action="store_true",
                    help="skip the leave-one-out diagnoses (each log validating the others identified on "
                         "together; with three or more logs)")
+    p.add_argument("--no-reference", action="store_true",
+                   help="skip the authors' published model on the same held-out windows")
     p.add_argument("--effects", default=None, metavar="LIST",
                    help="comma list of the candidates (default: the diagnosis's, every entry but the "
                         "on-request ones); +NAME adds an entry to the default list")
@@ -201,6 +206,83 @@ SHORT = {"throttle_ramps": "throttle", "free_driving": "free", "steering_identif
 
 # ---------------------------------------------------------------- measurement
 
+def reference_log(path: Path, params) -> dict:
+    """The authors' published model (`dart_reference`) on all of one log's held-out windows,
+    whole and with each term ablated, timed."""
+    from . import dart_reference as R
+    from .cli import _read
+    from .data import prepare_log
+
+    w0 = time.perf_counter()
+    r = R.score_log(prepare_log(_read(str(path)), None), params)
+    return {"log": short_name(path), **r, "wall_s": time.perf_counter() - w0}
+
+
+def reference_params(authors: dict):
+    """The authors' whole model from `dart_authors.yaml`'s `model:` (unknown or missing keys are
+    errors naming them)."""
+    from rover_common.config import ConfigError, from_mapping
+
+    from .dart_reference import ReferenceParams
+
+    try:
+        return from_mapping(ReferenceParams, authors.get("model"))
+    except (ConfigError, ValueError) as e:
+        raise ConfigError(f"{AUTHORS}: model: {e}") from None
+
+
+REFERENCE_TEXT = ("the authors' published model on the same held-out windows (fitted by them on their "
+                  "own data; not a target)")
+
+
+def reference_summary(rows: list[dict]) -> Optional[dict]:
+    """One line: the authors' model's error per log and the shrink it has over our nominal
+    model on each pair (median)."""
+    if not rows:
+        return None
+    sh = [v for r in rows for v in r["authors_model_shrink_pct"].values()]
+    med = statistics.median(sh) if sh else float("nan")
+    per = ", ".join(f"{r['log']} {r['authors_model_rmse_xy'] * 100:.1f} cm" for r in rows)
+    pairs = ", ".join(f"{a}->{r['log']} {v:.0f} %" for r in rows for a, v in r["authors_model_shrink_pct"].items())
+    return {"text": REFERENCE_TEXT, "median_shrink_pct": med,
+            "detail": f"{per}; its shrink over our nominal model, median {med:.0f} % (per pair: {pairs or 'none'})"}
+
+
+def reference_rows(refs: list[dict], pairs: list[dict]) -> list[dict]:
+    """Per log: the authors' model's held-out error beside our nominal and final errors on the
+    pairs validated on that log, and the shrink the authors' model has over our nominal."""
+    rows = []
+    for r in refs:
+        on = [p for p in pairs if p["validate"] == r["log"]]
+        rows.append({"log": r["log"], "authors_model_rmse_xy": r["rmse_xy"],
+                     "ours_nominal_rmse_xy": {p["ident"]: p["before_rmse_xy"] for p in on},
+                     "ours_final_rmse_xy": {p["ident"]: p["after_rmse_xy"] for p in on},
+                     "authors_model_shrink_pct": {p["ident"]: 100.0 * (1.0 - r["rmse_xy"] / p["before_rmse_xy"])
+                                                  for p in on if p["before_rmse_xy"] > 0}})
+    return rows
+
+
+def _reference_table(refs: list[dict], pairs: list[dict]) -> str:
+    from .dart_reference import ABLATIONS
+
+    logs = [r["log"] for r in refs]
+    head = f"{'':<44}" + "".join(f"{n:>12}" for n in logs)
+    lines = [head, "-" * len(head),
+             f"{'authors model (cm)':<44}" + "".join(f"{r['rmse_xy'] * 100:>12.1f}" for r in refs)]
+    idents = sorted({p["ident"] for p in pairs})
+    for a in idents:
+        cells = []
+        for r in refs:
+            p = next((q for q in pairs if q["ident"] == a and q["validate"] == r["log"]), None)
+            cells.append(f"{p['before_rmse_xy'] * 100:>6.1f}/{p['after_rmse_xy'] * 100:<5.1f}" if p else f"{'-':>12}")
+        lines.append(f"{'ours from ' + a + ', nominal/final (cm)':<44}" + "".join(f"{c:>12}" for c in cells))
+    lines.append("without one term of the authors' model (cm):")
+    for name, (text, _) in ABLATIONS.items():
+        lines.append(f"  {name:<42}" + "".join(f"{r['ablations'][name]['rmse_xy'] * 100:>12.1f}" for r in refs))
+        lines.append(f"    {text}")
+    return "\n".join(lines)
+
+
 def _cpu() -> float:
     t = os.times()
     return t.user + t.system + t.children_user + t.children_system
@@ -325,6 +407,7 @@ def _flat(rows: list[dict]) -> list[dict]:
 
 
 def run(args: argparse.Namespace) -> int:
+    from rover_common.config import ConfigError
     from rover_common.jsonout import write_json
     from rover_common.pool import n_jobs
     from rover_common.progress import Progress
@@ -340,6 +423,11 @@ def run(args: argparse.Namespace) -> int:
         print(f"bench dart: --effects: {e}", file=sys.stderr)
         return 2
     authors = load_authors()
+    try:
+        ref_params = None if args.no_reference else reference_params(authors)
+    except ConfigError as e:
+        print(f"bench dart: {e}", file=sys.stderr)
+        return 2
     with tempfile.TemporaryDirectory(prefix="bench_dart_") as td:
         tmp = Path(td)
         logs = [_truncate(p, args.max_s, tmp) for p in logs]
@@ -347,7 +435,7 @@ def run(args: argparse.Namespace) -> int:
         joint_runs = [] if args.no_joint or len(logs) < 3 else \
             [([q for q in logs if q != p], p) for p in logs]
         n = len(pairs_ab) + (0 if args.no_sysid else len(logs)) + (0 if args.no_within else len(logs)) \
-            + len(joint_runs)
+            + len(joint_runs) + (0 if args.no_reference else len(logs))
         prog = Progress(n, "dart", quiet=args.quiet)
         pairs, sysid = [], []
         failed = []
@@ -379,6 +467,12 @@ def run(args: argparse.Namespace) -> int:
                 r = sysid_log(p, tmp)
                 sysid.append(r)
                 prog.step(f"sysid {r['log']}: {r['wall_s']:.0f} s")
+        refs = []
+        if ref_params is not None:
+            for p in logs:
+                r = reference_log(p, ref_params)
+                refs.append(r)
+                prog.step(f"authors' model on {r['log']}: {r['rmse_xy'] * 100:.1f} cm, {r['wall_s']:.0f} s")
     comparison = compare(authors["values"], pairs)
     findings = verdicts(pairs, comparison, sysid)
     if failed:
@@ -415,6 +509,13 @@ def run(args: argparse.Namespace) -> int:
         print("leave-one-out runs (identified on the other logs together):")
         print(_table(joint_cmp, [f"{r['ident']}->{r['validate']}" for r in joint]))
         print()
+    ref_rows = reference_rows(refs, pairs)
+    ref_sum = reference_summary(ref_rows)
+    if refs:
+        print("the DART authors' published model (their structure and values, fitted on their own data) on "
+              "the same held-out windows, beside ours:")
+        print(_reference_table(refs, pairs))
+        print()
     for f in findings:
         print(f"{f['text']}: {'met' if f['holds'] else 'NOT met'} ({f['detail']})")
     ws = within_summary(within, within_cmp) if within else None
@@ -429,6 +530,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"{js['text']}: {js['detail']}; documented effects within "
               f"{TARGETS['within_rel'] * 100:g} % of the authors' values there: {len(ok)}"
               + (f" ({', '.join(ok)})" if ok else ""))
+    if ref_sum:
+        print(f"{ref_sum['text']}: {ref_sum['detail']}")
     load = [round(x, 2) for x in os.getloadavg()]
     print(f"jobs {n_jobs(args.jobs)}, load average {', '.join(map(str, load))}")
     flat_pairs, flat_within, flat_joint = _flat(pairs), _flat(within), _flat(joint)
@@ -436,6 +539,7 @@ def run(args: argparse.Namespace) -> int:
                       "pairs": flat_pairs,
                       "within": flat_within, "within_summary": ws,
                       "joint": flat_joint, "joint_summary": js,
+                      "reference": refs, "reference_rows": ref_rows, "reference_summary": ref_sum,
                       "authors_vs_ours": [{k: v for k, v in c.items() if k != "ours_per_pair"} for c in comparison],
                       "authors_vs_ours_within": [{k: v for k, v in c.items() if k != "ours_per_pair"}
                                                  for c in within_cmp],

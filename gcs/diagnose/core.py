@@ -317,17 +317,23 @@ def wheel_in_doubt(base, vals, g: GridLog, sb: np.ndarray) -> np.ndarray:
     return doubt
 
 
-def _burnin_states(base, vals, g: GridLog, sb: np.ndarray, nb: int, iters: int = 3) -> np.ndarray:
-    """(S, 7) start states at `sb` estimated by the model `vals` from the `nb` steps after:
-    the six body states (CoG) and an offset on the wheel speed (rad/s, `model.predict_windows`)."""
+def burnin_guess(g: GridLog, sb: np.ndarray) -> np.ndarray:
+    """(S, 6) first guesses of the measured point's state at `sb`: the nearest data-derived
+    state (`_guess_index`), moved to `sb` along its own velocity."""
     gi = _guess_index(g, sb)
     est = g.est[gi].copy()
-    # move the guess from its own time to sb along the data-derived velocity
     dtg = (sb - gi) * g.dt
     c0, s0 = np.cos(est[:, 2]), np.sin(est[:, 2])
     est[:, 0] += (c0 * est[:, 3] - s0 * est[:, 4]) * dtg
     est[:, 1] += (s0 * est[:, 3] + c0 * est[:, 4]) * dtg
     est[:, 2] += est[:, 5] * dtg
+    return est
+
+
+def _burnin_states(base, vals, g: GridLog, sb: np.ndarray, nb: int, iters: int = 3) -> np.ndarray:
+    """(S, 7) start states at `sb` estimated by the model `vals` from the `nb` steps after:
+    the six body states (CoG) and an offset on the wheel speed (rad/s, `model.predict_windows`)."""
+    est = burnin_guess(g, sb)
     f = float(vals.get("forward_m", np.zeros(1))[0])
     l_ = float(vals.get("left_m", np.zeros(1))[0])
     x = est.copy()
@@ -1214,6 +1220,18 @@ def _forward(ctx: _Ctx, path: _Path, out_cands: list[dict], max_effects: int) ->
     return _Path(cur_effects, cur_vals, cur_sc, selected)
 
 
+def held_out_windows(g_ho: GridLog, opts: Options, held_blocks=None) -> tuple[F.Windows, float]:
+    """The held-out windows the diagnosis scores (every `eval_stride_s`, fewer on long held-out
+    data: each instant is still covered by >= 2 s / stride windows, and `MAX_EVAL_WINDOWS`
+    bounds the scoring cost), each with its burn-in; and their stride (s)."""
+    nb = int(round(opts.burn_s / g_ho.dt)) if opts.burn_s > 0 else 0
+    held_s = (sum(b - a for a, b in held_blocks) if held_blocks is not None else g_ho.duration_s)
+    stride = max(opts.eval_stride_s, g_ho.dt * math.ceil(held_s / MAX_EVAL_WINDOWS / g_ho.dt - 1e-9))
+    ew = _with_burnin(F.make_windows(g_ho, opts.horizon_s, stride, held_blocks,
+                                     state_reach=None if nb > 0 else 0), opts.burn_s)
+    return ew, stride
+
+
 def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None,
              opts: Optional[Options] = None, progress: Optional[Callable[[str], None]] = None,
              pmap: Optional[PMap] = None) -> dict:
@@ -1238,12 +1256,7 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
                               state_reach=GUESS_REACH if nb > 0 else 0,
                               known_steps=nb + int(math.ceil(F.KNOWN_MIN_FRAC * opts.fit_horizon_s / g_id.dt))),
                opts.max_fit_windows)
-    # held-out windows every eval_stride_s, fewer on long held-out data (each instant is still
-    # covered by >= 2 s / stride windows): MAX_EVAL_WINDOWS bounds the scoring cost
-    held_s = (sum(b - a for a, b in held_blocks) if held_blocks is not None else g_ho.duration_s)
-    stride = max(opts.eval_stride_s, g_ho.dt * math.ceil(held_s / MAX_EVAL_WINDOWS / g_ho.dt - 1e-9))
-    ew = _with_burnin(F.make_windows(g_ho, opts.horizon_s, stride, held_blocks,
-                                     state_reach=None if nb > 0 else 0), opts.burn_s)
+    ew, stride = held_out_windows(g_ho, opts, held_blocks)
     if fw.starts.size < 5 or ew.starts.size < 5:
         raise ValueError(f"too little usable data: {fw.starts.size} identification and "
                          f"{ew.starts.size} held-out windows of {opts.horizon_s} s")

@@ -77,3 +77,37 @@ values:
     unit: s
     param: null
     note: the diagnosis reads only the Vicon pose and the commands, not the IMU or encoder streams
+model:                          # the authors' whole car_1 model (their dart_dynamic_models.py at HEAD), for
+                                # gcs/diagnose/dart_reference.py; their symbols in the comments
+  mass_kg: 1.580                # m
+  mass_front_kg: 0.847          # m_front_wheel
+  mass_rear_kg: 0.733           # m_rear_wheel
+  wheelbase_m: 0.1735           # l
+  width_m: 0.08                 # l_width (for their Jz = m (l^2 + l_width^2) / 12)
+  marker_ahead_of_rear_axle_m: 0.115   # lr_reference
+  marker_left_m: -0.01          # l_lateral_shift_reference
+  yaw_offset_rad: 0.00768628716468811  # theta_correction
+  motor_gain_n: 25.35849952697754      # a_m
+  motor_falloff_n_s_per_m: 4.815326690673828   # b_m
+  throttle_deadband: 0.16377617418766022       # -c_m
+  throttle_lag_s: 0.0843319296836853           # time_C_m
+  coulomb_n: 1.2659882307052612                # a_f
+  coulomb_sharpness_s_per_m: 7.666370391845703 # b_f
+  linear_n_s_per_m: 0.7393041849136353         # c_f
+  quadratic_n_s2_per_m2: -0.11231517791748047  # d_f
+  steer_slope_left: 1.392930030822754          # a_s
+  steer_limit_left_rad: 0.36576229333877563    # b_s
+  steer_offset: -0.027004032135009766          # c_s (their 0.0029959678649902344 - 0.03)
+  steer_limit_right_rad: 0.5147881507873535    # d_s
+  steer_slope_right: 1.0230425596237183        # e_s
+  steer_lag_s: 0.12851488590240479             # k_stdn (a continuous-time constant in their integrator)
+  front_peak: 0.8406859636306763               # -d_t_f
+  front_shape: 0.8407371044158936              # c_t_f
+  front_stiffness_per_rad: 8.598039627075195   # b_t_f
+  rear_peak: 0.8546739816665649                # -d_t_r
+  rear_shape: 0.959108829498291                # c_t_r
+  rear_stiffness_per_rad: 11.54928207397461    # b_t_r
+  steering_drag_offset: -0.11826395988464355   # a_stfr
+  steering_drag_per_rad: 5.915864944458008     # b_stfr
+  steering_drag_speed_n_s_per_m: 0.22619032859802246  # d_stfr
+  steering_drag_n: 0.7793111801147461          # e_stfr
