@@ -65,8 +65,8 @@ NP = 19
 # packed effect columns (the integrator's; `delay_s`, `marker_offset` and `pose_time_offset`
 # are the callers'; `lag_s` is the grid's)
 (E_RATE, E_DMAX, E_OFF, E_DB, E_SAG, E_FMAX, E_LEFT, E_RIGHT, E_TRIM, E_MUF, E_MUR, E_C, E_E,
- E_LAG, E_VFREE, E_ROLL, E_MOTOR) = range(17)
-NE = 17
+ E_LAG, E_VFREE, E_ROLL, E_MOTOR, E_SDRAG, E_VISC, E_BIAS) = range(20)
+NE = 20
 G_MPS2 = 9.81
 RESIST_SIGN_MPS = 0.1  # `dynamics_ref.RESIST_SIGN_MPS`
 
@@ -156,15 +156,16 @@ def _deriv(psi, vx, vy, r, w, steer, cd, sd, p, e):
             vx_safe = -lo if vx < 0 else lo
     alpha_f = steer - math.atan((vy + lf * r) / vx_safe)
     alpha_r = -math.atan((vy - lr * r) / vx_safe)
-    ca = p[P_CA]
-    f_yf = ca * alpha_f
-    f_yr = ca * alpha_r
+    ca_f = p[P_CA] * (1.0 - e[E_BIAS])
+    ca_r = p[P_CA] * (1.0 + e[E_BIAS])
+    f_yf = ca_f * alpha_f
+    f_yr = ca_r * alpha_r
     if e[E_MUF] != 0 or e[E_MUR] != 0:
         wl = m * G_MPS2 / (lf + lr)
         if e[E_MUF] != 0:
-            f_yf = _magic(alpha_f, e[E_MUF], wl * lr, ca, e[E_C], e[E_E])
+            f_yf = _magic(alpha_f, e[E_MUF], wl * lr, ca_f, e[E_C], e[E_E])
         if e[E_MUR] != 0:
-            f_yr = _magic(alpha_r, e[E_MUR], wl * lf, ca, e[E_C], e[E_E])
+            f_yr = _magic(alpha_r, e[E_MUR], wl * lf, ca_r, e[E_C], e[E_E])
     fmax = e[E_FMAX]
     if fmax > 0:
         f_yf = fmax * math.tanh(f_yf / fmax)
@@ -181,6 +182,10 @@ def _deriv(psi, vx, vy, r, w, steer, cd, sd, p, e):
         f_xr = f_xr * max(1.0 - avx / vfree, 0.0)
     if e[E_ROLL] > 0:
         f_xr = f_xr - e[E_ROLL] * math.tanh(vx / RESIST_SIGN_MPS)
+    if e[E_SDRAG] > 0:
+        f_xr = f_xr - e[E_SDRAG] * abs(steer) * math.tanh(vx / RESIST_SIGN_MPS)
+    if e[E_VISC] > 0:
+        f_xr = f_xr - e[E_VISC] * vx
     f_yf_cd = f_yf * cd
     dvy_dyn = (f_yf_cd + f_yr) / m - r * vx
     dr_dyn = (lf * f_yf_cd - lr * f_yr) / iz

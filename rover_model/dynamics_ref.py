@@ -157,8 +157,9 @@ def _derivatives(psi, vx, vy, r, w, steer, params: VehicleParams, effects: Effec
     # symmetric form in reverse.
     alpha_f = steer - xp.arctan((vy + lf * r) / vx_safe)
     alpha_r = -xp.arctan((vy - lr * r) / vx_safe)
-    f_yf = params.C_alpha * alpha_f
-    f_yr = params.C_alpha * alpha_r
+    ca_f, ca_r = axle_stiffness(params.C_alpha, effects.rear_bias)
+    f_yf = ca_f * alpha_f
+    f_yr = ca_r * alpha_r
     if effects.mu_front != 0 or effects.mu_rear != 0:
         f_yf, f_yr = _pacejka(alpha_f, alpha_r, f_yf, f_yr, params, effects, xp)
     if effects.force_max_n > 0:
@@ -180,6 +181,11 @@ def _derivatives(psi, vx, vy, r, w, steer, params: VehicleParams, effects: Effec
     if effects.force_n > 0:
         # rolling friction, against the motion (smoothed sign)
         f_xr = f_xr - effects.force_n * xp.tanh(vx / RESIST_SIGN_MPS)
+    if effects.force_n_per_rad > 0:
+        # steering_drag: the steered wheels scrub, against the motion (smoothed sign)
+        f_xr = f_xr - effects.force_n_per_rad * xp.abs(steer) * xp.tanh(vx / RESIST_SIGN_MPS)
+    if effects.coeff_n_s_per_m > 0:
+        f_xr = f_xr - effects.coeff_n_s_per_m * vx
 
     cd, sd = (xp.cos(steer), xp.sin(steer)) if steer_trig is None else steer_trig
     f_yf_cd = f_yf * cd
@@ -201,6 +207,11 @@ G_MPS2 = 9.81
 """Gravity (m/s^2): the static axle loads of `tire_pacejka`."""
 
 
+def axle_stiffness(c_alpha, rear_bias):
+    """`tire_balance`: (front, rear) cornering stiffness (N/rad) of the axles."""
+    return c_alpha * (1.0 - rear_bias), c_alpha * (1.0 + rear_bias)
+
+
 def _magic(alpha, mu, load_n, c_alpha, shape_c, curv_e, xp):
     """Pacejka's magic formula D sin(C atan(B a - E (B a - atan(B a)))), D = mu * load,
     B = C_alpha / (C D) (so the slope at zero slip is C_alpha)."""
@@ -215,10 +226,11 @@ def _pacejka(alpha_f, alpha_r, f_yf, f_yr, params: VehicleParams, effects: Effec
     w = params.m * G_MPS2 / (params.l_f + params.l_r)
     c, e = effects.shape_c, effects.curvature_e
     mf, mr = effects.mu_front, effects.mu_rear
+    ca_f, ca_r = axle_stiffness(params.C_alpha, effects.rear_bias)
     if mf != 0:
-        f_yf = _magic(alpha_f, mf, w * params.l_r, params.C_alpha, c, e, xp)
+        f_yf = _magic(alpha_f, mf, w * params.l_r, ca_f, c, e, xp)
     if mr != 0:
-        f_yr = _magic(alpha_r, mr, w * params.l_f, params.C_alpha, c, e, xp)
+        f_yr = _magic(alpha_r, mr, w * params.l_f, ca_r, c, e, xp)
     return f_yf, f_yr
 
 
@@ -243,6 +255,9 @@ def tyre_rate(vx, params: VehicleParams, xp: Any = np):
     standstill; the envelope over all speeds >= |vx| (the speed can rise within a step), which
     is finite: wb(v)/v peaks at `_blend_peak_speed`. It sets how much of the lateral/yaw
     Jacobian the exponential substep takes (`_etd_weight`), not the substep count.
+    `tire_balance` moves stiffness between the axles: the lateral mode's sum stays 2 C_alpha
+    and the yaw mode's grows by at most |rear_bias| (l_r^2 - l_f^2) / (l_f^2 + l_r^2) <= 0.9,
+    inside RK4's stability margin over `_STIFF_GAIN` (2.78).
     """
     lo, hi = params.v_kin_lo, params.v_kin_hi
     ve = xp.maximum(xp.abs(vx), _blend_peak_speed(lo, hi))

@@ -28,6 +28,9 @@ EFFECT_PARAMS: dict[str, tuple[str, ...]] = {
     "pose_time_offset": ("pose_lag_s",),
     "rolling_friction": ("force_n",),
     "motor_force": ("gain_n_per_unit",),
+    "steering_drag": ("force_n_per_rad",),
+    "viscous_friction": ("coeff_n_s_per_m",),
+    "tire_balance": ("rear_bias",),
 }
 """Effect name -> its parameter names (contracts section 3)."""
 
@@ -56,6 +59,11 @@ class Effects:
     gain_n_per_unit: the drive force is this gain times the wheel-speed actuator's state over
     K_omega (the lagged throttle command above trim and dead band), without wheel slip (N per
     throttle unit: per us, or per normalized unit).
+    force_n_per_rad: a longitudinal drag force_n_per_rad*|delta|*tanh(vx/RESIST_SIGN_MPS) of the
+    steered wheels against the motion, delta the steering angle (N/rad).
+    coeff_n_s_per_m: a viscous longitudinal friction coeff*vx against the motion (N s/m).
+    rear_bias: the axles' cornering stiffnesses are C_alpha*(1 - rear_bias) front and
+    C_alpha*(1 + rear_bias) rear (-; > 0 understeers more).
     """
 
     delay_s: float = field_range(0.0, 2.0, default=0.0)
@@ -79,6 +87,9 @@ class Effects:
     pose_lag_s: float = field_range(-1.0, 1.0, default=0.0)
     force_n: float = field_range(0.0, 1e4, default=0.0)
     gain_n_per_unit: float = field_range(0.0, 1e5, default=0.0)
+    force_n_per_rad: float = field_range(0.0, 1e4, default=0.0)
+    coeff_n_s_per_m: float = field_range(0.0, 1e4, default=0.0)
+    rear_bias: float = field_range(-0.9, 0.9, default=0.0)
 
     def __post_init__(self) -> None:
         # the magic formula needs its shape factor; shape factors alone would be silently off

@@ -42,8 +42,11 @@ here as a ninth ODE state starting at the trim, ahead of the dead band; the driv
 ``max(1 - |vx|/v_free, 0)`` when it acts along vx); pose_time_offset (the pose stamped t is the
 state at t - pose_lag_s, the start state before 0); rolling_friction (``force_n*tanh(vx/0.1)``
 against the motion on the longitudinal force); motor_force (the longitudinal force is
-``gain_n_per_unit * om / K_omega`` of the wheel-speed state, no slip).  ``--catalogue full`` adds their single
-cases to a set.
+``gain_n_per_unit * om / K_omega`` of the wheel-speed state, no slip); steering_drag
+(``force_n_per_rad*|steer|*tanh(vx/0.1)`` against the motion on the longitudinal force);
+viscous_friction (``coeff_n_s_per_m*vx`` against the motion); tire_balance (cornering stiffness
+``C_alpha*(1 - rear_bias)`` front and ``C_alpha*(1 + rear_bias)`` rear, also the magic formula's
+slope).  ``--catalogue full`` adds their single cases to a set.
 
 CLI: ``python tests/indep_sim.py --out DIR --seed S [--duration 90] [--catalogue full]`` writes a
 case set.
@@ -84,6 +87,9 @@ EFFECT_PARAMS = {
     "pose_time_offset": ("pose_lag_s",),
     "rolling_friction": ("force_n",),
     "motor_force": ("gain_n_per_unit",),
+    "steering_drag": ("force_n_per_rad",),
+    "viscous_friction": ("coeff_n_s_per_m",),
+    "tire_balance": ("rear_bias",),
 }
 BASE_EFFECTS = ("latency", "steering_rate_limit", "steering_nonlinearity", "steering_offset",
                 "throttle_deadband", "battery_sag", "tire_saturation", "marker_offset")
@@ -149,14 +155,18 @@ def _make_deriv(p: dict, effects: dict | None):
     v_free = effect_value(effects, "drivetrain", "v_free_mps")
     f_roll = effect_value(effects, "rolling_friction", "force_n")
     motor = effect_value(effects, "motor_force", "gain_n_per_unit")
+    s_drag = effect_value(effects, "steering_drag", "force_n_per_rad")
+    visc = effect_value(effects, "viscous_friction", "coeff_n_s_per_m")
+    bias = effect_value(effects, "tire_balance", "rear_bias")
+    ca_f, ca_r = Ca * (1.0 - bias), Ca * (1.0 + bias)
     # magic-formula peaks on the static axle loads (front axle carries m g l_r / L)
     peak_f = mu_f * m * GRAVITY * lr / L
     peak_r = mu_r * m * GRAVITY * lf / L
     sin, cos, atan2, tanh, tan = math.sin, math.cos, math.atan2, math.tanh, math.tan
     dv = V_HI - V_LO
 
-    def magic(alpha, peak):
-        b = Ca / (mf_c * peak)
+    def magic(alpha, peak, ca):
+        b = ca / (mf_c * peak)
         x = b * alpha
         return peak * sin(mf_c * math.atan(x - mf_e * (x - math.atan(x))))
 
@@ -198,6 +208,10 @@ def _make_deriv(p: dict, effects: dict | None):
             Fx *= max(1.0 - abs(vx) / v_free, 0.0)
         if f_roll > 0.0:
             Fx -= f_roll * tanh(vx / 0.1)
+        if s_drag > 0.0:
+            Fx -= s_drag * abs(st) * tanh(vx / 0.1)
+        if visc > 0.0:
+            Fx -= visc * vx
         # lateral tyre forces (eq. 2.2/2.4), blended off below V_HI
         w = (vx - V_LO) / dv
         if w > 1.0:
@@ -206,8 +220,8 @@ def _make_deriv(p: dict, effects: dict | None):
         if w > 0.0:
             af = st - atan2(vy + lf * wz, vx)
             ar = -atan2(vy - lr * wz, vx)
-            Fyf = magic(af, peak_f) if mu_f > 0.0 else Ca * af
-            Fyr = magic(ar, peak_r) if mu_r > 0.0 else Ca * ar
+            Fyf = magic(af, peak_f, ca_f) if mu_f > 0.0 else ca_f * af
+            Fyr = magic(ar, peak_r, ca_r) if mu_r > 0.0 else ca_r * ar
             if fmax > 0.0:
                 Fyf = fmax * tanh(Fyf / fmax)
                 Fyr = fmax * tanh(Fyr / fmax)
@@ -520,6 +534,10 @@ RANGES = {
     "drivetrain": {"lag_s": (0.08, 0.25, False), "v_free_mps": (0.6, 1.2, False)},
     "pose_time_offset": {"pose_lag_s": (-0.1, -0.03, False)},  # early: late ones are latency
     "rolling_friction": {"force_n": (1.0, 3.0, False)},
+    "motor_force": {"gain_n_per_unit": (0.005, 0.01, False)},
+    "steering_drag": {"force_n_per_rad": (3.0, 8.0, False)},
+    "viscous_friction": {"coeff_n_s_per_m": (2.0, 5.0, False)},
+    "tire_balance": {"rear_bias": (0.2, 0.4, True)},
 }
 
 

@@ -368,6 +368,45 @@ def test_motor_force_replaces_the_slip_force(vehicle):
     assert 0.2 < capped[-1, IVX] < 0.3
 
 
+def test_steering_drag_and_viscous_friction_are_longitudinal_forces_against_the_motion(vehicle):
+    base = Effects()
+    for eff, force in ((Effects(force_n_per_rad=4.0), lambda vx, st: 4.0 * abs(st) * math.tanh(vx / 0.1)),
+                       (Effects(coeff_n_s_per_m=3.0), lambda vx, st: 3.0 * vx)):
+        for vx, st in ((0.6, 0.2), (0.6, -0.2), (-0.4, 0.1), (0.6, 0.0)):
+            d0 = D._derivatives(0.0, vx, 0.0, 0.0, 30.0, st, vehicle, base, np)
+            d1 = D._derivatives(0.0, vx, 0.0, 0.0, 30.0, st, vehicle, eff, np)
+            assert d1[3] == pytest.approx(d0[3] - force(vx, st) / vehicle.m, rel=1e-12, abs=1e-15)
+            assert d1[4:] == d0[4:]
+    # the steering drag slows a turning rover only; the viscous friction every moving one
+    straight, turn = np.array([1500.0, 1800.0]), np.array([1300.0, 1800.0])
+    for u, eff, slower in ((straight, Effects(force_n_per_rad=4.0), False),
+                           (turn, Effects(force_n_per_rad=4.0), True),
+                           (straight, Effects(coeff_n_s_per_m=3.0), True)):
+        v0, v1 = run(vehicle, u, 8.0)[-1, IVX], run(vehicle, u, 8.0, effects=eff)[-1, IVX]
+        assert (v1 < v0 - 0.01) if slower else v1 == pytest.approx(v0, abs=1e-9)
+
+
+def test_tire_balance_moves_cornering_stiffness_to_the_rear_axle(vehicle):
+    eff = Effects(rear_bias=0.3)
+    args = (0.0, 0.8, 0.05, 0.4, 30.0, 0.15)
+    d1 = D._derivatives(*args, vehicle, eff, np)
+    lf, lr, ca, m, iz = vehicle.l_f, vehicle.l_r, vehicle.C_alpha, vehicle.m, vehicle.inertia
+    a_f = 0.15 - math.atan((0.05 + lf * 0.4) / 0.8)
+    a_r = -math.atan((0.05 - lr * 0.4) / 0.8)
+    fyf, fyr = 0.7 * ca * a_f, 1.3 * ca * a_r
+    assert d1[4] == pytest.approx((fyf * math.cos(0.15) + fyr) / m - 0.4 * 0.8, rel=1e-12)
+    assert d1[5] == pytest.approx((lf * fyf * math.cos(0.15) - lr * fyr) / iz, rel=1e-12)
+    # more understeer: a lower steady yaw rate in the same turn; the magic formula keeps each
+    # axle's own slope at zero slip
+    u = np.array([1300.0, 1800.0])
+    assert run(vehicle, u, 8.0, effects=eff)[-1, IR] < run(vehicle, u, 8.0)[-1, IR] - 1e-3
+    pj = Effects(mu_front=0.05, mu_rear=0.05, shape_c=1.4)
+    small = (0.0, 0.8, 0.0, 0.0, 30.0, 1e-5)
+    dvy_lin = D._derivatives(*small, vehicle, eff, np)[4]
+    dvy_pj = D._derivatives(*small, vehicle, pj.replace(rear_bias=0.3), np)[4]
+    assert dvy_pj == pytest.approx(dvy_lin, rel=1e-6)
+
+
 def test_pose_time_offset_shifts_the_pose_time_axis_only(vehicle):
     t = np.arange(0, 6.0, 0.01)
     u = np.tile([1650.0, 1700.0], (t.size, 1))

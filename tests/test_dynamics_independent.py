@@ -54,6 +54,9 @@ REAL_CAR = {
     "pose_time_offset": {"pose_lag_s": -0.06},
     "rolling_friction": {"force_n": 2.0},
     "motor_force": {"gain_n_per_unit": 0.008},
+    "steering_drag": {"force_n_per_rad": 5.0},
+    "viscous_friction": {"coeff_n_s_per_m": 3.0},
+    "tire_balance": {"rear_bias": 0.3},
 }
 
 

@@ -166,6 +166,9 @@ PROFILE_GRID: dict[str, list[dict[str, float]]] = {
     "tire_pacejka": [],        # filled per profile (mass, axle loads)
     "rolling_friction": [],    # filled per profile (weight)
     "motor_force": [],         # filled per profile (slip force, units)
+    "steering_drag": [],       # filled per profile (weight)
+    "viscous_friction": [],    # filled per profile (mass)
+    "tire_balance": [{"rear_bias": b} for b in (-0.3, 0.15, 0.3, 0.5)],
     "drivetrain": [{"lag_s": lag, "inv_vfree": iv} for lag, iv in
                    ((0.05, 0.0), (0.15, 0.0), (0.0, 0.8), (0.1, 1.5))],
     "pose_time_offset": [{"pose_lag_s": v} for v in (-0.03, -0.07, -0.12)],
@@ -229,6 +232,10 @@ def _profile_grid(effect: str, base: VehicleParams) -> list[dict[str, float]]:
     if effect == "motor_force":
         span = base.throttle_max - base.throttle_trim
         return [{"gain_n_per_unit": f * base.C_sigma / span} for f in (1.0, 2.0, 4.0, 8.0)]
+    if effect == "steering_drag":
+        return [{"steer_drag": f * base.m * G_MPS2} for f in (0.1, 0.3, 0.6)]
+    if effect == "viscous_friction":
+        return [{"viscous": f * base.m} for f in (0.2, 0.5, 1.0, 2.0)]
     return PROFILE_GRID[effect]
 
 
@@ -381,6 +388,10 @@ def _burnin_states(base, vals, g: GridLog, sb: np.ndarray, nb: int, iters: int =
     return best_x
 
 
+DIVERGED_ERR_M = 10.0
+"""The position error (m, per axis) a diverged prediction counts as (`score`)."""
+
+
 def score(base: VehicleParams, values: dict[str, float], wins: list[F.Windows], burn_s: float = BURN_S) -> Score:
     vals = {k: np.array([v]) for k, v in values.items()}
     parts = []
@@ -392,7 +403,12 @@ def score(base: VehicleParams, values: dict[str, float], wins: list[F.Windows], 
             pred = predict_windows(base, vals, w.g, sb, nb + w.k_steps, x0=x0[None])[0][:, nb:]
         else:
             pred = predict_windows(base, vals, w.g, w.starts, w.k_steps)[0]
-        e = F.window_errors(pred, w.measured())
+        meas = w.measured()
+        e = F.window_errors(pred, meas)
+        # a prediction that diverged where the pose is measured is an error, not a gap in the
+        # data: counted as DIVERGED_ERR_M, so a diverging model never scores better
+        bad = ~np.isfinite(pred).all(axis=-1) & np.isfinite(meas).all(axis=-1)
+        e[bad] = (DIVERGED_ERR_M, DIVERGED_ERR_M, math.pi)
         e[:, 0] = np.nan  # the start sample is the data itself
         parts.append(e)
     err = np.concatenate(parts, axis=0) if len(parts) > 1 else parts[0]
@@ -1182,6 +1198,8 @@ def _forward(ctx: _Ctx, path: _Path, out_cands: list[dict], max_effects: int) ->
         tasks = [(base, fw, nb, vals0, cur_effects + (eff,), ctx.opts.effect_nfev, ctx.ewins, ctx.opts.burn_s)
                  for _gain, eff, vals0 in gains[:SCREEN_TOP]]
         for (_gain, eff, _v), (fr, sc) in zip(gains[:SCREEN_TOP], ctx.pmap(_fit_score_task, tasks)):
+            if not math.isfinite(fr.cost):
+                continue   # its start diverged (`fit.fit`): no trial
             p, _, _ = bootstrap_shrink(cur_sc, sc, ctx.boot_block, ctx.rng)
             on = _on(eff, fr.values, base)
             trials.append((eff, fr, sc, p, _shrink(cur_sc.rmse_xy, sc.rmse_xy) if on else 0.0))
@@ -1578,6 +1596,14 @@ def _material(effect: str, p: dict, base: VehicleParams) -> bool:
         return p["force_n"] >= 0.005 * base.m * G_MPS2
     if effect == "motor_force":
         return p["gain_n_per_unit"] > 0
+    if effect == "steering_drag":
+        # 2 % of the weight per radian: 0.6 % at a 0.3 rad turn, below any rolling resistance
+        return p["force_n_per_rad"] >= 0.02 * base.m * G_MPS2
+    if effect == "viscous_friction":
+        # a speed decay rate of 0.05 1/s: 20 s to lose 63 % of the speed to it alone
+        return p["coeff_n_s_per_m"] >= 0.05 * base.m
+    if effect == "tire_balance":
+        return abs(p["rear_bias"]) >= 0.05
     return True
 
 
@@ -1601,7 +1627,7 @@ def _fmt_params(p: dict) -> str:
              "deadband_us": "", "rate_per_s": "1/s", "force_max_n": "N", "forward_m": "m", "left_m": "m",
              "delta_left_max_rad": "rad", "delta_right_max_rad": "rad", "trim_offset_rad": "rad",
              "lag_s": "s", "v_free_mps": "m/s", "pose_lag_s": "s", "force_n": "N",
-             "gain_n_per_unit": "N/unit"}
+             "gain_n_per_unit": "N/unit", "force_n_per_rad": "N/rad", "coeff_n_s_per_m": "N s/m"}
     return ", ".join(f"{k}={v:.4g}{(' ' + units.get(k, '')) if units.get(k) else ''}" for k, v in p.items())
 
 

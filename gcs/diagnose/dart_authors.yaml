@@ -58,6 +58,31 @@ values:
     unit: rad
     param: steering_nonlinearity.delta_max_rad
     note: the mean of the authors' two limits, against the symmetric tanh map
+  - name: steering-induced drag
+    value: 5.95
+    unit: N per rad
+    param: steering_drag.force_n_per_rad
+    note: "the authors' b_stfr (e_stfr + d_stfr (vx - 0.5)) = 5.92 (0.779 + 0.226 (vx - 0.5)) at 1.5 m/s (their 'additional velocity drop in curves', times |delta| above about 0.3 m/s)"
+  - name: viscous friction
+    value: 0.739
+    unit: N s/m
+    param: viscous_friction.coeff_n_s_per_m
+    note: "the authors' c_f (their linear friction term); their d_f vx^2 = -0.11 vx^2 goes to our nominal drag"
+  - name: rear cornering-stiffness bias
+    value: 0.148
+    unit: "-"
+    param: tire_balance.rear_bias
+    note: "(C_r - C_f) / (C_r + C_f) of the authors' magic-formula slopes at zero slip, m_axle g D C B: 68.1 N/rad rear, 50.5 N/rad front"
+  - name: front tyre peak coefficient
+    value: 0.841
+    unit: "-"
+    param: tire_pacejka.mu_front
+    note: "the authors' -d_t_f (their peak is m_front g d_t_f; ours mu_front on the same static load); their shape factor 0.84, ours fixed at 1.5 in the diagnosis"
+  - name: rear tyre peak coefficient
+    value: 0.855
+    unit: "-"
+    param: tire_pacejka.mu_rear
+    note: "the authors' -d_t_r; their shape factor 0.96"
   - name: Vicon point forward of the CoG
     value: 0.0220
     unit: m

@@ -98,6 +98,11 @@ def effect_specs(params: VehicleParams, names) -> list[ParamSpec]:
         "force_n": ParamSpec("force_n", "lin", 0.1 * params.m * G_MPS2, 0.0, 5.0, 0.03),
         # the motor's force per throttle unit around the slip force at full throttle
         "gain_n_per_unit": ParamSpec("gain_n_per_unit", "lin", params.C_sigma / thr_span, 0.0, 20.0, 0.02),
+        # the steered wheels' drag per radian scales with the weight: up to m g per rad
+        "steer_drag": ParamSpec("steer_drag", "lin", 0.1 * params.m * G_MPS2, 0.0, 10.0, 0.03),
+        # a viscous friction up to 5 m per s (a speed decay rate of 5 1/s)
+        "viscous": ParamSpec("viscous", "lin", 0.5 * params.m, 0.0, 10.0, 0.03),
+        "rear_bias": ParamSpec("rear_bias", "lin", 0.1, -8.0, 8.0, 0.02),
     }
     return [table[n] for n in names]
 
@@ -298,7 +303,16 @@ def fit(base: VehicleParams, specs: list[ParamSpec], wins: list[Windows], start:
     hi = np.array([s.hi for s in specs])
     z0 = np.clip(z0, lo, hi)
     prob.set_projection(z0)
-    res = least_squares_trf(prob.fun, prob.jac, z0, lo, hi, max_nfev)
+    try:
+        res = least_squares_trf(prob.fun, prob.jac, z0, lo, hi, max_nfev)
+    except ValueError as e:
+        # a start whose simulation diverges on some window (an effect's grid point far from
+        # the data's model): no fit, an infinite cost, so no caller takes it for a better one
+        if "not finite in the initial point" not in str(e):
+            raise
+        values = {s.name: float(s.value(z0[i])) for i, s in enumerate(specs)}
+        values.update(fixed or {})
+        return FitResult(values, {s.name: float("nan") for s in specs}, float("inf"), 1, specs)
     z = res.x
     values = {s.name: float(s.value(z[i])) for i, s in enumerate(specs)}
     values.update(fixed or {})
@@ -339,4 +353,4 @@ def cost_of(base: VehicleParams, values_list: list[dict[str, float]], wins: list
 _EFFECT_NAMES = {"delay_s", "inv_rate", "inv_dmax", "offset_rad", "deadband", "sag_per_s",
                  "inv_fmax", "forward_m", "left_m", "inv_left", "inv_right", "trim_offset_rad",
                  "inv_mu_front", "inv_mu_rear", "lag_s", "inv_vfree", "pose_lag_s", "force_n",
-                 "gain_n_per_unit"}
+                 "gain_n_per_unit", "steer_drag", "viscous", "rear_bias"}

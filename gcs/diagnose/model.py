@@ -5,7 +5,8 @@ vectorised simulation: the nominal parameters are (B,) arrays, the effect parame
 the internal names of `EFFECT_INTERNAL` (inverses where the contract's 'off' value is 0 =
 infinity) and map to `gcs.ident.predict.EffectSet`. The names in `STRUCTURAL` (latency, pose
 time offset, steering rate limit, tyre saturation, Pacejka peaks, drivetrain fall-off, rolling
-friction, motor force) are scalars of one predictor call, so parameter sets are grouped by them.
+friction, motor force, steering drag, viscous friction, axle balance) are scalars of one
+predictor call, so parameter sets are grouped by them.
 
 Each window starts from the data-derived body state (`data.GridLog.est`, moved from the
 measured point to the CoG for a marker-offset candidate) and the actuator states of the
@@ -41,10 +42,13 @@ EFFECT_INTERNAL: dict[str, tuple[str, ...]] = {
     "pose_time_offset": ("pose_lag_s",),
     "rolling_friction": ("force_n",),
     "motor_force": ("gain_n_per_unit",),
+    "steering_drag": ("steer_drag",),
+    "viscous_friction": ("viscous",),
+    "tire_balance": ("rear_bias",),
 }
 """Effect -> its internal parameters (inverses where the contract's 'off' value is 0 = infinity)."""
 STRUCTURAL = ("delay_s", "inv_rate", "inv_fmax", "inv_mu_front", "inv_mu_rear", "inv_vfree",
-              "pose_lag_s", "force_n", "gain_n_per_unit")
+              "pose_lag_s", "force_n", "gain_n_per_unit", "steer_drag", "viscous", "rear_bias")
 PACEJKA_SHAPE_C = 1.5
 """The magic formula's shape factor the diagnosis fits the peak coefficients with (curvature
 0): one log rarely tells the shape from the peak, and a fixed shape keeps the fit to two
@@ -87,6 +91,12 @@ def to_contract(effect: str, vals: Mapping[str, float]) -> dict[str, float]:
         return {"force_n": float(vals["force_n"])}
     if effect == "motor_force":
         return {"gain_n_per_unit": float(vals["gain_n_per_unit"])}
+    if effect == "steering_drag":
+        return {"force_n_per_rad": float(vals["steer_drag"])}
+    if effect == "viscous_friction":
+        return {"coeff_n_s_per_m": float(vals["viscous"])}
+    if effect == "tire_balance":
+        return {"rear_bias": float(vals["rear_bias"])}
     raise KeyError(effect)
 
 
@@ -131,6 +141,7 @@ def _effect_set(v: Mapping[str, np.ndarray], s_: Mapping[str, float], b: int) ->
         mu_front=mf, mu_rear=mr, shape_c=PACEJKA_SHAPE_C if (mf or mr) else 0.0,
         v_free_mps=float(_inv(s_["inv_vfree"])),
         force_n=s_["force_n"], gain_n_per_unit=s_["gain_n_per_unit"],
+        force_n_per_rad=s_["steer_drag"], coeff_n_s_per_m=s_["viscous"], rear_bias=s_["rear_bias"],
         delta_max_rad=_inv(v["inv_dmax"]) if "inv_dmax" in v else 0.0,
         offset_rad=v.get("offset_rad", 0.0), deadband_us=v.get("deadband", 0.0),
         rate_per_s=v.get("sag_per_s", 0.0), lag_s=v.get("lag_s", 0.0),

@@ -49,7 +49,8 @@ dip below the data's)."""
 _MAPPED = ("delay_s", "rate_rad_s", "force_max_n", "delta_max_rad", "offset_rad", "deadband_us",
            "rate_per_s", "forward_m", "left_m", "delta_left_max_rad", "delta_right_max_rad",
            "trim_offset_rad", "mu_front", "mu_rear", "shape_c", "curvature_e", "lag_s",
-           "v_free_mps", "pose_lag_s", "force_n", "gain_n_per_unit")
+           "v_free_mps", "pose_lag_s", "force_n", "gain_n_per_unit", "force_n_per_rad",
+           "coeff_n_s_per_m", "rear_bias")
 
 
 @dataclass(frozen=True)
@@ -57,9 +58,10 @@ class EffectSet:
     """Effect parameters of one predictor call (contracts section 3 names and units).
 
     delay_s, rate_rad_s, force_max_n, mu_front, mu_rear, shape_c, curvature_e, v_free_mps,
-    pose_lag_s, force_n, gain_n_per_unit: scalars (0 = off); delta_max_rad, offset_rad,
-    deadband_us, rate_per_s, forward_m, left_m, delta_left_max_rad, delta_right_max_rad,
-    trim_offset_rad, lag_s: scalars or (B, 1) arrays (0 = off)."""
+    pose_lag_s, force_n, gain_n_per_unit, force_n_per_rad, coeff_n_s_per_m, rear_bias: scalars
+    (0 = off); delta_max_rad, offset_rad, deadband_us, rate_per_s, forward_m, left_m,
+    delta_left_max_rad, delta_right_max_rad, trim_offset_rad, lag_s: scalars or (B, 1) arrays
+    (0 = off)."""
 
     delay_s: float = 0.0
     rate_rad_s: float = 0.0
@@ -82,6 +84,9 @@ class EffectSet:
     pose_lag_s: float = 0.0
     force_n: float = 0.0
     gain_n_per_unit: float = 0.0
+    force_n_per_rad: float = 0.0
+    coeff_n_s_per_m: float = 0.0
+    rear_bias: float = 0.0
 
     @classmethod
     def of(cls, e: Effects) -> "EffectSet":
@@ -101,14 +106,16 @@ class EffectSet:
     def structural(self, delay_s: float) -> Effects:
         """The `Effects` the integrator applies itself (`delay_s`: the fractional rest): the
         steering rate limit and the body's (tyre saturation, Pacejka tyres, drivetrain
-        fall-off, rolling friction, motor force); the input-side effects are in the commands
-        already."""
+        fall-off, rolling friction, motor force, steering drag, viscous friction, axle balance);
+        the input-side effects are in the commands already."""
         return Effects(delay_s=delay_s, rate_rad_s=float(self.rate_rad_s),
                        force_max_n=float(self.force_max_n), mu_front=float(self.mu_front),
                        mu_rear=float(self.mu_rear), shape_c=float(self.shape_c),
                        curvature_e=float(self.curvature_e), v_free_mps=float(self.v_free_mps),
                        force_n=float(self.force_n),
-                       gain_n_per_unit=float(self.gain_n_per_unit))
+                       gain_n_per_unit=float(self.gain_n_per_unit),
+                       force_n_per_rad=float(self.force_n_per_rad),
+                       coeff_n_s_per_m=float(self.coeff_n_s_per_m), rear_bias=float(self.rear_bias))
 
     @property
     def has_marker(self) -> bool:
