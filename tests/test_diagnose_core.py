@@ -79,6 +79,33 @@ def test_selects_a_withheld_motor_force_when_asked_and_recovers_it():
 
 @pytest.mark.heavy
 @pytest.mark.integration
+@pytest.mark.parametrize("withheld, truth, rel, seed", [
+    ("steering_drag", {"force_n_per_rad": 10.0}, 0.3, 25),
+    # over this log's 0-0.5 m/s a viscous friction and the nominal quadratic drag trade: the
+    # drag fit takes most of it (mu at its bound), so only the selection is asserted
+    ("viscous_friction", {"coeff_n_s_per_m": 10.0}, None, 26),
+    ("tire_balance", {"rear_bias": 0.4}, 0.3, 27),
+])
+def test_selects_a_withheld_real_car_entry_when_asked(withheld, truth, rel, seed):
+    assert withheld not in core.Options().effects   # on request only
+    others = [e for e in ("steering_drag", "viscous_friction", "tire_balance", "rolling_friction") if e != withheld]
+    res, _ = _diagnose(NO_EFFECTS.replace(**truth), seed, (withheld, *others))
+    assert [x["effect"] for x in res["selected"]] == [withheld]
+    for k, v in truth.items():
+        assert res["selected"][0]["params"][k] > 0 if rel is None else \
+            res["selected"][0]["params"][k] == pytest.approx(v, rel=rel)
+    assert res["final"]["shrink_pct"] >= 50
+
+
+@pytest.mark.heavy
+@pytest.mark.integration
+def test_the_real_car_entries_select_nothing_on_a_clean_log():
+    res, _ = _diagnose(NO_EFFECTS, 28, ("steering_drag", "viscous_friction", "tire_balance", "motor_force"))
+    assert res["selected"] == []
+
+
+@pytest.mark.heavy
+@pytest.mark.integration
 def test_selects_a_withheld_drivetrain_with_its_fall_off_above_the_driven_speeds():
     res, g = _diagnose(NO_EFFECTS.replace(lag_s=0.15, v_free_mps=0.9), 24, ("drivetrain", "throttle_deadband", "latency"))
     assert [x["effect"] for x in res["selected"]] == ["drivetrain"]
