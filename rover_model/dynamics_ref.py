@@ -256,7 +256,7 @@ def tyre_rate(vx, params: VehicleParams, xp: Any = np):
     is finite: wb(v)/v peaks at `_blend_peak_speed`. It sets how much of the lateral/yaw
     Jacobian the exponential substep takes (`_etd_weight`), not the substep count.
     `tire_balance` moves stiffness between the axles: the lateral mode's sum stays 2 C_alpha
-    and the yaw mode's grows by at most |rear_bias| (l_r^2 - l_f^2) / (l_f^2 + l_r^2) <= 0.9,
+    and the yaw mode's grows by at most |rear_bias| |l_r^2 - l_f^2| / (l_f^2 + l_r^2) <= 0.9,
     inside RK4's stability margin over `_STIFF_GAIN` (2.78).
     """
     lo, hi = params.v_kin_lo, params.v_kin_hi

@@ -100,7 +100,7 @@ def effect_specs(params: VehicleParams, names) -> list[ParamSpec]:
         "gain_n_per_unit": ParamSpec("gain_n_per_unit", "lin", params.C_sigma / thr_span, 0.0, 20.0, 0.02),
         # the steered wheels' drag per radian scales with the weight: up to m g per rad
         "steer_drag": ParamSpec("steer_drag", "lin", 0.1 * params.m * G_MPS2, 0.0, 10.0, 0.03),
-        # a viscous friction up to 5 m per s (a speed decay rate of 5 1/s)
+        # a viscous friction up to 5 m N s/m (alone, a speed decay rate of 5 1/s)
         "viscous": ParamSpec("viscous", "lin", 0.5 * params.m, 0.0, 10.0, 0.03),
         "rear_bias": ParamSpec("rear_bias", "lin", 0.1, -8.0, 8.0, 0.02),
     }

@@ -107,10 +107,11 @@ to the nominal fit and the unexplained gap)."""
 ON_REQUEST = ("motor_force", "steering_drag", "viscous_friction", "tire_balance")
 """Entries the diagnosis fits only when named (`rover-gcs diagnose --effects`): `motor_force`
 replaces the slip force instead of adding to it, so as a default candidate a weak motor fit
-(a proxy for whatever else slows the car) can take the place of a better path; the steering
-drag, the viscous friction and the axle balance, default candidates on the DART logs, were
-selected as proxies (a balance of opposite signs on two logs of one car) and took the place
-of a better path within the throttle log (`rover-gcs bench dart`, docs/DIAGNOSIS.md)."""
+(a proxy for whatever else slows the car) can take the place of a better path; as default
+candidates the steering drag, the viscous friction and the axle balance are selected as proxies
+on the DART logs (an axle balance of opposite signs on two logs of one car) and take the place
+of a better path within the throttle log (`rover-gcs bench dart --effects
++steering_drag,+viscous_friction,+tire_balance`, docs/DIAGNOSIS.md)."""
 DEFAULT_CANDIDATES = tuple(e for e in DIAGNOSED if e not in ON_REQUEST)
 """The candidates of a diagnosis that names none."""
 
