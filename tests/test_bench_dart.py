@@ -112,7 +112,9 @@ def test_cli_smoke_on_the_first_seconds_of_two_logs(shared_dir, tmp_path):
     assert "held-out shrink >= 50 %" in r.stdout and "throttle dead band" in r.stdout
     # the authors' model on the same held-out windows, whole and ablated term by term
     assert [x["log"] for x in res["reference"]] == ["free", "steering"]
-    assert all(x["rmse_xy"] > 0 and set(x["ablations"]) == set(R.ABLATIONS) for x in res["reference"])
+    assert all(x["rmse_xy"] > 0 for x in res["reference"])
+    assert [a["term"] for a in res["reference_ablations"]] == list(R.ABLATIONS)
+    assert all(a["free"] > 0 and a["steering"] > 0 for a in res["reference_ablations"])
     assert "the DART authors' published model" in r.stdout and res["reference_summary"]["detail"]
 
 

@@ -114,12 +114,16 @@ def test_every_ablation_changes_the_model(p):
 
 
 def test_reference_rows_put_the_authors_model_beside_our_pairs():
-    refs = [{"log": "free", "rmse_xy": 0.3, "ablations": {}}, {"log": "steering", "rmse_xy": 0.15, "ablations": {}}]
+    refs = [{"log": "free", "rmse_xy": 0.3, "ablations": {"marker": {"rmse_xy": 0.31}}},
+            {"log": "steering", "rmse_xy": 0.15, "ablations": {"marker": {"rmse_xy": 0.16}}}]
     pairs = [{"ident": "steering", "validate": "free", "before_rmse_xy": 0.6, "after_rmse_xy": 0.5},
              {"ident": "free", "validate": "steering", "before_rmse_xy": 0.3, "after_rmse_xy": 0.3}]
     rows = B.reference_rows(refs, pairs)
-    assert rows[0]["authors_model_shrink_pct"] == {"steering": pytest.approx(50.0)}
-    assert rows[1]["authors_model_shrink_pct"] == {"free": pytest.approx(50.0)}
+    assert [(r["log"], r["ident"]) for r in rows] == [("free", "steering"), ("steering", "free")]
+    assert [r["authors_model_shrink_pct"] for r in rows] == [pytest.approx(50.0), pytest.approx(50.0)]
     s = B.reference_summary(rows)
     assert s["median_shrink_pct"] == pytest.approx(50.0) and "not a target" in s["text"]
     assert B.reference_summary([]) is None
+    assert B.reference_rows(refs, [])[0]["ident"] is None
+    ab = B.reference_ablations(refs)
+    assert ab == [{"term": "marker", "what": R.ABLATIONS["marker"][0], "free": 0.31, "steering": 0.16}]

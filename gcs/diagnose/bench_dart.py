@@ -237,29 +237,41 @@ REFERENCE_TEXT = ("the authors' published model on the same held-out windows (fi
 
 def reference_summary(rows: list[dict]) -> Optional[dict]:
     """One line: the authors' model's error per log and the shrink it has over our nominal
-    model on each pair (median)."""
+    model on each pair (median); `rows` from `reference_rows`."""
     if not rows:
         return None
-    sh = [v for r in rows for v in r["authors_model_shrink_pct"].values()]
+    sh = [r["authors_model_shrink_pct"] for r in rows if r["authors_model_shrink_pct"] is not None]
     med = statistics.median(sh) if sh else float("nan")
-    per = ", ".join(f"{r['log']} {r['authors_model_rmse_xy'] * 100:.1f} cm" for r in rows)
-    pairs = ", ".join(f"{a}->{r['log']} {v:.0f} %" for r in rows for a, v in r["authors_model_shrink_pct"].items())
+    per = ", ".join(dict.fromkeys(f"{r['log']} {r['authors_model_rmse_xy'] * 100:.1f} cm" for r in rows))
+    pairs = ", ".join(f"{r['ident']}->{r['log']} {r['authors_model_shrink_pct']:.0f} %" for r in rows
+                      if r["authors_model_shrink_pct"] is not None)
     return {"text": REFERENCE_TEXT, "median_shrink_pct": med,
             "detail": f"{per}; its shrink over our nominal model, median {med:.0f} % (per pair: {pairs or 'none'})"}
 
 
 def reference_rows(refs: list[dict], pairs: list[dict]) -> list[dict]:
-    """Per log: the authors' model's held-out error beside our nominal and final errors on the
-    pairs validated on that log, and the shrink the authors' model has over our nominal."""
+    """One row per pair validated on a log the authors' model was scored on: its held-out
+    error beside our nominal and final errors there, and its shrink over our nominal (one row
+    with `ident` None for a log no pair validated on)."""
     rows = []
     for r in refs:
-        on = [p for p in pairs if p["validate"] == r["log"]]
-        rows.append({"log": r["log"], "authors_model_rmse_xy": r["rmse_xy"],
-                     "ours_nominal_rmse_xy": {p["ident"]: p["before_rmse_xy"] for p in on},
-                     "ours_final_rmse_xy": {p["ident"]: p["after_rmse_xy"] for p in on},
-                     "authors_model_shrink_pct": {p["ident"]: 100.0 * (1.0 - r["rmse_xy"] / p["before_rmse_xy"])
-                                                  for p in on if p["before_rmse_xy"] > 0}})
+        on = [p for p in pairs if p["validate"] == r["log"]] or [None]
+        for p in on:
+            before = p["before_rmse_xy"] if p else None
+            rows.append({"log": r["log"], "ident": p["ident"] if p else None,
+                         "authors_model_rmse_xy": r["rmse_xy"], "ours_nominal_rmse_xy": before,
+                         "ours_final_rmse_xy": p["after_rmse_xy"] if p else None,
+                         "authors_model_shrink_pct": 100.0 * (1.0 - r["rmse_xy"] / before) if before else None})
     return rows
+
+
+def reference_ablations(refs: list[dict]) -> list[dict]:
+    """One row per ablated term: what it does and the authors' model's error (m) on each log
+    without it."""
+    from .dart_reference import ABLATIONS
+
+    return [{"term": name, "what": text, **{r["log"]: r["ablations"][name]["rmse_xy"] for r in refs}}
+            for name, (text, _) in ABLATIONS.items() if all(name in r["ablations"] for r in refs)] if refs else []
 
 
 def _reference_table(refs: list[dict], pairs: list[dict]) -> str:
@@ -539,7 +551,9 @@ def run(args: argparse.Namespace) -> int:
                       "pairs": flat_pairs,
                       "within": flat_within, "within_summary": ws,
                       "joint": flat_joint, "joint_summary": js,
-                      "reference": refs, "reference_rows": ref_rows, "reference_summary": ref_sum,
+                      "reference": [{k: v for k, v in r.items() if k != "ablations"} for r in refs],
+                      "reference_rows": ref_rows, "reference_ablations": reference_ablations(refs),
+                      "reference_summary": ref_sum,
                       "authors_vs_ours": [{k: v for k, v in c.items() if k != "ours_per_pair"} for c in comparison],
                       "authors_vs_ours_within": [{k: v for k, v in c.items() if k != "ours_per_pair"}
                                                  for c in within_cmp],
