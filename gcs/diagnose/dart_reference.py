@@ -25,7 +25,8 @@ The model (body frame at the CoG, `vx` forward, `vy` left, yaw rate `r`):
   Vicon yaw is the car's less `yaw_offset_rad`.
 
 `ABLATIONS` name the structure one term at a time (each replaced by what our nominal model has
-instead, or removed), for the table of how much each term is worth on each log.
+instead, or removed, with the catalogue entry that stands for it), for the table of how much
+each term is worth on each log.
 
 Pure numpy: no I/O, no clocks.
 """
@@ -299,14 +300,14 @@ def _symmetric_map(p: ReferenceParams) -> dict:
 
 
 ABLATIONS: dict[str, tuple[str, object]] = {
-    "steering_drag": ("steering-induced drag removed (no catalogue entry)",
+    "steering_drag": ("steering-induced drag removed (catalogue: steering_drag, on request)",
                       lambda p: {"steering_drag_per_rad": 0.0, "steering_drag_offset": 0.0}),
     "motor_falloff": ("motor fall-off with speed removed (catalogue: drivetrain.v_free_mps)",
                       lambda p: {"motor_falloff_n_s_per_m": 0.0}),
     "coulomb_friction": ("Coulomb rolling friction removed (catalogue: rolling_friction)",
                          lambda p: {"coulomb_n": 0.0}),
-    "viscous_friction": ("linear + quadratic friction replaced by a quadratic drag equal at 1.5 m/s "
-                         "(our nominal drag mu vx|vx|)",
+    "viscous_friction": ("linear + quadratic friction as one quadratic drag equal at 1.5 m/s (our nominal "
+                         "mu vx|vx|; catalogue: viscous_friction, on request)",
                          lambda p: {"linear_n_s_per_m": 0.0,
                                     "quadratic_n_s2_per_m2": p.linear_n_s_per_m / 1.5 + p.quadratic_n_s2_per_m2}),
     "deadband": ("throttle dead band removed (catalogue: throttle_deadband)",
@@ -320,7 +321,8 @@ ABLATIONS: dict[str, tuple[str, object]] = {
                      lambda p: {"steer_offset": 0.0}),
     "pacejka": ("magic-formula tyres made linear at their zero-slip slope (catalogue: tire_pacejka)",
                 lambda p: {"linear_tyres": True}),
-    "axle_balance": ("both axles at one cornering stiffness per unit load (nominal: one C_alpha)",
+    "axle_balance": ("both axles at one cornering stiffness per unit load (our nominal one C_alpha; "
+                     "catalogue: tire_balance, on request)",
                      _mean_stiffness),
     "marker": ("Vicon point at the CoG, no yaw offset (catalogue: marker_offset)",
                lambda p: {"marker_ahead_of_rear_axle_m": p.l_r_m, "marker_left_m": 0.0,
