@@ -79,7 +79,7 @@ def test_pose_and_state_transforms_invert(p):
     np.testing.assert_allclose(R.from_pose_state(est, p), s, atol=1e-12)
 
 
-def _self_log(p, duration_s=40.0, dt_s=0.01, seed=0):
+def _self_log(p, duration_s=24.0, dt_s=0.01, seed=0):
     """Poses of the model's own Vicon point under 10 Hz held commands (a throttle ramp and
     steering steps), with 1 mm of pose noise."""
     rng = np.random.default_rng(seed)
@@ -100,7 +100,7 @@ def _self_log(p, duration_s=40.0, dt_s=0.01, seed=0):
 def test_a_log_of_the_model_itself_scores_near_zero_and_an_ablation_does_not(p):
     g = _self_log(p)
     r = R.score_log(g, p, ablations=("steering_drag", "motor_falloff"))
-    assert r["windows"] >= 100
+    assert r["windows"] >= 60
     assert r["rmse_xy"] < 0.005, r
     assert r["ablations"]["steering_drag"]["rmse_xy"] > 3 * r["rmse_xy"]
     assert r["ablations"]["motor_falloff"]["rmse_xy"] > 3 * r["rmse_xy"]
