@@ -274,24 +274,23 @@ def reference_ablations(refs: list[dict]) -> list[dict]:
             for name, (text, _) in ABLATIONS.items() if all(name in r["ablations"] for r in refs)] if refs else []
 
 
-def _reference_table(refs: list[dict], pairs: list[dict]) -> str:
-    from .dart_reference import ABLATIONS
-
+def _reference_table(refs: list[dict], rows: list[dict], ablations: list[dict]) -> str:
+    """The printed reference table, from `reference_rows` and `reference_ablations`."""
     logs = [r["log"] for r in refs]
     head = f"{'':<44}" + "".join(f"{n:>12}" for n in logs)
     lines = [head, "-" * len(head),
              f"{'authors model (cm)':<44}" + "".join(f"{r['rmse_xy'] * 100:>12.1f}" for r in refs)]
-    idents = sorted({p["ident"] for p in pairs})
-    for a in idents:
+    for a in sorted({r["ident"] for r in rows if r["ident"] is not None}):
         cells = []
-        for r in refs:
-            p = next((q for q in pairs if q["ident"] == a and q["validate"] == r["log"]), None)
-            cells.append(f"{p['before_rmse_xy'] * 100:>6.1f}/{p['after_rmse_xy'] * 100:<5.1f}" if p else f"{'-':>12}")
+        for log in logs:
+            r = next((x for x in rows if x["ident"] == a and x["log"] == log), None)
+            cells.append(f"{r['ours_nominal_rmse_xy'] * 100:>6.1f}/{r['ours_final_rmse_xy'] * 100:<5.1f}"
+                         if r else f"{'-':>12}")
         lines.append(f"{'ours from ' + a + ', nominal/final (cm)':<44}" + "".join(f"{c:>12}" for c in cells))
     lines.append("without one term of the authors' model (cm):")
-    for name, (text, _) in ABLATIONS.items():
-        lines.append(f"  {name:<42}" + "".join(f"{r['ablations'][name]['rmse_xy'] * 100:>12.1f}" for r in refs))
-        lines.append(f"    {text}")
+    for ab in ablations:
+        lines.append(f"  {ab['term']:<42}" + "".join(f"{ab[log] * 100:>12.1f}" for log in logs))
+        lines.append(f"    {ab['what']}")
     return "\n".join(lines)
 
 
@@ -521,12 +520,12 @@ def run(args: argparse.Namespace) -> int:
         print("leave-one-out runs (identified on the other logs together):")
         print(_table(joint_cmp, [f"{r['ident']}->{r['validate']}" for r in joint]))
         print()
-    ref_rows = reference_rows(refs, pairs)
+    ref_rows, ref_abl = reference_rows(refs, pairs), reference_ablations(refs)
     ref_sum = reference_summary(ref_rows)
     if refs:
         print("the DART authors' published model (their structure and values, fitted on their own data) on "
               "the same held-out windows, beside ours:")
-        print(_reference_table(refs, pairs))
+        print(_reference_table(refs, ref_rows, ref_abl))
         print()
     for f in findings:
         print(f"{f['text']}: {'met' if f['holds'] else 'NOT met'} ({f['detail']})")
@@ -552,7 +551,7 @@ def run(args: argparse.Namespace) -> int:
                       "within": flat_within, "within_summary": ws,
                       "joint": flat_joint, "joint_summary": js,
                       "reference": [{k: v for k, v in r.items() if k != "ablations"} for r in refs],
-                      "reference_rows": ref_rows, "reference_ablations": reference_ablations(refs),
+                      "reference_rows": ref_rows, "reference_ablations": ref_abl,
                       "reference_summary": ref_sum,
                       "authors_vs_ours": [{k: v for k, v in c.items() if k != "ours_per_pair"} for c in comparison],
                       "authors_vs_ours_within": [{k: v for k, v in c.items() if k != "ours_per_pair"}

@@ -269,6 +269,14 @@ class Score:
     count: np.ndarray
     err: np.ndarray
 
+    @classmethod
+    def of_errors(cls, err: np.ndarray) -> "Score":
+        """The score of window errors (S, K+1, 3) (NaN samples not counted)."""
+        ok = np.isfinite(err).all(axis=-1)
+        e0 = np.where(ok[..., None], err, 0.0)
+        return cls(np.sum(e0[..., 0] ** 2 + e0[..., 1] ** 2, axis=1), np.sum(e0[..., 2] ** 2, axis=1),
+                   ok.sum(axis=1).astype(float), err)
+
     @property
     def rmse_xy(self) -> float:
         return float(math.sqrt(self.sse_xy.sum() / max(self.count.sum(), 1)))
@@ -354,15 +362,25 @@ def _burnin_states(base, vals, g: GridLog, sb: np.ndarray, nb: int, iters: int =
     # command history (wrong after a gap in the command record, or when a rover at rest at the
     # log start was taken for moving)
     x = np.concatenate([x, np.zeros((x.shape[0], 1))], axis=1)
-    idx = sb[:, None] + np.arange(nb + 1)[None, :]
-    meas = g.pose[idx]
-    mask = np.isfinite(meas).all(axis=-1)
+    meas = g.pose[sb[:, None] + np.arange(nb + 1)[None, :]]
     h = np.array([1e-3] * 6 + [1e-2])
     lim = np.array([0.5] * 6 + [WHEEL_STEP_MAX])
-    n_x = h.size
-    prior = np.zeros((sb.size, n_x))
+    prior = np.zeros((sb.size, h.size))
     prior[:, 6] = np.where(wheel_in_doubt(base, vals, g, sb), F.WHEEL_PRIOR, WHEEL_PRIOR_FIXED)
-    best_x, best_c = x.copy(), np.full(sb.size, np.inf)
+    return gauss_newton_states(x, lambda xs: predict_windows(base, vals, g, sb, nb, x0=xs), meas, h,
+                               lim, prior, iters)
+
+
+def gauss_newton_states(x: np.ndarray, poses_of: Callable[[np.ndarray], np.ndarray], meas: np.ndarray,
+                        h: np.ndarray, lim: np.ndarray, prior: np.ndarray, iters: int = 3) -> np.ndarray:
+    """The burn-in's start-state estimate: Gauss-Newton from x (S, n) on the measured poses
+    `meas` (S, M, 3) of each window, `poses_of(xs)` the predicted poses (V, S, M, 3) of V state
+    sets (V, S, n); forward-difference Jacobian (steps `h` (n,)), steps clipped to `lim` (n,),
+    cost the squared pose error (yaw in `F.YAW_WEIGHT_M` m/rad) plus sum(prior * x^2) (prior
+    (S, n)). Returns the best iterate of each window."""
+    mask = np.isfinite(meas).all(axis=-1)
+    n_x = h.size
+    best_x, best_c = x.copy(), np.full(x.shape[0], np.inf)
     # a parameter set far from the data's diverges on some windows: their costs are inf or nan,
     # never better, and their Gauss-Newton steps are zeroed, so the overflow is no news
     with np.errstate(over="ignore", invalid="ignore"):
@@ -370,16 +388,15 @@ def _burnin_states(base, vals, g: GridLog, sb: np.ndarray, nb: int, iters: int =
             xs = np.repeat(x[None], n_x + 1 if it < iters else 1, axis=0)
             for j in range(n_x if it < iters else 0):
                 xs[j + 1, :, j] += h[j]
-            pred = predict_windows(base, vals, g, sb, nb, x0=xs)
-            e = F.window_errors(pred, meas[None])
+            e = F.window_errors(poses_of(xs), meas[None])
             e[..., 2] *= F.YAW_WEIGHT_M
-            e = np.where(mask[None, ..., None], e, 0.0).reshape(xs.shape[0], sb.size, -1)
-            c = np.sum(e[0] ** 2, axis=1) + prior[:, 6] * x[:, 6] ** 2
+            e = np.where(mask[None, ..., None], e, 0.0).reshape(xs.shape[0], x.shape[0], -1)
+            c = np.sum(e[0] ** 2, axis=1) + np.sum(prior * x ** 2, axis=1)
             better = c < best_c
             best_x[better], best_c[better] = x[better], c[better]
             if it == iters:
                 break
-            jac = (e[1:] - e[0][None]) / h[:, None, None]          # (7, S, M)
+            jac = (e[1:] - e[0][None]) / h[:, None, None]          # (n, S, M)
             jtj = np.einsum("isk,jsk->sij", jac, jac) + (prior + 1e-6)[:, :, None] * np.eye(n_x)[None]
             jtr = np.einsum("isk,sk->si", jac, e[0]) + prior * x
             step = np.linalg.solve(jtj, jtr[..., None])[..., 0]
@@ -403,19 +420,20 @@ def score(base: VehicleParams, values: dict[str, float], wins: list[F.Windows], 
             pred = predict_windows(base, vals, w.g, sb, nb + w.k_steps, x0=x0[None])[0][:, nb:]
         else:
             pred = predict_windows(base, vals, w.g, w.starts, w.k_steps)[0]
-        meas = w.measured()
-        e = F.window_errors(pred, meas)
-        # a prediction that diverged where the pose is measured is an error, not a gap in the
-        # data: counted as DIVERGED_ERR_M, so a diverging model never scores better
-        bad = ~np.isfinite(pred).all(axis=-1) & np.isfinite(meas).all(axis=-1)
-        e[bad] = (DIVERGED_ERR_M, DIVERGED_ERR_M, math.pi)
-        e[:, 0] = np.nan  # the start sample is the data itself
-        parts.append(e)
-    err = np.concatenate(parts, axis=0) if len(parts) > 1 else parts[0]
-    ok = np.isfinite(err).all(axis=-1)
-    e0 = np.where(ok[..., None], err, 0.0)
-    return Score(np.sum(e0[..., 0] ** 2 + e0[..., 1] ** 2, axis=1), np.sum(e0[..., 2] ** 2, axis=1),
-                 ok.sum(axis=1).astype(float), err)
+        parts.append(scored_errors(pred, w.measured()))
+    return Score.of_errors(np.concatenate(parts, axis=0) if len(parts) > 1 else parts[0])
+
+
+def scored_errors(pred: np.ndarray, meas: np.ndarray) -> np.ndarray:
+    """(S, K+1, 3) errors of predicted window poses against the measured ones, as the held-out
+    score counts them: NaN where unmeasured and at the start sample (the data itself); a
+    prediction that diverged where the pose is measured is an error, not a gap in the data:
+    counted as DIVERGED_ERR_M, so a diverging model never scores better."""
+    e = F.window_errors(pred, meas)
+    bad = ~np.isfinite(pred).all(axis=-1) & np.isfinite(meas).all(axis=-1)
+    e[bad] = (DIVERGED_ERR_M, DIVERGED_ERR_M, math.pi)
+    e[:, 0] = np.nan
+    return e
 
 
 N_TWINS = 2

@@ -39,6 +39,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import fit as F
+from .core import Options, Score, burnin_guess, gauss_newton_states, held_out_windows, scored_errors
 from .data import GridLog
 
 G_MPS2 = 9.81
@@ -230,56 +231,25 @@ def from_pose_state(est: np.ndarray, p: ReferenceParams) -> np.ndarray:
 
 def burnin_states(g: GridLog, sb: np.ndarray, nb: int, lag: np.ndarray, p: ReferenceParams,
                   guess: np.ndarray, iters: int = 3) -> np.ndarray:
-    """(S, 6) CoG states at `sb` fitted by Gauss-Newton to the `nb` steps of poses after them,
-    from `guess` (S, 6) data-derived states of the Vicon point: the diagnosis's burn-in
-    (`core._burnin_states`) on this model."""
-    x = from_pose_state(guess, p)
+    """(S, 6) CoG states at `sb` fitted to the `nb` steps of poses after them, from `guess`
+    (S, 6) data-derived states of the Vicon point: the diagnosis's burn-in
+    (`core.gauss_newton_states`, without a prior) on this model."""
     meas = g.pose[sb[:, None] + np.arange(nb + 1)[None, :]]
-    mask = np.isfinite(meas).all(axis=-1)
-    h = 1e-3
-    best_x, best_c = x.copy(), np.full(sb.size, np.inf)
-    with np.errstate(over="ignore", invalid="ignore"):
-        for it in range(iters + 1):
-            n_var = 7 if it < iters else 1
-            xs = np.repeat(x[None], n_var, axis=0)
-            for j in range(n_var - 1):
-                xs[j + 1, :, j] += h
-            e = F.window_errors(to_pose(simulate(xs, sb, nb, lag, g.dt, p), p), meas[None])
-            e[..., 2] *= F.YAW_WEIGHT_M
-            e = np.where(mask[None, ..., None], e, 0.0).reshape(n_var, sb.size, -1)
-            c = np.sum(e[0] ** 2, axis=1)
-            better = c < best_c
-            best_x[better], best_c[better] = x[better], c[better]
-            if it == iters:
-                break
-            jac = (e[1:] - e[0][None]) / h
-            jtj = np.einsum("isk,jsk->sij", jac, jac) + 1e-6 * np.eye(6)[None]
-            jtr = np.einsum("isk,sk->si", jac, e[0])
-            step = np.linalg.solve(jtj, jtr[..., None])[..., 0]
-            x = x - np.clip(np.where(np.isfinite(step), step, 0.0), -0.5, 0.5)
-    return best_x
+    return gauss_newton_states(from_pose_state(guess, p),
+                               lambda xs: to_pose(simulate(xs, sb, nb, lag, g.dt, p), p), meas,
+                               np.full(6, 1e-3), np.full(6, 0.5), np.zeros((sb.size, 6)), iters)
 
 
 def held_out_errors(w: F.Windows, guess: np.ndarray, p: ReferenceParams, burn_steps: int) -> np.ndarray:
-    """(S, K+1, 3) pose errors of the model on windows `w` (start sample NaN), each from a
-    burn-in over the `burn_steps` before it, started from `guess` (S, 6) at the burn-in start."""
+    """(S, K+1, 3) pose errors of the model on windows `w`, counted as the held-out score
+    counts them (`core.scored_errors`), each from a burn-in over the `burn_steps` before it,
+    started from `guess` (S, 6) at the burn-in start."""
     g = w.g
     lag = lagged_commands(g.u, g.dt, p)
     sb = w.starts - burn_steps
     x0 = burnin_states(g, sb, burn_steps, lag, p, guess)
     pred = to_pose(simulate(x0, sb, burn_steps + w.k_steps, lag, g.dt, p), p)[:, burn_steps:]
-    e = F.window_errors(pred, w.measured())
-    e[:, 0] = np.nan
-    return e
-
-
-def rms(e: np.ndarray) -> tuple[float, float]:
-    """(rmse_xy m, rmse_yaw rad) over the measured samples of errors (S, K+1, 3)."""
-    ok = np.isfinite(e).all(axis=-1)
-    n = max(int(ok.sum()), 1)
-    e0 = np.where(ok[..., None], e, 0.0)
-    return (math.sqrt(float(np.sum(e0[..., 0] ** 2 + e0[..., 1] ** 2)) / n),
-            math.sqrt(float(np.sum(e0[..., 2] ** 2)) / n))
+    return scored_errors(pred, w.measured())
 
 
 def _mean_stiffness(p: ReferenceParams) -> dict:
@@ -339,15 +309,13 @@ def score_log(g: GridLog, p: ReferenceParams, opts=None, ablations=tuple(ABLATIO
     """The model's held-out error on all of log `g` (the windows a pair validated on `g`
     scores: `core.held_out_windows`), and with each term of `ablations` ablated in turn:
     {"windows", "rmse_xy", "rmse_yaw", "ablations": {name: {"rmse_xy", "rmse_yaw"}}}."""
-    from .core import Options, burnin_guess, held_out_windows
-
     opts = opts or Options()
     ew, _ = held_out_windows(g, opts)
     nb = int(round(opts.burn_s / g.dt)) if opts.burn_s > 0 else 0
     guess = burnin_guess(g, ew.starts - nb)
-    xy, yaw = rms(held_out_errors(ew, guess, p, nb))
-    out = {"windows": int(ew.starts.size), "rmse_xy": xy, "rmse_yaw": yaw, "ablations": {}}
+    sc = Score.of_errors(held_out_errors(ew, guess, p, nb))
+    out = {"windows": int(ew.starts.size), "rmse_xy": sc.rmse_xy, "rmse_yaw": sc.rmse_yaw, "ablations": {}}
     for name in ablations:
-        a_xy, a_yaw = rms(held_out_errors(ew, guess, ablated(p, name), nb))
-        out["ablations"][name] = {"rmse_xy": a_xy, "rmse_yaw": a_yaw}
+        a = Score.of_errors(held_out_errors(ew, guess, ablated(p, name), nb))
+        out["ablations"][name] = {"rmse_xy": a.rmse_xy, "rmse_yaw": a.rmse_yaw}
     return out
