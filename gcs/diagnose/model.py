@@ -56,48 +56,17 @@ parameters."""
 
 
 def to_contract(effect: str, vals: Mapping[str, float]) -> dict[str, float]:
-    """Internal effect parameters -> the contract's (`EFFECT_PARAMS`) names and units."""
-    def inv(x):
-        return 1.0 / x if x > 1e-9 else 0.0
-    if effect == "latency":
-        return {"delay_s": float(vals["delay_s"])}
-    if effect == "steering_rate_limit":
-        return {"rate_rad_s": inv(vals["inv_rate"])}
-    if effect == "steering_nonlinearity":
-        return {"delta_max_rad": inv(vals["inv_dmax"])}
-    if effect == "steering_offset":
-        return {"offset_rad": float(vals["offset_rad"])}
-    if effect == "throttle_deadband":
-        return {"deadband_us": float(vals["deadband"])}
-    if effect == "battery_sag":
-        return {"rate_per_s": float(vals["sag_per_s"])}
-    if effect == "tire_saturation":
-        return {"force_max_n": inv(vals["inv_fmax"])}
-    if effect == "marker_offset":
-        return {"forward_m": float(vals["forward_m"]), "left_m": float(vals["left_m"])}
-    if effect == "steering_asymmetric":
-        return {"delta_left_max_rad": inv(vals["inv_left"]),
-                "delta_right_max_rad": inv(vals["inv_right"]),
-                "trim_offset_rad": float(vals["trim_offset_rad"])}
+    """Internal effect parameters -> the contract's (`EFFECT_PARAMS`) names and units: each
+    internal name stands for the contract name at its place, an `inv_` one for its inverse
+    (0 stays 0: off); the Pacejka shape factors are the diagnosis's fixed ones."""
+    out = {}
+    for p_int, p_con in zip(EFFECT_INTERNAL[effect], EFFECT_PARAMS[effect]):
+        v = float(vals[p_int])
+        out[p_con] = (1.0 / v if v > 1e-9 else 0.0) if p_int.startswith("inv_") else v
     if effect == "tire_pacejka":
-        mf, mr = inv(vals["inv_mu_front"]), inv(vals["inv_mu_rear"])
-        return {"mu_front": mf, "mu_rear": mr,
-                "shape_c": PACEJKA_SHAPE_C if (mf or mr) else 0.0, "curvature_e": 0.0}
-    if effect == "drivetrain":
-        return {"lag_s": float(vals["lag_s"]), "v_free_mps": inv(vals["inv_vfree"])}
-    if effect == "pose_time_offset":
-        return {"pose_lag_s": float(vals["pose_lag_s"])}
-    if effect == "rolling_friction":
-        return {"force_n": float(vals["force_n"])}
-    if effect == "motor_force":
-        return {"gain_n_per_unit": float(vals["gain_n_per_unit"])}
-    if effect == "steering_drag":
-        return {"force_n_per_rad": float(vals["steer_drag"])}
-    if effect == "viscous_friction":
-        return {"coeff_n_s_per_m": float(vals["viscous"])}
-    if effect == "tire_balance":
-        return {"rear_bias": float(vals["rear_bias"])}
-    raise KeyError(effect)
+        out["shape_c"] = PACEJKA_SHAPE_C if (out["mu_front"] or out["mu_rear"]) else 0.0
+        out["curvature_e"] = 0.0
+    return out
 
 
 assert set(EFFECT_INTERNAL) <= set(EFFECT_PARAMS)
