@@ -7,17 +7,20 @@ Vicon rate. The throttle actually applied is `throttle * safety_value` (the dead
 forces it to 0), so that product is written as `throttle_cmd`; `steer_cmd` is `steering`.
 Stamps are made relative to the first row (`t_unix0` in the header comment keeps the
 origin). The pose is the Vicon reference point (0.115 m ahead of the rear axle, 0.01 m to the
-side): a `marker_offset`, left to the tools. The IMU/encoder columns are kept as extra columns.
+side): a `marker_offset`, left to the tools. The IMU/encoder columns are kept as extra columns,
+and how far each lags the Vicon pose is estimated (`gcs.ident.stream_lag`) and printed.
 """
 from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import math
 from pathlib import Path
 
 import numpy as np
 
+from gcs.ident.stream_lag import LagEstimate, pose_stream_lags
 from rover_common.pose_log import LogFormatError, PoseLogWriter, check_span
 
 DART_COLUMNS = ("vicon time", "vicon x", "vicon y", "vicon yaw", "steering", "throttle",
@@ -95,8 +98,20 @@ def dart_to_pose_log(src: str | Path, dst: str | Path) -> dict:
             ex = {DART_EXTRA[c]: float(d[c][i]) for c in DART_EXTRA if c in d}
             w.write(float(t_abs[i] - t0), float(d["vicon x"][i]), float(d["vicon y"][i]),
                     float(d["vicon yaw"][i]), float(d["steering"][i]), float(thr), **ex)
+    lags = pose_stream_lags(t_abs[order] - t0, d["vicon x"][order], d["vicon y"][order], d["vicon yaw"][order],
+                            {DART_EXTRA[c]: d[c][order] for c in DART_EXTRA if c in d}, np.random.default_rng(0))
     return {"rows": int(order.size), "dropped_rows": dropped,
-            "duration_s": float(t_abs[order[-1]] - t0), "out": str(dst)}
+            "duration_s": float(t_abs[order[-1]] - t0), "out": str(dst),
+            "stream_lags": {k: (dataclasses.asdict(v) if isinstance(v, LagEstimate) else {"error": v})
+                            for k, v in lags.items()}}
+
+
+def lag_text(name: str, lag: dict) -> str:
+    """One stream's lag behind the pose, for a person."""
+    if "error" in lag:
+        return f"{name}: not estimated ({lag['error']})"
+    return (f"{name} {lag['lag_s'] * 1000:.0f} ms ({lag['level'] * 100:g} % interval "
+            f"{lag['lo_s'] * 1000:.0f}-{lag['hi_s'] * 1000:.0f} ms, r={lag['corr']:.3f})")
 
 
 IMPORTERS = {"dart": dart_to_pose_log}
@@ -113,6 +128,9 @@ def run(args) -> int:
     print(f"imported {summary['rows']} rows ({summary['duration_s']:.1f} s) from {args.file} "
           f"-> {summary['out']} (normalized commands steer_cmd, throttle_cmd)"
           + (f"; dropped {summary['dropped_rows']} rows without a finite stamp" if summary["dropped_rows"] else ""))
+    if summary["stream_lags"]:
+        print("on-board streams behind the Vicon pose (rows as logged, hold included): "
+              + "; ".join(lag_text(k, v) for k, v in summary["stream_lags"].items()))
     from rover_common.jsonout import write_json
     write_json(args, summary)
     return 0

@@ -52,6 +52,22 @@ def test_compare_counts_effects_selected_often_and_close():
     assert not rows["yaw"]["within"] and rows["yaw"]["ours_median"] is None
 
 
+def test_compare_takes_a_measured_entry_from_its_per_log_values():
+    authors = [{"name": "stream lag", "value": 0.09, "param": None, "measured": "stream_lag"},
+               {"name": "not measured here", "value": 1.0, "param": None, "measured": "other"}]
+    rows = {r["name"]: r for r in B.compare(authors, [_pair("a", "b", [])],
+                                            measured={"stream_lag": [0.08, 0.10, None, 0.095]})}
+    r = rows["stream lag"]
+    assert r["within"] and r["ours_median"] == pytest.approx(0.095) and (r["selected_in"], r["pairs"]) == (3, 4)
+    assert r["measured"] == "stream_lag"
+    assert not rows["not measured here"]["within"] and rows["not measured here"]["measured"] is None
+    far = B.compare(authors[:1], [], measured={"stream_lag": [0.2, 0.21]})[0]
+    assert not far["within"] and far["rel_error"] > 1.0
+    rare = B.compare(authors[:1], [], measured={"stream_lag": [0.09, None, None]})[0]
+    assert not rare["within"]              # measured on one log of three only
+    assert "measured: stream_lag" in B._table(B.compare(authors[:1], [], measured={"stream_lag": [0.09]}), [])
+
+
 def test_verdicts_report_median_shrink_and_timing():
     comp = [{"name": n, "param": "x.y", "ours_median": 1.0, "authors": 1.1, "rel_error": 0.09, "within": True}
             for n in ("p", "q")]
@@ -116,6 +132,13 @@ def test_cli_smoke_on_the_first_seconds_of_two_logs(shared_dir, tmp_path):
     assert [a["term"] for a in res["reference_ablations"]] == list(R.ABLATIONS)
     assert all(a["free"] > 0 and a["steering"] > 0 for a in res["reference_ablations"])
     assert "the DART authors' published model" in r.stdout and res["reference_summary"]["detail"]
+    # the on-board streams' lag behind the pose, per log and stream, beside the authors' value
+    assert {(x["log"], x["stream"]) for x in res["stream_lags"]} == \
+        {(log, s) for log in ("free", "steering") for s in ("imu_yaw_rate", "encoder_speed")}
+    assert all(x["lag_s"] is None or x["lo_s"] <= x["lag_s"] <= x["hi_s"] for x in res["stream_lags"])
+    row = next(c for c in res["authors_vs_ours"] if c["name"] == "IMU and encoder lag behind Vicon")
+    assert row["measured"] == "stream_lag" and row["pairs"] == 4
+    assert "on-board streams behind the Vicon pose" in r.stdout
 
 
 def test_within_summary_is_a_median_line_not_a_target():

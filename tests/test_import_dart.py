@@ -40,3 +40,27 @@ def test_malformed_dart_names_line_and_column(tmp_path):
         from gcs.importers import dart_to_pose_log
         dart_to_pose_log(bad, tmp_path / "o.csv")
     assert main(["import", "dart", str(bad), "-o", str(tmp_path / "o.csv")]) == 2
+
+
+def test_import_reports_how_far_the_onboard_streams_lag_the_pose(tmp_path, capsys):
+    # a 40-s drive whose IMU column is the pose's yaw rate 60 ms late, at every row, and whose
+    # encoder column is constant (no correlation: a reason, not a number)
+    t = np.arange(0, 40, 0.01)
+    r = lambda tt: 0.8 * np.sin(0.9 * tt) + 0.3 * np.sin(2.3 * tt + 1.0)
+    yaw = 0.8 / 0.9 * (1 - np.cos(0.9 * t)) + 0.3 / 2.3 * (np.cos(1.0) - np.cos(2.3 * t + 1.0))
+    x, y = np.cumsum(np.cos(yaw)) * 0.01, np.cumsum(np.sin(yaw)) * 0.01
+    src = tmp_path / "drive.csv"
+    with src.open("w") as fh:
+        fh.write("elapsed time sensors,vel encoder,W (IMU),safety_value,throttle,steering,vicon time,"
+                 "vicon x,vicon y,vicon yaw\n")
+        for i in range(t.size):
+            fh.write(f"{t[i]:.2f},1.0,{r(t[i] - 0.06):.6f},1,0.3,0.1,{1e9 + t[i]:.3f},{x[i]:.6f},{y[i]:.6f},"
+                     f"{np.angle(np.exp(1j * yaw[i])):.6f}\n")
+    from gcs.importers import dart_to_pose_log
+    lags = dart_to_pose_log(src, tmp_path / "o.csv")["stream_lags"]
+    imu = lags["imu_yaw_rate"]
+    assert imu["lo_s"] <= 0.06 <= imu["hi_s"] and abs(imu["lag_s"] - 0.06) < 0.005
+    assert "constant" in lags["encoder_speed"]["error"]
+    assert main(["import", "dart", str(src), "-o", str(tmp_path / "o2.csv")]) == 0
+    out = capsys.readouterr().out
+    assert "imu_yaw_rate 60 ms" in out and "encoder_speed: not estimated" in out

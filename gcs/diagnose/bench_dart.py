@@ -111,26 +111,55 @@ def our_values(pair: dict, key: str = "selected") -> dict[str, float]:
     return out
 
 
-def compare(authors: list[dict], pairs: list[dict], within: float = TARGETS["within_rel"]) -> list[dict]:
+def compare(authors: list[dict], pairs: list[dict], within: float = TARGETS["within_rel"],
+            measured: Optional[dict] = None) -> list[dict]:
     """One row per authors' value: our value on each pair where the effect was selected (None
     elsewhere), their median, its relative error and whether it counts as found within `within`
-    (selected on at least half of the pairs, median within `within` of the authors' value)."""
+    (selected on at least half of the pairs, median within `within` of the authors' value).
+
+    An authors' entry with `measured: NAME` is compared with `measured[NAME]` instead, a list of
+    values measured per log (None where a log gave none) outside the diagnosis (`stream_rows`);
+    it counts as found when at least half of them exist and their median is within `within`."""
     rows = []
     vals = [our_values(p) for p in pairs]
     cand = [our_values(p, "candidates") for p in pairs]
+    measured = measured or {}
     for a in authors:
-        par = a.get("param")
-        ours = [v.get(par) if par else None for v in vals]
-        alone = [x for x in (v.get(par) if par else None for v in cand) if x is not None and math.isfinite(x)]
+        par, meas = a.get("param"), a.get("measured")
+        if meas is not None and meas in measured:
+            ours, alone = list(measured[meas]), []
+        else:
+            ours = [v.get(par) if par else None for v in vals]
+            alone = [x for x in (v.get(par) if par else None for v in cand) if x is not None and math.isfinite(x)]
         got = [x for x in ours if x is not None and math.isfinite(x)]
         med = statistics.median(got) if got else None
         rel = abs(med - a["value"]) / abs(a["value"]) if med is not None and a["value"] else None
-        often = bool(pairs) and len(got) * 2 >= len(pairs)
+        often = bool(ours) and len(got) * 2 >= len(ours)
         rows.append({"name": a["name"], "authors": a["value"], "unit": a.get("unit", ""), "param": par,
-                     "ours_per_pair": ours, "selected_in": len(got), "pairs": len(pairs), "ours_median": med,
-                     "rel_error": rel, "fitted_alone_median": statistics.median(alone) if alone else None, "within": bool(par and often and rel is not None and rel <= within),
+                     "measured": meas if meas in measured else None,
+                     "ours_per_pair": ours, "selected_in": len(got), "pairs": len(ours), "ours_median": med,
+                     "rel_error": rel, "fitted_alone_median": statistics.median(alone) if alone else None,
+                     "within": bool((par or meas in measured) and often and rel is not None and rel <= within),
                      "note": a.get("note", "")})
     return rows
+
+
+def stream_rows(path: Path) -> list[dict]:
+    """How far each on-board stream of one DART log lags its Vicon pose (`gcs.ident.stream_lag`,
+    as `rover-gcs import dart` prints it): one row per stream, `lag_s` None with an `error`
+    where it could not be estimated."""
+    from gcs.importers import dart_to_pose_log
+
+    with tempfile.TemporaryDirectory(prefix="dart_streams_") as td:
+        lags = dart_to_pose_log(path, Path(td) / "pose.csv")["stream_lags"]
+    return [{"log": short_name(path), "stream": k, **({"lag_s": None, **v} if "error" in v else v)}
+            for k, v in lags.items()]
+
+
+def _stream_table(rows: list[dict]) -> str:
+    from gcs.importers import lag_text
+
+    return "\n".join(f"  {r['log']:<10}" + lag_text(r["stream"], r) for r in rows)
 
 
 WITHIN_TEXT = "within-log held-out shrink (each log's own held-out blocks; not a target)"
@@ -166,7 +195,7 @@ def verdicts(pairs: list[dict], comparison: list[dict], sysid: list[dict], targe
                 "holds": bool(sh) and med >= targets["shrink_pct"],
                 "detail": f"median {med:.0f} % (per pair: {per or 'none'})"})
     ok = [c for c in comparison if c["within"]]
-    lst = "; ".join(f"{c['name']} ({c['param']}: ours {c['ours_median']:.4g}, authors {c['authors']:g}, "
+    lst = "; ".join(f"{c['name']} ({c['param'] or 'measured from the on-board streams'}: ours {c['ours_median']:.4g}, authors {c['authors']:g}, "
                     f"{c['rel_error'] * 100:.0f} %)" for c in ok)
     out.append({"text": f">= {targets['n_within']} documented effects within {targets['within_rel'] * 100:g} % "
                         f"of the authors' values",
@@ -395,8 +424,10 @@ def _table(comparison: list[dict], pair_names: list[str]) -> str:
         rel = "-" if c["rel_error"] is None else f"{c['rel_error'] * 100:.0f} %"
         per = ", ".join("-" if v is None else f"{v:.3g}" for v in c["ours_per_pair"])
         alone = "-" if c["fitted_alone_median"] is None else f"{c['fitted_alone_median']:.4g}"
+        what = c["param"] or (f"(measured: {c['measured']}, per log and stream)" if c.get("measured")
+                              else "(no catalogue parameter)")
         lines.append(f"{c['name']:<34}{c['authors']:>9.4g}  {med:>13}{rel:>7}  {c['selected_in']}/{c['pairs']:<3}{alone:>9}"
-                     f"  {c['param'] or '(no catalogue parameter)'}" + (f" [{per}]" if c["param"] else ""))
+                     f"  {what}" + (f" [{per}]" if c["param"] or c.get("measured") else ""))
     return "\n".join(lines)
 
 
@@ -484,7 +515,9 @@ def run(args: argparse.Namespace) -> int:
                 r = reference_log(p, ref_params)
                 refs.append(r)
                 prog.step(f"authors' model on {r['log']}: {r['rmse_xy'] * 100:.1f} cm, {r['wall_s']:.0f} s")
-    comparison = compare(authors["values"], pairs)
+        streams = [r for p in logs for r in stream_rows(p)]
+    measured = {"stream_lag": [r["lag_s"] for r in streams]} if streams else {}
+    comparison = compare(authors["values"], pairs, measured=measured)
     findings = verdicts(pairs, comparison, sysid)
     if failed:
         findings.insert(0, {"text": "every pair diagnosed", "holds": False,
@@ -510,15 +543,20 @@ def run(args: argparse.Namespace) -> int:
     print("(ours: median over the pairs that selected the effect; sel: pairs that selected it; alone: median "
           "of the effect fitted alone as a candidate, selected or not)")
     print()
-    within_cmp = compare(authors["values"], within) if within else []
+    within_cmp = compare(authors["values"], within, measured=measured) if within else []
     if within_cmp:
         print("within-log runs (each log on its own held-out blocks):")
         print(_table(within_cmp, [r["ident"] for r in within]))
         print()
-    joint_cmp = compare(authors["values"], joint) if joint else []
+    joint_cmp = compare(authors["values"], joint, measured=measured) if joint else []
     if joint_cmp:
         print("leave-one-out runs (identified on the other logs together):")
         print(_table(joint_cmp, [f"{r['ident']}->{r['validate']}" for r in joint]))
+        print()
+    if streams:
+        print("on-board streams behind the Vicon pose (rows as logged, the 10 Hz hold included; "
+              "measured from the streams, not by the diagnosis):")
+        print(_stream_table(streams))
         print()
     ref_rows, ref_abl = reference_rows(refs, pairs), reference_ablations(refs)
     ref_sum = reference_summary(ref_rows)
@@ -561,6 +599,7 @@ def run(args: argparse.Namespace) -> int:
                       "candidates": [{"ident": r["ident"], "validate": r["validate"], **{k: c[k] for k in
                                       ("effect", "shrink_pct", "p_value", "significant")}}
                                      for r in pairs for c in r["candidates"]],
+                      "stream_lags": streams,
                       "failed": failed, "sysid": sysid, "targets": TARGETS, "effects": list(effects),
                       "jobs": n_jobs(args.jobs), "load_average": load,
                       "max_s": args.max_s, "pair_mode": args.pairs,

@@ -101,7 +101,8 @@ values:
     value: 0.09
     unit: s
     param: null
-    note: the diagnosis reads only the Vicon pose and the commands, not the IMU or encoder streams
+    measured: stream_lag
+    note: "measured from the on-board streams, not by the diagnosis (which reads only the Vicon pose and the commands): each log's IMU yaw rate and encoder speed rows against the pose's (gcs.ident.stream_lag, printed by rover-gcs import dart); ours per log and stream"
 model:                          # the authors' whole car_1 model (their dart_dynamic_models.py at HEAD), for
                                 # gcs/diagnose/dart_reference.py; their symbols in the comments
   mass_kg: 1.580                # m
