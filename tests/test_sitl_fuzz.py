@@ -17,6 +17,10 @@ from test_sitl_support import SitlProc, recv
 
 pytestmark = pytest.mark.integration
 
+RADIO_TIMEOUT_S = 0.5
+"""ArduPilot Rover zeroes throttle after no RC frame for 500 ms (design/ardupilot_rover.md,
+radio failsafe; PR #11201)."""
+
 HANDLED = ["COMMAND_LONG", "COMMAND_INT", "PARAM_REQUEST_LIST", "PARAM_REQUEST_READ",
            "PARAM_SET", "RC_CHANNELS_OVERRIDE", "SET_MODE", "REQUEST_DATA_STREAM", "TIMESYNC",
            "SYSTEM_TIME", "MISSION_REQUEST_LIST", "MISSION_COUNT", "MISSION_REQUEST_INT",
@@ -143,7 +147,12 @@ def _servo3(m, timeout=3.0):
 def test_fuzz_while_driving_then_the_rover_stops(tmp_path):
     """Random messages from the GCS's own sysid and others interleaved with full-throttle
     overrides: no handler error, and once the overrides stop the throttle servo is back at
-    neutral within the radio timeout (0.5 s sim) plus scheduling slack."""
+    neutral within the radio timeout (0.5 s) of the vehicle's clock.
+
+    The bound is on the vehicle's clock, as ArduPilot's failsafe timers are: the time of the
+    last override's receipt is a TIMESYNC answered right after it on the same link, the time
+    of the neutral output is its SERVO_OUTPUT_RAW stamp. A starved machine (four test workers
+    on two cores) delays both by wall-clock seconds, so the wall clock only bounds the wait."""
     s = SitlProc(["--no-zenoh"], tmp_path)
     gcs = s.connect()
     from test_sitl_support import command, set_interval
@@ -175,12 +184,16 @@ def test_fuzz_while_driving_then_the_rover_stops(tmp_path):
         while time.time() < end and (_servo3(gcs) or 0) < 1600:
             drive()
         assert (_servo3(gcs) or 0) > 1600, "the fuzzed vehicle no longer drives"
-        t_stop = time.monotonic()
-        while time.monotonic() - t_stop < 3.0:
-            if _servo3(gcs, 0.5) == 1500:
-                break
-        assert _servo3(gcs) == 1500, "throttle not at neutral after the overrides stopped"
-        assert time.monotonic() - t_stop < 2.5
+        drive()
+        gcs.mav.timesync_send(0, 424242)
+        sync = recv(gcs, "TIMESYNC", 20, lambda x: x.ts1 == 424242 and x.tc1 > 0)
+        assert sync is not None, "no TIMESYNC answer"
+        t_last_s = sync.tc1 / 1e9
+        neutral = recv(gcs, "SERVO_OUTPUT_RAW", 30, lambda x: x.get_srcSystem() == 1
+                       and x.time_usec / 1e6 >= t_last_s and x.servo3_raw == 1500)
+        assert neutral is not None, "throttle not at neutral after the overrides stopped"
+        # one telemetry period (20 Hz) and one loop step of slack beyond the timeout
+        assert neutral.time_usec / 1e6 - t_last_s <= RADIO_TIMEOUT_S + 0.1
     finally:
         raw.close()
         gcs.close()

@@ -143,10 +143,10 @@ LAG_HINT_FACTOR = 10.0
 it starts to show) gets a sentence: a steering lag the profile lacks (a short latency or slew
 limit absorbed by the free time constant)."""
 NOMINAL_BURN_PASSES = 2
+"""Nominal fit: from the data-derived start states, then this many passes on burn-in states."""
 WEAK_SINGLE_PCT = 50.0
 """A selected single effect removing less of the gap than this (%) may stand in for two effects
 acting together: the pair path from the best identification fit is tried against it."""
-"""Nominal fit: from the data-derived start states, then this many passes on burn-in states."""
 
 PMap = Callable[[Callable, list], "Iterable"]
 """`pmap(fn, tasks)`: fn applied to each task, results in task order (the builtin `map`, or a
