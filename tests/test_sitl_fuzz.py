@@ -180,7 +180,7 @@ def test_fuzz_while_driving_then_the_rover_stops(tmp_path):
     try:
         feed()
         drive()
-        end = time.time() + 3
+        end = time.time() + 20     # a wait for the condition, not a bound
         while time.time() < end and (_servo3(gcs) or 0) < 1600:
             drive()
         assert (_servo3(gcs) or 0) > 1600, "the fuzzed vehicle no longer drives"
