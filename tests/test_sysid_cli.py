@@ -71,3 +71,48 @@ def test_sysid_json_report_and_validation(tmp_path):
     for f in ("fit_states.png", "fit_trajectory.png", "validation0_states.png", "result.json"):
         assert (rep / f).stat().st_size > 0
     assert np.isfinite(obj["elapsed_s"])
+
+
+@pytest.mark.heavy
+def test_sysid_on_several_runs_fits_them_together_and_scores_each(tmp_path, capsys):
+    # two runs of one vehicle: identified together they pin the two gains tighter than either
+    # run alone, each run is scored on its own (its free run from its own first sample), and
+    # the headline pools them
+    from mocap_bridge.disturbances import DisturbanceConfig
+    from gcs.sysid.synthetic import TRUTH_OVERRIDES
+    dist = DisturbanceConfig(noise_var=(1e-6, 1e-6, 1e-6))
+    paths = []
+    for seed in (21, 22):
+        lg = make_log(seed=seed, duration_s=12.0, disturbance=dist)
+        p = tmp_path / f"run{seed}.csv"
+        write_pose_log(p, lg.t, lg.pose, lg.u)
+        paths.append(str(p))
+    prof = tmp_path / "veh.yaml"
+    prof.write_text("vehicle:\n  name: test_rover\n" + "".join(
+        f"  {k}: {v}\n" for k, v in TRUTH_OVERRIDES.items() if k not in ("K_delta", "K_omega")))
+    common = ["--vehicle", str(prof), "--free", "K_delta,K_omega", "--profile-guess", "--max-nfev", "15"]
+    objs = {}
+    for name, logs in (("first", paths[:1]), ("both", paths)):
+        out = tmp_path / f"{name}.json"
+        assert main(["sysid", *logs, *common, "--json", str(out), "--report", str(tmp_path / name)]) == 0
+        objs[name] = json.loads(out.read_text())
+    both, first = objs["both"], objs["first"]
+    assert both["logs"] == paths and [r["log"] for r in both["fit_per_log"]] == paths
+    assert "fit_per_log" not in first and first["log"] == paths[0]
+    for n, truth in (("K_delta", TRUTH_OVERRIDES["K_delta"]), ("K_omega", TRUTH_OVERRIDES["K_omega"])):
+        lo, hi = both["ci95"][n]
+        assert lo <= truth <= hi, (n, lo, hi)
+        assert both["stderr"][n] < first["stderr"][n]
+    runs = both["fit_per_log"]
+    for key in ("rmse_xy",):
+        vals = [r[key] for r in runs]
+        assert min(vals) <= both["fit"][key] <= max(vals)
+        fr = [r["free_run"][key] for r in runs]
+        assert min(fr) <= both["free_run"][key] <= max(fr)
+    assert both["free_run"]["duration_s"] == pytest.approx(sum(r["free_run"]["duration_s"] for r in runs))
+    assert all(r["free_run"]["rmse_xy"] < 0.05 for r in runs)      # no run drifts across a join
+    assert both["preprocessing"]["gaps"] == sum(c["gaps"] for c in both["preprocessing_per_log"])
+    assert both["preprocessing"]["rows"] == sum(c["rows"] for c in both["preprocessing_per_log"])
+    out = capsys.readouterr().out
+    assert "identifying on the 2 runs together" in out and out.count("  run:") == 2
+    assert (tmp_path / "both" / "fit1_states.png").stat().st_size > 0

@@ -1,8 +1,14 @@
-"""`rover-gcs sysid LOG.csv [--vehicle PROFILE] [--validate LOG2.csv] [--report DIR] [--write-profile FILE.yaml]`.
+"""`rover-gcs sysid LOG.csv [LOG.csv ...] [--vehicle PROFILE] [--validate LOG2.csv] [--report DIR] [--write-profile FILE.yaml]`.
 
 Gray-box identification of the RC dynamic model (thesis chapter 4) from a pose log; JSON as
 contracts section 8 plus k-step, free-run, correlations, flags, pre-processing counts and a
 verdict.
+
+Several logs of one vehicle are identified together, each run of its own: they are joined with
+a record gap between them (`rover_common.pose_log.join_logs`), which the multiple-shooting
+segments and the k-step windows never cross, and the fit is scored on each run separately
+(`fit_per_log`; its free run starts at the run's own first sample). The headline fit scores
+pool the runs (root mean square over all their samples).
 """
 from __future__ import annotations
 
@@ -11,7 +17,7 @@ import sys
 import time
 from pathlib import Path
 
-from rover_common.pose_log import read_pose_log
+from rover_common.pose_log import join_logs, read_pose_log
 from rover_model.effects import load_effects
 from rover_model.vehicle import SYSID_PARAMS, load_vehicle
 
@@ -21,7 +27,8 @@ from . import core, report
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from rover_common.cli import finite_float, int_range
 
-    p.add_argument("log", help="pose log CSV (contracts section 5)")
+    p.add_argument("log", nargs="+", help="pose log CSV (contracts section 5); several runs of one vehicle "
+                                         "are identified together")
     p.add_argument("--vehicle", default="dcsc_rover", help="profile name or YAML path")
     p.add_argument("--effects", default=None, help="effects YAML held fixed during the fit")
     p.add_argument("--validate", metavar="LOG2", action="append", default=[],
@@ -64,16 +71,27 @@ def run(args) -> int:
             return 2
     params = load_vehicle(args.vehicle)
     effects = load_effects(args.effects)
-    log = read_pose_log(args.log)
-    if log.units != params.input_units:
-        print(f"rover-gcs sysid: warning: log commands are {log.units} but profile "
-              f"'{params.name}' expects {params.input_units}", file=sys.stderr)
+    logs = [read_pose_log(p) for p in args.log]
+    for path, lg in zip(args.log, logs):
+        if lg.units != params.input_units:
+            print(f"rover-gcs sysid: warning: {path}: log commands are {lg.units} but profile "
+                  f"'{params.name}' expects {params.input_units}", file=sys.stderr)
+    try:
+        log = join_logs(logs)
+    except ValueError as e:
+        print(f"rover-gcs sysid: {e}", file=sys.stderr)
+        return 2
+    runs = [core.prepare(lg, params, dt_s=args.dt) for lg in logs] if len(logs) > 1 else []
     prep = core.prepare(log, params, dt_s=args.dt)
-    c = prep.counts
-    print(f"{args.log}: {c['rows']} rows, kept {c['kept']} (nan {c['nan']}, duplicate "
-          f"{c['duplicate']}, stale {c['stale']}, outlier {c['outlier']}, gaps {c['gaps']}); "
-          f"{prep.duration_s:.1f} s, model step {prep.dt_s * 1000:.1f} ms, noise std "
-          f"{prep.noise_std[0] * 1000:.2f} mm / {prep.noise_std[2] * 1000:.2f} mrad")
+    for path, rp in zip(args.log, runs or [prep]):
+        c = rp.counts
+        print(f"{path}: {c['rows']} rows, kept {c['kept']} (nan {c['nan']}, duplicate "
+              f"{c['duplicate']}, stale {c['stale']}, outlier {c['outlier']}, gaps {c['gaps']}); "
+              f"{rp.duration_s:.1f} s, model step {rp.dt_s * 1000:.1f} ms, noise std "
+              f"{rp.noise_std[0] * 1000:.2f} mm / {rp.noise_std[2] * 1000:.2f} mrad")
+    if runs:
+        print(f"identifying on the {len(runs)} runs together ({sum(r.duration_s for r in runs):.1f} s), "
+              f"model step {prep.dt_s * 1000:.1f} ms")
     names = [n for n in args.free.split(",") if n] + [n for n in args.fit_effects.split(",") if n]
     free = core.free_spec(names, params, effects, thesis_guess=not args.profile_guess)
     t_fit = time.perf_counter()
@@ -81,8 +99,15 @@ def run(args) -> int:
                    progress=progress_printer(t_fit), max_nfev=args.max_nfev, intervals=True)
     print(f"  optimizer: {res.message} ({res.nfev} evaluations, "
           f"{time.perf_counter() - t_fit:.1f} s)")
-    fit_scores, seg, ks, fr = report.evaluate(prep, res.params, res.effects, args.segment_s,
-                                              args.horizon_s)
+    if runs:
+        per_run = [report.evaluate(rp, res.params, res.effects, args.segment_s, args.horizon_s) for rp in runs]
+        fit_scores = report.pooled([r[0] for r in per_run])
+        for path, r in zip(args.log, per_run):
+            r[0]["log"] = path
+    else:
+        fit_scores, seg, ks, fr = report.evaluate(prep, res.params, res.effects, args.segment_s,
+                                                  args.horizon_s)
+        per_run = []
     val_scores, val_runs = None, []
     for vpath in args.validate:
         vlog = read_pose_log(vpath)
@@ -95,7 +120,14 @@ def run(args) -> int:
     if val_runs:
         val_scores = val_runs[0][4]
     elapsed = time.perf_counter() - t0
-    extra = {"log": args.log, "validation_all": [v[4] for v in val_runs]} if val_runs else {"log": args.log}
+    extra = {"log": " + ".join(args.log)}
+    if runs:
+        # the runs' own counts (the joined log's would count each join as a record gap)
+        extra.update({"logs": list(args.log), "fit_per_log": [r[0] for r in per_run],
+                      "preprocessing": {k: sum(int(rp.counts.get(k, 0)) for rp in runs) for k in runs[0].counts},
+                      "preprocessing_per_log": [rp.counts for rp in runs]})
+    if val_runs:
+        extra["validation_all"] = [v[4] for v in val_runs]
     obj = report.result_object(res, prep, fit_scores, val_scores, elapsed, extra)
     print(f"{'param':<14}{'value':>14}{'stderr':>12}{'rel %':>8}{'95 % interval':>28}  flags")
     for n, v in res.values.items():
@@ -106,10 +138,11 @@ def run(args) -> int:
               f"{f'[{lo:.4g}, {hi:.4g}]':>28}  {','.join(res.flags.get(n, []))}")
     if res.intervals:
         print(f"  intervals: {res.info['intervals_method']}")
-    print(f"fit:        rmse_xy {fit_scores['rmse_xy'] * 100:.2f} cm, rmse_yaw "
-          f"{fit_scores['rmse_yaw']:.4f} rad, nrmse {fit_scores['nrmse_pct']:.2f} %; "
-          f"{args.horizon_s:g}-s-ahead {fit_scores['kstep']['rmse_xy'] * 100:.2f} cm; "
-          f"free run {fit_scores['free_run']['rmse_xy'] * 100:.1f} cm")
+    for label, sc in [("fit:", fit_scores)] + [("  run:", r[0]) for r in per_run]:
+        print(f"{label:<12}rmse_xy {sc['rmse_xy'] * 100:.2f} cm, rmse_yaw "
+              f"{sc['rmse_yaw']:.4f} rad, nrmse {sc['nrmse_pct']:.2f} %; "
+              f"{args.horizon_s:g}-s-ahead {sc['kstep']['rmse_xy'] * 100:.2f} cm; "
+              f"free run {sc['free_run']['rmse_xy'] * 100:.1f} cm" + (f"  [{sc['log']}]" if "log" in sc else ""))
     for vpath, _, _, _, sc in val_runs:
         print(f"validation: rmse_xy {sc['rmse_xy'] * 100:.2f} cm, rmse_yaw {sc['rmse_yaw']:.4f} rad, "
               f"nrmse {sc['nrmse_pct']:.2f} %; {args.horizon_s:g}-s-ahead "
@@ -118,7 +151,8 @@ def run(args) -> int:
     print("verdict:", obj["verdict"])
     if args.write_profile:
         try:
-            wp = report.write_profile(args.write_profile, res, params.name, Path(args.log).name)
+            wp = report.write_profile(args.write_profile, res, params.name,
+                                      " + ".join(Path(p).name for p in args.log))
         except OSError as e:
             print(f"rover-gcs sysid: cannot write {args.write_profile}: {e.strerror or e}", file=sys.stderr)
             return 2
@@ -127,7 +161,10 @@ def run(args) -> int:
     print(f"elapsed {elapsed:.1f} s")
     if args.report:
         d = Path(args.report)
-        files = report.plots(d, prep, seg, fr, Path(args.log).name, "fit")
+        files = []
+        for i, (path, rp) in enumerate(zip(args.log, runs or [prep])):
+            _, rseg, _, rfr = per_run[i] if runs else (None, seg, None, fr)
+            files += report.plots(d, rp, rseg, rfr, Path(path).name, f"fit{i}" if runs else "fit")
         for i, (vpath, vprep, vseg, vfr, _) in enumerate(val_runs):
             files += report.plots(d, vprep, vseg, vfr, Path(vpath).name, f"validation{i}")
         from gcs.cli import to_json_text

@@ -21,7 +21,8 @@ API (stable; the CLI, the bench and the report call these)
     only the segment start states (how a held-out log is scored with fixed parameters). Each
     segment of about `segment_s` has its x, y, yaw, vx, vy, yaw_rate start values as extra
     unknowns; wheel speed and steering start values follow from the actuator model driven by
-    the command history (a free unknown after a gap). A weak Gaussian prior ties the start
+    the command history (a free unknown after a gap, from which the later segments of that
+    stretch continue: `gcs.ident.predict.chain_wheel`). A weak Gaussian prior ties the start
     unknowns to the data's values, and `tau_delta` has a weak log-normal prior
     (`PARAM_PRIOR_LOG_STD`). Solver: `gcs.ident.solvers.solve` (Levenberg-Marquardt with a
     TRF polish; ``method="trf"`` for scipy's TRF alone), after a few Gauss-Newton passes
@@ -103,6 +104,9 @@ Data that do see the lag override the prior; the report lists every prior used
 REWEIGHT_RATIO = 1.5
 """Channels are re-weighted when the robust residual std exceeds this multiple of the noise."""
 CI_LEVEL = 0.95
+SECOND_START_GAIN = 0.02
+"""A fit from the profile's values replaces a suspect fit from the initial guesses when its
+nrmse is lower by more than this fraction (closer, both found one basin)."""
 
 FreeSpec = dict  # name -> (init, lo, hi)
 
@@ -128,6 +132,31 @@ def _effect_default(name: str, params: VehicleParams) -> tuple[float, float, flo
         "forward_m": (0.0, -0.5, 0.5),
         "left_m": (0.0, -0.5, 0.5),
     }[name]
+
+
+def _profile_start(free: FreeSpec, params: VehicleParams, effects: Effects) -> Optional[FreeSpec]:
+    """`free` started from the profile's values (its bounds kept, the value clipped into them),
+    or None when its initial values already are the profile's (within 5 %) or one is not a
+    positive profile value."""
+    out, differs = {}, False
+    for n, (init, lo, hi) in free.items():
+        v = float(getattr(params, n)) if n in VEHICLE_FIELDS else float(getattr(effects, n))
+        if not (math.isfinite(v) and v > 0):
+            return None
+        v = min(max(v, lo), hi)
+        differs |= abs(math.log(v / init)) > math.log(1.05) if init > 0 else True
+        out[n] = (v, lo, hi)
+    return out if differs else None
+
+
+def _suspect(res: FitResult) -> str:
+    """Why a fit may sit in a wrong basin ("" when nothing): a parameter on a bound or not
+    converged, or the solver stopped by its iteration limit."""
+    why = sorted({f for fl in res.flags.values() for f in fl
+                  if f in ("at_lower_bound", "at_upper_bound", "not_converged")})
+    if "iteration limit" in res.message or "maximum number" in res.message.lower():
+        why.append("iteration limit")
+    return ", ".join(why)
 
 
 def free_spec(names, params: VehicleParams, effects: Effects = NO_EFFECTS,
@@ -375,8 +404,16 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
         f_scale: Optional[float] = None, progress: Optional[Callable[[str], None]] = None,
         max_nfev: int = 200, x0_states: Optional[np.ndarray] = None,
         reweight: bool = True, method: str = "lm", polish: int = 3,
-        priors: Optional[dict] = None, intervals: bool = False) -> FitResult:
+        priors: Optional[dict] = None, intervals: bool = False,
+        second_start: bool = True) -> FitResult:
     """Multiple-shooting gray-box fit; see the module docstring.
+
+    A fit from initial values other than the profile's (the thesis guesses) that ends suspect
+    (`_suspect`: a parameter on a bound, not converged, or the solver's iteration limit) is
+    tried again from the profile's values (`second_start`), and that fit kept when its nrmse is
+    lower by more than `SECOND_START_GAIN` (`info["starts"]` records both): from the thesis guesses the solver can settle in a basin
+    far from the truth (an independent-simulator log with C_alpha 5x and tau_delta on its
+    bound; `tests/test_sysid_coverage.py`).
 
     Residuals are divided by the channel noise std (x, y, yaw); `f_scale` (in those units,
     default 3) sets where the robust loss leaves the quadratic regime. When the first pass
@@ -393,6 +430,27 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
 
     if free is None:
         free = free_spec(SYSID_PARAMS, params, effects)
+    alt = _profile_start(free, params, effects) if second_start else None
+    if alt is not None:
+        kw = dict(segment_s=segment_s, loss=loss, f_scale=f_scale, progress=progress, max_nfev=max_nfev,
+                  x0_states=x0_states, reweight=reweight, method=method, polish=polish, priors=priors,
+                  intervals=intervals, second_start=False)
+        first = fit(prep, params, effects, free=free, **kw)
+        why = _suspect(first)
+        if not why:
+            return first
+        say(f"  the fit from the initial guesses is suspect ({why}): fitting again from the profile's values")
+        second = fit(prep, params, effects, free=alt, **kw)
+        n1, n2 = (r.metrics.get("nrmse_pct", math.inf) for r in (first, second))
+        # within SECOND_START_GAIN both found one basin: the first fit stands
+        best = second if n2 < (1.0 - SECOND_START_GAIN) * n1 else first
+        best.info["starts"] = [{"start": name, "nrmse_pct": r.metrics.get("nrmse_pct"), "cost": r.cost,
+                                "suspect": _suspect(r) or None, "kept": r is best}
+                               for name, r in (("initial guesses", first), ("profile", second))]
+        say(f"  kept the fit from the {'profile' if best is second else 'initial guesses'} "
+            f"(nrmse {first.metrics.get('nrmse_pct', math.nan):.2f} % from the guesses, "
+            f"{second.metrics.get('nrmse_pct', math.nan):.2f} % from the profile)")
+        return best
     free = _bound_tau_delta(free, prep.dt_s)
     trs = transforms(free)
     G = len(trs)

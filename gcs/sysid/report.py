@@ -21,13 +21,50 @@ def evaluate(prep, params, effects, segment_s: float, horizon_s: float = 1.0) ->
     first = (seg.x0[0],) if seg.x0.shape[0] and abs(seg.seg_t0[0] - prep.t_grid[0]) < 1e-9 else ()
     fr = core.free_run(prep, params, effects, candidates=first)
     out = _fit_block(seg.metrics)
-    out.update({"segment_s": segment_s,
+    out.update({"segment_s": segment_s, "n": seg.metrics.get("n", 0),
                 "kstep": {"horizon_s": horizon_s, "rmse_xy": ks.rmse_xy, "rmse_yaw": ks.rmse_yaw,
-                          "rmse_xy_by_lag": ks.rmse_xy_by_lag},
+                          "rmse_xy_by_lag": ks.rmse_xy_by_lag, "n": _finite_rows(ks.resid)},
                 "free_run": {"rmse_xy": fr.rmse_xy, "rmse_yaw": fr.rmse_yaw,
-                             "nrmse_pct": fr.nrmse_pct, "duration_s": prep.duration_s},
+                             "nrmse_pct": fr.nrmse_pct, "duration_s": prep.duration_s,
+                             "n": _finite_rows(fr.resid)},
                 "noise_floor_xy": float(math.hypot(prep.noise_std[0], prep.noise_std[1]))})
     return out, seg, ks, fr
+
+
+def _finite_rows(r: np.ndarray) -> int:
+    return int(np.sum(np.all(np.isfinite(np.asarray(r, float).reshape(len(r), -1)), axis=1))) if len(r) else 0
+
+
+def _pool(blocks: list[dict], keys=("rmse_xy", "rmse_yaw"), mean_keys=("nrmse_pct",)) -> dict:
+    """Root mean square over all the samples of `blocks` (each with its `n`) for `keys`, the
+    sample-weighted mean for `mean_keys`."""
+    n = np.array([b.get("n", 0) for b in blocks], float)
+    tot = float(n.sum())
+    out = {"n": int(tot)}
+    for k in keys:
+        v = np.array([b[k] for b in blocks], float)
+        ok = (n > 0) & np.isfinite(v)
+        out[k] = float(np.sqrt(np.sum(n[ok] * v[ok] ** 2) / n[ok].sum())) if ok.any() else math.nan
+    for k in mean_keys:
+        v = np.array([b[k] for b in blocks], float)
+        ok = (n > 0) & np.isfinite(v)
+        out[k] = float(np.sum(n[ok] * v[ok]) / n[ok].sum()) if ok.any() else math.nan
+    return out
+
+
+def pooled(scores: list[dict]) -> dict:
+    """The `evaluate` scores of several runs as one: each error the root mean square over all
+    the runs' samples (nrmse the sample-weighted mean), the free run of each run from its own
+    start (never across a join), the noise floor the runs' largest."""
+    ks = [s["kstep"] for s in scores]
+    out = _pool(scores)
+    out.update({"segment_s": scores[0]["segment_s"],
+                "kstep": {"horizon_s": ks[0]["horizon_s"], **_pool(ks, mean_keys=()),
+                          "rmse_xy_by_lag": []},
+                "free_run": {**_pool([s["free_run"] for s in scores]),
+                             "duration_s": float(sum(s["free_run"]["duration_s"] for s in scores))},
+                "noise_floor_xy": max(s["noise_floor_xy"] for s in scores)})
+    return out
 
 
 def verdict(res: core.FitResult, fit_scores: dict, val_scores: dict | None) -> str:
