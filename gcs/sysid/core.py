@@ -135,18 +135,15 @@ def _effect_default(name: str, params: VehicleParams) -> tuple[float, float, flo
 
 
 def _profile_start(free: FreeSpec, params: VehicleParams, effects: Effects) -> Optional[FreeSpec]:
-    """`free` started from the profile's values (its bounds kept, the value clipped into them),
-    or None when its initial values already are the profile's (within 5 %) or one is not a
-    positive profile value."""
-    out, differs = {}, False
-    for n, (init, lo, hi) in free.items():
-        v = float(getattr(params, n)) if n in VEHICLE_FIELDS else float(getattr(effects, n))
-        if not (math.isfinite(v) and v > 0):
-            return None
-        v = min(max(v, lo), hi)
-        differs |= abs(math.log(v / init)) > math.log(1.05) if init > 0 else True
-        out[n] = (v, lo, hi)
-    return out if differs else None
+    """The free parameters of `free` as `free_spec` starts them from the profile's values, or
+    None when `free` already starts there (every initial value within 5 %)."""
+    try:
+        alt = free_spec(list(free), params, effects, thesis_guess=False)
+    except ValueError:
+        return None
+    same = all(free[n][0] > 0 and abs(math.log(alt[n][0] / free[n][0])) <= math.log(1.05)
+               if alt[n][0] > 0 else alt[n][0] == free[n][0] for n in free)
+    return None if same else alt
 
 
 def _suspect(res: FitResult) -> str:
