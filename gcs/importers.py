@@ -110,8 +110,11 @@ def lag_text(name: str, lag: dict) -> str:
     """One stream's lag behind the pose, for a person."""
     if "error" in lag:
         return f"{name}: not estimated ({lag['error']})"
-    return (f"{name} {lag['lag_s'] * 1000:.0f} ms ({lag['level'] * 100:g} % interval "
-            f"{lag['lo_s'] * 1000:.0f}-{lag['hi_s'] * 1000:.0f} ms, r={lag['corr']:.3f})")
+    def ms(v: float) -> str:
+        out = f"{v * 1000:.0f}"
+        return "0" if out == "-0" else out
+    return (f"{name} {ms(lag['lag_s'])} ms ({lag['level'] * 100:g} % interval "
+            f"{ms(lag['lo_s'])} to {ms(lag['hi_s'])} ms, r={lag['corr']:.3f})")
 
 
 IMPORTERS = {"dart": dart_to_pose_log}

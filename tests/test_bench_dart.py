@@ -167,3 +167,15 @@ def test_candidate_list_defaults_adds_and_rejects():
     assert B.candidate_list("latency, throttle_deadband") == ("latency", "throttle_deadband")
     with pytest.raises(ValueError, match="unknown effect 'nope'"):
         B.candidate_list("latency,nope")
+
+
+def test_sysid_transfer_rows_put_single_and_joint_identifications_side_by_side():
+    single = [{"log": "a", "validation": [{"log": "b", "kstep_xy": 0.2}, {"log": "c", "kstep_xy": 0.3}]},
+              {"log": "b", "validation": [{"log": "a", "kstep_xy": 0.4}, {"log": "c", "kstep_xy": 0.1}]},
+              {"log": "c", "validation": [{"log": "a", "kstep_xy": 0.5}, {"log": "b", "kstep_xy": 0.6}]}]
+    joint = [{"log": "b+c", "validation": [{"log": "a", "kstep_xy": 0.35}]},
+             {"log": "a+c", "validation": [{"log": "b", "kstep_xy": 0.25}]}]
+    rows = {r["validate"]: r for r in B.sysid_transfer(single, joint)}
+    assert rows["a"] == {"validate": "a", "from_b": 0.4, "from_c": 0.5, "from_the_others": 0.35}
+    assert rows["b"]["from_a"] == 0.2 and rows["b"]["from_the_others"] == 0.25
+    assert rows["c"]["from_the_others"] is None and "from_c" not in rows["c"]

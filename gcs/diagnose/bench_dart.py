@@ -395,24 +395,65 @@ def diagnose_pair(a, b: Optional[Path], jobs, effects: tuple[str, ...] | None = 
             "sentences": res["sentences"], "wall_s": wall, "cpu_s": cpu}
 
 
-def sysid_log(path: Path, tmp: Path) -> dict:
-    """`rover-gcs import dart` then `rover-gcs sysid --vehicle dart_jetracer`, in-process, timed."""
+def sysid_log(path, tmp: Path, validate=()) -> dict:
+    """`rover-gcs import dart` then `rover-gcs sysid --vehicle dart_jetracer` on one log (or
+    several together: `path` a list), validated on each of `validate`, in-process, timed:
+    {"log", "exit_code", "wall_s", "cpu_s", "verdict", "kstep_xy" (the fit's 1-s-ahead error,
+    m), "validation": [{"log", "kstep_xy", "free_run_xy"}]}."""
+    import json
+
     from gcs.importers import dart_to_pose_log
     from gcs.sysid import cli as sysid_cli
 
+    paths = list(path) if isinstance(path, (list, tuple)) else [path]
     w0, c0 = time.perf_counter(), _cpu()
-    pose = tmp / (path.stem + ".pose.csv")
-    dart_to_pose_log(path, pose)
+
+    def pose_of(p: Path) -> Path:
+        out = tmp / (p.stem + ".pose.csv")
+        if not out.exists():
+            dart_to_pose_log(p, out)
+        return out
+    poses = [pose_of(Path(p)) for p in paths]
+    vals = [pose_of(Path(v)) for v in validate]
+    name = "+".join(short_name(p) for p in paths)
+    out = tmp / (name + ".sysid.json")
     p = argparse.ArgumentParser()
     sysid_cli.add_arguments(p)
     p.add_argument("--json", default=None)
-    args = p.parse_args([str(pose), "--vehicle", "dart_jetracer", "--json", str(tmp / (path.stem + ".sysid.json"))])
+    args = p.parse_args([*map(str, poses), "--vehicle", "dart_jetracer", "--json", str(out)]
+                        + [a for v in vals for a in ("--validate", str(v))])
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
         rc = sysid_cli.run(args)
     wall, cpu = time.perf_counter() - w0, _cpu() - c0
     verdict = next((ln[len("verdict: "):] for ln in buf.getvalue().splitlines() if ln.startswith("verdict: ")), "")
-    return {"log": short_name(path), "exit_code": rc, "wall_s": wall, "cpu_s": cpu, "verdict": verdict}
+    obj = json.loads(out.read_text()) if rc == 0 and out.exists() else {}
+    by_pose = {str(pose_of(Path(v))): short_name(v) for v in validate}
+    return {"log": name, "exit_code": rc, "wall_s": wall, "cpu_s": cpu, "verdict": verdict,
+            "kstep_xy": (obj.get("kstep") or {}).get("rmse_xy"),
+            "validation": [{"log": by_pose.get(v.get("log"), v.get("log")), "kstep_xy": v["kstep"]["rmse_xy"],
+                            "free_run_xy": v["free_run"]["rmse_xy"]} for v in obj.get("validation_all", [])]}
+
+
+SYSID_TEXT = ("sysid's nominal model, 1-s-ahead error on each log identified on another and on the "
+              "others together (not a target)")
+
+
+def sysid_transfer(single: list[dict], joint: list[dict]) -> list[dict]:
+    """One row per validated log: the 1-s-ahead error (m) of the nominal model identified on
+    each other log alone and on the others together."""
+    rows = []
+    logs = [s["log"] for s in single]
+    for log in logs:
+        row = {"validate": log}
+        for s in single:
+            v = next((x for x in s["validation"] if x["log"] == log), None)
+            if v is not None:
+                row[f"from_{s['log']}"] = v["kstep_xy"]
+        j = next((x for r in joint for x in r["validation"] if x["log"] == log), None)
+        row["from_the_others"] = j["kstep_xy"] if j else None
+        rows.append(row)
+    return rows
 
 
 def _table(comparison: list[dict], pair_names: list[str]) -> str:
@@ -476,7 +517,8 @@ def run(args: argparse.Namespace) -> int:
         pairs_ab = pair_list([str(p) for p in logs], args.pairs)
         joint_runs = [] if args.no_joint or len(logs) < 3 else \
             [([q for q in logs if q != p], p) for p in logs]
-        n = len(pairs_ab) + (0 if args.no_sysid else len(logs)) + (0 if args.no_within else len(logs)) \
+        n = len(pairs_ab) + (0 if args.no_sysid else len(logs) * (2 if len(logs) >= 3 else 1)) \
+            + (0 if args.no_within else len(logs)) \
             + len(joint_runs) + (0 if args.no_reference else len(logs))
         prog = Progress(n, "dart", quiet=args.quiet)
         pairs, sysid = [], []
@@ -504,11 +546,17 @@ def run(args: argparse.Namespace) -> int:
                 continue
             {"pair": pairs, "within": within, "joint": joint}[kind].append(r)
             prog.step(f"diagnose {label}: shrink {r['shrink_pct']:.0f} %, {r['wall_s']:.0f} s")
+        sysid_joint = []
         if not args.no_sysid:
             for p in logs:
-                r = sysid_log(p, tmp)
+                r = sysid_log(p, tmp, [q for q in logs if q != p])
                 sysid.append(r)
                 prog.step(f"sysid {r['log']}: {r['wall_s']:.0f} s")
+            if len(logs) >= 3:
+                for p in logs:
+                    r = sysid_log([q for q in logs if q != p], tmp, [p])
+                    sysid_joint.append(r)
+                    prog.step(f"sysid {r['log']} together -> {short_name(p)}: {r['wall_s']:.0f} s")
         refs = []
         if ref_params is not None:
             for p in logs:
@@ -536,8 +584,16 @@ def run(args: argparse.Namespace) -> int:
         _print_row(r, r["ident"] + " -> " + r["validate"])
     for f in failed:
         print(f"{f['ident'] + ' -> ' + f['validate']:<25}FAILED after {f['wall_s']:.0f} s: {f['error']} ({f['where']})")
-    for s in sysid:
+    for s in sysid + sysid_joint:
         print(f"sysid {s['log']}: {s['wall_s']:.1f} s wall, {s['cpu_s']:.1f} s CPU (exit {s['exit_code']}); {s['verdict']}")
+    transfer = sysid_transfer(sysid, sysid_joint) if sysid else []
+    if transfer:
+        print(f"{SYSID_TEXT} (cm):")
+        cols = [f"from_{s['log']}" for s in sysid] + ["from_the_others"]
+        print(f"  {'validate':<10}" + "".join(f"{c:>20}" for c in cols))
+        for r in transfer:
+            print(f"  {r['validate']:<10}" + "".join(f"{r[c] * 100:>20.1f}" if r.get(c) is not None else f"{'-':>20}"
+                                                    for c in cols))
     print()
     print(_table(comparison, [f"{r['ident']}->{r['validate']}" for r in pairs]))
     print("(ours: median over the pairs that selected the effect; sel: pairs that selected it; alone: median "
@@ -600,7 +656,7 @@ def run(args: argparse.Namespace) -> int:
                                       ("effect", "shrink_pct", "p_value", "significant")}}
                                      for r in pairs for c in r["candidates"]],
                       "stream_lags": streams,
-                      "failed": failed, "sysid": sysid, "targets": TARGETS, "effects": list(effects),
+                      "failed": failed, "sysid": sysid, "sysid_joint": sysid_joint, "sysid_transfer": transfer, "targets": TARGETS, "effects": list(effects),
                       "jobs": n_jobs(args.jobs), "load_average": load,
                       "max_s": args.max_s, "pair_mode": args.pairs,
                       "sources": {"authors": str(AUTHORS.relative_to(ROOT)), "logs": [p.name for p in logs]}})
