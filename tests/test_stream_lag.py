@@ -92,3 +92,18 @@ def test_pose_rates_of_a_circle():
     speed, rate = pose_rates(t, x, y, yaw)
     assert np.allclose(speed[10:-10], w * r, rtol=1e-3)
     assert np.allclose(rate[10:-10], w, rtol=1e-3)
+
+
+def test_a_log_with_duplicated_and_backward_rows_still_gets_its_lag():
+    from gcs.ident.stream_lag import pose_stream_lags
+    rng = np.random.default_rng(8)
+    t = np.arange(0, 40, 1 / RATE_HZ)
+    w = 0.6 * np.sin(0.7 * t) + 0.3 * np.sin(1.9 * t)
+    yaw = np.cumsum(w) / RATE_HZ
+    x, y = np.cumsum(np.cos(yaw)) / RATE_HZ, np.cumsum(np.sin(yaw)) / RATE_HZ
+    imu = np.interp(t - 0.05, t, w)
+    order = np.insert(np.arange(t.size), [500, 900, 900], [499, 898, 100])   # two repeats, one jump back
+    out = pose_stream_lags(t[order], x[order], y[order], yaw[order], {"imu_yaw_rate": imu[order],
+                                                                      "other": imu[order]}, rng)
+    assert set(out) == {"imu_yaw_rate"}
+    assert abs(out["imu_yaw_rate"].lag_s - 0.05) < 0.005

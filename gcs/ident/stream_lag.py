@@ -10,16 +10,17 @@ transport delay and the hold (about half an update period on average).
 `stream_lag` takes the peak of the correlation between the stream and the pose-derived signal
 shifted by each candidate lag, refined by a parabola through the peak's neighbours. The
 interval is a percentile bootstrap over contiguous blocks (rows within a block are serially
-dependent; blocks of `block_s` are treated as exchangeable), so it widens where the peak is
-flat or the blocks disagree. `pose_rates` derives speed and yaw rate from the poses.
+dependent; blocks of `block_s` are treated as exchangeable), widened for the few blocks a log
+has, so it widens where the peak is flat or the blocks disagree. `pose_rates` derives speed
+and yaw rate from the poses; `pose_stream_lags` does both for a log's known streams, on its
+rows with increasing stamps (a duplicated or out-of-order row is left out).
 
 Pure numpy: no I/O, no clocks.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import math
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.stats import norm
@@ -150,14 +151,20 @@ def pose_stream_lags(t_s: np.ndarray, x_m: np.ndarray, y_m: np.ndarray, yaw_rad:
     """`stream_lag` of each stream of `streams` (name -> values per row) that
     `STREAM_REFERENCE` knows, against the rate it measures from the poses:
     name -> LagEstimate, or name -> str (why it could not be estimated)."""
-    speed, rate = pose_rates(t_s, x_m, y_m, yaw_rad)
+    t = np.asarray(t_s, float)
+    fin = np.isfinite(t)
+    run_max = np.maximum.accumulate(np.where(fin, t, -np.inf))
+    keep = fin & np.concatenate([[True], t[1:] > run_max[:-1]])
+    t = t[keep]
+    speed, rate = pose_rates(t, np.asarray(x_m, float)[keep], np.asarray(y_m, float)[keep],
+                             np.asarray(yaw_rad, float)[keep])
     ref = {"speed": speed, "yaw_rate": rate}
     out = {}
     for name, values in streams.items():
         if name not in STREAM_REFERENCE:
             continue
         try:
-            out[name] = stream_lag(t_s, ref[STREAM_REFERENCE[name]], values, rng)
+            out[name] = stream_lag(t, ref[STREAM_REFERENCE[name]], np.asarray(values, float)[keep], rng)
         except ValueError as e:
             out[name] = str(e)
     return out
