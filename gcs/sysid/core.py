@@ -407,10 +407,10 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
 
     A fit from initial values other than the profile's (the thesis guesses) that ends suspect
     (`_suspect`: a parameter on a bound, not converged, or the solver's iteration limit) is
-    tried again from the profile's values (`second_start`), and that fit kept when its nrmse is
-    lower by more than `SECOND_START_GAIN` (`info["starts"]` records both): from the thesis guesses the solver can settle in a basin
-    far from the truth (an independent-simulator log with C_alpha 5x and tau_delta on its
-    bound; `tests/test_sysid_coverage.py`).
+    tried again from the profile's values (`second_start`), and that fit kept when its nrmse
+    is lower by more than `SECOND_START_GAIN` (`info["starts"]` records both): from the
+    thesis guesses the solver can settle in a basin far from the truth, with tau_delta on its
+    bound (an independent-simulator log of `tests/test_sysid_coverage.py`).
 
     Residuals are divided by the channel noise std (x, y, yaw); `f_scale` (in those units,
     default 3) sets where the robust loss leaves the quadratic regime. When the first pass

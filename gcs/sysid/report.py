@@ -55,7 +55,8 @@ def _pool(blocks: list[dict], keys=("rmse_xy", "rmse_yaw"), mean_keys=("nrmse_pc
 def pooled(scores: list[dict]) -> dict:
     """The `evaluate` scores of several runs as one: each error the root mean square over all
     the runs' samples (nrmse the sample-weighted mean), the free run of each run from its own
-    start (never across a join), the noise floor the runs' largest."""
+    start (never across a join), the noise floor the runs' largest; the k-step error by lag
+    is per run only."""
     ks = [s["kstep"] for s in scores]
     out = _pool(scores)
     out.update({"segment_s": scores[0]["segment_s"],
