@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from gcs.ident.stream_lag import LagEstimate, pose_stream_lags
-from rover_common.pose_log import LogFormatError, PoseLogWriter, check_span
+from rover_common.pose_log import LogFormatError, PoseLog, PoseLogWriter, check_span
 
 DART_COLUMNS = ("vicon time", "vicon x", "vicon y", "vicon yaw", "steering", "throttle",
                 "safety_value")
@@ -75,12 +75,11 @@ def read_dart(path: str | Path) -> dict[str, np.ndarray]:
     return out
 
 
-def dart_to_pose_log(src: str | Path, dst: str | Path) -> dict:
-    """Convert one DART CSV; returns a summary dict."""
-    d = read_dart(src)
+def _dart_rows(d: dict, src) -> tuple[np.ndarray, float, int]:
+    """(the rows to keep in time order, the first kept stamp, the rows dropped) of a DART
+    recording: a row without a finite stamp cannot be placed in time, so it is dropped and
+    counted, never written as a NaN stamp (every tool would reject the log)."""
     t_abs = d["vicon time"]
-    # a row without a finite stamp cannot be placed in time: dropped and counted, never written
-    # as a NaN stamp (every tool would reject the log)
     keep = np.flatnonzero(np.isfinite(t_abs))
     dropped = int(t_abs.size - keep.size)
     if keep.size < 2:
@@ -89,6 +88,25 @@ def dart_to_pose_log(src: str | Path, dst: str | Path) -> dict:
     order = keep[np.argsort(t_abs[keep], kind="stable")]  # the Vicon clock is monotonic; sort defensively
     t0 = float(t_abs[order[0]])
     check_span(t_abs[order] - t0, str(src))
+    return order, t0, dropped
+
+
+def dart_pose_log(src: str | Path) -> PoseLog:
+    """One DART CSV as the normalized-command pose log `dart_to_pose_log` writes, in memory
+    (the IMU and encoder columns as extras)."""
+    d = read_dart(src)
+    order, t0, _ = _dart_rows(d, src)
+    return PoseLog(d["vicon time"][order] - t0, d["vicon x"][order], d["vicon y"][order],
+                   d["vicon yaw"][order], d["steering"][order],
+                   d["throttle"][order] * d["safety_value"][order], "normalized",
+                   {DART_EXTRA[c]: d[c][order] for c in DART_EXTRA if c in d}, str(src))
+
+
+def dart_to_pose_log(src: str | Path, dst: str | Path) -> dict:
+    """Convert one DART CSV; returns a summary dict."""
+    d = read_dart(src)
+    t_abs = d["vicon time"]
+    order, t0, dropped = _dart_rows(d, src)
     dst = Path(dst)
     extra_cols = tuple(DART_EXTRA[c] for c in DART_EXTRA if c in d)
     with PoseLogWriter(dst, "normalized", extra_cols, flush_every=1000) as w:

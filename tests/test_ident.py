@@ -419,31 +419,3 @@ def test_predictor_windows_follow_a_full_run_and_batch_like_single_runs(rate):
                               np.zeros(1))[0]
         np.testing.assert_allclose(batch[b], one, atol=1e-9)
 
-
-def test_chained_wheel_continues_from_the_latest_free_start_exactly():
-    # a first-order wheel lag restarted at a free segment start: the later segment starts
-    # equal the lag run afresh from that value over the same commands
-    from gcs.ident.predict import chain_wheel
-    from gcs.ident.signals import first_order_zoh
-    rng = np.random.default_rng(5)
-    n, dt, tau = 400, 0.02, 0.7
-    tgt = rng.uniform(-50, 50, n)
-    prev = np.concatenate([tgt[:1], tgt[:-1]])
-    hist = first_order_zoh(tgt, prev, tau, 0.0, dt, 3.0)
-    starts = np.array([0, 60, 120, 200, 260, 330])
-    free_at = {0: 1.5, 3: -20.0}                # segment index -> its fitted wheel speed
-    wheel0 = np.full((1, starts.size), np.nan)
-    for i, v in free_at.items():
-        wheel0[0, i] = v
-    got = chain_wheel(hist[starts][None, :], wheel0, starts, dt, tau)[0]
-    for i, k in enumerate(starts):
-        r = max(j for j in free_at if j <= i)
-        kr = starts[r]
-        fresh = first_order_zoh(tgt[kr:], prev[kr:], tau, 0.0, dt, free_at[r])
-        assert got[i] == pytest.approx(fresh[k - kr], rel=1e-9, abs=1e-9)
-    # batched parameter sets with their own lags; windows without any free start keep the history
-    two = chain_wheel(np.stack([hist[starts]] * 2), np.vstack([wheel0, wheel0]), starts, dt,
-                      np.array([tau, 0.1]))
-    assert two[0] == pytest.approx(got) and two[1, 1] != pytest.approx(got[1])
-    none = chain_wheel(hist[starts][None, :], np.full((1, starts.size), np.nan), starts, dt, tau)
-    assert np.array_equal(none[0], hist[starts])

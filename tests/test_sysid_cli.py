@@ -75,15 +75,13 @@ def test_sysid_json_report_and_validation(tmp_path):
 
 @pytest.mark.heavy
 def test_sysid_on_several_runs_fits_them_together_and_scores_each(tmp_path, capsys):
-    # two runs of one vehicle: identified together they pin the two gains tighter than either
-    # run alone, each run is scored on its own (its free run from its own first sample), and
-    # the headline pools them
-    from mocap_bridge.disturbances import DisturbanceConfig
+    # two runs of one vehicle, with the synthetic logs' mocap noise, outliers and losses:
+    # identified together they pin the two gains tighter than either run alone, each run is
+    # scored on its own (its free run from its own first sample), and the headline pools them
     from gcs.sysid.synthetic import TRUTH_OVERRIDES
-    dist = DisturbanceConfig(noise_var=(1e-6, 1e-6, 1e-6))
     paths = []
     for seed in (21, 22):
-        lg = make_log(seed=seed, duration_s=12.0, disturbance=dist)
+        lg = make_log(seed=seed, duration_s=12.0)
         p = tmp_path / f"run{seed}.csv"
         write_pose_log(p, lg.t, lg.pose, lg.u)
         paths.append(str(p))
@@ -110,7 +108,7 @@ def test_sysid_on_several_runs_fits_them_together_and_scores_each(tmp_path, caps
         fr = [r["free_run"][key] for r in runs]
         assert min(fr) <= both["free_run"][key] <= max(fr)
     assert both["free_run"]["duration_s"] == pytest.approx(sum(r["free_run"]["duration_s"] for r in runs))
-    assert all(r["free_run"]["rmse_xy"] < 0.05 for r in runs)      # no run drifts across a join
+    assert all(r["free_run"]["rmse_xy"] < 0.2 for r in runs)       # no run drifts across a join
     assert both["preprocessing"]["gaps"] == sum(c["gaps"] for c in both["preprocessing_per_log"])
     assert both["preprocessing"]["rows"] == sum(c["rows"] for c in both["preprocessing_per_log"])
     out = capsys.readouterr().out

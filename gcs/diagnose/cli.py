@@ -19,7 +19,6 @@ from rover_model.effects import NO_EFFECTS, Effects, dump_effects, load_effects
 from rover_model.vehicle import load_vehicle
 
 from . import core
-from .dart_io import read_dart
 from .data import prepare_log
 from .model import DIAGNOSED, ON_REQUEST
 
@@ -74,7 +73,8 @@ def _read(path: str):
         except OSError:
             raise
         if "vicon x" in head:
-            return read_dart(path)
+            from gcs.importers import dart_pose_log
+            return dart_pose_log(path)
         raise
 
 

@@ -290,17 +290,13 @@ def window_substeps(dt: float, v_min, params: VehicleParams, b: int) -> np.ndarr
 def predict_windows(t: np.ndarray, u: np.ndarray, dt: float, params: VehicleParams,
                     eff: EffectSet, starts, n_steps: int, body0: np.ndarray, w0_log,
                     n_substeps: Optional[np.ndarray] = None, v_min=None,
-                    wheel0: Optional[np.ndarray] = None, states_out: bool = False,
-                    chained: bool = False) -> np.ndarray:
+                    wheel0: Optional[np.ndarray] = None, states_out: bool = False) -> np.ndarray:
     """Predicted observed poses (B, S, n_steps + 1, 3) (states (..., 8) with `states_out`).
 
     body0 (B, S, 6): CoG body states at the window starts; w0_log (B,): the wheel speed at the
     log start (the wheel history's initial value); wheel0 (B, S): start wheel speeds that
-    replace the history's where finite. `chained`: the windows are consecutive pieces of the
-    log (multiple-shooting segments, `starts` increasing) and a window without a wheel0 of its
-    own continues the wheel history from the latest one that has it (`chain_wheel`).
-    n_substeps (B, S) fixes the schedule (a fit's frozen one); default `window_substeps` at
-    v_min (S,) (0: the slowest rule)."""
+    replace the history's where finite. n_substeps (B, S) fixes the schedule (a fit's frozen
+    one); default `window_substeps` at v_min (S,) (0: the slowest rule)."""
     starts = np.asarray(starts, int)
     b, s = body0.shape[0], body0.shape[1]
     nk = u.shape[0]
@@ -311,8 +307,7 @@ def predict_windows(t: np.ndarray, u: np.ndarray, dt: float, params: VehiclePara
     x0[..., :6] = body0
     x0[..., IW] = w_s
     if wheel0 is not None:
-        x0[..., IW] = chain_wheel(w_s, wheel0, starts, dt, params.tau_omega) if chained else \
-            np.where(np.isfinite(wheel0), wheel0, w_s)
+        x0[..., IW] = np.where(np.isfinite(wheel0), wheel0, w_s)
     x0[..., ID] = st_s
     cols = np.minimum(starts[:, None] + np.arange(n_steps)[None, :], nk - 1)
     useg = ua[:, cols]                                    # (B, S, n, 2)
@@ -329,30 +324,6 @@ def predict_windows(t: np.ndarray, u: np.ndarray, dt: float, params: VehiclePara
     f = np.asarray(eff.forward_m, float)
     lf = np.asarray(eff.left_m, float)
     return observe(states, f[..., None] if f.ndim == 2 else f, lf[..., None] if lf.ndim == 2 else lf)
-
-
-def chain_wheel(w_hist: np.ndarray, wheel0: np.ndarray, starts, dt: float, tau_omega) -> np.ndarray:
-    """Wheel speeds (B, S) at consecutive window starts (`starts` increasing) whose history
-    `w_hist` (B, S) runs from the log start, where the windows with a finite `wheel0` (B, S)
-    start from that value instead (the first window after a record gap, whose commands are a
-    guess, or of a run joined after another): every later window continues from it, the
-    history plus that start's offset decayed by the wheel lag (eq. 3.5's first order is linear,
-    so the offset decays as exp(-t / tau_omega) whatever the commands)."""
-    starts = np.asarray(starts, int)
-    free = np.isfinite(wheel0)
-    out = np.where(free, wheel0, w_hist)
-    col = np.all(free, axis=0)
-    if not col.any() or np.any(np.diff(starts) < 0):
-        return out
-    last = np.maximum.accumulate(np.where(col, np.arange(starts.size), -1))
-    later = (last >= 0) & ~col
-    if not later.any():
-        return out
-    r = last[later]
-    tau = np.broadcast_to(np.asarray(tau_omega, float).reshape(-1, 1), (w_hist.shape[0], 1))
-    decay = np.exp(-(starts[later] - starts[r])[None, :] * dt / tau)
-    out[:, later] = w_hist[:, later] + (wheel0[:, r] - w_hist[:, r]) * decay
-    return out
 
 
 def window_min_speed(speed: np.ndarray, starts, n_steps: int) -> np.ndarray:

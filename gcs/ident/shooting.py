@@ -257,7 +257,7 @@ def simulate_batch(sg: Segments, plist: list[VehicleParams], effects: Effects,
     eff = EffectSet.of(effects)
     states = predict_windows(prep.t_grid, prep.u_grid, prep.dt_s, par, eff, sg.starts,
                              sg.n_steps, xs, w0, n_substeps=n_sub, v_min=sg.seg_vmin,
-                             wheel0=wheel0, states_out=True, chained=True)
+                             wheel0=wheel0, states_out=True)
     # the output map at the grid points the scored stamps lie between only (gathered by
     # flat index: numpy's fastest gather)
     fm, lm = np.asarray(eff.forward_m, float), np.asarray(eff.left_m, float)

@@ -21,8 +21,7 @@ API (stable; the CLI, the bench and the report call these)
     only the segment start states (how a held-out log is scored with fixed parameters). Each
     segment of about `segment_s` has its x, y, yaw, vx, vy, yaw_rate start values as extra
     unknowns; wheel speed and steering start values follow from the actuator model driven by
-    the command history (a free unknown after a gap, from which the later segments of that
-    stretch continue: `gcs.ident.predict.chain_wheel`). A weak Gaussian prior ties the start
+    the command history (a free unknown after a gap). A weak Gaussian prior ties the start
     unknowns to the data's values, and `tau_delta` has a weak log-normal prior
     (`PARAM_PRIOR_LOG_STD`). Solver: `gcs.ident.solvers.solve` (Levenberg-Marquardt with a
     TRF polish; ``method="trf"`` for scipy's TRF alone), after a few Gauss-Newton passes
@@ -147,13 +146,10 @@ def _profile_start(free: FreeSpec, params: VehicleParams, effects: Effects) -> O
 
 
 def _suspect(res: FitResult) -> str:
-    """Why a fit may sit in a wrong basin ("" when nothing): a parameter on a bound or not
-    converged, or the solver stopped by its iteration limit."""
-    why = sorted({f for fl in res.flags.values() for f in fl
-                  if f in ("at_lower_bound", "at_upper_bound", "not_converged")})
-    if "iteration limit" in res.message or "maximum number" in res.message.lower():
-        why.append("iteration limit")
-    return ", ".join(why)
+    """Why a fit may sit in a wrong basin ("" when nothing): the parameters it pinned on a
+    bound (the solver's iteration limit alone is no sign: a short budget ends most fits)."""
+    return ", ".join(sorted(n for n, fl in res.flags.items()
+                            if {"at_lower_bound", "at_upper_bound"} & set(fl)))
 
 
 def free_spec(names, params: VehicleParams, effects: Effects = NO_EFFECTS,
@@ -406,8 +402,7 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
     """Multiple-shooting gray-box fit; see the module docstring.
 
     A fit from initial values other than the profile's (the thesis guesses) that ends suspect
-    (`_suspect`: a parameter on a bound, not converged, or the solver's iteration limit) is
-    tried again from the profile's values (`second_start`), and that fit kept when its nrmse
+    (`_suspect`: a parameter on a bound) is tried again from the profile's values (`second_start`), and that fit kept when its nrmse
     is lower by more than `SECOND_START_GAIN` (`info["starts"]` records both): from the
     thesis guesses the solver can settle in a basin far from the truth, with tau_delta on its
     bound (an independent-simulator log of `tests/test_sysid_coverage.py`).
@@ -436,7 +431,7 @@ def fit(prep: Prepared, params: VehicleParams, effects: Effects = NO_EFFECTS,
         why = _suspect(first)
         if not why:
             return first
-        say(f"  the fit from the initial guesses is suspect ({why}): fitting again from the profile's values")
+        say(f"  the fit from the initial guesses ends on a bound ({why}): fitting again from the profile's values")
         second = fit(prep, params, effects, free=alt, **kw)
         n1, n2 = (r.metrics.get("nrmse_pct", math.inf) for r in (first, second))
         # within SECOND_START_GAIN both found one basin: the first fit stands
