@@ -75,10 +75,12 @@ def read_dart(path: str | Path) -> dict[str, np.ndarray]:
     return out
 
 
-def _dart_rows(d: dict, src) -> tuple[np.ndarray, float, int]:
-    """(the rows to keep in time order, the first kept stamp, the rows dropped) of a DART
-    recording: a row without a finite stamp cannot be placed in time, so it is dropped and
-    counted, never written as a NaN stamp (every tool would reject the log)."""
+def _dart_log(src: str | Path) -> tuple[PoseLog, float, int]:
+    """One DART CSV as the normalized-command pose log (the IMU and encoder columns as
+    extras), its first kept Vicon stamp (Unix s) and the rows dropped: a row without a finite
+    stamp cannot be placed in time, so it is dropped and counted, never written as a NaN stamp
+    (every tool would reject the log)."""
+    d = read_dart(src)
     t_abs = d["vicon time"]
     keep = np.flatnonzero(np.isfinite(t_abs))
     dropped = int(t_abs.size - keep.size)
@@ -88,40 +90,36 @@ def _dart_rows(d: dict, src) -> tuple[np.ndarray, float, int]:
     order = keep[np.argsort(t_abs[keep], kind="stable")]  # the Vicon clock is monotonic; sort defensively
     t0 = float(t_abs[order[0]])
     check_span(t_abs[order] - t0, str(src))
-    return order, t0, dropped
+    lg = PoseLog(t_abs[order] - t0, d["vicon x"][order], d["vicon y"][order], d["vicon yaw"][order],
+                 d["steering"][order], d["throttle"][order] * d["safety_value"][order], "normalized",
+                 {DART_EXTRA[c]: d[c][order] for c in DART_EXTRA if c in d}, str(src))
+    return lg, t0, dropped
 
 
 def dart_pose_log(src: str | Path) -> PoseLog:
-    """One DART CSV as the normalized-command pose log `dart_to_pose_log` writes, in memory
-    (the IMU and encoder columns as extras)."""
-    d = read_dart(src)
-    order, t0, _ = _dart_rows(d, src)
-    return PoseLog(d["vicon time"][order] - t0, d["vicon x"][order], d["vicon y"][order],
-                   d["vicon yaw"][order], d["steering"][order],
-                   d["throttle"][order] * d["safety_value"][order], "normalized",
-                   {DART_EXTRA[c]: d[c][order] for c in DART_EXTRA if c in d}, str(src))
+    """One DART CSV as the pose log `dart_to_pose_log` writes, in memory."""
+    return _dart_log(src)[0]
+
+
+def stream_lags(lg: PoseLog) -> dict:
+    """How far each on-board stream of `lg` (its extras `gcs.ident.stream_lag` knows) lags its
+    pose: name -> the `LagEstimate` fields, or {"error": why}."""
+    lags = pose_stream_lags(lg.t, lg.x, lg.y, lg.yaw, lg.extra, np.random.default_rng(0))
+    return {k: (dataclasses.asdict(v) if isinstance(v, LagEstimate) else {"error": v}) for k, v in lags.items()}
 
 
 def dart_to_pose_log(src: str | Path, dst: str | Path) -> dict:
     """Convert one DART CSV; returns a summary dict."""
-    d = read_dart(src)
-    t_abs = d["vicon time"]
-    order, t0, dropped = _dart_rows(d, src)
+    lg, t0, dropped = _dart_log(src)
     dst = Path(dst)
-    extra_cols = tuple(DART_EXTRA[c] for c in DART_EXTRA if c in d)
-    with PoseLogWriter(dst, "normalized", extra_cols, flush_every=1000) as w:
+    with PoseLogWriter(dst, "normalized", tuple(lg.extra), flush_every=1000) as w:
         w._fh.write(LICENSE_NOTE + f"; source {Path(src).name}; t_unix0 {t0:.6f}\n")
-        for i in order:
-            thr = d["throttle"][i] * d["safety_value"][i]
-            ex = {DART_EXTRA[c]: float(d[c][i]) for c in DART_EXTRA if c in d}
-            w.write(float(t_abs[i] - t0), float(d["vicon x"][i]), float(d["vicon y"][i]),
-                    float(d["vicon yaw"][i]), float(d["steering"][i]), float(thr), **ex)
-    lags = pose_stream_lags(t_abs[order] - t0, d["vicon x"][order], d["vicon y"][order], d["vicon yaw"][order],
-                            {DART_EXTRA[c]: d[c][order] for c in DART_EXTRA if c in d}, np.random.default_rng(0))
-    return {"rows": int(order.size), "dropped_rows": dropped,
-            "duration_s": float(t_abs[order[-1]] - t0), "out": str(dst),
-            "stream_lags": {k: (dataclasses.asdict(v) if isinstance(v, LagEstimate) else {"error": v})
-                            for k, v in lags.items()}}
+        for i in range(len(lg)):
+            w.write(float(lg.t[i]), float(lg.x[i]), float(lg.y[i]), float(lg.yaw[i]),
+                    float(lg.steer[i]), float(lg.throttle[i]),
+                    **{k: float(v[i]) for k, v in lg.extra.items()})
+    return {"rows": len(lg), "dropped_rows": dropped, "duration_s": float(lg.t[-1]), "out": str(dst),
+            "stream_lags": stream_lags(lg)}
 
 
 def lag_text(name: str, lag: dict) -> str:

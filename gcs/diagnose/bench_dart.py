@@ -148,10 +148,9 @@ def stream_rows(path: Path) -> list[dict]:
     """How far each on-board stream of one DART log lags its Vicon pose (`gcs.ident.stream_lag`,
     as `rover-gcs import dart` prints it): one row per stream, `lag_s` None with an `error`
     where it could not be estimated."""
-    from gcs.importers import dart_to_pose_log
+    from gcs.importers import dart_pose_log, stream_lags
 
-    with tempfile.TemporaryDirectory(prefix="dart_streams_") as td:
-        lags = dart_to_pose_log(path, Path(td) / "pose.csv")["stream_lags"]
+    lags = stream_lags(dart_pose_log(path))
     return [{"log": short_name(path), "stream": k, **({"lag_s": None, **v} if "error" in v else v)}
             for k, v in lags.items()]
 
