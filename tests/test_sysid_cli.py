@@ -33,6 +33,14 @@ def test_missing_column_and_backwards_time(tmp_path, capsys):
     assert f"{back}:3: column 1 (t)" in capsys.readouterr().err
 
 
+def test_an_unusable_log_gets_its_one_line_error_without_the_units_warning(tmp_path, capsys):
+    f = tmp_path / "nocmd.csv"
+    f.write_text("t,x,y,yaw,steer_cmd,throttle_cmd\n0,0,0,0,nan,nan\n0.1,0,0,0,nan,nan\n")
+    assert main(["sysid", str(f)]) == 2
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert len(err) == 1 and "no finite command rows" in err[0]
+
+
 @pytest.mark.heavy
 def test_sysid_json_report_and_validation(tmp_path):
     # low noise and few free parameters keep this end-to-end run short

@@ -72,10 +72,6 @@ def run(args) -> int:
     params = load_vehicle(args.vehicle)
     effects = load_effects(args.effects)
     logs = [read_pose_log(p) for p in args.log]
-    for path, lg in zip(args.log, logs):
-        if lg.units != params.input_units:
-            print(f"rover-gcs sysid: warning: {path}: log commands are {lg.units} but profile "
-                  f"'{params.name}' expects {params.input_units}", file=sys.stderr)
     try:
         log = join_logs(logs)
     except ValueError as e:
@@ -83,6 +79,11 @@ def run(args) -> int:
         return 2
     runs = [core.prepare(lg, params, dt_s=args.dt) for lg in logs] if len(logs) > 1 else []
     prep = core.prepare(log, params, dt_s=args.dt)
+    # warned only once the logs prepare: a log that cannot be used gets its one-line error alone
+    for path, lg in zip(args.log, logs):
+        if lg.units != params.input_units:
+            print(f"rover-gcs sysid: warning: {path}: log commands are {lg.units} but profile "
+                  f"'{params.name}' expects {params.input_units}", file=sys.stderr)
     for path, rp in zip(args.log, runs or [prep]):
         c = rp.counts
         print(f"{path}: {c['rows']} rows, kept {c['kept']} (nan {c['nan']}, duplicate "
