@@ -7,8 +7,10 @@ Vicon rate. The throttle actually applied is `throttle * safety_value` (the dead
 forces it to 0), so that product is written as `throttle_cmd`; `steer_cmd` is `steering`.
 Stamps are made relative to the first row (`t_unix0` in the header comment keeps the
 origin). The pose is the Vicon reference point (0.115 m ahead of the rear axle, 0.01 m to the
-side): a `marker_offset`, left to the tools. The IMU/encoder columns are kept as extra columns,
-and how far each lags the Vicon pose is estimated (`gcs.ident.stream_lag`) and printed.
+side): a `marker_offset`, left to the tools; where the poses place that point relative to the
+rear axle, and the heading's offset, are estimated (`gcs.ident.marker_geometry`) and printed.
+The IMU/encoder columns are kept as extra columns, and how far each lags the Vicon pose is
+estimated (`gcs.ident.stream_lag`) and printed.
 """
 from __future__ import annotations
 
@@ -20,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from gcs.ident.marker_geometry import marker_geometry
+from gcs.ident.prepare import prepare
 from gcs.ident.stream_lag import LagEstimate, pose_stream_lags
 from rover_common.pose_log import LogFormatError, PoseLog, PoseLogWriter, check_span
 
@@ -108,6 +112,33 @@ def stream_lags(lg: PoseLog) -> dict:
     return {k: (dataclasses.asdict(v) if isinstance(v, LagEstimate) else {"error": v}) for k, v in lags.items()}
 
 
+GEOMETRY_GRID_S = 0.02
+"""Grid step of the marker geometry's samples (s; a log's own row spacing if coarser)."""
+
+
+def geometry(logs: list[PoseLog]) -> dict:
+    """Where the pose point sits ahead of the rear axle and how its heading is turned, from the
+    poses of `logs` (one car; `gcs.ident.marker_geometry`): the `MarkerGeometry` fields, or
+    {"error": why}."""
+    try:
+        preps = [prepare(lg.t, lg.pose, lg.u, lg.units, dt_s=lambda native: max(native, GEOMETRY_GRID_S),
+                         source=lg.source) for lg in logs]
+        return dataclasses.asdict(marker_geometry(preps, np.random.default_rng(0)))
+    except ValueError as e:
+        return {"error": str(e)}
+
+
+def geometry_text(g: dict) -> str:
+    """The marker geometry for a person."""
+    if "error" in g:
+        return f"not estimated ({g['error']})"
+    pct = f"{g['level'] * 100:g} %"
+    return (f"{g['ahead_m'] * 100:.1f} cm ahead of the rear axle ({pct} interval {g['ahead_lo_m'] * 100:.1f} to "
+            f"{g['ahead_hi_m'] * 100:.1f} cm), heading offset {g['yaw_offset_rad'] * 1000:.1f} mrad "
+            f"({g['yaw_offset_lo_rad'] * 1000:.1f} to {g['yaw_offset_hi_rad'] * 1000:.1f}; pose yaw = car yaw "
+            f"- offset), from {g['n_samples']} samples in {g['n_blocks']} blocks")
+
+
 def dart_to_pose_log(src: str | Path, dst: str | Path) -> dict:
     """Convert one DART CSV; returns a summary dict."""
     lg, t0, dropped = _dart_log(src)
@@ -119,7 +150,7 @@ def dart_to_pose_log(src: str | Path, dst: str | Path) -> dict:
                     float(lg.steer[i]), float(lg.throttle[i]),
                     **{k: float(v[i]) for k, v in lg.extra.items()})
     return {"rows": len(lg), "dropped_rows": dropped, "duration_s": float(lg.t[-1]), "out": str(dst),
-            "stream_lags": stream_lags(lg)}
+            "stream_lags": stream_lags(lg), "marker_geometry": geometry([lg])}
 
 
 def lag_text(name: str, lag: dict) -> str:
@@ -150,6 +181,7 @@ def run(args) -> int:
     if summary["stream_lags"]:
         print("on-board streams behind the Vicon pose (rows as logged, hold included): "
               + "; ".join(lag_text(k, v) for k, v in summary["stream_lags"].items()))
+    print("the pose point: " + geometry_text(summary["marker_geometry"]))
     from rover_common.jsonout import write_json
     write_json(args, summary)
     return 0

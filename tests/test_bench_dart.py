@@ -68,6 +68,21 @@ def test_compare_takes_a_measured_entry_from_its_per_log_values():
     assert "measured: stream_lag" in B._table(B.compare(authors[:1], [], measured={"stream_lag": [0.09]}), [])
 
 
+def test_an_effect_counts_when_all_its_values_are_within():
+    authors = [{"name": "ahead", "effect": "point", "value": 0.115, "param": None, "measured": "marker_ahead"},
+               {"name": "yaw", "effect": "point", "value": 0.0077, "param": None, "measured": "marker_yaw_offset"},
+               {"name": "lateral", "effect": "point", "value": -0.01, "param": "marker_offset.left_m"},
+               {"name": "lag", "value": 0.09, "param": None, "measured": "stream_lag"}]
+    measured = {"marker_ahead": [0.113], "marker_yaw_offset": [0.0086], "stream_lag": [0.085, 0.09]}
+    comp = B.compare(authors, [_pair("a", "b", [])], measured=measured)
+    assert [c["effect"] for c in comp] == ["point", "point", "point", "lag"]
+    full, part = B.effects_within(comp)
+    assert full == ["lag"] and part == ["point (2 of its 3 values: ahead, yaw)"]
+    v = {f["text"]: f for f in B.verdicts([_pair("a", "b", [])], comp, [])}
+    d = v[">= 3 documented effects within 30 % of the authors' values"]["detail"]
+    assert d.startswith("1 with every value within: lag; partly: point") and "the logs pooled" in d
+
+
 def test_verdicts_report_median_shrink_and_timing():
     comp = [{"name": n, "param": "x.y", "ours_median": 1.0, "authors": 1.1, "rel_error": 0.09, "within": True}
             for n in ("p", "q")]
@@ -139,6 +154,11 @@ def test_cli_smoke_on_the_first_seconds_of_two_logs(shared_dir, tmp_path):
     row = next(c for c in res["authors_vs_ours"] if c["name"] == "IMU and encoder lag behind Vicon")
     assert row["measured"] == "stream_lag" and row["pairs"] == 4
     assert "on-board streams behind the Vicon pose" in r.stdout
+    # the Vicon point from the poses: per log and pooled, an estimate or the reason there is none
+    geo = res["marker_geometry"]
+    assert [g["log"] for g in geo["per_log"]] == ["free", "steering"] and geo["pooled"]["log"] == "free+steering"
+    assert all("error" in g or g["ahead_lo_m"] <= g["ahead_m"] <= g["ahead_hi_m"] for g in geo["per_log"] + [geo["pooled"]])
+    assert "the Vicon point from the poses" in r.stdout
 
 
 def test_within_summary_is_a_median_line_not_a_target():

@@ -64,3 +64,5 @@ def test_import_reports_how_far_the_onboard_streams_lag_the_pose(tmp_path, capsy
     assert main(["import", "dart", str(src), "-o", str(tmp_path / "o2.csv")]) == 0
     out = capsys.readouterr().out
     assert "imu_yaw_rate 60 ms" in out and "encoder_speed: not estimated" in out
+    # one speed throughout: the point and the heading offset cannot be told apart
+    assert "the pose point: not estimated (the yaw rate does not vary independently of the speed" in out

@@ -118,8 +118,10 @@ def compare(authors: list[dict], pairs: list[dict], within: float = TARGETS["wit
     (selected on at least half of the pairs, median within `within` of the authors' value).
 
     An authors' entry with `measured: NAME` is compared with `measured[NAME]` instead, a list of
-    values measured per log (None where a log gave none) outside the diagnosis (`stream_rows`);
-    it counts as found when at least half of them exist and their median is within `within`."""
+    values measured outside the diagnosis (per log and stream, `stream_rows`, or one from the
+    logs pooled, `geometry_rows`; None where none could be measured); it counts as found when
+    at least half of them exist and their median is within `within`. Each row carries the
+    documented effect it belongs to (the entry's `effect`, else its name; `effects_within`)."""
     rows = []
     vals = [our_values(p) for p in pairs]
     cand = [our_values(p, "candidates") for p in pairs]
@@ -135,13 +137,59 @@ def compare(authors: list[dict], pairs: list[dict], within: float = TARGETS["wit
         med = statistics.median(got) if got else None
         rel = abs(med - a["value"]) / abs(a["value"]) if med is not None and a["value"] else None
         often = bool(ours) and len(got) * 2 >= len(ours)
-        rows.append({"name": a["name"], "authors": a["value"], "unit": a.get("unit", ""), "param": par,
+        rows.append({"name": a["name"], "effect": a.get("effect", a["name"]),
+                     "authors": a["value"], "unit": a.get("unit", ""), "param": par,
                      "measured": meas if meas in measured else None,
                      "ours_per_pair": ours, "selected_in": len(got), "pairs": len(ours), "ours_median": med,
                      "rel_error": rel, "fitted_alone_median": statistics.median(alone) if alone else None,
                      "within": bool((par or meas in measured) and often and rel is not None and rel <= within),
                      "note": a.get("note", "")})
     return rows
+
+
+def effects_within(comparison: list[dict]) -> tuple[list[str], list[str]]:
+    """The documented effects (rows grouped by `effect`) all of whose rows are within, and those
+    some but not all of whose rows are (each with its rows within, for a person)."""
+    groups: dict[str, list[dict]] = {}
+    for c in comparison:
+        groups.setdefault(c.get("effect", c["name"]), []).append(c)
+    full, part = [], []
+    for name, rows in groups.items():
+        ok = [c for c in rows if c["within"]]
+        if ok and len(ok) == len(rows):
+            full.append(name)
+        elif ok:
+            part.append(f"{name} ({len(ok)} of its {len(rows)} values: {', '.join(c['name'] for c in ok)})")
+    return full, part
+
+
+MEASURED_TEXT = {"stream_lag": "measured from the on-board streams, per log and stream",
+                 "marker_ahead": "measured from the poses, the logs pooled (gcs.ident.marker_geometry)",
+                 "marker_yaw_offset": "measured from the poses, the logs pooled (gcs.ident.marker_geometry)"}
+"""How a `measured` entry's values were obtained, for the tables and findings."""
+
+
+def geometry_rows(paths: list[Path]) -> dict:
+    """Where the Vicon point sits ahead of the rear axle and its heading offset
+    (`gcs.importers.geometry`): per log ({"log", ...} each, the `MarkerGeometry` fields or an
+    `error`) and from the logs pooled (one car, one Vicon object)."""
+    from gcs.importers import dart_pose_log, geometry
+
+    lgs = [dart_pose_log(p) for p in paths]
+    return {"per_log": [{"log": short_name(p), **geometry([lg])} for p, lg in zip(paths, lgs)],
+            "pooled": {"log": "+".join(short_name(p) for p in paths), **geometry(lgs)}}
+
+
+def _geometry_table(geo: dict) -> str:
+    from gcs.importers import geometry_text
+
+    return "\n".join(f"  {r['log']:<24}" + geometry_text(r) for r in geo["per_log"] + [geo["pooled"]])
+
+
+def geometry_measured(geo: dict) -> dict:
+    """`compare`'s measured values of the pooled geometry."""
+    g = geo["pooled"]
+    return {"marker_ahead": [g.get("ahead_m")], "marker_yaw_offset": [g.get("yaw_offset_rad")]}
 
 
 def stream_rows(path: Path) -> list[dict]:
@@ -180,7 +228,7 @@ def within_summary(within: list[dict], comparison: list[dict] = (), text: str = 
                     for w in within if w.get("shrink_pct") is not None)
     return {"text": text,
             "detail": f"median {med:.0f} % (per log: {per or 'none'})", "median_shrink_pct": med,
-            "documented_within": [c["name"] for c in comparison if c["within"]]}
+            "documented_within": effects_within(comparison)[0]}
 
 
 def verdicts(pairs: list[dict], comparison: list[dict], sysid: list[dict], targets: dict = TARGETS) -> list[dict]:
@@ -193,12 +241,15 @@ def verdicts(pairs: list[dict], comparison: list[dict], sysid: list[dict], targe
     out.append({"text": f"held-out shrink >= {targets['shrink_pct']:g} %",
                 "holds": bool(sh) and med >= targets["shrink_pct"],
                 "detail": f"median {med:.0f} % (per pair: {per or 'none'})"})
+    full, part = effects_within(comparison)
     ok = [c for c in comparison if c["within"]]
-    lst = "; ".join(f"{c['name']} ({c['param'] or 'measured from the on-board streams'}: ours {c['ours_median']:.4g}, authors {c['authors']:g}, "
-                    f"{c['rel_error'] * 100:.0f} %)" for c in ok)
+    lst = "; ".join(f"{c['name']} ({c['param'] or MEASURED_TEXT.get(c.get('measured'), 'measured')}: ours "
+                    f"{c['ours_median']:.4g}, authors {c['authors']:g}, {c['rel_error'] * 100:.0f} %)" for c in ok)
     out.append({"text": f">= {targets['n_within']} documented effects within {targets['within_rel'] * 100:g} % "
                         f"of the authors' values",
-                "holds": len(ok) >= targets["n_within"], "detail": f"{len(ok)}: {lst or 'none'}"})
+                "holds": len(full) >= targets["n_within"],
+                "detail": f"{len(full)} with every value within: {', '.join(full) or 'none'}"
+                          + (f"; partly: {'; '.join(part)}" if part else "") + f". Values within: {lst or 'none'}"})
     by_log: dict[str, float] = {}
     for p in pairs:
         by_log[p["ident"]] = max(by_log.get(p["ident"], 0.0), p["wall_s"])
@@ -464,8 +515,8 @@ def _table(comparison: list[dict], pair_names: list[str]) -> str:
         rel = "-" if c["rel_error"] is None else f"{c['rel_error'] * 100:.0f} %"
         per = ", ".join("-" if v is None else f"{v:.3g}" for v in c["ours_per_pair"])
         alone = "-" if c["fitted_alone_median"] is None else f"{c['fitted_alone_median']:.4g}"
-        what = c["param"] or (f"(measured: {c['measured']}, per log and stream)" if c.get("measured")
-                              else "(no catalogue parameter)")
+        what = c["param"] or (f"(measured: {c['measured']}, {MEASURED_TEXT.get(c['measured'], '')})"
+                              if c.get("measured") else "(no catalogue parameter)")
         lines.append(f"{c['name']:<34}{c['authors']:>9.4g}  {med:>13}{rel:>7}  {c['selected_in']}/{c['pairs']:<3}{alone:>9}"
                      f"  {what}" + (f" [{per}]" if c["param"] or c.get("measured") else ""))
     return "\n".join(lines)
@@ -563,7 +614,9 @@ def run(args: argparse.Namespace) -> int:
                 refs.append(r)
                 prog.step(f"authors' model on {r['log']}: {r['rmse_xy'] * 100:.1f} cm, {r['wall_s']:.0f} s")
         streams = [r for p in logs for r in stream_rows(p)]
+        geo = geometry_rows(logs)
     measured = {"stream_lag": [r["lag_s"] for r in streams]} if streams else {}
+    measured.update(geometry_measured(geo))
     comparison = compare(authors["values"], pairs, measured=measured)
     findings = verdicts(pairs, comparison, sysid)
     if failed:
@@ -613,6 +666,10 @@ def run(args: argparse.Namespace) -> int:
               "measured from the streams, not by the diagnosis):")
         print(_stream_table(streams))
         print()
+    print("the Vicon point from the poses (the rear axle's no-slip kinematics; the lateral offset is "
+          "not observable this way):")
+    print(_geometry_table(geo))
+    print()
     ref_rows, ref_abl = reference_rows(refs, pairs), reference_ablations(refs)
     ref_sum = reference_summary(ref_rows)
     if refs:
@@ -654,7 +711,7 @@ def run(args: argparse.Namespace) -> int:
                       "candidates": [{"ident": r["ident"], "validate": r["validate"], **{k: c[k] for k in
                                       ("effect", "shrink_pct", "p_value", "significant")}}
                                      for r in pairs for c in r["candidates"]],
-                      "stream_lags": streams,
+                      "stream_lags": streams, "marker_geometry": geo,
                       "failed": failed, "sysid": sysid, "sysid_joint": sysid_joint, "sysid_transfer": transfer, "targets": TARGETS, "effects": list(effects),
                       "jobs": n_jobs(args.jobs), "load_average": load,
                       "max_s": args.max_s, "pair_mode": args.pairs,

@@ -4,7 +4,9 @@
 # Copyright (c) 2024 Lorenzo Lyons) and the sim-to-real issue's list of them.
 # Each entry: the authors' value, the catalogue parameter it maps to (EFFECT.PARAM of
 # rover_model/effects.py, or nominal.PARAM of the nominal fit), and how it maps; `param: null`
-# where nothing the diagnosis fits from pose and commands corresponds.
+# where nothing the diagnosis fits from pose and commands corresponds; `measured: NAME` where
+# the value is measured outside the diagnosis (bench_dart.MEASURED_TEXT says how); `effect` the
+# documented effect the value belongs to (an entry without one is an effect of its own).
 geometry:                       # the authors' values, for the marker position relative to the CoG
   wheelbase_m: 0.1735
   mass_front_kg: 0.847
@@ -40,16 +42,19 @@ values:
     unit: "s (assumed: the authors' constant may be a discrete filter coefficient)"
     param: nominal.tau_delta
   - name: steering limit, smaller side
+    effect: asymmetric steering map
     value: 0.37
     unit: rad
     param: steering_asymmetric.min_limit_rad
     note: the authors do not say which side; compared with the smaller of delta_left_max_rad, delta_right_max_rad
   - name: steering limit, larger side
+    effect: asymmetric steering map
     value: 0.51
     unit: rad
     param: steering_asymmetric.max_limit_rad
     note: compared with the larger of delta_left_max_rad, delta_right_max_rad
   - name: steering offset
+    effect: asymmetric steering map
     value: -0.027
     unit: rad
     param: steering_asymmetric.trim_offset_rad
@@ -74,29 +79,42 @@ values:
     param: tire_balance.rear_bias
     note: "(C_r - C_f) / (C_r + C_f) of the authors' magic-formula slopes at zero slip, m_axle g D C B: 68.1 N/rad rear, 50.5 N/rad front"
   - name: front tyre peak coefficient
+    effect: magic-formula tyres
     value: 0.841
     unit: "-"
     param: tire_pacejka.mu_front
     note: "the authors' -d_t_f (their peak is m_front g d_t_f; ours mu_front on the same static load); their shape factor 0.84, ours fixed at 1.5 in the diagnosis"
   - name: rear tyre peak coefficient
+    effect: magic-formula tyres
     value: 0.855
     unit: "-"
     param: tire_pacejka.mu_rear
     note: "the authors' -d_t_r; their shape factor 0.96"
+  - name: Vicon point ahead of the rear axle
+    effect: Vicon reference point
+    value: 0.115
+    unit: m
+    param: null
+    measured: marker_ahead
+    note: "measured from the poses, not by the diagnosis: the rear axle's no-slip kinematics over the three logs pooled (gcs.ident.marker_geometry)"
   - name: Vicon point forward of the CoG
+    effect: Vicon reference point
     value: 0.0220
     unit: m
     param: marker_offset.forward_m
     note: "0.115 m ahead of the rear axle less the CoG's 0.1735 * 0.847 / 1.580 = 0.0930 m (axle loads)"
   - name: Vicon point lateral
+    effect: Vicon reference point
     value: -0.01
     unit: m
     param: marker_offset.left_m
   - name: Vicon yaw offset
+    effect: Vicon reference point
     value: 0.0077
     unit: rad
     param: null
-    note: no catalogue parameter (a constant heading offset of the pose)
+    measured: marker_yaw_offset
+    note: "no catalogue parameter (a constant heading offset of the pose); measured from the poses with the point ahead of the rear axle"
   - name: IMU and encoder lag behind Vicon
     value: 0.09
     unit: s

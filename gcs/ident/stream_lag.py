@@ -9,9 +9,8 @@ transport delay and the hold (about half an update period on average).
 
 `stream_lag` takes the peak of the correlation between the stream and the pose-derived signal
 shifted by each candidate lag, refined by a parabola through the peak's neighbours. The
-interval is a percentile bootstrap over contiguous blocks (rows within a block are serially
-dependent; blocks of `block_s` are treated as exchangeable), widened for the few blocks a log
-has, so it widens where the peak is flat or the blocks disagree. `pose_rates` derives speed
+interval is a block bootstrap over contiguous blocks of `block_s` (`block_bootstrap`), so it
+widens where the peak is flat or the blocks disagree. `pose_rates` derives speed
 and yaw rate from the poses; `pose_stream_lags` does both for a log's known streams, on its
 rows with increasing stamps (a duplicated or out-of-order row is left out).
 
@@ -19,12 +18,11 @@ Pure numpy: no I/O, no clocks.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.stats import norm
-from scipy.stats import t as student_t
+
+from .block_bootstrap import block_counts, widen
 
 SMOOTH_SAMPLES = 5
 """Pose-derived rates are a centred moving average over this many samples (no phase shift)."""
@@ -127,17 +125,8 @@ def stream_lag(t_s: np.ndarray, reference: np.ndarray, stream: np.ndarray, rng: 
     if not np.any(np.isfinite(whole)):
         raise ValueError("the correlation is undefined (a constant signal)")
     lag = float(_peak(lags, whole[None, :])[0])
-    pick = rng.integers(0, n_blocks, size=(n_boot, n_blocks))
-    counts = np.apply_along_axis(np.bincount, 1, pick, minlength=n_blocks).astype(float)   # (R, B)
-    boot = np.einsum("rb,lbk->rlk", counts, m)
-    lb = _peak(lags, _corr(boot))
-    a = 0.5 * (1.0 - level)
-    lo, hi = np.quantile(lb, [a, 1.0 - a])
-    # a percentile interval over few blocks is too narrow: widened about the estimate by the
-    # Student-t over the normal quantile and the bootstrap's (B-1)/B variance deficit
-    # (tests/test_stream_lag.py holds its coverage)
-    f = float(student_t.ppf(1.0 - a, n_blocks - 1) / norm.ppf(1.0 - a)) * math.sqrt(n_blocks / (n_blocks - 1))
-    lo, hi = lag - f * max(lag - lo, 0.0), lag + f * max(hi - lag, 0.0)
+    boot = np.einsum("rb,lbk->rlk", block_counts(rng, n_blocks, n_boot), m)
+    lo, hi = widen(lag, _peak(lags, _corr(boot)), n_blocks, level)
     return LagEstimate(lag, float(lo), float(hi), float(np.nanmax(whole)),
                        int(rows.size), n_blocks, level)
 

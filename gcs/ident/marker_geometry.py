@@ -1,0 +1,157 @@
+"""Where the mocap point sits on the car, and how its heading is turned: from the poses alone.
+
+A car without rear steering turns about its rear axle: at low lateral acceleration the rear
+axle barely moves sideways, so the mocap point, `a` metres ahead of it, moves sideways at
+`a r` (r the yaw rate). A pose heading turned by `eps` from the car's axis (pose yaw = car yaw
+- eps) shows a forward speed `u` as a sideways `eps u`. In a steady turn the rear tyres slip by
+the angle their share of the centripetal force needs, m l_f / L u r / C_r with linear tyres,
+which moves the rear axle sideways at `-k u^2 r` (k = m l_f / (L C_r), s^2/m). So the sideways
+velocity of the point in the pose's own frame is
+
+    v = a r + eps u - k u^2 r,
+
+linear in (a, eps, k) and fitted by least squares over the samples with `u >= MIN_SPEED_MPS`
+(the direction of travel is defined) and `|u r| <= MAX_LAT_ACC_MPS2` (the tyres stay in their
+linear range). The velocities and yaw rate come from a local quadratic through the prepared
+log's kept rows (`prepare.local_states`: outliers, stale frames and gaps already removed) over
++-`HALF_WINDOW_S` about each grid time: the model is linear in them but for the `k` term, so a
+common smoothing leaves it nearly exact, but a window as long as a turn's transient (the
+prepared states' 0.3 s) mixes samples the `k` term and the lateral-acceleration limit treat
+differently.
+
+Several logs of one car (one mocap rigid body) share (a, eps, k). A log whose yaw rate follows
+its speed (a circle at constant steering) determines only the combination a r / u + eps;
+another log's independent variation separates them, and the interval shows what the data
+leave undetermined: it is a block bootstrap over `block_s` blocks of each log
+(`block_bootstrap`).
+
+A sideways offset `l` of the point changes only its forward speed, `u = u_axle - l r`, which
+the poses cannot tell from the axle's own speed: it is not estimated here.
+
+Pure numpy: no I/O, no clocks.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from .block_bootstrap import block_counts, widen
+from .prepare import PreparedLog, local_states
+
+MIN_SPEED_MPS = 0.2
+"""Samples slower than this (or reversing) are left out: their direction of travel is noise."""
+MAX_LAT_ACC_MPS2 = 1.0
+"""Samples with a larger lateral acceleration are left out: an eighth of the peak friction of
+a car on a lab floor (about 0.8 g), where tyre forces are linear in slip and the slip small."""
+HALF_WINDOW_S = 0.05
+"""Half width of the local quadratic of the velocities and yaw rate (s), at least
+`MIN_SIDE_ROWS` native row spacings."""
+MIN_SIDE_ROWS = 3
+MIN_BLOCKS = 4
+"""Fewer blocks than this with samples give no estimate (the interval needs their spread)."""
+MAX_CONDITION = 1e3
+"""A normal matrix (columns scaled to unit norm) worse conditioned than this is an error: the
+samples do not vary the yaw rate independently of the speed, and the combination they leave
+weakly determined would rest on the model's exactness more than on the data."""
+
+
+@dataclass(frozen=True)
+class MarkerGeometry:
+    """The mocap point's distance ahead of the rear axle (m), the pose heading's offset from
+    the car's axis (rad; pose yaw = car yaw - offset), the rear slip coefficient `k` (s^2/m),
+    each with its bootstrap interval at `level`, and the samples, blocks and logs used."""
+
+    ahead_m: float
+    ahead_lo_m: float
+    ahead_hi_m: float
+    yaw_offset_rad: float
+    yaw_offset_lo_rad: float
+    yaw_offset_hi_rad: float
+    rear_slip_s2_per_m: float
+    rear_slip_lo_s2_per_m: float
+    rear_slip_hi_s2_per_m: float
+    n_samples: int
+    n_blocks: int
+    n_logs: int
+    level: float
+
+
+def samples(prep: PreparedLog, min_speed_mps: float = MIN_SPEED_MPS,
+            max_lat_acc_mps2: float = MAX_LAT_ACC_MPS2) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The design rows `[r, u, -u^2 r, u r', u r^2]` (n, 5), the sideways velocities v (n,)
+    and the grid times (n,) of the samples of one prepared log that the model covers."""
+    native = float(np.median(np.diff(prep.row_t))) if prep.row_t.size > 1 else np.inf
+    half = max(HALF_WINDOW_S, MIN_SIDE_ROWS * native)
+    est = local_states(prep.row_t, prep.row_pose, prep.t, half, half, two_sided=True)
+    u, v, r = est[:, 3], est[:, 4], est[:, 5]
+    r_dot = np.gradient(r, prep.t) if r.size > 1 else np.full_like(r, np.nan)
+    with np.errstate(invalid="ignore"):
+        ok = np.isfinite(u) & np.isfinite(v) & np.isfinite(r) & np.isfinite(r_dot) \
+            & (u >= min_speed_mps) & (np.abs(u * r) <= max_lat_acc_mps2)
+    u, v, r, r_dot = u[ok], v[ok], r[ok], r_dot[ok]
+    return np.stack([r, u, -u * u * r, u * r_dot, u * r * r], axis=1), v, prep.t[ok]
+
+
+def _solve(xtx: np.ndarray, xty: np.ndarray) -> np.ndarray:
+    """Least-squares coefficients from the normal equations (..., p, p), (..., p); NaN where
+    singular."""
+    out = np.full(xty.shape, np.nan)
+    ok = np.abs(np.linalg.det(xtx)) > 0
+    out[ok] = np.linalg.solve(xtx[ok], xty[ok][..., None])[..., 0]
+    return out
+
+
+def _block_moments(preps, block_s: float, min_speed_mps: float, max_lat_acc_mps2: float):
+    """Per-block normal matrices (B, p, p) and right-hand sides (B, p), the samples and the
+    logs with samples."""
+    xtx, xty, n, n_logs = [], [], 0, 0
+    for prep in preps:
+        x, v, t = samples(prep, min_speed_mps, max_lat_acc_mps2)
+        if not v.size:
+            continue
+        n += v.size
+        n_logs += 1
+        block = ((t - t[0]) // block_s).astype(int)
+        for b in np.unique(block):
+            sel = block == b
+            xtx.append(x[sel].T @ x[sel])
+            xty.append(x[sel].T @ v[sel])
+    return xtx, xty, n, n_logs
+
+
+def marker_geometry(preps: Sequence[PreparedLog], rng: np.random.Generator, block_s: float = 5.0,
+                    n_boot: int = 400, level: float = 0.95, min_speed_mps: float = MIN_SPEED_MPS,
+                    max_lat_acc_mps2: float = MAX_LAT_ACC_MPS2) -> MarkerGeometry:
+    """The shared (a, eps, k) of the module docstring's model over the prepared logs of one
+    car. ValueError (saying why) when fewer than `MIN_BLOCKS` blocks have samples or the yaw
+    rate does not vary independently of the speed."""
+    xtx_l, xty_l, n, n_logs = _block_moments(preps, block_s, min_speed_mps, max_lat_acc_mps2)
+    n_blocks = len(xtx_l)
+    if n_blocks < MIN_BLOCKS:
+        raise ValueError(f"{n_blocks} blocks of {block_s:g} s with samples at >= {min_speed_mps:g} m/s "
+                         f"and lateral acceleration <= {max_lat_acc_mps2:g} m/s^2 (needs {MIN_BLOCKS})")
+    xtx_b, xty_b = np.stack(xtx_l), np.stack(xty_l)
+    xtx, xty = xtx_b.sum(axis=0), xty_b.sum(axis=0)
+    scale = np.sqrt(np.diag(xtx))
+    if not np.all(scale > 0) or np.linalg.cond(xtx / np.outer(scale, scale)) > MAX_CONDITION:
+        raise ValueError("the yaw rate does not vary independently of the speed in these samples "
+                         "(straight driving, driving at one speed, or a circle at one steering): "
+                         "drive turns at several speeds, or pool several logs of the car")
+    est = _solve(xtx[None], xty[None])[0]
+    counts = block_counts(rng, n_blocks, n_boot)
+    boot = _solve(np.einsum("rb,bij->rij", counts, xtx_b), np.einsum("rb,bi->ri", counts, xty_b))
+    # the slip terms are a steady-state, linear-tyre approximation whose error grows with the
+    # lateral acceleration: the estimate on the samples within half the limit bounds it
+    xtx_h, xty_h, _, _ = _block_moments(preps, block_s, min_speed_mps, 0.5 * max_lat_acc_mps2)
+    half = _solve(sum(xtx_h)[None], sum(xty_h)[None])[0] if xtx_h else np.full(est.shape, np.nan)
+    bounds = []
+    for i in range(3):
+        lo, hi = widen(float(est[i]), boot[:, i], n_blocks, level)
+        if np.isfinite(half[i]):
+            lo, hi = min(lo, float(half[i])), max(hi, float(half[i]))
+        bounds.append((lo, hi))
+    (a_lo, a_hi), (e_lo, e_hi), (k_lo, k_hi) = bounds
+    return MarkerGeometry(float(est[0]), a_lo, a_hi, float(est[1]), e_lo, e_hi, float(est[2]), k_lo, k_hi,
+                          int(n), n_blocks, n_logs, level)
