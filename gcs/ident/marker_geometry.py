@@ -8,22 +8,26 @@ the angle their share of the centripetal force needs, m l_f / L u r / C_r with l
 which moves the rear axle sideways at `-k u^2 r` (k = m l_f / (L C_r), s^2/m). So the sideways
 velocity of the point in the pose's own frame is
 
-    v = a r + eps u - k u^2 r,
+    v = a r + eps u - k u^2 r + c1 u r' + c2 u r^2,
 
-linear in (a, eps, k) and fitted by least squares over the samples with `u >= MIN_SPEED_MPS`
-(the direction of travel is defined) and `|u r| <= MAX_LAT_ACC_MPS2` (the tyres stay in their
-linear range). The velocities and yaw rate come from a local quadratic through the prepared
-log's kept rows (`prepare.local_states`: outliers, stale frames and gaps already removed) over
-+-`HALF_WINDOW_S` about each grid time: the model is linear in them but for the `k` term, so a
-common smoothing leaves it nearly exact, but a window as long as a turn's transient (the
-prepared states' 0.3 s) mixes samples the `k` term and the lateral-acceleration limit treat
-differently.
+where `c1 u r'` is the rear force's share of a yaw acceleration r' and `c2 u r^2` the slip
+term's coupling with a sideways offset of the point (whose forward speed is u_axle - l r). It
+is linear in its coefficients and fitted by least squares over the samples with
+`u >= MIN_SPEED_MPS` (the direction of travel is defined) and `|u r| <= MAX_LAT_ACC_MPS2` (the
+tyres stay in their linear range). The velocities and yaw rate come from a local quadratic
+through the prepared log's kept rows (`prepare.local_states`: outliers, stale frames and gaps
+already removed) over +-`HALF_WINDOW_S` about each grid time: the model is linear in them but
+for the slip terms, so a common smoothing leaves it nearly exact, but a window as long as a
+turn's transient (the prepared states' 0.3 s) mixes samples the slip terms and the
+lateral-acceleration limit treat differently.
 
-Several logs of one car (one mocap rigid body) share (a, eps, k). A log whose yaw rate follows
-its speed (a circle at constant steering) determines only the combination a r / u + eps;
-another log's independent variation separates them, and the interval shows what the data
-leave undetermined: it is a block bootstrap over `block_s` blocks of each log
-(`block_bootstrap`).
+Several logs of one car (one mocap rigid body) share the coefficients. A log whose yaw rate
+follows its speed (a circle at constant steering) or that keeps one speed determines only
+combinations of them (an ill-conditioned design, a clear error on its own); another log's
+independent variation separates them. The interval is a block bootstrap over `block_s` blocks
+of each log (`block_bootstrap`), stretched to the estimate on the samples within half the
+lateral-acceleration limit: the slip terms are a steady-state approximation whose error grows
+with the lateral acceleration.
 
 A sideways offset `l` of the point changes only its forward speed, `u = u_axle - l r`, which
 the poses cannot tell from the axle's own speed: it is not estimated here.
