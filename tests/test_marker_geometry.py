@@ -72,3 +72,16 @@ def test_too_little_driving_is_a_clear_error():
         marker_geometry([_circle(0.5, 0.5, duration_s=8.0)], np.random.default_rng(0))
     with pytest.raises(ValueError, match="blocks"):
         marker_geometry([_circle(0.1, 0.5)], np.random.default_rng(0))  # below the speed floor
+
+
+def test_logs_that_disagree_widen_the_interval_to_their_spread():
+    # three drives of one car, the third with its mocap object turned by 20 mrad more: the
+    # jackknife over logs widens the pooled interval to the logs' spread
+    rng = np.random.default_rng(11)
+    same = _logs(rng, 0.02, 0.0, 0.0, n_logs=3)
+    turned = same[:2] + _logs(rng, 0.02, 0.0, 0.02, n_logs=1)
+    g_same = marker_geometry(same, np.random.default_rng(0))
+    g = marker_geometry(turned, np.random.default_rng(0))
+    assert g_same.yaw_offset_lo_rad <= 0.0 <= g_same.yaw_offset_hi_rad
+    assert g.yaw_offset_hi_rad - g.yaw_offset_lo_rad > 5 * (g_same.yaw_offset_hi_rad - g_same.yaw_offset_lo_rad)
+    assert g.yaw_offset_lo_rad <= 0.02 / 3 <= g.yaw_offset_hi_rad

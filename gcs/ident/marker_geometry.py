@@ -26,8 +26,9 @@ follows its speed (a circle at constant steering) or that keeps one speed determ
 combinations of them (an ill-conditioned design, a clear error on its own); another log's
 independent variation separates them. The interval is a block bootstrap over `block_s` blocks
 of each log (`block_bootstrap`), stretched to the estimate on the samples within half the
-lateral-acceleration limit: the slip terms are a steady-state approximation whose error grows
-with the lateral acceleration.
+lateral-acceleration limit (the slip terms are a steady-state approximation whose error grows
+with the lateral acceleration) and, with three logs or more, to the jackknife over logs (logs
+of one car can disagree by more than their blocks vary).
 
 A sideways offset `l` of the point changes only its forward speed, `u = u_axle - l r`, which
 the poses cannot tell from the axle's own speed: it is not estimated here.
@@ -40,6 +41,7 @@ from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
+from scipy.stats import t as student_t
 
 from .block_bootstrap import block_counts, widen
 from .prepare import PreparedLog, local_states
@@ -108,10 +110,10 @@ def _solve(xtx: np.ndarray, xty: np.ndarray) -> np.ndarray:
 
 
 def _block_moments(preps, block_s: float, min_speed_mps: float, max_lat_acc_mps2: float):
-    """Per-block normal matrices (B, p, p) and right-hand sides (B, p), the samples and the
-    logs with samples."""
-    xtx, xty, n, n_logs = [], [], 0, 0
-    for prep in preps:
+    """Per-block normal matrices (B, p, p), right-hand sides (B, p) and log indices (B,), and
+    the samples and the logs with samples."""
+    xtx, xty, log, n, n_logs = [], [], [], 0, 0
+    for i, prep in enumerate(preps):
         x, v, t = samples(prep, min_speed_mps, max_lat_acc_mps2)
         if not v.size:
             continue
@@ -122,7 +124,25 @@ def _block_moments(preps, block_s: float, min_speed_mps: float, max_lat_acc_mps2
             sel = block == b
             xtx.append(x[sel].T @ x[sel])
             xty.append(x[sel].T @ v[sel])
-    return xtx, xty, n, n_logs
+            log.append(i)
+    return xtx, xty, np.asarray(log, int), n, n_logs
+
+
+def _well_conditioned(xtx: np.ndarray) -> bool:
+    scale = np.sqrt(np.diag(xtx))
+    return bool(np.all(scale > 0) and np.linalg.cond(xtx / np.outer(scale, scale)) <= MAX_CONDITION)
+
+
+def _leave_one_log_out(xtx_b: np.ndarray, xty_b: np.ndarray, log: np.ndarray) -> np.ndarray:
+    """(m, p) estimates without each log in turn, for those whose remaining logs are well
+    conditioned."""
+    out = []
+    for i in np.unique(log):
+        keep = log != i
+        a = xtx_b[keep].sum(axis=0)
+        if keep.any() and _well_conditioned(a):
+            out.append(_solve(a[None], xty_b[keep].sum(axis=0)[None])[0])
+    return np.asarray(out).reshape(-1, xtx_b.shape[-1])
 
 
 def marker_geometry(preps: Sequence[PreparedLog], rng: np.random.Generator, block_s: float = 5.0,
@@ -131,15 +151,14 @@ def marker_geometry(preps: Sequence[PreparedLog], rng: np.random.Generator, bloc
     """The shared (a, eps, k) of the module docstring's model over the prepared logs of one
     car. ValueError (saying why) when fewer than `MIN_BLOCKS` blocks have samples or the yaw
     rate does not vary independently of the speed."""
-    xtx_l, xty_l, n, n_logs = _block_moments(preps, block_s, min_speed_mps, max_lat_acc_mps2)
+    xtx_l, xty_l, log, n, n_logs = _block_moments(preps, block_s, min_speed_mps, max_lat_acc_mps2)
     n_blocks = len(xtx_l)
     if n_blocks < MIN_BLOCKS:
         raise ValueError(f"{n_blocks} blocks of {block_s:g} s with samples at >= {min_speed_mps:g} m/s "
                          f"and lateral acceleration <= {max_lat_acc_mps2:g} m/s^2 (needs {MIN_BLOCKS})")
     xtx_b, xty_b = np.stack(xtx_l), np.stack(xty_l)
     xtx, xty = xtx_b.sum(axis=0), xty_b.sum(axis=0)
-    scale = np.sqrt(np.diag(xtx))
-    if not np.all(scale > 0) or np.linalg.cond(xtx / np.outer(scale, scale)) > MAX_CONDITION:
+    if not _well_conditioned(xtx):
         raise ValueError("the yaw rate does not vary independently of the speed in these samples "
                          "(straight driving, driving at one speed, or a circle at one steering): "
                          "drive turns at several speeds, or pool several logs of the car")
@@ -148,14 +167,21 @@ def marker_geometry(preps: Sequence[PreparedLog], rng: np.random.Generator, bloc
     boot = _solve(np.einsum("rb,bij->rij", counts, xtx_b), np.einsum("rb,bi->ri", counts, xty_b))
     # the slip terms are a steady-state, linear-tyre approximation whose error grows with the
     # lateral acceleration: the estimate on the samples within half the limit bounds it
-    xtx_h, xty_h, _, _ = _block_moments(preps, block_s, min_speed_mps, 0.5 * max_lat_acc_mps2)
+    xtx_h, xty_h, _, _, _ = _block_moments(preps, block_s, min_speed_mps, 0.5 * max_lat_acc_mps2)
     half = _solve(sum(xtx_h)[None], sum(xty_h)[None])[0] if xtx_h else np.full(est.shape, np.nan)
+    # logs of one car can disagree by more than their blocks vary (a drive force that slips the
+    # rear axle sideways, a mocap object redefined between days): with three logs or more the
+    # jackknife over logs widens the interval to that spread
+    loo = _leave_one_log_out(xtx_b, xty_b, log) if n_logs >= 3 else np.zeros((0, est.size))
+    m = loo.shape[0]
+    jack = np.sqrt((m - 1) / m * np.sum((loo - loo.mean(axis=0)) ** 2, axis=0)) * student_t.ppf(
+        0.5 + 0.5 * level, m - 1) if m >= 2 else np.zeros(est.size)
     bounds = []
     for i in range(3):
         lo, hi = widen(float(est[i]), boot[:, i], n_blocks, level)
         if np.isfinite(half[i]):
             lo, hi = min(lo, float(half[i])), max(hi, float(half[i]))
-        bounds.append((lo, hi))
+        bounds.append((min(lo, float(est[i] - jack[i])), max(hi, float(est[i] + jack[i]))))
     (a_lo, a_hi), (e_lo, e_hi), (k_lo, k_hi) = bounds
     return MarkerGeometry(float(est[0]), a_lo, a_hi, float(est[1]), e_lo, e_hi, float(est[2]), k_lo, k_hi,
                           int(n), n_blocks, n_logs, level)
