@@ -102,6 +102,13 @@ def test_short_names_of_the_shared_logs():
     assert B.short_name("steering_identification_25_sept_2024__car_1_Datarecording.csv") == "steering"
 
 
+def test_two_logs_of_one_kind_are_told_apart_by_their_time(tmp_path):
+    for t in ("10_12_05", "10_27_02"):
+        (tmp_path / f"91_free_driving_16_sept_2024__car_1_Datarecording_09_16_2024_{t}.csv").write_text("")
+    (tmp_path / "steering_identification_25_sept_2024__car_1_Datarecording_09_25_2024_09_53_24.csv").write_text("")
+    assert sorted(B.short_name(p) for p in tmp_path.glob("*.csv")) == ["free@10:12:05", "free@10:27:02", "steering"]
+
+
 def test_pair_lists():
     assert B.pair_list(["a", "b", "c"], "all") == [("a", "b"), ("a", "c"), ("b", "a"), ("b", "c"), ("c", "a"), ("c", "b")]
     assert B.pair_list(["a", "b", "c"], "rotation") == [("a", "b"), ("b", "c"), ("c", "a")]

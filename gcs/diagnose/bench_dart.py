@@ -22,6 +22,7 @@ import contextlib
 import io
 import math
 import os
+import re
 import statistics
 import sys
 import tempfile
@@ -273,11 +274,22 @@ def pair_list(names: list[str], mode: str) -> list[tuple[str, str]]:
     return [(a, b) for a in names for b in names if a != b]
 
 
+def _kind(stem: str) -> Optional[str]:
+    return next((v for k, v in SHORT.items() if k in stem), None)
+
+
 def short_name(path: str | Path) -> str:
     """`81_throttle_ramps_..._steering_025_ramp.csv` -> `throttle`, `91_free_driving_...` -> `free`,
-    `steering_identification_...` -> `steering` (the first key of `SHORT` in the name)."""
-    stem = Path(path).stem
-    return next((v for k, v in SHORT.items() if k in stem), stem[:16])
+    `steering_identification_...` -> `steering` (the first key of `SHORT` in the name); with
+    another log of the same kind beside it, the recording's time is added (`free@10:27:02`)."""
+    path = Path(path)
+    kind = _kind(path.stem)
+    if kind is None:
+        return path.stem[:16]
+    when = re.search(r"_\d\d_\d\d_\d{4}_(\d\d)_(\d\d)_(\d\d)", path.stem)   # _MM_DD_YYYY_hh_mm_ss
+    if when and sum(1 for q in path.parent.glob("*.csv") if _kind(q.stem) == kind) > 1:
+        return f"{kind}@{':'.join(when.groups())}"
+    return kind
 
 
 SHORT = {"throttle_ramps": "throttle", "free_driving": "free", "steering_identification": "steering"}
