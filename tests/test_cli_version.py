@@ -43,6 +43,8 @@ def test_results_page_from_json(tmp_path, capsys):
         "filters": {"ekf": {"us_per_step": 8.0, "us_per_trial_step_batched": 0.7, "i": 1}},
         "reference": {"filterpy_ekf_us_per_step": 31.0}, "ratios": {"filterpy_over_ekf": 3.9},
         "targets": {"ekf_3x_faster_than_filterpy": True}}))
+    (d / "dart_same_day.json").write_text(json.dumps({"pairs": [{"ident": "free", "shrink_pct": 42.0}]}))
+    (d / "dart.json").write_text(json.dumps({"pairs": [{"ident": "free", "shrink_pct": 22.0}]}))
     (d / "sysid.stamp.json").write_text(json.dumps({"commit": "0123456789abcdef", "dirty": True,
                                                    "utc": "2026-01-01 00:00 UTC", "load_average": [1.5]}))
     out = tmp_path / "RESULTS.md"
@@ -51,6 +53,9 @@ def test_results_page_from_json(tmp_path, capsys):
     assert page.startswith("# Results") and "Commit `" in page and "load average" in page
     assert page.index("## speed") < page.index("## sysid")      # in the benchmarks' order
     assert "| `params.K_delta.err_pct` | 0.7 |" in page and "filterpy_over_ekf`: 3.9" in page
+    # a run named apart from its benchmark sits after it and names the benchmark's command
+    assert page.index("## dart:") < page.index("## dart_same_day")
+    assert "`rover-gcs bench dart --logs ../shared/data/real/dart/91_free" in page
     assert "Ran 2026-01-01 00:00 UTC on commit `0123456789ab` (with uncommitted changes)" in page
     assert "Not in this run: observers" in page
     assert main(["results", "--from", str(tmp_path / "nope")]) == 2

@@ -66,3 +66,19 @@ def test_import_reports_how_far_the_onboard_streams_lag_the_pose(tmp_path, capsy
     assert "imu_yaw_rate 60 ms" in out and "encoder_speed: not estimated" in out
     # one speed throughout: the point and the heading offset cannot be told apart
     assert "the pose point: not estimated (the yaw rate does not vary independently of the speed" in out
+
+
+def test_the_second_free_run_is_the_copy_its_readme_names():
+    import hashlib
+    import re
+    from pathlib import Path
+
+    from gcs.importers import dart_pose_log
+
+    d = Path(__file__).resolve().parents[1] / "data" / "dart"
+    csv_path = next(d.glob("*.csv"))
+    want = re.search(r"SHA-256\s+`([0-9a-f]{64})`", (d / "README.md").read_text()).group(1)
+    assert hashlib.sha256(csv_path.read_bytes()).hexdigest() == want
+    assert "Copyright (c) 2024 Lorenzo Lyons" in (d / "LICENSE").read_text()
+    lg = dart_pose_log(csv_path)
+    assert len(lg) == 10452 and lg.t[-1] > 100

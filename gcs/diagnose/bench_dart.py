@@ -41,8 +41,8 @@ TARGETS = {"shrink_pct": 50.0, "n_within": 3, "within_rel": 0.30, "diagnose_s": 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     from rover_common.pool import add_jobs_argument
 
-    p.add_argument("--logs", default=str(DEFAULT_LOGS), metavar="DIR",
-                   help="directory of raw DART CSVs (default: ROOT/../shared/data/real/dart)")
+    p.add_argument("--logs", nargs="+", default=[str(DEFAULT_LOGS)], metavar="PATH",
+                   help="raw DART CSVs, or directories of them (default: ROOT/../shared/data/real/dart)")
     p.add_argument("--pairs", choices=("all", "rotation"), default="all",
                    help="all ordered pairs (identify on A, validate on B), or the rotation A->B, B->C, C->A "
                         "(default all)")
@@ -184,7 +184,9 @@ def geometry_rows(paths: list[Path]) -> dict:
 def _geometry_table(geo: dict) -> str:
     from gcs.importers import geometry_text
 
-    return "\n".join(f"  {r['log']:<24}" + geometry_text(r) for r in geo["per_log"] + [geo["pooled"]])
+    rows = geo["per_log"] + [geo["pooled"]]
+    w = max(len(r["log"]) for r in rows) + 2
+    return "\n".join(f"  {r['log']:<{w}}" + geometry_text(r) for r in rows)
 
 
 def geometry_measured(geo: dict) -> dict:
@@ -207,7 +209,8 @@ def stream_rows(path: Path) -> list[dict]:
 def _stream_table(rows: list[dict]) -> str:
     from gcs.importers import lag_text
 
-    return "\n".join(f"  {r['log']:<10}" + lag_text(r["stream"], r) for r in rows)
+    w = max((len(r["log"]) for r in rows), default=0) + 2
+    return "\n".join(f"  {r['log']:<{w}}" + lag_text(r["stream"], r) for r in rows)
 
 
 WITHIN_TEXT = "within-log held-out shrink (each log's own held-out blocks; not a target)"
@@ -390,13 +393,27 @@ def _cpu() -> float:
     return t.user + t.system + t.children_user + t.children_system
 
 
+def log_paths(specs: list[str]) -> list[Path]:
+    """The DART CSVs of `--logs`: files as given, directories' `*.csv` sorted; each once."""
+    out: list[Path] = []
+    for spec in specs:
+        p = Path(spec)
+        for q in (sorted(p.glob("*.csv")) if p.is_dir() else [p] if p.is_file() else []):
+            if q.resolve() not in {x.resolve() for x in out}:
+                out.append(q)
+    return out
+
+
 def _truncate(path: Path, max_s: float | None, tmp: Path) -> Path:
-    """The first `max_s` seconds of a DART CSV (by its Vicon clock), or the file itself."""
+    """The first `max_s` seconds of a DART CSV (by its Vicon clock) in `tmp`, or a link there to
+    the file itself: the run's logs then sit in one directory, where `short_name` tells two of
+    one kind apart."""
+    out = tmp / path.name
     if max_s is None:
-        return path
+        out.symlink_to(path.resolve())
+        return out
     import csv
 
-    out = tmp / path.name
     with open(path, encoding="utf-8", newline="") as fi, open(out, "w", encoding="utf-8", newline="") as fo:
         r, w = csv.reader(fi), csv.writer(fo)
         head = next(r)
@@ -471,8 +488,9 @@ def sysid_log(path, tmp: Path, validate=()) -> dict:
     w0, c0 = time.perf_counter(), _cpu()
 
     def pose_of(p: Path) -> Path:
-        out = tmp / (p.stem + ".pose.csv")
+        out = tmp / "pose" / (p.stem + ".pose.csv")   # beside the logs it would count as one (short_name)
         if not out.exists():
+            out.parent.mkdir(exist_ok=True)
             dart_to_pose_log(p, out)
         return out
     poses = [pose_of(Path(p)) for p in paths]
@@ -540,7 +558,7 @@ def _selected_text(r: dict, fmt: str = ".3g") -> str:
 
 
 def _print_row(r: dict, label: str) -> None:
-    print(f"{label:<25}{_selected_text(r):<70}{r['before_rmse_xy'] * 100:>7.1f}cm"
+    print(f"{label:<25}" + ("\n" + " " * 25 if len(label) >= 25 else "") + f"{_selected_text(r):<70}{r['before_rmse_xy'] * 100:>7.1f}cm"
           f"{r['after_rmse_xy'] * 100:>7.1f}cm{r['shrink_pct']:>7.0f}%{r['wall_s']:>6.0f}s{r['cpu_s']:>6.0f}s")
     print(f"{'':<25}{r['verdict']}")
 
@@ -557,10 +575,13 @@ def run(args: argparse.Namespace) -> int:
     from rover_common.pool import n_jobs
     from rover_common.progress import Progress
 
-    d = Path(args.logs)
-    logs = sorted(d.glob("*.csv")) if d.is_dir() else []
+    logs = log_paths(args.logs)
     if len(logs) < 2:
-        print(f"bench dart: {d}: needs a directory with at least two DART CSVs", file=sys.stderr)
+        print(f"bench dart: --logs {' '.join(args.logs)}: needs at least two DART CSVs (files, or "
+              f"directories of them)", file=sys.stderr)
+        return 2
+    if len({p.name for p in logs}) < len(logs):
+        print("bench dart: --logs: two logs share a file name", file=sys.stderr)
         return 2
     try:
         effects = candidate_list(args.effects)
