@@ -42,6 +42,9 @@ RUNS: dict[str, tuple[str, ...]] = {
 BENCH_OF = {"dart_same_day": "dart"}
 """A run whose name is not its benchmark's: the benchmark it runs (paths in its arguments are
 relative to the repository root, where every benchmark runs)."""
+RUN_TEXT = {"dart_same_day": "the same benchmark on two free-driving runs of one day (the shared free "
+                             "log and data/dart/), a same-regime pair"}
+"""What such a run measures, in place of its benchmark's description."""
 ROOT = Path(__file__).resolve().parents[1]
 MAX_ROWS = 60
 
@@ -333,7 +336,7 @@ def render(d: Path) -> str:
             lines += [f"## {name}", "", f"(unreadable: {e})", ""]
             continue
         bench = BENCH_OF.get(name, name)
-        what = BENCHES.get(bench, ("", ""))[1]
+        what = RUN_TEXT.get(name) or BENCHES.get(bench, ("", ""))[1]
         extra = " ".join(a for a in RUNS.get(name, ()) if "{dir}" not in a and not a.startswith("--plots"))
         lines += [f"## {name}" + (f": {what}" if what else ""), "",
                   f"`rover-gcs bench {bench}{(' ' + extra) if extra else ''} --json {name}.json`", ""]

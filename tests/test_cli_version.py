@@ -54,7 +54,7 @@ def test_results_page_from_json(tmp_path, capsys):
     assert page.index("## speed") < page.index("## sysid")      # in the benchmarks' order
     assert "| `params.K_delta.err_pct` | 0.7 |" in page and "filterpy_over_ekf`: 3.9" in page
     # a run named apart from its benchmark sits after it and names the benchmark's command
-    assert page.index("## dart:") < page.index("## dart_same_day")
+    assert page.index("## dart:") < page.index("## dart_same_day: the same benchmark on two free-driving runs")
     assert "`rover-gcs bench dart --logs ../shared/data/real/dart/91_free" in page
     assert "Ran 2026-01-01 00:00 UTC on commit `0123456789ab` (with uncommitted changes)" in page
     assert "Not in this run: observers" in page
