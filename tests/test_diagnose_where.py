@@ -185,3 +185,17 @@ def test_an_extrapolated_gap_is_said_so():
     assert "speed 50 % of the windows (90 % of the error)" in where_table(r["where"], "nominal model")
     # inside the identification data's range: no such sentence
     assert not any("extrapolates" in s for s in core.sentences(_res(0.60, 0.60, 0.0001)))
+
+
+def test_a_selected_marker_offset_is_held_against_the_poses_kinematics():
+    from gcs.diagnose.core import marker_sentence
+
+    geo = {"ahead_m": 0.119, "ahead_lo_m": 0.114, "ahead_hi_m": 0.124, "level": 0.95}
+    far = [{"effect": "marker_offset", "params": {"forward_m": 0.103, "left_m": -0.005}}]
+    near = [{"effect": "marker_offset", "params": {"forward_m": 0.027, "left_m": 0.0}}]
+    s = marker_sentence(far, geo, 0.093)
+    assert "19.6 cm ahead of the rear axle, but the poses' rear-axle kinematics place it 11.9 cm" in s
+    assert "stands in for structure the catalogue lacks" in s
+    assert "stands in" not in marker_sentence(near, geo, 0.093)
+    assert marker_sentence([{"effect": "steering_offset", "params": {}}], geo, 0.093) is None
+    assert marker_sentence(far, {"error": "one circle"}, 0.093) is None

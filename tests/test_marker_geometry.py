@@ -10,17 +10,17 @@ from mocap_bridge.disturbances import DisturbanceConfig
 from rover_model.effects import NO_EFFECTS
 from rover_model.vehicle import load_vehicle
 
-VEHICLE = load_vehicle("dart_jetracer")
+VEHICLE = load_vehicle("dart_jetracer").replace(C_alpha=40.0)   # tyres nearer the real car's (about 70 N/rad)
 MOCAP = DisturbanceConfig(noise_var=(1e-6, 1e-6, 1e-6), outlier_prob=0.005, outlier_var=(1e-2, 1e-2, 1e-2))
 
 
-def _logs(rng, forward_m, left_m, yaw_offset_rad, n_logs=2, duration_s=60.0):
-    """Prepared random drives of the DART profile whose pose is a point `forward_m` ahead of
+def _logs(rng, forward_m, left_m, yaw_offset_rad, n_logs=2, duration_s=60.0, vehicle=VEHICLE):
+    """Prepared random drives of the DART car whose pose is a point `forward_m` ahead of
     the CoG and `left_m` to its left, heading turned by `yaw_offset_rad` (pose = car - offset)."""
     eff = NO_EFFECTS.replace(forward_m=forward_m, left_m=left_m)
     out = []
     for _ in range(n_logs):
-        lg = generate(VEHICLE, eff, duration_s, rng, log_rate_hz=100.0, disturbance=MOCAP, nominal_spread=0.0)
+        lg = generate(vehicle, eff, duration_s, rng, log_rate_hz=100.0, disturbance=MOCAP, nominal_spread=0.0)
         pose = lg.pose.copy()
         pose[:, 2] -= yaw_offset_rad
         out.append(prepare(lg.t, pose, lg.u, "normalized", dt_s=0.02))
@@ -51,6 +51,18 @@ def test_the_rear_slip_coefficient_is_the_linear_tyres():
     k = VEHICLE.m * VEHICLE.l_f / ((VEHICLE.l_f + VEHICLE.l_r) * VEHICLE.C_alpha)
     assert g.rear_slip_lo_s2_per_m <= k <= g.rear_slip_hi_s2_per_m
     assert g.n_logs == 2 and g.n_blocks >= 20
+
+
+def test_soft_tyres_that_slip_are_refused_not_estimated():
+    # the thesis rover's tyres (C_alpha 5 N/rad for 3.7 kg) slip so far in every turn that the
+    # kinematics no longer pin the point: an error, not a biased estimate with a narrow interval
+    soft = load_vehicle("dcsc_rover")
+    logs = []
+    for j in range(2):
+        lg = generate(soft, NO_EFFECTS, 50.0, np.random.default_rng(140 + j), disturbance=MOCAP, nominal_spread=0.0)
+        logs.append(prepare(lg.t, lg.pose, lg.u, "pwm", dt_s=0.02))
+    with pytest.raises(ValueError, match="the rear tyres slip too much"):
+        marker_geometry(logs, np.random.default_rng(0))
 
 
 def _circle(speed_mps, yaw_rate_rad_s, duration_s=40.0, rate_hz=100.0):

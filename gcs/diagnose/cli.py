@@ -119,9 +119,18 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as e:
         print(f"diagnose: {e}", file=sys.stderr)
         return 2
+    from gcs.importers import geometry, geometry_text
+
     from .report import ranked_table
 
+    # where the poses put the pose point, beside any marker offset the fit selects
+    res["marker_geometry"] = geometry(logs)
+    said = core.marker_sentence(res["selected"], res["marker_geometry"], base.l_r)
+    if said:
+        res["sentences"].append(said)
     print(ranked_table(res))
+    print(f"the pose point (the rear axle's no-slip kinematics of {name}): "
+          + geometry_text(res["marker_geometry"]))
     print()
     for s in res["sentences"]:
         print("- " + s)

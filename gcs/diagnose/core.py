@@ -1717,6 +1717,24 @@ def sentences(res: dict) -> list[str]:
     return out
 
 
+def marker_sentence(selected: list[dict], geometry: dict, l_r_m: float) -> Optional[str]:
+    """A sentence on a selected `marker_offset` against where the poses' rear-axle kinematics
+    place the pose point (`geometry`: the `gcs.ident.marker_geometry` fields, or an `error`):
+    outside that interval the selected offset stands in for something else. None when
+    `marker_offset` is not selected or the geometry has no estimate."""
+    m = next((s_ for s_ in selected if s_["effect"] == "marker_offset"), None)
+    if m is None or "error" in geometry:
+        return None
+    ahead = l_r_m + m["params"].get("forward_m", 0.0)
+    lo, hi = geometry["ahead_lo_m"], geometry["ahead_hi_m"]
+    where_ = (f"the poses' rear-axle kinematics place it {geometry['ahead_m'] * 100:.1f} cm ahead "
+              f"({geometry['level'] * 100:g} % interval {lo * 100:.1f} to {hi * 100:.1f} cm)")
+    if lo <= ahead <= hi:
+        return f"The selected marker_offset puts the pose point {ahead * 100:.1f} cm ahead of the rear axle, and {where_}."
+    return (f"The selected marker_offset puts the pose point {ahead * 100:.1f} cm ahead of the rear axle, but {where_}: "
+            f"the offset stands in for structure the catalogue lacks, not for where the marker is.")
+
+
 def _bin_phrase(c: dict) -> str:
     return (f"{c['name']} {c['lo']:.3g}-{c['hi']:.3g} {c['unit']} ({c['share'] * 100:.0f} % of the squared "
             f"error in {c['time_share'] * 100:.0f} % of the time)")

@@ -55,6 +55,12 @@ HALF_WINDOW_S = 0.05
 """Half width of the local quadratic of the velocities and yaw rate (s), at least
 `MIN_SIDE_ROWS` native row spacings."""
 MIN_SIDE_ROWS = 3
+MAX_SLIP_SHARE = 1.0 / 3.0
+"""The rear slip term's share of the sideways motion (sum |k u^2 r| over sum |a r| on the
+samples) above which the estimate is an error: soft tyres or fast turns move the no-slip point
+so far that the steady-state slip terms, not the kinematics, carry the fit, and the estimate
+follows their approximation error (`tests/test_marker_geometry.py` holds the refusal on a
+soft-tyred rover)."""
 MIN_BLOCKS = 4
 """Fewer blocks than this with samples give no estimate (the interval needs their spread)."""
 MAX_CONDITION = 1e3
@@ -163,6 +169,12 @@ def marker_geometry(preps: Sequence[PreparedLog], rng: np.random.Generator, bloc
                          "(straight driving, driving at one speed, or a circle at one steering): "
                          "drive turns at several speeds, or pool several logs of the car")
     est = _solve(xtx[None], xty[None])[0]
+    x_all = np.concatenate([samples(p, min_speed_mps, max_lat_acc_mps2)[0] for p in preps])
+    slip = float(np.sum(np.abs(est[2] * x_all[:, 2])) / max(np.sum(np.abs(est[0] * x_all[:, 0])), 1e-12))
+    if est[2] < 0 or slip > MAX_SLIP_SHARE:
+        raise ValueError(f"the rear tyres slip too much in these samples for the rear axle's kinematics "
+                         f"(fitted slip coefficient {est[2]:.3g} s^2/m, {slip * 100:.0f} % of the sideways "
+                         f"motion; at most {MAX_SLIP_SHARE * 100:.0f} %): add slower turns, or pool logs with them")
     counts = block_counts(rng, n_blocks, n_boot)
     boot = _solve(np.einsum("rb,bij->rij", counts, xtx_b), np.einsum("rb,bi->ri", counts, xty_b))
     # the slip terms are a steady-state, linear-tyre approximation whose error grows with the
