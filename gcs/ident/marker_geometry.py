@@ -115,23 +115,27 @@ def _solve(xtx: np.ndarray, xty: np.ndarray) -> np.ndarray:
     return out
 
 
-def _block_moments(preps, block_s: float, min_speed_mps: float, max_lat_acc_mps2: float):
-    """Per-block normal matrices (B, p, p), right-hand sides (B, p) and log indices (B,), and
-    the samples and the logs with samples."""
+def _block_moments(data, block_s: float, max_lat_acc_mps2: float):
+    """Per-block normal matrices (B, p, p), right-hand sides (B, p) and log indices (B,) of the
+    `samples` of each log (`data`) within `max_lat_acc_mps2`, the summed absolute design rows
+    (p,), the samples and the logs with samples."""
     xtx, xty, log, n, n_logs = [], [], [], 0, 0
-    for i, prep in enumerate(preps):
-        x, v, t = samples(prep, min_speed_mps, max_lat_acc_mps2)
+    abs_sum = np.zeros(5)
+    for i, (x, v, t) in enumerate(data):
+        keep = np.abs(x[:, 0] * x[:, 1]) <= max_lat_acc_mps2
+        x, v, t = x[keep], v[keep], t[keep]
         if not v.size:
             continue
         n += v.size
         n_logs += 1
+        abs_sum += np.abs(x).sum(axis=0)
         block = ((t - t[0]) // block_s).astype(int)
         for b in np.unique(block):
             sel = block == b
             xtx.append(x[sel].T @ x[sel])
             xty.append(x[sel].T @ v[sel])
             log.append(i)
-    return xtx, xty, np.asarray(log, int), n, n_logs
+    return xtx, xty, np.asarray(log, int), abs_sum, n, n_logs
 
 
 def _well_conditioned(xtx: np.ndarray) -> bool:
@@ -155,9 +159,11 @@ def marker_geometry(preps: Sequence[PreparedLog], rng: np.random.Generator, bloc
                     n_boot: int = 400, level: float = 0.95, min_speed_mps: float = MIN_SPEED_MPS,
                     max_lat_acc_mps2: float = MAX_LAT_ACC_MPS2) -> MarkerGeometry:
     """The shared (a, eps, k) of the module docstring's model over the prepared logs of one
-    car. ValueError (saying why) when fewer than `MIN_BLOCKS` blocks have samples or the yaw
-    rate does not vary independently of the speed."""
-    xtx_l, xty_l, log, n, n_logs = _block_moments(preps, block_s, min_speed_mps, max_lat_acc_mps2)
+    car. ValueError (saying why) when fewer than `MIN_BLOCKS` blocks have samples, the yaw rate
+    does not vary independently of the speed, or the slip term carries more than
+    `MAX_SLIP_SHARE` of the sideways motion."""
+    data = [samples(p, min_speed_mps, max_lat_acc_mps2) for p in preps]
+    xtx_l, xty_l, log, abs_sum, n, n_logs = _block_moments(data, block_s, max_lat_acc_mps2)
     n_blocks = len(xtx_l)
     if n_blocks < MIN_BLOCKS:
         raise ValueError(f"{n_blocks} blocks of {block_s:g} s with samples at >= {min_speed_mps:g} m/s "
@@ -169,8 +175,7 @@ def marker_geometry(preps: Sequence[PreparedLog], rng: np.random.Generator, bloc
                          "(straight driving, driving at one speed, or a circle at one steering): "
                          "drive turns at several speeds, or pool several logs of the car")
     est = _solve(xtx[None], xty[None])[0]
-    x_all = np.concatenate([samples(p, min_speed_mps, max_lat_acc_mps2)[0] for p in preps])
-    slip = float(np.sum(np.abs(est[2] * x_all[:, 2])) / max(np.sum(np.abs(est[0] * x_all[:, 0])), 1e-12))
+    slip = float(abs(est[2]) * abs_sum[2] / max(abs(est[0]) * abs_sum[0], 1e-12))
     if est[2] < 0 or slip > MAX_SLIP_SHARE:
         raise ValueError(f"the rear tyres slip too much in these samples for the rear axle's kinematics "
                          f"(fitted slip coefficient {est[2]:.3g} s^2/m, {slip * 100:.0f} % of the sideways "
@@ -179,7 +184,7 @@ def marker_geometry(preps: Sequence[PreparedLog], rng: np.random.Generator, bloc
     boot = _solve(np.einsum("rb,bij->rij", counts, xtx_b), np.einsum("rb,bi->ri", counts, xty_b))
     # the slip terms are a steady-state, linear-tyre approximation whose error grows with the
     # lateral acceleration: the estimate on the samples within half the limit bounds it
-    xtx_h, xty_h, _, _, _ = _block_moments(preps, block_s, min_speed_mps, 0.5 * max_lat_acc_mps2)
+    xtx_h, xty_h, _, _, _, _ = _block_moments(data, block_s, 0.5 * max_lat_acc_mps2)
     half = _solve(sum(xtx_h)[None], sum(xty_h)[None])[0] if xtx_h else np.full(est.shape, np.nan)
     # logs of one car can disagree by more than their blocks vary (a drive force that slips the
     # rear axle sideways, a mocap object redefined between days): with three logs or more the
