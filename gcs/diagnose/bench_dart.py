@@ -371,19 +371,20 @@ def reference_ablations(refs: list[dict]) -> list[dict]:
 def _reference_table(refs: list[dict], rows: list[dict], ablations: list[dict]) -> str:
     """The printed reference table, from `reference_rows` and `reference_ablations`."""
     logs = [r["log"] for r in refs]
-    head = f"{'':<44}" + "".join(f"{n:>12}" for n in logs)
+    w = max([12] + [len(n) + 2 for n in logs])
+    head = f"{'':<44}" + "".join(f"{n:>{w}}" for n in logs)
     lines = [head, "-" * len(head),
-             f"{'authors model (cm)':<44}" + "".join(f"{r['rmse_xy'] * 100:>12.1f}" for r in refs)]
+             f"{'authors model (cm)':<44}" + "".join(f"{r['rmse_xy'] * 100:>{w}.1f}" for r in refs)]
     for a in sorted({r["ident"] for r in rows if r["ident"] is not None}):
         cells = []
         for log in logs:
             r = next((x for x in rows if x["ident"] == a and x["log"] == log), None)
             cells.append(f"{r['ours_nominal_rmse_xy'] * 100:>6.1f}/{r['ours_final_rmse_xy'] * 100:<5.1f}"
-                         if r else f"{'-':>12}")
-        lines.append(f"{'ours from ' + a + ', nominal/final (cm)':<44}" + "".join(f"{c:>12}" for c in cells))
+                         if r else "-")
+        lines.append(f"{'ours from ' + a + ', nominal/final (cm)':<44}" + "".join(f"{c:>{w}}" for c in cells))
     lines.append("without one term of the authors' model (cm):")
     for ab in ablations:
-        lines.append(f"  {ab['term']:<42}" + "".join(f"{ab[log] * 100:>12.1f}" for log in logs))
+        lines.append(f"  {ab['term']:<42}" + "".join(f"{ab[log] * 100:>{w}.1f}" for log in logs))
         lines.append(f"    {ab['what']}")
     return "\n".join(lines)
 
