@@ -489,7 +489,7 @@ def sysid_log(path, tmp: Path, validate=()) -> dict:
     w0, c0 = time.perf_counter(), _cpu()
 
     def pose_of(p: Path) -> Path:
-        out = tmp / "pose" / (p.stem + ".pose.csv")   # beside the logs it would count as one (short_name)
+        out = tmp / "pose" / (p.stem + ".pose.csv")   # apart from the logs, whose kinds short_name counts
         if not out.exists():
             out.parent.mkdir(exist_ok=True)
             dart_to_pose_log(p, out)

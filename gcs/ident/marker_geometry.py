@@ -30,6 +30,10 @@ lateral-acceleration limit (the slip terms are a steady-state approximation whos
 with the lateral acceleration) and, with three logs or more, to the jackknife over logs (logs
 of one car can disagree by more than their blocks vary).
 
+Where the fitted slip term carries more than `MAX_SLIP_SHARE` of the sideways motion (soft
+tyres, fast turns), the slip terms' approximation rather than the kinematics carries the fit;
+that is an error, not an estimate.
+
 A sideways offset `l` of the point changes only its forward speed, `u = u_axle - l r`, which
 the poses cannot tell from the axle's own speed: it is not estimated here.
 
