@@ -129,7 +129,7 @@ def run(args: argparse.Namespace) -> int:
     if said:
         res["sentences"].append(said)
     print(ranked_table(res))
-    print(f"the pose point (the rear axle's no-slip kinematics of {name}): "
+    print(f"the pose point (the rear axle's no-slip kinematics of {' + '.join(Path(p).name for p in args.log)}): "
           + geometry_text(res["marker_geometry"]))
     print()
     for s in res["sentences"]:
