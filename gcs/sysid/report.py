@@ -39,16 +39,15 @@ def _pool(blocks: list[dict], keys=("rmse_xy", "rmse_yaw"), mean_keys=("nrmse_pc
     """Root mean square over all the samples of `blocks` (each with its `n`) for `keys`, the
     sample-weighted mean for `mean_keys`."""
     n = np.array([b.get("n", 0) for b in blocks], float)
-    tot = float(n.sum())
-    out = {"n": int(tot)}
-    for k in keys:
+    out = {"n": int(n.sum())}
+    for k in (*keys, *mean_keys):
         v = np.array([b[k] for b in blocks], float)
         ok = (n > 0) & np.isfinite(v)
-        out[k] = float(np.sqrt(np.sum(n[ok] * v[ok] ** 2) / n[ok].sum())) if ok.any() else math.nan
-    for k in mean_keys:
-        v = np.array([b[k] for b in blocks], float)
-        ok = (n > 0) & np.isfinite(v)
-        out[k] = float(np.sum(n[ok] * v[ok]) / n[ok].sum()) if ok.any() else math.nan
+        if not ok.any():
+            out[k] = math.nan
+            continue
+        w = n[ok] / n[ok].sum()
+        out[k] = float(np.sqrt(np.sum(w * v[ok] ** 2))) if k in keys else float(np.sum(w * v[ok]))
     return out
 
 
