@@ -170,15 +170,14 @@ MEASURED_TEXT = {"stream_lag": "measured from the on-board streams, per log and 
 """How a `measured` entry's values were obtained, for the tables and findings."""
 
 
-def geometry_rows(paths: list[Path]) -> dict:
+def geometry_rows(logs: dict) -> dict:
     """Where the Vicon point sits ahead of the rear axle and its heading offset
-    (`gcs.importers.geometry`): per log ({"log", ...} each, the `MarkerGeometry` fields or an
-    `error`) and from the logs pooled (one car, one Vicon object)."""
-    from gcs.importers import dart_pose_log, geometry
+    (`gcs.importers.geometry`) for `logs` (name -> PoseLog): per log ({"log", ...} each, the
+    `MarkerGeometry` fields or an `error`) and from the logs pooled (one car, one Vicon object)."""
+    from gcs.importers import geometry
 
-    lgs = [dart_pose_log(p) for p in paths]
-    return {"per_log": [{"log": short_name(p), **geometry([lg])} for p, lg in zip(paths, lgs)],
-            "pooled": {"log": "+".join(short_name(p) for p in paths), **geometry(lgs)}}
+    return {"per_log": [{"log": name, **geometry([lg])} for name, lg in logs.items()],
+            "pooled": {"log": "+".join(logs), **geometry(list(logs.values()))}}
 
 
 def _geometry_table(geo: dict) -> str:
@@ -195,15 +194,14 @@ def geometry_measured(geo: dict) -> dict:
     return {"marker_ahead": [g.get("ahead_m")], "marker_yaw_offset": [g.get("yaw_offset_rad")]}
 
 
-def stream_rows(path: Path) -> list[dict]:
-    """How far each on-board stream of one DART log lags its Vicon pose (`gcs.ident.stream_lag`,
-    as `rover-gcs import dart` prints it): one row per stream, `lag_s` None with an `error`
-    where it could not be estimated."""
-    from gcs.importers import dart_pose_log, stream_lags
+def stream_rows(name: str, lg) -> list[dict]:
+    """How far each on-board stream of the DART log `lg` (a PoseLog named `name`) lags its
+    Vicon pose (`gcs.ident.stream_lag`, as `rover-gcs import dart` prints it): one row per
+    stream, `lag_s` None with an `error` where it could not be estimated."""
+    from gcs.importers import stream_lags
 
-    lags = stream_lags(dart_pose_log(path))
-    return [{"log": short_name(path), "stream": k, **({"lag_s": None, **v} if "error" in v else v)}
-            for k, v in lags.items()]
+    return [{"log": name, "stream": k, **({"lag_s": None, **v} if "error" in v else v)}
+            for k, v in stream_lags(lg).items()]
 
 
 def _stream_table(rows: list[dict]) -> str:
@@ -647,8 +645,11 @@ def run(args: argparse.Namespace) -> int:
                 r = reference_log(p, ref_params)
                 refs.append(r)
                 prog.step(f"authors' model on {r['log']}: {r['rmse_xy'] * 100:.1f} cm, {r['wall_s']:.0f} s")
-        streams = [r for p in logs for r in stream_rows(p)]
-        geo = geometry_rows(logs)
+        from gcs.importers import dart_pose_log
+
+        read = {short_name(p): dart_pose_log(p) for p in logs}   # once for both measurements
+        streams = [r for name, lg in read.items() for r in stream_rows(name, lg)]
+        geo = geometry_rows(read)
     measured = {"stream_lag": [r["lag_s"] for r in streams]} if streams else {}
     measured.update(geometry_measured(geo))
     comparison = compare(authors["values"], pairs, measured=measured)
