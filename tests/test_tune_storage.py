@@ -1,6 +1,7 @@
 """Shared, resumable studies with real processes: a SIGKILLed `rover-gcs tune` resumes its
 SQLite study and re-runs the trial it was killed in; two `rover-gcs tune` processes (one of them
-with `--jobs 2`) on one SQLite study lose no trial and run none twice."""
+with `--jobs 2`) on one SQLite study lose no trial and run none twice; workers popping one
+queue together claim each queued trial once."""
 from __future__ import annotations
 
 import json
@@ -129,3 +130,53 @@ def test_two_processes_share_one_study(tmp_path):
     assert len({tuple(sorted(t.params.items())) for t in done}) == len(done)
     assert sum(bool(t.user_attrs.get("baseline")) for t in done) == 1
     assert r0["best_rmse_xy"] == r1["best_rmse_xy"] == min(t.value for t in done)
+
+
+def _claim_queued(url: str, ready, go, out) -> None:
+    """Worker of the test below: pop the study's queue until it is empty."""
+    import optuna
+
+    from gcs.tune import study as S
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    st = optuna.load_study(storage=S.make_storage(url), study_name="queue")
+    ready.put(os.getpid())
+    go.wait()
+    got = []
+    while (tid := st._pop_waiting_trial_id()) is not None:
+        got.append(tid)
+    out.put(got)
+
+
+def test_a_queued_trial_is_claimed_once(tmp_path):
+    # Optuna claims a queued trial by reading its state and then writing it; SQLite has no row
+    # lock, so workers popping the queue together claimed some trials twice
+    import multiprocessing as mp
+
+    import optuna
+
+    from gcs.tune import study as S
+
+    url = f"sqlite:///{tmp_path / 'q.db'}"
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    st = optuna.create_study(storage=S.make_storage(url), study_name="queue")
+    for i in range(60):
+        st.enqueue_trial({"x": float(i)})
+    ctx = mp.get_context("spawn")
+    ready, go, out = ctx.Queue(), ctx.Event(), ctx.Queue()
+    procs = [ctx.Process(target=_claim_queued, args=(url, ready, go, out)) for _ in range(3)]
+    for p in procs:
+        p.start()
+    try:
+        for _ in procs:
+            ready.get(timeout=120)
+        go.set()
+        claims = [out.get(timeout=120) for _ in procs]
+    finally:
+        for p in procs:
+            p.join(timeout=30)
+            if p.is_alive():
+                p.kill()
+    every = sorted(sum(claims, []))
+    assert every == sorted(t._trial_id for t in st.get_trials(deepcopy=False))
+    assert all(claims), "one worker claimed every trial: the test raced nothing"

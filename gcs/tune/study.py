@@ -67,9 +67,31 @@ def redact(url: str) -> str:
 
 class _Storage(optuna.storages.RDBStorage):
     """Optuna's RDB storage whose stale trials include the running ones that never wrote a
-    heartbeat and started more than `no_beat_grace_s` ago (`NO_BEAT_GRACE_S`)."""
+    heartbeat and started more than `no_beat_grace_s` ago (`NO_BEAT_GRACE_S`), and whose claim
+    of a queued trial is one conditional UPDATE."""
 
     no_beat_grace_s: float = NO_BEAT_GRACE_S
+
+    def set_trial_state_values(self, trial_id: int, state: TrialState,
+                               values=None) -> bool:
+        """As Optuna's, except that WAITING -> RUNNING (a worker claiming a queued trial) is
+        an atomic compare-and-set. Optuna reads the state and then writes it under a row lock
+        that SQLite does not have, so two workers popping the queue together both claimed the
+        same trial and ran it twice (tests/test_tune_storage.py::test_a_queued_trial_is_claimed_once)."""
+        if state != TrialState.RUNNING or values is not None:
+            return super().set_trial_state_values(trial_id, state, values)
+        from optuna.storages._rdb import models
+
+        with optuna.storages._rdb.storage._create_scoped_session(self.scoped_session) as s:
+            m = models.TrialModel
+            won = (s.query(m).filter(m.trial_id == trial_id, m.state == TrialState.WAITING)
+                   .update({m.state: TrialState.RUNNING}, synchronize_session=False))
+            trial = m.find_or_raise_by_id(trial_id, s)
+            if not won:
+                self.check_trial_is_updatable(trial_id, trial.state)
+                return False
+            trial.datetime_start = datetime.now()
+        return True
 
     def _get_stale_trial_ids(self, study_id: int) -> list[int]:
         from optuna.storages._rdb import models
