@@ -154,6 +154,12 @@ def test_cli_smoke_on_the_first_seconds_of_two_logs(shared_dir, tmp_path):
     assert [a["term"] for a in res["reference_ablations"]] == list(R.ABLATIONS)
     assert all(a["free"] > 0 and a["steering"] > 0 for a in res["reference_ablations"])
     assert "the DART authors' published model" in r.stdout and res["reference_summary"]["detail"]
+    # their values held as catalogue entries in our integrator, on the pair's held-out windows
+    assert res["catalogue_effects"] == R.catalogue_effects(B.reference_params(B.load_authors()))
+    row = next(x for x in res["reference_rows"] if x["ident"] == p["ident"])
+    assert row["catalogue_rmse_xy"] > 0 and row["catalogue_shrink_pct"] is not None
+    assert "with the authors' values held" in r.stdout
+    assert "catalogue_median_shrink_pct" in res["reference_summary"]
     # the on-board streams' lag behind the pose, per log and stream, beside the authors' value
     assert {(x["log"], x["stream"]) for x in res["stream_lags"]} == \
         {(log, s) for log in ("free", "steering") for s in ("imu_yaw_rate", "encoder_speed")}

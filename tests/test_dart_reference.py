@@ -127,3 +127,31 @@ def test_reference_rows_put_the_authors_model_beside_our_pairs():
     assert B.reference_rows(refs, [])[0]["ident"] is None
     ab = B.reference_ablations(refs)
     assert ab == [{"term": "marker", "what": R.ABLATIONS["marker"][0], "free": 0.31, "steering": 0.16}]
+
+
+def test_catalogue_entries_reproduce_the_authors_steering_map_tyre_slopes_and_motor(p):
+    # the mapping is what `bench dart` holds in our integrator; each entry must act like the
+    # authors' term it stands for, through our own model functions
+    from rover_model.dynamics_ref import actuator_targets, axle_stiffness
+    from rover_model.effects import effects_from_mapping
+    from rover_model.vehicle import load_vehicle
+
+    cat = R.catalogue_effects(p)
+    eff = effects_from_mapping(cat)
+    slope = 0.5 * (p.steer_limit_left_rad * p.steer_slope_left + p.steer_limit_right_rad * p.steer_slope_right)
+    veh = dataclasses.replace(load_vehicle("dart_jetracer"), K_delta=slope, steer_trim=0.0)
+    s = np.concatenate([np.linspace(-1.0, -0.1, 50), np.linspace(0.1, 1.0, 50)])
+    ours, _ = actuator_targets(s, np.zeros_like(s), veh, eff)
+    theirs = R.steering_angle_rad(s, p)
+    # one K_delta serves the two sides' slightly different slopes; without the trim offset, or
+    # with it turned the wrong way, the maps differ by 15 and 29 mrad
+    assert np.max(np.abs(ours - theirs)) < 0.008
+    assert ours.max() < p.steer_limit_left_rad and ours.min() > -p.steer_limit_right_rad
+    # the axles' zero-slip slopes from one C_alpha and rear_bias
+    kf, kr = R.axle_stiffness_n_per_rad(p)
+    assert axle_stiffness(0.5 * (kf + kr), cat["tire_balance"]["rear_bias"]) == pytest.approx((kf, kr))
+    # the motor force (their a_m - b_m vx) vanishes at the fall-off speed; the dead band is theirs
+    v_free = cat["drivetrain"]["v_free_mps"]
+    assert p.motor_gain_n - p.motor_falloff_n_s_per_m * v_free == pytest.approx(0.0, abs=1e-9)
+    assert cat["throttle_deadband"]["deadband_us"] == p.throttle_deadband
+    assert cat["marker_offset"] == {"forward_m": p.marker_ahead_of_cog_m, "left_m": p.marker_left_m}

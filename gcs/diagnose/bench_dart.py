@@ -329,31 +329,50 @@ REFERENCE_TEXT = ("the authors' published model on the same held-out windows (fi
 
 def reference_summary(rows: list[dict]) -> Optional[dict]:
     """One line: the authors' model's error per log and the shrink it has over our nominal
-    model on each pair (median); `rows` from `reference_rows`."""
+    model on each pair (median), and that of their values held as catalogue entries in our
+    integrator where those were scored; `rows` from `reference_rows`."""
     if not rows:
         return None
-    sh = [r["authors_model_shrink_pct"] for r in rows if r["authors_model_shrink_pct"] is not None]
-    med = statistics.median(sh) if sh else float("nan")
+
+    def shrinks(key: str) -> tuple[float, str]:
+        got = [r for r in rows if r.get(key) is not None]
+        med = statistics.median([r[key] for r in got]) if got else float("nan")
+        return med, ", ".join(f"{r['ident']}->{r['log']} {r[key]:.0f} %" for r in got) or "none"
+
+    med, pairs = shrinks("authors_model_shrink_pct")
     per = ", ".join(dict.fromkeys(f"{r['log']} {r['authors_model_rmse_xy'] * 100:.1f} cm" for r in rows))
-    pairs = ", ".join(f"{r['ident']}->{r['log']} {r['authors_model_shrink_pct']:.0f} %" for r in rows
-                      if r["authors_model_shrink_pct"] is not None)
-    return {"text": REFERENCE_TEXT, "median_shrink_pct": med,
-            "detail": f"{per}; its shrink over our nominal model, median {med:.0f} % (per pair: {pairs or 'none'})"}
+    out = {"text": REFERENCE_TEXT, "median_shrink_pct": med,
+           "detail": f"{per}; its shrink over our nominal model, median {med:.0f} % (per pair: {pairs})"}
+    if any(r.get("catalogue_shrink_pct") is not None for r in rows):
+        cmed, cpairs = shrinks("catalogue_shrink_pct")
+        out["catalogue_median_shrink_pct"] = cmed
+        out["detail"] += f"; {CATALOGUE_TEXT}: median {cmed:.0f} % (per pair: {cpairs})"
+    return out
 
 
-def reference_rows(refs: list[dict], pairs: list[dict]) -> list[dict]:
+CATALOGUE_TEXT = ("their values held as our catalogue entries (dart_reference.catalogue_effects), our nominal "
+                  "refitted around them on the identification log")
+
+
+def reference_rows(refs: list[dict], pairs: list[dict], held: list[dict] = ()) -> list[dict]:
     """One row per pair validated on a log the authors' model was scored on: its held-out
-    error beside our nominal and final errors there, and its shrink over our nominal (one row
-    with `ident` None for a log no pair validated on)."""
+    error beside our nominal and final errors there, its shrink over our nominal, and the error
+    and shrink of our model with the authors' values held (`held`: `diagnose_pair` runs with
+    `catalogue_effects` and no candidates; None where not run). One row with `ident` None for a
+    log no pair validated on."""
     rows = []
     for r in refs:
         on = [p for p in pairs if p["validate"] == r["log"]] or [None]
         for p in on:
             before = p["before_rmse_xy"] if p else None
+            h = next((x["before_rmse_xy"] for x in held
+                      if p and x["ident"] == p["ident"] and x["validate"] == r["log"]), None)
             rows.append({"log": r["log"], "ident": p["ident"] if p else None,
                          "authors_model_rmse_xy": r["rmse_xy"], "ours_nominal_rmse_xy": before,
                          "ours_final_rmse_xy": p["after_rmse_xy"] if p else None,
-                         "authors_model_shrink_pct": 100.0 * (1.0 - r["rmse_xy"] / before) if before else None})
+                         "authors_model_shrink_pct": 100.0 * (1.0 - r["rmse_xy"] / before) if before else None,
+                         "catalogue_rmse_xy": h,
+                         "catalogue_shrink_pct": 100.0 * (1.0 - h / before) if before and h is not None else None})
     return rows
 
 
@@ -380,6 +399,11 @@ def _reference_table(refs: list[dict], rows: list[dict], ablations: list[dict]) 
             cells.append(f"{r['ours_nominal_rmse_xy'] * 100:>6.1f}/{r['ours_final_rmse_xy'] * 100:<5.1f}"
                          if r else "-")
         lines.append(f"{'ours from ' + a + ', nominal/final (cm)':<44}" + "".join(f"{c:>{w}}" for c in cells))
+        held = [next((f"{x['catalogue_rmse_xy'] * 100:.1f}" for x in rows if x["ident"] == a and x["log"] == log
+                      and x.get("catalogue_rmse_xy") is not None), "-") for log in logs]
+        if any(c != "-" for c in held):
+            name = "  with the authors' values held (cm)"
+            lines.append(f"{name:<44}" + "".join(f"{c:>{w}}" for c in held))
     lines.append("without one term of the authors' model (cm):")
     for ab in ablations:
         lines.append(f"  {ab['term']:<42}" + "".join(f"{ab[log] * 100:>{w}.1f}" for log in logs))
@@ -432,10 +456,13 @@ def _truncate(path: Path, max_s: float | None, tmp: Path) -> Path:
     return out
 
 
-def diagnose_pair(a, b: Optional[Path], jobs, effects: tuple[str, ...] | None = None) -> dict:
+def diagnose_pair(a, b: Optional[Path], jobs, effects: tuple[str, ...] | None = None,
+                  held: Optional[dict] = None) -> dict:
     """`rover-gcs diagnose A --validate B` (b None: `rover-gcs diagnose A`, every third block of A
     held out; `a` a list: `rover-gcs diagnose A1 A2 ... --validate B`, the runs identified on
-    together), in-process: the same reading, joining, profile and core calls."""
+    together), in-process: the same reading, joining, profile and core calls; `effects` the
+    candidates (None: the diagnosis's), `held` {effect: contract parameters} held in the model
+    (`--with-effects`)."""
     from rover_common.pool import process_map
     from rover_common.pose_log import join_logs
 
@@ -447,10 +474,11 @@ def diagnose_pair(a, b: Optional[Path], jobs, effects: tuple[str, ...] | None = 
     idents = list(a) if isinstance(a, (list, tuple)) else [a]
     log, val = join_logs([_read(str(x)) for x in idents]), (_read(str(b)) if b is not None else None)
     base = _vehicle(None, log.units)
-    effects = tuple(effects or core.Options().effects)
+    effects = tuple(core.Options().effects if effects is None else effects)
     g, gv = prepare_log(log, None), (prepare_log(val, None) if val is not None else None)
+    opts = core.Options(effects=effects, fixed=core.fixed_internal(held or {}))
     with process_map(jobs, len(effects)) as pmap:
-        res = core.diagnose(g, base, gv, core.Options(effects=effects), None, pmap)
+        res = core.diagnose(g, base, gv, opts, None, pmap)
     wall, cpu = time.perf_counter() - w0, _cpu() - c0
     nom = res["nominal"]["params"]
     cov = res["where"]["coverage"]["any"]
@@ -574,6 +602,8 @@ def run(args: argparse.Namespace) -> int:
     from rover_common.pool import n_jobs
     from rover_common.progress import Progress
 
+    from .dart_reference import catalogue_effects
+
     logs = log_paths(args.logs)
     if len(logs) < 2:
         print(f"bench dart: --logs {' '.join(args.logs)}: needs at least two DART CSVs (files, or "
@@ -601,7 +631,7 @@ def run(args: argparse.Namespace) -> int:
             [([q for q in logs if q != p], p) for p in logs]
         n = len(pairs_ab) + (0 if args.no_sysid else len(logs) * (2 if len(logs) >= 3 else 1)) \
             + (0 if args.no_within else len(logs)) \
-            + len(joint_runs) + (0 if args.no_reference else len(logs))
+            + len(joint_runs) + (0 if args.no_reference else len(logs) + len(pairs_ab))
         prog = Progress(n, "dart", quiet=args.quiet)
         pairs, sysid = [], []
         failed = []
@@ -645,6 +675,18 @@ def run(args: argparse.Namespace) -> int:
                 r = reference_log(p, ref_params)
                 refs.append(r)
                 prog.step(f"authors' model on {r['log']}: {r['rmse_xy'] * 100:.1f} cm, {r['wall_s']:.0f} s")
+        # the authors' values in our integrator: does the catalogue hold their structure?
+        held_effects = catalogue_effects(ref_params) if ref_params is not None else None
+        held_runs = []
+        for a, b in pairs_ab if held_effects is not None else ():
+            label = f"{short_name(a)} -> {short_name(b)}"
+            try:
+                r = diagnose_pair(Path(a), Path(b), args.jobs, (), held_effects)
+            except ValueError as e:
+                prog.step(f"the authors' values held, {label}: FAILED: {e}")
+                continue
+            held_runs.append(r)
+            prog.step(f"the authors' values held, {label}: {r['before_rmse_xy'] * 100:.1f} cm, {r['wall_s']:.0f} s")
         from gcs.importers import dart_pose_log
 
         read = {short_name(p): dart_pose_log(p) for p in logs}   # once for both measurements
@@ -705,7 +747,7 @@ def run(args: argparse.Namespace) -> int:
           "not observable this way):")
     print(_geometry_table(geo))
     print()
-    ref_rows, ref_abl = reference_rows(refs, pairs), reference_ablations(refs)
+    ref_rows, ref_abl = reference_rows(refs, pairs, held_runs), reference_ablations(refs)
     ref_sum = reference_summary(ref_rows)
     if refs:
         print("the DART authors' published model (their structure and values, fitted on their own data) on "
@@ -737,7 +779,7 @@ def run(args: argparse.Namespace) -> int:
                       "joint": flat_joint, "joint_summary": js,
                       "reference": [{k: v for k, v in r.items() if k != "ablations"} for r in refs],
                       "reference_rows": ref_rows, "reference_ablations": ref_abl,
-                      "reference_summary": ref_sum,
+                      "reference_summary": ref_sum, "catalogue_effects": held_effects,
                       "authors_vs_ours": [{k: v for k, v in c.items() if k != "ours_per_pair"} for c in comparison],
                       "authors_vs_ours_within": [{k: v for k, v in c.items() if k != "ours_per_pair"}
                                                  for c in within_cmp],

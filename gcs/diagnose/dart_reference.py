@@ -269,6 +269,44 @@ def _symmetric_map(p: ReferenceParams) -> dict:
             "steer_slope_right": slope / lim}
 
 
+def axle_stiffness_n_per_rad(p: ReferenceParams) -> tuple[float, float]:
+    """The magic-formula slopes at zero slip, `m_axle g D C B` (front, rear; N/rad)."""
+    return (p.mass_front_kg * G_MPS2 * p.front_peak * p.front_shape * p.front_stiffness_per_rad,
+            p.mass_rear_kg * G_MPS2 * p.rear_peak * p.rear_shape * p.rear_stiffness_per_rad)
+
+
+def catalogue_effects(p: ReferenceParams) -> dict[str, dict[str, float]]:
+    """The authors' model as catalogue entries (contracts section 3, `rover-sitl --effects`
+    parameters), for our integrator with its nominal parameters refitted around them.
+
+    Their map `L tanh(a (s + c))` is ours `L tanh(d / L)` with `d = K_delta s` and `K_delta = L a`
+    (0.51 and 0.53 rad per unit on the two sides, which one K_delta takes), so their command
+    offset c is the trim offset `c L a` (the mean of the sides); one shape factor serves both axles
+    (the mean of theirs) and the axles' slopes set `rear_bias`; the motor's fall-off speed is
+    `a_m / b_m`; the steering drag is their `b_stfr (e_stfr + d_stfr (vx - 0.5))` at 1.5 m/s.
+    Not carried over: the yaw offset (no catalogue entry), the negative quadratic friction (our
+    nominal drag is fitted), the steering drag's speed dependence and straight-ahead part, and
+    the steering lag (our nominal tau_delta is fitted)."""
+    slope = 0.5 * (p.steer_limit_left_rad * p.steer_slope_left + p.steer_limit_right_rad * p.steer_slope_right)
+    kf, kr = axle_stiffness_n_per_rad(p)
+    return {
+        "steering_asymmetric": {"delta_left_max_rad": p.steer_limit_left_rad,
+                                "delta_right_max_rad": p.steer_limit_right_rad,
+                                "trim_offset_rad": p.steer_offset * slope},
+        "tire_pacejka": {"mu_front": p.front_peak, "mu_rear": p.rear_peak,
+                         "shape_c": 0.5 * (p.front_shape + p.rear_shape), "curvature_e": 0.0},
+        "tire_balance": {"rear_bias": (kr - kf) / (kr + kf)},
+        "drivetrain": {"lag_s": p.throttle_lag_s, "v_free_mps": p.motor_gain_n / p.motor_falloff_n_s_per_m},
+        "motor_force": {"gain_n_per_unit": p.motor_gain_n},
+        "throttle_deadband": {"deadband_us": p.throttle_deadband},
+        "rolling_friction": {"force_n": p.coulomb_n},
+        "viscous_friction": {"coeff_n_s_per_m": p.linear_n_s_per_m},
+        "steering_drag": {"force_n_per_rad": p.steering_drag_per_rad
+                          * (p.steering_drag_n + p.steering_drag_speed_n_s_per_m * (1.5 - 0.5))},
+        "marker_offset": {"forward_m": p.marker_ahead_of_cog_m, "left_m": p.marker_left_m},
+    }
+
+
 ABLATIONS: dict[str, tuple[str, object]] = {
     "steering_drag": ("steering-induced drag removed (catalogue: steering_drag, on request)",
                       lambda p: {"steering_drag_per_rad": 0.0, "steering_drag_offset": 0.0}),
