@@ -144,7 +144,7 @@ def test_catalogue_entries_reproduce_the_authors_steering_map_tyre_slopes_and_mo
     ours, _ = actuator_targets(s, np.zeros_like(s), veh, eff)
     theirs = R.steering_angle_rad(s, p)
     # one K_delta serves the two sides' slightly different slopes; without the trim offset, or
-    # with it turned the wrong way, the maps differ by 15 and 29 mrad
+    # with it turned the wrong way, the maps differ by two to four times this bound
     assert np.max(np.abs(ours - theirs)) < 0.008
     assert ours.max() < p.steer_limit_left_rad and ours.min() > -p.steer_limit_right_rad
     # the axles' zero-slip slopes from one C_alpha and rear_bias

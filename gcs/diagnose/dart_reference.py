@@ -269,6 +269,11 @@ def _symmetric_map(p: ReferenceParams) -> dict:
             "steer_slope_right": slope / lim}
 
 
+STEERING_DRAG_AT_MPS = 1.5
+"""The speed (m/s) at which the authors' speed-dependent steering drag is taken as the catalogue's
+constant one (as `dart_authors.yaml` compares it)."""
+
+
 def axle_stiffness_n_per_rad(p: ReferenceParams) -> tuple[float, float]:
     """The magic-formula slopes at zero slip, `m_axle g D C B` (front, rear; N/rad)."""
     return (p.mass_front_kg * G_MPS2 * p.front_peak * p.front_shape * p.front_stiffness_per_rad,
@@ -280,10 +285,10 @@ def catalogue_effects(p: ReferenceParams) -> dict[str, dict[str, float]]:
     parameters), for our integrator with its nominal parameters refitted around them.
 
     Their map `L tanh(a (s + c))` is ours `L tanh(d / L)` with `d = K_delta s` and `K_delta = L a`
-    (0.51 and 0.53 rad per unit on the two sides, which one K_delta takes), so their command
-    offset c is the trim offset `c L a` (the mean of the sides); one shape factor serves both axles
-    (the mean of theirs) and the axles' slopes set `rear_bias`; the motor's fall-off speed is
-    `a_m / b_m`; the steering drag is their `b_stfr (e_stfr + d_stfr (vx - 0.5))` at 1.5 m/s.
+    (the two sides' `L a` differ by a few per cent; one K_delta takes their mean), so their
+    command offset c is the trim offset `c L a`; one shape factor serves both axles (the mean of
+    theirs) and the axles' slopes set `rear_bias`; the motor's fall-off speed is `a_m / b_m`;
+    the steering drag is their `b_stfr (e_stfr + d_stfr (vx - 0.5))` at `STEERING_DRAG_AT_MPS`.
     Not carried over: the yaw offset (no catalogue entry), the negative quadratic friction (our
     nominal drag is fitted), the steering drag's speed dependence and straight-ahead part, and
     the steering lag (our nominal tau_delta is fitted)."""
@@ -302,7 +307,7 @@ def catalogue_effects(p: ReferenceParams) -> dict[str, dict[str, float]]:
         "rolling_friction": {"force_n": p.coulomb_n},
         "viscous_friction": {"coeff_n_s_per_m": p.linear_n_s_per_m},
         "steering_drag": {"force_n_per_rad": p.steering_drag_per_rad
-                          * (p.steering_drag_n + p.steering_drag_speed_n_s_per_m * (1.5 - 0.5))},
+                          * (p.steering_drag_n + p.steering_drag_speed_n_s_per_m * (STEERING_DRAG_AT_MPS - 0.5))},
         "marker_offset": {"forward_m": p.marker_ahead_of_cog_m, "left_m": p.marker_left_m},
     }
 

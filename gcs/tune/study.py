@@ -76,13 +76,15 @@ class _Storage(optuna.storages.RDBStorage):
                                values=None) -> bool:
         """As Optuna's, except that WAITING -> RUNNING (a worker claiming a queued trial) is
         an atomic compare-and-set. Optuna reads the state and then writes it under a row lock
-        that SQLite does not have, so two workers popping the queue together both claimed the
-        same trial and ran it twice (tests/test_tune_storage.py::test_a_queued_trial_is_claimed_once)."""
+        that SQLite does not have (optuna/optuna#4621), so two workers popping the queue
+        together can both claim one trial and run it twice
+        (tests/test_tune_storage.py::test_a_queued_trial_is_claimed_once)."""
         if state != TrialState.RUNNING or values is not None:
             return super().set_trial_state_values(trial_id, state, values)
         from optuna.storages._rdb import models
+        from optuna.storages._rdb.storage import _create_scoped_session
 
-        with optuna.storages._rdb.storage._create_scoped_session(self.scoped_session) as s:
+        with _create_scoped_session(self.scoped_session) as s:
             m = models.TrialModel
             won = (s.query(m).filter(m.trial_id == trial_id, m.state == TrialState.WAITING)
                    .update({m.state: TrialState.RUNNING}, synchronize_session=False))
