@@ -155,7 +155,9 @@ def test_cli_smoke_on_the_first_seconds_of_two_logs(shared_dir, tmp_path):
     assert all(a["free"] > 0 and a["steering"] > 0 for a in res["reference_ablations"])
     assert "the DART authors' published model" in r.stdout and res["reference_summary"]["detail"]
     # their values held as catalogue entries in our integrator, on the pair's held-out windows
-    assert res["catalogue_effects"] == R.catalogue_effects(B.reference_params(B.load_authors()))
+    held = R.catalogue_effects(B.reference_params(B.load_authors()))
+    assert res["catalogue_effects"] == [{"effect": e, "param": k, "value": v}
+                                        for e, ps in held.items() for k, v in ps.items()]
     row = next(x for x in res["reference_rows"] if x["ident"] == p["ident"])
     assert row["catalogue_rmse_xy"] > 0 and row["catalogue_shrink_pct"] is not None
     assert "with the authors' values held" in r.stdout

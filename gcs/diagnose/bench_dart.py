@@ -779,7 +779,9 @@ def run(args: argparse.Namespace) -> int:
                       "joint": flat_joint, "joint_summary": js,
                       "reference": [{k: v for k, v in r.items() if k != "ablations"} for r in refs],
                       "reference_rows": ref_rows, "reference_ablations": ref_abl,
-                      "reference_summary": ref_sum, "catalogue_effects": held_effects,
+                      "reference_summary": ref_sum,
+                      "catalogue_effects": [{"effect": e, "param": k, "value": v}
+                                            for e, ps in (held_effects or {}).items() for k, v in ps.items()],
                       "authors_vs_ours": [{k: v for k, v in c.items() if k != "ours_per_pair"} for c in comparison],
                       "authors_vs_ours_within": [{k: v for k, v in c.items() if k != "ours_per_pair"}
                                                  for c in within_cmp],
