@@ -161,6 +161,8 @@ def test_cli_smoke_on_the_first_seconds_of_two_logs(shared_dir, tmp_path):
     row = next(x for x in res["reference_rows"] if x["ident"] == p["ident"])
     assert row["catalogue_rmse_xy"] > 0 and row["catalogue_shrink_pct"] is not None
     assert "with the authors' values held" in r.stdout
+    assert all(x["catalogue_rmse_xy"] > 0 for x in res["reference"])     # all their values, nothing fitted
+    assert "all their values in our integrator" in r.stdout
     assert "catalogue_median_shrink_pct" in res["reference_summary"]
     # the on-board streams' lag behind the pose, per log and stream, beside the authors' value
     assert {(x["log"], x["stream"]) for x in res["stream_lags"]} == \

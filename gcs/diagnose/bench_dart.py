@@ -300,14 +300,19 @@ SHORT = {"throttle_ramps": "throttle", "free_driving": "free", "steering_identif
 
 def reference_log(path: Path, params) -> dict:
     """The authors' published model (`dart_reference`) on all of one log's held-out windows,
-    whole and with each term ablated, timed."""
+    whole and with each term ablated, and all its values in our integrator
+    (`catalogue_rmse_xy`, `dart_reference.score_catalogue`), timed."""
     from . import dart_reference as R
-    from .cli import _read
+    from .cli import _read, _vehicle
     from .data import prepare_log
 
     w0 = time.perf_counter()
-    r = R.score_log(prepare_log(_read(str(path)), None), params)
-    return {"log": short_name(path), **r, "wall_s": time.perf_counter() - w0}
+    lg = _read(str(path))
+    g = prepare_log(lg, None)
+    r = R.score_log(g, params)
+    ours = R.score_catalogue(g, _vehicle(None, lg.units), params)
+    return {"log": short_name(path), **r, "catalogue_rmse_xy": ours["rmse_xy"],
+            "catalogue_rmse_yaw": ours["rmse_yaw"], "wall_s": time.perf_counter() - w0}
 
 
 def reference_params(authors: dict):
@@ -341,6 +346,10 @@ def reference_summary(rows: list[dict]) -> Optional[dict]:
 
     med, pairs = shrinks("authors_model_shrink_pct")
     per = ", ".join(dict.fromkeys(f"{r['log']} {r['authors_model_rmse_xy'] * 100:.1f} cm" for r in rows))
+    ours = ", ".join(dict.fromkeys(f"{r['log']} {r['catalogue_whole_rmse_xy'] * 100:.1f} cm" for r in rows
+                                   if r.get("catalogue_whole_rmse_xy") is not None))
+    if ours:
+        per += f" (all its values in our integrator, nothing fitted: {ours})"
     out = {"text": REFERENCE_TEXT, "median_shrink_pct": med,
            "detail": f"{per}; its shrink over our nominal model, median {med:.0f} % (per pair: {pairs})"}
     if any(r.get("catalogue_shrink_pct") is not None for r in rows):
@@ -358,7 +367,8 @@ def reference_rows(refs: list[dict], pairs: list[dict], held: list[dict] = ()) -
     """One row per pair validated on a log the authors' model was scored on: its held-out
     error beside our nominal and final errors there, its shrink over our nominal, and the error
     and shrink of our model with the authors' values held (`held`: `diagnose_pair` runs with
-    `catalogue_effects` and no candidates; None where not run). One row with `ident` None for a
+    `catalogue_effects` and no candidates; None where not run), and of all the authors' values in
+    our integrator (`catalogue_whole_rmse_xy`, nothing fitted). One row with `ident` None for a
     log no pair validated on."""
     rows = []
     for r in refs:
@@ -368,7 +378,8 @@ def reference_rows(refs: list[dict], pairs: list[dict], held: list[dict] = ()) -
             h = next((x["before_rmse_xy"] for x in held
                       if p and x["ident"] == p["ident"] and x["validate"] == r["log"]), None)
             rows.append({"log": r["log"], "ident": p["ident"] if p else None,
-                         "authors_model_rmse_xy": r["rmse_xy"], "ours_nominal_rmse_xy": before,
+                         "authors_model_rmse_xy": r["rmse_xy"],
+                         "catalogue_whole_rmse_xy": r.get("catalogue_rmse_xy"), "ours_nominal_rmse_xy": before,
                          "ours_final_rmse_xy": p["after_rmse_xy"] if p else None,
                          "authors_model_shrink_pct": 100.0 * (1.0 - r["rmse_xy"] / before) if before else None,
                          "catalogue_rmse_xy": h,
@@ -391,7 +402,9 @@ def _reference_table(refs: list[dict], rows: list[dict], ablations: list[dict]) 
     w = max([12] + [len(n) + 2 for n in logs])
     head = f"{'':<44}" + "".join(f"{n:>{w}}" for n in logs)
     lines = [head, "-" * len(head),
-             f"{'authors model (cm)':<44}" + "".join(f"{r['rmse_xy'] * 100:>{w}.1f}" for r in refs)]
+             f"{'authors model (cm)':<44}" + "".join(f"{r['rmse_xy'] * 100:>{w}.1f}" for r in refs),
+             f"{'all their values in our integrator (cm)':<44}"
+             + "".join(f"{r['catalogue_rmse_xy'] * 100:>{w}.1f}" for r in refs)]
     for a in sorted({r["ident"] for r in rows if r["ident"] is not None}):
         cells = []
         for log in logs:

@@ -39,7 +39,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import fit as F
-from .core import Options, Score, burnin_guess, gauss_newton_states, held_out_windows, scored_errors
+from .core import (Options, Score, burnin_guess, fixed_internal, gauss_newton_states, held_out_windows, score,
+                   scored_errors)
 from .data import GridLog
 
 G_MPS2 = 9.81
@@ -310,6 +311,33 @@ def catalogue_effects(p: ReferenceParams) -> dict[str, dict[str, float]]:
                           * (p.steering_drag_n + p.steering_drag_speed_n_s_per_m * (STEERING_DRAG_AT_MPS - 0.5))},
         "marker_offset": {"forward_m": p.marker_ahead_of_cog_m, "left_m": p.marker_left_m},
     }
+
+
+CATALOGUE_WHEEL_LAG_S = 0.005
+"""Our wheel-speed actuator's lag when it stands for the authors' drivetrain (s): far below the
+grid step, so the `drivetrain` lag (theirs) is the only one."""
+
+
+def catalogue_vehicle(base, p: ReferenceParams):
+    """`base` (a `VehicleParams`) with the authors' mass, yaw inertia and axle distances, and
+    their values for our nominal parameters beside `catalogue_effects`: one C_alpha the mean of the
+    axles' zero-slip slopes (`rear_bias` splits it), K_delta their map's mean slope, tau_delta
+    their steering lag, the wheel-speed lag `CATALOGUE_WHEEL_LAG_S`, no quadratic drag (their
+    small negative one is left out). C_sigma and K_omega do not act under `motor_force`."""
+    kf, kr = axle_stiffness_n_per_rad(p)
+    slope = 0.5 * (p.steer_limit_left_rad * p.steer_slope_left + p.steer_limit_right_rad * p.steer_slope_right)
+    return dataclasses.replace(base, m=p.mass_kg, I_z=p.yaw_inertia_kg_m2, l_f=p.l_f_m, l_r=p.l_r_m,
+                               C_alpha=0.5 * (kf + kr), K_delta=slope, tau_delta=p.steer_lag_s,
+                               tau_omega=CATALOGUE_WHEEL_LAG_S, mu=0.0, steer_trim=0.0, throttle_trim=0.0)
+
+
+def score_catalogue(g: GridLog, base, p: ReferenceParams, opts=None) -> dict:
+    """All of the authors' values in our integrator (`catalogue_vehicle` with `catalogue_effects`,
+    nothing fitted) on the held-out windows of `score_log`: {"rmse_xy", "rmse_yaw"}."""
+    opts = opts or Options()
+    ew, _ = held_out_windows(g, opts)
+    sc = score(catalogue_vehicle(base, p), fixed_internal(catalogue_effects(p)), [ew], opts.burn_s)
+    return {"rmse_xy": sc.rmse_xy, "rmse_yaw": sc.rmse_yaw}
 
 
 ABLATIONS: dict[str, tuple[str, object]] = {
