@@ -291,8 +291,8 @@ def catalogue_effects(p: ReferenceParams) -> dict[str, dict[str, float]]:
     theirs) and the axles' slopes set `rear_bias`; the motor's fall-off speed is `a_m / b_m`;
     the steering drag is their `b_stfr (e_stfr + d_stfr (vx - 0.5))` at `STEERING_DRAG_AT_MPS`.
     Not carried over: the yaw offset (no catalogue entry), the negative quadratic friction (our
-    nominal drag is fitted), the steering drag's speed dependence and straight-ahead part, and
-    the steering lag (our nominal tau_delta is fitted)."""
+    nominal drag), the steering drag's speed dependence and straight-ahead part, and the
+    steering lag (a nominal parameter: `catalogue_vehicle`)."""
     slope = 0.5 * (p.steer_limit_left_rad * p.steer_slope_left + p.steer_limit_right_rad * p.steer_slope_right)
     kf, kr = axle_stiffness_n_per_rad(p)
     return {
