@@ -138,7 +138,7 @@ def test_catalogue_entries_reproduce_the_authors_steering_map_tyre_slopes_and_mo
 
     cat = R.catalogue_effects(p)
     eff = effects_from_mapping(cat)
-    slope = 0.5 * (p.steer_limit_left_rad * p.steer_slope_left + p.steer_limit_right_rad * p.steer_slope_right)
+    slope = p.steer_map_slope_rad
     veh = dataclasses.replace(load_vehicle("dart_jetracer"), K_delta=slope, steer_trim=0.0)
     s = np.concatenate([np.linspace(-1.0, -0.1, 50), np.linspace(0.1, 1.0, 50)])
     ours, _ = actuator_targets(s, np.zeros_like(s), veh, eff)

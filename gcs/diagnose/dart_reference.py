@@ -109,6 +109,13 @@ class ReferenceParams:
         return self.wheelbase_m - self.l_r_m
 
     @property
+    def steer_map_slope_rad(self) -> float:
+        """The steering map's slope at zero (rad per unit command), the mean of its two sides'
+        `limit * slope`."""
+        return 0.5 * (self.steer_limit_left_rad * self.steer_slope_left
+                      + self.steer_limit_right_rad * self.steer_slope_right)
+
+    @property
     def marker_ahead_of_cog_m(self) -> float:
         return self.marker_ahead_of_rear_axle_m - self.l_r_m
 
@@ -265,7 +272,7 @@ def _mean_stiffness(p: ReferenceParams) -> dict:
 
 def _symmetric_map(p: ReferenceParams) -> dict:
     lim = 0.5 * (p.steer_limit_left_rad + p.steer_limit_right_rad)
-    slope = 0.5 * (p.steer_limit_left_rad * p.steer_slope_left + p.steer_limit_right_rad * p.steer_slope_right)
+    slope = p.steer_map_slope_rad
     return {"steer_limit_left_rad": lim, "steer_limit_right_rad": lim, "steer_slope_left": slope / lim,
             "steer_slope_right": slope / lim}
 
@@ -293,12 +300,11 @@ def catalogue_effects(p: ReferenceParams) -> dict[str, dict[str, float]]:
     Not carried over: the yaw offset (no catalogue entry), the negative quadratic friction (our
     nominal drag), the steering drag's speed dependence and straight-ahead part, and the
     steering lag (a nominal parameter: `catalogue_vehicle`)."""
-    slope = 0.5 * (p.steer_limit_left_rad * p.steer_slope_left + p.steer_limit_right_rad * p.steer_slope_right)
     kf, kr = axle_stiffness_n_per_rad(p)
     return {
         "steering_asymmetric": {"delta_left_max_rad": p.steer_limit_left_rad,
                                 "delta_right_max_rad": p.steer_limit_right_rad,
-                                "trim_offset_rad": p.steer_offset * slope},
+                                "trim_offset_rad": p.steer_offset * p.steer_map_slope_rad},
         "tire_pacejka": {"mu_front": p.front_peak, "mu_rear": p.rear_peak,
                          "shape_c": 0.5 * (p.front_shape + p.rear_shape), "curvature_e": 0.0},
         "tire_balance": {"rear_bias": (kr - kf) / (kr + kf)},
@@ -325,9 +331,8 @@ def catalogue_vehicle(base, p: ReferenceParams):
     their steering lag, the wheel-speed lag `CATALOGUE_WHEEL_LAG_S`, no quadratic drag (their
     small negative one is left out). C_sigma and K_omega do not act under `motor_force`."""
     kf, kr = axle_stiffness_n_per_rad(p)
-    slope = 0.5 * (p.steer_limit_left_rad * p.steer_slope_left + p.steer_limit_right_rad * p.steer_slope_right)
     return dataclasses.replace(base, m=p.mass_kg, I_z=p.yaw_inertia_kg_m2, l_f=p.l_f_m, l_r=p.l_r_m,
-                               C_alpha=0.5 * (kf + kr), K_delta=slope, tau_delta=p.steer_lag_s,
+                               C_alpha=0.5 * (kf + kr), K_delta=p.steer_map_slope_rad, tau_delta=p.steer_lag_s,
                                tau_omega=CATALOGUE_WHEEL_LAG_S, mu=0.0, steer_trim=0.0, throttle_trim=0.0)
 
 
