@@ -66,6 +66,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="replay at K x recorded speed (default 1; 0 = as fast as possible)")
     add_flag(p, "--replay-delay-s", "--replay-delay", dest="replay_delay", type=finite_float(0.0, 600.0),
              metavar="S", default=0.5, help="wait S seconds after the ready line before replaying (subscribers connect)")
+    p.add_argument("--replay-wait-subscribers", action="store_true",
+                   help="start the replay only once every rover's pose key has a subscriber (then "
+                        "--replay-delay): no row is published before a consumer listens")
     p.add_argument("--natnet-server", metavar="HOST:PORT", help="Motive command address (natnet)")
     p.add_argument("--natnet-local", metavar="IP", help="local interface address (natnet)")
     p.add_argument("--natnet-multicast", action="store_true",
@@ -230,10 +233,15 @@ def main(argv: list[str] | None = None) -> int:
             subs = sources.start_sitl(session, names, bridge.inbox)
             where = "truth " + ",".join(f"rover/{n}/truth" for n in names)
         elif cfg.source == "replay":
+            subscribed = None
+            if args.replay_wait_subscribers:
+                def subscribed() -> bool:
+                    return all(p.matching_status.matching for p in pubs.values())
             rs = sources.ReplaySource(log, names, bridge.inbox, bridge.clocks, cfg.replay_speed,
-                                      start_delay_s=args.replay_delay)
+                                      start_delay_s=args.replay_delay, subscribed=subscribed)
             workers.append(rs)
-            where = f"replay {cfg.replay_log} ({len(log)} rows, speed {cfg.replay_speed:g})"
+            where = f"replay {cfg.replay_log} ({len(log)} rows, speed {cfg.replay_speed:g}" + \
+                (", once subscribed)" if subscribed else ")")
         else:
             from mocap_bridge.natnet import NatNetSource
             ns = NatNetSource(cfg.natnet, {r.rigid_body_id: r.name for r in cfg.rovers

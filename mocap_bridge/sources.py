@@ -34,10 +34,16 @@ class ReplaySource(threading.Thread):
 
     Each row becomes one pose sample of every named rover, its log `t` the sample time, its row
     index the frame number (`full` metadata). Speed 0 sends as fast as possible. NaN rows are
-    passed on and counted as non-finite by the bridge.
+    passed on and counted as non-finite by the bridge. With `subscribed` (a callable: whether
+    every rover's pose key has a subscriber) the replay first waits until it is true, then
+    `start_delay_s`: a log replayed to a consumer that has not subscribed yet loses its first
+    rows (`tests/test_bridge_replay_robust.py` replays whole logs so).
     """
 
-    def __init__(self, log, names, inbox, clocks, speed: float = 1.0, start_delay_s: float = 0.0):
+    SUBSCRIBED_POLL_S = 0.02
+
+    def __init__(self, log, names, inbox, clocks, speed: float = 1.0, start_delay_s: float = 0.0,
+                 subscribed=None):
         super().__init__(daemon=True, name="replay")
         self.log = log
         self.names = list(names)
@@ -45,10 +51,14 @@ class ReplaySource(threading.Thread):
         self.clocks = clocks
         self.speed = speed
         self.start_delay_s = start_delay_s
+        self.subscribed = subscribed
         self.stop = threading.Event()
 
     def run(self) -> None:
         lg = self.log
+        while self.subscribed is not None and not self.subscribed():
+            if self.stop.wait(self.SUBSCRIBED_POLL_S):
+                return
         if self.start_delay_s > 0 and self.stop.wait(self.start_delay_s):
             return
         n = len(lg)

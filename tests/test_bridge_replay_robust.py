@@ -33,8 +33,10 @@ def _log(tmp_path, n=400, nan_rows=(), dup_rows=()):
 
 
 def _replay(tmp_path, path, extra_args, names=("r1",)):
+    # the replay starts once the collector has subscribed: after a fixed delay instead, a loaded
+    # machine loses the first rows
     args = ["--source", "replay", "--log", str(path), "--stats-interval", "0",
-            "--replay-delay", "1.0"] + list(extra_args)
+            "--replay-wait-subscribers", "--replay-delay", "0"] + list(extra_args)
     for nm in names:
         args += ["--name", nm]
     with BridgeProcess(args, stats_json=str(tmp_path / "st.json")) as b:
@@ -73,7 +75,7 @@ def test_replay_receive_only_paces_at_recorded_speed(tmp_path):
     path = _log(tmp_path, n=200)
     lg = read_pose_log(path)
     args = ["--source", "replay", "--log", str(path), "--stats-interval", "0",
-            "--replay-delay", "1.0", "--replay-speed", "2", "--name", "r1"]
+            "--replay-wait-subscribers", "--replay-delay", "0", "--replay-speed", "2", "--name", "r1"]
     with BridgeProcess(args) as b:
         s = client_session(b.endpoint)
         col = Collector(s, ["r1"])
