@@ -171,5 +171,26 @@ def wait_matched(publisher, timeout: float = 10.0) -> bool:
     return False
 
 
+def warm_up(pub, col: Collector, name: str, payload, timeout: float = 15.0,
+            period_s: float = 0.01) -> int:
+    """Put `payload(k)` (k = 0, 1, ...) on the truth publisher `pub` until `col` has a pose of
+    `name`; -> how many warm-up frames were put.
+
+    `wait_matched(pub)` shows only that the test's truth reaches the bridge; a pose arriving shows
+    that the bridge's pose publisher reaches the collector too, so every later pose is delivered.
+    The bridge counts the warm-up frames like any others: the caller adds the returned count to
+    the totals it asserts and tells the warm-up poses from the rest (by their stamps or seq).
+    """
+    deadline = time.monotonic() + timeout
+    k = 0
+    while time.monotonic() < deadline:
+        pub.put(payload(k))
+        k += 1
+        if col.wait_for(lambda: col.count(name) > 0, period_s):
+            return k
+    raise RuntimeError(f"no pose of {name!r} reached the collector within {timeout:g} s "
+                       f"({k} warm-up frames put)")
+
+
 __all__ = ["BridgeProcess", "Collector", "client_session", "truth_payload", "wait_matched",
-           "truth_key", "pose_key"]
+           "warm_up", "truth_key", "pose_key"]

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from mocap_bridge.harness import (BridgeProcess, Collector, bridge_command, client_session,
-                                  truth_payload, wait_matched)
+                                  truth_payload, wait_matched, warm_up)
 from rover_common.pose_log import read_pose_log, write_pose_log
 from rover_common.zenoh_session import TRUTH_SCHEMA, truth_key
 
@@ -110,7 +110,8 @@ def test_bad_input_counted_not_fatal(tmp_path):
         col = Collector(s, ["r1"])
         pub = s.declare_publisher(truth_key("r1"), congestion_control=zenoh.CongestionControl.BLOCK)
         assert wait_matched(pub)
-        time.sleep(0.3)
+        # warm-up frames stamped before the test's (t < 0) until a pose comes back
+        w = warm_up(pub, col, "r1", lambda k: truth_payload(k, -100.0 + 0.01 * k, 1.0, 2.0, 0.1))
         for i in range(100):
             pub.put(truth_payload(i, i * 0.01, 1.0, 2.0, 0.1))
             if i % 10 == 5:
@@ -119,16 +120,16 @@ def test_bad_input_counted_not_fatal(tmp_path):
         pub.put(truth_payload(100, 0.5, 1.0, 2.0, 0.1))      # time went back (< 1 s): rejected
         for i in range(101, 111):
             pub.put(truth_payload(i, i * 0.01, 1.0, 2.0, 0.1))
-        assert col.wait_for(lambda: col.count() >= 110, 15)
-        time.sleep(1.0)  # one periodic stats line at least
+        assert col.wait_for(lambda: sum(m["t"] >= 0 for _, m in col.msgs["r1"]) >= 110, 15)
+        assert b.child.wait_line("mocap-bridge stats:", 15, stderr=True)  # a periodic stats line
         assert b.proc.poll() is None                           # still alive
         s.close()
     st = b.stats()
     rej = st["totals"]["rejected"]
     assert rej == {"bad_json": 30, "not_object": 20, "wrong_schema": 10, "missing_field": 10,
                    "nonfinite": 40, "bad_type": 10, "time_went_back": 1}, rej
-    assert st["totals"]["published"] == 110
-    assert st["totals"]["received"] == 110 + 1 + 10 * len(bad)
+    assert st["totals"]["published"] == 110 + w
+    assert st["totals"]["received"] == 110 + 1 + 10 * len(bad) + w
     assert "mocap-bridge stats:" in b.stderr_text and "mocap-bridge final:" in b.stderr_text
     assert b.returncode == 0
 
@@ -141,15 +142,16 @@ def test_sitl_restart_resets_stream(tmp_path):
         col = Collector(s, ["r1"])
         pub = s.declare_publisher(truth_key("r1"), congestion_control=zenoh.CongestionControl.BLOCK)
         assert wait_matched(pub)
-        time.sleep(0.3)
+        # warm-up frames stamped just before the first run (going on from them is no restart)
+        w = warm_up(pub, col, "r1", lambda k: truth_payload(10 ** 6 + k, -0.5 + 1e-4 * k, 0.0, 0.0, 0.0))
         for i in range(300):
             pub.put(truth_payload(i, i * 0.02, 0.0, 0.0, 0.0))
         for i in range(50):  # the SITL restarted: its clock starts again at 0
             pub.put(truth_payload(i, i * 0.02, 1.0, 0.0, 0.0))
-        assert col.wait_for(lambda: col.count() >= 350, 15)
+        assert col.wait_for(lambda: sum(m["seq"] < 10 ** 6 for _, m in col.msgs["r1"]) >= 350, 15)
         s.close()
     st = b.stats()
-    assert st["rovers"]["r1"]["clock_resets"] == 1 and st["totals"]["published"] == 350
+    assert st["rovers"]["r1"]["clock_resets"] == 1 and st["totals"]["published"] == 350 + w
 
 
 def test_sigterm_exits_zero_with_stats(tmp_path):

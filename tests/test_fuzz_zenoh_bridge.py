@@ -4,14 +4,13 @@ decoder it uses never raises for any bytes."""
 from __future__ import annotations
 
 import json
-import time
 
 import pytest
 from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
 from mocap_bridge.bridge import parse_truth
-from mocap_bridge.harness import BridgeProcess, Collector, client_session, truth_payload, wait_matched
+from mocap_bridge.harness import BridgeProcess, Collector, client_session, truth_payload, wait_matched, warm_up
 from rover_common.zenoh_session import TRUTH_SCHEMA, PayloadError, decode, truth_key
 
 json_values = st.recursive(
@@ -57,12 +56,17 @@ def test_bridge_process_survives_hostile_truth(tmp_path_factory, batch):
             col = Collector(s, ["r1"])
             pub = s.declare_publisher(truth_key("r1"), congestion_control=zenoh.CongestionControl.BLOCK)
             assert wait_matched(pub)
-            time.sleep(0.3)
+            # clean preset, receive_only: the bridge publishes every warm-up frame, seq 0 .. w - 1
+            w = warm_up(pub, col, "r1", lambda k: truth_payload(k, -100.0 + 0.01 * k, 0.0, 0.0, 0.0))
             for i in range(n):
                 pub.put(truth_payload(i, i / 100.0, 0.01 * i, 0.0, 0.0))
                 pub.put(batch[i])
-            col.wait_quiet(0.5, timeout=30)
-            got = len(col.msgs["r1"])
+
+            def genuine():
+                return sum(m["seq"] >= w for _, m in col.msgs["r1"])
+            col.wait_for(lambda: genuine() >= n // 2, 30)
+            col.wait_quiet(0.5, timeout=30)    # the rest drains (the rejections are counted)
+            got = genuine()
             col.close()
         finally:
             s.close()
