@@ -67,6 +67,53 @@ def _packed(msg, sysid, compid):
     return msg.pack(mav)
 
 
+def _answered(send, receive, mav, timeout_s: float = 20.0) -> int:
+    """Send TIMESYNC requests (packed by `mav`) through `send(bytes)` until `receive()` (bytes, or
+    b"" when nothing is there yet) yields the answer; -> how many requests were sent.
+
+    The SITL reads a link in order, so the answer shows that it has read and handled everything
+    sent before. A request can be swallowed while the parser skips a broken frame: hence the
+    repeats. Reading also empties the socket, so a close after this loses no unread input."""
+    rx = mavlink.MAVLink(None)
+    rx.robust_parsing = True
+    ts1 = time.monotonic_ns()
+    sent = 0
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        send(mavlink.MAVLink_timesync_message(0, ts1).pack(mav))
+        sent += 1
+        t_next = time.monotonic() + 0.1
+        while time.monotonic() < t_next:
+            for m in rx.parse_buffer(receive()) or []:
+                if m.get_type() == "TIMESYNC" and m.ts1 == ts1 and m.tc1 != 0:
+                    return sent
+    raise AssertionError(f"no answer to {sent} TIMESYNC requests in {timeout_s:g} s")
+
+
+def _tcp_receiver(sock):
+    sock.settimeout(0.02)
+
+    def receive() -> bytes:
+        try:
+            data = sock.recv(65536)
+        except socket.timeout:
+            return b""
+        assert data, "the SITL closed the connection"
+        return data
+    return receive
+
+
+def _udp_receiver(sock):
+    sock.settimeout(0.02)
+
+    def receive() -> bytes:
+        try:
+            return sock.recvfrom(65536)[0]
+        except socket.timeout:
+            return b""
+    return receive
+
+
 def _check_alive_and_stop(s):
     assert s.alive()
     if s.tcp is not None:
@@ -102,13 +149,13 @@ def test_random_bytes_and_messages_over_tcp(tmp_path):
         # a MAVLink2 frame with a valid header but broken CRC, and a truncated one
         sock.sendall(bytes([0xFD, 9, 0, 0, 0, 255, 190, 0, 0, 0]) + b"\x00" * 11)
         sock.sendall(bytes([0xFE, 200, 0, 255, 190, 76]) + b"\x01" * 10)
-        time.sleep(0.5)
+        syncs = _answered(sock.sendall, _tcp_receiver(sock), mavlink.MAVLink(None, 255, 190))
     finally:
         sock.close()
     out = _check_alive_and_stop(s)
     assert "rx_bad=0" not in out  # the garbage was seen and rejected, not missed
     rx = int(re.search(r" rx=(\d+)", out).group(1))
-    assert rx > 100, out  # and well-formed messages were decoded and handled
+    assert rx > 100 + syncs, out  # and well-formed messages were decoded and handled
 
 
 def test_random_messages_over_udp(tmp_path):
@@ -131,7 +178,8 @@ def test_random_messages_over_udp(tmp_path):
 
     try:
         feed()
-        time.sleep(0.5)
+        # still answering, after every datagram before the request was handled
+        _answered(lambda b: gcs.sendto(b, sitl_addr), _udp_receiver(gcs), mavlink.MAVLink(None, 255, 190))
         gcs.settimeout(2)
         assert gcs.recvfrom(65536)  # still sending
     finally:
@@ -236,7 +284,7 @@ def test_fuzz_signed_vehicle_drops_unsigned_and_forged(tmp_path):
         feed()
         forger.srcSystem = 255
         sock.sendall(mavlink.MAVLink_param_set_message(1, 1, b"FS_TIMEOUT", 9.0, 9).pack(forger))
-        time.sleep(0.5)
+        _answered(sock.sendall, _tcp_receiver(sock), good)  # signed: every frame before it handled
     finally:
         sock.close()
     from gcs.live.mavlink_client import MavlinkClient

@@ -218,7 +218,7 @@ def test_stream_rates_request_data_stream_and_interval(sitl):
         return (n - 1) / ((t1 - t0) / 1000.0) if n > 1 and t1 > t0 else 0.0
     assert rate("ATTITUDE") == pytest.approx(1.0, rel=0.25)  # Rover default 1 Hz
     m.mav.request_data_stream_send(1, 1, 0, 4, 1)  # MAVProxy: every group at 4 Hz
-    time.sleep(0.3)
+    wait_boot_time(m)   # answered after the request was handled: what follows is at the new rate
     assert rate("ATTITUDE") == pytest.approx(4.0, rel=0.15)
     set_interval(m, 30, 25)
     assert rate("ATTITUDE") == pytest.approx(25.0, rel=0.15)

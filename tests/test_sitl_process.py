@@ -41,7 +41,7 @@ def test_mavlink1_command_gets_ack(tmp_path):
 
 def test_sigint_exits_cleanly_with_summary(tmp_path):
     s = SitlProc(["--no-zenoh", "--speedup", "3"], tmp_path)
-    time.sleep(0.3)
+    s.connect().close()   # interrupted while it runs: it has served a client a HEARTBEAT
     code, out, err = s.stop(sig=signal.SIGINT)
     assert code == 0, err
     assert out.startswith("rover-sitl exit ") and "Traceback" not in err

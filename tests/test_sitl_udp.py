@@ -3,14 +3,13 @@ datagrams from any other address/port are not obeyed. Several TCP clients at onc
 from __future__ import annotations
 
 import socket
-import time
 
 import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from rover_common.zenoh_session import free_udp_port
-from test_sitl_support import SitlProc, command, recv
+from test_sitl_support import SitlProc, command, recv, wait_boot_time
 
 pytestmark = pytest.mark.integration
 M = mavutil.mavlink
@@ -61,7 +60,9 @@ def test_several_tcp_clients_at_once(tmp_path):
             assert recv(c, "HEARTBEAT", 5, lambda h: h.get_srcSystem() == 1
                         and h.custom_mode == 4) is not None
         clients[0].close()
-        time.sleep(0.3)
+        # a TIMESYNC answered on another client after the close: the SITL's loop has also seen the
+        # closed connection (its end-of-file was there first); the HEARTBEAT comes after that
+        wait_boot_time(clients[2])
         assert recv(clients[2], "HEARTBEAT", 5) is not None
     finally:
         code, out, err = s.stop()
