@@ -84,6 +84,17 @@ def _ack(c, timeout=3.0):
     return None
 
 
+def _signed_heartbeat(c, timeout=10.0) -> bool:
+    """Wait for a signed HEARTBEAT from the vehicle: it has taken the key (this end has none, so
+    the signature is seen in the header's flags, not checked)."""
+    end = time.time() + timeout
+    while time.time() < end:
+        h = c.recv_match(type="HEARTBEAT", blocking=True, timeout=0.5)
+        if h is not None and h.get_srcSystem() == 1 and h.get_header().incompat_flags & M.MAVLINK_IFLAG_SIGNED:
+            return True
+    return False
+
+
 def _param(c, name, timeout=4.0):
     c.mav.param_request_read_send(1, 1, name.encode(), -1)
     end = time.time() + timeout
@@ -125,7 +136,7 @@ def test_sysid_enforce_and_signing_match_the_firmware(vehicle):
     # signing
     key = hashlib.sha256(b"lab-secret-7").digest()
     gcs1.mav.setup_signing_send(1, 1, list(key), int((time.time() - 1420070400) * 1e5))
-    time.sleep(1.0)
+    assert _signed_heartbeat(gcs1), "the vehicle never signed after SETUP_SIGNING"
     assert _ack(gcs1) is None  # unsigned now goes unanswered
     if kind == "firmware":
         assert _ack(gcs0) == 0  # ArduPilot exempts channel 0 (USB)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import math
 import threading
-import time
 
 import pytest
 
@@ -15,22 +14,25 @@ pytestmark = pytest.mark.integration
 FIELDS = ("x", "y", "yaw", "vx", "vy", "yaw_rate", "steer", "wheel_speed")
 
 
-def collect(port: int, name: str, seconds: float) -> list[dict]:
+def collect(port: int, name: str, count: int, timeout_s: float = 30.0) -> list[dict]:
+    """The first `count` truth messages a new subscriber gets (fewer if `timeout_s` passes)."""
     got: list[dict] = []
-    lock = threading.Lock()
+    cv = threading.Condition()
     sess = zs.open_session(zs.ZenohEndpoints(connect=(f"tcp/127.0.0.1:{port}",)))
     try:
         def cb(sample):
             d = zs.decode(sample.payload.to_bytes(), zs.TRUTH_SCHEMA, ("t",) + FIELDS)
-            with lock:
+            with cv:
                 got.append(d)
+                cv.notify_all()
         sub = sess.declare_subscriber(zs.truth_key(name), cb)
-        time.sleep(seconds)
+        with cv:
+            cv.wait_for(lambda: len(got) >= count, timeout_s)
         sub.undeclare()
     finally:
         sess.close()
-    with lock:
-        return list(got)
+    with cv:
+        return got[:count]
 
 
 def test_truth_rate_and_payload(tmp_path):
@@ -39,7 +41,7 @@ def test_truth_rate_and_payload(tmp_path):
                  tmp_path)
     try:
         assert s.fields["zenoh"] == f"listen=tcp/127.0.0.1:{port}"
-        msgs = collect(port, "zt", 2.0)
+        msgs = collect(port, "zt", 600)   # 5 s of sim time
     finally:
         code, out, err = s.stop()
     assert code == 0, err
@@ -65,7 +67,7 @@ def test_truth_marker_fields_with_effects(tmp_path):
     s = SitlProc(["--name", "zm", "--zenoh-listen", f"tcp/127.0.0.1:{port}", "--effects",
                   str(eff), "--speedup", "2"], tmp_path)
     try:
-        msgs = collect(port, "zm", 0.8)
+        msgs = collect(port, "zm", 10)
     finally:
         assert s.stop()[0] == 0
     d = msgs[-1]
