@@ -15,7 +15,7 @@ from scipy import stats as sps
 
 from mocap_bridge.harness import BridgeProcess, Collector, client_session, truth_payload, wait_matched
 from rover_common.angles import wrap_pi
-from rover_common.zenoh_session import truth_key
+from rover_common.zenoh_session import pose_key, truth_key
 
 pytestmark = [pytest.mark.integration, pytest.mark.timeout(120)]
 
@@ -31,11 +31,48 @@ def traj(t):
     return x, y, yaw
 
 
+WARM = "warmup"
+"""A rover of the bridge that only the warm-up uses (each rover's stream and random generator are
+its own: the test rovers' streams do not depend on it); `run_bridge` leaves it out of the stats."""
+
+
+def _warm_up(session, pub):
+    """Truth for WARM until its pose comes back through a subscription matching every rover's pose
+    key: the bridge then routes the test rovers' poses to this session as well."""
+    import threading
+
+    seen = threading.Event()
+    sub = session.declare_subscriber("rover/*/mocap/pose",
+                                     lambda smp: str(smp.key_expr) == pose_key(WARM) and seen.set())
+    deadline = time.monotonic() + 15
+    k = 0
+    while not seen.wait(0.01):
+        assert time.monotonic() < deadline, f"no warm-up pose after {k} truth frames"
+        pub.put(truth_payload(k, 0.1 * k, 0.0, 0.0, 0.0))   # 10 Hz steps: no decimation
+        k += 1
+    return sub   # kept declared: the route stays up
+
+
+def _without_warm(st: dict) -> dict:
+    """The bridge's statistics with WARM's counters taken out of the totals."""
+    w = st["rovers"].pop(WARM)
+    tot = st["totals"]
+    for k, v in w.items():
+        if isinstance(v, dict):
+            for kk, vv in v.items():
+                tot[k][kk] -= vv
+                if tot[k][kk] == 0:
+                    del tot[k][kk]
+        else:
+            tot[k] -= v
+    return st
+
+
 def run_bridge(tmp_path, bridge_args, n, names=("r1",), rate_hz=RATE_HZ, pace_hz=None,
                extra=None, debug=True):
     """Start the bridge, publish `n` truth samples per rover, return (msgs, stats, send_wall)."""
     args = ["--source", "sitl", "--stats-interval", "0"] + list(bridge_args)
-    for nm in names:
+    for nm in (*names, WARM):
         args += ["--name", nm]
     if debug:
         args.append("--debug-fields")
@@ -48,9 +85,10 @@ def run_bridge(tmp_path, bridge_args, n, names=("r1",), rate_hz=RATE_HZ, pace_hz
             col = Collector(s, names)
             pubs = {nm: s.declare_publisher(truth_key(nm), congestion_control=zenoh.CongestionControl.BLOCK)
                     for nm in names}
-            for p in pubs.values():
+            warm_pub = s.declare_publisher(truth_key(WARM), congestion_control=zenoh.CongestionControl.BLOCK)
+            for p in (*pubs.values(), warm_pub):
                 assert wait_matched(p), "bridge subscriber never matched"
-            time.sleep(0.3)
+            warm_sub = _warm_up(s, warm_pub)
             ts = np.arange(n) / rate_hz
             x, y, yaw = traj(ts)
             w0 = time.monotonic()
@@ -68,10 +106,11 @@ def run_bridge(tmp_path, bridge_args, n, names=("r1",), rate_hz=RATE_HZ, pace_hz
             msgs = {nm: [m for _, m in col.msgs[nm]] for nm in names}
             arrivals = {nm: np.array([w for w, _ in col.msgs[nm]]) for nm in names}
             col.close()
+            warm_sub.undeclare()
         finally:
             s.close()
     assert b.returncode == 0, b.stderr_text
-    st = b.stats()
+    st = _without_warm(b.stats())
     return msgs, st, send_wall, arrivals
 
 
