@@ -37,7 +37,11 @@ def test_sitl_packet_loss_stream_seen_by_an_observer(tmp_path):
                                    lambda s: poses.append(json.loads(s.payload.to_bytes())))
             obs.declare_subscriber(truth_key("e2e"),
                                    lambda s: truth.append(json.loads(s.payload.to_bytes())))
-            time.sleep(12.0)   # ~96 s of sim time
+            # 94 s of sim time observed (under 12 s at speedup 8 when the SITL keeps its pace)
+            deadline = time.monotonic() + 90
+            while len(truth) < 2 or truth[-1]["t"] - truth[0]["t"] < 94.0:
+                assert time.monotonic() < deadline, f"{len(truth)} truth messages in 90 s: {sitl.tail()}"
+                time.sleep(0.1)
             obs.close()
     finally:
         sitl.stop(10.0)
