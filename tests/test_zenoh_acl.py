@@ -3,6 +3,7 @@ lab certificate out, and the access control accepts poses only from the mocap-br
 Real zenoh sessions, and a real `rover-gcs run` that an intruder tries to steer."""
 import json
 import math
+import socket
 import time
 
 import pytest
@@ -39,6 +40,15 @@ def _wait(pred, timeout_s=5.0):
             return True
         time.sleep(0.02)
     return pred()
+
+
+def _accepts(port: int) -> bool:
+    """True if something listens on 127.0.0.1:`port` (a TCP connect, closed at once)."""
+    try:
+        socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
+        return True
+    except OSError:
+        return False
 
 
 def test_only_the_bridge_certificate_may_publish_poses(tmp_path, certs):
@@ -92,7 +102,8 @@ def test_gcs_with_lab_profile_ignores_an_intruder(tmp_path, certs):
                                "--run-dir", str(tmp_path / "run"), "--json", str(out), "--no-plots"))
     bridge = intruder = None
     try:
-        time.sleep(1.0)
+        # connect once the GCS listens (an earlier connect is retried only after a back-off)
+        assert _wait(lambda: gcs.alive() and _accepts(port), 30.0), gcs.tail()
         bridge = _session(tmp_path, "mocap-bridge", lab, connect=(ep,))
         intruder = _session(tmp_path, "intruder", lab, connect=(ep,))
         x0, y0, yaw0 = make_path("sine").start_pose()
