@@ -304,6 +304,7 @@ def test_gcs_client_fed_by_a_hostile_vehicle_socket():
     genuine heartbeats: poll() never raises, garbage is counted, the heartbeats are seen; with a
     signing key, unsigned heartbeats are counted and ignored."""
     from gcs.live.mavlink_client import MavlinkClient
+    from rover_common.signing_key import signing_timestamp
 
     for signed in (False, True):
         srv = socket.socket()
@@ -330,10 +331,19 @@ def test_gcs_client_fed_by_a_hostile_vehicle_socket():
 
         try:
             feed()
-            end = time.time() + 3
-            while time.time() < end:
+            # a last STATUSTEXT, signed like the genuine stream: once the client has it, it has
+            # read everything sent before it
+            last = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+            if signed:
+                last.signing.secret_key, last.signing.sign_outgoing = bytes(32 * [7]), True
+                last.signing.timestamp = signing_timestamp()
+            conn.sendall(mavlink.MAVLink_statustext_message(6, b"end of the fuzz").pack(last))
+            end = time.time() + 20
+            while (time.time() < end
+                   and not any(t == "end of the fuzz" for _, _, t in client.state.statustexts)):
                 client.poll()
                 time.sleep(0.01)
+            assert any(t == "end of the fuzz" for _, _, t in client.state.statustexts)
             st_ = client.state
             if signed:
                 assert st_.heartbeats == 0 and st_.unsigned_rejected > 60
