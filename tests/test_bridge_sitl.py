@@ -7,6 +7,7 @@ statistics against the configuration (thesis 5.2 presets).
 from __future__ import annotations
 
 import math
+import re
 import time
 
 import numpy as np
@@ -36,21 +37,37 @@ WARM = "warmup"
 its own: the test rovers' streams do not depend on it); `run_bridge` leaves it out of the stats."""
 
 
-def _warm_up(session, pub):
-    """Truth for WARM until its pose comes back through a subscription matching every rover's pose
-    key: the bridge then routes the test rovers' poses to this session as well."""
-    import threading
+class _Warm:
+    """WARM's truth and its poses, through a subscription matching every rover's pose key."""
 
-    seen = threading.Event()
-    sub = session.declare_subscriber("rover/*/mocap/pose",
-                                     lambda smp: str(smp.key_expr) == pose_key(WARM) and seen.set())
-    deadline = time.monotonic() + 15
-    k = 0
-    while not seen.wait(0.01):
-        assert time.monotonic() < deadline, f"no warm-up pose after {k} truth frames"
-        pub.put(truth_payload(k, 0.1 * k, 0.0, 0.0, 0.0))   # 10 Hz steps: no decimation
-        k += 1
-    return sub   # kept declared: the route stays up
+    def __init__(self, session, pub):
+        self.pub = pub
+        self.frames = 0
+        self.poses = 0
+        self.sub = session.declare_subscriber("rover/*/mocap/pose", self._on_pose)
+
+    def _on_pose(self, sample) -> None:
+        if str(sample.key_expr) == pose_key(WARM):
+            self.poses += 1
+
+    def route(self, timeout_s: float = 15.0) -> None:
+        """Truth for WARM until its pose comes back: the bridge then routes the test rovers' poses
+        to this session as well (the subscription matches their keys too)."""
+        deadline = time.monotonic() + timeout_s
+        while self.poses == 0:
+            assert time.monotonic() < deadline, f"no warm-up pose after {self.frames} truth frames"
+            self.pub.put(truth_payload(self.frames, 0.1 * self.frames, 0.0, 0.0, 0.0))  # 10 Hz: kept
+            self.frames += 1
+            time.sleep(0.01)
+
+
+def _drain(b, col, warm, received: int, timeout_s: float = 30.0) -> None:
+    """Wait until the bridge has handled `received` truth frames (its periodic stats line says so,
+    WARM's included) and every pose it had published by then has arrived here."""
+    hit = b.child.find_line(f" received={received} ", timeout_s, stderr=True)
+    assert hit is not None, f"the bridge never reported received={received}: {b.stderr_text[-2000:]}"
+    published = int(re.search(r" published=(\d+) ", hit[1]).group(1))
+    assert col.wait_for(lambda: col.count() + warm.poses >= published, timeout_s), (col.count(), published)
 
 
 def _without_warm(st: dict) -> dict:
@@ -71,7 +88,7 @@ def _without_warm(st: dict) -> dict:
 def run_bridge(tmp_path, bridge_args, n, names=("r1",), rate_hz=RATE_HZ, pace_hz=None,
                extra=None, debug=True):
     """Start the bridge, publish `n` truth samples per rover, return (msgs, stats, send_wall)."""
-    args = ["--source", "sitl", "--stats-interval", "0"] + list(bridge_args)
+    args = ["--source", "sitl", "--stats-interval", "0.1"] + list(bridge_args)   # the stats lines: _drain
     for nm in (*names, WARM):
         args += ["--name", nm]
     if debug:
@@ -88,7 +105,8 @@ def run_bridge(tmp_path, bridge_args, n, names=("r1",), rate_hz=RATE_HZ, pace_hz
             warm_pub = s.declare_publisher(truth_key(WARM), congestion_control=zenoh.CongestionControl.BLOCK)
             for p in (*pubs.values(), warm_pub):
                 assert wait_matched(p), "bridge subscriber never matched"
-            warm_sub = _warm_up(s, warm_pub)
+            warm = _Warm(s, warm_pub)
+            warm.route()
             ts = np.arange(n) / rate_hz
             x, y, yaw = traj(ts)
             w0 = time.monotonic()
@@ -102,11 +120,11 @@ def run_bridge(tmp_path, bridge_args, n, names=("r1",), rate_hz=RATE_HZ, pace_hz
                     ex = extra(i, ts[i]) if extra else {}
                     pubs[nm].put(truth_payload(i, float(ts[i]), float(x[i]), float(y[i]),
                                                float(yaw[i]), **ex))
-            col.wait_quiet(0.5, timeout=30)
+            _drain(b, col, warm, n * len(names) + warm.frames)
             msgs = {nm: [m for _, m in col.msgs[nm]] for nm in names}
             arrivals = {nm: np.array([w for w, _ in col.msgs[nm]]) for nm in names}
             col.close()
-            warm_sub.undeclare()
+            warm.sub.undeclare()
         finally:
             s.close()
     assert b.returncode == 0, b.stderr_text
