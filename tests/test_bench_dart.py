@@ -27,7 +27,8 @@ def test_authors_file_maps_to_catalogue_parameters():
         eff, par = v["param"].split(".")
         assert par in EFFECT_PARAMS[eff] or (eff == "steering_asymmetric" and par in derived)
     fwd = next(v for v in a["values"] if v["param"] == "marker_offset.forward_m")["value"]
-    assert B.marker_forward_of_cog(a["geometry"]) == pytest.approx(fwd, abs=5e-4)
+    # the comparison's forward offset is the one the authors' model puts the Vicon point at
+    assert B.reference_params(a).marker_ahead_of_cog_m == pytest.approx(fwd, abs=5e-4)
 
 
 def test_compare_counts_effects_selected_often_and_close():

@@ -32,7 +32,9 @@ def _log(tmp_path, n=400, nan_rows=(), dup_rows=()):
     return write_pose_log(tmp_path / "poses.csv", t, pose, u)
 
 
-def _replay(tmp_path, path, extra_args, names=("r1",)):
+def _replay(tmp_path, path, extra_args, names=("r1",), expect: int = 0):
+    """The bridge replaying `path` to a collector of `names` until it exits, then until each name
+    has `expect` messages (at most 10 s): (messages by name, final stats, the bridge)."""
     # the replay starts once the collector has subscribed: after a fixed delay instead, a loaded
     # machine loses the first rows
     args = ["--source", "replay", "--log", str(path), "--stats-interval", "0",
@@ -44,7 +46,7 @@ def _replay(tmp_path, path, extra_args, names=("r1",)):
         try:
             col = Collector(s, names)
             rc = b.wait(30)   # the replay ends by itself
-            time.sleep(0.3)
+            col.wait_for(lambda: all(col.count(nm) >= expect for nm in names), 10.0)
             msgs = {nm: [m for _, m in col.msgs[nm]] for nm in names}
             col.close()
         finally:
@@ -56,9 +58,9 @@ def _replay(tmp_path, path, extra_args, names=("r1",)):
 def test_clean_replay_reproduces_log_exactly(tmp_path):
     path = _log(tmp_path, nan_rows=(40, 41), dup_rows=(77,))
     lg = read_pose_log(path)
-    msgs, st, b = _replay(tmp_path, path, ["--replay-speed", "4", "--metadata", "full"],
-                          names=("r1", "r2"))
     ok = np.isfinite(lg.x)
+    msgs, st, b = _replay(tmp_path, path, ["--replay-speed", "4", "--metadata", "full"],
+                          names=("r1", "r2"), expect=int(ok.sum()))
     for nm in ("r1", "r2"):
         m = msgs[nm]
         assert len(m) == ok.sum()
@@ -80,7 +82,7 @@ def test_replay_receive_only_paces_at_recorded_speed(tmp_path):
         s = client_session(b.endpoint)
         col = Collector(s, ["r1"])
         b.wait(30)
-        time.sleep(0.2)
+        col.wait_for(lambda: col.count("r1") >= len(lg), 10.0)
         s.close()
     w = np.array([a for a, _ in col.msgs["r1"]])
     m = [x for _, x in col.msgs["r1"]]

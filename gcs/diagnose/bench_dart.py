@@ -90,13 +90,6 @@ def load_authors(path: str | Path = AUTHORS) -> dict:
     return load_yaml(path)
 
 
-def marker_forward_of_cog(geom: dict) -> float:
-    """The Vicon point's distance ahead of the CoG (m): its distance ahead of the rear axle less
-    the CoG's, wheelbase * front-axle load / total load."""
-    m = geom["mass_front_kg"] + geom["mass_rear_kg"]
-    return geom["marker_ahead_of_rear_axle_m"] - geom["wheelbase_m"] * geom["mass_front_kg"] / m
-
-
 def our_values(pair: dict, key: str = "selected") -> dict[str, float]:
     """`EFFECT.PARAM` -> value of the selected effects (`key="candidates"`: of every catalogue
     candidate, each fitted alone) of one pair, plus `nominal.PARAM` of the nominal fit and the

@@ -7,11 +7,6 @@
 # where nothing the diagnosis fits from pose and commands corresponds; `measured: NAME` where
 # the value is measured outside the diagnosis (bench_dart.MEASURED_TEXT says how); `effect` the
 # documented effect the value belongs to (an entry without one is an effect of its own).
-geometry:                       # the authors' values, for the marker position relative to the CoG
-  wheelbase_m: 0.1735
-  mass_front_kg: 0.847
-  mass_rear_kg: 0.733
-  marker_ahead_of_rear_axle_m: 0.115
 values:
   - name: throttle dead band
     value: 0.164
