@@ -65,8 +65,8 @@ NP = 19
 # packed effect columns (the integrator's; `delay_s`, `marker_offset` and `pose_time_offset`
 # are the callers'; `lag_s` is the grid's)
 (E_RATE, E_DMAX, E_OFF, E_DB, E_SAG, E_FMAX, E_LEFT, E_RIGHT, E_TRIM, E_MUF, E_MUR, E_C, E_E,
- E_LAG, E_VFREE, E_ROLL, E_MOTOR, E_SDRAG, E_VISC, E_BIAS) = range(20)
-NE = 20
+ E_LAG, E_VFREE, E_ROLL, E_MOTOR, E_SDRAG, E_VISC, E_BIAS, E_CR) = range(21)
+NE = 21
 G_MPS2 = 9.81
 RESIST_SIGN_MPS = 0.1  # `dynamics_ref.RESIST_SIGN_MPS`
 
@@ -165,7 +165,7 @@ def _deriv(psi, vx, vy, r, w, steer, cd, sd, p, e):
         if e[E_MUF] != 0:
             f_yf = _magic(alpha_f, e[E_MUF], wl * lr, ca_f, e[E_C], e[E_E])
         if e[E_MUR] != 0:
-            f_yr = _magic(alpha_r, e[E_MUR], wl * lf, ca_r, e[E_C], e[E_E])
+            f_yr = _magic(alpha_r, e[E_MUR], wl * lf, ca_r, e[E_CR] if e[E_CR] > 0 else e[E_C], e[E_E])
     fmax = e[E_FMAX]
     if fmax > 0:
         f_yf = fmax * math.tanh(f_yf / fmax)

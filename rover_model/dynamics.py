@@ -80,7 +80,8 @@ _PARAM_FIELDS = ("m", None, "l_f", "l_r", "C_alpha", "C_sigma", "mu", "K_delta",
 _EFFECT_FIELDS = ("rate_rad_s", "delta_max_rad", "offset_rad", "deadband_us", "rate_per_s",
                   "force_max_n", "delta_left_max_rad", "delta_right_max_rad", "trim_offset_rad",
                   "mu_front", "mu_rear", "shape_c", "curvature_e", "lag_s", "v_free_mps",
-                  "force_n", "gain_n_per_unit", "force_n_per_rad", "coeff_n_s_per_m", "rear_bias")
+                  "force_n", "gain_n_per_unit", "force_n_per_rad", "coeff_n_s_per_m", "rear_bias",
+                  "shape_c_rear")
 _PACKED: dict = {}
 _LAST: tuple = (None, None, None)  # the last pair packed: the SITL's every call
 _LAST_ROW: list = [None, None, None, None]  # the scalar path's: params, effects, row, e

@@ -222,7 +222,8 @@ def _magic(alpha, mu, load_n, c_alpha, shape_c, curv_e, xp):
 
 def _pacejka(alpha_f, alpha_r, f_yf, f_yr, params: VehicleParams, effects: Effects, xp):
     """`tire_pacejka`: the lateral force of each axle whose peak coefficient is set follows the
-    magic formula on that axle's static load; an axle with mu 0 keeps the linear force."""
+    magic formula on that axle's static load (the rear with its own shape factor where
+    `shape_c_rear` is set); an axle with mu 0 keeps the linear force."""
     w = params.m * G_MPS2 / (params.l_f + params.l_r)
     c, e = effects.shape_c, effects.curvature_e
     mf, mr = effects.mu_front, effects.mu_rear
@@ -230,7 +231,7 @@ def _pacejka(alpha_f, alpha_r, f_yf, f_yr, params: VehicleParams, effects: Effec
     if mf != 0:
         f_yf = _magic(alpha_f, mf, w * params.l_r, ca_f, c, e, xp)
     if mr != 0:
-        f_yr = _magic(alpha_r, mr, w * params.l_f, ca_r, c, e, xp)
+        f_yr = _magic(alpha_r, mr, w * params.l_f, ca_r, effects.shape_c_rear or c, e, xp)
     return f_yf, f_yr
 
 

@@ -23,7 +23,7 @@ EFFECT_PARAMS: dict[str, tuple[str, ...]] = {
     "tire_saturation": ("force_max_n",),
     "marker_offset": ("forward_m", "left_m"),
     "steering_asymmetric": ("delta_left_max_rad", "delta_right_max_rad", "trim_offset_rad"),
-    "tire_pacejka": ("mu_front", "mu_rear", "shape_c", "curvature_e"),
+    "tire_pacejka": ("mu_front", "mu_rear", "shape_c", "curvature_e", "shape_c_rear"),
     "drivetrain": ("lag_s", "v_free_mps"),
     "pose_time_offset": ("pose_lag_s",),
     "rolling_friction": ("force_n",),
@@ -48,9 +48,10 @@ class Effects:
     delta_left_max_rad, delta_right_max_rad, trim_offset_rad: the linear steering target plus
     the trim offset saturates as L*tanh(d/L) with L the left (d > 0) or right (d < 0) limit
     (rad; a limit of 0 leaves that side linear).
-    mu_front, mu_rear, shape_c, curvature_e: Pacejka magic-formula lateral force on each axle
-    whose peak friction coefficient is set (-), with shape factor C and curvature factor E
-    (-); the slope at zero slip stays C_alpha.
+    mu_front, mu_rear, shape_c, curvature_e, shape_c_rear: Pacejka magic-formula lateral force
+    on each axle whose peak friction coefficient is set (-), with shape factor C (`shape_c`;
+    the rear axle's `shape_c_rear` where set, 0 = the same) and curvature factor E (-); the
+    slope at zero slip stays C_alpha.
     lag_s: first-order lag of the throttle command (s). v_free_mps: the driving force falls
     linearly to 0 at this ground speed (m/s).
     pose_lag_s: the pose stamped t is the vehicle's at t - pose_lag_s (s; < 0: stamped early).
@@ -82,6 +83,7 @@ class Effects:
     mu_rear: float = field_range(0.0, 5.0, default=0.0)
     shape_c: float = field_range(0.0, 2.0, default=0.0)
     curvature_e: float = field_range(-2.0, 1.0, default=0.0)
+    shape_c_rear: float = field_range(0.0, 2.0, default=0.0)
     lag_s: float = field_range(0.0, 2.0, default=0.0)
     v_free_mps: float = field_range(0.0, 100.0, default=0.0)
     pose_lag_s: float = field_range(-1.0, 1.0, default=0.0)
@@ -93,13 +95,13 @@ class Effects:
 
     def __post_init__(self) -> None:
         # the magic formula needs its shape factor; shape factors alone would be silently off
-        mu = (self.mu_front, self.mu_rear, self.shape_c, self.curvature_e)
+        mu = (self.mu_front, self.mu_rear, self.shape_c, self.curvature_e, self.shape_c_rear)
         if all(isinstance(v, (int, float)) for v in mu):
             on = self.mu_front != 0 or self.mu_rear != 0
             if on and not self.shape_c > 0:
                 raise ConfigError("key 'shape_c': must be > 0 when mu_front or mu_rear is set "
                                   "(tire_pacejka)")
-            if not on and (self.shape_c != 0 or self.curvature_e != 0):
+            if not on and (self.shape_c != 0 or self.curvature_e != 0 or self.shape_c_rear != 0):
                 raise ConfigError("key 'shape_c': tire_pacejka needs mu_front or mu_rear "
                                   "(the shape factors alone leave the tyres linear)")
 

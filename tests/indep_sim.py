@@ -82,7 +82,7 @@ EFFECT_PARAMS = {
     "tire_saturation": ("force_max_n",),
     "marker_offset": ("forward_m", "left_m"),
     "steering_asymmetric": ("delta_left_max_rad", "delta_right_max_rad", "trim_offset_rad"),
-    "tire_pacejka": ("mu_front", "mu_rear", "shape_c", "curvature_e"),
+    "tire_pacejka": ("mu_front", "mu_rear", "shape_c", "curvature_e", "shape_c_rear"),
     "drivetrain": ("lag_s", "v_free_mps"),
     "pose_time_offset": ("pose_lag_s",),
     "rolling_friction": ("force_n",),
@@ -151,6 +151,7 @@ def _make_deriv(p: dict, effects: dict | None):
     mu_r = effect_value(effects, "tire_pacejka", "mu_rear")
     mf_c = effect_value(effects, "tire_pacejka", "shape_c")
     mf_e = effect_value(effects, "tire_pacejka", "curvature_e")
+    mf_c_rear = effect_value(effects, "tire_pacejka", "shape_c_rear") or mf_c
     lag = effect_value(effects, "drivetrain", "lag_s")
     v_free = effect_value(effects, "drivetrain", "v_free_mps")
     f_roll = effect_value(effects, "rolling_friction", "force_n")
@@ -165,10 +166,10 @@ def _make_deriv(p: dict, effects: dict | None):
     sin, cos, atan2, tanh, tan = math.sin, math.cos, math.atan2, math.tanh, math.tan
     dv = V_HI - V_LO
 
-    def magic(alpha, peak, ca):
-        b = ca / (mf_c * peak)
+    def magic(alpha, peak, ca, c):
+        b = ca / (c * peak)
         x = b * alpha
-        return peak * sin(mf_c * math.atan(x - mf_e * (x - math.atan(x))))
+        return peak * sin(c * math.atan(x - mf_e * (x - math.atan(x))))
 
     def deriv(t, X, Y, psi, vx, vy, wz, om, st, thf, spwm, tpwm):
         # actuators (eq. 3.5 + effects)
@@ -220,8 +221,8 @@ def _make_deriv(p: dict, effects: dict | None):
         if w > 0.0:
             af = st - atan2(vy + lf * wz, vx)
             ar = -atan2(vy - lr * wz, vx)
-            Fyf = magic(af, peak_f, ca_f) if mu_f > 0.0 else ca_f * af
-            Fyr = magic(ar, peak_r, ca_r) if mu_r > 0.0 else ca_r * ar
+            Fyf = magic(af, peak_f, ca_f, mf_c) if mu_f > 0.0 else ca_f * af
+            Fyr = magic(ar, peak_r, ca_r, mf_c_rear) if mu_r > 0.0 else ca_r * ar
             if fmax > 0.0:
                 Fyf = fmax * tanh(Fyf / fmax)
                 Fyr = fmax * tanh(Fyr / fmax)

@@ -291,6 +291,35 @@ def test_tire_pacejka_slope_and_peak(vehicle):
     assert abs(f_yf) < 0.9 * abs(f_yr)  # the front saturates at this slip
 
 
+def test_tire_pacejka_rear_shape_factor(vehicle):
+    """`shape_c_rear` gives the rear axle its own shape factor: its force is the magic formula
+    with that factor (slope C_alpha at zero slip, peak mu_rear * load); the front keeps
+    `shape_c`; set equal to `shape_c` it changes nothing."""
+    mu, c, c_r = 0.02, 1.4, 0.9
+    load_r = vehicle.m * 9.81 * vehicle.l_f / vehicle.wheelbase
+    psi, vx, w = 0.0, 0.4, 7.0
+
+    def axle_forces(eff, vy):
+        d = D._derivatives(psi, vx, vy, 0.0, w, 0.0, vehicle, eff, np)
+        f_yr = (vehicle.l_f * vehicle.m * d[4] - vehicle.inertia * d[5]) / vehicle.wheelbase
+        return vehicle.m * d[4] - f_yr, f_yr
+
+    base = Effects(mu_front=mu, mu_rear=mu, shape_c=c)
+    own = base.replace(shape_c_rear=c_r)
+    for vy in (1e-5, 0.02, 0.1, 0.4):
+        alpha_r = -math.atan(vy / vx)
+        b = vehicle.C_alpha / (c_r * mu * load_r)
+        want = mu * load_r * math.sin(c_r * math.atan(b * alpha_r))
+        f_yf0, f_yr0 = axle_forces(base, vy)
+        f_yf1, f_yr1 = axle_forces(own, vy)
+        assert f_yr1 == pytest.approx(want, rel=1e-9)
+        assert f_yf1 == pytest.approx(f_yf0, rel=1e-12)   # the front is the front's
+        if vy > 0.05:
+            assert abs(f_yr1 - f_yr0) > 1e-3 * abs(f_yr0)  # the factor acts where the tyre bends
+    same = base.replace(shape_c_rear=c)
+    assert axle_forces(same, 0.1) == pytest.approx(axle_forces(base, 0.1), rel=1e-12)
+
+
 def test_drivetrain_lag_and_free_speed(vehicle):
     lag = 0.3
     t = np.arange(0, 4.0, 0.005)
@@ -446,6 +475,8 @@ def test_new_effects_validate_their_ranges(tmp_path):
                       ("tire_pacejka: {mu_front: -0.1, shape_c: 1.3}", "mu_front"),
                       ("tire_pacejka: {mu_front: 0.5}", "shape_c"),
                       ("tire_pacejka: {shape_c: 1.3}", "shape_c"),
+                      ("tire_pacejka: {shape_c_rear: 1.1}", "shape_c"),
+                      ("tire_pacejka: {mu_rear: 0.5, shape_c: 1.3, shape_c_rear: 2.5}", "shape_c_rear"),
                       ("tire_pacejka: {mu_rear: 0.5, shape_c: 1.3, curvature_e: 1.5}",
                        "curvature_e"),
                       ("drivetrain: {lag_s: -0.1}", "lag_s"),
@@ -509,7 +540,7 @@ def test_real_car_effects_dump_and_load_back(tmp_path):
     from rover_model.effects import dump_effects, load_effects
 
     eff = Effects(delta_left_max_rad=0.3, delta_right_max_rad=0.45, trim_offset_rad=-0.0123,
-                  mu_front=0.6, mu_rear=0.7, shape_c=1.4, curvature_e=-0.3, lag_s=0.084,
+                  mu_front=0.6, mu_rear=0.7, shape_c=1.4, curvature_e=-0.3, shape_c_rear=1.1, lag_s=0.084,
                   v_free_mps=3.0, pose_lag_s=-0.05)
     f = tmp_path / "e.yaml"
     f.write_text(dump_effects(eff, "real car"))

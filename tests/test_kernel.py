@@ -18,7 +18,7 @@ TOL = 1e-9
 ALL = Effects(rate_rad_s=0.8, delta_max_rad=0.3, offset_rad=0.02, deadband_us=20.0,
               rate_per_s=0.01, force_max_n=0.5, delta_left_max_rad=0.25,
               delta_right_max_rad=0.35, trim_offset_rad=-0.015, mu_front=0.03, mu_rear=0.04,
-              shape_c=1.5, curvature_e=-0.4, lag_s=0.09, v_free_mps=0.8, force_n=0.5,
+              shape_c=1.5, curvature_e=-0.4, shape_c_rear=1.2, lag_s=0.09, v_free_mps=0.8, force_n=0.5,
               force_n_per_rad=2.0, coeff_n_s_per_m=1.0, rear_bias=0.25)
 MOTOR = ALL.replace(gain_n_per_unit=1.5)  # the motor force in place of the slip force
 

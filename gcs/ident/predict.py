@@ -50,14 +50,14 @@ _MAPPED = ("delay_s", "rate_rad_s", "force_max_n", "delta_max_rad", "offset_rad"
            "rate_per_s", "forward_m", "left_m", "delta_left_max_rad", "delta_right_max_rad",
            "trim_offset_rad", "mu_front", "mu_rear", "shape_c", "curvature_e", "lag_s",
            "v_free_mps", "pose_lag_s", "force_n", "gain_n_per_unit", "force_n_per_rad",
-           "coeff_n_s_per_m", "rear_bias")
+           "coeff_n_s_per_m", "rear_bias", "shape_c_rear")
 
 
 @dataclass(frozen=True)
 class EffectSet:
     """Effect parameters of one predictor call (contracts section 3 names and units).
 
-    delay_s, rate_rad_s, force_max_n, mu_front, mu_rear, shape_c, curvature_e, v_free_mps,
+    delay_s, rate_rad_s, force_max_n, mu_front, mu_rear, shape_c, curvature_e, shape_c_rear, v_free_mps,
     pose_lag_s, force_n, gain_n_per_unit, force_n_per_rad, coeff_n_s_per_m, rear_bias: scalars
     (0 = off); delta_max_rad, offset_rad, deadband_us, rate_per_s, forward_m, left_m,
     delta_left_max_rad, delta_right_max_rad, trim_offset_rad, lag_s: scalars or (B, 1) arrays
@@ -79,6 +79,7 @@ class EffectSet:
     mu_rear: float = 0.0
     shape_c: float = 0.0
     curvature_e: float = 0.0
+    shape_c_rear: float = 0.0
     lag_s: object = 0.0
     v_free_mps: float = 0.0
     pose_lag_s: float = 0.0
@@ -111,7 +112,8 @@ class EffectSet:
         return Effects(delay_s=delay_s, rate_rad_s=float(self.rate_rad_s),
                        force_max_n=float(self.force_max_n), mu_front=float(self.mu_front),
                        mu_rear=float(self.mu_rear), shape_c=float(self.shape_c),
-                       curvature_e=float(self.curvature_e), v_free_mps=float(self.v_free_mps),
+                       curvature_e=float(self.curvature_e), shape_c_rear=float(self.shape_c_rear),
+                       v_free_mps=float(self.v_free_mps),
                        force_n=float(self.force_n),
                        gain_n_per_unit=float(self.gain_n_per_unit),
                        force_n_per_rad=float(self.force_n_per_rad),
