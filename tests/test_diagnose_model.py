@@ -62,6 +62,9 @@ def _values(effects):
     for k in ("trim_offset_rad", "lag_s", "pose_lag_s", "force_n"):
         if getattr(effects, k):
             v[k] = getattr(effects, k)
+    if effects.mu_front or effects.mu_rear:   # a held magic formula's own shape factors
+        for k, ki in model.HELD_INTERNAL["tire_pacejka"].items():
+            v[ki] = getattr(effects, k)
     return {k: np.array([x]) for k, x in v.items()}
 
 
@@ -71,6 +74,7 @@ def _values(effects):
     {"forward_m": 0.1, "left_m": -0.03}, {"delay_s": 0.07, "rate_rad_s": 1.5},
     {"delta_left_max_rad": 0.15, "delta_right_max_rad": 0.25, "trim_offset_rad": -0.02},
     {"mu_front": 0.015, "mu_rear": 0.008, "shape_c": model.PACEJKA_SHAPE_C},
+    {"mu_front": 0.015, "mu_rear": 0.008, "shape_c": 0.85, "curvature_e": -0.3, "shape_c_rear": 1.2},
     {"lag_s": 0.15}, {"v_free_mps": 0.5}, {"lag_s": 0.1, "delay_s": 0.1},
     {"pose_lag_s": -0.1}, {"force_n": 3.0},
 ])

@@ -142,6 +142,11 @@ def test_fixed_effects_convert_between_contract_and_internal_names():
     assert fx == {"delay_s": 0.1, "inv_rate": 0.5, "forward_m": 0.02, "left_m": -0.01}
     assert core.fixed_contract(fx) == {"latency": {"delay_s": 0.1}, "steering_rate_limit": {"rate_rad_s": 2.0},
                                        "marker_offset": {"forward_m": 0.02, "left_m": -0.01}}
+    # a held magic formula keeps its own shape factors (the diagnosis fits its peaks with its own)
+    tyre = {"mu_front": 0.8, "mu_rear": 0.9, "shape_c": 0.84, "curvature_e": -0.2, "shape_c_rear": 0.96}
+    fx = core.fixed_internal({"tire_pacejka": tyre})
+    assert fx["inv_mu_front"] == pytest.approx(1 / 0.8) and fx["pacejka_shape_c_rear"] == 0.96
+    assert core.fixed_contract(fx)["tire_pacejka"] == pytest.approx(tyre)
 
 
 def test_the_gap_by_regime_plot_is_drawn(tmp_path):

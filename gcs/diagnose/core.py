@@ -68,7 +68,7 @@ from rover_model.vehicle import SYSID_PARAMS, VehicleParams
 
 from . import fit as F
 from .data import GridLog
-from .model import DEFAULT_CANDIDATES, EFFECT_INTERNAL, STRUCTURAL, predict_windows, to_contract
+from .model import DEFAULT_CANDIDATES, EFFECT_INTERNAL, HELD_INTERNAL, STRUCTURAL, predict_windows, to_contract
 
 BLOCK_S = 20.0
 N_BOOT = 2000
@@ -202,18 +202,22 @@ class Options:
 
 def fixed_internal(effects: dict[str, dict[str, float]]) -> dict[str, float]:
     """{effect: {contract parameter: value}} -> internal values (`EFFECT_INTERNAL`; the
-    parameters correspond in order, an `inv_` one is the reciprocal, 0 = off = infinity)."""
+    parameters correspond in order, an `inv_` one is the reciprocal, 0 = off = infinity), and
+    the held-only parameters (`HELD_INTERNAL`) by name."""
     out = {}
     for eff, params in effects.items():
         for p_int, p_con in zip(EFFECT_INTERNAL[eff], _CONTRACT[eff]):
             v = float(params.get(p_con, 0.0))
             out[p_int] = (1.0 / v if v > 0 else 0.0) if p_int.startswith("inv_") else v
+        for p_con, p_int in HELD_INTERNAL.get(eff, {}).items():
+            out[p_int] = float(params.get(p_con, 0.0))
     return out
 
 
 def fixed_contract(fixed: dict[str, float]) -> dict[str, dict[str, float]]:
     """Internal values of whole effects -> {effect: contract parameters}."""
-    return {eff: to_contract(eff, {k: fixed[k] for k in names})
+    return {eff: to_contract(eff, {k: fixed[k] for k in names + tuple(HELD_INTERNAL.get(eff, {}).values())
+                                   if k in fixed})
             for eff, names in EFFECT_INTERNAL.items() if all(k in fixed for k in names)}
 
 
@@ -989,7 +993,8 @@ def _fit_with(base, ident_wins, start_values, effect_names: tuple[str, ...], nfe
     return F.fit(base, specs, ident_wins, start_values, fixed=held or None, max_nfev=nfev)
 
 
-_INTERNAL_NAMES = frozenset(k for names in EFFECT_INTERNAL.values() for k in names)
+_INTERNAL_NAMES = frozenset(k for names in EFFECT_INTERNAL.values() for k in names) | \
+    frozenset(k for names in HELD_INTERNAL.values() for k in names.values())
 
 
 def _burn_windows(base, values: dict, fw: F.Windows, nb: int) -> list[F.Windows]:

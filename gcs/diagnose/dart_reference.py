@@ -294,8 +294,8 @@ def catalogue_effects(p: ReferenceParams) -> dict[str, dict[str, float]]:
 
     Their map `L tanh(a (s + c))` is ours `L tanh(d / L)` with `d = K_delta s` and `K_delta = L a`
     (the two sides' `L a` differ by a few per cent; one K_delta takes their mean), so their
-    command offset c is the trim offset `c L a`; one shape factor serves both axles (the mean of
-    theirs) and the axles' slopes set `rear_bias`; the motor's fall-off speed is `a_m / b_m`;
+    command offset c is the trim offset `c L a`; each axle keeps its shape factor (`shape_c`,
+    `shape_c_rear`) and the axles' slopes set `rear_bias`; the motor's fall-off speed is `a_m / b_m`;
     the steering drag is their `b_stfr (e_stfr + d_stfr (vx - 0.5))` at `STEERING_DRAG_AT_MPS`.
     Not carried over: the yaw offset (no catalogue entry), the negative quadratic friction (our
     nominal drag), the steering drag's speed dependence and straight-ahead part, and the
@@ -306,7 +306,7 @@ def catalogue_effects(p: ReferenceParams) -> dict[str, dict[str, float]]:
                                 "delta_right_max_rad": p.steer_limit_right_rad,
                                 "trim_offset_rad": p.steer_offset * p.steer_map_slope_rad},
         "tire_pacejka": {"mu_front": p.front_peak, "mu_rear": p.rear_peak,
-                         "shape_c": 0.5 * (p.front_shape + p.rear_shape), "curvature_e": 0.0},
+                         "shape_c": p.front_shape, "curvature_e": 0.0, "shape_c_rear": p.rear_shape},
         "tire_balance": {"rear_bias": (kr - kf) / (kr + kf)},
         "drivetrain": {"lag_s": p.throttle_lag_s, "v_free_mps": p.motor_gain_n / p.motor_falloff_n_s_per_m},
         "motor_force": {"gain_n_per_unit": p.motor_gain_n},

@@ -353,4 +353,5 @@ def cost_of(base: VehicleParams, values_list: list[dict[str, float]], wins: list
 _EFFECT_NAMES = {"delay_s", "inv_rate", "inv_dmax", "offset_rad", "deadband", "sag_per_s",
                  "inv_fmax", "forward_m", "left_m", "inv_left", "inv_right", "trim_offset_rad",
                  "inv_mu_front", "inv_mu_rear", "lag_s", "inv_vfree", "pose_lag_s", "force_n",
-                 "gain_n_per_unit", "steer_drag", "viscous", "rear_bias"}
+                 "gain_n_per_unit", "steer_drag", "viscous", "rear_bias", "pacejka_shape_c",
+                 "pacejka_curvature_e", "pacejka_shape_c_rear"}

@@ -47,25 +47,44 @@ EFFECT_INTERNAL: dict[str, tuple[str, ...]] = {
     "tire_balance": ("rear_bias",),
 }
 """Effect -> its internal parameters (inverses where the contract's 'off' value is 0 = infinity)."""
+HELD_INTERNAL: dict[str, dict[str, str]] = {
+    "tire_pacejka": {"shape_c": "pacejka_shape_c", "curvature_e": "pacejka_curvature_e",
+                     "shape_c_rear": "pacejka_shape_c_rear"},
+}
+"""Effect -> {contract parameter: internal name} of the parameters the diagnosis never fits but
+carries where an effect is held (`Options.fixed`, `diagnose --with-effects`): a held magic
+formula keeps its own shape factors (absent: `PACEJKA_SHAPE_C`, curvature 0)."""
 STRUCTURAL = ("delay_s", "inv_rate", "inv_fmax", "inv_mu_front", "inv_mu_rear", "inv_vfree",
-              "pose_lag_s", "force_n", "gain_n_per_unit", "steer_drag", "viscous", "rear_bias")
+              "pose_lag_s", "force_n", "gain_n_per_unit", "steer_drag", "viscous", "rear_bias") + \
+    tuple(n for names in HELD_INTERNAL.values() for n in names.values())
 PACEJKA_SHAPE_C = 1.5
 """The magic formula's shape factor the diagnosis fits the peak coefficients with (curvature
 0): one log rarely tells the shape from the peak, and a fixed shape keeps the fit to two
 parameters."""
 
 
+def pacejka_shapes(vals: Mapping[str, float], on: bool) -> dict[str, float]:
+    """The contract's `shape_c`, `curvature_e`, `shape_c_rear` of a magic formula that is `on`
+    (all 0 when off): the held ones of `vals` (`HELD_INTERNAL` names), else the diagnosis's."""
+    if not on:
+        return {"shape_c": 0.0, "curvature_e": 0.0, "shape_c_rear": 0.0}
+    held = HELD_INTERNAL["tire_pacejka"]
+    return {"shape_c": float(vals.get(held["shape_c"], 0.0)) or PACEJKA_SHAPE_C,
+            "curvature_e": float(vals.get(held["curvature_e"], 0.0)),
+            "shape_c_rear": float(vals.get(held["shape_c_rear"], 0.0))}
+
+
 def to_contract(effect: str, vals: Mapping[str, float]) -> dict[str, float]:
     """Internal effect parameters -> the contract's (`EFFECT_PARAMS`) names and units: each
     internal name stands for the contract name at its place, an `inv_` one for its inverse
-    (0 stays 0: off); the Pacejka shape factors are the diagnosis's fixed ones."""
+    (0 stays 0: off); the Pacejka shape factors are the held ones of `vals` where given
+    (`HELD_INTERNAL`), else the diagnosis's fixed ones."""
     out = {}
     for p_int, p_con in zip(EFFECT_INTERNAL[effect], EFFECT_PARAMS[effect]):
         v = float(vals[p_int])
         out[p_con] = (1.0 / v if v > 1e-9 else 0.0) if p_int.startswith("inv_") else v
     if effect == "tire_pacejka":
-        out["shape_c"] = PACEJKA_SHAPE_C if (out["mu_front"] or out["mu_rear"]) else 0.0
-        out["curvature_e"] = 0.0
+        out.update(pacejka_shapes(vals, bool(out["mu_front"] or out["mu_rear"])))
     return out
 
 
@@ -111,7 +130,7 @@ def _effect_set(v: Mapping[str, np.ndarray], s_: Mapping[str, float], b: int) ->
     return EffectSet(
         delay_s=s_["delay_s"], pose_lag_s=s_["pose_lag_s"],
         rate_rad_s=float(_inv(s_["inv_rate"])), force_max_n=float(_inv(s_["inv_fmax"])),
-        mu_front=mf, mu_rear=mr, shape_c=PACEJKA_SHAPE_C if (mf or mr) else 0.0,
+        mu_front=mf, mu_rear=mr, **pacejka_shapes(s_, bool(mf or mr)),
         v_free_mps=float(_inv(s_["inv_vfree"])),
         force_n=s_["force_n"], gain_n_per_unit=s_["gain_n_per_unit"],
         force_n_per_rad=s_["steer_drag"], coeff_n_s_per_m=s_["viscous"], rear_bias=s_["rear_bias"],
