@@ -150,6 +150,16 @@ def test_catalogue_entries_reproduce_the_authors_steering_map_tyre_slopes_and_mo
     # the axles' zero-slip slopes from one C_alpha and rear_bias
     kf, kr = R.axle_stiffness_n_per_rad(p)
     assert axle_stiffness(0.5 * (kf + kr), cat["tire_balance"]["rear_bias"]) == pytest.approx((kf, kr))
+    # each axle's whole magic-formula curve, its own shape factor too, through our tyre function
+    from rover_model.dynamics_ref import _pacejka
+
+    cat_veh = R.catalogue_vehicle(load_vehicle("dart_jetracer"), p)
+    alpha = np.linspace(-0.6, 0.6, 121)
+    f_yf, f_yr = _pacejka(alpha, alpha, None, None, cat_veh, eff, np)
+    want_f = -R._axle_force(alpha, p.mass_front_kg, p.front_peak, p.front_shape, p.front_stiffness_per_rad, False)
+    want_r = -R._axle_force(alpha, p.mass_rear_kg, p.rear_peak, p.rear_shape, p.rear_stiffness_per_rad, False)
+    np.testing.assert_allclose(f_yf, want_f, rtol=1e-3, atol=1e-3)
+    np.testing.assert_allclose(f_yr, want_r, rtol=1e-3, atol=1e-3)
     # the motor force (their a_m - b_m vx) vanishes at the fall-off speed; the dead band is theirs
     v_free = cat["drivetrain"]["v_free_mps"]
     assert p.motor_gain_n - p.motor_falloff_n_s_per_m * v_free == pytest.approx(0.0, abs=1e-9)
