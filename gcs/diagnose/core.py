@@ -989,12 +989,8 @@ def _fit_with(base, ident_wins, start_values, effect_names: tuple[str, ...], nfe
     internal = [p for e in effect_names for p in EFFECT_INTERNAL[e]]
     specs = F.nominal_specs(base, SYSID_PARAMS) + effect_specs_for(base, internal, ident_wins)
     held = {k: float(v) for k, v in start_values.items()
-            if k in _INTERNAL_NAMES and k not in internal}
+            if k in F.EFFECT_NAMES and k not in internal}
     return F.fit(base, specs, ident_wins, start_values, fixed=held or None, max_nfev=nfev)
-
-
-_INTERNAL_NAMES = frozenset(k for names in EFFECT_INTERNAL.values() for k in names) | \
-    frozenset(k for names in HELD_INTERNAL.values() for k in names.values())
 
 
 def _burn_windows(base, values: dict, fw: F.Windows, nb: int) -> list[F.Windows]:

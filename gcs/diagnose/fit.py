@@ -26,7 +26,7 @@ from rover_model.dynamics_ref import G_MPS2
 from rover_model.vehicle import VehicleParams
 
 from .data import GridLog
-from .model import predict_windows
+from .model import EFFECT_INTERNAL, HELD_INTERNAL, predict_windows
 
 YAW_WEIGHT_M = 0.3
 RESID_SCALE_M = 0.005
@@ -335,7 +335,7 @@ def fit(base: VehicleParams, specs: list[ParamSpec], wins: list[Windows], start:
 def cost_of(base: VehicleParams, values_list: list[dict[str, float]], wins: list[Windows]) -> np.ndarray:
     """Fit cost (0.5 * sum of squared scaled residuals, no prior) of several parameter sets."""
     names = sorted({k for v in values_list for k in v})
-    vals = {k: np.array([v.get(k, 0.0) if k in _EFFECT_NAMES else v.get(k, getattr(base, k))
+    vals = {k: np.array([v.get(k, 0.0) if k in EFFECT_NAMES else v.get(k, getattr(base, k))
                          for v in values_list]) for k in names}
     tot = np.zeros(len(values_list))
     for w in wins:
@@ -350,8 +350,6 @@ def cost_of(base: VehicleParams, values_list: list[dict[str, float]], wins: list
     return tot
 
 
-_EFFECT_NAMES = {"delay_s", "inv_rate", "inv_dmax", "offset_rad", "deadband", "sag_per_s",
-                 "inv_fmax", "forward_m", "left_m", "inv_left", "inv_right", "trim_offset_rad",
-                 "inv_mu_front", "inv_mu_rear", "lag_s", "inv_vfree", "pose_lag_s", "force_n",
-                 "gain_n_per_unit", "steer_drag", "viscous", "rear_bias", "pacejka_shape_c",
-                 "pacejka_curvature_e", "pacejka_shape_c_rear"}
+EFFECT_NAMES = frozenset(k for names in EFFECT_INTERNAL.values() for k in names) | \
+    frozenset(k for names in HELD_INTERNAL.values() for k in names.values())
+"""Every internal effect name (absent: off), as against a nominal parameter (absent: the profile's)."""

@@ -57,8 +57,8 @@ _MAPPED = ("delay_s", "rate_rad_s", "force_max_n", "delta_max_rad", "offset_rad"
 class EffectSet:
     """Effect parameters of one predictor call (contracts section 3 names and units).
 
-    delay_s, rate_rad_s, force_max_n, mu_front, mu_rear, shape_c, curvature_e, shape_c_rear, v_free_mps,
-    pose_lag_s, force_n, gain_n_per_unit, force_n_per_rad, coeff_n_s_per_m, rear_bias: scalars
+    delay_s, rate_rad_s, force_max_n, mu_front, mu_rear, shape_c, curvature_e, shape_c_rear,
+    v_free_mps, pose_lag_s, force_n, gain_n_per_unit, force_n_per_rad, coeff_n_s_per_m, rear_bias: scalars
     (0 = off); delta_max_rad, offset_rad, deadband_us, rate_per_s, forward_m, left_m,
     delta_left_max_rad, delta_right_max_rad, trim_offset_rad, lag_s: scalars or (B, 1) arrays
     (0 = off)."""
