@@ -52,7 +52,7 @@ class _Warm:
 
     def route(self, timeout_s: float = 15.0) -> None:
         """Truth for WARM until its pose comes back: the bridge then routes the test rovers' poses
-        to this session as well (the subscription matches their keys too)."""
+        to the test's Zenoh session too (the subscription matches their keys as well)."""
         deadline = time.monotonic() + timeout_s
         while self.poses == 0:
             assert time.monotonic() < deadline, f"no warm-up pose after {self.frames} truth frames"
