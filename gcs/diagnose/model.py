@@ -89,6 +89,10 @@ def to_contract(effect: str, vals: Mapping[str, float]) -> dict[str, float]:
 
 
 assert set(EFFECT_INTERNAL) <= set(EFFECT_PARAMS)
+# every contract parameter the diagnosis does not fit is carried where its effect is held: one
+# left out would be silently replaced by its default in a held effect
+assert all(set(EFFECT_PARAMS[e][len(EFFECT_INTERNAL[e]):]) == set(HELD_INTERNAL.get(e, {}))
+           for e in EFFECT_INTERNAL), "a contract parameter the diagnosis neither fits nor holds"
 DIAGNOSED = tuple(EFFECT_INTERNAL)
 """The catalogue entries the diagnosis fits (every other entry of `EFFECT_PARAMS` it leaves
 to the nominal fit and the unexplained gap)."""
