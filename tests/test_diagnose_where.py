@@ -175,6 +175,51 @@ def test_coverage_counts_the_held_out_error_where_the_identification_data_never_
     assert edge["any"]["window_share"] == 0
 
 
+def _rest_and_speed(n_each: int):
+    """Identification windows at rest with the throttle off and at speed with a high throttle;
+    held-out windows that repeat both and add the car at rest with a middling throttle (each
+    value within the identification range, the combination never driven)."""
+    ident = {"speed": np.r_[np.zeros(n_each), np.linspace(2.0, 2.6, n_each)], "steer": np.zeros(2 * n_each),
+             "throttle": np.r_[np.zeros(n_each), np.linspace(0.4, 0.5, n_each)]}
+    held = {"speed": np.r_[np.zeros(n_each), np.linspace(2.0, 2.6, n_each), np.zeros(n_each)],
+            "steer": np.zeros(3 * n_each),
+            "throttle": np.r_[np.zeros(n_each), np.linspace(0.4, 0.5, n_each), np.linspace(0.18, 0.24, n_each)]}
+    return held, ident
+
+
+def test_coverage_finds_in_range_values_never_driven_together():
+    held, ident = _rest_and_speed(10)
+    sse = np.r_[np.full(20, 1e-4), np.full(10, 1.6e-3)]   # the car at rest, throttle 0.2: 8/9 of the error
+    cov = core.coverage(_score(sse), held, ident)
+    assert cov["any"]["window_share"] == 0   # each variable within the identification range
+    j = cov["joint"]
+    assert j["window_share"] == pytest.approx(1 / 3) and j["error_share"] == pytest.approx(16 / 18)
+    assert j["combined_only"]["error_share"] == pytest.approx(16 / 18)
+    assert j["rmse_xy_outside"] == pytest.approx(0.04) and j["rmse_xy_inside"] == pytest.approx(0.01)
+    op = j["operating_points"]
+    assert op["speed"] == {"lo": 0.0, "hi": 0.0}
+    assert 0.18 <= op["throttle"]["lo"] < op["throttle"]["hi"] <= 0.24
+    # windows near identification windows in every variable at once are covered
+    near = {k: v[:20] for k, v in held.items()}
+    assert core.coverage(_score(sse[:20]), near, ident)["joint"]["window_share"] == 0
+    # a variable both data sets hold nearly constant: a small difference is no new regime
+    steer = {**held, "steer": np.full(30, 0.01)}
+    assert core.coverage(_score(sse), steer, ident)["joint"]["window_share"] == pytest.approx(1 / 3)
+
+
+def test_a_gap_in_an_undriven_combination_is_said_so():
+    held, ident = _rest_and_speed(10)
+    r = _res(0.60, 0.60, 0.0001)
+    r["where"]["coverage"] = core.coverage(_score(np.r_[np.full(20, 1e-4), np.full(10, 1.6e-3)]), held, ident)
+    r["unexplained"] = core.unexplained(0.60, _score(np.full(30, 0.36)), 0.0001, r["where"])
+    assert r["unexplained"]["extrapolated"]
+    text = " ".join(core.sentences(r))
+    assert "89 % of the squared error lies in the 33 % of the held-out windows outside the identification data" in text
+    assert "never together in an identification window (mostly speed 0.00-0.00 m/s" in text
+    assert "beyond its range" not in text
+    assert "operating point (all at once) 33 % (89 %)" in where_table(r["where"], "nominal model")
+
+
 def test_an_extrapolated_gap_is_said_so():
     r = _res(0.60, 0.60, 0.0001)
     r["where"]["coverage"] = core.coverage(

@@ -487,7 +487,8 @@ def diagnose_pair(a, b: Optional[Path], jobs, effects: tuple[str, ...] | None = 
         res = core.diagnose(g, base, gv, opts, None, pmap)
     wall, cpu = time.perf_counter() - w0, _cpu() - c0
     nom = res["nominal"]["params"]
-    cov = res["where"]["coverage"]["any"]
+    cov = res["where"]["coverage"]
+    cov = cov.get("joint", cov["any"])
     unexpl = [s for s in res["sentences"] if s.startswith("Unexplained") or "nothing left" in s.lower()
               or s.startswith("No catalogue effect")]
     return {"ident": "+".join(short_name(x) for x in idents), "validate": short_name(b) if b is not None else "(own blocks)",
@@ -710,7 +711,7 @@ def run(args: argparse.Namespace) -> int:
           f"{'shrink':>8}{'wall':>7}{'cpu':>7}")
     for r in pairs:
         _print_row(r, r["ident"] + " -> " + r["validate"])
-        print(f"{'':<25}outside the identification log's speed/steering/throttle range: "
+        print(f"{'':<25}outside the identification log's speed/steering/throttle operating points: "
               f"{r['outside_ident_window_share'] * 100:.0f} % of the held-out windows, "
               f"{r['outside_ident_error_share'] * 100:.0f} % of the nominal model's squared error")
     for r in within:

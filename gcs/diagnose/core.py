@@ -698,6 +698,15 @@ COVERAGE_MARGIN = 0.1
 beyond the identification windows' range by more than this share of the variable's spread
 over both (so an edge value a little past the last identification window still counts as
 covered)."""
+COVERAGE_RADIUS = 0.15
+"""A held-out window lies outside the identification data's operating points when no
+identification window comes within this share of each variable's spread (over both) in all
+the variables at once: each variable in range, their combination never driven (a car at rest
+with a throttle the identification log only passed through at speed)."""
+COVERAGE_MIN_SPREAD = {"speed": 1.0, "steer": 0.2, "throttle": 0.2}
+"""The least spread (m/s; share of full scale) `COVERAGE_MARGIN` and `COVERAGE_RADIUS` are
+shares of: where both data sets hold a variable nearly constant, a small difference between
+them is no new regime."""
 EXTRAPOLATED_SHARE = 0.5
 """The sentences say the gap is mostly extrapolation when the windows outside the
 identification data carry more than this share of the squared error (more than half, as
@@ -727,12 +736,15 @@ def coverage(sc: Score, held: dict[str, np.ndarray], ident: dict[str, np.ndarray
     held, ident: `coverage_features` of the held-out and the identification windows. Per
     variable the identification range, widened by `COVERAGE_MARGIN` of the spread over both;
     per variable and for "any" of them: the share of the held-out windows outside it and
-    their share of the squared xy error (`sc.sse_xy`), and rmse_xy inside and outside. A
-    model fitted on the identification data extrapolates there: its error is no evidence of
-    a missing effect, and an effect fitted on the identification data is not checked there."""
+    their share of the squared xy error (`sc.sse_xy`), and rmse_xy inside and outside.
+    "joint" adds the windows whose variables are each in range but which no identification
+    window comes near in all of them at once (`COVERAGE_RADIUS`), with the ranges of the
+    outside windows that carry most of its error (`operating_points`). A model fitted on the
+    identification data extrapolates there: its error is no evidence of a missing effect, and
+    an effect fitted on the identification data is not checked there."""
     total = max(float(sc.sse_xy.sum()), 1e-30)
     any_out = np.zeros(sc.sse_xy.shape[0], bool)
-    rows = []
+    rows, scaled_h, scaled_i = [], [], []
 
     def stats(m):
         n_out, n_in = float(sc.count[m].sum()), float(sc.count[~m].sum())
@@ -746,14 +758,47 @@ def coverage(sc: Score, held: dict[str, np.ndarray], ident: dict[str, np.ndarray
         if i.size == 0:
             continue
         both = np.concatenate([i, h[np.isfinite(h)]])
-        margin = COVERAGE_MARGIN * float(np.ptp(both))
+        spread = max(float(np.ptp(both)), COVERAGE_MIN_SPREAD.get(name, 0.0)) or 1.0
+        margin = COVERAGE_MARGIN * spread
         lo, hi = float(i.min()), float(i.max())
         out = np.isfinite(h) & ((h < lo - margin) | (h > hi + margin))
         any_out |= out
         rows.append({"variable": name, "unit": "m/s" if name == "speed" else "of full scale",
                      "ident_lo": lo, "ident_hi": hi, "held_lo": float(np.nanmin(h)), "held_hi": float(np.nanmax(h)),
                      **stats(out)})
-    return {"by_variable": rows, "any": stats(any_out), "margin_share": COVERAGE_MARGIN}
+        scaled_h.append(h / spread)
+        scaled_i.append(ident[name] / spread)
+    if not rows:
+        return {"by_variable": rows, "any": stats(any_out), "margin_share": COVERAGE_MARGIN}
+    hh, ii = np.stack(scaled_h, axis=1), np.stack(scaled_i, axis=1)
+    ii = ii[np.isfinite(ii).all(axis=1)]
+    fin = np.isfinite(hh).all(axis=1)
+    near = np.full(hh.shape[0], np.inf)
+    if ii.size:
+        # the largest per-variable distance (in spreads) to the nearest identification window
+        near[fin] = np.abs(hh[fin, None, :] - ii[None, :, :]).max(axis=2).min(axis=1)
+    joint_out = any_out | (fin & (near > COVERAGE_RADIUS))
+    joint = {**stats(joint_out), "radius_share": COVERAGE_RADIUS,
+             "combined_only": {k: v for k, v in stats(joint_out & ~any_out).items() if k.endswith("_share")},
+             "operating_points": operating_points(sc.sse_xy, joint_out & ~any_out,
+                                                  {r["variable"]: held[r["variable"]] for r in rows})}
+    return {"by_variable": rows, "any": stats(any_out), "joint": joint, "margin_share": COVERAGE_MARGIN}
+
+
+OPERATING_POINT_SHARE = 0.8
+"""`operating_points` describes the outside windows that carry this share of their squared error."""
+
+
+def operating_points(sse: np.ndarray, out: np.ndarray, feats: dict[str, np.ndarray]) -> dict:
+    """Per variable the range {lo, hi} of the windows of `out` that carry `OPERATING_POINT_SHARE`
+    of their squared error (largest first): where a person looks for the uncovered regime."""
+    idx = np.flatnonzero(out)
+    if idx.size == 0:
+        return {}
+    idx = idx[np.argsort(-sse[idx])]
+    cum = np.cumsum(sse[idx])
+    keep = idx[:int(np.searchsorted(cum, OPERATING_POINT_SHARE * cum[-1])) + 1]
+    return {k: {"lo": float(np.nanmin(v[keep])), "hi": float(np.nanmax(v[keep]))} for k, v in feats.items()}
 
 
 def _channel_ranking(ch: dict) -> list[dict]:
@@ -1553,7 +1598,7 @@ def unexplained(gap0: float, final: "Score", floor: float, w: dict) -> dict:
     corr = [c for c in rc.get("state_correlation", []) if c["significant"]][:5]
     ch = (w.get("channel_ranking") or [{}])[0]
     cov = w.get("coverage") or {}
-    extrap = bool(cov and cov["any"]["error_share"] > EXTRAPOLATED_SHARE)
+    extrap = bool(cov and cov.get("joint", cov["any"])["error_share"] > EXTRAPOLATED_SHARE)
     return {"gap_xy": gap, "rmse_xy": final.rmse_xy, "kstep_floor_xy": floor, "share_of_gap_pct": share,
             "extrapolated": extrap, "coverage": cov,
             "nothing_left": nothing_left(gap, floor),
@@ -1761,14 +1806,7 @@ def _unexplained_sentences(u: dict, selected: list[str]) -> list[str]:
     out = [s + "."]
     cov = u.get("coverage") or {}
     if u.get("extrapolated"):
-        a = cov["any"]
-        outside = [r for r in cov["by_variable"] if r["window_share"] > 0]
-        rng_ = "; ".join(f"{r['variable']} {r['ident_lo']:.2f}-{r['ident_hi']:.2f} identified, "
-                         f"{r['held_lo']:.2f}-{r['held_hi']:.2f} held out ({r['unit']})" for r in outside)
-        out.append(f"{a['error_share'] * 100:.0f} % of the squared error lies in the {a['window_share'] * 100:.0f} % "
-                   f"of the held-out windows outside the identification data's range ({rng_}): there the model "
-                   f"extrapolates, so that part of the gap shows what the identification data leave undetermined, "
-                   f"not which effect is missing.")
+        out.append(_extrapolated_sentence(cov))
     if u["state_correlation"]:
         cs = u["state_correlation"][:3]
         t = ("Its residual correlates with candidate state features: "
@@ -1780,6 +1818,29 @@ def _unexplained_sentences(u: dict, selected: list[str]) -> list[str]:
         out.append(t + (" (structure the model lacks, or parameters the identification data do not determine "
                         "there)." if u.get("extrapolated") else " (structure the model lacks)."))
     return out
+
+
+def _extrapolated_sentence(cov: dict) -> str:
+    """Where the held-out windows outside the identification data lie: beyond its range on a
+    variable, or in a combination of in-range values no identification window drove."""
+    a = cov.get("joint", cov["any"])
+    units = {r["variable"]: r["unit"] for r in cov["by_variable"]}
+    parts = []
+    outside = [r for r in cov["by_variable"] if r["window_share"] > 0]
+    if outside:
+        parts.append("beyond its range: " + "; ".join(
+            f"{r['variable']} {r['ident_lo']:.2f}-{r['ident_hi']:.2f} identified, "
+            f"{r['held_lo']:.2f}-{r['held_hi']:.2f} held out ({r['unit']})" for r in outside))
+    comb = a.get("combined_only") or {}
+    if comb.get("window_share", 0) > 0:
+        pts = ", ".join(f"{k} {v['lo']:.2f}-{v['hi']:.2f} {units[k]}" for k, v in a["operating_points"].items())
+        parts.append(f"{comb['error_share'] * 100:.0f} % of the error in {comb['window_share'] * 100:.0f} % of the "
+                     f"windows whose values are each in range but never together in an identification window "
+                     f"(mostly {pts})")
+    return (f"{a['error_share'] * 100:.0f} % of the squared error lies in the {a['window_share'] * 100:.0f} % of "
+            f"the held-out windows outside the identification data ({'; '.join(parts)}): there the model "
+            f"extrapolates, so that part of the gap shows what the identification data leave undetermined, "
+            f"not which effect is missing.")
 
 
 def public(res: dict) -> dict:

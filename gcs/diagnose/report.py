@@ -79,7 +79,9 @@ def where_table(w: dict, label: str, n_vars: int = 5) -> str:
         lines.append("  outside the identification data's range: "
                      + ", ".join(f"{r['variable']} {r['window_share'] * 100:.0f} % of the windows "
                                  f"({r['error_share'] * 100:.0f} % of the error)" for r in cov["by_variable"])
-                     + f"; any {a['window_share'] * 100:.0f} % ({a['error_share'] * 100:.0f} %)")
+                     + f"; any {a['window_share'] * 100:.0f} % ({a['error_share'] * 100:.0f} %)"
+                     + (f"; operating point (all at once) {cov['joint']['window_share'] * 100:.0f} % "
+                        f"({cov['joint']['error_share'] * 100:.0f} %)" if "joint" in cov else ""))
     rc = w.get("residual_correlation") or {}
     sc = rc.get("state_correlation") or []
     if sc:
