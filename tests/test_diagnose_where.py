@@ -207,6 +207,30 @@ def test_coverage_finds_in_range_values_never_driven_together():
     assert core.coverage(_score(sse), steer, ident)["joint"]["window_share"] == pytest.approx(1 / 3)
 
 
+def test_the_covered_shrink_counts_only_the_windows_the_identification_data_drove():
+    held, ident = _rest_and_speed(10)
+    _, out = core.outside(held, ident)
+    assert out.tolist() == [False] * 20 + [True] * 10
+    before = _score(np.r_[np.full(20, 4e-4), np.full(10, 1.6e-3)])
+    after = _score(np.r_[np.full(20, 1e-4), np.full(10, 1.6e-3)])   # halved where covered, as before outside
+    c = core.covered_shrink(before, after, ~out, 0.0)
+    assert c["window_share"] == pytest.approx(2 / 3) and c["shrink_pct"] == pytest.approx(50.0)
+    assert c["before_rmse_xy"] == pytest.approx(0.02) and c["after_rmse_xy"] == pytest.approx(0.01)
+    assert core.covered_shrink(before, after, np.zeros(30, bool), 0.0)["shrink_pct"] is None
+
+
+def test_bench_dart_sums_up_the_covered_shrink_apart_from_the_targets():
+    from gcs.diagnose.bench_dart import covered_summary
+
+    pairs = [{"ident": "a", "validate": "b", "covered_shrink_pct": 40.0, "outside_ident_window_share": 0.25},
+             {"ident": "b", "validate": "a", "covered_shrink_pct": None, "outside_ident_window_share": 1.0},
+             {"ident": "a", "validate": "c", "covered_shrink_pct": 60.0, "outside_ident_window_share": 0.5}]
+    cs = covered_summary(pairs)
+    assert cs["median_shrink_pct"] == pytest.approx(50.0) and "not a target" in cs["text"]
+    assert "a->b 40 % on 75 % of its windows" in cs["detail"] and "b->a" not in cs["detail"]
+    assert covered_summary(pairs[1:2]) is None
+
+
 def test_a_gap_in_an_undriven_combination_is_said_so():
     held, ident = _rest_and_speed(10)
     r = _res(0.60, 0.60, 0.0001)

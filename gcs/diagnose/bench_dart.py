@@ -226,6 +226,22 @@ def within_summary(within: list[dict], comparison: list[dict] = (), text: str = 
             "documented_within": effects_within(comparison)[0]}
 
 
+COVERED_TEXT = ("held-out shrink where the identification log drove (the pairs' windows inside its operating "
+                "points, `coverage`; not a target)")
+
+
+def covered_summary(pairs: list[dict]) -> Optional[dict]:
+    """The pairs' shrink on their covered held-out windows in one line: {"text", "detail",
+    "median_shrink_pct"}; None when no pair has covered windows."""
+    rows = [p for p in pairs if p.get("covered_shrink_pct") is not None]
+    if not rows:
+        return None
+    med = statistics.median(p["covered_shrink_pct"] for p in rows)
+    per = ", ".join(f"{p['ident']}->{p['validate']} {p['covered_shrink_pct']:.0f} % on "
+                    f"{(1 - p['outside_ident_window_share']) * 100:.0f} % of its windows" for p in rows)
+    return {"text": COVERED_TEXT, "detail": f"median {med:.0f} % (per pair: {per})", "median_shrink_pct": med}
+
+
 def verdicts(pairs: list[dict], comparison: list[dict], sysid: list[dict], targets: dict = TARGETS) -> list[dict]:
     """The target lines as findings: {"text", "holds", "detail"}."""
     out = []
@@ -503,6 +519,8 @@ def diagnose_pair(a, b: Optional[Path], jobs, effects: tuple[str, ...] | None = 
             "unexplained": bool(res["unexplained"]["unexplained"]),
             # the nominal model's held-out error outside the identification data's regimes
             "outside_ident_window_share": cov["window_share"], "outside_ident_error_share": cov["error_share"],
+            # the shrink on the held-out windows the identification log's operating points cover
+            "covered_shrink_pct": res["final"]["covered"]["shrink_pct"],
             "nothing_left": bool(res["unexplained"]["nothing_left"]),
             "verdict": unexpl[-1] if unexpl else (res["sentences"][-1] if res["sentences"] else ""),
             "sentences": res["sentences"], "wall_s": wall, "cpu_s": cpu}
@@ -775,15 +793,19 @@ def run(args: argparse.Namespace) -> int:
         print(f"{js['text']}: {js['detail']}; documented effects within "
               f"{TARGETS['within_rel'] * 100:g} % of the authors' values there: {len(ok)}"
               + (f" ({', '.join(ok)})" if ok else ""))
+    cs = covered_summary(pairs)
+    if cs:
+        print(f"{cs['text']}: {cs['detail']}")
     if ref_sum:
         print(f"{ref_sum['text']}: {ref_sum['detail']}")
     load = [round(x, 2) for x in os.getloadavg()]
     print(f"jobs {n_jobs(args.jobs)}, load average {', '.join(map(str, load))}")
     flat_pairs, flat_within, flat_joint = _flat(pairs), _flat(within), _flat(joint)
-    write_json(args, {"findings": findings,
+    # the covered shrink is a finding to read, not a target (no "holds"; the exit code is the targets')
+    write_json(args, {"findings": findings + ([{"text": cs["text"], "detail": cs["detail"]}] if cs else []),
                       "pairs": flat_pairs,
                       "within": flat_within, "within_summary": ws,
-                      "joint": flat_joint, "joint_summary": js,
+                      "joint": flat_joint, "joint_summary": js, "covered_summary": cs,
                       "reference": [{k: v for k, v in r.items() if k != "ablations"} for r in refs],
                       "reference_rows": ref_rows, "reference_ablations": ref_abl,
                       "reference_summary": ref_sum,

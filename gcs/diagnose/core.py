@@ -730,29 +730,13 @@ def coverage_features(wins: list[F.Windows], base: VehicleParams) -> dict[str, n
     return {k: np.concatenate(v) for k, v in out.items()}
 
 
-def coverage(sc: Score, held: dict[str, np.ndarray], ident: dict[str, np.ndarray]) -> dict:
-    """How much of the held-out gap lies where the identification data never went.
-
-    held, ident: `coverage_features` of the held-out and the identification windows. Per
-    variable the identification range, widened by `COVERAGE_MARGIN` of the spread over both;
-    per variable and for "any" of them: the share of the held-out windows outside it and
-    their share of the squared xy error (`sc.sse_xy`), and rmse_xy inside and outside.
-    "joint" adds the windows whose variables are each in range but which no identification
-    window comes near in all of them at once (`COVERAGE_RADIUS`), with the ranges of the
-    outside windows that carry most of its error (`operating_points`). A model fitted on the
-    identification data extrapolates there: its error is no evidence of a missing effect, and
-    an effect fitted on the identification data is not checked there."""
-    total = max(float(sc.sse_xy.sum()), 1e-30)
-    any_out = np.zeros(sc.sse_xy.shape[0], bool)
+def outside(held: dict[str, np.ndarray], ident: dict[str, np.ndarray]) -> tuple[list[dict], np.ndarray]:
+    """Which held-out windows lie outside the identification data (`coverage_features` of
+    both): per variable {variable, ident_lo, ident_hi, held_lo, held_hi, out} (`out`: beyond
+    the identification range by more than `COVERAGE_MARGIN` of the spread over both), and the
+    joint mask: out on a variable, or no identification window within `COVERAGE_RADIUS` of
+    each spread in all the variables at once."""
     rows, scaled_h, scaled_i = [], [], []
-
-    def stats(m):
-        n_out, n_in = float(sc.count[m].sum()), float(sc.count[~m].sum())
-        return {"window_share": float(m.mean()) if m.size else 0.0,
-                "error_share": float(sc.sse_xy[m].sum() / total),
-                "rmse_xy_outside": math.sqrt(float(sc.sse_xy[m].sum()) / n_out) if n_out > 0 else None,
-                "rmse_xy_inside": math.sqrt(float(sc.sse_xy[~m].sum()) / n_in) if n_in > 0 else None}
-
     for name in COVERAGE_VARS:
         h, i = held[name], ident[name][np.isfinite(ident[name])]
         if i.size == 0:
@@ -761,28 +745,74 @@ def coverage(sc: Score, held: dict[str, np.ndarray], ident: dict[str, np.ndarray
         spread = max(float(np.ptp(both)), COVERAGE_MIN_SPREAD.get(name, 0.0)) or 1.0
         margin = COVERAGE_MARGIN * spread
         lo, hi = float(i.min()), float(i.max())
-        out = np.isfinite(h) & ((h < lo - margin) | (h > hi + margin))
-        any_out |= out
-        rows.append({"variable": name, "unit": "m/s" if name == "speed" else "of full scale",
-                     "ident_lo": lo, "ident_hi": hi, "held_lo": float(np.nanmin(h)), "held_hi": float(np.nanmax(h)),
-                     **stats(out)})
+        rows.append({"variable": name, "ident_lo": lo, "ident_hi": hi, "held_lo": float(np.nanmin(h)),
+                     "held_hi": float(np.nanmax(h)),
+                     "out": np.isfinite(h) & ((h < lo - margin) | (h > hi + margin))})
         scaled_h.append(h / spread)
         scaled_i.append(ident[name] / spread)
+    n = next(iter(held.values())).shape[0]
+    any_out = np.zeros(n, bool)
+    for r in rows:
+        any_out |= r["out"]
     if not rows:
-        return {"by_variable": rows, "any": stats(any_out), "margin_share": COVERAGE_MARGIN}
+        return rows, any_out
     hh, ii = np.stack(scaled_h, axis=1), np.stack(scaled_i, axis=1)
     ii = ii[np.isfinite(ii).all(axis=1)]
     fin = np.isfinite(hh).all(axis=1)
-    near = np.full(hh.shape[0], np.inf)
+    near = np.full(n, np.inf)
     if ii.size:
         # the largest per-variable distance (in spreads) to the nearest identification window
         near[fin] = np.abs(hh[fin, None, :] - ii[None, :, :]).max(axis=2).min(axis=1)
-    joint_out = any_out | (fin & (near > COVERAGE_RADIUS))
+    return rows, any_out | (fin & (near > COVERAGE_RADIUS))
+
+
+def coverage(sc: Score, held: dict[str, np.ndarray], ident: dict[str, np.ndarray]) -> dict:
+    """How much of the held-out gap lies where the identification data never went (`outside`).
+
+    held, ident: `coverage_features` of the held-out and the identification windows. Per
+    variable (beyond the identification range) and for "any" of them: the share of the
+    held-out windows outside and their share of the squared xy error (`sc.sse_xy`), and
+    rmse_xy inside and outside. "joint" adds the windows whose variables are each in range but
+    which no identification window comes near in all of them at once, with the ranges of the
+    outside windows that carry most of its error (`operating_points`). A model fitted on the
+    identification data extrapolates there: its error is no evidence of a missing effect, and
+    an effect fitted on the identification data is not checked there."""
+    total = max(float(sc.sse_xy.sum()), 1e-30)
+
+    def stats(m):
+        n_out, n_in = float(sc.count[m].sum()), float(sc.count[~m].sum())
+        return {"window_share": float(m.mean()) if m.size else 0.0,
+                "error_share": float(sc.sse_xy[m].sum() / total),
+                "rmse_xy_outside": math.sqrt(float(sc.sse_xy[m].sum()) / n_out) if n_out > 0 else None,
+                "rmse_xy_inside": math.sqrt(float(sc.sse_xy[~m].sum()) / n_in) if n_in > 0 else None}
+
+    per_var, joint_out = outside(held, ident)
+    any_out = np.zeros(sc.sse_xy.shape[0], bool)
+    rows = []
+    for r in per_var:
+        any_out |= r["out"]
+        rows.append({"variable": r["variable"], "unit": "m/s" if r["variable"] == "speed" else "of full scale",
+                     **{k: v for k, v in r.items() if k not in ("variable", "out")}, **stats(r["out"])})
+    if not rows:
+        return {"by_variable": rows, "any": stats(any_out), "margin_share": COVERAGE_MARGIN}
     joint = {**stats(joint_out), "radius_share": COVERAGE_RADIUS,
              "combined_only": {k: v for k, v in stats(joint_out & ~any_out).items() if k.endswith("_share")},
              "operating_points": operating_points(sc.sse_xy, joint_out & ~any_out,
                                                   {r["variable"]: held[r["variable"]] for r in rows})}
     return {"by_variable": rows, "any": stats(any_out), "joint": joint, "margin_share": COVERAGE_MARGIN}
+
+
+def covered_shrink(base_sc: Score, final_sc: Score, inside: np.ndarray, floor: float) -> dict:
+    """The held-out windows inside the identification data (`inside`, the complement of
+    `outside`'s joint mask): their share, rmse_xy before and after, and the shrink of their
+    model-attributable gap: what the selected effects do where the identification data could
+    determine them. None without such windows."""
+    if not inside.any():
+        return {"window_share": 0.0, "before_rmse_xy": None, "after_rmse_xy": None, "shrink_pct": None}
+    b = Score(base_sc.sse_xy[inside], base_sc.sse_yaw[inside], base_sc.count[inside], base_sc.err[inside])
+    f = Score(final_sc.sse_xy[inside], final_sc.sse_yaw[inside], final_sc.count[inside], final_sc.err[inside])
+    return {"window_share": float(inside.mean()), "before_rmse_xy": b.rmse_xy, "after_rmse_xy": f.rmse_xy,
+            "shrink_pct": _shrink(b.gap_xy(floor), f.gap_xy(floor))}
 
 
 OPERATING_POINT_SHARE = 0.8
@@ -1529,6 +1559,7 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
                   "shrink_pct": _shrink(base_sc.gap_xy(floor), final_sc.gap_xy(floor)),
                   "shrink_raw_pct": _shrink(base_sc.rmse_xy, final_sc.rmse_xy),
                   "effects": list(cur_effects), "free_run_10s": free_rmse(cur_vals),
+                  "covered": covered_shrink(base_sc, final_sc, ~outside(cov_held, cov_ident)[1], floor),
                   "params": {k: float(v) for k, v in cur_vals.items()}},
         "where_final": where_final,
         "refused": ctx.refused,
