@@ -145,6 +145,7 @@ def test_cli_json_and_report(tmp_path):
     assert set(res["baseline"]) >= {"rmse_xy", "rmse_yaw", "horizon_s"}
     assert [x["effect"] for x in res["selected"]][:1] == ["latency"]
     assert (tmp_path / "rep" / "index.html").stat().st_size > 10000
+    assert (tmp_path / "rep" / "coverage.png").stat().st_size > 1000
     # the pose point from the poses (synthetic: at the CoG, the profile's l_r ahead of the rear axle)
     g = res["marker_geometry"]
     assert "error" in g or g["ahead_lo_m"] <= P.l_r <= g["ahead_hi_m"], g

@@ -1589,7 +1589,8 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
     result["elapsed_s"] = time.perf_counter() - t_start
     result["_internal"] = {"base_score": base_sc, "final_score": final_sc, "eval_windows": ewins,
                            "nominal_values": nom_vals, "final_values": cur_vals,
-                           "candidate_values": {k: c.values for k, c in cands.items()}}
+                           "candidate_values": {k: c.values for k, c in cands.items()},
+                           "coverage_features": {"held": cov_held, "ident": cov_ident}}
     return result
 
 

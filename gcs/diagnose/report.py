@@ -1,7 +1,8 @@
 """The diagnosis report: ranked table, sentences, residual atlas and before/after overlays.
 
-`write_report(res, base, out_dir)` writes `atlas.png`, `candidates.png`, `overlay.png` and an
-`index.html` that embeds them (base64) next to the table and the sentences.
+`write_report(res, base, out_dir)` writes `atlas.png`, `regimes.png`, `coverage.png`,
+`candidates.png`, `overlay.png` and an `index.html` that embeds them (base64) next to the table
+and the sentences.
 """
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ import numpy as np
 
 from rover_model.vehicle import VehicleParams
 
-from .core import where
+from .core import outside, where
 from .model import predict_windows
 
 
@@ -191,6 +192,40 @@ def _regimes(res: dict, path: Path, n_vars: int = 6) -> None:
     plt.close(fig)
 
 
+def _coverage(res: dict, path: Path) -> None:
+    """Where the identification data went: the identification windows' operating points (mean
+    speed against throttle and against steering) and the held-out windows', sized by the
+    nominal model's window rmse_xy, ringed where they lie outside (`core.outside`)."""
+    it = res.get("_internal") or {}
+    cf = it.get("coverage_features")
+    if not cf:
+        return
+    held, ident = cf["held"], cf["ident"]
+    _, out = outside(held, ident)
+    sb = it["base_score"]
+    rm = np.sqrt(sb.sse_xy / np.maximum(sb.count, 1)) * 100
+    size = 8 + 120 * rm / max(float(np.nanmax(rm)), 1e-9)
+    plt = _plt()
+    fig, ax = plt.subplots(1, 2, figsize=(12, 4.5))
+    for a, var in zip(ax, ("throttle", "steer")):
+        a.plot(ident[var], ident["speed"], "x", color="0.4", ms=5, label="identification windows")
+        a.scatter(held[var][~out], held["speed"][~out], s=size[~out], color="tab:blue", alpha=0.5,
+                  label="held-out, inside")
+        a.scatter(held[var][out], held["speed"][out], s=size[out], facecolor="none", edgecolor="tab:red",
+                  label="held-out, outside")
+        a.set_xlabel(f"{var} (share of full scale, window mean)")
+        a.set_ylabel("speed |vx| (m/s, window mean)")
+    ax[0].legend(fontsize=8)
+    j = (res.get("where", {}).get("coverage") or {}).get("joint")
+    share = (f"\n{j['window_share'] * 100:.0f} % of the held-out windows outside, {j['error_share'] * 100:.0f} % "
+             f"of the nominal model's squared error" if j else "")
+    fig.suptitle("where the identification data went (marker size: the nominal model's window rmse_xy)" + share,
+                 fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
 def _candidates(res: dict, path: Path) -> None:
     plt = _plt()
     cs = res["candidates"]
@@ -246,7 +281,7 @@ def _overlay(res: dict, base: VehicleParams, path: Path) -> None:
 def write_report(res: dict, base: VehicleParams, out_dir: str | Path) -> Path:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    imgs = {"atlas.png": _atlas, "regimes.png": _regimes, "candidates.png": _candidates}
+    imgs = {"atlas.png": _atlas, "regimes.png": _regimes, "coverage.png": _coverage, "candidates.png": _candidates}
     for name, fn in imgs.items():
         (out / name).unlink(missing_ok=True)
         fn(res, out / name)
