@@ -228,9 +228,13 @@ def _profile_grid(effect: str, base: VehicleParams) -> list[dict[str, float]]:
     if effect == "tire_saturation":
         return [{"inv_fmax": 1.0 / (f * base.C_alpha)} for f in (0.02, 0.04, 0.08, 0.16)]
     if effect == "tire_pacejka":
+        # peaks of f times the profile's C_alpha per axle (its linear force at a slip of f
+        # rad), up to half a radian: from low peaks only the fit stays in a soft-tyre basin
+        # (C_alpha soft, peaks a quarter of the load) where a start from a high peak finds
+        # peaks near the authors' 0.85 on a DART free-driving log
         w = base.m * G_MPS2 / base.wheelbase
         return [{"inv_mu_front": w * base.l_r / (f * base.C_alpha),
-                 "inv_mu_rear": w * base.l_f / (f * base.C_alpha)} for f in (0.03, 0.06, 0.12)]
+                 "inv_mu_rear": w * base.l_f / (f * base.C_alpha)} for f in (0.03, 0.06, 0.12, 0.25, 0.5)]
     if effect == "rolling_friction":
         return [{"force_n": f * base.m * G_MPS2} for f in (0.02, 0.05, 0.1, 0.2)]
     if effect == "motor_force":
