@@ -142,3 +142,30 @@ def test_step_average_commands_have_no_half_step_delay():
     # integral of the steering command is preserved by the step averages
     np.testing.assert_allclose(np.sum(g.u[:, 0] - 1500) * 0.05, 100 * (g.t[-1] + 0.05 - t[steer > 1500][0]), rtol=1e-6)
     assert g.u[60, 0] == pytest.approx(1500 + 100 * 0.6)  # the step straddling the switch
+
+
+def test_a_fit_goes_on_when_a_jacobian_step_diverges():
+    """A step whose simulation diverges has no derivative: the fit holds that parameter for
+    the iteration instead of failing ("array must not contain infs or NaNs")."""
+    import dataclasses
+
+    from gcs.diagnose import fit as F
+    from rover_model.vehicle import SYSID_PARAMS
+
+    g, _ = _truth_grid(NO_EFFECTS, seed=4)
+    c_limit = P.C_alpha * 1.0005   # the forward step of C_alpha from the truth crosses it
+
+    @dataclasses.dataclass
+    class Diverging(F.Windows):
+        def predict(self, base, vals, b):
+            pred = super().predict(base, vals, b)
+            pred[np.broadcast_to(vals["C_alpha"], (b,)) > c_limit] = np.nan
+            return pred
+
+    w = Diverging(g, np.array([40, 80, 110]), 30)
+    specs = F.nominal_specs(P, SYSID_PARAMS)
+    start = {k: float(getattr(P, k)) for k in SYSID_PARAMS}
+    start["K_omega"] *= 1.05
+    fr = F.fit(P, specs, [w], start, max_nfev=6)
+    assert np.isfinite(fr.cost) and fr.values["C_alpha"] <= c_limit
+    assert abs(fr.values["K_omega"] / P.K_omega - 1) < 0.05   # the other parameters still move

@@ -291,7 +291,13 @@ class _Problem:
         zs[1:] += np.diag(sign * steps)
         r = self.residuals_batch(zs)
         self._cache = {z.tobytes(): r[0]}
-        return ((r[1:] - r[0][None]) / (sign * steps)[:, None]).T
+        d = (r[1:] - r[0][None]) / (sign * steps)[:, None]
+        # a step whose simulation diverges (a high magic-formula peak beside a soft C_alpha) has
+        # no derivative: its parameter is held for this iteration (a zero column), the others go
+        # on (the solver rejects a non-finite Jacobian, and shrinks its region at a non-finite
+        # trial point itself); tests/test_diagnose_model.py guards it
+        d[~np.isfinite(d).all(axis=1)] = 0.0
+        return d.T
 
 
 def fit(base: VehicleParams, specs: list[ParamSpec], wins: list[Windows], start: dict[str, float],
