@@ -282,8 +282,11 @@ class Score:
         """The score of window errors (S, K+1, 3) (NaN samples not counted)."""
         ok = np.isfinite(err).all(axis=-1)
         e0 = np.where(ok[..., None], err, 0.0)
-        return cls(np.sum(e0[..., 0] ** 2 + e0[..., 1] ** 2, axis=1), np.sum(e0[..., 2] ** 2, axis=1),
-                   ok.sum(axis=1).astype(float), err)
+        # a diverging candidate's finite but huge errors square to inf: it scores infinitely
+        # badly, which is what it is (no warning)
+        with np.errstate(over="ignore"):
+            return cls(np.sum(e0[..., 0] ** 2 + e0[..., 1] ** 2, axis=1), np.sum(e0[..., 2] ** 2, axis=1),
+                       ok.sum(axis=1).astype(float), err)
 
     @property
     def rmse_xy(self) -> float:
