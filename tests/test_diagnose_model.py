@@ -168,4 +168,4 @@ def test_a_fit_goes_on_when_a_jacobian_step_diverges():
     start["K_omega"] *= 1.05
     fr = F.fit(P, specs, [w], start, max_nfev=6)
     assert np.isfinite(fr.cost) and fr.values["C_alpha"] <= c_limit
-    assert abs(fr.values["K_omega"] / P.K_omega - 1) < 0.05   # the other parameters still move
+    assert abs(fr.values["K_omega"] / P.K_omega - 1) < 0.01   # the other parameters still move (from 5 % off)

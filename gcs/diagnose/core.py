@@ -229,9 +229,9 @@ def _profile_grid(effect: str, base: VehicleParams) -> list[dict[str, float]]:
         return [{"inv_fmax": 1.0 / (f * base.C_alpha)} for f in (0.02, 0.04, 0.08, 0.16)]
     if effect == "tire_pacejka":
         # peaks of f times the profile's C_alpha per axle (its linear force at a slip of f
-        # rad), up to half a radian: from low peaks only the fit stays in a soft-tyre basin
-        # (C_alpha soft, peaks a quarter of the load) where a start from a high peak finds
-        # peaks near the authors' 0.85 on a DART free-driving log
+        # rad), up to half a radian: from low peaks only, the fit can stay in a soft-tyre basin
+        # (C_alpha soft, peaks a fraction of the load) beside a better fit of the identification
+        # data with peaks near the load, which a start from a high peak finds
         w = base.m * G_MPS2 / base.wheelbase
         return [{"inv_mu_front": w * base.l_r / (f * base.C_alpha),
                  "inv_mu_rear": w * base.l_f / (f * base.C_alpha)} for f in (0.03, 0.06, 0.12, 0.25, 0.5)]
@@ -813,7 +813,7 @@ def covered_shrink(base_sc: Score, final_sc: Score, inside: np.ndarray, floor: f
     """The held-out windows inside the identification data (`inside`, the complement of
     `outside`'s joint mask): their share, rmse_xy before and after, and the shrink of their
     model-attributable gap: what the selected effects do where the identification data could
-    determine them. None without such windows."""
+    determine them (rmse and shrink None without such windows)."""
     if not inside.any():
         return {"window_share": 0.0, "before_rmse_xy": None, "after_rmse_xy": None, "shrink_pct": None}
     b = Score(base_sc.sse_xy[inside], base_sc.sse_yaw[inside], base_sc.count[inside], base_sc.err[inside])

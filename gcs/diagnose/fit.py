@@ -292,8 +292,8 @@ class _Problem:
         r = self.residuals_batch(zs)
         self._cache = {z.tobytes(): r[0]}
         d = (r[1:] - r[0][None]) / (sign * steps)[:, None]
-        # a step whose simulation diverges (a high magic-formula peak beside a soft C_alpha) has
-        # no derivative: its parameter is held for this iteration (a zero column), the others go
+        # a step whose simulation diverges (a parameter set far from the data's model) has no
+        # derivative: its parameter is held for this iteration (a zero column), the others go
         # on (the solver rejects a non-finite Jacobian, and shrinks its region at a non-finite
         # trial point itself); tests/test_diagnose_model.py guards it
         d[~np.isfinite(d).all(axis=1)] = 0.0
