@@ -169,3 +169,42 @@ def test_a_fit_goes_on_when_a_jacobian_step_diverges():
     fr = F.fit(P, specs, [w], start, max_nfev=6)
     assert np.isfinite(fr.cost) and fr.values["C_alpha"] <= c_limit
     assert abs(fr.values["K_omega"] / P.K_omega - 1) < 0.01   # the other parameters still move (from 5 % off)
+
+
+def test_cluster_covariance_covers_the_truth_where_residuals_correlate_within_windows():
+    """Linear least squares with errors shared within clusters (a window's accumulated
+    error): the sandwich's 95 % intervals cover the true slope about 95 % of the time, the
+    s^2 (J'J)^-1 ones that take every residual for independent far less; with independent
+    errors the two agree."""
+    from gcs.diagnose.fit import cluster_covariance, window_clusters
+
+    rng = np.random.default_rng(7)
+    n_c, per = 60, 20
+    cl = np.repeat(np.arange(n_c), per)
+    hit_s = hit_n = 0
+    trials = 400
+    for _ in range(trials):
+        x = np.c_[np.ones(n_c * per), np.repeat(rng.normal(size=n_c), per) + 0.3 * rng.normal(size=n_c * per)]
+        e = np.repeat(rng.normal(size=n_c), per) + 0.3 * rng.normal(size=n_c * per)   # mostly shared
+        y = x @ np.array([1.0, 2.0]) + e
+        b, *_ = np.linalg.lstsq(x, y, rcond=None)
+        r = y - x @ b
+        se_s = np.sqrt(cluster_covariance(x, r, cl)[1, 1])
+        se_n = np.sqrt(r @ r / (r.size - 2) * np.linalg.inv(x.T @ x)[1, 1])
+        hit_s += abs(b[1] - 2.0) < 1.96 * se_s
+        hit_n += abs(b[1] - 2.0) < 1.96 * se_n
+    # (a few points below 95 % with 60 clusters: the sandwich's small-sample bias)
+    assert 0.88 <= hit_s / trials <= 0.98 and hit_n / trials < 0.6
+    # independent errors, one row a cluster: the plain formula's size
+    x = np.c_[np.ones(2000), rng.normal(size=2000)]
+    y = x @ np.array([1.0, 2.0]) + rng.normal(size=2000)
+    b, *_ = np.linalg.lstsq(x, y, rcond=None)
+    r = y - x @ b
+    v_s = cluster_covariance(x, r, np.arange(2000))[1, 1]
+    v_n = r @ r / 1998 * np.linalg.inv(x.T @ x)[1, 1]
+    assert v_s == pytest.approx(v_n, rel=0.15)
+    # prior rows (-1) count in J'J only; windows block by one window length of starts
+    xp = np.r_[x, [[0.0, 10.0]]]
+    rp = np.r_[r, 5.0]
+    assert cluster_covariance(xp, rp, np.r_[np.arange(2000), -1])[1, 1] < v_s
+    assert window_clusters(np.array([3, 10, 20, 24, 45]), 20).tolist() == [0, 0, 0, 1, 2]

@@ -7,6 +7,8 @@ parameters are batched inside `VehicleParams`; the structural effect parameters 
 group, see `model.predict_windows`). Residuals are the position errors and the yaw error
 weighted by `YAW_WEIGHT_M` (metres per radian), divided by `RESID_SCALE_M`, plus a weak prior
 pulling the nominal parameters toward the warm start (keeps non-identifiable directions put).
+Standard errors are cluster-robust (`cluster_covariance`): a window's residuals and those of
+the windows it overlaps are not independent, blocks of one window length nearly are.
 
 This is the diagnosis's own fitter (the sysid package fits the nominal model; this one fits
 nominal + effect parameters warm-started from a nominal fit, on the short windows the
@@ -36,6 +38,8 @@ WHEEL_PRIOR = 2e-6
 record gap: sigma_pose^2 / sigma_offset^2 with about 2 rad/s at 3 mm pose noise (the error a
 switch at the gap's middle leaves after a 0.5 s gap). 1 s of burn-in sees the offset poorly:
 a weaker prior lets it take up noise, and even a perfect model then predicts worse."""
+BOUND_TOL = 1e-4
+"""A fitted parameter within this share of its search range of a bound is at the bound."""
 KNOWN_MIN_FRAC = 0.5
 """A window needs a command record over at least this share of its horizon."""
 
@@ -254,6 +258,17 @@ class _Problem:
         e = np.where(self.masks[i][None, ..., None], e, 0.0)
         return e.reshape(pred.shape[0], pred.shape[1], -1) / RESID_SCALE_M
 
+    def clusters(self) -> np.ndarray:
+        """A cluster label per residual row: the windows of one set whose starts lie within one
+        window length of each other's block (`window_clusters`), the prior rows -1."""
+        labels, off = [], 0
+        for w, m in zip(self.wins, self.meas):
+            c = window_clusters(w.starts, w.k_steps)
+            labels.append(np.repeat(c + off, m.shape[1] * 3))
+            off += int(c.max()) + 1 if c.size else 0
+        labels.append(np.full(self.prior_idx.size, -1))
+        return np.concatenate(labels)
+
     def values_batch(self, zs: np.ndarray) -> dict[str, np.ndarray]:
         vals = {k: np.full(zs.shape[0], v) for k, v in self.fixed.items()}
         for i, s in enumerate(self.specs):
@@ -300,6 +315,33 @@ class _Problem:
         return d.T
 
 
+def window_clusters(starts: np.ndarray, k_steps: int) -> np.ndarray:
+    """(S,) block labels of windows at `starts` (grid indices) of `k_steps`: one block per
+    window length of start times. A window's errors accumulate along it and overlapping windows
+    share data, so their residuals are not independent; blocks of a window length are (nearly)."""
+    starts = np.asarray(starts, int)
+    if starts.size == 0:
+        return starts
+    return (starts - starts.min()) // (k_steps + 1)
+
+
+def cluster_covariance(jac: np.ndarray, resid: np.ndarray, cluster: np.ndarray) -> np.ndarray:
+    """Cluster-robust (sandwich) covariance of least-squares parameters at their optimum:
+    (J'J)^+ (sum_c J_c' r_c r_c' J_c) (J'J)^+ G / (G - 1), G clusters. jac (m, n), resid (m,),
+    cluster (m,) labels; rows labelled -1 (priors: no noise of their own) count in J'J only.
+    Residuals correlated within a cluster widen it against s^2 (J'J)^-1, which takes every
+    residual for an independent one (tests/test_diagnose_model.py checks its coverage)."""
+    jac, resid, cluster = np.asarray(jac, float), np.asarray(resid, float), np.asarray(cluster)
+    bread = np.linalg.pinv(jac.T @ jac)
+    data = cluster >= 0
+    labels, inv = np.unique(cluster[data], return_inverse=True)
+    g = np.zeros((labels.size, jac.shape[1]))
+    np.add.at(g, inv, jac[data] * resid[data, None])   # per cluster J_c' r_c
+    n_c = labels.size
+    meat = g.T @ g * (n_c / (n_c - 1) if n_c > 1 else 1.0)
+    return bread @ meat @ bread
+
+
 def fit(base: VehicleParams, specs: list[ParamSpec], wins: list[Windows], start: dict[str, float],
         fixed: dict[str, float] | None = None, max_nfev: int = 12) -> FitResult:
     """Fit `specs` from `start` (values by name; missing: nominal = profile, effect = 0)."""
@@ -322,17 +364,17 @@ def fit(base: VehicleParams, specs: list[ParamSpec], wins: list[Windows], start:
     z = res.x
     values = {s.name: float(s.value(z[i])) for i, s in enumerate(specs)}
     values.update(fixed or {})
-    # stderr from J^T J (residual correlation makes it optimistic; reported as such)
-    stderr = {}
+    # a parameter at its search bound has no stderr (NaN): the fit did not find an optimum in
+    # it, and the sandwich's gradient terms are not zero there; the others' covariance holds it
+    at_bound = (z - lo <= BOUND_TOL * (hi - lo)) | (hi - z <= BOUND_TOL * (hi - lo))
+    stderr = {s.name: float("nan") for s, b in zip(specs, at_bound) if b}
     try:
-        j = res.jac
-        m_res = res.fun.size
-        s2 = 2 * res.cost / max(m_res - len(z), 1)
-        cov = s2 * np.linalg.pinv(j.T @ j)
-        for i, s in enumerate(specs):
-            sz = math.sqrt(max(cov[i, i], 0.0))
-            dv = abs(float(s.value(z[i] + sz) - s.value(z[i])))
-            stderr[s.name] = dv
+        free = np.flatnonzero(~at_bound)
+        cov = cluster_covariance(res.jac[:, free], res.fun, prob.clusters())
+        for k, i in enumerate(free):
+            s = specs[i]
+            sz = math.sqrt(max(cov[k, k], 0.0))
+            stderr[s.name] = abs(float(s.value(z[i] + sz) - s.value(z[i])))
     except (np.linalg.LinAlgError, ValueError):
         stderr = {s.name: float("nan") for s in specs}
     return FitResult(values, stderr, float(res.cost), int(res.nfev), specs)
