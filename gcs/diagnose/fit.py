@@ -259,8 +259,8 @@ class _Problem:
         return e.reshape(pred.shape[0], pred.shape[1], -1) / RESID_SCALE_M
 
     def clusters(self) -> np.ndarray:
-        """A cluster label per residual row: the windows of one set whose starts lie within one
-        window length of each other's block (`window_clusters`), the prior rows -1."""
+        """A cluster label per residual row: one per block of a window set's windows whose
+        starts fall in one window length (`window_clusters`); -1 for the prior rows."""
         labels, off = [], 0
         for w, m in zip(self.wins, self.meas):
             c = window_clusters(w.starts, w.k_steps)
