@@ -209,7 +209,7 @@ def test_coverage_finds_in_range_values_never_driven_together():
 
 def test_the_covered_shrink_counts_only_the_windows_the_identification_data_drove():
     held, ident = _rest_and_speed(10)
-    _, out = core.outside(held, ident)
+    _, _, out = core.outside(held, ident)
     assert out.tolist() == [False] * 20 + [True] * 10
     before = _score(np.r_[np.full(20, 4e-4), np.full(10, 1.6e-3)])
     after = _score(np.r_[np.full(20, 1e-4), np.full(10, 1.6e-3)])   # halved where covered, as before outside

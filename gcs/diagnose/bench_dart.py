@@ -503,8 +503,7 @@ def diagnose_pair(a, b: Optional[Path], jobs, effects: tuple[str, ...] | None = 
         res = core.diagnose(g, base, gv, opts, None, pmap)
     wall, cpu = time.perf_counter() - w0, _cpu() - c0
     nom = res["nominal"]["params"]
-    cov = res["where"]["coverage"]
-    cov = cov.get("joint", cov["any"])
+    cov = res["where"]["coverage"]["joint"]
     unexpl = [s for s in res["sentences"] if s.startswith("Unexplained") or "nothing left" in s.lower()
               or s.startswith("No catalogue effect")]
     return {"ident": "+".join(short_name(x) for x in idents), "validate": short_name(b) if b is not None else "(own blocks)",

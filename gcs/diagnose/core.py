@@ -288,6 +288,10 @@ class Score:
             return cls(np.sum(e0[..., 0] ** 2 + e0[..., 1] ** 2, axis=1), np.sum(e0[..., 2] ** 2, axis=1),
                        ok.sum(axis=1).astype(float), err)
 
+    def take(self, mask: np.ndarray) -> "Score":
+        """The score of the windows of `mask` only."""
+        return Score(self.sse_xy[mask], self.sse_yaw[mask], self.count[mask], self.err[mask])
+
     @property
     def rmse_xy(self) -> float:
         return float(math.sqrt(self.sse_xy.sum() / max(self.count.sum(), 1)))
@@ -737,12 +741,12 @@ def coverage_features(wins: list[F.Windows], base: VehicleParams) -> dict[str, n
     return {k: np.concatenate(v) for k, v in out.items()}
 
 
-def outside(held: dict[str, np.ndarray], ident: dict[str, np.ndarray]) -> tuple[list[dict], np.ndarray]:
+def outside(held: dict[str, np.ndarray], ident: dict[str, np.ndarray]) -> tuple[list[dict], np.ndarray, np.ndarray]:
     """Which held-out windows lie outside the identification data (`coverage_features` of
     both): per variable {variable, ident_lo, ident_hi, held_lo, held_hi, out} (`out`: beyond
-    the identification range by more than `COVERAGE_MARGIN` of the spread over both), and the
-    joint mask: out on a variable, or no identification window within `COVERAGE_RADIUS` of
-    each spread in all the variables at once."""
+    the identification range by more than `COVERAGE_MARGIN` of the spread over both), the mask
+    of windows out on any variable, and the joint mask: out on a variable, or no
+    identification window within `COVERAGE_RADIUS` of each spread in all the variables at once."""
     rows, scaled_h, scaled_i = [], [], []
     for name in COVERAGE_VARS:
         h, i = held[name], ident[name][np.isfinite(ident[name])]
@@ -762,7 +766,7 @@ def outside(held: dict[str, np.ndarray], ident: dict[str, np.ndarray]) -> tuple[
     for r in rows:
         any_out |= r["out"]
     if not rows:
-        return rows, any_out
+        return rows, any_out, any_out
     hh, ii = np.stack(scaled_h, axis=1), np.stack(scaled_i, axis=1)
     ii = ii[np.isfinite(ii).all(axis=1)]
     fin = np.isfinite(hh).all(axis=1)
@@ -770,11 +774,13 @@ def outside(held: dict[str, np.ndarray], ident: dict[str, np.ndarray]) -> tuple[
     if ii.size:
         # the largest per-variable distance (in spreads) to the nearest identification window
         near[fin] = np.abs(hh[fin, None, :] - ii[None, :, :]).max(axis=2).min(axis=1)
-    return rows, any_out | (fin & (near > COVERAGE_RADIUS))
+    return rows, any_out, any_out | (fin & (near > COVERAGE_RADIUS))
 
 
-def coverage(sc: Score, held: dict[str, np.ndarray], ident: dict[str, np.ndarray]) -> dict:
-    """How much of the held-out gap lies where the identification data never went (`outside`).
+def coverage(sc: Score, held: dict[str, np.ndarray], ident: dict[str, np.ndarray],
+             out: Optional[tuple] = None) -> dict:
+    """How much of the held-out gap lies where the identification data never went (`outside`;
+    `out`: its result for these features, where the caller has it).
 
     held, ident: `coverage_features` of the held-out and the identification windows. Per
     variable (beyond the identification range) and for "any" of them: the share of the
@@ -793,15 +799,9 @@ def coverage(sc: Score, held: dict[str, np.ndarray], ident: dict[str, np.ndarray
                 "rmse_xy_outside": math.sqrt(float(sc.sse_xy[m].sum()) / n_out) if n_out > 0 else None,
                 "rmse_xy_inside": math.sqrt(float(sc.sse_xy[~m].sum()) / n_in) if n_in > 0 else None}
 
-    per_var, joint_out = outside(held, ident)
-    any_out = np.zeros(sc.sse_xy.shape[0], bool)
-    rows = []
-    for r in per_var:
-        any_out |= r["out"]
-        rows.append({"variable": r["variable"], "unit": "m/s" if r["variable"] == "speed" else "of full scale",
-                     **{k: v for k, v in r.items() if k not in ("variable", "out")}, **stats(r["out"])})
-    if not rows:
-        return {"by_variable": rows, "any": stats(any_out), "margin_share": COVERAGE_MARGIN}
+    per_var, any_out, joint_out = out if out is not None else outside(held, ident)
+    rows = [{"variable": r["variable"], "unit": "m/s" if r["variable"] == "speed" else "of full scale",
+             **{k: v for k, v in r.items() if k not in ("variable", "out")}, **stats(r["out"])} for r in per_var]
     joint = {**stats(joint_out), "radius_share": COVERAGE_RADIUS,
              "combined_only": {k: v for k, v in stats(joint_out & ~any_out).items() if k.endswith("_share")},
              "operating_points": operating_points(sc.sse_xy, joint_out & ~any_out,
@@ -816,8 +816,7 @@ def covered_shrink(base_sc: Score, final_sc: Score, inside: np.ndarray, floor: f
     determine them (rmse and shrink None without such windows)."""
     if not inside.any():
         return {"window_share": 0.0, "before_rmse_xy": None, "after_rmse_xy": None, "shrink_pct": None}
-    b = Score(base_sc.sse_xy[inside], base_sc.sse_yaw[inside], base_sc.count[inside], base_sc.err[inside])
-    f = Score(final_sc.sse_xy[inside], final_sc.sse_yaw[inside], final_sc.count[inside], final_sc.err[inside])
+    b, f = base_sc.take(inside), final_sc.take(inside)
     return {"window_share": float(inside.mean()), "before_rmse_xy": b.rmse_xy, "after_rmse_xy": f.rmse_xy,
             "shrink_pct": _shrink(b.gap_xy(floor), f.gap_xy(floor))}
 
@@ -1418,7 +1417,8 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
     where_base = where(base_sc, ewins, base)
     where_base["residual_correlation"] = residual_correlation(base, nom_vals, g_ho, held_blocks)
     cov_held, cov_ident = coverage_features(ewins, base), coverage_features([fw], base)
-    where_base["coverage"] = coverage(base_sc, cov_held, cov_ident)
+    cov_out = outside(cov_held, cov_ident)
+    where_base["coverage"] = coverage(base_sc, cov_held, cov_ident, cov_out)
     # candidates
     prof_vals = {k: float(getattr(base, k)) for k in SYSID_PARAMS}
     prof_start = {**prof_vals, **fixed}
@@ -1550,7 +1550,7 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
     where_final = where(final_sc, ewins, base) if selected else None
     if where_final is not None:
         where_final["residual_correlation"] = residual_correlation(base, cur_vals, g_ho, held_blocks)
-        where_final["coverage"] = coverage(final_sc, cov_held, cov_ident)
+        where_final["coverage"] = coverage(final_sc, cov_held, cov_ident, cov_out)
     result = {
         "baseline": {"rmse_xy": base_sc.rmse_xy, "rmse_yaw": base_sc.rmse_yaw, "horizon_s": opts.horizon_s,
                      "free_run_10s": free_rmse(nom_vals), "noise_floor_xy": pose_floor,
@@ -1566,7 +1566,7 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
                   "shrink_pct": _shrink(base_sc.gap_xy(floor), final_sc.gap_xy(floor)),
                   "shrink_raw_pct": _shrink(base_sc.rmse_xy, final_sc.rmse_xy),
                   "effects": list(cur_effects), "free_run_10s": free_rmse(cur_vals),
-                  "covered": covered_shrink(base_sc, final_sc, ~outside(cov_held, cov_ident)[1], floor),
+                  "covered": covered_shrink(base_sc, final_sc, ~cov_out[2], floor),
                   "params": {k: float(v) for k, v in cur_vals.items()}},
         "where_final": where_final,
         "refused": ctx.refused,
@@ -1597,7 +1597,7 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
     result["_internal"] = {"base_score": base_sc, "final_score": final_sc, "eval_windows": ewins,
                            "nominal_values": nom_vals, "final_values": cur_vals,
                            "candidate_values": {k: c.values for k, c in cands.items()},
-                           "coverage_features": {"held": cov_held, "ident": cov_ident}}
+                           "coverage_features": {"held": cov_held, "ident": cov_ident, "outside": cov_out[2]}}
     return result
 
 
@@ -1637,7 +1637,7 @@ def unexplained(gap0: float, final: "Score", floor: float, w: dict) -> dict:
     corr = [c for c in rc.get("state_correlation", []) if c["significant"]][:5]
     ch = (w.get("channel_ranking") or [{}])[0]
     cov = w.get("coverage") or {}
-    extrap = bool(cov and cov.get("joint", cov["any"])["error_share"] > EXTRAPOLATED_SHARE)
+    extrap = bool(cov and cov["joint"]["error_share"] > EXTRAPOLATED_SHARE)
     return {"gap_xy": gap, "rmse_xy": final.rmse_xy, "kstep_floor_xy": floor, "share_of_gap_pct": share,
             "extrapolated": extrap, "coverage": cov,
             "nothing_left": nothing_left(gap, floor),
@@ -1862,7 +1862,7 @@ def _unexplained_sentences(u: dict, selected: list[str]) -> list[str]:
 def _extrapolated_sentence(cov: dict) -> str:
     """Where the held-out windows outside the identification data lie: beyond its range on a
     variable, or in a combination of in-range values no identification window drove."""
-    a = cov.get("joint", cov["any"])
+    a = cov["joint"]
     units = {r["variable"]: r["unit"] for r in cov["by_variable"]}
     parts = []
     outside = [r for r in cov["by_variable"] if r["window_share"] > 0]

@@ -15,7 +15,7 @@ import numpy as np
 
 from rover_model.vehicle import VehicleParams
 
-from .core import outside, where
+from .core import where
 from .model import predict_windows
 
 
@@ -81,8 +81,8 @@ def where_table(w: dict, label: str, n_vars: int = 5) -> str:
                      + ", ".join(f"{r['variable']} {r['window_share'] * 100:.0f} % of the windows "
                                  f"({r['error_share'] * 100:.0f} % of the error)" for r in cov["by_variable"])
                      + f"; any {a['window_share'] * 100:.0f} % ({a['error_share'] * 100:.0f} %)"
-                     + (f"; operating point (all at once) {cov['joint']['window_share'] * 100:.0f} % "
-                        f"({cov['joint']['error_share'] * 100:.0f} %)" if "joint" in cov else ""))
+                     + f"; operating point (all at once) {cov['joint']['window_share'] * 100:.0f} % "
+                       f"({cov['joint']['error_share'] * 100:.0f} %)")
     rc = w.get("residual_correlation") or {}
     sc = rc.get("state_correlation") or []
     if sc:
@@ -195,13 +195,12 @@ def _regimes(res: dict, path: Path, n_vars: int = 6) -> None:
 def _coverage(res: dict, path: Path) -> None:
     """Where the identification data went: the identification windows' operating points (mean
     speed against throttle and against steering) and the held-out windows', sized by the
-    nominal model's window rmse_xy, ringed where they lie outside (`core.outside`)."""
+    nominal model's window rmse_xy, ringed where they lie outside (`core.outside`'s joint mask)."""
     it = res.get("_internal") or {}
     cf = it.get("coverage_features")
     if not cf:
         return
-    held, ident = cf["held"], cf["ident"]
-    _, out = outside(held, ident)
+    held, ident, out = cf["held"], cf["ident"], cf["outside"]
     sb = it["base_score"]
     rm = np.sqrt(sb.sse_xy / np.maximum(sb.count, 1)) * 100
     size = 8 + 120 * rm / max(float(np.nanmax(rm)), 1e-9)
