@@ -10,7 +10,9 @@ origin). The pose is the Vicon reference point (0.115 m ahead of the rear axle, 
 side): a `marker_offset`, left to the tools; where the poses place that point relative to the
 rear axle, and the heading's offset, are estimated (`gcs.ident.marker_geometry`) and printed.
 The IMU/encoder columns are kept as extra columns, and how far each lags the Vicon pose is
-estimated (`gcs.ident.stream_lag`) and printed.
+estimated (`gcs.ident.stream_lag`) and printed. The throttle's dead band and lag and the
+longitudinal forces are estimated from the poses and commands (`gcs.ident.drive_force`, at the
+`dart_jetracer` profile's mass) and printed where one log determines them.
 """
 from __future__ import annotations
 
@@ -22,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from gcs.ident.drive_force import drive_force
 from gcs.ident.marker_geometry import marker_geometry
 from gcs.ident.prepare import prepare
 from gcs.ident.stream_lag import LagEstimate, pose_stream_lags
@@ -139,6 +142,50 @@ def geometry_text(g: dict) -> str:
             f"- offset), from {g['n_samples']} samples in {g['n_blocks']} blocks")
 
 
+DART_PROFILE = "dart_jetracer"
+"""The vehicle profile of the DART car (its mass sets the drive force's units)."""
+
+
+def _finite(d: dict) -> dict:
+    """`d` with non-finite floats as None (JSON has no inf or NaN)."""
+    return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.items()}
+
+
+def drive(logs: list[PoseLog], mass_kg: float | None = None) -> dict:
+    """The throttle's dead band and lag and the longitudinal forces from the poses and commands
+    of `logs` (one car; `gcs.ident.drive_force`) at `mass_kg` (default: the `DART_PROFILE`
+    mass): the `DriveForce` fields (non-finite ones None), or {"error": why}."""
+    if mass_kg is None:
+        from rover_model.vehicle import load_vehicle
+        mass_kg = load_vehicle(DART_PROFILE).m
+    try:
+        preps = [prepare(lg.t, lg.pose, lg.u, lg.units, dt_s=lambda native: max(native, GEOMETRY_GRID_S),
+                         source=lg.source) for lg in logs]
+        return _finite(dataclasses.asdict(drive_force(preps, np.random.default_rng(0), mass_kg)))
+    except ValueError as e:
+        return {"error": str(e)}
+
+
+def drive_text(g: dict) -> str:
+    """The drive force for a person."""
+    if "error" in g:
+        return f"not estimated ({g['error']})"
+    pct = f"{g['level'] * 100:g} %"
+
+    def iv(v, lo, hi, f=".3f", scale=1.0):
+        if v is None:
+            return "none"
+        if lo is None or hi is None:
+            return f"{v * scale:{f}}"
+        return f"{v * scale:{f}} ({lo * scale:{f}} to {hi * scale:{f}})"
+    return (f"throttle dead band {iv(g['deadband'], g['deadband_lo'], g['deadband_hi'])}, lag "
+            f"{iv(g['lag_s'], g['lag_lo_s'], g['lag_hi_s'], '.0f', 1000)} ms, motor gain "
+            f"{iv(g['gain_n'], g['gain_lo_n'], g['gain_hi_n'], '.1f')} N per unit, fall-off speed "
+            f"{iv(g['v_free_mps'], g['v_free_lo_mps'], g['v_free_hi_mps'], '.2f')} m/s, Coulomb friction "
+            f"{iv(g['coulomb_n'], g['coulomb_lo_n'], g['coulomb_hi_n'], '.2f')} N ({pct} intervals; residual "
+            f"{g['rms_n']:.2f} N RMS; {g['n_samples']} samples in {g['n_blocks']} blocks)")
+
+
 def dart_to_pose_log(src: str | Path, dst: str | Path) -> dict:
     """Convert one DART CSV; returns a summary dict."""
     lg, t0, dropped = _dart_log(src)
@@ -150,7 +197,7 @@ def dart_to_pose_log(src: str | Path, dst: str | Path) -> dict:
                     float(lg.steer[i]), float(lg.throttle[i]),
                     **{k: float(v[i]) for k, v in lg.extra.items()})
     return {"rows": len(lg), "dropped_rows": dropped, "duration_s": float(lg.t[-1]), "out": str(dst),
-            "stream_lags": stream_lags(lg), "marker_geometry": geometry([lg])}
+            "stream_lags": stream_lags(lg), "marker_geometry": geometry([lg]), "drive_force": drive([lg])}
 
 
 def lag_text(name: str, lag: dict) -> str:
@@ -182,6 +229,7 @@ def run(args) -> int:
         print("on-board streams behind the Vicon pose (rows as logged, hold included): "
               + "; ".join(lag_text(k, v) for k, v in summary["stream_lags"].items()))
     print("the pose point: " + geometry_text(summary["marker_geometry"]))
+    print("the drive (from the poses and commands): " + drive_text(summary["drive_force"]))
     from rover_common.jsonout import write_json
     write_json(args, summary)
     return 0

@@ -84,6 +84,44 @@ def test_an_effect_counts_when_all_its_values_are_within():
     assert d.startswith("1 with every value within: lag; partly: point") and "the logs pooled" in d
 
 
+def test_a_value_the_diagnosis_fits_and_a_measurement_gives_has_a_row_for_each():
+    authors = [{"name": "dead band", "value": 0.164, "param": "throttle_deadband.deadband_us",
+                "measured": "drive_deadband"},
+               {"name": "friction", "value": 1.27, "param": "rolling_friction.force_n", "measured": "drive_coulomb",
+                "documented": False},
+               {"name": "lag", "value": 0.09, "param": None, "measured": "stream_lag"}]
+    pairs = [_pair("a", "b", [{"effect": "throttle_deadband", "params": {"deadband_us": 0.146}}]), _pair("b", "a", []),
+             _pair("a", "c", [])]
+    measured = {"drive_deadband": [0.1644], "drive_coulomb": [1.29], "stream_lag": [0.086]}
+    comp = B.compare(authors, pairs, measured=measured)
+    rows = {c["name"]: c for c in comp}
+    assert list(rows) == ["dead band", "dead band, measured", "friction", "friction, measured", "lag"]
+    assert not rows["dead band"]["within"]                      # selected on 1 of 3 pairs
+    assert rows["dead band, measured"]["within"] and rows["dead band, measured"]["param"] is None
+    assert rows["dead band, measured"]["value"] == "dead band" and rows["dead band"]["measured"] is None
+    # a value counts when one of its rows is within; an effect the issue does not list is not counted
+    full, part = B.effects_within(comp)
+    assert full == ["dead band", "lag"] and part == []
+    v = {f["text"]: f for f in B.verdicts(pairs, comp, [])}
+    d = v[">= 3 documented effects within 30 % of the authors' values"]["detail"]
+    assert d.startswith("2 with every value within: dead band, lag")
+    assert "not counted): friction, measured" in d
+    # without the measurement, only the diagnosis's row
+    assert [c["name"] for c in B.compare(authors[:1], pairs)] == ["dead band"]
+
+
+def test_the_authors_file_rejects_an_unknown_key(tmp_path):
+    from rover_common.config import ConfigError
+
+    bad = tmp_path / "a.yaml"
+    bad.write_text("values:\n  - name: dead band\n    value: 0.16\n    mesured: drive_deadband\n")
+    with pytest.raises(ConfigError, match=r"values\[0\] \(dead band\): unknown key 'mesured'"):
+        B.load_authors(bad)
+    bad.write_text("values:\n  - name: dead band\n")
+    with pytest.raises(ConfigError, match="missing key 'value'"):
+        B.load_authors(bad)
+
+
 def test_verdicts_report_median_shrink_and_timing():
     comp = [{"name": n, "param": "x.y", "ours_median": 1.0, "authors": 1.1, "rel_error": 0.09, "within": True}
             for n in ("p", "q")]
@@ -177,6 +215,12 @@ def test_cli_smoke_on_the_first_seconds_of_two_logs(shared_dir, tmp_path):
     assert [g["log"] for g in geo["per_log"]] == ["free", "steering"] and geo["pooled"]["log"] == "free+steering"
     assert all("error" in g or g["ahead_lo_m"] <= g["ahead_m"] <= g["ahead_hi_m"] for g in geo["per_log"] + [geo["pooled"]])
     assert "the Vicon point from the poses" in r.stdout
+    # the drive from the poses and commands: per log and pooled, an estimate or the reason there is none
+    drv = res["drive_force"]
+    assert [g["log"] for g in drv["per_log"]] == ["free", "steering"] and drv["pooled"]["log"] == "free+steering"
+    assert all("error" in g or g["deadband_lo"] <= g["deadband"] <= g["deadband_hi"] for g in drv["per_log"] + [drv["pooled"]])
+    assert any(c["name"] == "throttle dead band, measured" for c in res["authors_vs_ours"])
+    assert "the drive from the poses and commands" in r.stdout
 
 
 def test_within_summary_is_a_median_line_not_a_target():

@@ -66,6 +66,19 @@ def test_import_reports_how_far_the_onboard_streams_lag_the_pose(tmp_path, capsy
     assert "imu_yaw_rate 60 ms" in out and "encoder_speed: not estimated" in out
     # one speed throughout: the point and the heading offset cannot be told apart
     assert "the pose point: not estimated (the yaw rate does not vary independently of the speed" in out
+    # one throttle and one speed throughout: the drive's terms cannot be told apart either
+    assert "the drive (from the poses and commands): not estimated (" in out
+
+
+def test_import_of_the_shared_free_log_prints_its_drive(tmp_path, capsys):
+    src = next(DART_DIR.glob("91_free_driving_*.csv"))
+    assert main(["import", "dart", str(src), "-o", str(tmp_path / "o.csv"), "--json", str(tmp_path / "s.json")]) == 0
+    out = capsys.readouterr().out
+    line = next(ln for ln in out.splitlines() if ln.startswith("the drive (from the poses and commands): "))
+    assert "throttle dead band 0." in line and " ms, motor gain " in line and "95 % intervals" in line
+    import json
+    d = json.loads((tmp_path / "s.json").read_text())["drive_force"]
+    assert d["deadband_lo"] <= d["deadband"] <= d["deadband_hi"] and d["n_logs"] == 1
 
 
 def test_the_second_free_run_is_the_copy_its_readme_names():

@@ -84,10 +84,26 @@ def candidate_list(spec: str | None) -> tuple[str, ...]:
 
 # ---------------------------------------------------------------- pure parts
 
-def load_authors(path: str | Path = AUTHORS) -> dict:
-    from rover_common.config import load_yaml
+AUTHOR_KEYS = {"name", "value", "unit", "param", "measured", "effect", "documented", "note"}
+"""The keys of one `values:` entry of `dart_authors.yaml` (`name` and `value` required)."""
 
-    return load_yaml(path)
+
+def load_authors(path: str | Path = AUTHORS) -> dict:
+    """`dart_authors.yaml`; ConfigError naming the entry and key for an unknown or missing key."""
+    from rover_common.config import ConfigError, load_yaml
+
+    data = load_yaml(path)
+    for i, a in enumerate(data.get("values") or []):
+        where = f"{path}: values[{i}]" + (f" ({a['name']})" if isinstance(a, dict) and "name" in a else "")
+        if not isinstance(a, dict):
+            raise ConfigError(f"{where}: not a mapping")
+        unknown = sorted(set(a) - AUTHOR_KEYS)
+        if unknown:
+            raise ConfigError(f"{where}: unknown key {unknown[0]!r} (known: {', '.join(sorted(AUTHOR_KEYS))})")
+        for k in ("name", "value"):
+            if k not in a:
+                raise ConfigError(f"{where}: missing key {k!r}")
+    return data
 
 
 def our_values(pair: dict, key: str = "selected") -> dict[str, float]:
@@ -107,59 +123,74 @@ def our_values(pair: dict, key: str = "selected") -> dict[str, float]:
 
 def compare(authors: list[dict], pairs: list[dict], within: float = TARGETS["within_rel"],
             measured: Optional[dict] = None) -> list[dict]:
-    """One row per authors' value: our value on each pair where the effect was selected (None
-    elsewhere), their median, its relative error and whether it counts as found within `within`
-    (selected on at least half of the pairs, median within `within` of the authors' value).
+    """One row per authors' value and source: our value on each pair where the effect was
+    selected (None elsewhere), their median, its relative error and whether it counts as found
+    within `within` (selected on at least half of the pairs, median within `within` of the
+    authors' value).
 
-    An authors' entry with `measured: NAME` is compared with `measured[NAME]` instead, a list of
+    An authors' entry with `measured: NAME` is also compared with `measured[NAME]`, a list of
     values measured outside the diagnosis (per log and stream, `stream_rows`, or one from the
-    logs pooled, `geometry_rows`; None where none could be measured); it counts as found when
-    at least half of them exist and their median is within `within`. Each row carries the
-    documented effect it belongs to (the entry's `effect`, else its name; `effects_within`)."""
+    logs pooled, `geometry_rows`, `drive_rows`; None where none could be measured): a row of
+    its own (named "<name>, measured" where the entry also has a diagnosis `param`) that counts
+    as found when at least half of them exist and their median is within `within`. Each row
+    carries the documented effect it belongs to (the entry's `effect`, else its name), the
+    authors' value it compares with (`value`: the entry's name) and whether the issue lists the
+    effect (`documented`; `effects_within`)."""
     rows = []
     vals = [our_values(p) for p in pairs]
     cand = [our_values(p, "candidates") for p in pairs]
     measured = measured or {}
-    for a in authors:
-        par, meas = a.get("param"), a.get("measured")
-        if meas is not None and meas in measured:
-            ours, alone = list(measured[meas]), []
-        else:
-            ours = [v.get(par) if par else None for v in vals]
-            alone = [x for x in (v.get(par) if par else None for v in cand) if x is not None and math.isfinite(x)]
+
+    def row(a, name, ours, alone, meas):
+        par = None if meas else a.get("param")
         got = [x for x in ours if x is not None and math.isfinite(x)]
         med = statistics.median(got) if got else None
         rel = abs(med - a["value"]) / abs(a["value"]) if med is not None and a["value"] else None
         often = bool(ours) and len(got) * 2 >= len(ours)
-        rows.append({"name": a["name"], "effect": a.get("effect", a["name"]),
-                     "authors": a["value"], "unit": a.get("unit", ""), "param": par,
-                     "measured": meas if meas in measured else None,
-                     "ours_per_pair": ours, "selected_in": len(got), "pairs": len(ours), "ours_median": med,
-                     "rel_error": rel, "fitted_alone_median": statistics.median(alone) if alone else None,
-                     "within": bool((par or meas in measured) and often and rel is not None and rel <= within),
-                     "note": a.get("note", "")})
+        return {"name": name, "value": a["name"], "effect": a.get("effect", a["name"]),
+                "documented": bool(a.get("documented", True)),
+                "authors": a["value"], "unit": a.get("unit", ""), "param": par, "measured": meas,
+                "ours_per_pair": ours, "selected_in": len(got), "pairs": len(ours), "ours_median": med,
+                "rel_error": rel, "fitted_alone_median": statistics.median(alone) if alone else None,
+                "within": bool((par or meas) and often and rel is not None and rel <= within),
+                "note": a.get("note", "")}
+
+    for a in authors:
+        par, meas = a.get("param"), a.get("measured")
+        has_meas = meas is not None and meas in measured
+        if par or not has_meas:
+            ours = [v.get(par) if par else None for v in vals]
+            alone = [x for x in (v.get(par) if par else None for v in cand) if x is not None and math.isfinite(x)]
+            rows.append(row(a, a["name"], ours, alone, None))
+        if has_meas:
+            rows.append(row(a, f"{a['name']}, measured" if par else a["name"], list(measured[meas]), [], meas))
     return rows
 
 
 def effects_within(comparison: list[dict]) -> tuple[list[str], list[str]]:
-    """The documented effects (rows grouped by `effect`) all of whose rows are within, and those
-    some but not all of whose rows are (each with its rows within, for a person)."""
-    groups: dict[str, list[dict]] = {}
+    """The documented effects (rows grouped by `effect`; those the issue lists, `documented`)
+    each of whose authors' values is within on at least one of its rows (the diagnosis's or a
+    measurement's), and those some but not all of whose values are (each with its values
+    within, for a person)."""
+    groups: dict[str, dict[str, list[dict]]] = {}
     for c in comparison:
-        groups.setdefault(c.get("effect", c["name"]), []).append(c)
+        if c.get("documented", True):
+            groups.setdefault(c.get("effect", c["name"]), {}).setdefault(c.get("value", c["name"]), []).append(c)
     full, part = [], []
-    for name, rows in groups.items():
-        ok = [c for c in rows if c["within"]]
-        if ok and len(ok) == len(rows):
+    for name, values in groups.items():
+        ok = [v for v, rows in values.items() if any(c["within"] for c in rows)]
+        if ok and len(ok) == len(values):
             full.append(name)
         elif ok:
-            part.append(f"{name} ({len(ok)} of its {len(rows)} values: {', '.join(c['name'] for c in ok)})")
+            part.append(f"{name} ({len(ok)} of its {len(values)} values: {', '.join(ok)})")
     return full, part
 
 
 MEASURED_TEXT = {"stream_lag": "measured from the on-board streams, per log and stream",
                  "marker_ahead": "measured from the poses, the logs pooled (gcs.ident.marker_geometry)",
-                 "marker_yaw_offset": "measured from the poses, the logs pooled (gcs.ident.marker_geometry)"}
+                 "marker_yaw_offset": "measured from the poses, the logs pooled (gcs.ident.marker_geometry)",
+                 **{k: "measured from the poses and commands, the logs pooled (gcs.ident.drive_force)"
+                    for k in ("drive_deadband", "drive_lag", "drive_gain", "drive_coulomb", "drive_v_free")}}
 """How a `measured` entry's values were obtained, for the tables and findings."""
 
 
@@ -185,6 +216,31 @@ def geometry_measured(geo: dict) -> dict:
     """`compare`'s measured values of the pooled geometry."""
     g = geo["pooled"]
     return {"marker_ahead": [g.get("ahead_m")], "marker_yaw_offset": [g.get("yaw_offset_rad")]}
+
+
+def drive_rows(logs: dict) -> dict:
+    """The throttle's dead band and lag and the longitudinal forces (`gcs.importers.drive`) for
+    `logs` (name -> PoseLog): per log ({"log", ...} each, the `DriveForce` fields or an `error`:
+    one log rarely separates every term) and from the logs pooled (one car)."""
+    from gcs.importers import drive
+
+    return {"per_log": [{"log": name, **drive([lg])} for name, lg in logs.items()],
+            "pooled": {"log": "+".join(logs), **drive(list(logs.values()))}}
+
+
+def _drive_table(drv: dict) -> str:
+    from gcs.importers import drive_text
+
+    rows = drv["per_log"] + [drv["pooled"]]
+    w = max(len(r["log"]) for r in rows) + 2
+    return "\n".join(f"  {r['log']:<{w}}" + drive_text(r) for r in rows)
+
+
+def drive_measured(drv: dict) -> dict:
+    """`compare`'s measured values of the pooled drive force."""
+    g = drv["pooled"]
+    return {"drive_deadband": [g.get("deadband")], "drive_lag": [g.get("lag_s")], "drive_gain": [g.get("gain_n")],
+            "drive_coulomb": [g.get("coulomb_n")], "drive_v_free": [g.get("v_free_mps")]}
 
 
 def stream_rows(name: str, lg) -> list[dict]:
@@ -253,14 +309,18 @@ def verdicts(pairs: list[dict], comparison: list[dict], sysid: list[dict], targe
                 "holds": bool(sh) and med >= targets["shrink_pct"],
                 "detail": f"median {med:.0f} % (per pair: {per or 'none'})"})
     full, part = effects_within(comparison)
-    ok = [c for c in comparison if c["within"]]
-    lst = "; ".join(f"{c['name']} ({c['param'] or MEASURED_TEXT.get(c.get('measured'), 'measured')}: ours "
-                    f"{c['ours_median']:.4g}, authors {c['authors']:g}, {c['rel_error'] * 100:.0f} %)" for c in ok)
+    def listed(rows):
+        return "; ".join(f"{c['name']} ({c['param'] or MEASURED_TEXT.get(c.get('measured'), 'measured')}: ours "
+                         f"{c['ours_median']:.4g}, authors {c['authors']:g}, {c['rel_error'] * 100:.0f} %)" for c in rows)
+    ok = [c for c in comparison if c["within"] and c.get("documented", True)]
+    other = [c for c in comparison if c["within"] and not c.get("documented", True)]
     out.append({"text": f">= {targets['n_within']} documented effects within {targets['within_rel'] * 100:g} % "
                         f"of the authors' values",
                 "holds": len(full) >= targets["n_within"],
                 "detail": f"{len(full)} with every value within: {', '.join(full) or 'none'}"
-                          + (f"; partly: {'; '.join(part)}" if part else "") + f". Values within: {lst or 'none'}"})
+                          + (f"; partly: {'; '.join(part)}" if part else "") + f". Values within: {listed(ok) or 'none'}"
+                          + (f". Also within, of values the issue does not list among the documented effects "
+                             f"(not counted): {listed(other)}" if other else "")})
     by_log: dict[str, float] = {}
     for p in pairs:
         by_log[p["ident"]] = max(by_log.get(p["ident"], 0.0), p["wall_s"])
@@ -716,8 +776,10 @@ def run(args: argparse.Namespace) -> int:
         read = {short_name(p): dart_pose_log(p) for p in logs}   # once for both measurements
         streams = [r for name, lg in read.items() for r in stream_rows(name, lg)]
         geo = geometry_rows(read)
+        drv = drive_rows(read)
     measured = {"stream_lag": [r["lag_s"] for r in streams]} if streams else {}
     measured.update(geometry_measured(geo))
+    measured.update(drive_measured(drv))
     comparison = compare(authors["values"], pairs, measured=measured)
     findings = verdicts(pairs, comparison, sysid)
     if failed:
@@ -771,6 +833,9 @@ def run(args: argparse.Namespace) -> int:
           "not observable this way):")
     print(_geometry_table(geo))
     print()
+    print("the drive from the poses and commands (the longitudinal force balance, at the profile's mass):")
+    print(_drive_table(drv))
+    print()
     ref_rows, ref_abl = reference_rows(refs, pairs, held_runs), reference_ablations(refs)
     ref_sum = reference_summary(ref_rows)
     if refs:
@@ -818,7 +883,7 @@ def run(args: argparse.Namespace) -> int:
                       "candidates": [{"ident": r["ident"], "validate": r["validate"], **{k: c[k] for k in
                                       ("effect", "shrink_pct", "p_value", "significant")}}
                                      for r in pairs for c in r["candidates"]],
-                      "stream_lags": streams, "marker_geometry": geo,
+                      "stream_lags": streams, "marker_geometry": geo, "drive_force": drv,
                       "failed": failed, "sysid": sysid, "sysid_joint": sysid_joint, "sysid_transfer": transfer, "targets": TARGETS, "effects": list(effects),
                       "jobs": n_jobs(args.jobs), "load_average": load,
                       "max_s": args.max_s, "pair_mode": args.pairs,

@@ -5,33 +5,44 @@
 # Each entry: the authors' value, the catalogue parameter it maps to (EFFECT.PARAM of
 # rover_model/effects.py, or nominal.PARAM of the nominal fit), and how it maps; `param: null`
 # where nothing the diagnosis fits from pose and commands corresponds; `measured: NAME` where
-# the value is measured outside the diagnosis (bench_dart.MEASURED_TEXT says how); `effect` the
-# documented effect the value belongs to (an entry without one is an effect of its own).
+# the value is also (or only) measured outside the diagnosis (bench_dart.MEASURED_TEXT says how);
+# `effect` the documented effect the value belongs to (an entry without one is an effect of its
+# own); `documented: false` where the issue's list of the authors' documented effects (dead band,
+# throttle lag, steering dynamics, asymmetric steering map, magic-formula tyres, Vicon reference
+# point, on-board stream lag) does not hold the value: shown beside ours, not counted.
 values:
   - name: throttle dead band
     value: 0.164
     unit: normalized throttle
     param: throttle_deadband.deadband_us
+    measured: drive_deadband
     note: the catalogue's dead band, in the log's normalized units for DART
   - name: rolling friction
     value: 1.27
     unit: N
     param: rolling_friction.force_n
+    measured: drive_coulomb
+    documented: false
     note: "the authors' a_f (their friction a_f tanh(b_f vx) + c_f vx + d_f vx^2, b_f = 7.67 s/m); the catalogue's Coulomb-like force_n tanh(vx / 0.1 m/s); their linear and quadratic terms go to our nominal drag"
   - name: motor force gain
     value: 25.36
     unit: N per normalized throttle
     param: motor_force.gain_n_per_unit
+    measured: drive_gain
+    documented: false
     note: "the authors' a_m (their motor force (a_m - b_m vx)(u_f - 0.164)); motor_force is fitted only on request (rover-gcs diagnose --effects)"
   - name: motor force fall-off speed
     value: 5.27
     unit: m/s
     param: drivetrain.v_free_mps
+    measured: drive_v_free
+    documented: false
     note: "a_m / b_m = 25.36 / 4.815: where the authors' motor force (a_m - b_m vx) reaches 0, the catalogue's max(1 - |vx|/v_free_mps, 0)"
   - name: throttle first-order lag
     value: 0.084
     unit: s
     param: drivetrain.lag_s
+    measured: drive_lag
   - name: steering dynamics constant
     value: 0.129
     unit: "s (assumed: the authors' constant may be a discrete filter coefficient)"
@@ -57,21 +68,25 @@ values:
     value: 0.44
     unit: rad
     param: steering_nonlinearity.delta_max_rad
+    documented: false
     note: the mean of the authors' two limits, against the symmetric tanh map
   - name: steering-induced drag
     value: 5.95
     unit: N per rad
     param: steering_drag.force_n_per_rad
+    documented: false
     note: "the authors' b_stfr (e_stfr + d_stfr (vx - 0.5)) = 5.92 (0.779 + 0.226 (vx - 0.5)) at 1.5 m/s (their 'additional velocity drop in curves', times |delta| above about 0.3 m/s)"
   - name: viscous friction
     value: 0.739
     unit: N s/m
     param: viscous_friction.coeff_n_s_per_m
+    documented: false
     note: "the authors' c_f (their linear friction term); their d_f vx^2 = -0.11 vx^2 goes to our nominal drag"
   - name: rear cornering-stiffness bias
     value: 0.148
     unit: "-"
     param: tire_balance.rear_bias
+    documented: false
     note: "(C_r - C_f) / (C_r + C_f) of the authors' magic-formula slopes at zero slip, m_axle g D C B: 68.1 N/rad rear, 50.5 N/rad front"
   - name: front tyre peak coefficient
     effect: magic-formula tyres
