@@ -56,8 +56,9 @@ MIN_BLOCKS = 4
 """Fewer blocks than this with samples give no estimate (the interval needs their spread)."""
 MAX_CONDITION = 1e5
 """A normal matrix (columns scaled to unit norm) at the estimate worse conditioned than this
-is an error: the samples do not separate the dead band from the Coulomb force (no coasting at
-speed) or the motor's fall-off from the viscous friction (one speed)."""
+is an error naming the terms of its weakest direction: the samples do not separate them (the
+dead band and the Coulomb force without coasting at speed, the fall-off and the viscous
+friction at one speed, the steering drag and the viscous friction at one steering command)."""
 BOOT_CHUNK = 20
 """Bootstrap draws whose normal equations are summed in one product (memory against speed)."""
 TERMS = ("gain_n", "falloff_n_s_per_m", "coulomb_n", "viscous_n_s_per_m", "quadratic_n_s2_per_m2",
@@ -291,8 +292,13 @@ def drive_force(preps: Sequence[PreparedLog], rng: np.random.Generator, mass_kg:
                 loo.append(_values(*rest[:3]))
     loo = np.asarray(loo).reshape(-1, est.size)
     m = loo.shape[0]
-    jack = (np.sqrt((m - 1) / m * np.sum((loo - loo.mean(axis=0)) ** 2, axis=0))
-            * student_t.ppf(0.5 + 0.5 * level, m - 1)) if m >= 2 else np.zeros(est.size)
+    jack = np.zeros(est.size)
+    if m >= 2:
+        # a log left out whose rest shows no fall-off leaves the fall-off speed unbounded above
+        finite = np.all(np.isfinite(loo), axis=0)
+        spread = np.sqrt((m - 1) / m * np.sum((np.where(finite, loo, 0.0) - np.where(finite, loo, 0.0).mean(axis=0)) ** 2,
+                                              axis=0))
+        jack = np.where(finite, spread * student_t.ppf(0.5 + 0.5 * level, m - 1), np.inf)
     bounds = []
     for i in range(est.size):
         finite = boot[:, i][np.isfinite(boot[:, i])]
@@ -300,6 +306,9 @@ def drive_force(preps: Sequence[PreparedLog], rng: np.random.Generator, mass_kg:
             bounds.append((np.nan, np.nan))     # no fall-off: the speed is infinite
             continue
         lo, hi = widen(float(est[i]), finite, n_blocks, level)
+        if np.isinf(jack[i]):
+            bounds.append((lo, np.inf))
+            continue
         bounds.append((min(lo, float(est[i] - jack[i])), max(hi, float(est[i] + jack[i]))))
     # a dead band and a lag are not negative: their intervals end at their grids' zero
     bounds[0] = (max(bounds[0][0], 0.0), bounds[0][1])
