@@ -8,7 +8,8 @@ dead band, Coulomb and viscous friction),
 
 where u, v are the pose point's forward and sideways speeds in its own frame, r the yaw rate,
 u_f the throttle command through a first-order lag of time constant `lag_s`, d the dead band and
-s the steering command. `k_s |s| u` is the steered wheels' drag and `k_r r^2` the front tyres'
+s the steering command, both in normalized units (throttle 0 at rest: `DEADBAND_GRID` is in
+those units, so PWM logs are not for this function). `k_s |s| u` is the steered wheels' drag and `k_r r^2` the front tyres'
 cornering force turned against the motion together with the point's offset from the centre of
 mass (whose centripetal acceleration it measures); both are nuisance terms here. For a fixed
 (d, lag) the balance is linear in its coefficients, so (d, lag) are profiled on a grid and the
