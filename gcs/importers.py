@@ -116,7 +116,14 @@ def stream_lags(lg: PoseLog) -> dict:
 
 
 GEOMETRY_GRID_S = 0.02
-"""Grid step of the marker geometry's samples (s; a log's own row spacing if coarser)."""
+"""Grid step of the marker geometry's and the drive force's samples (s; a log's own row spacing
+if coarser)."""
+
+
+def _prepared(logs: list[PoseLog]) -> list:
+    """`logs` prepared on the grid of the pose measurements (`GEOMETRY_GRID_S`, or coarser rows)."""
+    return [prepare(lg.t, lg.pose, lg.u, lg.units, dt_s=lambda native: max(native, GEOMETRY_GRID_S),
+                    source=lg.source) for lg in logs]
 
 
 def geometry(logs: list[PoseLog]) -> dict:
@@ -124,9 +131,7 @@ def geometry(logs: list[PoseLog]) -> dict:
     poses of `logs` (one car; `gcs.ident.marker_geometry`): the `MarkerGeometry` fields, or
     {"error": why}."""
     try:
-        preps = [prepare(lg.t, lg.pose, lg.u, lg.units, dt_s=lambda native: max(native, GEOMETRY_GRID_S),
-                         source=lg.source) for lg in logs]
-        return dataclasses.asdict(marker_geometry(preps, np.random.default_rng(0)))
+        return dataclasses.asdict(marker_geometry(_prepared(logs), np.random.default_rng(0)))
     except ValueError as e:
         return {"error": str(e)}
 
@@ -159,9 +164,7 @@ def drive(logs: list[PoseLog], mass_kg: float | None = None) -> dict:
         from rover_model.vehicle import load_vehicle
         mass_kg = load_vehicle(DART_PROFILE).m
     try:
-        preps = [prepare(lg.t, lg.pose, lg.u, lg.units, dt_s=lambda native: max(native, GEOMETRY_GRID_S),
-                         source=lg.source) for lg in logs]
-        return _finite(dataclasses.asdict(drive_force(preps, np.random.default_rng(0), mass_kg)))
+        return _finite(dataclasses.asdict(drive_force(_prepared(logs), np.random.default_rng(0), mass_kg)))
     except ValueError as e:
         return {"error": str(e)}
 

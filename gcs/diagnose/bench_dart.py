@@ -194,22 +194,26 @@ MEASURED_TEXT = {"stream_lag": "measured from the on-board streams, per log and 
 """How a `measured` entry's values were obtained, for the tables and findings."""
 
 
+def _measure_rows(logs: dict, measure) -> dict:
+    """`measure` (a list of PoseLogs -> dict) per log ({"log", ...} each) and for the logs pooled
+    (one car, one Vicon object)."""
+    return {"per_log": [{"log": name, **measure([lg])} for name, lg in logs.items()],
+            "pooled": {"log": "+".join(logs), **measure(list(logs.values()))}}
+
+
+def _measure_table(rows: dict, text) -> str:
+    rows = rows["per_log"] + [rows["pooled"]]
+    w = max(len(r["log"]) for r in rows) + 2
+    return "\n".join(f"  {r['log']:<{w}}" + text(r) for r in rows)
+
+
 def geometry_rows(logs: dict) -> dict:
     """Where the Vicon point sits ahead of the rear axle and its heading offset
-    (`gcs.importers.geometry`) for `logs` (name -> PoseLog): per log ({"log", ...} each, the
-    `MarkerGeometry` fields or an `error`) and from the logs pooled (one car, one Vicon object)."""
+    (`gcs.importers.geometry`) for `logs` (name -> PoseLog): per log (the `MarkerGeometry`
+    fields or an `error` each) and from the logs pooled."""
     from gcs.importers import geometry
 
-    return {"per_log": [{"log": name, **geometry([lg])} for name, lg in logs.items()],
-            "pooled": {"log": "+".join(logs), **geometry(list(logs.values()))}}
-
-
-def _geometry_table(geo: dict) -> str:
-    from gcs.importers import geometry_text
-
-    rows = geo["per_log"] + [geo["pooled"]]
-    w = max(len(r["log"]) for r in rows) + 2
-    return "\n".join(f"  {r['log']:<{w}}" + geometry_text(r) for r in rows)
+    return _measure_rows(logs, geometry)
 
 
 def geometry_measured(geo: dict) -> dict:
@@ -220,20 +224,11 @@ def geometry_measured(geo: dict) -> dict:
 
 def drive_rows(logs: dict) -> dict:
     """The throttle's dead band and lag and the longitudinal forces (`gcs.importers.drive`) for
-    `logs` (name -> PoseLog): per log ({"log", ...} each, the `DriveForce` fields or an `error`:
-    one log rarely separates every term) and from the logs pooled (one car)."""
+    `logs` (name -> PoseLog): per log (the `DriveForce` fields or an `error` each: one log rarely
+    separates every term) and from the logs pooled."""
     from gcs.importers import drive
 
-    return {"per_log": [{"log": name, **drive([lg])} for name, lg in logs.items()],
-            "pooled": {"log": "+".join(logs), **drive(list(logs.values()))}}
-
-
-def _drive_table(drv: dict) -> str:
-    from gcs.importers import drive_text
-
-    rows = drv["per_log"] + [drv["pooled"]]
-    w = max(len(r["log"]) for r in rows) + 2
-    return "\n".join(f"  {r['log']:<{w}}" + drive_text(r) for r in rows)
+    return _measure_rows(logs, drive)
 
 
 def drive_measured(drv: dict) -> dict:
@@ -831,10 +826,12 @@ def run(args: argparse.Namespace) -> int:
         print()
     print("the Vicon point from the poses (the rear axle's no-slip kinematics; the lateral offset is "
           "not observable this way):")
-    print(_geometry_table(geo))
+    from gcs.importers import drive_text, geometry_text
+
+    print(_measure_table(geo, geometry_text))
     print()
     print("the drive from the poses and commands (the longitudinal force balance, at the profile's mass):")
-    print(_drive_table(drv))
+    print(_measure_table(drv, drive_text))
     print()
     ref_rows, ref_abl = reference_rows(refs, pairs, held_runs), reference_ablations(refs)
     ref_sum = reference_summary(ref_rows)
