@@ -273,3 +273,31 @@ def test_a_selected_marker_offset_is_held_against_the_poses_kinematics():
     assert "stands in" not in marker_sentence(near, geo, 0.093)
     assert marker_sentence([{"effect": "steering_offset", "params": {}}], geo, 0.093) is None
     assert marker_sentence(far, {"error": "one circle"}, 0.093) is None
+
+
+def test_the_steering_at_a_standstill_is_no_regime_of_its_own():
+    # 10 s at rest with the wheels turned, then 20 s straight at 1 m/s with them centred
+    from gcs.diagnose import fit as F
+    from gcs.diagnose.data import prepare
+    from rover_model.vehicle import load_vehicle
+
+    base = load_vehicle()
+    rng = np.random.default_rng(0)
+    t = np.arange(0.0, 30.0, 0.01)
+    x = np.where(t < 10.0, 0.0, t - 10.0)
+    pose = np.stack([x, np.zeros_like(t), np.zeros_like(t)], axis=1) + rng.normal(0.0, 1e-4, (t.size, 3))
+    steer = np.where(t < 10.0, base.steer_trim + 0.8 * (base.steer_max - base.steer_trim), base.steer_trim)
+    u = np.stack([steer, np.full_like(t, base.throttle_trim)], axis=1)
+    g = prepare(t, pose, u, "pwm")
+    w = F.make_windows(g, 2.0, 1.0)
+    feat = core.coverage_features([w], base)
+    start = g.t[w.starts]
+    rest = start + 2.0 < 9.5
+    moving = start > 10.5
+    assert rest.any() and moving.any()
+    assert np.all(feat["speed"][rest] < core.COVERAGE_REST_MPS)
+    assert np.all(feat["steer"][rest] == 0.0)           # the turned wheels do not count at rest
+    assert np.allclose(feat["steer"][moving], 0.0) and np.allclose(feat["speed"][moving], 1.0, atol=0.05)
+    # a window that starts at rest and then drives weighs its steering by the speed
+    mixed = (start > 8.2) & (start < 9.8)
+    assert mixed.any() and np.all(feat["steer"][mixed] < 0.8 * 0.5)

@@ -702,8 +702,11 @@ def where(sc: Score, wins: list[F.Windows], base: VehicleParams, n_time_bins: in
 
 
 COVERAGE_VARS = ("speed", "steer", "throttle")
-"""The regime variables `coverage` compares (window means; steering signed: a car's two
-steering sides differ)."""
+"""The regime variables `coverage` compares (window means; steering signed, a car's two
+steering sides differ, and weighted by the speed: it moves the pose only while the car moves)."""
+COVERAGE_REST_MPS = 0.05
+"""A window whose mean speed is below this (m/s) is at rest: its steering feature is 0, so the
+wheels' angle at a standstill makes no regime of its own."""
 COVERAGE_MARGIN = 0.1
 """A held-out window lies outside the identification data on a variable when its mean is
 beyond the identification windows' range by more than this share of the variable's spread
@@ -725,8 +728,8 @@ identification data carry more than this share of the squared error (more than h
 
 
 def coverage_features(wins: list[F.Windows], base: VehicleParams) -> dict[str, np.ndarray]:
-    """Per window: mean speed |vx| (m/s), signed steering and throttle (share of the
-    profile's trim-to-limit span) over the window."""
+    """Per window: mean speed |vx| (m/s), the speed-weighted mean signed steering (0 at rest,
+    `COVERAGE_REST_MPS`) and the mean throttle (shares of the profile's trim-to-limit spans)."""
     s_span = max(base.steer_max - base.steer_trim, base.steer_trim - base.steer_min)
     t_span = base.throttle_max - base.throttle_trim
     out: dict[str, list] = {k: [] for k in COVERAGE_VARS}
@@ -735,8 +738,15 @@ def coverage_features(wins: list[F.Windows], base: VehicleParams) -> dict[str, n
         idx = np.minimum(w.starts[:, None] + np.arange(w.k_steps + 1)[None, :], len(g) - 1)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)   # a window without data-derived states
-            out["speed"].append(np.nanmean(np.abs(g.est[idx, 3]), axis=1))
-            out["steer"].append(np.nanmean((g.u[idx, 0] - base.steer_trim) / s_span, axis=1))
+            speed = np.abs(g.est[idx, 3])
+            mean_speed = np.nanmean(speed, axis=1)
+            weight = np.nan_to_num(speed)
+            steer = (g.u[idx, 0] - base.steer_trim) / s_span
+            total = weight.sum(axis=1)
+            moving = (mean_speed >= COVERAGE_REST_MPS) & (total > 0)
+            out["speed"].append(mean_speed)
+            steer = np.where(moving, (weight * steer).sum(axis=1) / np.where(moving, total, 1.0), 0.0)
+            out["steer"].append(np.where(np.isnan(mean_speed), np.nan, steer))
             out["throttle"].append(np.nanmean((g.u[idx, 1] - base.throttle_trim) / t_span, axis=1))
     return {k: np.concatenate(v) for k, v in out.items()}
 
