@@ -70,6 +70,7 @@ def test_import_reports_how_far_the_onboard_streams_lag_the_pose(tmp_path, capsy
     assert "the drive (from the poses and commands): not estimated (" in out
 
 
+@pytest.mark.skipif(not FILES, reason="shared DART data not present")
 def test_import_of_the_shared_free_log_prints_its_drive(tmp_path, capsys):
     src = next(DART_DIR.glob("91_free_driving_*.csv"))
     assert main(["import", "dart", str(src), "-o", str(tmp_path / "o.csv"), "--json", str(tmp_path / "s.json")]) == 0

@@ -768,7 +768,7 @@ def run(args: argparse.Namespace) -> int:
             prog.step(f"the authors' values held, {label}: {r['before_rmse_xy'] * 100:.1f} cm, {r['wall_s']:.0f} s")
         from gcs.importers import dart_pose_log
 
-        read = {short_name(p): dart_pose_log(p) for p in logs}   # once for both measurements
+        read = {short_name(p): dart_pose_log(p) for p in logs}   # once for the three measurements
         streams = [r for name, lg in read.items() for r in stream_rows(name, lg)]
         geo = geometry_rows(read)
         drv = drive_rows(read)
