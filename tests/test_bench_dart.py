@@ -176,9 +176,9 @@ def test_cli_smoke_on_the_first_seconds_of_two_logs(shared_dir, tmp_path):
         (d / p.name).symlink_to(p)
     out = tmp_path / "dart.json"
     r = subprocess.run(command("rover-gcs", "bench", "dart", "--logs", str(d), "--pairs", "rotation",
-                               "--max-s", "12", "--no-sysid", "--no-within", "--jobs", "1", "--quiet", "--json", str(out)),
+                               "--max-s", "8", "--no-sysid", "--no-within", "--jobs", "1", "--quiet", "--json", str(out)),
                        capture_output=True, text=True, timeout=300)
-    assert r.returncode in (0, 1), r.stderr        # 1: a target missed on 12 s of data
+    assert r.returncode in (0, 1), r.stderr        # 1: a target missed on 8 s of data
     res = json.loads(out.read_text())
     assert len(res["pairs"]) == 1 and not res["sysid"]
     p = res["pairs"][0]

@@ -27,7 +27,11 @@ Several logs of one car share the coefficients. The interval is a block bootstra
 `block_s` blocks of each log, each draw profiled again (`block_bootstrap`), and with three logs
 or more it is stretched to the jackknife over logs (logs of one car, days apart, disagree by
 more than their blocks vary). An estimate at the edge of its search grid is an error, not an
-estimate.
+estimate. The lag is that of one first-order filter; a drive with a chain of them (an ESC, a
+motor, a wheel) reads as one lag near their sum, biased by what the chain's shape adds, which
+the block bootstrap does not see: on two 60-s drives of our own simulator (a wheel-speed state
+behind the drivetrain's lag) its interval can miss the lag, on three the
+jackknife covers it (`tests/test_drive_force.py`).
 
 Pure numpy: no I/O, no clocks.
 """
