@@ -44,8 +44,10 @@ def test_write_options_fail_with_one_line_on_an_unwritable_path(tmp_path, capsys
 
 
 def _diagnose(tmp_path, name, log, *extra):
+    # one process: the pool's equality with the serial path is test_diagnose_core's, and here
+    # its workers' start-up would be half the CPU
     out = tmp_path / f"{name}.json"
-    rc = gcs_main(["diagnose", str(log), "--effects", "latency,steering_offset", "--quiet", "--jobs", "2",
+    rc = gcs_main(["diagnose", str(log), "--effects", "latency,steering_offset", "--quiet", "--jobs", "1",
                    "--json", str(out), *map(str, extra)])
     assert rc == 0
     return json.loads(out.read_text())
