@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from gcs.diagnose.synth import generate
-from gcs.ident.drive_force import DEADBAND_GRID, TERMS, drive_force, first_order_lag
+from gcs.ident.drive_force import DEADBAND_GRID, TERMS, drive_force
+from gcs.ident.predict import lagged_command
 from gcs.ident.prepare import prepare
 from mocap_bridge.disturbances import DisturbanceConfig
 from rover_model.dynamics_ref import lagged_throttle
@@ -49,13 +50,14 @@ def _balance_log(rng, deadband, lag_s, gain_n=25.0, falloff_n_s_per_m=5.0, coulo
 
 def test_the_lagged_command_is_the_step_mean_of_the_integrator():
     u = np.r_[np.zeros(5), np.ones(10), 0.3 * np.ones(7)]
-    got = first_order_lag(u, 0.08, 0.02)
+    # the balance's lagged command is the predictor's (one lag a row)
+    got = lagged_command(u, [[0.08]], 0.02)[0]
     uf, want = 0.0, []
     for x in u:
         mean, uf = lagged_throttle(uf, x, 0.02, 0.08)
         want.append(mean)
     assert np.allclose(got, want, atol=1e-12)
-    assert np.array_equal(first_order_lag(u, 0.0, 0.02), u)
+    assert np.array_equal(lagged_command(u, [[0.0]], 0.02)[0], u)
 
 
 @pytest.mark.parametrize("lag_s", [0.0, 0.04, 0.08])

@@ -42,10 +42,10 @@ from typing import Sequence
 
 import numpy as np
 from scipy.ndimage import convolve1d
-from scipy.signal import lfilter
 from scipy.stats import t as student_t
 
 from .block_bootstrap import block_counts, widen
+from .predict import lagged_command
 from .prepare import PreparedLog, local_states
 
 MIN_SPEED_MPS = 0.25
@@ -101,19 +101,6 @@ class DriveForce:
     level: float
 
 
-def first_order_lag(u: np.ndarray, lag_s: float, dt_s: float) -> np.ndarray:
-    """The mean over each grid step of `u` (the commands held over each step `dt_s`) through a
-    first-order lag of time constant `lag_s`, settled on its first value (exact for the held
-    commands; `rover_model.dynamics_ref.lagged_throttle` step by step)."""
-    u = np.asarray(u, float)
-    if lag_s <= 0:
-        return u.copy()
-    a = float(np.exp(-dt_s / lag_s))
-    end, _ = lfilter([1.0 - a], [1.0, -a], u, zi=[a * float(u[0])])
-    start = np.concatenate([u[:1], end[:-1]])
-    return u + (start - u) * (1.0 - a) * (lag_s / dt_s)
-
-
 def samples(prep: PreparedLog, min_speed_mps: float = MIN_SPEED_MPS) -> dict:
     """The balance's measured parts at the middle of each grid step of one prepared log (a
     step's command is its mean over the step): forward speed `u` (m/s), axial acceleration `a`
@@ -166,8 +153,9 @@ def _block_moments(data: list[dict], mass_kg: float, block_s: float):
         w = smoothing_weights(s["dt_s"])
         u_all = np.nan_to_num(s["u"])
         on = []
-        for lag in LAG_GRID_S:
-            e = np.maximum(first_order_lag(s["throttle"], lag, s["dt_s"])[None, :] - DEADBAND_GRID[:, None], 0.0)
+        # the step means of the lagged command, the integrator's (`predict.lagged_command`)
+        for lagged in lagged_command(s["throttle"], LAG_GRID_S[:, None], s["dt_s"]):
+            e = np.maximum(lagged[None, :] - DEADBAND_GRID[:, None], 0.0)
             on.append((_smooth(e, w)[:, k], _smooth(-u_all[None, :] * e, w)[:, k]))   # (D, n) each
         blocks.append((lab, _fixed_columns(s, w), mass_kg * s["a"][k], on))
         logs += [i] * int(np.unique(lab).size)
