@@ -738,15 +738,13 @@ def coverage_features(wins: list[F.Windows], base: VehicleParams) -> dict[str, n
         idx = np.minimum(w.starts[:, None] + np.arange(w.k_steps + 1)[None, :], len(g) - 1)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)   # a window without data-derived states
-            speed = np.abs(g.est[idx, 3])
-            mean_speed = np.nanmean(speed, axis=1)
-            weight = np.nan_to_num(speed)
-            steer = (g.u[idx, 0] - base.steer_trim) / s_span
-            total = weight.sum(axis=1)
-            moving = (mean_speed >= COVERAGE_REST_MPS) & (total > 0)
+            weight = np.nan_to_num(np.abs(g.est[idx, 3]))
+            mean_speed = np.nanmean(np.abs(g.est[idx, 3]), axis=1)
+            steer = ((weight * (g.u[idx, 0] - base.steer_trim) / s_span).sum(axis=1)
+                     / np.maximum(weight.sum(axis=1), 1e-12))
             out["speed"].append(mean_speed)
-            steer = np.where(moving, (weight * steer).sum(axis=1) / np.where(moving, total, 1.0), 0.0)
-            out["steer"].append(np.where(np.isnan(mean_speed), np.nan, steer))
+            out["steer"].append(np.where(np.isnan(mean_speed), np.nan,
+                                         np.where(mean_speed >= COVERAGE_REST_MPS, steer, 0.0)))
             out["throttle"].append(np.nanmean((g.u[idx, 1] - base.throttle_trim) / t_span, axis=1))
     return {k: np.concatenate(v) for k, v in out.items()}
 
@@ -1875,11 +1873,11 @@ def _extrapolated_sentence(cov: dict) -> str:
     a = cov["joint"]
     units = {r["variable"]: r["unit"] for r in cov["by_variable"]}
     parts = []
-    outside = [r for r in cov["by_variable"] if r["window_share"] > 0]
-    if outside:
+    beyond = [r for r in cov["by_variable"] if r["window_share"] > 0]
+    if beyond:
         parts.append("beyond its range: " + "; ".join(
             f"{r['variable']} {r['ident_lo']:.2f}-{r['ident_hi']:.2f} identified, "
-            f"{r['held_lo']:.2f}-{r['held_hi']:.2f} held out ({r['unit']})" for r in outside))
+            f"{r['held_lo']:.2f}-{r['held_hi']:.2f} held out ({r['unit']})" for r in beyond))
     comb = a.get("combined_only") or {}
     if comb.get("window_share", 0) > 0:
         pts = ", ".join(f"{k} {v['lo']:.2f}-{v['hi']:.2f} {units[k]}" for k, v in a["operating_points"].items())
