@@ -186,7 +186,8 @@ def drive_text(g: dict) -> str:
             f"{iv(g['gain_n'], g['gain_lo_n'], g['gain_hi_n'], '.1f')} N per unit, fall-off speed "
             f"{iv(g['v_free_mps'], g['v_free_lo_mps'], g['v_free_hi_mps'], '.2f')} m/s, Coulomb friction "
             f"{iv(g['coulomb_n'], g['coulomb_lo_n'], g['coulomb_hi_n'], '.2f')} N ({pct} intervals; residual "
-            f"{g['rms_n']:.2f} N RMS; {g['n_samples']} samples in {g['n_blocks']} blocks)")
+            f"{g['rms_n']:.2f} N RMS; {g['n_samples']} samples in {g['n_blocks']} blocks"
+            + (f"; left out, not separable here: {', '.join(g['left_out'])}" if g.get("left_out") else "") + ")")
 
 
 def dart_to_pose_log(src: str | Path, dst: str | Path) -> dict:

@@ -72,13 +72,26 @@ def test_the_balance_recovers_the_dead_band_the_lag_and_the_forces(lag_s):
     assert g.coulomb_n == pytest.approx(1.2, abs=0.1)
     assert g.coefficients["viscous_n_s_per_m"] == pytest.approx(0.7, abs=0.1)
     assert abs(g.coefficients["steer_drag_n_s_per_m"]) < 0.05
-    assert set(g.coefficients) == set(TERMS) and g.n_logs == 1
+    assert set(g.coefficients) == set(TERMS) and g.n_logs == 1 and g.left_out == ()
 
 
-def test_a_drive_that_never_coasts_or_steers_is_an_error_that_names_the_terms():
-    never = _balance_log(np.random.default_rng(2), 0.0, 0.05, coast=False, steer_levels=False, duration_s=60.0)
-    with pytest.raises(ValueError, match="do not separate the balance's terms .*steer_drag_n_s_per_m"):
+def test_a_drive_that_never_coasts_is_an_error_not_a_dead_band():
+    # above the dead band its effect is a constant force like the Coulomb one: the profile is
+    # flat over the dead band, which no condition number of the linear part shows
+    never = _balance_log(np.random.default_rng(2), 0.0, 0.05, coast=False, duration_s=60.0)
+    with pytest.raises(ValueError, match="the dead band needs coasting at speed: 0.00 s"):
         drive_force([never], np.random.default_rng(0), MASS_KG)
+
+
+def test_at_one_steering_command_the_steering_drag_is_left_out_and_the_drive_still_comes_back():
+    # |s| u at one steering command is the viscous term's column: the drag folds into it
+    one = _balance_log(np.random.default_rng(5), 0.16, 0.04, steer_levels=False)
+    g = drive_force([one], np.random.default_rng(0), MASS_KG)
+    assert g.left_out == ("steer_drag_n_s_per_m",)
+    assert g.coefficients["steer_drag_n_s_per_m"] == 0.0
+    assert g.deadband == pytest.approx(0.16, abs=0.003) and g.lag_s == pytest.approx(0.04, abs=0.004)
+    assert g.gain_n == pytest.approx(25.0, rel=0.03) and g.coulomb_n == pytest.approx(1.2, abs=0.1)
+    assert g.coefficients["viscous_n_s_per_m"] == pytest.approx(0.7, abs=0.1)
 
 
 def test_a_dead_band_beyond_the_grid_is_refused():

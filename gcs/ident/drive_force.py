@@ -18,7 +18,10 @@ coefficients fitted by least squares over the samples moving forward at `min_spe
 
 The dead band separates from the Coulomb force only where the car coasts: above the dead band
 their effects share a constant, so a log without coasting at speed determines only their sum
-(an ill-conditioned design, a clear error). Speeds and the yaw rate come from a local quadratic
+and the profile is flat over the dead band (a clear error, `MIN_COAST_S`). Where the samples
+cannot separate a nuisance term from the rest (a steering drag at one steering command is a
+viscous friction), that term is left out and folds into the others (`NUISANCE`); a drive term
+they cannot separate is an error. Speeds and the yaw rate come from a local quadratic
 through the prepared log's kept rows over +-`HALF_WINDOW_S`, the acceleration from their
 central difference on the grid: both symmetric, so they shift no timing and the lag is the
 command's.
@@ -61,15 +64,23 @@ MIN_BLOCKS = 4
 """Fewer blocks than this with samples give no estimate (the interval needs their spread)."""
 MAX_CONDITION = 1e5
 """A normal matrix (columns scaled to unit norm) at the estimate worse conditioned than this
-is an error naming the terms of its weakest direction: the samples do not separate them (the
-dead band and the Coulomb force without coasting at speed, the fall-off and the viscous
-friction at one speed, the steering drag and the viscous friction at one steering command)."""
+names the terms of its weakest direction: the samples do not separate them (the fall-off and
+the viscous friction at one speed, the steering drag and the viscous friction at one steering
+command). A `NUISANCE` term among them is left out; otherwise it is an error."""
+MIN_COAST_S = 1.0
+"""The samples with the lagged throttle at or below the dead band's estimate (coasting, moving)
+must span this long (s): only they tell the dead band from the Coulomb force, whose effects
+above the dead band share a constant (without them the profile is flat over the dead band)."""
 BOOT_CHUNK = 20
 """Bootstrap draws whose normal equations are summed in one product (memory against speed)."""
 TERMS = ("gain_n", "falloff_n_s_per_m", "coulomb_n", "viscous_n_s_per_m", "quadratic_n_s2_per_m2",
          "steer_drag_n_s_per_m", "turn_drag_n_s2")
 """The fitted coefficients, in the order of the balance's terms (per unit command where a
 command enters)."""
+NUISANCE = ("steer_drag_n_s_per_m", "turn_drag_n_s2", "quadratic_n_s2_per_m2")
+"""Terms that may be left out (held at 0) where the samples cannot separate them from the rest:
+each then folds into the terms it is confounded with, for the regime the logs drove (a steering
+drag at one steering command is a viscous friction). The drive's own terms are never left out."""
 
 
 @dataclass(frozen=True)
@@ -77,7 +88,7 @@ class DriveForce:
     """The dead band (command units) and the throttle lag (s), each with its interval at
     `level`; the coefficients `TERMS` (N-based units, at the given mass) at the estimate; the
     motor force's fall-off speed a_m / b_m (m/s) with its interval; the residual force's RMS
-    (N); the samples, blocks and logs used."""
+    (N); the samples, blocks and logs used; the `NUISANCE` terms left out (held at 0)."""
     deadband: float
     deadband_lo: float
     deadband_hi: float
@@ -99,6 +110,7 @@ class DriveForce:
     n_blocks: int
     n_logs: int
     level: float
+    left_out: tuple = ()
 
 
 def samples(prep: PreparedLog, min_speed_mps: float = MIN_SPEED_MPS) -> dict:
@@ -232,6 +244,17 @@ def _confounded(xtx: np.ndarray) -> list[str]:
     return [TERMS[i] for i in np.argsort(-weak) if weak[i] >= 0.3 * weak.max()]
 
 
+def _leave_out(xtx_b: np.ndarray, xty_b: np.ndarray, term: int) -> None:
+    """Hold coefficient `term` (an index of `TERMS`, the normal equations' column order) at 0 in
+    the per-block normal equations (L, D, B, p, p) and (L, D, B, p), in place: its row and column
+    cleared, its diagonal 1 / blocks (every resampled sum of blocks keeps it positive, so it
+    solves to 0)."""
+    xtx_b[..., term, :] = 0.0
+    xtx_b[..., :, term] = 0.0
+    xtx_b[..., term, term] = 1.0 / xtx_b.shape[2]
+    xty_b[..., term] = 0.0
+
+
 def _values(lag_s: float, deadband: float, coef: np.ndarray) -> np.ndarray:
     """[dead band, lag, gain, Coulomb, fall-off speed] of one profile point."""
     v_free = coef[0] / coef[1] if coef[1] > 0 else np.inf
@@ -243,7 +266,8 @@ def drive_force(preps: Sequence[PreparedLog], rng: np.random.Generator, mass_kg:
                 min_speed_mps: float = MIN_SPEED_MPS) -> DriveForce:
     """The module docstring's balance over the prepared logs of one car of `mass_kg`.
     ValueError (saying why) with fewer than `MIN_BLOCKS` blocks of samples, an ill-conditioned
-    design at the estimate, or a dead band or lag at the edge of its grid."""
+    design at the estimate that leaving out `NUISANCE` terms does not mend, less than
+    `MIN_COAST_S` of coasting, or a dead band or lag at the edge of its grid."""
     data = [samples(p, min_speed_mps) for p in preps]
     mom = _block_moments(data, mass_kg, block_s)
     n_blocks = 0 if mom is None else mom[0].shape[2]
@@ -251,14 +275,28 @@ def drive_force(preps: Sequence[PreparedLog], rng: np.random.Generator, mass_kg:
         raise ValueError(f"{n_blocks} blocks of {block_s:g} s with the car moving forward at >= "
                          f"{min_speed_mps:g} m/s (needs {MIN_BLOCKS})")
     xtx_b, xty_b, yty_b, log, n, n_logs = mom
-    xtx, xty = xtx_b.sum(axis=2), xty_b.sum(axis=2)
-    jl, jd, lag, band, coef, sse = _profile(xtx, xty, float(yty_b.sum()))
-    cond = _scaled_condition(xtx[jl, jd])
-    if not np.isfinite(cond) or cond > MAX_CONDITION:
-        raise ValueError(f"the samples do not separate the balance's terms {' and '.join(_confounded(xtx[jl, jd]))} "
-                         f"(condition {cond:.3g} > {MAX_CONDITION:g}): the dead band needs coasting at speed "
-                         "with the throttle below it, the motor's fall-off several speeds, the steering drag "
-                         "several steering commands; pool logs that have them")
+    left_out: list[str] = []
+    while True:
+        xtx, xty = xtx_b.sum(axis=2), xty_b.sum(axis=2)
+        jl, jd, lag, band, coef, sse = _profile(xtx, xty, float(yty_b.sum()))
+        cond = _scaled_condition(xtx[jl, jd])
+        if np.isfinite(cond) and cond <= MAX_CONDITION:
+            break
+        weak = _confounded(xtx[jl, jd])
+        drop = [t for t in weak if t in NUISANCE and t not in left_out]
+        if not drop:
+            raise ValueError(f"the samples do not separate the balance's terms {' and '.join(weak)} "
+                             f"(condition {cond:.3g} > {MAX_CONDITION:g}): the dead band needs coasting at speed "
+                             "with the throttle below it, the motor's fall-off several speeds, the steering drag "
+                             "several steering commands; pool logs that have them")
+        left_out.append(drop[0])
+        _leave_out(xtx_b, xty_b, TERMS.index(drop[0]))
+    coast_s = sum(float(np.sum(d["use"] & (lagged_command(d["throttle"], [[lag]], d["dt_s"])[0] <= band)))
+                  * d["dt_s"] for d in data)
+    if coast_s < MIN_COAST_S:
+        raise ValueError(f"the dead band needs coasting at speed: {coast_s:.2f} s of samples at >= {min_speed_mps:g} "
+                         f"m/s with the lagged throttle at or below its estimate {band:.3f} (needs {MIN_COAST_S:g} s), "
+                         "so the dead band and the Coulomb force are not told apart; pool logs that have them")
     for name, j, grid in (("dead band", jd, DEADBAND_GRID), ("throttle lag", jl, LAG_GRID_S)):
         if (j == grid.size - 1) or (j == 0 and grid[0] > 0):
             raise ValueError(f"the {name} sits at the edge of its search grid ({grid[j]:g}): "
@@ -309,4 +347,5 @@ def drive_force(preps: Sequence[PreparedLog], rng: np.random.Generator, mass_kg:
     rms = float(np.sqrt(max(sse, 0.0) / max(n, 1)))
     return DriveForce(float(est[0]), *bounds[0], float(est[1]), *bounds[1], float(est[2]), *bounds[2],
                       float(est[3]), *bounds[3], float(est[4]), *bounds[4],
-                      {k: float(c) for k, c in zip(TERMS, coef)}, rms, int(n), n_blocks, n_logs, level)
+                      {k: float(c) for k, c in zip(TERMS, coef)}, rms, int(n), n_blocks, n_logs, level,
+                      tuple(left_out))
