@@ -61,9 +61,10 @@ values:
     note: compared with the larger of delta_left_max_rad, delta_right_max_rad
   - name: steering offset
     effect: asymmetric steering map
-    value: -0.027
+    value: -0.0140
     unit: rad
     param: steering_asymmetric.trim_offset_rad
+    note: "the authors' c_s = -0.027 is on the command (their L tanh(a (s + c_s))); the catalogue's trim offset is on the angle, c_s times their map's mean slope at zero 0.518 rad per unit (dart_reference.catalogue_effects)"
   - name: symmetric steering saturation
     value: 0.44
     unit: rad
