@@ -169,6 +169,24 @@ def drive(logs: list[PoseLog], mass_kg: float | None = None) -> dict:
         return {"error": str(e)}
 
 
+DRIVE_EFFECTS = ("throttle_deadband", "motor_force", "drivetrain", "rolling_friction", "viscous_friction")
+"""The catalogue entries the drive's estimate fills (`drive_effects`)."""
+
+
+def drive_effects(d: dict) -> dict | None:
+    """The catalogue entries (contracts section 3) of one `drive` estimate, None where it has an
+    error: the dead band, the motor force, the drivetrain's lag and fall-off speed (0, off, where
+    the fit shows no fall-off), and the Coulomb and viscous friction (a negative estimate is held
+    at 0, the entries' bound)."""
+    if "error" in d:
+        return None
+    return {"throttle_deadband": {"deadband_us": d["deadband"]},
+            "motor_force": {"gain_n_per_unit": max(d["gain_n"], 0.0)},
+            "drivetrain": {"lag_s": d["lag_s"], "v_free_mps": d["v_free_mps"] or 0.0},
+            "rolling_friction": {"force_n": max(d["coulomb_n"], 0.0)},
+            "viscous_friction": {"coeff_n_s_per_m": max(d["coefficients"]["viscous_n_s_per_m"], 0.0)}}
+
+
 def drive_text(g: dict) -> str:
     """The drive force for a person."""
     if "error" in g:

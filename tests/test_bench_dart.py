@@ -228,28 +228,8 @@ def test_cli_smoke_on_the_first_seconds_of_two_logs(shared_dir, tmp_path):
     assert all("error" in g or g["deadband_lo"] <= g["deadband"] <= g["deadband_hi"] for g in drv["per_log"] + [drv["pooled"]])
     assert any(c["name"] == "throttle dead band, measured" for c in res["authors_vs_ours"])
     assert "the drive from the poses and commands" in r.stdout
-    # the drive measured on an identification log alone, held, where that log gives one
-    assert isinstance(res["drive_held"], list)
-    assert any(f["text"] == B.DRIVE_HELD_TEXT for f in res["findings"])
-
-
-def test_a_measured_drive_becomes_catalogue_entries_and_its_held_shrink_a_line():
-    from rover_model.effects import effects_from_mapping
-
-    d = {"log": "free", "deadband": 0.17, "lag_s": 0.0, "gain_n": 30.0, "v_free_mps": None, "coulomb_n": -0.2,
-         "coefficients": {"viscous_n_s_per_m": 1.6}}
-    eff = B.drive_effects(d)
-    # no fall-off is the entry off, a negative friction its bound; the entries load as effects
-    assert eff["drivetrain"] == {"lag_s": 0.0, "v_free_mps": 0.0} and eff["rolling_friction"] == {"force_n": 0.0}
-    assert effects_from_mapping(eff).active() == ("throttle_deadband", "motor_force", "viscous_friction")
-    assert B.drive_effects({"log": "steering", "error": "the dead band needs coasting at speed: 0.22 s"}) is None
-    pairs = [_pair("free", "throttle", [], 0.0) | {"before_rmse_xy": 0.8},
-             _pair("steering", "free", [], 0.0) | {"before_rmse_xy": 1.0}]
-    runs = [{"ident": "free", "validate": "throttle", "before_rmse_xy": 0.4}]
-    drv = {"per_log": [d, {"log": "steering", "error": "the dead band needs coasting at speed: 0.22 s of samples"}]}
-    s = B.drive_held_summary(pairs, runs, drv)
-    assert s["rows"][0]["shrink_pct"] == pytest.approx(50.0)
-    assert s["detail"] == "free->throttle 50 %; no drive from steering (the dead band needs coasting at speed)"
+    # the pair's identification log alone gives no drive on 8 s: the reason, not a measured step
+    assert p["measured"] is None and p["measured_drive"].startswith("not measured (")
 
 
 def test_within_summary_is_a_median_line_not_a_target():

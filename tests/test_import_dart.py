@@ -96,3 +96,24 @@ def test_the_second_free_run_is_the_copy_its_readme_names():
     assert "Copyright (c) 2024 Lorenzo Lyons" in (d / "LICENSE").read_text()
     lg = dart_pose_log(csv_path)
     assert len(lg) == 10452 and lg.t[-1] > 100
+
+
+def test_a_measured_drive_becomes_catalogue_entries_and_is_tried_only_where_it_may_be():
+    from gcs.diagnose.cli import measured_drive
+    from gcs.importers import drive_effects
+    from rover_model.effects import effects_from_mapping
+    from rover_model.vehicle import load_vehicle
+
+    d = {"deadband": 0.17, "lag_s": 0.0, "gain_n": 30.0, "v_free_mps": None, "coulomb_n": -0.2,
+         "coefficients": {"viscous_n_s_per_m": 1.6}}
+    eff = drive_effects(d)
+    # no fall-off is the entry off, a negative friction its bound; the entries load as effects
+    assert eff["drivetrain"] == {"lag_s": 0.0, "v_free_mps": 0.0} and eff["rolling_friction"] == {"force_n": 0.0}
+    assert effects_from_mapping(eff).active() == ("throttle_deadband", "motor_force", "viscous_friction")
+    assert drive_effects({"error": "the dead band needs coasting at speed: 0.22 s"}) is None
+    dart, pwm = load_vehicle("dart_jetracer"), load_vehicle("dcsc_rover")
+    # PWM logs: not this measurement's; a log's own blocks: it would see the held-out ones; a
+    # held drive: the user's; none of them reads a log
+    assert measured_drive([], pwm, True, set()) == ({}, None)
+    assert measured_drive([], dart, False, set())[1].startswith("not tried on the log's own held-out blocks")
+    assert measured_drive([], dart, True, {"throttle_deadband"})[1] == "not tried: --with-effects holds throttle_deadband"

@@ -238,44 +238,6 @@ def drive_measured(drv: dict) -> dict:
             "drive_coulomb": [g.get("coulomb_n")], "drive_v_free": [g.get("v_free_mps")]}
 
 
-def drive_effects(d: dict) -> Optional[dict]:
-    """The catalogue entries (contracts section 3) of one `drive_force` estimate (`gcs.importers.drive`
-    fields), None where it has an error: the dead band, the motor force, the drivetrain's lag and
-    fall-off speed (0, off, where the fit shows no fall-off), and the Coulomb and viscous friction
-    (a negative estimate held at 0, the entries' bound)."""
-    if "error" in d:
-        return None
-    return {"throttle_deadband": {"deadband_us": d["deadband"]},
-            "motor_force": {"gain_n_per_unit": d["gain_n"]},
-            "drivetrain": {"lag_s": d["lag_s"], "v_free_mps": d["v_free_mps"] or 0.0},
-            "rolling_friction": {"force_n": max(d["coulomb_n"], 0.0)},
-            "viscous_friction": {"coeff_n_s_per_m": max(d["coefficients"]["viscous_n_s_per_m"], 0.0)}}
-
-
-DRIVE_HELD_TEXT = ("held-out shrink with the drive measured on the identification log alone held in our model "
-                   "(gcs.ident.drive_force, our nominal refitted around it, nothing selected; not a target)")
-
-
-def drive_held_summary(pairs: list[dict], runs: list[dict], drv: dict) -> Optional[dict]:
-    """One line: per pair, the shrink over our nominal model of the drive measured on its
-    identification log held (`runs`: `diagnose_pair` with `drive_effects` and no candidates),
-    and why the other logs give no drive alone."""
-    if not pairs:
-        return None
-    got = []
-    for r in runs:
-        p = next((q for q in pairs if q["ident"] == r["ident"] and q["validate"] == r["validate"]), None)
-        if p and p["before_rmse_xy"]:
-            got.append({"ident": r["ident"], "validate": r["validate"], "held_rmse_xy": r["before_rmse_xy"],
-                        "nominal_rmse_xy": p["before_rmse_xy"],
-                        "shrink_pct": 100.0 * (1.0 - r["before_rmse_xy"] / p["before_rmse_xy"])})
-    none = [f"{d['log']} ({d['error'].split(':')[0]})" for d in drv["per_log"] if "error" in d]
-    detail = (", ".join(f"{g['ident']}->{g['validate']} {g['shrink_pct']:.0f} %" for g in got) or "no pair")
-    if none:
-        detail += "; no drive from " + ", ".join(none)
-    return {"text": DRIVE_HELD_TEXT, "detail": detail, "rows": got}
-
-
 def stream_rows(name: str, lg) -> list[dict]:
     """How far each on-board stream of the DART log `lg` (a PoseLog named `name`) lags its
     Vicon pose (`gcs.ident.stream_lag`, as `rover-gcs import dart` prints it): one row per
@@ -582,16 +544,19 @@ def diagnose_pair(a, b: Optional[Path], jobs, effects: tuple[str, ...] | None = 
     from rover_common.pose_log import join_logs
 
     from . import core
-    from .cli import _read, _vehicle
+    from .cli import MEASURED_DRIVE_LABEL, _read, _vehicle, measured_drive
     from .data import prepare_log
 
     w0, c0 = time.perf_counter(), _cpu()
     idents = list(a) if isinstance(a, (list, tuple)) else [a]
-    log, val = join_logs([_read(str(x)) for x in idents]), (_read(str(b)) if b is not None else None)
+    reads = [_read(str(x)) for x in idents]
+    log, val = join_logs(reads), (_read(str(b)) if b is not None else None)
     base = _vehicle(None, log.units)
     effects = tuple(core.Options().effects if effects is None else effects)
     g, gv = prepare_log(log, None), (prepare_log(val, None) if val is not None else None)
-    opts = core.Options(effects=effects, fixed=core.fixed_internal(held or {}))
+    measured, why_not = measured_drive(reads, base, val is not None, set(held or {}))
+    opts = core.Options(effects=effects, fixed=core.fixed_internal(held or {}), measured=measured,
+                        measured_label=MEASURED_DRIVE_LABEL)
     with process_map(jobs, len(effects)) as pmap:
         res = core.diagnose(g, base, gv, opts, None, pmap)
     wall, cpu = time.perf_counter() - w0, _cpu() - c0
@@ -600,8 +565,8 @@ def diagnose_pair(a, b: Optional[Path], jobs, effects: tuple[str, ...] | None = 
     unexpl = [s for s in res["sentences"] if s.startswith("Unexplained") or "nothing left" in s.lower()
               or s.startswith("No catalogue effect")]
     return {"ident": "+".join(short_name(x) for x in idents), "validate": short_name(b) if b is not None else "(own blocks)",
-            "selected": [{"effect": s["effect"], "params": s["params"], "stderr": s.get("stderr", {})}
-                         for s in res["selected"]],
+            "selected": [{"effect": s["effect"], "params": s["params"], "stderr": s.get("stderr", {}),
+                          "measured": bool(s.get("measured"))} for s in res["selected"]],
             "candidates": [{"effect": c["effect"], "params": c["params"], "shrink_pct": c["shrink_pct"],
                             "p_value": c["p_value"], "significant": c["significant"]} for c in res["candidates"]],
             "nominal": {k: nom[k] for k in ("tau_delta", "K_delta", "tau_omega") if k in nom},
@@ -615,6 +580,7 @@ def diagnose_pair(a, b: Optional[Path], jobs, effects: tuple[str, ...] | None = 
             "covered_shrink_pct": res["final"]["covered"]["shrink_pct"],
             "nothing_left": bool(res["unexplained"]["nothing_left"]),
             "verdict": unexpl[-1] if unexpl else (res["sentences"][-1] if res["sentences"] else ""),
+            "measured": res["measured"], "measured_drive": why_not,
             "sentences": res["sentences"], "wall_s": wall, "cpu_s": cpu}
 
 
@@ -750,13 +716,11 @@ def run(args: argparse.Namespace) -> int:
         streams = [r for name, lg in read.items() for r in stream_rows(name, lg)]
         geo = geometry_rows(read)
         drv = drive_rows(read)
-        drive_of = {d["log"]: drive_effects(d) for d in drv["per_log"]}
-        drive_pairs = [(a, b) for a, b in pairs_ab if drive_of.get(short_name(a))]
         joint_runs = [] if args.no_joint or len(logs) < 3 else \
             [([q for q in logs if q != p], p) for p in logs]
         n = len(pairs_ab) + (0 if args.no_sysid else len(logs) * (2 if len(logs) >= 3 else 1)) \
             + (0 if args.no_within else len(logs)) \
-            + len(joint_runs) + (0 if args.no_reference else len(logs) + len(pairs_ab)) + len(drive_pairs)
+            + len(joint_runs) + (0 if args.no_reference else len(logs) + len(pairs_ab))
         prog = Progress(n, "dart", quiet=args.quiet)
         pairs, sysid = [], []
         failed = []
@@ -812,17 +776,6 @@ def run(args: argparse.Namespace) -> int:
                 continue
             held_runs.append(r)
             prog.step(f"the authors' values held, {label}: {r['before_rmse_xy'] * 100:.1f} cm, {r['wall_s']:.0f} s")
-        # the drive measured on the identification log alone: how far does it carry?
-        drive_runs = []
-        for a, b in drive_pairs:
-            label = f"{short_name(a)} -> {short_name(b)}"
-            try:
-                r = diagnose_pair(Path(a), Path(b), args.jobs, (), drive_of[short_name(a)])
-            except ValueError as e:
-                prog.step(f"the measured drive held, {label}: FAILED: {e}")
-                continue
-            drive_runs.append(r)
-            prog.step(f"the measured drive held, {label}: {r['before_rmse_xy'] * 100:.1f} cm, {r['wall_s']:.0f} s")
     measured = {"stream_lag": [r["lag_s"] for r in streams]} if streams else {}
     measured.update(geometry_measured(geo))
     measured.update(drive_measured(drv))
@@ -908,17 +861,13 @@ def run(args: argparse.Namespace) -> int:
     cs = covered_summary(pairs)
     if cs:
         print(f"{cs['text']}: {cs['detail']}")
-    dh = drive_held_summary(pairs, drive_runs, drv)
-    if dh:
-        print(f"{dh['text']}: {dh['detail']}")
     if ref_sum:
         print(f"{ref_sum['text']}: {ref_sum['detail']}")
     load = [round(x, 2) for x in os.getloadavg()]
     print(f"jobs {n_jobs(args.jobs)}, load average {', '.join(map(str, load))}")
     flat_pairs, flat_within, flat_joint = _flat(pairs), _flat(within), _flat(joint)
     # the covered shrink is a finding to read, not a target (no "holds"; the exit code is the targets')
-    write_json(args, {"findings": findings + [{"text": x["text"], "detail": x["detail"]} for x in (cs, dh) if x],
-                      "drive_held": dh["rows"] if dh else [],
+    write_json(args, {"findings": findings + ([{"text": cs["text"], "detail": cs["detail"]}] if cs else []),
                       "pairs": flat_pairs,
                       "within": flat_within, "within_summary": ws,
                       "joint": flat_joint, "joint_summary": js, "covered_summary": cs,

@@ -78,6 +78,29 @@ def _read(path: str):
         raise
 
 
+MEASURED_DRIVE_LABEL = "the drive measured from the identification log's poses and commands"
+
+
+def measured_drive(logs: list, base, validated: bool, held: set) -> tuple[dict, str | None]:
+    """The longitudinal force balance on the identification logs (`gcs.importers.drive`) as
+    catalogue entries for `core.Options.measured`, with the reason when there are none: only for
+    normalized commands (the balance's dead band grid), only with a validation log (on a log's
+    own blocks the measurement would see the held-out ones), and not where `held` (effect names)
+    holds part of the drive already. ({}, None) for PWM logs, where it does not apply."""
+    from gcs.importers import DRIVE_EFFECTS, drive, drive_effects
+
+    if base.input_units != "normalized":
+        return {}, None
+    if not validated:
+        return {}, "not tried on the log's own held-out blocks (the measurement would see them)"
+    if held & set(DRIVE_EFFECTS):
+        return {}, "not tried: --with-effects holds " + ", ".join(sorted(held & set(DRIVE_EFFECTS)))
+    d = drive(logs, base.m)
+    if "error" in d:
+        return {}, f"not measured ({d['error']})"
+    return drive_effects(d), None
+
+
 def run(args: argparse.Namespace) -> int:
     from rover_common.jsonout import write_json
 
@@ -107,6 +130,7 @@ def run(args: argparse.Namespace) -> int:
             Path(args.write_effects).parent.mkdir(parents=True, exist_ok=True)
         g = prepare_log(log, args.dt)
         gv = prepare_log(val, args.dt) if val is not None else None
+        measured, why_not = measured_drive(logs, base, val is not None, set(held.active()))
     except (LogFormatError, ConfigError, ValueError, OSError) as e:
         print(f"diagnose: {e}", file=sys.stderr)
         return 2
@@ -114,7 +138,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         with process_map(args.jobs, len(effects)) as pmap:
             opts = core.Options(horizon_s=args.horizon, seed=args.seed, effects=effects,
-                                fixed=core.fixed_internal({e: held.of(e) for e in held.active()}))
+                                fixed=core.fixed_internal({e: held.of(e) for e in held.active()}),
+                                measured=measured, measured_label=MEASURED_DRIVE_LABEL)
             res = core.diagnose(g, base, gv, opts, progress, pmap)
     except ValueError as e:
         print(f"diagnose: {e}", file=sys.stderr)
@@ -128,6 +153,9 @@ def run(args: argparse.Namespace) -> int:
     said = core.marker_sentence(res["selected"], res["marker_geometry"], base.l_r)
     if said:
         res["sentences"].append(said)
+    if why_not:
+        res["measured_drive"] = why_not
+        res["sentences"].append(f"The drive from the identification log's poses and commands: {why_not}.")
     print(ranked_table(res))
     print(f"the pose point (the rear axle's no-slip kinematics of {' + '.join(Path(p).name for p in args.log)}): "
           + geometry_text(res["marker_geometry"]))

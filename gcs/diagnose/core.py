@@ -198,6 +198,14 @@ class Options:
     """Effects held in the model (internal names, `EFFECT_INTERNAL`; `fixed_internal` converts
     the contract's): the nominal model is the profile with these, and the diagnosis looks for
     what is left beyond them."""
+    measured: dict = field(default_factory=dict)
+    """Effects measured on the identification data outside the fit ({effect: contract
+    parameters}, e.g. the drive from the force balance, `gcs.ident.drive_force`): tried as one
+    step before the catalogue's candidates, judged by the selection rule against the nominal
+    model, and when it passes held (with the nominal refitted around it) while the catalogue's
+    candidates are fitted on top."""
+    measured_label: str = "the measured effects"
+    """How the sentences name `measured`."""
 
 
 def fixed_internal(effects: dict[str, dict[str, float]]) -> dict[str, float]:
@@ -1427,6 +1435,21 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
     cov_held, cov_ident = coverage_features(ewins, base), coverage_features([fw], base)
     cov_out = outside(cov_held, cov_ident)
     where_base["coverage"] = coverage(base_sc, cov_held, cov_ident, cov_out)
+    plain_sc, plain_vals = base_sc, nom_vals
+    measured = None
+    effects = tuple(opts.effects)
+    if opts.measured:
+        measured, m_vals, m_sc = _measured_step(base, fw, nb, ewins, opts, nom_vals, base_sc, floor,
+                                                min_removed(floor), boot_block, rng)
+        say(f"{opts.measured_label}: held-out {m_sc.rmse_xy * 100:.2f} cm, shrink {measured['shrink_pct']:.1f} % "
+            f"(raw {measured['shrink_raw_pct']:.1f} %), p={measured['p_value']:.4f}: "
+            + ("held, the candidates fitted on top" if measured["held"] else "not held"))
+        if measured["held"]:
+            # the candidates compete against the model with the measurement, and do not refit it
+            fixed = {**fixed, **fixed_internal(opts.measured)}
+            nom_vals, base_sc = m_vals, m_sc
+            nom_w = _burn_windows(base, nom_vals, fw, nb)
+            effects = tuple(e for e in effects if e not in opts.measured)
     # candidates
     prof_vals = {k: float(getattr(base, k)) for k in SYSID_PARAMS}
     prof_start = {**prof_vals, **fixed}
@@ -1436,12 +1459,12 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
     if max(abs(math.log(max(nom_vals[k], 1e-12) / prof_vals[k])) for k in SYSID_PARAMS if k != "tau_delta") > math.log(1.5):
         base_starts.append((prof_start, _burn_windows(base, prof_start, fw, nb)))
     cands: dict[str, Candidate] = {}
-    n_c = len(opts.effects)
+    n_c = len(effects)
     rank_w = _thin(fw, SCREEN_WINDOWS)   # ranks the warm starts (a burn-in per grid point)
     out_cands = []
     # the structural effects first: their fits cost the most (a simulation group per value), and
     # a pool that takes them last idles at the end
-    order = sorted(opts.effects, key=lambda e: not any(k in STRUCTURAL for k in EFFECT_INTERNAL[e]))
+    order = sorted(effects, key=lambda e: not any(k in STRUCTURAL for k in EFFECT_INTERNAL[e]))
     tasks = [(base, fw, nb, rank_w, base_starts, ewins, opts, eff) for eff in order]
     t_cand = time.perf_counter()
     for i, (eff, (fr, sc)) in enumerate(zip(order, pmap(_candidate_task, tasks))):
@@ -1554,6 +1577,18 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
         selected, cur_vals, cur_sc, cur_effects = pruned.selected, pruned.values, pruned.score, pruned.effects
         if not selected:
             cur_vals = nom_vals
+    if measured is not None and measured["held"]:
+        # the catalogue's shrinks were against the model with the measurement: re-based on the
+        # nominal model (a shrink is of the gap, so they compose), the measurement first
+        g_m, g_0 = base_sc.gap_xy(floor), plain_sc.gap_xy(floor)
+        for s_ in selected:
+            s_["shrink_pct"] = _shrink(g_0, g_m * (1.0 - s_["shrink_pct"] / 100.0))
+        selected = [{"effect": e, "params": dict(ps), "stderr": {}, "shrink_pct": measured["shrink_pct"],
+                     "shrink_raw_pct": measured["shrink_raw_pct"], "p_value": measured["p_value"],
+                     "removed_xy": measured["removed_xy"], "measured": True}
+                    for e, ps in opts.measured.items()] + selected
+        cur_effects = tuple(opts.measured) + tuple(cur_effects)
+        base_sc, nom_vals = plain_sc, plain_vals
     final_sc = cur_sc
     where_final = where(final_sc, ewins, base) if selected else None
     if where_final is not None:
@@ -1580,6 +1615,7 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
         "refused": ctx.refused,
         "unexplained": unexplained(base_sc.gap_xy(floor), final_sc, floor, where_final or where_base),
         "fixed_effects": fixed_contract(opts.fixed),
+        "measured": measured,
         "data": {"identification": {"source": g_id.source, "duration_s": g_id.duration_s,
                                     "dt_s": g_id.dt, "counts": g_id.counts,
                                     "noise_std": g_id.noise_std.tolist(), "blocks": ident_blocks,
@@ -1607,6 +1643,26 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
                            "candidate_values": {k: c.values for k, c in cands.items()},
                            "coverage_features": {"held": cov_held, "ident": cov_ident, "outside": cov_out[2]}}
     return result
+
+
+def _measured_step(base, fw: F.Windows, nb: int, ewins: list, opts: Options, nom_vals: dict, base_sc: "Score",
+                   floor: float, need: float, boot_block: int, rng) -> tuple[dict, dict, "Score"]:
+    """`opts.measured` held, the nominal parameters refitted around it on the identification
+    windows, scored on the held-out ones and judged against the nominal model by the
+    selection's rule for one effect (raw shrink >= MIN_SHRINK_PCT, removes >= `need`,
+    p < ALPHA): (the step's summary, its values, its score)."""
+    vals0 = {**nom_vals, **fixed_internal(opts.measured)}
+    fr, _ = _fit_burn(base, fw, nb, vals0, (), opts.effect_nfev, passes=NOMINAL_BURN_PASSES)
+    vals = {**{k: fr.values[k] for k in SYSID_PARAMS}, **{k: v for k, v in vals0.items() if k not in SYSID_PARAMS}}
+    sc = score(base, vals, ewins, opts.burn_s)
+    p, lo, hi = bootstrap_shrink(base_sc, sc, boot_block, rng)
+    sh_raw, removed = _shrink(base_sc.rmse_xy, sc.rmse_xy), removed_xy(base_sc, sc)
+    held = bool(sh_raw >= MIN_SHRINK_PCT and removed >= need and p < ALPHA)
+    return ({"label": opts.measured_label, "effects": {e: dict(ps) for e, ps in opts.measured.items()},
+             "rmse_xy": sc.rmse_xy, "rmse_yaw": sc.rmse_yaw, "gap_xy": sc.gap_xy(floor),
+             "shrink_pct": _shrink(base_sc.gap_xy(floor), sc.gap_xy(floor)), "shrink_raw_pct": sh_raw,
+             "shrink_raw_ci90_pct": [lo, hi], "removed_xy": removed, "p_value": p, "held": held,
+             "nominal": {k: fr.values[k] for k in SYSID_PARAMS}}, vals, sc)
 
 
 def _prefer_simpler(out_cands: list[dict], cands: dict, boot_block: int, rng, say) -> None:
@@ -1781,16 +1837,26 @@ def sentences(res: dict) -> list[str]:
         out.append(f"The nominal fit's steering time constant is {tau * 1000:.0f} ms, {tau / tau_p:.0f}x the "
                    f"profile's {tau_p * 1000:.1f} ms: the rover steers with a lag the profile lacks. A latency or a "
                    f"slew limit of about that size looks the same to the model (it is absorbed, not selected).")
+    m = res.get("measured")
+    if m:
+        what = "; ".join(f"{e} at {_fmt_params(ps)}" for e, ps in m["effects"].items())
+        label = m["label"][:1].upper() + m["label"][1:]
+        out.append(f"{label} ({what}) removes {m['shrink_pct']:.0f} % of the gap on held-out data "
+                   f"(p={m['p_value']:.4f}): held." if m["held"] else
+                   f"{label} ({what}) would remove {m['shrink_pct']:.0f} % of the gap on held-out data "
+                   f"(p={m['p_value']:.4f}): not significant, not held.")
+    first = not any(s_.get("measured") for s_ in sel)
+    sel = [s_ for s_ in sel if not s_.get("measured")]
     for i, s_ in enumerate(sel):
         what = f"{s_['effect']} at {_fmt_params(s_['params'])}"
-        if i == 0 and s_["shrink_pct"] <= 0 and len(sel) > 1:
+        if i == 0 and first and s_["shrink_pct"] <= 0 and len(sel) > 1:
             out.append(f"{what} does not shrink the held-out gap alone, only together with {sel[1]['effect']}.")
-        elif i == 0:
+        elif i == 0 and first:
             out.append(f"{what} removes {s_['shrink_pct']:.0f} % of the gap on held-out data (p={s_['p_value']:.4f}).")
         else:
             out.append(f"Adding {what} brings the gap removed on held-out data to {s_['shrink_pct']:.0f} % "
                        f"(p={s_['p_value']:.4f} against the model without it).")
-    if sel:
+    if res["selected"]:
         f = res["final"]
         out.append(f"With {' + '.join(f['effects'])} the held-out k-step error is {f['rmse_xy'] * 100:.2f} cm "
                    f"(was {b['rmse_xy'] * 100:.2f} cm): {f['shrink_pct']:.0f} % of the model-attributable gap is gone.")
@@ -1806,7 +1872,7 @@ def sentences(res: dict) -> list[str]:
                    f"lacks); not selected.")
     u = res.get("unexplained")
     if u:
-        out += _unexplained_sentences(u, [s_["effect"] for s_ in sel])
+        out += _unexplained_sentences(u, [s_["effect"] for s_ in res["selected"]])
     return out
 
 
