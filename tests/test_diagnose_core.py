@@ -99,6 +99,40 @@ def test_selects_a_withheld_real_car_entry_when_asked(withheld, truth, rel, seed
 
 @pytest.mark.heavy
 @pytest.mark.integration
+def test_a_measured_effect_is_held_when_it_passes_the_rule_and_the_candidates_go_on_top():
+    # the rolling friction "measured" outside the fit at its true value; the shrinks count from
+    # the nominal model without it
+    s = _log(NO_EFFECTS.replace(force_n=2.0), 21)
+    g = prepare(s.t, s.pose, s.u, "pwm")
+    res = core.diagnose(g, P, opts=core.Options(effects=("latency", "rolling_friction"),
+                                                measured={"rolling_friction": {"force_n": 2.0}},
+                                                measured_label="the friction measured"))
+    m = res["measured"]
+    assert m["held"] and m["p_value"] < core.ALPHA and m["shrink_pct"] >= 50
+    assert m["rmse_xy"] < res["baseline"]["rmse_xy"]
+    assert [c["effect"] for c in res["candidates"]] == ["latency"]     # not refitted as a candidate
+    assert res["selected"][0] == {**res["selected"][0], "effect": "rolling_friction", "params": {"force_n": 2.0},
+                                  "measured": True}
+    assert res["final"]["shrink_pct"] >= m["shrink_pct"] - 1e-9
+    assert res["final"]["params"]["force_n"] == 2.0                     # held, not refitted
+    assert any(t.startswith("The friction measured (rolling_friction at force_n=2 N) removes") for t in res["sentences"])
+
+
+@pytest.mark.heavy
+@pytest.mark.integration
+def test_a_measured_effect_that_does_not_help_is_not_held():
+    s = _log(NO_EFFECTS, 12)
+    g = prepare(s.t, s.pose, s.u, "pwm")
+    res = core.diagnose(g, P, opts=core.Options(effects=("steering_offset",),
+                                                measured={"latency": {"delay_s": 0.3}}))
+    assert not res["measured"]["held"] and res["selected"] == []
+    assert [c["effect"] for c in res["candidates"]] == ["steering_offset"]
+    assert res["final"]["rmse_xy"] == res["baseline"]["rmse_xy"]
+    assert any("not significant, not held" in t for t in res["sentences"])
+
+
+@pytest.mark.heavy
+@pytest.mark.integration
 def test_the_real_car_entries_select_nothing_on_a_clean_log():
     res, _ = _diagnose(NO_EFFECTS, 28, ("steering_drag", "viscous_friction", "tire_balance", "motor_force"))
     assert res["selected"] == []
