@@ -156,15 +156,16 @@ def _finite(d: dict) -> dict:
     return {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in d.items()}
 
 
-def drive(logs: list[PoseLog], mass_kg: float | None = None) -> dict:
+def drive(logs: list[PoseLog], mass_kg: float | None = None, keep=None) -> dict:
     """The throttle's dead band and lag and the longitudinal forces from the poses and commands
-    of `logs` (one car; `gcs.ident.drive_force`) at `mass_kg` (default: the `DART_PROFILE`
-    mass): the `DriveForce` fields (non-finite ones None), or {"error": why}."""
+    of `logs` (one car; `gcs.ident.drive_force`; `keep`: per log the intervals (s) to use) at
+    `mass_kg` (default: the `DART_PROFILE` mass): the `DriveForce` fields (non-finite ones
+    None), or {"error": why}."""
     if mass_kg is None:
         from rover_model.vehicle import load_vehicle
         mass_kg = load_vehicle(DART_PROFILE).m
     try:
-        return _finite(dataclasses.asdict(drive_force(_prepared(logs), np.random.default_rng(0), mass_kg)))
+        return _finite(dataclasses.asdict(drive_force(_prepared(logs), np.random.default_rng(0), mass_kg, keep=keep)))
     except ValueError as e:
         return {"error": str(e)}
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from gcs.diagnose.synth import generate
-from gcs.ident.drive_force import DEADBAND_GRID, TERMS, drive_force
+from gcs.ident.drive_force import DEADBAND_GRID, KEEP_EDGE_S, TERMS, drive_force, samples
 from gcs.ident.predict import lagged_command
 from gcs.ident.prepare import prepare
 from mocap_bridge.disturbances import DisturbanceConfig
@@ -92,6 +92,19 @@ def test_at_one_steering_command_the_steering_drag_is_left_out_and_the_drive_sti
     assert g.deadband == pytest.approx(0.16, abs=0.003) and g.lag_s == pytest.approx(0.04, abs=0.004)
     assert g.gain_n == pytest.approx(25.0, rel=0.03) and g.coulomb_n == pytest.approx(1.2, abs=0.1)
     assert g.coefficients["viscous_n_s_per_m"] == pytest.approx(0.7, abs=0.1)
+
+
+def test_keep_limits_the_samples_to_its_intervals_inside_their_edges():
+    log = _balance_log(np.random.default_rng(1), 0.16, 0.04, duration_s=30.0)
+    every = samples(log)
+    s = samples(log, keep=[(20.0, 25.0), (5.0, 10.0), (10.0, 12.0)])
+    t = s["t"][s["use"]]
+    assert t.size and np.all(((t >= 5.0 + KEEP_EDGE_S) & (t <= 12.0 - KEEP_EDGE_S))
+                             | ((t >= 20.0 + KEEP_EDGE_S) & (t <= 25.0 - KEEP_EDGE_S)))
+    # touching intervals are one: a shared edge drops nothing
+    near = np.abs(every["t"] - 10.0) < 0.3
+    assert np.array_equal(s["use"][near], every["use"][near])
+    assert not samples(log, keep=[])["use"].any()
 
 
 def test_a_dead_band_beyond_the_grid_is_refused():

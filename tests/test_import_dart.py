@@ -98,7 +98,7 @@ def test_the_second_free_run_is_the_copy_its_readme_names():
     assert len(lg) == 10452 and lg.t[-1] > 100
 
 
-def test_a_measured_drive_becomes_catalogue_entries_and_is_tried_only_where_it_may_be():
+def test_a_measured_drive_becomes_catalogue_entries_and_is_not_tried_where_it_may_not_be():
     from gcs.diagnose.cli import measured_drive
     from gcs.importers import drive_effects
     from rover_model.effects import effects_from_mapping
@@ -112,8 +112,6 @@ def test_a_measured_drive_becomes_catalogue_entries_and_is_tried_only_where_it_m
     assert effects_from_mapping(eff).active() == ("throttle_deadband", "motor_force", "viscous_friction")
     assert drive_effects({"error": "the dead band needs coasting at speed: 0.22 s"}) is None
     dart, pwm = load_vehicle("dart_jetracer"), load_vehicle("dcsc_rover")
-    # PWM logs: not this measurement's; a log's own blocks: it would see the held-out ones; a
-    # held drive: the user's; none of them reads a log
-    assert measured_drive([], pwm, True, set()) == ({}, None)
-    assert measured_drive([], dart, False, set())[1].startswith("not tried on the log's own held-out blocks")
-    assert measured_drive([], dart, True, {"throttle_deadband"})[1] == "not tried: --with-effects holds throttle_deadband"
+    # PWM logs: not this measurement's; a held drive: the user's; neither reads a log
+    assert measured_drive([], pwm, set()) == ({}, None)
+    assert measured_drive([], dart, {"throttle_deadband"})[1] == "not tried: --with-effects holds throttle_deadband"

@@ -554,7 +554,8 @@ def diagnose_pair(a, b: Optional[Path], jobs, effects: tuple[str, ...] | None = 
     base = _vehicle(None, log.units)
     effects = tuple(core.Options().effects if effects is None else effects)
     g, gv = prepare_log(log, None), (prepare_log(val, None) if val is not None else None)
-    measured, why_not = measured_drive(reads, base, val is not None, set(held or {}))
+    measured, why_not = (measured_drive(reads, base, set(held or {})) if val is not None else
+                         measured_drive([log], base, set(held or {}), core.split_blocks(g)[0]))
     opts = core.Options(effects=effects, fixed=core.fixed_internal(held or {}), measured=measured,
                         measured_label=MEASURED_DRIVE_LABEL)
     with process_map(jobs, len(effects)) as pmap:

@@ -81,21 +81,21 @@ def _read(path: str):
 MEASURED_DRIVE_LABEL = "the drive measured from the identification log's poses and commands"
 
 
-def measured_drive(logs: list, base, validated: bool, held: set) -> tuple[dict, str | None]:
+def measured_drive(logs: list, base, held: set, blocks=None) -> tuple[dict, str | None]:
     """The longitudinal force balance on the identification logs (`gcs.importers.drive`) as
     catalogue entries for `core.Options.measured`, with the reason when there are none: only for
-    normalized commands (the balance's dead band grid), only with a validation log (on a log's
-    own blocks the measurement would see the held-out ones), and not where `held` (effect names)
-    holds part of the drive already. ({}, None) for PWM logs, where it does not apply."""
+    normalized commands (the balance's dead band grid), and not where `held` (effect names)
+    holds part of the drive already. With `blocks` (a log diagnosed on its own: `logs` its one
+    log, `blocks` its identification blocks, `core.split_blocks`) only their samples count, so
+    the measurement does not see the held-out blocks. ({}, None) for PWM logs, where it does not
+    apply."""
     from gcs.importers import DRIVE_EFFECTS, drive, drive_effects
 
     if base.input_units != "normalized":
         return {}, None
-    if not validated:
-        return {}, "not tried on the log's own held-out blocks (the measurement would see them)"
     if held & set(DRIVE_EFFECTS):
         return {}, "not tried: --with-effects holds " + ", ".join(sorted(held & set(DRIVE_EFFECTS)))
-    d = drive(logs, base.m)
+    d = drive(logs, base.m, None if blocks is None else [blocks])
     if "error" in d:
         return {}, f"not measured ({d['error']})"
     return drive_effects(d), None
@@ -130,7 +130,8 @@ def run(args: argparse.Namespace) -> int:
             Path(args.write_effects).parent.mkdir(parents=True, exist_ok=True)
         g = prepare_log(log, args.dt)
         gv = prepare_log(val, args.dt) if val is not None else None
-        measured, why_not = measured_drive(logs, base, val is not None, set(held.active()))
+        measured, why_not = (measured_drive(logs, base, set(held.active())) if val is not None else
+                             measured_drive([log], base, set(held.active()), core.split_blocks(g)[0]))
     except (LogFormatError, ConfigError, ValueError, OSError) as e:
         print(f"diagnose: {e}", file=sys.stderr)
         return 2

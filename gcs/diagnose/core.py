@@ -255,7 +255,9 @@ def _profile_grid(effect: str, base: VehicleParams) -> list[dict[str, float]]:
     return PROFILE_GRID[effect]
 
 
-def _split_blocks(g: GridLog) -> tuple[list, list]:
+def split_blocks(g: GridLog) -> tuple[list, list]:
+    """A log diagnosed on its own: its identification and held-out blocks, [(t0, t1) (s), ...]
+    on the log's clock (every third of about `BLOCK_S` held out)."""
     t0, t1 = float(g.t[0]), float(g.t[-1])
     nb = max(3, int(round((t1 - t0) / BLOCK_S)))
     edges = np.linspace(t0, t1 + 1e-9, nb + 1)
@@ -1379,7 +1381,7 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
     say = progress or (lambda s: None)
     rng = np.random.default_rng(opts.seed)
     if g_val is None:
-        ident_blocks, held_blocks = _split_blocks(g_id)
+        ident_blocks, held_blocks = split_blocks(g_id)
         g_ho = g_id
     else:
         ident_blocks, held_blocks, g_ho = None, None, g_val

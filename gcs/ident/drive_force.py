@@ -113,19 +113,42 @@ class DriveForce:
     left_out: tuple = ()
 
 
-def samples(prep: PreparedLog, min_speed_mps: float = MIN_SPEED_MPS) -> dict:
+KEEP_EDGE_S = 0.25
+"""A sample this close to the edge of a `keep` interval (s) is not used: its speeds, acceleration
+and smoothed terms reach that far (`HALF_WINDOW_S`, `smoothing_weights`), so none reads outside."""
+
+
+def samples(prep: PreparedLog, min_speed_mps: float = MIN_SPEED_MPS, keep=None) -> dict:
     """The balance's measured parts at the middle of each grid step of one prepared log (a
     step's command is its mean over the step): forward speed `u` (m/s), axial acceleration `a`
     (u' - v r, m/s^2), yaw rate `r` (rad/s), commands `steer`, `throttle`, times `t` (s), and
-    `use` (the samples the balance covers)."""
+    `use` (the samples the balance covers: with `keep` [(t0, t1) (s), ...] on the log's clock,
+    only those inside an interval by `KEEP_EDGE_S`)."""
     t = prep.t + 0.5 * prep.dt_s
     est = local_states(prep.row_t, prep.row_pose, t, HALF_WINDOW_S, HALF_WINDOW_S, two_sided=True)
     u, v, r = est[:, 3], est[:, 4], est[:, 5]
     a = (np.gradient(u, t) if u.size > 1 else np.full_like(u, np.nan)) - v * r
     with np.errstate(invalid="ignore"):
         use = np.isfinite(u) & np.isfinite(a) & np.isfinite(r) & (u >= min_speed_mps) & prep.u_known
+    if keep is not None:
+        inside = np.zeros_like(use)
+        for t0, t1 in _merged(keep):
+            inside |= (t >= t0 + KEEP_EDGE_S) & (t <= t1 - KEEP_EDGE_S)
+        use &= inside
     return {"u": u, "a": a, "r": r, "steer": prep.u[:, 0], "throttle": prep.u[:, 1], "t": t,
             "dt_s": prep.dt_s, "use": use}
+
+
+def _merged(intervals) -> list[tuple[float, float]]:
+    """`intervals` [(t0, t1), ...] sorted, with touching or overlapping ones joined (a shared
+    edge is no edge)."""
+    out: list[list[float]] = []
+    for t0, t1 in sorted((float(a), float(b)) for a, b in intervals):
+        if out and t0 <= out[-1][1] + 1e-9:
+            out[-1][1] = max(out[-1][1], t1)
+        else:
+            out.append([t0, t1])
+    return [(a, b) for a, b in out]
 
 
 def smoothing_weights(dt_s: float) -> np.ndarray:
@@ -263,12 +286,13 @@ def _values(lag_s: float, deadband: float, coef: np.ndarray) -> np.ndarray:
 
 def drive_force(preps: Sequence[PreparedLog], rng: np.random.Generator, mass_kg: float,
                 block_s: float = 5.0, n_boot: int = 200, level: float = 0.95,
-                min_speed_mps: float = MIN_SPEED_MPS) -> DriveForce:
-    """The module docstring's balance over the prepared logs of one car of `mass_kg`.
+                min_speed_mps: float = MIN_SPEED_MPS, keep=None) -> DriveForce:
+    """The module docstring's balance over the prepared logs of one car of `mass_kg` (with `keep`,
+    one list of intervals per log, only their samples: `samples`).
     ValueError (saying why) with fewer than `MIN_BLOCKS` blocks of samples, an ill-conditioned
     design at the estimate that leaving out `NUISANCE` terms does not mend, less than
     `MIN_COAST_S` of coasting, or a dead band or lag at the edge of its grid."""
-    data = [samples(p, min_speed_mps) for p in preps]
+    data = [samples(p, min_speed_mps, None if keep is None else keep[i]) for i, p in enumerate(preps)]
     mom = _block_moments(data, mass_kg, block_s)
     n_blocks = 0 if mom is None else mom[0].shape[2]
     if n_blocks < MIN_BLOCKS:
