@@ -99,23 +99,32 @@ def test_selects_a_withheld_real_car_entry_when_asked(withheld, truth, rel, seed
 
 @pytest.mark.heavy
 @pytest.mark.integration
-def test_a_measured_effect_is_held_when_it_passes_the_rule_and_the_candidates_go_on_top():
+@pytest.mark.parametrize("candidates", [("latency",), ("latency", "rolling_friction")])
+def test_a_measured_effect_is_kept_when_the_selection_with_it_predicts_better(candidates):
     # the rolling friction "measured" outside the fit at its true value; the shrinks count from
-    # the nominal model without it
+    # the nominal model without it. Where the catalogue can find the friction itself, the
+    # selection without the measurement predicts as well, and the measurement is not kept.
     s = _log(NO_EFFECTS.replace(force_n=2.0), 21)
     g = prepare(s.t, s.pose, s.u, "pwm")
-    res = core.diagnose(g, P, opts=core.Options(effects=("latency", "rolling_friction"),
-                                                measured={"rolling_friction": {"force_n": 2.0}},
+    res = core.diagnose(g, P, opts=core.Options(effects=candidates, measured={"rolling_friction": {"force_n": 2.0}},
                                                 measured_label="the friction measured"))
     m = res["measured"]
     assert m["held"] and m["p_value"] < core.ALPHA and m["shrink_pct"] >= 50
     assert m["rmse_xy"] < res["baseline"]["rmse_xy"]
-    assert [c["effect"] for c in res["candidates"]] == ["latency"]     # not refitted as a candidate
-    assert res["selected"][0] == {**res["selected"][0], "effect": "rolling_friction", "params": {"force_n": 2.0},
-                                  "measured": True}
-    assert res["final"]["shrink_pct"] >= m["shrink_pct"] - 1e-9
-    assert res["final"]["params"]["force_n"] == 2.0                     # held, not refitted
-    assert any(t.startswith("The friction measured (rolling_friction at force_n=2 N) removes") for t in res["sentences"])
+    if candidates == ("latency",):
+        assert m["kept"]
+        assert [c["effect"] for c in res["candidates"]] == ["latency"]
+        assert res["selected"][0] == {**res["selected"][0], "effect": "rolling_friction", "params": {"force_n": 2.0},
+                                      "measured": True}
+        assert res["final"]["params"]["force_n"] == 2.0                     # held, not refitted
+        assert res["final"]["shrink_pct"] >= m["shrink_pct"] - 1e-9
+        assert any(t.startswith("The friction measured (rolling_friction at force_n=2 N) removes") and
+                   t.endswith(": kept.") for t in res["sentences"])
+    else:
+        assert not m["kept"] and [x["effect"] for x in res["selected"]] == ["rolling_friction"]
+        assert not res["selected"][0].get("measured")
+        assert res["selected"][0]["params"]["force_n"] == pytest.approx(2.0, rel=0.2)
+        assert any(t.endswith(": not kept.") for t in res["sentences"])
 
 
 @pytest.mark.heavy

@@ -1437,160 +1437,180 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
     cov_held, cov_ident = coverage_features(ewins, base), coverage_features([fw], base)
     cov_out = outside(cov_held, cov_ident)
     where_base["coverage"] = coverage(base_sc, cov_held, cov_ident, cov_out)
-    plain_sc, plain_vals = base_sc, nom_vals
+    plain = (nom_vals, nom_w, base_sc, fixed, tuple(opts.effects))
     measured = None
-    effects = tuple(opts.effects)
     if opts.measured:
         measured, m_vals, m_sc = _measured_step(base, fw, nb, ewins, opts, nom_vals, base_sc, floor,
                                                 min_removed(floor), boot_block, rng)
         say(f"{opts.measured_label}: held-out {m_sc.rmse_xy * 100:.2f} cm, shrink {measured['shrink_pct']:.1f} % "
             f"(raw {measured['shrink_raw_pct']:.1f} %), p={measured['p_value']:.4f}: "
-            + ("held, the candidates fitted on top" if measured["held"] else "not held"))
-        if measured["held"]:
-            # the candidates compete against the model with the measurement, and do not refit it
-            fixed = {**fixed, **fixed_internal(opts.measured)}
-            nom_vals, base_sc = m_vals, m_sc
-            nom_w = _burn_windows(base, nom_vals, fw, nb)
-            effects = tuple(e for e in effects if e not in opts.measured)
-    # candidates
-    prof_vals = {k: float(getattr(base, k)) for k in SYSID_PARAMS}
-    prof_start = {**prof_vals, **fixed}
-    base_starts = [(nom_vals, nom_w)]
-    if abs(math.log(max(nom_vals["tau_delta"], 1e-9) / base.tau_delta)) > math.log(2.0):
-        base_starts.append(({**nom_vals, "tau_delta": float(base.tau_delta)}, nom_w))
-    if max(abs(math.log(max(nom_vals[k], 1e-12) / prof_vals[k])) for k in SYSID_PARAMS if k != "tau_delta") > math.log(1.5):
-        base_starts.append((prof_start, _burn_windows(base, prof_start, fw, nb)))
-    cands: dict[str, Candidate] = {}
-    n_c = len(effects)
-    rank_w = _thin(fw, SCREEN_WINDOWS)   # ranks the warm starts (a burn-in per grid point)
-    out_cands = []
-    # the structural effects first: their fits cost the most (a simulation group per value), and
-    # a pool that takes them last idles at the end
-    order = sorted(effects, key=lambda e: not any(k in STRUCTURAL for k in EFFECT_INTERNAL[e]))
-    tasks = [(base, fw, nb, rank_w, base_starts, ewins, opts, eff) for eff in order]
-    t_cand = time.perf_counter()
-    for i, (eff, (fr, sc)) in enumerate(zip(order, pmap(_candidate_task, tasks))):
-        p, lo, hi = bootstrap_shrink(base_sc, sc, boot_block, rng)
-        sh_raw = _shrink(base_sc.rmse_xy, sc.rmse_xy)
-        sh = _shrink(base_sc.gap_xy(floor), sc.gap_xy(floor))
-        sig = False  # decided below, once every candidate is scored
-        ev = {k: fr.values[k] for k in EFFECT_INTERNAL[eff]}
-        params = to_contract(eff, ev)
-        se = _contract_stderr(eff, ev, fr.stderr)
-        cands[eff] = Candidate((eff,), fr.values, fr.stderr, sc, fr.cost)
-        out_cands.append({"effect": eff, "params": params, "stderr": se, "rmse_xy": sc.rmse_xy,
-                          "rmse_yaw": sc.rmse_yaw, "gap_xy": sc.gap_xy(floor), "shrink_pct": sh,
-                          "shrink_raw_pct": sh_raw, "shrink_raw_ci90_pct": [lo, hi],
-                          "removed_xy": removed_xy(base_sc, sc),
-                          "p_value": p, "significant": sig,
-                          "nominal": {k: fr.values[k] for k in SYSID_PARAMS}})
-        el = time.perf_counter() - t_cand
-        say(f"[{i + 1}/{n_c}] {eff:<22} held-out {sc.rmse_xy * 100:6.2f} cm  shrink {sh:6.1f} % (raw {sh_raw:5.1f} %)  "
-            f"p={p:.4f}  ({el:.0f} s, ETA {el / (i + 1) * (n_c - i - 1):.0f} s)")
-    # relevance, then significance: Bonferroni over the candidates whose raw held-out shrink
-    # reaches MIN_SHRINK_PCT (the others cannot be selected anyway)
-    need = min_removed(floor)
-    contenders = [c for c in out_cands if c["shrink_raw_pct"] >= MIN_SHRINK_PCT and c["removed_xy"] >= need]
-    refused = []
-    for c in contenders:
-        c["material"] = _on(c["effect"], cands[c["effect"]].values, base)
-        c["significant"] = bool(c["p_value"] < ALPHA / len(contenders) and c["material"])
-    _prefer_simpler(out_cands, cands, boot_block, rng, say)
-    # refine the leading significant candidates (a capped fit may not have converged, and an
-    # unconverged effect invites a compensating second one), then rank again
-    lead = sorted([c for c in out_cands if c["significant"]], key=lambda c: -c["shrink_pct"])[:REFINE_TOP]
-    tasks = [(base, fw, nb, cands[c["effect"]].values, (c["effect"],), opts.nominal_nfev, ewins, opts.burn_s)
-             for c in lead]
-    for c, (fr, sc) in zip(lead, pmap(_fit_score_task, tasks)):
-        eff = c["effect"]
-        if sc.rmse_xy < cands[eff].score.rmse_xy:
-            p, lo, hi = bootstrap_shrink(base_sc, sc, boot_block, rng)
-            ev = {k: fr.values[k] for k in EFFECT_INTERNAL[eff]}
-            cands[eff] = Candidate((eff,), fr.values, fr.stderr, sc, fr.cost)
-            c.update({"params": to_contract(eff, ev), "stderr": _contract_stderr(eff, ev, fr.stderr),
-                      "rmse_xy": sc.rmse_xy, "rmse_yaw": sc.rmse_yaw, "gap_xy": sc.gap_xy(floor),
-                      "shrink_pct": _shrink(base_sc.gap_xy(floor), sc.gap_xy(floor)),
-                      "shrink_raw_pct": _shrink(base_sc.rmse_xy, sc.rmse_xy), "shrink_raw_ci90_pct": [lo, hi],
-                      "removed_xy": removed_xy(base_sc, sc),
-                      "p_value": p, "nominal": {k: fr.values[k] for k in SYSID_PARAMS}, "refined": True})
-            # the refined fit may have moved the effect to 'off' (its gain then is the nominal
-            # parameters'): it counts only while it stays on
-            c["material"] = _on(eff, fr.values, base)
-            c["significant"] = bool(c["significant"] and p < ALPHA and c["material"])
-            say(f"refined {eff}: held-out {sc.rmse_xy * 100:.2f} cm, shrink {c['shrink_pct']:.1f} %")
-    out_cands.sort(key=lambda c: -c["shrink_pct"])
-    say("significant: " + (", ".join(c["effect"] for c in out_cands if c["significant"]) or "none"))
-    # greedy forward selection, from the best significant single effect
-    ctx = _Ctx(base, fw, nb, ewins, opts, floor, need, boot_block, rng, say, cands, base_sc, pmap, refused)
-    sig_first = [c for c in out_cands if c["significant"]]
-    path = _start(ctx, sig_first[0], base_sc) if sig_first else None
-    if path is not None:
-        path = _forward(ctx, path, out_cands, MAX_EFFECTS)
-    # a second path, from the best relevant single effect that is not the first one: when two
-    # effects act together, each alone may fit poorly (not significant) and a third effect may
-    # be the best single proxy; the pair from here wins if it beats the first path on held-out
-    # data significantly and both its effects are needed (it beats each one's single fit)
-    alt = [c for c in out_cands if (path is None or c["effect"] != path.effects[0])
-           and c["shrink_raw_pct"] >= MIN_SHRINK_PCT and c.get("material", False)]
-    tried = set() if path is None else {path.effects[0]}
-    if alt:
-        first = max(alt, key=lambda c: c["shrink_pct"])
-        tried.add(first["effect"])
-        path = _second_path(ctx, path, first, out_cands, "second path")
-    # nothing yet, or one effect that removes little of the gap: a third path, from the single
-    # effect that fits the identification data best (two lag-like effects together, e.g.
-    # latency and a slew limit, each fitted alone overshoot and score worse than the nominal
-    # model on held-out data, while a throttle lag takes up a small part of both)
-    weak = path is not None and len(path.effects) == 1 and \
-        path.selected[0]["shrink_pct"] < WEAK_SINGLE_PCT
-    if path is None or weak:
-        # identification cost of each fit on its own burn-in states (the nominal one's likewise)
-        def id_cost(vals):
-            return float(F.cost_of(base, [vals], _burn_windows(base, vals, fw, nb))[0])
+            + ("significant; the catalogue's selection with it and without it follow" if measured["held"]
+               else "not significant, not held"))
 
-        nom_fit_cost = float(F.cost_of(base, [nom_vals], nom_w)[0])   # nom_w: its burn-in states already
-        by_fit = [(id_cost(cands[c["effect"]].values), c) for c in out_cands
-                  if c["effect"] not in tried and _on(c["effect"], cands[c["effect"]].values, base)]
-        by_fit = [t for t in by_fit if t[0] < nom_fit_cost]
-        if by_fit:
-            cost1, first = min(by_fit, key=lambda t: t[0])
-            say(f"{'only a weak single effect' if weak else 'no single effect'} is significant; a pair "
-                f"from {first['effect']}, the best fit to the identification data "
-                f"({cost1 / nom_fit_cost:.3f} x the nominal cost)")
-            path = _second_path(ctx, path, first, out_cands, "pair path")
-    if path is None:
-        path = _Path((), nom_vals, base_sc, [])
-    selected, cur_vals, cur_sc, cur_effects = path.selected, path.values, path.score, path.effects
-    if len(cur_effects) >= 2 and cur_sc.gap_xy(floor) >= need:
-        # forward selection's joint fits are short (effect_nfev): a pair's effects and the
-        # nominal parameters trade along slow valleys (a forward marker offset against C_alpha:
-        # 0.069 m of 0.111 m there, 0.079 m after this), so the selected set is refitted as
-        # long as a single refined effect, kept when it predicts the held-out data better;
-        # not when what is left of the gap is already immaterial
-        pfr, _ = _fit_burn(base, fw, nb, cur_vals, cur_effects, opts.nominal_nfev, passes=NOMINAL_BURN_PASSES)
-        psc = score(base, pfr.values, ewins, opts.burn_s)
-        if psc.rmse_xy < cur_sc.rmse_xy:
-            say(f"refined {'+'.join(cur_effects)}: held-out {psc.rmse_xy * 100:.2f} cm (was {cur_sc.rmse_xy * 100:.2f} cm)")
-            cur_vals, cur_sc = pfr.values, psc
-            _refresh(selected, pfr)
-            selected[-1]["shrink_pct"] = _shrink(base_sc.gap_xy(floor), psc.gap_xy(floor))
-    if selected:
-        pruned = _prune_proxies(ctx, _Path(cur_effects, cur_vals, cur_sc, selected))
-        selected, cur_vals, cur_sc, cur_effects = pruned.selected, pruned.values, pruned.score, pruned.effects
-        if not selected:
-            cur_vals = nom_vals
+    def select(nom_vals: dict, nom_w: list, base_sc: "Score", fixed: dict, effects: tuple):
+        """The catalogue's candidates and forward selection against the model `nom_vals`
+        (held-out score `base_sc`, `fixed` held): (candidates, selected, values, score,
+        effects, refused, the candidates' fits)."""
+        # candidates
+        prof_vals = {k: float(getattr(base, k)) for k in SYSID_PARAMS}
+        prof_start = {**prof_vals, **fixed}
+        base_starts = [(nom_vals, nom_w)]
+        if abs(math.log(max(nom_vals["tau_delta"], 1e-9) / base.tau_delta)) > math.log(2.0):
+            base_starts.append(({**nom_vals, "tau_delta": float(base.tau_delta)}, nom_w))
+        if max(abs(math.log(max(nom_vals[k], 1e-12) / prof_vals[k])) for k in SYSID_PARAMS if k != "tau_delta") > math.log(1.5):
+            base_starts.append((prof_start, _burn_windows(base, prof_start, fw, nb)))
+        cands: dict[str, Candidate] = {}
+        n_c = len(effects)
+        rank_w = _thin(fw, SCREEN_WINDOWS)   # ranks the warm starts (a burn-in per grid point)
+        out_cands = []
+        # the structural effects first: their fits cost the most (a simulation group per value), and
+        # a pool that takes them last idles at the end
+        order = sorted(effects, key=lambda e: not any(k in STRUCTURAL for k in EFFECT_INTERNAL[e]))
+        tasks = [(base, fw, nb, rank_w, base_starts, ewins, opts, eff) for eff in order]
+        t_cand = time.perf_counter()
+        for i, (eff, (fr, sc)) in enumerate(zip(order, pmap(_candidate_task, tasks))):
+            p, lo, hi = bootstrap_shrink(base_sc, sc, boot_block, rng)
+            sh_raw = _shrink(base_sc.rmse_xy, sc.rmse_xy)
+            sh = _shrink(base_sc.gap_xy(floor), sc.gap_xy(floor))
+            sig = False  # decided below, once every candidate is scored
+            ev = {k: fr.values[k] for k in EFFECT_INTERNAL[eff]}
+            params = to_contract(eff, ev)
+            se = _contract_stderr(eff, ev, fr.stderr)
+            cands[eff] = Candidate((eff,), fr.values, fr.stderr, sc, fr.cost)
+            out_cands.append({"effect": eff, "params": params, "stderr": se, "rmse_xy": sc.rmse_xy,
+                              "rmse_yaw": sc.rmse_yaw, "gap_xy": sc.gap_xy(floor), "shrink_pct": sh,
+                              "shrink_raw_pct": sh_raw, "shrink_raw_ci90_pct": [lo, hi],
+                              "removed_xy": removed_xy(base_sc, sc),
+                              "p_value": p, "significant": sig,
+                              "nominal": {k: fr.values[k] for k in SYSID_PARAMS}})
+            el = time.perf_counter() - t_cand
+            say(f"[{i + 1}/{n_c}] {eff:<22} held-out {sc.rmse_xy * 100:6.2f} cm  shrink {sh:6.1f} % (raw {sh_raw:5.1f} %)  "
+                f"p={p:.4f}  ({el:.0f} s, ETA {el / (i + 1) * (n_c - i - 1):.0f} s)")
+        # relevance, then significance: Bonferroni over the candidates whose raw held-out shrink
+        # reaches MIN_SHRINK_PCT (the others cannot be selected anyway)
+        need = min_removed(floor)
+        contenders = [c for c in out_cands if c["shrink_raw_pct"] >= MIN_SHRINK_PCT and c["removed_xy"] >= need]
+        refused = []
+        for c in contenders:
+            c["material"] = _on(c["effect"], cands[c["effect"]].values, base)
+            c["significant"] = bool(c["p_value"] < ALPHA / len(contenders) and c["material"])
+        _prefer_simpler(out_cands, cands, boot_block, rng, say)
+        # refine the leading significant candidates (a capped fit may not have converged, and an
+        # unconverged effect invites a compensating second one), then rank again
+        lead = sorted([c for c in out_cands if c["significant"]], key=lambda c: -c["shrink_pct"])[:REFINE_TOP]
+        tasks = [(base, fw, nb, cands[c["effect"]].values, (c["effect"],), opts.nominal_nfev, ewins, opts.burn_s)
+                 for c in lead]
+        for c, (fr, sc) in zip(lead, pmap(_fit_score_task, tasks)):
+            eff = c["effect"]
+            if sc.rmse_xy < cands[eff].score.rmse_xy:
+                p, lo, hi = bootstrap_shrink(base_sc, sc, boot_block, rng)
+                ev = {k: fr.values[k] for k in EFFECT_INTERNAL[eff]}
+                cands[eff] = Candidate((eff,), fr.values, fr.stderr, sc, fr.cost)
+                c.update({"params": to_contract(eff, ev), "stderr": _contract_stderr(eff, ev, fr.stderr),
+                          "rmse_xy": sc.rmse_xy, "rmse_yaw": sc.rmse_yaw, "gap_xy": sc.gap_xy(floor),
+                          "shrink_pct": _shrink(base_sc.gap_xy(floor), sc.gap_xy(floor)),
+                          "shrink_raw_pct": _shrink(base_sc.rmse_xy, sc.rmse_xy), "shrink_raw_ci90_pct": [lo, hi],
+                          "removed_xy": removed_xy(base_sc, sc),
+                          "p_value": p, "nominal": {k: fr.values[k] for k in SYSID_PARAMS}, "refined": True})
+                # the refined fit may have moved the effect to 'off' (its gain then is the nominal
+                # parameters'): it counts only while it stays on
+                c["material"] = _on(eff, fr.values, base)
+                c["significant"] = bool(c["significant"] and p < ALPHA and c["material"])
+                say(f"refined {eff}: held-out {sc.rmse_xy * 100:.2f} cm, shrink {c['shrink_pct']:.1f} %")
+        out_cands.sort(key=lambda c: -c["shrink_pct"])
+        say("significant: " + (", ".join(c["effect"] for c in out_cands if c["significant"]) or "none"))
+        # greedy forward selection, from the best significant single effect
+        ctx = _Ctx(base, fw, nb, ewins, opts, floor, need, boot_block, rng, say, cands, base_sc, pmap, refused)
+        sig_first = [c for c in out_cands if c["significant"]]
+        path = _start(ctx, sig_first[0], base_sc) if sig_first else None
+        if path is not None:
+            path = _forward(ctx, path, out_cands, MAX_EFFECTS)
+        # a second path, from the best relevant single effect that is not the first one: when two
+        # effects act together, each alone may fit poorly (not significant) and a third effect may
+        # be the best single proxy; the pair from here wins if it beats the first path on held-out
+        # data significantly and both its effects are needed (it beats each one's single fit)
+        alt = [c for c in out_cands if (path is None or c["effect"] != path.effects[0])
+               and c["shrink_raw_pct"] >= MIN_SHRINK_PCT and c.get("material", False)]
+        tried = set() if path is None else {path.effects[0]}
+        if alt:
+            first = max(alt, key=lambda c: c["shrink_pct"])
+            tried.add(first["effect"])
+            path = _second_path(ctx, path, first, out_cands, "second path")
+        # nothing yet, or one effect that removes little of the gap: a third path, from the single
+        # effect that fits the identification data best (two lag-like effects together, e.g.
+        # latency and a slew limit, each fitted alone overshoot and score worse than the nominal
+        # model on held-out data, while a throttle lag takes up a small part of both)
+        weak = path is not None and len(path.effects) == 1 and \
+            path.selected[0]["shrink_pct"] < WEAK_SINGLE_PCT
+        if path is None or weak:
+            # identification cost of each fit on its own burn-in states (the nominal one's likewise)
+            def id_cost(vals):
+                return float(F.cost_of(base, [vals], _burn_windows(base, vals, fw, nb))[0])
+
+            nom_fit_cost = float(F.cost_of(base, [nom_vals], nom_w)[0])   # nom_w: its burn-in states already
+            by_fit = [(id_cost(cands[c["effect"]].values), c) for c in out_cands
+                      if c["effect"] not in tried and _on(c["effect"], cands[c["effect"]].values, base)]
+            by_fit = [t for t in by_fit if t[0] < nom_fit_cost]
+            if by_fit:
+                cost1, first = min(by_fit, key=lambda t: t[0])
+                say(f"{'only a weak single effect' if weak else 'no single effect'} is significant; a pair "
+                    f"from {first['effect']}, the best fit to the identification data "
+                    f"({cost1 / nom_fit_cost:.3f} x the nominal cost)")
+                path = _second_path(ctx, path, first, out_cands, "pair path")
+        if path is None:
+            path = _Path((), nom_vals, base_sc, [])
+        selected, cur_vals, cur_sc, cur_effects = path.selected, path.values, path.score, path.effects
+        if len(cur_effects) >= 2 and cur_sc.gap_xy(floor) >= need:
+            # forward selection's joint fits are short (effect_nfev): a pair's effects and the
+            # nominal parameters trade along slow valleys (a forward marker offset against C_alpha:
+            # 0.069 m of 0.111 m there, 0.079 m after this), so the selected set is refitted as
+            # long as a single refined effect, kept when it predicts the held-out data better;
+            # not when what is left of the gap is already immaterial
+            pfr, _ = _fit_burn(base, fw, nb, cur_vals, cur_effects, opts.nominal_nfev, passes=NOMINAL_BURN_PASSES)
+            psc = score(base, pfr.values, ewins, opts.burn_s)
+            if psc.rmse_xy < cur_sc.rmse_xy:
+                say(f"refined {'+'.join(cur_effects)}: held-out {psc.rmse_xy * 100:.2f} cm (was {cur_sc.rmse_xy * 100:.2f} cm)")
+                cur_vals, cur_sc = pfr.values, psc
+                _refresh(selected, pfr)
+                selected[-1]["shrink_pct"] = _shrink(base_sc.gap_xy(floor), psc.gap_xy(floor))
+        if selected:
+            pruned = _prune_proxies(ctx, _Path(cur_effects, cur_vals, cur_sc, selected))
+            selected, cur_vals, cur_sc, cur_effects = pruned.selected, pruned.values, pruned.score, pruned.effects
+            if not selected:
+                cur_vals = nom_vals
+        return out_cands, selected, cur_vals, cur_sc, cur_effects, ctx.refused, cands
+
+    need = min_removed(floor)
+    prof_vals = {k: float(getattr(base, k)) for k in SYSID_PARAMS}
+    out_cands, selected, cur_vals, cur_sc, cur_effects, refused, cands = select(*plain)
     if measured is not None and measured["held"]:
-        # the catalogue's shrinks were against the model with the measurement: re-based on the
-        # nominal model (a shrink is of the gap, so they compose), the measurement first
-        g_m, g_0 = base_sc.gap_xy(floor), plain_sc.gap_xy(floor)
-        for s_ in selected:
-            s_["shrink_pct"] = _shrink(g_0, g_m * (1.0 - s_["shrink_pct"] / 100.0))
-        selected = [{"effect": e, "params": dict(ps), "stderr": {}, "shrink_pct": measured["shrink_pct"],
-                     "shrink_raw_pct": measured["shrink_raw_pct"], "p_value": measured["p_value"],
-                     "removed_xy": measured["removed_xy"], "measured": True}
-                    for e, ps in opts.measured.items()] + selected
-        cur_effects = tuple(opts.measured) + tuple(cur_effects)
-        base_sc, nom_vals = plain_sc, plain_vals
+        # the candidates compete against the model with the measurement and do not refit it;
+        # that path replaces the catalogue's alone only when it predicts the held-out data
+        # better (a held first step can lead the greedy selection to a worse end)
+        m_fixed = {**fixed, **fixed_internal(opts.measured)}
+        m_path = select(m_vals, _burn_windows(base, m_vals, fw, nb), m_sc, m_fixed,
+                        tuple(e for e in opts.effects if e not in opts.measured))
+        m_final = m_path[3]
+        p_m, _, _ = bootstrap_shrink(cur_sc, m_final, boot_block, rng)
+        measured.update(kept=bool(m_final.rmse_xy < cur_sc.rmse_xy and removed_xy(cur_sc, m_final) >= need
+                                  and p_m < ALPHA),
+                        final_rmse_xy=m_final.rmse_xy, final_effects=list(opts.measured) + list(m_path[4]),
+                        without_rmse_xy=cur_sc.rmse_xy, without_effects=list(cur_effects), p_value_final=p_m)
+        say(f"with {opts.measured_label} and {'+'.join(m_path[4]) or 'nothing'}: held-out {m_final.rmse_xy * 100:.2f} cm; "
+            f"without it, {'+'.join(cur_effects) or 'nothing'}: {cur_sc.rmse_xy * 100:.2f} cm (p={p_m:.4f}): "
+            + ("kept" if measured["kept"] else "not kept"))
+        if measured["kept"]:
+            out_cands, m_sel, cur_vals, cur_sc, m_eff, refused, cands = m_path
+            # its shrinks were against the model with the measurement: re-based on the nominal
+            # model (a shrink is of the gap, so they compose), the measurement first
+            g_m, g_0 = m_sc.gap_xy(floor), base_sc.gap_xy(floor)
+            for s_ in m_sel:
+                s_["shrink_pct"] = _shrink(g_0, g_m * (1.0 - s_["shrink_pct"] / 100.0))
+            selected = [{"effect": e, "params": dict(ps), "stderr": {}, "shrink_pct": measured["shrink_pct"],
+                         "shrink_raw_pct": measured["shrink_raw_pct"], "p_value": measured["p_value"],
+                         "removed_xy": measured["removed_xy"], "measured": True}
+                        for e, ps in opts.measured.items()] + m_sel
+            cur_effects = tuple(opts.measured) + tuple(m_eff)
     final_sc = cur_sc
     where_final = where(final_sc, ewins, base) if selected else None
     if where_final is not None:
@@ -1614,7 +1634,7 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
                   "covered": covered_shrink(base_sc, final_sc, ~cov_out[2], floor),
                   "params": {k: float(v) for k, v in cur_vals.items()}},
         "where_final": where_final,
-        "refused": ctx.refused,
+        "refused": refused,
         "unexplained": unexplained(base_sc.gap_xy(floor), final_sc, floor, where_final or where_base),
         "fixed_effects": fixed_contract(opts.fixed),
         "measured": measured,
@@ -1663,7 +1683,7 @@ def _measured_step(base, fw: F.Windows, nb: int, ewins: list, opts: Options, nom
     return ({"label": opts.measured_label, "effects": {e: dict(ps) for e, ps in opts.measured.items()},
              "rmse_xy": sc.rmse_xy, "rmse_yaw": sc.rmse_yaw, "gap_xy": sc.gap_xy(floor),
              "shrink_pct": _shrink(base_sc.gap_xy(floor), sc.gap_xy(floor)), "shrink_raw_pct": sh_raw,
-             "shrink_raw_ci90_pct": [lo, hi], "removed_xy": removed, "p_value": p, "held": held,
+             "shrink_raw_ci90_pct": [lo, hi], "removed_xy": removed, "p_value": p, "held": held, "kept": False,
              "nominal": {k: fr.values[k] for k in SYSID_PARAMS}}, vals, sc)
 
 
@@ -1843,10 +1863,20 @@ def sentences(res: dict) -> list[str]:
     if m:
         what = "; ".join(f"{e} at {_fmt_params(ps)}" for e, ps in m["effects"].items())
         label = m["label"][:1].upper() + m["label"][1:]
-        out.append(f"{label} ({what}) removes {m['shrink_pct']:.0f} % of the gap on held-out data "
-                   f"(p={m['p_value']:.4f}): held." if m["held"] else
-                   f"{label} ({what}) would remove {m['shrink_pct']:.0f} % of the gap on held-out data "
-                   f"(p={m['p_value']:.4f}): not significant, not held.")
+        if not m["held"]:
+            out.append(f"{label} ({what}) would remove {m['shrink_pct']:.0f} % of the gap on held-out data "
+                       f"(p={m['p_value']:.4f}): not significant, not held.")
+        else:
+            alone = (f"{label} ({what}) removes {m['shrink_pct']:.0f} % of the gap on held-out data alone "
+                     f"(p={m['p_value']:.4f})")
+            with_ = "+".join(m["final_effects"])
+            without = "+".join(m["without_effects"]) or "nothing"
+            out.append(f"{alone}, and the selection with it ({with_}, {m['final_rmse_xy'] * 100:.2f} cm) predicts the "
+                       f"held-out data better than without it ({without}, {m['without_rmse_xy'] * 100:.2f} cm; "
+                       f"p={m['p_value_final']:.4f}): kept." if m["kept"] else
+                       f"{alone}, but the selection without it ({without}, {m['without_rmse_xy'] * 100:.2f} cm) "
+                       f"predicts the held-out data as well ({with_}: {m['final_rmse_xy'] * 100:.2f} cm; "
+                       f"p={m['p_value_final']:.4f}): not kept.")
     first = not any(s_.get("measured") for s_ in sel)
     sel = [s_ for s_ in sel if not s_.get("measured")]
     for i, s_ in enumerate(sel):

@@ -30,7 +30,8 @@ def ranked_table(res: dict) -> str:
         ps = ", ".join(f"{k}={v:.4g}" for e in m["effects"].values() for k, v in e.items())
         lines.append(f"{'-':<5}{'(measured)':<23}{m['rmse_xy'] * 100:>11.2f} cm{m['gap_xy'] * 100:>8.2f} cm"
                      f"{m['shrink_pct']:>8.1f}%{m['shrink_raw_pct']:>7.1f}%{m['p_value']:>9.4f}  "
-                     f"{'yes' if m['held'] else ' no'}  {ps}")
+                     f"{'yes' if m['held'] else ' no'}  {ps}"
+                     + ("" if not m["held"] else "  (kept)" if m["kept"] else "  (not kept: the selection without it predicts as well)"))
     for i, c in enumerate(res["candidates"], 1):
         ps = ", ".join(f"{k}={v:.4g}" + (f"+-{c['stderr'].get(k, float('nan')):.2g}" if c.get("stderr") else "")
                        for k, v in c["params"].items())
