@@ -1437,11 +1437,13 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
     cov_held, cov_ident = coverage_features(ewins, base), coverage_features([fw], base)
     cov_out = outside(cov_held, cov_ident)
     where_base["coverage"] = coverage(base_sc, cov_held, cov_ident, cov_out)
+    need = min_removed(floor)
+    prof_vals = {k: float(getattr(base, k)) for k in SYSID_PARAMS}
     plain = (nom_vals, nom_w, base_sc, fixed, tuple(opts.effects))
     measured = None
     if opts.measured:
-        measured, m_vals, m_sc = _measured_step(base, fw, nb, ewins, opts, nom_vals, base_sc, floor,
-                                                min_removed(floor), boot_block, rng)
+        measured, m_vals, m_sc = _measured_step(base, fw, nb, ewins, opts, nom_vals, base_sc, floor, need,
+                                                boot_block, rng)
         say(f"{opts.measured_label}: held-out {m_sc.rmse_xy * 100:.2f} cm, shrink {measured['shrink_pct']:.1f} % "
             f"(raw {measured['shrink_raw_pct']:.1f} %), p={measured['p_value']:.4f}: "
             + ("significant; the catalogue's selection with it and without it follow" if measured["held"]
@@ -1452,7 +1454,6 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
         (held-out score `base_sc`, `fixed` held): (candidates, selected, values, score,
         effects, refused, the candidates' fits)."""
         # candidates
-        prof_vals = {k: float(getattr(base, k)) for k in SYSID_PARAMS}
         prof_start = {**prof_vals, **fixed}
         base_starts = [(nom_vals, nom_w)]
         if abs(math.log(max(nom_vals["tau_delta"], 1e-9) / base.tau_delta)) > math.log(2.0):
@@ -1488,7 +1489,6 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
                 f"p={p:.4f}  ({el:.0f} s, ETA {el / (i + 1) * (n_c - i - 1):.0f} s)")
         # relevance, then significance: Bonferroni over the candidates whose raw held-out shrink
         # reaches MIN_SHRINK_PCT (the others cannot be selected anyway)
-        need = min_removed(floor)
         contenders = [c for c in out_cands if c["shrink_raw_pct"] >= MIN_SHRINK_PCT and c["removed_xy"] >= need]
         refused = []
         for c in contenders:
@@ -1580,8 +1580,6 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
                 cur_vals = nom_vals
         return out_cands, selected, cur_vals, cur_sc, cur_effects, ctx.refused, cands
 
-    need = min_removed(floor)
-    prof_vals = {k: float(getattr(base, k)) for k in SYSID_PARAMS}
     out_cands, selected, cur_vals, cur_sc, cur_effects, refused, cands = select(*plain)
     if measured is not None and measured["held"]:
         # the candidates compete against the model with the measurement and do not refit it;
