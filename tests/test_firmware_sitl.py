@@ -136,15 +136,21 @@ SERVO = re.compile(r"servo1_raw\s*:\s*(\d+).*servo3_raw\s*:\s*(\d+)")
 
 
 def _mavproxy_servos(port: int, cwd, arm: str) -> tuple[int, int]:
-    """MAVProxy (a third-party GCS, on stdin) on a vehicle: MANUAL, `arm`, `rc 1 1700`,
-    `rc 3 1650`; the servo outputs once both have left trim and two reports in a row agree
-    (MAVProxy sends the two overrides one after the other, and `status` can show the same report
-    from between them twice); then released and disarmed."""
+    """MAVProxy (a third-party GCS, on stdin) on a vehicle: overrides at trim, MANUAL, `arm`,
+    `rc 1 1700`, `rc 3 1650`; the servo outputs once both have left trim and two reports in a row
+    agree (MAVProxy sends the two overrides one after the other, and `status` can show the same
+    report from between them twice); then released and disarmed. This rover has no receiver, so
+    its RC frames are MAVProxy's overrides: they flow from before arming, as a transmitter is on
+    before a pilot arms, and when a late one still trips the radio failsafe (a loaded machine
+    can stall MAVProxy past RC_OVERRIDE_TIME; its HOLD outlasts the frames' return) MANUAL is
+    selected again, as a pilot would, and said."""
     from test_sitl_mavproxy import MavProxy
 
     mp = MavProxy(port, cwd, ("--streamrate=10",))
     try:
         mp.expect("Detected vehicle", timeout=60)
+        mp.cmd("rc 1 1500")
+        mp.cmd("rc 3 1500")
         mp.cmd("mode MANUAL")
         mp.expect("MANUAL", timeout=30)
         mp.cmd(arm)
@@ -152,7 +158,13 @@ def _mavproxy_servos(port: int, cwd, arm: str) -> tuple[int, int]:
         mp.cmd("rc 1 1700")
         mp.cmd("rc 3 1650")
         last, deadline = None, time.monotonic() + 30
+        held_from = mp.pos
         while time.monotonic() < deadline:
+            hold = mp.child.find_line("Mode HOLD", 0.0, since=held_from)
+            if hold is not None:
+                print(f"MAVProxy: {hold[1].strip()} (radio failsafe); mode MANUAL again")
+                held_from = hold[0] + 1
+                mp.cmd("mode MANUAL")
             mp.cmd("status SERVO_OUTPUT_RAW")
             hit = mp.child.find_line("servo1_raw", 2.0, since=mp.pos)
             if hit is not None:
