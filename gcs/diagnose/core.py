@@ -201,9 +201,10 @@ class Options:
     measured: dict = field(default_factory=dict)
     """Effects measured on the identification data outside the fit ({effect: contract
     parameters}, e.g. the drive from the force balance, `gcs.ident.drive_force`): tried as one
-    step before the catalogue's candidates, judged by the selection rule against the nominal
-    model, and when it passes held (with the nominal refitted around it) while the catalogue's
-    candidates are fitted on top."""
+    step before the catalogue's candidates (the nominal refitted around it), judged by the
+    selection rule against the nominal model; when it passes, the catalogue's selection also
+    runs on top of it, and that path is kept when its final model predicts the held-out data
+    better than the selection without it."""
     measured_label: str = "the measured effects"
     """How the sentences name `measured`."""
 
