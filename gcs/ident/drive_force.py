@@ -45,9 +45,8 @@ from typing import Sequence
 
 import numpy as np
 from scipy.ndimage import convolve1d
-from scipy.stats import t as student_t
 
-from .block_bootstrap import block_counts, widen
+from .block_bootstrap import block_counts, jackknife_halfwidth, widen
 from .predict import lagged_command
 from .prepare import PreparedLog, local_states
 
@@ -340,20 +339,13 @@ def drive_force(preps: Sequence[PreparedLog], rng: np.random.Generator, mass_kg:
     loo = []
     if n_logs >= 3:
         for i in np.unique(log):
-            keep = log != i
-            a = xtx_b[:, :, keep].sum(axis=2)
-            ll, ld, *rest = _profile(a, xty_b[:, :, keep].sum(axis=2), float(yty_b[keep].sum()))
+            others = log != i
+            a = xtx_b[:, :, others].sum(axis=2)
+            ll, ld, *rest = _profile(a, xty_b[:, :, others].sum(axis=2), float(yty_b[others].sum()))
             if _scaled_condition(a[ll, ld]) <= MAX_CONDITION:
                 loo.append(_values(*rest[:3]))
-    loo = np.asarray(loo).reshape(-1, est.size)
-    m = loo.shape[0]
-    jack = np.zeros(est.size)
-    if m >= 2:
-        # a log left out whose rest shows no fall-off leaves the fall-off speed unbounded above
-        finite = np.all(np.isfinite(loo), axis=0)
-        spread = np.sqrt((m - 1) / m * np.sum((np.where(finite, loo, 0.0) - np.where(finite, loo, 0.0).mean(axis=0)) ** 2,
-                                              axis=0))
-        jack = np.where(finite, spread * student_t.ppf(0.5 + 0.5 * level, m - 1), np.inf)
+    # a log left out whose rest shows no fall-off leaves the fall-off speed unbounded above
+    jack = jackknife_halfwidth(np.asarray(loo).reshape(-1, est.size), level)
     bounds = []
     for i in range(est.size):
         finite = boot[:, i][np.isfinite(boot[:, i])]

@@ -45,9 +45,8 @@ from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
-from scipy.stats import t as student_t
 
-from .block_bootstrap import block_counts, widen
+from .block_bootstrap import block_counts, jackknife_halfwidth, widen
 from .prepare import PreparedLog, local_states
 
 MIN_SPEED_MPS = 0.2
@@ -193,10 +192,8 @@ def marker_geometry(preps: Sequence[PreparedLog], rng: np.random.Generator, bloc
     # logs of one car can disagree by more than their blocks vary (a drive force that slips the
     # rear axle sideways, a mocap object redefined between days): with three logs or more the
     # jackknife over logs widens the interval to that spread
-    loo = _leave_one_log_out(xtx_b, xty_b, log) if n_logs >= 3 else np.zeros((0, est.size))
-    m = loo.shape[0]
-    jack = np.sqrt((m - 1) / m * np.sum((loo - loo.mean(axis=0)) ** 2, axis=0)) * student_t.ppf(
-        0.5 + 0.5 * level, m - 1) if m >= 2 else np.zeros(est.size)
+    jack = jackknife_halfwidth(_leave_one_log_out(xtx_b, xty_b, log) if n_logs >= 3 else np.zeros((0, est.size)),
+                               level)
     bounds = []
     for i in range(3):
         lo, hi = widen(float(est[i]), boot[:, i], n_blocks, level)
