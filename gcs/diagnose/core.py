@@ -749,8 +749,9 @@ def coverage_features(wins: list[F.Windows], base: VehicleParams) -> dict[str, n
         idx = np.minimum(w.starts[:, None] + np.arange(w.k_steps + 1)[None, :], len(g) - 1)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)   # a window without data-derived states
-            weight = np.nan_to_num(np.abs(g.est[idx, 3]))
-            mean_speed = np.nanmean(np.abs(g.est[idx, 3]), axis=1)
+            speed = np.abs(g.est[idx, 3])
+            weight = np.nan_to_num(speed)
+            mean_speed = np.nanmean(speed, axis=1)
             steer = ((weight * (g.u[idx, 0] - base.steer_trim) / s_span).sum(axis=1)
                      / np.maximum(weight.sum(axis=1), 1e-12))
             out["speed"].append(mean_speed)
@@ -1587,19 +1588,19 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
         # that path replaces the catalogue's alone only when it predicts the held-out data
         # better (a held first step can lead the greedy selection to a worse end)
         m_fixed = {**fixed, **fixed_internal(opts.measured)}
-        m_path = select(m_vals, _burn_windows(base, m_vals, fw, nb), m_sc, m_fixed,
-                        tuple(e for e in opts.effects if e not in opts.measured))
-        m_final = m_path[3]
+        m_cands, m_sel, m_vals_f, m_final, m_eff, m_refused, m_fits = select(
+            m_vals, _burn_windows(base, m_vals, fw, nb), m_sc, m_fixed,
+            tuple(e for e in opts.effects if e not in opts.measured))
         p_m, _, _ = bootstrap_shrink(cur_sc, m_final, boot_block, rng)
         measured.update(kept=bool(m_final.rmse_xy < cur_sc.rmse_xy and removed_xy(cur_sc, m_final) >= need
                                   and p_m < ALPHA),
-                        final_rmse_xy=m_final.rmse_xy, final_effects=list(opts.measured) + list(m_path[4]),
+                        final_rmse_xy=m_final.rmse_xy, final_effects=list(opts.measured) + list(m_eff),
                         without_rmse_xy=cur_sc.rmse_xy, without_effects=list(cur_effects), p_value_final=p_m)
-        say(f"with {opts.measured_label} and {'+'.join(m_path[4]) or 'nothing'}: held-out {m_final.rmse_xy * 100:.2f} cm; "
+        say(f"with {opts.measured_label} and {'+'.join(m_eff) or 'nothing'}: held-out {m_final.rmse_xy * 100:.2f} cm; "
             f"without it, {'+'.join(cur_effects) or 'nothing'}: {cur_sc.rmse_xy * 100:.2f} cm (p={p_m:.4f}): "
             + ("kept" if measured["kept"] else "not kept"))
         if measured["kept"]:
-            out_cands, m_sel, cur_vals, cur_sc, m_eff, refused, cands = m_path
+            out_cands, cur_vals, cur_sc, refused, cands = m_cands, m_vals_f, m_final, m_refused, m_fits
             # its shrinks were against the model with the measurement: re-based on the nominal
             # model (a shrink is of the gap, so they compose), the measurement first
             g_m, g_0 = m_sc.gap_xy(floor), base_sc.gap_xy(floor)
