@@ -211,7 +211,11 @@ def write_run_mcap(run_dir: str | Path, rover: str, path=None, filter_name: str 
     from .runlog import EVENTS_NAME, RUN_LOG_NAME, TLOG_NAME, read_run_log
 
     run_dir = Path(run_dir)
-    mono_to_unix_ns = lambda t: int((t + time.time() - time.monotonic()) * 1e9)   # noqa: E731
+    # one offset for the whole file: taken afresh per call it jitters by microseconds, and rows
+    # that close together would swap places in the file's log-time order
+    # (tests/test_mcap_log.py::test_dry_run_mcap_matches_pose_log)
+    mono_offset_s = time.time() - time.monotonic()
+    mono_to_unix_ns = lambda t: int((t + mono_offset_s) * 1e9)   # noqa: E731
     log = McapLog(run_dir / MCAP_NAME, rover)
     log.filter = filter_name
     try:
