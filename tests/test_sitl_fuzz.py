@@ -3,6 +3,7 @@
 handler errors."""
 from __future__ import annotations
 
+import random
 import re
 import socket
 import time
@@ -69,25 +70,30 @@ def _packed(msg, sysid, compid):
 
 def _answered(send, receive, mav, timeout_s: float = 20.0) -> int:
     """Send TIMESYNC requests (packed by `mav`) through `send(bytes)` until `receive()` (bytes, or
-    b"" when nothing is there yet) yields the answer; -> how many requests were sent.
+    b"" when nothing is there yet) yields an answer to one of them; -> how many were sent.
 
     The SITL reads a link in order, so the answer shows that it has read and handled everything
     sent before. A request can be swallowed while the parser skips a broken frame: hence the
-    repeats. Reading also empties the socket, so a close after this loses no unread input."""
+    repeats. Each request carries a fresh random ts1: pymavlink's robust parser skips a broken
+    frame's whole claimed length, so a 0xFD or 0xFE inside a ts1 repeated in every request can
+    restart it at the same false marker in each one and never decode another (1.4 % of fixed
+    ts1 values did, from a random prefix; none with a fresh ts1 per request, 3000 tries each).
+    Reading also empties the socket, so a close after this loses no unread input."""
     rx = mavlink.MAVLink(None)
     rx.robust_parsing = True
-    ts1 = time.monotonic_ns()
-    sent = 0
+    rng = random.Random(time.monotonic_ns())
+    asked: set[int] = set()
     end = time.monotonic() + timeout_s
     while time.monotonic() < end:
+        ts1 = rng.getrandbits(62) | 1
+        asked.add(ts1)
         send(mavlink.MAVLink_timesync_message(0, ts1).pack(mav))
-        sent += 1
         t_next = time.monotonic() + 0.1
         while time.monotonic() < t_next:
             for m in rx.parse_buffer(receive()) or []:
-                if m.get_type() == "TIMESYNC" and m.ts1 == ts1 and m.tc1 != 0:
-                    return sent
-    raise AssertionError(f"no answer to {sent} TIMESYNC requests in {timeout_s:g} s")
+                if m.get_type() == "TIMESYNC" and m.ts1 in asked and m.tc1 != 0:
+                    return len(asked)
+    raise AssertionError(f"no answer to {len(asked)} TIMESYNC requests in {timeout_s:g} s")
 
 
 def _tcp_receiver(sock):
