@@ -9,10 +9,11 @@ temporary directory (it writes eeprom.bin and logs/ in its working directory) an
 physics frames with the RC model (`json_physics.JsonPhysics`, in a thread of this process). The
 vehicle's MAVLink port is the firmware's own SERIAL0, TCP 5760+10N; with `--udp-out` the
 firmware's SERIAL1 also sends to a GCS listening there (`udpclient:`). The firmware does not run
-until a client connects to SERIAL0, so this process connects once, waits for a HEARTBEAT and
-disconnects; then it prints the ready line (the same fields as the emulation's). On exit
-(SIGINT/SIGTERM, `--duration-s` of physics time, or the firmware exiting) the firmware gets SIGTERM
-and, after a grace period, SIGKILL: once its physics peer is gone it can ignore SIGTERM.
+until a client connects to SERIAL0, so this process connects once, waits for a HEARTBEAT out of
+the INITIALISING mode and disconnects; then it prints the ready line (the same fields as the
+emulation's). On exit (SIGINT/SIGTERM, `--duration-s` of physics time, or the firmware exiting)
+the firmware gets SIGTERM and, after a grace period, SIGKILL: once its physics peer is gone it
+can ignore SIGTERM.
 
 Parameter files, in order (later wins): the `rover.parm` next to the firmware binary (ArduPilot's
 autotest defaults), `config/firmware/indoor_mocap.parm` (the lab settings, docs/REAL_ROVER.md),
@@ -91,13 +92,18 @@ def firmware_argv(firmware: Path, instance: int, files: list[Path], speedup: flo
 
 PREARM_BIT = 0x10000000
 """MAV_SYS_STATUS_PREARM_CHECK: set in SYS_STATUS health while the pre-arm checks pass."""
+INITIALISING_MODE = 16
+"""Rover's INITIALISING mode number: the firmware heartbeats in it while it boots and leaves it
+when its setup ends; a mode change or an arm before then is undone by that setup (a MAVProxy
+"arm" was accepted, then "Throttle disarmed" as the setup ended: tests/test_firmware_sitl.py)."""
 
 
 def kick_serial0(port: int, timeout_s: float, prearm_timeout_s: float = 0.0) -> tuple[bool, bool]:
     """Connect to the firmware's SERIAL0 (it waits for a client before it runs), wait for a
-    HEARTBEAT and, up to `prearm_timeout_s` more, for SYS_STATUS to report the pre-arm checks
-    passing (the accelerometers must agree for 10 s after boot before Rover arms), then
-    disconnect. Returns (heartbeat seen, pre-arm checks passed)."""
+    HEARTBEAT out of the INITIALISING mode (its setup has ended) and, up to `prearm_timeout_s`
+    more, for SYS_STATUS to report the pre-arm checks passing (the accelerometers must agree for
+    10 s after boot before Rover arms), then disconnect. Returns (heartbeat seen, pre-arm checks
+    passed)."""
     from pymavlink import mavutil
 
     deadline = time.monotonic() + timeout_s
@@ -120,7 +126,8 @@ def kick_serial0(port: int, timeout_s: float, prearm_timeout_s: float = 0.0) -> 
                 if not data:
                     break
                 for m in mav.parse_buffer(data) or []:
-                    if m.get_type() == "HEARTBEAT" and not hb:
+                    if (m.get_type() == "HEARTBEAT" and not hb
+                            and m.custom_mode != INITIALISING_MODE):
                         hb = True
                         deadline = time.monotonic() + prearm_timeout_s
                     elif (hb and m.get_type() == "SYS_STATUS"
@@ -234,7 +241,8 @@ def run(args) -> int:
         hb, prearm = kick_serial0(tcp_port, 60.0, args.prearm_timeout_s)
         if not hb:
             tail = (workdir / "firmware.log").read_text(errors="replace")[-2000:]
-            print(f"rover-sitl: error: the firmware sent no HEARTBEAT on TCP {tcp_port}:\n{tail}",
+            print(f"rover-sitl: error: the firmware sent no HEARTBEAT out of INITIALISING on TCP "
+                  f"{tcp_port} within 60 s:\n{tail}",
                   file=sys.stderr, flush=True)
             code = 2
         else:
