@@ -24,8 +24,10 @@ $(STAMP): pyproject.toml
 	  || { $(PY) -m pip install --disable-pip-version-check -q --upgrade pip \
 	       && $(PY) -m pip install --disable-pip-version-check -q --compile -e '.[test]'; }
 	$(PY) -m compileall -q -j 0 $(SOURCES) > /dev/null
-	# compile the model kernel once into its numba cache, so no test or process pays it
-	$(PY) -c "from rover_model.dynamics import warm_up; warm_up()"
+	# compile the model kernel once into its numba cache, so no test or process pays it: two
+	# processes on disjoint entry points (rover_model.dynamics.WARM_UP_GROUPS), one per core
+	$(PY) -c "from rover_model.dynamics import warm_up; warm_up(('scalar', 'grid'))" & pid=$$!; \
+	  $(PY) -c "from rover_model.dynamics import warm_up; warm_up(('rows', 'threaded'))" && wait $$pid
 	@touch $(STAMP)
 
 venv: $(STAMP)

@@ -388,21 +388,35 @@ def simulate_log(t_s, u, params: VehicleParams, effects: Effects = NO_EFFECTS,
     return out
 
 
-def warm_up() -> None:
-    """Compile (or load from the on-disk cache) every kernel entry point.
+WARM_UP_GROUPS = ("scalar", "rows", "grid", "threaded")
+"""`warm_up`'s groups of kernel entry points: the scalar step, the batched steps, the grid
+simulation and the threaded batched entry points. Each entry point has its own on-disk cache
+entry (the jitted functions it calls are compiled into it), so two processes compiling disjoint
+groups at once fill the cache, on two cores in half the time (the install step does: `Makefile`)."""
+
+
+def warm_up(groups: tuple[str, ...] = WARM_UP_GROUPS) -> None:
+    """Compile (or load from the on-disk cache) the kernel entry points of `groups`
+    (`WARM_UP_GROUPS`; all of them by default).
 
     A process calls it once at start where the first integration must not pay the compile
     (the SITL before it starts its clock; an install step before the tests)."""
+    unknown = set(groups) - set(WARM_UP_GROUPS)
+    if unknown:
+        raise ValueError(f"warm_up: unknown groups {sorted(unknown)}; known: {WARM_UP_GROUPS}")
     from .vehicle import VehicleParams as _V
     p = _V()
     x = np.zeros((2, 8))
     u = np.tile([1600.0, 1600.0], (2, 1))
-    rc_dynamic_step_scalar((0.0,) * 8, 1600.0, 1600.0, 0.01, p)
-    rc_dynamic_step(x, u, 0.05, p)
-    rc_dynamic_step(x[:1], u[:1], 0.05, p, n_substeps=2, transient=True)
-    step_from_targets(x, np.zeros(2), np.zeros(2), 0.05, p)
-    simulate_grid(x, np.tile(u[:, None], (1, 3, 1)), 0.05, p)
-    if BACKEND == "numba" and _kernel().num_threads() > 1:
+    if "scalar" in groups:
+        rc_dynamic_step_scalar((0.0,) * 8, 1600.0, 1600.0, 0.01, p)
+    if "rows" in groups:
+        rc_dynamic_step(x, u, 0.05, p)
+        rc_dynamic_step(x[:1], u[:1], 0.05, p, n_substeps=2, transient=True)
+        step_from_targets(x, np.zeros(2), np.zeros(2), 0.05, p)
+    if "grid" in groups:
+        simulate_grid(x, np.tile(u[:, None], (1, 3, 1)), 0.05, p)
+    if "threaded" in groups and BACKEND == "numba" and _kernel().num_threads() > 1:
         global PARALLEL_MIN_VEHICLES, PARALLEL_MIN_WORK, PARALLEL_MIN_GRID_VEHICLES
         old = PARALLEL_MIN_VEHICLES, PARALLEL_MIN_WORK, PARALLEL_MIN_GRID_VEHICLES
         try:  # the threaded entry points, on a small batch

@@ -259,3 +259,8 @@ def test_exponential_substep_matrices_match_a_matrix_exponential():
                 np.testing.assert_allclose(np.reshape(g, (2, 2)), w, rtol=0, atol=1e-9 * sc)
                 np.testing.assert_allclose(np.array(b)[:, 0], np.ravel(g), rtol=1e-13, atol=0)
                 np.testing.assert_allclose(np.ravel(c), np.ravel(g), rtol=1e-13, atol=1e-300)
+
+
+def test_warm_up_names_an_unknown_group():
+    with pytest.raises(ValueError, match="unknown groups \\['rowz'\\].*'rows'"):
+        D.warm_up(("rowz",))
