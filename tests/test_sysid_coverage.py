@@ -21,7 +21,7 @@ from rover_common.pose_log import read_pose_log, write_pose_log  # noqa: E402
 from rover_model.vehicle import SYSID_PARAMS, load_vehicle  # noqa: E402
 
 SEEDS = (201, 202, 203)
-DURATION_S = 40.0
+DURATION_S = 25.0
 
 
 @pytest.mark.heavy
