@@ -16,15 +16,15 @@ P = load_vehicle()
 KEYS = {"baseline", "where", "candidates", "selected", "final", "elapsed_s"}
 
 
-def _log(effects, seed, duration=75.0, spread=0.1):
+def _log(effects, seed, duration=50.0, spread=0.1):
     rng = np.random.default_rng(seed)
     return synth.generate(P, effects, duration, rng, nominal_spread=spread)
 
 
-def _diagnose(effects, seed, candidates):
-    """(result, prepared log) of the diagnosis of a 75 s synthetic log with `effects`, testing
-    the `candidates`."""
-    s = _log(effects, seed)
+def _diagnose(effects, seed, candidates, duration=50.0):
+    """(result, prepared log) of the diagnosis of a `duration` (s) synthetic log with `effects`,
+    testing the `candidates`."""
+    s = _log(effects, seed, duration)
     g = prepare(s.t, s.pose, s.u, "pwm")
     return core.diagnose(g, P, opts=core.Options(effects=candidates)), g
 
@@ -79,17 +79,18 @@ def test_selects_a_withheld_motor_force_when_asked_and_recovers_it():
 
 @pytest.mark.heavy
 @pytest.mark.integration
-@pytest.mark.parametrize("withheld, truth, rel, seed", [
-    ("steering_drag", {"force_n_per_rad": 10.0}, 0.3, 25),
+@pytest.mark.parametrize("withheld, truth, rel, seed, duration", [
+    ("steering_drag", {"force_n_per_rad": 10.0}, 0.3, 25, 50.0),
     # over this log's 0-0.5 m/s a viscous friction and the nominal quadratic drag trade: the
-    # drag fit takes most of it (mu at its bound), so only the selection is asserted
-    ("viscous_friction", {"coeff_n_s_per_m": 10.0}, None, 26),
-    ("tire_balance", {"rear_bias": 0.4}, 0.3, 27),
+    # drag fit takes most of it (mu at its bound), so only the selection is asserted (on a 50 s
+    # log it is not selected)
+    ("viscous_friction", {"coeff_n_s_per_m": 10.0}, None, 26, 75.0),
+    ("tire_balance", {"rear_bias": 0.4}, 0.3, 27, 50.0),
 ])
-def test_selects_a_withheld_real_car_entry_when_asked(withheld, truth, rel, seed):
+def test_selects_a_withheld_real_car_entry_when_asked(withheld, truth, rel, seed, duration):
     assert withheld not in core.Options().effects   # on request only
     others = [e for e in ("steering_drag", "viscous_friction", "tire_balance", "rolling_friction") if e != withheld]
-    res, _ = _diagnose(NO_EFFECTS.replace(**truth), seed, (withheld, *others))
+    res, _ = _diagnose(NO_EFFECTS.replace(**truth), seed, (withheld, *others), duration)
     assert [x["effect"] for x in res["selected"]] == [withheld]
     for k, v in truth.items():
         assert res["selected"][0]["params"][k] > 0 if rel is None else \
@@ -150,7 +151,9 @@ def test_the_real_car_entries_select_nothing_on_a_clean_log():
 @pytest.mark.heavy
 @pytest.mark.integration
 def test_selects_a_withheld_drivetrain_with_its_fall_off_above_the_driven_speeds():
-    res, g = _diagnose(NO_EFFECTS.replace(lag_s=0.15, v_free_mps=0.9), 24, ("drivetrain", "throttle_deadband", "latency"))
+    # 75 s: on a 50 s log the drivetrain is not selected
+    res, g = _diagnose(NO_EFFECTS.replace(lag_s=0.15, v_free_mps=0.9), 24, ("drivetrain", "throttle_deadband", "latency"),
+                       75.0)
     assert [x["effect"] for x in res["selected"]] == ["drivetrain"]
     found = res["selected"][0]["params"]
     assert found["v_free_mps"] == pytest.approx(0.9, rel=0.3)
@@ -175,8 +178,8 @@ def test_nothing_selected_without_an_effect():
 @pytest.mark.integration
 def test_cli_json_and_report(tmp_path):
     # the same vehicle in both logs (no nominal spread), as two runs of one rover
-    s = _log(NO_EFFECTS.replace(delay_s=0.15), 13, duration=50.0, spread=0.0)
-    s2 = _log(NO_EFFECTS.replace(delay_s=0.15), 14, duration=30.0, spread=0.0)
+    s = _log(NO_EFFECTS.replace(delay_s=0.15), 13, duration=35.0, spread=0.0)
+    s2 = _log(NO_EFFECTS.replace(delay_s=0.15), 14, duration=20.0, spread=0.0)
     a = write_pose_log(tmp_path / "a.csv", s.t, s.pose, s.u)
     b = write_pose_log(tmp_path / "b.csv", s2.t, s2.pose, s2.u)
     out = tmp_path / "d.json"
