@@ -48,7 +48,8 @@ def test_nothing_selected_on_an_independent_log_without_effect(tmp_path):
 @pytest.mark.heavy
 @pytest.mark.integration
 def test_finds_a_withheld_dead_band_in_an_independent_log(tmp_path):
-    res = _diagnose(tmp_path, {"throttle_deadband": {"deadband_us": 45.0}}, 22, catalogue=THROTTLE_LIKE)
+    res = _diagnose(tmp_path, {"throttle_deadband": {"deadband_us": 45.0}}, 22, duration_s=50.0,
+                    catalogue=THROTTLE_LIKE)
     assert [s["effect"] for s in res["selected"]] == ["throttle_deadband"]
     assert res["selected"][0]["params"]["deadband_us"] == pytest.approx(45.0, rel=0.15)
     assert res["final"]["shrink_pct"] >= 60.0
