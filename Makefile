@@ -26,7 +26,7 @@ $(STAMP): pyproject.toml
 	$(PY) -m compileall -q -j 0 $(SOURCES) > /dev/null
 	# compile the model kernel once into its numba cache, so no test or process pays it: two
 	# processes on disjoint entry points (rover_model.dynamics.WARM_UP_GROUPS), one per core
-	$(PY) -c "from rover_model.dynamics import warm_up; warm_up(('scalar', 'grid'))" & pid=$$!; \
+	$(PY) -c "from rover_model.dynamics import warm_up; warm_up(('scalar', 'grid', 'slew'))" & pid=$$!; \
 	  $(PY) -c "from rover_model.dynamics import warm_up; warm_up(('rows', 'threaded'))" && wait $$pid
 	@touch $(STAMP)
 

@@ -573,3 +573,37 @@ def grid_par(x0, u, ub, dt_s, t0_s, P, e, n_fixed, m, frac, delayed, transients,
         _grid_rows(out, x0, u, ub, dt_s, t0_s, P, e, n_fixed, m, frac, delayed, transients,
                    h_max, c * v // n_chunks, (c + 1) * v // n_chunks)
     return out
+
+
+@njit(**_JIT)
+def slew_rows(d, tau, rate, h1, h2):
+    """`gcs.ident.signals.slew_history` for each row of the targets d (B, N), with that row's
+    time constant tau (B,): the same operations in the same order. Returns (B, N)."""
+    b, n = d.shape
+    out = np.empty((b, n))
+    rh1, rh2 = rate * h1, rate * h2
+    for i in range(b):
+        ti = max(tau[i], 1e-9)
+        band = rate * ti
+        y = d[i, 0]
+        out[i, 0] = y
+        for k in range(n - 1):
+            if h1 > 0:
+                tg = d[i, k - 1] if k > 0 else d[i, 0]
+                e0 = y - tg
+                a = abs(e0)
+                t1 = (a - band) / rate
+                if h1 < t1:
+                    y = y - math.copysign(rh1, e0)
+                else:
+                    y = tg + math.copysign(min(a, band), e0) * math.exp(-max(h1 - max(t1, 0.0), 0.0) / ti)
+            tg = d[i, k]
+            e0 = y - tg
+            a = abs(e0)
+            t1 = (a - band) / rate
+            if h2 < t1:
+                y = y - math.copysign(rh2, e0)
+            else:
+                y = tg + math.copysign(min(a, band), e0) * math.exp(-max(h2 - max(t1, 0.0), 0.0) / ti)
+            out[i, k + 1] = y
+    return out

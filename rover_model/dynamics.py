@@ -388,9 +388,22 @@ def simulate_log(t_s, u, params: VehicleParams, effects: Effects = NO_EFFECTS,
     return out
 
 
-WARM_UP_GROUPS = ("scalar", "rows", "grid", "threaded")
+def slew_histories(d_t: np.ndarray, tau_s: np.ndarray, rate_rad_s: float, h1_s: float,
+                   h2_s: float) -> np.ndarray | None:
+    """The slew-limited steering lag of each row of the targets `d_t` (B, N) (rad) with that
+    row's time constant `tau_s` (B,) (s), by the compiled kernel (`_kernel.slew_rows`, the
+    arithmetic of `gcs.ident.signals.slew_history`); None without numba (the caller runs its
+    scalar recursion)."""
+    if BACKEND != "numba":
+        return None
+    return _kernel().slew_rows(np.ascontiguousarray(d_t, dtype=float),
+                               np.ascontiguousarray(tau_s, dtype=float), float(rate_rad_s),
+                               float(h1_s), float(h2_s))
+
+
+WARM_UP_GROUPS = ("scalar", "rows", "grid", "threaded", "slew")
 """`warm_up`'s groups of kernel entry points: the scalar step, the batched steps, the grid
-simulation and the threaded batched entry points. Each entry point has its own on-disk cache
+simulation, the threaded batched entry points and the steering slew history. Each entry point has its own on-disk cache
 entry (the jitted functions it calls are compiled into it), so two processes compiling disjoint
 groups at once fill the cache, on two cores in half the time (the install step does: `Makefile`)."""
 
@@ -416,6 +429,8 @@ def warm_up(groups: tuple[str, ...] = WARM_UP_GROUPS) -> None:
         step_from_targets(x, np.zeros(2), np.zeros(2), 0.05, p)
     if "grid" in groups:
         simulate_grid(x, np.tile(u[:, None], (1, 3, 1)), 0.05, p)
+    if "slew" in groups:
+        slew_histories(np.zeros((1, 3)), np.ones(1), 1.0, 0.01, 0.04)
     if "threaded" in groups and BACKEND == "numba" and _kernel().num_threads() > 1:
         global PARALLEL_MIN_VEHICLES, PARALLEL_MIN_WORK, PARALLEL_MIN_GRID_VEHICLES
         old = PARALLEL_MIN_VEHICLES, PARALLEL_MIN_WORK, PARALLEL_MIN_GRID_VEHICLES

@@ -264,3 +264,18 @@ def test_exponential_substep_matrices_match_a_matrix_exponential():
 def test_warm_up_names_an_unknown_group():
     with pytest.raises(ValueError, match="unknown groups \\['rowz'\\].*'rows'"):
         D.warm_up(("rowz",))
+
+
+@pytest.mark.skipif(D.BACKEND != "numba", reason="numba is not installed")
+def test_compiled_slew_history_is_the_scalar_recursion_to_the_last_digit():
+    from gcs.ident.signals import slew_history
+
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        b, n = int(rng.integers(1, 4)), int(rng.integers(2, 600))
+        d = np.cumsum(rng.normal(0.0, 0.05, (b, n)), axis=1) * rng.uniform(0.1, 3.0)
+        tau = rng.uniform(1e-3, 0.5, b)
+        rate, h2 = rng.uniform(0.05, 5.0), rng.uniform(1e-3, 0.05)
+        h1 = 0.0 if rng.random() < 0.3 else rng.uniform(0.0, 0.05)
+        ref = np.stack([slew_history(d[i], tau[i], rate, h1, h2) for i in range(b)])
+        assert np.array_equal(D.slew_histories(d, tau, rate, h1, h2), ref)

@@ -35,7 +35,7 @@ from typing import Optional
 
 import numpy as np
 
-from rover_model.dynamics import simulate_grid, substeps_each
+from rover_model.dynamics import simulate_grid, slew_histories, substeps_each
 from rover_model.effects import Effects
 from rover_model.vehicle import ID, IW, VehicleParams
 
@@ -231,9 +231,10 @@ def actuator_history(ua: np.ndarray, dt: float, params: VehicleParams, eff: Effe
                        for i in first])
         return w, st[inv]
     rate = float(eff.rate_rad_s)
-    hist = np.stack([slew_history(d_t[i], float(tau_d[i, 0]), rate, fa, fb)[starts]
-                     for i in first])
-    return w, hist[inv]
+    hist = slew_histories(d_t[first], tau_d[first, 0], rate, fa, fb)
+    if hist is None:   # no compiled kernel: the scalar recursion
+        hist = np.stack([slew_history(d_t[i], float(tau_d[i, 0]), rate, fa, fb) for i in first])
+    return w, hist[:, starts][inv]
 
 
 def _distinct_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

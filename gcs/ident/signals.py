@@ -117,7 +117,9 @@ def slew_history(d_t: np.ndarray, tau: float, rate: float, h1: float, h2: float)
     """(N,) slew-limited lag at the grid times from y(0) = d_t[0]: over step k the target is
     d_t[k - 1] for h1 s (the command before a delayed switch), then d_t[k] for h2 s. Scalar
     arithmetic: the recursion cannot be vectorised over time, and numpy's per-call cost
-    dominates on scalars."""
+    dominates on scalars. The compiled kernel runs the same operations on many rows at once
+    (`rover_model.dynamics.slew_histories`, which `predict.actuator_history` uses); this is
+    its reference and the path without numba."""
     d = np.asarray(d_t, float).tolist()
     out = [d[0]]
     y = d[0]
