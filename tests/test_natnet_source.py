@@ -160,8 +160,11 @@ def test_bridge_natnet_z_up_axes_from_config(tmp_path):
         srv.join(2)
     m = [x for _, x in col.msgs["r4"]]
     assert all(x["t_capture"] is None for x in m)   # receive_only
-    seq = np.array([x["seq"] for x in m])           # counts published messages (the first
-    assert np.all(np.diff(seq) == 1)                 # ones may precede our subscription)
+    # seq counts published messages: the first ones may precede our subscription, and while
+    # zenoh sets up the new subscriber's route a sample or two right after its first can be
+    # lost (seen once: 0, 3, 4, ...); from then on every frame arrives
+    seq = np.array([x["seq"] for x in m])
+    assert np.all(np.diff(seq[10:]) == 1), seq[:20]
     # gaussian noise around the circle of body 4 (its radius 3 m)
     r = np.hypot([x["x"] for x in m], [x["y"] for x in m])
     assert abs(np.mean(r) - 3.0) < 0.02 and 0.02 < np.std(r) < 0.045
