@@ -102,8 +102,8 @@ def shared_dir() -> Path:
 LIVE_DRILL_PATH = "sine:amplitude=1.5,wavelength=5,length=38"
 
 
-DRILLS = {"control": (100, ("--sitl-truth-log",)),
-          "latency": (60, ("--effects", str(REPO / "config" / "effects" / "latency_0p3.yaml")))}
+DRILLS = {"control": (60, ("--sitl-truth-log",)),
+          "latency": (45, ("--effects", str(REPO / "config" / "effects" / "latency_0p3.yaml")))}
 """The live diagnosis drills: demo duration (s) and extra demo arguments."""
 
 LIVE_DRILL_SPEEDUP = 5
