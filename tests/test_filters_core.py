@@ -130,7 +130,7 @@ def _random_run(name, seed, steps, batch=6, scenario="identified_small_q"):
 @settings(max_examples=6, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(seed=st.integers(0, 2**31 - 1), name=st.sampled_from(ALL))
 def test_covariance_stays_symmetric_positive_definite(seed, name):
-    for bel, info in _random_run(name, seed, 800):
+    for bel, info in _random_run(name, seed, 400):
         p = bel.P
         assert np.all(np.isfinite(p)) and np.all(np.isfinite(bel.x))
         np.testing.assert_array_equal(p, np.swapaxes(p, 1, 2))

@@ -19,7 +19,9 @@ import pytest
 from tests.conftest import REPO, SHARED
 
 FIRMWARE = SHARED / "ardupilot" / "ardurover"
-pytestmark = [pytest.mark.integration,
+# one xdist worker runs the module (`make test`: --dist loadgroup), so its tests share one
+# firmware boot (`firmware_vehicle`) instead of one per worker, each running beside the others
+pytestmark = [pytest.mark.integration, pytest.mark.xdist_group("firmware_vehicle"),
               pytest.mark.skipif(not FIRMWARE.exists(),
                                  reason=f"ArduPilot Rover SITL firmware not found at {FIRMWARE}")]
 
