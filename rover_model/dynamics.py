@@ -403,9 +403,10 @@ def slew_histories(d_t: np.ndarray, tau_s: np.ndarray, rate_rad_s: float, h1_s: 
 
 WARM_UP_GROUPS = ("scalar", "rows", "grid", "threaded", "slew")
 """`warm_up`'s groups of kernel entry points: the scalar step, the batched steps, the grid
-simulation, the threaded batched entry points and the steering slew history. Each entry point has its own on-disk cache
-entry (the jitted functions it calls are compiled into it), so two processes compiling disjoint
-groups at once fill the cache, on two cores in half the time (the install step does: `Makefile`)."""
+simulation, the threaded batched entry points and the steering slew history. Each entry point
+has its own on-disk cache entry (the jitted functions it calls are compiled into it), so two
+processes compiling disjoint groups at once fill the cache, one core each (the install step
+does: `Makefile`)."""
 
 
 def warm_up(groups: tuple[str, ...] = WARM_UP_GROUPS) -> None:
