@@ -76,7 +76,8 @@ def _answered(send, receive, mav, timeout_s: float = 20.0) -> int:
     sent before. A request can be swallowed while the parser skips a broken frame: hence the
     repeats. Each request carries a fresh random ts1: pymavlink's robust parser skips a broken
     frame's whole claimed length, so a 0xFD or 0xFE inside a ts1 repeated in every request can
-    restart it at the same false marker in each one and never decode another. Reading also empties the socket, so a close after this loses no unread input."""
+    restart it at the same false marker in each one and never decode another. Reading also
+    empties the socket, so a close after this loses no unread input."""
     rx = mavlink.MAVLink(None)
     rx.robust_parsing = True
     rng = random.Random(time.monotonic_ns())
