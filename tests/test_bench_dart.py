@@ -60,6 +60,17 @@ def test_compare_counts_effects_selected_often_and_close():
     assert not rows["yaw"]["within"] and rows["yaw"]["ours_median"] is None
 
 
+def test_a_nominal_value_at_a_bound_of_its_fit_is_left_out_and_said():
+    authors = [{"name": "steering lag", "value": 0.129, "param": "nominal.tau_delta"}]
+    pairs = [_pair("a", "b", [], nominal={"tau_delta": 0.13}),
+             {**_pair("b", "a", [], nominal={"tau_delta": 1.5}), "nominal_at_bound": ["tau_delta"]},
+             {**_pair("c", "a", [], nominal={"tau_delta": 0.0017}), "nominal_at_bound": ["tau_delta"]}]
+    (r,) = B.compare(authors, pairs)
+    assert r["ours_per_pair"] == [0.13, None, None] and r["ours_median"] == 0.13
+    assert not r["within"]                     # a value of the data's on 1 of 3 pairs only
+    assert "at a bound of the nominal fit on 2 of 3 pairs" in r["note"]
+
+
 def test_compare_takes_a_measured_entry_from_its_per_log_values():
     authors = [{"name": "stream lag", "value": 0.09, "param": None, "measured": "stream_lag"},
                {"name": "not measured here", "value": 1.0, "param": None, "measured": "other"}]

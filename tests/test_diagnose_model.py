@@ -1,4 +1,6 @@
 """The diagnosis's batched window predictor against the core integrator (rover_model.dynamics)."""
+import math
+
 import numpy as np
 import pytest
 
@@ -208,3 +210,12 @@ def test_cluster_covariance_covers_the_truth_where_residuals_correlate_within_wi
     rp = np.r_[r, 5.0]
     assert cluster_covariance(xp, rp, np.r_[np.arange(2000), -1])[1, 1] < v_s
     assert window_clusters(np.array([3, 10, 20, 24, 45]), 20).tolist() == [0, 0, 0, 1, 2]
+
+
+def test_fit_result_names_the_parameters_at_a_bound_of_their_range():
+    from gcs.diagnose.fit import FitResult, ParamSpec
+
+    specs = [ParamSpec("a", "log", 1.0, -1.0, 1.0), ParamSpec("b", "lin", 1.0, 0.5, 2.0),
+             ParamSpec("c", "log", 1.0, -1.0, 1.0)]
+    r = FitResult({"a": math.exp(1.0), "b": 1.2, "c": math.exp(-1.0 + 1e-6)}, {}, 0.0, 1, specs)
+    assert r.at_bound() == ["a", "c"]

@@ -109,8 +109,10 @@ def load_authors(path: str | Path = AUTHORS) -> dict:
 def our_values(pair: dict, key: str = "selected") -> dict[str, float]:
     """`EFFECT.PARAM` -> value of the selected effects (`key="candidates"`: of every catalogue
     candidate, each fitted alone) of one pair, plus `nominal.PARAM` of the nominal fit and the
-    asymmetric map's smaller/larger limit (`min_limit_rad`, `max_limit_rad`)."""
-    out = {f"nominal.{k}": float(v) for k, v in (pair.get("nominal") or {}).items()}
+    asymmetric map's smaller/larger limit (`min_limit_rad`, `max_limit_rad`). A nominal
+    parameter at a bound of its fit (`nominal_at_bound`) has no value of the data's: left out."""
+    bounded = set(pair.get("nominal_at_bound", ()))
+    out = {f"nominal.{k}": float(v) for k, v in (pair.get("nominal") or {}).items() if k not in bounded}
     for s in pair.get(key, []):
         for k, v in s["params"].items():
             out[f"{s['effect']}.{k}"] = float(v)
@@ -143,6 +145,12 @@ def compare(authors: list[dict], pairs: list[dict], within: float = TARGETS["wit
 
     def row(a, name, ours, alone, meas):
         par = None if meas else a.get("param")
+        note = a.get("note", "")
+        if par and par.startswith("nominal."):
+            n_b = sum(par.split(".", 1)[1] in p.get("nominal_at_bound", ()) for p in pairs)
+            if n_b:
+                note = "; ".join(x for x in (note, f"at a bound of the nominal fit on {n_b} of {len(pairs)} "
+                                                    "pairs (left out)") if x)
         got = [x for x in ours if x is not None and math.isfinite(x)]
         med = statistics.median(got) if got else None
         rel = abs(med - a["value"]) / abs(a["value"]) if med is not None and a["value"] else None
@@ -153,7 +161,7 @@ def compare(authors: list[dict], pairs: list[dict], within: float = TARGETS["wit
                 "ours_per_pair": ours, "selected_in": len(got), "pairs": len(ours), "ours_median": med,
                 "rel_error": rel, "fitted_alone_median": statistics.median(alone) if alone else None,
                 "within": bool((par or meas) and often and rel is not None and rel <= within),
-                "note": a.get("note", "")}
+                "note": note}
 
     for a in authors:
         par, meas = a.get("param"), a.get("measured")
@@ -571,6 +579,7 @@ def diagnose_pair(a, b: Optional[Path], jobs, effects: tuple[str, ...] | None = 
             "candidates": [{"effect": c["effect"], "params": c["params"], "shrink_pct": c["shrink_pct"],
                             "p_value": c["p_value"], "significant": c["significant"]} for c in res["candidates"]],
             "nominal": {k: nom[k] for k in ("tau_delta", "K_delta", "tau_omega") if k in nom},
+            "nominal_at_bound": list(res["nominal"].get("at_bound", [])),
             "before_rmse_xy": res["baseline"]["rmse_xy"], "after_rmse_xy": res["final"]["rmse_xy"],
             "before_gap_xy": res["baseline"]["gap_xy"], "after_gap_xy": res["final"]["gap_xy"],
             "shrink_pct": res["final"]["shrink_pct"], "shrink_raw_pct": res["final"]["shrink_raw_pct"],

@@ -1622,7 +1622,7 @@ def diagnose(g_id: GridLog, base: VehicleParams, g_val: Optional[GridLog] = None
                      "kstep_floor_xy": floor,
                      "gap_xy": base_sc.gap_xy(floor), "min_removed_xy": need},
         "nominal": {"params": nom_vals, "stderr": {k: nom.stderr.get(k) for k in SYSID_PARAMS},
-                    "profile": prof_vals},
+                    "profile": prof_vals, "at_bound": [k for k in nom.at_bound() if k in SYSID_PARAMS]},
         "where": where_base,
         "candidates": out_cands,
         "selected": selected,
@@ -1855,7 +1855,11 @@ def sentences(res: dict) -> list[str]:
     tau, tau_p = nom.get("params", {}).get("tau_delta"), nom.get("profile", {}).get("tau_delta")
     lag_sel = {s_["effect"] for s_ in sel} & {"latency", "steering_rate_limit"}
     dt_s = res.get("data", {}).get("identification", {}).get("dt_s", 0.0)
-    if tau and tau_p and tau > max(LAG_HINT_FACTOR * tau_p, 2.0 * dt_s) and not lag_sel:
+    if tau and tau_p and "tau_delta" in nom.get("at_bound", ()):
+        out.append(f"The nominal fit's steering time constant is at a bound of its range ({tau * 1000:.1f} ms, "
+                   f"{tau / tau_p:.3g}x the profile's {tau_p * 1000:.1f} ms): the data give it no value of their own "
+                   f"in this model; it stands in for structure the nominal model lacks.")
+    elif tau and tau_p and tau > max(LAG_HINT_FACTOR * tau_p, 2.0 * dt_s) and not lag_sel:
         out.append(f"The nominal fit's steering time constant is {tau * 1000:.0f} ms, {tau / tau_p:.0f}x the "
                    f"profile's {tau_p * 1000:.1f} ms: the rover steers with a lag the profile lacks. A latency or a "
                    f"slew limit of about that size looks the same to the model (it is absorbed, not selected).")

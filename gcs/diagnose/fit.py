@@ -200,6 +200,16 @@ class FitResult:
     nfev: int
     specs: list[ParamSpec] = field(default_factory=list)
 
+    def at_bound(self) -> list[str]:
+        """The fitted parameters at a bound of their search range (within `BOUND_TOL` of it):
+        the fit found no optimum in them, so their values are the range's, not the data's."""
+        out = []
+        for s in self.specs:
+            z = s.z_of(self.values[s.name], clip=False)
+            if min(z - s.lo, s.hi - z) <= BOUND_TOL * (s.hi - s.lo):
+                out.append(s.name)
+        return out
+
 
 class _Problem:
     def __init__(self, base: VehicleParams, fixed: dict[str, float], specs: list[ParamSpec],
