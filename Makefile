@@ -52,10 +52,15 @@ check: lint
 # runs of the three processes two at a time (one keeps well under a core busy, most of it waiting
 # on the clock). --dist loadgroup hands out one test at a time in collection order
 # (the `heavy` ones first, tests/conftest.py), so every worker stays busy to the end.
+# The e2e runs collect only the test files that mark an e2e test (collecting all of them costs
+# each pytest process seconds of imports); the markers still select. PYTEST_ARGS naming test
+# paths (tests/...) gives the paths instead.
+E2E_FILES := $(if $(filter tests/%,$(PYTEST_ARGS)),,$(shell grep -l 'pytest.mark.e2e' tests/test_*.py))
+
 test: lint
 	$(PY) -m pytest -q -n 3 --dist loadgroup --timeout=600 --durations=15 -m "not e2e" $(PYTEST_ARGS)
-	$(PY) -m pytest -q --timeout=600 --durations=5 -m "e2e and alone" $(PYTEST_ARGS)
-	$(PY) -m pytest -q -n 2 --dist loadgroup --timeout=600 --durations=10 -m "e2e and not alone" $(PYTEST_ARGS)
+	$(PY) -m pytest -q --timeout=600 --durations=5 -m "e2e and alone" $(PYTEST_ARGS) $(E2E_FILES)
+	$(PY) -m pytest -q -n 2 --dist loadgroup --timeout=600 --durations=10 -m "e2e and not alone" $(PYTEST_ARGS) $(E2E_FILES)
 
 bench: $(STAMP)
 	$(VENV)/bin/rover-gcs bench observers
