@@ -17,10 +17,10 @@ PYTEST_ARGS ?=
 unexport PYTHONDONTWRITEBYTECODE
 SOURCES := gcs rover_model sitl_rover mocap_bridge filters rover_common
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml config/uv_overrides.txt
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --disable-pip-version-check -q 'uv>=0.4,<1' \
-	  && $(PY) -m uv pip install --python $(PY) -q --compile-bytecode -e '.[test]' \
+	  && $(PY) -m uv pip install --python $(PY) -q --compile-bytecode --override config/uv_overrides.txt -e '.[test]' \
 	  || { $(PY) -m pip install --disable-pip-version-check -q --upgrade pip \
 	       && $(PY) -m pip install --disable-pip-version-check -q --compile -e '.[test]'; }
 	$(PY) -m compileall -q -j 0 $(SOURCES) > /dev/null
