@@ -267,8 +267,8 @@ def test_a_steering_lag_the_profile_lacks_is_said_when_no_lag_effect_is_selected
     assert not said(res(0.09, ("latency",)))       # the lag is explained
     assert said(res(0.09, ("steering_offset",)))
     # at a bound of the fit's range the value is the range's: said so, small or large
-    for tau_s in (0.0015, 0.039):
+    for tau_s, side in ((0.0000433, "lower"), (0.039, "upper")):
         r = res(tau_s)
         r["nominal"]["at_bound"] = ["tau_delta"]
-        assert any("steering time constant is at a bound of its range" in s for s in core.sentences(r))
+        assert any(f"steering time constant is at the {side} bound of its range" in s for s in core.sentences(r))
         assert not any("steers with a lag the profile lacks" in s for s in core.sentences(r))

@@ -1856,9 +1856,14 @@ def sentences(res: dict) -> list[str]:
     lag_sel = {s_["effect"] for s_ in sel} & {"latency", "steering_rate_limit"}
     dt_s = res.get("data", {}).get("identification", {}).get("dt_s", 0.0)
     if tau and tau_p and "tau_delta" in nom.get("at_bound", ()):
-        out.append(f"The nominal fit's steering time constant is at a bound of its range ({tau * 1000:.1f} ms, "
-                   f"{tau / tau_p:.3g}x the profile's {tau_p * 1000:.1f} ms): the data give it no value of their own "
-                   f"in this model; it stands in for structure the nominal model lacks.")
+        # a bound's value is the range's: below the profile a lag the grid does not resolve,
+        # above it whatever the nominal model lacks and the lag can imitate
+        side, why = (("upper", "in this model it stands in for structure the nominal model lacks (a saturating "
+                               "steering map or a latency can look like a long lag)") if tau > tau_p else
+                     ("lower", f"a lag well under the log's {dt_s * 1000:.0f} ms grid step looks like none"))
+        out.append(f"The nominal fit's steering time constant is at the {side} bound of its range "
+                   f"({tau * 1000:.1f} ms, {tau / tau_p:.3g}x the profile's {tau_p * 1000:.1f} ms): the data give it "
+                   f"no value of their own; {why}.")
     elif tau and tau_p and tau > max(LAG_HINT_FACTOR * tau_p, 2.0 * dt_s) and not lag_sel:
         out.append(f"The nominal fit's steering time constant is {tau * 1000:.0f} ms, {tau / tau_p:.0f}x the "
                    f"profile's {tau_p * 1000:.1f} ms: the rover steers with a lag the profile lacks. A latency or a "
