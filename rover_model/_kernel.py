@@ -575,6 +575,17 @@ def grid_par(x0, u, ub, dt_s, t0_s, P, e, n_fixed, m, frac, delayed, transients,
     return out
 
 
+@njit(inline="always", **_JIT)
+def _slew_hold(y, target, h, rate_h, band, rate, tau):
+    """One hold of `slew_rows`: `h` s towards `target` from `y` (`rate_h` = rate * h)."""
+    e0 = y - target
+    a = abs(e0)
+    t1 = (a - band) / rate
+    if h < t1:
+        return y - math.copysign(rate_h, e0)
+    return target + math.copysign(min(a, band), e0) * math.exp(-max(h - max(t1, 0.0), 0.0) / tau)
+
+
 @njit(**_JIT)
 def slew_rows(d, tau, rate, h1, h2):
     """`gcs.ident.signals.slew_history` for each row of the targets d (B, N), with that row's
@@ -589,21 +600,7 @@ def slew_rows(d, tau, rate, h1, h2):
         out[i, 0] = y
         for k in range(n - 1):
             if h1 > 0:
-                tg = d[i, k - 1] if k > 0 else d[i, 0]
-                e0 = y - tg
-                a = abs(e0)
-                t1 = (a - band) / rate
-                if h1 < t1:
-                    y = y - math.copysign(rh1, e0)
-                else:
-                    y = tg + math.copysign(min(a, band), e0) * math.exp(-max(h1 - max(t1, 0.0), 0.0) / ti)
-            tg = d[i, k]
-            e0 = y - tg
-            a = abs(e0)
-            t1 = (a - band) / rate
-            if h2 < t1:
-                y = y - math.copysign(rh2, e0)
-            else:
-                y = tg + math.copysign(min(a, band), e0) * math.exp(-max(h2 - max(t1, 0.0), 0.0) / ti)
+                y = _slew_hold(y, d[i, k - 1] if k > 0 else d[i, 0], h1, rh1, band, rate, ti)
+            y = _slew_hold(y, d[i, k], h2, rh2, band, rate, ti)
             out[i, k + 1] = y
     return out
