@@ -30,9 +30,10 @@ def test_demo_short_run(tmp_path):
     assert KEYS <= set(d)
     assert d["speedup"] == SPEEDUP and d["duration_s"] == pytest.approx(15, abs=0.3)
     assert d["rmse_lateral"] < 0.15 and d["rmse_estimate_xy"] < 0.10
-    # the bridge's stream is complete; the loop drove on most of it: a slow phase of a shared
-    # machine delays frames into a hold for mocap silence (vehicle time, as it must) and makes
-    # the GCS skip control ticks it is late for rather than send them in a burst
+    # the bridge's stream is complete, and the GCS sent overrides for most of it: on a slow
+    # phase of a shared machine its periodic tick comes late, and it sends one override per tick
+    # (`gcs.live.loop`), never a burst of the missed ones; late frames can also make it hold for
+    # mocap silence (vehicle time), as it must, but not for long
     assert d["mocap_frames"] >= 140 and d["rc_overrides_sent"] >= 0.6 * d["mocap_frames"], d
     assert d["hold_share"] < 0.25, d
     run = Path(d["run_dir"])
