@@ -35,6 +35,7 @@ import threading
 import time
 from pathlib import Path
 
+from .autopilot import INITIALISING
 from .json_physics import ChannelMap, JsonPhysics, PhysicsServer, SetupError, channel_map, open_truth_outputs
 
 REPO = Path(__file__).resolve().parent.parent
@@ -92,10 +93,6 @@ def firmware_argv(firmware: Path, instance: int, files: list[Path], speedup: flo
 
 PREARM_BIT = 0x10000000
 """MAV_SYS_STATUS_PREARM_CHECK: set in SYS_STATUS health while the pre-arm checks pass."""
-INITIALISING_MODE = 16
-"""Rover's INITIALISING mode number: the firmware heartbeats in it while it boots and leaves it
-when its setup ends; a mode change or an arm before then is undone by that setup (a MAVProxy
-"arm" was accepted, then "Throttle disarmed" as the setup ended: tests/test_firmware_sitl.py)."""
 
 
 def kick_serial0(port: int, timeout_s: float, prearm_timeout_s: float = 0.0) -> tuple[bool, bool]:
@@ -126,8 +123,11 @@ def kick_serial0(port: int, timeout_s: float, prearm_timeout_s: float = 0.0) -> 
                 if not data:
                     break
                 for m in mav.parse_buffer(data) or []:
+                    # the firmware heartbeats in INITIALISING while it boots, and its setup
+                    # undoes a mode change or an arm made before it ends (an arm was accepted,
+                    # then "Throttle disarmed": tests/test_firmware_sitl.py)
                     if (m.get_type() == "HEARTBEAT" and not hb
-                            and m.custom_mode != INITIALISING_MODE):
+                            and m.custom_mode != INITIALISING):
                         hb = True
                         deadline = time.monotonic() + prearm_timeout_s
                     elif (hb and m.get_type() == "SYS_STATUS"
