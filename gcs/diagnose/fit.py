@@ -201,14 +201,16 @@ class FitResult:
     specs: list[ParamSpec] = field(default_factory=list)
 
     def at_bound(self) -> list[str]:
-        """The fitted parameters at a bound of their search range (within `BOUND_TOL` of it):
-        the fit found no optimum in them, so their values are the range's, not the data's."""
-        out = []
-        for s in self.specs:
-            z = s.z_of(self.values[s.name], clip=False)
-            if min(z - s.lo, s.hi - z) <= BOUND_TOL * (s.hi - s.lo):
-                out.append(s.name)
-        return out
+        """The fitted parameters at a bound of their search range (`at_bounds`): the fit found
+        no optimum in them, so their values are the range's, not the data's."""
+        z = np.array([s.z_of(self.values[s.name], clip=False) for s in self.specs])
+        lo, hi = np.array([s.lo for s in self.specs]), np.array([s.hi for s in self.specs])
+        return [s.name for s, b in zip(self.specs, at_bounds(z, lo, hi)) if b]
+
+
+def at_bounds(z: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Whether each coordinate of z is within `BOUND_TOL` of its search range's bound."""
+    return (z - lo <= BOUND_TOL * (hi - lo)) | (hi - z <= BOUND_TOL * (hi - lo))
 
 
 class _Problem:
@@ -376,7 +378,7 @@ def fit(base: VehicleParams, specs: list[ParamSpec], wins: list[Windows], start:
     values.update(fixed or {})
     # a parameter at its search bound has no stderr (NaN): the fit did not find an optimum in
     # it, and the sandwich's gradient terms are not zero there; the others' covariance holds it
-    at_bound = (z - lo <= BOUND_TOL * (hi - lo)) | (hi - z <= BOUND_TOL * (hi - lo))
+    at_bound = at_bounds(z, lo, hi)
     stderr = {s.name: float("nan") for s, b in zip(specs, at_bound) if b}
     try:
         free = np.flatnonzero(~at_bound)
