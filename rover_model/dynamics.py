@@ -414,7 +414,8 @@ def warm_up(groups: tuple[str, ...] = WARM_UP_GROUPS) -> None:
     (`WARM_UP_GROUPS`; all of them by default).
 
     A process calls it once at start where the first integration must not pay the compile
-    (the SITL before it starts its clock; an install step before the tests)."""
+    (the install step before the tests, `Makefile`; `bench kernel` times a start that loads
+    them all from the cache)."""
     unknown = set(groups) - set(WARM_UP_GROUPS)
     if unknown:
         raise ValueError(f"warm_up: unknown groups {sorted(unknown)}; known: {WARM_UP_GROUPS}")
